@@ -1,0 +1,5 @@
+import sys
+
+from drnerf.cli import main
+
+sys.exit(main())

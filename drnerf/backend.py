@@ -1,0 +1,82 @@
+"""The Mitsuba/Dr.Jit variant: chosen here and nowhere else.
+
+``llvm_ad_rgb`` (Dr.Jit's LLVM backend on the CPU) is the default; ``--variant`` on the CLI or
+``DRNERF_VARIANT`` in the environment selects another (e.g. ``cuda_ad_rgb``). Library code uses
+the variant's types through ``mi.Float``, ``mi.TensorXf``, ... so the same code runs on CUDA.
+"""
+from __future__ import annotations
+
+import os
+
+from drnerf import _llvm
+from drnerf.errors import UserError
+
+DEFAULT_VARIANT = "llvm_ad_rgb"
+ENV_VAR = "DRNERF_VARIANT"
+
+
+def requested_variant(name: str | None = None) -> str:
+    """The variant to use: ``name`` if given, else ``$DRNERF_VARIANT``, else the default."""
+    return name or os.environ.get(ENV_VAR) or DEFAULT_VARIANT
+
+
+def set_variant(name: str | None = None) -> str:
+    """Select the Mitsuba variant (the only ``mi.set_variant`` call in drnerf) and return it.
+
+    Raises :class:`UserError` for an unknown or unavailable variant, or when the LLVM backend
+    has no usable libLLVM. Calling again with the active variant is a no-op.
+    """
+    import mitsuba as mi
+
+    variant = requested_variant(name)
+    if variant not in mi.variants():
+        raise UserError(f"unknown variant {variant!r}: choose one of {', '.join(mi.variants())} "
+                        f"(--variant or ${ENV_VAR})")
+    if not variant.endswith("_ad_rgb") and not variant.endswith("_ad_spectral"):
+        raise UserError(f"variant {variant!r} has no autodiff: drnerf needs an '_ad_' variant "
+                        "such as llvm_ad_rgb or cuda_ad_rgb")
+    if mi.variant() == variant:
+        return variant
+    _check_backend(variant)
+    try:
+        mi.set_variant(variant)
+    except Exception as exc:  # e.g. cuda_ad_rgb without a GPU
+        raise UserError(f"variant {variant!r} cannot be used here: {str(exc).splitlines()[0]}") \
+            from None
+    _after_variant_set()
+    return variant
+
+
+def _check_backend(variant: str) -> None:
+    import drjit as dr
+
+    if variant.startswith("llvm"):
+        if not dr.has_backend(dr.JitBackend.LLVM):
+            raise UserError(f"Dr.Jit found no usable libLLVM for {variant}: {_llvm.INSTALL_HINT}")
+        major = dr.detail.llvm_version()[0]
+        if major < _llvm.MIN_LLVM_MAJOR:
+            raise UserError(f"Dr.Jit loaded libLLVM {major}, which crashes in drnerf's kernels: "
+                            f"{_llvm.INSTALL_HINT}")
+    elif variant.startswith("cuda") and not dr.has_backend(dr.JitBackend.CUDA):
+        raise UserError(f"variant {variant!r} needs a CUDA GPU and driver, and none was found: "
+                        "use llvm_ad_rgb")
+
+
+def _after_variant_set() -> None:
+    """Hooks that need an active variant (plugin registration) run here."""
+    import importlib
+    import importlib.util
+
+    if importlib.util.find_spec("drnerf.integrator") is not None:
+        importlib.import_module("drnerf.integrator").register()
+
+
+def llvm_info() -> dict:
+    """Which libLLVM Dr.Jit uses: path, where it came from, version (None if not loaded)."""
+    import drjit as dr
+
+    version = None
+    if dr.has_backend(dr.JitBackend.LLVM):
+        version = ".".join(str(v) for v in dr.detail.llvm_version())
+    return {"path": os.environ.get(_llvm.ENV_VAR) or "(system search)",
+            "source": _llvm.source, "version": version}

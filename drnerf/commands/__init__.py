@@ -1,0 +1,1 @@
+"""CLI subcommands: one module each with HELP, add_arguments(parser) and run(args) -> int."""

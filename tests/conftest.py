@@ -1,0 +1,20 @@
+"""Test setup: one variant for the whole session (llvm_ad_rgb unless $DRNERF_VARIANT says)."""
+import os
+
+import numpy as np
+import pytest
+
+import drnerf  # noqa: F401  (chooses libLLVM before drjit loads)
+from drnerf.backend import set_variant
+
+VARIANT = set_variant()
+
+
+@pytest.fixture
+def rng():
+    """A seeded numpy generator, the same in every test."""
+    return np.random.default_rng(12345)
+
+
+def pytest_report_header(config):
+    return f"drnerf variant: {VARIANT}; DRNERF_VARIANT={os.environ.get('DRNERF_VARIANT')}"

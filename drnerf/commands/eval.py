@@ -1,0 +1,28 @@
+"""``drnerf eval RUN``: PSNR and SSIM of a trained run on a dataset split."""
+from __future__ import annotations
+
+HELP = "Evaluate a trained run: PSNR and SSIM per view and mean (RUN/eval_<split>.json)"
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("run", help="run folder written by 'drnerf train'")
+    parser.add_argument("--data", default=None,
+                        help="dataset folder (default: the one the run was trained on)")
+    parser.add_argument("--split", default="test", choices=["train", "val", "test"],
+                        help="split to evaluate (default test)")
+    parser.add_argument("--json", action="store_true", help="print the result as JSON")
+
+
+def run(args) -> int:
+    import json
+
+    from drnerf.train import evaluate_run, format_eval_table
+
+    result = evaluate_run(args.run, data=args.data, split=args.split)
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        print(format_eval_table(result))
+        print(f"wrote {args.run}/eval_{args.split}.json (step {result['step']}, "
+              f"background {result['bg']})")
+    return 0

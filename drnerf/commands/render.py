@@ -1,0 +1,119 @@
+"""``drnerf render RUN --out DIR``: render a trained run's test/val/train views or an orbit.
+
+Per view: ``<name>.png`` (sRGB, composited on the run's background), ``<name>.exr`` (linear
+RGBA premultiplied + Z depth), ``<name>_depth.png`` (colour-mapped), ``<name>_opacity.png``;
+with ``--video`` an .mp4 (imageio-ffmpeg) or .gif of the frames. See :mod:`drnerf.views`.
+"""
+from __future__ import annotations
+
+HELP = "Render a trained run: dataset views or an orbit (PNG, EXR + depth, opacity, video)"
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("run", metavar="RUN", help="run folder (or its checkpoint.json/.npz)")
+    parser.add_argument("--out", required=True, metavar="DIR",
+                        help="output folder (created if missing)")
+    parser.add_argument("--split", choices=["test", "val", "train"], default=None,
+                        help="render the cameras of this dataset split (default: test, "
+                             "unless --orbit is given)")
+    parser.add_argument("--orbit", type=int, default=None, metavar="N",
+                        help="render N frames on a circle around the scene instead")
+    parser.add_argument("--elevation", type=float, default=30.0, metavar="DEG",
+                        help="orbit elevation above the horizon in degrees (default 30)")
+    parser.add_argument("--radius", type=float, default=None, metavar="R",
+                        help="orbit radius (default: mean camera distance of the dataset, "
+                             "else 4)")
+    parser.add_argument("--width", type=int, default=None, metavar="W",
+                        help="image width (default: the dataset's; height keeps the aspect)")
+    parser.add_argument("--height", type=int, default=None, metavar="H",
+                        help="image height (default: the dataset's; width keeps the aspect)")
+    parser.add_argument("--video", default=None, metavar="FILE",
+                        help="also write the frames as a video: FILE.mp4 (H.264 via "
+                             "imageio-ffmpeg; .gif if ffmpeg is missing) or FILE.gif")
+    parser.add_argument("--fps", type=float, default=24.0, help="video frame rate (default 24)")
+    parser.add_argument("--data", default=None, metavar="DATA",
+                        help="dataset folder (default: the one recorded in the checkpoint)")
+    parser.add_argument("--bg", default=None, choices=["white", "black", "none"],
+                        help="background for the PNGs/video (default: the run's evaluation "
+                             "background)")
+    parser.add_argument("--limit", type=int, default=None, metavar="K",
+                        help="render only the first K views of the split")
+    parser.add_argument("--n-samples", type=int, default=None, metavar="S",
+                        help="samples per ray (default: the run's estimator)")
+    parser.add_argument("--chunk-samples", type=int, default=1 << 18, metavar="M",
+                        help="samples evaluated at a time; lower it to save memory "
+                             "(default 262144)")
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from drnerf.checkpoint import load_checkpoint
+    from drnerf.errors import UserError
+    from drnerf.integrator import parse_bg, setup_from_meta
+    from drnerf.views import check_video_path, render_views
+
+    if args.split is not None and args.orbit is not None:
+        raise UserError("give either --split or --orbit, not both")
+    if args.limit is not None and args.limit < 1:
+        raise UserError(f"--limit must be positive, got {args.limit}")
+    if args.chunk_samples < 1:
+        raise UserError(f"--chunk-samples must be positive, got {args.chunk_samples}")
+    if args.video is not None:
+        check_video_path(args.video)
+    ckpt = load_checkpoint(args.run)
+    meta = ckpt.meta
+    bg = "meta" if args.bg is None else parse_bg(args.bg)
+    try:
+        setup = setup_from_meta(ckpt.field, meta, estimator=ckpt.estimator, bg=bg,
+                                n_samples=args.n_samples, chunk_samples=args.chunk_samples)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    views = _views(args, meta, setup)
+    out = Path(args.out)
+    print(f"rendering {len(views)} view(s) of '{args.run}' (step {meta.get('step')}) "
+          f"into {out}")
+    result = render_views(ckpt.field, setup, views, out, meta.get("colorspace", "srgb"),
+                          video=args.video, fps=args.fps)
+    print(f"done: {len(views)} view(s), {result['seconds_per_view']:.2f} s per view; "
+          f"files in {out}" + (f"; video {result['video']}" if result["video"] else ""))
+    return 0
+
+
+def _dataset_path(args, meta, required: bool):
+    from pathlib import Path
+
+    from drnerf.errors import UserError
+
+    data = args.data if args.data is not None else meta.get("data")
+    if data is None or not Path(data).is_dir():
+        if required:
+            where = "--data" if args.data is not None else "the checkpoint"
+            raise UserError(f"dataset folder {str(data)!r} (from {where}) not found: pass "
+                            "--data DATA to render its cameras, or use --orbit N")
+        return None
+    return data
+
+
+def _views(args, meta, setup) -> list:
+    from drnerf.loaders import has_split, load_dataset
+    from drnerf.errors import UserError
+    from drnerf.views import orbit_defaults, orbit_views, resize_intrinsics, split_views
+
+    kw = dict(downscale=int(meta.get("downscale", 1)), colorspace=meta.get("colorspace", "srgb"))
+    if args.orbit is None:
+        split = args.split or "test"
+        data = _dataset_path(args, meta, required=True)
+        if not has_split(data, split):
+            raise UserError(f"dataset '{data}' has no {split!r} split: choose another --split")
+        views = split_views(load_dataset(data, split, **kw), args.width, args.height)
+        return views[:args.limit] if args.limit else views
+    data = _dataset_path(args, meta, required=False)
+    ds = None
+    if data is not None:
+        split = next((s for s in ("test", "val", "train") if has_split(data, s)), None)
+        ds = load_dataset(data, split, **kw) if split else None
+    d = orbit_defaults(ds, setup.bounds)
+    radius = args.radius if args.radius is not None else d["radius"]
+    K = resize_intrinsics(d["K"], args.width, args.height)
+    return orbit_views(args.orbit, args.elevation, radius, K, d["target"])

@@ -1,0 +1,88 @@
+"""``drnerf train DATA --out RUN``: train a radiance field (see :mod:`drnerf.train`)."""
+from __future__ import annotations
+
+HELP = "Train a NeRF on a multi-view dataset (Blender/NeRF-synthetic, nerfstudio, drnerf EXR)"
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("data", help="dataset folder (transforms_{train,val,test}.json or "
+                                     "transforms.json)")
+    parser.add_argument("--out", required=True, help="run folder (checkpoints, metrics, plots)")
+    parser.add_argument("--config", default=None,
+                        help="field: fast (default; CPU-sized MLP), classic (the NeRF paper), "
+                             "hashgrid (instant-NGP style)")
+    parser.add_argument("--iters", type=int, default=None, help="optimizer steps (default 2000)")
+    parser.add_argument("--batch-rays", type=int, default=None,
+                        help="rays per step (default 1024)")
+    parser.add_argument("--lr", type=float, default=None,
+                        help="initial Adam learning rate (default per config: classic 5e-4, "
+                             "fast 2e-3, hashgrid 1e-2); decays exponentially to 0.1x")
+    parser.add_argument("--bg", choices=["white", "black", "random"], default=None,
+                        help="training background (default white; random: a random colour "
+                             "per ray, evaluated on white)")
+    parser.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
+    parser.add_argument("--downscale", type=int, choices=[1, 2, 4, 8], default=None,
+                        help="shrink images by this factor (area filter)")
+    parser.add_argument("--colorspace", choices=["srgb", "linear"], default=None,
+                        help="srgb: PNG values as stored (default); linear: drnerf's EXR views")
+    parser.add_argument("--val-every", type=int, default=None,
+                        help="validate every N steps (default 500; 0: only at the end)")
+    parser.add_argument("--ckpt-every", type=int, default=None,
+                        help="checkpoint every N steps (default 500)")
+    parser.add_argument("--max-time", type=float, default=None,
+                        help="stop after this many seconds of training (compilation included); "
+                             "the learning-rate schedule is fitted to the budget")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the run in --out from its last checkpoint (same result "
+                             "as an uninterrupted run)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+_FIELDS = {"config": "field", "iters": "iters", "batch_rays": "batch_rays", "lr": "lr",
+           "bg": "bg", "seed": "seed", "downscale": "downscale", "colorspace": "colorspace",
+           "val_every": "val_every", "ckpt_every": "ckpt_every", "max_time": "max_time"}
+
+
+def config_from_args(args):
+    """A TrainConfig from the given flags (defaults elsewhere); ``--max-time`` alone means
+    no step limit."""
+    from drnerf.train import TrainConfig
+
+    kw = {dst: getattr(args, src) for src, dst in _FIELDS.items()
+          if getattr(args, src) is not None}
+    if args.max_time is not None and args.iters is None:
+        kw["iters"] = 10 ** 9
+    return TrainConfig(**kw)
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from drnerf.errors import UserError
+    from drnerf.train import build_trainer
+
+    out = Path(args.out)
+    if args.resume:
+        allowed = {"iters", "max_time", "val_every", "ckpt_every"}
+        given = {k for k in _FIELDS if getattr(args, k) is not None}
+        if given - allowed:
+            raise UserError(f"--resume keeps the run's settings; only --iters, --max-time, "
+                            f"--val-every, --ckpt-every may change (got "
+                            f"{', '.join('--' + k.replace('_', '-') for k in sorted(given - allowed))})")
+        overrides = {_FIELDS[k]: getattr(args, k) for k in given}
+        trainer = build_trainer(args.data, out, resume=True, overrides=overrides,
+                                progress=not args.no_progress)
+    else:
+        if (out / "checkpoint.json").exists():
+            raise UserError(f"'{out}' already holds a run: use --resume to continue it or "
+                            "choose another --out")
+        trainer = build_trainer(args.data, out, config_from_args(args),
+                                progress=not args.no_progress)
+    result = trainer.run()
+    val = result["val_psnr"]
+    print(f"{result['status']}: {result['step']} steps in {result['elapsed_s']:.1f} s"
+          + (f", validation PSNR {val:.2f} dB" if val is not None else "")
+          + f"; run in {out}")
+    if result["status"] == "interrupted":
+        return 130 if result.get("signal") == "SIGINT" else 143
+    return 0

@@ -1,0 +1,269 @@
+"""Instant-NGP-style radiance field: multiresolution hash encoding + two tiny MLPs.
+
+    x̂ = (p - aabb_min) / (aabb_max - aabb_min) ∈ [0, 1]^3
+    h = HashGrid(x̂)                                  L levels x F features → TensorXf[L*F, N]
+    g = W2 relu(W1 h + b1) + b2                       density MLP (one hidden layer) → [16, N]
+    σ = exp(min(g_0, σ_clip))                         truncated exponential (instant-NGP)
+    c = sigmoid(MLP_c([g; SH_4(d)]))                  colour MLP (two hidden layers) → [3, N]
+
+Level l has N_l = floor(N_min * b^l) cells per axis with b = (N_max / N_min)^(1 / (L - 1));
+levels with N_l^3 > T use a spatial hash into a table of T = 2^log2_table_size entries
+(Müller et al. 2022). The encoding is :class:`drjit.nn.HashGridEncoding`; the MLPs run in
+tensor mode (batched GEMMs), which trains fastest on the LLVM backend (shared/DESIGN.md).
+
+Implements the drnerf Field protocol: ``field(points, dirs) -> (sigma, rgb)``, ``.params``,
+``.load_params``, ``.config``, ``.state_arrays()`` / ``HashGridField.from_state``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from drnerf.errors import UserError
+
+#: Parameter names that are not MLP weights.
+TABLE_KEY = "hash.table"
+
+
+@dataclass(frozen=True)
+class HashGridConfig:
+    """Architecture of :class:`HashGridField` (saved as JSON beside every run)."""
+
+    name: str = "hashgrid"
+    #: Number of resolution levels L.
+    n_levels: int = 16
+    #: Features per table entry F (a multiple of 2 for fast gradients).
+    n_features_per_level: int = 2
+    #: log2 of the table size T (entries per level); 2^19 as in instant-NGP.
+    log2_table_size: int = 19
+    #: Coarsest grid resolution N_min (cells per axis).
+    base_resolution: int = 16
+    #: Finest grid resolution N_max (cells per axis); ~ 2-5x the image width is enough.
+    finest_resolution: int = 512
+    #: Width of the density MLP's hidden layer.
+    density_hidden: int = 64
+    #: Outputs of the density MLP (row 0 is the density logit; all rows feed the colour MLP).
+    geo_features: int = 16
+    #: Width of the colour MLP's hidden layers.
+    colour_hidden: int = 64
+    #: Number of hidden layers of the colour MLP.
+    colour_layers: int = 2
+    #: Degree of the view-direction spherical harmonics (degree**2 features).
+    sh_degree: int = 4
+    #: Scene box: points outside have σ = 0.
+    aabb_min: tuple = (-1.5, -1.5, -1.5)
+    aabb_max: tuple = (1.5, 1.5, 1.5)
+    #: The density logit is clamped here before exp (σ ≤ e^11 ≈ 6e4, finite gradients).
+    sigma_clip: float = 11.0
+    #: Candidate samples per ray of the occupancy estimator (before culling).
+    n_samples: int = 128
+    #: Samples the field evaluates per training step (rays per step adapt to keep this).
+    target_samples: int = 1 << 16
+    #: Seed of the weight initialisation.
+    seed: int = 0
+
+    def __post_init__(self):
+        checks = [
+            (self.n_levels >= 1, "n_levels must be >= 1"),
+            (self.n_features_per_level in (1, 2, 4, 8), "n_features_per_level must be 1, 2, 4 or 8"),
+            (10 <= self.log2_table_size <= 24, "log2_table_size must be in [10, 24]"),
+            (1 <= self.base_resolution <= self.finest_resolution,
+             "need 1 <= base_resolution <= finest_resolution"),
+            (self.density_hidden > 0 and self.colour_hidden > 0, "hidden widths must be > 0"),
+            (self.geo_features >= 1, "geo_features must be >= 1"),
+            (self.colour_layers >= 1, "colour_layers must be >= 1"),
+            (1 <= self.sh_degree <= 4, "sh_degree must be 1..4"),
+            (self.n_samples >= 2 and self.target_samples >= 1024,
+             "need n_samples >= 2 and target_samples >= 1024"),
+            (len(self.aabb_min) == 3 and len(self.aabb_max) == 3, "aabb_min/aabb_max need 3 values"),
+            (all(a < b for a, b in zip(self.aabb_min, self.aabb_max)), "need aabb_min < aabb_max"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise UserError(f"HashGridConfig: {msg} (got {self})")
+        object.__setattr__(self, "aabb_min", tuple(float(v) for v in self.aabb_min))
+        object.__setattr__(self, "aabb_max", tuple(float(v) for v in self.aabb_max))
+
+    @property
+    def per_level_scale(self) -> float:
+        """b = (N_max / N_min)^(1 / (L - 1)); e.g. 16 → 512 over 16 levels: b ≈ 1.2599."""
+        if self.n_levels == 1:
+            return 1.0
+        return math.exp(math.log(self.finest_resolution / self.base_resolution)
+                        / (self.n_levels - 1))
+
+    @property
+    def n_encoding_features(self) -> int:
+        return self.n_levels * self.n_features_per_level
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "HashGridConfig":
+        """Inverse of ``dataclasses.asdict`` (JSON lists become tuples)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise UserError(f"HashGridConfig: unknown keys {sorted(unknown)}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
+def trunc_exp(x, clip: float):
+    """σ = exp(min(x, clip)): the density activation (gradient 0 above ``clip``)."""
+    import drjit as dr
+    return dr.exp(dr.minimum(x, clip))
+
+
+def sigmoid(x):
+    """1 / (1 + e^-x), elementwise on any Dr.Jit array or tensor."""
+    import drjit as dr
+    return dr.rcp(1.0 + dr.exp(-x))
+
+
+def _mlp(n_in: int, width: int, n_hidden: int, n_out: int):
+    """Sequential tensor-mode MLP: n_hidden ReLU layers of ``width``, linear output."""
+    from drjit import nn
+    layers = []
+    for i in range(n_hidden):
+        layers += [nn.Linear(n_in if i == 0 else width, width), nn.ReLU()]
+    layers.append(nn.Linear(width, n_out))
+    return nn.Sequential(*layers)
+
+
+class HashGridField:
+    """Instant-NGP field (see the module docstring). Construct with a :class:`HashGridConfig`.
+
+    ``params`` holds ``'hash.table'`` (TensorXf[n_table_params], the flattened hash table)
+    and the MLP weights as ``'density.<layer key>'`` / ``'colour.<layer key>'`` (TensorXf).
+    """
+
+    def __init__(self, config: HashGridConfig = HashGridConfig()):
+        import drjit as dr
+        import mitsuba as mi
+        from drjit.nn import HashGridEncoding
+
+        self.config = config
+        rng = dr.rng(seed=config.seed)
+        self.encoding = HashGridEncoding(
+            mi.Float, 3, n_levels=config.n_levels,
+            n_features_per_level=config.n_features_per_level,
+            hashmap_size=2 ** config.log2_table_size, base_resolution=config.base_resolution,
+            per_level_scale=config.per_level_scale, rng=rng)
+        n_sh = config.sh_degree ** 2
+        self.density_net = _mlp(config.n_encoding_features, config.density_hidden, 1,
+                                config.geo_features).alloc(mi.TensorXf, rng=rng)
+        self.colour_net = _mlp(config.geo_features + n_sh, config.colour_hidden,
+                               config.colour_layers, 3).alloc(mi.TensorXf, rng=rng)
+        self._table = mi.TensorXf(self.encoding.data)
+        self._aabb = (mi.ScalarPoint3f(config.aabb_min), mi.ScalarPoint3f(config.aabb_max))
+        ensure_expand_threshold(self.n_table_params)
+
+    # ------------------------------------------------------------------ parameters
+    @property
+    def n_table_params(self) -> int:
+        """Number of floats in the hash table (all levels, all features)."""
+        return self.encoding.n_params
+
+    @property
+    def params(self) -> dict:
+        """Everything the optimizer trains: {name: TensorXf}."""
+        out = {TABLE_KEY: self._table}
+        out.update({f"density.{k}": v for k, v in self.density_net.items()})
+        out.update({f"colour.{k}": v for k, v in self.colour_net.items()})
+        return out
+
+    def load_params(self, params) -> None:
+        """Take the values of every key of :attr:`params` from ``params`` (a dict or an
+        optimizer); keys missing there are left unchanged, unknown keys are ignored."""
+        import mitsuba as mi
+        if TABLE_KEY in params:
+            self._table = params[TABLE_KEY]
+            self.encoding.data = self._table.array
+        for prefix, net in (("density.", self.density_net), ("colour.", self.colour_net)):
+            for k in list(net.keys()):
+                if prefix + k in params:
+                    v = params[prefix + k]
+                    net[k] = v if isinstance(v, mi.TensorXf) else mi.TensorXf(v)
+
+    def state_arrays(self) -> dict:
+        """Parameters as float32 numpy arrays (for .npz checkpoints)."""
+        return {k: np.asarray(v.numpy(), dtype=np.float32) for k, v in self.params.items()}
+
+    @classmethod
+    def from_state(cls, config, arrays: dict) -> "HashGridField":
+        """Rebuild a field from a config (object or dict) and :meth:`state_arrays` output."""
+        import mitsuba as mi
+        if isinstance(config, dict):
+            config = HashGridConfig.from_dict(config)
+        field = cls(config)
+        expected = {k: tuple(v.shape) for k, v in field.params.items()}
+        missing = sorted(set(expected) - set(arrays))
+        if missing:
+            raise UserError(f"HashGridField.from_state: the checkpoint lacks {missing[:3]}")
+        for k, shape in expected.items():
+            if tuple(arrays[k].shape) != shape:
+                raise UserError(f"HashGridField.from_state: {k!r} has shape "
+                                 f"{tuple(arrays[k].shape)}, the config needs {shape}")
+        field.load_params({k: mi.TensorXf(np.asarray(arrays[k], np.float32)) for k in expected})
+        return field
+
+    def make_estimator(self, scene=None):
+        """The occupancy-grid estimator over this field's box (drnerf.render_image protocol)."""
+        from drnerf.occupancy import OccupancyConfig, OccupancyEstimator
+
+        cfg = self.config
+        return OccupancyEstimator(cfg.aabb_min, cfg.aabb_max,
+                                  OccupancyConfig(n_samples=cfg.n_samples),
+                                  target_samples=cfg.target_samples)
+
+    # ------------------------------------------------------------------ evaluation
+    def normalized(self, points):
+        """x̂ = (p - aabb_min) / (aabb_max - aabb_min) clamped to [0, 1] and the mask of
+        points inside the box. points: mi.Point3f[N] → (mi.Point3f[N], mi.Bool[N])."""
+        import drjit as dr
+        lo, hi = self._aabb
+        x = (points - lo) / (hi - lo)
+        inside = dr.all((x >= 0) & (x <= 1))
+        return dr.clip(x, 0.0, 1.0), inside
+
+    def geometry(self, points):
+        """Density-MLP output g: TensorXf[geo_features, N] and the inside mask mi.Bool[N]."""
+        import mitsuba as mi
+        x, inside = self.normalized(points)
+        h = mi.TensorXf(self.encoding([x.x, x.y, x.z]))
+        return self.density_net(h), inside
+
+    def _sigma(self, g, inside):
+        import drjit as dr
+        import mitsuba as mi
+        return dr.select(inside, trunc_exp(g[0].array, self.config.sigma_clip), mi.Float(0.0))
+
+    def density(self, points):
+        """σ(p): mi.Float[N] for points mi.Point3f[N] (0 outside the box)."""
+        g, inside = self.geometry(points)
+        return self._sigma(g, inside)
+
+    def __call__(self, points, dirs):
+        """(σ mi.Float[N], rgb mi.Color3f[N]) at points mi.Point3f[N], unit dirs mi.Vector3f[N]."""
+        import drjit as dr
+        import mitsuba as mi
+        g, inside = self.geometry(points)
+        if dr.width(dirs) != dr.width(points):
+            dirs = dr.zeros(mi.Vector3f, dr.width(points)) + dirs
+        sh = mi.TensorXf(mi.ArrayXf(dr.sh_eval(dirs, self.config.sh_degree - 1)))
+        c = sigmoid(self.colour_net(dr.concat([g, sh], axis=0)))
+        rgb = mi.Color3f(c[0].array, c[1].array, c[2].array)
+        return self._sigma(g, inside), rgb
+
+
+def ensure_expand_threshold(n_entries: int) -> None:
+    """Raise Dr.Jit's expand threshold above ``n_entries`` (never lower it).
+
+    Reverse-mode gathers from the hash table become scatter-adds into it; Dr.Jit expands a
+    target array into one private copy per thread (no atomics) only when it has fewer entries
+    than this threshold (default 2^20). Measured here: see scripts/bench_hashgrid.py.
+    """
+    import drjit as dr
+    if dr.expand_threshold() <= n_entries:
+        dr.set_expand_threshold(1 << int(n_entries).bit_length())

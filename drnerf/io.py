@@ -1,0 +1,225 @@
+"""Image files: EXR (named channels, half or float), PNG/JPEG, and atomic writes.
+
+Conventions
+-----------
+- Images are numpy arrays ``[H, W, C]`` (row 0 at the top); single channels ``[H, W]``.
+- :func:`read_image` returns float32. PNG/JPEG values are divided by the format's maximum
+  (255 or 65535) and stay **as stored** (sRGB-encoded, not linearized); EXR values are linear.
+- :func:`read_exr` returns every channel of the first part by its full name
+  (``'R'``, ``'Z'``, ``'view.R'``, ...), float32 ``[H, W]``, whatever the stored type
+  (half, float or uint).
+- Every writer writes to a temporary file in the destination folder and renames it into place
+  (:func:`atomic_output`), so an interrupted or failed write never leaves a half-written file.
+- Bad input (missing file, corrupt file, not an image) raises :class:`~drnerf.errors.UserError`
+  naming the path.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from drnerf.errors import UserError
+
+#: Extensions read by imageio (8/16-bit, sRGB-encoded).
+LDR_EXTENSIONS = (".png", ".jpg", ".jpeg")
+#: Extensions read by the OpenEXR package (linear).
+HDR_EXTENSIONS = (".exr",)
+IMAGE_EXTENSIONS = LDR_EXTENSIONS + HDR_EXTENSIONS
+
+
+# ---------------------------------------------------------------------------- atomic writes
+
+@contextlib.contextmanager
+def atomic_output(path):
+    """Yield a temporary path next to ``path``; rename it to ``path`` if the block succeeds.
+
+    The temporary name keeps the suffix of ``path`` (writers that choose a format from the
+    extension still work). On an exception the temporary file is removed and ``path`` is left
+    untouched. The parent folder must exist.
+
+    >>> with atomic_output("out/a.png") as tmp:   # doctest: +SKIP
+    ...     write_something(tmp)                   # out/a.png appears only now
+    """
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise UserError(f"cannot write '{path}': folder '{path.parent}' does not exist "
+                        "(create it first)")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}",
+                               dir=path.parent)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.remove(tmp)
+        raise
+
+
+# ---------------------------------------------------------------------------- colour
+
+def srgb_to_linear(c):
+    """sRGB-encoded values to linear (IEC 61966-2-1), elementwise.
+
+    ``c <= 0.04045: c / 12.92``, else ``((c + 0.055) / 1.055) ** 2.4``; negative values are
+    mapped with the sign kept. Example: ``srgb_to_linear(0.5) ≈ 0.21404``.
+
+    c: numpy array of any shape (float); returns float array of the same shape.
+    """
+    c = np.asarray(c, dtype=np.float64 if np.asarray(c).dtype == np.float64 else np.float32)
+    a = np.abs(c)
+    lin = np.where(a <= 0.04045, a / 12.92, ((a + 0.055) / 1.055) ** 2.4)
+    return (np.sign(c) * lin).astype(c.dtype)
+
+
+def linear_to_srgb(x):
+    """Linear values to sRGB encoding (IEC 61966-2-1), elementwise; inverse of srgb_to_linear.
+
+    ``x <= 0.0031308: 12.92 x``, else ``1.055 x^(1/2.4) - 0.055``; no clipping (values
+    above 1 stay above 1), negative values keep their sign. Example:
+    ``linear_to_srgb(0.21404) ≈ 0.5``.
+
+    x: numpy array of any shape (float); returns float array of the same shape.
+    """
+    x = np.asarray(x, dtype=np.float64 if np.asarray(x).dtype == np.float64 else np.float32)
+    a = np.abs(x)
+    enc = np.where(a <= 0.0031308, 12.92 * a, 1.055 * np.power(a, 1.0 / 2.4) - 0.055)
+    return (np.sign(x) * enc).astype(x.dtype)
+
+
+# ---------------------------------------------------------------------------- reading
+
+def _check_readable(path: Path) -> None:
+    if not path.exists():
+        raise UserError(f"'{path}' does not exist")
+    if path.is_dir():
+        raise UserError(f"'{path}' is a folder, expected an image file")
+
+
+def read_exr(path) -> dict:
+    """All channels of an EXR file (first part) by name, as float32 ``[H, W]`` arrays.
+
+    Channel names are kept exactly (``'R'``, ``'A'``, ``'Z'``, ``'depth'``, ``'view.R'``);
+    half, float and uint channels are all returned as float32.
+
+    Raises UserError naming the path for a missing, corrupt or non-EXR file.
+    """
+    import OpenEXR
+
+    path = Path(path)
+    _check_readable(path)
+    try:
+        f = OpenEXR.File(str(path), separate_channels=True)
+        channels = f.channels()
+    except Exception as exc:  # the package raises RuntimeError for anything unreadable
+        raise UserError(f"cannot read EXR '{path}': not a valid OpenEXR file "
+                        f"({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})")
+    out = {}
+    for name, ch in channels.items():
+        if not isinstance(ch.pixels, np.ndarray) or ch.pixels.ndim != 2:
+            raise UserError(f"EXR '{path}': channel '{name}' has no flat pixel array "
+                            "(deep EXR files are not supported)")
+        out[name] = np.asarray(ch.pixels, dtype=np.float32)
+    if not out:
+        raise UserError(f"EXR '{path}' has no channels")
+    return out
+
+
+def _rgba_from_exr_channels(channels: dict, path: Path) -> np.ndarray:
+    """[H, W, C] from named channels: R,G,B[,A] if present, else Y[,A], else all in order."""
+    names = list(channels)
+    if all(k in channels for k in "RGB"):
+        order = ["R", "G", "B"] + (["A"] if "A" in channels else [])
+    elif "Y" in channels:
+        order = ["Y"] + (["A"] if "A" in channels else [])
+    else:
+        order = sorted(names)
+    shapes = {channels[k].shape for k in order}
+    if len(shapes) != 1:
+        raise UserError(f"EXR '{path}': channels {order} have different sizes {sorted(shapes)} "
+                        "(subsampled channels are not supported)")
+    return np.stack([channels[k] for k in order], axis=-1)
+
+
+def read_image(path) -> np.ndarray:
+    """An image file as float32 ``[H, W, C]``.
+
+    PNG/JPEG: values / max of the integer type (255 or 65535), sRGB-encoded as stored, C = 1,
+    3 or 4 (grayscale gets C = 1). EXR: linear; channels R, G, B (+A) when present, else Y (+A),
+    else all channels sorted by name (use :func:`read_exr` for named access).
+
+    Raises UserError naming the path for a missing, corrupt or unsupported file.
+    """
+    path = Path(path)
+    ext = path.suffix.lower()
+    if ext in HDR_EXTENSIONS:
+        return _rgba_from_exr_channels(read_exr(path), path)
+    if ext not in LDR_EXTENSIONS:
+        raise UserError(f"'{path}': unsupported image type '{path.suffix}' "
+                        f"(expected one of {', '.join(IMAGE_EXTENSIONS)})")
+    _check_readable(path)
+    import imageio.v3 as iio
+
+    try:
+        data = iio.imread(path, plugin="pillow")
+    except Exception as exc:
+        raise UserError(f"cannot read image '{path}': not a valid {ext[1:].upper()} file "
+                        "(cannot decode it)")
+    data = np.asarray(data)
+    if data.ndim == 2:
+        data = data[:, :, None]
+    if data.ndim != 3 or data.shape[-1] not in (1, 2, 3, 4):
+        raise UserError(f"image '{path}' has unsupported shape {data.shape} "
+                        "(expected [H, W] or [H, W, 1|2|3|4])")
+    if np.issubdtype(data.dtype, np.integer):
+        return (data.astype(np.float32) / np.float32(np.iinfo(data.dtype).max))
+    return data.astype(np.float32)
+
+
+# ---------------------------------------------------------------------------- writing
+
+def write_exr(path, channels: dict, half: bool = True) -> None:
+    """Write named channels to an EXR file (ZIP compression), atomically.
+
+    channels: ``{name: array [H, W]}`` (any float dtype; all the same shape), e.g.
+    ``{'R': r, 'G': g, 'B': b, 'A': a, 'Z': depth}``. half=True stores float16 (relative
+    rounding error <= 2^-11 within the half range), half=False float32.
+    """
+    import OpenEXR
+
+    if not channels:
+        raise UserError(f"write_exr('{path}'): no channels given")
+    dtype = np.float16 if half else np.float32
+    arrays = {str(k): np.ascontiguousarray(np.asarray(v), dtype=dtype) for k, v in channels.items()}
+    shapes = {a.shape for a in arrays.values()}
+    if len(shapes) != 1 or len(next(iter(shapes))) != 2:
+        raise UserError(f"write_exr('{path}'): channels must all be 2-D [H, W] of one shape, "
+                        f"got {sorted(shapes)}")
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    with atomic_output(path) as tmp:
+        with OpenEXR.File(header, arrays) as f:
+            f.write(str(tmp))
+
+
+def write_png(path, img) -> None:
+    """Write ``img`` ([H, W], [H, W, C] with C in 1..4; float in [0, 1] or uint8) as 8-bit PNG.
+
+    Floats are clipped to [0, 1] and rounded (``round(255 x)``); values are written as given
+    (encode linear data with :func:`linear_to_srgb` first). Atomic.
+    """
+    import imageio.v3 as iio
+
+    img = np.asarray(img)
+    if img.ndim == 3 and img.shape[-1] == 1:
+        img = img[:, :, 0]
+    if img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[-1] not in (2, 3, 4)):
+        raise UserError(f"write_png('{path}'): expected [H, W] or [H, W, 1..4], got {img.shape}")
+    if img.dtype != np.uint8:
+        img = np.round(np.clip(np.nan_to_num(img.astype(np.float64)), 0.0, 1.0) * 255.0)
+        img = img.astype(np.uint8)
+    with atomic_output(path) as tmp:
+        iio.imwrite(tmp, img, extension=".png")

@@ -1,0 +1,418 @@
+"""Multi-view datasets: NeRF-synthetic/Blender, nerfstudio ``transforms.json``, drnerf EXR.
+
+:func:`load_dataset` reads one split into a :class:`Dataset`: images float32 ``[n, H, W, 4]``
+(RGB in the dataset's colour space, *straight* alpha), OpenGL camera-to-world poses
+``(n, 4, 4)``, one :class:`~drnerf.camera.Intrinsics` per image, and the sampling bounds.
+
+Formats (detected from the files present):
+
+- **Blender / NeRF-synthetic** (``transforms_{train,val,test}.json``): ``camera_angle_x``,
+  ``frames[].file_path`` without extension (``./train/r_0`` → ``train/r_0.png``; a path with
+  an image extension is used as is), ``frames[].transform_matrix`` 4x4. PNGs are sRGB RGBA with
+  straight alpha. near/far = 2/6 (the published protocol) unless the JSON gives ``near``/``far``.
+- **nerfstudio** (``transforms.json``): intrinsics ``fl_x, fl_y, cx, cy, w, h`` globally or
+  per frame; ``file_path`` with extension, relative to the folder. Splits from
+  ``train_filenames`` / ``val_filenames`` / ``test_filenames`` when present, else
+  deterministic: frames sorted by path, every 8th (index 0, 8, 16, ...) is ``test``, the rest
+  ``train``, no ``val``. Bounds: the JSON's ``aabb`` (or ``near``/``far``) if given, else a cube
+  centred at the origin with half-size half the mean camera distance (object-centric captures).
+  Lens distortion (k1, k2, p1, p2 != 0) is not supported.
+- **drnerf EXR** (``colorspace='linear'``): a Blender-layout dataset written by
+  ``drnerf dataset`` also has ``<file_path>.exr`` per view (linear RGBA, premultiplied alpha as
+  is the EXR convention); those are read and converted to straight alpha.
+
+Any transforms file may add ``near``, ``far`` and ``aabb`` (``[[xmin, ymin, zmin], [xmax,
+ymax, zmax]]``); nothing drnerf-specific is required. Bad input raises
+:class:`~drnerf.errors.UserError` with one line naming the file and the fix.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from drnerf.errors import UserError
+
+SPLITS = ("train", "val", "test")
+BLENDER_NEAR_FAR = (2.0, 6.0)
+_BACKGROUNDS = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0)}
+_IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".exr")
+
+
+@dataclass
+class Dataset:
+    """One split of a multi-view dataset (numpy; see the module docstring).
+
+    images: float32 ``[n, H, W, 4]`` straight alpha; c2w: float64 ``(n, 4, 4)`` OpenGL;
+    intrinsics: list of n Intrinsics (all the same size); near, far: floats or None;
+    aabb: float64 ``(2, 3)`` or None; colorspace: 'srgb' | 'linear'; bg: the background name
+    ('white' | 'black' | 'random'); names: the file of each image.
+    """
+
+    images: np.ndarray
+    c2w: np.ndarray
+    intrinsics: list
+    near: float | None
+    far: float | None
+    aabb: np.ndarray | None
+    colorspace: str
+    split: str
+    path: Path
+    format: str
+    bg: str = "white"
+    names: list = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return self.images.shape[0]
+
+    @property
+    def height(self) -> int:
+        return self.images.shape[1]
+
+    @property
+    def width(self) -> int:
+        return self.images.shape[2]
+
+    def scene_bounds(self):
+        """The :class:`drnerf.render_image.SceneBounds` rays are sampled in."""
+        from drnerf.render_image import SceneBounds
+
+        aabb = None if self.aabb is None else self.aabb.tolist()
+        return SceneBounds(self.near, self.far, aabb)
+
+    def composited(self, bg=None) -> np.ndarray:
+        """RGB over a constant background: ``rgb a + bg (1 - a)``, float32 ``[n, H, W, 3]``.
+
+        ``bg``: 3 floats (default: this dataset's bg; 'random' composites on white, the
+        evaluation protocol)."""
+        c = np.asarray(eval_background(self.bg) if bg is None else bg, dtype=np.float32)
+        a = self.images[..., 3:4]
+        return self.images[..., :3] * a + c * (1.0 - a)
+
+
+def eval_background(bg: str) -> tuple:
+    """The constant background used to evaluate a run trained with ``bg`` (random → white)."""
+    if bg not in ("white", "black", "random"):
+        raise UserError(f"background {bg!r}: choose white, black or random")
+    return _BACKGROUNDS.get(bg, _BACKGROUNDS["white"])
+
+
+# --------------------------------------------------------------------------------------------
+# Small checks
+# --------------------------------------------------------------------------------------------
+
+def _read_json(path: Path) -> dict:
+    try:
+        meta = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise UserError(f"'{path}' is not valid JSON ({exc})") from None
+    if not isinstance(meta, dict):
+        raise UserError(f"'{path}': expected a JSON object with 'frames'")
+    return meta
+
+
+def _pose(frame: dict, where: str) -> np.ndarray:
+    m = frame.get("transform_matrix")
+    try:
+        arr = np.asarray(m, dtype=np.float64)
+    except (TypeError, ValueError):
+        arr = None
+    if arr is None or arr.shape != (4, 4):
+        shape = None if arr is None else arr.shape
+        raise UserError(f"{where}: transform_matrix must be a 4x4 matrix, got shape {shape}")
+    if not np.all(np.isfinite(arr)):
+        raise UserError(f"{where}: transform_matrix contains NaN or inf")
+    return arr
+
+
+def _inside(root: Path, rel: str, where: str) -> Path:
+    """``root / rel`` resolved; it must stay inside ``root`` (no '..' escapes, no absolute paths)."""
+    if not isinstance(rel, str) or not rel:
+        raise UserError(f"{where}: file_path missing or not a string")
+    p = (root / rel).resolve()
+    try:
+        p.relative_to(root.resolve())
+    except ValueError:
+        raise UserError(f"{where}: file_path {rel!r} points outside the dataset folder "
+                        f"'{root}'") from None
+    return p
+
+
+def _image_file(root: Path, rel: str, where: str, ext: str | None) -> Path:
+    """The image for a ``file_path``: ``ext`` appended (Blender, EXR), or the path itself."""
+    base = _inside(root, rel, where)
+    if ext is None:
+        cand = base
+    elif base.suffix.lower() in _IMAGE_EXTS:
+        cand = base.with_suffix(ext)
+    else:
+        cand = base.with_name(base.name + ext)
+    if not cand.is_file():
+        raise UserError(f"{where}: image '{cand}' does not exist")
+    return cand
+
+
+def _bounds_from_meta(meta: dict, where: str):
+    near, far, aabb = meta.get("near"), meta.get("far"), meta.get("aabb")
+    try:
+        near = None if near is None else float(near)
+        far = None if far is None else float(far)
+        aabb = None if aabb is None else np.asarray(aabb, dtype=np.float64).reshape(2, 3)
+    except (TypeError, ValueError):
+        raise UserError(f"{where}: near/far must be numbers and aabb [[3 numbers], [3 numbers]]") \
+            from None
+    if aabb is not None and not (np.all(np.isfinite(aabb)) and np.all(aabb[0] < aabb[1])):
+        raise UserError(f"{where}: aabb {aabb.tolist()} needs finite min < max")
+    if near is not None and far is not None and not (0 <= near < far):
+        raise UserError(f"{where}: need 0 <= near < far, got near={near}, far={far}")
+    return near, far, aabb
+
+
+# --------------------------------------------------------------------------------------------
+# Images
+# --------------------------------------------------------------------------------------------
+
+def _rgba(path: Path, where: str) -> np.ndarray:
+    """float32 [H, W, 4], straight alpha (EXR: premultiplied on disk → divided by alpha)."""
+    from drnerf.io import read_image
+
+    img = read_image(path)
+    c = img.shape[-1]
+    if c == 1:
+        img = np.concatenate([img] * 3 + [np.ones_like(img)], axis=-1)
+    elif c == 2:
+        img = np.concatenate([img[..., :1]] * 3 + [img[..., 1:]], axis=-1)
+    elif c == 3:
+        img = np.concatenate([img, np.ones_like(img[..., :1])], axis=-1)
+    if not np.all(np.isfinite(img)):
+        raise UserError(f"{where}: image '{path}' contains NaN or inf values")
+    if path.suffix.lower() == ".exr" and c == 4:
+        a = img[..., 3:4]
+        img = np.concatenate([np.where(a > 0, img[..., :3] / np.maximum(a, 1e-8), 0.0), a], -1)
+    return img.astype(np.float32)
+
+
+def downscale_rgba(img: np.ndarray, factor: int) -> np.ndarray:
+    """Area filter by an integer factor: mean of each factor x factor block.
+
+    Colour is averaged premultiplied and divided by the mean alpha again (straight alpha in
+    and out), so transparent pixels do not darken edges. Rows/columns beyond a multiple of
+    ``factor`` are cropped. img: ``[H, W, 4]`` → ``[H // f, W // f, 4]``.
+    Example: a 2x2 block with alphas (1, 0, 0, 0) and colour 1 in the opaque pixel gives
+    alpha 0.25, colour 1.
+    """
+    if factor == 1:
+        return img
+    H, W = (img.shape[0] // factor) * factor, (img.shape[1] // factor) * factor
+    x = img[:H, :W].astype(np.float64)
+    premul = np.concatenate([x[..., :3] * x[..., 3:4], x[..., 3:4]], axis=-1)
+    blocks = premul.reshape(H // factor, factor, W // factor, factor, 4).mean(axis=(1, 3))
+    a = blocks[..., 3:4]
+    rgb = np.where(a > 0, blocks[..., :3] / np.maximum(a, 1e-12), 0.0)
+    return np.concatenate([rgb, a], axis=-1).astype(np.float32)
+
+
+def _load_views(root: Path, entries: list, downscale: int, where: str) -> tuple:
+    """entries: (image path, declared Intrinsics or None, pose) → images, intrinsics list."""
+    from drnerf.camera import Intrinsics
+
+    images, Ks = [], []
+    for path, K, _ in entries:
+        img = _rgba(path, where)
+        h, w = img.shape[:2]
+        if K is not None and (K.width, K.height) != (w, h):
+            raise UserError(f"{where}: image '{path}' is {w}x{h} but the transforms declare "
+                            f"{K.width}x{K.height}")
+        if images and img.shape != images[0].shape:
+            raise UserError(f"{where}: image '{path}' is {w}x{h}, the first image of the split "
+                            f"is {images[0].shape[1]}x{images[0].shape[0]} (one size per split)")
+        images.append(img)
+        Ks.append(K)
+    factor = int(downscale)
+    out_imgs, out_K = [], []
+    for img, K in zip(images, Ks):
+        h, w = img.shape[:2]
+        hc, wc = (h // factor) * factor, (w // factor) * factor
+        if hc == 0 or wc == 0:
+            raise UserError(f"{where}: --downscale {factor} is larger than the {w}x{h} images")
+        Kc = Intrinsics(K.fx, K.fy, K.cx, K.cy, wc, hc)
+        out_imgs.append(downscale_rgba(img, factor))
+        out_K.append(Kc.scaled(factor) if factor > 1 else Kc)
+    return np.stack(out_imgs), out_K
+
+
+# --------------------------------------------------------------------------------------------
+# Blender / NeRF-synthetic (and drnerf's own, which is a superset)
+# --------------------------------------------------------------------------------------------
+
+def _blender_entries(root: Path, meta: dict, where: str, ext: str) -> list:
+    from drnerf.camera import Intrinsics
+    from drnerf.io import read_image
+
+    frames = meta.get("frames")
+    if not isinstance(frames, list) or not frames:
+        raise UserError(f"{where}: the split is empty (no 'frames')")
+    entries = []
+    for i, fr in enumerate(frames):
+        w_i = f"{where} frame {i}"
+        if not isinstance(fr, dict):
+            raise UserError(f"{w_i}: expected an object with file_path and transform_matrix")
+        path = _image_file(root, fr.get("file_path"), w_i, ext)
+        pose = _pose(fr, w_i)
+        entries.append([path, fr, pose])
+    h, w = read_image(entries[0][0]).shape[:2]
+    for e in entries:
+        fr = e[1]
+        src = {**meta, **{k: v for k, v in fr.items() if k in ("fl_x", "fl_y", "cx", "cy", "w",
+                                                                  "h", "camera_angle_x")}}
+        if "camera_angle_x" not in src and "fl_x" not in src:
+            raise UserError(f"{where}: no intrinsics: expected 'camera_angle_x' (Blender) or "
+                            "'fl_x' (nerfstudio)")
+        try:
+            e[1] = Intrinsics.from_transforms(src, width=w, height=h)
+        except (ValueError, TypeError) as exc:
+            raise UserError(f"{where}: bad intrinsics: {exc}") from None
+    return entries
+
+
+def _load_blender(root: Path, split: str, downscale: int, colorspace: str) -> Dataset:
+    path = root / f"transforms_{split}.json"
+    if not path.is_file():
+        have = [s for s in SPLITS if (root / f"transforms_{s}.json").is_file()]
+        raise UserError(f"'{root}' has no split {split!r} (no {path.name}); splits found: "
+                        f"{', '.join(have) or 'none'}")
+    meta = _read_json(path)
+    ext = ".exr" if colorspace == "linear" else ".png"
+    entries = _blender_entries(root, meta, str(path), ext)
+    images, Ks = _load_views(root, entries, downscale, str(path))
+    near, far, aabb = _bounds_from_meta(meta, str(path))
+    if near is None and far is None and aabb is None:
+        near, far = BLENDER_NEAR_FAR
+    return Dataset(images, np.stack([e[2] for e in entries]), Ks, near, far, aabb, colorspace,
+                   split, root, "blender", names=[str(e[0].relative_to(root.resolve()))
+                                                  for e in entries])
+
+
+# --------------------------------------------------------------------------------------------
+# nerfstudio
+# --------------------------------------------------------------------------------------------
+
+def _check_distortion(meta: dict, where: str) -> None:
+    for k in ("k1", "k2", "k3", "k4", "p1", "p2"):
+        if float(meta.get(k, 0.0) or 0.0) != 0.0:
+            raise UserError(f"{where}: lens distortion ({k}={meta[k]}) is not supported; "
+                            "undistort the images first (e.g. ns-process-data)")
+
+
+def nerfstudio_split(frames: list, meta: dict, split: str) -> list:
+    """The frames of ``split``: from ``<split>_filenames`` if the file has any split list,
+    else every 8th frame (sorted by file_path, index % 8 == 0) is test, the rest train."""
+    lists = {s: meta.get(f"{s}_filenames") for s in SPLITS}
+    if any(v is not None for v in lists.values()):
+        wanted = lists.get(split) or []
+        norm = {str(Path(p)) for p in wanted}
+        return [f for f in frames if str(Path(f.get("file_path", ""))) in norm]
+    ordered = sorted(frames, key=lambda f: str(f.get("file_path", "")))
+    if split == "test":
+        return ordered[::8]
+    if split == "train":
+        return [f for i, f in enumerate(ordered) if i % 8 != 0]
+    return []
+
+
+def _load_nerfstudio(root: Path, split: str, downscale: int) -> Dataset:
+    from drnerf.camera import Intrinsics
+
+    path = root / "transforms.json"
+    where = str(path)
+    meta = _read_json(path)
+    frames = meta.get("frames")
+    if not isinstance(frames, list) or not frames:
+        raise UserError(f"{where}: no frames")
+    chosen = nerfstudio_split(frames, meta, split)
+    if not chosen:
+        raise UserError(f"{where}: split {split!r} is empty")
+    entries = []
+    for i, fr in enumerate(chosen):
+        w_i = f"{where} frame {fr.get('file_path')!r}"
+        src = {**meta, **fr}
+        _check_distortion(src, w_i)
+        missing = [k for k in ("fl_x", "w", "h") if k not in src]
+        if missing:
+            raise UserError(f"{w_i}: missing intrinsics {missing} (nerfstudio needs fl_x, fl_y, "
+                            "cx, cy, w, h globally or per frame)")
+        try:
+            K = Intrinsics.from_transforms(src)
+        except (ValueError, TypeError) as exc:
+            raise UserError(f"{w_i}: bad intrinsics: {exc}") from None
+        entries.append((_image_file(root, fr.get("file_path"), w_i, None), K, _pose(fr, w_i)))
+    images, Ks = _load_views(root, entries, downscale, where)
+    c2w = np.stack([e[2] for e in entries])
+    near, far, aabb = _bounds_from_meta(meta, where)
+    if aabb is None and (near is None or far is None):
+        all_pos = np.stack([_pose(f, where)[:3, 3] for f in frames])
+        half = 0.5 * float(np.mean(np.linalg.norm(all_pos, axis=1)))
+        if not half > 0:
+            raise UserError(f"{where}: cannot guess the scene box (cameras at the origin); add "
+                            "'aabb' or 'near'/'far' to the file")
+        aabb = np.array([[-half] * 3, [half] * 3])
+    return Dataset(images, c2w, Ks, near, far, aabb, "srgb", split, root, "nerfstudio",
+                   names=[str(e[0].relative_to(root.resolve())) for e in entries])
+
+
+# --------------------------------------------------------------------------------------------
+# Entry point
+# --------------------------------------------------------------------------------------------
+
+def detect_format(root: Path) -> str:
+    """'blender' (transforms_<split>.json present) or 'nerfstudio' (transforms.json)."""
+    if any((root / f"transforms_{s}.json").is_file() for s in SPLITS):
+        return "blender"
+    if (root / "transforms.json").is_file():
+        return "nerfstudio"
+    raise UserError(f"'{root}' has no transforms_train.json (Blender/NeRF-synthetic) or "
+                    "transforms.json (nerfstudio): not a dataset folder")
+
+
+def has_split(path, split: str) -> bool:
+    """Whether the dataset at ``path`` has a non-empty ``split`` (without loading images)."""
+    root = Path(path)
+    fmt = detect_format(root)
+    if fmt == "blender":
+        return (root / f"transforms_{split}.json").is_file()
+    meta = _read_json(root / "transforms.json")
+    return bool(nerfstudio_split(meta.get("frames") or [], meta, split))
+
+
+def load_dataset(path, split: str = "train", downscale: int = 1, bg: str = "white",
+                 colorspace: str = "srgb") -> Dataset:
+    """Load one split of the dataset at ``path`` (see the module docstring for formats).
+
+    Args:
+        split: 'train' | 'val' | 'test'. downscale: 1, 2, 4 or 8 (area filter).
+        bg: 'white' | 'black' | 'random' (stored; see :meth:`Dataset.composited`).
+        colorspace: 'srgb' (PNG as stored) or 'linear' (drnerf's ``<file_path>.exr``).
+    """
+    root = Path(path)
+    if not root.is_dir():
+        raise UserError(f"dataset folder '{root}' does not exist")
+    if split not in SPLITS:
+        raise UserError(f"unknown split {split!r}: choose train, val or test")
+    if int(downscale) not in (1, 2, 4, 8):
+        raise UserError(f"--downscale must be 1, 2, 4 or 8, got {downscale}")
+    if colorspace not in ("srgb", "linear"):
+        raise UserError(f"--colorspace must be srgb or linear, got {colorspace!r}")
+    eval_background(bg)
+    fmt = detect_format(root)
+    if fmt == "blender":
+        ds = _load_blender(root, split, int(downscale), colorspace)
+    else:
+        if colorspace == "linear":
+            raise UserError("--colorspace linear needs a drnerf dataset (EXR per view); this "
+                            "is a nerfstudio transforms.json")
+        ds = _load_nerfstudio(root, split, int(downscale))
+    ds.bg = bg
+    return ds

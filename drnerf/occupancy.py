@@ -1,0 +1,415 @@
+"""Empty-space skipping: a bit-packed occupancy grid and the ray marcher that uses it.
+
+The scene box is split into G^3 cells (G = 128). Each cell keeps an exponential moving
+average of the maximum density seen in it,
+
+    ρ_c ← max(λ ρ_c, σ(x_c))      x_c uniform in cell c, λ = decay  (instant-NGP, Müller 2022)
+
+and a cell is *occupied* when ρ_c > σ_min, with σ_min = α_min / δ (the density whose opacity
+over one sample spacing δ is α_min). Cells start *unvisited* (ρ_c = -1, occupied: the grid
+is conservative) until their first update. Occupancy bits are packed 32 per ``UInt32``.
+
+:class:`OccupancyEstimator` (a ray estimator of :mod:`drnerf.render_image`) renders rays with the
+grid, in training and rendering:
+
+1. S stratified candidate samples per ray inside the box;
+2. cull: keep samples in occupied cells;
+3. early termination: a density-only, gradient-free pass over the kept samples gives the
+   transmittance T_i before each sample; samples with T_i < T_min are dropped too (the
+   weight lost per ray is at most T_min);
+4. compact the surviving samples (``dr.compress``), pad their count to a bucket size,
+   run the field only on them, put the results back (σ = 0 elsewhere);
+5. composite with :func:`drnerf.render.render_rays` (the one per-ray integral).
+
+Kernel shapes depend on array sizes, so sizes that change from step to step are padded to
+a small ladder of buckets (:func:`bucket_size`) and counts/seeds enter kernels through
+``dr.opaque``: steady-state steps compile nothing (tests/test_occupancy.py checks it).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from drnerf.errors import UserError
+
+#: Keys of the grid's arrays in checkpoints.
+DENSITY_KEY = "occupancy.density"
+BITS_KEY = "occupancy.bits"
+
+
+@dataclass(frozen=True)
+class OccupancyConfig:
+    """Occupancy grid and marching settings (saved in checkpoints)."""
+
+    #: Cells per axis G (a power of two; G^3 cells).
+    resolution: int = 128
+    #: Candidate samples per ray S (stratified between the box entry and exit).
+    n_samples: int = 128
+    #: A cell is occupied when its density could give opacity > alpha_min over one sample step.
+    alpha_min: float = 0.01
+    #: EMA decay λ of the per-cell max density, applied at every update.
+    decay: float = 0.95
+    #: Refresh the grid every this many training steps ...
+    update_every: int = 16
+    #: ... starting after this many steps (before: all cells occupied, nothing culled).
+    warmup_steps: int = 32
+    #: Cells visited per refresh (all G^3 cells are visited once every G^3 / this refreshes).
+    cells_per_update: int = 1 << 18
+    #: Early ray termination: drop samples whose transmittance is below this (0: off).
+    min_transmittance: float = 1e-4
+
+    def __post_init__(self):
+        g = self.resolution
+        checks = [
+            (g >= 2 and g & (g - 1) == 0 and g <= 512, "resolution must be a power of two <= 512"),
+            (self.n_samples >= 2, "n_samples must be >= 2"),
+            (0 < self.alpha_min < 1, "alpha_min must be in (0, 1)"),
+            (0 < self.decay <= 1, "decay must be in (0, 1]"),
+            (self.update_every >= 1 and self.warmup_steps >= 0, "bad update_every/warmup_steps"),
+            (0 < self.cells_per_update, "cells_per_update must be > 0"),
+            (0 <= self.min_transmittance < 1, "min_transmittance must be in [0, 1)"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise UserError(f"OccupancyConfig: {msg} (got {self})")
+
+
+def bucket_size(n: int, minimum: int = 1024) -> int:
+    """Smallest size of the ladder m·2^k (m ∈ {4, 5, 6, 7}, multiples of 256) ≥ n.
+
+    Consecutive buckets differ by ≤ 25 %, so padding wastes at most that, and a batch whose
+    count wanders by a few percent maps to one or two kernel shapes.
+    Examples: 1000 → 1024, 1100 → 1280, 5000 → 5120, 70000 → 81920.
+    """
+    n = max(int(n), minimum)
+    k = max(n.bit_length() - 3, 0)
+    for m in (4, 5, 6, 7, 8):
+        size = m << k
+        if size >= n:
+            return -(-size // 256) * 256
+    raise AssertionError("unreachable")
+
+
+def compact_indices(mask, n_pad: int | None = None):
+    """Indices of the True entries of ``mask``, padded to a bucket size.
+
+    Args:
+        mask: ``mi.Bool[M]``.
+        n_pad: padded length (None: :func:`bucket_size` of the count).
+    Returns:
+        ``(idx: mi.UInt32[P], valid: mi.Bool[P], n: int)``: idx[j] for j < n are the True
+        positions in increasing order, the padding repeats the last one (or 0 when n = 0);
+        valid = j < n. The count enters kernels as an opaque value, so a new count does not
+        recompile anything that depends only on P.
+    """
+    import drjit as dr
+    import mitsuba as mi
+
+    found = dr.compress(mask)
+    n = dr.width(found)
+    P = bucket_size(n) if n_pad is None else n_pad
+    j = dr.arange(mi.UInt32, P)
+    if n == 0:
+        return dr.zeros(mi.UInt32, P), dr.full(mi.Bool, False, P), 0
+    last = dr.opaque(mi.UInt32, n - 1)
+    idx = dr.gather(mi.UInt32, found, dr.minimum(j, last))
+    return idx, j <= last, n
+
+
+class OccupancyGrid:
+    """G^3 occupancy over an axis-aligned box (see the module docstring).
+
+    ``density``: ``mi.Float[G^3]`` (ρ_c, -1 for unvisited cells), cell index
+    c = (i_x G + i_y) G + i_z; ``bits``: ``mi.UInt32[G^3 / 32]``, bit c & 31 of word c >> 5.
+    """
+
+    def __init__(self, aabb_min, aabb_max, resolution: int = 128):
+        import drjit as dr
+        import mitsuba as mi
+
+        self.aabb_min = tuple(float(v) for v in aabb_min)
+        self.aabb_max = tuple(float(v) for v in aabb_max)
+        self.resolution = int(resolution)
+        n = self.n_cells
+        self.density = dr.full(mi.Float, -1.0, n)
+        self.bits = dr.full(mi.UInt32, 0xFFFFFFFF, max(n // 32, 1))
+        self.n_updates = 0
+
+    @property
+    def n_cells(self) -> int:
+        return self.resolution ** 3
+
+    # ------------------------------------------------------------------ lookups
+    def cell_of(self, points):
+        """Cell index c (``mi.UInt32[N]``) and inside-box mask (``mi.Bool[N]``) of points."""
+        import drjit as dr
+        import mitsuba as mi
+
+        lo, hi = mi.ScalarPoint3f(self.aabb_min), mi.ScalarPoint3f(self.aabb_max)
+        G = self.resolution
+        x = (points - lo) * (G / (hi - lo))
+        inside = dr.all((x >= 0) & (x <= G))
+        i = mi.Vector3u(dr.clip(mi.Vector3i(dr.floor(x)), 0, G - 1))
+        return (i.x * G + i.y) * G + i.z, inside
+
+    def occupied(self, points):
+        """``mi.Bool[N]``: point inside the box and in an occupied cell."""
+        import drjit as dr
+        import mitsuba as mi
+
+        c, inside = self.cell_of(points)
+        word = dr.gather(mi.UInt32, self.bits, c >> 5, inside)
+        return inside & (((word >> (c & 31)) & 1) != 0)
+
+    def occupied_fraction(self) -> float:
+        """Fraction of occupied cells (a host read: for logs and tests)."""
+        import drjit as dr
+        import mitsuba as mi
+
+        ones = dr.popcnt(self.bits)
+        return float(dr.sum(mi.Float(ones))[0]) / self.n_cells
+
+    # ------------------------------------------------------------------ refresh
+    def cells_for_update(self, count: int):
+        """``mi.UInt32[count]`` cells for refresh number ``self.n_updates``: consecutive slices
+        of the bijection k ↦ (a k + b) mod G^3 (a odd), so every cell is visited once per
+        G^3 / count refreshes and each slice is spread over the whole box."""
+        import drjit as dr
+        import mitsuba as mi
+
+        n = self.n_cells
+        count = min(count, n)
+        start = dr.opaque(mi.UInt32, (self.n_updates * count) % n)
+        k = dr.arange(mi.UInt32, count) + start
+        return (k * 2654435761 + 12345) & (n - 1)
+
+    def update(self, density_fn, sigma_min: float, decay: float, count: int | None = None,
+               seed: int = 0) -> None:
+        """One refresh: ρ_c ← max(λ ρ_c, σ(x_c)) for ``count`` cells (all when None) at one
+        uniform point x_c per cell, λ ρ_c for the others; unvisited cells take σ(x_c); then
+        repack the bits (occupied: ρ_c > σ_min or unvisited).
+
+        ``density_fn(points: mi.Point3f[M]) -> mi.Float[M]`` is evaluated without gradients.
+        """
+        import drjit as dr
+        import mitsuba as mi
+
+        G, n = self.resolution, self.n_cells
+        cells = dr.arange(mi.UInt32, n) if count is None or count >= n else \
+            self.cells_for_update(count)
+        from drnerf.render_image import uniform
+
+        m = dr.width(cells)
+        u = [uniform(seed, m, 10 + k) for k in range(3)]
+        ijk = mi.Point3f(mi.Float(cells // (G * G)), mi.Float((cells // G) % G),
+                         mi.Float(cells % G))
+        lo, hi = mi.ScalarPoint3f(self.aabb_min), mi.ScalarPoint3f(self.aabb_max)
+        p = lo + (ijk + mi.Point3f(*u)) * ((hi - lo) / G)
+        with dr.suspend_grad():
+            sigma = dr.detach(density_fn(p))
+            old = self.density
+            decayed = dr.select(old < 0, old, old * decay)
+            seen = dr.gather(mi.Float, decayed, cells)
+            new = dr.select(seen < 0, sigma, dr.maximum(seen, sigma))
+            dr.scatter(decayed, new, cells)
+            self.density = decayed
+            self.bits = pack_bits((decayed > sigma_min) | (decayed < 0))
+            dr.eval(self.density, self.bits)
+        self.n_updates += 1
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_arrays(self) -> dict:
+        """``{'occupancy.density': float32 [G^3], 'occupancy.bits': uint32 [G^3/32]}``."""
+        return {DENSITY_KEY: np.asarray(self.density.numpy(), np.float32),
+                BITS_KEY: np.asarray(self.bits.numpy(), np.uint32)}
+
+    def load_state(self, arrays: dict) -> None:
+        """Inverse of :meth:`state_arrays` (UserError on a size mismatch)."""
+        import mitsuba as mi
+
+        dens, bits = np.asarray(arrays[DENSITY_KEY]), np.asarray(arrays[BITS_KEY])
+        if dens.size != self.n_cells or bits.size != max(self.n_cells // 32, 1):
+            raise UserError(f"OccupancyGrid.load_state: arrays hold {dens.size} cells and "
+                             f"{bits.size} words, a {self.resolution}^3 grid needs "
+                             f"{self.n_cells} and {self.n_cells // 32}")
+        self.density = mi.Float(dens.astype(np.float32).ravel())
+        self.bits = mi.UInt32(bits.astype(np.uint32).ravel())
+        self.n_updates = 1
+
+
+def pack_bits(occ):
+    """Pack ``mi.Bool[M]`` (M a multiple of 32) into ``mi.UInt32[M/32]``: bit b of word w is
+    occ[32 w + b]. Example: (T, F, T, F, ... F) → word 0 = 5."""
+    import drjit as dr
+    import mitsuba as mi
+
+    m = dr.width(occ)
+    b = dr.arange(mi.UInt32, m) & 31
+    return dr.block_sum(dr.select(occ, mi.UInt32(1) << b, mi.UInt32(0)), 32)
+
+
+# ----------------------------------------------------------------------------------------------
+# The ray marcher
+# ----------------------------------------------------------------------------------------------
+
+class OccupancyEstimator:
+    """Ray estimator (drnerf.render_image protocol) with occupancy culling, early ray
+    termination and compaction; see the module docstring.
+
+    ``render(field, o, d, near, far, bg, key)`` returns :func:`drnerf.render.render_rays`'s
+    dict plus ``n_evaluated`` (samples the field ran on with gradients, a Python int).
+    ``update(step, field)`` refreshes the grid when due. The field needs ``density(points)``.
+    """
+
+    type = "occupancy"
+
+    def __init__(self, aabb_min, aabb_max, config: OccupancyConfig = OccupancyConfig(),
+                 target_samples: int = 1 << 16):
+        self.config = config
+        self.grid = OccupancyGrid(aabb_min, aabb_max, config.resolution)
+        #: Culling on/off (off: every candidate in the box is evaluated; for tests/benchmarks).
+        self.culling = True
+        #: Samples per training step that :meth:`next_batch_rays` aims at.
+        self.target_samples = int(target_samples)
+        self._samples_per_ray = float(config.n_samples)
+
+    @property
+    def samples_per_ray(self) -> int:
+        return self.config.n_samples
+
+    @property
+    def step_size(self) -> float:
+        """δ = |box diagonal| / S: the longest candidate spacing."""
+        lo, hi = np.array(self.grid.aabb_min), np.array(self.grid.aabb_max)
+        return float(np.linalg.norm(hi - lo)) / self.config.n_samples
+
+    @property
+    def sigma_min(self) -> float:
+        """σ_min = -ln(1 - α_min) / δ."""
+        return -math.log1p(-self.config.alpha_min) / self.step_size
+
+    # ------------------------------------------------------------------ training hooks
+    def update(self, step: int, field) -> bool:
+        """Refresh the grid if ``step`` is due (after warm-up, every ``update_every``)."""
+        c = self.config
+        if step < c.warmup_steps or (step - c.warmup_steps) % c.update_every != 0:
+            return False
+        self.grid.update(field.density, self.sigma_min, c.decay, c.cells_per_update,
+                         seed=step)
+        return True
+
+    def next_batch_rays(self, n_rays: int, n_evaluated: int) -> int:
+        """Rays for the next step so that about ``target_samples`` samples are evaluated
+        (instant-NGP's sample-count batching): an EMA of the evaluated samples per ray, then
+        R = target / that, rounded to :func:`bucket_size` (few kernel shapes)."""
+        per_ray = max(n_evaluated, 1) / max(n_rays, 1)
+        self._samples_per_ray = 0.7 * self._samples_per_ray + 0.3 * per_ray
+        want = self.target_samples / max(self._samples_per_ray, 0.25)
+        return int(min(bucket_size(int(want), 256), 1 << 16))
+
+    # ------------------------------------------------------------------ marching
+    def candidates(self, o, d, near, far, key: int | None):
+        """Stratified candidates in [near, far]: (t mi.Float[R*S], points mi.Point3f[R*S],
+        dirs mi.Vector3f[R*S]); key None → bin midpoints."""
+        import drjit as dr
+        import mitsuba as mi
+
+        from drnerf.render_image import uniform as uniform_key
+        from drnerf.sampling import stratified_samples
+
+        S = self.config.n_samples
+        u = None if key is None else uniform_key(key, dr.width(o) * S, 1)
+        t = stratified_samples(near, far, S, u)
+        dirs = dr.repeat(d, S)
+        points = dr.fma(dirs, t, dr.repeat(o, S))
+        return t, mi.Point3f(points), mi.Vector3f(dirs)
+
+    def keep_mask(self, field, t, far, points):
+        """``mi.Bool[R*S]``: samples to evaluate (occupied, and T_i >= T_min when early
+        termination is on; T_i from a gradient-free density pass over the occupied ones)."""
+        import drjit as dr
+        import mitsuba as mi
+
+        from drnerf.render import deltas_from_t, render_weights_from_density
+
+        S = self.config.n_samples
+        delta = deltas_from_t(t, far, S)
+        keep = delta > 0
+        if self.culling:
+            keep &= self.grid.occupied(points)
+        T_min = self.config.min_transmittance
+        if T_min <= 0:
+            return keep
+        with dr.suspend_grad():
+            idx, valid, n = compact_indices(keep)
+            if n == 0:
+                return keep
+            sigma_c = field.density(dr.gather(mi.Point3f, points, idx))
+            sigma = dr.zeros(mi.Float, dr.width(t))
+            dr.scatter(sigma, sigma_c, idx, valid)
+            _, T, _ = render_weights_from_density(sigma, delta, S)
+            keep = keep & (T >= T_min)
+            dr.eval(keep)
+        return keep
+
+    def render(self, field, o, d, near, far, bg, key: int | None = None) -> dict:
+        """Render rays ``o: mi.Point3f[R]``, unit ``d: mi.Vector3f[R]`` over [near, far]
+        (``mi.Float[R]``) through ``field``; bg ``mi.Color3f`` or None; key: jitter (None:
+        bin midpoints). Returns rgb ``mi.Color3f[R]``, depth, opacity ``mi.Float[R]``,
+        weights ``mi.Float[R*S]``, n_evaluated (int). Differentiable w.r.t. the field."""
+        from drnerf.render import render_rays
+
+        t, points, dirs = self.candidates(o, d, near, far, key)
+        keep = self.keep_mask(field, t, far, points)
+        sigma, rgb, n = evaluate_compacted(field, points, dirs, keep)
+        out = dict(render_rays(lambda _p, _d: (sigma, rgb), o, d, t, far,
+                               self.config.n_samples, bg))
+        out["n_evaluated"] = n
+        return out
+
+    # ------------------------------------------------------------------ persistence
+    def to_dict(self) -> dict:
+        d = {"type": self.type, "aabb": [list(self.grid.aabb_min), list(self.grid.aabb_max)],
+             "target_samples": self.target_samples}
+        d.update(dataclasses.asdict(self.config))
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "OccupancyEstimator":
+        names = {f.name for f in dataclasses.fields(OccupancyConfig)}
+        cfg = OccupancyConfig(**{k: v for k, v in d.items() if k in names})
+        lo, hi = d["aabb"]
+        return cls(lo, hi, cfg, int(d.get("target_samples", 1 << 16)))
+
+    def state_arrays(self) -> dict:
+        return self.grid.state_arrays()
+
+    def load_state(self, arrays: dict) -> None:
+        """Restore the grid (an empty dict leaves it all-occupied)."""
+        if arrays:
+            self.grid.load_state(arrays)
+
+
+def evaluate_compacted(field, points, dirs, keep):
+    """Run ``field`` only where ``keep`` is True; σ = 0, rgb = 0 elsewhere.
+
+    Args: points ``mi.Point3f[M]``, dirs ``mi.Vector3f[M]``, keep ``mi.Bool[M]``.
+    Returns: ``(sigma mi.Float[M], rgb mi.Color3f[M], n_kept int)``; differentiable w.r.t.
+    the field (the scatter back is a gather through the inverse index map).
+    """
+    import drjit as dr
+    import mitsuba as mi
+
+    M = dr.width(keep)
+    idx, valid, n = compact_indices(keep)
+    if n == 0:
+        return dr.zeros(mi.Float, M), dr.zeros(mi.Color3f, M), 0
+    sigma_c, rgb_c = field(dr.gather(mi.Point3f, points, idx), dr.gather(mi.Vector3f, dirs, idx))
+    slot = dr.zeros(mi.UInt32, M)
+    dr.scatter(slot, dr.arange(mi.UInt32, dr.width(idx)), idx, valid)
+    sigma = dr.gather(mi.Float, sigma_c, slot, keep)
+    rgb = dr.gather(mi.Color3f, rgb_c, slot, keep)
+    return sigma, rgb, n

@@ -1,0 +1,548 @@
+"""Training a radiance field on a multi-view dataset, and evaluating a trained run.
+
+One optimizer step (every quantity a Dr.Jit array, one kernel set reused every step):
+
+1. draw R pixels uniformly over *all* training images: flat index q = floor(u n H W),
+   image q // (H W), pixel (q mod W + 1/2, (q // W) mod H + 1/2);
+2. rays through them (:func:`drnerf.camera.rays_for_pixels`), ground truth gathered from one
+   flat array of every training pixel; background b per ray (white, black, or uniform random;
+   the target is composited on the same b: C_gt = c a + b (1 - a));
+3. render with the field's estimator (:mod:`drnerf.render_image`), loss
+   L = mean ||C - C_gt||² (+ the coarse network's term for hierarchical sampling);
+4. Adam step with the learning rate η_k = η_0 γ^p, p = k / iters (or elapsed / max_time,
+   whichever is larger, with ``--max-time``) and γ = ``lr_final``.
+
+Random numbers come from (seed, step) (:func:`drnerf.render_image.step_key`) through opaque
+kernel inputs: nothing recompiles per step, and a resumed run repeats an uninterrupted one.
+
+Outputs in the run folder: ``config.json`` (resolved config), ``checkpoint.npz`` +
+``checkpoint.json`` (periodic, atomic; also on Ctrl-C / SIGTERM), ``metrics.jsonl`` (one line
+per validation), ``psnr.png``, ``train.log``. A NaN loss stops with :class:`TrainingDiverged`
+and leaves the last good checkpoint in place. ``drnerf eval`` → :func:`evaluate_run`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import signal
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from drnerf.errors import UserError
+
+#: Default Adam learning rate per field config (the classic one is the paper's).
+DEFAULT_LR = {"classic": 5e-4, "fast": 2e-3, "hashgrid": 1e-2}
+
+
+class TrainingDiverged(UserError):
+    """The loss became NaN or infinite; the last good checkpoint is kept."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that defines a training run (saved as ``RUN/config.json``)."""
+
+    #: Field registry name (``drnerf.field.FIELDS``): classic | fast | hashgrid.
+    field: str = "fast"
+    #: Optimizer steps.
+    iters: int = 2000
+    #: Rays per step (the first step's, for estimators that adapt it).
+    batch_rays: int = 1024
+    #: Initial Adam learning rate (None: DEFAULT_LR of the field).
+    lr: float | None = None
+    #: Learning rate at the end as a fraction of the initial one (exponential decay).
+    lr_final: float = 0.1
+    #: Adam β1, β2, ε.
+    betas: tuple = (0.9, 0.999)
+    eps: float = 1e-8
+    #: Training background: white | black | random (per ray).
+    bg: str = "white"
+    #: Seed of the weights and of every random number of the run.
+    seed: int = 0
+    #: Image downscale factor (1, 2, 4, 8; area filter).
+    downscale: int = 1
+    #: 'srgb' (PNG) or 'linear' (drnerf EXR).
+    colorspace: str = "srgb"
+    #: Validation every this many steps (0: only at the end).
+    val_every: int = 500
+    #: Number of validation views rendered each time.
+    val_views: int = 4
+    #: Checkpoint every this many steps (0: only at the end / on interrupt).
+    ckpt_every: int = 500
+    #: Stop after this many seconds of training (compilation included, validation excluded).
+    max_time: float | None = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "betas", tuple(float(b) for b in self.betas))
+        checks = [
+            (self.iters >= 1, "iters must be >= 1"),
+            (self.batch_rays >= 1, "batch-rays must be >= 1"),
+            (self.lr is None or (math.isfinite(self.lr) and self.lr > 0), "lr must be > 0"),
+            (0 < self.lr_final <= 1, "lr_final must be in (0, 1]"),
+            (self.bg in ("white", "black", "random"), "bg must be white, black or random"),
+            (self.downscale in (1, 2, 4, 8), "downscale must be 1, 2, 4 or 8"),
+            (self.colorspace in ("srgb", "linear"), "colorspace must be srgb or linear"),
+            (self.val_every >= 0 and self.ckpt_every >= 0, "val/ckpt intervals must be >= 0"),
+            (self.val_views >= 1, "val_views must be >= 1"),
+            (self.max_time is None or self.max_time > 0, "max-time must be > 0 seconds"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise UserError(f"train config: {msg} (got {self})")
+
+    @property
+    def learning_rate(self) -> float:
+        return self.lr if self.lr is not None else DEFAULT_LR.get(self.field, 1e-3)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()
+                      if k in names})
+
+
+def lr_at(config: TrainConfig, step: int, elapsed: float) -> float:
+    """η = η_0 γ^p, p = min(1, max(step / iters, elapsed / max_time)); γ = lr_final.
+
+    Example: η_0 = 1e-3, γ = 0.1, iters = 100: step 50 → 3.16e-4."""
+    p = step / config.iters
+    if config.max_time:
+        p = max(p, elapsed / config.max_time)
+    return config.learning_rate * config.lr_final ** min(1.0, p)
+
+
+# --------------------------------------------------------------------------------------------
+# Training data on the device
+# --------------------------------------------------------------------------------------------
+
+class RayBatcher:
+    """All training pixels in one Dr.Jit array and the cameras, to draw random rays from.
+
+    ``rgba``: ``mi.Vector4f`` of width n H W (straight alpha), index (c H + j) W + i.
+    """
+
+    def __init__(self, dataset):
+        import drjit as dr
+        import mitsuba as mi
+
+        from drnerf.camera import CameraArrays
+
+        n, H, W, _ = dataset.images.shape
+        self.n, self.H, self.W = n, H, W
+        flat = dataset.images.reshape(-1, 4).T
+        self.rgba = mi.Vector4f(*[mi.Float(np.ascontiguousarray(flat[c])) for c in range(4)])
+        self.cams = CameraArrays.from_numpy(dataset.c2w, dataset.intrinsics)
+        dr.eval(self.rgba)
+
+    def sample(self, key: int, n_rays: int, bg: str):
+        """R random rays: ``(o mi.Point3f[R], d mi.Vector3f[R], target mi.Color3f[R],
+        bg mi.Color3f[R or 1])``, the target composited over bg."""
+        import drjit as dr
+        import mitsuba as mi
+
+        from drnerf.camera import rays_for_pixels
+        from drnerf.render_image import uniform
+
+        total = self.n * self.H * self.W
+        q = dr.minimum(mi.UInt32(uniform(key, n_rays, 10) * total), total - 1)
+        cam = q // (self.H * self.W)
+        pix = q - cam * (self.H * self.W)
+        px = mi.Float(pix % self.W) + 0.5
+        py = mi.Float(pix // self.W) + 0.5
+        o, d = rays_for_pixels(self.cams, cam, px, py)
+        c = dr.gather(mi.Vector4f, self.rgba, q)
+        if bg == "random":
+            b = mi.Color3f(uniform(key, n_rays, 11), uniform(key, n_rays, 12),
+                           uniform(key, n_rays, 13))
+        else:
+            b = mi.Color3f(1.0 if bg == "white" else 0.0)
+        a = c.w
+        target = mi.Color3f(c.x, c.y, c.z) * a + b * (1.0 - a)
+        return o, d, target, b
+
+
+def mse_loss(pred, target):
+    """mean over rays and channels of (pred - target)²; pred, target ``mi.Color3f[R]`` → mi.Float[1]."""
+    import drjit as dr
+
+    diff = pred - target
+    return dr.mean(dr.squared_norm(diff)) * (1.0 / 3.0)
+
+
+# --------------------------------------------------------------------------------------------
+# The trainer
+# --------------------------------------------------------------------------------------------
+
+class Trainer:
+    """Holds a run: field, estimator, Adam, training rays, validation views, the run folder.
+
+    Build with :func:`build_trainer` (new run or ``resume=True``); call :meth:`run`.
+    """
+
+    def __init__(self, config: TrainConfig, run_dir: Path, data_path: Path, train_ds, val_ds,
+                 val_note: str, field, estimator, step: int = 0, elapsed: float = 0.0,
+                 opt_state: dict | None = None, progress: bool = True):
+        import drjit as dr
+
+        from drnerf.checkpoint import load_adam_state
+
+        self.config, self.run_dir, self.data_path = config, Path(run_dir), Path(data_path)
+        self.train_ds, self.val_ds, self.val_note = train_ds, val_ds, val_note
+        self.field, self.estimator = field, estimator
+        self.step, self.elapsed = int(step), float(elapsed)
+        self.scene = train_ds.scene_bounds()
+        self.batcher = RayBatcher(train_ds)
+        self.opt = dr.opt.Adam(lr=config.learning_rate, params=field.params,
+                               beta_1=config.betas[0], beta_2=config.betas[1], epsilon=config.eps)
+        if opt_state:
+            load_adam_state(self.opt, opt_state)
+        self.n_rays = config.batch_rays
+        self.progress = progress
+        self.last_ckpt_step = step if opt_state else None
+        self._stop = None
+        self.history = _read_metrics(self.run_dir / "metrics.jsonl")
+
+    # ------------------------------------------------------------------ one step
+    def train_step(self) -> dict:
+        """One optimizer step; returns {'loss', 'psnr', 'rays'} (Python floats / int)."""
+        import drjit as dr
+
+        from drnerf.render_image import render_rays_batch, step_key
+
+        cfg = self.config
+        key = step_key(cfg.seed, self.step)
+        self.opt.set_learning_rate(lr_at(cfg, self.step, self.elapsed))
+        self.field.load_params(self.opt)
+        o, d, target, b = self.batcher.sample(key, self.n_rays, cfg.bg)
+        out = render_rays_batch(self.field, self.estimator, self.scene, o, d, b, key)
+        loss_fine = mse_loss(out["rgb"], target)
+        loss = loss_fine + mse_loss(out["rgb_coarse"], target) if "rgb_coarse" in out \
+            else loss_fine
+        dr.backward(loss)
+        value, fine = float(loss.numpy()[0]), float(loss_fine.numpy()[0])
+        if not math.isfinite(value):
+            return {"loss": value, "psnr": float("nan"), "rays": self.n_rays}
+        self.opt.step()
+        rays = self.n_rays
+        self.step += 1
+        self.field.load_params(self.opt)
+        self.estimator.update(self.step, self.field)
+        if hasattr(self.estimator, "next_batch_rays") and "n_evaluated" in out:
+            self.n_rays = self.estimator.next_batch_rays(rays, int(out["n_evaluated"]))
+        return {"loss": value, "psnr": -10.0 * math.log10(max(fine, 1e-12)), "rays": rays}
+
+    # ------------------------------------------------------------------ validation
+    def validate(self) -> float:
+        """Mean PSNR (dB) over the validation views, rendered on the evaluation background."""
+        from drnerf.loaders import eval_background
+
+        self.field.load_params(self.opt)
+        bg = eval_background(self.config.bg)
+        gt = self.val_ds.composited(bg)
+        values = []
+        for i in range(len(self.val_ds)):
+            img = render_view(self.field, self.estimator, self.val_ds, i, bg)["rgb"]
+            values.append(psnr_clipped(img, gt[i]))
+        return float(np.mean(values))
+
+    # ------------------------------------------------------------------ checkpoints
+    def save(self) -> None:
+        from drnerf.checkpoint import adam_state_arrays, save_checkpoint
+
+        self.field.load_params(self.opt)
+        save_checkpoint(self.run_dir, self.step, self.field, adam_state_arrays(self.opt),
+                        extra=self.meta(), estimator=self.estimator)
+        self.last_ckpt_step = self.step
+
+    def meta(self) -> dict:
+        """Checkpoint meta: scene bounds (also flattened), background, colour space, data."""
+        from drnerf.loaders import eval_background
+
+        scene = self.scene.to_dict()
+        return {"scene": scene, **scene, "bg": list(eval_background(self.config.bg)),
+                "bg_name": self.config.bg, "colorspace": self.config.colorspace,
+                "data": str(self.data_path.resolve()), "downscale": self.config.downscale,
+                "train": dataclasses.asdict(self.config), "elapsed_s": self.elapsed,
+                "image_size": [self.train_ds.width, self.train_ds.height]}
+
+    # ------------------------------------------------------------------ the loop
+    def run(self, log=print) -> dict:
+        """Train until ``iters`` steps (or ``max_time``), validating and checkpointing.
+
+        Returns {'status': 'done' | 'interrupted', 'step', 'val_psnr', 'elapsed_s'}.
+        Ctrl-C / SIGTERM: finish the current step, write a checkpoint, return 'interrupted'.
+        """
+        cfg = self.config
+        old = _install_stop_handlers(self)
+        bar = _progress_bar(self.progress, self.step, cfg)
+        val_psnr, stats = None, {}
+        try:
+            while self._continue():
+                t0 = time.perf_counter()
+                stats = self.train_step()
+                dt = time.perf_counter() - t0
+                self.elapsed += dt
+                if not math.isfinite(stats["loss"]):
+                    self._diverged(log)
+                _update_bar(bar, stats, dt)
+                if cfg.val_every and self.step % cfg.val_every == 0 and self._continue():
+                    val_psnr = self._record(stats, log)
+                if cfg.ckpt_every and self.step % cfg.ckpt_every == 0:
+                    self.save()
+            if self._stop:
+                self.save()
+                log(f"stopped by {self._stop} at step {self.step}; checkpoint written to "
+                    f"{self.run_dir} (continue with --resume)")
+                return {"status": "interrupted", "step": self.step, "val_psnr": val_psnr,
+                        "elapsed_s": self.elapsed, "signal": self._stop}
+            if not self.history or self.history[-1]["step"] != self.step:
+                val_psnr = self._record(stats, log)
+            else:
+                val_psnr = self.history[-1]["val_psnr"]
+            self.save()
+            return {"status": "done", "step": self.step, "val_psnr": val_psnr,
+                    "elapsed_s": self.elapsed}
+        finally:
+            if bar is not None:
+                bar.close()
+            _restore_handlers(old)
+
+    def _continue(self) -> bool:
+        if self._stop:
+            return False
+        if self.config.max_time and self.elapsed >= self.config.max_time:
+            return False
+        return self.step < self.config.iters
+
+    def _diverged(self, log) -> None:
+        where = (f"the last good checkpoint (step {self.last_ckpt_step}) is kept in "
+                 f"{self.run_dir}" if self.last_ckpt_step is not None else "no checkpoint was written")
+        msg = (f"training diverged: the loss became NaN/inf at step {self.step}; {where}; "
+               "try a lower --lr")
+        log(msg)
+        raise TrainingDiverged(msg)
+
+    def _record(self, stats: dict, log) -> float:
+        val = self.validate()
+        entry = {"step": self.step, "time_s": round(self.elapsed, 3),
+                 "loss": stats.get("loss"), "train_psnr": stats.get("psnr"), "val_psnr": val,
+                 "val_views": len(self.val_ds), "lr": lr_at(self.config, self.step, self.elapsed)}
+        self.history.append(entry)
+        _append_jsonl(self.run_dir / "metrics.jsonl", entry)
+        plot_psnr(self.history, self.run_dir / "psnr.png")
+        log(f"step {self.step}: val PSNR {val:.2f} dB ({self.val_note}), "
+            f"{self.elapsed:.1f} s training")
+        return val
+
+
+# --------------------------------------------------------------------------------------------
+# Helpers: rendering a dataset view, PSNR, logs, plots, signals, progress bar
+# --------------------------------------------------------------------------------------------
+
+def render_view(field, estimator, dataset, i: int, bg) -> dict:
+    """Render view ``i`` of ``dataset`` (its pose and intrinsics) over ``bg`` (3 floats).
+    Returns :func:`drnerf.render_image.render_image`'s dict of numpy arrays."""
+    from drnerf.render_image import render_image
+
+    return render_image(field, dataset.c2w[i], dataset.intrinsics[i], dataset.scene_bounds(),
+                        bg=bg, estimator=estimator)
+
+
+def psnr_clipped(pred: np.ndarray, gt: np.ndarray) -> float:
+    """PSNR (peak 1) after clipping the prediction to [0, 1] (the NeRF evaluation protocol)."""
+    from drnerf.metrics import psnr
+
+    return float(psnr(np.clip(pred, 0.0, 1.0), np.clip(gt, 0.0, 1.0)))
+
+
+def _append_jsonl(path: Path, entry: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(entry) + "\n")
+
+
+def _read_metrics(path: Path) -> list:
+    if not path.is_file():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return out
+
+
+def plot_psnr(history: list, path: Path) -> None:
+    """Validation PSNR against step (and seconds) → PNG, written atomically."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from drnerf.io import atomic_output
+
+    steps = [h["step"] for h in history]
+    vals = [h["val_psnr"] for h in history]
+    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
+    ax.plot(steps, vals, "o-")
+    ax.set_xlabel("step")
+    ax.set_ylabel("validation PSNR (dB)")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+
+
+def _install_stop_handlers(trainer: Trainer):
+    def handler(signum, _frame):
+        trainer._stop = signal.Signals(signum).name
+
+    old = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            old[sig] = signal.signal(sig, handler)
+        except ValueError:  # not the main thread
+            pass
+    return old
+
+
+def _restore_handlers(old: dict) -> None:
+    for sig, h in old.items():
+        signal.signal(sig, h)
+
+
+def _progress_bar(enabled: bool, start: int, cfg: TrainConfig):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=cfg.iters if not cfg.max_time else None, initial=start, unit="step",
+                dynamic_ncols=True)
+
+
+def _update_bar(bar, stats: dict, dt: float) -> None:
+    if bar is None:
+        return
+    bar.update(1)
+    bar.set_postfix(loss=f"{stats['loss']:.4g}", psnr=f"{stats['psnr']:.2f}",
+                    rays_s=f"{stats['rays'] / max(dt, 1e-9):.0f}")
+
+
+# --------------------------------------------------------------------------------------------
+# Building a trainer (new run or resume)
+# --------------------------------------------------------------------------------------------
+
+def load_val_split(data, config: TrainConfig):
+    """Validation views: ``val`` if the dataset has it, else the first test views (the note
+    says which). Returns (dataset with at most ``val_views`` views, note)."""
+    from drnerf.loaders import has_split, load_dataset
+
+    kw = dict(downscale=config.downscale, bg=config.bg, colorspace=config.colorspace)
+    for split, note in (("val", "val split"), ("test", "no val split: validating on test views"),
+                        ("train", "no val/test split: validating on training views")):
+        if has_split(data, split):
+            ds = load_dataset(data, split, **kw)
+            k = min(config.val_views, len(ds))
+            idx = np.linspace(0, len(ds) - 1, k).round().astype(int)
+            ds.images, ds.c2w = ds.images[idx], ds.c2w[idx]
+            ds.intrinsics = [ds.intrinsics[i] for i in idx]
+            ds.names = [ds.names[i] for i in idx] if ds.names else []
+            return ds, f"{note}, {k} views"
+    raise UserError(f"dataset '{data}' has no images to validate on")
+
+
+def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool = False,
+                  progress: bool = True, overrides: dict | None = None, log=print) -> Trainer:
+    """A :class:`Trainer` for a new run (``config``) or continuing ``run_dir`` (``resume``:
+    the saved config, with ``overrides`` such as iters / max_time applied)."""
+    from drnerf.checkpoint import load_checkpoint, write_json
+    from drnerf.field import make_field
+    from drnerf.loaders import load_dataset
+    from drnerf.render_image import make_estimator
+
+    run_dir = Path(run_dir)
+    ckpt = None
+    if resume:
+        ckpt = load_checkpoint(run_dir)
+        saved = ckpt.meta.get("train")
+        if not isinstance(saved, dict):
+            raise UserError(f"checkpoint in '{run_dir}' has no training config; cannot resume")
+        config = dataclasses.replace(TrainConfig.from_dict(saved), **(overrides or {}))
+        if data is None:
+            data = ckpt.meta.get("data")
+    config = config or TrainConfig()
+    if data is None:
+        raise UserError("no dataset given")
+    train_ds = load_dataset(data, "train", downscale=config.downscale, bg=config.bg,
+                            colorspace=config.colorspace)
+    val_ds, note = load_val_split(data, config)
+    log(f"data: {len(train_ds)} training views {train_ds.width}x{train_ds.height} "
+        f"({train_ds.format}, {train_ds.colorspace}); validation: {note}")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if ckpt is not None:
+        field, estimator, step = ckpt.field, ckpt.estimator, int(ckpt.meta["step"])
+        elapsed, opt_state = float(ckpt.meta.get("elapsed_s", 0.0)), ckpt.optimizer_state
+        log(f"resuming from step {step}")
+    else:
+        field = make_field(config.field, aabb=train_ds.aabb, seed=config.seed)
+        estimator = make_estimator(field, train_ds.scene_bounds())
+        step, elapsed, opt_state = 0, 0.0, None
+        (run_dir / "metrics.jsonl").unlink(missing_ok=True)
+    write_json(run_dir / "config.json", {
+        "train": dataclasses.asdict(config), "field": dataclasses.asdict(field.config),
+        "estimator": estimator.to_dict(), "data": str(Path(data).resolve()),
+        "scene": train_ds.scene_bounds().to_dict(), "validation": note})
+    return Trainer(config, run_dir, Path(data), train_ds, val_ds, note, field, estimator, step,
+                   elapsed, opt_state, progress)
+
+
+# --------------------------------------------------------------------------------------------
+# Evaluation of a trained run
+# --------------------------------------------------------------------------------------------
+
+def evaluate_run(run_dir, data=None, split: str = "test", log=print) -> dict:
+    """PSNR and SSIM of every view of ``split``, rendered from the run's checkpoint.
+
+    Protocol: pixel centres, the run's evaluation background (white unless trained on black),
+    prediction and ground truth clipped to [0, 1], metrics on the dataset's colour values.
+    Writes ``RUN/eval_<split>.json`` {psnr, ssim (means), per_view: [{view, psnr, ssim}], ...}.
+    """
+    from drnerf.checkpoint import bg_from_meta, load_checkpoint, write_json
+    from drnerf.loaders import load_dataset
+    from drnerf.metrics import ssim
+
+    run_dir = Path(run_dir)
+    ckpt = load_checkpoint(run_dir)
+    meta = ckpt.meta
+    data = data if data is not None else meta.get("data")
+    if data is None:
+        raise UserError(f"run '{run_dir}' does not record its dataset: pass --data DATA")
+    bg = bg_from_meta(meta)
+    ds = load_dataset(data, split, downscale=int(meta.get("downscale", 1)),
+                      colorspace=meta.get("colorspace", "srgb"))
+    gt = np.clip(ds.composited(bg), 0.0, 1.0)
+    rows = []
+    for i in range(len(ds)):
+        img = np.clip(render_view(ckpt.field, ckpt.estimator, ds, i, bg)["rgb"], 0.0, 1.0)
+        rows.append({"view": ds.names[i] if ds.names else str(i),
+                     "psnr": psnr_clipped(img, gt[i]), "ssim": float(ssim(img, gt[i]))})
+    result = {"psnr": float(np.mean([r["psnr"] for r in rows])),
+              "ssim": float(np.mean([r["ssim"] for r in rows])), "per_view": rows,
+              "split": split, "step": int(meta["step"]), "data": str(Path(data).resolve()),
+              "bg": list(bg), "n_views": len(rows)}
+    write_json(run_dir / f"eval_{split}.json", result)
+    return result
+
+
+def format_eval_table(result: dict) -> str:
+    """The per-view table printed by ``drnerf eval``."""
+    width = max([len(r["view"]) for r in result["per_view"]] + [4])
+    lines = [f"{'view':<{width}}  {'PSNR':>7}  {'SSIM':>6}"]
+    lines += [f"{r['view']:<{width}}  {r['psnr']:7.2f}  {r['ssim']:6.4f}" for r in result["per_view"]]
+    lines.append(f"{'mean':<{width}}  {result['psnr']:7.2f}  {result['ssim']:6.4f}")
+    return "\n".join(lines)

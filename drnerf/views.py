@@ -1,0 +1,268 @@
+"""Rendering a trained run to files: dataset-split views, orbits, PNG/EXR/depth/opacity, videos.
+
+The library behind ``drnerf render`` (and the demo's orbit video). Every pixel comes from
+:func:`drnerf.render_image.render_image` (chunked, so an 800x800 frame fits in memory) with
+the run's own ray estimator (the one used in training and evaluation, occupancy grid
+included) and deterministic samples. The field is rendered once *without* a background
+(premultiplied colour C = sum_k w_k c_k, opacity a = sum_k w_k); the outputs follow from it:
+
+    <name>.png          sRGB, composited over the background: C + (1 - a) bg
+    <name>.exr          linear RGBA (premultiplied, the EXR convention) + Z (depth)
+    <name>_depth.png    depth colour-mapped (turbo, near = dark), composited over white by a
+    <name>_opacity.png  a as 8-bit grey
+
+Depth is the expected distance of the surface from the camera centre along the unit ray,
+z = sum_k w_k t_k / a (0 where a < 1e-4). Colour spaces: a run trained on sRGB PNGs predicts
+sRGB-encoded colours (its PNG is written as predicted, its EXR is linearized per pixel on the
+straight colour C / a); a run trained on linear EXRs is written the other way round.
+All writes are atomic (temporary file in the same folder, then rename).
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+import numpy as np
+
+from drnerf.errors import UserError
+
+#: Blender's default horizontal field of view (radians), for orbits of runs without a dataset.
+DEFAULT_ANGLE_X = 0.6911112070083618
+DEFAULT_SIZE = (200, 200)
+VIDEO_SUFFIXES = (".mp4", ".gif")
+_MIN_OPACITY = 1e-4
+
+
+@dataclasses.dataclass(frozen=True)
+class View:
+    """One camera to render: a file stem, an OpenGL c2w ``(4, 4)`` float64 and Intrinsics."""
+
+    name: str
+    c2w: np.ndarray
+    K: object
+
+
+# ------------------------------------------------------------------------------------- cameras
+
+def resize_intrinsics(K, width: int | None = None, height: int | None = None):
+    """Intrinsics for the same field of view at a new size (the other side keeps the aspect).
+
+    Per axis s = W' / W: fx' = s fx, cx' = s cx (likewise y). Example: 100x80 at width 50
+    gives 50x40 with half the focal length.
+    """
+    from drnerf.camera import Intrinsics
+
+    for name, v in (("--width", width), ("--height", height)):
+        if v is not None and int(v) < 1:
+            raise UserError(f"{name} must be a positive number of pixels, got {v}")
+    if width is None and height is None:
+        return K
+    if width is None:
+        width = max(1, round(K.width * height / K.height))
+    if height is None:
+        height = max(1, round(K.height * width / K.width))
+    sx, sy = width / K.width, height / K.height
+    return Intrinsics(K.fx * sx, K.fy * sy, K.cx * sx, K.cy * sy, int(width), int(height))
+
+
+def split_views(dataset, width: int | None = None, height: int | None = None) -> list:
+    """The cameras of a loaded :class:`drnerf.loaders.Dataset` split, named ``<split>_<i:03d>``."""
+    return [View(f"{dataset.split}_{i:03d}", np.asarray(dataset.c2w[i], np.float64),
+                 resize_intrinsics(dataset.intrinsics[i], width, height))
+            for i in range(len(dataset))]
+
+
+def orbit_views(n: int, elevation_deg: float, radius: float, K, target=(0.0, 0.0, 0.0)) -> list:
+    """``n`` cameras circling ``target`` at a fixed elevation (world +Z up), named ``orbit_<k:03d>``."""
+    from drnerf.camera import orbit_poses
+
+    if int(n) < 1:
+        raise UserError(f"--orbit needs a positive number of frames, got {n}")
+    if not radius > 0:
+        raise UserError(f"--radius must be positive, got {radius}")
+    if not -90.0 < elevation_deg < 90.0:
+        raise UserError(f"--elevation must be in (-90, 90) degrees, got {elevation_deg}")
+    poses = orbit_poses(int(n), float(elevation_deg), float(radius), target)
+    return [View(f"orbit_{k:03d}", poses[k], K) for k in range(int(n))]
+
+
+def orbit_defaults(dataset=None, bounds=None) -> dict:
+    """Radius, target and intrinsics for an orbit: from a dataset's cameras when given
+    (mean distance of the camera centres from the box centre, first camera's intrinsics),
+    else 4 units and a 200x200 camera with Blender's default field of view."""
+    from drnerf.camera import Intrinsics
+
+    target = np.zeros(3)
+    if bounds is not None and bounds.aabb is not None:
+        target = 0.5 * (np.asarray(bounds.aabb[0]) + np.asarray(bounds.aabb[1]))
+    if dataset is not None and len(dataset):
+        radius = float(np.mean(np.linalg.norm(dataset.c2w[:, :3, 3] - target, axis=-1)))
+        return {"radius": radius, "target": target, "K": dataset.intrinsics[0]}
+    return {"radius": 4.0, "target": target,
+            "K": Intrinsics.from_camera_angle_x(DEFAULT_ANGLE_X, *DEFAULT_SIZE)}
+
+
+# ------------------------------------------------------------------------------------- rendering
+
+def render_view(field, view: View, setup) -> dict:
+    """Render ``field`` from ``view`` with a :class:`drnerf.integrator.RenderSetup`.
+
+    Returns numpy float32 ``{'rgb': [H, W, 3] premultiplied (no background), 'opacity':
+    [H, W], 'depth': [H, W] (distance from the camera centre, 0 where opacity < 1e-4)}``.
+    """
+    from drnerf.render_image import render_image
+
+    out = render_image(field, view.c2w, view.K, setup.bounds, bg=None,
+                       estimator=setup.estimator, chunk_samples=setup.chunk_samples)
+    a = out["opacity"]
+    depth = np.where(a > _MIN_OPACITY, out["depth"] / np.maximum(a, _MIN_OPACITY), 0.0)
+    return {"rgb": out["rgb"], "opacity": a, "depth": depth.astype(np.float32)}
+
+
+def composite(rgb: np.ndarray, opacity: np.ndarray, bg) -> np.ndarray:
+    """C + (1 - a) bg for premultiplied rgb [H, W, 3], opacity [H, W], bg 3 floats or None."""
+    if bg is None:
+        return rgb
+    return rgb + (1.0 - opacity[..., None]) * np.asarray(bg, np.float32)
+
+
+def linear_premultiplied(rgb: np.ndarray, opacity: np.ndarray, colorspace: str) -> np.ndarray:
+    """Premultiplied linear RGB [H, W, 3] for the EXR, from premultiplied field colours.
+
+    'linear': as is. 'srgb': a * srgb_to_linear(C / a) per pixel (0 where a < 1e-4).
+    """
+    from drnerf.io import srgb_to_linear
+
+    if colorspace == "linear":
+        return rgb
+    a = opacity[..., None]
+    straight = np.where(a > _MIN_OPACITY, rgb / np.maximum(a, _MIN_OPACITY), 0.0)
+    return (srgb_to_linear(np.clip(straight, 0.0, None)) * a).astype(np.float32)
+
+
+def display_rgb(rgb: np.ndarray, opacity: np.ndarray, bg, colorspace: str) -> np.ndarray:
+    """sRGB-encoded composited image [H, W, 3] in [0, 1] (for PNGs and videos)."""
+    from drnerf.io import linear_to_srgb
+
+    img = composite(rgb, opacity, bg)
+    if colorspace == "linear":
+        img = linear_to_srgb(np.clip(img, 0.0, None))
+    return np.clip(img, 0.0, 1.0)
+
+
+def depth_colormap(depth: np.ndarray, opacity: np.ndarray, lo: float | None = None,
+                   hi: float | None = None) -> np.ndarray:
+    """Depth [H, W] as turbo colours [H, W, 3] in [0, 1], composited over white by opacity.
+
+    Range [lo, hi] (default: 1st/99th percentile of depth where opacity > 0.5, or all
+    visible pixels). Near is dark blue, far red.
+    """
+    from matplotlib import colormaps
+
+    seen = depth[opacity > 0.5] if np.any(opacity > 0.5) else depth[opacity > _MIN_OPACITY]
+    if lo is None or hi is None:
+        if seen.size:
+            p_lo, p_hi = np.percentile(seen, [1, 99])
+        else:
+            p_lo, p_hi = 0.0, 1.0
+        lo = p_lo if lo is None else lo
+        hi = p_hi if hi is None else hi
+    x = np.clip((depth - lo) / max(hi - lo, 1e-8), 0.0, 1.0)
+    colours = colormaps["turbo"](x)[..., :3]
+    a = np.clip(opacity, 0.0, 1.0)[..., None]
+    return (colours * a + (1.0 - a)).astype(np.float32)
+
+
+def write_view(out_dir: Path, name: str, result: dict, bg, colorspace: str) -> dict:
+    """Write the four files of one rendered view (module docstring); returns {kind: path}."""
+    from drnerf.io import write_exr, write_png
+
+    out_dir = Path(out_dir)
+    rgb, a, z = result["rgb"], result["opacity"], result["depth"]
+    lin = linear_premultiplied(rgb, a, colorspace)
+    paths = {"png": out_dir / f"{name}.png", "exr": out_dir / f"{name}.exr",
+             "depth": out_dir / f"{name}_depth.png", "opacity": out_dir / f"{name}_opacity.png"}
+    write_png(paths["png"], display_rgb(rgb, a, bg, colorspace))
+    write_exr(paths["exr"], {"R": lin[..., 0], "G": lin[..., 1], "B": lin[..., 2], "A": a, "Z": z},
+              half=False)
+    write_png(paths["depth"], depth_colormap(z, a))
+    write_png(paths["opacity"], a)
+    return paths
+
+
+# ------------------------------------------------------------------------------------- video
+
+def check_video_path(path) -> Path:
+    """The video path, validated: .mp4 or .gif, in an existing folder."""
+    path = Path(path)
+    if path.suffix.lower() not in VIDEO_SUFFIXES:
+        raise UserError(f"--video '{path}': use a .mp4 or .gif file name")
+    if not path.parent.is_dir():
+        raise UserError(f"--video '{path}': folder '{path.parent}' does not exist")
+    return path
+
+
+def _even(frame: np.ndarray) -> np.ndarray:
+    """Pad a frame by edge replication to even width and height (H.264 with yuv420p needs it)."""
+    h, w = frame.shape[:2]
+    return np.pad(frame, ((0, h % 2), (0, w % 2), (0, 0)), mode="edge")
+
+
+def write_video(path, frames: list, fps: float = 24.0) -> Path:
+    """Write uint8 frames [H, W, 3] as a video; returns the path written.
+
+    ``.mp4``: H.264 through imageio-ffmpeg (frames padded to even sizes); when ffmpeg is not
+    available the frames go to a ``.gif`` beside it instead (Pillow). ``.gif``: loops forever,
+    1000 / fps ms per frame. Atomic.
+    """
+    import imageio.v3 as iio
+
+    from drnerf.io import atomic_output
+
+    path = check_video_path(path)
+    if not frames:
+        raise UserError(f"video '{path}': no frames to write")
+    if path.suffix.lower() == ".mp4":
+        try:
+            import imageio_ffmpeg
+            imageio_ffmpeg.get_ffmpeg_exe()
+        except (ImportError, RuntimeError):
+            path = path.with_suffix(".gif")
+        else:
+            import imageio.v2 as iio2
+            with atomic_output(path) as tmp:
+                with iio2.get_writer(tmp, format="FFMPEG", mode="I", fps=fps, codec="libx264",
+                                     macro_block_size=1, quality=8) as writer:
+                    for f in frames:
+                        writer.append_data(_even(f))
+            return path
+    with atomic_output(path) as tmp:
+        iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=1000.0 / fps, loop=0)
+    return path
+
+
+# ------------------------------------------------------------------------------------- a run
+
+def render_views(field, setup, views: list, out_dir, colorspace: str = "srgb",
+                 video=None, fps: float = 24.0, log=print) -> dict:
+    """Render and write every view; optionally a video of the sRGB frames.
+
+    Returns ``{'views': [{name: paths}], 'video': path | None, 'seconds_per_view': float}``.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if video is not None:
+        video = check_video_path(video)
+    frames, written, t0 = [], [], time.perf_counter()
+    for i, view in enumerate(views):
+        result = render_view(field, view, setup)
+        written.append(write_view(out_dir, view.name, result, setup.bg, colorspace))
+        if video is not None:
+            img = display_rgb(result["rgb"], result["opacity"], setup.bg, colorspace)
+            frames.append(np.round(img * 255.0).astype(np.uint8))
+        log(f"  {view.name}: {view.K.width}x{view.K.height} "
+            f"({i + 1}/{len(views)}, {time.perf_counter() - t0:.1f} s)")
+    seconds = (time.perf_counter() - t0) / max(1, len(views))
+    video_path = write_video(video, frames, fps) if video is not None else None
+    return {"views": written, "video": video_path, "seconds_per_view": seconds}

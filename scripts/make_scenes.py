@@ -1,0 +1,276 @@
+"""Write the drnerf scenes (scenes/lego.xml, scenes/glossy.xml, scenes/analytic.xml).
+
+The XML files are committed; this script is how they were made (deterministic, no downloads:
+Mitsuba built-in shapes, BSDFs and the procedural 'checkerboard' texture only). Re-run it
+after changing a scene here:
+
+    python scripts/make_scenes.py [--out scenes]
+
+World frame: +Z up; every object inside [-1.5, 1.5]^3. Lighting is a constant environment
+(plus delta lights, which cameras never see); the dataset command renders with
+``hide_emitters`` so the background stays transparent.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+HEADER = '<?xml version="1.0" encoding="utf-8"?>\n'
+
+
+# ---------------------------------------------------------------------------------------------
+# XML helpers
+# ---------------------------------------------------------------------------------------------
+
+def _f(x: float) -> str:
+    return f"{x:.6g}"
+
+
+def _vec(name: str, v, tag: str = "point") -> str:
+    return f'<{tag} name="{name}" x="{_f(v[0])}" y="{_f(v[1])}" z="{_f(v[2])}"/>'
+
+
+def _rgb(name: str, c) -> str:
+    return f'<rgb name="{name}" value="{_f(c[0])}, {_f(c[1])}, {_f(c[2])}"/>'
+
+
+def _to_world(scale=(1.0, 1.0, 1.0), rotate_z_deg: float = 0.0, rotate_x_deg: float = 0.0,
+              rotate_y_deg: float = 0.0, translate=(0.0, 0.0, 0.0)) -> str:
+    """Scale, then rotate about X, Y, Z (degrees), then translate (Mitsuba applies in order)."""
+    ops = [f'<scale x="{_f(scale[0])}" y="{_f(scale[1])}" z="{_f(scale[2])}"/>']
+    for axis, deg in (("x", rotate_x_deg), ("y", rotate_y_deg), ("z", rotate_z_deg)):
+        if deg:
+            v = {"x": "1 0 0", "y": "0 1 0", "z": "0 0 1"}[axis].split()
+            ops.append(f'<rotate x="{v[0]}" y="{v[1]}" z="{v[2]}" angle="{_f(deg)}"/>')
+    ops.append(f'<translate x="{_f(translate[0])}" y="{_f(translate[1])}" z="{_f(translate[2])}"/>')
+    return '<transform name="to_world">' + "".join(ops) + "</transform>"
+
+
+def box(name, centre, half, bsdf, rotate_z_deg=0.0, rotate_x_deg=0.0, rotate_y_deg=0.0):
+    """An axis-aligned box of half-extents ``half`` (Mitsuba 'cube' is [-1, 1]^3)."""
+    tw = _to_world(half, rotate_z_deg, rotate_x_deg, rotate_y_deg, centre)
+    return f'  <shape type="cube" id="{name}">{tw}<ref id="{bsdf}"/></shape>'
+
+
+def sphere(name, centre, radius, bsdf):
+    return (f'  <shape type="sphere" id="{name}">{_vec("center", centre)}'
+            f'<float name="radius" value="{_f(radius)}"/><ref id="{bsdf}"/></shape>')
+
+
+def cylinder(name, p0, p1, radius, bsdf):
+    """Mitsuba's cylinder is an open tube from p0 to p1; add caps with :func:`disk`."""
+    return (f'  <shape type="cylinder" id="{name}">{_vec("p0", p0)}{_vec("p1", p1)}'
+            f'<float name="radius" value="{_f(radius)}"/><ref id="{bsdf}"/></shape>')
+
+
+def disk(name, centre, radius, bsdf, rotate_x_deg=0.0, rotate_y_deg=0.0):
+    """A disk of ``radius`` facing +Z (before the rotations) centred at ``centre``."""
+    tw = _to_world((radius, radius, 1.0), 0.0, rotate_x_deg, rotate_y_deg, centre)
+    return f'  <shape type="disk" id="{name}">{tw}<ref id="{bsdf}"/></shape>'
+
+
+def capped_cylinder_z(name, x, y, z0, z1, radius, bsdf):
+    """A vertical solid cylinder (tube + top cap)."""
+    return [cylinder(name, (x, y, z0), (x, y, z1), radius, bsdf),
+            disk(name + "_cap", (x, y, z1), radius, bsdf)]
+
+
+def wheel_y(name, centre, radius, width, bsdf_tire, bsdf_hub):
+    """A wheel whose axle is along Y: tire tube, two outward caps, a hub sphere each side."""
+    cx, cy, cz = centre
+    y0, y1 = cy - 0.5 * width, cy + 0.5 * width
+    return [cylinder(name, (cx, y0, cz), (cx, y1, cz), radius, bsdf_tire),
+            disk(name + "_cap0", (cx, y0, cz), radius, bsdf_tire, rotate_x_deg=90.0),
+            disk(name + "_cap1", (cx, y1, cz), radius, bsdf_tire, rotate_x_deg=-90.0),
+            sphere(name + "_hub0", (cx, y0, cz), 0.45 * radius, bsdf_hub),
+            sphere(name + "_hub1", (cx, y1, cz), 0.45 * radius, bsdf_hub)]
+
+
+def plastic(id_, rgb, rough=None):
+    if rough is None:
+        return f'  <bsdf type="plastic" id="{id_}">{_rgb("diffuse_reflectance", rgb)}</bsdf>'
+    return (f'  <bsdf type="roughplastic" id="{id_}">{_rgb("diffuse_reflectance", rgb)}'
+            f'<float name="alpha" value="{_f(rough)}"/></bsdf>')
+
+
+def diffuse(id_, rgb):
+    return f'  <bsdf type="diffuse" id="{id_}">{_rgb("reflectance", rgb)}</bsdf>'
+
+
+def checker(id_, c0, c1, scale, kind="diffuse"):
+    name = "reflectance" if kind == "diffuse" else "diffuse_reflectance"
+    return (f'  <bsdf type="{kind}" id="{id_}"><texture type="checkerboard" name="{name}">'
+            f'{_rgb("color0", c0)}{_rgb("color1", c1)}'
+            f'<transform name="to_uv"><scale x="{_f(scale[0])}" y="{_f(scale[1])}"/></transform>'
+            f'</texture></bsdf>')
+
+
+def scene(title: str, parts: list[str]) -> str:
+    body = "\n".join(parts)
+    return (f'{HEADER}<!-- {title} Generated by scripts/make_scenes.py; objects inside '
+            f'[-1.5, 1.5]^3, +Z up. -->\n<scene version="3.0.0">\n{body}\n</scene>\n')
+
+
+def lighting(constant: float, directional: list[tuple]) -> list[str]:
+    out = [f'  <emitter type="constant"><rgb name="radiance" value="{_f(constant)}"/></emitter>']
+    for direction, irradiance in directional:
+        out.append(f'  <emitter type="directional">{_vec("direction", direction, "vector")}'
+                   f'{_rgb("irradiance", irradiance)}</emitter>')
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Scenes
+# ---------------------------------------------------------------------------------------------
+
+def lego_scene() -> str:
+    """A brick-built bulldozer on a studded base plate (~300 parts, 8 materials)."""
+    p = ["  <!-- materials -->",
+         plastic("yellow", (0.8, 0.55, 0.02)), plastic("red", (0.7, 0.05, 0.03)),
+         plastic("black", (0.02, 0.02, 0.02), rough=0.3), plastic("grey", (0.35, 0.35, 0.37), rough=0.2),
+         checker("plate_mat", (0.05, 0.3, 0.08), (0.1, 0.45, 0.12), (12, 12)),
+         checker("decal", (0.9, 0.9, 0.9), (0.05, 0.05, 0.05), (6, 2), kind="plastic"),
+         checker("tread", (0.04, 0.04, 0.04), (0.2, 0.2, 0.2), (16, 1)),
+         f'  <bsdf type="roughconductor" id="steel"><string name="material" value="Cr"/>'
+         f'<float name="alpha" value="0.15"/></bsdf>']
+    p += lighting(0.7, [((-0.4, 0.6, -1.0), (1.8, 1.7, 1.5))])
+
+    # base plate: 2.4 x 2.4, top at z = -0.5, with a 10 x 10 grid of studs
+    top = -0.5
+    p += ["  <!-- base plate with 10 x 10 studs -->", box("plate", (0, 0, top - 0.06), (1.2, 1.2, 0.06), "plate_mat")]
+    for a in range(10):
+        for b in range(10):
+            x, y = -1.08 + 0.24 * a, -1.08 + 0.24 * b
+            if abs(x) < 0.8 and abs(y) < 0.9:
+                continue  # under the vehicle
+            p += capped_cylinder_z(f"plate_stud_{a}_{b}", x, y, top, top + 0.05, 0.07, "grey")
+
+    # tracks: two long boxes with tread texture and four wheels each
+    p.append("  <!-- tracks and wheels -->")
+    for side, ys in (("l", -0.55), ("r", 0.55)):
+        p.append(box(f"track_{side}", (0.0, ys, top + 0.17), (0.7, 0.14, 0.17), "tread"))
+        for k, x in enumerate((-0.52, -0.17, 0.17, 0.52)):
+            yw = ys + (-0.16 if side == "l" else 0.16)
+            p += wheel_y(f"wheel_{side}{k}", (x, yw, top + 0.17), 0.13, 0.06, "black", "steel")
+
+    # chassis and body bricks with studs on top
+    p.append("  <!-- chassis, body, studs -->")
+    z0 = top + 0.34
+    p.append(box("chassis", (0.0, 0.0, z0 + 0.08), (0.62, 0.42, 0.08), "yellow"))
+    p.append(box("engine", (-0.32, 0.0, z0 + 0.32), (0.28, 0.36, 0.16), "yellow"))
+    p.append(box("engine_decal", (-0.32, -0.362, z0 + 0.32), (0.22, 0.004, 0.1), "decal"))
+    for a in range(4):
+        for b in range(5):
+            p += capped_cylinder_z(f"engine_stud_{a}_{b}", -0.53 + 0.14 * a, -0.28 + 0.14 * b,
+                                   z0 + 0.48, z0 + 0.53, 0.045, "yellow")
+    # exhaust pipe with cap sphere
+    p += capped_cylinder_z("exhaust", -0.45, 0.22, z0 + 0.48, z0 + 0.85, 0.035, "steel")
+    p.append(sphere("exhaust_tip", (-0.45, 0.22, z0 + 0.87), 0.045, "black"))
+
+    # cabin: pillars, roof, seat, steering column
+    p.append("  <!-- cabin -->")
+    for k, (x, y) in enumerate(((0.02, -0.3), (0.02, 0.3), (0.5, -0.3), (0.5, 0.3))):
+        p.append(box(f"pillar_{k}", (x, y, z0 + 0.42), (0.025, 0.025, 0.26), "black"))
+    p.append(box("roof", (0.26, 0.0, z0 + 0.7), (0.3, 0.36, 0.03), "red"))
+    for a in range(4):
+        for b in range(5):
+            p += capped_cylinder_z(f"roof_stud_{a}_{b}", 0.05 + 0.14 * a, -0.28 + 0.14 * b,
+                                   z0 + 0.73, z0 + 0.77, 0.04, "red")
+    p.append(box("seat", (0.22, 0.0, z0 + 0.22), (0.1, 0.14, 0.06), "black"))
+    p.append(box("seat_back", (0.12, 0.0, z0 + 0.34), (0.02, 0.14, 0.12), "black"))
+    p.append(cylinder("steering", (0.38, 0.0, z0 + 0.16), (0.42, 0.0, z0 + 0.4), 0.015, "steel"))
+    p.append(disk("steering_wheel", (0.42, 0.0, z0 + 0.4), 0.07, "black", rotate_y_deg=-20.0))
+    p.append(sphere("beacon", (0.26, 0.0, z0 + 0.8), 0.05, "red"))
+
+    # blade: arms, the blade itself (rotated), ribs and bolts
+    p.append("  <!-- blade -->")
+    for side, y in (("l", -0.35), ("r", 0.35)):
+        p.append(box(f"arm_{side}", (0.8, y, z0 - 0.02), (0.22, 0.03, 0.03), "yellow", rotate_y_deg=20.0))
+        p.append(cylinder(f"piston_{side}", (0.55, y * 0.8, z0 + 0.15), (0.88, y * 0.8, z0 + 0.02),
+                          0.02, "steel"))
+    p.append(box("blade", (1.02, 0.0, top + 0.2), (0.03, 0.68, 0.2), "yellow", rotate_y_deg=-12.0))
+    for k in range(7):
+        y = -0.6 + 0.2 * k
+        p.append(box(f"blade_rib_{k}", (0.98, y, top + 0.2), (0.02, 0.012, 0.17), "grey", rotate_y_deg=-12.0))
+        p.append(sphere(f"blade_bolt_{k}", (1.055, y, top + 0.33), 0.018, "steel"))
+    p.append(box("blade_edge", (1.06, 0.0, top + 0.02), (0.02, 0.68, 0.02), "steel"))
+
+    # rear ripper teeth and lights
+    p.append("  <!-- ripper and lights -->")
+    for k, y in enumerate((-0.25, 0.0, 0.25)):
+        p.append(box(f"ripper_{k}", (-0.78, y, top + 0.25), (0.03, 0.03, 0.16), "grey", rotate_y_deg=15.0))
+    p.append(box("ripper_bar", (-0.72, 0.0, top + 0.42), (0.04, 0.34, 0.03), "yellow"))
+    for k, y in enumerate((-0.3, 0.3)):
+        p.append(sphere(f"headlight_{k}", (0.63, y, z0 + 0.12), 0.04, "steel"))
+    return scene("lego: a brick-built bulldozer on a studded base plate.", p)
+
+
+def glossy_scene() -> str:
+    """Metal and plastic spheres and a tilted metal box on a checkerboard stage."""
+    p = ["  <!-- materials -->",
+         checker("stage_mat", (0.08, 0.08, 0.1), (0.75, 0.75, 0.72), (10, 10)),
+         '  <bsdf type="conductor" id="gold"><string name="material" value="Au"/></bsdf>',
+         '  <bsdf type="roughconductor" id="copper"><string name="material" value="Cu"/>'
+         '<float name="alpha" value="0.12"/></bsdf>',
+         '  <bsdf type="roughconductor" id="alu"><string name="material" value="Al"/>'
+         '<float name="alpha" value="0.05"/></bsdf>',
+         plastic("blue_gloss", (0.05, 0.1, 0.5)),
+         plastic("red_rough", (0.6, 0.06, 0.04), rough=0.08),
+         '  <bsdf type="conductor" id="mirror"><string name="material" value="Ag"/></bsdf>']
+    p += lighting(0.25, [((-0.5, 0.3, -1.0), (2.5, 2.2, 1.8)), ((0.7, -0.2, -0.4), (0.4, 0.6, 1.2))])
+    p.append('  <emitter type="point"><point name="position" x="1.2" y="1.5" z="2.2"/>'
+             '<rgb name="intensity" value="4.0"/></emitter>')
+    p += ["  <!-- stage, spheres, box -->",
+          box("stage", (0.0, 0.0, -0.6), (1.3, 1.3, 0.05), "stage_mat"),
+          sphere("gold_ball", (0.0, 0.0, -0.05), 0.5, "gold"),
+          sphere("copper_ball", (0.75, -0.6, -0.27), 0.28, "copper"),
+          sphere("blue_ball", (-0.7, -0.65, -0.3), 0.25, "blue_gloss"),
+          sphere("red_ball", (-0.75, 0.6, -0.3), 0.25, "red_rough"),
+          sphere("mirror_ball", (0.1, 0.85, -0.35), 0.2, "mirror"),
+          box("alu_box", (0.8, 0.45, -0.3), (0.22, 0.22, 0.22), "alu", rotate_z_deg=35.0, rotate_x_deg=0.0)]
+    return scene("glossy: conductors and glossy plastics; colour depends strongly on view.", p)
+
+
+#: the analytic scene, in world units: documented in scenes/README.md and used by the tests
+ANALYTIC = {
+    "spheres": {"big_sphere": ((0.0, 0.0, 0.0), 0.5), "small_sphere": ((0.75, -0.55, -0.2), 0.3)},
+    # name: (centre, half extents, rotation about +Z in degrees)
+    "boxes": {"base": ((0.0, 0.0, -0.55), (1.2, 1.2, 0.05), 0.0),
+              "tower": ((-0.6, 0.55, -0.05), (0.2, 0.25, 0.45), 30.0),
+              "cube": ((0.6, 0.6, -0.3), (0.2, 0.2, 0.2), 0.0)},
+}
+
+
+def analytic_scene() -> str:
+    p = ["  <!-- materials -->",
+         checker("base_mat", (0.2, 0.2, 0.25), (0.7, 0.7, 0.65), (8, 8)),
+         diffuse("orange", (0.8, 0.35, 0.05)), diffuse("teal", (0.05, 0.5, 0.5)),
+         checker("tower_mat", (0.7, 0.1, 0.1), (0.9, 0.85, 0.8), (2, 4)),
+         diffuse("violet", (0.4, 0.15, 0.6))]
+    p += lighting(1.0, [((-0.3, 0.5, -1.0), (1.0, 1.0, 1.0))])
+    mats = {"big_sphere": "orange", "small_sphere": "teal", "base": "base_mat", "tower": "tower_mat",
+            "cube": "violet"}
+    p.append("  <!-- geometry: see scenes/README.md for the exact values -->")
+    for name, (c, r) in ANALYTIC["spheres"].items():
+        p.append(sphere(name, c, r, mats[name]))
+    for name, (c, h, rz) in ANALYTIC["boxes"].items():
+        p.append(box(name, c, h, mats[name], rotate_z_deg=rz))
+    return scene("analytic: spheres and boxes of known size and position.", p)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parent.parent / "scenes"),
+                    help="folder for the XML files (default: the repository's scenes/)")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for name, make in (("lego", lego_scene), ("glossy", glossy_scene), ("analytic", analytic_scene)):
+        (out / f"{name}.xml").write_text(make())
+        print(f"wrote {out / (name + '.xml')}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,320 @@
+"""``drnerf compare`` through main([...]): numbers against independent computations, exit codes."""
+import json
+import math
+
+import numpy as np
+import pytest
+
+from drnerf.cli import main
+from drnerf.io import read_exr, read_image, srgb_to_linear, write_exr, write_png
+
+
+def _exr(path, img, half=False, **extra):
+    """Write img [H, W, 3|4] as R,G,B[,A] plus extra named [H, W] channels."""
+    chans = {n: img[..., i] for i, n in enumerate("RGBA"[:img.shape[-1]])}
+    write_exr(path, {**chans, **extra}, half=half)
+    return path
+
+
+def _run(capsys, *argv):
+    """(exit status, stdout, stderr lines) of ``drnerf compare argv``."""
+    status = main(["compare", *map(str, argv)])
+    out, err = capsys.readouterr()
+    return status, out, [line for line in err.splitlines() if line]
+
+
+def _json(path):
+    return json.loads(path.read_text())
+
+
+# ----------------------------------------------------------------------------------------- numbers
+
+def test_identical_files_give_inf_psnr_zero_errors_flip_zero(tmp_path, capsys, rng):
+    a = _exr(tmp_path / "a.exr", rng.random((16, 16, 3)) * 3)
+    status, out, err = _run(capsys, a, a, "--metrics", "psnr,ssim,flip,mse,rmse,mae,relmse,smape",
+                            "--json", tmp_path / "r.json")
+    assert status == 0 and err == []
+    v = _json(tmp_path / "r.json")["pairs"][0]["values"]
+    assert v["psnr"] == "inf"  # JSON has no infinity: written as the string "inf"
+    assert v["mse"] == v["rmse"] == v["mae"] == v["relmse"] == v["smape"] == 0
+    assert v["flip"] == 0 and v["ssim"] == pytest.approx(1.0)
+    assert " inf " in out
+
+
+def test_gaussian_noise_mse_and_psnr_closed_form(tmp_path, capsys, rng):
+    # constant 0.5, noise sigma 0.05 in float EXR: E[MSE] = sigma^2 (relative std sqrt(2/N))
+    s, h, w = 0.05, 128, 128
+    a = np.full((h, w, 3), 0.5)
+    b = a + rng.normal(0, s, a.shape)
+    _exr(tmp_path / "a.exr", a)
+    _exr(tmp_path / "b.exr", b)
+    status, _, _ = _run(capsys, tmp_path / "a.exr", tmp_path / "b.exr", "--metrics", "mse,psnr",
+                        "--json", tmp_path / "r.json")
+    v = _json(tmp_path / "r.json")["pairs"][0]["values"]
+    tol = 4 * math.sqrt(2 / a.size)
+    assert status == 0
+    assert v["mse"] == pytest.approx(s * s, rel=tol)
+    assert v["psnr"] == pytest.approx(20 * math.log10(1 / s), abs=10 * math.log10(1 + tol))
+
+
+def test_plus_one_ev_relmse_by_hand_and_exposure_flag(tmp_path, capsys):
+    # A holds 0.1, 0.5, 2.0; B = 2 A (+1 EV). relMSE = mean a^2 / (a^2 + 0.01)
+    #   = (0.01/0.02 + 0.25/0.26 + 4/4.01) / 3 = (0.5 + 0.9615385 + 0.9975062) / 3 = 0.8196816
+    a = np.repeat(np.array([0.1, 0.5, 2.0]).reshape(1, 3, 1), 3, axis=-1)
+    _exr(tmp_path / "a.exr", a)
+    _exr(tmp_path / "b.exr", 2 * a)
+    _run(capsys, tmp_path / "a.exr", tmp_path / "b.exr", "--metrics", "relmse,mse",
+         "--json", tmp_path / "r.json")
+    v = _json(tmp_path / "r.json")["pairs"][0]["values"]
+    assert v["relmse"] == pytest.approx(0.8196816, abs=1e-6)
+    assert v["mse"] == pytest.approx((0.01 + 0.25 + 4) / 3, rel=1e-6)  # e = a
+    # --exposure 1 scales both images by 2: MSE x 4, relMSE x 4 / (4a^2+0.01) vs /(a^2+0.01)
+    _run(capsys, tmp_path / "a.exr", tmp_path / "b.exr", "--metrics", "relmse,mse",
+         "--exposure", "1", "--json", tmp_path / "r2.json")
+    v2 = _json(tmp_path / "r2.json")["pairs"][0]["values"]
+    assert v2["mse"] == pytest.approx(4 * v["mse"], rel=1e-6)
+    assert v2["relmse"] == pytest.approx(np.mean([4 * x * x / (4 * x * x + 0.01)
+                                                  for x in (0.1, 0.5, 2.0)]), rel=1e-6)
+
+
+def test_ldr_pngs_compared_in_srgb_and_mixed_pairs_in_linear(tmp_path, capsys, rng):
+    q = np.round(rng.random((12, 12, 3)) * 255) / 255
+    r = np.round(np.clip(q + 0.1, 0, 1) * 255) / 255
+    write_png(tmp_path / "a.png", q)
+    write_png(tmp_path / "b.png", r)
+    _run(capsys, tmp_path / "a.png", tmp_path / "b.png", "--metrics", "mse,flip",
+         "--json", tmp_path / "l.json")
+    p = _json(tmp_path / "l.json")["pairs"][0]
+    assert p["space"] == "srgb" and p["flip_mode"] == "LDR"
+    assert p["values"]["mse"] == pytest.approx(np.mean((r - q) ** 2), rel=1e-6)
+    # an EXR holding the linear decode of b.png compares with a.png in linear space
+    _exr(tmp_path / "b.exr", srgb_to_linear(r))
+    _run(capsys, tmp_path / "a.png", tmp_path / "b.exr", "--metrics", "mse",
+         "--json", tmp_path / "m.json")
+    p = _json(tmp_path / "m.json")["pairs"][0]
+    assert p["space"] == "linear"
+    lin_mse = np.mean((srgb_to_linear(r) - srgb_to_linear(q)) ** 2)
+    assert p["values"]["mse"] == pytest.approx(lin_mse, rel=1e-5)
+    # --tonemap srgb brings the EXR back to display values: same MSE as the two PNGs
+    _run(capsys, tmp_path / "a.png", tmp_path / "b.exr", "--metrics", "mse", "--tonemap", "srgb",
+         "--json", tmp_path / "t.json")
+    assert _json(tmp_path / "t.json")["pairs"][0]["values"]["mse"] == pytest.approx(
+        np.mean((r - q) ** 2), rel=1e-4)
+
+
+def test_gray_pngs_compare_as_one_channel(tmp_path, capsys):
+    write_png(tmp_path / "a.png", np.full((12, 12), 100, np.uint8))
+    write_png(tmp_path / "b.png", np.full((12, 12), 110, np.uint8))
+    _run(capsys, tmp_path / "a.png", tmp_path / "b.png", "--metrics", "mae,psnr",
+         "--json", tmp_path / "r.json")
+    p = _json(tmp_path / "r.json")["pairs"][0]
+    assert p["channels"] == ["Y"]
+    assert p["values"]["mae"] == pytest.approx(10 / 255, rel=1e-6)
+    assert p["values"]["psnr"] == pytest.approx(20 * math.log10(25.5), rel=1e-6)  # 255 / 10
+
+
+def test_flip_and_ssim_through_the_cli_equal_the_libraries(tmp_path, capsys, rng):
+    import flip_evaluator
+    from skimage.metrics import structural_similarity
+
+    a = rng.random((20, 24, 3)).astype(np.float32) * 2
+    b = np.clip(a + rng.normal(0, 0.1, a.shape), 0, None).astype(np.float32)
+    _exr(tmp_path / "a.exr", a)
+    _exr(tmp_path / "b.exr", b)
+    _run(capsys, tmp_path / "a.exr", tmp_path / "b.exr", "--metrics", "flip,ssim", "--peak", "2",
+         "--json", tmp_path / "r.json")
+    v = _json(tmp_path / "r.json")["pairs"][0]["values"]
+    _, flip_ref, _ = flip_evaluator.evaluate(a, b, "HDR", applyMagma=False)
+    ssim_ref = structural_similarity(a.astype(np.float64), b.astype(np.float64), data_range=2.0,
+                                     channel_axis=-1, gaussian_weights=True, sigma=1.5,
+                                     use_sample_covariance=False)
+    assert v["flip"] == pytest.approx(flip_ref, abs=1e-6)
+    assert v["ssim"] == pytest.approx(ssim_ref, abs=1e-9)
+
+
+def test_channel_groups_layers_and_depth_names(tmp_path, capsys, rng):
+    rgb = rng.random((6, 5, 3))
+    za, zb = rng.random((6, 5)) * 4, rng.random((6, 5)) * 4
+    write_exr(tmp_path / "a.exr", {"view.R": rgb[..., 0], "view.G": rgb[..., 1],
+                                   "view.B": rgb[..., 2], "Z": za}, half=False)
+    write_exr(tmp_path / "b.exr", {"view.R": rgb[..., 0] + 0.1, "view.G": rgb[..., 1],
+                                   "view.B": rgb[..., 2], "depth": zb}, half=False)
+    status, out, _ = _run(capsys, tmp_path / "a.exr", tmp_path / "b.exr", "--channels", "rgb,depth",
+                          "--metrics", "mae,psnr", "--json", tmp_path / "r.json")
+    rows = {p["group"]: p for p in _json(tmp_path / "r.json")["pairs"]}
+    assert status == 0 and "depth" in out
+    assert rows["rgb"]["channels"] == ["view.R", "view.G", "view.B"]
+    assert rows["rgb"]["values"]["mae"] == pytest.approx(0.1 / 3, rel=1e-5)
+    zb32, za32 = zb.astype(np.float32), za.astype(np.float32)
+    assert rows["depth"]["channels"] == ["Z"]
+    assert rows["depth"]["values"]["mae"] == pytest.approx(np.mean(np.abs(zb32 - za32)), rel=1e-6)
+    # data channels: PSNR peak defaults to max |A|
+    peak = float(np.max(za32))
+    assert rows["depth"]["peak"] == pytest.approx(peak)
+    assert rows["depth"]["values"]["psnr"] == pytest.approx(
+        10 * math.log10(peak ** 2 / np.mean((zb32 - za32) ** 2.0)), rel=1e-6)
+
+
+def test_mask_alpha_ignores_transparent_pixels(tmp_path, capsys, rng):
+    a = np.concatenate([rng.random((16, 16, 3)), np.ones((16, 16, 1))], axis=-1)
+    a[:, 8:, 3] = 0.0
+    b = a.copy()
+    b[:, 8:, :3] += 5.0  # big error only where A is transparent
+    b[0, 12, 0] = np.nan  # ... and a NaN there: outside the mask, so not counted
+    _exr(tmp_path / "a.exr", a)
+    _exr(tmp_path / "b.exr", b)
+    status, _, err = _run(capsys, tmp_path / "a.exr", tmp_path / "b.exr", "--metrics",
+                          "mse,ssim,flip", "--mask", "alpha", "--json", tmp_path / "r.json")
+    p = _json(tmp_path / "r.json")["pairs"][0]
+    assert status == 0 and err == []
+    assert p["values"]["mse"] == 0 and p["pixels"] == 128 and p["excluded"] == 0
+    assert p["values"]["flip"] == 0 and p["values"]["ssim"] == pytest.approx(1.0)
+
+
+def test_nan_pixels_fail_by_default_and_are_excluded_on_request(tmp_path, capsys, rng):
+    a = rng.random((8, 8, 3))
+    b = a + 0.1
+    b[1, 2, 0], b[5, 5, 1] = np.nan, np.inf
+    _exr(tmp_path / "a.exr", a)
+    _exr(tmp_path / "b.exr", b)
+    status, out, err = _run(capsys, tmp_path / "a.exr", tmp_path / "b.exr")
+    assert status == 2 and len(err) == 1 and "has 2" in err[0] and "b.exr" in err[0]
+    status, _, err = _run(capsys, tmp_path / "a.exr", tmp_path / "b.exr", "--metrics", "mae",
+                          "--nan-policy", "exclude", "--json", tmp_path / "r.json")
+    assert status == 0 and len(err) == 1 and "warning" in err[0] and "2 pixel(s) excluded" in err[0]
+    p = _json(tmp_path / "r.json")["pairs"][0]
+    assert p["excluded"] == 2 and p["pixels"] == 62
+    assert p["values"]["mae"] == pytest.approx(0.1, rel=1e-5)
+
+
+# ----------------------------------------------------------------------- folders, heatmaps, exit 1
+
+def test_folders_pair_by_stem_mean_row_unpaired_and_heatmaps(tmp_path, capsys, rng):
+    (tmp_path / "A" / "sub").mkdir(parents=True)
+    (tmp_path / "B" / "sub").mkdir(parents=True)
+    imgs = [np.round(rng.random((12, 12, 3)) * 255) / 255 for _ in range(2)]
+    write_png(tmp_path / "A" / "r_0.png", imgs[0])
+    write_png(tmp_path / "A" / "sub" / "r_1.png", imgs[1])
+    write_png(tmp_path / "A" / "only_a.png", imgs[1])
+    _exr(tmp_path / "B" / "r_0.exr", srgb_to_linear(imgs[0]))  # equal up to float32 rounding
+    _exr(tmp_path / "B" / "sub" / "r_1.exr", srgb_to_linear(imgs[1]) * 1.5)
+    status, out, err = _run(capsys, tmp_path / "A", tmp_path / "B", "--pair-by-stem",
+                            "--metrics", "mse,psnr", "--heatmap", tmp_path / "maps",
+                            "--json", tmp_path / "r.json")
+    assert status == 0
+    assert err == ["drnerf: warning: unpaired: only in A: only_a.png"]
+    doc = _json(tmp_path / "r.json")
+    mses = [p["values"]["mse"] for p in doc["pairs"]]
+    lin1 = srgb_to_linear(imgs[1])
+    assert mses[0] == pytest.approx(0, abs=1e-12)
+    assert mses[1] == pytest.approx(np.mean((0.5 * lin1) ** 2), rel=1e-5)
+    assert doc["mean"]["rgb"]["mse"] == pytest.approx(np.mean(mses))
+    psnrs = [p["values"]["psnr"] for p in doc["pairs"]]
+    assert psnrs[0] > 100
+    assert doc["mean"]["rgb"]["psnr"] == pytest.approx(np.mean(psnrs))  # mean of per-pair PSNR
+    assert doc["unpaired"] == {"only_in_a": ["only_a.png"], "only_in_b": []}
+    assert out.splitlines()[-1].split()[:2] == ["mean", "rgb"]
+    for name in ("r_0.png", "sub/r_1.png"):
+        heat = read_image(tmp_path / "maps" / name)
+        assert heat.ndim == 3 and heat.shape[0] > 100  # a rendered figure, not the 12x12 map
+    # without --pair-by-stem nothing pairs up: one clear error
+    status, _, err = _run(capsys, tmp_path / "A", tmp_path / "B")
+    assert status == 2 and len(err) == 1 and "--pair-by-stem" in err[0]
+
+
+def test_single_pair_heatmap_file(tmp_path, capsys, rng):
+    a = rng.random((16, 20, 3))
+    _exr(tmp_path / "a.exr", a)
+    _exr(tmp_path / "b.exr", a * 0.9)
+    status, _, _ = _run(capsys, tmp_path / "a.exr", tmp_path / "b.exr", "--metrics", "mae",
+                        "--heatmap", tmp_path / "heat.png")
+    assert status == 0 and read_image(tmp_path / "heat.png").shape[-1] in (3, 4)
+
+
+def test_thresholds_exit_1_and_name_the_failure(tmp_path, capsys, rng):
+    a = np.full((16, 16, 3), 0.5)
+    _exr(tmp_path / "a.exr", a)
+    _exr(tmp_path / "b.exr", a + 0.01)  # MSE 1e-4 -> PSNR 40 dB
+    args = (tmp_path / "a.exr", tmp_path / "b.exr", "--metrics", "psnr")
+    assert _run(capsys, *args, "--fail-below-psnr", "39.9")[0] == 0
+    status, out, err = _run(capsys, *args, "--fail-below-psnr", "40.1")
+    assert status == 1 and len(err) == 1 and "b.exr" in err[0] and "PSNR 40.00 dB < 40.1" in err[0]
+    status, out, err = _run(capsys, *args, "--fail-above-flip", "0.0")  # adds flip to metrics
+    assert status == 1 and "FLIP" in err[0] and "flip" in out
+
+
+# ---------------------------------------------------------------------- round trip through Mitsuba
+
+def test_mitsuba_render_half_exr_round_trip(tmp_path, capsys):
+    import mitsuba as mi
+
+    scene = mi.load_dict({
+        "type": "scene", "integrator": {"type": "path", "max_depth": 3},
+        "sensor": {"type": "perspective", "fov": 40,
+                   "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, 4], target=[0, 0, 0],
+                                                              up=[0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": 32, "height": 32, "pixel_format": "rgb"},
+                   "sampler": {"type": "independent", "sample_count": 16}},
+        "sphere": {"type": "sphere",
+                   "bsdf": {"type": "diffuse",
+                            "reflectance": {"type": "rgb", "value": [0.8, 0.3, 0.2]}}},
+        "light": {"type": "constant", "radiance": {"type": "rgb", "value": [1.0, 1.0, 1.0]}}})
+    img = np.array(mi.render(scene, seed=0), dtype=np.float32)  # [32, 32, 3] linear
+    assert img.shape == (32, 32, 3) and img.min() > 0.01
+    _exr(tmp_path / "float.exr", img, half=False)
+    _exr(tmp_path / "half.exr", img, half=True)
+    h = read_exr(tmp_path / "half.exr")["R"]
+    # half has an 11-bit significand: round-to-nearest relative error <= 2^-11
+    assert np.max(np.abs(h - img[..., 0]) / img[..., 0]) <= 2.0 ** -11
+    status, _, _ = _run(capsys, tmp_path / "float.exr", tmp_path / "half.exr",
+                        "--metrics", "mse,relmse,psnr,flip", "--json", tmp_path / "r.json")
+    v = _json(tmp_path / "r.json")["pairs"][0]["values"]
+    e = img.astype(np.float16).astype(np.float64) - img
+    assert status == 0
+    assert v["mse"] == pytest.approx(np.mean(e ** 2), rel=1e-9)
+    # |e| <= 2^-11 a  =>  relMSE = mean e^2 / (a^2 + 0.01) < 2^-22
+    assert 0 < v["relmse"] < 2.0 ** -22
+    assert v["psnr"] > 20 * math.log10(2 ** 11 / img.max())  # error <= 2^-11 max value
+    assert v["flip"] < 1e-3
+
+
+# --------------------------------------------------------------------- bad input: exit 2, one line
+
+def _bad_cases(tmp_path, rng):
+    rgb = rng.random((8, 8, 3))
+    _exr(tmp_path / "a.exr", rgb)
+    _exr(tmp_path / "small.exr", rgb[:4])
+    write_png(tmp_path / "a.png", rgb)
+    (tmp_path / "corrupt.exr").write_bytes(b"\x76\x2f\x31\x01 broken")
+    (tmp_path / "notes.png").write_text("not an image\n")
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "full").mkdir()
+    _exr(tmp_path / "full" / "x.exr", rgb)
+    return {
+        "sizes": (["a.exr", "small.exr"], "different sizes"),
+        "missing channel": (["a.exr", "a.exr", "--channels", "depth"], "no channel"),
+        "missing alpha": (["a.exr", "a.exr", "--mask", "alpha"], "alpha"),
+        "corrupt": (["a.exr", "corrupt.exr"], "corrupt.exr"),
+        "non-image": (["a.png", "notes.png"], "notes.png"),
+        "empty folder": (["empty", "full"], "no image files"),
+        "missing file": (["a.exr", "nope.exr"], "does not exist"),
+        "file vs folder": (["a.exr", "full"], "two files or two folders"),
+        "bad metric": (["a.exr", "a.exr", "--metrics", "psnr,lpips"], "lpips"),
+        "bad heatmap": (["a.exr", "a.exr", "--heatmap", "h.jpg"], ".png"),
+        "ssim too small": (["small.exr", "small.exr", "--metrics", "ssim"], "11x11"),
+    }
+
+
+@pytest.mark.parametrize("case", ["sizes", "missing channel", "missing alpha", "corrupt",
+                                  "non-image", "empty folder", "missing file", "file vs folder",
+                                  "bad metric", "bad heatmap", "ssim too small"])
+def test_bad_input_exits_2_with_one_line(tmp_path, capsys, rng, case):
+    argv, expected = _bad_cases(tmp_path, rng)[case]
+    argv = [str(tmp_path / x) if i < 2 else x for i, x in enumerate(argv)]
+    if "--heatmap" in argv:
+        argv[-1] = str(tmp_path / argv[-1])
+    status, out, err = _run(capsys, *argv)
+    assert status == 2
+    assert len(err) == 1 and err[0].startswith("drnerf: error:") and expected in err[0], err
+    assert "Traceback" not in out
+    assert not list(tmp_path.glob("*.json")) and not (tmp_path / "h.jpg").exists()

@@ -1,0 +1,316 @@
+"""`drnerf dataset`: geometry checked end to end on the analytic scene, file formats, resume,
+shards and bad input."""
+import importlib.util
+import json
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+
+from drnerf.camera import Intrinsics, rays_numpy
+from drnerf.cli import main
+from drnerf.dataset import DatasetConfig, camera_poses, generate_dataset
+from drnerf.io import linear_to_srgb, read_exr
+
+ROOT = Path(__file__).resolve().parent.parent
+ANALYTIC_XML = ROOT / "scenes" / "analytic.xml"
+
+
+def _make_scenes_module():
+    spec = importlib.util.spec_from_file_location("make_scenes", ROOT / "scripts" / "make_scenes.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+ANALYTIC = _make_scenes_module().ANALYTIC
+
+
+# ---------------------------------------------------------------------------------------------
+# float64 ray casting of the analytic scene (values from scenes/README.md)
+# ---------------------------------------------------------------------------------------------
+
+def _ray_sphere(o, d, centre, radius):
+    """Nearest t > 0 of |o + t d - c| = r for unit d, inf where missed. o, d: (N, 3)."""
+    oc = o - np.asarray(centre)
+    b = np.sum(oc * d, axis=-1)
+    disc = b * b - (np.sum(oc * oc, axis=-1) - radius**2)
+    s = np.sqrt(np.maximum(disc, 0.0))
+    t = np.where(-b - s > 0, -b - s, -b + s)
+    return np.where((disc >= 0) & (t > 0), t, np.inf)
+
+
+def _ray_box(o, d, centre, half, rot_z_deg):
+    """Slab test in the box's frame (rotated by rot_z_deg about +Z): nearest t > 0 or inf."""
+    c, s = math.cos(math.radians(rot_z_deg)), math.sin(math.radians(rot_z_deg))
+    r = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    ol, dl = (o - np.asarray(centre)) @ r, d @ r  # R^T applied to row vectors
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = (-np.asarray(half) - ol) / dl, (np.asarray(half) - ol) / dl
+    t_near = np.max(np.minimum(t1, t2), axis=-1)
+    t_far = np.min(np.maximum(t1, t2), axis=-1)
+    t = np.where(t_near > 0, t_near, t_far)
+    return np.where((t_near <= t_far) & (t_far > 0), t, np.inf)
+
+
+def analytic_depth(o, d):
+    """(t, object id) of the nearest hit among ANALYTIC's shapes; t = inf, id = -1 if none."""
+    ts = [_ray_sphere(o, d, c, r) for c, r in ANALYTIC["spheres"].values()]
+    ts += [_ray_box(o, d, c, h, rz) for c, h, rz in ANALYTIC["boxes"].values()]
+    ts = np.stack(ts)
+    ident = np.where(np.isfinite(ts.min(axis=0)), ts.argmin(axis=0), -1)
+    return ts.min(axis=0), ident
+
+
+def depth_check(out: Path, pixel_offset=0.5, mirror=False):
+    """Compare every view's EXR depth with ray casting from transforms_*.json.
+
+    Interior pixels (3x3 neighbourhood on one object, or all background) must agree on the hit
+    mask and, where hit, on depth. Returns (max depth error, mask disagreements, pixels checked).
+    """
+    worst, mask_bad, checked = 0.0, 0, 0
+    for split in ("train", "val", "test"):
+        meta = json.loads((out / f"transforms_{split}.json").read_text())
+        for frame in meta["frames"]:
+            exr = read_exr(out / (frame["file_path"] + ".exr"))
+            h, w = exr["Z"].shape
+            K = Intrinsics.from_camera_angle_x(meta["camera_angle_x"], w, h)
+            c2w = np.array(frame["transform_matrix"])
+            if mirror:
+                c2w = c2w @ np.diag([-1.0, 1.0, 1.0, 1.0])
+            i, j = np.meshgrid(np.arange(w), np.arange(h))
+            o, d = rays_numpy(c2w, K, i.ravel() + pixel_offset, j.ravel() + pixel_offset)
+            t, ident = (a.reshape(h, w) for a in analytic_depth(o, d))
+            pad = np.pad(ident, 1, mode="edge")
+            interior = np.all([pad[1 + a:h + 1 + a, 1 + b:w + 1 + b] == ident
+                               for a in (-1, 0, 1) for b in (-1, 0, 1)], axis=0)
+            hit_ref, hit_exr = np.isfinite(t), exr["Z"] > 0
+            mask_bad += int(np.sum(interior & (hit_ref != hit_exr)))
+            both = interior & hit_ref & hit_exr
+            if both.any():
+                worst = max(worst, float(np.abs(exr["Z"][both] - t[both]).max()))
+            checked += int(both.sum())
+    return worst, mask_bad, checked
+
+
+@pytest.fixture(scope="module")
+def analytic_dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("analytic")
+    cfg = DatasetConfig(str(ANALYTIC_XML), str(out), n_train=3, n_val=1, n_test=2, width=32,
+                        height=32, spp=4, seed=3)
+    summary = generate_dataset(cfg, progress=False)
+    assert summary["complete"] and summary["rendered"] == 6
+    return cfg, out
+
+
+# ---------------------------------------------------------------------------------------------
+# Geometry end to end
+# ---------------------------------------------------------------------------------------------
+
+def test_committed_scenes_match_their_generator(tmp_path):
+    _make_scenes_module().main(["--out", str(tmp_path)])
+    for name in ("lego", "glossy", "analytic"):
+        assert (tmp_path / f"{name}.xml").read_text() == (ROOT / "scenes" / f"{name}.xml").read_text()
+
+
+def test_analytic_depth_matches_ray_casting(analytic_dataset):
+    _, out = analytic_dataset
+    worst, mask_bad, checked = depth_check(out)
+    assert checked > 6 * 32 * 32 * 0.2  # a quarter of all pixels are interior hits
+    assert mask_bad == 0
+    assert worst < 1e-3
+
+
+@pytest.mark.parametrize("wrong", [dict(pixel_offset=0.0), dict(mirror=True)],
+                         ids=["off-by-half-pixel", "mirrored"])
+def test_wrong_camera_fails_the_depth_check(analytic_dataset, wrong):
+    _, out = analytic_dataset
+    worst, mask_bad, _ = depth_check(out, **wrong)
+    assert worst > 1e-2 and mask_bad > 0
+
+
+def test_scene_files_load_with_shapes():
+    from drnerf.dataset import load_scene
+
+    counts = {name: len(load_scene(ROOT / "scenes" / f"{name}.xml").shapes())
+              for name in ("lego", "glossy", "analytic")}
+    assert counts["analytic"] == 5 and counts["glossy"] == 7 and counts["lego"] > 200
+    for name in counts:
+        bbox = load_scene(ROOT / "scenes" / f"{name}.xml").bbox()
+        assert np.all(np.abs(np.array(bbox.min)) <= 1.5) and np.all(np.abs(np.array(bbox.max)) <= 1.5)
+
+
+# ---------------------------------------------------------------------------------------------
+# Files: layout, poses, images, alpha
+# ---------------------------------------------------------------------------------------------
+
+def test_dataset_loads_back_with_matching_poses_and_images(analytic_dataset):
+    cfg, out = analytic_dataset
+    poses = camera_poses(cfg)
+    meta = json.loads((out / "dataset.json").read_text())
+    assert meta["spp"] == 4 and meta["seed"] == 3 and (meta["width"], meta["height"]) == (32, 32)
+    assert meta["scene_sha256"] == __import__("hashlib").sha256(ANALYTIC_XML.read_bytes()).hexdigest()
+    assert set(meta["versions"]) == {"drnerf", "mitsuba", "drjit"}
+    for split in ("train", "val", "test"):
+        tf = json.loads((out / f"transforms_{split}.json").read_text())
+        assert tf["camera_angle_x"] == pytest.approx(math.radians(cfg.fov_x_deg))
+        assert [f["file_path"] for f in tf["frames"]] == [f"./{split}/r_{k}" for k in range(len(poses[split]))]
+        np.testing.assert_array_equal(np.array([f["transform_matrix"] for f in tf["frames"]]), poses[split])
+        for k in range(len(poses[split])):
+            png = iio.imread(out / split / f"r_{k}.png")
+            assert png.shape == (32, 32, 4) and png.dtype == np.uint8
+    # train cameras on the upper hemisphere at the radius; test cameras on the 30 degree orbit
+    eyes = poses["train"][:, :3, 3]
+    np.testing.assert_allclose(np.linalg.norm(eyes, axis=-1), 4.0)
+    assert np.all(eyes[:, 2] >= 0)
+    np.testing.assert_allclose(poses["test"][:, 2, 3], 4.0 * math.sin(math.radians(30.0)))
+
+
+def test_png_alpha_is_straight_and_background_transparent(analytic_dataset):
+    _, out = analytic_dataset
+    partial_seen = 0
+    for k in range(3):
+        png = iio.imread(out / "train" / f"r_{k}.png").astype(np.float64) / 255.0
+        exr = read_exr(out / "train" / f"r_{k}.exr")
+        a = exr["A"].astype(np.float64)
+        rgb = np.stack([exr[c] for c in "RGB"], axis=-1).astype(np.float64)
+        np.testing.assert_allclose(png[..., 3], a, atol=0.5 / 255 + 1e-3)
+        seen = a > 0.2
+        straight = linear_to_srgb(np.clip(rgb / np.maximum(a, 1e-12)[..., None], 0, 1))
+        np.testing.assert_allclose(png[..., :3][seen], straight[seen], atol=2.5 / 255)
+        # at partly covered pixels a premultiplied PNG would be visibly darker
+        partial = (a > 0.2) & (a < 0.8)
+        premult = linear_to_srgb(np.clip(rgb, 0, 1))
+        if partial.any():
+            assert np.abs(png[..., :3][partial] - premult[partial]).max() > 0.05
+        partial_seen += int(partial.sum())
+        # pixels whose 3x3 neighbourhood of centres all miss are fully transparent
+        pad = np.pad(exr["Z"] == 0, 1, mode="edge")
+        empty = np.all([pad[1 + u:33 + u, 1 + v:33 + v] for u in (-1, 0, 1) for v in (-1, 0, 1)], axis=0)
+        assert empty.sum() > 100 and np.all(png[..., 3][empty] == 0)
+        assert png[0, 0, 3] == 0.0 and exr["Z"][0, 0] == 0.0  # corner: background
+    assert partial_seen > 0
+
+
+def test_exr_normals_are_unit_where_hit(analytic_dataset):
+    _, out = analytic_dataset
+    exr = read_exr(out / "test" / "r_0.exr")
+    n = np.stack([exr[f"N.{c}"] for c in "XYZ"], axis=-1)
+    hit = exr["Z"] > 0
+    np.testing.assert_allclose(np.linalg.norm(n[hit], axis=-1), 1.0, atol=2e-3)
+    assert np.all(n[~hit] == 0)
+    # the base's top face (z = -0.5) is seen from above on the 30 degree orbit: normal +Z
+    assert np.sum(n[hit][:, 2] > 0.999) > 20
+
+
+# ---------------------------------------------------------------------------------------------
+# Resume, shards, settings
+# ---------------------------------------------------------------------------------------------
+
+ARGS = ["--train", "6", "--val", "1", "--test", "1", "--res", "32", "--spp", "1024", "--seed", "5",
+        "--quiet"]
+
+
+def _files(folder: Path) -> dict:
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*"))
+            if p.is_file() and not p.name.startswith(".")}
+
+
+@pytest.fixture(scope="module")
+def reference_dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reference")
+    assert main(["dataset", str(ANALYTIC_XML), "--out", str(out)] + ARGS) == 0
+    return out
+
+
+def test_killed_run_resumes_to_identical_files(reference_dataset, tmp_path):
+    out = tmp_path / "ds"
+    proc = subprocess.Popen([sys.executable, "-m", "drnerf", "dataset", str(ANALYTIC_XML), "--out",
+                             str(out)] + ARGS, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 60
+        while not (out / "train" / "r_0.png").exists() and proc.poll() is None and time.time() < deadline:
+            time.sleep(0.005)
+        proc.kill()
+    finally:
+        proc.wait()
+    done = len(list(out.glob("*/r_*.png")))
+    assert 1 <= done < 8, "the kill should land mid-run"
+    assert not list(out.glob("transforms_*.json")) and not (out / "dataset.json").exists()
+    assert main(["dataset", str(ANALYTIC_XML), "--out", str(out)] + ARGS) == 0
+    assert _files(out) == _files(reference_dataset)
+
+
+def test_shards_complete_the_same_dataset(reference_dataset, tmp_path, capsys):
+    out = tmp_path / "ds"
+    assert main(["dataset", str(ANALYTIC_XML), "--out", str(out), "--shard", "1/3"] + ARGS) == 0
+    assert sorted(p.relative_to(out).as_posix() for p in out.glob("*/r_*.png")) == \
+        ["test/r_0.png", "train/r_1.png", "train/r_4.png"]  # global views 1, 4, 7
+    assert not (out / "transforms_train.json").exists()
+    assert "still missing" in capsys.readouterr().err
+    for shard in ("0/3", "2/3"):
+        assert main(["dataset", str(ANALYTIC_XML), "--out", str(out), "--shard", shard] + ARGS) == 0
+    assert _files(out) == _files(reference_dataset)
+    # a finished dataset re-runs as a no-op
+    assert main(["dataset", str(ANALYTIC_XML), "--out", str(out)] + ARGS) == 0
+    assert "rendered 0 views, skipped 8" in capsys.readouterr().out
+
+
+def test_resume_with_other_settings_is_refused(reference_dataset, capsys):
+    changed = [a if a != "1024" else "512" for a in ARGS]
+    assert main(["dataset", str(ANALYTIC_XML), "--out", str(reference_dataset)] + changed) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "other settings (spp differ)" in err
+
+
+# ---------------------------------------------------------------------------------------------
+# Bad input: one line, exit status 2
+# ---------------------------------------------------------------------------------------------
+
+def _bad(tmp_path, capsys, argv, expect):
+    assert main(["dataset"] + argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("drnerf: error:"), err
+    assert expect in err, err
+    return err
+
+
+def test_bad_scene_files(tmp_path, capsys):
+    out = ["--out", str(tmp_path / "o")]
+    _bad(tmp_path, capsys, [str(tmp_path / "nope.xml")] + out, "does not exist")
+    broken = tmp_path / "broken.xml"
+    broken.write_text('<scene version="3.0.0">\n  <shape type="sphere">\n</scene>\n')
+    err = _bad(tmp_path, capsys, [str(broken)] + out, "Mitsuba cannot load scene")
+    assert len(err) < 400
+    empty = tmp_path / "empty.xml"
+    empty.write_text('<scene version="3.0.0"><emitter type="constant"/></scene>')
+    _bad(tmp_path, capsys, [str(empty)] + out, "has no shapes")
+
+
+@pytest.mark.parametrize("argv,expect", [
+    (["--res", "0"], "--width/--res must be a positive integer"),
+    (["--width", "-3"], "--width/--res must be a positive integer"),
+    (["--spp", "0"], "--spp must be a positive integer"),
+    (["--train", "0"], "--train must be a positive integer"),
+    (["--test", "-1"], "--test must be a positive integer"),
+    (["--fov-x", "180"], "--fov-x"),
+    (["--radius", "0"], "--radius must be positive"),
+    (["--shard", "2/2"], "--shard"),
+    (["--shard", "x"], "--shard must look like I/N"),
+    (["--res", "32", "--width", "16"], "either --res or --width/--height"),
+    (["--sphere", "--hemisphere"], "not allowed with argument"),
+])
+def test_bad_numbers(tmp_path, capsys, argv, expect):
+    _bad(tmp_path, capsys, [str(ANALYTIC_XML), "--out", str(tmp_path / "o")] + argv, expect)
+    assert not (tmp_path / "o").exists()
+
+
+def test_unwritable_out_folder(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    _bad(tmp_path, capsys, [str(ANALYTIC_XML), "--out", str(blocker / "ds")], "cannot write to output folder")

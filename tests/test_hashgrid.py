@@ -1,0 +1,224 @@
+"""Tests of drnerf.hashgrid: the encoding against a float64 numpy reference, gradients
+against central finite differences, seeds, checkpoints, config validation."""
+import dataclasses
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import pytest
+
+from drnerf.errors import UserError
+from drnerf.hashgrid import TABLE_KEY, HashGridConfig, HashGridField, ensure_expand_threshold
+
+TINY = HashGridConfig(n_levels=3, n_features_per_level=2, log2_table_size=10, base_resolution=4,
+                      finest_resolution=16, density_hidden=8, geo_features=4, colour_hidden=8,
+                      colour_layers=2, sh_degree=2, aabb_min=(-1, -1, -1), aabb_max=(1, 1, 1))
+
+
+def points_dirs(rng, n):
+    p = rng.uniform(-0.95, 0.95, size=(n, 3))
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return p, d
+
+
+def to_mi(p, d):
+    return mi.Point3f(*[mi.Float(p[:, k]) for k in range(3)]), \
+        mi.Vector3f(*[mi.Float(d[:, k]) for k in range(3)])
+
+
+# ------------------------------------------------------------------------------------------
+# Independent float64 reference of the multiresolution hash encoding (Müller et al. 2022,
+# with drjit.nn.HashGridEncoding's conventions: level l has scale s_l = N_min b^l - 1 and
+# res_l = ceil(s_l) + 1 vertices per axis, x = p s_l + 0.5, dense index x + y res + z res^2
+# while res^3 fits the level, else the XOR hash with primes (1, 2654435761, 805459861)
+# modulo the level size; features interpolated trilinearly).
+# ------------------------------------------------------------------------------------------
+
+def level_layout(cfg):
+    T = 2 ** cfg.log2_table_size
+    sizes, scales = [], []
+    for lvl in range(cfg.n_levels):
+        s = np.float32(2.0 ** (lvl * np.log2(np.float32(cfg.per_level_scale)))) * \
+            cfg.base_resolution - 1.0
+        res = int(np.ceil(s)) + 1
+        size = res ** 3
+        size = -(-size // cfg.n_features_per_level) * cfg.n_features_per_level
+        sizes.append(min(size, T))
+        scales.append(float(s))
+    return sizes, scales
+
+
+def reference_encoding(table, cfg, x01):
+    """h [N, L*F] from the flat table (float64), unit-cube points x01 [N, 3]."""
+    F = cfg.n_features_per_level
+    sizes, scales = level_layout(cfg)
+    out = np.zeros((len(x01), cfg.n_levels * F))
+    offset = 0
+    primes = np.array([1, 2654435761, 805459861], dtype=np.uint64)
+    for lvl, (size, s) in enumerate(zip(sizes, scales)):
+        res = int(np.ceil(s)) + 1
+        pos = x01 * s + 0.5
+        p0 = np.floor(pos).astype(np.int64)
+        w1 = pos - p0
+        for corner in range(8):
+            off = np.array([(corner >> k) & 1 for k in range(3)])
+            v = (p0 + off).astype(np.uint64)
+            w = np.prod(np.where(off == 1, w1, 1 - w1), axis=1)
+            if res ** 3 <= size:
+                idx = v[:, 0] + v[:, 1] * res + v[:, 2] * res * res
+            else:
+                h = np.zeros(len(v), dtype=np.uint64)
+                for k in range(3):
+                    h ^= (v[:, k] * primes[k]) & np.uint64(0xFFFFFFFF)
+                idx = h
+            idx = offset + (idx % np.uint64(size)).astype(np.int64)
+            for f in range(F):
+                out[:, lvl * F + f] += w * table[idx * F + f]
+        offset += size
+    return out
+
+
+def test_encoding_matches_float64_reference(rng):
+    cfg = dataclasses.replace(TINY, n_levels=4, finest_resolution=32)   # levels 3, 4 hashed
+    field = HashGridField(cfg)
+    sizes, _ = level_layout(cfg)
+    assert field.n_table_params == sum(sizes) * cfg.n_features_per_level
+    table = rng.uniform(-1, 1, size=field.n_table_params)
+    field.load_params({TABLE_KEY: mi.TensorXf(table.astype(np.float32))})
+    p, _ = points_dirs(rng, 200)
+    x01 = (p + 1) / 2
+    ours = np.asarray(mi.TensorXf(field.encoding(list(field.normalized(to_mi(p, p)[0])[0])))
+                      .numpy()).T
+    ref = reference_encoding(table.astype(np.float32).astype(np.float64), cfg, x01)
+    np.testing.assert_allclose(ours, ref, atol=2e-5)
+
+
+def test_table_gradient_matches_finite_differences(rng):
+    field = HashGridField(TINY)
+    table = rng.uniform(-0.5, 0.5, size=field.n_table_params).astype(np.float32)
+    p, d = points_dirs(rng, 64)
+    P, D = to_mi(p, d)
+    target = mi.Color3f(0.2, 0.5, 0.7)
+
+    def loss_of(tab):
+        field.load_params({TABLE_KEY: tab})
+        sigma, rgb = field(P, D)
+        return dr.sum(dr.sum(dr.square(rgb - target))) + 1e-3 * dr.sum(sigma)
+
+    def loss64(tab):      # the same loss summed in float64 (finite differences need it)
+        sigma, rgb = (np.asarray(v.numpy(), np.float64) for v in
+                      (field.load_params({TABLE_KEY: tab}) or field(P, D)))
+        return np.sum((rgb - np.array([[0.2], [0.5], [0.7]])) ** 2) + 1e-3 * np.sum(sigma)
+
+    tab = mi.TensorXf(table)
+    dr.enable_grad(tab)
+    loss = loss_of(tab)
+    dr.backward(loss)
+    grad = np.asarray(dr.grad(tab).numpy())
+    # entries that the points touch most, plus some with zero gradient
+    probe = list(np.argsort(-np.abs(grad))[:6]) + [int(np.argmin(np.abs(grad)))]
+    eps = 1e-2
+    for i in probe:
+        fd = []
+        for sgn in (1, -1):
+            t2 = table.astype(np.float64).copy()
+            t2[i] += sgn * eps
+            fd.append(loss64(mi.TensorXf(t2.astype(np.float32))))
+        fd = (fd[0] - fd[1]) / (2 * eps)
+        assert abs(fd - grad[i]) <= 2e-2 * abs(grad[i]) + 2e-4, (i, fd, grad[i])
+
+
+def test_mlp_weight_gradient_matches_finite_differences(rng):
+    field = HashGridField(TINY)
+    field.load_params({TABLE_KEY: mi.TensorXf(
+        rng.uniform(-0.5, 0.5, size=field.n_table_params).astype(np.float32))})
+    P, D = to_mi(*points_dirs(rng, 64))
+    key = "colour.layers.0.weights"
+    w0 = np.asarray(field.params[key].numpy(), dtype=np.float64)
+
+    coeff = np.array([[0.3], [-0.2], [0.5]])
+
+    def loss_of(w):
+        field.load_params({key: w})
+        _, rgb = field(P, D)
+        return dr.sum(dr.sum(rgb * mi.Color3f(*[float(v) for v in coeff[:, 0]])))
+
+    def loss64(w):
+        field.load_params({key: w})
+        return np.sum(np.asarray(field(P, D)[1].numpy(), np.float64) * coeff)
+
+    w = mi.TensorXf(w0.astype(np.float32))
+    dr.enable_grad(w)
+    dr.backward(loss_of(w))
+    g = np.asarray(dr.grad(w).numpy())
+    for (r, c) in [(0, 0), (3, 2), (7, 5)]:
+        fd = []
+        for sgn in (1, -1):
+            w2 = w0.copy()
+            w2[r, c] += sgn * 1e-2
+            fd.append(loss_of(mi.TensorXf(w2.astype(np.float32)))[0])
+        fd = (fd[0] - fd[1]) / 2e-2
+        assert abs(fd - g[r, c]) <= 2e-2 * abs(g[r, c]) + 2e-4
+
+
+def test_identical_seeds_identical_fields_and_outputs(rng):
+    P, D = to_mi(*points_dirs(rng, 100))
+    a, b = HashGridField(TINY), HashGridField(TINY)
+    c = HashGridField(dataclasses.replace(TINY, seed=1))
+    for k, v in a.state_arrays().items():
+        np.testing.assert_array_equal(v, b.state_arrays()[k])
+    sa, ca = a(P, D)
+    sb, cb = b(P, D)
+    sc, cc = c(P, D)
+    np.testing.assert_array_equal(sa.numpy(), sb.numpy())
+    np.testing.assert_array_equal(ca.numpy(), cb.numpy())
+    assert np.max(np.abs(cc.numpy() - ca.numpy())) > 1e-4
+
+
+def test_outputs_ranges_and_outside_box(rng):
+    field = HashGridField(TINY)
+    P = mi.Point3f([0.0, 5.0, -1.5], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+    D = mi.Vector3f(0, 0, 1)
+    sigma, rgb = field(P, D)
+    s = sigma.numpy()
+    assert s[0] > 0 and s[1] == 0 and s[2] == 0           # σ = 0 outside the box
+    assert np.all((rgb.numpy() > 0) & (rgb.numpy() < 1))
+    np.testing.assert_allclose(field.density(P).numpy(), s, rtol=1e-6)
+
+
+def test_state_round_trip_and_bad_state(rng):
+    field = HashGridField(TINY)
+    field.load_params({TABLE_KEY: mi.TensorXf(
+        rng.uniform(-1, 1, size=field.n_table_params).astype(np.float32))})
+    arrays = field.state_arrays()
+    back = HashGridField.from_state(dataclasses.asdict(TINY), arrays)
+    P, D = to_mi(*points_dirs(rng, 50))
+    np.testing.assert_array_equal(back(P, D)[1].numpy(), field(P, D)[1].numpy())
+    bad = dict(arrays)
+    bad[TABLE_KEY] = bad[TABLE_KEY][:-2]
+    with pytest.raises(UserError, match="shape"):
+        HashGridField.from_state(TINY, bad)
+    with pytest.raises(UserError, match="lacks"):
+        HashGridField.from_state(TINY, {})
+
+
+def test_config_validation_and_levels():
+    with pytest.raises(UserError, match="log2_table_size"):
+        HashGridConfig(log2_table_size=40)
+    with pytest.raises(UserError, match="aabb_min < aabb_max"):
+        HashGridConfig(aabb_min=(1, 1, 1), aabb_max=(0, 2, 2))
+    with pytest.raises(UserError, match="unknown keys"):
+        HashGridConfig.from_dict({"bogus": 1})
+    # b = (512 / 16)^(1/15) = 2^(1/3)
+    assert HashGridConfig().per_level_scale == pytest.approx(2 ** (1 / 3), rel=1e-12)
+    cfg = HashGridConfig.from_dict(dataclasses.asdict(HashGridConfig(aabb_min=[-2, -2, -2])))
+    assert cfg.aabb_min == (-2.0, -2.0, -2.0)
+
+
+def test_expand_threshold_raised_above_table():
+    ensure_expand_threshold(3_000_000)
+    assert dr.expand_threshold() > 3_000_000
+    before = dr.expand_threshold()
+    ensure_expand_threshold(10)                               # never lowered
+    assert dr.expand_threshold() == before

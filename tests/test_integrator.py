@@ -1,0 +1,348 @@
+"""The ``nerf`` Mitsuba integrator: primal images, AOVs, sensor conversion, both AD modes.
+
+The field here is analytic (a Gaussian density blob with an affine-sigmoid colour whose
+coefficients are trainable tensors), so every expected value has an independent float64
+numpy formula. Sensors use a non-jittered 1-spp stratified sampler and a box filter: pixel
+centres, no dependence on mi.render's seed (its backward pass re-renders with another seed),
+so central finite differences of mi.render agree with its derivatives.
+"""
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import pytest
+
+from drnerf import integrator as nerf_plugin
+from drnerf.camera import Intrinsics, image_rays, look_at, mitsuba_sensor_dict, rays_numpy
+from drnerf.render import render_rays
+from drnerf.sampling import near_far_from_aabb, stratified_samples
+
+W, H, S = 16, 12, 24
+BOX = ((-1.2, -1.2, -1.2), (1.2, 1.2, 1.2))
+BG = (0.2, 0.3, 0.4)
+BLOB_WIDTH = 0.5
+META = {"scene": {"near": None, "far": None, "aabb": BOX},
+        "estimator": {"type": "stratified", "n_samples": S}}
+A0 = np.array([[1.0, 0.0, 0.0, 0.2], [0.0, 1.0, 0.0, -0.1], [0.0, 0.0, 1.0, 0.3]], np.float32)
+
+
+class BlobField:
+    """sigma(x) = s0 exp(-|x|^2 / (2 w^2)), rgb(x) = sigmoid(A [x; 1]) (Field protocol).
+
+    params: 'blob.s0' TensorXf[1] (dotted on purpose: the plugin must map it for Mitsuba),
+    'colour' TensorXf[3, 4].
+    """
+
+    def __init__(self, s0=4.0, A=A0):
+        self._p = {"blob.s0": mi.TensorXf(np.array([s0], np.float32)),
+                   "colour": mi.TensorXf(np.asarray(A, np.float32))}
+
+    @property
+    def params(self):
+        return dict(self._p)
+
+    def load_params(self, params):
+        for k in self._p:
+            if k in params:
+                self._p[k] = params[k]
+
+    def __call__(self, x, d):
+        s0 = dr.gather(mi.Float, self._p["blob.s0"].array, 0)
+        sigma = s0 * dr.exp(-dr.squared_norm(x) / (2 * BLOB_WIDTH ** 2))
+        a = self._p["colour"].array
+
+        def row(r):
+            g = [dr.gather(mi.Float, a, 4 * r + c) for c in range(4)]
+            return dr.rcp(1 + dr.exp(-(g[0] * x.x + g[1] * x.y + g[2] * x.z + g[3])))
+
+        return sigma, mi.Color3f(row(0), row(1), row(2))
+
+
+def blob_numpy(x, s0=4.0, A=A0):
+    """float64 reference of BlobField: x [N, 3] -> sigma [N], rgb [N, 3]."""
+    sigma = s0 * np.exp(-np.sum(x ** 2, -1) / (2 * BLOB_WIDTH ** 2))
+    rgb = 1 / (1 + np.exp(-(x @ A[:, :3].T.astype(np.float64) + A[:, 3])))
+    return sigma, rgb
+
+
+def reference_image(c2w, K, bg=BG, s0=4.0, A=A0):
+    """float64 numpy NeRF quadrature at pixel centres: [H, W, 5] = R, G, B, depth, opacity."""
+    j, i = np.mgrid[0:K.height, 0:K.width]
+    o, d = rays_numpy(c2w, K, i + 0.5, j + 0.5)
+    o, d = o.reshape(-1, 3), d.reshape(-1, 3)
+    lo, hi = np.array(BOX[0]), np.array(BOX[1])
+    with np.errstate(divide="ignore"):
+        t0, t1 = (lo - o) / d, (hi - o) / d
+    near = np.maximum(np.minimum(t0, t1).max(-1), 0.0)
+    far = np.maximum(t0, t1).min(-1)
+    far = np.where(far > near, far, near)
+    h = (far - near) / S
+    t = near[:, None] + (np.arange(S) + 0.5) * h[:, None]                   # [R, S] midpoints
+    sigma, rgb = blob_numpy(o[:, None] + t[..., None] * d[:, None], s0, A)
+    delta = np.concatenate([np.diff(t, axis=1), (far[:, None] - t[:, -1:])], axis=1)
+    tau = sigma * delta
+    T = np.exp(-(np.cumsum(tau, axis=1) - tau))
+    w = T * (1 - np.exp(-tau))
+    op = w.sum(1)
+    col = (w[..., None] * rgb).sum(1) + (1 - op)[:, None] * np.asarray(bg)
+    depth = (w * t).sum(1) / np.maximum(op, 1e-10)
+    return np.concatenate([col, depth[:, None], op[:, None]], -1).reshape(K.height, K.width, 5)
+
+
+def camera(eye=(2.5, 1.0, 1.5)):
+    return look_at(np.array(eye, float), np.zeros(3)), Intrinsics.from_camera_angle_x(0.8, W, H)
+
+
+def sensor_dict(c2w, K, near_clip=0.01):
+    sd = mitsuba_sensor_dict(c2w, K, near_clip=near_clip)
+    sd["sampler"] = {"type": "stratified", "sample_count": 1, "jitter": False}
+    return sd
+
+
+def make_scene(field, c2w, K, near_clip=0.01, **props):
+    props.setdefault("bg", list(BG))
+    integ = nerf_plugin.nerf_integrator(field, META, **props)
+    return mi.load_dict({"type": "scene", "integrator": integ,
+                         "sensor": sensor_dict(c2w, K, near_clip)})
+
+
+# ------------------------------------------------------------------------------ primal
+
+def test_plugin_image_equals_render_rays_on_camera_rays():
+    c2w, K = camera()
+    field = BlobField()
+    img = np.array(mi.render(make_scene(field, c2w, K)))
+    assert img.shape == (H, W, 5)
+
+    o, d = image_rays(c2w, K)
+    near, far, hit = near_far_from_aabb(o, d, *BOX)
+    out = render_rays(field, o, d, stratified_samples(near, far, S, mode="mid"), far, S,
+                      mi.Color3f(BG))
+    direct = np.stack([np.array(out["rgb"][c]) for c in range(3)]
+                      + [np.array(out["depth_normalized"]), np.array(out["opacity"])], -1)
+    np.testing.assert_allclose(img, direct.reshape(H, W, 5), atol=1e-4)
+
+
+def test_plugin_matches_float64_reference_and_depth_is_from_camera_centre():
+    c2w, K = camera()
+    ref = reference_image(c2w, K)
+    assert 0.5 < ref[..., 4].max() < 0.999 and ref[..., 4].min() < 0.1   # a non-trivial view
+    for near_clip in (0.01, 0.7):   # Mitsuba starts rays at the near plane; depth must not move
+        img = np.array(mi.render(make_scene(BlobField(), c2w, K, near_clip=near_clip)))
+        np.testing.assert_allclose(img[..., :3], ref[..., :3], atol=1e-4)
+        np.testing.assert_allclose(img[..., 4], ref[..., 4], atol=1e-4)
+        seen = ref[..., 4] > 1e-2
+        np.testing.assert_allclose(img[..., 3][seen], ref[..., 3][seen], atol=2e-3)
+
+
+def test_background_override_and_rays_that_miss():
+    c2w, K = camera(eye=(0.0, -6.0, 0.0))
+    K = Intrinsics.from_camera_angle_x(1.2, W, H)         # wide: corners miss the box
+    for bg, expect in (("black", (0, 0, 0)), (0.5, (0.5,) * 3), ([1, 0, 0.25], (1, 0, 0.25))):
+        img = np.array(mi.render(make_scene(BlobField(), c2w, K, bg=bg)))
+        ref = reference_image(c2w, K, bg=expect)
+        np.testing.assert_allclose(img[..., :3], ref[..., :3], atol=1e-4)
+        np.testing.assert_allclose(img[0, 0, :3], expect, atol=1e-6)   # corner ray misses
+        assert img[0, 0, 4] == 0.0
+
+
+def test_bg_from_meta_when_no_property():
+    c2w, K = camera()
+    integ = nerf_plugin.nerf_integrator(BlobField(), {**META, "bg": "black"})
+    assert integ.setup.bg == (0.0, 0.0, 0.0)
+    img = np.array(mi.render(mi.load_dict({"type": "scene", "integrator": integ,
+                                           "sensor": sensor_dict(c2w, K)})))
+    np.testing.assert_allclose(img[..., :3], reference_image(c2w, K, bg=(0, 0, 0))[..., :3],
+                               atol=1e-4)
+
+
+def test_chunked_primal_equals_one_piece_and_aov_selection():
+    c2w, K = camera()
+    one = np.array(mi.render(make_scene(BlobField(), c2w, K)))
+    chunked = np.array(mi.render(make_scene(BlobField(), c2w, K, chunk_samples=37 * S)))
+    np.testing.assert_allclose(chunked, one, atol=1e-6)
+    rgb_only = np.array(mi.render(make_scene(BlobField(), c2w, K, aovs="")))
+    assert rgb_only.shape == (H, W, 3)
+    np.testing.assert_allclose(rgb_only, one[..., :3], atol=1e-6)
+    opacity = np.array(mi.render(make_scene(BlobField(), c2w, K, aovs="opacity")))
+    np.testing.assert_allclose(opacity[..., 3], one[..., 4], atol=1e-6)
+
+
+def test_bad_properties_raise():
+    with pytest.raises(Exception, match="unknown AOV"):
+        mi.load_dict({"type": "nerf", "aovs": "depth,normals"})
+    with pytest.raises(Exception, match="background"):
+        mi.load_dict({"type": "nerf", "bg": "purple"})
+    c2w, K = camera()
+    empty = mi.load_dict({"type": "scene", "integrator": {"type": "nerf"},
+                          "sensor": sensor_dict(c2w, K)})
+    with pytest.raises(RuntimeError) as info:
+        mi.render(empty)
+    assert "no field to render" in str(info.value.__cause__)
+
+
+def test_register_is_idempotent():
+    nerf_plugin.register()
+    nerf_plugin.register()
+    integ = nerf_plugin.nerf_integrator(BlobField(), META, n_samples=7)
+    assert integ.setup.estimator.n_samples == 7
+    assert isinstance(integ, nerf_plugin.integrator_class())
+
+
+# ------------------------------------------------------------------------------ derivatives
+
+def _weights(rng):
+    return rng.uniform(0.0, 1.0, size=(H, W, 5)).astype(np.float32)
+
+
+def test_reverse_mode_reaches_field_params_and_matches_finite_differences(rng):
+    c2w, K = camera()
+    field = BlobField()
+    scene = make_scene(field, c2w, K)
+    params = mi.traverse(scene)
+    assert {"integrator.blob/s0", "integrator.colour"} <= set(params.keys())
+    wts = mi.TensorXf(_weights(rng))
+
+    def loss(img):
+        return dr.sum(img * wts, axis=None)
+
+    keys = ["integrator.blob/s0", "integrator.colour"]
+    base = {k: np.array(params[k]) for k in keys}
+    opt = mi.ad.Adam(lr=0.1)   # the optimizer route: params.update(opt) then mi.render
+    for k in keys:
+        opt[k] = params[k]
+    params.update(opt)
+    dr.backward(loss(mi.render(scene, params)))
+    grads = {k: np.array(dr.grad(opt[k])) for k in keys}
+
+    eps = 1e-2
+    for k in keys:
+        fd = np.zeros_like(base[k])
+        for idx in np.ndindex(base[k].shape):
+            vals = []
+            for sign in (1, -1):
+                value = base[k].copy()
+                value[idx] += sign * eps
+                params[k] = mi.TensorXf(value)
+                params.update()
+                vals.append(float(loss(mi.render(scene, params)).array[0]))
+            fd[idx] = (vals[0] - vals[1]) / (2 * eps)
+        params[k] = mi.TensorXf(base[k])
+        params.update()
+        assert np.abs(fd).max() > 1e-1
+        np.testing.assert_allclose(grads[k], fd, rtol=5e-3, atol=5e-3 * np.abs(fd).max())
+
+
+def test_forward_mode_from_a_field_parameter_matches_finite_differences():
+    c2w, K = camera()
+    scene = make_scene(BlobField(), c2w, K)
+    params = mi.traverse(scene)
+    k = "integrator.blob/s0"
+    dr.enable_grad(params[k])
+    img = mi.render(scene, params)
+    dr.forward(params[k])
+    deriv = np.array(dr.grad(img))
+
+    def render_s0(s0):
+        params[k] = mi.TensorXf(np.array([s0], np.float32))
+        params.update()
+        return np.array(mi.render(scene, params))
+
+    eps = 1e-2
+    fd = (render_s0(4.0 + eps) - render_s0(4.0 - eps)) / (2 * eps)
+    # d(opacity)/d(s0) closed form: opacity = 1 - exp(-s0 I) => d/ds0 = I exp(-s0 I)
+    ref = reference_image(c2w, K)
+    optical = -np.log(1 - ref[..., 4]) / 4.0
+    np.testing.assert_allclose(deriv[..., 4], optical * np.exp(-4.0 * optical), atol=1e-4)
+    assert np.abs(fd[..., :3]).max() > 1e-2
+    np.testing.assert_allclose(deriv, fd, atol=2e-3 * np.abs(fd).max())
+
+
+def test_forward_mode_from_sensor_translation_matches_finite_differences():
+    c2w, K = camera()
+    scene = make_scene(BlobField(), c2w, K)
+    params = mi.traverse(scene)
+    to_world = mi.Transform4f(params["sensor.to_world"])
+
+    def render_at(tx):
+        params["sensor.to_world"] = mi.Transform4f().translate(mi.Vector3f(tx, 0, 0)) @ to_world
+        params.update()
+        return mi.render(scene, params)
+
+    tx = mi.Float(0.0)
+    dr.enable_grad(tx)
+    img = render_at(tx)
+    dr.forward(tx)
+    deriv = np.array(dr.grad(img))
+    dr.disable_grad(tx)
+    eps = 1e-2
+    fd = (np.array(render_at(mi.Float(eps))) - np.array(render_at(mi.Float(-eps)))) / (2 * eps)
+    assert np.abs(fd[..., :3]).max() > 0.1
+    for c in range(5):   # colours, depth, opacity: each channel against its own scale
+        # rtol: a pixel whose ray crosses a box edge has a kink (its entry face changes)
+        np.testing.assert_allclose(deriv[..., c], fd[..., c], rtol=1e-2,
+                                   atol=2e-3 * np.abs(fd[..., c]).max())
+
+
+# ------------------------------------------------------------------------------ checkpoints
+
+TINY_CLASSIC = dict(name="classic", pos_freqs=2, dir_freqs=1, depth=2, width=16, skips=(1,),
+                    colour_width=8, n_samples=8, n_importance=8, seed=3)
+
+
+def save_tiny_run(run_dir, bg=(0.0, 0.0, 0.0)):
+    """A classic (coarse + fine, hierarchical sampling) field saved as a drnerf checkpoint."""
+    from drnerf.checkpoint import save_checkpoint
+    from drnerf.field import MLPField, MLPFieldConfig
+    from drnerf.render_image import HierarchicalEstimator
+
+    field = MLPField(MLPFieldConfig(**TINY_CLASSIC))
+    est = HierarchicalEstimator(8, 8)
+    save_checkpoint(run_dir, 0, field, None,
+                    {"scene": {"near": 0.5, "far": 8.0, "aabb": BOX}, "bg": list(bg)}, est)
+    return field, est
+
+
+def test_checkpoint_from_xml_renders_like_render_image(tmp_path):
+    from drnerf.render_image import SceneBounds, render_image
+
+    field, est = save_tiny_run(tmp_path, bg=(0.0, 0.0, 0.0))
+    c2w, K = camera()
+    ref = render_image(field, c2w, K, SceneBounds(0.5, 8.0, BOX), bg=(0.0, 0.0, 0.0),
+                       estimator=est)
+    assert ref["opacity"].max() > 0.05          # the random field is visible
+
+    xml = f"""<scene version="3.0.0">
+        <integrator type="nerf"><string name="checkpoint" value="{tmp_path}"/></integrator>
+        <sensor type="perspective">
+            <float name="fov" value="{np.degrees(K.camera_angle_x)}"/>
+            <string name="fov_axis" value="x"/>
+            <transform name="to_world">
+                <matrix value="{' '.join(str(v) for v in (c2w @ np.diag([-1, 1, -1, 1])).ravel())}"/>
+            </transform>
+            <sampler type="stratified"><integer name="sample_count" value="1"/>
+                <boolean name="jitter" value="false"/></sampler>
+            <film type="hdrfilm"><integer name="width" value="{W}"/>
+                <integer name="height" value="{H}"/><rfilter type="box"/></film>
+        </sensor></scene>"""
+    img = np.array(mi.render(mi.load_string(xml)))
+    np.testing.assert_allclose(img[..., :3], ref["rgb"], atol=1e-4)
+    np.testing.assert_allclose(img[..., 4], ref["opacity"], atol=1e-4)
+    depth = ref["depth"] / np.maximum(ref["opacity"], 1e-10)
+    seen = ref["opacity"] > 1e-2
+    np.testing.assert_allclose(img[..., 3][seen], depth[seen], rtol=1e-3)
+
+    # the same from a Python dict, with the background overridden
+    scene = mi.load_dict({"type": "scene", "sensor": sensor_dict(c2w, K),
+                          "integrator": {"type": "nerf", "checkpoint": str(tmp_path),
+                                         "bg": "white"}})
+    white = np.array(mi.render(scene))
+    np.testing.assert_allclose(white[..., :3], ref["rgb"] + (1 - ref["opacity"][..., None]),
+                               atol=1e-4)
+    keys = set(mi.traverse(scene).keys())
+    assert {f"integrator.{k.replace('.', '/')}" for k in field.params} <= keys
+
+
+def test_missing_checkpoint_is_reported_by_name(tmp_path):
+    with pytest.raises(Exception) as info:
+        mi.load_dict({"type": "nerf", "checkpoint": str(tmp_path / "nowhere")})
+    assert "no checkpoint at" in str(info.value) and "nowhere" in str(info.value)

@@ -1,0 +1,183 @@
+"""``drnerf render`` and drnerf.views: files, their values, cameras, videos, bad input."""
+import json
+
+import numpy as np
+import pytest
+
+from drnerf.camera import Intrinsics, look_at, orbit_poses
+from drnerf.cli import main
+from drnerf.io import read_exr, read_image, srgb_to_linear, write_png
+from drnerf import views
+
+BOX = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
+BG = (1.0, 1.0, 1.0)
+TINY = dict(name="classic", pos_freqs=2, dir_freqs=1, depth=2, width=16, skips=(1,),
+            colour_width=8, n_samples=8, n_importance=8, seed=5)
+
+
+def make_dataset(root, n=2, w=10, h=8):
+    """A Blender-layout test split: n views on a circle, camera_angle_x 0.8, grey RGBA PNGs."""
+    (root / "test").mkdir(parents=True)
+    poses = orbit_poses(n, 20.0, 3.0)
+    frames = []
+    for i in range(n):
+        write_png(root / "test" / f"r_{i}.png", np.full((h, w, 4), 0.5, np.float32))
+        frames.append({"file_path": f"./test/r_{i}", "transform_matrix": poses[i].tolist()})
+    (root / "transforms_test.json").write_text(json.dumps({"camera_angle_x": 0.8,
+                                                           "frames": frames}))
+    return poses, Intrinsics.from_camera_angle_x(0.8, w, h)
+
+
+def make_run(run_dir, data=None, colorspace="srgb", bg=BG):
+    from drnerf.checkpoint import save_checkpoint
+    from drnerf.field import MLPField, MLPFieldConfig
+    from drnerf.render_image import HierarchicalEstimator
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    field = MLPField(MLPFieldConfig(**TINY))
+    est = HierarchicalEstimator(8, 8)
+    scene = {"near": None, "far": None, "aabb": [list(BOX[0]), list(BOX[1])]}
+    extra = {"scene": scene, **scene, "bg": list(bg), "colorspace": colorspace,
+             "downscale": 1}
+    if data is not None:
+        extra["data"] = str(data)
+    save_checkpoint(run_dir, 7, field, None, extra, est)
+    return field, est
+
+
+def reference(field, est, c2w, K, bg):
+    from drnerf.render_image import SceneBounds, render_image
+
+    return render_image(field, c2w, K, SceneBounds(aabb=BOX), bg=bg, estimator=est)
+
+
+# ----------------------------------------------------------------------------- orbit
+
+def test_orbit_files_match_render_image(tmp_path):
+    field, est = make_run(tmp_path / "run")
+    out = tmp_path / "out"
+    rc = main(["render", str(tmp_path / "run"), "--orbit", "3", "--radius", "3.5",
+               "--elevation", "25", "--width", "16", "--height", "12", "--out", str(out),
+               "--video", str(tmp_path / "orbit.gif")])
+    assert rc == 0
+    K = Intrinsics.from_camera_angle_x(views.DEFAULT_ANGLE_X, 200, 200)
+    K = views.resize_intrinsics(K, 16, 12)
+    poses = orbit_poses(3, 25.0, 3.5)
+    for k in range(3):
+        ref = reference(field, est, poses[k], K, BG)
+        premult = reference(field, est, poses[k], K, None)
+        assert ref["opacity"].max() > 0.05
+        png = read_image(out / f"orbit_{k:03d}.png")
+        np.testing.assert_allclose(png, np.clip(ref["rgb"], 0, 1), atol=0.5 / 255 + 1e-4)
+        exr = read_exr(out / f"orbit_{k:03d}.exr")
+        a = ref["opacity"]
+        np.testing.assert_allclose(exr["A"], a, atol=1e-5)
+        straight = premult["rgb"][..., 0] / np.maximum(a, 1e-4)
+        np.testing.assert_allclose(exr["R"], srgb_to_linear(straight) * a, atol=1e-4)
+        seen = a > 1e-2
+        np.testing.assert_allclose(exr["Z"][seen], ref["depth"][seen] / a[seen], rtol=1e-4)
+        opacity_png = read_image(out / f"orbit_{k:03d}_opacity.png")[..., 0]
+        np.testing.assert_allclose(opacity_png, a, atol=0.5 / 255 + 1e-4)
+        assert read_image(out / f"orbit_{k:03d}_depth.png").shape == (12, 16, 3)
+    import imageio.v3 as iio
+    frames = iio.imread(tmp_path / "orbit.gif", index=None)
+    assert frames.shape[:3] == (3, 12, 16)
+
+
+def test_split_views_use_the_dataset_cameras_and_resize(tmp_path):
+    poses, K = make_dataset(tmp_path / "data")
+    field, est = make_run(tmp_path / "run", data=tmp_path / "data")
+    out = tmp_path / "out"
+    assert main(["render", str(tmp_path / "run"), "--split", "test", "--out", str(out)]) == 0
+    for i in range(2):
+        ref = reference(field, est, poses[i], K, BG)
+        np.testing.assert_allclose(read_image(out / f"test_{i:03d}.png"),
+                                   np.clip(ref["rgb"], 0, 1), atol=0.5 / 255 + 1e-4)
+    small = tmp_path / "small"
+    assert main(["render", str(tmp_path / "run"), "--out", str(small), "--width", "5",
+                 "--limit", "1", "--chunk-samples", "64"]) == 0
+    assert sorted(p.name for p in small.glob("*.png")) == [
+        "test_000.png", "test_000_depth.png", "test_000_opacity.png"]
+    ref = reference(field, est, poses[0], views.resize_intrinsics(K, 5), BG)
+    assert ref["rgb"].shape == (4, 5, 3)
+    np.testing.assert_allclose(read_image(small / "test_000.png"), np.clip(ref["rgb"], 0, 1),
+                               atol=0.5 / 255 + 1e-4)
+
+
+def test_mp4_video(tmp_path):
+    make_run(tmp_path / "run")
+    video = tmp_path / "v.mp4"
+    assert main(["render", str(tmp_path / "run"), "--orbit", "4", "--width", "15",
+                 "--height", "9", "--out", str(tmp_path / "out"), "--video", str(video)]) == 0
+    import imageio.v2 as iio2
+    with iio2.get_reader(video, format="FFMPEG") as reader:
+        assert reader.count_frames() == 4
+        assert reader.get_data(0).shape == (10, 16, 3)     # padded to even sizes for H.264
+
+
+# ----------------------------------------------------------------------------- bad input
+
+@pytest.mark.parametrize("extra, message", [
+    (["--video", "clip.avi"], "mp4 or .gif"),
+    (["--orbit", "0"], "positive number of frames"),
+    (["--orbit", "2", "--width", "0"], "--width must be a positive"),
+    (["--split", "test"], "not found"),
+    (["--split", "test", "--orbit", "3"], "either --split or --orbit"),
+    (["--orbit", "2", "--elevation", "90"], "--elevation"),
+])
+def test_bad_input_exits_2_with_one_line(tmp_path, capsys, extra, message):
+    make_run(tmp_path / "run", data=tmp_path / "missing")
+    out = tmp_path / "out"
+    rc = main(["render", str(tmp_path / "run"), "--out", str(out)] + extra)
+    err = capsys.readouterr().err
+    assert rc == 2 and message in err and len(err.strip().splitlines()) == 1
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_missing_run_exits_2(tmp_path, capsys):
+    assert main(["render", str(tmp_path / "nope"), "--orbit", "2", "--out", str(tmp_path)]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- helpers
+
+def test_colour_conversions_by_hand():
+    rgb = np.array([[[0.25, 0.25, 0.25]]], np.float32)   # premultiplied, a = 0.5
+    a = np.array([[0.5]], np.float32)
+    # sRGB run: straight 0.5 -> linear 0.214041 -> premultiplied 0.107021
+    np.testing.assert_allclose(views.linear_premultiplied(rgb, a, "srgb"), 0.107021, atol=1e-5)
+    np.testing.assert_allclose(views.linear_premultiplied(rgb, a, "linear"), 0.25)
+    # display: 0.25 + (1 - 0.5) * 1 = 0.75; a linear run is then sRGB-encoded: 0.880825
+    np.testing.assert_allclose(views.display_rgb(rgb, a, BG, "srgb"), 0.75, atol=1e-6)
+    np.testing.assert_allclose(views.display_rgb(rgb, a, BG, "linear"), 0.880825, atol=1e-5)
+    np.testing.assert_allclose(views.display_rgb(rgb, a, (0, 0, 0), "srgb"), 0.25, atol=1e-6)
+
+
+def test_depth_colormap_range_and_background():
+    depth = np.array([[2.0, 3.0, 4.0, 9.0]], np.float32)
+    opacity = np.array([[1.0, 1.0, 1.0, 0.0]], np.float32)
+    img = views.depth_colormap(depth, opacity, lo=2.0, hi=4.0)
+    from matplotlib import colormaps
+    turbo = colormaps["turbo"]
+    np.testing.assert_allclose(img[0, 0], turbo(0.0)[:3], atol=1e-6)
+    np.testing.assert_allclose(img[0, 1], turbo(0.5)[:3], atol=1e-6)
+    np.testing.assert_allclose(img[0, 2], turbo(1.0)[:3], atol=1e-6)
+    np.testing.assert_allclose(img[0, 3], (1.0, 1.0, 1.0))           # empty pixel: white
+
+
+def test_resize_intrinsics_by_hand():
+    K = Intrinsics(50.0, 50.0, 50.0, 40.0, 100, 80)
+    assert views.resize_intrinsics(K, 50) == Intrinsics(25.0, 25.0, 25.0, 20.0, 50, 40)
+    assert views.resize_intrinsics(K, height=20) == Intrinsics(12.5, 12.5, 12.5, 10.0, 25, 20)
+    assert views.resize_intrinsics(K) is K
+
+
+def test_orbit_views_look_at_the_target():
+    K = Intrinsics.from_camera_angle_x(0.8, 8, 8)
+    vs = views.orbit_views(4, 30.0, 2.0, K, target=(0.5, 0, 0))
+    for v in vs:
+        centre = v.c2w[:3, 3]
+        np.testing.assert_allclose(np.linalg.norm(centre - [0.5, 0, 0]), 2.0)
+        np.testing.assert_allclose(-v.c2w[:3, 2], ([0.5, 0, 0] - centre) / 2.0, atol=1e-12)
+        np.testing.assert_allclose(np.degrees(np.arcsin((centre[2]) / 2.0)), 30.0)
+    np.testing.assert_allclose(vs[0].c2w, look_at(vs[0].c2w[:3, 3], (0.5, 0, 0)))

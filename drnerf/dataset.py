@@ -8,7 +8,8 @@ Layout written under the output folder (NeRF-synthetic / Blender, readable by ev
     .drnerf-settings.json  (the settings of a run in progress: a resumed run must match them)
 
 * ``transforms_*.json``: ``camera_angle_x`` (radians) and ``frames``, each with ``file_path``
-  ``./<split>/r_<k>`` (no extension) and a 4x4 OpenGL camera-to-world ``transform_matrix``.
+  ``./<split>/r_<k>`` (no extension) and a 4x4 OpenGL camera-to-world ``transform_matrix``;
+  also ``near``/``far`` (radius -/+ the scene's extent from the origin, + 0.05).
 * PNG: 8-bit sRGB RGBA, **straight** alpha (Mitsuba's premultiplied film is unpremultiplied:
   ``rgb_png = srgb(rgb / a)``), transparent background.
 * EXR: linear, **premultiplied** RGBA (``R G B A``, half), depth ``Z`` (float32: half would
@@ -36,7 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
-from drnerf.camera import Intrinsics, mitsuba_sensor_dict, orbit_poses, spherical_pose
+from drnerf.camera import (Intrinsics, gl_to_mitsuba, mitsuba_sensor_dict, orbit_poses,
+                           spherical_pose)
 from drnerf.errors import UserError
 
 SPLITS = ("train", "val", "test")
@@ -165,9 +167,22 @@ def view_seed(seed: int, g: int) -> int:
     return (seed * 100003 + g) % 2**32
 
 
-def transforms_dict(poses: np.ndarray, split: str, K: Intrinsics) -> dict:
-    """The Blender ``transforms_<split>.json`` content for poses (n, 4, 4)."""
-    return {"camera_angle_x": K.camera_angle_x,
+def near_far(radius: float, lo: np.ndarray, hi: np.ndarray, margin: float = 0.05) -> tuple:
+    """Depth bounds for cameras at ``radius`` looking at the origin, scene box [lo, hi]:
+    ``radius -/+ (e + margin)`` with e the largest distance of a box corner from the origin
+    (near at least 0.01)."""
+    e = float(np.linalg.norm(np.maximum(np.abs(lo), np.abs(hi)))) + margin
+    return max(0.01, radius - e), radius + e
+
+
+def transforms_dict(poses: np.ndarray, split: str, K: Intrinsics, near: float | None = None,
+                    far: float | None = None) -> dict:
+    """The Blender ``transforms_<split>.json`` content for poses (n, 4, 4).
+
+    ``near``/``far`` (optional extra keys, ignored by tools that do not know them) bound the
+    depth of every ray that hits the scene."""
+    bounds = {} if near is None else {"near": near, "far": far}
+    return {"camera_angle_x": K.camera_angle_x, **bounds,
             "frames": [{"file_path": f"./{split}/r_{k}", "transform_matrix": c2w.tolist()}
                        for k, c2w in enumerate(poses)]}
 
@@ -235,8 +250,6 @@ class ViewRenderer:
     def _pose(self, sensor, c2w_gl):
         import mitsuba as mi
 
-        from drnerf.camera import gl_to_mitsuba
-
         params = mi.traverse(sensor)
         params["to_world"] = mi.Transform4f(gl_to_mitsuba(c2w_gl).tolist())
         params.update()
@@ -285,13 +298,6 @@ def write_view_exr(path, rgba: np.ndarray, depth: np.ndarray, normals: np.ndarra
             f.write(str(tmp))
 
 
-def _readable(path) -> None:
-    """Give a file written through a temp file (mode 0600) the usual 0666 & ~umask mode."""
-    mask = os.umask(0)
-    os.umask(mask)
-    os.chmod(path, 0o666 & ~mask)
-
-
 def view_paths(out: Path, split: str, k: int) -> tuple[Path, Path]:
     return out / split / f"r_{k}.exr", out / split / f"r_{k}.png"
 
@@ -306,14 +312,28 @@ def write_view(out: Path, split: str, k: int, result: dict) -> None:
 
     exr, png = view_paths(out, split, k)
     write_view_exr(exr, result["rgba"], result["depth"], result["normals"])
-    _readable(exr)
     write_png(png, straight_alpha_srgb(result["rgba"]))
-    _readable(png)
 
 
 # ---------------------------------------------------------------------------------------------
 # The whole dataset
 # ---------------------------------------------------------------------------------------------
+
+_TEMP_VIEW_FILE = re.compile(r"^\.r_(\d+)\..*\.tmp\.(exr|png)$")
+
+
+def remove_stale_temp_files(out: Path) -> None:
+    """Delete temp files a killed run left behind (``.r_<k>.*.tmp.exr``), for complete views
+    only: an incomplete view's temp file may belong to a shard still writing it."""
+    import contextlib
+
+    for split in SPLITS:
+        for f in (out / split).glob(".r_*.tmp.*"):
+            m = _TEMP_VIEW_FILE.match(f.name)
+            if m and view_complete(out, split, int(m.group(1))):
+                with contextlib.suppress(FileNotFoundError):
+                    f.unlink()
+
 
 def prepare_out_folder(out: Path) -> None:
     """Create ``out`` and its split folders; UserError if that or writing a file fails."""
@@ -333,7 +353,6 @@ def _write_json(path: Path, data: dict) -> None:
 
     with atomic_output(path) as tmp:
         tmp.write_text(json.dumps(data, indent=2) + "\n")
-    _readable(path)
 
 
 def check_settings(out: Path, settings: dict) -> None:
@@ -353,15 +372,19 @@ def check_settings(out: Path, settings: dict) -> None:
         _write_json(path, settings)
 
 
+def scene_box(scene) -> tuple[np.ndarray, np.ndarray]:
+    bbox = scene.bbox()
+    return np.array(bbox.min, dtype=np.float64), np.array(bbox.max, dtype=np.float64)
+
+
 def dataset_metadata(cfg: DatasetConfig, scene) -> dict:
     import drjit as dr
     import mitsuba as mi
 
     import drnerf
 
-    bbox = scene.bbox()
-    lo, hi = np.array(bbox.min, dtype=np.float64), np.array(bbox.max, dtype=np.float64)
-    extent = float(np.linalg.norm(np.maximum(np.abs(lo), np.abs(hi))))
+    lo, hi = scene_box(scene)
+    near, far = near_far(cfg.radius, lo, hi)
     return {
         "format": "drnerf-dataset/1",
         "scene": os.path.abspath(cfg.scene),
@@ -372,7 +395,7 @@ def dataset_metadata(cfg: DatasetConfig, scene) -> dict:
         "test_elevation_deg": cfg.test_elevation_deg, "max_depth": cfg.max_depth,
         "counts": {"train": cfg.n_train, "val": cfg.n_val, "test": cfg.n_test},
         "aabb": [lo.tolist(), hi.tolist()],
-        "near": max(0.0, cfg.radius - extent), "far": cfg.radius + extent,
+        "near": near, "far": far,
         "png": "8-bit sRGB RGBA, straight alpha, transparent background",
         "exr": {"R,G,B,A": "linear, premultiplied alpha, half",
                 "Z": "float32 distance from the camera centre along the unit pixel-centre ray; "
@@ -408,10 +431,13 @@ def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
         write_view(out, split, k, renderer.render(c2w, view_seed(cfg.seed, g)))
     bar.close()
     elapsed = time.perf_counter() - t0
+    remove_stale_temp_files(out)
     missing = sum(not view_complete(out, s, k) for s, k, _, _ in views)
     if missing == 0:
+        near, far = near_far(cfg.radius, *scene_box(scene))
         for split in SPLITS:
-            _write_json(out / f"transforms_{split}.json", transforms_dict(poses[split], split, cfg.intrinsics))
+            _write_json(out / f"transforms_{split}.json",
+                        transforms_dict(poses[split], split, cfg.intrinsics, near, far))
         _write_json(out / "dataset.json", dataset_metadata(cfg, scene))
     return {"rendered": len(todo), "skipped": len(mine) - len(todo), "missing": missing,
             "complete": missing == 0, "seconds_per_view": elapsed / len(todo) if todo else None}

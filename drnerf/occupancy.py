@@ -134,8 +134,9 @@ class OccupancyGrid:
         self.aabb_max = tuple(float(v) for v in aabb_max)
         self.resolution = int(resolution)
         n = self.n_cells
-        self.density = dr.full(mi.Float, -1.0, n)
-        self.bits = dr.full(mi.UInt32, 0xFFFFFFFF, max(n // 32, 1))
+        # opaque (evaluated) arrays: kernels that read them stay the same after a refresh
+        self.density = dr.opaque(mi.Float, -1.0, n)
+        self.bits = dr.opaque(mi.UInt32, 0xFFFFFFFF, max(n // 32, 1))
         self.n_updates = 0
 
     @property
@@ -275,6 +276,8 @@ class OccupancyEstimator:
         #: Samples per training step that :meth:`next_batch_rays` aims at.
         self.target_samples = int(target_samples)
         self._samples_per_ray = float(config.n_samples)
+        #: (samples kept by culling, samples evaluated) of the last :meth:`render`.
+        self.last_counts = (0, 0)
 
     @property
     def samples_per_ray(self) -> int:
@@ -345,6 +348,7 @@ class OccupancyEstimator:
             return keep
         with dr.suspend_grad():
             idx, valid, n = compact_indices(keep)
+            self.last_counts = (n, n)
             if n == 0:
                 return keep
             sigma_c = field.density(dr.gather(mi.Point3f, points, idx))
@@ -365,6 +369,7 @@ class OccupancyEstimator:
         t, points, dirs = self.candidates(o, d, near, far, key)
         keep = self.keep_mask(field, t, far, points)
         sigma, rgb, n = evaluate_compacted(field, points, dirs, keep)
+        self.last_counts = (self.last_counts[0] if self.config.min_transmittance > 0 else n, n)
         out = dict(render_rays(lambda _p, _d: (sigma, rgb), o, d, t, far,
                                self.config.n_samples, bg))
         out["n_evaluated"] = n

@@ -26,6 +26,7 @@ import dataclasses
 import json
 import math
 import signal
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -270,18 +271,31 @@ class Trainer:
                 "image_size": [self.train_ds.width, self.train_ds.height]}
 
     # ------------------------------------------------------------------ the loop
-    def run(self, log=print) -> dict:
+    def log(self, msg: str) -> None:
+        """Print a line (above the progress bar) and append it to ``RUN/train.log``."""
+        from tqdm import tqdm
+
+        tqdm.write(msg)
+        sys.stdout.flush()
+        with open(self.run_dir / "train.log", "a") as f:
+            f.write(msg + "\n")
+
+    def run(self, max_steps: int | None = None) -> dict:
         """Train until ``iters`` steps (or ``max_time``), validating and checkpointing.
 
-        Returns {'status': 'done' | 'interrupted', 'step', 'val_psnr', 'elapsed_s'}.
+        ``max_steps``: pause (checkpoint, status 'paused') once the step count reaches it.
+        Returns {'status': 'done' | 'interrupted' | 'paused', 'step', 'val_psnr', 'elapsed_s'}.
         Ctrl-C / SIGTERM: finish the current step, write a checkpoint, return 'interrupted'.
         """
-        cfg = self.config
+        cfg, log = self.config, self.log
         old = _install_stop_handlers(self)
+        log(f"training {cfg.field} from step {self.step} to {cfg.iters}"
+            + (f" or {cfg.max_time:g} s" if cfg.max_time else "")
+            + f", {self.n_rays} rays/step, lr {cfg.learning_rate:g}, bg {cfg.bg}")
         bar = _progress_bar(self.progress, self.step, cfg)
         val_psnr, stats = None, {}
         try:
-            while self._continue():
+            while self._continue() and (max_steps is None or self.step < max_steps):
                 t0 = time.perf_counter()
                 stats = self.train_step()
                 dt = time.perf_counter() - t0
@@ -293,6 +307,10 @@ class Trainer:
                     val_psnr = self._record(stats, log)
                 if cfg.ckpt_every and self.step % cfg.ckpt_every == 0:
                     self.save()
+            if self._continue() and not self._stop:          # max_steps reached
+                self.save()
+                return {"status": "paused", "step": self.step, "val_psnr": val_psnr,
+                        "elapsed_s": self.elapsed}
             if self._stop:
                 self.save()
                 log(f"stopped by {self._stop} at step {self.step}; checkpoint written to "
@@ -457,7 +475,7 @@ def load_val_split(data, config: TrainConfig):
 
 
 def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool = False,
-                  progress: bool = True, overrides: dict | None = None, log=print) -> Trainer:
+                  progress: bool = True, overrides: dict | None = None) -> Trainer:
     """A :class:`Trainer` for a new run (``config``) or continuing ``run_dir`` (``resume``:
     the saved config, with ``overrides`` such as iters / max_time applied)."""
     from drnerf.checkpoint import load_checkpoint, write_json
@@ -481,24 +499,28 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
     train_ds = load_dataset(data, "train", downscale=config.downscale, bg=config.bg,
                             colorspace=config.colorspace)
     val_ds, note = load_val_split(data, config)
-    log(f"data: {len(train_ds)} training views {train_ds.width}x{train_ds.height} "
-        f"({train_ds.format}, {train_ds.colorspace}); validation: {note}")
+    msgs = [f"data: {len(train_ds)} training views {train_ds.width}x{train_ds.height} "
+        f"({train_ds.format}, {train_ds.colorspace}); validation: {note}"]
     run_dir.mkdir(parents=True, exist_ok=True)
     if ckpt is not None:
         field, estimator, step = ckpt.field, ckpt.estimator, int(ckpt.meta["step"])
         elapsed, opt_state = float(ckpt.meta.get("elapsed_s", 0.0)), ckpt.optimizer_state
-        log(f"resuming from step {step}")
+        msgs.append(f"resuming from step {step}")
     else:
         field = make_field(config.field, aabb=train_ds.aabb, seed=config.seed)
         estimator = make_estimator(field, train_ds.scene_bounds())
         step, elapsed, opt_state = 0, 0.0, None
-        (run_dir / "metrics.jsonl").unlink(missing_ok=True)
+        for name in ("metrics.jsonl", "train.log"):
+            (run_dir / name).unlink(missing_ok=True)
     write_json(run_dir / "config.json", {
         "train": dataclasses.asdict(config), "field": dataclasses.asdict(field.config),
         "estimator": estimator.to_dict(), "data": str(Path(data).resolve()),
         "scene": train_ds.scene_bounds().to_dict(), "validation": note})
-    return Trainer(config, run_dir, Path(data), train_ds, val_ds, note, field, estimator, step,
-                   elapsed, opt_state, progress)
+    trainer = Trainer(config, run_dir, Path(data), train_ds, val_ds, note, field, estimator,
+                      step, elapsed, opt_state, progress)
+    for m in msgs:
+        trainer.log(m)
+    return trainer
 
 
 # --------------------------------------------------------------------------------------------

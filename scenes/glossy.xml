@@ -9,10 +9,9 @@
   <bsdf type="plastic" id="blue_gloss"><rgb name="diffuse_reflectance" value="0.05, 0.1, 0.5"/></bsdf>
   <bsdf type="roughplastic" id="red_rough"><rgb name="diffuse_reflectance" value="0.6, 0.06, 0.04"/><float name="alpha" value="0.08"/></bsdf>
   <bsdf type="conductor" id="mirror"><string name="material" value="Ag"/></bsdf>
-  <emitter type="constant"><rgb name="radiance" value="0.25"/></emitter>
-  <emitter type="directional"><vector name="direction" x="-0.5" y="0.3" z="-1"/><rgb name="irradiance" value="2.5, 2.2, 1.8"/></emitter>
-  <emitter type="directional"><vector name="direction" x="0.7" y="-0.2" z="-0.4"/><rgb name="irradiance" value="0.4, 0.6, 1.2"/></emitter>
-  <emitter type="point"><point name="position" x="1.2" y="1.5" z="2.2"/><rgb name="intensity" value="4.0"/></emitter>
+  <emitter type="envmap"><string name="filename" value="textures/studio.exr"/><transform name="to_world"><rotate x="1" y="0" z="0" angle="90"/></transform></emitter>
+  <emitter type="directional"><vector name="direction" x="-0.5" y="0.3" z="-1"/><rgb name="irradiance" value="1.5, 1.3, 1.1"/></emitter>
+  <emitter type="point"><point name="position" x="1.2" y="1.5" z="2.2"/><rgb name="intensity" value="3.0"/></emitter>
   <!-- stage, spheres, box -->
   <shape type="cube" id="stage"><transform name="to_world"><scale x="1.3" y="1.3" z="0.05"/><translate x="0" y="0" z="-0.6"/></transform><ref id="stage_mat"/></shape>
   <shape type="sphere" id="gold_ball"><point name="center" x="0" y="0" z="-0.05"/><float name="radius" value="0.5"/><ref id="gold"/></shape>

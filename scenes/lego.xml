@@ -13,278 +13,171 @@
   <emitter type="constant"><rgb name="radiance" value="0.7"/></emitter>
   <emitter type="directional"><vector name="direction" x="-0.4" y="0.6" z="-1"/><rgb name="irradiance" value="1.8, 1.7, 1.5"/></emitter>
   <!-- base plate with 10 x 10 studs -->
-  <shape type="cube" id="plate"><transform name="to_world"><scale x="1.2" y="1.2" z="0.06"/><translate x="0" y="0" z="-0.56"/></transform><ref id="plate_mat"/></shape>
-  <shape type="cylinder" id="plate_stud_0_0"><point name="p0" x="-1.08" y="-1.08" z="-0.5"/><point name="p1" x="-1.08" y="-1.08" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_0_0_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="-1.08" y="-1.08" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_0_1"><point name="p0" x="-1.08" y="-0.84" z="-0.5"/><point name="p1" x="-1.08" y="-0.84" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_0_1_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="-1.08" y="-0.84" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_0_2"><point name="p0" x="-1.08" y="-0.6" z="-0.5"/><point name="p1" x="-1.08" y="-0.6" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_0_2_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="-1.08" y="-0.6" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_0_3"><point name="p0" x="-1.08" y="-0.36" z="-0.5"/><point name="p1" x="-1.08" y="-0.36" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_0_3_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="-1.08" y="-0.36" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_0_4"><point name="p0" x="-1.08" y="-0.12" z="-0.5"/><point name="p1" x="-1.08" y="-0.12" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_0_4_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="-1.08" y="-0.12" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_0_5"><point name="p0" x="-1.08" y="0.12" z="-0.5"/><point name="p1" x="-1.08" y="0.12" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_0_5_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="-1.08" y="0.12" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_0_6"><point name="p0" x="-1.08" y="0.36" z="-0.5"/><point name="p1" x="-1.08" y="0.36" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_0_6_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="-1.08" y="0.36" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_0_7"><point name="p0" x="-1.08" y="0.6" z="-0.5"/><point name="p1" x="-1.08" y="0.6" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_0_7_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="-1.08" y="0.6" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_0_8"><point name="p0" x="-1.08" y="0.84" z="-0.5"/><point name="p1" x="-1.08" y="0.84" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_0_8_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="-1.08" y="0.84" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_0_9"><point name="p0" x="-1.08" y="1.08" z="-0.5"/><point name="p1" x="-1.08" y="1.08" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_0_9_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="-1.08" y="1.08" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_1_0"><point name="p0" x="-0.84" y="-1.08" z="-0.5"/><point name="p1" x="-0.84" y="-1.08" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_1_0_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="-0.84" y="-1.08" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_1_1"><point name="p0" x="-0.84" y="-0.84" z="-0.5"/><point name="p1" x="-0.84" y="-0.84" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_1_1_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="-0.84" y="-0.84" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_1_2"><point name="p0" x="-0.84" y="-0.6" z="-0.5"/><point name="p1" x="-0.84" y="-0.6" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_1_2_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="-0.84" y="-0.6" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_1_3"><point name="p0" x="-0.84" y="-0.36" z="-0.5"/><point name="p1" x="-0.84" y="-0.36" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_1_3_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="-0.84" y="-0.36" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_1_4"><point name="p0" x="-0.84" y="-0.12" z="-0.5"/><point name="p1" x="-0.84" y="-0.12" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_1_4_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="-0.84" y="-0.12" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_1_5"><point name="p0" x="-0.84" y="0.12" z="-0.5"/><point name="p1" x="-0.84" y="0.12" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_1_5_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="-0.84" y="0.12" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_1_6"><point name="p0" x="-0.84" y="0.36" z="-0.5"/><point name="p1" x="-0.84" y="0.36" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_1_6_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="-0.84" y="0.36" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_1_7"><point name="p0" x="-0.84" y="0.6" z="-0.5"/><point name="p1" x="-0.84" y="0.6" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_1_7_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="-0.84" y="0.6" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_1_8"><point name="p0" x="-0.84" y="0.84" z="-0.5"/><point name="p1" x="-0.84" y="0.84" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_1_8_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="-0.84" y="0.84" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_1_9"><point name="p0" x="-0.84" y="1.08" z="-0.5"/><point name="p1" x="-0.84" y="1.08" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_1_9_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="-0.84" y="1.08" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_2_0"><point name="p0" x="-0.6" y="-1.08" z="-0.5"/><point name="p1" x="-0.6" y="-1.08" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_2_0_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="-0.6" y="-1.08" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_2_9"><point name="p0" x="-0.6" y="1.08" z="-0.5"/><point name="p1" x="-0.6" y="1.08" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_2_9_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="-0.6" y="1.08" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_3_0"><point name="p0" x="-0.36" y="-1.08" z="-0.5"/><point name="p1" x="-0.36" y="-1.08" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_3_0_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="-0.36" y="-1.08" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_3_9"><point name="p0" x="-0.36" y="1.08" z="-0.5"/><point name="p1" x="-0.36" y="1.08" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_3_9_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="-0.36" y="1.08" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_4_0"><point name="p0" x="-0.12" y="-1.08" z="-0.5"/><point name="p1" x="-0.12" y="-1.08" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_4_0_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="-0.12" y="-1.08" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_4_9"><point name="p0" x="-0.12" y="1.08" z="-0.5"/><point name="p1" x="-0.12" y="1.08" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_4_9_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="-0.12" y="1.08" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_5_0"><point name="p0" x="0.12" y="-1.08" z="-0.5"/><point name="p1" x="0.12" y="-1.08" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_5_0_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="0.12" y="-1.08" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_5_9"><point name="p0" x="0.12" y="1.08" z="-0.5"/><point name="p1" x="0.12" y="1.08" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_5_9_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="0.12" y="1.08" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_6_0"><point name="p0" x="0.36" y="-1.08" z="-0.5"/><point name="p1" x="0.36" y="-1.08" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_6_0_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="0.36" y="-1.08" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_6_9"><point name="p0" x="0.36" y="1.08" z="-0.5"/><point name="p1" x="0.36" y="1.08" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_6_9_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="0.36" y="1.08" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_7_0"><point name="p0" x="0.6" y="-1.08" z="-0.5"/><point name="p1" x="0.6" y="-1.08" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_7_0_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="0.6" y="-1.08" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_7_9"><point name="p0" x="0.6" y="1.08" z="-0.5"/><point name="p1" x="0.6" y="1.08" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_7_9_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="0.6" y="1.08" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_8_0"><point name="p0" x="0.84" y="-1.08" z="-0.5"/><point name="p1" x="0.84" y="-1.08" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_8_0_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="0.84" y="-1.08" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_8_1"><point name="p0" x="0.84" y="-0.84" z="-0.5"/><point name="p1" x="0.84" y="-0.84" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_8_1_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="0.84" y="-0.84" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_8_2"><point name="p0" x="0.84" y="-0.6" z="-0.5"/><point name="p1" x="0.84" y="-0.6" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_8_2_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="0.84" y="-0.6" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_8_3"><point name="p0" x="0.84" y="-0.36" z="-0.5"/><point name="p1" x="0.84" y="-0.36" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_8_3_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="0.84" y="-0.36" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_8_4"><point name="p0" x="0.84" y="-0.12" z="-0.5"/><point name="p1" x="0.84" y="-0.12" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_8_4_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="0.84" y="-0.12" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_8_5"><point name="p0" x="0.84" y="0.12" z="-0.5"/><point name="p1" x="0.84" y="0.12" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_8_5_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="0.84" y="0.12" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_8_6"><point name="p0" x="0.84" y="0.36" z="-0.5"/><point name="p1" x="0.84" y="0.36" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_8_6_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="0.84" y="0.36" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_8_7"><point name="p0" x="0.84" y="0.6" z="-0.5"/><point name="p1" x="0.84" y="0.6" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_8_7_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="0.84" y="0.6" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_8_8"><point name="p0" x="0.84" y="0.84" z="-0.5"/><point name="p1" x="0.84" y="0.84" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_8_8_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="0.84" y="0.84" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_8_9"><point name="p0" x="0.84" y="1.08" z="-0.5"/><point name="p1" x="0.84" y="1.08" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_8_9_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="0.84" y="1.08" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_9_0"><point name="p0" x="1.08" y="-1.08" z="-0.5"/><point name="p1" x="1.08" y="-1.08" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_9_0_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="1.08" y="-1.08" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_9_1"><point name="p0" x="1.08" y="-0.84" z="-0.5"/><point name="p1" x="1.08" y="-0.84" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_9_1_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="1.08" y="-0.84" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_9_2"><point name="p0" x="1.08" y="-0.6" z="-0.5"/><point name="p1" x="1.08" y="-0.6" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_9_2_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="1.08" y="-0.6" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_9_3"><point name="p0" x="1.08" y="-0.36" z="-0.5"/><point name="p1" x="1.08" y="-0.36" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_9_3_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="1.08" y="-0.36" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_9_4"><point name="p0" x="1.08" y="-0.12" z="-0.5"/><point name="p1" x="1.08" y="-0.12" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_9_4_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="1.08" y="-0.12" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_9_5"><point name="p0" x="1.08" y="0.12" z="-0.5"/><point name="p1" x="1.08" y="0.12" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_9_5_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="1.08" y="0.12" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_9_6"><point name="p0" x="1.08" y="0.36" z="-0.5"/><point name="p1" x="1.08" y="0.36" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_9_6_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="1.08" y="0.36" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_9_7"><point name="p0" x="1.08" y="0.6" z="-0.5"/><point name="p1" x="1.08" y="0.6" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_9_7_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="1.08" y="0.6" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_9_8"><point name="p0" x="1.08" y="0.84" z="-0.5"/><point name="p1" x="1.08" y="0.84" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_9_8_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="1.08" y="0.84" z="-0.45"/></transform><ref id="grey"/></shape>
-  <shape type="cylinder" id="plate_stud_9_9"><point name="p0" x="1.08" y="1.08" z="-0.5"/><point name="p1" x="1.08" y="1.08" z="-0.45"/><float name="radius" value="0.07"/><ref id="grey"/></shape>
-  <shape type="disk" id="plate_stud_9_9_cap"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><translate x="1.08" y="1.08" z="-0.45"/></transform><ref id="grey"/></shape>
   <!-- tracks and wheels -->
-  <shape type="cube" id="track_l"><transform name="to_world"><scale x="0.7" y="0.14" z="0.17"/><translate x="0" y="-0.55" z="-0.33"/></transform><ref id="tread"/></shape>
-  <shape type="cylinder" id="wheel_l0"><point name="p0" x="-0.52" y="-0.74" z="-0.33"/><point name="p1" x="-0.52" y="-0.68" z="-0.33"/><float name="radius" value="0.13"/><ref id="black"/></shape>
-  <shape type="disk" id="wheel_l0_cap0"><transform name="to_world"><scale x="0.13" y="0.13" z="1"/><rotate x="1" y="0" z="0" angle="90"/><translate x="-0.52" y="-0.74" z="-0.33"/></transform><ref id="black"/></shape>
-  <shape type="disk" id="wheel_l0_cap1"><transform name="to_world"><scale x="0.13" y="0.13" z="1"/><rotate x="1" y="0" z="0" angle="-90"/><translate x="-0.52" y="-0.68" z="-0.33"/></transform><ref id="black"/></shape>
   <shape type="sphere" id="wheel_l0_hub0"><point name="center" x="-0.52" y="-0.74" z="-0.33"/><float name="radius" value="0.0585"/><ref id="steel"/></shape>
   <shape type="sphere" id="wheel_l0_hub1"><point name="center" x="-0.52" y="-0.68" z="-0.33"/><float name="radius" value="0.0585"/><ref id="steel"/></shape>
-  <shape type="cylinder" id="wheel_l1"><point name="p0" x="-0.17" y="-0.74" z="-0.33"/><point name="p1" x="-0.17" y="-0.68" z="-0.33"/><float name="radius" value="0.13"/><ref id="black"/></shape>
-  <shape type="disk" id="wheel_l1_cap0"><transform name="to_world"><scale x="0.13" y="0.13" z="1"/><rotate x="1" y="0" z="0" angle="90"/><translate x="-0.17" y="-0.74" z="-0.33"/></transform><ref id="black"/></shape>
-  <shape type="disk" id="wheel_l1_cap1"><transform name="to_world"><scale x="0.13" y="0.13" z="1"/><rotate x="1" y="0" z="0" angle="-90"/><translate x="-0.17" y="-0.68" z="-0.33"/></transform><ref id="black"/></shape>
   <shape type="sphere" id="wheel_l1_hub0"><point name="center" x="-0.17" y="-0.74" z="-0.33"/><float name="radius" value="0.0585"/><ref id="steel"/></shape>
   <shape type="sphere" id="wheel_l1_hub1"><point name="center" x="-0.17" y="-0.68" z="-0.33"/><float name="radius" value="0.0585"/><ref id="steel"/></shape>
-  <shape type="cylinder" id="wheel_l2"><point name="p0" x="0.17" y="-0.74" z="-0.33"/><point name="p1" x="0.17" y="-0.68" z="-0.33"/><float name="radius" value="0.13"/><ref id="black"/></shape>
-  <shape type="disk" id="wheel_l2_cap0"><transform name="to_world"><scale x="0.13" y="0.13" z="1"/><rotate x="1" y="0" z="0" angle="90"/><translate x="0.17" y="-0.74" z="-0.33"/></transform><ref id="black"/></shape>
-  <shape type="disk" id="wheel_l2_cap1"><transform name="to_world"><scale x="0.13" y="0.13" z="1"/><rotate x="1" y="0" z="0" angle="-90"/><translate x="0.17" y="-0.68" z="-0.33"/></transform><ref id="black"/></shape>
   <shape type="sphere" id="wheel_l2_hub0"><point name="center" x="0.17" y="-0.74" z="-0.33"/><float name="radius" value="0.0585"/><ref id="steel"/></shape>
   <shape type="sphere" id="wheel_l2_hub1"><point name="center" x="0.17" y="-0.68" z="-0.33"/><float name="radius" value="0.0585"/><ref id="steel"/></shape>
-  <shape type="cylinder" id="wheel_l3"><point name="p0" x="0.52" y="-0.74" z="-0.33"/><point name="p1" x="0.52" y="-0.68" z="-0.33"/><float name="radius" value="0.13"/><ref id="black"/></shape>
-  <shape type="disk" id="wheel_l3_cap0"><transform name="to_world"><scale x="0.13" y="0.13" z="1"/><rotate x="1" y="0" z="0" angle="90"/><translate x="0.52" y="-0.74" z="-0.33"/></transform><ref id="black"/></shape>
-  <shape type="disk" id="wheel_l3_cap1"><transform name="to_world"><scale x="0.13" y="0.13" z="1"/><rotate x="1" y="0" z="0" angle="-90"/><translate x="0.52" y="-0.68" z="-0.33"/></transform><ref id="black"/></shape>
   <shape type="sphere" id="wheel_l3_hub0"><point name="center" x="0.52" y="-0.74" z="-0.33"/><float name="radius" value="0.0585"/><ref id="steel"/></shape>
   <shape type="sphere" id="wheel_l3_hub1"><point name="center" x="0.52" y="-0.68" z="-0.33"/><float name="radius" value="0.0585"/><ref id="steel"/></shape>
-  <shape type="cube" id="track_r"><transform name="to_world"><scale x="0.7" y="0.14" z="0.17"/><translate x="0" y="0.55" z="-0.33"/></transform><ref id="tread"/></shape>
-  <shape type="cylinder" id="wheel_r0"><point name="p0" x="-0.52" y="0.68" z="-0.33"/><point name="p1" x="-0.52" y="0.74" z="-0.33"/><float name="radius" value="0.13"/><ref id="black"/></shape>
-  <shape type="disk" id="wheel_r0_cap0"><transform name="to_world"><scale x="0.13" y="0.13" z="1"/><rotate x="1" y="0" z="0" angle="90"/><translate x="-0.52" y="0.68" z="-0.33"/></transform><ref id="black"/></shape>
-  <shape type="disk" id="wheel_r0_cap1"><transform name="to_world"><scale x="0.13" y="0.13" z="1"/><rotate x="1" y="0" z="0" angle="-90"/><translate x="-0.52" y="0.74" z="-0.33"/></transform><ref id="black"/></shape>
   <shape type="sphere" id="wheel_r0_hub0"><point name="center" x="-0.52" y="0.68" z="-0.33"/><float name="radius" value="0.0585"/><ref id="steel"/></shape>
   <shape type="sphere" id="wheel_r0_hub1"><point name="center" x="-0.52" y="0.74" z="-0.33"/><float name="radius" value="0.0585"/><ref id="steel"/></shape>
-  <shape type="cylinder" id="wheel_r1"><point name="p0" x="-0.17" y="0.68" z="-0.33"/><point name="p1" x="-0.17" y="0.74" z="-0.33"/><float name="radius" value="0.13"/><ref id="black"/></shape>
-  <shape type="disk" id="wheel_r1_cap0"><transform name="to_world"><scale x="0.13" y="0.13" z="1"/><rotate x="1" y="0" z="0" angle="90"/><translate x="-0.17" y="0.68" z="-0.33"/></transform><ref id="black"/></shape>
-  <shape type="disk" id="wheel_r1_cap1"><transform name="to_world"><scale x="0.13" y="0.13" z="1"/><rotate x="1" y="0" z="0" angle="-90"/><translate x="-0.17" y="0.74" z="-0.33"/></transform><ref id="black"/></shape>
   <shape type="sphere" id="wheel_r1_hub0"><point name="center" x="-0.17" y="0.68" z="-0.33"/><float name="radius" value="0.0585"/><ref id="steel"/></shape>
   <shape type="sphere" id="wheel_r1_hub1"><point name="center" x="-0.17" y="0.74" z="-0.33"/><float name="radius" value="0.0585"/><ref id="steel"/></shape>
-  <shape type="cylinder" id="wheel_r2"><point name="p0" x="0.17" y="0.68" z="-0.33"/><point name="p1" x="0.17" y="0.74" z="-0.33"/><float name="radius" value="0.13"/><ref id="black"/></shape>
-  <shape type="disk" id="wheel_r2_cap0"><transform name="to_world"><scale x="0.13" y="0.13" z="1"/><rotate x="1" y="0" z="0" angle="90"/><translate x="0.17" y="0.68" z="-0.33"/></transform><ref id="black"/></shape>
-  <shape type="disk" id="wheel_r2_cap1"><transform name="to_world"><scale x="0.13" y="0.13" z="1"/><rotate x="1" y="0" z="0" angle="-90"/><translate x="0.17" y="0.74" z="-0.33"/></transform><ref id="black"/></shape>
   <shape type="sphere" id="wheel_r2_hub0"><point name="center" x="0.17" y="0.68" z="-0.33"/><float name="radius" value="0.0585"/><ref id="steel"/></shape>
   <shape type="sphere" id="wheel_r2_hub1"><point name="center" x="0.17" y="0.74" z="-0.33"/><float name="radius" value="0.0585"/><ref id="steel"/></shape>
-  <shape type="cylinder" id="wheel_r3"><point name="p0" x="0.52" y="0.68" z="-0.33"/><point name="p1" x="0.52" y="0.74" z="-0.33"/><float name="radius" value="0.13"/><ref id="black"/></shape>
-  <shape type="disk" id="wheel_r3_cap0"><transform name="to_world"><scale x="0.13" y="0.13" z="1"/><rotate x="1" y="0" z="0" angle="90"/><translate x="0.52" y="0.68" z="-0.33"/></transform><ref id="black"/></shape>
-  <shape type="disk" id="wheel_r3_cap1"><transform name="to_world"><scale x="0.13" y="0.13" z="1"/><rotate x="1" y="0" z="0" angle="-90"/><translate x="0.52" y="0.74" z="-0.33"/></transform><ref id="black"/></shape>
   <shape type="sphere" id="wheel_r3_hub0"><point name="center" x="0.52" y="0.68" z="-0.33"/><float name="radius" value="0.0585"/><ref id="steel"/></shape>
   <shape type="sphere" id="wheel_r3_hub1"><point name="center" x="0.52" y="0.74" z="-0.33"/><float name="radius" value="0.0585"/><ref id="steel"/></shape>
   <!-- chassis, body, studs -->
-  <shape type="cube" id="chassis"><transform name="to_world"><scale x="0.62" y="0.42" z="0.08"/><translate x="0" y="0" z="-0.08"/></transform><ref id="yellow"/></shape>
-  <shape type="cube" id="engine"><transform name="to_world"><scale x="0.28" y="0.36" z="0.16"/><translate x="-0.32" y="0" z="0.16"/></transform><ref id="yellow"/></shape>
-  <shape type="cube" id="engine_decal"><transform name="to_world"><scale x="0.22" y="0.004" z="0.1"/><translate x="-0.32" y="-0.362" z="0.16"/></transform><ref id="decal"/></shape>
-  <shape type="cylinder" id="engine_stud_0_0"><point name="p0" x="-0.53" y="-0.28" z="0.32"/><point name="p1" x="-0.53" y="-0.28" z="0.37"/><float name="radius" value="0.045"/><ref id="yellow"/></shape>
-  <shape type="disk" id="engine_stud_0_0_cap"><transform name="to_world"><scale x="0.045" y="0.045" z="1"/><translate x="-0.53" y="-0.28" z="0.37"/></transform><ref id="yellow"/></shape>
-  <shape type="cylinder" id="engine_stud_0_1"><point name="p0" x="-0.53" y="-0.14" z="0.32"/><point name="p1" x="-0.53" y="-0.14" z="0.37"/><float name="radius" value="0.045"/><ref id="yellow"/></shape>
-  <shape type="disk" id="engine_stud_0_1_cap"><transform name="to_world"><scale x="0.045" y="0.045" z="1"/><translate x="-0.53" y="-0.14" z="0.37"/></transform><ref id="yellow"/></shape>
-  <shape type="cylinder" id="engine_stud_0_2"><point name="p0" x="-0.53" y="0" z="0.32"/><point name="p1" x="-0.53" y="0" z="0.37"/><float name="radius" value="0.045"/><ref id="yellow"/></shape>
-  <shape type="disk" id="engine_stud_0_2_cap"><transform name="to_world"><scale x="0.045" y="0.045" z="1"/><translate x="-0.53" y="0" z="0.37"/></transform><ref id="yellow"/></shape>
-  <shape type="cylinder" id="engine_stud_0_3"><point name="p0" x="-0.53" y="0.14" z="0.32"/><point name="p1" x="-0.53" y="0.14" z="0.37"/><float name="radius" value="0.045"/><ref id="yellow"/></shape>
-  <shape type="disk" id="engine_stud_0_3_cap"><transform name="to_world"><scale x="0.045" y="0.045" z="1"/><translate x="-0.53" y="0.14" z="0.37"/></transform><ref id="yellow"/></shape>
-  <shape type="cylinder" id="engine_stud_0_4"><point name="p0" x="-0.53" y="0.28" z="0.32"/><point name="p1" x="-0.53" y="0.28" z="0.37"/><float name="radius" value="0.045"/><ref id="yellow"/></shape>
-  <shape type="disk" id="engine_stud_0_4_cap"><transform name="to_world"><scale x="0.045" y="0.045" z="1"/><translate x="-0.53" y="0.28" z="0.37"/></transform><ref id="yellow"/></shape>
-  <shape type="cylinder" id="engine_stud_1_0"><point name="p0" x="-0.39" y="-0.28" z="0.32"/><point name="p1" x="-0.39" y="-0.28" z="0.37"/><float name="radius" value="0.045"/><ref id="yellow"/></shape>
-  <shape type="disk" id="engine_stud_1_0_cap"><transform name="to_world"><scale x="0.045" y="0.045" z="1"/><translate x="-0.39" y="-0.28" z="0.37"/></transform><ref id="yellow"/></shape>
-  <shape type="cylinder" id="engine_stud_1_1"><point name="p0" x="-0.39" y="-0.14" z="0.32"/><point name="p1" x="-0.39" y="-0.14" z="0.37"/><float name="radius" value="0.045"/><ref id="yellow"/></shape>
-  <shape type="disk" id="engine_stud_1_1_cap"><transform name="to_world"><scale x="0.045" y="0.045" z="1"/><translate x="-0.39" y="-0.14" z="0.37"/></transform><ref id="yellow"/></shape>
-  <shape type="cylinder" id="engine_stud_1_2"><point name="p0" x="-0.39" y="0" z="0.32"/><point name="p1" x="-0.39" y="0" z="0.37"/><float name="radius" value="0.045"/><ref id="yellow"/></shape>
-  <shape type="disk" id="engine_stud_1_2_cap"><transform name="to_world"><scale x="0.045" y="0.045" z="1"/><translate x="-0.39" y="0" z="0.37"/></transform><ref id="yellow"/></shape>
-  <shape type="cylinder" id="engine_stud_1_3"><point name="p0" x="-0.39" y="0.14" z="0.32"/><point name="p1" x="-0.39" y="0.14" z="0.37"/><float name="radius" value="0.045"/><ref id="yellow"/></shape>
-  <shape type="disk" id="engine_stud_1_3_cap"><transform name="to_world"><scale x="0.045" y="0.045" z="1"/><translate x="-0.39" y="0.14" z="0.37"/></transform><ref id="yellow"/></shape>
-  <shape type="cylinder" id="engine_stud_1_4"><point name="p0" x="-0.39" y="0.28" z="0.32"/><point name="p1" x="-0.39" y="0.28" z="0.37"/><float name="radius" value="0.045"/><ref id="yellow"/></shape>
-  <shape type="disk" id="engine_stud_1_4_cap"><transform name="to_world"><scale x="0.045" y="0.045" z="1"/><translate x="-0.39" y="0.28" z="0.37"/></transform><ref id="yellow"/></shape>
-  <shape type="cylinder" id="engine_stud_2_0"><point name="p0" x="-0.25" y="-0.28" z="0.32"/><point name="p1" x="-0.25" y="-0.28" z="0.37"/><float name="radius" value="0.045"/><ref id="yellow"/></shape>
-  <shape type="disk" id="engine_stud_2_0_cap"><transform name="to_world"><scale x="0.045" y="0.045" z="1"/><translate x="-0.25" y="-0.28" z="0.37"/></transform><ref id="yellow"/></shape>
-  <shape type="cylinder" id="engine_stud_2_1"><point name="p0" x="-0.25" y="-0.14" z="0.32"/><point name="p1" x="-0.25" y="-0.14" z="0.37"/><float name="radius" value="0.045"/><ref id="yellow"/></shape>
-  <shape type="disk" id="engine_stud_2_1_cap"><transform name="to_world"><scale x="0.045" y="0.045" z="1"/><translate x="-0.25" y="-0.14" z="0.37"/></transform><ref id="yellow"/></shape>
-  <shape type="cylinder" id="engine_stud_2_2"><point name="p0" x="-0.25" y="0" z="0.32"/><point name="p1" x="-0.25" y="0" z="0.37"/><float name="radius" value="0.045"/><ref id="yellow"/></shape>
-  <shape type="disk" id="engine_stud_2_2_cap"><transform name="to_world"><scale x="0.045" y="0.045" z="1"/><translate x="-0.25" y="0" z="0.37"/></transform><ref id="yellow"/></shape>
-  <shape type="cylinder" id="engine_stud_2_3"><point name="p0" x="-0.25" y="0.14" z="0.32"/><point name="p1" x="-0.25" y="0.14" z="0.37"/><float name="radius" value="0.045"/><ref id="yellow"/></shape>
-  <shape type="disk" id="engine_stud_2_3_cap"><transform name="to_world"><scale x="0.045" y="0.045" z="1"/><translate x="-0.25" y="0.14" z="0.37"/></transform><ref id="yellow"/></shape>
-  <shape type="cylinder" id="engine_stud_2_4"><point name="p0" x="-0.25" y="0.28" z="0.32"/><point name="p1" x="-0.25" y="0.28" z="0.37"/><float name="radius" value="0.045"/><ref id="yellow"/></shape>
-  <shape type="disk" id="engine_stud_2_4_cap"><transform name="to_world"><scale x="0.045" y="0.045" z="1"/><translate x="-0.25" y="0.28" z="0.37"/></transform><ref id="yellow"/></shape>
-  <shape type="cylinder" id="engine_stud_3_0"><point name="p0" x="-0.11" y="-0.28" z="0.32"/><point name="p1" x="-0.11" y="-0.28" z="0.37"/><float name="radius" value="0.045"/><ref id="yellow"/></shape>
-  <shape type="disk" id="engine_stud_3_0_cap"><transform name="to_world"><scale x="0.045" y="0.045" z="1"/><translate x="-0.11" y="-0.28" z="0.37"/></transform><ref id="yellow"/></shape>
-  <shape type="cylinder" id="engine_stud_3_1"><point name="p0" x="-0.11" y="-0.14" z="0.32"/><point name="p1" x="-0.11" y="-0.14" z="0.37"/><float name="radius" value="0.045"/><ref id="yellow"/></shape>
-  <shape type="disk" id="engine_stud_3_1_cap"><transform name="to_world"><scale x="0.045" y="0.045" z="1"/><translate x="-0.11" y="-0.14" z="0.37"/></transform><ref id="yellow"/></shape>
-  <shape type="cylinder" id="engine_stud_3_2"><point name="p0" x="-0.11" y="0" z="0.32"/><point name="p1" x="-0.11" y="0" z="0.37"/><float name="radius" value="0.045"/><ref id="yellow"/></shape>
-  <shape type="disk" id="engine_stud_3_2_cap"><transform name="to_world"><scale x="0.045" y="0.045" z="1"/><translate x="-0.11" y="0" z="0.37"/></transform><ref id="yellow"/></shape>
-  <shape type="cylinder" id="engine_stud_3_3"><point name="p0" x="-0.11" y="0.14" z="0.32"/><point name="p1" x="-0.11" y="0.14" z="0.37"/><float name="radius" value="0.045"/><ref id="yellow"/></shape>
-  <shape type="disk" id="engine_stud_3_3_cap"><transform name="to_world"><scale x="0.045" y="0.045" z="1"/><translate x="-0.11" y="0.14" z="0.37"/></transform><ref id="yellow"/></shape>
-  <shape type="cylinder" id="engine_stud_3_4"><point name="p0" x="-0.11" y="0.28" z="0.32"/><point name="p1" x="-0.11" y="0.28" z="0.37"/><float name="radius" value="0.045"/><ref id="yellow"/></shape>
-  <shape type="disk" id="engine_stud_3_4_cap"><transform name="to_world"><scale x="0.045" y="0.045" z="1"/><translate x="-0.11" y="0.28" z="0.37"/></transform><ref id="yellow"/></shape>
-  <shape type="cylinder" id="exhaust"><point name="p0" x="-0.45" y="0.22" z="0.32"/><point name="p1" x="-0.45" y="0.22" z="0.69"/><float name="radius" value="0.035"/><ref id="steel"/></shape>
-  <shape type="disk" id="exhaust_cap"><transform name="to_world"><scale x="0.035" y="0.035" z="1"/><translate x="-0.45" y="0.22" z="0.69"/></transform><ref id="steel"/></shape>
   <shape type="sphere" id="exhaust_tip"><point name="center" x="-0.45" y="0.22" z="0.71"/><float name="radius" value="0.045"/><ref id="black"/></shape>
   <!-- cabin -->
-  <shape type="cube" id="pillar_0"><transform name="to_world"><scale x="0.025" y="0.025" z="0.26"/><translate x="0.02" y="-0.3" z="0.26"/></transform><ref id="black"/></shape>
-  <shape type="cube" id="pillar_1"><transform name="to_world"><scale x="0.025" y="0.025" z="0.26"/><translate x="0.02" y="0.3" z="0.26"/></transform><ref id="black"/></shape>
-  <shape type="cube" id="pillar_2"><transform name="to_world"><scale x="0.025" y="0.025" z="0.26"/><translate x="0.5" y="-0.3" z="0.26"/></transform><ref id="black"/></shape>
-  <shape type="cube" id="pillar_3"><transform name="to_world"><scale x="0.025" y="0.025" z="0.26"/><translate x="0.5" y="0.3" z="0.26"/></transform><ref id="black"/></shape>
-  <shape type="cube" id="roof"><transform name="to_world"><scale x="0.3" y="0.36" z="0.03"/><translate x="0.26" y="0" z="0.54"/></transform><ref id="red"/></shape>
-  <shape type="cylinder" id="roof_stud_0_0"><point name="p0" x="0.05" y="-0.28" z="0.57"/><point name="p1" x="0.05" y="-0.28" z="0.61"/><float name="radius" value="0.04"/><ref id="red"/></shape>
-  <shape type="disk" id="roof_stud_0_0_cap"><transform name="to_world"><scale x="0.04" y="0.04" z="1"/><translate x="0.05" y="-0.28" z="0.61"/></transform><ref id="red"/></shape>
-  <shape type="cylinder" id="roof_stud_0_1"><point name="p0" x="0.05" y="-0.14" z="0.57"/><point name="p1" x="0.05" y="-0.14" z="0.61"/><float name="radius" value="0.04"/><ref id="red"/></shape>
-  <shape type="disk" id="roof_stud_0_1_cap"><transform name="to_world"><scale x="0.04" y="0.04" z="1"/><translate x="0.05" y="-0.14" z="0.61"/></transform><ref id="red"/></shape>
-  <shape type="cylinder" id="roof_stud_0_2"><point name="p0" x="0.05" y="0" z="0.57"/><point name="p1" x="0.05" y="0" z="0.61"/><float name="radius" value="0.04"/><ref id="red"/></shape>
-  <shape type="disk" id="roof_stud_0_2_cap"><transform name="to_world"><scale x="0.04" y="0.04" z="1"/><translate x="0.05" y="0" z="0.61"/></transform><ref id="red"/></shape>
-  <shape type="cylinder" id="roof_stud_0_3"><point name="p0" x="0.05" y="0.14" z="0.57"/><point name="p1" x="0.05" y="0.14" z="0.61"/><float name="radius" value="0.04"/><ref id="red"/></shape>
-  <shape type="disk" id="roof_stud_0_3_cap"><transform name="to_world"><scale x="0.04" y="0.04" z="1"/><translate x="0.05" y="0.14" z="0.61"/></transform><ref id="red"/></shape>
-  <shape type="cylinder" id="roof_stud_0_4"><point name="p0" x="0.05" y="0.28" z="0.57"/><point name="p1" x="0.05" y="0.28" z="0.61"/><float name="radius" value="0.04"/><ref id="red"/></shape>
-  <shape type="disk" id="roof_stud_0_4_cap"><transform name="to_world"><scale x="0.04" y="0.04" z="1"/><translate x="0.05" y="0.28" z="0.61"/></transform><ref id="red"/></shape>
-  <shape type="cylinder" id="roof_stud_1_0"><point name="p0" x="0.19" y="-0.28" z="0.57"/><point name="p1" x="0.19" y="-0.28" z="0.61"/><float name="radius" value="0.04"/><ref id="red"/></shape>
-  <shape type="disk" id="roof_stud_1_0_cap"><transform name="to_world"><scale x="0.04" y="0.04" z="1"/><translate x="0.19" y="-0.28" z="0.61"/></transform><ref id="red"/></shape>
-  <shape type="cylinder" id="roof_stud_1_1"><point name="p0" x="0.19" y="-0.14" z="0.57"/><point name="p1" x="0.19" y="-0.14" z="0.61"/><float name="radius" value="0.04"/><ref id="red"/></shape>
-  <shape type="disk" id="roof_stud_1_1_cap"><transform name="to_world"><scale x="0.04" y="0.04" z="1"/><translate x="0.19" y="-0.14" z="0.61"/></transform><ref id="red"/></shape>
-  <shape type="cylinder" id="roof_stud_1_2"><point name="p0" x="0.19" y="0" z="0.57"/><point name="p1" x="0.19" y="0" z="0.61"/><float name="radius" value="0.04"/><ref id="red"/></shape>
-  <shape type="disk" id="roof_stud_1_2_cap"><transform name="to_world"><scale x="0.04" y="0.04" z="1"/><translate x="0.19" y="0" z="0.61"/></transform><ref id="red"/></shape>
-  <shape type="cylinder" id="roof_stud_1_3"><point name="p0" x="0.19" y="0.14" z="0.57"/><point name="p1" x="0.19" y="0.14" z="0.61"/><float name="radius" value="0.04"/><ref id="red"/></shape>
-  <shape type="disk" id="roof_stud_1_3_cap"><transform name="to_world"><scale x="0.04" y="0.04" z="1"/><translate x="0.19" y="0.14" z="0.61"/></transform><ref id="red"/></shape>
-  <shape type="cylinder" id="roof_stud_1_4"><point name="p0" x="0.19" y="0.28" z="0.57"/><point name="p1" x="0.19" y="0.28" z="0.61"/><float name="radius" value="0.04"/><ref id="red"/></shape>
-  <shape type="disk" id="roof_stud_1_4_cap"><transform name="to_world"><scale x="0.04" y="0.04" z="1"/><translate x="0.19" y="0.28" z="0.61"/></transform><ref id="red"/></shape>
-  <shape type="cylinder" id="roof_stud_2_0"><point name="p0" x="0.33" y="-0.28" z="0.57"/><point name="p1" x="0.33" y="-0.28" z="0.61"/><float name="radius" value="0.04"/><ref id="red"/></shape>
-  <shape type="disk" id="roof_stud_2_0_cap"><transform name="to_world"><scale x="0.04" y="0.04" z="1"/><translate x="0.33" y="-0.28" z="0.61"/></transform><ref id="red"/></shape>
-  <shape type="cylinder" id="roof_stud_2_1"><point name="p0" x="0.33" y="-0.14" z="0.57"/><point name="p1" x="0.33" y="-0.14" z="0.61"/><float name="radius" value="0.04"/><ref id="red"/></shape>
-  <shape type="disk" id="roof_stud_2_1_cap"><transform name="to_world"><scale x="0.04" y="0.04" z="1"/><translate x="0.33" y="-0.14" z="0.61"/></transform><ref id="red"/></shape>
-  <shape type="cylinder" id="roof_stud_2_2"><point name="p0" x="0.33" y="0" z="0.57"/><point name="p1" x="0.33" y="0" z="0.61"/><float name="radius" value="0.04"/><ref id="red"/></shape>
-  <shape type="disk" id="roof_stud_2_2_cap"><transform name="to_world"><scale x="0.04" y="0.04" z="1"/><translate x="0.33" y="0" z="0.61"/></transform><ref id="red"/></shape>
-  <shape type="cylinder" id="roof_stud_2_3"><point name="p0" x="0.33" y="0.14" z="0.57"/><point name="p1" x="0.33" y="0.14" z="0.61"/><float name="radius" value="0.04"/><ref id="red"/></shape>
-  <shape type="disk" id="roof_stud_2_3_cap"><transform name="to_world"><scale x="0.04" y="0.04" z="1"/><translate x="0.33" y="0.14" z="0.61"/></transform><ref id="red"/></shape>
-  <shape type="cylinder" id="roof_stud_2_4"><point name="p0" x="0.33" y="0.28" z="0.57"/><point name="p1" x="0.33" y="0.28" z="0.61"/><float name="radius" value="0.04"/><ref id="red"/></shape>
-  <shape type="disk" id="roof_stud_2_4_cap"><transform name="to_world"><scale x="0.04" y="0.04" z="1"/><translate x="0.33" y="0.28" z="0.61"/></transform><ref id="red"/></shape>
-  <shape type="cylinder" id="roof_stud_3_0"><point name="p0" x="0.47" y="-0.28" z="0.57"/><point name="p1" x="0.47" y="-0.28" z="0.61"/><float name="radius" value="0.04"/><ref id="red"/></shape>
-  <shape type="disk" id="roof_stud_3_0_cap"><transform name="to_world"><scale x="0.04" y="0.04" z="1"/><translate x="0.47" y="-0.28" z="0.61"/></transform><ref id="red"/></shape>
-  <shape type="cylinder" id="roof_stud_3_1"><point name="p0" x="0.47" y="-0.14" z="0.57"/><point name="p1" x="0.47" y="-0.14" z="0.61"/><float name="radius" value="0.04"/><ref id="red"/></shape>
-  <shape type="disk" id="roof_stud_3_1_cap"><transform name="to_world"><scale x="0.04" y="0.04" z="1"/><translate x="0.47" y="-0.14" z="0.61"/></transform><ref id="red"/></shape>
-  <shape type="cylinder" id="roof_stud_3_2"><point name="p0" x="0.47" y="0" z="0.57"/><point name="p1" x="0.47" y="0" z="0.61"/><float name="radius" value="0.04"/><ref id="red"/></shape>
-  <shape type="disk" id="roof_stud_3_2_cap"><transform name="to_world"><scale x="0.04" y="0.04" z="1"/><translate x="0.47" y="0" z="0.61"/></transform><ref id="red"/></shape>
-  <shape type="cylinder" id="roof_stud_3_3"><point name="p0" x="0.47" y="0.14" z="0.57"/><point name="p1" x="0.47" y="0.14" z="0.61"/><float name="radius" value="0.04"/><ref id="red"/></shape>
-  <shape type="disk" id="roof_stud_3_3_cap"><transform name="to_world"><scale x="0.04" y="0.04" z="1"/><translate x="0.47" y="0.14" z="0.61"/></transform><ref id="red"/></shape>
-  <shape type="cylinder" id="roof_stud_3_4"><point name="p0" x="0.47" y="0.28" z="0.57"/><point name="p1" x="0.47" y="0.28" z="0.61"/><float name="radius" value="0.04"/><ref id="red"/></shape>
-  <shape type="disk" id="roof_stud_3_4_cap"><transform name="to_world"><scale x="0.04" y="0.04" z="1"/><translate x="0.47" y="0.28" z="0.61"/></transform><ref id="red"/></shape>
-  <shape type="cube" id="seat"><transform name="to_world"><scale x="0.1" y="0.14" z="0.06"/><translate x="0.22" y="0" z="0.06"/></transform><ref id="black"/></shape>
-  <shape type="cube" id="seat_back"><transform name="to_world"><scale x="0.02" y="0.14" z="0.12"/><translate x="0.12" y="0" z="0.18"/></transform><ref id="black"/></shape>
-  <shape type="cylinder" id="steering"><point name="p0" x="0.38" y="0" z="2.77556e-17"/><point name="p1" x="0.42" y="0" z="0.24"/><float name="radius" value="0.015"/><ref id="steel"/></shape>
-  <shape type="disk" id="steering_wheel"><transform name="to_world"><scale x="0.07" y="0.07" z="1"/><rotate x="0" y="1" z="0" angle="-20"/><translate x="0.42" y="0" z="0.24"/></transform><ref id="black"/></shape>
   <shape type="sphere" id="beacon"><point name="center" x="0.26" y="0" z="0.64"/><float name="radius" value="0.05"/><ref id="red"/></shape>
   <!-- blade -->
-  <shape type="cube" id="arm_l"><transform name="to_world"><scale x="0.22" y="0.03" z="0.03"/><rotate x="0" y="1" z="0" angle="20"/><translate x="0.8" y="-0.35" z="-0.18"/></transform><ref id="yellow"/></shape>
-  <shape type="cylinder" id="piston_l"><point name="p0" x="0.55" y="-0.28" z="-0.01"/><point name="p1" x="0.88" y="-0.28" z="-0.14"/><float name="radius" value="0.02"/><ref id="steel"/></shape>
-  <shape type="cube" id="arm_r"><transform name="to_world"><scale x="0.22" y="0.03" z="0.03"/><rotate x="0" y="1" z="0" angle="20"/><translate x="0.8" y="0.35" z="-0.18"/></transform><ref id="yellow"/></shape>
-  <shape type="cylinder" id="piston_r"><point name="p0" x="0.55" y="0.28" z="-0.01"/><point name="p1" x="0.88" y="0.28" z="-0.14"/><float name="radius" value="0.02"/><ref id="steel"/></shape>
-  <shape type="cube" id="blade"><transform name="to_world"><scale x="0.03" y="0.68" z="0.2"/><rotate x="0" y="1" z="0" angle="-12"/><translate x="1.02" y="0" z="-0.3"/></transform><ref id="yellow"/></shape>
-  <shape type="cube" id="blade_rib_0"><transform name="to_world"><scale x="0.02" y="0.012" z="0.17"/><rotate x="0" y="1" z="0" angle="-12"/><translate x="0.98" y="-0.6" z="-0.3"/></transform><ref id="grey"/></shape>
   <shape type="sphere" id="blade_bolt_0"><point name="center" x="1.055" y="-0.6" z="-0.17"/><float name="radius" value="0.018"/><ref id="steel"/></shape>
-  <shape type="cube" id="blade_rib_1"><transform name="to_world"><scale x="0.02" y="0.012" z="0.17"/><rotate x="0" y="1" z="0" angle="-12"/><translate x="0.98" y="-0.4" z="-0.3"/></transform><ref id="grey"/></shape>
   <shape type="sphere" id="blade_bolt_1"><point name="center" x="1.055" y="-0.4" z="-0.17"/><float name="radius" value="0.018"/><ref id="steel"/></shape>
-  <shape type="cube" id="blade_rib_2"><transform name="to_world"><scale x="0.02" y="0.012" z="0.17"/><rotate x="0" y="1" z="0" angle="-12"/><translate x="0.98" y="-0.2" z="-0.3"/></transform><ref id="grey"/></shape>
   <shape type="sphere" id="blade_bolt_2"><point name="center" x="1.055" y="-0.2" z="-0.17"/><float name="radius" value="0.018"/><ref id="steel"/></shape>
-  <shape type="cube" id="blade_rib_3"><transform name="to_world"><scale x="0.02" y="0.012" z="0.17"/><rotate x="0" y="1" z="0" angle="-12"/><translate x="0.98" y="1.11022e-16" z="-0.3"/></transform><ref id="grey"/></shape>
   <shape type="sphere" id="blade_bolt_3"><point name="center" x="1.055" y="1.11022e-16" z="-0.17"/><float name="radius" value="0.018"/><ref id="steel"/></shape>
-  <shape type="cube" id="blade_rib_4"><transform name="to_world"><scale x="0.02" y="0.012" z="0.17"/><rotate x="0" y="1" z="0" angle="-12"/><translate x="0.98" y="0.2" z="-0.3"/></transform><ref id="grey"/></shape>
   <shape type="sphere" id="blade_bolt_4"><point name="center" x="1.055" y="0.2" z="-0.17"/><float name="radius" value="0.018"/><ref id="steel"/></shape>
-  <shape type="cube" id="blade_rib_5"><transform name="to_world"><scale x="0.02" y="0.012" z="0.17"/><rotate x="0" y="1" z="0" angle="-12"/><translate x="0.98" y="0.4" z="-0.3"/></transform><ref id="grey"/></shape>
   <shape type="sphere" id="blade_bolt_5"><point name="center" x="1.055" y="0.4" z="-0.17"/><float name="radius" value="0.018"/><ref id="steel"/></shape>
-  <shape type="cube" id="blade_rib_6"><transform name="to_world"><scale x="0.02" y="0.012" z="0.17"/><rotate x="0" y="1" z="0" angle="-12"/><translate x="0.98" y="0.6" z="-0.3"/></transform><ref id="grey"/></shape>
   <shape type="sphere" id="blade_bolt_6"><point name="center" x="1.055" y="0.6" z="-0.17"/><float name="radius" value="0.018"/><ref id="steel"/></shape>
-  <shape type="cube" id="blade_edge"><transform name="to_world"><scale x="0.02" y="0.68" z="0.02"/><translate x="1.06" y="0" z="-0.48"/></transform><ref id="steel"/></shape>
   <!-- ripper and lights -->
-  <shape type="cube" id="ripper_0"><transform name="to_world"><scale x="0.03" y="0.03" z="0.16"/><rotate x="0" y="1" z="0" angle="15"/><translate x="-0.78" y="-0.25" z="-0.25"/></transform><ref id="grey"/></shape>
-  <shape type="cube" id="ripper_1"><transform name="to_world"><scale x="0.03" y="0.03" z="0.16"/><rotate x="0" y="1" z="0" angle="15"/><translate x="-0.78" y="0" z="-0.25"/></transform><ref id="grey"/></shape>
-  <shape type="cube" id="ripper_2"><transform name="to_world"><scale x="0.03" y="0.03" z="0.16"/><rotate x="0" y="1" z="0" angle="15"/><translate x="-0.78" y="0.25" z="-0.25"/></transform><ref id="grey"/></shape>
-  <shape type="cube" id="ripper_bar"><transform name="to_world"><scale x="0.04" y="0.34" z="0.03"/><translate x="-0.72" y="0" z="-0.08"/></transform><ref id="yellow"/></shape>
   <shape type="sphere" id="headlight_0"><point name="center" x="0.63" y="-0.3" z="-0.04"/><float name="radius" value="0.04"/><ref id="steel"/></shape>
   <shape type="sphere" id="headlight_1"><point name="center" x="0.63" y="0.3" z="-0.04"/><float name="radius" value="0.04"/><ref id="steel"/></shape>
+  <shape type="merge" id="merged_meshes">
+    <shape type="cube" id="plate"><transform name="to_world"><scale x="1.2" y="1.2" z="0.06"/><translate x="0" y="0" z="-0.56"/></transform><ref id="plate_mat"/></shape>
+    <shape type="obj" id="plate_stud_0_0"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 -1.08 -0.07 0 0 -1.08 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_0_1"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 -1.08 -0.07 0 0 -0.84 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_0_2"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 -1.08 -0.07 0 0 -0.6 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_0_3"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 -1.08 -0.07 0 0 -0.36 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_0_4"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 -1.08 -0.07 0 0 -0.12 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_0_5"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 -1.08 -0.07 0 0 0.12 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_0_6"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 -1.08 -0.07 0 0 0.36 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_0_7"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 -1.08 -0.07 0 0 0.6 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_0_8"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 -1.08 -0.07 0 0 0.84 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_0_9"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 -1.08 -0.07 0 0 1.08 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_1_0"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 -0.84 -0.07 0 0 -1.08 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_1_1"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 -0.84 -0.07 0 0 -0.84 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_1_2"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 -0.84 -0.07 0 0 -0.6 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_1_3"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 -0.84 -0.07 0 0 -0.36 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_1_4"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 -0.84 -0.07 0 0 -0.12 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_1_5"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 -0.84 -0.07 0 0 0.12 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_1_6"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 -0.84 -0.07 0 0 0.36 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_1_7"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 -0.84 -0.07 0 0 0.6 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_1_8"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 -0.84 -0.07 0 0 0.84 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_1_9"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 -0.84 -0.07 0 0 1.08 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_2_0"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 -0.6 -0.07 0 0 -1.08 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_2_9"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 -0.6 -0.07 0 0 1.08 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_3_0"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 -0.36 -0.07 0 0 -1.08 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_3_9"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 -0.36 -0.07 0 0 1.08 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_4_0"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 -0.12 -0.07 0 0 -1.08 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_4_9"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 -0.12 -0.07 0 0 1.08 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_5_0"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 0.12 -0.07 0 0 -1.08 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_5_9"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 0.12 -0.07 0 0 1.08 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_6_0"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 0.36 -0.07 0 0 -1.08 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_6_9"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 0.36 -0.07 0 0 1.08 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_7_0"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 0.6 -0.07 0 0 -1.08 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_7_9"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 0.6 -0.07 0 0 1.08 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_8_0"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 0.84 -0.07 0 0 -1.08 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_8_1"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 0.84 -0.07 0 0 -0.84 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_8_2"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 0.84 -0.07 0 0 -0.6 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_8_3"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 0.84 -0.07 0 0 -0.36 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_8_4"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 0.84 -0.07 0 0 -0.12 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_8_5"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 0.84 -0.07 0 0 0.12 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_8_6"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 0.84 -0.07 0 0 0.36 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_8_7"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 0.84 -0.07 0 0 0.6 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_8_8"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 0.84 -0.07 0 0 0.84 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_8_9"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 0.84 -0.07 0 0 1.08 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_9_0"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 1.08 -0.07 0 0 -1.08 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_9_1"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 1.08 -0.07 0 0 -0.84 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_9_2"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 1.08 -0.07 0 0 -0.6 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_9_3"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 1.08 -0.07 0 0 -0.36 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_9_4"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 1.08 -0.07 0 0 -0.12 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_9_5"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 1.08 -0.07 0 0 0.12 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_9_6"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 1.08 -0.07 0 0 0.36 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_9_7"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 1.08 -0.07 0 0 0.6 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_9_8"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 1.08 -0.07 0 0 0.84 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="obj" id="plate_stud_9_9"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.07 0 1.08 -0.07 0 0 1.08 0 -0 0.05 -0.5 0 0 0 1"/></transform><ref id="grey"/></shape>
+    <shape type="cube" id="track_l"><transform name="to_world"><scale x="0.7" y="0.14" z="0.17"/><translate x="0" y="-0.55" z="-0.33"/></transform><ref id="tread"/></shape>
+    <shape type="obj" id="wheel_l0"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.13 0 -0.52 0 0 0.06 -0.74 0.13 0 0 -0.33 0 0 0 1"/></transform><ref id="black"/></shape>
+    <shape type="obj" id="wheel_l1"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.13 0 -0.17 0 0 0.06 -0.74 0.13 0 0 -0.33 0 0 0 1"/></transform><ref id="black"/></shape>
+    <shape type="obj" id="wheel_l2"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.13 0 0.17 0 0 0.06 -0.74 0.13 0 0 -0.33 0 0 0 1"/></transform><ref id="black"/></shape>
+    <shape type="obj" id="wheel_l3"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.13 0 0.52 0 0 0.06 -0.74 0.13 0 0 -0.33 0 0 0 1"/></transform><ref id="black"/></shape>
+    <shape type="cube" id="track_r"><transform name="to_world"><scale x="0.7" y="0.14" z="0.17"/><translate x="0" y="0.55" z="-0.33"/></transform><ref id="tread"/></shape>
+    <shape type="obj" id="wheel_r0"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.13 0 -0.52 0 0 0.06 0.68 0.13 0 0 -0.33 0 0 0 1"/></transform><ref id="black"/></shape>
+    <shape type="obj" id="wheel_r1"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.13 0 -0.17 0 0 0.06 0.68 0.13 0 0 -0.33 0 0 0 1"/></transform><ref id="black"/></shape>
+    <shape type="obj" id="wheel_r2"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.13 0 0.17 0 0 0.06 0.68 0.13 0 0 -0.33 0 0 0 1"/></transform><ref id="black"/></shape>
+    <shape type="obj" id="wheel_r3"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.13 0 0.52 0 0 0.06 0.68 0.13 0 0 -0.33 0 0 0 1"/></transform><ref id="black"/></shape>
+    <shape type="cube" id="chassis"><transform name="to_world"><scale x="0.62" y="0.42" z="0.08"/><translate x="0" y="0" z="-0.08"/></transform><ref id="yellow"/></shape>
+    <shape type="cube" id="engine"><transform name="to_world"><scale x="0.28" y="0.36" z="0.16"/><translate x="-0.32" y="0" z="0.16"/></transform><ref id="yellow"/></shape>
+    <shape type="cube" id="engine_decal"><transform name="to_world"><scale x="0.22" y="0.004" z="0.1"/><translate x="-0.32" y="-0.362" z="0.16"/></transform><ref id="decal"/></shape>
+    <shape type="obj" id="engine_stud_0_0"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.045 0 -0.53 -0.045 0 0 -0.28 0 -0 0.05 0.32 0 0 0 1"/></transform><ref id="yellow"/></shape>
+    <shape type="obj" id="engine_stud_0_1"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.045 0 -0.53 -0.045 0 0 -0.14 0 -0 0.05 0.32 0 0 0 1"/></transform><ref id="yellow"/></shape>
+    <shape type="obj" id="engine_stud_0_2"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.045 0 -0.53 -0.045 0 0 0 0 -0 0.05 0.32 0 0 0 1"/></transform><ref id="yellow"/></shape>
+    <shape type="obj" id="engine_stud_0_3"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.045 0 -0.53 -0.045 0 0 0.14 0 -0 0.05 0.32 0 0 0 1"/></transform><ref id="yellow"/></shape>
+    <shape type="obj" id="engine_stud_0_4"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.045 0 -0.53 -0.045 0 0 0.28 0 -0 0.05 0.32 0 0 0 1"/></transform><ref id="yellow"/></shape>
+    <shape type="obj" id="engine_stud_1_0"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.045 0 -0.39 -0.045 0 0 -0.28 0 -0 0.05 0.32 0 0 0 1"/></transform><ref id="yellow"/></shape>
+    <shape type="obj" id="engine_stud_1_1"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.045 0 -0.39 -0.045 0 0 -0.14 0 -0 0.05 0.32 0 0 0 1"/></transform><ref id="yellow"/></shape>
+    <shape type="obj" id="engine_stud_1_2"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.045 0 -0.39 -0.045 0 0 0 0 -0 0.05 0.32 0 0 0 1"/></transform><ref id="yellow"/></shape>
+    <shape type="obj" id="engine_stud_1_3"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.045 0 -0.39 -0.045 0 0 0.14 0 -0 0.05 0.32 0 0 0 1"/></transform><ref id="yellow"/></shape>
+    <shape type="obj" id="engine_stud_1_4"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.045 0 -0.39 -0.045 0 0 0.28 0 -0 0.05 0.32 0 0 0 1"/></transform><ref id="yellow"/></shape>
+    <shape type="obj" id="engine_stud_2_0"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.045 0 -0.25 -0.045 0 0 -0.28 0 -0 0.05 0.32 0 0 0 1"/></transform><ref id="yellow"/></shape>
+    <shape type="obj" id="engine_stud_2_1"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.045 0 -0.25 -0.045 0 0 -0.14 0 -0 0.05 0.32 0 0 0 1"/></transform><ref id="yellow"/></shape>
+    <shape type="obj" id="engine_stud_2_2"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.045 0 -0.25 -0.045 0 0 0 0 -0 0.05 0.32 0 0 0 1"/></transform><ref id="yellow"/></shape>
+    <shape type="obj" id="engine_stud_2_3"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.045 0 -0.25 -0.045 0 0 0.14 0 -0 0.05 0.32 0 0 0 1"/></transform><ref id="yellow"/></shape>
+    <shape type="obj" id="engine_stud_2_4"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.045 0 -0.25 -0.045 0 0 0.28 0 -0 0.05 0.32 0 0 0 1"/></transform><ref id="yellow"/></shape>
+    <shape type="obj" id="engine_stud_3_0"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.045 0 -0.11 -0.045 0 0 -0.28 0 -0 0.05 0.32 0 0 0 1"/></transform><ref id="yellow"/></shape>
+    <shape type="obj" id="engine_stud_3_1"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.045 0 -0.11 -0.045 0 0 -0.14 0 -0 0.05 0.32 0 0 0 1"/></transform><ref id="yellow"/></shape>
+    <shape type="obj" id="engine_stud_3_2"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.045 0 -0.11 -0.045 0 0 0 0 -0 0.05 0.32 0 0 0 1"/></transform><ref id="yellow"/></shape>
+    <shape type="obj" id="engine_stud_3_3"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.045 0 -0.11 -0.045 0 0 0.14 0 -0 0.05 0.32 0 0 0 1"/></transform><ref id="yellow"/></shape>
+    <shape type="obj" id="engine_stud_3_4"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.045 0 -0.11 -0.045 0 0 0.28 0 -0 0.05 0.32 0 0 0 1"/></transform><ref id="yellow"/></shape>
+    <shape type="obj" id="exhaust"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.035 0 -0.45 -0.035 0 0 0.22 0 -0 0.37 0.32 0 0 0 1"/></transform><ref id="steel"/></shape>
+    <shape type="cube" id="pillar_0"><transform name="to_world"><scale x="0.025" y="0.025" z="0.26"/><translate x="0.02" y="-0.3" z="0.26"/></transform><ref id="black"/></shape>
+    <shape type="cube" id="pillar_1"><transform name="to_world"><scale x="0.025" y="0.025" z="0.26"/><translate x="0.02" y="0.3" z="0.26"/></transform><ref id="black"/></shape>
+    <shape type="cube" id="pillar_2"><transform name="to_world"><scale x="0.025" y="0.025" z="0.26"/><translate x="0.5" y="-0.3" z="0.26"/></transform><ref id="black"/></shape>
+    <shape type="cube" id="pillar_3"><transform name="to_world"><scale x="0.025" y="0.025" z="0.26"/><translate x="0.5" y="0.3" z="0.26"/></transform><ref id="black"/></shape>
+    <shape type="cube" id="roof"><transform name="to_world"><scale x="0.3" y="0.36" z="0.03"/><translate x="0.26" y="0" z="0.54"/></transform><ref id="red"/></shape>
+    <shape type="obj" id="roof_stud_0_0"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.04 0 0.05 -0.04 0 0 -0.28 0 -0 0.04 0.57 0 0 0 1"/></transform><ref id="red"/></shape>
+    <shape type="obj" id="roof_stud_0_1"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.04 0 0.05 -0.04 0 0 -0.14 0 -0 0.04 0.57 0 0 0 1"/></transform><ref id="red"/></shape>
+    <shape type="obj" id="roof_stud_0_2"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.04 0 0.05 -0.04 0 0 0 0 -0 0.04 0.57 0 0 0 1"/></transform><ref id="red"/></shape>
+    <shape type="obj" id="roof_stud_0_3"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.04 0 0.05 -0.04 0 0 0.14 0 -0 0.04 0.57 0 0 0 1"/></transform><ref id="red"/></shape>
+    <shape type="obj" id="roof_stud_0_4"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.04 0 0.05 -0.04 0 0 0.28 0 -0 0.04 0.57 0 0 0 1"/></transform><ref id="red"/></shape>
+    <shape type="obj" id="roof_stud_1_0"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.04 0 0.19 -0.04 0 0 -0.28 0 -0 0.04 0.57 0 0 0 1"/></transform><ref id="red"/></shape>
+    <shape type="obj" id="roof_stud_1_1"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.04 0 0.19 -0.04 0 0 -0.14 0 -0 0.04 0.57 0 0 0 1"/></transform><ref id="red"/></shape>
+    <shape type="obj" id="roof_stud_1_2"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.04 0 0.19 -0.04 0 0 0 0 -0 0.04 0.57 0 0 0 1"/></transform><ref id="red"/></shape>
+    <shape type="obj" id="roof_stud_1_3"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.04 0 0.19 -0.04 0 0 0.14 0 -0 0.04 0.57 0 0 0 1"/></transform><ref id="red"/></shape>
+    <shape type="obj" id="roof_stud_1_4"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.04 0 0.19 -0.04 0 0 0.28 0 -0 0.04 0.57 0 0 0 1"/></transform><ref id="red"/></shape>
+    <shape type="obj" id="roof_stud_2_0"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.04 0 0.33 -0.04 0 0 -0.28 0 -0 0.04 0.57 0 0 0 1"/></transform><ref id="red"/></shape>
+    <shape type="obj" id="roof_stud_2_1"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.04 0 0.33 -0.04 0 0 -0.14 0 -0 0.04 0.57 0 0 0 1"/></transform><ref id="red"/></shape>
+    <shape type="obj" id="roof_stud_2_2"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.04 0 0.33 -0.04 0 0 0 0 -0 0.04 0.57 0 0 0 1"/></transform><ref id="red"/></shape>
+    <shape type="obj" id="roof_stud_2_3"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.04 0 0.33 -0.04 0 0 0.14 0 -0 0.04 0.57 0 0 0 1"/></transform><ref id="red"/></shape>
+    <shape type="obj" id="roof_stud_2_4"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.04 0 0.33 -0.04 0 0 0.28 0 -0 0.04 0.57 0 0 0 1"/></transform><ref id="red"/></shape>
+    <shape type="obj" id="roof_stud_3_0"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.04 0 0.47 -0.04 0 0 -0.28 0 -0 0.04 0.57 0 0 0 1"/></transform><ref id="red"/></shape>
+    <shape type="obj" id="roof_stud_3_1"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.04 0 0.47 -0.04 0 0 -0.14 0 -0 0.04 0.57 0 0 0 1"/></transform><ref id="red"/></shape>
+    <shape type="obj" id="roof_stud_3_2"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.04 0 0.47 -0.04 0 0 0 0 -0 0.04 0.57 0 0 0 1"/></transform><ref id="red"/></shape>
+    <shape type="obj" id="roof_stud_3_3"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.04 0 0.47 -0.04 0 0 0.14 0 -0 0.04 0.57 0 0 0 1"/></transform><ref id="red"/></shape>
+    <shape type="obj" id="roof_stud_3_4"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.04 0 0.47 -0.04 0 0 0.28 0 -0 0.04 0.57 0 0 0 1"/></transform><ref id="red"/></shape>
+    <shape type="cube" id="seat"><transform name="to_world"><scale x="0.1" y="0.14" z="0.06"/><translate x="0.22" y="0" z="0.06"/></transform><ref id="black"/></shape>
+    <shape type="cube" id="seat_back"><transform name="to_world"><scale x="0.02" y="0.14" z="0.12"/><translate x="0.12" y="0" z="0.18"/></transform><ref id="black"/></shape>
+    <shape type="obj" id="steering"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0 0.0147959 0.04 0.38 -0.015 0 0 0 0 -0.00246598 0.24 2.77556e-17 0 0 0 1"/></transform><ref id="steel"/></shape>
+    <shape type="obj" id="steering_wheel"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="0.0201144 -0 0.01 0.42 0 0.07 0 0 -0.0670478 0 0.003 0.24 0 0 0 1"/></transform><ref id="black"/></shape>
+    <shape type="cube" id="arm_l"><transform name="to_world"><scale x="0.22" y="0.03" z="0.03"/><rotate x="0" y="1" z="0" angle="20"/><translate x="0.8" y="-0.35" z="-0.18"/></transform><ref id="yellow"/></shape>
+    <shape type="obj" id="piston_l"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="-0.00733049 0 0.33 0.55 0 0.02 0 -0.28 -0.0186082 0 -0.13 -0.01 0 0 0 1"/></transform><ref id="steel"/></shape>
+    <shape type="cube" id="arm_r"><transform name="to_world"><scale x="0.22" y="0.03" z="0.03"/><rotate x="0" y="1" z="0" angle="20"/><translate x="0.8" y="0.35" z="-0.18"/></transform><ref id="yellow"/></shape>
+    <shape type="obj" id="piston_r"><string name="filename" value="meshes/cylinder.obj"/><transform name="to_world"><matrix value="-0.00733049 0 0.33 0.55 0 0.02 0 0.28 -0.0186082 0 -0.13 -0.01 0 0 0 1"/></transform><ref id="steel"/></shape>
+    <shape type="cube" id="blade"><transform name="to_world"><scale x="0.03" y="0.68" z="0.2"/><rotate x="0" y="1" z="0" angle="-12"/><translate x="1.02" y="0" z="-0.3"/></transform><ref id="yellow"/></shape>
+    <shape type="cube" id="blade_rib_0"><transform name="to_world"><scale x="0.02" y="0.012" z="0.17"/><rotate x="0" y="1" z="0" angle="-12"/><translate x="0.98" y="-0.6" z="-0.3"/></transform><ref id="grey"/></shape>
+    <shape type="cube" id="blade_rib_1"><transform name="to_world"><scale x="0.02" y="0.012" z="0.17"/><rotate x="0" y="1" z="0" angle="-12"/><translate x="0.98" y="-0.4" z="-0.3"/></transform><ref id="grey"/></shape>
+    <shape type="cube" id="blade_rib_2"><transform name="to_world"><scale x="0.02" y="0.012" z="0.17"/><rotate x="0" y="1" z="0" angle="-12"/><translate x="0.98" y="-0.2" z="-0.3"/></transform><ref id="grey"/></shape>
+    <shape type="cube" id="blade_rib_3"><transform name="to_world"><scale x="0.02" y="0.012" z="0.17"/><rotate x="0" y="1" z="0" angle="-12"/><translate x="0.98" y="1.11022e-16" z="-0.3"/></transform><ref id="grey"/></shape>
+    <shape type="cube" id="blade_rib_4"><transform name="to_world"><scale x="0.02" y="0.012" z="0.17"/><rotate x="0" y="1" z="0" angle="-12"/><translate x="0.98" y="0.2" z="-0.3"/></transform><ref id="grey"/></shape>
+    <shape type="cube" id="blade_rib_5"><transform name="to_world"><scale x="0.02" y="0.012" z="0.17"/><rotate x="0" y="1" z="0" angle="-12"/><translate x="0.98" y="0.4" z="-0.3"/></transform><ref id="grey"/></shape>
+    <shape type="cube" id="blade_rib_6"><transform name="to_world"><scale x="0.02" y="0.012" z="0.17"/><rotate x="0" y="1" z="0" angle="-12"/><translate x="0.98" y="0.6" z="-0.3"/></transform><ref id="grey"/></shape>
+    <shape type="cube" id="blade_edge"><transform name="to_world"><scale x="0.02" y="0.68" z="0.02"/><translate x="1.06" y="0" z="-0.48"/></transform><ref id="steel"/></shape>
+    <shape type="cube" id="ripper_0"><transform name="to_world"><scale x="0.03" y="0.03" z="0.16"/><rotate x="0" y="1" z="0" angle="15"/><translate x="-0.78" y="-0.25" z="-0.25"/></transform><ref id="grey"/></shape>
+    <shape type="cube" id="ripper_1"><transform name="to_world"><scale x="0.03" y="0.03" z="0.16"/><rotate x="0" y="1" z="0" angle="15"/><translate x="-0.78" y="0" z="-0.25"/></transform><ref id="grey"/></shape>
+    <shape type="cube" id="ripper_2"><transform name="to_world"><scale x="0.03" y="0.03" z="0.16"/><rotate x="0" y="1" z="0" angle="15"/><translate x="-0.78" y="0.25" z="-0.25"/></transform><ref id="grey"/></shape>
+    <shape type="cube" id="ripper_bar"><transform name="to_world"><scale x="0.04" y="0.34" z="0.03"/><translate x="-0.72" y="0" z="-0.08"/></transform><ref id="yellow"/></shape>
+  </shape>
 </scene>

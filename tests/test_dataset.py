@@ -1,5 +1,6 @@
 """`drnerf dataset`: geometry checked end to end on the analytic scene, file formats, resume,
 shards and bad input."""
+import hashlib
 import importlib.util
 import json
 import math
@@ -114,8 +115,12 @@ def analytic_dataset(tmp_path_factory):
 
 def test_committed_scenes_match_their_generator(tmp_path):
     _make_scenes_module().main(["--out", str(tmp_path)])
-    for name in ("lego", "glossy", "analytic"):
-        assert (tmp_path / f"{name}.xml").read_text() == (ROOT / "scenes" / f"{name}.xml").read_text()
+    for name in ("lego.xml", "glossy.xml", "analytic.xml", "meshes/cylinder.obj"):
+        assert (tmp_path / name).read_text() == (ROOT / "scenes" / name).read_text(), name
+    new, old = (read_exr(p / "textures" / "studio.exr") for p in (tmp_path, ROOT / "scenes"))
+    assert set(new) == set(old) == {"R", "G", "B"}
+    for c in "RGB":
+        np.testing.assert_array_equal(new[c], old[c])
 
 
 def test_analytic_depth_matches_ray_casting(analytic_dataset):
@@ -134,12 +139,43 @@ def test_wrong_camera_fails_the_depth_check(analytic_dataset, wrong):
     assert worst > 1e-2 and mask_bad > 0
 
 
+def test_non_square_full_sphere_dataset_matches_ray_casting(tmp_path):
+    assert main(["dataset", str(ANALYTIC_XML), "--out", str(tmp_path), "--train", "3", "--val", "1",
+                 "--test", "1", "--width", "40", "--height", "24", "--spp", "1", "--sphere",
+                 "--fov-x", "50", "--radius", "3.5", "--seed", "11", "--quiet"]) == 0
+    worst, mask_bad, checked = depth_check(tmp_path)
+    assert checked > 500 and mask_bad == 0 and worst < 1e-3
+    tf = json.loads((tmp_path / "transforms_train.json").read_text())
+    assert tf["camera_angle_x"] == pytest.approx(math.radians(50.0))
+    eyes = np.array([f["transform_matrix"] for f in tf["frames"]])[:, :3, 3]
+    np.testing.assert_allclose(np.linalg.norm(eyes, axis=-1), 3.5)
+
+
+def test_cameras_are_seeded_and_cover_the_sphere():
+    def poses(**kw):
+        return camera_poses(DatasetConfig("s.xml", "o", n_train=200, n_val=5, n_test=4, **kw))
+
+    a, b, c = poses(seed=1), poses(seed=1), poses(seed=2)
+    np.testing.assert_array_equal(a["train"], b["train"])
+    assert np.abs(a["train"] - c["train"]).max() > 0.1
+    assert np.abs(a["train"][:5] - a["val"]).max() > 0.1  # val views are not train views
+    z_half = a["train"][:, 2, 3] / 4.0
+    z_full = poses(seed=1, sphere=True)["train"][:, 2, 3] / 4.0
+    # uniform on the (hemi)sphere: z = sin(elevation) uniform on [0, 1] or [-1, 1]
+    assert z_half.min() >= 0 and abs(z_half.mean() - 0.5) < 0.06
+    assert z_full.min() < -0.5 and abs(z_full.mean()) < 0.1
+    # test orbit: 4 views, 90 degrees apart in azimuth
+    np.testing.assert_allclose(a["test"][:, :2, 3] / (4.0 * math.cos(math.radians(30))),
+                               [[1, 0], [0, 1], [-1, 0], [0, -1]], atol=1e-12)
+
+
 def test_scene_files_load_with_shapes():
     from drnerf.dataset import load_scene
 
     counts = {name: len(load_scene(ROOT / "scenes" / f"{name}.xml").shapes())
               for name in ("lego", "glossy", "analytic")}
-    assert counts["analytic"] == 5 and counts["glossy"] == 7 and counts["lego"] > 200
+    # lego: ~270 parts; its meshes are merged per material by Mitsuba's 'merge' shape
+    assert counts["analytic"] == 5 and counts["glossy"] == 7 and counts["lego"] == 40
     for name in counts:
         bbox = load_scene(ROOT / "scenes" / f"{name}.xml").bbox()
         assert np.all(np.abs(np.array(bbox.min)) <= 1.5) and np.all(np.abs(np.array(bbox.max)) <= 1.5)
@@ -150,20 +186,33 @@ def test_scene_files_load_with_shapes():
 # ---------------------------------------------------------------------------------------------
 
 def test_dataset_loads_back_with_matching_poses_and_images(analytic_dataset):
+    from drnerf.io import srgb_to_linear
+    from drnerf.loaders import load_dataset
+
     cfg, out = analytic_dataset
     poses = camera_poses(cfg)
     meta = json.loads((out / "dataset.json").read_text())
     assert meta["spp"] == 4 and meta["seed"] == 3 and (meta["width"], meta["height"]) == (32, 32)
-    assert meta["scene_sha256"] == __import__("hashlib").sha256(ANALYTIC_XML.read_bytes()).hexdigest()
+    assert meta["scene_sha256"] == hashlib.sha256(ANALYTIC_XML.read_bytes()).hexdigest()
     assert set(meta["versions"]) == {"drnerf", "mitsuba", "drjit"}
+    # near/far: radius 4 -/+ (|(1.2, 1.2, 0.6)| + 0.05) = 4 -/+ (1.8 + 0.05)
+    assert (meta["near"], meta["far"]) == pytest.approx((2.15, 5.85), abs=1e-6)
     for split in ("train", "val", "test"):
         tf = json.loads((out / f"transforms_{split}.json").read_text())
         assert tf["camera_angle_x"] == pytest.approx(math.radians(cfg.fov_x_deg))
         assert [f["file_path"] for f in tf["frames"]] == [f"./{split}/r_{k}" for k in range(len(poses[split]))]
-        np.testing.assert_array_equal(np.array([f["transform_matrix"] for f in tf["frames"]]), poses[split])
+        srgb = load_dataset(out, split)
+        linear = load_dataset(out, split, colorspace="linear")
+        np.testing.assert_array_equal(srgb.c2w, poses[split])
+        assert srgb.intrinsics[0] == cfg.intrinsics and (srgb.near, srgb.far) == (meta["near"], meta["far"])
         for k in range(len(poses[split])):
             png = iio.imread(out / split / f"r_{k}.png")
             assert png.shape == (32, 32, 4) and png.dtype == np.uint8
+            np.testing.assert_allclose(srgb.images[k], png / 255.0, atol=1e-6)
+            # EXR (linear, unpremultiplied by the loader) and PNG (clipped to 1) hold the same picture
+            seen = linear.images[k, ..., 3] > 0.2
+            np.testing.assert_allclose(np.clip(linear.images[k][seen][:, :3], 0, 1),
+                                       srgb_to_linear(png[seen][:, :3] / 255.0), atol=0.01)
     # train cameras on the upper hemisphere at the radius; test cameras on the 30 degree orbit
     eyes = poses["train"][:, :3, 3]
     np.testing.assert_allclose(np.linalg.norm(eyes, axis=-1), 4.0)
@@ -261,6 +310,18 @@ def test_shards_complete_the_same_dataset(reference_dataset, tmp_path, capsys):
     assert "rendered 0 views, skipped 8" in capsys.readouterr().out
 
 
+def test_rerun_removes_temp_files_a_killed_run_left(reference_dataset, tmp_path):
+    out = tmp_path / "ds"
+    stale = [out / "train" / ".r_2.k3j4.tmp.exr", out / "test" / ".r_0.x9.tmp.png"]
+    (out / "train").mkdir(parents=True)
+    (out / "test").mkdir()
+    for f in stale:
+        f.write_bytes(b"half-written")
+    assert main(["dataset", str(ANALYTIC_XML), "--out", str(out)] + ARGS) == 0
+    assert not any(f.exists() for f in stale)
+    assert _files(out) == _files(reference_dataset)
+
+
 def test_resume_with_other_settings_is_refused(reference_dataset, capsys):
     changed = [a if a != "1024" else "512" for a in ARGS]
     assert main(["dataset", str(ANALYTIC_XML), "--out", str(reference_dataset)] + changed) == 2
@@ -314,3 +375,44 @@ def test_unwritable_out_folder(tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
     _bad(tmp_path, capsys, [str(ANALYTIC_XML), "--out", str(blocker / "ds")], "cannot write to output folder")
+
+
+# ---------------------------------------------------------------------------------------------
+# The glossy scene is view dependent, the analytic one is not
+# ---------------------------------------------------------------------------------------------
+
+def _view_change(xml: Path, spp: int = 64) -> float:
+    """Mean |rgb| change of surface points seen from two cameras 60 degrees apart.
+
+    Points hit at view A's pixel centres are projected into view B; where B sees the same
+    point (depth agrees within 1e-2) the straight-alpha linear colours are compared.
+    """
+    from drnerf.camera import spherical_pose
+    from drnerf.dataset import ViewRenderer, load_scene
+
+    K = Intrinsics.from_camera_angle_x(0.7, 48, 48)
+    renderer = ViewRenderer(load_scene(xml), K, spp, max_depth=8)
+    (ca, cb) = spherical_pose([0.0, 60.0], [35.0, 35.0], 4.0)
+    a, b = renderer.render(ca, seed=1), renderer.render(cb, seed=2)
+    i, j = np.meshgrid(np.arange(48) + 0.5, np.arange(48) + 0.5)
+    o, d = rays_numpy(ca, K, i.ravel(), j.ravel())
+    hit = (a["depth"].ravel() > 0) & (a["rgba"][..., 3].ravel() > 0.999)
+    x = o[hit] + a["depth"].ravel()[hit, None] * d[hit]
+    cam = (x - cb[:3, 3]) @ cb[:3, :3]  # GL camera coordinates in view B
+    px = K.cx + K.fx * cam[:, 0] / -cam[:, 2]
+    py = K.cy - K.fy * cam[:, 1] / -cam[:, 2]
+    ib, jb = np.floor(px).astype(int), np.floor(py).astype(int)
+    inside = (ib >= 0) & (ib < 48) & (jb >= 0) & (jb < 48)
+    ib, jb, x, src = ib[inside], jb[inside], x[inside], np.flatnonzero(hit)[inside]
+    visible = np.abs(b["depth"][jb, ib] - np.linalg.norm(x - cb[:3, 3], axis=-1)) < 1e-2
+    visible &= b["rgba"][jb, ib, 3] > 0.999
+    assert visible.sum() > 200
+    rgb_a = a["rgba"][..., :3].reshape(-1, 3)[src[visible]]
+    rgb_b = b["rgba"][jb[visible], ib[visible], :3]
+    return float(np.mean(np.abs(np.clip(rgb_a, 0, 1) - np.clip(rgb_b, 0, 1))))
+
+
+def test_glossy_scene_is_strongly_view_dependent():
+    diffuse = _view_change(ANALYTIC_XML)
+    glossy = _view_change(ROOT / "scenes" / "glossy.xml")
+    assert glossy > 3 * diffuse and glossy > 0.05, (glossy, diffuse)

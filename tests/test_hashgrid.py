@@ -156,9 +156,9 @@ def test_mlp_weight_gradient_matches_finite_differences(rng):
         fd = []
         for sgn in (1, -1):
             w2 = w0.copy()
-            w2[r, c] += sgn * 1e-2
-            fd.append(loss_of(mi.TensorXf(w2.astype(np.float32)))[0])
-        fd = (fd[0] - fd[1]) / 2e-2
+            w2[r, c] += sgn * 1e-3      # small: ReLU kinks make larger steps inexact
+            fd.append(loss64(mi.TensorXf(w2.astype(np.float32))))
+        fd = (fd[0] - fd[1]) / 2e-3
         assert abs(fd - g[r, c]) <= 2e-2 * abs(g[r, c]) + 2e-4
 
 

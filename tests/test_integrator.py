@@ -346,3 +346,83 @@ def test_missing_checkpoint_is_reported_by_name(tmp_path):
     with pytest.raises(Exception) as info:
         mi.load_dict({"type": "nerf", "checkpoint": str(tmp_path / "nowhere")})
     assert "no checkpoint at" in str(info.value) and "nowhere" in str(info.value)
+
+
+G_OCC = 8
+
+
+def tiny_hashgrid_run():
+    """A tiny hash-grid field and an occupancy estimator whose grid marks x > 0 empty."""
+    import drjit as dr
+    from drnerf.hashgrid import HashGridConfig, HashGridField
+    from drnerf.occupancy import OccupancyConfig, OccupancyEstimator, pack_bits
+
+    cfg = HashGridConfig(n_levels=2, log2_table_size=10, base_resolution=4,
+                         finest_resolution=8, density_hidden=8, geo_features=4,
+                         colour_hidden=8, colour_layers=1, sh_degree=2, n_samples=16,
+                         target_samples=1024, aabb_min=BOX[0], aabb_max=BOX[1], seed=1)
+    est = OccupancyEstimator(BOX[0], BOX[1], OccupancyConfig(resolution=G_OCC, n_samples=16))
+    ix = np.arange(G_OCC ** 3) // (G_OCC * G_OCC)            # cell c = (ix G + iy) G + iz
+    est.grid.bits = pack_bits(mi.Bool(ix < G_OCC // 2))
+    dr.eval(est.grid.bits)
+    return HashGridField(cfg), est
+
+
+def test_checkpointed_occupancy_grid_is_used_by_the_plugin(tmp_path):
+    """A hash-grid run whose occupancy grid marks the x > 0 half empty: mi.render equals
+    render_image with that estimator, and differs from the all-occupied render."""
+    from drnerf.checkpoint import save_checkpoint
+    from drnerf.occupancy import OccupancyConfig, OccupancyEstimator
+    from drnerf.render_image import SceneBounds, render_image
+
+    field, est = tiny_hashgrid_run()
+    full = OccupancyEstimator(BOX[0], BOX[1], OccupancyConfig(resolution=G_OCC, n_samples=16))
+    bounds = SceneBounds(aabb=BOX)
+    save_checkpoint(tmp_path, 3, field, None, {"scene": bounds.to_dict(), "bg": [1, 1, 1]}, est)
+
+    c2w, K = camera(eye=(0.3, -3.0, 0.8))
+    ref = render_image(field, c2w, K, bounds, bg=(1, 1, 1), estimator=est)
+    unculled = render_image(field, c2w, K, bounds, bg=(1, 1, 1), estimator=full)
+    scene = mi.load_dict({"type": "scene", "sensor": sensor_dict(c2w, K),
+                          "integrator": {"type": "nerf", "checkpoint": str(tmp_path)}})
+    img = np.array(mi.render(scene))
+    assert np.abs(ref["rgb"] - unculled["rgb"]).max() > 1e-2   # the grid culls something here
+    np.testing.assert_allclose(img[..., :3], ref["rgb"], atol=1e-4)
+    np.testing.assert_allclose(img[..., 4], ref["opacity"], atol=1e-4)
+
+
+def test_reverse_mode_through_occupancy_equals_the_direct_ray_path(rng):
+    """Two code paths, one gradient: dr.backward through mi.render (plugin) and through
+    render_rays_batch on camera.image_rays give the same hash-table and MLP gradients."""
+    from drnerf.render_image import SceneBounds, render_rays_batch
+
+    field, est = tiny_hashgrid_run()
+    c2w, K = camera(eye=(0.3, -3.0, 0.8))
+    wts = rng.uniform(size=(H, W, 3)).astype(np.float32)
+    meta = {"scene": SceneBounds(aabb=BOX).to_dict(), "bg": [1, 1, 1]}
+    integ = nerf_plugin.nerf_integrator(field, meta, aovs="")
+    integ.set_field(field, meta, estimator=est)
+    scene = mi.load_dict({"type": "scene", "integrator": integ, "sensor": sensor_dict(c2w, K)})
+    params = mi.traverse(scene)
+    keys = [k for k in params.keys() if k.startswith("integrator.")]
+    assert "integrator.hash/table" in keys
+    for k in keys:
+        dr.enable_grad(params[k])
+    params.update()
+    dr.backward(dr.sum(mi.render(scene, params) * mi.TensorXf(wts), axis=None))
+    plugin = {k: np.array(dr.grad(params[k])) for k in keys}
+
+    direct_field, _ = tiny_hashgrid_run()
+    p = direct_field.params
+    for v in p.values():
+        dr.enable_grad(v)
+    direct_field.load_params(p)
+    o, d = image_rays(c2w, K)
+    out = render_rays_batch(direct_field, est, SceneBounds(aabb=BOX), o, d, mi.Color3f(1, 1, 1))
+    w = wts.reshape(-1, 3)
+    loss = dr.sum(dr.sum(out["rgb"] * mi.Color3f(w[:, 0], w[:, 1], w[:, 2])))
+    dr.backward(loss)
+    assert np.abs(plugin["integrator.hash/table"]).max() > 1e-4
+    for k in keys:
+        ref = np.array(dr.grad(p[k[len("integrator."):].replace("/", ".")]))
+        np.testing.assert_allclose(plugin[k], ref, rtol=1e-3, atol=1e-5 * np.abs(ref).max())

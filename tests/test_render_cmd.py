@@ -181,3 +181,68 @@ def test_orbit_views_look_at_the_target():
         np.testing.assert_allclose(-v.c2w[:3, 2], ([0.5, 0, 0] - centre) / 2.0, atol=1e-12)
         np.testing.assert_allclose(np.degrees(np.arcsin((centre[2]) / 2.0)), 30.0)
     np.testing.assert_allclose(vs[0].c2w, look_at(vs[0].c2w[:3, 3], (0.5, 0, 0)))
+
+
+# ----------------------------------------------------------------------------- example script
+
+def test_example_camera_derivative_matches_finite_differences(tmp_path):
+    """scripts/example_camera_derivative.py on a tiny box-bounded hash-grid run."""
+    import importlib.util
+    from pathlib import Path
+
+    from drnerf.checkpoint import save_checkpoint
+    from drnerf.hashgrid import HashGridConfig, HashGridField
+    from drnerf.occupancy import OccupancyConfig, OccupancyEstimator
+
+    script = Path(__file__).parent.parent / "scripts" / "example_camera_derivative.py"
+    spec = importlib.util.spec_from_file_location("example_camera_derivative", script)
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+
+    cfg = HashGridConfig(n_levels=2, log2_table_size=10, base_resolution=4,
+                         finest_resolution=8, density_hidden=8, geo_features=4,
+                         colour_hidden=8, colour_layers=1, sh_degree=2, n_samples=32,
+                         target_samples=1024, aabb_min=BOX[0], aabb_max=BOX[1], seed=2)
+    est = OccupancyEstimator(BOX[0], BOX[1], OccupancyConfig(resolution=8, n_samples=32))
+    scene = {"near": None, "far": None, "aabb": [list(BOX[0]), list(BOX[1])]}
+    save_checkpoint(tmp_path, 1, HashGridField(cfg), None,
+                    {"scene": scene, **scene, "bg": [1, 1, 1]}, est)
+    args = example.parse_args([str(tmp_path), "--res", "16", "--radius", "3.0"])
+    res = example.camera_derivative(tmp_path, tmp_path, args)
+    assert res["rel_error"] < 0.02
+    from drnerf.io import read_exr
+    exr = read_exr(tmp_path / "dI_dx.exr")
+    np.testing.assert_allclose(exr["R"], res["deriv"][..., 0])
+    assert np.abs(exr["R"]).max() > 1e-3
+    assert read_image(tmp_path / "dI_dx.png").shape == (16, 16, 3)
+    assert read_image(tmp_path / "render.png").shape == (16, 16, 3)
+
+
+# ----------------------------------------------------------------------------- demo
+
+def test_demo_bad_input_exits_2(tmp_path, capsys):
+    assert main(["demo", "--out", str(tmp_path), "--res", "4"]) == 2
+    assert "--res" in capsys.readouterr().err
+    assert main(["demo", "--out", str(tmp_path), "--scene", str(tmp_path / "none.xml")]) == 2
+    assert "not found" in capsys.readouterr().err
+    assert main(["demo", "--out", str(tmp_path), "--max-time", "0"]) == 2
+    assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.slow
+def test_demo_end_to_end_tiny(tmp_path):
+    """The whole demo at 16x16 with a few seconds of training (about a minute on 2 cores)."""
+    out = tmp_path / "demo"
+    rc = main(["demo", "--out", str(out), "--res", "16", "--spp", "4", "--max-time", "8",
+               "--frames", "2", "--no-progress"])
+    assert rc == 0
+    summary = json.loads((out / "demo.json").read_text())
+    evaluation = json.loads((out / "run" / "eval_test.json").read_text())
+    assert summary["test_psnr"] == evaluation["psnr"] and evaluation["n_views"] == 10
+    assert np.isfinite(summary["test_psnr"]) and summary["test_psnr"] > 5.0
+    assert (out / "orbit.mp4").is_file() and (out / "orbit" / "orbit_001.exr").is_file()
+    assert (out / "data" / "lego_16px" / "transforms_train.json").is_file()
+    # the cached dataset is reused by a second run
+    rc = main(["demo", "--out", str(out), "--res", "16", "--spp", "4", "--iters", "2",
+               "--frames", "1", "--no-progress"])
+    assert rc == 0 and json.loads((out / "demo.json").read_text())["timings_s"]["dataset_s"] < 5

@@ -1,0 +1,222 @@
+"""Fields (drnerf.field) and checkpoints (drnerf.checkpoint).
+
+The MLP is checked against an independent float64 numpy implementation written here from the
+paper's equations; gradients against central finite differences of that reference.
+"""
+import dataclasses
+import json
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import pytest
+
+from drnerf.checkpoint import (adam_state_arrays, load_adam_state, load_checkpoint, load_field,
+                               save_checkpoint)
+from drnerf.errors import UserError
+from drnerf.field import (CLASSIC, FAST, FIELDS, MLPField, MLPFieldConfig, expected_shapes,
+                          field_spec, make_config, make_field, mlp_shapes)
+from drnerf.render_image import HierarchicalEstimator, StratifiedEstimator, make_estimator
+
+TINY = MLPFieldConfig(name="classic", pos_freqs=2, dir_freqs=1, depth=3, width=8, skips=(2,),
+                      colour_width=4, density_activation="softplus", n_samples=8,
+                      n_importance=0, seed=3)
+
+
+# ------------------------------------------------------------------ float64 reference
+
+def gamma_np(x, L):
+    """[x; sin(2^k x); cos(2^k x)] rows, x: [D, N] (the paper's code: no pi)."""
+    rows = [x]
+    for k in range(L):
+        rows += [np.sin(2.0 ** k * x), np.cos(2.0 ** k * x)]
+    return np.concatenate(rows, axis=0)
+
+
+def mlp_np(arrays, cfg, x, d, net="fine"):
+    """sigma [N], rgb [3, N] in float64 from the field's state arrays."""
+    p = {k[len(net) + 1:]: v.astype(np.float64) for k, v in arrays.items()
+         if k.startswith(net + ".")}
+    lin = lambda name, h: p[name + ".w"] @ h + p[name + ".b"][:, None]
+    xe, de = gamma_np(x, cfg.pos_freqs), gamma_np(d, cfg.dir_freqs)
+    h = xe
+    for k in range(cfg.depth):
+        if k in cfg.skips:
+            h = np.concatenate([h, xe], axis=0)
+        h = np.maximum(lin(f"trunk.{k}", h), 0)
+    s = lin("sigma", h)[0]
+    sigma = np.maximum(s, 0) if cfg.density_activation == "relu" else np.logaddexp(0, s)
+    v = np.maximum(lin("view", np.concatenate([lin("feature", h), de], axis=0)), 0)
+    return sigma, 1.0 / (1.0 + np.exp(-lin("rgb", v)))
+
+
+def points_dirs(rng, n):
+    x = rng.uniform(-1, 1, size=(3, n))
+    d = rng.normal(size=(3, n))
+    d /= np.linalg.norm(d, axis=0)
+    return x, d
+
+
+def to_mi(x, d):
+    return mi.Point3f(*[mi.Float(r.astype(np.float32)) for r in x]), \
+        mi.Vector3f(*[mi.Float(r.astype(np.float32)) for r in d])
+
+
+# ------------------------------------------------------------------ shapes and values
+
+def test_classic_shapes_follow_the_paper():
+    s = mlp_shapes(CLASSIC)
+    assert s["trunk.0"] == (256, 63)          # gamma_10(x): 3 + 3*2*10
+    assert s["trunk.5"] == (256, 256 + 63)    # skip: the input re-enters the sixth layer
+    assert s["trunk.7"] == (256, 256) and "trunk.8" not in s
+    assert s["sigma"] == (1, 256) and s["feature"] == (256, 256)
+    assert s["view"] == (128, 256 + 27)       # gamma_4(d): 3 + 3*2*4
+    assert s["rgb"] == (3, 128)
+    # Hand count per network: 16384 + 6*65792 + 81920 + 257 + 65792 + 36352 + 387
+    n_one = sum(int(np.prod(v)) for v in expected_shapes(CLASSIC).values()) // 2
+    assert n_one == 595844
+    assert set(MLPField(CLASSIC).params) == set(expected_shapes(CLASSIC))
+    assert sum(k.startswith("coarse.") for k in expected_shapes(CLASSIC)) == 2 * 12
+
+
+def test_field_matches_float64_reference(rng):
+    cfg = dataclasses.replace(TINY, density_activation="relu", n_importance=4)
+    field = MLPField(cfg)
+    x, d = points_dirs(rng, 37)
+    sigma, rgb = field(*to_mi(x, d))
+    ref_s, ref_c = mlp_np(field.state_arrays(), cfg, x, d)
+    assert dr.width(sigma) == 37 and dr.width(rgb) == 37
+    np.testing.assert_allclose(sigma.numpy(), ref_s, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(rgb.numpy(), ref_c, rtol=1e-4, atol=1e-5)
+    sigma_c, _ = field.coarse(*to_mi(x, d))
+    ref_sc, _ = mlp_np(field.state_arrays(), cfg, x, d, net="coarse")
+    np.testing.assert_allclose(sigma_c.numpy(), ref_sc, rtol=1e-4, atol=1e-5)
+    assert not np.allclose(ref_sc, ref_s)       # two different networks
+    np.testing.assert_allclose(field.density(to_mi(x, d)[0]).numpy(), ref_s, rtol=1e-4, atol=1e-5)
+
+
+def test_gradient_matches_central_differences(rng):
+    field = MLPField(TINY)
+    x, d = points_dirs(rng, 16)
+    a = rng.normal(size=16)
+    b = rng.normal(size=(3, 16))
+    name = "fine.trunk.1.w"
+    params = field.params
+    dr.enable_grad(params[name])
+    field.load_params(params)
+    sigma, rgb = field(*to_mi(x, d))
+    loss = dr.sum(sigma * mi.Float(a.astype(np.float32)))
+    for c in range(3):
+        loss += dr.sum(rgb[c] * mi.Float(b[c].astype(np.float32)))
+    dr.backward(loss)
+    grad = dr.grad(params[name]).numpy()
+    arrays = field.state_arrays()
+
+    def f(arr):
+        s, c = mlp_np(arr, TINY, x, d)
+        return float(s @ a + np.sum(c * b))
+
+    h = 1e-6
+    for idx in [(0, 0), (3, 5), (7, 2), (5, 7)]:
+        plus = {k: v.astype(np.float64) for k, v in arrays.items()}
+        minus = {k: v.astype(np.float64) for k, v in arrays.items()}
+        plus[name][idx] += h
+        minus[name][idx] -= h
+        fd = (f(plus) - f(minus)) / (2 * h)
+        assert grad[idx] == pytest.approx(fd, rel=2e-3, abs=2e-5), idx
+
+
+def test_state_round_trip_and_bad_state():
+    field = MLPField(TINY)
+    again = MLPField.from_state(dataclasses.asdict(TINY), field.state_arrays())
+    for k, v in field.state_arrays().items():
+        np.testing.assert_array_equal(again.state_arrays()[k], v)
+    arrays = field.state_arrays()
+    arrays["fine.rgb.w"] = arrays["fine.rgb.w"][:, :2]
+    with pytest.raises(UserError, match="shape"):
+        MLPField.from_state(TINY, arrays)
+    del arrays["fine.rgb.w"]
+    with pytest.raises(UserError, match="lacks"):
+        MLPField.from_state(TINY, arrays)
+
+
+def test_seed_changes_weights_deterministically():
+    a = MLPField(TINY).state_arrays()["fine.trunk.0.w"]
+    b = MLPField(TINY).state_arrays()["fine.trunk.0.w"]
+    c = MLPField(dataclasses.replace(TINY, seed=4)).state_arrays()["fine.trunk.0.w"]
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(a, c)
+    bound = 1 / np.sqrt(mlp_shapes(TINY)["trunk.0"][1])     # PyTorch's U(-1/sqrt(in), ...)
+    assert np.abs(a).max() <= bound
+
+
+def test_registry_and_estimators():
+    assert set(FIELDS) >= {"classic", "fast"}
+    with pytest.raises(UserError, match="unknown field config"):
+        field_spec("nope")
+    assert make_config("fast", aabb=[[-1] * 3, [1] * 3], seed=5).seed == 5  # no aabb fields: ignored
+    with pytest.raises(UserError, match="no options"):
+        make_config("fast", colour=3)
+    est = make_estimator(make_field("classic"))
+    assert isinstance(est, HierarchicalEstimator) and est.samples_per_ray == 192
+    est = make_estimator(MLPField(FAST))
+    assert type(est) is StratifiedEstimator and est.samples_per_ray == FAST.n_samples
+    with pytest.raises(UserError):
+        MLPFieldConfig(density_activation="tanh")
+    with pytest.raises(UserError, match="no coarse"):
+        MLPField(TINY).coarse(*to_mi(*points_dirs(np.random.default_rng(0), 2)))
+
+
+# ------------------------------------------------------------------ checkpoints
+
+def _saved(tmp_path):
+    field = MLPField(TINY)
+    opt = dr.opt.Adam(lr=1e-2, params=field.params)
+    field.load_params(opt)
+    x, d = to_mi(*points_dirs(np.random.default_rng(1), 8))
+    sigma, rgb = field(x, d)
+    dr.backward(dr.sum(sigma) + dr.sum(rgb.x))
+    opt.step()
+    field.load_params(opt)
+    save_checkpoint(tmp_path, 1, field, adam_state_arrays(opt), extra={"near": 2.0, "far": 6.0},
+                    estimator=StratifiedEstimator(8))
+    return field, opt
+
+
+def test_checkpoint_round_trip(tmp_path):
+    field, opt = _saved(tmp_path)
+    loaded, meta = load_field(tmp_path)
+    assert meta["step"] == 1 and meta["near"] == 2.0 and meta["n_samples"] == 8
+    assert meta["field"] == json.loads(json.dumps(dataclasses.asdict(TINY)))
+    for k, v in field.state_arrays().items():
+        np.testing.assert_array_equal(loaded.state_arrays()[k], v)
+    ckpt = load_checkpoint(tmp_path / "checkpoint.npz")
+    assert isinstance(ckpt.estimator, StratifiedEstimator) and ckpt.estimator.n_samples == 8
+    opt2 = dr.opt.Adam(lr=1e-2, params=loaded.params)
+    load_adam_state(opt2, ckpt.optimizer_state)
+    for k in opt.state:
+        np.testing.assert_array_equal(opt.state[k][3][1].numpy(), opt2.state[k][3][1].numpy())
+        assert int(opt2.state[k][3][0].numpy()[0]) == 1
+    assert not any(p.name.startswith(".") for p in tmp_path.iterdir())   # no temp files left
+
+
+def test_bad_checkpoints_are_user_errors(tmp_path):
+    with pytest.raises(UserError, match="no checkpoint"):
+        load_field(tmp_path)
+    _saved(tmp_path)
+    meta = json.loads((tmp_path / "checkpoint.json").read_text())
+    (tmp_path / "checkpoint.json").write_text(json.dumps({**meta, "step": 7}))
+    with pytest.raises(UserError, match="does not match"):
+        load_field(tmp_path)
+    (tmp_path / "checkpoint.json").write_text(json.dumps({"format": "other"}))
+    with pytest.raises(UserError, match="not a drnerf checkpoint"):
+        load_field(tmp_path)
+    (tmp_path / "checkpoint.json").write_text("{broken")
+    with pytest.raises(UserError, match="not valid JSON"):
+        load_field(tmp_path)
+    (tmp_path / "checkpoint.json").write_text(json.dumps(meta))
+    (tmp_path / "checkpoint.npz").write_bytes(b"PK\x03\x04 not a zip")
+    with pytest.raises(UserError, match="corrupt"):
+        load_field(tmp_path)
+    from drnerf.cli import main
+    assert main(["eval", str(tmp_path)]) == 2

@@ -1,0 +1,323 @@
+"""Tests of drnerf.occupancy: bit packing, buckets, compaction, grid refresh, culling and early
+termination against plain rendering, kernel reuse, and a short training run."""
+import dataclasses
+import json
+import math
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import pytest
+
+from drnerf.errors import UserError
+from drnerf.occupancy import (OccupancyConfig, OccupancyEstimator, OccupancyGrid, bucket_size,
+                              compact_indices, pack_bits)
+
+BOX = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
+
+
+class Balls:
+    """Analytic test field: balls of constant density ``sigma0`` and constant colours."""
+
+    def __init__(self, centers, radii, colors, sigma0=40.0):
+        self.centers, self.radii, self.colors, self.sigma0 = centers, radii, colors, sigma0
+
+    def _masks(self, p):
+        return [dr.squared_norm(p - mi.ScalarPoint3f(c)) < r * r
+                for c, r in zip(self.centers, self.radii)]
+
+    def density(self, p):
+        s = dr.zeros(mi.Float, dr.width(p))
+        for m in self._masks(p):
+            s = dr.select(m, self.sigma0, s)
+        return s
+
+    def __call__(self, p, d):
+        s, rgb = dr.zeros(mi.Float, dr.width(p)), dr.zeros(mi.Color3f, dr.width(p))
+        for m, col in zip(self._masks(p), self.colors):
+            s = dr.select(m, self.sigma0, s)
+            rgb = dr.select(m, mi.Color3f(*col), rgb)
+        return s, rgb
+
+
+def balls():
+    return Balls([(-0.4, 0.0, 0.0), (0.35, 0.35, 0.2), (0.2, -0.45, -0.3)], [0.4, 0.25, 0.3],
+                 [(0.9, 0.2, 0.1), (0.1, 0.8, 0.2), (0.2, 0.3, 0.9)])
+
+
+def camera_rays(eye, width):
+    from drnerf.camera import Intrinsics, image_rays, look_at
+
+    return image_rays(look_at(np.array(eye, float)), Intrinsics.from_camera_angle_x(0.8, width, width))
+
+
+def near_far(o, d):
+    from drnerf.render_image import SceneBounds, near_far as nf
+
+    return nf(o, d, SceneBounds(aabb=BOX))
+
+
+def render_plain(field, o, d, S):
+    """Reference: every candidate evaluated (no grid, no termination), bin midpoints."""
+    from drnerf.render_image import StratifiedEstimator
+
+    near, far = near_far(o, d)
+    return StratifiedEstimator(S).render(field, o, d, near, far, mi.Color3f(1.0), None)
+
+
+# ------------------------------------------------------------------------------------------
+# Small pieces
+# ------------------------------------------------------------------------------------------
+
+def test_pack_bits_hand_example_and_lookup():
+    occ = np.zeros(64, bool)
+    occ[[0, 2, 33]] = True
+    words = pack_bits(mi.Bool(occ)).numpy()
+    assert list(words) == [5, 2]                      # bits 0 and 2; bit 1 of word 1
+    grid = OccupancyGrid(*BOX, resolution=4)         # 64 cells of size 0.5
+    grid.bits = mi.UInt32(words)
+    # cell c = (ix * 4 + iy) * 4 + iz: c = 0 → (0,0,0), c = 2 → (0,0,2), c = 33 → (2,0,1)
+    pts = mi.Point3f([-0.9, -0.9, 0.2, -0.9, 5.0], [-0.9, -0.9, -0.8, -0.9, 0.0],
+                     [-0.9, 0.2, -0.3, -0.3, 0.0])
+    assert list(grid.occupied(pts).numpy()) == [True, True, True, False, False]
+
+
+def test_bucket_ladder():
+    assert [bucket_size(n) for n in (1, 1000, 1024, 1025, 1100, 5000, 65536, 65537)] == \
+        [1024, 1024, 1024, 1280, 1280, 5120, 65536, 81920]
+    for n in range(1000, 300000, 777):
+        b = bucket_size(n)
+        assert n <= b <= 1.25 * n + 256 and b % 256 == 0
+
+
+def test_compact_indices_positions_and_padding():
+    idx, valid, n = compact_indices(mi.Bool([False, True, True, False, True]))
+    assert n == 3 and dr.width(idx) == 1024
+    assert list(idx.numpy()[:5]) == [1, 2, 4, 4, 4]
+    assert list(valid.numpy()[:5]) == [True, True, True, False, False]
+    idx, valid, n = compact_indices(mi.Bool([False, False]))
+    assert n == 0 and not dr.any(valid)
+
+
+def test_config_validation():
+    with pytest.raises(UserError, match="power of two"):
+        OccupancyConfig(resolution=100)
+    with pytest.raises(UserError, match="decay"):
+        OccupancyConfig(decay=0.0)
+
+
+# ------------------------------------------------------------------------------------------
+# Grid refresh
+# ------------------------------------------------------------------------------------------
+
+def test_update_rule_ema_of_max_density():
+    grid = OccupancyGrid(*BOX, resolution=8)
+    const = lambda c: (lambda p: dr.zeros(mi.Float, dr.width(p)) + c)   # noqa: E731
+    assert grid.occupied_fraction() == 1.0                              # conservative start
+    grid.update(const(2.0), sigma_min=0.5, decay=0.9)                   # all cells visited
+    np.testing.assert_allclose(grid.density.numpy(), 2.0)
+    grid.update(const(1.0), sigma_min=0.5, decay=0.9)                   # max(0.9·2, 1) = 1.8
+    np.testing.assert_allclose(grid.density.numpy(), 1.8, rtol=1e-6)
+    for _ in range(6):                                                  # 1.8·0.9^k vs 0.5
+        grid.update(const(0.0), sigma_min=0.5, decay=0.9)
+    assert grid.occupied_fraction() == 1.0                              # 1.8·0.9^6 = 0.957
+    for _ in range(7):
+        grid.update(const(0.0), sigma_min=0.5, decay=0.9)
+    assert grid.occupied_fraction() == 0.0                              # 1.8·0.9^13 = 0.458
+
+
+def test_partial_updates_visit_every_cell_once_per_sweep():
+    grid = OccupancyGrid(*BOX, resolution=16)                           # 4096 cells
+    seen = np.zeros(grid.n_cells, int)
+    for _ in range(8):                                                  # 8 x 512 = 4096
+        seen[grid.cells_for_update(512).numpy()] += 1
+        grid.n_updates += 1
+    assert np.all(seen == 1)
+
+
+def test_empty_region_produces_no_samples():
+    field = balls()
+    est = OccupancyEstimator(*BOX, OccupancyConfig(resolution=64, n_samples=96))
+    est.grid.update(field.density, est.sigma_min, 0.95)                # every cell once
+    o, d = camera_rays((2.5, -2.0, 1.5), 48)
+    near, far = near_far(o, d)
+    t, points, dirs = est.candidates(o, d, near, far, key=None)
+    keep = est.keep_mask(field, t, far, points).numpy()
+    p = np.asarray(points.numpy()).T[keep]
+    assert len(p) > 500
+    cell_diag = math.sqrt(3) * 2.0 / 64
+    dist = np.min([np.linalg.norm(p - np.array(c), axis=1) - r
+                   for c, r in zip(field.centers, field.radii)], axis=0)
+    assert np.all(dist < cell_diag + 1e-6)      # every kept sample lies in a cell touching a ball
+    total = int(np.sum(np.asarray((dr.repeat(far - near, 96) > 0).numpy())))
+    assert len(p) < 0.25 * total                # and most of the box was skipped
+
+
+# ------------------------------------------------------------------------------------------
+# Culling and early termination do not change images
+# ------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("refresh", [False, True])
+def test_culled_render_matches_plain_render(refresh):
+    """All-occupied grid (fresh): culling + early termination change no pixel by more than
+    1e-3 against evaluating every candidate. Refreshed grid: the same except where a cell's
+    random probe points all missed a ball that only grazes the cell (the grid is a stochastic
+    estimate, as in instant-NGP): >= 99 % of pixels within 1e-3."""
+    field = balls()
+    S = 96
+    est = OccupancyEstimator(*BOX, OccupancyConfig(resolution=64, n_samples=S))
+    for k in range(4 if refresh else 0):
+        est.grid.update(field.density, est.sigma_min, 0.95, seed=k)
+    o, d = camera_rays((0.5, -3.0, 1.0), 40)
+    near, far = near_far(o, d)
+    ours = est.render(field, o, d, near, far, mi.Color3f(1.0), None)
+    ref = render_plain(field, o, d, S)
+    err = np.abs(np.asarray(ours["rgb"].numpy()) - np.asarray(ref["rgb"].numpy())).max(axis=0)
+    if refresh:
+        assert np.mean(err <= 1e-3) >= 0.99 and err.mean() < 1e-3
+    else:
+        assert err.max() <= 1e-3
+        assert np.abs(ours["opacity"].numpy() - ref["opacity"].numpy()).max() <= 1e-3
+    evaluated, candidates = ours["n_evaluated"], int(np.sum(dr.repeat(far > near, S).numpy()))
+    # termination (fresh grid) and also culling (refreshed) really skipped samples
+    assert evaluated < (0.4 if refresh else 0.95) * candidates
+
+
+def test_hashgrid_field_culled_render_and_gradients_match():
+    """A trained-looking hash-grid field, all-occupied grid: images and parameter gradients
+    with compaction + termination match the plain render."""
+    from drnerf.hashgrid import TABLE_KEY, HashGridConfig, HashGridField
+
+    cfg = HashGridConfig(n_levels=4, log2_table_size=12, finest_resolution=64, density_hidden=16,
+                         colour_hidden=16, aabb_min=BOX[0], aabb_max=BOX[1], n_samples=64)
+    field = HashGridField(cfg)
+    rng = np.random.default_rng(3)
+    field.load_params({TABLE_KEY: mi.TensorXf(
+        rng.normal(0, 1.5, field.n_table_params).astype(np.float32))})
+    est = field.make_estimator()
+    o, d = camera_rays((0.0, -3.0, 0.5), 24)
+    near, far = near_far(o, d)
+    images, grads = [], []
+    for render in (lambda: est.render(field, o, d, near, far, mi.Color3f(1.0), None)["rgb"],
+                   lambda: render_plain(field, o, d, 64)["rgb"]):
+        w = dr.detach(field.params["colour.layers.4.weights"])
+        dr.enable_grad(w)
+        field.load_params({"colour.layers.4.weights": w})
+        rgb = render()
+        dr.backward(dr.sum(dr.sum(rgb)))
+        images.append(np.asarray(rgb.numpy()))
+        grads.append(np.asarray(dr.grad(w).numpy()))
+    assert np.abs(images[0] - images[1]).max() <= 1e-3
+    np.testing.assert_allclose(grads[0], grads[1], rtol=2e-3, atol=1e-3)
+
+
+# ------------------------------------------------------------------------------------------
+# Persistence
+# ------------------------------------------------------------------------------------------
+
+def test_estimator_round_trip():
+    from drnerf.render_image import estimator_from_dict
+
+    field = balls()
+    est = OccupancyEstimator(*BOX, OccupancyConfig(resolution=32, n_samples=64))
+    est.grid.update(field.density, est.sigma_min, 0.95)
+    back = estimator_from_dict(json.loads(json.dumps(est.to_dict())))
+    assert isinstance(back, OccupancyEstimator) and back.config == est.config
+    back.load_state(est.state_arrays())
+    np.testing.assert_array_equal(back.grid.bits.numpy(), est.grid.bits.numpy())
+    with pytest.raises(UserError, match="cells"):
+        OccupancyEstimator(*BOX, OccupancyConfig(resolution=16)).load_state(est.state_arrays())
+
+
+# ------------------------------------------------------------------------------------------
+# Training through drnerf.train.Trainer: kernel reuse and a PSNR a broken culling cannot reach
+# ------------------------------------------------------------------------------------------
+
+def balls_dataset(n, width, seed):
+    """In-memory Blender-like dataset of :func:`balls` (straight alpha, 256 samples/ray)."""
+    from pathlib import Path
+
+    from drnerf.camera import Intrinsics, image_rays, spherical_pose
+    from drnerf.loaders import Dataset
+    from drnerf.render_image import StratifiedEstimator
+
+    field, rng = balls(), np.random.default_rng(seed)
+    c2w = spherical_pose(rng.uniform(0, 360, n), rng.uniform(-20, 60, n), 3.2)
+    K = Intrinsics.from_camera_angle_x(0.8, width, width)
+    images = []
+    for k in range(n):
+        o, d = image_rays(c2w[k], K)
+        near, far = near_far(o, d)
+        r = StratifiedEstimator(256).render(field, o, d, near, far, None, None)
+        a = np.asarray(r["opacity"].numpy())
+        rgb = np.asarray(r["rgb"].numpy()).T / np.maximum(a, 1e-6)[:, None]
+        images.append(np.concatenate([rgb, a[:, None]], 1).reshape(width, width, 4))
+    return Dataset(np.stack(images).astype(np.float32), c2w, [K] * n, None, None,
+                   np.array(BOX), "srgb", "train", Path("."), "memory")
+
+
+class MirroredGrid(OccupancyGrid):
+    """A deliberately broken grid: looks up the cell of -p instead of p."""
+
+    def occupied(self, points):
+        return super().occupied(-points)
+
+
+def tiny_trainer(tmp_path, iters, grid_cls=OccupancyGrid, width=16):
+    from drnerf.hashgrid import HashGridConfig, HashGridField
+    from drnerf.train import TrainConfig, Trainer
+
+    cfg = HashGridConfig(n_levels=8, log2_table_size=14, base_resolution=8,
+                         finest_resolution=128, density_hidden=32, colour_hidden=32,
+                         aabb_min=BOX[0], aabb_max=BOX[1], n_samples=64, target_samples=1 << 12)
+    est = OccupancyEstimator(*BOX, OccupancyConfig(resolution=32, n_samples=64, warmup_steps=16,
+                                                   update_every=8, cells_per_update=1 << 15,
+                                                   decay=0.8), target_samples=1 << 12)
+    est.grid = grid_cls(*BOX, 32)
+    tc = TrainConfig(field="hashgrid", iters=iters, batch_rays=256, lr=2e-2, val_every=0,
+                     ckpt_every=0, betas=(0.9, 0.99))
+    return Trainer(tc, tmp_path, tmp_path, balls_dataset(20, width, 0), balls_dataset(3, width, 1),
+                   "test views", HashGridField(cfg), est, progress=False)
+
+
+def test_steady_state_steps_compile_nothing(tmp_path):
+    """Seeds, counts and learning rates are opaque and sizes bucketed: a step whose shapes
+    (rays, compacted buckets, grid refresh or not) were seen before compiles no kernel."""
+    trainer = tiny_trainer(tmp_path, 40)
+    est = trainer.estimator
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    dr.kernel_history_clear()
+    seen, repeats = set(), 0
+    try:
+        for _ in range(40):
+            rays, step = trainer.n_rays, trainer.step + 1
+            trainer.train_step()
+            history = dr.kernel_history()
+            compiled = sum(1 for k in history if k["type"] == dr.KernelType.JIT
+                           and (not k["cache_hit"] or k["cache_disk"]))
+            refresh = step >= 16 and (step - 16) % 8 == 0
+            shape = (rays, bucket_size(est.last_counts[0]), bucket_size(est.last_counts[1]),
+                     refresh)
+            if shape in seen:
+                repeats += 1
+                assert compiled == 0, (step, shape)
+            seen.add(shape)
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    assert repeats >= 20          # most steps reuse an earlier step's kernels
+
+
+def test_short_training_reaches_psnr_that_broken_culling_cannot(tmp_path):
+    """200 steps on 20 views of 16x16: >= 21 dB test PSNR. Chosen by experiment: the correct
+    sampler reached 23.3 dB; with the grid looked up at -p (MirroredGrid, otherwise identical)
+    17.2 dB; lr 1e-2 gave 20.2 vs 17.2, so the threshold sits between both runs' margins."""
+    ok = tiny_trainer(tmp_path / "ok", 200)
+    for _ in range(200):
+        ok.train_step()
+    good = ok.validate()
+    broken = tiny_trainer(tmp_path / "broken", 200, grid_cls=MirroredGrid)
+    for _ in range(200):
+        broken.train_step()
+    bad = broken.validate()
+    assert good >= 21.0 > bad, (good, bad)
+    assert ok.estimator.grid.occupied_fraction() < 0.3       # the grid really culls

@@ -145,11 +145,12 @@ class MLPFieldConfig:
 #: The paper's model (Mildenhall et al. 2020).
 CLASSIC = MLPFieldConfig()
 
-#: A CPU-sized MLP: γ_8(x) (no π), 4x128 trunk with the skip into layer 2, 64-wide colour
-#: branch, one network at 96 stratified samples per ray (no hierarchy). ~14x fewer
-#: multiply-adds per ray than ``classic``; the hash-grid field replaces it as the default.
-FAST = MLPFieldConfig(name="fast", pos_freqs=8, dir_freqs=4, depth=4, width=128, skips=(2,),
-                      colour_width=64, density_activation="softplus", n_samples=96,
+#: A CPU-sized MLP: γ_8(x) (no π), a 4x64 trunk with the skip into layer 2, a 32-wide colour
+#: branch, softplus density, one network at 64 stratified samples per ray (no hierarchy):
+#: ~23x fewer multiply-adds per sample than ``classic`` and 3x fewer samples. The hash-grid
+#: field (``hashgrid``) is the fast default once available.
+FAST = MLPFieldConfig(name="fast", pos_freqs=8, dir_freqs=4, depth=4, width=64, skips=(2,),
+                      colour_width=32, density_activation="softplus", n_samples=64,
                       n_importance=0)
 
 

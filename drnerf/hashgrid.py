@@ -62,6 +62,14 @@ class HashGridConfig:
     n_samples: int = 128
     #: Samples the field evaluates per training step (rays per step adapt to keep this).
     target_samples: int = 1 << 16
+    #: Occupancy grid (drnerf.occupancy.OccupancyConfig): cells per axis, warm-up steps,
+    #: refresh interval, cells per refresh, EMA decay, early-termination transmittance.
+    grid_resolution: int = 128
+    grid_warmup: int = 32
+    grid_update_every: int = 16
+    grid_cells_per_update: int = 1 << 18
+    grid_decay: float = 0.95
+    min_transmittance: float = 1e-4
     #: Seed of the weight initialisation.
     seed: int = 0
 
@@ -213,9 +221,18 @@ class HashGridField:
         from drnerf.occupancy import OccupancyConfig, OccupancyEstimator
 
         cfg = self.config
-        return OccupancyEstimator(cfg.aabb_min, cfg.aabb_max,
-                                  OccupancyConfig(n_samples=cfg.n_samples),
+        return OccupancyEstimator(cfg.aabb_min, cfg.aabb_max, self.occupancy_config(),
                                   target_samples=cfg.target_samples)
+
+    def occupancy_config(self):
+        """The :class:`drnerf.occupancy.OccupancyConfig` given by this field's config."""
+        from drnerf.occupancy import OccupancyConfig
+
+        c = self.config
+        return OccupancyConfig(resolution=c.grid_resolution, n_samples=c.n_samples,
+                               warmup_steps=c.grid_warmup, update_every=c.grid_update_every,
+                               cells_per_update=c.grid_cells_per_update, decay=c.grid_decay,
+                               min_transmittance=c.min_transmittance)
 
     # ------------------------------------------------------------------ evaluation
     def normalized(self, points):

@@ -19,7 +19,8 @@ Formats (detected from the files present):
   Lens distortion (k1, k2, p1, p2 != 0) is not supported.
 - **drnerf EXR** (``colorspace='linear'``): a Blender-layout dataset written by
   ``drnerf dataset`` also has ``<file_path>.exr`` per view (linear RGBA, premultiplied alpha as
-  is the EXR convention); those are read and converted to straight alpha.
+  is the EXR convention); those are read and converted to straight alpha. Its optional
+  ``dataset.json`` (``"format": "drnerf-dataset/..."``) gives the scene box ``aabb``.
 
 Any transforms file may add ``near``, ``far`` and ``aabb`` (``[[xmin, ymin, zmin], [xmax,
 ymax, zmax]]``); nothing drnerf-specific is required. Bad input raises
@@ -278,6 +279,20 @@ def _blender_entries(root: Path, meta: dict, where: str, ext: str) -> list:
     return entries
 
 
+def _drnerf_aabb(root: Path):
+    """The scene box from drnerf's optional ``dataset.json`` (None if absent or not drnerf's)."""
+    path = root / "dataset.json"
+    if not path.is_file():
+        return None
+    try:
+        meta = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        return None
+    if not (isinstance(meta, dict) and str(meta.get("format", "")).startswith("drnerf-dataset")):
+        return None
+    return _bounds_from_meta({"aabb": meta.get("aabb")}, str(path))[2]
+
+
 def _load_blender(root: Path, split: str, downscale: int, colorspace: str) -> Dataset:
     path = root / f"transforms_{split}.json"
     if not path.is_file():
@@ -289,6 +304,8 @@ def _load_blender(root: Path, split: str, downscale: int, colorspace: str) -> Da
     entries = _blender_entries(root, meta, str(path), ext)
     images, Ks = _load_views(root, entries, downscale, str(path))
     near, far, aabb = _bounds_from_meta(meta, str(path))
+    if aabb is None:
+        aabb = _drnerf_aabb(root)
     if near is None and far is None and aabb is None:
         near, far = BLENDER_NEAR_FAR
     return Dataset(images, np.stack([e[2] for e in entries]), Ks, near, far, aabb, colorspace,

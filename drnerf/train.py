@@ -205,7 +205,11 @@ class Trainer:
         self.progress = progress
         self.last_ckpt_step = step if opt_state else None
         self._stop = None
-        self.history = _read_metrics(self.run_dir / "metrics.jsonl")
+        self.history = [h for h in _read_metrics(self.run_dir / "metrics.jsonl")
+                        if h.get("step", 0) <= self.step]
+        if opt_state:  # resumed: forget validations after the checkpoint
+            (self.run_dir / "metrics.jsonl").write_text(
+                "".join(json.dumps(h) + "\n" for h in self.history))
 
     # ------------------------------------------------------------------ one step
     def train_step(self) -> dict:
@@ -268,6 +272,7 @@ class Trainer:
                 "bg_name": self.config.bg, "colorspace": self.config.colorspace,
                 "data": str(self.data_path.resolve()), "downscale": self.config.downscale,
                 "train": dataclasses.asdict(self.config), "elapsed_s": self.elapsed,
+                "n_rays": self.n_rays,
                 "image_size": [self.train_ds.width, self.train_ds.height]}
 
     # ------------------------------------------------------------------ the loop
@@ -518,6 +523,8 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
         "scene": train_ds.scene_bounds().to_dict(), "validation": note})
     trainer = Trainer(config, run_dir, Path(data), train_ds, val_ds, note, field, estimator,
                       step, elapsed, opt_state, progress)
+    if ckpt is not None and ckpt.meta.get("n_rays"):
+        trainer.n_rays = int(ckpt.meta["n_rays"])        # estimators may adapt the batch size
     for m in msgs:
         trainer.log(m)
     return trainer

@@ -220,3 +220,46 @@ def test_bad_checkpoints_are_user_errors(tmp_path):
         load_field(tmp_path)
     from drnerf.cli import main
     assert main(["eval", str(tmp_path)]) == 2
+
+
+# ------------------------------------------------------------------ full images
+
+class SphereField:
+    """Analytic field: σ = 200 inside the sphere |x| < 0.8, 0 outside; colour (0.2, 0.5, 0.8)."""
+
+    config = None
+
+    def __call__(self, points, dirs):
+        inside = dr.squared_norm(points) < 0.64
+        sigma = dr.select(inside, 200.0, 0.0)
+        return sigma, dr.zeros(mi.Color3f, dr.width(points)) + mi.Color3f(0.2, 0.5, 0.8)
+
+
+def test_render_image_of_an_analytic_sphere():
+    from drnerf.camera import Intrinsics, rays_numpy, spherical_pose
+    from drnerf.render_image import SceneBounds, render_image
+
+    K = Intrinsics.from_camera_angle_x(0.9, 12, 10)
+    c2w = spherical_pose(40.0, 25.0, 3.0)
+    scene = SceneBounds(2.0, 6.0)
+    est = StratifiedEstimator(400)
+    out = render_image(SphereField(), c2w, K, scene, bg=(1.0, 1.0, 1.0), estimator=est)
+    small = render_image(SphereField(), c2w, K, scene, bg=(1.0, 1.0, 1.0), estimator=est,
+                         chunk_samples=400 * 7)             # 7 rays per chunk, ragged end
+    for k in out:
+        np.testing.assert_allclose(small[k], out[k], atol=1e-6)
+    i, j = np.meshgrid(np.arange(12) + 0.5, np.arange(10) + 0.5)
+    o, d = rays_numpy(c2w, K, i.ravel(), j.ravel())
+    b = np.sum(o * d, -1)
+    disc = b * b - (np.sum(o * o, -1) - 0.64)
+    chord = 2 * np.sqrt(np.maximum(disc, 0)).reshape(10, 12)
+    t_hit = (-b - np.sqrt(np.maximum(disc, 0))).reshape(10, 12)
+    solid, empty = chord > 0.1, disc.reshape(10, 12) < 0
+    assert solid.sum() > 20 and empty.sum() > 20
+    np.testing.assert_allclose(out["opacity"][solid], 1.0, atol=1e-3)
+    np.testing.assert_allclose(out["opacity"][empty], 0.0, atol=1e-7)
+    # expected depth: first bin (width 0.01) inside, plus the mean free path 1/200
+    np.testing.assert_allclose(out["depth"][solid], t_hit[solid] + 0.005, atol=0.012)
+    np.testing.assert_allclose(out["rgb"][solid], np.tile([0.2, 0.5, 0.8], (solid.sum(), 1)),
+                               atol=2e-3)
+    np.testing.assert_allclose(out["rgb"][empty], 1.0, atol=1e-6)   # white background

@@ -1,0 +1,201 @@
+"""Benchmark: drnerf's fast hash-grid field vs the ReLU-Fields peer, test PSNR against time.
+
+Both methods train from random rays of the same dataset on the CPU, for the same wall-clock
+budget (compilation included); test PSNR is measured at fixed training times on the test
+split (white background, pixel centres, clipped to [0, 1]), evaluation time excluded.
+
+    python scripts/bench_fast.py DATA [--max-time 300] [--methods drnerf,peer]
+
+DATA: a drnerf/Blender dataset, e.g. ``drnerf dataset scenes/lego.xml --out data/lego100
+--res 100 --train 100 --val 4 --test 10``. Prints a table (time to 25 dB, PSNR at each
+time), the 200x200 render time of the trained drnerf field and the peak resident memory;
+writes everything as JSON with ``--json FILE``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+DEFAULT_TIMES = (5, 10, 15, 20, 30, 45, 60, 90, 120, 180, 240, 300)
+
+
+def test_psnr(field, estimator, test_ds, gt) -> float:
+    """Mean PSNR over the test views (drnerf.train's protocol)."""
+    from drnerf.train import psnr_clipped, render_view
+
+    return float(np.mean([psnr_clipped(render_view(field, estimator, test_ds, i, (1, 1, 1))["rgb"],
+                                       gt[i]) for i in range(len(test_ds))]))
+
+
+def run_timed(step_fn, eval_fn, max_time: float, times, log) -> dict:
+    """Call ``step_fn()`` until ``max_time`` training seconds; ``eval_fn()`` at each time in
+    ``times`` (not counted). Returns {'curve': [(t, step, psnr)], 'steps', 'train_s'}."""
+    times = sorted(t for t in times if t <= max_time) or [max_time]
+    if times[-1] < max_time:
+        times.append(max_time)
+    curve, elapsed, steps = [], 0.0, 0
+    while times:
+        t0 = time.perf_counter()
+        step_fn()
+        elapsed += time.perf_counter() - t0
+        steps += 1
+        if elapsed >= times[0]:
+            while times and elapsed >= times[0]:
+                times.pop(0)
+            psnr = eval_fn()
+            curve.append((round(elapsed, 2), steps, round(psnr, 3)))
+            log(f"  {elapsed:7.1f} s  step {steps:6d}  test PSNR {psnr:6.2f} dB")
+    return {"curve": curve, "steps": steps, "train_s": elapsed}
+
+
+def bench_drnerf(data, args, test_ds, gt, log) -> dict:
+    from drnerf.train import TrainConfig, build_trainer
+
+    overrides = parse_overrides(args.set)
+    cfg = TrainConfig(field=args.field, iters=10 ** 9, max_time=args.max_time, val_every=0,
+                      ckpt_every=0, lr=args.lr, betas=(0.9, 0.99), seed=args.seed)
+    trainer = build_trainer(data, Path(args.run_dir) / "drnerf", cfg, progress=False)
+    if overrides:
+        from drnerf.field import make_field
+        from drnerf.render_image import make_estimator
+
+        import dataclasses
+        import drjit as dr
+
+        field = make_field(dataclasses.replace(trainer.field.config, **overrides))
+        trainer.field, trainer.estimator = field, make_estimator(field, trainer.scene)
+        trainer.opt = dr.opt.Adam(lr=cfg.learning_rate, params=field.params,
+                                  beta_1=0.9, beta_2=0.99)
+    result = run_timed(trainer.train_step,
+                       lambda: test_psnr(trainer.field, trainer.estimator, test_ds, gt),
+                       args.max_time, args.times, log)
+    trainer.field.load_params(trainer.opt)
+    result["render_200"] = render_time(trainer.field, trainer.estimator, test_ds, 200)
+    result["config"] = {"field": args.field, **{k: v for k, v in
+                        __import__("dataclasses").asdict(trainer.field.config).items()
+                        if k not in ("aabb_min", "aabb_max")}}
+    return result
+
+
+def bench_peer(data, args, train_ds, test_ds, gt, log) -> dict:
+    sys.path.insert(0, str(Path(__file__).parent))
+    from peer_relufields import PeerTrainer
+
+    aabb = train_ds.aabb if train_ds.aabb is not None else np.array([[-1.5] * 3, [1.5] * 3])
+    peer = PeerTrainer(train_ds, aabb, batch_rays=args.peer_rays, seed=args.seed)
+    result = run_timed(peer.train_step,
+                       lambda: test_psnr(peer.field, peer.estimator(), test_ds, gt),
+                       args.max_time, args.times, log)
+    result["render_200"] = render_time(peer.field, peer.estimator(), test_ds, 200)
+    return result
+
+
+def render_time(field, estimator, ds, size: int) -> dict:
+    """Seconds to render test view 0 at size x size: first call (compiles) and a repeat."""
+    from drnerf.render_image import render_image
+
+    K = ds.intrinsics[0].scaled(ds.width / size) if hasattr(ds.intrinsics[0], "scaled") else None
+    out = {}
+    for name in ("first_s", "warm_s"):
+        t0 = time.perf_counter()
+        render_image(field, ds.c2w[0], K, ds.scene_bounds(), estimator=estimator)
+        out[name] = round(time.perf_counter() - t0, 3)
+    return out
+
+
+def parse_overrides(items) -> dict:
+    """['log2_table_size=19', 'grid_decay=0.9'] → {'log2_table_size': 19, 'grid_decay': 0.9}."""
+    out = {}
+    for item in items:
+        key, _, value = item.partition("=")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
+def time_to(curve, psnr: float):
+    """First measured training time with test PSNR >= psnr (None if never)."""
+    return next((t for t, _, p in curve if p >= psnr), None)
+
+
+def psnr_at(curve, t: float):
+    """Test PSNR of the last measurement at or before training time t (None if none)."""
+    vals = [p for tt, _, p in curve if tt <= t + 1e-6]
+    return vals[-1] if vals else None
+
+
+def table(results: dict, times=(30, 60, 120, 300)) -> str:
+    head = ["method", "t(25 dB) s"] + [f"PSNR@{t}s" for t in times] + ["steps", "ms/step",
+                                                                       "render 200² s"]
+    rows = [head]
+    for name, r in results.items():
+        c = r["curve"]
+        t25 = time_to(c, 25.0)
+        rows.append([name, "-" if t25 is None else f"{t25:.1f}"] +
+                    ["-" if psnr_at(c, t) is None else f"{psnr_at(c, t):.2f}" for t in times] +
+                    [str(r["steps"]), f"{1000 * r['train_s'] / max(r['steps'], 1):.0f}",
+                     f"{r['render_200']['warm_s']:.2f} ({r['render_200']['first_s']:.2f} first)"])
+    widths = [max(len(row[i]) for row in rows) for i in range(len(head))]
+    return "\n".join("  ".join(v.ljust(w) for v, w in zip(row, widths)) for row in rows)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("data", help="dataset folder (train and test splits)")
+    p.add_argument("--max-time", type=float, default=300.0,
+                   help="training seconds per method, compilation included (default 300)")
+    p.add_argument("--methods", default="drnerf,peer", help="comma list: drnerf, peer")
+    p.add_argument("--times", default=",".join(map(str, DEFAULT_TIMES)),
+                   help="training times (s) at which test PSNR is measured")
+    p.add_argument("--field", default="hashgrid", help="drnerf field config (default hashgrid)")
+    p.add_argument("--lr", type=float, default=None, help="drnerf learning rate (default: field's)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a field config entry, e.g. --set log2_table_size=19 "
+                        "(repeatable)")
+    p.add_argument("--peer-rays", type=int, default=2048, help="peer rays per step (default 2048)")
+    p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    p.add_argument("--run-dir", default="runs/bench_fast", help="scratch run folder")
+    p.add_argument("--json", default=None, metavar="FILE", help="also write results as JSON")
+    args = p.parse_args(argv)
+    args.times = [float(t) for t in args.times.split(",") if t]
+
+    import drnerf  # noqa: F401
+    from drnerf.backend import set_variant
+
+    set_variant()
+    from drnerf.loaders import load_dataset
+
+    train_ds = load_dataset(args.data, "train")
+    test_ds = load_dataset(args.data, "test")
+    gt = np.clip(test_ds.composited((1.0, 1.0, 1.0)), 0, 1)
+    print(f"data: {len(train_ds)} train / {len(test_ds)} test views, "
+          f"{train_ds.width}x{train_ds.height}; budget {args.max_time:.0f} s per method")
+    results = {}
+    for method in [m.strip() for m in args.methods.split(",") if m.strip()]:
+        print(f"{method}:")
+        if method == "drnerf":
+            results[method] = bench_drnerf(args.data, args, test_ds, gt, print)
+        elif method == "peer":
+            results[method] = bench_peer(args.data, args, train_ds, test_ds, gt, print)
+        else:
+            p.error(f"unknown method {method!r}")
+    rss_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
+    print()
+    print(table(results))
+    print(f"peak resident memory of this process: {rss_gb:.2f} GB")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"results": results, "peak_rss_gb": rss_gb,
+                                               "args": vars(args)}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

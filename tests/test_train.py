@@ -1,0 +1,209 @@
+"""Training (drnerf.train), `drnerf train` / `drnerf eval`, on tiny analytic datasets.
+
+The dataset: an opaque sphere (radius 0.8 at the origin) whose colour is a smooth function of
+the surface normal, rendered exactly in float64 numpy (ray-sphere intersection) from cameras on
+a sphere of radius 3 (Blender layout, near/far 2/6), 16x16 pixels.
+"""
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import pytest
+
+from drnerf.camera import Intrinsics, rays_numpy, spherical_pose
+from drnerf.cli import main
+from drnerf.field import MLPField, MLPFieldConfig, register_field
+from drnerf.io import write_png
+from drnerf.train import TrainConfig, TrainingDiverged, build_trainer, lr_at
+
+#: A small MLP that trains in seconds; registered as field config 'tiny' for these tests.
+TINY = MLPFieldConfig(name="tiny", pos_freqs=4, dir_freqs=2, depth=3, width=32, skips=(2,),
+                      colour_width=16, density_activation="softplus", n_samples=32,
+                      n_importance=0)
+register_field("tiny", MLPField, TINY, MLPFieldConfig.from_dict)
+TINY_HIER = MLPFieldConfig(name="tiny_hier", pos_freqs=3, dir_freqs=1, depth=2, width=16,
+                           skips=(1,), colour_width=8, n_samples=8, n_importance=8)
+register_field("tiny_hier", MLPField, TINY_HIER, MLPFieldConfig.from_dict)
+
+
+def sphere_image(c2w, K, radius=0.8):
+    """Exact RGBA render [H, W, 4] of the analytic sphere (alpha 1 on it, 0 elsewhere)."""
+    i, j = np.meshgrid(np.arange(K.width) + 0.5, np.arange(K.height) + 0.5)
+    o, d = rays_numpy(c2w, K, i.ravel(), j.ravel())
+    b = np.sum(o * d, -1)
+    disc = b * b - (np.sum(o * o, -1) - radius ** 2)
+    hit = disc > 0
+    p = o + (-b - np.sqrt(np.maximum(disc, 0)))[:, None] * d
+    n = p / radius
+    rgb = np.clip(0.5 + 0.45 * np.stack([np.sin(3 * n[:, 0]), n[:, 1], np.cos(2 * n[:, 2])], -1),
+                  0, 1)
+    return np.concatenate([rgb * hit[:, None], hit[:, None]], -1).reshape(K.height, K.width, 4)
+
+
+def write_sphere_dataset(root, n_train=16, n_test=2, size=16, angle=0.7):
+    for split, n, offset in (("train", n_train, 0.0), ("test", n_test, 17.0)):
+        (root / split).mkdir(parents=True, exist_ok=True)
+        frames = []
+        for k in range(n):
+            c2w = spherical_pose(offset + 360.0 * k / n, 20.0 + 25.0 * math.sin(1.3 * k), 3.0)
+            K = Intrinsics.from_camera_angle_x(angle, size, size)
+            write_png(root / split / f"r_{k}.png", sphere_image(c2w, K))
+            frames.append({"file_path": f"./{split}/r_{k}", "transform_matrix": c2w.tolist()})
+        (root / f"transforms_{split}.json").write_text(
+            json.dumps({"camera_angle_x": angle, "frames": frames}))
+    return root
+
+
+@pytest.fixture(scope="module")
+def sphere(tmp_path_factory):
+    return write_sphere_dataset(tmp_path_factory.mktemp("sphere"))
+
+
+def test_lr_schedule_is_exponential():
+    cfg = TrainConfig(field="tiny", iters=100, lr=1e-3, lr_final=0.1)
+    assert lr_at(cfg, 0, 0.0) == pytest.approx(1e-3)
+    assert lr_at(cfg, 50, 0.0) == pytest.approx(1e-3 * 10 ** -0.5)
+    assert lr_at(cfg, 100, 0.0) == pytest.approx(1e-4)
+    timed = TrainConfig(field="tiny", iters=10 ** 9, lr=1e-3, lr_final=0.1, max_time=10.0)
+    assert lr_at(timed, 3, 5.0) == pytest.approx(1e-3 * 10 ** -0.5)
+
+
+def test_training_reaches_psnr_on_held_out_views(sphere, tmp_path):
+    """250 steps of the tiny field reach > 21.5 dB on the two held-out test views.
+
+    Chosen by experiment (seed 0, 16x16): the correct trainer gives ~23.4 dB; the best constant
+    colour gives 11.2 dB; a trainer whose rays come from the wrong camera (pixel of image c,
+    ray of camera c+1) reaches only 19.5 dB.
+    """
+    cfg = TrainConfig(field="tiny", iters=250, batch_rays=256, lr=1e-2, val_every=0,
+                      ckpt_every=0)
+    trainer = build_trainer(sphere, tmp_path / "run", cfg, progress=False)
+    result = trainer.run()
+    assert result["status"] == "done" and result["step"] == 250
+    assert result["val_psnr"] > 21.5
+    lines = (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
+    assert json.loads(lines[-1])["val_psnr"] == pytest.approx(result["val_psnr"])
+    assert (tmp_path / "run" / "psnr.png").stat().st_size > 0
+    assert "no val split: validating on test views" in (tmp_path / "run" / "train.log").read_text()
+    # drnerf eval renders every test view from the checkpoint: same PSNR as the validation
+    assert main(["eval", str(tmp_path / "run")]) == 0
+    ev = json.loads((tmp_path / "run" / "eval_test.json").read_text())
+    assert ev["psnr"] == pytest.approx(result["val_psnr"], abs=1e-3)
+    assert len(ev["per_view"]) == 2 and 0 < ev["ssim"] <= 1
+
+
+def _params(trainer):
+    return {k: np.asarray(v.numpy()) for k, v in trainer.field.params.items()}
+
+
+@pytest.mark.parametrize("field, bg", [("tiny", "random"), ("tiny_hier", "white")])
+def test_resume_gives_the_uninterrupted_result(sphere, tmp_path, field, bg):
+    cfg = TrainConfig(field=field, iters=8, batch_rays=64, lr=5e-3, bg=bg, val_every=0,
+                      ckpt_every=0, seed=7)
+    full = build_trainer(sphere, tmp_path / "full", cfg, progress=False)
+    assert full.run()["status"] == "done"
+    half = build_trainer(sphere, tmp_path / "half", cfg, progress=False)
+    assert half.run(max_steps=4)["status"] == "paused"
+    resumed = build_trainer(sphere, tmp_path / "half", resume=True, progress=False)
+    assert resumed.step == 4
+    assert resumed.run()["step"] == 8
+    a, b = _params(full), _params(resumed)
+    start = MLPField(dataclass_for(field)).state_arrays()
+    for k in a:
+        np.testing.assert_allclose(b[k], a[k], rtol=1e-5, atol=1e-6)
+        assert not np.allclose(a[k], start[k])      # it did train
+
+
+def dataclass_for(name):
+    return {"tiny": TINY, "tiny_hier": TINY_HIER}[name]
+
+
+def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(sphere, tmp_path):
+    cfg = TrainConfig(field="tiny", iters=50, batch_rays=64, val_every=0, ckpt_every=2)
+    trainer = build_trainer(sphere, tmp_path / "run", cfg, progress=False)
+    trainer.run(max_steps=4)
+    good = dict(np.load(tmp_path / "run" / "checkpoint.npz"))
+    trainer.opt["fine.rgb.b"] = mi.TensorXf(np.full(3, np.nan, np.float32))
+    with pytest.raises(TrainingDiverged, match="NaN/inf at step 4.*step 4"):
+        trainer.run()
+    meta = json.loads((tmp_path / "run" / "checkpoint.json").read_text())
+    assert meta["step"] == 4
+    after = np.load(tmp_path / "run" / "checkpoint.npz")
+    for k in good:
+        np.testing.assert_array_equal(after[k], good[k])
+    assert "diverged" in (tmp_path / "run" / "train.log").read_text()
+
+
+def test_cli_train_sigterm_writes_a_checkpoint_then_resumes(sphere, tmp_path):
+    run = tmp_path / "run"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    cmd = [sys.executable, "-m", "drnerf", "train", str(sphere), "--out", str(run),
+           "--config", "fast", "--iters", "100000", "--batch-rays", "32", "--val-every", "0",
+           "--ckpt-every", "0", "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=env)
+    try:
+        for line in proc.stdout:
+            if line.startswith("training fast from step 0"):
+                break
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGTERM)
+        rest = proc.communicate(timeout=60)[0]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143, rest
+    assert "stopped by SIGTERM" in rest
+    step = json.loads((run / "checkpoint.json").read_text())["step"]
+    assert main(["train", str(sphere), "--out", str(run), "--resume", "--iters", str(step + 2),
+                 "--no-progress"]) == 0
+    assert json.loads((run / "checkpoint.json").read_text())["step"] == step + 2
+    config = json.loads((run / "config.json").read_text())
+    assert config["train"]["batch_rays"] == 32 and config["field"]["name"] == "fast"
+    # a second plain run into the same folder is refused; --resume cannot change the model
+    assert main(["train", str(sphere), "--out", str(run)]) == 2
+    assert main(["train", str(sphere), "--out", str(run), "--resume", "--lr", "1"]) == 2
+
+
+def test_random_background_composites_the_target(sphere):
+    from drnerf.loaders import load_dataset
+    from drnerf.train import RayBatcher
+
+    ds = load_dataset(sphere, "train")
+    batcher = RayBatcher(ds)
+    o, d, target, b = batcher.sample(key=5, n_rays=4096, bg="random")
+    t, bb = np.asarray(target.numpy()).T, np.asarray(b.numpy()).T
+    assert 0.45 < bb.mean() < 0.55 and bb.std() > 0.25          # uniform in [0, 1]
+    # rays that miss the sphere (|o x d| > r) see exactly the background
+    on, dn = np.asarray(o.numpy()).T, np.asarray(d.numpy()).T
+    miss = np.linalg.norm(np.cross(on, dn), axis=1) > 0.85
+    assert miss.sum() > 500
+    np.testing.assert_allclose(t[miss], bb[miss], atol=1e-6)
+    assert dr.width(o) == 4096
+
+
+def test_steady_state_steps_compile_nothing(sphere, tmp_path):
+    """Seeds, learning rates and Adam's step count enter kernels as opaque values."""
+    cfg = TrainConfig(field="tiny_hier", iters=20, batch_rays=32, bg="random", val_every=0,
+                      ckpt_every=0)
+    trainer = build_trainer(sphere, tmp_path / "run", cfg, progress=False)
+    for _ in range(3):
+        trainer.train_step()
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        dr.kernel_history()
+        for _ in range(2):
+            trainer.train_step()
+        history = dr.kernel_history()
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    jit = [k for k in history if k["type"] == dr.KernelType.JIT]
+    assert len(jit) > 10
+    assert [k["hash"] for k in jit if not k["cache_hit"]] == []

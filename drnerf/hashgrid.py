@@ -164,6 +164,7 @@ class HashGridField:
         self.colour_net = _mlp(config.geo_features + n_sh, config.colour_hidden,
                                config.colour_layers, 3).alloc(mi.TensorXf, rng=rng)
         self._table = mi.TensorXf(self.encoding.data)
+        self._packed = None          # CoopVec copies of the MLPs for inference (lazily made)
         self._aabb = (mi.ScalarPoint3f(config.aabb_min), mi.ScalarPoint3f(config.aabb_max))
         ensure_expand_threshold(self.n_table_params)
 
@@ -185,6 +186,7 @@ class HashGridField:
         """Take the values of every key of :attr:`params` from ``params`` (a dict or an
         optimizer); keys missing there are left unchanged, unknown keys are ignored."""
         import mitsuba as mi
+        self._packed = None
         if TABLE_KEY in params:
             self._table = params[TABLE_KEY]
             self.encoding.data = self._table.array
@@ -244,34 +246,76 @@ class HashGridField:
         inside = dr.all((x >= 0) & (x <= 1))
         return dr.clip(x, 0.0, 1.0), inside
 
+    def _inference(self) -> bool:
+        """True when no gradient can flow (e.g. inside ``dr.suspend_grad()``): then the MLPs
+        run as cooperative vectors, ~2.5x faster than tensor mode for primal-only passes
+        (occupancy refresh, early-termination pass, rendering)."""
+        import drjit as dr
+        return not (dr.grad_enabled(self._table)
+                    or any(dr.grad_enabled(v) for v in self.density_net.values())
+                    or any(dr.grad_enabled(v) for v in self.colour_net.values()))
+
+    def _packed_nets(self):
+        import drjit as dr
+        from drjit import nn
+        if self._packed is None:
+            # pack detached copies (packing AD-attached weights crashes Dr.Jit 1.5)
+            self._packed = (nn.pack(dr.detach(self.density_net), layout="inference"),
+                            nn.pack(dr.detach(self.colour_net), layout="inference"))
+        return self._packed
+
+    def _features(self, points):
+        """Hash features (list of L*F mi.Float[N]) and the inside mask mi.Bool[N]."""
+        x, inside = self.normalized(points)
+        return list(self.encoding([x.x, x.y, x.z])), inside
+
     def geometry(self, points):
         """Density-MLP output g: TensorXf[geo_features, N] and the inside mask mi.Bool[N]."""
         import mitsuba as mi
-        x, inside = self.normalized(points)
-        h = mi.TensorXf(self.encoding([x.x, x.y, x.z]))
-        return self.density_net(h), inside
+        h, inside = self._features(points)
+        return self.density_net(mi.TensorXf(mi.ArrayXf(h))), inside
 
-    def _sigma(self, g, inside):
+    def _sigma(self, g0, inside):
         import drjit as dr
         import mitsuba as mi
-        return dr.select(inside, trunc_exp(g[0].array, self.config.sigma_clip), mi.Float(0.0))
+        return dr.select(inside, trunc_exp(g0, self.config.sigma_clip), mi.Float(0.0))
+
+    def _sh(self, dirs, n):
+        import drjit as dr
+        import mitsuba as mi
+        if dr.width(dirs) != n:
+            dirs = dr.zeros(mi.Vector3f, n) + dirs
+        return dr.sh_eval(dirs, self.config.sh_degree - 1)
 
     def density(self, points):
         """σ(p): mi.Float[N] for points mi.Point3f[N] (0 outside the box)."""
+        import mitsuba as mi
+        from drjit import nn
+        if self._inference():
+            h, inside = self._features(points)
+            g = self._packed_nets()[0](nn.CoopVec(h))
+            return self._sigma(mi.Float(list(g)[0]), inside)
         g, inside = self.geometry(points)
-        return self._sigma(g, inside)
+        return self._sigma(g[0].array, inside)
 
     def __call__(self, points, dirs):
         """(σ mi.Float[N], rgb mi.Color3f[N]) at points mi.Point3f[N], unit dirs mi.Vector3f[N]."""
         import drjit as dr
         import mitsuba as mi
+        from drjit import nn
+        n = dr.width(points)
+        if self._inference():
+            dens, col = self._packed_nets()
+            h, inside = self._features(points)
+            g = list(dens(nn.CoopVec(h)))
+            c = list(col(nn.CoopVec(g + list(self._sh(dirs, n)))))
+            rgb = mi.Color3f(*[sigmoid(mi.Float(v)) for v in c])
+            return self._sigma(mi.Float(g[0]), inside), rgb
         g, inside = self.geometry(points)
-        if dr.width(dirs) != dr.width(points):
-            dirs = dr.zeros(mi.Vector3f, dr.width(points)) + dirs
-        sh = mi.TensorXf(mi.ArrayXf(dr.sh_eval(dirs, self.config.sh_degree - 1)))
+        sh = mi.TensorXf(mi.ArrayXf(self._sh(dirs, n)))
         c = sigmoid(self.colour_net(dr.concat([g, sh], axis=0)))
         rgb = mi.Color3f(c[0].array, c[1].array, c[2].array)
-        return self._sigma(g, inside), rgb
+        return self._sigma(g[0].array, inside), rgb
 
 
 def ensure_expand_threshold(n_entries: int) -> None:

@@ -35,7 +35,8 @@ passes run in one piece). An in-memory field (any object following the Field pro
 attached with :meth:`NeRFIntegratorMixin.set_field` or :func:`nerf_integrator`.
 
 AOVs: ``depth`` is the expected distance of the surface from the camera centre,
-sum_k w_k t_k / sum_k w_k (about 0 where nothing is hit); ``opacity`` is sum_k w_k. The
+sum_k w_k t_k / sum_k w_k (0 where the opacity is below 1e-4, as in ``drnerf render``'s EXR
+Z channel); ``opacity`` is sum_k w_k. The
 film's own alpha (rgba films) is binary: 1 where the ray crosses the scene bounds.
 
 Derivatives: the field's parameters appear in ``mi.traverse(scene)`` as
@@ -59,6 +60,12 @@ _BG_NAMES = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0), "none": None}
 #: Scene box and samples per ray for a field that comes with neither metadata nor a config.
 DEFAULT_AABB = ((-1.5, -1.5, -1.5), (1.5, 1.5, 1.5))
 DEFAULT_SAMPLES = 128
+#: Below this opacity a pixel has no depth (reported as 0).
+MIN_OPACITY = 1e-4
+#: Samples evaluated at a time in primal renders. Measured on the demo's hash-grid run (2
+#: loaded cores): a 200x200 frame took 3.3-4.2 s at 2^18, 2.8-2.9 s at 2^21; an 800x800 frame
+#: peaked at 0.56 GB resident memory at 2^18 and 0.50 GB at 2^21 (2.4 GB at 2^22).
+DEFAULT_CHUNK_SAMPLES = 1 << 21
 
 
 # ----------------------------------------------------------------------------------- settings
@@ -79,7 +86,7 @@ class RenderSetup:
     bounds: object
     estimator: object
     bg: tuple | None = (1.0, 1.0, 1.0)
-    chunk_samples: int = 1 << 18
+    chunk_samples: int = DEFAULT_CHUNK_SAMPLES
 
     def __post_init__(self):
         if self.bg is not None and len(self.bg) != 3:
@@ -173,7 +180,7 @@ def setup_from_meta(field, meta: dict | None = None, *, n_samples: int | None = 
         estimator = with_n_samples(estimator, n_samples)
     if isinstance(bg, str) and bg == "meta":
         bg = parse_bg(meta.get("bg", "white"))
-    return RenderSetup(bounds, estimator, bg, chunk_samples or (1 << 18))
+    return RenderSetup(bounds, estimator, bg, chunk_samples or DEFAULT_CHUNK_SAMPLES)
 
 
 # ----------------------------------------------------------------------------------- the integral
@@ -186,7 +193,7 @@ def integrate_rays(field, o, d, setup: RenderSetup) -> dict:
     ``drnerf render`` and evaluation.
     o: mi.Point3f[R], d: mi.Vector3f[R] (unit, world space). Returns a dict with rgb
     (mi.Color3f[R], composited over setup.bg), depth (mi.Float[R], the expected distance
-    of the surface from o: sum_k w_k t_k / sum_k w_k, ~0 where nothing is hit), opacity
+    of the surface from o: sum_k w_k t_k / sum_k w_k, 0 where opacity < 1e-4), opacity
     (mi.Float[R], sum_k w_k) and hit (mi.Bool[R], the ray has a non-empty sampling interval).
     Differentiable w.r.t. the field's parameters and o, d.
     """
@@ -194,7 +201,8 @@ def integrate_rays(field, o, d, setup: RenderSetup) -> dict:
 
     near, far = near_far(o, d, setup.bounds)
     out = setup.estimator.render(field, o, d, near, far, bg_color(setup.bg), None)
-    depth = out["depth"] / dr.maximum(out["opacity"], 1e-10)
+    a = out["opacity"]
+    depth = dr.select(a > MIN_OPACITY, out["depth"] / dr.maximum(a, MIN_OPACITY), 0.0)
     return {"rgb": out["rgb"], "depth": depth, "opacity": out["opacity"], "hit": far > near}
 
 

@@ -29,7 +29,6 @@ ymax, zmax]]``); nothing drnerf-specific is required. Bad input raises
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 

@@ -61,12 +61,22 @@ def uniform(key: int, n: int, stream: int):
     Lane i draws from a PCG32 seeded by TEA(key', i) with key' = hash(key, stream) (Mitsuba's
     independent-sampler seeding). The key is an opaque kernel input: new keys reuse kernels.
     """
+    return _pcg(key, n, stream).next_float32()
+
+
+def uniform_index(key: int, n: int, stream: int, bound: int):
+    """``mi.UInt32[n]`` uniform in {0, ..., bound - 1} for ``(key, stream)`` (exact for any
+    bound < 2^32, unlike ``floor(u * bound)`` with a float32 u)."""
+    return _pcg(key, n, stream).next_uint32_bounded(int(bound))
+
+
+def _pcg(key: int, n: int, stream: int):
     import drjit as dr
     import mitsuba as mi
 
     k = _splitmix64((int(key) << 16) ^ int(stream)) & 0xFFFFFFFF
     v0, v1 = mi.sample_tea_32(dr.opaque(mi.UInt32, k), dr.arange(mi.UInt32, n))
-    return mi.PCG32(n, mi.UInt64(v0), mi.UInt64(v1)).next_float32()
+    return mi.PCG32(n, mi.UInt64(v0), mi.UInt64(v1))
 
 
 # --------------------------------------------------------------------------------------------

@@ -2,7 +2,7 @@
 
 One optimizer step (every quantity a Dr.Jit array, one kernel set reused every step):
 
-1. draw R pixels uniformly over *all* training images: flat index q = floor(u n H W),
+1. draw R pixels uniformly over *all* training images: flat index q in [0, n H W),
    image q // (H W), pixel (q mod W + 1/2, (q // W) mod H + 1/2);
 2. rays through them (:func:`drnerf.camera.rays_for_pixels`), ground truth gathered from one
    flat array of every training pixel; background b per ray (white, black, or uniform random;
@@ -146,10 +146,9 @@ class RayBatcher:
         import mitsuba as mi
 
         from drnerf.camera import rays_for_pixels
-        from drnerf.render_image import uniform
+        from drnerf.render_image import uniform, uniform_index
 
-        total = self.n * self.H * self.W
-        q = dr.minimum(mi.UInt32(uniform(key, n_rays, 10) * total), total - 1)
+        q = uniform_index(key, n_rays, 10, self.n * self.H * self.W)
         cam = q // (self.H * self.W)
         pix = q - cam * (self.H * self.W)
         px = mi.Float(pix % self.W) + 0.5
@@ -555,13 +554,19 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print) -> dict:
     ds = load_dataset(data, split, downscale=int(meta.get("downscale", 1)),
                       colorspace=meta.get("colorspace", "srgb"))
     gt = np.clip(ds.composited(bg), 0.0, 1.0)
+    with_ssim = min(ds.height, ds.width) >= 11      # SSIM's 11x11 Gaussian window
+    if not with_ssim:
+        log(f"images are {ds.width}x{ds.height}: too small for SSIM (11x11 window), "
+            "reporting PSNR only")
     rows = []
     for i in range(len(ds)):
         img = np.clip(render_view(ckpt.field, ckpt.estimator, ds, i, bg)["rgb"], 0.0, 1.0)
         rows.append({"view": ds.names[i] if ds.names else str(i),
-                     "psnr": psnr_clipped(img, gt[i]), "ssim": float(ssim(img, gt[i]))})
+                     "psnr": psnr_clipped(img, gt[i]),
+                     "ssim": float(ssim(img, gt[i])) if with_ssim else None})
     result = {"psnr": float(np.mean([r["psnr"] for r in rows])),
-              "ssim": float(np.mean([r["ssim"] for r in rows])), "per_view": rows,
+              "ssim": float(np.mean([r["ssim"] for r in rows])) if with_ssim else None,
+              "per_view": rows,
               "split": split, "step": int(meta["step"]), "data": str(Path(data).resolve()),
               "bg": list(bg), "n_views": len(rows)}
     write_json(run_dir / f"eval_{split}.json", result)
@@ -572,6 +577,7 @@ def format_eval_table(result: dict) -> str:
     """The per-view table printed by ``drnerf eval``."""
     width = max([len(r["view"]) for r in result["per_view"]] + [4])
     lines = [f"{'view':<{width}}  {'PSNR':>7}  {'SSIM':>6}"]
-    lines += [f"{r['view']:<{width}}  {r['psnr']:7.2f}  {r['ssim']:6.4f}" for r in result["per_view"]]
-    lines.append(f"{'mean':<{width}}  {result['psnr']:7.2f}  {result['ssim']:6.4f}")
+    fmt = lambda v: f"{v:6.4f}" if v is not None else f"{'n/a':>6}"
+    lines += [f"{r['view']:<{width}}  {r['psnr']:7.2f}  {fmt(r['ssim'])}" for r in result["per_view"]]
+    lines.append(f"{'mean':<{width}}  {result['psnr']:7.2f}  {fmt(result['ssim'])}")
     return "\n".join(lines)

@@ -6,10 +6,15 @@ the run's own ray estimator (the one used in training and evaluation, occupancy 
 included) and deterministic samples. The field is rendered once *without* a background
 (premultiplied colour C = sum_k w_k c_k, opacity a = sum_k w_k); the outputs follow from it:
 
-    <name>.png          sRGB, composited over the background: C + (1 - a) bg
+    <name>.png          sRGB, composited over the background: C + (1 - a) bg (no background:
+                        RGBA with straight alpha C / a)
     <name>.exr          linear RGBA (premultiplied, the EXR convention) + Z (depth)
-    <name>_depth.png    depth colour-mapped (turbo, near = dark), composited over white by a
-    <name>_opacity.png  a as 8-bit grey
+    depth/<name>.png    depth colour-mapped (turbo, near = dark), composited over white by a
+    opacity/<name>.png  a as 8-bit grey
+
+Split views are named like the dataset's files (``r_0``), so ``drnerf compare DATA/test OUT``
+pairs each render with its ground truth (the EXRs share the channel names R, G, B, A, Z and
+conventions of ``drnerf dataset``'s); orbit frames are ``orbit_000``, ``orbit_001``, ...
 
 Depth is the expected distance of the surface from the camera centre along the unit ray,
 z = sum_k w_k t_k / a (0 where a < 1e-4). Colour spaces: a run trained on sRGB PNGs predicts
@@ -26,12 +31,12 @@ from pathlib import Path
 import numpy as np
 
 from drnerf.errors import UserError
+from drnerf.integrator import MIN_OPACITY as _MIN_OPACITY
 
 #: Blender's default horizontal field of view (radians), for orbits of runs without a dataset.
 DEFAULT_ANGLE_X = 0.6911112070083618
 DEFAULT_SIZE = (200, 200)
 VIDEO_SUFFIXES = (".mp4", ".gif")
-_MIN_OPACITY = 1e-4
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,8 +72,12 @@ def resize_intrinsics(K, width: int | None = None, height: int | None = None):
 
 
 def split_views(dataset, width: int | None = None, height: int | None = None) -> list:
-    """The cameras of a loaded :class:`drnerf.loaders.Dataset` split, named ``<split>_<i:03d>``."""
-    return [View(f"{dataset.split}_{i:03d}", np.asarray(dataset.c2w[i], np.float64),
+    """The cameras of a loaded :class:`drnerf.loaders.Dataset` split, named after the image
+    files (``test/r_0.png`` -> ``r_0``; ``<split>_<i:03d>`` when the names are unknown)."""
+    names = [Path(n).stem for n in dataset.names] if len(dataset.names) == len(dataset) else []
+    if len(set(names)) != len(dataset):
+        names = [f"{dataset.split}_{i:03d}" for i in range(len(dataset))]
+    return [View(names[i], np.asarray(dataset.c2w[i], np.float64),
                  resize_intrinsics(dataset.intrinsics[i], width, height))
             for i in range(len(dataset))]
 
@@ -151,6 +160,14 @@ def display_rgb(rgb: np.ndarray, opacity: np.ndarray, bg, colorspace: str) -> np
     return np.clip(img, 0.0, 1.0)
 
 
+def display_rgba(rgb: np.ndarray, opacity: np.ndarray, colorspace: str) -> np.ndarray:
+    """sRGB straight-alpha RGBA [H, W, 4] in [0, 1] (the PNG when there is no background)."""
+    a = opacity[..., None]
+    straight = np.where(a > _MIN_OPACITY, rgb / np.maximum(a, _MIN_OPACITY), 0.0)
+    rgb_out = display_rgb(straight.astype(np.float32), np.ones_like(opacity), None, colorspace)
+    return np.concatenate([rgb_out, np.clip(a, 0.0, 1.0)], axis=-1)
+
+
 def depth_colormap(depth: np.ndarray, opacity: np.ndarray, lo: float | None = None,
                    hi: float | None = None) -> np.ndarray:
     """Depth [H, W] as turbo colours [H, W, 3] in [0, 1], composited over white by opacity.
@@ -182,8 +199,10 @@ def write_view(out_dir: Path, name: str, result: dict, bg, colorspace: str) -> d
     rgb, a, z = result["rgb"], result["opacity"], result["depth"]
     lin = linear_premultiplied(rgb, a, colorspace)
     paths = {"png": out_dir / f"{name}.png", "exr": out_dir / f"{name}.exr",
-             "depth": out_dir / f"{name}_depth.png", "opacity": out_dir / f"{name}_opacity.png"}
-    write_png(paths["png"], display_rgb(rgb, a, bg, colorspace))
+             "depth": out_dir / "depth" / f"{name}.png",
+             "opacity": out_dir / "opacity" / f"{name}.png"}
+    write_png(paths["png"], display_rgb(rgb, a, bg, colorspace) if bg is not None
+              else display_rgba(rgb, a, colorspace))
     write_exr(paths["exr"], {"R": lin[..., 0], "G": lin[..., 1], "B": lin[..., 2], "A": a, "Z": z},
               half=False)
     write_png(paths["depth"], depth_colormap(z, a))
@@ -251,9 +270,10 @@ def render_views(field, setup, views: list, out_dir, colorspace: str = "srgb",
     Returns ``{'views': [{name: paths}], 'video': path | None, 'seconds_per_view': float}``.
     """
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     if video is not None:
         video = check_video_path(video)
+    for sub in ("depth", "opacity"):
+        (out_dir / sub).mkdir(parents=True, exist_ok=True)
     frames, written, t0 = [], [], time.perf_counter()
     for i, view in enumerate(views):
         result = render_view(field, view, setup)

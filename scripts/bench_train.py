@@ -11,7 +11,7 @@ Then the time to render a full 200x200 frame (chunked, deterministic) of a class
 field (untrained weights: the cost does not depend on them for these fields).
 
     python scripts/bench_train.py                      # 1024 rays (the paper's batch), 5 steps
-    python scripts/bench_train.py --rays 128 --steps 2 --size 100    # short version
+    python scripts/bench_train.py --rays 128 --steps 3 --render-fields fast   # short version
 
 PyTorch is only needed here (pip install torch==2.13.0, CPU).
 """
@@ -200,7 +200,7 @@ def bench_render(args) -> dict:
     c2w = spherical_pose(30.0, 30.0, 4.0)
     scene = SceneBounds(2.0, 6.0)
     out = {}
-    for name in ("fast", "classic"):
+    for name in args.render_fields.split(","):
         field = make_field(name)
         first, _ = time_call(lambda: render_image(field, c2w, K, scene))
         again, img = time_call(lambda: render_image(field, c2w, K, scene))
@@ -216,6 +216,8 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=5, help="timed steps per framework")
     p.add_argument("--size", type=int, default=200, help="render size (default 200)")
     p.add_argument("--threads", type=int, default=2, help="threads for both frameworks")
+    p.add_argument("--render-fields", default="fast,classic",
+                   help="field configs to time a full-frame render of (comma separated)")
     p.add_argument("--skip-render", action="store_true")
     p.add_argument("--json", help="also write the results here")
     args = p.parse_args()

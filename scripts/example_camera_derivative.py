@@ -3,8 +3,8 @@
     python scripts/example_camera_derivative.py [RUN] [--out DIR] [--res 128]
 
 RUN is a drnerf run folder (``drnerf train`` / ``drnerf demo``, e.g. runs/demo/run). Without
-it, a tiny NeRF is trained first on a small dataset of ``scenes/analytic.xml`` (about a
-minute). Writes into DIR (default ``runs/camera_derivative``):
+it, a tiny NeRF is trained first on a small dataset of ``scenes/analytic.xml`` (``--train-time``
+seconds, default 60; a short run gives a blurry field, the derivative is still exact). Writes into DIR (default ``runs/camera_derivative``):
 
     render.png       the image mi.render makes with the ``nerf`` integrator (sRGB over the bg)
     dI_dx.exr        dI/dx: R, G, B, depth and opacity derivatives (float32, per world unit)
@@ -41,6 +41,8 @@ def parse_args(argv=None):
     p.add_argument("--elevation", type=float, default=25.0, help="camera elevation in degrees")
     p.add_argument("--radius", type=float, default=None,
                    help="camera distance from the scene centre (default: the dataset's)")
+    p.add_argument("--train-time", type=float, default=60.0,
+                   help="seconds of training for the tiny run made when RUN is not given")
     p.add_argument("--eps", type=float, default=1e-3,
                    help="finite-difference step for the check (world units, default 1e-3; a "
                         "trained NeRF's surfaces are sharp, so larger steps leave the linear "
@@ -48,8 +50,8 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
-def train_tiny_run(out: Path) -> Path:
-    """A small dataset of scenes/analytic.xml (cached in out/data) and ~40 s of training."""
+def train_tiny_run(out: Path, seconds: float) -> Path:
+    """A small dataset of scenes/analytic.xml (cached in out/tiny_data) and a short training."""
     from drnerf.dataset import DatasetConfig, generate_dataset
     from drnerf.train import TrainConfig, build_trainer
 
@@ -58,7 +60,7 @@ def train_tiny_run(out: Path) -> Path:
     print(f"no run given: rendering a small dataset of {scene.name} into {data}, training {run}")
     generate_dataset(DatasetConfig(scene=str(scene), out=str(data), n_train=40, n_val=2,
                                    n_test=4, width=48, height=48, spp=32), progress=False)
-    config = TrainConfig(field="hashgrid", iters=100_000, max_time=40.0, val_every=0,
+    config = TrainConfig(field="hashgrid", iters=100_000, max_time=seconds, val_every=0,
                          ckpt_every=0)
     build_trainer(data, run, config, progress=False).run()
     return run
@@ -151,7 +153,7 @@ def main(argv=None) -> int:
     set_variant()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    run = Path(args.run) if args.run else train_tiny_run(out)
+    run = Path(args.run) if args.run else train_tiny_run(out, args.train_time)
     res = camera_derivative(run, out, args)
     print(f"wrote {out / 'render.png'}, {out / 'dI_dx.exr'}, {out / 'dI_dx.png'} "
           f"(false colour: ±{res['scale']:.3g} per unit of x)")

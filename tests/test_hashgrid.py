@@ -222,3 +222,25 @@ def test_expand_threshold_raised_above_table():
     before = dr.expand_threshold()
     ensure_expand_threshold(10)                               # never lowered
     assert dr.expand_threshold() == before
+
+
+def test_inference_path_matches_training_path(rng):
+    """Without gradients the MLPs run as cooperative vectors: same σ and colour."""
+    field = HashGridField(TINY)
+    field.load_params({TABLE_KEY: mi.TensorXf(
+        rng.uniform(-1, 1, size=field.n_table_params).astype(np.float32))})
+    P, D = to_mi(*points_dirs(rng, 300))
+    params = {k: dr.detach(v) for k, v in field.params.items()}
+    for v in params.values():
+        dr.enable_grad(v)
+    field.load_params(params)
+    assert not field._inference()
+    s_ad, c_ad = field(P, D)
+    d_ad = field.density(P)
+    with dr.suspend_grad():
+        assert field._inference()
+        s_in, c_in = field(P, D)
+        d_in = field.density(P)
+    np.testing.assert_allclose(s_in.numpy(), s_ad.numpy(), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(d_in.numpy(), d_ad.numpy(), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(c_in.numpy(), c_ad.numpy(), atol=1e-5)

@@ -188,6 +188,16 @@ def test_register_is_idempotent():
     assert isinstance(integ, nerf_plugin.integrator_class())
 
 
+def test_xml_properties_reach_the_setup():
+    integ = mi.load_string("""<integrator version="3.0.0" type="nerf">
+        <rgb name="bg" value="0.1, 0.2, 0.3"/><integer name="n_samples" value="5"/>
+        <string name="aovs" value="opacity"/></integrator>""")
+    integ.set_field(BlobField(), META)
+    np.testing.assert_allclose(integ.setup.bg, (0.1, 0.2, 0.3))
+    assert integ.setup.estimator.n_samples == 5 and integ.aov_names() == ["opacity"]
+    assert "n_samples" in str(integ.setup.estimator.to_dict())
+
+
 # ------------------------------------------------------------------------------ derivatives
 
 def _weights(rng):

@@ -76,9 +76,9 @@ def test_orbit_files_match_render_image(tmp_path):
         np.testing.assert_allclose(exr["R"], srgb_to_linear(straight) * a, atol=1e-4)
         seen = a > 1e-2
         np.testing.assert_allclose(exr["Z"][seen], ref["depth"][seen] / a[seen], rtol=1e-4)
-        opacity_png = read_image(out / f"orbit_{k:03d}_opacity.png")[..., 0]
+        opacity_png = read_image(out / "opacity" / f"orbit_{k:03d}.png")[..., 0]
         np.testing.assert_allclose(opacity_png, a, atol=0.5 / 255 + 1e-4)
-        assert read_image(out / f"orbit_{k:03d}_depth.png").shape == (12, 16, 3)
+        assert read_image(out / "depth" / f"orbit_{k:03d}.png").shape == (12, 16, 3)
     import imageio.v3 as iio
     frames = iio.imread(tmp_path / "orbit.gif", index=None)
     assert frames.shape[:3] == (3, 12, 16)
@@ -91,16 +91,16 @@ def test_split_views_use_the_dataset_cameras_and_resize(tmp_path):
     assert main(["render", str(tmp_path / "run"), "--split", "test", "--out", str(out)]) == 0
     for i in range(2):
         ref = reference(field, est, poses[i], K, BG)
-        np.testing.assert_allclose(read_image(out / f"test_{i:03d}.png"),
+        np.testing.assert_allclose(read_image(out / f"r_{i}.png"),
                                    np.clip(ref["rgb"], 0, 1), atol=0.5 / 255 + 1e-4)
     small = tmp_path / "small"
     assert main(["render", str(tmp_path / "run"), "--out", str(small), "--width", "5",
                  "--limit", "1", "--chunk-samples", "64"]) == 0
-    assert sorted(p.name for p in small.glob("*.png")) == [
-        "test_000.png", "test_000_depth.png", "test_000_opacity.png"]
+    assert sorted(p.relative_to(small).as_posix() for p in small.rglob("*.png")) == [
+        "depth/r_0.png", "opacity/r_0.png", "r_0.png"]
     ref = reference(field, est, poses[0], views.resize_intrinsics(K, 5), BG)
     assert ref["rgb"].shape == (4, 5, 3)
-    np.testing.assert_allclose(read_image(small / "test_000.png"), np.clip(ref["rgb"], 0, 1),
+    np.testing.assert_allclose(read_image(small / "r_0.png"), np.clip(ref["rgb"], 0, 1),
                                atol=0.5 / 255 + 1e-4)
 
 
@@ -246,3 +246,19 @@ def test_demo_end_to_end_tiny(tmp_path):
     rc = main(["demo", "--out", str(out), "--res", "16", "--spp", "4", "--iters", "2",
                "--frames", "1", "--no-progress"])
     assert rc == 0 and json.loads((out / "demo.json").read_text())["timings_s"]["dataset_s"] < 5
+
+
+def test_no_background_writes_straight_alpha_rgba(tmp_path):
+    field, est = make_run(tmp_path / "run")
+    out = tmp_path / "out"
+    assert main(["render", str(tmp_path / "run"), "--orbit", "1", "--width", "8", "--height",
+                 "8", "--bg", "none", "--out", str(out)]) == 0
+    png = read_image(out / "orbit_000.png")
+    K = views.resize_intrinsics(Intrinsics.from_camera_angle_x(views.DEFAULT_ANGLE_X, 200, 200), 8, 8)
+    ref = reference(field, est, orbit_poses(1, 30.0, 4.0)[0], K, None)
+    a = ref["opacity"]
+    np.testing.assert_allclose(png[..., 3], a, atol=0.5 / 255 + 1e-4)
+    seen = a > 0.2
+    assert seen.sum() >= 4
+    straight = ref["rgb"] / np.maximum(a, 1e-4)[..., None]
+    np.testing.assert_allclose(png[..., :3][seen], np.clip(straight, 0, 1)[seen], atol=0.5 / 255 + 1e-4)

@@ -40,9 +40,9 @@ def add_arguments(parser) -> None:
                         help="render only the first K views of the split")
     parser.add_argument("--n-samples", type=int, default=None, metavar="S",
                         help="samples per ray (default: the run's estimator)")
-    parser.add_argument("--chunk-samples", type=int, default=1 << 18, metavar="M",
+    parser.add_argument("--chunk-samples", type=int, default=1 << 21, metavar="M",
                         help="samples evaluated at a time; lower it to save memory "
-                             "(default 262144)")
+                             "(default 2097152: an 800x800 frame then needs ~0.5 GB)")
 
 
 def run(args) -> int:

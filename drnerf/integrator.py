@@ -50,7 +50,6 @@ import dataclasses
 
 import drjit as dr
 import mitsuba as mi
-import numpy as np
 
 #: Name of the plugin in Mitsuba scene descriptions.
 PLUGIN_NAME = "nerf"

@@ -77,6 +77,10 @@ def bench_drnerf(data, args, test_ds, gt, log) -> dict:
                        args.max_time, args.times, log)
     trainer.field.load_params(trainer.opt)
     result["render_200"] = render_time(trainer.field, trainer.estimator, test_ds, 200)
+    grid = getattr(trainer.estimator, "grid", None)
+    if grid is not None:
+        result["occupied_fraction"] = grid.occupied_fraction()
+        log(f"  occupancy grid: {100 * result['occupied_fraction']:.1f} % of cells occupied")
     result["config"] = {"field": args.field, **{k: v for k, v in
                         __import__("dataclasses").asdict(trainer.field.config).items()
                         if k not in ("aabb_min", "aabb_max")}}
@@ -127,9 +131,10 @@ def time_to(curve, psnr: float):
 
 
 def psnr_at(curve, t: float):
-    """Test PSNR of the last measurement at or before training time t (None if none)."""
-    vals = [p for tt, _, p in curve if tt <= t + 1e-6]
-    return vals[-1] if vals else None
+    """Test PSNR measured when training time first reached t (evaluations happen right after
+    the step that crosses t); None if training stopped before t."""
+    vals = [p for tt, _, p in curve if tt >= t - 1e-6]
+    return vals[0] if vals else None
 
 
 def table(results: dict, times=(30, 60, 120, 300)) -> str:

@@ -22,7 +22,6 @@ against a central finite difference of two more renders and prints the relative 
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 

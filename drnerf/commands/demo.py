@@ -36,7 +36,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--field", default=FIELD,
                         help=f"field config to train (default {FIELD}; also fast, classic)")
     parser.add_argument("--frames", type=int, default=48,
-                        help="frames of the orbit video (default 48)")
+                        help="frames of the orbit video, played at 12 per second (default 48)")
     parser.add_argument("--scene", default=None, metavar="XML",
                         help=f"Mitsuba scene (default: the bundled scenes/{SCENE})")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -154,7 +154,7 @@ def _orbit(args, run_dir, out, timings):
     print(f"[4/4] orbit: {args.frames} frames -> {out / 'orbit'}, {video}")
     t = time.perf_counter()
     res = render_views(ckpt.field, setup, views, out / "orbit", ckpt.meta.get("colorspace", "srgb"),
-                       video=video, log=lambda msg: None)
+                       video=video, fps=12.0, log=lambda msg: None)
     timings["orbit_s"] = time.perf_counter() - t
     print(f"      {res['seconds_per_view']:.2f} s per frame ({timings['orbit_s']:.1f} s)")
     return res["video"]

@@ -36,7 +36,7 @@ import numpy as np
 from drnerf.errors import UserError
 
 #: Default Adam learning rate per field config (the classic one is the paper's).
-DEFAULT_LR = {"classic": 5e-4, "fast": 2e-3, "hashgrid": 1e-2}
+DEFAULT_LR = {"classic": 5e-4, "fast": 1e-2, "hashgrid": 1e-2}
 
 
 class TrainingDiverged(UserError):

@@ -16,7 +16,7 @@ def add_arguments(parser) -> None:
                         help="rays per step (default 1024)")
     parser.add_argument("--lr", type=float, default=None,
                         help="initial Adam learning rate (default per config: classic 5e-4, "
-                             "fast 2e-3, hashgrid 1e-2); decays exponentially to 0.1x")
+                             "fast 1e-2, hashgrid 1e-2); decays exponentially to 0.1x")
     parser.add_argument("--bg", choices=["white", "black", "random"], default=None,
                         help="training background (default white; random: a random colour "
                              "per ray, evaluated on white)")

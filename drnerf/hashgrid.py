@@ -65,11 +65,12 @@ class HashGridConfig:
     #: Occupancy grid (drnerf.occupancy.OccupancyConfig): cells per axis, warm-up steps,
     #: refresh interval, cells per refresh, EMA decay, early-termination transmittance.
     grid_resolution: int = 128
-    grid_warmup: int = 32
-    grid_update_every: int = 16
+    grid_warmup: int = 16
+    grid_update_every: int = 8
     grid_cells_per_update: int = 1 << 18
     grid_decay: float = 0.95
     min_transmittance: float = 1e-4
+    termination_start: int = 256
     #: Seed of the weight initialisation.
     seed: int = 0
 
@@ -115,6 +116,18 @@ class HashGridConfig:
         if unknown:
             raise UserError(f"HashGridConfig: unknown keys {sorted(unknown)}")
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
+#: drnerf's fast CPU config (measured on the detailed scene at 100x100, see
+#: scripts/bench_fast.py): 32-wide MLPs (step time is GEMM-bound; DESIGN.md measured 32
+#: beating 64 at a fixed time budget), a 2^17 table (2^19 was slower with no gain at this
+#: resolution) and 2^14 samples per step (many small steps beat fewer large ones).
+#: Train it with Adam lr 3e-2, betas (0.9, 0.99).
+FAST = HashGridConfig(name="fast", log2_table_size=17, density_hidden=32, colour_hidden=32,
+                      target_samples=1 << 14)
+
+#: Recommended Adam settings for hash-grid fields (lr, (beta_1, beta_2), eps).
+ADAM = (3e-2, (0.9, 0.99), 1e-15)
 
 
 def trunc_exp(x, clip: float):
@@ -234,7 +247,8 @@ class HashGridField:
         return OccupancyConfig(resolution=c.grid_resolution, n_samples=c.n_samples,
                                warmup_steps=c.grid_warmup, update_every=c.grid_update_every,
                                cells_per_update=c.grid_cells_per_update, decay=c.grid_decay,
-                               min_transmittance=c.min_transmittance)
+                               min_transmittance=c.min_transmittance,
+                               termination_start=c.termination_start)
 
     # ------------------------------------------------------------------ evaluation
     def normalized(self, points):

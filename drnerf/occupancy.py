@@ -14,9 +14,11 @@ grid, in training and rendering:
 
 1. S stratified candidate samples per ray inside the box;
 2. cull: keep samples in occupied cells;
-3. early termination: a density-only, gradient-free pass over the kept samples gives the
-   transmittance T_i before each sample; samples with T_i < T_min are dropped too (the
-   weight lost per ray is at most T_min);
+3. early termination: a density-only, gradient-free pass marches the kept samples in a few
+   segments along the rays (a segment only for rays still transparent at its start) and
+   gives the transmittance T_i before each sample; samples with T_i < T_min are dropped
+   (the colour lost per ray is at most T_min times the largest colour). In training it
+   starts after ``termination_start`` steps; rendering always uses it;
 4. compact the surviving samples (``dr.compress``), pad their count to a bucket size,
    run the field only on them, put the results back (σ = 0 elsewhere);
 5. composite with :func:`drnerf.render.render_rays` (the one per-ray integral).
@@ -53,24 +55,31 @@ class OccupancyConfig:
     #: EMA decay λ of the per-cell max density, applied at every update.
     decay: float = 0.95
     #: Refresh the grid every this many training steps ...
-    update_every: int = 16
+    update_every: int = 8
     #: ... starting after this many steps (before: all cells occupied, nothing culled).
-    warmup_steps: int = 32
+    warmup_steps: int = 16
     #: Cells visited per refresh (all G^3 cells are visited once every G^3 / this refreshes).
     cells_per_update: int = 1 << 18
     #: Early ray termination: drop samples whose transmittance is below this (0: off).
     min_transmittance: float = 1e-4
+    #: Training steps before early termination starts (while the field is still a fog its
+    #: extra density pass costs more than it saves); rendering always terminates early.
+    termination_start: int = 256
+    #: Segments of the marching density pass (rays stop one segment after turning opaque).
+    termination_segments: int = 4
 
     def __post_init__(self):
         g = self.resolution
         checks = [
-            (g >= 2 and g & (g - 1) == 0 and g <= 512, "resolution must be a power of two <= 512"),
+            (4 <= g <= 512 and g & (g - 1) == 0, "resolution must be a power of two in [4, 512]"),
             (self.n_samples >= 2, "n_samples must be >= 2"),
             (0 < self.alpha_min < 1, "alpha_min must be in (0, 1)"),
             (0 < self.decay <= 1, "decay must be in (0, 1]"),
             (self.update_every >= 1 and self.warmup_steps >= 0, "bad update_every/warmup_steps"),
             (0 < self.cells_per_update, "cells_per_update must be > 0"),
             (0 <= self.min_transmittance < 1, "min_transmittance must be in [0, 1)"),
+            (self.termination_start >= 0, "termination_start must be >= 0"),
+            (self.termination_segments >= 1, "termination_segments must be >= 1"),
         ]
         for ok, msg in checks:
             if not ok:
@@ -276,8 +285,12 @@ class OccupancyEstimator:
         #: Samples per training step that :meth:`next_batch_rays` aims at.
         self.target_samples = int(target_samples)
         self._samples_per_ray = float(config.n_samples)
-        #: (samples kept by culling, samples evaluated) of the last :meth:`render`.
+        #: (samples marched by the termination pass, samples evaluated) of the last
+        #: :meth:`render`, and the padded sizes of its termination-pass compactions.
         self.last_counts = (0, 0)
+        self.last_buckets = []
+        #: Last training step seen by :meth:`update` (None: not training).
+        self.step = None
 
     @property
     def samples_per_ray(self) -> int:
@@ -298,6 +311,7 @@ class OccupancyEstimator:
     def update(self, step: int, field) -> bool:
         """Refresh the grid if ``step`` is due (after warm-up, every ``update_every``)."""
         c = self.config
+        self.step = step
         if step < c.warmup_steps or (step - c.warmup_steps) % c.update_every != 0:
             return False
         self.grid.update(field.density, self.sigma_min, c.decay, c.cells_per_update,
@@ -330,9 +344,15 @@ class OccupancyEstimator:
         points = dr.fma(dirs, t, dr.repeat(o, S))
         return t, mi.Point3f(points), mi.Vector3f(dirs)
 
-    def keep_mask(self, field, t, far, points):
-        """``mi.Bool[R*S]``: samples to evaluate (occupied, and T_i >= T_min when early
-        termination is on; T_i from a gradient-free density pass over the occupied ones)."""
+    def keep_mask(self, field, t, far, points, terminate: bool = True):
+        """``mi.Bool[R*S]``: samples to evaluate: occupied and, when early termination is on,
+        with transmittance T_i >= T_min.
+
+        T_i comes from a gradient-free density pass that marches the rays in
+        ``termination_segments`` consecutive segments of S / segments samples: segment k only
+        evaluates the occupied samples of rays whose transmittance at the segment start is
+        still >= T_min, so rays stop being marched one segment after they turn opaque.
+        """
         import drjit as dr
         import mitsuba as mi
 
@@ -344,19 +364,30 @@ class OccupancyEstimator:
         if self.culling:
             keep &= self.grid.occupied(points)
         T_min = self.config.min_transmittance
-        if T_min <= 0:
+        if T_min <= 0 or not terminate:
+            self.last_counts, self.last_buckets = (-1, -1), []
             return keep
+        n_seg = max(1, min(self.config.termination_segments, S))
+        seg = dr.tile(dr.arange(mi.UInt32, S), dr.width(t) // S) * n_seg // S
         with dr.suspend_grad():
-            idx, valid, n = compact_indices(keep)
-            self.last_counts = (n, n)
-            if n == 0:
-                return keep
-            sigma_c = field.density(dr.gather(mi.Point3f, points, idx))
             sigma = dr.zeros(mi.Float, dr.width(t))
-            dr.scatter(sigma, sigma_c, idx, valid)
-            _, T, _ = render_weights_from_density(sigma, delta, S)
+            T = dr.ones(mi.Float, dr.width(t))
+            n_marched, self.last_buckets = 0, []
+            for k in range(n_seg):
+                # rays alive at the start of segment k: T of the segment's first sample
+                active = keep & (seg == k) & (T >= T_min)
+                idx, valid, n = compact_indices(active)
+                n_marched += n
+                self.last_buckets.append(bucket_size(n) if n else 0)
+                if n == 0:
+                    continue
+                sigma_c = field.density(dr.gather(mi.Point3f, points, idx))
+                dr.scatter(sigma, sigma_c, idx, valid)
+                _, T, _ = render_weights_from_density(sigma, delta, S)
+                dr.eval(sigma, T)
             keep = keep & (T >= T_min)
             dr.eval(keep)
+        self.last_counts = (n_marched, n_marched)
         return keep
 
     def render(self, field, o, d, near, far, bg, key: int | None = None) -> dict:
@@ -367,9 +398,11 @@ class OccupancyEstimator:
         from drnerf.render import render_rays
 
         t, points, dirs = self.candidates(o, d, near, far, key)
-        keep = self.keep_mask(field, t, far, points)
+        training = key is not None and self.step is not None
+        terminate = not training or self.step >= self.config.termination_start
+        keep = self.keep_mask(field, t, far, points, terminate)
         sigma, rgb, n = evaluate_compacted(field, points, dirs, keep)
-        self.last_counts = (self.last_counts[0] if self.config.min_transmittance > 0 else n, n)
+        self.last_counts = (n if self.last_counts[0] < 0 else self.last_counts[0], n)
         out = dict(render_rays(lambda _p, _d: (sigma, rgb), o, d, t, far,
                                self.config.n_samples, bg))
         out["n_evaluated"] = n

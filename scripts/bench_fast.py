@@ -55,23 +55,27 @@ def run_timed(step_fn, eval_fn, max_time: float, times, log) -> dict:
 
 
 def bench_drnerf(data, args, test_ds, gt, log) -> dict:
+    """Train drnerf's fast hash-grid field (drnerf.hashgrid.FAST + --set overrides) with the
+    pipeline's Trainer (its train_step: random rays, occupancy estimator, Adam)."""
+    import dataclasses
+
+    import drjit as dr
+
+    from drnerf.hashgrid import ADAM, FAST, HashGridField
     from drnerf.train import TrainConfig, build_trainer
 
-    overrides = parse_overrides(args.set)
-    cfg = TrainConfig(field=args.field, iters=10 ** 9, max_time=args.max_time, val_every=0,
-                      ckpt_every=0, lr=args.lr, betas=(0.9, 0.99), seed=args.seed)
+    lr, betas, eps = ADAM
+    cfg = TrainConfig(field="hashgrid", iters=10 ** 9, max_time=args.max_time, val_every=0,
+                      ckpt_every=0, lr=args.lr or lr, betas=betas, eps=eps, seed=args.seed)
     trainer = build_trainer(data, Path(args.run_dir) / "drnerf", cfg, progress=False)
-    if overrides:
-        from drnerf.field import make_field
-        from drnerf.render_image import make_estimator
-
-        import dataclasses
-        import drjit as dr
-
-        field = make_field(dataclasses.replace(trainer.field.config, **overrides))
-        trainer.field, trainer.estimator = field, make_estimator(field, trainer.scene)
-        trainer.opt = dr.opt.Adam(lr=cfg.learning_rate, params=field.params,
-                                  beta_1=0.9, beta_2=0.99)
+    base = trainer.field.config          # carries the dataset's scene box
+    config = dataclasses.replace(FAST, aabb_min=base.aabb_min, aabb_max=base.aabb_max,
+                                 seed=args.seed, **parse_overrides(args.set))
+    field = HashGridField(config)
+    trainer.field, trainer.estimator = field, field.make_estimator(trainer.scene)
+    trainer.opt = dr.opt.Adam(lr=cfg.learning_rate, params=field.params, beta_1=betas[0],
+                              beta_2=betas[1], epsilon=eps)
+    log(f"  field: {config}")
     result = run_timed(trainer.train_step,
                        lambda: test_psnr(trainer.field, trainer.estimator, test_ds, gt),
                        args.max_time, args.times, log)
@@ -81,9 +85,8 @@ def bench_drnerf(data, args, test_ds, gt, log) -> dict:
     if grid is not None:
         result["occupied_fraction"] = grid.occupied_fraction()
         log(f"  occupancy grid: {100 * result['occupied_fraction']:.1f} % of cells occupied")
-    result["config"] = {"field": args.field, **{k: v for k, v in
-                        __import__("dataclasses").asdict(trainer.field.config).items()
-                        if k not in ("aabb_min", "aabb_max")}}
+    result["config"] = {k: v for k, v in dataclasses.asdict(config).items()
+                        if k not in ("aabb_min", "aabb_max")}
     return result
 
 
@@ -160,8 +163,8 @@ def main(argv=None) -> int:
     p.add_argument("--methods", default="drnerf,peer", help="comma list: drnerf, peer")
     p.add_argument("--times", default=",".join(map(str, DEFAULT_TIMES)),
                    help="training times (s) at which test PSNR is measured")
-    p.add_argument("--field", default="hashgrid", help="drnerf field config (default hashgrid)")
-    p.add_argument("--lr", type=float, default=None, help="drnerf learning rate (default: field's)")
+    p.add_argument("--lr", type=float, default=None,
+                   help="drnerf learning rate (default drnerf.hashgrid.ADAM's 3e-2)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a field config entry, e.g. --set log2_table_size=19 "
                         "(repeatable)")
@@ -169,6 +172,9 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     p.add_argument("--run-dir", default="runs/bench_fast", help="scratch run folder")
     p.add_argument("--json", default=None, metavar="FILE", help="also write results as JSON")
+    p.add_argument("--threads", type=int, default=None,
+                   help="Dr.Jit worker threads (default: all cores; 1 can be faster on a "
+                        "machine that other jobs keep busy)")
     args = p.parse_args(argv)
     args.times = [float(t) for t in args.times.split(",") if t]
 
@@ -176,6 +182,10 @@ def main(argv=None) -> int:
     from drnerf.backend import set_variant
 
     set_variant()
+    if args.threads:
+        import drjit as dr
+
+        dr.set_thread_count(args.threads)
     from drnerf.loaders import load_dataset
 
     train_ds = load_dataset(args.data, "train")

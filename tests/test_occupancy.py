@@ -272,7 +272,8 @@ def tiny_trainer(tmp_path, iters, grid_cls=OccupancyGrid, width=16):
                          aabb_min=BOX[0], aabb_max=BOX[1], n_samples=64, target_samples=1 << 12)
     est = OccupancyEstimator(*BOX, OccupancyConfig(resolution=32, n_samples=64, warmup_steps=16,
                                                    update_every=8, cells_per_update=1 << 15,
-                                                   decay=0.8), target_samples=1 << 12)
+                                                   decay=0.8, termination_start=8),
+                              target_samples=1 << 12)
     est.grid = grid_cls(*BOX, 32)
     tc = TrainConfig(field="hashgrid", iters=iters, batch_rays=256, lr=2e-2, val_every=0,
                      ckpt_every=0, betas=(0.9, 0.99))
@@ -296,8 +297,7 @@ def test_steady_state_steps_compile_nothing(tmp_path):
             compiled = sum(1 for k in history if k["type"] == dr.KernelType.JIT
                            and (not k["cache_hit"] or k["cache_disk"]))
             refresh = step >= 16 and (step - 16) % 8 == 0
-            shape = (rays, bucket_size(est.last_counts[0]), bucket_size(est.last_counts[1]),
-                     refresh)
+            shape = (rays, tuple(est.last_buckets), bucket_size(est.last_counts[1]), refresh)
             if shape in seen:
                 repeats += 1
                 assert compiled == 0, (step, shape)

@@ -170,10 +170,10 @@ def checkpoint_paths(path) -> tuple:
     return path, path.with_suffix(".npz")
 
 
-def _read_meta(json_path: Path) -> dict:
+def _read_meta(json_path: Path, given) -> dict:
     if not json_path.is_file():
-        raise UserError(f"no checkpoint at '{json_path}': train first ('drnerf train DATA --out "
-                        f"{json_path.parent}') or give a run folder that has {JSON_NAME}")
+        raise UserError(f"no checkpoint at '{given}': train first ('drnerf train DATA --out "
+                        f"RUN') or give a run folder that has {JSON_NAME}")
     try:
         meta = json.loads(json_path.read_text())
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -221,7 +221,7 @@ def load_checkpoint(path) -> Checkpoint:
     from drnerf.render_image import StratifiedEstimator, estimator_from_dict
 
     json_path, npz_path = checkpoint_paths(path)
-    meta = _read_meta(json_path)
+    meta = _read_meta(json_path, path)
     try:
         step = int(meta["step"])
     except (KeyError, TypeError, ValueError):

@@ -6,10 +6,18 @@
     σ = exp(min(g_0, σ_clip))                         truncated exponential (instant-NGP)
     c = sigmoid(MLP_c([g; SH_4(d)]))                  colour MLP (two hidden layers) → [3, N]
 
-Level l has N_l = floor(N_min * b^l) cells per axis with b = (N_max / N_min)^(1 / (L - 1));
-levels with N_l^3 > T use a spatial hash into a table of T = 2^log2_table_size entries
-(Müller et al. 2022). The encoding is :class:`drjit.nn.HashGridEncoding`; the MLPs run in
-tensor mode (batched GEMMs), which trains fastest on the LLVM backend (shared/DESIGN.md).
+Level l scales x̂ by s_l = N_min b^l - 1 (res_l = ceil(s_l) + 1 vertices per axis) with
+b = (N_max / N_min)^(1 / (L - 1)); levels with res_l^3 > T use a spatial hash into a table of
+T = 2^log2_table_size entries (Müller et al. 2022). The encoding is
+:class:`drjit.nn.HashGridEncoding`. With gradients the MLPs run in tensor mode (batched
+GEMMs: fastest for training on the LLVM backend, shared/DESIGN.md); without (inside
+``dr.suspend_grad()``: occupancy refresh, early-termination pass, rendering) they run as
+cooperative vectors, ~2.5x faster there.
+
+Configs: :class:`HashGridConfig` defaults follow the issue (64-wide MLPs, 2^19 table);
+:data:`FAST` is the tuned CPU preset (32-wide, 2^17, 2^14 samples per step) with the Adam
+settings :data:`ADAM`. :meth:`HashGridField.make_estimator` gives the occupancy-grid ray
+estimator (:mod:`drnerf.occupancy`) that training and rendering use.
 
 Implements the drnerf Field protocol: ``field(points, dirs) -> (sigma, rgb)``, ``.params``,
 ``.load_params``, ``.config``, ``.state_arrays()`` / ``HashGridField.from_state``.
@@ -24,7 +32,7 @@ import numpy as np
 
 from drnerf.errors import UserError
 
-#: Parameter names that are not MLP weights.
+#: Name of the flattened hash table in :attr:`HashGridField.params`.
 TABLE_KEY = "hash.table"
 
 

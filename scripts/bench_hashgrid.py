@@ -126,7 +126,7 @@ def torch_step_fn(cfg, n: int):
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        return float(loss)
+        return loss.item()
 
     return step
 

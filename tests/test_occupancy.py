@@ -321,3 +321,35 @@ def test_short_training_reaches_psnr_that_broken_culling_cannot(tmp_path):
     bad = broken.validate()
     assert good >= 21.0 > bad, (good, bad)
     assert ok.estimator.grid.occupied_fraction() < 0.3       # the grid really culls
+
+
+def test_checkpoint_round_trip_keeps_grid_and_renders_the_same(tmp_path):
+    """save_checkpoint / load_checkpoint (drnerf.checkpoint) restore the hash-grid field and
+    its occupancy estimator: the reloaded run renders the same pixels."""
+    from drnerf.checkpoint import load_checkpoint, save_checkpoint
+    from drnerf.hashgrid import TABLE_KEY, HashGridConfig, HashGridField
+
+    cfg = HashGridConfig(n_levels=4, log2_table_size=12, finest_resolution=64, density_hidden=16,
+                         colour_hidden=16, aabb_min=BOX[0], aabb_max=BOX[1], n_samples=48,
+                         grid_resolution=32)
+    field = HashGridField(cfg)
+    field.load_params({TABLE_KEY: mi.TensorXf(
+        np.random.default_rng(5).normal(0, 1.5, field.n_table_params).astype(np.float32))})
+    bias = np.zeros(16, np.float32)
+    bias[0] = -3.0                                  # σ = e^(g_0 - 3): parts of the box empty
+    field.load_params({"density.layers.2.bias": mi.TensorXf(bias)})
+    est = field.make_estimator()
+    est.grid.update(field.density, est.sigma_min, 0.95)
+    assert est.grid.occupied_fraction() < 1.0
+    save_checkpoint(tmp_path, 7, field, None, {"scene": {"near": None, "far": None,
+                                                         "aabb": [list(BOX[0]), list(BOX[1])]}},
+                    estimator=est)
+    ckpt = load_checkpoint(tmp_path)
+    assert isinstance(ckpt.estimator, OccupancyEstimator)
+    np.testing.assert_array_equal(ckpt.estimator.grid.bits.numpy(), est.grid.bits.numpy())
+    o, d = camera_rays((0.0, -3.0, 0.5), 16)
+    near, far = near_far(o, d)
+    with dr.suspend_grad():
+        a = est.render(field, o, d, near, far, mi.Color3f(1.0), None)["rgb"].numpy()
+        b = ckpt.estimator.render(ckpt.field, o, d, near, far, mi.Color3f(1.0), None)["rgb"].numpy()
+    np.testing.assert_allclose(a, b, atol=1e-6)

@@ -35,8 +35,8 @@ def add_arguments(parser) -> None:
                         help="Mitsuba samples per pixel of the dataset (default 128)")
     parser.add_argument("--field", default=FIELD,
                         help=f"field config to train (default {FIELD}; also fast, classic)")
-    parser.add_argument("--frames", type=int, default=48,
-                        help="frames of the orbit video, played at 12 per second (default 48)")
+    parser.add_argument("--frames", type=int, default=36,
+                        help="frames of the orbit video, played at 12 per second (default 36)")
     parser.add_argument("--scene", default=None, metavar="XML",
                         help=f"Mitsuba scene (default: the bundled scenes/{SCENE})")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")

@@ -85,7 +85,8 @@ class HashGridConfig:
     def __post_init__(self):
         checks = [
             (self.n_levels >= 1, "n_levels must be >= 1"),
-            (self.n_features_per_level in (1, 2, 4, 8), "n_features_per_level must be 1, 2, 4 or 8"),
+            (self.n_features_per_level in (1, 2, 4, 8),
+             "n_features_per_level must be 1, 2, 4 or 8"),
             (10 <= self.log2_table_size <= 24, "log2_table_size must be in [10, 24]"),
             (1 <= self.base_resolution <= self.finest_resolution,
              "need 1 <= base_resolution <= finest_resolution"),
@@ -95,7 +96,8 @@ class HashGridConfig:
             (1 <= self.sh_degree <= 4, "sh_degree must be 1..4"),
             (self.n_samples >= 2 and self.target_samples >= 1024,
              "need n_samples >= 2 and target_samples >= 1024"),
-            (len(self.aabb_min) == 3 and len(self.aabb_max) == 3, "aabb_min/aabb_max need 3 values"),
+            (len(self.aabb_min) == 3 and len(self.aabb_max) == 3,
+             "aabb_min/aabb_max need 3 values"),
             (all(a < b for a, b in zip(self.aabb_min, self.aabb_max)), "need aabb_min < aabb_max"),
         ]
         for ok, msg in checks:
@@ -241,7 +243,7 @@ class HashGridField:
 
     def make_estimator(self, scene=None):
         """The occupancy-grid estimator over this field's box (drnerf.render_image protocol)."""
-        from drnerf.occupancy import OccupancyConfig, OccupancyEstimator
+        from drnerf.occupancy import OccupancyEstimator
 
         cfg = self.config
         return OccupancyEstimator(cfg.aabb_min, cfg.aabb_max, self.occupancy_config(),

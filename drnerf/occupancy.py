@@ -3,7 +3,7 @@
 The scene box is split into G^3 cells (G = 128). Each cell keeps an exponential moving
 average of the maximum density seen in it,
 
-    ρ_c ← max(λ ρ_c, σ(x_c))      x_c uniform in cell c, λ = decay  (instant-NGP, Müller 2022)
+    ρ_c ← max(λ ρ_c, σ(x_c))      x_c uniform in cell c, λ = decay   (instant-NGP)
 
 and a cell is *occupied* when ρ_c > σ_min, with σ_min = α_min / δ (the density whose opacity
 over one sample spacing δ is α_min). Cells start *unvisited* (ρ_c = -1, occupied: the grid
@@ -344,65 +344,100 @@ class OccupancyEstimator:
         points = dr.fma(dirs, t, dr.repeat(o, S))
         return t, mi.Point3f(points), mi.Vector3f(dirs)
 
-    def keep_mask(self, field, t, far, points, terminate: bool = True):
-        """``mi.Bool[R*S]``: samples to evaluate: occupied and, when early termination is on,
-        with transmittance T_i >= T_min.
+    def candidate_mask(self, t, far, points):
+        """``mi.Bool[R*S]``: candidates with a non-empty interval, in occupied cells."""
+        from drnerf.render import deltas_from_t
 
-        T_i comes from a gradient-free density pass that marches the rays in
-        ``termination_segments`` consecutive segments of S / segments samples: segment k only
-        evaluates the occupied samples of rays whose transmittance at the segment start is
-        still >= T_min, so rays stop being marched one segment after they turn opaque.
+        keep = deltas_from_t(t, far, self.config.n_samples) > 0
+        return keep & self.grid.occupied(points) if self.culling else keep
+
+    def march(self, field, t, far, points, dirs, keep, colour: bool = False):
+        """Gradient-free marching pass for early termination.
+
+        The S samples of each ray are split into ``termination_segments`` consecutive
+        segments; segment k evaluates the ``keep`` samples of the rays whose transmittance
+        at the segment's start is still >= T_min, so rays stop being marched one segment
+        after they turn opaque. Evaluates σ only (``field.density``) or, with ``colour``,
+        the whole field (for rendering: no second pass is needed).
+
+        Returns ``(T, sigma, rgb)``: transmittance before each sample and the field values
+        (0 where not evaluated; rgb None without ``colour``), all of width R*S.
         """
         import drjit as dr
         import mitsuba as mi
 
         from drnerf.render import deltas_from_t, render_weights_from_density
 
-        S = self.config.n_samples
-        delta = deltas_from_t(t, far, S)
-        keep = delta > 0
-        if self.culling:
-            keep &= self.grid.occupied(points)
-        T_min = self.config.min_transmittance
-        if T_min <= 0 or not terminate:
-            self.last_counts, self.last_buckets = (-1, -1), []
-            return keep
+        S, M = self.config.n_samples, dr.width(t)
         n_seg = max(1, min(self.config.termination_segments, S))
-        seg = dr.tile(dr.arange(mi.UInt32, S), dr.width(t) // S) * n_seg // S
+        seg = dr.tile(dr.arange(mi.UInt32, S), M // S) * n_seg // S
+        delta = deltas_from_t(t, far, S)
+        T_min = self.config.min_transmittance
         with dr.suspend_grad():
-            sigma = dr.zeros(mi.Float, dr.width(t))
-            T = dr.ones(mi.Float, dr.width(t))
+            sigma, T = dr.zeros(mi.Float, M), dr.ones(mi.Float, M)
+            rgb = dr.zeros(mi.Color3f, M) if colour else None
             n_marched, self.last_buckets = 0, []
             for k in range(n_seg):
-                # rays alive at the start of segment k: T of the segment's first sample
-                active = keep & (seg == k) & (T >= T_min)
-                idx, valid, n = compact_indices(active)
+                idx, valid, n = compact_indices(keep & (seg == k) & (T >= T_min))
                 n_marched += n
                 self.last_buckets.append(bucket_size(n) if n else 0)
                 if n == 0:
                     continue
-                sigma_c = field.density(dr.gather(mi.Point3f, points, idx))
+                p = dr.gather(mi.Point3f, points, idx)
+                if colour:
+                    sigma_c, rgb_c = field(p, dr.gather(mi.Vector3f, dirs, idx))
+                    dr.scatter(rgb, rgb_c, idx, valid)
+                else:
+                    sigma_c = field.density(p)
                 dr.scatter(sigma, sigma_c, idx, valid)
                 _, T, _ = render_weights_from_density(sigma, delta, S)
-                dr.eval(sigma, T)
-            keep = keep & (T >= T_min)
-            dr.eval(keep)
+                dr.eval(sigma, T, rgb)
         self.last_counts = (n_marched, n_marched)
+        return T, sigma, rgb
+
+    def keep_mask(self, field, t, far, points, terminate: bool = True):
+        """``mi.Bool[R*S]``: samples to evaluate with gradients: occupied and, when early
+        termination is on, with transmittance T_i >= T_min (from :meth:`march`)."""
+        import drjit as dr
+
+        keep = self.candidate_mask(t, far, points)
+        if self.config.min_transmittance <= 0 or not terminate:
+            self.last_counts, self.last_buckets = (-1, -1), []
+            return keep
+        T, _, _ = self.march(field, t, far, points, None, keep)
+        keep = keep & (T >= self.config.min_transmittance)
+        dr.eval(keep)
         return keep
 
     def render(self, field, o, d, near, far, bg, key: int | None = None) -> dict:
         """Render rays ``o: mi.Point3f[R]``, unit ``d: mi.Vector3f[R]`` over [near, far]
         (``mi.Float[R]``) through ``field``; bg ``mi.Color3f`` or None; key: jitter (None:
         bin midpoints). Returns rgb ``mi.Color3f[R]``, depth, opacity ``mi.Float[R]``,
-        weights ``mi.Float[R*S]``, n_evaluated (int). Differentiable w.r.t. the field."""
+        weights ``mi.Float[R*S]``, n_evaluated (int). Differentiable w.r.t. the field.
+
+        Without gradients (e.g. inside ``dr.suspend_grad()``) the marching pass evaluates the
+        whole field and is the only pass; with gradients, the samples it keeps are evaluated
+        again, compacted, with the AD graph.
+        """
+        import drjit as dr
+
         from drnerf.render import render_rays
 
         t, points, dirs = self.candidates(o, d, near, far, key)
         training = key is not None and self.step is not None
-        terminate = not training or self.step >= self.config.termination_start
-        keep = self.keep_mask(field, t, far, points, terminate)
-        sigma, rgb, n = evaluate_compacted(field, points, dirs, keep)
-        self.last_counts = (n if self.last_counts[0] < 0 else self.last_counts[0], n)
+        terminate = self.config.min_transmittance > 0 and (
+            not training or self.step >= self.config.termination_start)
+        params = getattr(field, "params", {})
+        if terminate and not any(dr.grad_enabled(v) for v in params.values()):
+            keep = self.candidate_mask(t, far, points)
+            T, sigma, rgb = self.march(field, t, far, points, dirs, keep, colour=True)
+            alive = keep & (T >= self.config.min_transmittance)
+            sigma, rgb = dr.select(alive, sigma, 0.0), dr.select(alive, rgb, 0.0)
+            n = self.last_counts[1]
+        else:
+            keep = self.keep_mask(field, t, far, points, terminate)
+            sigma, rgb, n = evaluate_compacted(field, points, dirs, keep)
+            self.last_counts = (n if self.last_counts[0] < 0 else self.last_counts[0], n)
         out = dict(render_rays(lambda _p, _d: (sigma, rgb), o, d, t, far,
                                self.config.n_samples, bg))
         out["n_evaluated"] = n

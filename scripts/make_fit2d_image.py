@@ -68,7 +68,8 @@ def make_image(size: int = SIZE, sigma: float = 1.0) -> np.ndarray:
     for _ in range(14):
         cx, cy = g.uniform(-0.95, 0.1), g.uniform(-0.95, -0.6)
         r = g.uniform(0.03, 0.09)
-        img = _over(img, g.uniform(0.05, 1.0, 3), _smoothstep(r, r - 0.02, np.hypot(x - cx, y - cy)))
+        coverage = _smoothstep(r, r - 0.02, np.hypot(x - cx, y - cy))
+        img = _over(img, g.uniform(0.05, 1.0, 3), coverage)
     return np.clip(_gaussian_blur(img, sigma), 0.0, 1.0)
 
 

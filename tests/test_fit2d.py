@@ -162,7 +162,8 @@ def test_cli_writes_all_outputs(tmp_path, small_png, capsys):
     # the PNG holds the reconstruction: its PSNR matches the reported one up to 8-bit rounding
     assert psnr(rec, read_image(small_png)) == pytest.approx(m["psnr"], abs=0.1)
     cfg = json.loads((out / "config.json").read_text())
-    assert cfg["iters"] == 40 and cfg["snapshots"] == [1, 20, 40] and cfg["encoding"] == "positional"
+    assert cfg["iters"] == 40 and cfg["snapshots"] == [1, 20, 40]
+    assert cfg["encoding"] == "positional" and cfg["n_freqs"] == 6
     assert "PSNR" in capsys.readouterr().out
 
 

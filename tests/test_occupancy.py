@@ -1,6 +1,5 @@
 """Tests of drnerf.occupancy: bit packing, buckets, compaction, grid refresh, culling and early
 termination against plain rendering, kernel reuse, and a short training run."""
-import dataclasses
 import json
 import math
 
@@ -48,7 +47,8 @@ def balls():
 def camera_rays(eye, width):
     from drnerf.camera import Intrinsics, image_rays, look_at
 
-    return image_rays(look_at(np.array(eye, float)), Intrinsics.from_camera_angle_x(0.8, width, width))
+    K = Intrinsics.from_camera_angle_x(0.8, width, width)
+    return image_rays(look_at(np.array(eye, float)), K)
 
 
 def near_far(o, d):

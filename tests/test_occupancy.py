@@ -309,8 +309,9 @@ def test_steady_state_steps_compile_nothing(tmp_path):
 
 def test_short_training_reaches_psnr_that_broken_culling_cannot(tmp_path):
     """200 steps on 20 views of 16x16: >= 21 dB test PSNR. Chosen by experiment: the correct
-    sampler reached 23.3 dB; with the grid looked up at -p (MirroredGrid, otherwise identical)
-    17.2 dB; lr 1e-2 gave 20.2 vs 17.2, so the threshold sits between both runs' margins."""
+    sampler reaches 22.2 dB; with the grid looked up at -p (MirroredGrid, otherwise the same
+    run) 17.3 dB, and that run plateaus there (17.2 dB at 130 steps already); 21 dB leaves
+    > 1 dB of margin on both sides."""
     ok = tiny_trainer(tmp_path / "ok", 200)
     for _ in range(200):
         ok.train_step()

@@ -68,14 +68,32 @@ def run(args) -> int:
     return 0
 
 
-def scene_path(args):
-    """The demo's scene: ``--scene`` or the repository's ``scenes/lego.xml``."""
+def bundled_scene(name: str):
+    """Path of a scene in ``scenes/``: the source checkout's, else the installed copy.
+
+    A plain ``pip install .`` installs ``scenes/`` as the data package ``drnerf.scenes``.
+    """
+    from importlib import resources
     from pathlib import Path
 
     import drnerf
+
+    source = Path(drnerf.__file__).resolve().parent.parent / "scenes" / name
+    if source.is_file():
+        return source
+    try:
+        return Path(str(resources.files("drnerf.scenes") / name))
+    except ModuleNotFoundError:
+        return source
+
+
+def scene_path(args):
+    """The demo's scene: ``--scene`` or the bundled ``scenes/lego.xml``."""
+    from pathlib import Path
+
     from drnerf.errors import UserError
 
-    path = Path(args.scene) if args.scene else Path(drnerf.__file__).parent.parent / "scenes" / SCENE
+    path = Path(args.scene) if args.scene else bundled_scene(SCENE)
     if not path.is_file():
         raise UserError(f"scene '{path}' not found: pass --scene XML (the demo uses the "
                         f"repository's scenes/{SCENE})")

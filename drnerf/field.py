@@ -149,8 +149,8 @@ CLASSIC = MLPFieldConfig()
 #: branch, softplus density, one network at 32 stratified samples per ray inside the scene box
 #: (no hierarchy): ~23x fewer multiply-adds per sample than ``classic`` and 8x fewer samples.
 #: Chosen by 120-s runs on the 100x100 lego data (lr 1e-2): 64 samples gave 19.7 dB, 32 samples
-#: 21.2 dB (more steps win). The hash-grid field (``hashgrid``) is the fast default once ready.
-FAST = MLPFieldConfig(name="fast", pos_freqs=8, dir_freqs=4, depth=4, width=64, skips=(2,),
+#: 21.2 dB (more steps win). Registered as ``mlp``; ``fast`` is the hash-grid field's preset.
+FAST = MLPFieldConfig(name="mlp", pos_freqs=8, dir_freqs=4, depth=4, width=64, skips=(2,),
                       colour_width=32, density_activation="softplus", n_samples=32,
                       n_importance=0)
 
@@ -395,11 +395,15 @@ class FieldSpec:
 #: ``drnerf.hashgrid`` (HashGridField / HashGridConfig); add others with :func:`register_field`.
 FIELDS: dict = {
     "classic": FieldSpec(MLPField, CLASSIC, MLPFieldConfig.from_dict),
-    "fast": FieldSpec(MLPField, FAST, MLPFieldConfig.from_dict),
+    "mlp": FieldSpec(MLPField, FAST, MLPFieldConfig.from_dict),
 }
 
-#: Fields in other modules, imported only when named: name → (module, field class, config class).
-LAZY_FIELDS: dict = {"hashgrid": ("drnerf.hashgrid", "HashGridField", "HashGridConfig")}
+#: Fields in other modules, imported only when named:
+#: name → (module, field class, config class, default config (attribute name or None: the
+#: config class's defaults)). ``fast`` is drnerf.hashgrid.FAST (32-wide MLPs, 2^17 table);
+#: ``hashgrid`` the issue's larger defaults (64-wide MLPs, 2^19 table).
+LAZY_FIELDS: dict = {"hashgrid": ("drnerf.hashgrid", "HashGridField", "HashGridConfig", None),
+                     "fast": ("drnerf.hashgrid", "HashGridField", "HashGridConfig", "FAST")}
 
 
 def register_field(name: str, field_cls: type, default_config, config_from_dict: Callable) -> None:
@@ -410,10 +414,11 @@ def register_field(name: str, field_cls: type, default_config, config_from_dict:
 def field_spec(name: str) -> FieldSpec:
     """The :class:`FieldSpec` registered as ``name``; unknown names raise :class:`UserError`."""
     if name not in FIELDS and name in LAZY_FIELDS:
-        module, cls_name, cfg_name = LAZY_FIELDS[name]
+        module, cls_name, cfg_name, default_name = LAZY_FIELDS[name]
         mod = importlib.import_module(module)
         cfg_cls = getattr(mod, cfg_name)
-        register_field(name, getattr(mod, cls_name), cfg_cls(), cfg_cls.from_dict)
+        default = getattr(mod, default_name) if default_name else cfg_cls()
+        register_field(name, getattr(mod, cls_name), default, cfg_cls.from_dict)
     if name not in FIELDS:
         known = sorted(set(FIELDS) | set(LAZY_FIELDS))
         raise UserError(f"unknown field config {name!r}: choose one of {', '.join(known)}")

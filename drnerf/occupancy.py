@@ -275,6 +275,10 @@ class OccupancyEstimator:
     """
 
     type = "occupancy"
+    #: Samples per chunk in full-image rendering (render_image): culling leaves few samples of
+    #: the 128 candidates, so large chunks are cheap; 2^20 was ~1.5x faster than 2^18 at
+    #: 200x200 (about 50 MB per chunk).
+    render_chunk_samples = 1 << 20
 
     def __init__(self, aabb_min, aabb_max, config: OccupancyConfig = OccupancyConfig(),
                  target_samples: int = 1 << 16):

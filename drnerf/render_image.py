@@ -285,12 +285,13 @@ def render_rays_batch(field, estimator, scene: SceneBounds, o, d, bg, key: int |
 
 
 def render_image(field, c2w: np.ndarray, K, scene: SceneBounds, bg=(1.0, 1.0, 1.0),
-                 estimator=None, chunk_samples: int = 1 << 18) -> dict:
+                 estimator=None, chunk_samples: int | None = None) -> dict:
     """Render one full image of ``field`` seen by camera (``c2w`` (4, 4) OpenGL, ``K``
     :class:`drnerf.camera.Intrinsics`), deterministic samples, no gradients.
 
     Rays go through pixel centres, index j W + i (row 0 at the top), in chunks of about
-    ``chunk_samples`` samples (memory stays bounded: an 800x800 frame is fine). The chunk
+    ``chunk_samples`` samples (default: the estimator's ``render_chunk_samples`` if it has one,
+    else 2^18; memory stays bounded: an 800x800 frame is fine). The chunk
     offset is an opaque kernel input, so every chunk reuses the same kernels.
 
     Args:
@@ -308,6 +309,8 @@ def render_image(field, c2w: np.ndarray, K, scene: SceneBounds, bg=(1.0, 1.0, 1.
     est = estimator if estimator is not None else make_estimator(field, scene)
     W, H = K.width, K.height
     n = W * H
+    if chunk_samples is None:
+        chunk_samples = getattr(est, "render_chunk_samples", 1 << 18)
     chunk = max(1, chunk_samples // max(1, est.samples_per_ray))
     cams = CameraArrays.from_numpy(np.asarray(c2w, dtype=np.float64).reshape(1, 4, 4), K)
     out = {"rgb": np.zeros((n, 3), np.float32), "depth": np.zeros(n, np.float32),

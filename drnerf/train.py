@@ -35,8 +35,12 @@ import numpy as np
 
 from drnerf.errors import UserError
 
-#: Default Adam learning rate per field config (the classic one is the paper's).
-DEFAULT_LR = {"classic": 5e-4, "fast": 1e-2, "hashgrid": 1e-2}
+#: Default Adam settings per field config: (lr, (beta_1, beta_2), eps). The classic one is the
+#: paper's; the hash-grid ones are instant-NGP's (drnerf.hashgrid.ADAM, tuned on lego 100x100).
+DEFAULT_ADAM = {"classic": (5e-4, (0.9, 0.999), 1e-8), "mlp": (1e-2, (0.9, 0.999), 1e-8),
+                "fast": (3e-2, (0.9, 0.99), 1e-15), "hashgrid": (3e-2, (0.9, 0.99), 1e-15)}
+#: Default learning rate per field config.
+DEFAULT_LR = {name: adam[0] for name, adam in DEFAULT_ADAM.items()}
 
 
 class TrainingDiverged(UserError):
@@ -47,7 +51,7 @@ class TrainingDiverged(UserError):
 class TrainConfig:
     """Everything that defines a training run (saved as ``RUN/config.json``)."""
 
-    #: Field registry name (``drnerf.field.FIELDS``): classic | fast | hashgrid.
+    #: Field registry name (``drnerf.field.FIELDS``): fast (hash grid) | hashgrid | classic | mlp.
     field: str = "fast"
     #: Optimizer steps.
     iters: int = 2000
@@ -57,9 +61,9 @@ class TrainConfig:
     lr: float | None = None
     #: Learning rate at the end as a fraction of the initial one (exponential decay).
     lr_final: float = 0.1
-    #: Adam β1, β2, ε.
-    betas: tuple = (0.9, 0.999)
-    eps: float = 1e-8
+    #: Adam β1, β2, ε (None: DEFAULT_ADAM of the field).
+    betas: tuple | None = None
+    eps: float | None = None
     #: Training background: white | black | random (per ray).
     bg: str = "white"
     #: Seed of the weights and of every random number of the run.
@@ -78,6 +82,11 @@ class TrainConfig:
     max_time: float | None = None
 
     def __post_init__(self):
+        default_adam = DEFAULT_ADAM.get(self.field, (1e-3, (0.9, 0.999), 1e-8))
+        if self.betas is None:
+            object.__setattr__(self, "betas", default_adam[1])
+        if self.eps is None:
+            object.__setattr__(self, "eps", default_adam[2])
         object.__setattr__(self, "betas", tuple(float(b) for b in self.betas))
         checks = [
             (self.iters >= 1, "iters must be >= 1"),

@@ -151,12 +151,17 @@ def test_seed_changes_weights_deterministically():
 
 
 def test_registry_and_estimators():
-    assert set(FIELDS) >= {"classic", "fast"}
+    assert set(FIELDS) >= {"classic", "mlp"}
     with pytest.raises(UserError, match="unknown field config"):
         field_spec("nope")
-    assert make_config("fast", aabb=[[-1] * 3, [1] * 3], seed=5).seed == 5  # no aabb fields: ignored
+    assert make_config("mlp", aabb=[[-1] * 3, [1] * 3], seed=5).seed == 5  # no aabb fields: ignored
     with pytest.raises(UserError, match="no options"):
-        make_config("fast", colour=3)
+        make_config("mlp", colour=3)
+    # 'fast' is the hash grid's CPU preset, loaded on first use
+    from drnerf.hashgrid import FAST as HASH_FAST, HashGridField
+    spec = field_spec("fast")
+    assert spec.field_cls is HashGridField and spec.default_config == HASH_FAST
+    assert field_spec("hashgrid").default_config.log2_table_size == 19
     est = make_estimator(make_field("classic"))
     assert isinstance(est, HierarchicalEstimator) and est.samples_per_ray == 192
     est = make_estimator(MLPField(FAST))

@@ -17,7 +17,7 @@ HELP = "Render a dataset of the bundled scene, train a fast NeRF, evaluate, make
 SCENE = "lego.xml"
 N_TRAIN, N_VAL, N_TEST = 100, 4, 10
 #: Field config the demo trains (issue 7: the occupancy-grid hash grid is drnerf's fast one).
-FIELD = "hashgrid"
+FIELD = "fast"
 
 
 def add_arguments(parser) -> None:
@@ -34,7 +34,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--spp", type=int, default=128,
                         help="Mitsuba samples per pixel of the dataset (default 128)")
     parser.add_argument("--field", default=FIELD,
-                        help=f"field config to train (default {FIELD}; also fast, classic)")
+                        help=f"field config to train (default {FIELD}; also hashgrid, classic, mlp)")
     parser.add_argument("--frames", type=int, default=36,
                         help="frames of the orbit video, played at 12 per second (default 36)")
     parser.add_argument("--scene", default=None, metavar="XML",

@@ -9,14 +9,15 @@ def add_arguments(parser) -> None:
                                      "transforms.json)")
     parser.add_argument("--out", required=True, help="run folder (checkpoints, metrics, plots)")
     parser.add_argument("--config", default=None,
-                        help="field: fast (default; CPU-sized MLP), classic (the NeRF paper), "
-                             "hashgrid (instant-NGP style)")
+                        help="field: fast (default; hash grid + occupancy grid, 32-wide MLPs, "
+                             "2^17 table), hashgrid (the same with 64-wide MLPs, 2^19 table), "
+                             "classic (the NeRF paper, coarse + fine), mlp (a small MLP)")
     parser.add_argument("--iters", type=int, default=None, help="optimizer steps (default 2000)")
     parser.add_argument("--batch-rays", type=int, default=None,
                         help="rays per step (default 1024)")
     parser.add_argument("--lr", type=float, default=None,
-                        help="initial Adam learning rate (default per config: classic 5e-4, "
-                             "fast 1e-2, hashgrid 1e-2); decays exponentially to 0.1x")
+                        help="initial Adam learning rate (default per config: fast and "
+                             "hashgrid 3e-2, classic 5e-4, mlp 1e-2); decays exponentially to 0.1x")
     parser.add_argument("--bg", choices=["white", "black", "random"], default=None,
                         help="training background (default white; random: a random colour "
                              "per ray, evaluated on white)")

@@ -36,6 +36,7 @@ from typing import Callable, Mapping, Protocol, runtime_checkable
 
 import numpy as np
 
+from drnerf.config import dataclass_from_dict
 from drnerf.errors import UserError
 
 
@@ -135,11 +136,7 @@ class MLPFieldConfig:
     @classmethod
     def from_dict(cls, d: Mapping) -> "MLPFieldConfig":
         """Inverse of ``dataclasses.asdict`` (JSON lists become tuples); unknown keys → UserError."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise UserError(f"MLPFieldConfig: unknown keys {sorted(unknown)}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+        return dataclass_from_dict(cls, d)
 
 
 #: The paper's model (Mildenhall et al. 2020).

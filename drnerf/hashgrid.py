@@ -24,12 +24,12 @@ Implements the drnerf Field protocol: ``field(points, dirs) -> (sigma, rgb)``, `
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from drnerf.config import dataclass_from_dict
 from drnerf.errors import UserError
 
 #: Name of the flattened hash table in :attr:`HashGridField.params`.
@@ -121,11 +121,7 @@ class HashGridConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "HashGridConfig":
         """Inverse of ``dataclasses.asdict`` (JSON lists become tuples)."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise UserError(f"HashGridConfig: unknown keys {sorted(unknown)}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+        return dataclass_from_dict(cls, d)
 
 
 #: drnerf's fast CPU config (measured on the detailed scene at 100x100, see

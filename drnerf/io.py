@@ -174,9 +174,9 @@ def read_image(path) -> np.ndarray:
 
     try:
         data = iio.imread(path, plugin="pillow")
-    except Exception as exc:
+    except Exception:
         raise UserError(f"cannot read image '{path}': not a valid {ext[1:].upper()} file "
-                        "(cannot decode it)")
+                        "(cannot decode it)") from None
     data = np.asarray(data)
     if data.ndim == 2:
         data = data[:, :, None]

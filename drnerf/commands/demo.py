@@ -146,7 +146,7 @@ def _evaluate(run_dir, data, timings):
 
     from drnerf.train import evaluate_run
 
-    print(f"[3/4] evaluating on the test views")
+    print("[3/4] evaluating on the test views")
     t = time.perf_counter()
     result = evaluate_run(run_dir, data, "test")
     timings["eval_s"] = time.perf_counter() - t

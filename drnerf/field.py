@@ -15,7 +15,7 @@ The classic field (Mildenhall et al. 2020, appendix A), written out::
     γ_L(p) = (p, sin(2^0 p), cos(2^0 p), ..., sin(2^(L-1) p), cos(2^(L-1) p))   (no π, as the paper's code)
     h_0 = γ_10(x)                                      63 rows
     h_k = ReLU(W_k [h_{k-1}; γ_10(x) if k = 5] + b_k)  k = 1..8, 256 wide (skip: input re-enters layer 5)
-    σ   = ReLU(w_σ h_8 + b_σ)                          (or softplus)
+    σ   = softplus(w_σ h_8 + b_σ)                      (the paper: ReLU; see density_activation)
     f   = W_f h_8 + b_f                                256 features, no activation
     c   = sigmoid(W_c ReLU(W_d [f; γ_4(d)] + b_d) + b_c)   128-wide view branch, 27 direction rows
 
@@ -108,8 +108,12 @@ class MLPFieldConfig:
     skips: tuple = (5,)
     #: Width of the view-dependent colour branch (paper: 128).
     colour_width: int = 128
-    #: Density head activation: 'relu' (paper) or 'softplus'.
-    density_activation: str = "relu"
+    #: Density head activation: 'softplus' (default) or 'relu' (the paper). A ReLU head is dead
+    #: at initialization for about half the seeds: the trunk's features are all >= 0, so
+    #: w_σ·h + b_σ has nearly the same sign everywhere; with seed 0 the fine network gave σ = 0
+    #: at all of 20,000 random points and classic training never left a blank image (7.9 dB
+    #: after 250 steps). softplus keeps a gradient everywhere.
+    density_activation: str = "softplus"
     #: Samples per ray of the coarse (or only) network (paper: 64).
     n_samples: int = 64
     #: Extra importance samples per ray for the fine network; 0: one network, no hierarchy.

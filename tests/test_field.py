@@ -268,3 +268,18 @@ def test_render_image_of_an_analytic_sphere():
     np.testing.assert_allclose(out["rgb"][solid], np.tile([0.2, 0.5, 0.8], (solid.sum(), 1)),
                                atol=2e-3)
     np.testing.assert_allclose(out["rgb"][empty], 1.0, atol=1e-6)   # white background
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_classic_density_is_alive_at_initialization(seed):
+    # With the paper's ReLU head, seed 0's fine network gave sigma = 0 at every random point
+    # (the trunk features are >= 0, so w.h + b has one sign everywhere) and training never
+    # started; the default softplus head must give sigma > 0 and a nonzero gradient everywhere.
+    field = MLPField(dataclasses.replace(CLASSIC, seed=seed))
+    rng = np.random.default_rng(seed)
+    p = rng.uniform(-1.5, 1.5, (3, 2000)).astype(np.float32)
+    d = rng.normal(size=(3, 2000))
+    d = (d / np.linalg.norm(d, axis=0)).astype(np.float32)
+    for net in (field, field.coarse):
+        sigma, _ = net(mi.Point3f(*p), mi.Vector3f(*d))
+        assert np.array(sigma).min() > 1e-3

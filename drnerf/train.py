@@ -102,7 +102,7 @@ class TrainConfig:
         ]
         for ok, msg in checks:
             if not ok:
-                raise UserError(f"train config: {msg} (got {self})")
+                raise UserError(f"train config: {msg}")
 
     @property
     def learning_rate(self) -> float:

@@ -68,6 +68,16 @@ class Dataset:
     def __len__(self) -> int:
         return self.images.shape[0]
 
+    def subset(self, k: int) -> "Dataset":
+        """At most ``k`` views spread evenly over this split (first and last included), in
+        place; returns self."""
+        k = max(1, min(int(k), len(self)))
+        idx = np.linspace(0, len(self) - 1, k).round().astype(int)
+        self.images, self.c2w = self.images[idx], self.c2w[idx]
+        self.intrinsics = [self.intrinsics[i] for i in idx]
+        self.names = [self.names[i] for i in idx] if self.names else []
+        return self
+
     @property
     def height(self) -> int:
         return self.images.shape[1]

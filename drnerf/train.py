@@ -41,6 +41,17 @@ DEFAULT_ADAM = {"classic": (5e-4, (0.9, 0.999), 1e-8), "mlp": (1e-2, (0.9, 0.999
                 "fast": (3e-2, (0.9, 0.99), 1e-15), "hashgrid": (3e-2, (0.9, 0.99), 1e-15)}
 #: Default learning rate per field config.
 DEFAULT_LR = {name: adam[0] for name, adam in DEFAULT_ADAM.items()}
+#: Default horizon of the learning-rate decay per field config (steps over which η falls by
+#: ``lr_final``); fields not listed decay over the run (``iters`` or ``max_time``). Empty: the
+#: paper's classic schedule (5e-4 → 5e-5 over 250k steps, ``--lr-decay-steps 250000``) was
+#: worse for short runs: 1,000 classic steps of 128 rays on lego 100x100 gave val PSNR 18.10 dB
+#: at step 500 with it (and precrop) against 18.85 dB decaying over the run.
+DEFAULT_LR_DECAY_STEPS: dict = {}
+#: Default number of first steps that draw rays only from the central ``precrop_frac`` of each
+#: image, per field config. The NeRF paper's code does 500 steps at half the width and height
+#: for its Blender scenes (``--precrop-iters 500``); it did not help the short runs above, so
+#: no config starts cropped by default.
+DEFAULT_PRECROP_ITERS: dict = {}
 
 
 class TrainingDiverged(UserError):
@@ -61,6 +72,14 @@ class TrainConfig:
     lr: float | None = None
     #: Learning rate at the end as a fraction of the initial one (exponential decay).
     lr_final: float = 0.1
+    #: Steps over which η decays by ``lr_final`` (None: DEFAULT_LR_DECAY_STEPS of the field, else
+    #: over the whole run: ``iters``, or ``max_time`` when that comes first). 0: over the run.
+    lr_decay_steps: int | None = None
+    #: First steps drawing rays from the image centres only (None: DEFAULT_PRECROP_ITERS of
+    #: the field, else 0).
+    precrop_iters: int | None = None
+    #: Width and height of that central crop as a fraction of the image's.
+    precrop_frac: float = 0.5
     #: Adam β1, β2, ε (None: DEFAULT_ADAM of the field).
     betas: tuple | None = None
     eps: float | None = None
@@ -88,11 +107,19 @@ class TrainConfig:
         if self.eps is None:
             object.__setattr__(self, "eps", default_adam[2])
         object.__setattr__(self, "betas", tuple(float(b) for b in self.betas))
+        if self.precrop_iters is None:
+            object.__setattr__(self, "precrop_iters", DEFAULT_PRECROP_ITERS.get(self.field, 0))
+        if self.lr_decay_steps is None:
+            object.__setattr__(self, "lr_decay_steps",
+                               DEFAULT_LR_DECAY_STEPS.get(self.field, 0))
         checks = [
             (self.iters >= 1, "iters must be >= 1"),
             (self.batch_rays >= 1, "batch-rays must be >= 1"),
             (self.lr is None or (math.isfinite(self.lr) and self.lr > 0), "lr must be > 0"),
             (0 < self.lr_final <= 1, "lr_final must be in (0, 1]"),
+            (self.lr_decay_steps >= 0, "lr_decay_steps must be >= 0"),
+            (self.precrop_iters >= 0, "precrop_iters must be >= 0"),
+            (0 < self.precrop_frac <= 1, "precrop_frac must be in (0, 1]"),
             (self.bg in ("white", "black", "random"), "bg must be white, black or random"),
             (self.downscale in (1, 2, 4, 8), "downscale must be 1, 2, 4 or 8"),
             (self.colorspace in ("srgb", "linear"), "colorspace must be srgb or linear"),
@@ -116,9 +143,15 @@ class TrainConfig:
 
 
 def lr_at(config: TrainConfig, step: int, elapsed: float) -> float:
-    """η = η_0 γ^p, p = min(1, max(step / iters, elapsed / max_time)); γ = lr_final.
+    """η = η_0 γ^p with γ = ``lr_final`` and
+
+    - p = step / lr_decay_steps when ``lr_decay_steps`` > 0 (a fixed horizon, as the paper's
+      classic schedule; p may pass 1 in a longer run, the decay goes on);
+    - else p = min(1, max(step / iters, elapsed / max_time)): the decay fitted to the run.
 
     Example: η_0 = 1e-3, γ = 0.1, iters = 100: step 50 → 3.16e-4."""
+    if config.lr_decay_steps:
+        return config.learning_rate * config.lr_final ** (step / config.lr_decay_steps)
     p = step / config.iters
     if config.max_time:
         p = max(p, elapsed / config.max_time)
@@ -148,20 +181,37 @@ class RayBatcher:
         self.cams = CameraArrays.from_numpy(dataset.c2w, dataset.intrinsics)
         dr.eval(self.rgba)
 
-    def sample(self, key: int, n_rays: int, bg: str):
+    def crop_window(self, frac: float) -> tuple:
+        """The central crop ``(x0, y0, w, h)`` in pixels covering ``frac`` of the width and
+        height (at least one pixel; the whole image for frac = 1)."""
+        w = max(1, min(self.W, int(round(self.W * frac))))
+        h = max(1, min(self.H, int(round(self.H * frac))))
+        return (self.W - w) // 2, (self.H - h) // 2, w, h
+
+    def sample(self, key: int, n_rays: int, bg: str, crop: float = 1.0):
         """R random rays: ``(o mi.Point3f[R], d mi.Vector3f[R], target mi.Color3f[R],
-        bg mi.Color3f[R or 1])``, the target composited over bg."""
+        bg mi.Color3f[R or 1])``, the target composited over bg. ``crop`` < 1: pixels only from
+        the central :meth:`crop_window` of each image (uniform over those pixels)."""
         import drjit as dr
         import mitsuba as mi
 
         from drnerf.camera import rays_for_pixels
         from drnerf.render_image import uniform, uniform_index
 
-        q = uniform_index(key, n_rays, 10, self.n * self.H * self.W)
-        cam = q // (self.H * self.W)
-        pix = q - cam * (self.H * self.W)
-        px = mi.Float(pix % self.W) + 0.5
-        py = mi.Float(pix // self.W) + 0.5
+        x0, y0, w, h = self.crop_window(crop)
+        if (w, h) == (self.W, self.H):
+            q = uniform_index(key, n_rays, 10, self.n * self.H * self.W)
+            cam = q // (self.H * self.W)
+            pix = q - cam * (self.H * self.W)
+            i, j = pix % self.W, pix // self.W
+        else:
+            r = uniform_index(key, n_rays, 10, self.n * w * h)
+            cam = r // (w * h)
+            rest = r - cam * (w * h)
+            i, j = rest % w + x0, rest // w + y0
+            q = (cam * self.H + j) * self.W + i
+        px = mi.Float(i) + 0.5
+        py = mi.Float(j) + 0.5
         o, d = rays_for_pixels(self.cams, cam, px, py)
         c = dr.gather(mi.Vector4f, self.rgba, q)
         if bg == "random":
@@ -230,7 +280,8 @@ class Trainer:
         key = step_key(cfg.seed, self.step)
         self.opt.set_learning_rate(lr_at(cfg, self.step, self.elapsed))
         self.field.load_params(self.opt)
-        o, d, target, b = self.batcher.sample(key, self.n_rays, cfg.bg)
+        crop = cfg.precrop_frac if self.step < cfg.precrop_iters else 1.0
+        o, d, target, b = self.batcher.sample(key, self.n_rays, cfg.bg, crop)
         out = render_rays_batch(self.field, self.estimator, self.scene, o, d, b, key)
         loss_fine = mse_loss(out["rgb"], target)
         loss = loss_fine + mse_loss(out["rgb_coarse"], target) if "rgb_coarse" in out \
@@ -305,6 +356,9 @@ class Trainer:
         log(f"training {cfg.field} from step {self.step} to {cfg.iters}"
             + (f" or {cfg.max_time:g} s" if cfg.max_time else "")
             + f", {self.n_rays} rays/step, lr {cfg.learning_rate:g}, bg {cfg.bg}")
+        if self.step < cfg.precrop_iters:
+            log(f"precrop: steps {self.step}..{cfg.precrop_iters - 1} draw rays from the central "
+                f"{100 * cfg.precrop_frac:g}% of each image (--precrop-iters 0 turns it off)")
         bar = _progress_bar(self.progress, self.step, cfg)
         val_psnr, stats = None, {}
         try:
@@ -478,12 +532,8 @@ def load_val_split(data, config: TrainConfig):
                         ("train", "no val/test split: validating on training views")):
         if has_split(data, split):
             ds = load_dataset(data, split, **kw)
-            k = min(config.val_views, len(ds))
-            idx = np.linspace(0, len(ds) - 1, k).round().astype(int)
-            ds.images, ds.c2w = ds.images[idx], ds.c2w[idx]
-            ds.intrinsics = [ds.intrinsics[i] for i in idx]
-            ds.names = [ds.names[i] for i in idx] if ds.names else []
-            return ds, f"{note}, {k} views"
+            ds.subset(config.val_views)
+            return ds, f"{note}, {len(ds)} views"
     raise UserError(f"dataset '{data}' has no images to validate on")
 
 

@@ -33,16 +33,18 @@ def test_psnr(field, estimator, test_ds, gt) -> float:
                                        gt[i]) for i in range(len(test_ds))]))
 
 
-def run_timed(step_fn, eval_fn, max_time: float, times, log) -> dict:
-    """Call ``step_fn()`` until ``max_time`` training seconds; ``eval_fn()`` at each time in
-    ``times`` (not counted). Returns {'curve': [(t, step, psnr)], 'steps', 'train_s'}."""
+def run_timed(step_fn, eval_fn, max_time: float, times, log, stop_at: float | None = None) -> dict:
+    """Call ``step_fn(elapsed)`` until ``max_time`` training seconds (``elapsed``: training
+    seconds so far, for time-based schedules); ``eval_fn()`` at each time in ``times`` (not
+    counted); stop early once a measured PSNR reaches ``stop_at``.
+    Returns {'curve': [(t, step, psnr)], 'steps', 'train_s'}."""
     times = sorted(t for t in times if t <= max_time) or [max_time]
     if times[-1] < max_time:
         times.append(max_time)
     curve, elapsed, steps = [], 0.0, 0
     while times:
         t0 = time.perf_counter()
-        step_fn()
+        step_fn(elapsed)
         elapsed += time.perf_counter() - t0
         steps += 1
         if elapsed >= times[0]:
@@ -51,7 +53,19 @@ def run_timed(step_fn, eval_fn, max_time: float, times, log) -> dict:
             psnr = eval_fn()
             curve.append((round(elapsed, 2), steps, round(psnr, 3)))
             log(f"  {elapsed:7.1f} s  step {steps:6d}  test PSNR {psnr:6.2f} dB")
+            if stop_at is not None and psnr >= stop_at:
+                break
     return {"curve": curve, "steps": steps, "train_s": elapsed}
+
+
+def trainer_step(trainer):
+    """A ``step_fn(elapsed)`` for :func:`run_timed`: one ``Trainer.train_step`` with the
+    trainer's clock set first (``Trainer.run`` keeps it; the ``--max-time`` learning-rate
+    schedule reads it, so without this the rate would never decay)."""
+    def step(elapsed: float):
+        trainer.elapsed = elapsed
+        return trainer.train_step()
+    return step
 
 
 def bench_drnerf(data, args, test_ds, gt, log) -> dict:
@@ -76,7 +90,7 @@ def bench_drnerf(data, args, test_ds, gt, log) -> dict:
     trainer.opt = dr.opt.Adam(lr=cfg.learning_rate, params=field.params, beta_1=betas[0],
                               beta_2=betas[1], epsilon=eps)
     log(f"  field: {config}")
-    result = run_timed(trainer.train_step,
+    result = run_timed(trainer_step(trainer),
                        lambda: test_psnr(trainer.field, trainer.estimator, test_ds, gt),
                        args.max_time, args.times, log)
     trainer.field.load_params(trainer.opt)
@@ -95,8 +109,8 @@ def bench_peer(data, args, train_ds, test_ds, gt, log) -> dict:
     from peer_relufields import PeerTrainer
 
     aabb = train_ds.aabb if train_ds.aabb is not None else np.array([[-1.5] * 3, [1.5] * 3])
-    peer = PeerTrainer(train_ds, aabb, batch_rays=args.peer_rays, seed=args.seed)
-    result = run_timed(peer.train_step,
+    peer = PeerTrainer(train_ds, aabb, batch_rays=args.peer_rays, lr=args.peer_lr, seed=args.seed)
+    result = run_timed(lambda elapsed: peer.train_step(),
                        lambda: test_psnr(peer.field, peer.estimator(), test_ds, gt),
                        args.max_time, args.times, log)
     result["render_200"] = render_time(peer.field, peer.estimator(), test_ds, 200)
@@ -136,8 +150,10 @@ def time_to(curve, psnr: float):
 def psnr_at(curve, t: float):
     """Test PSNR measured when training time first reached t (evaluations happen right after
     the step that crosses t); None if training stopped before t."""
-    vals = [p for tt, _, p in curve if tt >= t - 1e-6]
-    return vals[0] if vals else None
+    vals = [(tt, p) for tt, _, p in curve if tt >= t - 1e-6]
+    if not vals or vals[0][0] > t + 2.0 + 0.02 * t:    # no evaluation was scheduled at t
+        return None
+    return vals[0][1]
 
 
 def table(results: dict, times=(30, 60, 120, 300)) -> str:
@@ -169,6 +185,7 @@ def main(argv=None) -> int:
                    help="override a field config entry, e.g. --set log2_table_size=19 "
                         "(repeatable)")
     p.add_argument("--peer-rays", type=int, default=2048, help="peer rays per step (default 2048)")
+    p.add_argument("--peer-lr", type=float, default=0.05, help="peer Adam rate (default 0.05)")
     p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     p.add_argument("--run-dir", default="runs/bench_fast", help="scratch run folder")
     p.add_argument("--json", default=None, metavar="FILE", help="also write results as JSON")

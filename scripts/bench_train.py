@@ -12,6 +12,10 @@ field (untrained weights: the cost does not depend on them for these fields).
 
     python scripts/bench_train.py                      # 1024 rays (the paper's batch), 5 steps
     python scripts/bench_train.py --rays 128 --steps 3 --render-fields fast   # short version
+    python scripts/bench_train.py --skip-step --skip-render --race DATA        # time to 25 dB
+
+With ``--race DATA``: the time to reach test PSNR 25 dB of the fast config against the classic
+one, trained back to back on the same dataset (see :func:`bench_race`).
 
 PyTorch is only needed here (pip install torch==2.13.0, CPU).
 """
@@ -63,7 +67,9 @@ def torch_model(arrays: dict, cfg):
             if k in cfg.skips:
                 h = torch.cat([h, xe], dim=-1)
             h = torch.relu(lin(f"trunk.{k}", h))
-        sigma = torch.relu(lin("sigma", h)[..., 0])
+        raw = lin("sigma", h)[..., 0]
+        sigma = torch.nn.functional.softplus(raw) if cfg.density_activation == "softplus" \
+            else torch.relu(raw)
         v = torch.relu(lin("view", torch.cat([lin("feature", h), de], dim=-1)))
         return sigma, torch.sigmoid(lin("rgb", v))
 
@@ -178,6 +184,9 @@ def bench_step(args) -> dict:
     (c_dr, l_dr), (c_pt, l_pt) = time_call(f_dr), time_call(f_pt)   # includes compilation
     print(f"first step (compile included): drjit {c_dr:.2f} s, torch {c_pt:.2f} s; "
           f"loss drjit {l_dr:.6f} vs torch {l_pt:.6f}")
+    if abs(l_dr - l_pt) > 1e-4 * abs(l_pt):
+        raise SystemExit(f"bench_train: the two models disagree on the first loss ({l_dr:.6f} vs "
+                         f"{l_pt:.6f}): they do not compute the same thing, a ratio would mean nothing")
     t_dr, t_pt = [], []
     for _ in range(args.steps):
         t_dr.append(time_call(f_dr)[0])
@@ -210,6 +219,60 @@ def bench_render(args) -> dict:
     return out
 
 
+def bench_race(args) -> dict:
+    """Time to test PSNR ``--race-psnr`` (25 dB) of the fast config and of the classic one,
+    trained one after the other on the same data with ``drnerf train``'s Trainer
+    (``--max-time`` schedules), test PSNR measured at fixed training times on the same test
+    views (evaluation time excluded, as scripts/bench_fast.py). A config that never reaches the
+    target within its budget gives a lower bound on the ratio: budget / fast time."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from bench_fast import run_timed, test_psnr, time_to, trainer_step
+
+    from drnerf.loaders import load_dataset
+    from drnerf.train import TrainConfig, build_trainer
+
+    test_ds = load_dataset(args.race, "test")
+    if args.race_views:
+        test_ds.subset(args.race_views)
+    gt = np.clip(test_ds.composited((1.0, 1.0, 1.0)), 0, 1)
+    target = args.race_psnr
+    runs = {"fast": (args.race_fast_time, None, (5, 10, 15, 20, 25, 30, 40, 50, 60, 90, 120)),
+            "classic": (args.race_classic_time, args.race_classic_rays,
+                        tuple(t * args.race_classic_time for t in (0.25, 0.5, 1.0)))}
+    print(f"race to {target:g} dB: {len(test_ds)} test views of {args.race}, "
+          f"{test_ds.width}x{test_ds.height}")
+    out = {"target_psnr": target, "test_views": len(test_ds)}
+    for name, (budget, rays, times) in runs.items():
+        kw = {"batch_rays": rays} if rays else {}
+        cfg = TrainConfig(field=name, iters=10 ** 9, max_time=budget, val_every=0,
+                          ckpt_every=0, **kw)
+        trainer = build_trainer(args.race, Path(args.race_dir) / name, cfg, progress=False)
+        print(f"{name}: budget {budget:.0f} s, {trainer.n_rays} rays/step (first step)")
+        r = run_timed(trainer_step(trainer),
+                      lambda: test_psnr(trainer.field, trainer.estimator, test_ds, gt),
+                      budget, times, print, stop_at=target)
+        r["t_target"] = time_to(r["curve"], target)
+        r["budget_s"] = budget
+        out[name] = r
+    t_fast, t_classic = out["fast"]["t_target"], out["classic"]["t_target"]
+    if t_fast is None:
+        print(f"fast did not reach {target:g} dB within {args.race_fast_time:.0f} s")
+    elif t_classic is None:
+        bound = args.race_classic_time / t_fast
+        print(f"time to {target:g} dB: fast {t_fast:.1f} s; classic not reached within "
+              f"{args.race_classic_time:.0f} s (best {max(p for _, _, p in out['classic']['curve']):.2f}"
+              f" dB): ratio > {bound:.1f}x")
+        out["ratio_lower_bound"] = bound
+    else:
+        print(f"time to {target:g} dB: fast {t_fast:.1f} s, classic {t_classic:.1f} s: "
+              f"ratio {t_classic / t_fast:.1f}x")
+        out["ratio"] = t_classic / t_fast
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--rays", type=int, default=1024, help="rays per training step (default 1024)")
@@ -219,12 +282,32 @@ def main() -> None:
     p.add_argument("--render-fields", default="fast,classic",
                    help="field configs to time a full-frame render of (comma separated)")
     p.add_argument("--skip-render", action="store_true")
+    p.add_argument("--skip-step", action="store_true", help="no step-time comparison")
+    p.add_argument("--race", metavar="DATA",
+                   help="also race fast vs classic to --race-psnr test PSNR on this dataset")
+    p.add_argument("--race-psnr", type=float, default=25.0, help="race target (default 25 dB)")
+    p.add_argument("--race-fast-time", type=float, default=120.0,
+                   help="fast config's budget, seconds (default 120)")
+    p.add_argument("--race-classic-time", type=float, default=600.0,
+                   help="classic config's budget, seconds (default 600)")
+    p.add_argument("--race-classic-rays", type=int, default=128,
+                   help="classic rays per step (default 128, as the 1000-iteration target)")
+    p.add_argument("--race-views", type=int, default=0,
+                   help="test views to evaluate (default 0: all)")
+    p.add_argument("--race-dir", default="runs/bench_race", help="scratch run folder")
     p.add_argument("--json", help="also write the results here")
     args = p.parse_args()
     set_variant()
-    result = {"step": bench_step(args)}
+    import drjit as dr
+
+    dr.set_thread_count(args.threads)
+    result = {}
+    if not args.skip_step:
+        result["step"] = bench_step(args)
     if not args.skip_render:
         result["render"] = bench_render(args)
+    if args.race:
+        result["race"] = bench_race(args)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(result, f, indent=2)

@@ -137,6 +137,20 @@ def test_nerfstudio_per_frame_intrinsics_and_split_lists(tmp_path, rng):
     assert nerfstudio_split(frames, {"test_filenames": ["./a/1.png"]}, "test") == [frames[1]]
 
 
+def test_subset_keeps_views_intrinsics_and_names_together(tmp_path, rng):
+    write_nerfstudio(tmp_path, rng, n=10, per_frame=True)
+    ds = load_dataset(tmp_path, "train")
+    full = (ds.images.copy(), ds.c2w.copy(), [K.fx for K in ds.intrinsics], list(ds.names))
+    assert ds.subset(3) is ds and len(ds) == 3
+    idx = np.linspace(0, len(full[0]) - 1, 3).round().astype(int)   # first, middle, last
+    assert idx[0] == 0 and idx[-1] == len(full[0]) - 1
+    np.testing.assert_array_equal(ds.images, full[0][idx])
+    np.testing.assert_array_equal(ds.c2w, full[1][idx])
+    assert [K.fx for K in ds.intrinsics] == [full[2][i] for i in idx]
+    assert ds.names == [full[3][i] for i in idx]
+    assert len(ds.subset(50)) == 3
+
+
 # ------------------------------------------------------------------ bad input
 
 def _rewrite(path, fn):

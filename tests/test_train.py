@@ -19,6 +19,7 @@ import pytest
 
 from drnerf.camera import Intrinsics, rays_numpy, spherical_pose
 from drnerf.cli import main
+from drnerf.errors import UserError
 from drnerf.field import MLPField, MLPFieldConfig, register_field
 from drnerf.io import write_png
 from drnerf.train import TrainConfig, TrainingDiverged, build_trainer, lr_at
@@ -73,6 +74,39 @@ def test_lr_schedule_is_exponential():
     assert lr_at(cfg, 100, 0.0) == pytest.approx(1e-4)
     timed = TrainConfig(field="tiny", iters=10 ** 9, lr=1e-3, lr_final=0.1, max_time=10.0)
     assert lr_at(timed, 3, 5.0) == pytest.approx(1e-3 * 10 ** -0.5)
+
+
+def test_lr_decay_horizon_in_steps():
+    """lr_decay_steps=K: η_0 · 0.1^(k / K) whatever --iters or --max-time say, going on past K
+    (the paper's classic schedule is K = 250000); 0 (the default): the decay fitted to the run."""
+    cfg = TrainConfig(field="classic", iters=1000, lr_decay_steps=250_000)
+    assert lr_at(cfg, 1000, 0.0) == pytest.approx(5e-4 * 0.1 ** (1000 / 250_000))
+    assert lr_at(cfg, 500_000, 0.0) == pytest.approx(5e-6)
+    timed = TrainConfig(field="classic", iters=10 ** 9, max_time=10.0, lr_decay_steps=250_000)
+    assert lr_at(timed, 10, 9.0) == pytest.approx(5e-4 * 0.1 ** (10 / 250_000))
+    fitted = TrainConfig(field="classic", iters=1000)
+    assert fitted.lr_decay_steps == 0
+    assert lr_at(fitted, 1000, 0.0) == pytest.approx(5e-5)
+    with pytest.raises(UserError, match="lr_decay_steps"):
+        TrainConfig(field="fast", lr_decay_steps=-1)
+
+
+def test_cli_flags_reach_the_train_config():
+    import argparse
+
+    from drnerf.commands import train as train_cmd
+
+    parser = argparse.ArgumentParser()
+    train_cmd.add_arguments(parser)
+    args = parser.parse_args(["DATA", "--out", "RUN", "--config", "classic", "--lr-final", "0.5",
+                              "--lr-decay-steps", "100", "--betas", "0.8", "0.95", "--eps",
+                              "1e-6", "--val-views", "2", "--batch-rays", "64"])
+    cfg = train_cmd.config_from_args(args)
+    assert (cfg.field, cfg.lr_final, cfg.lr_decay_steps) == ("classic", 0.5, 100)
+    assert (cfg.betas, cfg.eps, cfg.val_views, cfg.batch_rays) == ((0.8, 0.95), 1e-6, 2, 64)
+    assert lr_at(cfg, 100, 0.0) == pytest.approx(5e-4 * 0.5)
+    defaults = train_cmd.config_from_args(parser.parse_args(["DATA", "--out", "RUN"]))
+    assert defaults == TrainConfig()
 
 
 def test_training_reaches_psnr_on_held_out_views(sphere, tmp_path):
@@ -207,3 +241,53 @@ def test_steady_state_steps_compile_nothing(sphere, tmp_path):
     jit = [k for k in history if k["type"] == dr.KernelType.JIT]
     assert len(jit) > 10
     assert [k["hash"] for k in jit if not k["cache_hit"]] == []
+
+
+def _coded_dataset(n=3, H=10, W=12):
+    """Pixel (i, j) of camera c has colour (i / W, j / H, c / n), alpha 1."""
+    from pathlib import Path
+
+    from drnerf.loaders import Dataset
+
+    j, i = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
+    images = np.ones((n, H, W, 4), np.float32)
+    for c in range(n):
+        images[c, ..., 0], images[c, ..., 1], images[c, ..., 2] = i / W, j / H, c / n
+    c2w = np.stack([spherical_pose(40.0 * c, 20.0, 4.0) for c in range(n)])
+    K = Intrinsics.from_camera_angle_x(0.7, W, H)
+    return Dataset(images=images, c2w=c2w, intrinsics=[K] * n, near=2.0, far=6.0, aabb=None,
+                   colorspace="linear", split="train", path=Path("."), format="blender")
+
+
+@pytest.mark.parametrize("frac, window", [(1.0, (0, 0, 12, 10)), (0.5, (3, 2, 6, 5))])
+def test_ray_batcher_draws_every_pixel_of_the_crop_window_and_its_ray(frac, window):
+    """Decoding the gathered colours gives (camera, i, j): every one lies in the central window,
+    every pixel of the window is drawn, and each ray is the float64 ray through that pixel."""
+    from drnerf.train import RayBatcher
+
+    ds = _coded_dataset()
+    batcher = RayBatcher(ds)
+    assert batcher.crop_window(frac) == window
+    x0, y0, w, h = window
+    o, d, target, _ = batcher.sample(1234, 20000, "white", frac)
+    rgb = np.stack([np.asarray(target[k]) for k in range(3)], axis=1)
+    i, j, cam = (np.rint(rgb[:, 0] * 12).astype(int), np.rint(rgb[:, 1] * 10).astype(int),
+                 np.rint(rgb[:, 2] * 3).astype(int))
+    assert i.min() == x0 and i.max() == x0 + w - 1 and j.min() == y0 and j.max() == y0 + h - 1
+    assert len(set(zip(cam, i, j))) == 3 * w * h
+    ro, rd = rays_numpy(ds.c2w[cam], ds.intrinsics[0], i + 0.5, j + 0.5)
+    np.testing.assert_allclose(np.stack([np.asarray(d[k]) for k in range(3)], 1), rd, atol=1e-5)
+    np.testing.assert_allclose(np.stack([np.asarray(o[k]) for k in range(3)], 1), ro, atol=1e-5)
+
+
+def test_precrop_applies_to_the_first_steps_only(sphere, tmp_path):
+    """With precrop_iters=2 the first two steps ask the batcher for the 0.5 crop, then 1.0."""
+    cfg = TrainConfig(field="tiny", iters=4, batch_rays=16, val_every=0, ckpt_every=0,
+                      precrop_iters=2, precrop_frac=0.5)
+    trainer = build_trainer(sphere, tmp_path / "run", cfg, progress=False)
+    crops, sample = [], trainer.batcher.sample
+    trainer.batcher.sample = lambda key, n, bg, crop=1.0: crops.append(crop) or sample(key, n, bg, crop)
+    for _ in range(4):
+        trainer.train_step()
+    assert crops == [0.5, 0.5, 1.0, 1.0]
+    assert TrainConfig(field="classic").precrop_iters == 0

@@ -17,7 +17,25 @@ def add_arguments(parser) -> None:
                         help="rays per step (default 1024)")
     parser.add_argument("--lr", type=float, default=None,
                         help="initial Adam learning rate (default per config: fast and "
-                             "hashgrid 3e-2, classic 5e-4, mlp 1e-2); decays exponentially to 0.1x")
+                             "hashgrid 3e-2, classic 5e-4, mlp 1e-2); decays exponentially, "
+                             "see --lr-final")
+    parser.add_argument("--lr-final", type=float, default=None,
+                        help="the decay factor: the learning rate falls to this fraction of "
+                             "--lr over the decay horizon (default 0.1)")
+    parser.add_argument("--lr-decay-steps", type=int, default=None,
+                        help="decay horizon in steps (default 0: the whole run, i.e. --iters "
+                             "or --max-time; the NeRF paper's classic schedule is 250000)")
+    parser.add_argument("--precrop-iters", type=int, default=None,
+                        help="first steps draw rays from the image centres only (default 0; "
+                             "the NeRF paper's code uses 500 for its Blender scenes)")
+    parser.add_argument("--precrop-frac", type=float, default=None,
+                        help="size of that central crop, fraction of width and height "
+                             "(default 0.5)")
+    parser.add_argument("--betas", type=float, nargs=2, default=None, metavar=("B1", "B2"),
+                        help="Adam beta_1 beta_2 (default: fast/hashgrid 0.9 0.99, "
+                             "others 0.9 0.999)")
+    parser.add_argument("--eps", type=float, default=None,
+                        help="Adam epsilon (default: fast/hashgrid 1e-15, others 1e-8)")
     parser.add_argument("--bg", choices=["white", "black", "random"], default=None,
                         help="training background (default white; random: a random colour "
                              "per ray, evaluated on white)")
@@ -28,6 +46,8 @@ def add_arguments(parser) -> None:
                         help="srgb: PNG values as stored (default); linear: drnerf's EXR views")
     parser.add_argument("--val-every", type=int, default=None,
                         help="validate every N steps (default 500; 0: only at the end)")
+    parser.add_argument("--val-views", type=int, default=None,
+                        help="views rendered at each validation (default 4)")
     parser.add_argument("--ckpt-every", type=int, default=None,
                         help="checkpoint every N steps (default 500)")
     parser.add_argument("--max-time", type=float, default=None,
@@ -41,7 +61,10 @@ def add_arguments(parser) -> None:
 
 _FIELDS = {"config": "field", "iters": "iters", "batch_rays": "batch_rays", "lr": "lr",
            "bg": "bg", "seed": "seed", "downscale": "downscale", "colorspace": "colorspace",
-           "val_every": "val_every", "ckpt_every": "ckpt_every", "max_time": "max_time"}
+           "val_every": "val_every", "ckpt_every": "ckpt_every", "max_time": "max_time",
+           "lr_final": "lr_final", "lr_decay_steps": "lr_decay_steps", "betas": "betas",
+           "eps": "eps", "val_views": "val_views", "precrop_iters": "precrop_iters",
+           "precrop_frac": "precrop_frac"}
 
 
 def config_from_args(args):
@@ -64,11 +87,11 @@ def run(args) -> int:
 
     out = Path(args.out)
     if args.resume:
-        allowed = {"iters", "max_time", "val_every", "ckpt_every"}
+        allowed = {"iters", "max_time", "val_every", "ckpt_every", "val_views"}
         given = {k for k in _FIELDS if getattr(args, k) is not None}
         if given - allowed:
             raise UserError(f"--resume keeps the run's settings; only --iters, --max-time, "
-                            f"--val-every, --ckpt-every may change (got "
+                            f"--val-every, --val-views, --ckpt-every may change (got "
                             f"{', '.join('--' + k.replace('_', '-') for k in sorted(given - allowed))})")
         overrides = {_FIELDS[k]: getattr(args, k) for k in given}
         trainer = build_trainer(args.data, out, resume=True, overrides=overrides,

@@ -41,19 +41,6 @@ DEFAULT_ADAM = {"classic": (5e-4, (0.9, 0.999), 1e-8), "mlp": (1e-2, (0.9, 0.999
                 "fast": (3e-2, (0.9, 0.99), 1e-15), "hashgrid": (3e-2, (0.9, 0.99), 1e-15)}
 #: Default learning rate per field config.
 DEFAULT_LR = {name: adam[0] for name, adam in DEFAULT_ADAM.items()}
-#: Default horizon of the learning-rate decay per field config (steps over which η falls by
-#: ``lr_final``); fields not listed decay over the run (``iters`` or ``max_time``). Empty: the
-#: paper's classic schedule (5e-4 → 5e-5 over 250k steps, ``--lr-decay-steps 250000``) was
-#: worse for short runs: 1,000 classic steps of 128 rays on lego 100x100 gave val PSNR 18.10 dB
-#: at step 500 with it (and precrop) against 18.85 dB decaying over the run.
-DEFAULT_LR_DECAY_STEPS: dict = {}
-#: Default number of first steps that draw rays only from the central ``precrop_frac`` of each
-#: image, per field config. The NeRF paper's code does 500 steps at half the width and height
-#: for its Blender scenes (``--precrop-iters 500``); it did not help the short runs above, so
-#: no config starts cropped by default.
-DEFAULT_PRECROP_ITERS: dict = {}
-
-
 class TrainingDiverged(UserError):
     """The loss became NaN or infinite; the last good checkpoint is kept."""
 
@@ -72,12 +59,16 @@ class TrainConfig:
     lr: float | None = None
     #: Learning rate at the end as a fraction of the initial one (exponential decay).
     lr_final: float = 0.1
-    #: Steps over which η decays by ``lr_final`` (None: DEFAULT_LR_DECAY_STEPS of the field, else
-    #: over the whole run: ``iters``, or ``max_time`` when that comes first). 0: over the run.
-    lr_decay_steps: int | None = None
-    #: First steps drawing rays from the image centres only (None: DEFAULT_PRECROP_ITERS of
-    #: the field, else 0).
-    precrop_iters: int | None = None
+    #: Steps over which η decays by ``lr_final``; 0: over the whole run (``iters``, or
+    #: ``max_time`` when that comes first). The paper's classic schedule is 250000 (5e-4 → 5e-5
+    #: over 250k steps); it was worse for short runs: 1,000 classic steps of 128 rays on lego
+    #: 100x100 gave val PSNR 18.10 dB at step 500 with it (and precrop) against 18.85 dB
+    #: decaying over the run, so no config uses it by default.
+    lr_decay_steps: int = 0
+    #: First steps drawing rays from the image centres only. The NeRF paper's code does 500
+    #: steps at half the width and height for its Blender scenes; it did not help the short
+    #: runs above, so the default is 0.
+    precrop_iters: int = 0
     #: Width and height of that central crop as a fraction of the image's.
     precrop_frac: float = 0.5
     #: Adam β1, β2, ε (None: DEFAULT_ADAM of the field).
@@ -107,11 +98,6 @@ class TrainConfig:
         if self.eps is None:
             object.__setattr__(self, "eps", default_adam[2])
         object.__setattr__(self, "betas", tuple(float(b) for b in self.betas))
-        if self.precrop_iters is None:
-            object.__setattr__(self, "precrop_iters", DEFAULT_PRECROP_ITERS.get(self.field, 0))
-        if self.lr_decay_steps is None:
-            object.__setattr__(self, "lr_decay_steps",
-                               DEFAULT_LR_DECAY_STEPS.get(self.field, 0))
         checks = [
             (self.iters >= 1, "iters must be >= 1"),
             (self.batch_rays >= 1, "batch-rays must be >= 1"),
@@ -119,6 +105,9 @@ class TrainConfig:
             (0 < self.lr_final <= 1, "lr_final must be in (0, 1]"),
             (self.lr_decay_steps >= 0, "lr_decay_steps must be >= 0"),
             (self.precrop_iters >= 0, "precrop_iters must be >= 0"),
+            (len(self.betas) == 2 and all(0 <= b < 1 for b in self.betas),
+             "betas must be two numbers in [0, 1)"),
+            (math.isfinite(self.eps) and self.eps > 0, "eps must be > 0"),
             (0 < self.precrop_frac <= 1, "precrop_frac must be in (0, 1]"),
             (self.bg in ("white", "black", "random"), "bg must be white, black or random"),
             (self.downscale in (1, 2, 4, 8), "downscale must be 1, 2, 4 or 8"),
@@ -199,17 +188,11 @@ class RayBatcher:
         from drnerf.render_image import uniform, uniform_index
 
         x0, y0, w, h = self.crop_window(crop)
-        if (w, h) == (self.W, self.H):
-            q = uniform_index(key, n_rays, 10, self.n * self.H * self.W)
-            cam = q // (self.H * self.W)
-            pix = q - cam * (self.H * self.W)
-            i, j = pix % self.W, pix // self.W
-        else:
-            r = uniform_index(key, n_rays, 10, self.n * w * h)
-            cam = r // (w * h)
-            rest = r - cam * (w * h)
-            i, j = rest % w + x0, rest // w + y0
-            q = (cam * self.H + j) * self.W + i
+        r = uniform_index(key, n_rays, 10, self.n * w * h)   # flat index into the n crops
+        cam = r // (w * h)
+        rest = r - cam * (w * h)
+        i, j = rest % w + x0, rest // w + y0
+        q = (cam * self.H + j) * self.W + i                   # = r for the whole image
         px = mi.Float(i) + 0.5
         py = mi.Float(j) + 0.5
         o, d = rays_for_pixels(self.cams, cam, px, py)
@@ -271,11 +254,13 @@ class Trainer:
 
     # ------------------------------------------------------------------ one step
     def train_step(self) -> dict:
-        """One optimizer step; returns {'loss', 'psnr', 'rays'} (Python floats / int)."""
+        """One optimizer step; returns {'loss', 'psnr', 'rays'} (Python floats / int). Adds its
+        wall time to :attr:`elapsed` (the clock of ``--max-time`` and its lr schedule)."""
         import drjit as dr
 
         from drnerf.render_image import render_rays_batch, step_key
 
+        t0 = time.perf_counter()
         cfg = self.config
         key = step_key(cfg.seed, self.step)
         self.opt.set_learning_rate(lr_at(cfg, self.step, self.elapsed))
@@ -289,6 +274,7 @@ class Trainer:
         dr.backward(loss)
         value, fine = float(loss.numpy()[0]), float(loss_fine.numpy()[0])
         if not math.isfinite(value):
+            self.elapsed += time.perf_counter() - t0
             return {"loss": value, "psnr": float("nan"), "rays": self.n_rays}
         self.opt.step()
         rays = self.n_rays
@@ -297,6 +283,7 @@ class Trainer:
         self.estimator.update(self.step, self.field)
         if hasattr(self.estimator, "next_batch_rays") and "n_evaluated" in out:
             self.n_rays = self.estimator.next_batch_rays(rays, int(out["n_evaluated"]))
+        self.elapsed += time.perf_counter() - t0
         return {"loss": value, "psnr": -10.0 * math.log10(max(fine, 1e-12)), "rays": rays}
 
     # ------------------------------------------------------------------ validation
@@ -366,7 +353,6 @@ class Trainer:
                 t0 = time.perf_counter()
                 stats = self.train_step()
                 dt = time.perf_counter() - t0
-                self.elapsed += dt
                 if not math.isfinite(stats["loss"]):
                     self._diverged(log)
                 _update_bar(bar, stats, dt)

@@ -34,9 +34,8 @@ def test_psnr(field, estimator, test_ds, gt) -> float:
 
 
 def run_timed(step_fn, eval_fn, max_time: float, times, log, stop_at: float | None = None) -> dict:
-    """Call ``step_fn(elapsed)`` until ``max_time`` training seconds (``elapsed``: training
-    seconds so far, for time-based schedules); ``eval_fn()`` at each time in ``times`` (not
-    counted); stop early once a measured PSNR reaches ``stop_at``.
+    """Call ``step_fn()`` until ``max_time`` training seconds; ``eval_fn()`` at each time in
+    ``times`` (not counted); stop early once a measured PSNR reaches ``stop_at``.
     Returns {'curve': [(t, step, psnr)], 'steps', 'train_s'}."""
     times = sorted(t for t in times if t <= max_time) or [max_time]
     if times[-1] < max_time:
@@ -44,7 +43,7 @@ def run_timed(step_fn, eval_fn, max_time: float, times, log, stop_at: float | No
     curve, elapsed, steps = [], 0.0, 0
     while times:
         t0 = time.perf_counter()
-        step_fn(elapsed)
+        step_fn()
         elapsed += time.perf_counter() - t0
         steps += 1
         if elapsed >= times[0]:
@@ -56,16 +55,6 @@ def run_timed(step_fn, eval_fn, max_time: float, times, log, stop_at: float | No
             if stop_at is not None and psnr >= stop_at:
                 break
     return {"curve": curve, "steps": steps, "train_s": elapsed}
-
-
-def trainer_step(trainer):
-    """A ``step_fn(elapsed)`` for :func:`run_timed`: one ``Trainer.train_step`` with the
-    trainer's clock set first (``Trainer.run`` keeps it; the ``--max-time`` learning-rate
-    schedule reads it, so without this the rate would never decay)."""
-    def step(elapsed: float):
-        trainer.elapsed = elapsed
-        return trainer.train_step()
-    return step
 
 
 def bench_drnerf(data, args, test_ds, gt, log) -> dict:
@@ -90,7 +79,7 @@ def bench_drnerf(data, args, test_ds, gt, log) -> dict:
     trainer.opt = dr.opt.Adam(lr=cfg.learning_rate, params=field.params, beta_1=betas[0],
                               beta_2=betas[1], epsilon=eps)
     log(f"  field: {config}")
-    result = run_timed(trainer_step(trainer),
+    result = run_timed(trainer.train_step,   # it keeps the trainer's clock (lr schedule)
                        lambda: test_psnr(trainer.field, trainer.estimator, test_ds, gt),
                        args.max_time, args.times, log)
     trainer.field.load_params(trainer.opt)
@@ -110,7 +99,7 @@ def bench_peer(data, args, train_ds, test_ds, gt, log) -> dict:
 
     aabb = train_ds.aabb if train_ds.aabb is not None else np.array([[-1.5] * 3, [1.5] * 3])
     peer = PeerTrainer(train_ds, aabb, batch_rays=args.peer_rays, lr=args.peer_lr, seed=args.seed)
-    result = run_timed(lambda elapsed: peer.train_step(),
+    result = run_timed(peer.train_step,
                        lambda: test_psnr(peer.field, peer.estimator(), test_ds, gt),
                        args.max_time, args.times, log)
     result["render_200"] = render_time(peer.field, peer.estimator(), test_ds, 200)

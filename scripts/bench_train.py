@@ -229,7 +229,7 @@ def bench_race(args) -> dict:
     from pathlib import Path
 
     sys.path.insert(0, str(Path(__file__).parent))
-    from bench_fast import run_timed, test_psnr, time_to, trainer_step
+    from bench_fast import run_timed, test_psnr, time_to
 
     from drnerf.loaders import load_dataset
     from drnerf.train import TrainConfig, build_trainer
@@ -251,7 +251,7 @@ def bench_race(args) -> dict:
                           ckpt_every=0, **kw)
         trainer = build_trainer(args.race, Path(args.race_dir) / name, cfg, progress=False)
         print(f"{name}: budget {budget:.0f} s, {trainer.n_rays} rays/step (first step)")
-        r = run_timed(trainer_step(trainer),
+        r = run_timed(trainer.train_step,
                       lambda: test_psnr(trainer.field, trainer.estimator, test_ds, gt),
                       budget, times, print, stop_at=target)
         r["t_target"] = time_to(r["curve"], target)

@@ -89,6 +89,10 @@ def test_lr_decay_horizon_in_steps():
     assert lr_at(fitted, 1000, 0.0) == pytest.approx(5e-5)
     with pytest.raises(UserError, match="lr_decay_steps"):
         TrainConfig(field="fast", lr_decay_steps=-1)
+    with pytest.raises(UserError, match="betas"):
+        TrainConfig(field="fast", betas=(0.9, 1.5))
+    with pytest.raises(UserError, match="eps"):
+        TrainConfig(field="fast", eps=0.0)
 
 
 def test_cli_flags_reach_the_train_config():
@@ -291,3 +295,15 @@ def test_precrop_applies_to_the_first_steps_only(sphere, tmp_path):
         trainer.train_step()
     assert crops == [0.5, 0.5, 1.0, 1.0]
     assert TrainConfig(field="classic").precrop_iters == 0
+
+
+def test_train_step_keeps_the_clock_of_the_max_time_schedule(sphere, tmp_path):
+    """train_step itself advances Trainer.elapsed (callers that bypass run(), such as the
+    benchmarks, get a decaying --max-time schedule too)."""
+    cfg = TrainConfig(field="tiny", iters=10 ** 9, max_time=1e-3, batch_rays=16, val_every=0,
+                      ckpt_every=0, lr=1e-3, lr_final=0.1)
+    trainer = build_trainer(sphere, tmp_path / "run", cfg, progress=False)
+    trainer.train_step()
+    assert trainer.elapsed > 1e-3          # one step (with compilation) outlasts the budget
+    trainer.train_step()
+    assert trainer.opt.learning_rate() == pytest.approx(1e-4)   # the rate read that clock

@@ -90,9 +90,9 @@ def run(args) -> int:
         allowed = {"iters", "max_time", "val_every", "ckpt_every", "val_views"}
         given = {k for k in _FIELDS if getattr(args, k) is not None}
         if given - allowed:
-            raise UserError(f"--resume keeps the run's settings; only --iters, --max-time, "
-                            f"--val-every, --val-views, --ckpt-every may change (got "
-                            f"{', '.join('--' + k.replace('_', '-') for k in sorted(given - allowed))})")
+            flags = lambda names: ", ".join("--" + k.replace("_", "-") for k in sorted(names))
+            raise UserError(f"--resume keeps the run's settings; only {flags(allowed)} may "
+                            f"change (got {flags(given - allowed)})")
         overrides = {_FIELDS[k]: getattr(args, k) for k in given}
         trainer = build_trainer(args.data, out, resume=True, overrides=overrides,
                                 progress=not args.no_progress)

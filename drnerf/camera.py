@@ -166,30 +166,53 @@ def look_at(eye, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)) -> np.ndarray:
     return c2w
 
 
-def spherical_pose(azimuth_deg, elevation_deg, radius, target=(0.0, 0.0, 0.0)) -> np.ndarray:
-    """Look-at pose on a sphere around ``target`` (world +Z up).
+def orbit_basis(up=(0.0, 0.0, 1.0)) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Orthonormal right-handed frame ``(e1, e2, u)`` about the unit axis ``up`` (float64 (3,)).
 
-    eye = target + radius (cos e cos a, cos e sin a, sin e), with azimuth a and elevation e in
-    degrees (scalars or arrays, broadcast). Returns ``(..., 4, 4)`` OpenGL c2w. At the poles
-    (|e| = 90) the up vector becomes +Y so the pose stays defined.
+    ``e1`` is world +X made orthogonal to ``u`` (world +Y when ``up`` is within ~26 degrees of
+    X), ``e2 = u x e1``. Example: up +Z gives (+X, +Y, +Z); up +Y gives (+X, -Z, +Y).
     """
+    u = np.asarray(up, dtype=np.float64)
+    norm = float(np.linalg.norm(u))
+    if not (np.all(np.isfinite(u)) and norm > 0):
+        raise ValueError(f"orbit_basis: up must be a non-zero vector, got {up!r}")
+    u = u / norm
+    helper = np.array([1.0, 0.0, 0.0]) if abs(u[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = helper - np.dot(helper, u) * u
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(u, e1), u
+
+
+def spherical_pose(azimuth_deg, elevation_deg, radius, target=(0.0, 0.0, 0.0),
+                   up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """Look-at pose on a sphere around ``target`` with ``up`` as the pole (default world +Z).
+
+    With the frame ``(e1, e2, u) = orbit_basis(up)``:
+    eye = target + radius (cos e cos a e1 + cos e sin a e2 + sin e u), azimuth a and elevation e
+    in degrees (scalars or arrays, broadcast); the camera's image up is towards ``u``. Returns
+    ``(..., 4, 4)`` OpenGL c2w. At the poles (|e| = 90) the image up becomes ``e2`` so the pose
+    stays defined. With up +Z, eye = target + radius (cos e cos a, cos e sin a, sin e).
+    """
+    e1, e2, u = orbit_basis(up)
     a = np.radians(np.asarray(azimuth_deg, dtype=np.float64))
     e = np.radians(np.asarray(elevation_deg, dtype=np.float64))
     a, e, r = np.broadcast_arrays(a, e, np.asarray(radius, dtype=np.float64))
     target = np.asarray(target, dtype=np.float64)
-    offset = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], axis=-1)
+    offset = ((np.cos(e) * np.cos(a))[..., None] * e1 + (np.cos(e) * np.sin(a))[..., None] * e2
+              + np.sin(e)[..., None] * u)
     eye = target + r[..., None] * offset
     polar = (np.abs(np.cos(e)) < 1e-6)[..., None]
-    up = np.where(polar, np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0]))
-    return look_at(eye, target, up)
+    return look_at(eye, target, np.where(polar, e2, u))
 
 
-def orbit_poses(n: int, elevation_deg: float, radius: float, target=(0.0, 0.0, 0.0)) -> np.ndarray:
-    """``n`` look-at poses at azimuths 360 k / n (k = 0..n-1) and fixed elevation: ``(n, 4, 4)``."""
+def orbit_poses(n: int, elevation_deg: float, radius: float, target=(0.0, 0.0, 0.0),
+                up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """``n`` look-at poses at azimuths 360 k / n (k = 0..n-1) and fixed elevation about the
+    axis ``up`` through ``target``: ``(n, 4, 4)`` (see :func:`spherical_pose`)."""
     if n <= 0:
         raise ValueError(f"orbit_poses: n must be positive, got {n}")
     az = 360.0 * np.arange(n) / n
-    return spherical_pose(az, elevation_deg, radius, target)
+    return spherical_pose(az, elevation_deg, radius, target, up)
 
 
 def gl_to_mitsuba(c2w_gl: np.ndarray) -> np.ndarray:

@@ -40,8 +40,11 @@ import numpy as np
 from drnerf.camera import (Intrinsics, gl_to_mitsuba, mitsuba_sensor_dict, orbit_poses,
                            spherical_pose)
 from drnerf.errors import UserError
+from drnerf.framing import DEFAULT_FILL, parse_center, parse_radius, parse_up
 
 SPLITS = ("train", "val", "test")
+#: The scene file's own sensors (``transforms_scene.json``), rendered after the other splits.
+SCENE_SPLIT = "scene"
 SETTINGS_FILE = ".drnerf-settings.json"
 #: The Blender lego scene's horizontal field of view (0.6911 rad).
 DEFAULT_FOV_X_DEG = math.degrees(0.6911112070083618)
@@ -53,7 +56,11 @@ DEFAULT_FOV_X_DEG = math.degrees(0.6911112070083618)
 
 @dataclasses.dataclass(frozen=True)
 class DatasetConfig:
-    """Everything that determines a dataset (validated on construction; UserError if bad)."""
+    """Everything that determines a dataset (validated on construction; UserError if bad).
+
+    Framing (see :mod:`drnerf.framing`): ``up``/``center`` 'auto' or an axis / 'X,Y,Z';
+    ``radius`` None (auto: the bounding sphere fills ``fill`` of the half field of view).
+    """
 
     scene: str                      #: Mitsuba XML scene file
     out: str                        #: output folder
@@ -64,13 +71,19 @@ class DatasetConfig:
     height: int = 200               #: image height in pixels
     spp: int = 256                  #: samples per pixel of the colour pass
     fov_x_deg: float = DEFAULT_FOV_X_DEG  #: horizontal field of view in degrees
-    radius: float = 4.0             #: camera distance from the origin
+    radius: float | None = None     #: camera distance from the centre (None: auto)
     sphere: bool = False            #: random views on the full sphere instead of the upper hemisphere
     seed: int = 0                   #: seeds the cameras and Mitsuba's samplers
     test_elevation_deg: float = 30.0  #: elevation of the test orbit
     max_depth: int = 8              #: path length of the path tracer
     shard_index: int = 0            #: render views g with g % shard_count == shard_index
     shard_count: int = 1
+    up: str = "auto"                #: auto | x | y | z | -x | -y | -z
+    center: str = "auto"            #: auto | 'X,Y,Z'
+    fill: float = DEFAULT_FILL      #: auto radius: angular size of the bounding sphere / half fov
+    poses: str | None = None        #: transforms file: render its cameras (as 'test') instead
+    integrator: str = "path"        #: 'path' (drnerf's path tracer) or 'scene' (the file's own)
+    show_emitters: bool = False     #: let camera rays see emitters (opaque background)
 
     def __post_init__(self):
         for name in ("n_train", "n_val", "n_test", "width", "height", "spp", "max_depth",
@@ -80,8 +93,16 @@ class DatasetConfig:
                 raise UserError(f"{_flag(name)} must be a positive integer, got {v}")
         if not 0 < self.fov_x_deg < 180:
             raise UserError(f"--fov-x must be between 0 and 180 degrees, got {self.fov_x_deg}")
-        if not (math.isfinite(self.radius) and self.radius > 0):
-            raise UserError(f"--radius must be positive, got {self.radius}")
+        if self.radius is not None:
+            parse_radius(self.radius)
+        parse_up(self.up)
+        parse_center(self.center)
+        if not 0 < self.fill < 1:
+            raise UserError(f"--fill must be between 0 and 1 (exclusive), got {self.fill}")
+        if self.integrator not in ("path", "scene"):
+            raise UserError(f"--integrator must be path or scene, got {self.integrator!r}")
+        if self.poses is not None and not Path(self.poses).is_file():
+            raise UserError(f"--poses file '{self.poses}' does not exist")
         if not -90 <= self.test_elevation_deg <= 90:
             raise UserError(f"--test-elevation must be in [-90, 90] degrees, got "
                             f"{self.test_elevation_deg}")
@@ -97,9 +118,13 @@ class DatasetConfig:
     def settings(self) -> dict:
         """What must match for a resumed run to continue this dataset (not out, not shard)."""
         d = dataclasses.asdict(self)
-        for k in ("out", "shard_index", "shard_count", "scene"):
+        for k in ("out", "shard_index", "shard_count", "scene", "poses"):
             d.pop(k)
         d["scene_sha256"] = file_sha256(self.scene)
+        up, center = parse_up(self.up), parse_center(self.center)
+        d["up"] = "auto" if up is None else list(up)
+        d["center"] = "auto" if center is None else list(center)
+        d["poses_sha256"] = None if self.poses is None else file_sha256(self.poses)
         return d
 
 
@@ -132,33 +157,39 @@ def file_sha256(path) -> str:
 # Cameras
 # ---------------------------------------------------------------------------------------------
 
-def random_view_poses(n: int, radius: float, sphere: bool, rng: np.random.Generator) -> np.ndarray:
-    """``n`` look-at poses (n, 4, 4) at directions uniform over the upper hemisphere or sphere.
+def random_view_poses(n: int, framing, sphere: bool, rng: np.random.Generator) -> np.ndarray:
+    """``n`` look-at poses (n, 4, 4) at directions uniform over the upper hemisphere (about
+    ``framing.up``) or the sphere, at ``framing.radius`` from ``framing.center``.
 
-    Uniform on the sphere means z = sin(elevation) uniform in [0, 1] (hemisphere) or [-1, 1],
+    Uniform on the sphere means sin(elevation) uniform in [0, 1] (hemisphere) or [-1, 1],
     azimuth uniform in [0, 360).
     """
     z = rng.uniform(-1.0 if sphere else 0.0, 1.0, n)
     azimuth = rng.uniform(0.0, 360.0, n)
-    return spherical_pose(azimuth, np.degrees(np.arcsin(z)), radius)
+    return spherical_pose(azimuth, np.degrees(np.arcsin(z)), framing.radius, framing.center,
+                          framing.up)
 
 
-def camera_poses(cfg: DatasetConfig) -> dict:
-    """{'train': (n_train, 4, 4), 'val': ..., 'test': ...} OpenGL c2w, all from cfg.seed."""
+def camera_poses(cfg: DatasetConfig, framing) -> dict:
+    """{'train': (n_train, 4, 4), 'val': ..., 'test': ...} OpenGL c2w, all from cfg.seed,
+    placed by a :class:`drnerf.framing.Framing`."""
     train_seq, val_seq = np.random.SeedSequence(cfg.seed).spawn(2)
     return {
-        "train": random_view_poses(cfg.n_train, cfg.radius, cfg.sphere, np.random.default_rng(train_seq)),
-        "val": random_view_poses(cfg.n_val, cfg.radius, cfg.sphere, np.random.default_rng(val_seq)),
-        "test": orbit_poses(cfg.n_test, cfg.test_elevation_deg, cfg.radius),
+        "train": random_view_poses(cfg.n_train, framing, cfg.sphere, np.random.default_rng(train_seq)),
+        "val": random_view_poses(cfg.n_val, framing, cfg.sphere, np.random.default_rng(val_seq)),
+        "test": orbit_poses(cfg.n_test, cfg.test_elevation_deg, framing.radius, framing.center,
+                            framing.up),
     }
 
 
-def view_list(poses: dict) -> list:
-    """[(split, k, c2w, g)] over all splits; g is the global view index (train, val, test)."""
+def view_list(cameras: dict) -> list:
+    """[(split, k, c2w, K, g)] over the splits in order; g is the global view index.
+
+    cameras: {split: [(c2w (4, 4), Intrinsics), ...]} in render order."""
     views, g = [], 0
-    for split in SPLITS:
-        for k, c2w in enumerate(poses[split]):
-            views.append((split, k, c2w, g))
+    for split, cams in cameras.items():
+        for k, (c2w, K) in enumerate(cams):
+            views.append((split, k, c2w, K, g))
             g += 1
     return views
 
@@ -167,24 +198,71 @@ def view_seed(seed: int, g: int) -> int:
     return (seed * 100003 + g) % 2**32
 
 
-def near_far(radius: float, lo: np.ndarray, hi: np.ndarray, margin: float = 0.05) -> tuple:
-    """Depth bounds for cameras at ``radius`` looking at the origin, scene box [lo, hi]:
-    ``radius -/+ (e + margin)`` with e the largest distance of a box corner from the origin
-    (near at least 0.01)."""
-    e = float(np.linalg.norm(np.maximum(np.abs(lo), np.abs(hi)))) + margin
-    return max(0.01, radius - e), radius + e
-
-
 def transforms_dict(poses: np.ndarray, split: str, K: Intrinsics, near: float | None = None,
-                    far: float | None = None) -> dict:
+                    far: float | None = None, aabb=None) -> dict:
     """The Blender ``transforms_<split>.json`` content for poses (n, 4, 4).
 
-    ``near``/``far`` (optional extra keys, ignored by tools that do not know them) bound the
-    depth of every ray that hits the scene."""
+    ``near``/``far`` and ``aabb`` (optional extra keys, ignored by tools that do not know them)
+    bound the depth of every ray that hits the scene and give the scene box."""
     bounds = {} if near is None else {"near": near, "far": far}
+    if aabb is not None:
+        bounds["aabb"] = [list(map(float, aabb[0])), list(map(float, aabb[1]))]
     return {"camera_angle_x": K.camera_angle_x, **bounds,
-            "frames": [{"file_path": f"./{split}/r_{k}", "transform_matrix": c2w.tolist()}
+            "frames": [{"file_path": f"./{split}/r_{k}", "transform_matrix": np.asarray(c2w).tolist()}
                        for k, c2w in enumerate(poses)]}
+
+
+def per_frame_transforms(cams: list, split: str, aabb=None, extra=None) -> dict:
+    """A transforms file whose frames carry their own pinhole intrinsics (``camera_angle_x``
+    and nerfstudio's ``fl_x, fl_y, cx, cy, w, h``): for cameras of different sizes.
+    cams: [(c2w (4, 4), Intrinsics)]; extra: optional per-frame dicts merged in."""
+    frames = []
+    for k, (c2w, K) in enumerate(cams):
+        frames.append({"file_path": f"./{split}/r_{k}", **((extra or [{}] * len(cams))[k]),
+                       "camera_angle_x": K.camera_angle_x, "fl_x": K.fx, "fl_y": K.fy,
+                       "cx": K.cx, "cy": K.cy, "w": K.width, "h": K.height,
+                       "transform_matrix": np.asarray(c2w).tolist()})
+    out = {} if aabb is None else {"aabb": [list(map(float, aabb[0])), list(map(float, aabb[1]))]}
+    return {**out, "frames": frames}
+
+
+def read_poses_file(path, width: int, height: int) -> list:
+    """[(c2w (4, 4) OpenGL, Intrinsics)] for every frame of a transforms file.
+
+    Intrinsics per frame or global: nerfstudio ``fl_x`` (``fl_y``, ``cx``, ``cy`` optional) with
+    ``w``, ``h``; or Blender ``camera_angle_x`` at ``width`` x ``height`` (the file gives no
+    image size). UserError (one line) for a non-4x4 or non-finite matrix, missing intrinsics,
+    lens distortion or non-square pixels (Mitsuba's perspective camera has square pixels).
+    """
+    from drnerf.loaders import _check_distortion, _pose, _read_json
+
+    path = Path(path)
+    meta = _read_json(path)
+    frames = meta.get("frames")
+    if not isinstance(frames, list) or not frames:
+        raise UserError(f"--poses '{path}': no 'frames' list")
+    keys = ("fl_x", "fl_y", "cx", "cy", "w", "h", "camera_angle_x", "k1", "k2", "k3", "k4", "p1", "p2")
+    cams = []
+    for i, fr in enumerate(frames):
+        where = f"--poses '{path}' frame {i}"
+        if not isinstance(fr, dict):
+            raise UserError(f"{where}: expected an object with transform_matrix")
+        src = {**{k: meta[k] for k in keys if k in meta}, **{k: fr[k] for k in keys if k in fr}}
+        _check_distortion(src, where)
+        if "fl_x" in src and not ("w" in src and "h" in src):
+            raise UserError(f"{where}: fl_x needs the image size 'w' and 'h'")
+        if "fl_x" not in src and "camera_angle_x" not in src:
+            raise UserError(f"{where}: no intrinsics: expected 'camera_angle_x' (Blender) or "
+                            "'fl_x', 'w', 'h' (nerfstudio)")
+        try:
+            K = Intrinsics.from_transforms(src, width, height)
+        except (TypeError, ValueError) as exc:
+            raise UserError(f"{where}: bad intrinsics: {exc}") from None
+        if abs(K.fx - K.fy) > 1e-6 * K.fx:
+            raise UserError(f"{where}: fl_x={K.fx} != fl_y={K.fy}: Mitsuba's perspective "
+                            "camera needs square pixels")
+        cams.append((_pose(fr, where), K))
+    return cams
 
 
 # ---------------------------------------------------------------------------------------------
@@ -198,8 +276,9 @@ def _one_line(message: str, limit: int = 240) -> str:
     return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
-def load_scene(path):
-    """Load a Mitsuba XML scene; UserError if missing, unparsable or without shapes."""
+def load_scene(path, need_shapes: bool = True):
+    """Load a Mitsuba XML scene; UserError if missing, unparsable or (``need_shapes``)
+    without shapes."""
     import mitsuba as mi
 
     path = Path(path)
@@ -211,7 +290,7 @@ def load_scene(path):
         scene = mi.load_file(str(path))
     except Exception as exc:  # Mitsuba raises RuntimeError with a multi-line parser message
         raise UserError(f"Mitsuba cannot load scene '{path}': {_one_line(exc)}") from None
-    if len(scene.shapes()) == 0:
+    if need_shapes and len(scene.shapes()) == 0:
         raise UserError(f"scene '{path}' has no shapes: nothing to render (add a <shape>)")
     return scene
 
@@ -229,7 +308,9 @@ class ViewRenderer:
 
     NEAR_CLIP = 0.01
 
-    def __init__(self, scene, K: Intrinsics, spp: int, max_depth: int):
+    def __init__(self, scene, K: Intrinsics, spp: int, max_depth: int, integrator=None):
+        """integrator: a loaded Mitsuba integrator for the colour pass (default: 'path' with
+        ``max_depth`` and hidden emitters)."""
         import mitsuba as mi
 
         self.scene, self.K, self.spp = scene, K, spp
@@ -240,7 +321,8 @@ class ViewRenderer:
                                          sampler="stratified")
         depth_dict["sampler"]["jitter"] = False  # the one sample sits at the pixel centre
         self.depth_sensor = mi.load_dict(depth_dict)
-        self.path = mi.load_dict({"type": "path", "max_depth": max_depth, "hide_emitters": True})
+        self.path = integrator or mi.load_dict({"type": "path", "max_depth": max_depth,
+                                                 "hide_emitters": True})
         self.aov = mi.load_dict({"type": "aov", "aovs": "dd:depth,nn:sh_normal"})
         # depth AOV starts at the near plane: add back near_clip / cos(theta) = near |(u, v, 1)|
         i, j = np.meshgrid(np.arange(K.width) + 0.5, np.arange(K.height) + 0.5)
@@ -322,12 +404,12 @@ def write_view(out: Path, split: str, k: int, result: dict) -> None:
 _TEMP_VIEW_FILE = re.compile(r"^\.r_(\d+)\..*\.tmp\.(exr|png)$")
 
 
-def remove_stale_temp_files(out: Path) -> None:
+def remove_stale_temp_files(out: Path, splits=SPLITS) -> None:
     """Delete temp files a killed run left behind (``.r_<k>.*.tmp.exr``), for complete views
     only: an incomplete view's temp file may belong to a shard still writing it."""
     import contextlib
 
-    for split in SPLITS:
+    for split in splits:
         for f in (out / split).glob(".r_*.tmp.*"):
             m = _TEMP_VIEW_FILE.match(f.name)
             if m and view_complete(out, split, int(m.group(1))):
@@ -335,10 +417,10 @@ def remove_stale_temp_files(out: Path) -> None:
                     f.unlink()
 
 
-def prepare_out_folder(out: Path) -> None:
+def prepare_out_folder(out: Path, splits=SPLITS) -> None:
     """Create ``out`` and its split folders; UserError if that or writing a file fails."""
     try:
-        for split in SPLITS:
+        for split in splits:
             (out / split).mkdir(parents=True, exist_ok=True)
         fd, probe = tempfile.mkstemp(prefix=".drnerf-write-test.", dir=out)
         os.close(fd)
@@ -355,6 +437,12 @@ def _write_json(path: Path, data: dict) -> None:
         tmp.write_text(json.dumps(data, indent=2) + "\n")
 
 
+#: Settings that datasets written by earlier drnerf versions lack, with the value they had.
+#: (those versions looked at the origin with +Z up).
+_LATER_SETTINGS = {"up": [0.0, 0.0, 1.0], "center": [0.0, 0.0, 0.0], "fill": DEFAULT_FILL,
+                   "poses_sha256": None, "integrator": "path", "show_emitters": False}
+
+
 def check_settings(out: Path, settings: dict) -> None:
     """Record the settings of this run, or refuse to mix with a run that used other ones."""
     path = out / SETTINGS_FILE
@@ -363,6 +451,8 @@ def check_settings(out: Path, settings: dict) -> None:
             old = json.loads(path.read_text())
         except (OSError, ValueError):
             old = None
+        if isinstance(old, dict):  # settings added since that run took their default values
+            old = {**{k: v for k, v in _LATER_SETTINGS.items() if k in settings}, **old}
         if old != settings:
             diff = sorted(k for k in settings if not old or old.get(k) != settings[k])
             raise UserError(f"'{out}' holds a dataset rendered with other settings "
@@ -372,30 +462,82 @@ def check_settings(out: Path, settings: dict) -> None:
         _write_json(path, settings)
 
 
-def scene_box(scene) -> tuple[np.ndarray, np.ndarray]:
+def scene_box(scene, where: str = "scene") -> tuple[np.ndarray, np.ndarray]:
+    """The scene's bounding box (lo, hi) float64 (3,); UserError if infinite or empty."""
+    from drnerf.framing import check_box
+
     bbox = scene.bbox()
-    return np.array(bbox.min, dtype=np.float64), np.array(bbox.max, dtype=np.float64)
+    lo, hi = np.array(bbox.min, dtype=np.float64), np.array(bbox.max, dtype=np.float64)
+    check_box(lo, hi, where)
+    return lo, hi
 
 
-def dataset_metadata(cfg: DatasetConfig, scene) -> dict:
+def scene_framing(cfg: DatasetConfig, scene):
+    """The :class:`drnerf.framing.Framing` of this dataset's orbit cameras."""
+    from drnerf.framing import resolve_framing, sensor_up
+
+    lo, hi = scene_box(scene, cfg.scene)
+    return resolve_framing(lo, hi, cfg.intrinsics, up=parse_up(cfg.up),
+                           center=parse_center(cfg.center), radius=parse_radius(cfg.radius),
+                           scene_up=sensor_up(scene), fill=cfg.fill)
+
+
+def dataset_cameras(cfg: DatasetConfig, scene, framing) -> dict:
+    """{split: [(c2w, Intrinsics)]} in render order: train, val, test (or, with --poses, the
+    file's cameras as 'test'), then the scene file's perspective sensors as 'scene'."""
+    from drnerf.scene_sensors import scene_cameras
+
+    if cfg.poses is not None:
+        cams = {"test": read_poses_file(cfg.poses, cfg.width, cfg.height)}
+    else:
+        K = cfg.intrinsics
+        cams = {split: [(c2w, K) for c2w in poses]
+                for split, poses in camera_poses(cfg, framing).items()}
+    own = scene_cameras(scene, max(cfg.width, cfg.height))
+    if own:
+        cams[SCENE_SPLIT] = [(c2w, K) for _, c2w, K in own]
+    return cams
+
+
+def colour_integrator(cfg: DatasetConfig, scene):
+    """The integrator of the colour pass: drnerf's path tracer (``cfg.max_depth``) or the
+    scene file's own (``--integrator scene``); emitters hidden unless ``show_emitters``."""
+    import mitsuba as mi
+
+    if cfg.integrator == "scene":
+        integrator = scene.integrator()
+        if not hasattr(integrator, "hide_emitters"):
+            raise UserError(f"--integrator scene: the integrator of '{cfg.scene}' "
+                            f"({type(integrator).__name__}) has no hide_emitters setting; use "
+                            "--integrator path")
+        integrator.hide_emitters = not cfg.show_emitters
+        return integrator
+    return mi.load_dict({"type": "path", "max_depth": cfg.max_depth,
+                         "hide_emitters": not cfg.show_emitters})
+
+
+def dataset_metadata(cfg: DatasetConfig, scene, framing, cameras: dict) -> dict:
     import drjit as dr
     import mitsuba as mi
 
     import drnerf
 
-    lo, hi = scene_box(scene)
-    near, far = near_far(cfg.radius, lo, hi)
+    lo, hi = scene_box(scene, cfg.scene)
     return {
         "format": "drnerf-dataset/1",
         "scene": os.path.abspath(cfg.scene),
         "scene_sha256": file_sha256(cfg.scene),
         "spp": cfg.spp, "seed": cfg.seed, "width": cfg.width, "height": cfg.height,
         "camera_angle_x": cfg.intrinsics.camera_angle_x, "fov_x_deg": cfg.fov_x_deg,
-        "radius": cfg.radius, "cameras": "sphere" if cfg.sphere else "hemisphere",
+        "radius": framing.radius, "cameras": "sphere" if cfg.sphere else "hemisphere",
         "test_elevation_deg": cfg.test_elevation_deg, "max_depth": cfg.max_depth,
-        "counts": {"train": cfg.n_train, "val": cfg.n_val, "test": cfg.n_test},
+        "integrator": cfg.integrator, "show_emitters": cfg.show_emitters,
+        "poses": None if cfg.poses is None else os.path.abspath(cfg.poses),
+        "counts": {split: len(c) for split, c in cameras.items()},
+        "framing": {**framing.to_dict(), "fill": cfg.fill,
+                    "up_flag": cfg.up, "center_flag": cfg.center},
         "aabb": [lo.tolist(), hi.tolist()],
-        "near": near, "far": far,
+        "near": framing.near, "far": framing.far,
         "png": "8-bit sRGB RGBA, straight alpha, transparent background",
         "exr": {"R,G,B,A": "linear, premultiplied alpha, half",
                 "Z": "float32 distance from the camera centre along the unit pixel-centre ray; "
@@ -406,38 +548,56 @@ def dataset_metadata(cfg: DatasetConfig, scene) -> dict:
     }
 
 
+def write_transforms(out: Path, cfg: DatasetConfig, cameras: dict, framing, aabb) -> None:
+    """transforms_<split>.json for every split (atomic). Orbit splits: Blender layout with
+    the framing's near/far; --poses and scene splits: per-frame intrinsics (their cameras
+    are not on the orbit, so only the box bounds them)."""
+    for split, cams in cameras.items():
+        if split == SCENE_SPLIT or cfg.poses is not None:
+            data = per_frame_transforms(cams, split, aabb)
+        else:
+            data = transforms_dict([c for c, _ in cams], split, cfg.intrinsics, framing.near,
+                                   framing.far, aabb)
+        _write_json(out / f"transforms_{split}.json", data)
+
+
 def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
     """Render this shard's missing views; write the JSON files once every view exists.
 
     Returns {'rendered': n, 'skipped': n, 'missing': n (views of any shard still absent),
-    'complete': bool, 'seconds_per_view': float | None}.
+    'complete': bool, 'seconds_per_view': float | None, 'framing': Framing,
+    'splits': {split: n}}.
     """
     import time
 
     from tqdm import tqdm
 
     scene = load_scene(cfg.scene)
+    framing = scene_framing(cfg, scene)
+    cameras = dataset_cameras(cfg, scene, framing)
     out = Path(cfg.out)
-    prepare_out_folder(out)
+    prepare_out_folder(out, tuple(cameras))
     check_settings(out, cfg.settings())
-    poses = camera_poses(cfg)
-    views = view_list(poses)
-    mine = [v for v in views if v[3] % cfg.shard_count == cfg.shard_index]
+    views = view_list(cameras)
+    mine = [v for v in views if v[4] % cfg.shard_count == cfg.shard_index]
     todo = [v for v in mine if not view_complete(out, v[0], v[1])]
-    renderer = ViewRenderer(scene, cfg.intrinsics, cfg.spp, cfg.max_depth) if todo else None
+    integrator = colour_integrator(cfg, scene) if todo else None
+    renderers: dict = {}
     t0 = time.perf_counter()
     bar = tqdm(todo, unit="view", desc=Path(cfg.scene).stem, disable=not progress, dynamic_ncols=True)
-    for split, k, c2w, g in bar:
-        write_view(out, split, k, renderer.render(c2w, view_seed(cfg.seed, g)))
+    for split, k, c2w, K, g in bar:
+        if K not in renderers:  # one pair of sensors per image size (kernels are reused)
+            renderers[K] = ViewRenderer(scene, K, cfg.spp, cfg.max_depth, integrator)
+        write_view(out, split, k, renderers[K].render(c2w, view_seed(cfg.seed, g)))
     bar.close()
     elapsed = time.perf_counter() - t0
-    remove_stale_temp_files(out)
-    missing = sum(not view_complete(out, s, k) for s, k, _, _ in views)
+    remove_stale_temp_files(out, tuple(cameras))
+    missing = sum(not view_complete(out, s, k) for s, k, *_ in views)
     if missing == 0:
-        near, far = near_far(cfg.radius, *scene_box(scene))
-        for split in SPLITS:
-            _write_json(out / f"transforms_{split}.json",
-                        transforms_dict(poses[split], split, cfg.intrinsics, near, far))
-        _write_json(out / "dataset.json", dataset_metadata(cfg, scene))
+        lo, hi = scene_box(scene, cfg.scene)
+        write_transforms(out, cfg, cameras, framing, (lo, hi))
+        _write_json(out / "dataset.json", dataset_metadata(cfg, scene, framing, cameras))
     return {"rendered": len(todo), "skipped": len(mine) - len(todo), "missing": missing,
-            "complete": missing == 0, "seconds_per_view": elapsed / len(todo) if todo else None}
+            "complete": missing == 0, "framing": framing,
+            "splits": {split: len(c) for split, c in cameras.items()},
+            "seconds_per_view": elapsed / len(todo) if todo else None}

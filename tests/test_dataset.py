@@ -103,7 +103,7 @@ def depth_check(out: Path, pixel_offset=0.5, mirror=False):
 def analytic_dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("analytic")
     cfg = DatasetConfig(str(ANALYTIC_XML), str(out), n_train=3, n_val=1, n_test=2, width=32,
-                        height=32, spp=4, seed=3)
+                        height=32, spp=4, seed=3, radius=4.0, center="0,0,0", up="z")
     summary = generate_dataset(cfg, progress=False)
     assert summary["complete"] and summary["rendered"] == 6
     return cfg, out
@@ -115,7 +115,7 @@ def analytic_dataset(tmp_path_factory):
 
 def test_committed_scenes_match_their_generator(tmp_path):
     _make_scenes_module().main(["--out", str(tmp_path)])
-    for name in ("lego.xml", "glossy.xml", "analytic.xml", "meshes/cylinder.obj"):
+    for name in ("lego.xml", "glossy.xml", "analytic.xml", "community.xml", "meshes/cylinder.obj"):
         assert (tmp_path / name).read_text() == (ROOT / "scenes" / name).read_text(), name
     new, old = (read_exr(p / "textures" / "studio.exr") for p in (tmp_path, ROOT / "scenes"))
     assert set(new) == set(old) == {"R", "G", "B"}
@@ -148,12 +148,19 @@ def test_non_square_full_sphere_dataset_matches_ray_casting(tmp_path):
     tf = json.loads((tmp_path / "transforms_train.json").read_text())
     assert tf["camera_angle_x"] == pytest.approx(math.radians(50.0))
     eyes = np.array([f["transform_matrix"] for f in tf["frames"]])[:, :3, 3]
-    np.testing.assert_allclose(np.linalg.norm(eyes, axis=-1), 3.5)
+    # cameras at the radius from the box centre (0, 0, -0.05)
+    np.testing.assert_allclose(np.linalg.norm(eyes - [0.0, 0.0, -0.05], axis=-1), 3.5, atol=1e-6)
 
 
 def test_cameras_are_seeded_and_cover_the_sphere():
+    from drnerf.framing import Framing
+
+    framing = Framing(up=(0.0, 0.0, 1.0), center=(0.0, 0.0, 0.0), radius=4.0, near=2.0, far=6.0,
+                      sphere_radius=1.0)
+
     def poses(**kw):
-        return camera_poses(DatasetConfig("s.xml", "o", n_train=200, n_val=5, n_test=4, **kw))
+        return camera_poses(DatasetConfig("s.xml", "o", n_train=200, n_val=5, n_test=4, **kw),
+                            framing)
 
     a, b, c = poses(seed=1), poses(seed=1), poses(seed=2)
     np.testing.assert_array_equal(a["train"], b["train"])
@@ -173,9 +180,10 @@ def test_scene_files_load_with_shapes():
     from drnerf.dataset import load_scene
 
     counts = {name: len(load_scene(ROOT / "scenes" / f"{name}.xml").shapes())
-              for name in ("lego", "glossy", "analytic")}
+              for name in ("lego", "glossy", "analytic", "community")}
     # lego: ~270 parts; its meshes are merged per material by Mitsuba's 'merge' shape
     assert counts["analytic"] == 5 and counts["glossy"] == 7 and counts["lego"] == 40
+    assert counts["community"] == 5
     for name in counts:
         bbox = load_scene(ROOT / "scenes" / f"{name}.xml").bbox()
         assert np.all(np.abs(np.array(bbox.min)) <= 1.5) and np.all(np.abs(np.array(bbox.max)) <= 1.5)
@@ -189,14 +197,17 @@ def test_dataset_loads_back_with_matching_poses_and_images(analytic_dataset):
     from drnerf.io import srgb_to_linear
     from drnerf.loaders import load_dataset
 
+    from drnerf.dataset import load_scene, scene_framing
+
     cfg, out = analytic_dataset
-    poses = camera_poses(cfg)
+    poses = camera_poses(cfg, scene_framing(cfg, load_scene(cfg.scene)))
     meta = json.loads((out / "dataset.json").read_text())
     assert meta["spp"] == 4 and meta["seed"] == 3 and (meta["width"], meta["height"]) == (32, 32)
     assert meta["scene_sha256"] == hashlib.sha256(ANALYTIC_XML.read_bytes()).hexdigest()
     assert set(meta["versions"]) == {"drnerf", "mitsuba", "drjit"}
     # near/far: radius 4 -/+ (|(1.2, 1.2, 0.6)| + 0.05) = 4 -/+ (1.8 + 0.05)
     assert (meta["near"], meta["far"]) == pytest.approx((2.15, 5.85), abs=1e-6)
+    np.testing.assert_allclose(meta["aabb"], [[-1.2, -1.2, -0.6], [1.2, 1.2, 0.5]], atol=1e-6)
     for split in ("train", "val", "test"):
         tf = json.loads((out / f"transforms_{split}.json").read_text())
         assert tf["camera_angle_x"] == pytest.approx(math.radians(cfg.fov_x_deg))
@@ -262,7 +273,7 @@ def test_exr_normals_are_unit_where_hit(analytic_dataset):
 # ---------------------------------------------------------------------------------------------
 
 ARGS = ["--train", "6", "--val", "1", "--test", "1", "--res", "32", "--spp", "1024", "--seed", "5",
-        "--quiet"]
+        "--radius", "4", "--center", "0,0,0", "--quiet"]
 
 
 def _files(folder: Path) -> dict:
@@ -360,7 +371,14 @@ def test_bad_scene_files(tmp_path, capsys):
     (["--train", "0"], "--train must be a positive integer"),
     (["--test", "-1"], "--test must be a positive integer"),
     (["--fov-x", "180"], "--fov-x"),
-    (["--radius", "0"], "--radius must be positive"),
+    (["--radius", "0"], "--radius must be auto or a positive distance"),
+    (["--radius", "far"], "--radius must be auto or a positive distance"),
+    (["--up", "w"], "--up must be auto, x, y, z, -x, -y or -z"),
+    (["--up", "+-y"], "--up must be auto"),
+    (["--center", "1,2"], "--center must be auto or three numbers"),
+    (["--center", "1,2,nan"], "--center must be auto or three numbers"),
+    (["--fill", "1"], "--fill must be between 0 and 1"),
+    (["--poses", "missing.json"], "--poses file 'missing.json' does not exist"),
     (["--shard", "2/2"], "--shard"),
     (["--shard", "x"], "--shard must look like I/N"),
     (["--res", "32", "--width", "16"], "either --res or --width/--height"),

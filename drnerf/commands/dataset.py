@@ -7,7 +7,8 @@ HELP = "render a NeRF-synthetic dataset (transforms_*.json, PNG, EXR with depth)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("scene", help="Mitsuba XML scene (its sensors and integrator are ignored)")
+    p.add_argument("scene", help="Mitsuba XML scene (its perspective sensors become the extra "
+                                 "'scene' split; its integrator is used with --integrator scene)")
     p.add_argument("--out", required=True, help="output folder (created; re-running resumes)")
     p.add_argument("--train", type=int, default=100, help="random training views (default 100)")
     p.add_argument("--val", type=int, default=10, help="random validation views (default 10)")
@@ -19,8 +20,28 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--spp", type=int, default=256, help="samples per pixel (default 256)")
     p.add_argument("--fov-x", type=float, default=None,
                    help="horizontal field of view in degrees (default 39.6, the Blender lego's)")
-    p.add_argument("--radius", type=float, default=4.0,
-                   help="camera distance from the origin (default 4)")
+    p.add_argument("--radius", default="auto",
+                   help="camera distance from the centre, or auto (default): the distance at "
+                        "which the scene's bounding sphere fills --fill of the half field of view")
+    p.add_argument("--fill", type=float, default=None,
+                   help="auto radius: angular radius of the bounding sphere as a fraction of the "
+                        "narrower half field of view, in (0, 1) (default 0.85)")
+    p.add_argument("--up", default="auto",
+                   help="up axis of the hemisphere and test orbit: auto (default: the +Y of the "
+                        "scene's first sensor, else +Z), x, y, z, -x, -y or -z")
+    p.add_argument("--center", default="auto",
+                   help="point the cameras look at: auto (default: the centre of the scene's "
+                        "bounding box) or X,Y,Z")
+    p.add_argument("--poses", default=None, metavar="FILE.json",
+                   help="render ground truth at the cameras of this transforms file (Blender "
+                        "camera_angle_x at --res, or nerfstudio fl_x/w/h) as the test split, "
+                        "instead of random and orbit views")
+    p.add_argument("--integrator", choices=["path", "scene"], default="path",
+                   help="colour pass: path (default: path tracer with --max-depth) or scene "
+                        "(the scene file's own integrator, e.g. volpath for media)")
+    p.add_argument("--show-emitters", action="store_true",
+                   help="let camera rays see emitters (an environment map becomes an opaque "
+                        "background); default: hidden, background transparent")
     where = p.add_mutually_exclusive_group()
     where.add_argument("--hemisphere", dest="sphere", action="store_false",
                        help="random views on the upper hemisphere (default)")
@@ -52,6 +73,7 @@ def run(args) -> int:
     import sys
 
     from drnerf.dataset import DEFAULT_FOV_X_DEG, DatasetConfig, generate_dataset, parse_shard
+    from drnerf.framing import DEFAULT_FILL, parse_radius
 
     width, height = _size(args)
     shard_index, shard_count = parse_shard(args.shard)
@@ -59,10 +81,16 @@ def run(args) -> int:
         scene=args.scene, out=args.out, n_train=args.train, n_val=args.val, n_test=args.test,
         width=width, height=height, spp=args.spp,
         fov_x_deg=DEFAULT_FOV_X_DEG if args.fov_x is None else args.fov_x,
-        radius=args.radius, sphere=args.sphere, seed=args.seed,
+        radius=parse_radius(args.radius), sphere=args.sphere, seed=args.seed,
         test_elevation_deg=args.test_elevation, max_depth=args.max_depth,
-        shard_index=shard_index, shard_count=shard_count)
+        shard_index=shard_index, shard_count=shard_count, up=args.up, center=args.center,
+        fill=DEFAULT_FILL if args.fill is None else args.fill, poses=args.poses,
+        integrator=args.integrator, show_emitters=args.show_emitters)
     summary = generate_dataset(cfg, progress=not args.quiet)
+    f = summary["framing"]
+    print(f"framing: up {_vec(f.up)}, centre {_vec(f.center)}, radius {f.radius:.4g}, "
+          f"near {f.near:.4g}, far {f.far:.4g}; splits "
+          + ", ".join(f"{k} {v}" for k, v in summary["splits"].items()))
     rate = (f", {summary['seconds_per_view']:.2f} s/view" if summary["seconds_per_view"] else "")
     print(f"rendered {summary['rendered']} views, skipped {summary['skipped']} complete{rate}")
     if summary["complete"]:
@@ -72,3 +100,7 @@ def run(args) -> int:
               "files are written when every view exists (run the other shards, or rerun without "
               "--shard)", file=sys.stderr)
     return 0
+
+
+def _vec(v) -> str:
+    return "(" + ", ".join(f"{x:.4g}" for x in v) + ")"

@@ -100,6 +100,12 @@ def scene_path(args):
     return path
 
 
+#: The NeRF-synthetic framing the bundled scenes were built for: cameras at radius 4 looking
+#: at the origin, +Z up (the demo's measured numbers use it; ``drnerf dataset`` frames from
+#: the scene's box unless given --radius/--center/--up).
+DEMO_FRAMING = {"radius": 4.0, "center": "0,0,0", "up": "z"}
+
+
 def _dataset(args, out, timings):
     import time
 
@@ -111,7 +117,8 @@ def _dataset(args, out, timings):
           f"{scene.name} at {args.res}x{args.res}, {args.spp} spp -> {data}")
     t = time.perf_counter()
     cfg = DatasetConfig(scene=str(scene), out=str(data), n_train=N_TRAIN, n_val=N_VAL,
-                        n_test=N_TEST, width=args.res, height=args.res, spp=args.spp)
+                        n_test=N_TEST, width=args.res, height=args.res, spp=args.spp,
+                        **DEMO_FRAMING)
     summary = generate_dataset(cfg, progress=not args.no_progress)
     timings["dataset_s"] = time.perf_counter() - t
     print(f"      {summary['rendered']} views rendered, {summary['skipped']} reused from the "

@@ -1,0 +1,178 @@
+"""Where ``drnerf dataset`` puts its cameras: up axis, centre, distance and depth bounds.
+
+A scene is framed by its bounding box ``[lo, hi]`` (float64 (3,) each):
+
+* **up** ``u``: a signed world axis (``--up x|y|z|-x|-y|-z``) or ``auto``: the signed world
+  axis closest to the image-up (+Y column of ``to_world``) of the scene's first sensor, else
+  +Z. (A ``lookat`` camera tilted down at the object has an image-up tilted away from its
+  ``up="0, 1, 0"``; the closest axis recovers it for tilts under 45 degrees.)
+* **centre** ``c``: ``--center X,Y,Z`` or ``auto``: the box centre ``(lo + hi) / 2``.
+* **bounding sphere**: centre ``c``, radius ``rho = max over box corners |corner - c|``
+  (the half diagonal when ``c`` is the box centre).
+* **distance** ``D``: ``--radius R`` or ``auto``: the distance at which the bounding sphere's
+  angular radius is ``fill`` times the half field of view of the narrower image axis,
+
+      asin(rho / D) = fill * h,   h = min(atan(W / 2 fx), atan(H / 2 fy)),
+      D = rho / sin(fill * h).
+
+  A camera at distance D looking at ``c`` sees the sphere as a disc of angular radius
+  ``fill * h < h``, so with ``fill < 1`` no part of the scene touches the image border.
+  Example: rho = 1, h = 30 degrees, fill = 0.8 gives D = 1 / sin(24 deg) = 2.459.
+* **near/far**: ``max(0.01, D - rho - margin)`` and ``D + rho + margin`` bound the depth of
+  every ray from such a camera that hits the scene.
+
+Cameras then sit on the sphere of radius D about ``c``, with ``u`` as the pole (see
+:func:`drnerf.camera.spherical_pose`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from drnerf.errors import UserError
+
+AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
+#: Default angular size of the bounding sphere, as a fraction of the half field of view.
+DEFAULT_FILL = 0.85
+DEPTH_MARGIN = 0.05
+
+
+@dataclasses.dataclass(frozen=True)
+class Framing:
+    """Resolved camera framing: up (unit, 3 floats), center (3 floats), radius (distance of
+    every camera from ``center``), near/far (depth bounds), sphere_radius (rho)."""
+
+    up: tuple
+    center: tuple
+    radius: float
+    near: float
+    far: float
+    sphere_radius: float
+
+    def to_dict(self) -> dict:
+        return {"up": list(self.up), "center": list(self.center), "radius": self.radius,
+                "near": self.near, "far": self.far, "sphere_radius": self.sphere_radius}
+
+
+# ------------------------------------------------------------------------------ parsing flags
+
+def parse_up(text: str) -> tuple | None:
+    """``'auto'`` -> None; ``'y'``, ``'+y'``, ``'-z'``, ... -> the unit axis as 3 floats."""
+    t = str(text).strip().lower()
+    if t == "auto":
+        return None
+    sign = -1.0 if t.startswith("-") else 1.0
+    axis = t.lstrip("+-")
+    if axis not in AXES or len(t) - len(axis) > 1:
+        raise UserError(f"--up must be auto, x, y, z, -x, -y or -z, got {text!r}")
+    return tuple(sign * v for v in AXES[axis])
+
+
+def parse_center(text: str) -> tuple | None:
+    """``'auto'`` -> None; ``'X,Y,Z'`` -> 3 finite floats."""
+    t = str(text).strip()
+    if t.lower() == "auto":
+        return None
+    try:
+        v = tuple(float(p) for p in t.split(","))
+    except ValueError:
+        v = ()
+    if len(v) != 3 or not all(math.isfinite(x) for x in v):
+        raise UserError(f"--center must be auto or three numbers X,Y,Z, got {text!r}")
+    return v
+
+
+def parse_radius(text) -> float | None:
+    """``'auto'`` (or None) -> None; a positive finite number -> float."""
+    if text is None or str(text).strip().lower() == "auto":
+        return None
+    try:
+        r = float(text)
+    except ValueError:
+        r = float("nan")
+    if not (math.isfinite(r) and r > 0):
+        raise UserError(f"--radius must be auto or a positive distance, got {text!r}")
+    return r
+
+
+# ------------------------------------------------------------------------------ maths
+
+def bounding_sphere_radius(lo, hi, center) -> float:
+    """rho = the largest distance of a corner of the box [lo, hi] from ``center``.
+
+    Example: box [0, 1]^3 about its centre gives sqrt(3) / 2 = 0.866."""
+    lo, hi, c = (np.asarray(a, dtype=np.float64) for a in (lo, hi, center))
+    return float(np.linalg.norm(np.maximum(np.abs(lo - c), np.abs(hi - c))))
+
+
+def half_fov(K) -> float:
+    """h = min(atan(W / 2 fx), atan(H / 2 fy)) in radians: the narrower half field of view
+    (of a centred camera)."""
+    return min(math.atan(0.5 * K.width / K.fx), math.atan(0.5 * K.height / K.fy))
+
+
+def framing_distance(sphere_radius: float, K, fill: float = DEFAULT_FILL) -> float:
+    """D = rho / sin(fill h): the bounding sphere then spans ``fill`` of the half field of view."""
+    return sphere_radius / math.sin(fill * half_fov(K))
+
+
+def depth_bounds(radius: float, sphere_radius: float, margin: float = DEPTH_MARGIN) -> tuple:
+    """(near, far) = (max(0.01, D - rho - margin), D + rho + margin)."""
+    e = sphere_radius + margin
+    return max(0.01, radius - e), radius + e
+
+
+# ------------------------------------------------------------------------------ the scene
+
+def check_box(lo: np.ndarray, hi: np.ndarray, where: str) -> None:
+    """UserError unless the box is finite and not empty (hi > lo on at least one axis)."""
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        raise UserError(f"scene '{where}' has an infinite bounding box {lo.tolist()} - "
+                        f"{hi.tolist()}: remove unbounded shapes or give --center and --radius")
+    if not (np.all(hi >= lo) and np.any(hi > lo)):
+        raise UserError(f"scene '{where}' has an empty bounding box {lo.tolist()} - "
+                        f"{hi.tolist()}: it needs shapes with a size")
+
+
+def nearest_axis(v) -> tuple:
+    """The signed world axis closest to ``v`` (largest |component|).
+
+    Example: (-0.26, 0.91, -0.31) gives (0, 1, 0)."""
+    v = np.asarray(v, dtype=np.float64)
+    k = int(np.argmax(np.abs(v)))
+    axis = [0.0, 0.0, 0.0]
+    axis[k] = 1.0 if v[k] > 0 else -1.0
+    return tuple(axis)
+
+
+def sensor_up(scene) -> tuple | None:
+    """The world axis closest to the image-up (+Y column of ``to_world``) of the scene's
+    first sensor, or None without sensors."""
+    sensors = scene.sensors()
+    if not sensors:
+        return None
+    m = np.array(sensors[0].world_transform().matrix, dtype=np.float64).reshape(4, 4)
+    y = m[:3, 1]
+    if not (np.all(np.isfinite(y)) and np.linalg.norm(y) > 0):
+        return None
+    return nearest_axis(y)
+
+
+def resolve_framing(lo, hi, K, *, up=None, center=None, radius=None, scene_up=None,
+                    fill: float = DEFAULT_FILL) -> Framing:
+    """The :class:`Framing` for box [lo, hi] and intrinsics K (see the module docstring).
+
+    up/center/radius None mean auto: ``scene_up`` (else +Z), the box centre, the distance at
+    which the bounding sphere fills ``fill`` of the narrower half field of view.
+    """
+    lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    u = np.asarray(up if up is not None else (scene_up or AXES["z"]), dtype=np.float64)
+    u = u / np.linalg.norm(u)
+    c = 0.5 * (lo + hi) if center is None else np.asarray(center, dtype=np.float64)
+    rho = bounding_sphere_radius(lo, hi, c)
+    D = framing_distance(rho, K, fill) if radius is None else float(radius)
+    near, far = depth_bounds(D, rho)
+    return Framing(tuple(float(v) for v in u), tuple(float(v) for v in c), float(D),
+                   float(near), float(far), rho)

@@ -1,0 +1,190 @@
+"""A Mitsuba scene file's own cameras: as drnerf cameras, and rendered by a trained run.
+
+* :func:`scene_cameras` turns every ``perspective`` sensor of a loaded scene into an OpenGL
+  camera-to-world and :class:`~drnerf.camera.Intrinsics`, resized so the longer image side is
+  ``long_side`` pixels (the horizontal field of view and the principal point, as a fraction
+  of the image, are kept). ``drnerf dataset`` renders them as the ``scene`` split.
+* :func:`render_scene_sensors` (``drnerf render RUN --scene SCENE.xml --out DIR``) renders
+  those cameras with the run through ``mi.render`` and the ``nerf`` integrator: a new scene
+  holding only the sensor and ``{'type': 'nerf', 'checkpoint': RUN}`` (the file's shapes,
+  emitters and integrator play no part). Outputs are named like the ``scene`` split's files
+  (``r_0``, ``r_1``, ... in sensor order), so ``drnerf compare DATA/scene DIR`` pairs them.
+
+A sensor's ``to_world`` (Mitsuba camera frame: +Z forward, +X to the image's left) becomes
+``c2w_gl = to_world @ diag(-1, 1, -1, 1)`` with its rotation columns normalised (a uniformly
+scaled ``to_world`` renders the same rays). Mitsuba perspective cameras have square pixels:
+``fx = fy = 0.5 W / tan(x_fov / 2)``, ``cx = W (0.5 - principal_point_offset_x)``,
+``cy = H (0.5 - principal_point_offset_y)``.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from drnerf.errors import UserError
+
+#: Mitsuba sensor plugins these functions can turn into pinhole cameras.
+SUPPORTED_SENSORS = ("perspective",)
+_CLASS_TO_PLUGIN = {"PerspectiveCamera": "perspective", "ThinLensCamera": "thinlens",
+                    "OrthographicCamera": "orthographic", "RadianceMeter": "radiancemeter",
+                    "IrradianceMeter": "irradiancemeter", "DistantSensor": "distant",
+                    "BatchSensor": "batch"}
+
+
+def sensor_type(sensor) -> str:
+    """The plugin name of a loaded Mitsuba sensor ('perspective', 'thinlens', ...)."""
+    name = sensor.class_name() if hasattr(sensor, "class_name") else type(sensor).__name__
+    return _CLASS_TO_PLUGIN.get(name, name)
+
+
+def scaled_size(width: int, height: int, long_side: int | None) -> tuple[int, int]:
+    """(W', H') with max(W', H') = long_side and the aspect kept (rounded, >= 1); the size
+    itself when long_side is None. Example: 320x240 at 100 gives 100x75."""
+    if long_side is None:
+        return int(width), int(height)
+    s = long_side / max(width, height)
+    return max(1, round(width * s)), max(1, round(height * s))
+
+
+def sensor_camera(sensor, long_side: int | None = None):
+    """(c2w_gl float64 (4, 4), Intrinsics) of a perspective sensor (see the module docstring)."""
+    import mitsuba as mi
+
+    from drnerf.camera import Intrinsics, mitsuba_to_gl
+
+    params = mi.traverse(sensor)
+    x_fov = math.radians(float(params["x_fov"][0]))
+    ppx = float(params["principal_point_offset_x"][0])
+    ppy = float(params["principal_point_offset_y"][0])
+    w, h = scaled_size(*sensor.film().size(), long_side)
+    f = 0.5 * w / math.tan(0.5 * x_fov)
+    K = Intrinsics(f, f, w * (0.5 - ppx), h * (0.5 - ppy), w, h)
+    to_world = np.array(sensor.world_transform().matrix, dtype=np.float64).reshape(4, 4)
+    to_world[:3, :3] /= np.linalg.norm(to_world[:3, :3], axis=0, keepdims=True)
+    return mitsuba_to_gl(to_world), K
+
+
+def scene_cameras(scene, long_side: int | None = None, where: str = "scene",
+                  strict: bool = False) -> list:
+    """[(index, c2w_gl, K)] for the scene's sensors, in file order.
+
+    Sensors of other types are skipped, or (``strict``) refused with a UserError naming the
+    supported types."""
+    cams = []
+    for i, sensor in enumerate(scene.sensors()):
+        kind = sensor_type(sensor)
+        if kind not in SUPPORTED_SENSORS:
+            if strict:
+                raise UserError(f"{where}: sensor {i} is of type '{kind}', which the nerf "
+                                f"integrator cannot render (supported: "
+                                f"{', '.join(SUPPORTED_SENSORS)})")
+            continue
+        c2w, K = sensor_camera(sensor, long_side)
+        cams.append((i, c2w, K))
+    return cams
+
+
+# --------------------------------------------------------------------------------- rendering
+
+def _long_side(args, meta) -> int | None:
+    """--width/--height, else the run's dataset's longer side (dataset.json), else None."""
+    import json
+
+    for v in (args.width, args.height):
+        if v is not None and v < 1:
+            raise UserError(f"--width/--height must be positive, got {v}")
+    if args.width is not None or args.height is not None:
+        return max(v for v in (args.width, args.height) if v is not None)
+    data = args.data if args.data is not None else meta.get("data")
+    info = Path(data) / "dataset.json" if data else None
+    if info is not None and info.is_file():
+        try:
+            d = json.loads(info.read_text())
+            return max(int(d["width"]), int(d["height"]))
+        except (ValueError, KeyError, TypeError):
+            return None
+    return None
+
+
+def nerf_sensor_dict(c2w_gl: np.ndarray, K) -> dict:
+    """A perspective sensor at (c2w_gl, K) with one sample per pixel at the pixel centre
+    (stratified, no jitter) and a box filter, so ``mi.render`` with the nerf integrator equals
+    the run's pixel-centre renders (``drnerf render``, ``drnerf eval``)."""
+    from drnerf.camera import mitsuba_sensor_dict
+
+    sensor = mitsuba_sensor_dict(c2w_gl, K, 1, {"pixel_format": "rgb"}, sampler="stratified")
+    sensor["sampler"]["jitter"] = False
+    return sensor
+
+
+def nerf_scene(run: str, first_sensor: dict):
+    """A Mitsuba scene holding only ``first_sensor`` and ``{'type': 'nerf', 'checkpoint':
+    run}`` (no background: RGB premultiplied by opacity; AOVs depth, opacity)."""
+    import mitsuba as mi
+
+    try:
+        return mi.load_dict({"type": "scene", "sensor": first_sensor,
+                             "integrator": {"type": "nerf", "checkpoint": str(run), "bg": "none",
+                                            "aovs": "depth,opacity"}})
+    except RuntimeError as exc:
+        raise UserError(f"cannot set up the nerf integrator for '{run}': "
+                        f"{' '.join(str(exc).split())[:200]}") from None
+
+
+def render_nerf_sensor(scene, sensor: dict) -> dict:
+    """``mi.render`` of ``scene`` (see :func:`nerf_scene`) from a sensor dict.
+
+    Returns float32 {'rgb': [H, W, 3] premultiplied, 'opacity': [H, W], 'depth': [H, W]}
+    (the layout of :func:`drnerf.views.render_view`)."""
+    import mitsuba as mi
+
+    img = np.array(mi.render(scene, sensor=mi.load_dict(sensor), spp=1), dtype=np.float32)
+    return {"rgb": img[..., :3], "depth": img[..., 3], "opacity": img[..., 4]}
+
+
+def render_scene_sensors(run, scene_path, out_dir, long_side: int | None, bg, colorspace: str,
+                         log=print) -> list:
+    """Render every sensor of ``scene_path`` with ``run``; write ``r_k.png``, ``r_k.exr``,
+    ``depth/r_k.png``, ``opacity/r_k.png`` into ``out_dir`` (:func:`drnerf.views.write_view`,
+    PNG composited on ``bg``). Returns [(name, Intrinsics)].
+
+    UserError for a scene without sensors or with a sensor type the integrator cannot render.
+    """
+    from drnerf.dataset import load_scene
+    from drnerf.views import write_view
+
+    scene_path = str(scene_path)
+    cams = scene_cameras(load_scene(scene_path, need_shapes=False), long_side,
+                         where=f"scene '{scene_path}'", strict=True)
+    if not cams:
+        raise UserError(f"scene '{scene_path}' has no sensor to render (add a <sensor "
+                        "type=\"perspective\">)")
+    sensors = [nerf_sensor_dict(c2w, K) for _, c2w, K in cams]
+    scene = nerf_scene(run, sensors[0])
+    out = []
+    for k, ((i, _, K), sensor) in enumerate(zip(cams, sensors)):
+        write_view(Path(out_dir), f"r_{k}", render_nerf_sensor(scene, sensor), bg, colorspace)
+        log(f"sensor {i} ({K.width}x{K.height}) -> {Path(out_dir) / f'r_{k}.png'}")
+        out.append((f"r_{k}", K))
+    return out
+
+
+def run_render_command(args) -> int:
+    """``drnerf render RUN --scene SCENE.xml --out DIR [--width W | --height H] [--bg ...]``:
+    image size from --width/--height (the longer side), else the run's dataset's resolution,
+    else the sensor's film; background the run's unless --bg."""
+    from drnerf.checkpoint import bg_from_meta, load_checkpoint
+    from drnerf.integrator import parse_bg
+
+    for flag in ("split", "orbit", "video", "limit"):
+        if getattr(args, flag, None) is not None:
+            raise UserError(f"--scene renders the scene file's sensors: drop --{flag}")
+    meta = load_checkpoint(args.run).meta
+    bg = bg_from_meta(meta) if args.bg is None else parse_bg(args.bg)
+    rendered = render_scene_sensors(args.run, args.scene, args.out, _long_side(args, meta), bg,
+                                    meta.get("colorspace", "srgb"))
+    print(f"done: {len(rendered)} sensor view(s) of '{args.scene}' rendered by '{args.run}' "
+          f"into {args.out}")
+    return 0

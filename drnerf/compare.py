@@ -17,6 +17,11 @@ Pipeline for one pair and one channel group (``rgb``, ``a``, ``depth`` or a chan
    srgb|aces`` maps them to display values and implies ``srgb``. Data groups (alpha, depth,
    other named channels) are compared as stored.
 5. Metrics (:mod:`drnerf.metrics`) over the valid pixels (``--mask alpha``: alpha of A > 0).
+
+``--bg white|black`` first composites every file with an alpha channel over that colour
+(:func:`over_background`), as ``drnerf eval`` does: PNG/JPEG straight alpha in the stored
+(sRGB) values, ``rgb a + bg (1 - a)``; EXR premultiplied linear, ``rgb + bg (1 - a)``. A file
+without alpha is used as is (e.g. a render already composited on that background).
 """
 from __future__ import annotations
 
@@ -38,6 +43,7 @@ SPACES = ("auto", "srgb", "linear")
 NAN_POLICIES = ("fail", "exclude")
 #: Candidate channel names of the ``depth`` group, first match wins.
 DEPTH_NAMES = ("Z", "depth", "Depth", "D", "distance")
+BACKGROUNDS = {"white": 1.0, "black": 0.0}
 
 
 @dataclass(frozen=True)
@@ -48,6 +54,7 @@ class CompareOptions:
     name). exposure: EV added to colour groups (linear x 2^EV). tonemap: 'none', 'srgb',
     'aces'. space: 'auto', 'srgb', 'linear'. peak: PSNR peak (None: 1 for colour and alpha,
     max |A| for other data). mask: None or 'alpha'. nan_policy: 'fail' or 'exclude'.
+    bg: None or 'white' / 'black' (composite files with alpha over it first).
     """
 
     metrics: tuple = DEFAULT_METRICS
@@ -58,6 +65,7 @@ class CompareOptions:
     peak: float | None = None
     mask: str | None = None
     nan_policy: str = "fail"
+    bg: str | None = None
 
     def __post_init__(self):
         bad = [m for m in self.metrics if m not in ALL_METRICS]
@@ -69,6 +77,8 @@ class CompareOptions:
         _check_choice("tonemap", self.tonemap, M.TONEMAPS)
         _check_choice("space", self.space, SPACES)
         _check_choice("nan-policy", self.nan_policy, NAN_POLICIES)
+        if self.bg not in (None, *BACKGROUNDS):
+            raise UserError(f"--bg must be one of {', '.join(BACKGROUNDS)}, got '{self.bg}'")
         if self.mask not in (None, "alpha"):
             raise UserError(f"--mask must be 'alpha', got '{self.mask}'")
         if self.tonemap != "none" and self.space == "linear":
@@ -107,6 +117,22 @@ def load_channels(path) -> Channels:
         return Channels(path, read_exr(path), "linear")
     raise UserError(f"'{path}': unsupported image type '{path.suffix}' "
                     f"(expected one of {', '.join(IMAGE_EXTENSIONS)})")
+
+
+def over_background(ch: Channels, bg: str) -> Channels:
+    """``ch`` with R, G, B composited over a constant grey ``b`` (``bg``: white 1, black 0)
+    where the file has R, G, B and A: straight alpha (PNG/JPEG) ``c a + b (1 - a)``,
+    premultiplied (EXR) ``c + b (1 - a)``. Files without alpha come back unchanged.
+    Example: a PNG pixel with c = 0.2, a = 0.5 over white gives 0.6."""
+    p = ch.planes
+    if not all(k in p for k in "RGBA"):
+        return ch
+    b, a = BACKGROUNDS[bg], p["A"]
+    straight = ch.encoding == "srgb"
+    planes = dict(p)
+    for k in "RGB":
+        planes[k] = (p[k] * a if straight else p[k]) + b * (1.0 - a)
+    return Channels(ch.path, planes, ch.encoding)
 
 
 def _layer(planes: dict, suffixes) -> list | None:
@@ -277,6 +303,8 @@ def compare_images(path_a, path_b, opts: CompareOptions, name: str | None = None
                    warn=lambda msg: None, want_map: bool = False) -> list:
     """Compare two image files: one :class:`PairResult` per channel group in opts.channels."""
     ca, cb = load_channels(path_a), load_channels(path_b)
+    if opts.bg is not None:
+        ca, cb = over_background(ca, opts.bg), over_background(cb, opts.bg)
     results = []
     for token in opts.channels:
         (na, colour), (nb, _) = resolve_channels(token, ca), resolve_channels(token, cb)

@@ -127,13 +127,18 @@ def depth_bounds(radius: float, sphere_radius: float, margin: float = DEPTH_MARG
 # ------------------------------------------------------------------------------ the scene
 
 def check_box(lo: np.ndarray, hi: np.ndarray, where: str) -> None:
-    """UserError unless the box is finite and not empty (hi > lo on at least one axis)."""
+    """UserError unless the box is finite and not empty (hi >= lo, hi > lo on some axis).
+
+    Mitsuba reports a scene whose shapes hold no geometry as lo = +inf, hi = -inf (empty),
+    and one with an unbounded or overflowing shape with inf or NaN corners."""
+    box = f"{lo.tolist()} - {hi.tolist()}"
+    if np.all(lo > hi) or (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))
+                           and not (np.all(hi >= lo) and np.any(hi > lo))):
+        raise UserError(f"scene '{where}' has an empty bounding box {box}: its shapes have no "
+                        "size (check their radius/scale)")
     if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
-        raise UserError(f"scene '{where}' has an infinite bounding box {lo.tolist()} - "
-                        f"{hi.tolist()}: remove unbounded shapes or give --center and --radius")
-    if not (np.all(hi >= lo) and np.any(hi > lo)):
-        raise UserError(f"scene '{where}' has an empty bounding box {lo.tolist()} - "
-                        f"{hi.tolist()}: it needs shapes with a size")
+        raise UserError(f"scene '{where}' has an infinite bounding box {box}: remove unbounded "
+                        "or huge shapes")
 
 
 def nearest_axis(v) -> tuple:

@@ -163,6 +163,11 @@ def render_scene_sensors(run, scene_path, out_dir, long_side: int | None, bg, co
                         "type=\"perspective\">)")
     sensors = [nerf_sensor_dict(c2w, K) for _, c2w, K in cams]
     scene = nerf_scene(run, sensors[0])
+    try:
+        for sub in ("depth", "opacity"):
+            (Path(out_dir) / sub).mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"cannot create output folder '{out_dir}': {exc.strerror or exc}") from None
     out = []
     for k, ((i, _, K), sensor) in enumerate(zip(cams, sensors)):
         write_view(Path(out_dir), f"r_{k}", render_nerf_sensor(scene, sensor), bg, colorspace)

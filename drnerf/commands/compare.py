@@ -35,6 +35,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--peak", type=float, default=None, metavar="P",
                         help="PSNR/SSIM peak value (default 1 for colour and alpha, "
                              "max |A| for depth and other data channels)")
+    parser.add_argument("--bg", choices=["white", "black"], default=None,
+                        help="composite files that have alpha over this background first "
+                             "(PNG straight alpha, EXR premultiplied), as drnerf eval does")
     parser.add_argument("--mask", choices=["alpha"], default=None,
                         help="only pixels where the alpha of A (or of B) is > 0")
     parser.add_argument("--nan-policy", choices=["fail", "exclude"], default="fail",
@@ -65,7 +68,8 @@ def _options(args):
             metrics.append(needed)
     return CompareOptions(metrics=tuple(metrics), channels=tuple(args.channels),
                           exposure=args.exposure, tonemap=args.tonemap, space=args.space,
-                          peak=args.peak, mask=args.mask, nan_policy=args.nan_policy)
+                          peak=args.peak, mask=args.mask, nan_policy=args.nan_policy,
+                          bg=args.bg)
 
 
 def _check_outputs(args, is_folder: bool) -> None:

@@ -16,6 +16,11 @@ def add_arguments(parser) -> None:
     parser.add_argument("--split", choices=["test", "val", "train"], default=None,
                         help="render the cameras of this dataset split (default: test, "
                              "unless --orbit is given)")
+    parser.add_argument("--scene", default=None, metavar="SCENE.xml",
+                        help="render the perspective sensors of this Mitsuba scene file through "
+                             "mi.render and the nerf integrator (files r_0, r_1, ... like the "
+                             "dataset's 'scene' split; size: the longer side of --width/--height, "
+                             "else the dataset's resolution)")
     parser.add_argument("--orbit", type=int, default=None, metavar="N",
                         help="render N frames on a circle around the scene instead")
     parser.add_argument("--elevation", type=float, default=30.0, metavar="DEG",
@@ -53,6 +58,9 @@ def run(args) -> int:
     from drnerf.integrator import parse_bg, setup_from_meta
     from drnerf.views import check_video_path, render_views
 
+    if args.scene is not None:
+        from drnerf.scene_sensors import run_render_command
+        return run_render_command(args)
     if args.split is not None and args.orbit is not None:
         raise UserError("give either --split or --orbit, not both")
     if args.limit is not None and args.limit < 1:

@@ -1,0 +1,434 @@
+"""Any Mitsuba scene -> dataset -> NeRF -> the scene's own camera: framing from the scene (up
+axis, centre, distance), depth against float64 ray casting for a +Y-up and a +Z-up scene, the
+scene's own sensors as the 'scene' split, --poses, bad input, and ``drnerf render --scene``."""
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drnerf.camera import Intrinsics, look_at, rays_numpy
+from drnerf.cli import main
+from drnerf.io import read_exr, read_image
+
+ROOT = Path(__file__).resolve().parent.parent
+COMMUNITY_XML = ROOT / "scenes" / "community.xml"
+ANALYTIC_XML = ROOT / "scenes" / "analytic.xml"
+
+
+def _make_scenes():
+    spec = importlib.util.spec_from_file_location("make_scenes", ROOT / "scripts" / "make_scenes.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+SCENES = _make_scenes()
+COMMUNITY, ANALYTIC = SCENES.COMMUNITY, SCENES.ANALYTIC
+
+
+# ---------------------------------------------------------------------------------------------
+# float64 ray casting (spheres and boxes rotated about one world axis)
+# ---------------------------------------------------------------------------------------------
+
+def _rotation(axis: str, deg: float) -> np.ndarray:
+    """Right-handed rotation by ``deg`` about world axis 'y' or 'z' (box frame -> world)."""
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    if axis == "y":
+        return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _ray_sphere(o, d, centre, radius):
+    oc = o - np.asarray(centre)
+    b = np.sum(oc * d, axis=-1)
+    disc = b * b - (np.sum(oc * oc, axis=-1) - radius**2)
+    s = np.sqrt(np.maximum(disc, 0.0))
+    t = np.where(-b - s > 0, -b - s, -b + s)
+    return np.where((disc >= 0) & (t > 0), t, np.inf)
+
+
+def _ray_box(o, d, centre, half, rot):
+    ol, dl = (o - np.asarray(centre)) @ rot, d @ rot  # R^T applied to row vectors
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = (-np.asarray(half) - ol) / dl, (np.asarray(half) - ol) / dl
+    t_near = np.max(np.minimum(t1, t2), axis=-1)
+    t_far = np.min(np.maximum(t1, t2), axis=-1)
+    t = np.where(t_near > 0, t_near, t_far)
+    return np.where((t_near <= t_far) & (t_far > 0), t, np.inf)
+
+
+def cast(shapes: dict, axis: str, o, d):
+    """(t, id) of the nearest hit among the shapes; inf, -1 where none."""
+    ts = [_ray_sphere(o, d, c, r) for c, r in shapes["spheres"].values()]
+    ts += [_ray_box(o, d, c, h, _rotation(axis, deg)) for c, h, deg in shapes["boxes"].values()]
+    ts = np.stack(ts)
+    return ts.min(axis=0), np.where(np.isfinite(ts.min(axis=0)), ts.argmin(axis=0), -1)
+
+
+def frame_intrinsics(meta: dict, frame: dict, w: int, h: int) -> Intrinsics:
+    keys = ("fl_x", "fl_y", "cx", "cy", "w", "h", "camera_angle_x")
+    return Intrinsics.from_transforms({**{k: meta[k] for k in keys if k in meta},
+                                       **{k: frame[k] for k in keys if k in frame}}, w, h)
+
+
+def depth_check(out: Path, shapes: dict, axis: str, splits):
+    """EXR depth of every view vs ray casting from its transforms file. Interior pixels (3x3
+    neighbourhood on one object or all background) must agree on the mask and the depth.
+    Returns (max depth error, mask disagreements, pixels compared)."""
+    worst, mask_bad, checked = 0.0, 0, 0
+    for split in splits:
+        meta = json.loads((out / f"transforms_{split}.json").read_text())
+        for frame in meta["frames"]:
+            z = read_exr(out / (frame["file_path"] + ".exr"))["Z"]
+            h, w = z.shape
+            K = frame_intrinsics(meta, frame, w, h)
+            i, j = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+            o, d = rays_numpy(np.array(frame["transform_matrix"]), K, i.ravel(), j.ravel())
+            t, ident = (a.reshape(h, w) for a in cast(shapes, axis, o, d))
+            pad = np.pad(ident, 1, mode="edge")
+            interior = np.all([pad[1 + a:h + 1 + a, 1 + b:w + 1 + b] == ident
+                               for a in (-1, 0, 1) for b in (-1, 0, 1)], axis=0)
+            mask_bad += int(np.sum(interior & (np.isfinite(t) != (z > 0))))
+            both = interior & np.isfinite(t) & (z > 0)
+            if both.any():
+                worst = max(worst, float(np.abs(z[both] - t[both]).max()))
+            checked += int(both.sum())
+    return worst, mask_bad, checked
+
+
+COMMUNITY_ARGS = ["--res", "40", "--train", "2", "--val", "1", "--test", "6", "--spp", "2",
+                  "--seed", "2", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def community(tmp_path_factory):
+    """The community scene at the default framing (auto up, centre and radius)."""
+    out = tmp_path_factory.mktemp("community")
+    assert main(["dataset", str(COMMUNITY_XML), "--out", str(out)] + COMMUNITY_ARGS) == 0
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Framing: closed forms
+# ---------------------------------------------------------------------------------------------
+
+def test_framing_distance_and_axes_closed_forms():
+    from drnerf.camera import orbit_basis
+    from drnerf.framing import (bounding_sphere_radius, depth_bounds, framing_distance,
+                                nearest_axis, parse_up)
+
+    K = Intrinsics.from_camera_angle_x(math.radians(60.0), 64, 64)  # half fov 30 degrees
+    assert framing_distance(1.0, K, 0.8) == pytest.approx(1.0 / math.sin(math.radians(24.0)))
+    assert framing_distance(1.0, K, 0.8) == pytest.approx(2.4586, abs=1e-4)
+    # a wide image: the narrower (vertical) half fov decides, tan(h) = 32 / f
+    wide = Intrinsics.from_camera_angle_x(math.radians(60.0), 64, 32)
+    h = math.atan(16.0 / wide.fy)
+    assert framing_distance(1.0, wide, 0.5) == pytest.approx(1.0 / math.sin(0.5 * h))
+    assert bounding_sphere_radius([0, 0, 0], [1, 1, 1], [0.5, 0.5, 0.5]) == pytest.approx(0.75**0.5)
+    assert bounding_sphere_radius([0, 0, 0], [1, 1, 1], [0, 0, 0]) == pytest.approx(3**0.5)
+    assert depth_bounds(3.0, 1.0) == pytest.approx((1.95, 4.05))
+    assert depth_bounds(1.0, 1.0) == (0.01, 2.05)
+    assert nearest_axis((-0.26, 0.91, -0.31)) == (0.0, 1.0, 0.0)
+    assert nearest_axis((0.1, -0.2, -0.9)) == (0.0, 0.0, -1.0)
+    assert parse_up("-x") == (-1.0, 0.0, 0.0) and parse_up("Y") == (0.0, 1.0, 0.0)
+    assert parse_up("auto") is None
+    e1, e2, u = orbit_basis((0.0, 1.0, 0.0))
+    np.testing.assert_allclose(np.stack([e1, e2, u]), [[1, 0, 0], [0, 0, -1], [0, 1, 0]])
+    assert np.linalg.det(np.stack([e1, e2, u])) == pytest.approx(1.0)
+
+
+def test_community_framing_is_y_up_about_the_box_centre(community):
+    meta = json.loads((community / "dataset.json").read_text())
+    lo, hi = np.array(meta["aabb"])
+    # the box of COMMUNITY's shapes: plinth x, z in [0.25, 0.75], y from 0 to the cap's top
+    np.testing.assert_allclose(lo[:2], [0.25, 0.0], atol=1e-6)
+    np.testing.assert_allclose(hi[:2], [0.75, 0.99], atol=1e-6)
+    f = meta["framing"]
+    assert f["up"] == [0.0, 1.0, 0.0]  # the sensor's lookat up="0, 1, 0"
+    centre = 0.5 * (lo + hi)
+    np.testing.assert_allclose(f["center"], centre)
+    rho = float(np.linalg.norm(hi - centre))
+    half = 0.5 * math.radians(39.6)  # square images: the Blender default fov on both axes
+    assert f["sphere_radius"] == pytest.approx(rho)
+    assert f["radius"] == pytest.approx(rho / math.sin(0.85 * half), rel=1e-3)
+    assert (meta["near"], meta["far"]) == pytest.approx((f["radius"] - rho - 0.05,
+                                                         f["radius"] + rho + 0.05))
+    for split in ("train", "val", "test"):
+        tf = json.loads((community / f"transforms_{split}.json").read_text())
+        c2w = np.array([fr["transform_matrix"] for fr in tf["frames"]])
+        rel = c2w[:, :3, 3] - centre
+        np.testing.assert_allclose(np.linalg.norm(rel, axis=-1), f["radius"], rtol=1e-9)
+        np.testing.assert_allclose(-c2w[:, :3, 2], rel / -np.linalg.norm(rel, axis=-1)[:, None],
+                                   atol=1e-12)                # looking at the centre
+        assert np.all(rel[:, 1] >= 0)                        # upper hemisphere about +Y
+        assert np.all(c2w[:, 1, 1] > 0)                      # image up towards +Y
+        if split == "test":                                  # orbit at 30 degrees about +Y
+            np.testing.assert_allclose(rel[:, 1], f["radius"] * 0.5, rtol=1e-9)
+        assert tf["aabb"] == meta["aabb"]
+
+
+def test_community_test_views_frame_the_object_inside_the_border(community):
+    for k in range(6):
+        a = read_image(community / "test" / f"r_{k}.png")[..., 3]
+        coverage = float(np.mean(a > 0))
+        assert 0.10 <= coverage <= 0.80, (k, coverage)
+        border = np.concatenate([a[0], a[-1], a[:, 0], a[:, -1]])
+        assert border.max() == 0.0, k
+
+
+def test_old_framing_misses_the_off_origin_object(tmp_path):
+    """The previous defaults (look at the origin from radius 4, +Z up) leave the object small
+    and near the edge: the check above is not trivially met."""
+    out = tmp_path / "old"
+    assert main(["dataset", str(COMMUNITY_XML), "--out", str(out), "--radius", "4", "--center",
+                 "0,0,0", "--up", "z", "--res", "40", "--train", "1", "--val", "1", "--test",
+                 "4", "--spp", "1", "--quiet"]) == 0
+    cover = [np.mean(read_image(out / "test" / f"r_{k}.png")[..., 3] > 0) for k in range(4)]
+    assert max(cover) < 0.10, cover
+
+
+# ---------------------------------------------------------------------------------------------
+# Depth equals ray casting: +Y up (community) and +Z up (analytic), scene split included
+# ---------------------------------------------------------------------------------------------
+
+def test_y_up_depth_matches_ray_casting(community):
+    worst, mask_bad, checked = depth_check(community, COMMUNITY, "y",
+                                           ("train", "val", "test", "scene"))
+    assert checked > 9 * 40 * 40 * 0.05
+    assert mask_bad == 0 and worst < 1e-3, (worst, mask_bad)
+
+
+def test_y_up_depth_check_catches_a_wrong_axis(community):
+    """The same casting with the boxes turned about Z instead of Y disagrees."""
+    worst, mask_bad, _ = depth_check(community, COMMUNITY, "z", ("test",))
+    assert worst > 1e-2 or mask_bad > 0
+
+
+def test_z_up_auto_framing_depth_matches_ray_casting(tmp_path):
+    assert main(["dataset", str(ANALYTIC_XML), "--out", str(tmp_path), "--res", "32", "--train",
+                 "2", "--val", "1", "--test", "2", "--spp", "1", "--quiet"]) == 0
+    meta = json.loads((tmp_path / "dataset.json").read_text())
+    # no sensor: +Z; centre (0, 0, -0.05); rho = |(1.2, 1.2, 0.55)| = 1.78396;
+    # D = rho / sin(0.85 * 19.80 deg) = 6.1618
+    assert meta["framing"]["up"] == [0.0, 0.0, 1.0]
+    np.testing.assert_allclose(meta["framing"]["center"], [0.0, 0.0, -0.05], atol=1e-6)
+    assert meta["radius"] == pytest.approx(6.1618, abs=1e-3)
+    worst, mask_bad, checked = depth_check(tmp_path, ANALYTIC, "z", ("train", "val", "test"))
+    assert checked > 200 and mask_bad == 0 and worst < 1e-3
+    assert not (tmp_path / "transforms_scene.json").exists()  # the file has no sensor
+
+
+# ---------------------------------------------------------------------------------------------
+# The scene's own sensor: the 'scene' split
+# ---------------------------------------------------------------------------------------------
+
+def test_scene_split_keeps_the_sensors_intrinsics_and_pose(community):
+    tf = json.loads((community / "transforms_scene.json").read_text())
+    (frame,) = tf["frames"]
+    origin, target, up, fov_deg, (w, h) = COMMUNITY["sensor"]
+    # 320x240 film, longer side scaled to the dataset's 40 px: 40x30, horizontal fov kept
+    f = 20.0 / math.tan(math.radians(fov_deg) / 2)
+    assert (frame["w"], frame["h"]) == (40, 30)
+    assert frame["fl_x"] == pytest.approx(f, rel=1e-5) and frame["fl_y"] == frame["fl_x"]
+    assert (frame["cx"], frame["cy"]) == pytest.approx((20.0, 15.0), abs=1e-5)
+    assert frame["camera_angle_x"] == pytest.approx(math.radians(fov_deg), rel=1e-5)
+    np.testing.assert_allclose(frame["transform_matrix"], look_at(origin, target, up), atol=1e-5)
+    png = read_image(community / "scene" / "r_0.png")
+    exr = read_exr(community / "scene" / "r_0.exr")
+    assert png.shape == (30, 40, 4) and exr["Z"].shape == (30, 40)
+    assert set(exr) == {"R", "G", "B", "A", "Z", "N.X", "N.Y", "N.Z"}
+    assert 0.05 < np.mean(png[..., 3] > 0) < 0.9
+
+
+def test_scene_sensor_principal_point_and_scale(tmp_path):
+    """An off-centre principal point and a portrait film survive the conversion: depth of
+    the scene split still matches ray casting."""
+    xml = COMMUNITY_XML.read_text().replace(
+        '<string name="fov_axis" value="x"/>',
+        '<string name="fov_axis" value="x"/><float name="principal_point_offset_x" value="0.1"/>'
+        '<float name="principal_point_offset_y" value="-0.05"/>').replace(
+        'name="width" value="320"', 'name="width" value="180"')
+    scene = tmp_path / "scene.xml"
+    scene.write_text(xml.replace('value="textures/', f'value="{ROOT / "scenes" / "textures"}/'))
+    out = tmp_path / "ds"
+    assert main(["dataset", str(scene), "--out", str(out), "--res", "48", "--train", "1",
+                 "--val", "1", "--test", "1", "--spp", "1", "--quiet"]) == 0
+    (frame,) = json.loads((out / "transforms_scene.json").read_text())["frames"]
+    assert (frame["w"], frame["h"]) == (36, 48)  # 180x240 -> longer side 48
+    assert frame["cx"] == pytest.approx(36 * 0.4) and frame["cy"] == pytest.approx(48 * 0.55)
+    worst, mask_bad, checked = depth_check(out, COMMUNITY, "y", ("scene",))
+    assert checked > 25 and mask_bad == 0 and worst < 1e-3
+
+
+# ---------------------------------------------------------------------------------------------
+# --poses: ground truth at the cameras of a transforms file
+# ---------------------------------------------------------------------------------------------
+
+def _poses_file(path: Path) -> list:
+    centre = np.array([0.5, 0.5, 0.5])
+    c2w = [look_at(centre + [1.4, 0.9, 1.1], centre, (0, 1, 0)),
+           look_at(centre + [-1.2, 0.4, 1.5], centre, (0, 1, 0))]
+    frames = [{"file_path": "images/a.png", "fl_x": 50.0, "cx": 20.0, "cy": 18.0, "w": 48,
+               "h": 32, "transform_matrix": c2w[0].tolist()},
+              {"file_path": "images/b.png", "camera_angle_x": 0.7,
+               "transform_matrix": c2w[1].tolist()}]
+    path.write_text(json.dumps({"frames": frames}))
+    return c2w
+
+
+def test_poses_file_renders_its_cameras(tmp_path):
+    c2w = _poses_file(tmp_path / "cams.json")
+    out = tmp_path / "ds"
+    assert main(["dataset", str(COMMUNITY_XML), "--out", str(out), "--poses",
+                 str(tmp_path / "cams.json"), "--res", "40", "--spp", "1", "--quiet"]) == 0
+    assert not (out / "transforms_train.json").exists()
+    tf = json.loads((out / "transforms_test.json").read_text())
+    assert [f["file_path"] for f in tf["frames"]] == ["./test/r_0", "./test/r_1"]
+    for k in range(2):
+        np.testing.assert_array_equal(tf["frames"][k]["transform_matrix"], c2w[k])
+    assert (tf["frames"][0]["w"], tf["frames"][0]["h"], tf["frames"][0]["cx"]) == (48, 32, 20.0)
+    assert read_exr(out / "test" / "r_0.exr")["Z"].shape == (32, 48)
+    assert read_exr(out / "test" / "r_1.exr")["Z"].shape == (40, 40)  # Blender fov at --res
+    worst, mask_bad, checked = depth_check(out, COMMUNITY, "y", ("test",))
+    assert checked > 60 and mask_bad == 0 and worst < 1e-3
+    assert (out / "transforms_scene.json").exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# The training box
+# ---------------------------------------------------------------------------------------------
+
+def test_training_grids_cover_the_recorded_box(community, tmp_path):
+    from drnerf.train import TrainConfig, build_trainer
+
+    box = np.array(json.loads((community / "dataset.json").read_text())["aabb"])
+    trainer = build_trainer(community, tmp_path / "run", TrainConfig(iters=1), progress=False)
+    cfg = trainer.field.config
+    np.testing.assert_allclose([cfg.aabb_min, cfg.aabb_max], box, rtol=1e-6)
+    grid = trainer.estimator.grid
+    np.testing.assert_allclose([grid.aabb_min, grid.aabb_max], box, rtol=1e-6)
+    np.testing.assert_allclose(trainer.scene.aabb, box, rtol=1e-6)
+
+
+def test_nerfstudio_file_carries_its_box(tmp_path):
+    from drnerf.io import write_png
+    from drnerf.loaders import load_dataset
+
+    write_png(tmp_path / "a.png", np.full((8, 8, 3), 0.5, np.float32))
+    frame = {"file_path": "a.png", "transform_matrix": look_at((0, 3, 0), (0, 0, 0), (0, 0, 1)).tolist()}
+    meta = {"fl_x": 8.0, "fl_y": 8.0, "cx": 4.0, "cy": 4.0, "w": 8, "h": 8,
+            "aabb": [[0.1, 0.2, 0.3], [0.9, 1.0, 1.1]], "frames": [frame],
+            "test_filenames": ["a.png"]}
+    (tmp_path / "transforms.json").write_text(json.dumps(meta))
+    ds = load_dataset(tmp_path, "test")
+    np.testing.assert_array_equal(ds.aabb, meta["aabb"])
+    assert ds.scene_bounds().aabb == ((0.1, 0.2, 0.3), (0.9, 1.0, 1.1))
+
+
+# ---------------------------------------------------------------------------------------------
+# Bad input: one line, exit 2
+# ---------------------------------------------------------------------------------------------
+
+def _bad(capsys, argv, expect):
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("drnerf: error:"), err
+    assert expect in err, err
+
+
+@pytest.mark.parametrize("body,expect", [
+    ('<shape type="merge"></shape>', "empty bounding box"),
+    ('<shape type="sphere"><float name="radius" value="0"/></shape>', "empty bounding box"),
+    ('<shape type="sphere"><point name="center" x="3e38" y="0" z="0"/>'
+     '<float name="radius" value="3e38"/></shape>', "infinite bounding box"),
+])
+def test_scene_box_must_be_finite_and_not_empty(tmp_path, capsys, body, expect):
+    xml = tmp_path / "s.xml"
+    xml.write_text(f'<scene version="3.0.0">{body}</scene>')
+    _bad(capsys, ["dataset", str(xml), "--out", str(tmp_path / "o"), "--quiet"], expect)
+
+
+@pytest.mark.parametrize("frame,expect", [
+    ({"camera_angle_x": 0.7, "transform_matrix": np.eye(4)[:3].tolist()},
+     "transform_matrix must be a 4x4 matrix, got shape (3, 4)"),
+    ({"camera_angle_x": 0.7, "transform_matrix": [[float("nan")] * 4] * 4}, "NaN or inf"),
+    ({"transform_matrix": np.eye(4).tolist()}, "frame 0: no intrinsics"),
+    ({"fl_x": 20.0, "transform_matrix": np.eye(4).tolist()}, "needs the image size"),
+    ({"fl_x": 20.0, "fl_y": 25.0, "w": 8, "h": 8, "transform_matrix": np.eye(4).tolist()},
+     "square pixels"),
+])
+def test_bad_poses_files(tmp_path, capsys, frame, expect):
+    path = tmp_path / "p.json"
+    path.write_text(json.dumps({"frames": [frame]}))
+    _bad(capsys, ["dataset", str(COMMUNITY_XML), "--out", str(tmp_path / "o"), "--poses",
+                  str(path), "--quiet"], expect)
+
+
+# ---------------------------------------------------------------------------------------------
+# drnerf render RUN --scene SCENE.xml
+# ---------------------------------------------------------------------------------------------
+
+TINY = dict(name="classic", pos_freqs=2, dir_freqs=1, depth=2, width=16, skips=(1,),
+            colour_width=8, n_samples=8, n_importance=8, seed=3)
+
+
+def _tiny_run(run_dir, data, box):
+    from drnerf.checkpoint import save_checkpoint
+    from drnerf.field import MLPField, MLPFieldConfig
+    from drnerf.render_image import HierarchicalEstimator
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    field, est = MLPField(MLPFieldConfig(**TINY)), HierarchicalEstimator(8, 8)
+    scene = {"near": None, "far": None, "aabb": box}
+    save_checkpoint(run_dir, 3, field, None, {"scene": scene, **scene, "bg": [1.0, 1.0, 1.0],
+                                              "colorspace": "srgb", "downscale": 1,
+                                              "data": str(data)}, est)
+    return field, est
+
+
+def test_render_scene_equals_the_run_at_the_sensor(community, tmp_path, capsys):
+    from drnerf.dataset import load_scene
+    from drnerf.render_image import SceneBounds, render_image
+    from drnerf.scene_sensors import scene_cameras
+
+    box = [[0.2, -0.05, 0.2], [0.8, 1.05, 0.8]]
+    field, est = _tiny_run(tmp_path / "run", community, box)
+    out = tmp_path / "out"
+    assert main(["render", str(tmp_path / "run"), "--scene", str(COMMUNITY_XML), "--out",
+                 str(out)]) == 0
+    (_, c2w, K), = scene_cameras(load_scene(COMMUNITY_XML), 40)
+    assert (K.width, K.height) == (40, 30)   # the dataset's resolution, like its scene split
+    ref = render_image(field, c2w, K, SceneBounds(aabb=box), bg=None, estimator=est)
+    exr = read_exr(out / "r_0.exr")
+    assert exr["A"].shape == (30, 40) and all(np.all(np.isfinite(v)) for v in exr.values())
+    assert ref["opacity"].max() > 0.05 and ref["opacity"].min() < ref["opacity"].max() - 0.01
+    np.testing.assert_allclose(exr["A"], ref["opacity"], atol=1e-5)
+    seen = ref["opacity"] > 1e-2
+    np.testing.assert_allclose(exr["Z"][seen], ref["depth"][seen] / ref["opacity"][seen],
+                               rtol=1e-4)
+    png = read_image(out / "r_0.png")
+    white = ref["rgb"] + (1.0 - ref["opacity"][..., None])
+    np.testing.assert_allclose(png, np.clip(white, 0, 1), atol=0.5 / 255 + 1e-4)
+    # the files pair with the scene split's ground truth
+    capsys.readouterr()
+    assert main(["compare", str(community / "scene"), str(out), "--bg", "white", "--json",
+                 str(tmp_path / "c.json")]) == 0
+    result = json.loads((tmp_path / "c.json").read_text())
+    assert [p["name"] for p in result["pairs"]] == ["r_0.exr", "r_0.png"] or \
+        len(result["pairs"]) == 2, result["pairs"]
+
+
+def test_render_scene_refuses_sensors_it_cannot_render(tmp_path, capsys, community):
+    _tiny_run(tmp_path / "run", community, [[0, 0, 0], [1, 1, 1]])
+    xml = tmp_path / "ortho.xml"
+    xml.write_text('<scene version="3.0.0"><sensor type="orthographic"/>'
+                   '<shape type="sphere"/></scene>')
+    _bad(capsys, ["render", str(tmp_path / "run"), "--scene", str(xml), "--out",
+                  str(tmp_path / "o")], "sensor 0 is of type 'orthographic', which the nerf "
+                                        "integrator cannot render (supported: perspective)")
+    xml.write_text('<scene version="3.0.0"><shape type="sphere"/></scene>')
+    _bad(capsys, ["render", str(tmp_path / "run"), "--scene", str(xml), "--out",
+                  str(tmp_path / "o")], "has no sensor")

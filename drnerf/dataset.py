@@ -3,13 +3,20 @@
 Layout written under the output folder (NeRF-synthetic / Blender, readable by every NeRF tool)::
 
     transforms_train.json  transforms_val.json  transforms_test.json   (written last, atomically)
-    train/r_0.png  train/r_0.exr  ...  val/r_*.{png,exr}  test/r_*.{png,exr}
-    dataset.json           (scene file, its sha256, spp, seed, resolution, versions; written last)
+    transforms_scene.json  (the scene file's own perspective sensors, if it has any)
+    train/r_0.png  train/r_0.exr  ...  val/r_*.{png,exr}  test/r_*.{png,exr}  scene/r_*.{png,exr}
+    dataset.json           (scene file, its sha256, spp, seed, resolution, framing, bounding box,
+                            versions; written last)
     .drnerf-settings.json  (the settings of a run in progress: a resumed run must match them)
 
-* ``transforms_*.json``: ``camera_angle_x`` (radians) and ``frames``, each with ``file_path``
-  ``./<split>/r_<k>`` (no extension) and a 4x4 OpenGL camera-to-world ``transform_matrix``;
-  also ``near``/``far`` (radius -/+ the scene's extent from the origin, + 0.05).
+* ``transforms_{train,val,test}.json``: ``camera_angle_x`` (radians) and ``frames``, each with
+  ``file_path`` ``./<split>/r_<k>`` (no extension) and a 4x4 OpenGL camera-to-world
+  ``transform_matrix``; also ``near``/``far`` (:mod:`drnerf.framing`) and the scene's bounding
+  box ``aabb`` ``[[xmin, ymin, zmin], [xmax, ymax, zmax]]``.
+* ``transforms_scene.json`` (and ``transforms_test.json`` with ``poses``): frames carry their
+  own intrinsics, ``camera_angle_x`` and nerfstudio's ``fl_x, fl_y, cx, cy, w, h``; ``aabb``,
+  no near/far (their cameras are not on the orbit). A sensor keeps its aspect ratio and
+  horizontal field of view; its longer side becomes max(width, height) of the dataset.
 * PNG: 8-bit sRGB RGBA, **straight** alpha (Mitsuba's premultiplied film is unpremultiplied:
   ``rgb_png = srgb(rgb / a)``), transparent background.
 * EXR: linear, **premultiplied** RGBA (``R G B A``, half), depth ``Z`` (float32: half would
@@ -17,12 +24,17 @@ Layout written under the output folder (NeRF-synthetic / Blender, readable by ev
   through the pixel centre, **0 where the ray hits nothing**, and world-space shading normals
   ``N.X N.Y N.Z`` (half, 0 where no hit). Depth and normals come from a separate pass at the
   pixel centre (aov integrator, box filter, one non-jittered sample) so they are exact, not
-  blended at silhouettes; colour is the box-filtered pixel average at ``spp`` samples.
+  blended at silhouettes; colour is the box-filtered pixel average at ``spp`` samples, by
+  drnerf's path tracer or (``integrator='scene'``) the scene file's own integrator, emitters
+  hidden unless ``show_emitters``.
 
-Cameras: train and val views look at the origin from uniformly random directions on the upper
-hemisphere (or the full sphere) at ``radius``; test views orbit at a fixed elevation. All come
-from ``seed``; view ``g`` (counted over train, val, test in order) is rendered with Mitsuba seed
-``seed * 100003 + g``, so shards and resumed runs produce identical files.
+Cameras (:mod:`drnerf.framing`): train and val views look at the framing centre from uniformly
+random directions on the upper hemisphere about the up axis (or the full sphere) at the
+framing radius; test views orbit at a fixed elevation about the same axis; with ``poses`` the
+test split is the cameras of that transforms file instead (no train/val). Poses stay in the
+scene's world frame. All come from ``seed``; view ``g`` (counted over the splits in order,
+``scene`` last) is rendered with Mitsuba seed ``seed * 100003 + g``, so shards and resumed
+runs produce identical files.
 """
 from __future__ import annotations
 
@@ -344,6 +356,10 @@ class ViewRenderer:
         self._pose(self.depth_sensor, c2w_gl)
         rgba = np.array(mi.render(self.scene, sensor=self.colour_sensor, integrator=self.path,
                                   spp=self.spp, seed=seed), dtype=np.float32)
+        if rgba.shape[-1] != 4:
+            raise UserError(f"the colour integrator ({type(self.path).__name__}) returned "
+                            f"{rgba.shape[-1]} channels, not RGBA: it renders no colour (use "
+                            "--integrator path)")
         aov = np.array(mi.render(self.scene, sensor=self.depth_sensor, integrator=self.aov,
                                  spp=1, seed=seed), dtype=np.float64)
         t = aov[..., 0]

@@ -1,9 +1,9 @@
 """A Mitsuba scene file's own cameras: as drnerf cameras, and rendered by a trained run.
 
 * :func:`scene_cameras` turns every ``perspective`` sensor of a loaded scene into an OpenGL
-  camera-to-world and :class:`~drnerf.camera.Intrinsics`, resized so the longer image side is
-  ``long_side`` pixels (the horizontal field of view and the principal point, as a fraction
-  of the image, are kept). ``drnerf dataset`` renders them as the ``scene`` split.
+  camera-to-world and :class:`~drnerf.camera.Intrinsics`, resized with its aspect ratio kept
+  (by default the longer image side becomes the dataset's; the horizontal field of view and
+  the principal point, as a fraction of the image, are kept). ``drnerf dataset`` renders them as the ``scene`` split.
 * :func:`render_scene_sensors` (``drnerf render RUN --scene SCENE.xml --out DIR``) renders
   those cameras with the run through ``mi.render`` and the ``nerf`` integrator: a new scene
   holding only the sensor and ``{'type': 'nerf', 'checkpoint': RUN}`` (the file's shapes,
@@ -39,17 +39,22 @@ def sensor_type(sensor) -> str:
     return _CLASS_TO_PLUGIN.get(name, name)
 
 
-def scaled_size(width: int, height: int, long_side: int | None) -> tuple[int, int]:
-    """(W', H') with max(W', H') = long_side and the aspect kept (rounded, >= 1); the size
-    itself when long_side is None. Example: 320x240 at 100 gives 100x75."""
-    if long_side is None:
+def scaled_size(width: int, height: int, size) -> tuple[int, int]:
+    """The film size (width, height) scaled with its aspect kept (rounded, >= 1) so that
+    ``size`` holds: an int is the longer side, ``('width', W)`` / ``('height', H)`` one side;
+    None keeps the film size. Example: 320x240 at 100 gives 100x75, at ('height', 60) 80x60."""
+    if size is None:
         return int(width), int(height)
-    s = long_side / max(width, height)
+    if isinstance(size, tuple):
+        s = size[1] / (width if size[0] == "width" else height)
+    else:
+        s = size / max(width, height)
     return max(1, round(width * s)), max(1, round(height * s))
 
 
-def sensor_camera(sensor, long_side: int | None = None):
-    """(c2w_gl float64 (4, 4), Intrinsics) of a perspective sensor (see the module docstring)."""
+def sensor_camera(sensor, size=None):
+    """(c2w_gl float64 (4, 4), Intrinsics) of a perspective sensor (see the module docstring);
+    ``size`` as in :func:`scaled_size`."""
     import mitsuba as mi
 
     from drnerf.camera import Intrinsics, mitsuba_to_gl
@@ -58,7 +63,7 @@ def sensor_camera(sensor, long_side: int | None = None):
     x_fov = math.radians(float(params["x_fov"][0]))
     ppx = float(params["principal_point_offset_x"][0])
     ppy = float(params["principal_point_offset_y"][0])
-    w, h = scaled_size(*sensor.film().size(), long_side)
+    w, h = scaled_size(*sensor.film().size(), size)
     f = 0.5 * w / math.tan(0.5 * x_fov)
     K = Intrinsics(f, f, w * (0.5 - ppx), h * (0.5 - ppy), w, h)
     to_world = np.array(sensor.world_transform().matrix, dtype=np.float64).reshape(4, 4)
@@ -66,9 +71,9 @@ def sensor_camera(sensor, long_side: int | None = None):
     return mitsuba_to_gl(to_world), K
 
 
-def scene_cameras(scene, long_side: int | None = None, where: str = "scene",
-                  strict: bool = False) -> list:
-    """[(index, c2w_gl, K)] for the scene's sensors, in file order.
+def scene_cameras(scene, size=None, where: str = "scene", strict: bool = False) -> list:
+    """[(index, c2w_gl, K)] for the scene's sensors, in file order; ``size`` as in
+    :func:`scaled_size` (an int: the longer side).
 
     Sensors of other types are skipped, or (``strict``) refused with a UserError naming the
     supported types."""
@@ -81,22 +86,28 @@ def scene_cameras(scene, long_side: int | None = None, where: str = "scene",
                                 f"integrator cannot render (supported: "
                                 f"{', '.join(SUPPORTED_SENSORS)})")
             continue
-        c2w, K = sensor_camera(sensor, long_side)
+        c2w, K = sensor_camera(sensor, size)
         cams.append((i, c2w, K))
     return cams
 
 
 # --------------------------------------------------------------------------------- rendering
 
-def _long_side(args, meta) -> int | None:
-    """--width/--height, else the run's dataset's longer side (dataset.json), else None."""
+def _image_size(args, meta):
+    """--width or --height (the other side keeps the sensor's aspect), else the longer side
+    of the run's dataset (dataset.json), else None (the film's own size)."""
     import json
 
     for v in (args.width, args.height):
         if v is not None and v < 1:
             raise UserError(f"--width/--height must be positive, got {v}")
-    if args.width is not None or args.height is not None:
-        return max(v for v in (args.width, args.height) if v is not None)
+    if args.width is not None and args.height is not None:
+        raise UserError("with --scene give --width or --height, not both (the sensor's aspect "
+                        "ratio is kept)")
+    if args.width is not None:
+        return ("width", int(args.width))
+    if args.height is not None:
+        return ("height", int(args.height))
     data = args.data if args.data is not None else meta.get("data")
     info = Path(data) / "dataset.json" if data else None
     if info is not None and info.is_file():
@@ -119,15 +130,16 @@ def nerf_sensor_dict(c2w_gl: np.ndarray, K) -> dict:
     return sensor
 
 
-def nerf_scene(run: str, first_sensor: dict):
+def nerf_scene(run: str, first_sensor: dict, **props):
     """A Mitsuba scene holding only ``first_sensor`` and ``{'type': 'nerf', 'checkpoint':
-    run}`` (no background: RGB premultiplied by opacity; AOVs depth, opacity)."""
+    run}`` (no background: RGB premultiplied by opacity; AOVs depth, opacity). ``props``:
+    more plugin properties (n_samples, chunk_samples)."""
     import mitsuba as mi
 
+    integrator = {"type": "nerf", "checkpoint": str(run), "bg": "none", "aovs": "depth,opacity",
+                  **props}
     try:
-        return mi.load_dict({"type": "scene", "sensor": first_sensor,
-                             "integrator": {"type": "nerf", "checkpoint": str(run), "bg": "none",
-                                            "aovs": "depth,opacity"}})
+        return mi.load_dict({"type": "scene", "sensor": first_sensor, "integrator": integrator})
     except RuntimeError as exc:
         raise UserError(f"cannot set up the nerf integrator for '{run}': "
                         f"{' '.join(str(exc).split())[:200]}") from None
@@ -144,11 +156,11 @@ def render_nerf_sensor(scene, sensor: dict) -> dict:
     return {"rgb": img[..., :3], "depth": img[..., 3], "opacity": img[..., 4]}
 
 
-def render_scene_sensors(run, scene_path, out_dir, long_side: int | None, bg, colorspace: str,
-                         log=print) -> list:
+def render_scene_sensors(run, scene_path, out_dir, size, bg, colorspace: str,
+                         log=print, **props) -> list:
     """Render every sensor of ``scene_path`` with ``run``; write ``r_k.png``, ``r_k.exr``,
     ``depth/r_k.png``, ``opacity/r_k.png`` into ``out_dir`` (:func:`drnerf.views.write_view`,
-    PNG composited on ``bg``). Returns [(name, Intrinsics)].
+    PNG composited on ``bg``); ``size`` as in :func:`scaled_size`. Returns [(name, Intrinsics)].
 
     UserError for a scene without sensors or with a sensor type the integrator cannot render.
     """
@@ -156,13 +168,13 @@ def render_scene_sensors(run, scene_path, out_dir, long_side: int | None, bg, co
     from drnerf.views import write_view
 
     scene_path = str(scene_path)
-    cams = scene_cameras(load_scene(scene_path, need_shapes=False), long_side,
+    cams = scene_cameras(load_scene(scene_path, need_shapes=False), size,
                          where=f"scene '{scene_path}'", strict=True)
     if not cams:
         raise UserError(f"scene '{scene_path}' has no sensor to render (add a <sensor "
                         "type=\"perspective\">)")
     sensors = [nerf_sensor_dict(c2w, K) for _, c2w, K in cams]
-    scene = nerf_scene(run, sensors[0])
+    scene = nerf_scene(run, sensors[0], **props)
     try:
         for sub in ("depth", "opacity"):
             (Path(out_dir) / sub).mkdir(parents=True, exist_ok=True)
@@ -178,7 +190,7 @@ def render_scene_sensors(run, scene_path, out_dir, long_side: int | None, bg, co
 
 def run_render_command(args) -> int:
     """``drnerf render RUN --scene SCENE.xml --out DIR [--width W | --height H] [--bg ...]``:
-    image size from --width/--height (the longer side), else the run's dataset's resolution,
+    image size from --width or --height, else the run's dataset's resolution (longer side),
     else the sensor's film; background the run's unless --bg."""
     from drnerf.checkpoint import bg_from_meta, load_checkpoint
     from drnerf.integrator import parse_bg
@@ -186,10 +198,15 @@ def run_render_command(args) -> int:
     for flag in ("split", "orbit", "video", "limit"):
         if getattr(args, flag, None) is not None:
             raise UserError(f"--scene renders the scene file's sensors: drop --{flag}")
+    if args.chunk_samples < 1:
+        raise UserError(f"--chunk-samples must be positive, got {args.chunk_samples}")
     meta = load_checkpoint(args.run).meta
     bg = bg_from_meta(meta) if args.bg is None else parse_bg(args.bg)
-    rendered = render_scene_sensors(args.run, args.scene, args.out, _long_side(args, meta), bg,
-                                    meta.get("colorspace", "srgb"))
+    props = {"chunk_samples": int(args.chunk_samples)}
+    if args.n_samples is not None:
+        props["n_samples"] = int(args.n_samples)
+    rendered = render_scene_sensors(args.run, args.scene, args.out, _image_size(args, meta), bg,
+                                    meta.get("colorspace", "srgb"), **props)
     print(f"done: {len(rendered)} sensor view(s) of '{args.scene}' rendered by '{args.run}' "
           f"into {args.out}")
     return 0

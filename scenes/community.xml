@@ -3,7 +3,7 @@
 <scene version="3.0.0">
   <default name="spp" value="64"/>
   <integrator type="path"><integer name="max_depth" value="12"/></integrator>
-  <sensor type="perspective"><float name="fov" value="32"/><string name="fov_axis" value="x"/><transform name="to_world"><lookat origin="2, 1.5, 2.3" target="0.5, 0.45, 0.5" up="0, 1, 0"/></transform><sampler type="independent"><integer name="sample_count" value="$spp"/></sampler><film type="hdrfilm"><integer name="width" value="320"/><integer name="height" value="240"/></film></sensor>
+  <sensor type="perspective"><float name="fov" value="40"/><string name="fov_axis" value="x"/><transform name="to_world"><lookat origin="2, 1.4, 2.3" target="0.5, 0.5, 0.5" up="0, 1, 0"/></transform><sampler type="independent"><integer name="sample_count" value="$spp"/></sampler><film type="hdrfilm"><integer name="width" value="320"/><integer name="height" value="240"/></film></sensor>
   <!-- materials -->
   <bsdf type="diffuse" id="plinth_mat"><texture type="checkerboard" name="reflectance"><rgb name="color0" value="0.15, 0.15, 0.17"/><rgb name="color1" value="0.8, 0.78, 0.7"/><transform name="to_uv"><scale x="4" y="4"/></transform></texture></bsdf>
   <bsdf type="roughplastic" id="red_rough"><rgb name="diffuse_reflectance" value="0.65, 0.08, 0.05"/><float name="alpha" value="0.15"/></bsdf>

@@ -1,6 +1,7 @@
 """``drnerf compare`` through main([...]): numbers against independent computations, exit codes."""
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -318,3 +319,39 @@ def test_bad_input_exits_2_with_one_line(tmp_path, capsys, rng, case):
     assert len(err) == 1 and err[0].startswith("drnerf: error:") and expected in err[0], err
     assert "Traceback" not in out
     assert not list(tmp_path.glob("*.json")) and not (tmp_path / "h.jpg").exists()
+
+
+def test_bg_composites_alpha_files_over_the_background():
+    from drnerf.compare import Channels, over_background
+
+    one = lambda v: np.full((1, 1), v, np.float32)
+    png = Channels(Path("a.png"), {"R": one(0.2), "G": one(0.0), "B": one(1.0), "A": one(0.5)}, "srgb")
+    exr = Channels(Path("a.exr"), {"R": one(0.1), "G": one(0.0), "B": one(0.5), "A": one(0.5),
+                                   "Z": one(3.0)}, "linear")
+    rgb = Channels(Path("b.png"), {"R": one(0.3), "G": one(0.3), "B": one(0.3)}, "srgb")
+    # straight alpha: c a + (1 - a); premultiplied: c + (1 - a); black: c a and c
+    w = over_background(png, "white").planes
+    assert (w["R"][0, 0], w["G"][0, 0], w["B"][0, 0], w["A"][0, 0]) == pytest.approx((0.6, 0.5, 1.0, 0.5))
+    e = over_background(exr, "white").planes
+    assert (e["R"][0, 0], e["B"][0, 0], e["Z"][0, 0]) == pytest.approx((0.6, 1.0, 3.0))
+    assert over_background(png, "black").planes["R"][0, 0] == pytest.approx(0.1)
+    assert over_background(exr, "black").planes["R"][0, 0] == pytest.approx(0.1)
+    assert over_background(rgb, "white") is rgb
+
+
+def test_bg_flag_matches_a_composited_render(tmp_path, capsys):
+    rng = np.random.default_rng(4)
+    rgba = rng.uniform(0, 1, (8, 8, 4)).astype(np.float32)
+    rgba[..., 3] = np.round(rgba[..., 3] * 255) / 255
+    rgba[..., :3] = np.round(rgba[..., :3] * 255) / 255
+    write_png(tmp_path / "gt.png", rgba)
+    a = rgba[..., 3:]
+    white = rgba[..., :3] * a + (1 - a)
+    write_png(tmp_path / "white.png", white)
+    assert main(["compare", str(tmp_path / "gt.png"), str(tmp_path / "white.png"), "--bg", "white",
+                 "--metrics", "mae", "--json", str(tmp_path / "r.json")]) == 0
+    mae = json.loads((tmp_path / "r.json").read_text())["pairs"][0]["values"]["mae"]
+    assert mae < 0.5 / 255 + 1e-6   # only the 8-bit rounding of the composite remains
+    assert main(["compare", str(tmp_path / "gt.png"), str(tmp_path / "white.png"),
+                 "--metrics", "mae", "--json", str(tmp_path / "r.json")]) == 0
+    assert json.loads((tmp_path / "r.json").read_text())["pairs"][0]["values"]["mae"] > 0.1

@@ -135,6 +135,10 @@ def test_framing_distance_and_axes_closed_forms():
     assert nearest_axis((0.1, -0.2, -0.9)) == (0.0, 0.0, -1.0)
     assert parse_up("-x") == (-1.0, 0.0, 0.0) and parse_up("Y") == (0.0, 1.0, 0.0)
     assert parse_up("auto") is None
+    from drnerf.scene_sensors import scaled_size
+    assert scaled_size(320, 240, 100) == (100, 75) and scaled_size(180, 240, 48) == (36, 48)
+    assert scaled_size(320, 240, ("height", 60)) == (80, 60)
+    assert scaled_size(320, 240, ("width", 50)) == (50, 38) and scaled_size(3, 2, None) == (3, 2)
     e1, e2, u = orbit_basis((0.0, 1.0, 0.0))
     np.testing.assert_allclose(np.stack([e1, e2, u]), [[1, 0, 0], [0, 0, -1], [0, 1, 0]])
     assert np.linalg.det(np.stack([e1, e2, u])) == pytest.approx(1.0)
@@ -416,9 +420,12 @@ def test_render_scene_equals_the_run_at_the_sensor(community, tmp_path, capsys):
     capsys.readouterr()
     assert main(["compare", str(community / "scene"), str(out), "--bg", "white", "--json",
                  str(tmp_path / "c.json")]) == 0
-    result = json.loads((tmp_path / "c.json").read_text())
-    assert [p["name"] for p in result["pairs"]] == ["r_0.exr", "r_0.png"] or \
-        len(result["pairs"]) == 2, result["pairs"]
+    pairs = {p["name"]: p for p in json.loads((tmp_path / "c.json").read_text())["pairs"]}
+    assert sorted(pairs) == ["r_0.exr", "r_0.png"]
+    gt = read_image(community / "scene" / "r_0.png").astype(np.float64)
+    gt_white = gt[..., :3] * gt[..., 3:] + (1.0 - gt[..., 3:])   # straight alpha over white
+    mse = np.mean((gt_white - png.astype(np.float64)) ** 2)
+    assert pairs["r_0.png"]["values"]["psnr"] == pytest.approx(10 * math.log10(1 / mse), rel=1e-4)
 
 
 def test_render_scene_refuses_sensors_it_cannot_render(tmp_path, capsys, community):
@@ -429,6 +436,62 @@ def test_render_scene_refuses_sensors_it_cannot_render(tmp_path, capsys, communi
     _bad(capsys, ["render", str(tmp_path / "run"), "--scene", str(xml), "--out",
                   str(tmp_path / "o")], "sensor 0 is of type 'orthographic', which the nerf "
                                         "integrator cannot render (supported: perspective)")
+    _bad(capsys, ["render", str(tmp_path / "run"), "--scene", str(COMMUNITY_XML), "--out",
+                  str(tmp_path / "o"), "--width", "8", "--height", "8"], "not both")
     xml.write_text('<scene version="3.0.0"><shape type="sphere"/></scene>')
     _bad(capsys, ["render", str(tmp_path / "run"), "--scene", str(xml), "--out",
                   str(tmp_path / "o")], "has no sensor")
+
+
+# ---------------------------------------------------------------------------------------------
+# --integrator scene, --show-emitters
+# ---------------------------------------------------------------------------------------------
+
+def _lit_sphere(tmp_path, integrator: str) -> Path:
+    xml = tmp_path / "sphere.xml"
+    xml.write_text(f'<scene version="3.0.0">{integrator}<emitter type="constant"><rgb '
+                   'name="radiance" value="0.7"/></emitter><shape type="sphere"><point '
+                   'name="center" x="0" y="2" z="0"/><float name="radius" value="0.5"/></shape>'
+                   '</scene>')
+    return xml
+
+
+def _exr_planes(out: Path) -> tuple:
+    exr = read_exr(out / "test" / "r_0.exr")
+    rgb = np.stack([exr[c] for c in "RGB"], axis=-1).astype(np.float64)
+    return rgb, exr["A"].astype(np.float64)
+
+
+@pytest.mark.parametrize("flags", [[], ["--integrator", "scene"],
+                                   ["--integrator", "scene", "--show-emitters"]])
+def test_scene_integrator_and_emitters(tmp_path, flags):
+    """The file's integrator has max_depth 1: only emitters seen directly, so with emitters
+    hidden the sphere renders black; drnerf's path tracer lights it; shown, the constant
+    emitter fills the background with its radiance 0.7 and alpha 1."""
+    xml = _lit_sphere(tmp_path, '<integrator type="path"><integer name="max_depth" '
+                                'value="1"/></integrator>')
+    out = tmp_path / "ds"
+    assert main(["dataset", str(xml), "--out", str(out), "--res", "16", "--train", "1", "--val",
+                 "1", "--test", "1", "--spp", "4", "--quiet"] + flags) == 0
+    rgb, a = _exr_planes(out)
+    z = np.pad(read_exr(out / "test" / "r_0.exr")["Z"], 1, mode="edge")
+    near = [z[1 + u:17 + u, 1 + v:17 + v] > 0 for u in (-1, 0, 1) for v in (-1, 0, 1)]
+    hit, miss = np.all(near, axis=0), ~np.any(near, axis=0)  # 3x3 neighbourhoods
+    assert hit.sum() > 10 and miss.sum() > 20
+    if not flags:
+        assert rgb[hit].mean() > 0.1 and np.all(a[miss] == 0)
+    elif "--show-emitters" not in flags:
+        assert np.all(rgb == 0) and np.all(a[miss] == 0) and np.all(a[hit] == 1)
+    else:
+        assert np.all(a == 1)
+        np.testing.assert_allclose(rgb[miss], 0.7, atol=1e-3)  # half floats
+        assert np.all(rgb[hit] == 0)
+    assert json.loads((out / "dataset.json").read_text())["integrator"] == \
+        ("scene" if flags else "path")
+
+
+def test_scene_integrator_without_hide_emitters_is_refused(tmp_path, capsys):
+    xml = _lit_sphere(tmp_path, '<integrator type="aov"><string name="aovs" value="dd:depth"/>'
+                                '</integrator>')
+    _bad(capsys, ["dataset", str(xml), "--out", str(tmp_path / "o"), "--integrator", "scene",
+                  "--res", "8", "--quiet"], "returned 1 channels, not RGBA")

@@ -19,8 +19,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--scene", default=None, metavar="SCENE.xml",
                         help="render the perspective sensors of this Mitsuba scene file through "
                              "mi.render and the nerf integrator (files r_0, r_1, ... like the "
-                             "dataset's 'scene' split; size: the longer side of --width/--height, "
-                             "else the dataset's resolution)")
+                             "dataset's 'scene' split; size: --width or --height with the "
+                             "sensor's aspect, else the dataset's resolution)")
     parser.add_argument("--orbit", type=int, default=None, metavar="N",
                         help="render N frames on a circle around the scene instead")
     parser.add_argument("--elevation", type=float, default=30.0, metavar="DEG",

@@ -8,15 +8,31 @@ Pipeline for one pair and one channel group (``rgb``, ``a``, ``depth`` or a chan
    R,G,B[,A] or Y[,A] values in [0, 1] as stored (sRGB-encoded).
 2. Pick the group's channels in each file (:func:`resolve_channels`); sizes and channel
    counts must agree.
-3. NaN/Inf: pixels with a non-finite value in either image are counted; policy ``fail``
-   (default) raises UserError, ``exclude`` drops them from every metric (warning on stderr).
+3. NaN/Inf: pixels with a non-finite value in either image (colour and the alpha it uses)
+   are counted; policy ``fail`` (default) raises UserError, ``exclude`` drops them from every
+   metric (warning on stderr).
 4. Colour groups are brought to one comparison space (:func:`resolve_space`):
    ``srgb`` (display values in [0, 1]: LDR metrics, LDR-FLIP) or ``linear`` (HDR metrics,
    HDR-FLIP). Default: ``srgb`` when both files are PNG/JPEG, else ``linear`` (a PNG paired with
    an EXR is decoded to linear). ``--exposure EV`` scales linear values by 2^EV; ``--tonemap
    srgb|aces`` maps them to display values and implies ``srgb``. Data groups (alpha, depth,
    other named channels) are compared as stored.
-5. Metrics (:mod:`drnerf.metrics`) over the valid pixels (``--mask alpha``: alpha of A > 0).
+5. Alpha (:func:`plan_alpha`, :func:`colour_in_space`): a PNG stores *straight* alpha
+   (colour c, alpha a: the pixel is c a over a background), an EXR *premultiplied* alpha
+   (stored colour p = c a). When one file of the pair has alpha and the other not, the one
+   with alpha is composited over the background bg (``--bg``, default white):
+   ``c a + (1 - a) bg`` for a PNG, ``p + (1 - a) bg`` for an EXR. When both have alpha,
+   ``--alpha composite`` (default) composites both, ``--alpha premultiplied`` compares the
+   premultiplied colours ``c a`` / ``p``. Either way a transparent pixel's stored colour never
+   enters a metric on its own. Where it happens: two PNG/JPEG compared as stored composite in
+   their stored sRGB values (the NeRF evaluation protocol, the same numbers as ``drnerf
+   eval``); every other pair in linear values (a PNG's c decoded first, bg given in sRGB and
+   decoded too), before exposure and tone mapping.
+6. Metrics (:mod:`drnerf.metrics`) over the valid pixels (``--mask alpha``: alpha of A > 0).
+
+Folders: every pair has a *kind*, the set of its two file types (``png``, ``exr``,
+``exr+png``); means (:func:`mean_rows`) and thresholds (:func:`threshold_failures`) are per
+channel group and kind, never across spaces.
 """
 from __future__ import annotations
 
@@ -36,6 +52,12 @@ ALL_METRICS = ("psnr", "ssim", "flip", "mse", "rmse", "mae", "relmse", "smape")
 DEFAULT_METRICS = ("psnr", "ssim", "flip", "mae", "relmse")
 SPACES = ("auto", "srgb", "linear")
 NAN_POLICIES = ("fail", "exclude")
+#: What to compare when both files have alpha (one side only: always 'composite').
+ALPHA_MODES = ("composite", "premultiplied")
+#: Named backgrounds of ``--bg`` (display values, sRGB-encoded).
+BACKGROUNDS = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0)}
+#: File types of ``--prefer`` (``jpg`` also stands for ``.jpeg``).
+PREFER_TYPES = ("exr", "png", "jpg")
 #: Candidate channel names of the ``depth`` group, first match wins.
 DEPTH_NAMES = ("Z", "depth", "Depth", "D", "distance")
 
@@ -48,6 +70,8 @@ class CompareOptions:
     name). exposure: EV added to colour groups (linear x 2^EV). tonemap: 'none', 'srgb',
     'aces'. space: 'auto', 'srgb', 'linear'. peak: PSNR peak (None: 1 for colour and alpha,
     max |A| for other data). mask: None or 'alpha'. nan_policy: 'fail' or 'exclude'.
+    alpha: 'composite' or 'premultiplied' (pairs where both files have alpha). bg: background
+    (r, g, b) in [0, 1], display (sRGB-encoded) values, for compositing.
     """
 
     metrics: tuple = DEFAULT_METRICS
@@ -58,6 +82,8 @@ class CompareOptions:
     peak: float | None = None
     mask: str | None = None
     nan_policy: str = "fail"
+    alpha: str = "composite"
+    bg: tuple = BACKGROUNDS["white"]
 
     def __post_init__(self):
         bad = [m for m in self.metrics if m not in ALL_METRICS]
@@ -69,6 +95,10 @@ class CompareOptions:
         _check_choice("tonemap", self.tonemap, M.TONEMAPS)
         _check_choice("space", self.space, SPACES)
         _check_choice("nan-policy", self.nan_policy, NAN_POLICIES)
+        _check_choice("alpha", self.alpha, ALPHA_MODES)
+        if len(self.bg) != 3 or not all(math.isfinite(v) and 0 <= v <= 1 for v in self.bg):
+            raise UserError(f"--bg must be white, black or R,G,B with values in [0, 1], "
+                            f"got {self.bg}")
         if self.mask not in (None, "alpha"):
             raise UserError(f"--mask must be 'alpha', got '{self.mask}'")
         if self.tonemap != "none" and self.space == "linear":
@@ -78,6 +108,30 @@ class CompareOptions:
             raise UserError(f"--exposure must be a finite number, got {self.exposure}")
         if self.peak is not None and not (math.isfinite(self.peak) and self.peak > 0):
             raise UserError(f"--peak must be a positive number, got {self.peak}")
+
+
+def parse_bg(text: str) -> tuple:
+    """``--bg`` text to (r, g, b): 'white', 'black' or 'R,G,B' (display values in [0, 1]).
+
+    >>> parse_bg('white'), parse_bg('0.5,0.5,1')
+    ((1.0, 1.0, 1.0), (0.5, 0.5, 1.0))
+    """
+    if text.lower() in BACKGROUNDS:
+        return BACKGROUNDS[text.lower()]
+    try:
+        rgb = tuple(float(t) for t in text.split(","))
+    except ValueError:
+        rgb = ()
+    if len(rgb) != 3 or not all(math.isfinite(v) and 0 <= v <= 1 for v in rgb):
+        raise UserError(f"--bg '{text}': give white, black or R,G,B with three values in "
+                        "[0, 1] (e.g. --bg 0.5,0.5,0.5)")
+    return rgb
+
+
+def bg_label(bg: tuple) -> str:
+    """'white', 'black' or 'R,G,B' (the ``--bg`` spelling of a background)."""
+    names = {v: k for k, v in BACKGROUNDS.items()}
+    return names.get(tuple(bg), ",".join(f"{v:g}" for v in bg))
 
 
 def _check_choice(name, value, choices):
@@ -158,15 +212,111 @@ def resolve_space(enc_a: str, enc_b: str, opts: CompareOptions) -> str:
     return "srgb" if enc_a == enc_b == "srgb" else "linear"
 
 
-def to_space(x, encoding: str, space: str, opts: CompareOptions) -> np.ndarray:
-    """Colour values x [H, W, C] stored with ``encoding`` in the comparison ``space``."""
-    if space == "srgb" and encoding == "srgb" and opts.exposure == 0 and opts.tonemap != "aces":
-        return x  # compared as stored, no rounding from a decode/encode round trip
-    lin = x if encoding == "linear" else srgb_to_linear(x)
+def linear_to_space(lin, space: str, opts: CompareOptions) -> np.ndarray:
+    """Linear colour [H, W, C] in the comparison ``space``: x 2^EV, then the display mapping."""
     lin = M.apply_exposure(lin, opts.exposure) if opts.exposure else lin
     if space == "linear":
-        return lin
+        return np.asarray(lin, dtype=np.float32)
     return M.tonemap(lin, "srgb" if opts.tonemap == "none" else opts.tonemap)
+
+
+def to_space(x, encoding: str, space: str, opts: CompareOptions) -> np.ndarray:
+    """Colour values x [H, W, C] stored with ``encoding`` in the comparison ``space``."""
+    if _as_stored(encoding, space, opts):
+        return x  # compared as stored, no rounding from a decode/encode round trip
+    return linear_to_space(x if encoding == "linear" else srgb_to_linear(x), space, opts)
+
+
+def _as_stored(encoding: str, space: str, opts: CompareOptions) -> bool:
+    return space == "srgb" and encoding == "srgb" and opts.exposure == 0 and \
+        opts.tonemap != "aces"
+
+
+@dataclass(frozen=True)
+class AlphaPlan:
+    """How alpha enters the colour comparison of one pair (see the module docstring, step 5).
+
+    mode: 'none' (neither file has alpha), 'composite' (over bg) or 'premultiplied'.
+    sides: the files that have alpha, a subset of ('a', 'b') in that order.
+    where: 'srgb' (in the stored sRGB values) or 'linear' (in linear values).
+    bg: the background (r, g, b), display values in [0, 1].
+    """
+
+    mode: str
+    sides: tuple
+    where: str
+    bg: tuple
+
+    def short(self) -> str:
+        """Table text: '-', 'A on white', 'A+B on white', 'A+B premult'."""
+        if self.mode == "none":
+            return "-"
+        who = "+".join(s.upper() for s in self.sides)
+        return f"{who} on {bg_label(self.bg)}" if self.mode == "composite" else f"{who} premult"
+
+    def sentence(self) -> str:
+        """One line that says what was done (printed under the table)."""
+        where = "stored sRGB" if self.where == "srgb" else "linear"
+        if len(self.sides) == 1:
+            x = self.sides[0].upper()
+            y = "B" if x == "A" else "A"
+            return (f"{x} has alpha, {y} has none: {x} composited over {bg_label(self.bg)} in "
+                    f"{where} values (change with --bg)")
+        if self.mode == "composite":
+            return (f"both have alpha: both composited over {bg_label(self.bg)} in {where} "
+                    "values (--alpha premultiplied compares premultiplied colour)")
+        return f"both have alpha: premultiplied colours compared, in {where} values"
+
+    def to_json(self) -> dict:
+        return {"mode": self.mode, "has_alpha": list(self.sides),
+                "bg": list(self.bg) if self.mode == "composite" else None,
+                "in": None if self.mode == "none" else self.where}
+
+
+def plan_alpha(has_a: bool, has_b: bool, enc_a: str, enc_b: str, space: str,
+               opts: CompareOptions) -> AlphaPlan:
+    """The :class:`AlphaPlan` of a colour pair whose files have alpha or not.
+
+    One side with alpha: composite it over opts.bg. Both: opts.alpha. Compositing happens in
+    the stored values when both files are sRGB-encoded and compared as stored, else in linear.
+    """
+    sides = tuple(s for s, has in (("a", has_a), ("b", has_b)) if has)
+    mode = "none" if not sides else "composite" if len(sides) == 1 else opts.alpha
+    stored = _as_stored(enc_a, space, opts) and _as_stored(enc_b, space, opts)
+    return AlphaPlan(mode, sides, "srgb" if stored else "linear", tuple(opts.bg))
+
+
+def colour_in_space(rgb, alpha, encoding: str, plan: AlphaPlan, space: str,
+                    opts: CompareOptions) -> np.ndarray:
+    """Opaque colour [H, W, C] in the comparison ``space`` from one file's stored values.
+
+    rgb [H, W, C] as stored (PNG: straight c, sRGB; EXR: premultiplied p, linear);
+    alpha [H, W] or None. Premultiplied colour: c a (PNG) or p (EXR); composite:
+    premultiplied + (1 - a) bg. Example (PNG, plan.where 'srgb', white): c 0.8, a 0.25 ->
+    0.2 + 0.75 = 0.95.
+    """
+    if alpha is None or plan.mode == "none":
+        return to_space(rgb, encoding, space, opts)
+    a = np.asarray(alpha, np.float32)[..., None]
+    bg = np.asarray(plan.bg if rgb.shape[-1] == 3 else [np.mean(plan.bg)], np.float32)
+    if plan.where == "srgb":
+        premult = rgb * a
+        return premult + (1 - a) * bg if plan.mode == "composite" else premult
+    premult = rgb if encoding == "linear" else srgb_to_linear(rgb) * a
+    if plan.mode == "composite":
+        premult = premult + (1 - a) * srgb_to_linear(bg)
+    return linear_to_space(premult, space, opts)
+
+
+def file_type(path) -> str:
+    """'exr', 'png' or 'jpg' (for .jpg and .jpeg) from a file name."""
+    ext = Path(path).suffix.lower().lstrip(".")
+    return "jpg" if ext == "jpeg" else ext
+
+
+def pair_kind(path_a, path_b) -> str:
+    """The kind of a pair: its file types, sorted and joined ('png', 'exr', 'exr+png')."""
+    return "+".join(sorted({file_type(path_a), file_type(path_b)}))
 
 
 @dataclass
@@ -183,12 +333,15 @@ class PairResult:
     pixels: int
     excluded: int
     values: dict
+    kind: str = ""
+    alpha: AlphaPlan | None = None
     error_map: np.ndarray | None = field(default=None, repr=False)
     error_label: str = ""
 
     def to_json(self) -> dict:
         d = {k: v for k, v in dataclasses.asdict(self).items() if k not in ("error_map",
                                                                              "error_label")}
+        d["alpha"] = None if self.alpha is None else self.alpha.to_json()
         d["values"] = {k: json_number(v) for k, v in self.values.items()}
         d["peak"] = json_number(self.peak)
         d["flip_mode"] = None if self.values.get("flip") is None else \
@@ -282,14 +435,20 @@ def compare_images(path_a, path_b, opts: CompareOptions, name: str | None = None
         (na, colour), (nb, _) = resolve_channels(token, ca), resolve_channels(token, cb)
         a, b = _stack(ca, na), _stack(cb, nb)
         _check_sizes(a, b, ca, cb, token)
+        al_a, al_b = (_colour_alpha(ca, na), _colour_alpha(cb, nb)) if colour else (None, None)
         inside = _alpha(ca, cb) > 0 if opts.mask == "alpha" else None
-        finite = _finite_mask(a, b, ca, cb, token, opts, warn, inside)
+        finite = _finite_mask(_joined(a, al_a), _joined(b, al_b), ca, cb, token, opts, warn,
+                              inside)
         valid = finite if inside is None else (inside if finite is None else inside & finite)
         if valid is not None:  # excluded pixels = 0 in both: nothing leaks into SSIM/FLIP windows
-            a, b = np.where(valid[..., None], a, 0), np.where(valid[..., None], b, 0)
+            a, b, al_a, al_b = _zero_outside(valid, (a, b, al_a, al_b))
+        plan = None
         if colour:
             space = resolve_space(ca.encoding, cb.encoding, opts)
-            a, b = to_space(a, ca.encoding, space, opts), to_space(b, cb.encoding, space, opts)
+            plan = plan_alpha(al_a is not None, al_b is not None, ca.encoding, cb.encoding,
+                              space, opts)
+            a = colour_in_space(a, al_a, ca.encoding, plan, space, opts)
+            b = colour_in_space(b, al_b, cb.encoding, plan, space, opts)
             peak = opts.peak or 1.0
         else:
             space = "data"
@@ -299,8 +458,30 @@ def compare_images(path_a, path_b, opts: CompareOptions, name: str | None = None
         results.append(PairResult(name or Path(path_b).name, str(path_a), str(path_b), token,
                                   na, space, float(peak), pixels,
                                   0 if finite is None else int((~finite).sum()), values,
+                                  pair_kind(path_a, path_b), plan,
                                   None if emap is None else _hide(emap, valid), label))
     return results
+
+
+def _colour_alpha(ch: Channels, names: list) -> np.ndarray | None:
+    """The alpha plane [H, W] that goes with colour channels ``names``, or None.
+
+    'A' for R,G,B and Y; 'L.A' for a layer's L.R, L.G, L.B.
+    """
+    layer = names[0].rpartition(".")[0]
+    alpha = f"{layer}.A" if layer else "A"
+    return _stack(ch, names + [alpha])[..., -1] if alpha in ch.planes else None
+
+
+def _zero_outside(valid: np.ndarray, arrays) -> list:
+    """Each array ([H, W], [H, W, C] or None) with the pixels outside ``valid`` set to 0."""
+    return [None if x is None else np.where(valid if x.ndim == 2 else valid[..., None], x, 0)
+            for x in arrays]
+
+
+def _joined(x: np.ndarray, alpha: np.ndarray | None) -> np.ndarray:
+    """x [H, W, C] with alpha [H, W] appended as a channel (for the NaN/Inf check)."""
+    return x if alpha is None else np.concatenate([x, alpha[..., None]], axis=-1)
 
 
 def _data_peak(a, valid) -> float:
@@ -324,27 +505,59 @@ def list_images(folder: Path) -> list:
                   and not any(part.startswith(".") for part in p.relative_to(folder).parts))
 
 
-def _keyed(folder: Path, by_stem: bool) -> dict:
+def _by_key(folder: Path, by_stem: bool) -> dict:
+    """``{key: {file type: relative path}}``; key: relative path, or without extension."""
     files = list_images(folder)
     if not files:
         raise UserError(f"folder '{folder}' contains no image files "
                         f"({', '.join(IMAGE_EXTENSIONS)})")
     keyed = {}
     for rel in files:
-        key = rel.with_suffix("").as_posix() if by_stem else rel.as_posix()
-        if key in keyed:
-            raise UserError(f"--pair-by-stem: '{folder / keyed[key]}' and '{folder / rel}' have "
-                            "the same stem (remove one, or pair by full name without "
-                            "--pair-by-stem)")
-        keyed[key] = rel
+        slot = keyed.setdefault(rel.with_suffix("").as_posix() if by_stem else rel.as_posix(), {})
+        if file_type(rel) in slot:
+            raise UserError(f"--pair-by-stem: '{folder / slot[file_type(rel)]}' and "
+                            f"'{folder / rel}' are the same stem and type (remove one)")
+        slot[file_type(rel)] = rel
     return keyed
 
 
-def find_pairs(a, b, pair_by_stem: bool = False):
+def _stem_pairs(key: str, fa: dict, fb: dict, prefer: str | None) -> list:
+    """[(relative path in A, in B)] for one key, from ``{type: path}`` of each side.
+
+    With ``prefer``: one pair, each side's file of that type (or its only file). Without:
+    like with like (one pair per type both sides have); if no type is shared and each side
+    has one file, those two.
+    """
+    if prefer is not None:
+        return [(_pick(fa, prefer, key, "A"), _pick(fb, prefer, key, "B"))]
+    like = sorted(set(fa) & set(fb))
+    if like:
+        return [(fa[t], fb[t]) for t in like]
+    if len(fa) == len(fb) == 1:
+        return [(next(iter(fa.values())), next(iter(fb.values())))]
+    raise UserError(f"--pair-by-stem: '{key}' is {'/'.join(sorted(fa))} in A and "
+                    f"{'/'.join(sorted(fb))} in B, no type in common: choose with "
+                    f"--prefer {'|'.join(PREFER_TYPES)}")
+
+
+def _pick(files: dict, prefer: str, key: str, side: str) -> Path:
+    if prefer in files:
+        return files[prefer]
+    if len(files) == 1:
+        return next(iter(files.values()))
+    raise UserError(f"--prefer {prefer}: '{key}' in {side} has no .{prefer} file but "
+                    f"{'/'.join(sorted(files))}: prefer one of those")
+
+
+def find_pairs(a, b, pair_by_stem: bool = False, prefer: str | None = None):
     """Pairs to compare: ``([(name, path_a, path_b)], only_in_a, only_in_b)``.
 
     Two files give one pair. Two folders are paired by relative path (``sub/r_0.png``), or with
-    pair_by_stem by relative path without extension (``sub/r_0.png`` with ``sub/r_0.exr``).
+    pair_by_stem by relative path without extension: like with like when a stem has several
+    types on both sides (``r_0.png`` with ``r_0.png``, ``r_0.exr`` with ``r_0.exr``), else
+    ``r_0.png`` with ``r_0.exr``. ``prefer`` ('exr', 'png', 'jpg'; implies pair_by_stem): one
+    pair per stem, each side's file of that type when it has several. The name of a pair is
+    B's relative path.
     """
     a, b = Path(a), Path(b)
     for p in (a, b):
@@ -354,42 +567,94 @@ def find_pairs(a, b, pair_by_stem: bool = False):
         raise UserError(f"'{a}' and '{b}': compare two files or two folders, not one of each")
     if not a.is_dir():
         return [(b.name, a, b)], [], []
-    ka, kb = _keyed(a, pair_by_stem), _keyed(b, pair_by_stem)
-    common = sorted(set(ka) & set(kb))
-    only_a = [ka[k].as_posix() for k in sorted(set(ka) - set(kb))]
-    only_b = [kb[k].as_posix() for k in sorted(set(kb) - set(ka))]
-    if not common:
-        hint = "" if pair_by_stem else " (pair PNG with EXR by name with --pair-by-stem)"
-        raise UserError(f"no files pair up between '{a}' ({len(ka)} images) and '{b}' "
-                        f"({len(kb)} images){hint}")
-    return [(kb[k].as_posix(), a / ka[k], b / kb[k]) for k in common], only_a, only_b
+    by_stem = pair_by_stem or prefer is not None
+    ka, kb = _by_key(a, by_stem), _by_key(b, by_stem)
+    pairs = [(rb, ra) for k in sorted(set(ka) & set(kb))
+             for ra, rb in _stem_pairs(k, ka[k], kb[k], prefer)]
+    only_a = sorted({r.as_posix() for f in ka.values() for r in f.values()}
+                    - {ra.as_posix() for _, ra in pairs})
+    only_b = sorted({r.as_posix() for f in kb.values() for r in f.values()}
+                    - {rb.as_posix() for rb, _ in pairs})
+    if not pairs:
+        hint = "" if by_stem else " (pair PNG with EXR by name with --pair-by-stem)"
+        count = lambda k: sum(len(f) for f in k.values())  # noqa: E731
+        raise UserError(f"no files pair up between '{a}' ({count(ka)} images) and '{b}' "
+                        f"({count(kb)} images){hint}")
+    return [(rb.as_posix(), a / ra, b / rb) for rb, ra in pairs], only_a, only_b
 
 
 # ------------------------------------------------------------------------- aggregation, thresholds
 
-def mean_rows(results: list, opts: CompareOptions) -> dict:
-    """Per channel group, the mean of each metric over pairs (None where n/a).
+def mean_rows(results: list, opts: CompareOptions) -> list:
+    """Means over pairs, one row per channel group and kind of pair (never across kinds).
 
-    PSNR is the mean of per-pair PSNR (the NeRF protocol), so one identical pair makes it inf.
+    Rows ``{'group', 'kind', 'space', 'pairs', 'values': {metric: mean or None}}``, in
+    opts.channels order, kinds sorted. PSNR is the mean of per-pair PSNR (the NeRF protocol),
+    so one identical pair makes it inf.
     """
-    out = {}
+    out = []
     for group in opts.channels:
-        rows = [r for r in results if r.group == group]
-        out[group] = {m: (float(np.mean(vals)) if (vals := [r.values[m] for r in rows
-                                                            if r.values[m] is not None]) else None)
-                      for m in opts.metrics}
+        for kind in sorted({r.kind for r in results if r.group == group}):
+            rows = [r for r in results if r.group == group and r.kind == kind]
+            values = {m: (float(np.mean(vals)) if (vals := [r.values[m] for r in rows
+                                                            if r.values[m] is not None])
+                          else None) for m in opts.metrics}
+            out.append({"group": group, "kind": kind, "space": rows[0].space,
+                        "pairs": len(rows), "values": values})
     return out
 
 
+def parse_threshold(text: str, flag: str) -> dict:
+    """A threshold flag's text to ``{kind: value}`` ('*' = every kind not named).
+
+    >>> parse_threshold('30', '--fail-below-psnr'), parse_threshold('png=30,exr=28', '-')
+    ({'*': 30.0}, {'png': 30.0, 'exr': 28.0})
+    """
+    out = {}
+    for item in (t.strip() for t in text.split(",") if t.strip()):
+        kind, _, value = item.rpartition("=")
+        try:
+            number = float(value)
+        except ValueError:
+            number = math.nan
+        if not math.isfinite(number) or kind.strip().lower() in out:
+            out = {}
+            break
+        out[kind.strip().lower() or "*"] = number
+    if not out:
+        raise UserError(f"{flag} '{text}': give a number (every pair) or KIND=X per kind of "
+                        f"pair, e.g. {flag} png=30,exr=28")
+    return out
+
+
+def check_threshold_kinds(thresholds: dict | None, kinds, flag: str) -> None:
+    """UserError when ``thresholds`` names a kind that no pair has (a check of nothing)."""
+    unknown = sorted(set(thresholds or {}) - set(kinds) - {"*"})
+    if unknown:
+        raise UserError(f"{flag}: no pair of kind {', '.join(unknown)} here (kinds compared: "
+                        f"{', '.join(sorted(set(kinds)))})")
+
+
+def _per_kind(threshold) -> dict:
+    return {} if threshold is None else threshold if isinstance(threshold, dict) \
+        else {"*": float(threshold)}
+
+
 def threshold_failures(results: list, fail_below_psnr=None, fail_above_flip=None) -> list:
-    """One line per pair and group whose PSNR < fail_below_psnr or FLIP > fail_above_flip."""
+    """One line per pair and group whose PSNR < fail_below_psnr or FLIP > fail_above_flip.
+
+    Each threshold: None, a number (every pair) or ``{kind: value}`` from
+    :func:`parse_threshold` (pairs of a kind not named, and without '*', are not checked).
+    """
     fails = []
+    below, above = _per_kind(fail_below_psnr), _per_kind(fail_above_flip)
     for r in results:
         p, f = r.values.get("psnr"), r.values.get("flip")
-        if fail_below_psnr is not None and p is not None and p < fail_below_psnr:
-            fails.append(f"{r.name} [{r.group}]: PSNR {p:.2f} dB < {fail_below_psnr:g}")
-        if fail_above_flip is not None and f is not None and f > fail_above_flip:
-            fails.append(f"{r.name} [{r.group}]: FLIP {f:.4f} > {fail_above_flip:g}")
+        tp, tf = below.get(r.kind, below.get("*")), above.get(r.kind, above.get("*"))
+        if tp is not None and p is not None and p < tp:
+            fails.append(f"{r.name} [{r.group}, {r.kind}]: PSNR {p:.2f} dB < {tp:g}")
+        if tf is not None and f is not None and f > tf:
+            fails.append(f"{r.name} [{r.group}, {r.kind}]: FLIP {f:.4f} > {tf:g}")
     return fails
 
 
@@ -403,18 +668,30 @@ def format_value(metric: str, v) -> str:
         else f"{v:.4g}"
 
 
-def format_table(results: list, means: dict | None, opts: CompareOptions) -> str:
-    """Text table: one row per pair and group, then a mean row per group (when given)."""
-    head = ["pair", "channels", "space", "peak"] + [m if m != "psnr" else "psnr_dB"
-                                                    for m in opts.metrics]
-    rows = [[r.name, r.group, r.space, f"{r.peak:.4g}"]
-            + [format_value(m, r.values[m]) for m in opts.metrics] for r in results]
-    for group, vals in (means or {}).items():
-        rows.append(["mean", group, "", ""] + [format_value(m, vals[m]) for m in opts.metrics])
+def format_table(results: list, means: list | None, opts: CompareOptions) -> str:
+    """Text table: one row per pair and group, then a mean row per group and kind (if given)."""
+    head = ["pair", "kind", "channels", "space", "alpha", "peak"] + \
+        [m if m != "psnr" else "psnr_dB" for m in opts.metrics]
+    rows = [[r.name, r.kind, r.group, r.space, "-" if r.alpha is None else r.alpha.short(),
+             f"{r.peak:.4g}"] + [format_value(m, r.values[m]) for m in opts.metrics]
+            for r in results]
+    for row in means or []:
+        rows.append(["mean", row["kind"], row["group"], row["space"], "", ""]
+                    + [format_value(m, row["values"][m]) for m in opts.metrics])
     widths = [max(len(x) for x in col) for col in zip(head, *rows)]
-    line = lambda cells: "  ".join(c.ljust(w) if i < 3 else c.rjust(w)  # noqa: E731
+    line = lambda cells: "  ".join(c.ljust(w) if i < 5 else c.rjust(w)  # noqa: E731
                                    for i, (c, w) in enumerate(zip(cells, widths)))
     return "\n".join([line(head)] + [line(r) for r in rows])
+
+
+def alpha_notes(results: list) -> list:
+    """One line per kind of pair, group and alpha handling that changed colour values."""
+    seen = {}
+    for r in results:
+        if r.alpha is not None and r.alpha.mode != "none":
+            seen.setdefault((r.kind, r.group, r.alpha), []).append(r.name)
+    return [f"alpha: {len(names)} {kind} pair(s) [{group}]: {plan.sentence()}"
+            for (kind, group, plan), names in seen.items()]
 
 
 # ---------------------------------------------------------------------------------------- heatmaps

@@ -346,7 +346,7 @@ class Trainer:
         if self.step < cfg.precrop_iters:
             log(f"precrop: steps {self.step}..{cfg.precrop_iters - 1} draw rays from the central "
                 f"{100 * cfg.precrop_frac:g}% of each image (--precrop-iters 0 turns it off)")
-        bar = _progress_bar(self.progress, self.step, cfg)
+        bar = _progress_bar(self.progress, self.step, cfg, self.elapsed)
         val_psnr, stats = None, {}
         try:
             while self._continue() and (max_steps is None or self.step < max_steps):
@@ -355,7 +355,7 @@ class Trainer:
                 dt = time.perf_counter() - t0
                 if not math.isfinite(stats["loss"]):
                     self._diverged(log)
-                _update_bar(bar, stats, dt)
+                _update_bar(bar, stats, dt, self.step, self.elapsed)
                 if cfg.val_every and self.step % cfg.val_every == 0 and self._continue():
                     val_psnr = self._record(stats, log)
                 if cfg.ckpt_every and self.step % cfg.ckpt_every == 0:
@@ -487,21 +487,29 @@ def _restore_handlers(old: dict) -> None:
         signal.signal(sig, h)
 
 
-def _progress_bar(enabled: bool, start: int, cfg: TrainConfig):
+def _progress_bar(enabled: bool, start: int, cfg: TrainConfig, elapsed: float = 0.0):
+    """A tqdm bar: over steps (``start``/iters), or with ``max_time`` over the training clock,
+    "elapsed/total s" with the time left, the step count shown after it."""
     if not enabled:
         return None
     from tqdm import tqdm
 
-    return tqdm(total=cfg.iters if not cfg.max_time else None, initial=start, unit="step",
-                dynamic_ncols=True)
+    if cfg.max_time:
+        return tqdm(total=cfg.max_time, initial=min(elapsed, cfg.max_time), unit="s",
+                    dynamic_ncols=True,
+                    bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s [{remaining} left{postfix}]")
+    return tqdm(total=cfg.iters, initial=start, unit="step", dynamic_ncols=True)
 
 
-def _update_bar(bar, stats: dict, dt: float) -> None:
+def _update_bar(bar, stats: dict, dt: float, step: int = 0, elapsed: float = 0.0) -> None:
+    """Advance the bar by one step (or to ``elapsed`` seconds on a --max-time bar)."""
     if bar is None:
         return
-    bar.update(1)
-    bar.set_postfix(loss=f"{stats['loss']:.4g}", psnr=f"{stats['psnr']:.2f}",
-                    rays_s=f"{stats['rays'] / max(dt, 1e-9):.0f}")
+    timed = bar.unit == "s"
+    bar.update(max(0.0, min(elapsed, bar.total) - bar.n) if timed else 1)
+    bar.set_postfix(({"step": step} if timed else {}) | dict(
+        loss=f"{stats['loss']:.4g}", psnr=f"{stats['psnr']:.2f}",
+        rays_s=f"{stats['rays'] / max(dt, 1e-9):.0f}"))
 
 
 # --------------------------------------------------------------------------------------------

@@ -208,12 +208,15 @@ def test_folders_pair_by_stem_mean_row_unpaired_and_heatmaps(tmp_path, capsys, r
     lin1 = srgb_to_linear(imgs[1])
     assert mses[0] == pytest.approx(0, abs=1e-12)
     assert mses[1] == pytest.approx(np.mean((0.5 * lin1) ** 2), rel=1e-5)
-    assert doc["mean"]["rgb"]["mse"] == pytest.approx(np.mean(mses))
+    [mean] = doc["means"]  # both pairs are PNG (A) with EXR (B): one kind, one mean row
+    assert (mean["group"], mean["kind"], mean["space"], mean["pairs"]) == \
+        ("rgb", "exr+png", "linear", 2)
+    assert mean["values"]["mse"] == pytest.approx(np.mean(mses))
     psnrs = [p["values"]["psnr"] for p in doc["pairs"]]
     assert psnrs[0] > 100
-    assert doc["mean"]["rgb"]["psnr"] == pytest.approx(np.mean(psnrs))  # mean of per-pair PSNR
+    assert mean["values"]["psnr"] == pytest.approx(np.mean(psnrs))  # mean of per-pair PSNR
     assert doc["unpaired"] == {"only_in_a": ["only_a.png"], "only_in_b": []}
-    assert out.splitlines()[-1].split()[:2] == ["mean", "rgb"]
+    assert out.splitlines()[-1].split()[:3] == ["mean", "exr+png", "rgb"]
     for name in ("r_0.png", "sub/r_1.png"):
         heat = read_image(tmp_path / "maps" / name)
         assert heat.ndim == 3 and heat.shape[0] > 100  # a rendered figure, not the 12x12 map
@@ -276,6 +279,183 @@ def test_mitsuba_render_half_exr_round_trip(tmp_path, capsys):
     assert 0 < v["relmse"] < 2.0 ** -22
     assert v["psnr"] > 20 * math.log10(2 ** 11 / img.max())  # error <= 2^-11 max value
     assert v["flip"] < 1e-3
+
+
+# ----------------------------------------------------------------------------------------- alpha
+
+def _rgba_png_and_composite(tmp_path, rng):
+    """A: 12x12 RGBA PNG (straight alpha), columns 0-5 opaque, 6-7 alpha 128/255, 8-11
+    transparent with black RGB under them (what a transparent ground-truth PNG stores).
+    Returns (A's stored RGB, A's alpha, A composited over white: c a + (1 - a))."""
+    c = np.round(rng.random((12, 12, 3)) * 255) / 255
+    a = np.ones((12, 12))
+    a[:, 6:8], a[:, 8:] = 128 / 255, 0.0
+    c[:, 8:] = 0.0
+    write_png(tmp_path / "a.png", np.concatenate([c, a[..., None]], axis=-1))
+    return c, a, c * a[..., None] + (1 - a[..., None])
+
+
+def test_rgba_png_vs_rgb_png_is_composited_over_the_background(tmp_path, capsys, rng):
+    c, a, on_white = _rgba_png_and_composite(tmp_path, rng)
+    b = np.round(np.clip(on_white + 10 / 255, 0, 1) * 255) / 255   # B: a render on white
+    write_png(tmp_path / "b.png", b)
+    status, out, _ = _run(capsys, tmp_path / "a.png", tmp_path / "b.png", "--metrics", "mse,psnr",
+                          "--json", tmp_path / "r.json")
+    p = _json(tmp_path / "r.json")["pairs"][0]
+    assert status == 0 and p["space"] == "srgb" and p["kind"] == "png"
+    assert p["alpha"] == {"mode": "composite", "has_alpha": ["a"], "bg": [1.0, 1.0, 1.0],
+                          "in": "srgb"}
+    assert p["values"]["mse"] == pytest.approx(np.mean((b - on_white) ** 2), rel=1e-5)
+    # the transparent columns are white on both sides: the error is ~10/255 everywhere it is
+    # not clipped, not the ~1 that the black RGB under A's transparent pixels would give
+    assert p["values"]["psnr"] > 25
+    assert np.mean((b - c) ** 2) > 0.25       # comparing the stored RGB: under 6 dB
+    assert "alpha: 1 png pair(s) [rgb]: A has alpha, B has none: A composited over white" in out
+    # --bg black: c a + 0 (1 - a); the same B now differs by ~1 in the transparent columns
+    _run(capsys, tmp_path / "a.png", tmp_path / "b.png", "--metrics", "mse", "--bg", "black",
+         "--json", tmp_path / "k.json")
+    p = _json(tmp_path / "k.json")["pairs"][0]
+    assert p["alpha"]["bg"] == [0.0, 0.0, 0.0]
+    assert p["values"]["mse"] == pytest.approx(np.mean((b - c * a[..., None]) ** 2), rel=1e-5)
+    # the other way round (B has alpha) and a grey --bg R,G,B: B composited, said so
+    write_png(tmp_path / "g.png", c * a[..., None] + 0.5 * (1 - a[..., None]))
+    status, out, _ = _run(capsys, tmp_path / "g.png", tmp_path / "a.png", "--metrics", "mse",
+                          "--bg", "0.5,0.5,0.5", "--json", tmp_path / "g.json")
+    p = _json(tmp_path / "g.json")["pairs"][0]
+    assert p["alpha"]["has_alpha"] == ["b"] and "B has alpha, A has none" in out
+    assert p["values"]["mse"] < (0.5 / 255) ** 2     # equal up to 8-bit rounding of g.png
+
+
+def test_straight_alpha_png_against_premultiplied_exr(tmp_path, capsys, rng):
+    """The same RGBA pixels as a straight-alpha sRGB PNG (c, a) and a premultiplied linear EXR
+    (p = lin(c) a, A = a) agree in both alpha modes; an EXR that stored straight colour
+    instead (lin(c)) differs, when composited, by exactly lin(c) (1 - a)."""
+    c = np.round(rng.random((12, 12, 3)) * 255) / 255
+    a = np.round(rng.random((12, 12)) * 255) / 255
+    write_png(tmp_path / "s.png", np.concatenate([c, a[..., None]], axis=-1))
+    lin = srgb_to_linear(c)
+    _exr(tmp_path / "p.exr", np.concatenate([lin * a[..., None], a[..., None]], axis=-1))
+    _exr(tmp_path / "wrong.exr", np.concatenate([lin, a[..., None]], axis=-1))
+    for mode in ("composite", "premultiplied"):
+        _run(capsys, tmp_path / "s.png", tmp_path / "p.exr", "--metrics", "mse", "--alpha", mode,
+             "--json", tmp_path / "r.json")
+        p = _json(tmp_path / "r.json")["pairs"][0]
+        assert p["kind"] == "exr+png" and p["space"] == "linear"
+        assert p["alpha"]["mode"] == mode and p["alpha"]["in"] == "linear"
+        assert p["values"]["mse"] < 1e-12                 # float32 rounding only
+    _run(capsys, tmp_path / "s.png", tmp_path / "wrong.exr", "--metrics", "mse",
+         "--json", tmp_path / "w.json")
+    mse = _json(tmp_path / "w.json")["pairs"][0]["values"]["mse"]
+    assert mse == pytest.approx(np.mean((lin * (1 - a[..., None])) ** 2), rel=1e-5)
+
+
+def test_both_rgba_pngs_premultiplied_or_composited(tmp_path, capsys, rng):
+    """Two RGBA PNGs with one alpha and different colours: premultiplied, the error is
+    (c_b - c_a) a, so colour under alpha 0 does not count; composited over white the same
+    (the (1 - a) bg terms cancel)."""
+    ca, cb = (np.round(rng.random((12, 12, 3)) * 255) / 255 for _ in range(2))
+    a = np.round(rng.random((12, 12)) * 255) / 255
+    a[:, :4] = 0.0
+    write_png(tmp_path / "a.png", np.concatenate([ca, a[..., None]], axis=-1))
+    write_png(tmp_path / "b.png", np.concatenate([cb, a[..., None]], axis=-1))
+    expected = np.mean(((cb - ca) * a[..., None]) ** 2)
+    for mode in ("premultiplied", "composite"):
+        status, out, _ = _run(capsys, tmp_path / "a.png", tmp_path / "b.png", "--metrics", "mse",
+                              "--alpha", mode, "--json", tmp_path / "r.json")
+        p = _json(tmp_path / "r.json")["pairs"][0]
+        assert status == 0 and p["alpha"]["mode"] == mode and p["alpha"]["in"] == "srgb"
+        assert p["values"]["mse"] == pytest.approx(expected, rel=1e-5)
+        assert "both have alpha" in out
+
+
+# ------------------------------------------------------------------- mixed folders, stems, groups
+
+def _mixed_folders(tmp_path, rng):
+    """A: ground truth r_k.png (RGBA, transparent right half) + r_k.exr (premultiplied RGBA).
+    B: renders r_k.png (RGB on white, +0.04 on the object) + r_k.exr (premultiplied, x1.1),
+    plus an opacity/ folder only in B. Returns the expected per-pair MSEs {name: mse}."""
+    for d in ("A", "B/opacity"):
+        (tmp_path / d).mkdir(parents=True)
+    expected = {}
+    for k in range(2):
+        c = np.round(rng.random((12, 12, 3)) * 200) / 255
+        a = np.ones((12, 12, 1))
+        a[:, 6:] = 0.0
+        write_png(tmp_path / "A" / f"r_{k}.png", np.concatenate([c * a, a], axis=-1))
+        render = np.round((c * a + (1 - a) + 0.04 * a) * 255) / 255
+        write_png(tmp_path / "B" / f"r_{k}.png", render)
+        expected[f"r_{k}.png"] = np.mean((render - (c * a + 1 - a)) ** 2)
+        lin = srgb_to_linear(c) * a
+        _exr(tmp_path / "A" / f"r_{k}.exr", np.concatenate([lin, a], axis=-1))
+        _exr(tmp_path / "B" / f"r_{k}.exr", np.concatenate([1.1 * lin, a], axis=-1))
+        expected[f"r_{k}.exr"] = np.mean((0.1 * lin) ** 2)   # the 1 - a terms cancel
+        write_png(tmp_path / "B" / "opacity" / f"r_{k}.png", a[..., 0])
+    return expected
+
+
+def test_mixed_folder_means_and_thresholds_per_kind(tmp_path, capsys, rng):
+    expected = _mixed_folders(tmp_path, rng)
+    status, out, err = _run(capsys, tmp_path / "A", tmp_path / "B", "--metrics", "mse,psnr",
+                            "--json", tmp_path / "r.json")
+    doc = _json(tmp_path / "r.json")
+    assert status == 0
+    assert err == [f"drnerf: warning: unpaired: only in B: opacity/r_{k}.png" for k in range(2)]
+    pairs = {p["name"]: p for p in doc["pairs"]}
+    assert sorted(pairs) == ["r_0.exr", "r_0.png", "r_1.exr", "r_1.png"]
+    for name, mse in expected.items():
+        assert pairs[name]["values"]["mse"] == pytest.approx(mse, rel=1e-4)
+    means = {m["kind"]: m for m in doc["means"]}
+    assert sorted(means) == ["exr", "png"]                 # never one mean over both
+    for kind, space in (("exr", "linear"), ("png", "srgb")):
+        psnrs = [pairs[f"r_{k}.{kind}"]["values"]["psnr"] for k in range(2)]
+        assert means[kind]["space"] == space and means[kind]["pairs"] == 2
+        assert means[kind]["values"]["psnr"] == pytest.approx(np.mean(psnrs))
+    mean_lines = [line.split()[:4] for line in out.splitlines() if line.startswith("mean")]
+    assert mean_lines == [["mean", "exr", "rgb", "linear"], ["mean", "png", "rgb", "srgb"]]
+    # thresholds per kind: between the two kinds' PSNRs, only the named kind fails
+    png_psnr = max(pairs[f"r_{k}.png"]["values"]["psnr"] for k in range(2))
+    exr_psnr = min(pairs[f"r_{k}.exr"]["values"]["psnr"] for k in range(2))
+    assert png_psnr + 1 < exr_psnr
+    x = (png_psnr + exr_psnr) / 2
+    status, _, err = _run(capsys, tmp_path / "A", tmp_path / "B", "--metrics", "psnr",
+                          "--fail-below-psnr", f"png={x}", "--json", tmp_path / "t.json")
+    fails = [e for e in err if "threshold failed" in e]
+    assert status == 1 and len(fails) == 2 and all("png]" in e for e in fails)
+    assert _json(tmp_path / "t.json")["thresholds"]["fail_below_psnr"] == {"png": x}
+    assert _run(capsys, tmp_path / "A", tmp_path / "B", "--metrics", "psnr",
+                "--fail-below-psnr", f"exr={x}")[0] == 0
+    status, _, err = _run(capsys, tmp_path / "A", tmp_path / "B", "--fail-below-psnr", f"{x}")
+    assert status == 1 and sum("threshold failed" in e for e in err) == 2   # '*': every kind
+    status, _, err = _run(capsys, tmp_path / "A", tmp_path / "B", "--fail-below-psnr", "jpg=20")
+    assert status == 2 and "no pair of kind jpg" in err[-1]
+
+
+def test_pair_by_stem_with_both_types_on_a_side(tmp_path, capsys, rng):
+    expected = _mixed_folders(tmp_path, rng)
+    (tmp_path / "B" / "r_1.png").unlink()                  # B: r_1 only as EXR
+    status, _, err = _run(capsys, tmp_path / "A", tmp_path / "B", "--pair-by-stem",
+                          "--metrics", "mse", "--json", tmp_path / "r.json")
+    doc = _json(tmp_path / "r.json")
+    got = [(p["name"], p["a"].rsplit("/", 1)[-1]) for p in doc["pairs"]]
+    assert status == 0
+    # like with like; A's r_1.png has no PNG partner and is not paired with B's EXR
+    assert got == [("r_0.exr", "r_0.exr"), ("r_0.png", "r_0.png"), ("r_1.exr", "r_1.exr")]
+    assert doc["unpaired"]["only_in_a"] == ["r_1.png"]
+    assert doc["pairs"][1]["values"]["mse"] == pytest.approx(expected["r_0.png"], rel=1e-4)
+    # --prefer png: one pair per stem, PNG where a side has one (r_1: A's PNG with B's EXR)
+    _run(capsys, tmp_path / "A", tmp_path / "B", "--prefer", "png", "--metrics", "mse",
+         "--json", tmp_path / "p.json")
+    doc = _json(tmp_path / "p.json")
+    got = [(p["name"], p["a"].rsplit("/", 1)[-1], p["kind"]) for p in doc["pairs"]]
+    assert got == [("r_0.png", "r_0.png", "png"), ("r_1.exr", "r_1.png", "exr+png")]
+    assert doc["unpaired"] == {"only_in_a": ["r_0.exr", "r_1.exr"],
+                               "only_in_b": ["opacity/r_0.png", "opacity/r_1.png", "r_0.exr"]}
+    # no type in common and several on a side: ask for --prefer
+    write_png(tmp_path / "A" / "v.png", np.zeros((12, 12, 3)))
+    write_png(tmp_path / "A" / "v.jpg", np.zeros((12, 12, 3)))
+    _exr(tmp_path / "B" / "v.exr", np.zeros((12, 12, 3)))
+    status, _, err = _run(capsys, tmp_path / "A", tmp_path / "B", "--pair-by-stem")
+    assert status == 2 and "'v' is jpg/png in A and exr in B" in err[-1] and "--prefer" in err[-1]
 
 
 # --------------------------------------------------------------------- bad input: exit 2, one line

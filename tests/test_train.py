@@ -307,3 +307,27 @@ def test_train_step_keeps_the_clock_of_the_max_time_schedule(sphere, tmp_path):
     assert trainer.elapsed > 1e-3          # one step (with compilation) outlasts the budget
     trainer.train_step()
     assert trainer.opt.learning_rate() == pytest.approx(1e-4)   # the rate read that clock
+
+
+def test_max_time_progress_bar_shows_elapsed_and_total_seconds():
+    """With --max-time the bar runs over the training clock: "elapsed/total s", time left,
+    and the step count (a resumed run starts at its elapsed time, not at 0)."""
+    from drnerf.train import _progress_bar, _update_bar
+
+    stats = {"loss": 0.1, "psnr": 20.0, "rays": 100}
+    bar = _progress_bar(True, 5, TrainConfig(field="tiny", iters=10 ** 9, max_time=10.0), 2.0)
+    try:
+        assert str(bar).startswith(" 20%") and "2/10 s" in str(bar)
+        _update_bar(bar, stats, 0.01, 6, 3.0)
+        text = str(bar)
+        assert text.startswith(" 30%") and "3/10 s [" in text and " left, step=6, " in text
+        _update_bar(bar, stats, 0.01, 7, 12.0)           # the last step may overrun the budget
+        assert "10/10 s" in str(bar)
+    finally:
+        bar.close()
+    bar = _progress_bar(True, 5, TrainConfig(field="tiny", iters=100))
+    try:
+        _update_bar(bar, stats, 0.01, 6, 3.0)
+        assert "6/100" in str(bar)
+    finally:
+        bar.close()

@@ -37,27 +37,40 @@ def add_arguments(parser) -> None:
                              "max |A| for depth and other data channels)")
     parser.add_argument("--mask", choices=["alpha"], default=None,
                         help="only pixels where the alpha of A (or of B) is > 0")
+    parser.add_argument("--bg", default="white", metavar="white|black|R,G,B",
+                        help="background for alpha (display values in [0, 1]): a file with "
+                             "alpha paired with one without is composited over it, and so are "
+                             "both under --alpha composite (default white)")
+    parser.add_argument("--alpha", choices=["composite", "premultiplied"], default="composite",
+                        help="when both files have alpha: composite both over --bg (default) "
+                             "or compare premultiplied colour (PNG c*a, EXR as stored)")
     parser.add_argument("--nan-policy", choices=["fail", "exclude"], default="fail",
                         help="NaN/Inf pixels: fail (exit 2, default) or exclude them from the "
                              "metrics with a warning")
     parser.add_argument("--pair-by-stem", action="store_true",
                         help="pair folder files by relative path without extension "
-                             "(r_0.png with r_0.exr)")
+                             "(r_0.png with r_0.exr); a stem with several types on both sides "
+                             "pairs like with like (png with png, exr with exr)")
+    parser.add_argument("--prefer", choices=["exr", "png", "jpg"], default=None,
+                        help="pair by stem (implies --pair-by-stem), one pair per stem: each "
+                             "side's file of this type when it has several")
     parser.add_argument("--heatmap", default=None, metavar="OUT",
                         help="write a false-colour error image (FLIP map, else |B - A|) with a "
                              "colour bar: OUT.png for two files, a folder for two folders")
     parser.add_argument("--json", default=None, metavar="OUT.json",
                         help="also write every number as JSON (PSNR inf as the string \"inf\")")
-    parser.add_argument("--fail-below-psnr", type=float, default=None, metavar="X",
-                        help="exit 1 if any pair's PSNR is below X dB")
-    parser.add_argument("--fail-above-flip", type=float, default=None, metavar="Y",
-                        help="exit 1 if any pair's mean FLIP is above Y (adds flip to metrics)")
+    parser.add_argument("--fail-below-psnr", default=None, metavar="X|KIND=X,...",
+                        help="exit 1 if a pair's PSNR is below X dB; per kind of pair with "
+                             "e.g. png=30,exr=28 (kinds: png, exr, jpg, exr+png, ...)")
+    parser.add_argument("--fail-above-flip", default=None, metavar="Y|KIND=Y,...",
+                        help="exit 1 if a pair's mean FLIP is above Y, or per kind as for "
+                             "--fail-below-psnr (adds flip to metrics)")
     parser.add_argument("--fail-on-unpaired", action="store_true",
                         help="exit 1 if a folder file has no partner")
 
 
 def _options(args):
-    from drnerf.compare import DEFAULT_METRICS, CompareOptions
+    from drnerf.compare import DEFAULT_METRICS, CompareOptions, parse_bg
 
     metrics = list(args.metrics or DEFAULT_METRICS)
     for needed, flag in (("psnr", args.fail_below_psnr), ("flip", args.fail_above_flip)):
@@ -65,7 +78,17 @@ def _options(args):
             metrics.append(needed)
     return CompareOptions(metrics=tuple(metrics), channels=tuple(args.channels),
                           exposure=args.exposure, tonemap=args.tonemap, space=args.space,
-                          peak=args.peak, mask=args.mask, nan_policy=args.nan_policy)
+                          peak=args.peak, mask=args.mask, nan_policy=args.nan_policy,
+                          alpha=args.alpha, bg=parse_bg(args.bg))
+
+
+def _thresholds(args) -> dict:
+    """{'psnr': {kind: X} or None, 'flip': ...} from the threshold flags."""
+    from drnerf.compare import parse_threshold
+
+    return {m: None if text is None else parse_threshold(text, flag)
+            for m, text, flag in (("psnr", args.fail_below_psnr, "--fail-below-psnr"),
+                                  ("flip", args.fail_above_flip, "--fail-above-flip"))}
 
 
 def _check_outputs(args, is_folder: bool) -> None:
@@ -109,7 +132,7 @@ def _is_folder(args) -> bool:
     return Path(args.a).is_dir()
 
 
-def _write_json(path, args, opts, results, means, unpaired, failures) -> None:
+def _write_json(path, args, opts, results, means, unpaired, thresholds, failures) -> None:
     import dataclasses
     import json
 
@@ -118,34 +141,48 @@ def _write_json(path, args, opts, results, means, unpaired, failures) -> None:
 
     doc = {"a": args.a, "b": args.b, "reference": "a", "options": dataclasses.asdict(opts),
            "pairs": [r.to_json() for r in results],
-           "mean": {g: {m: json_number(v) for m, v in vals.items()} for g, vals in means.items()},
+           "means": [{**row, "values": {m: json_number(v) for m, v in row["values"].items()}}
+                     for row in means],
            "unpaired": unpaired,
-           "thresholds": {"fail_below_psnr": args.fail_below_psnr,
-                          "fail_above_flip": args.fail_above_flip},
+           "thresholds": {"fail_below_psnr": thresholds["psnr"],
+                          "fail_above_flip": thresholds["flip"]},
            "failures": failures, "passed": not failures}
     with atomic_output(path) as tmp:
         tmp.write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
+
+
+def _warn_unpaired(warn, only_a, only_b, shown: int = 5) -> None:
+    """One warning per unpaired file, at most ``shown`` per side, then a count."""
+    for label, files in (("A", only_a), ("B", only_b)):
+        for f in files[:shown]:
+            warn(f"unpaired: only in {label}: {f}")
+        if len(files) > shown:
+            warn(f"unpaired: {len(files) - shown} more only in {label} (all listed in --json)")
 
 
 def run(args) -> int:
     from drnerf import compare as C
 
     opts = _options(args)
-    pairs, only_a, only_b = C.find_pairs(args.a, args.b, args.pair_by_stem)
+    thresholds = _thresholds(args)
+    pairs, only_a, only_b = C.find_pairs(args.a, args.b, args.pair_by_stem, args.prefer)
+    kinds = {C.pair_kind(pa, pb) for _, pa, pb in pairs}
+    for m, flag in (("psnr", "--fail-below-psnr"), ("flip", "--fail-above-flip")):
+        C.check_threshold_kinds(thresholds[m], kinds, flag)
     _check_outputs(args, _is_folder(args))
     warn = lambda msg: print(f"drnerf: warning: {msg}", file=sys.stderr)  # noqa: E731
-    for label, files in (("A", only_a), ("B", only_b)):
-        for f in files:
-            warn(f"unpaired: only in {label}: {f}")
+    _warn_unpaired(warn, only_a, only_b)
     results = _compare_all(args, opts, pairs, warn)
-    means = C.mean_rows(results, opts) if _is_folder(args) else {}
+    means = C.mean_rows(results, opts) if _is_folder(args) else []
     print(C.format_table(results, means, opts))
-    failures = C.threshold_failures(results, args.fail_below_psnr, args.fail_above_flip)
+    for note in C.alpha_notes(results):
+        print(note)
+    failures = C.threshold_failures(results, thresholds["psnr"], thresholds["flip"])
     if args.fail_on_unpaired and (only_a or only_b):
         failures.append(f"{len(only_a) + len(only_b)} unpaired file(s)")
     if args.json:
         _write_json(args.json, args, opts, results, means,
-                    {"only_in_a": only_a, "only_in_b": only_b}, failures)
+                    {"only_in_a": only_a, "only_in_b": only_b}, thresholds, failures)
     for f in failures:
         print(f"drnerf: threshold failed: {f}", file=sys.stderr)
     return 1 if failures else 0

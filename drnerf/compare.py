@@ -726,19 +726,24 @@ def write_heatmap(path, error_map: np.ndarray, title: str, label: str) -> None:
         fig.savefig(tmp, format="png", bbox_inches="tight")
 
 
-def heatmap_paths(target, results: list, is_folder: bool) -> list:
+def heatmap_paths(target, results: list, is_folder: bool, pair_names=()) -> list:
     """Where each result's heatmap goes.
 
     Files: ``target`` itself (``OUT_<group>.png`` when several groups). Folders: ``target`` is a
-    folder and each pair's map is ``target/<relative path without extension>[_<group>].png``.
+    folder and each pair's map is ``target/<relative path without extension>[_<type>][_<group>]
+    .png``, with ``_<type>`` (``_exr``, ``_png``) when another of ``pair_names`` (every pair's
+    name) has the same stem.
     """
     target = Path(target)
     groups = len({r.group for r in results}) > 1
+    stems = [Path(n).with_suffix("").as_posix() for n in pair_names]
     paths = []
     for r in results:
         tag = f"_{_safe(r.group)}" if groups else ""
         if is_folder:
-            paths.append(target / f"{Path(r.name).with_suffix('').as_posix()}{tag}.png")
+            stem = Path(r.name).with_suffix("").as_posix()
+            kind = f"_{file_type(r.name)}" if stems.count(stem) > 1 else ""
+            paths.append(target / f"{stem}{kind}{tag}.png")
         else:
             paths.append(target.with_name(f"{target.stem}{tag}.png"))
     return paths

@@ -396,9 +396,12 @@ def _mixed_folders(tmp_path, rng):
 def test_mixed_folder_means_and_thresholds_per_kind(tmp_path, capsys, rng):
     expected = _mixed_folders(tmp_path, rng)
     status, out, err = _run(capsys, tmp_path / "A", tmp_path / "B", "--metrics", "mse,psnr",
-                            "--json", tmp_path / "r.json")
+                            "--json", tmp_path / "r.json", "--heatmap", tmp_path / "maps")
     doc = _json(tmp_path / "r.json")
     assert status == 0
+    # r_0.png and r_0.exr share a stem: their maps are told apart by type
+    assert sorted(p.name for p in (tmp_path / "maps").iterdir()) == [
+        "r_0_exr.png", "r_0_png.png", "r_1_exr.png", "r_1_png.png"]
     assert err == [f"drnerf: warning: unpaired: only in B: opacity/r_{k}.png" for k in range(2)]
     pairs = {p["name"]: p for p in doc["pairs"]}
     assert sorted(pairs) == ["r_0.exr", "r_0.png", "r_1.exr", "r_1.png"]

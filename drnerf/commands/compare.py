@@ -112,12 +112,13 @@ def _compare_all(args, opts, pairs, warn):
     from drnerf import compare as C
 
     is_folder = _is_folder(args)
+    names = [n for n, _, _ in pairs]
     results = []
     for name, pa, pb in pairs:
         rows = C.compare_images(pa, pb, opts, name=name, warn=warn,
                                 want_map=bool(args.heatmap))
         if args.heatmap:
-            for r, path in zip(rows, C.heatmap_paths(args.heatmap, rows, is_folder)):
+            for r, path in zip(rows, C.heatmap_paths(args.heatmap, rows, is_folder, names)):
                 path.parent.mkdir(parents=True, exist_ok=True)
                 C.write_heatmap(path, r.error_map, f"{r.name} [{r.group}]: A={r.a}  B={r.b}",
                                 r.error_label)

@@ -77,7 +77,8 @@ def test_compare_of_rendered_test_views_agrees_with_eval(tmp_path, capsys):
     png = {p["name"]: p for p in doc["pairs"] if p["kind"] == "png"}
     assert sorted(png) == ["r_0.png", "r_1.png"]
     for row in ev["per_view"]:                      # eval names a view 'test/r_0.png'
-        assert png[row["view"].rsplit("/", 1)[-1]]["values"]["psnr"] == pytest.approx(row["psnr"], abs=0.01)
+        got = png[row["view"].rsplit("/", 1)[-1]]["values"]["psnr"]
+        assert got == pytest.approx(row["psnr"], abs=0.01)
     means = {m["kind"]: m for m in doc["means"]}
     assert sorted(means) == ["exr", "png"]
     assert means["png"]["values"]["psnr"] == pytest.approx(ev["psnr"], abs=0.01)

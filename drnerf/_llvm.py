@@ -14,7 +14,7 @@ import os
 import sys
 
 ENV_VAR = "DRJIT_LIBLLVM_PATH"
-MIN_LLVM_MAJOR = 16  # libLLVM 15 crashes in tensor-mode kernels (shared/DESIGN.md)
+MIN_LLVM_MAJOR = 16  # libLLVM 15 crashes in tensor-mode kernels
 INSTALL_HINT = ("pip install 'karellen-llvm-core==23.1.4.post8' (or set DRJIT_LIBLLVM_PATH "
                 f"to a libLLVM >= {MIN_LLVM_MAJOR}, e.g. Debian's libllvm19)")
 

@@ -13,6 +13,10 @@ from drnerf.errors import UserError
 
 DEFAULT_VARIANT = "llvm_ad_rgb"
 ENV_VAR = "DRNERF_VARIANT"
+#: Worker threads of Dr.Jit's LLVM backend (unset: all cores). With 1 thread training is
+#: bitwise reproducible run to run; with more, floating-point sums that the threads split
+#: (reverse-mode scatter-adds into the hash table, reductions) add up in a varying order.
+THREADS_ENV_VAR = "DRNERF_THREADS"
 
 
 def requested_variant(name: str | None = None) -> str:
@@ -44,7 +48,36 @@ def set_variant(name: str | None = None) -> str:
         raise UserError(f"variant {variant!r} cannot be used here: {str(exc).splitlines()[0]}") \
             from None
     _after_variant_set()
+    _set_threads()
     return variant
+
+
+def _set_threads() -> None:
+    import drjit as dr
+
+    value = os.environ.get(THREADS_ENV_VAR)
+    if not value:
+        return
+    if not value.isdigit() or int(value) < 1:
+        raise UserError(f"${THREADS_ENV_VAR}={value!r}: give a positive number of threads")
+    dr.set_thread_count(int(value))
+
+
+def ensure_expand_threshold(n_entries: int) -> None:
+    """Raise Dr.Jit's expand threshold above ``n_entries`` (never lower it): the one place
+    drnerf changes it.
+
+    Reverse-mode gathers from a hash table become scatter-adds into it; Dr.Jit expands a
+    target array into one private copy per thread (no atomics) only when it has fewer entries
+    than this threshold (default 2^20). For the fast field's 2^22-entry table the expanded
+    scatter-add made a training step 1.42x faster (127 vs 181 ms at 65k samples, measured with
+    scripts/bench_hashgrid.py). :class:`drnerf.hashgrid.HashGridField` calls this for its
+    table; the setting is global to the process.
+    """
+    import drjit as dr
+
+    if dr.expand_threshold() <= n_entries:
+        dr.set_expand_threshold(1 << int(n_entries).bit_length())
 
 
 def _check_backend(variant: str) -> None:

@@ -1,25 +1,19 @@
-"""Checkpoints: a field (+ optimizer moments, estimator state) as ``.npz`` + JSON, no pickle.
+"""Checkpoints: a run's record (``checkpoint.json``) and its arrays (``checkpoint.npz``), no pickle.
 
-A run folder holds ``checkpoint.npz`` (arrays) and ``checkpoint.json`` (everything else).
-Both are written atomically (temporary name, then ``os.replace``), the ``.npz`` first; the JSON
-records the step stored in the ``.npz`` so a torn pair is detected on load.
+Both files are written atomically (temporary name, then ``os.replace``), the ``.npz`` first;
+the JSON records the step stored in the ``.npz`` so a torn pair (a run still being written,
+or files from two runs) is detected on load.
 
-Array names in the ``.npz``:
+Array names in the ``.npz`` (format version 2):
     ``field/<param>``                 the field's ``state_arrays()``
-    ``estimator/<name>``              the estimator's ``state_arrays()`` (e.g. occupancy grid)
-    ``opt/<param>/m``, ``/v``, ``/t`` Adam first/second moments and step count (resume)
+    ``sampler/<name>``                the sampler's ``state_arrays()`` (occupancy grid and its
+                                      refresh counter)
+    ``opt/<param>/m``, ``/v``, ``/t`` Adam first/second moments and step count
     ``__step__``                      the step, for the consistency check
 
-``checkpoint.json`` (the ``meta`` dict returned by :func:`load_field`), keys:
-    format ('drnerf-checkpoint'), version (1), step, field (field config dict with 'name'),
-    estimator (``to_dict()`` with 'type'), scene ({near, far, aabb}), and flattened for
-    renderers: near, far, aabb (``[[xmin, ymin, zmin], [xmax, ymax, zmax]]`` or None),
-    n_samples (samples per ray of the estimator), bg (3 floats: the background the dataset
-    was evaluated on), colorspace ('srgb' | 'linear'), data (dataset path), plus whatever
-    ``extra`` the trainer adds (train config, rng seed, ...).
-
-Use :func:`load_field` (field + meta) or :func:`load_checkpoint` (also the estimator and the
-optimizer arrays). Every problem with the files raises :class:`~drnerf.errors.UserError`.
+``checkpoint.json`` is one :class:`RunRecord` (see its fields). Version 1 (an untyped dict with
+flat copies of the scene bounds, ``estimator`` instead of ``sampler`` and no training-state
+block) still loads; a newer or unknown version is refused with one line.
 """
 from __future__ import annotations
 
@@ -32,115 +26,132 @@ from pathlib import Path
 
 import numpy as np
 
+from drnerf.bounds import SceneBounds
 from drnerf.errors import UserError
 
 FORMAT = "drnerf-checkpoint"
-VERSION = 1
+#: The format version this drnerf writes; it reads every version up to it.
+VERSION = 2
 NPZ_NAME = "checkpoint.npz"
 JSON_NAME = "checkpoint.json"
 
 
-# --------------------------------------------------------------------------------------------
-# Adam state <-> arrays
-# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class TrainState:
+    """Training state that is not an array: with the arrays it makes a resume exact.
 
-def adam_state_arrays(opt) -> dict:
-    """``{'<param>/m', '<param>/v': float32, '<param>/t': uint32 [1]}`` of a ``drjit.opt.Adam``."""
-    out = {}
-    for key, (_, _, _, extra) in opt.state.items():
-        t, m, v, _ = extra
-        out[f"{key}/m"] = np.asarray(m.numpy(), dtype=np.float32)
-        out[f"{key}/v"] = np.asarray(v.numpy(), dtype=np.float32)
-        out[f"{key}/t"] = np.asarray(np.atleast_1d(t.numpy()), dtype=np.uint32)
-    return out
+    ``elapsed_s``: training seconds so far (the clock of ``--max-time`` and its schedule);
+    ``n_rays``: rays of the next step; ``samples_per_ray``: the batch-size controller's running
+    average of evaluated samples per ray (None: the run has no controller)."""
+
+    elapsed_s: float = 0.0
+    n_rays: int | None = None
+    samples_per_ray: float | None = None
 
 
-def load_adam_state(opt, arrays: dict) -> None:
-    """Restore moments saved by :func:`adam_state_arrays` into ``opt`` (same keys and shapes).
+@dataclass(frozen=True)
+class RunRecord:
+    """Everything about a run but its arrays: the one content of ``checkpoint.json``.
 
-    Raises :class:`UserError` when a key is missing or a shape differs.
+    - ``step``: completed optimizer steps (also stored in the ``.npz``).
+    - ``field``: the field config (``dataclasses.asdict``, with its registry ``name``).
+    - ``sampler``: the sampler's ``to_dict()`` (with its ``type``).
+    - ``bounds``: the :class:`drnerf.bounds.SceneBounds` rays are sampled in.
+    - ``bg``: the evaluation background (3 floats, the dataset's colour space).
+    - ``colorspace``: 'srgb' | 'linear'; ``data``: the dataset folder; ``downscale``;
+      ``image_size``: (width, height) of the training images.
+    - ``train``: the :class:`drnerf.train.TrainConfig` as a dict (None: not a training run);
+      ``train_state``: :class:`TrainState`.
     """
-    import drjit as dr
 
-    for key, (value, promoted, lr, extra) in list(opt.state.items()):
+    step: int
+    field: dict
+    sampler: dict
+    bounds: SceneBounds
+    bg: tuple = (1.0, 1.0, 1.0)
+    colorspace: str = "srgb"
+    data: str | None = None
+    downscale: int = 1
+    image_size: tuple | None = None
+    train: dict | None = None
+    train_state: TrainState = TrainState()
+    version: int = VERSION
+
+    def to_json(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["bounds"] = self.bounds.to_dict()
+        return {"format": FORMAT, **d, "npz": NPZ_NAME}
+
+    @classmethod
+    def from_json(cls, d: dict, where) -> "RunRecord":
+        """Parse version 1 or 2; UserError for anything else."""
+        version = d.get("version")
+        if not isinstance(version, int) or version < 1:
+            raise UserError(f"checkpoint '{where}' has an unknown format version {version!r}; "
+                            f"this drnerf reads versions 1 to {VERSION}")
+        if version > VERSION:
+            raise UserError(f"checkpoint '{where}' has format version {version}, newer than "
+                            f"this drnerf reads (1 to {VERSION}): upgrade drnerf")
         try:
-            m, v, t = arrays[f"{key}/m"], arrays[f"{key}/v"], arrays[f"{key}/t"]
-        except KeyError:
-            raise UserError(f"checkpoint: no optimizer state for {key!r} "
-                            "(written by another drnerf version?)") from None
-        flat = type(value.array)
-        n = dr.width(value.array)
-        if m.size != n or v.size != n:
-            raise UserError(f"checkpoint: optimizer state of {key!r} has {m.size} values, "
-                            f"the parameter has {n}")
-        UInt = dr.uint32_array_t(dr.leaf_t(flat))
-        new_extra = (dr.opaque(UInt, int(t.reshape(-1)[0])), flat(m.reshape(-1)),
-                     flat(v.reshape(-1)), extra[3])
-        dr.make_opaque(new_extra[1], new_extra[2])
-        opt.state[key] = (value, promoted, lr, new_extra)
+            return _record_v1(d) if version == 1 else _record_v2(d)
+        except UserError as exc:
+            raise UserError(f"checkpoint '{where}': {exc}") from None
+        except (KeyError, TypeError, ValueError) as exc:
+            raise UserError(f"checkpoint '{where}' lacks or has a bad {exc}; the file is "
+                            "corrupt") from None
+
+
+def _bg(value) -> tuple:
+    if not (isinstance(value, (list, tuple)) and len(value) == 3
+            and all(math.isfinite(float(v)) for v in value)):
+        raise UserError(f"bad background {value!r}")
+    return tuple(float(v) for v in value)
+
+
+def _record_v2(d: dict) -> RunRecord:
+    names = {f.name for f in dataclasses.fields(TrainState)}
+    state = TrainState(**{k: v for k, v in (d.get("train_state") or {}).items() if k in names})
+    size = d.get("image_size")
+    return RunRecord(step=int(d["step"]), field=dict(d["field"]), sampler=dict(d["sampler"]),
+                     bounds=SceneBounds.from_dict(d["bounds"]), bg=_bg(d.get("bg", (1, 1, 1))),
+                     colorspace=str(d.get("colorspace", "srgb")), data=d.get("data"),
+                     downscale=int(d.get("downscale", 1)),
+                     image_size=None if size is None else tuple(size), train=d.get("train"),
+                     train_state=state, version=VERSION)
+
+
+def _record_v1(d: dict) -> RunRecord:
+    """Version 1: bounds under 'scene' (or flat), 'estimator', 'elapsed_s' / 'n_rays' at the top."""
+    scene = d.get("scene") or {k: d.get(k) for k in ("near", "far", "aabb")}
+    sampler = d.get("estimator") or {"type": "stratified", "n_samples": int(d.get("n_samples",
+                                                                                  128))}
+    size = d.get("image_size")
+    state = TrainState(float(d.get("elapsed_s", 0.0)),
+                       None if d.get("n_rays") is None else int(d["n_rays"]), None)
+    return RunRecord(step=int(d["step"]), field=dict(d["field"]), sampler=dict(sampler),
+                     bounds=SceneBounds.from_dict(scene), bg=_bg(d.get("bg", (1, 1, 1))),
+                     colorspace=str(d.get("colorspace", "srgb")), data=d.get("data"),
+                     downscale=int(d.get("downscale", 1)),
+                     image_size=None if size is None else tuple(size), train=d.get("train"),
+                     train_state=state, version=VERSION)
 
 
 # --------------------------------------------------------------------------------------------
 # Writing
 # --------------------------------------------------------------------------------------------
 
-def _json_default(obj):
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, (np.floating,)):
-        return float(obj)
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, Path):
-        return str(obj)
-    if dataclasses.is_dataclass(obj):
-        return dataclasses.asdict(obj)
-    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
-
-
-def write_json(path, obj) -> None:
-    """Write ``obj`` as indented JSON atomically (temporary file, then rename)."""
-    from drnerf.io import atomic_output
-
-    with atomic_output(path) as tmp:
-        Path(tmp).write_text(json.dumps(obj, indent=2, default=_json_default) + "\n")
-
-
-def save_checkpoint(run_dir, step: int, field, optimizer_state: dict | None = None,
-                    extra: dict | None = None, estimator=None) -> Path:
-    """Write ``run_dir/checkpoint.npz`` + ``run_dir/checkpoint.json`` atomically.
-
-    Args:
-        run_dir: the run folder (must exist).
-        step: number of completed optimizer steps.
-        field: any :class:`drnerf.field.Field`.
-        optimizer_state: arrays from :func:`adam_state_arrays` (or None).
-        extra: JSON-able dict merged into the meta (e.g. near, far, aabb, bg, colorspace, data,
-            train config). Keys ``format``, ``version``, ``step``, ``field`` are reserved.
-        estimator: the ray estimator (its ``to_dict()`` and ``state_arrays()`` are stored).
-    Returns:
-        The path of the JSON file.
-    """
-    from drnerf.io import atomic_output
+def save_checkpoint(run_dir, record: RunRecord, arrays: dict) -> Path:
+    """Write ``run_dir/checkpoint.npz`` (``arrays``, names as in the module docstring) and
+    ``run_dir/checkpoint.json`` (``record``) atomically; returns the JSON path."""
+    from drnerf.io import atomic_output, write_json
 
     run_dir = Path(run_dir)
-    arrays = {f"field/{k}": v for k, v in field.state_arrays().items()}
-    for k, v in (optimizer_state or {}).items():
-        arrays[f"opt/{k}"] = v
-    if estimator is not None:
-        arrays.update({f"estimator/{k}": v for k, v in estimator.state_arrays().items()})
-    arrays["__step__"] = np.array([step], dtype=np.int64)
+    arrays = {**arrays, "__step__": np.array([record.step], dtype=np.int64)}
     with atomic_output(run_dir / NPZ_NAME) as tmp:
         with open(tmp, "wb") as f:
             np.savez(f, **arrays)
-    meta = dict(extra or {})
-    meta.update(format=FORMAT, version=VERSION, step=int(step), npz=NPZ_NAME,
-                field=dataclasses.asdict(field.config))
-    if estimator is not None:
-        meta["estimator"] = estimator.to_dict()
-        meta["n_samples"] = int(estimator.samples_per_ray)
     path = run_dir / JSON_NAME
-    write_json(path, meta)
+    write_json(path, record.to_json())
     return path
 
 
@@ -150,14 +161,17 @@ def save_checkpoint(run_dir, step: int, field, optimizer_state: dict | None = No
 
 @dataclass
 class Checkpoint:
-    """Everything :func:`load_checkpoint` read: the field, its estimator, the meta dict, and the
-    optimizer arrays (``'<param>/m'`` ...; empty if none were saved)."""
+    """What :func:`load_checkpoint` read: the record and every array by its ``.npz`` name
+    (version-1 ``estimator/`` names are read as ``sampler/``)."""
 
-    field: object
-    estimator: object
-    meta: dict
-    optimizer_state: dict
+    record: RunRecord
+    arrays: dict
     path: Path
+
+    def arrays_with(self, prefix: str) -> dict:
+        """The arrays whose names start with ``prefix``, with the prefix removed."""
+        n = len(prefix)
+        return {k[n:]: v for k, v in self.arrays.items() if k.startswith(prefix)}
 
 
 def checkpoint_paths(path) -> tuple:
@@ -170,9 +184,11 @@ def checkpoint_paths(path) -> tuple:
     return path, path.with_suffix(".npz")
 
 
-def _read_meta(json_path: Path, given) -> dict:
+def read_record(path) -> RunRecord:
+    """The :class:`RunRecord` of a checkpoint (run folder, ``.json`` or ``.npz`` path)."""
+    json_path, _ = checkpoint_paths(path)
     if not json_path.is_file():
-        raise UserError(f"no checkpoint at '{given}': train first ('drnerf train DATA --out "
+        raise UserError(f"no checkpoint at '{path}': train first ('drnerf train DATA --out "
                         f"RUN') or give a run folder that has {JSON_NAME}")
     try:
         meta = json.loads(json_path.read_text())
@@ -181,10 +197,7 @@ def _read_meta(json_path: Path, given) -> dict:
                         "corrupt") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise UserError(f"'{json_path}' is not a drnerf checkpoint (no \"format\": \"{FORMAT}\")")
-    if meta.get("version") != VERSION:
-        raise UserError(f"checkpoint '{json_path}' has version {meta.get('version')!r}; this "
-                        f"drnerf reads version {VERSION}")
-    return meta
+    return RunRecord.from_json(meta, json_path)
 
 
 def _read_arrays(npz_path: Path, step: int) -> dict:
@@ -200,67 +213,19 @@ def _read_arrays(npz_path: Path, step: int) -> dict:
     stored = arrays.pop("__step__", None)
     if stored is None or int(np.asarray(stored).reshape(-1)[0]) != step:
         raise UserError(f"checkpoint '{npz_path}' does not match its JSON (step {step}); the "
-                        "pair was not written together: retrain or restore both files")
+                        "pair was not written together (is the run still writing it?): wait, "
+                        "retrain or restore both files")
     for k, v in arrays.items():
         if v.dtype.kind == "f" and not np.all(np.isfinite(v)):
             raise UserError(f"checkpoint '{npz_path}': array {k!r} contains NaN or inf")
-    return arrays
-
-
-def _split(arrays: dict, prefix: str) -> dict:
-    n = len(prefix)
-    return {k[n:]: v for k, v in arrays.items() if k.startswith(prefix)}
+    return {("sampler/" + k[10:] if k.startswith("estimator/") else k): v
+            for k, v in arrays.items()}
 
 
 def load_checkpoint(path) -> Checkpoint:
     """Load a checkpoint (run folder, ``checkpoint.json`` or ``checkpoint.npz``).
 
-    Raises :class:`UserError` for a missing, corrupt, foreign or inconsistent checkpoint.
-    """
-    from drnerf.field import field_from_state
-    from drnerf.render_image import StratifiedEstimator, estimator_from_dict
-
+    Raises :class:`UserError` for a missing, corrupt, foreign, newer or inconsistent one."""
     json_path, npz_path = checkpoint_paths(path)
-    meta = _read_meta(json_path, path)
-    try:
-        step = int(meta["step"])
-    except (KeyError, TypeError, ValueError):
-        raise UserError(f"checkpoint '{json_path}' has no valid 'step'") from None
-    arrays = _read_arrays(npz_path, step)
-    field = field_from_state(meta.get("field"), _split(arrays, "field/"))
-    est_cfg = meta.get("estimator")
-    estimator = (estimator_from_dict(est_cfg) if est_cfg is not None
-                 else StratifiedEstimator(int(meta.get("n_samples", 128))))
-    estimator.load_state(_split(arrays, "estimator/"))
-    return Checkpoint(field, estimator, meta, _split(arrays, "opt/"), json_path)
-
-
-def load_field(path) -> tuple:
-    """``(field, meta)`` from a checkpoint (run folder, ``.json`` or ``.npz`` path).
-
-    ``meta`` is the JSON dict described in the module docstring; for rendering use
-    ``meta['near'], meta['far'], meta['aabb'], meta['bg'], meta['n_samples']`` or, to sample
-    exactly as in training (hierarchical / occupancy), :func:`load_checkpoint` ``.estimator``
-    with :func:`drnerf.render_image.render_image`.
-    """
-    ckpt = load_checkpoint(path)
-    return ckpt.field, ckpt.meta
-
-
-def scene_from_meta(meta: dict):
-    """The :class:`drnerf.render_image.SceneBounds` stored in a checkpoint's meta."""
-    from drnerf.render_image import SceneBounds
-
-    scene = meta.get("scene") or {k: meta.get(k) for k in ("near", "far", "aabb")}
-    try:
-        return SceneBounds.from_dict(scene)
-    except (TypeError, ValueError) as exc:
-        raise UserError(f"checkpoint: bad scene bounds {scene}: {exc}") from None
-
-
-def bg_from_meta(meta: dict) -> tuple:
-    """The evaluation background (3 floats) stored in a checkpoint's meta (white if absent)."""
-    bg = meta.get("bg", (1.0, 1.0, 1.0))
-    if not (isinstance(bg, (list, tuple)) and len(bg) == 3 and all(math.isfinite(float(v)) for v in bg)):
-        raise UserError(f"checkpoint: bad background {bg!r}")
-    return tuple(float(v) for v in bg)
+    record = read_record(path)
+    return Checkpoint(record, _read_arrays(npz_path, record.step), json_path)

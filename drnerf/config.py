@@ -16,3 +16,41 @@ def dataclass_from_dict(cls, d: Mapping):
     if unknown:
         raise UserError(f"{cls.__name__}: unknown keys {sorted(unknown)}")
     return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
+#: Named backgrounds: (r, g, b) in the dataset's colour space; ``none`` keeps colour
+#: premultiplied (no compositing).
+BACKGROUNDS = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0), "none": None}
+
+
+def parse_background(value, where: str = "background"):
+    """A background given as a name (:data:`BACKGROUNDS`), one number or 3 numbers ->
+    (r, g, b) floats, or None for ``'none'`` / None. Anything else raises :class:`UserError`.
+
+    >>> parse_background('white'), parse_background(0.5), parse_background([1, 0, 0])
+    ((1.0, 1.0, 1.0), (0.5, 0.5, 0.5), (1.0, 0.0, 0.0))
+    """
+    import math
+
+    if value is None:
+        return None
+    if isinstance(value, str):
+        if value.lower() not in BACKGROUNDS:
+            raise UserError(f"{where} {value!r} is not one of {', '.join(BACKGROUNDS)} "
+                            "(or give a number or 3 numbers)")
+        return BACKGROUNDS[value.lower()]
+    try:
+        rgb = (float(value),) * 3 if isinstance(value, (int, float)) else \
+            tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        raise UserError(f"{where} {value!r}: give a name, a number or 3 numbers") from None
+    if len(rgb) != 3 or not all(math.isfinite(v) for v in rgb):
+        raise UserError(f"{where} must be 3 finite numbers, got {value!r}")
+    return rgb
+
+
+def eval_background(train_bg: str) -> tuple:
+    """The constant background a run trained on ``train_bg`` is evaluated on (random -> white)."""
+    if train_bg not in ("white", "black", "random"):
+        raise UserError(f"background {train_bg!r}: choose white, black or random")
+    return BACKGROUNDS["black"] if train_bg == "black" else BACKGROUNDS["white"]

@@ -39,6 +39,7 @@ import numpy as np
 
 from drnerf.camera import (Intrinsics, gl_to_mitsuba, mitsuba_sensor_dict, orbit_poses,
                            spherical_pose)
+from drnerf.io import write_json
 from drnerf.errors import UserError
 
 SPLITS = ("train", "val", "test")
@@ -348,13 +349,6 @@ def prepare_out_folder(out: Path) -> None:
                         "(choose another --out)") from None
 
 
-def _write_json(path: Path, data: dict) -> None:
-    from drnerf.io import atomic_output
-
-    with atomic_output(path) as tmp:
-        tmp.write_text(json.dumps(data, indent=2) + "\n")
-
-
 def check_settings(out: Path, settings: dict) -> None:
     """Record the settings of this run, or refuse to mix with a run that used other ones."""
     path = out / SETTINGS_FILE
@@ -369,7 +363,7 @@ def check_settings(out: Path, settings: dict) -> None:
                             f"({', '.join(diff) or 'unreadable settings'} differ): use another "
                             "--out or delete that folder")
     else:
-        _write_json(path, settings)
+        write_json(path, settings)
 
 
 def scene_box(scene) -> tuple[np.ndarray, np.ndarray]:
@@ -436,8 +430,8 @@ def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
     if missing == 0:
         near, far = near_far(cfg.radius, *scene_box(scene))
         for split in SPLITS:
-            _write_json(out / f"transforms_{split}.json",
+            write_json(out / f"transforms_{split}.json",
                         transforms_dict(poses[split], split, cfg.intrinsics, near, far))
-        _write_json(out / "dataset.json", dataset_metadata(cfg, scene))
+        write_json(out / "dataset.json", dataset_metadata(cfg, scene))
     return {"rendered": len(todo), "skipped": len(mine) - len(todo), "missing": missing,
             "complete": missing == 0, "seconds_per_view": elapsed / len(todo) if todo else None}

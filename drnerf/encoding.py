@@ -216,7 +216,3 @@ def spherical_harmonics(d: mi.TensorXf, degree: int = 4) -> mi.TensorXf:
     x, y, z = arrays_from_tensor(d)
     return tensor_from_arrays(_sh_rows(x, y, z, degree))
 
-
-def spherical_harmonics_dim(degree: int) -> int:
-    """Number of rows of :func:`spherical_harmonics`: ``degree**2``."""
-    return degree * degree

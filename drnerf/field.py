@@ -8,7 +8,7 @@ Every field class (this module's :class:`MLPField`, ``drnerf.hashgrid.HashGridFi
 implements the :class:`Field` protocol, and the trainer, ``drnerf render`` and the ``nerf``
 Mitsuba plugin use only that protocol. Fields are chosen by name through :data:`FIELDS`
 (``classic``, ``fast``, ``hashgrid``); :func:`make_field` builds a freshly initialised one and
-``drnerf.checkpoint.load_field`` a trained one.
+``drnerf.model.load_model`` a trained one (with its sampler).
 
 The classic field (Mildenhall et al. 2020, appendix A), written out::
 
@@ -24,7 +24,8 @@ The classic config holds two such networks: ``coarse`` (evaluated at 64 stratifi
 network, ``field.coarse(x, d)`` the coarse one. Both are trained with the summed loss.
 
 Networks run in Dr.Jit *tensor mode*: activations are ``mi.TensorXf[C, N]`` (one column per
-point) and each layer is one GEMM ``W @ h`` (shared/DESIGN.md: fastest way to train on LLVM).
+point) and each layer is one GEMM ``W @ h`` (on the LLVM backend the fastest way to train
+these widths).
 """
 from __future__ import annotations
 
@@ -63,10 +64,10 @@ class Field(Protocol):
 
     Optional, used when present:
     - ``coarse(points, dirs)``: a second (proposal) network with the same signature; the
-      hierarchical estimator (``drnerf.render_image.HierarchicalEstimator``) uses it.
+      hierarchical sampler (``drnerf.samplers.HierarchicalSampler``) uses it.
     - ``density(points) -> mi.Float[N]``: σ only (occupancy-grid updates).
-    - ``make_estimator(scene) -> Estimator``: the sampling strategy this field wants (see
-      ``drnerf.render_image.make_estimator``).
+    - ``make_sampler(bounds) -> sampler``: the sampling strategy this field wants (see
+      ``drnerf.samplers.make_sampler``).
     """
 
     config: object
@@ -89,7 +90,7 @@ class Field(Protocol):
 class MLPFieldConfig:
     """Architecture of :class:`MLPField` and its sampling (saved as JSON beside every run).
 
-    The defaults are the paper's (``classic``); :data:`FIELDS` also holds ``fast``.
+    The defaults are the paper's (``classic``); :data:`MLP` is the small ``mlp`` preset.
     """
 
     #: Registry name (:data:`FIELDS` key) this config came from.
@@ -150,8 +151,9 @@ CLASSIC = MLPFieldConfig()
 #: branch, softplus density, one network at 32 stratified samples per ray inside the scene box
 #: (no hierarchy): ~23x fewer multiply-adds per sample than ``classic`` and 8x fewer samples.
 #: Chosen by 120-s runs on the 100x100 lego data (lr 1e-2): 64 samples gave 19.7 dB, 32 samples
-#: 21.2 dB (more steps win). Registered as ``mlp``; ``fast`` is the hash-grid field's preset.
-FAST = MLPFieldConfig(name="mlp", pos_freqs=8, dir_freqs=4, depth=4, width=64, skips=(2,),
+#: 21.2 dB (more steps win). Registered as ``mlp``; ``fast`` is the hash-grid field's preset
+#: (:data:`drnerf.hashgrid.FAST`).
+MLP = MLPFieldConfig(name="mlp", pos_freqs=8, dir_freqs=4, depth=4, width=64, skips=(2,),
                       colour_width=32, density_activation="softplus", n_samples=32,
                       n_importance=0)
 
@@ -396,13 +398,13 @@ class FieldSpec:
 #: ``drnerf.hashgrid`` (HashGridField / HashGridConfig); add others with :func:`register_field`.
 FIELDS: dict = {
     "classic": FieldSpec(MLPField, CLASSIC, MLPFieldConfig.from_dict),
-    "mlp": FieldSpec(MLPField, FAST, MLPFieldConfig.from_dict),
+    "mlp": FieldSpec(MLPField, MLP, MLPFieldConfig.from_dict),
 }
 
 #: Fields in other modules, imported only when named:
 #: name → (module, field class, config class, default config (attribute name or None: the
 #: config class's defaults)). ``fast`` is drnerf.hashgrid.FAST (32-wide MLPs, 2^17 table);
-#: ``hashgrid`` the issue's larger defaults (64-wide MLPs, 2^19 table).
+#: ``hashgrid`` the larger instant-NGP-like defaults (64-wide MLPs, 2^19 table).
 LAZY_FIELDS: dict = {"hashgrid": ("drnerf.hashgrid", "HashGridField", "HashGridConfig", None),
                      "fast": ("drnerf.hashgrid", "HashGridField", "HashGridConfig", "FAST")}
 

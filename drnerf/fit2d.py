@@ -27,7 +27,6 @@ Colour handling (see :func:`load_target`):
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -36,6 +35,10 @@ from pathlib import Path
 import numpy as np
 
 from drnerf.errors import UserError
+from drnerf.field import sigmoid
+from drnerf.io import write_json
+from drnerf.metrics import psnr, psnr_from_mse
+from drnerf.optim import exponential_decay
 
 ENCODINGS = ("positional", "fourier", "none")
 #: Snapshot iterations used when none are given (those <= iters are kept, plus the last one).
@@ -265,12 +268,6 @@ def make_network(cfg: Fit2DConfig, n_in: int, n_out: int):
     return nn.Sequential(*layers).alloc(mi.TensorXf, n_in, rng=dr.rng(seed=cfg.seed))
 
 
-def sigmoid(z):
-    """sigma(z) = 1 / (1 + exp(-z)), elementwise (any Dr.Jit array or tensor)."""
-    import drjit as dr
-    return dr.rcp(1.0 + dr.exp(-z))
-
-
 # --------------------------------------------------------------------------------------------
 # Training
 # --------------------------------------------------------------------------------------------
@@ -281,7 +278,7 @@ def learning_rate_at(cfg: Fit2DConfig, it: int) -> float:
 
     Example: lr 1e-2, lr_decay 0.1, iters 3 -> 1e-2, 3.16e-3, 1e-3.
     """
-    return cfg.lr * cfg.lr_decay ** ((it - 1) / max(cfg.iters - 1, 1))
+    return exponential_decay(cfg.lr, cfg.lr_decay, (it - 1) / max(cfg.iters - 1, 1))
 
 
 def _step_seed(seed: int, it: int) -> int:
@@ -353,12 +350,6 @@ class Fit2DTrainer:
         return out.reshape(self.channels, self.height, self.width).transpose(1, 2, 0)
 
 
-def psnr(a: np.ndarray, b: np.ndarray, peak: float = 1.0) -> float:
-    """PSNR = 10 log10(peak^2 / MSE(a, b)) in dB (float64; inf when a == b)."""
-    mse = float(np.mean((np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2))
-    return math.inf if mse == 0 else 10.0 * math.log10(peak * peak / mse)
-
-
 @dataclass
 class Fit2DResult:
     """What :func:`fit_image` produces; images are float32 [H, W, C] in fit space [0, 1]."""
@@ -421,7 +412,8 @@ def fit_image(target: Target, cfg: Fit2DConfig, progress: bool = False) -> Fit2D
 
 
 def _mse_to_psnr(mse):
-    return -10.0 * np.log10(np.maximum(mse, 1e-30))
+    """PSNR (peak 1) of one MSE or an array of them (floored at 1e-30: finite)."""
+    return np.vectorize(lambda m: psnr_from_mse(max(float(m), 1e-30)))(mse)
 
 
 def _progress_bar(total: int, enabled: bool):
@@ -488,15 +480,9 @@ def write_outputs(out_dir, target: Target, cfg: Fit2DConfig, result: Fit2DResult
         write_exr(paths[-1], {n: lin[..., k] for k, n in enumerate(names)}, half=False)
     _plot_snapshots(paths[1], target, result)
     _plot_curve(paths[2], result)
-    _write_json(paths[3], metrics_dict(target, cfg, result))
-    _write_json(paths[4], {**cfg.to_json(), "image": target.source})
+    write_json(paths[3], metrics_dict(target, cfg, result))
+    write_json(paths[4], {**cfg.to_json(), "image": target.source})
     return paths
-
-
-def _write_json(path: Path, obj: dict) -> None:
-    from drnerf.io import atomic_output
-    with atomic_output(path) as tmp:
-        tmp.write_text(json.dumps(obj, indent=2, allow_nan=True) + "\n")
 
 
 def _savefig(fig, path: Path) -> None:

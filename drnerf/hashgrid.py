@@ -10,14 +10,14 @@ Level l scales x̂ by s_l = N_min b^l - 1 (res_l = ceil(s_l) + 1 vertices per ax
 b = (N_max / N_min)^(1 / (L - 1)); levels with res_l^3 > T use a spatial hash into a table of
 T = 2^log2_table_size entries (Müller et al. 2022). The encoding is
 :class:`drjit.nn.HashGridEncoding`. With gradients the MLPs run in tensor mode (batched
-GEMMs: fastest for training on the LLVM backend, shared/DESIGN.md); without (inside
+GEMMs: fastest for training on the LLVM backend); without (inside
 ``dr.suspend_grad()``: occupancy refresh, early-termination pass, rendering) they run as
 cooperative vectors, ~2.5x faster there.
 
-Configs: :class:`HashGridConfig` defaults follow the issue (64-wide MLPs, 2^19 table);
+Configs: :class:`HashGridConfig` defaults are instant-NGP-like (64-wide MLPs, 2^19 table);
 :data:`FAST` is the tuned CPU preset (32-wide, 2^17, 2^14 samples per step) with the Adam
-settings :data:`ADAM`. :meth:`HashGridField.make_estimator` gives the occupancy-grid ray
-estimator (:mod:`drnerf.occupancy`) that training and rendering use.
+settings :data:`ADAM`. :meth:`HashGridField.make_sampler` gives the occupancy-grid sampler
+(:mod:`drnerf.occupancy`) that training and rendering use.
 
 Implements the drnerf Field protocol: ``field(points, dirs) -> (sigma, rgb)``, ``.params``,
 ``.load_params``, ``.config``, ``.state_arrays()`` / ``HashGridField.from_state``.
@@ -29,8 +29,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drnerf.backend import ensure_expand_threshold
 from drnerf.config import dataclass_from_dict
 from drnerf.errors import UserError
+from drnerf.field import sigmoid
+from drnerf.occupancy import OccupancyConfig
 
 #: Name of the flattened hash table in :attr:`HashGridField.params`.
 TABLE_KEY = "hash.table"
@@ -66,19 +69,11 @@ class HashGridConfig:
     aabb_max: tuple = (1.5, 1.5, 1.5)
     #: The density logit is clamped here before exp (σ ≤ e^11 ≈ 6e4, finite gradients).
     sigma_clip: float = 11.0
-    #: Candidate samples per ray of the occupancy estimator (before culling).
-    n_samples: int = 128
     #: Samples the field evaluates per training step (rays per step adapt to keep this).
     target_samples: int = 1 << 16
-    #: Occupancy grid (drnerf.occupancy.OccupancyConfig): cells per axis, warm-up steps,
-    #: refresh interval, cells per refresh, EMA decay, early-termination transmittance.
-    grid_resolution: int = 128
-    grid_warmup: int = 16
-    grid_update_every: int = 8
-    grid_cells_per_update: int = 1 << 18
-    grid_decay: float = 0.95
-    min_transmittance: float = 1e-4
-    termination_start: int = 256
+    #: The occupancy-grid sampler of this field: candidate samples per ray, grid resolution,
+    #: refresh schedule, early termination.
+    occupancy: OccupancyConfig = OccupancyConfig()
     #: Seed of the weight initialisation.
     seed: int = 0
 
@@ -94,8 +89,8 @@ class HashGridConfig:
             (self.geo_features >= 1, "geo_features must be >= 1"),
             (self.colour_layers >= 1, "colour_layers must be >= 1"),
             (1 <= self.sh_degree <= 4, "sh_degree must be 1..4"),
-            (self.n_samples >= 2 and self.target_samples >= 1024,
-             "need n_samples >= 2 and target_samples >= 1024"),
+            (self.target_samples >= 1024, "need target_samples >= 1024"),
+            (isinstance(self.occupancy, OccupancyConfig), "occupancy must be an OccupancyConfig"),
             (len(self.aabb_min) == 3 and len(self.aabb_max) == 3,
              "aabb_min/aabb_max need 3 values"),
             (all(a < b for a, b in zip(self.aabb_min, self.aabb_max)), "need aabb_min < aabb_max"),
@@ -120,13 +115,29 @@ class HashGridConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "HashGridConfig":
-        """Inverse of ``dataclasses.asdict`` (JSON lists become tuples)."""
-        return dataclass_from_dict(cls, d)
+        """Inverse of ``dataclasses.asdict`` (JSON lists become tuples). Also reads the flat
+        spelling of checkpoint version 1 (``n_samples``, ``grid_resolution``, ...)."""
+        d = dict(d)
+        occ = dict(d.pop("occupancy", None) or {})
+        for old, new in LEGACY_OCCUPANCY_KEYS.items():
+            if old in d:
+                occ[new] = d.pop(old)
+        return dataclass_from_dict(cls, {**d, "occupancy": dataclass_from_dict(OccupancyConfig,
+                                                                                occ)})
+
+
+#: Version-1 checkpoints kept the occupancy settings flat in the field config, under these
+#: names; :meth:`HashGridConfig.from_dict` moves them into ``occupancy``.
+LEGACY_OCCUPANCY_KEYS = {"n_samples": "n_samples", "grid_resolution": "resolution",
+                         "grid_warmup": "warmup_steps", "grid_update_every": "update_every",
+                         "grid_cells_per_update": "cells_per_update", "grid_decay": "decay",
+                         "min_transmittance": "min_transmittance",
+                         "termination_start": "termination_start"}
 
 
 #: drnerf's fast CPU config (measured on the detailed scene at 100x100, see
-#: scripts/bench_fast.py): 32-wide MLPs (step time is GEMM-bound; DESIGN.md measured 32
-#: beating 64 at a fixed time budget), a 2^17 table (2^19 was slower with no gain at this
+#: scripts/bench_fast.py): 32-wide MLPs (step time is GEMM-bound; 32 beat 64 at a fixed
+#: time budget), a 2^17 table (2^19 was slower with no gain at this
 #: resolution) and 2^14 samples per step (many small steps beat fewer large ones).
 #: Train it with Adam lr 3e-2, betas (0.9, 0.99).
 FAST = HashGridConfig(name="fast", log2_table_size=17, density_hidden=32, colour_hidden=32,
@@ -140,12 +151,6 @@ def trunc_exp(x, clip: float):
     """σ = exp(min(x, clip)): the density activation (gradient 0 above ``clip``)."""
     import drjit as dr
     return dr.exp(dr.minimum(x, clip))
-
-
-def sigmoid(x):
-    """1 / (1 + e^-x), elementwise on any Dr.Jit array or tensor."""
-    import drjit as dr
-    return dr.rcp(1.0 + dr.exp(-x))
 
 
 def _mlp(n_in: int, width: int, n_hidden: int, n_out: int):
@@ -237,24 +242,13 @@ class HashGridField:
         field.load_params({k: mi.TensorXf(np.asarray(arrays[k], np.float32)) for k in expected})
         return field
 
-    def make_estimator(self, scene=None):
-        """The occupancy-grid estimator over this field's box (drnerf.render_image protocol)."""
-        from drnerf.occupancy import OccupancyEstimator
+    def make_sampler(self, bounds=None):
+        """The occupancy-grid sampler over this field's box (:mod:`drnerf.occupancy`)."""
+        from drnerf.occupancy import OccupancySampler
 
         cfg = self.config
-        return OccupancyEstimator(cfg.aabb_min, cfg.aabb_max, self.occupancy_config(),
-                                  target_samples=cfg.target_samples)
-
-    def occupancy_config(self):
-        """The :class:`drnerf.occupancy.OccupancyConfig` given by this field's config."""
-        from drnerf.occupancy import OccupancyConfig
-
-        c = self.config
-        return OccupancyConfig(resolution=c.grid_resolution, n_samples=c.n_samples,
-                               warmup_steps=c.grid_warmup, update_every=c.grid_update_every,
-                               cells_per_update=c.grid_cells_per_update, decay=c.grid_decay,
-                               min_transmittance=c.min_transmittance,
-                               termination_start=c.termination_start)
+        return OccupancySampler(cfg.aabb_min, cfg.aabb_max, cfg.occupancy,
+                                target_samples=cfg.target_samples)
 
     # ------------------------------------------------------------------ evaluation
     def normalized(self, points):
@@ -337,14 +331,3 @@ class HashGridField:
         rgb = mi.Color3f(c[0].array, c[1].array, c[2].array)
         return self._sigma(g[0].array, inside), rgb
 
-
-def ensure_expand_threshold(n_entries: int) -> None:
-    """Raise Dr.Jit's expand threshold above ``n_entries`` (never lower it).
-
-    Reverse-mode gathers from the hash table become scatter-adds into it; Dr.Jit expands a
-    target array into one private copy per thread (no atomics) only when it has fewer entries
-    than this threshold (default 2^20). Measured here: see scripts/bench_hashgrid.py.
-    """
-    import drjit as dr
-    if dr.expand_threshold() <= n_entries:
-        dr.set_expand_threshold(1 << int(n_entries).bit_length())

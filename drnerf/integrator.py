@@ -1,13 +1,14 @@
 """The ``nerf`` Mitsuba integrator: a trained radiance field rendered by ``mi.render``.
 
-The plugin turns each Mitsuba camera ray into drnerf's volume-rendering integral,
+The plugin is a thin adapter from Mitsuba's camera rays to :meth:`drnerf.model.Model.render_rays`,
+drnerf's volume-rendering integral,
 
     C(r) = sum_k T_k (1 - exp(-sigma_k delta_k)) c_k + (1 - sum_k w_k) c_bg,
     T_k = exp(-sum_{j<k} sigma_j delta_j),   w_k = T_k (1 - exp(-sigma_k delta_k)),
 
-through the same code as training, evaluation and ``drnerf render``: near/far from the
-checkpoint's scene bounds, then the field's ray estimator (stratified, hierarchical or
-occupancy-grid, :mod:`drnerf.render_image`), which calls :func:`drnerf.render.render_rays`.
+the same code as training, evaluation and ``drnerf render``: near/far from the run's scene
+bounds, then its sampler (stratified, hierarchical or occupancy-grid) and
+:func:`drnerf.render.render_rays`.
 Samples are deterministic (bin midpoints, no jitter), so a render does not depend on
 Mitsuba's seed (``mi.render`` re-renders the backward pass with another seed) and primal,
 forward and backward passes see the same samples.
@@ -26,13 +27,13 @@ Python::
 
 XML: ``<integrator type="nerf"><string name="checkpoint" value="runs/demo"/></integrator>``.
 
-Properties: ``checkpoint`` (path given to :func:`drnerf.checkpoint.load_field`), ``bg``
+Properties: ``checkpoint`` (path given to :func:`drnerf.model.load_model`), ``bg``
 (float, rgb, or 'white' | 'black' | 'none'; default: the checkpoint's background),
-``n_samples`` (int, replaces the estimator's sample count), ``aovs`` (comma-separated subset
+``n_samples`` (int, replaces the sampler's sample count), ``aovs`` (comma-separated subset
 of 'depth,opacity', default both; '' for none), ``chunk_samples`` (primal renders are
 evaluated about this many samples at a time, so large frames fit in memory; derivative
-passes run in one piece). An in-memory field (any object following the Field protocol) is
-attached with :meth:`NeRFIntegratorMixin.set_field` or :func:`nerf_integrator`.
+passes run in one piece). An in-memory :class:`drnerf.model.Model` (or a bare field) is
+attached with :meth:`NeRFIntegratorMixin.set_model` or :func:`nerf_integrator`.
 
 AOVs: ``depth`` is the expected distance of the surface from the camera centre,
 sum_k w_k t_k / sum_k w_k (0 where the opacity is below 1e-4, as in ``drnerf render``'s EXR
@@ -55,179 +56,10 @@ import mitsuba as mi
 PLUGIN_NAME = "nerf"
 #: Output variables the plugin can return next to RGB, in this order.
 AOV_CHOICES = ("depth", "opacity")
-_BG_NAMES = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0), "none": None}
-#: Scene box and samples per ray for a field that comes with neither metadata nor a config.
-DEFAULT_AABB = ((-1.5, -1.5, -1.5), (1.5, 1.5, 1.5))
-DEFAULT_SAMPLES = 128
-#: Below this opacity a pixel has no depth (reported as 0).
-MIN_OPACITY = 1e-4
 #: Samples evaluated at a time in primal renders. Measured on the demo's hash-grid run (2
 #: loaded cores): a 200x200 frame took 3.3-4.2 s at 2^18, 2.8-2.9 s at 2^21; an 800x800 frame
 #: peaked at 0.56 GB resident memory at 2^18 and 0.50 GB at 2^21 (2.4 GB at 2^22).
 DEFAULT_CHUNK_SAMPLES = 1 << 21
-
-
-# ----------------------------------------------------------------------------------- settings
-
-@dataclasses.dataclass(frozen=True)
-class RenderSetup:
-    """How the plugin samples and composites rays (everything but the field itself).
-
-    bounds: :class:`drnerf.render_image.SceneBounds` (near/far planes and/or the scene box).
-    estimator: the ray estimator (drnerf.render_image protocol: stratified, hierarchical,
-        occupancy-grid, ...) that places samples and runs drnerf.render.render_rays; it is
-        always called with ``key=None`` (deterministic samples).
-    bg: background colour (3 floats, the dataset's colour space) or None (RGB stays
-        premultiplied by opacity).
-    chunk_samples: primal renders evaluate about this many samples at a time.
-    """
-
-    bounds: object
-    estimator: object
-    bg: tuple | None = (1.0, 1.0, 1.0)
-    chunk_samples: int = DEFAULT_CHUNK_SAMPLES
-
-    def __post_init__(self):
-        if self.bg is not None and len(self.bg) != 3:
-            raise ValueError(f"RenderSetup: bg must be 3 numbers or None, got {self.bg}")
-        if int(self.chunk_samples) < 1:
-            raise ValueError(f"RenderSetup: chunk_samples must be >= 1, got {self.chunk_samples}")
-
-    @property
-    def chunk_rays(self) -> int:
-        return max(1, int(self.chunk_samples) // max(1, int(self.estimator.samples_per_ray)))
-
-
-def parse_bg(value):
-    """A background given as a name, a float or 3 numbers -> (r, g, b) floats or None.
-
-    >>> parse_bg('white'), parse_bg(0.5), parse_bg([1, 0, 0]), parse_bg('none')
-    ((1.0, 1.0, 1.0), (0.5, 0.5, 0.5), (1.0, 0.0, 0.0), None)
-    """
-    if value is None:
-        return None
-    if isinstance(value, str):
-        if value.lower() not in _BG_NAMES:
-            raise ValueError(f"background {value!r} is not one of {', '.join(_BG_NAMES)} "
-                             "(or give a float or 3 numbers)")
-        return _BG_NAMES[value.lower()]
-    if isinstance(value, (int, float)):
-        return (float(value),) * 3
-    rgb = tuple(float(v) for v in value)
-    if len(rgb) != 3:
-        raise ValueError(f"background must have 3 components, got {len(rgb)}: {value!r}")
-    return rgb
-
-
-def _bounds_from_meta(meta: dict, field):
-    from drnerf.render_image import SceneBounds
-
-    for key in ("scene", "bounds", "scene_bounds"):
-        if isinstance(meta.get(key), dict):
-            return SceneBounds.from_dict(meta[key])
-    if meta.get("aabb") is not None or meta.get("near") is not None:
-        return SceneBounds(meta.get("near"), meta.get("far"), meta.get("aabb"))
-    cfg = getattr(field, "config", None)
-    if getattr(cfg, "aabb_min", None) is not None:
-        return SceneBounds(aabb=(tuple(cfg.aabb_min), tuple(cfg.aabb_max)))
-    return SceneBounds(aabb=DEFAULT_AABB)
-
-
-def _estimator_from_meta(meta: dict, field, bounds):
-    from drnerf.render_image import StratifiedEstimator, estimator_from_dict, make_estimator
-
-    if isinstance(meta.get("estimator"), dict):
-        return estimator_from_dict(meta["estimator"])
-    if meta.get("n_samples") is not None:
-        return StratifiedEstimator(int(meta["n_samples"]))
-    if getattr(field, "config", None) is not None:
-        return make_estimator(field, bounds)
-    return StratifiedEstimator(DEFAULT_SAMPLES)
-
-
-def with_n_samples(estimator, n_samples: int):
-    """A copy of ``estimator`` with ``n_samples`` samples per ray (its state, e.g. an occupancy
-    grid, carried over); ValueError for an estimator without that setting."""
-    from drnerf.render_image import estimator_from_dict
-
-    d = estimator.to_dict()
-    if "n_samples" not in d:
-        raise ValueError(f"integrator 'nerf': n_samples cannot be set for the "
-                         f"{d.get('type')!r} estimator")
-    new = estimator_from_dict({**d, "n_samples": int(n_samples)})
-    new.load_state(estimator.state_arrays())
-    return new
-
-
-def setup_from_meta(field, meta: dict | None = None, *, n_samples: int | None = None,
-                    bg="meta", chunk_samples: int | None = None, estimator=None,
-                    bounds=None) -> RenderSetup:
-    """The RenderSetup of a field: from checkpoint metadata, the field's config, or defaults.
-
-    meta keys used (all optional): ``scene`` (SceneBounds.to_dict()) or ``near``/``far``/``aabb``;
-    ``estimator`` (an estimator's to_dict(); its state is not in meta: pass a loaded one as
-    ``estimator``) or ``n_samples``; ``bg`` (see :func:`parse_bg`).
-    Without bounds, a field whose config has aabb_min/aabb_max uses that box, others
-    :data:`DEFAULT_AABB`. Without an estimator, :func:`drnerf.render_image.make_estimator`.
-    Keyword arguments override meta (``bg='meta'`` keeps meta's, default white).
-    """
-    meta = dict(meta or {})
-    bounds = bounds if bounds is not None else _bounds_from_meta(meta, field)
-    if estimator is None:
-        estimator = _estimator_from_meta(meta, field, bounds)
-    if n_samples is not None:
-        estimator = with_n_samples(estimator, n_samples)
-    if isinstance(bg, str) and bg == "meta":
-        bg = parse_bg(meta.get("bg", "white"))
-    return RenderSetup(bounds, estimator, bg, chunk_samples or DEFAULT_CHUNK_SAMPLES)
-
-
-# ----------------------------------------------------------------------------------- the integral
-
-def integrate_rays(field, o, d, setup: RenderSetup) -> dict:
-    """Render rays through ``field`` (Field protocol) with ``setup``'s estimator.
-
-    near/far come from :func:`drnerf.render_image.near_far`, then ``estimator.render`` (which
-    calls drnerf.render.render_rays) with deterministic samples — the same path as
-    ``drnerf render`` and evaluation.
-    o: mi.Point3f[R], d: mi.Vector3f[R] (unit, world space). Returns a dict with rgb
-    (mi.Color3f[R], composited over setup.bg), depth (mi.Float[R], the expected distance
-    of the surface from o: sum_k w_k t_k / sum_k w_k, 0 where opacity < 1e-4), opacity
-    (mi.Float[R], sum_k w_k) and hit (mi.Bool[R], the ray has a non-empty sampling interval).
-    Differentiable w.r.t. the field's parameters and o, d.
-    """
-    from drnerf.render_image import bg_color, near_far
-
-    near, far = near_far(o, d, setup.bounds)
-    out = setup.estimator.render(field, o, d, near, far, bg_color(setup.bg), None)
-    a = out["opacity"]
-    depth = dr.select(a > MIN_OPACITY, out["depth"] / dr.maximum(a, MIN_OPACITY), 0.0)
-    return {"rgb": out["rgb"], "depth": depth, "opacity": out["opacity"], "hit": far > near}
-
-
-def integrate_rays_chunked(field, o, d, setup: RenderSetup) -> dict:
-    """:func:`integrate_rays` evaluated ``setup.chunk_rays`` rays at a time (primal only).
-
-    Same inputs and outputs (evaluated arrays); memory is bounded by one chunk's samples.
-    The chunk offset goes into kernels as an opaque value, so all full chunks share kernels.
-    """
-    n, chunk = dr.width(o), setup.chunk_rays
-    if n <= chunk:
-        out = integrate_rays(field, o, d, setup)
-        dr.eval(out)
-        return out
-    dr.eval(o, d)
-    res = {"rgb": dr.zeros(mi.Color3f, n), "depth": dr.zeros(mi.Float, n),
-           "opacity": dr.zeros(mi.Float, n), "hit": dr.zeros(mi.Bool, n)}
-    for start in range(0, n, chunk):
-        m = min(chunk, n - start)
-        idx = dr.arange(mi.UInt32, m) + dr.opaque(mi.UInt32, start)
-        part = integrate_rays(field, dr.gather(mi.Point3f, o, idx),
-                              dr.gather(mi.Vector3f, d, idx), setup)
-        for key, value in part.items():
-            dr.scatter(res[key], value, idx)
-        dr.eval(res)
-    return res
 
 
 # ----------------------------------------------------------------------------------- the plugin
@@ -248,27 +80,34 @@ class NeRFIntegratorMixin:
         if not mi.variant().endswith("_rgb"):
             raise ValueError(f"integrator 'nerf': needs an RGB variant (e.g. llvm_ad_rgb), "
                              f"the active one is {mi.variant()}")
-        self.field = None
-        self.setup = None
+        self.model = None
         self._params: dict = {}
         self._aovs = _parse_aovs(props.get("aovs", ",".join(AOV_CHOICES)))
         self._overrides = _overrides_from_props(props)
+        self.chunk_samples = self._overrides.pop("chunk_samples", DEFAULT_CHUNK_SAMPLES)
         checkpoint = props.get("checkpoint", None)
         if checkpoint is not None:
-            from drnerf.checkpoint import load_checkpoint
-            ckpt = load_checkpoint(str(checkpoint))   # the estimator carries its state
-            self.set_field(ckpt.field, ckpt.meta, estimator=ckpt.estimator)
+            from drnerf.model import load_model
+            self.set_model(load_model(str(checkpoint)))
 
-    def set_field(self, field, meta: dict | None = None, **overrides):
-        """Render ``field`` (Field protocol) with the setup from ``meta`` (checkpoint metadata).
+    @property
+    def field(self):
+        return None if self.model is None else self.model.field
 
-        Properties given to the plugin (bg, n_samples, chunk_samples) override ``meta``;
-        keyword ``overrides`` (arguments of :func:`setup_from_meta`: bg, n_samples,
-        estimator, bounds, chunk_samples) override both. Returns self.
-        """
-        self.setup = setup_from_meta(field, meta, **{**self._overrides, **overrides})
-        self.field = field
-        self._params = {_param_key(k): v for k, v in field.params.items()}
+    def set_model(self, model):
+        """Render ``model`` (a :class:`drnerf.model.Model`, or a bare field, which gets the
+        default bounds and sampler); the plugin's bg and n_samples properties override the
+        model's. Returns self."""
+        from drnerf.model import Model
+
+        if not isinstance(model, Model):
+            model = Model(model)
+        if "n_samples" in self._overrides:
+            model = model.with_n_samples(self._overrides["n_samples"])
+        if "bg" in self._overrides:
+            model = model.replace(bg=self._overrides["bg"])
+        self.model = model
+        self._params = {_param_key(k): v for k, v in model.field.params.items()}
         return self
 
     # -------------------------------------------------------------- Mitsuba object interface
@@ -285,11 +124,11 @@ class NeRFIntegratorMixin:
             self._push_params()
 
     def to_string(self):
-        s = self.setup
-        if s is None:
+        m = self.model
+        if m is None:
             return "NeRFIntegrator[no field]"
-        return (f"NeRFIntegrator[field={type(self.field).__name__}, "
-                f"estimator={s.estimator.to_dict()}, bounds={s.bounds.to_dict()}, bg={s.bg}, "
+        return (f"NeRFIntegrator[field={type(m.field).__name__}, "
+                f"sampler={m.sampler.to_dict()}, bounds={m.bounds.to_dict()}, bg={m.bg}, "
                 f"aovs={list(self._aovs)}]")
 
     def _push_params(self):
@@ -322,9 +161,9 @@ class NeRFIntegratorMixin:
         expression that ADIntegrator's render_forward / render_backward propagate through.
         Returns ``(L: mi.Color3f, valid: mi.Bool, aovs: list[mi.Float], state)``.
         """
-        if self.field is None:
+        if self.model is None:
             raise RuntimeError("integrator 'nerf': no field to render: give a 'checkpoint' "
-                               "property or call integrator.set_field(field, meta)")
+                               "property or call integrator.set_model(model)")
         active = mi.Bool(active)
 
         # ---------------------------------------------------- Phase 1: rays in world space
@@ -332,10 +171,10 @@ class NeRFIntegratorMixin:
 
         # ---------------------------------------------------- Phase 2: the volume integral
         if mode == dr.ADMode.Primal:
-            out = integrate_rays_chunked(self.field, o, d, self.setup)
+            out = self.model.render_rays_chunked(o, d, chunk_samples=self.chunk_samples)
         else:
             self._push_params()
-            out = integrate_rays(self.field, o, d, self.setup)
+            out = self.model.render_rays(o, d)
 
         # ---------------------------------------------------- Phase 3: film outputs
         L = dr.select(active, out["rgb"], 0.0)
@@ -353,11 +192,13 @@ def _parse_aovs(value) -> tuple:
 
 
 def _overrides_from_props(props) -> dict:
-    """:func:`setup_from_meta` overrides given as plugin properties (absent ones left out)."""
+    """bg, n_samples, chunk_samples given as plugin properties (absent ones left out)."""
+    from drnerf.config import parse_background
+
     out = {}
     if "bg" in props:
-        out["bg"] = parse_bg(props.get("bg") if not _is_color(props.get("bg"))
-                             else list(props.get("bg")))
+        out["bg"] = parse_background(props.get("bg") if not _is_color(props.get("bg"))
+                                     else list(props.get("bg")), "integrator 'nerf': bg")
     for key in ("n_samples", "chunk_samples"):
         if key in props:
             out[key] = int(props.get(key))
@@ -376,15 +217,16 @@ def _field_key(name: str) -> str:
     return name.replace("/", ".")
 
 
-def nerf_integrator(field, meta: dict | None = None, **props):
-    """A ``nerf`` integrator for an in-memory field: ``mi.load_dict`` + :meth:`set_field`.
+def nerf_integrator(model, **props):
+    """A ``nerf`` integrator for an in-memory :class:`drnerf.model.Model` (or a bare field):
+    ``mi.load_dict`` + :meth:`set_model`.
 
     ``props`` are plugin properties (bg, n_samples, aovs, chunk_samples). Put the result in a
-    scene dict (``'integrator': nerf_integrator(field, meta)``) to have ``mi.traverse(scene)``
-    list the field's parameters.
+    scene dict (``'integrator': nerf_integrator(model)``) to have ``mi.traverse(scene)`` list
+    the field's parameters.
     """
     integrator = mi.load_dict({"type": PLUGIN_NAME, **props})
-    return integrator.set_field(field, meta)
+    return integrator.set_model(model)
 
 
 _CLASSES: dict = {}

@@ -62,6 +62,33 @@ def atomic_output(path):
         raise
 
 
+def _json_default(obj):
+    import dataclasses
+
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.floating):
+        return float(obj)
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    if dataclasses.is_dataclass(obj):
+        return dataclasses.asdict(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def write_json(path, obj, allow_nan: bool = True) -> None:
+    """Write ``obj`` as indented JSON (numpy numbers, arrays, paths and dataclasses allowed)
+    atomically: a temporary file, then a rename. ``allow_nan=False``: strict JSON (NaN and
+    inf raise ValueError)."""
+    import json
+
+    with atomic_output(path) as tmp:
+        Path(tmp).write_text(json.dumps(obj, indent=2, default=_json_default,
+                                        allow_nan=allow_nan) + "\n")
+
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)

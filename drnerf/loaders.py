@@ -34,11 +34,11 @@ from pathlib import Path
 
 import numpy as np
 
+from drnerf.config import eval_background  # noqa: F401  (part of this module's API)
 from drnerf.errors import UserError
 
 SPLITS = ("train", "val", "test")
 BLENDER_NEAR_FAR = (2.0, 6.0)
-_BACKGROUNDS = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0)}
 _IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".exr")
 
 
@@ -87,8 +87,8 @@ class Dataset:
         return self.images.shape[2]
 
     def scene_bounds(self):
-        """The :class:`drnerf.render_image.SceneBounds` rays are sampled in."""
-        from drnerf.render_image import SceneBounds
+        """The :class:`drnerf.bounds.SceneBounds` rays are sampled in."""
+        from drnerf.bounds import SceneBounds
 
         aabb = None if self.aabb is None else self.aabb.tolist()
         return SceneBounds(self.near, self.far, aabb)
@@ -101,13 +101,6 @@ class Dataset:
         c = np.asarray(eval_background(self.bg) if bg is None else bg, dtype=np.float32)
         a = self.images[..., 3:4]
         return self.images[..., :3] * a + c * (1.0 - a)
-
-
-def eval_background(bg: str) -> tuple:
-    """The constant background used to evaluate a run trained with ``bg`` (random → white)."""
-    if bg not in ("white", "black", "random"):
-        raise UserError(f"background {bg!r}: choose white, black or random")
-    return _BACKGROUNDS.get(bg, _BACKGROUNDS["white"])
 
 
 # --------------------------------------------------------------------------------------------

@@ -227,3 +227,8 @@ def tonemap(x, op: str):
     if op == "aces":
         return linear_to_srgb(aces_filmic(x).astype(np.float32))
     raise UserError(f"unknown tone mapping '{op}' (choose one of {', '.join(TONEMAPS)})")
+
+
+def psnr_clipped(pred, gt) -> float:
+    """PSNR (peak 1) after clipping both images to [0, 1] (the NeRF evaluation protocol)."""
+    return psnr(np.clip(pred, 0.0, 1.0), np.clip(gt, 0.0, 1.0))

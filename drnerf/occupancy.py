@@ -9,8 +9,8 @@ and a cell is *occupied* when ρ_c > σ_min, with σ_min = α_min / δ (the dens
 over one sample spacing δ is α_min). Cells start *unvisited* (ρ_c = -1, occupied: the grid
 is conservative) until their first update. Occupancy bits are packed 32 per ``UInt32``.
 
-:class:`OccupancyEstimator` (a ray estimator of :mod:`drnerf.render_image`) renders rays with the
-grid, in training and rendering:
+:class:`OccupancySampler` (a sampler of :mod:`drnerf.samplers`) says where to evaluate the
+field along each ray with the grid, in training and rendering:
 
 1. S stratified candidate samples per ray inside the box;
 2. cull: keep samples in occupied cells;
@@ -19,9 +19,9 @@ grid, in training and rendering:
    gives the transmittance T_i before each sample; samples with T_i < T_min are dropped
    (the colour lost per ray is at most T_min times the largest colour). In training it
    starts after ``termination_start`` steps; rendering always uses it;
-4. compact the surviving samples (``dr.compress``), pad their count to a bucket size,
-   run the field only on them, put the results back (σ = 0 elsewhere);
-5. composite with :func:`drnerf.render.render_rays` (the one per-ray integral).
+4. the surviving samples are returned as a mask; :class:`drnerf.model.Model` compacts them
+   (:func:`evaluate_compacted`: ``dr.compress``, count padded to a bucket size), runs the
+   field only on them and integrates with :func:`drnerf.render.render_rays` (σ = 0 elsewhere).
 
 Kernel shapes depend on array sizes, so sizes that change from step to step are padded to
 a small ladder of buckets (:func:`bucket_size`) and counts/seeds enter kernels through
@@ -36,10 +36,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from drnerf.errors import UserError
+from drnerf.rng import uniform
 
-#: Keys of the grid's arrays in checkpoints.
+#: Keys of the grid's arrays in checkpoints (the refresh counter decides which cells the next
+#: refresh visits, so an exact resume needs it).
 DENSITY_KEY = "occupancy.density"
 BITS_KEY = "occupancy.bits"
+UPDATES_KEY = "occupancy.n_updates"
 
 
 @dataclass(frozen=True)
@@ -210,8 +213,6 @@ class OccupancyGrid:
         G, n = self.resolution, self.n_cells
         cells = dr.arange(mi.UInt32, n) if count is None or count >= n else \
             self.cells_for_update(count)
-        from drnerf.render_image import uniform
-
         m = dr.width(cells)
         u = [uniform(seed, m, 10 + k) for k in range(3)]
         ijk = mi.Point3f(mi.Float(cells // (G * G)), mi.Float((cells // G) % G),
@@ -232,9 +233,11 @@ class OccupancyGrid:
 
     # ------------------------------------------------------------------ checkpoints
     def state_arrays(self) -> dict:
-        """``{'occupancy.density': float32 [G^3], 'occupancy.bits': uint32 [G^3/32]}``."""
+        """``{'occupancy.density': float32 [G^3], 'occupancy.bits': uint32 [G^3/32],
+        'occupancy.n_updates': int64 [1]}``."""
         return {DENSITY_KEY: np.asarray(self.density.numpy(), np.float32),
-                BITS_KEY: np.asarray(self.bits.numpy(), np.uint32)}
+                BITS_KEY: np.asarray(self.bits.numpy(), np.uint32),
+                UPDATES_KEY: np.array([self.n_updates], np.int64)}
 
     def load_state(self, arrays: dict) -> None:
         """Inverse of :meth:`state_arrays` (UserError on a size mismatch)."""
@@ -247,7 +250,18 @@ class OccupancyGrid:
                              f"{self.n_cells} and {self.n_cells // 32}")
         self.density = mi.Float(dens.astype(np.float32).ravel())
         self.bits = mi.UInt32(bits.astype(np.uint32).ravel())
-        self.n_updates = 1
+        # version-1 checkpoints did not save the counter; they resumed with 1
+        self.n_updates = int(np.asarray(arrays.get(UPDATES_KEY, [1])).reshape(-1)[0])
+
+    def occupied_cells(self) -> np.ndarray:
+        """World-space centres float32 (M, 3) of the occupied cells (unvisited ones included)."""
+        G = self.resolution
+        bits = np.asarray(self.bits.numpy(), np.uint32)
+        occ = ((bits[:, None] >> np.arange(32, dtype=np.uint32)) & 1).astype(bool).ravel()
+        c = np.nonzero(occ[:self.n_cells])[0]
+        ijk = np.stack([c // (G * G), (c // G) % G, c % G], axis=1).astype(np.float64)
+        lo, hi = np.array(self.aabb_min), np.array(self.aabb_max)
+        return (lo + (ijk + 0.5) * (hi - lo) / G).astype(np.float32)
 
 
 def pack_bits(occ):
@@ -262,39 +276,33 @@ def pack_bits(occ):
 
 
 # ----------------------------------------------------------------------------------------------
-# The ray marcher
+# The sampler
 # ----------------------------------------------------------------------------------------------
 
-class OccupancyEstimator:
-    """Ray estimator (drnerf.render_image protocol) with occupancy culling, early ray
-    termination and compaction; see the module docstring.
+class OccupancySampler:
+    """Sampler (:mod:`drnerf.samplers` protocol) with occupancy culling and early ray
+    termination; see the module docstring.
 
-    ``render(field, o, d, near, far, bg, key)`` returns :func:`drnerf.render.render_rays`'s
-    dict plus ``n_evaluated`` (samples the field ran on with gradients, a Python int).
-    ``update(step, field)`` refreshes the grid when due. The field needs ``density(points)``.
+    ``sample(field, o, d, near, far, key, step)`` returns a :class:`drnerf.samplers.RaySamples`
+    whose ``keep`` mask marks the samples to evaluate (``n_evaluated`` of them) or, without
+    gradients, whose ``values`` already hold the field there. ``update(step, field)`` refreshes
+    the grid when due; the field needs ``density(points)``.
     """
 
     type = "occupancy"
-    #: Samples per chunk in full-image rendering (render_image): culling leaves few samples of
-    #: the 128 candidates, so large chunks are cheap; 2^20 was ~1.5x faster than 2^18 at
-    #: 200x200 (about 50 MB per chunk).
+    #: Samples per chunk in full-image rendering: culling leaves few samples of the 128
+    #: candidates, so large chunks are cheap; 2^20 was ~1.5x faster than 2^18 at 200x200
+    #: (about 50 MB per chunk).
     render_chunk_samples = 1 << 20
 
     def __init__(self, aabb_min, aabb_max, config: OccupancyConfig = OccupancyConfig(),
-                 target_samples: int = 1 << 16):
+                 target_samples: int = 1 << 16, culling: bool = True):
         self.config = config
         self.grid = OccupancyGrid(aabb_min, aabb_max, config.resolution)
         #: Culling on/off (off: every candidate in the box is evaluated; for tests/benchmarks).
-        self.culling = True
-        #: Samples per training step that :meth:`next_batch_rays` aims at.
+        self.culling = culling
+        #: Samples per training step the trainer's batch-size controller aims at.
         self.target_samples = int(target_samples)
-        self._samples_per_ray = float(config.n_samples)
-        #: (samples marched by the termination pass, samples evaluated) of the last
-        #: :meth:`render`, and the padded sizes of its termination-pass compactions.
-        self.last_counts = (0, 0)
-        self.last_buckets = []
-        #: Last training step seen by :meth:`update` (None: not training).
-        self.step = None
 
     @property
     def samples_per_ray(self) -> int:
@@ -311,25 +319,15 @@ class OccupancyEstimator:
         """σ_min = -ln(1 - α_min) / δ."""
         return -math.log1p(-self.config.alpha_min) / self.step_size
 
-    # ------------------------------------------------------------------ training hooks
+    # ------------------------------------------------------------------ training hook
     def update(self, step: int, field) -> bool:
         """Refresh the grid if ``step`` is due (after warm-up, every ``update_every``)."""
         c = self.config
-        self.step = step
         if step < c.warmup_steps or (step - c.warmup_steps) % c.update_every != 0:
             return False
         self.grid.update(field.density, self.sigma_min, c.decay, c.cells_per_update,
                          seed=step)
         return True
-
-    def next_batch_rays(self, n_rays: int, n_evaluated: int) -> int:
-        """Rays for the next step so that about ``target_samples`` samples are evaluated
-        (instant-NGP's sample-count batching): an EMA of the evaluated samples per ray, then
-        R = target / that, rounded to :func:`bucket_size` (few kernel shapes)."""
-        per_ray = max(n_evaluated, 1) / max(n_rays, 1)
-        self._samples_per_ray = 0.7 * self._samples_per_ray + 0.3 * per_ray
-        want = self.target_samples / max(self._samples_per_ray, 0.25)
-        return int(min(bucket_size(int(want), 256), 1 << 16))
 
     # ------------------------------------------------------------------ marching
     def candidates(self, o, d, near, far, key: int | None):
@@ -338,11 +336,10 @@ class OccupancyEstimator:
         import drjit as dr
         import mitsuba as mi
 
-        from drnerf.render_image import uniform as uniform_key
         from drnerf.sampling import stratified_samples
 
         S = self.config.n_samples
-        u = None if key is None else uniform_key(key, dr.width(o) * S, 1)
+        u = None if key is None else uniform(key, dr.width(o) * S, 1)
         t = stratified_samples(near, far, S, u)
         dirs = dr.repeat(d, S)
         points = dr.fma(dirs, t, dr.repeat(o, S))
@@ -364,8 +361,9 @@ class OccupancyEstimator:
         after they turn opaque. Evaluates σ only (``field.density``) or, with ``colour``,
         the whole field (for rendering: no second pass is needed).
 
-        Returns ``(T, sigma, rgb)``: transmittance before each sample and the field values
-        (0 where not evaluated; rgb None without ``colour``), all of width R*S.
+        Returns ``(T, sigma, rgb, n_marched, buckets)``: transmittance before each sample and
+        the field values (0 where not evaluated; rgb None without ``colour``), all of width
+        R*S; the number of samples evaluated and the padded size of each segment's batch.
         """
         import drjit as dr
         import mitsuba as mi
@@ -380,11 +378,11 @@ class OccupancyEstimator:
         with dr.suspend_grad():
             sigma, T = dr.zeros(mi.Float, M), dr.ones(mi.Float, M)
             rgb = dr.zeros(mi.Color3f, M) if colour else None
-            n_marched, self.last_buckets = 0, []
+            n_marched, buckets = 0, []
             for k in range(n_seg):
                 idx, valid, n = compact_indices(keep & (seg == k) & (T >= T_min))
                 n_marched += n
-                self.last_buckets.append(bucket_size(n) if n else 0)
+                buckets.append(bucket_size(n) if n else 0)
                 if n == 0:
                     continue
                 p = dr.gather(mi.Point3f, points, idx)
@@ -396,56 +394,41 @@ class OccupancyEstimator:
                 dr.scatter(sigma, sigma_c, idx, valid)
                 _, T, _ = render_weights_from_density(sigma, delta, S)
                 dr.eval(sigma, T, rgb)
-        self.last_counts = (n_marched, n_marched)
-        return T, sigma, rgb
+        return T, sigma, rgb, n_marched, tuple(buckets)
 
-    def keep_mask(self, field, t, far, points, terminate: bool = True):
-        """``mi.Bool[R*S]``: samples to evaluate with gradients: occupied and, when early
-        termination is on, with transmittance T_i >= T_min (from :meth:`march`)."""
-        import drjit as dr
-
-        keep = self.candidate_mask(t, far, points)
-        if self.config.min_transmittance <= 0 or not terminate:
-            self.last_counts, self.last_buckets = (-1, -1), []
-            return keep
-        T, _, _ = self.march(field, t, far, points, None, keep)
-        keep = keep & (T >= self.config.min_transmittance)
-        dr.eval(keep)
-        return keep
-
-    def render(self, field, o, d, near, far, bg, key: int | None = None) -> dict:
-        """Render rays ``o: mi.Point3f[R]``, unit ``d: mi.Vector3f[R]`` over [near, far]
-        (``mi.Float[R]``) through ``field``; bg ``mi.Color3f`` or None; key: jitter (None:
-        bin midpoints). Returns rgb ``mi.Color3f[R]``, depth, opacity ``mi.Float[R]``,
-        weights ``mi.Float[R*S]``, n_evaluated (int). Differentiable w.r.t. the field.
+    def sample(self, field, o, d, near, far, key: int | None = None, step: int | None = None,
+               bg=None):
+        """Where to evaluate ``field`` along rays ``o: mi.Point3f[R]``, unit
+        ``d: mi.Vector3f[R]`` over [near, far] (``mi.Float[R]``). ``key``: jitter (None: bin
+        midpoints); ``step``: the training step (early termination starts at
+        ``termination_start``; None: always on). Returns :class:`drnerf.samplers.RaySamples`.
 
         Without gradients (e.g. inside ``dr.suspend_grad()``) the marching pass evaluates the
-        whole field and is the only pass; with gradients, the samples it keeps are evaluated
-        again, compacted, with the AD graph.
+        whole field and its values are returned (one pass); with gradients the kept samples
+        are to be evaluated again, compacted, with the AD graph.
         """
         import drjit as dr
 
-        from drnerf.render import render_rays
+        from drnerf.samplers import RaySamples
 
+        c = self.config
         t, points, dirs = self.candidates(o, d, near, far, key)
-        training = key is not None and self.step is not None
-        terminate = self.config.min_transmittance > 0 and (
-            not training or self.step >= self.config.termination_start)
+        training = key is not None and step is not None
+        terminate = c.min_transmittance > 0 and (not training or step >= c.termination_start)
+        keep = self.candidate_mask(t, far, points)
         params = getattr(field, "params", {})
-        if terminate and not any(dr.grad_enabled(v) for v in params.values()):
-            keep = self.candidate_mask(t, far, points)
-            T, sigma, rgb = self.march(field, t, far, points, dirs, keep, colour=True)
-            alive = keep & (T >= self.config.min_transmittance)
-            sigma, rgb = dr.select(alive, sigma, 0.0), dr.select(alive, rgb, 0.0)
-            n = self.last_counts[1]
-        else:
-            keep = self.keep_mask(field, t, far, points, terminate)
-            sigma, rgb, n = evaluate_compacted(field, points, dirs, keep)
-            self.last_counts = (n if self.last_counts[0] < 0 else self.last_counts[0], n)
-        out = dict(render_rays(lambda _p, _d: (sigma, rgb), o, d, t, far,
-                               self.config.n_samples, bg))
-        out["n_evaluated"] = n
-        return out
+        if not terminate:
+            return RaySamples(t, far, c.n_samples, keep=keep, n_marched=None)
+        grad = any(dr.grad_enabled(v) for v in params.values())
+        T, sigma, rgb, n, buckets = self.march(field, t, far, points, dirs, keep,
+                                               colour=not grad)
+        alive = keep & (T >= c.min_transmittance)
+        if not grad:
+            values = (dr.select(alive, sigma, 0.0), dr.select(alive, rgb, 0.0))
+            return RaySamples(t, far, c.n_samples, keep=alive, values=values, n_evaluated=n,
+                              n_marched=n, buckets=buckets)
+        dr.eval(alive)
+        return RaySamples(t, far, c.n_samples, keep=alive, n_marched=n, buckets=buckets)
 
     # ------------------------------------------------------------------ persistence
     def to_dict(self) -> dict:
@@ -455,7 +438,7 @@ class OccupancyEstimator:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "OccupancyEstimator":
+    def from_dict(cls, d: dict) -> "OccupancySampler":
         names = {f.name for f in dataclasses.fields(OccupancyConfig)}
         cfg = OccupancyConfig(**{k: v for k, v in d.items() if k in names})
         lo, hi = d["aabb"]
@@ -468,6 +451,10 @@ class OccupancyEstimator:
         """Restore the grid (an empty dict leaves it all-occupied)."""
         if arrays:
             self.grid.load_state(arrays)
+
+    def occupied_cells(self) -> np.ndarray:
+        """World centres float32 (M, 3) of the occupied grid cells."""
+        return self.grid.occupied_cells()
 
 
 def evaluate_compacted(field, points, dirs, keep):

@@ -26,6 +26,9 @@ import mitsuba as mi
 
 from drnerf.errors import UserError
 
+#: Below this opacity a ray has no depth: :func:`normalized_depth` reports 0.
+MIN_OPACITY = 1e-4
+
 
 def _n_rays(samples, n_samples: int, name: str) -> int:
     width = dr.width(samples)
@@ -81,10 +84,6 @@ def render_weights_from_density(sigmas: mi.Float, deltas: mi.Float, n_samples: i
     return transmittance * alphas, transmittance, alphas
 
 
-#: nerfacc-style alias.
-render_weight_from_density = render_weights_from_density
-
-
 def accumulate_along_rays(weights: mi.Float, values, n_samples: int):
     """Per-ray weighted sum: sum_i w_i v_i (values None: sum_i w_i, the opacity).
 
@@ -111,6 +110,14 @@ def composite_background(rgb, opacity: mi.Float, bg):
     return dr.fma(1.0 - opacity, bg, rgb)
 
 
+def normalized_depth(depth_sum: mi.Float, opacity: mi.Float) -> mi.Float:
+    """The depth of the visible surface, z = Σ w_i t_i / Σ w_i, and 0 where the opacity
+    Σ w_i is below :data:`MIN_OPACITY` (an empty ray has no surface).
+
+    Example: Σ w t = 0.7290, Σ w = 0.8997 → 0.8103; Σ w = 5e-5 → 0."""
+    return dr.select(opacity > MIN_OPACITY, depth_sum / dr.maximum(opacity, MIN_OPACITY), 0.0)
+
+
 def render_rays(field_fn, o: mi.Point3f, d: mi.Vector3f, t: mi.Float, far, n_samples: int,
                 bg=None, last_delta: float | None = None) -> dict:
     """Render R rays through a radiance field with S samples each (the NeRF quadrature).
@@ -128,7 +135,7 @@ def render_rays(field_fn, o: mi.Point3f, d: mi.Vector3f, t: mi.Float, far, n_sam
         dict with ``rgb`` (``mi.Color3f[R]``, composited over bg if given), ``depth``
         (``mi.Float[R]``, sum w_i t_i, NOT normalized by opacity: an empty ray has depth 0;
         see ``depth_normalized``), ``depth_normalized`` (``mi.Float[R]``,
-        sum w_i t_i / max(sum w_i, 1e-10): the depth of the visible surface), ``opacity``
+        :func:`normalized_depth`: the depth of the visible surface), ``opacity``
         (``mi.Float[R]``) and ``weights`` (``mi.Float[R*S]``).
 
     Differentiable in both modes through the field's outputs (and so its parameters), t, o, d.
@@ -156,7 +163,7 @@ def render_rays(field_fn, o: mi.Point3f, d: mi.Vector3f, t: mi.Float, far, n_sam
     if bg is not None:
         rgb = composite_background(rgb, opacity, bg)
     # separate sums, so that depth and opacity stay leaves of the AD graph (see above)
-    depth_normalized = (accumulate_along_rays(weights, t, S)
-                        / dr.maximum(accumulate_along_rays(weights, None, S), 1e-10))
+    depth_normalized = normalized_depth(accumulate_along_rays(weights, t, S),
+                                        accumulate_along_rays(weights, None, S))
     return {"rgb": rgb, "depth": depth, "opacity": opacity, "weights": weights,
             "depth_normalized": depth_normalized}

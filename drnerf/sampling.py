@@ -6,6 +6,7 @@ configuration; ``R`` may change from call to call without recompiling.
 
 - :func:`near_far_from_aabb`: slab test, per-ray ``[near, far]`` inside a box.
 - :func:`near_far_planes`: constant near/far planes.
+- :func:`near_far`: the interval of a :class:`drnerf.bounds.SceneBounds` (planes and/or box).
 - :func:`stratified_samples`: one sample per equal bin (jittered, midpoint or left edge).
 - :func:`sample_pdf`: inverse-CDF (hierarchical) samples from coarse weights.
 - :func:`merge_sorted`: per-ray merge of two sorted sample lists (coarse + fine).
@@ -241,3 +242,19 @@ def merge_sorted(t_coarse: mi.Float, t_fine: mi.Float, n_coarse: int, n_fine: in
     dr.scatter(out, t_coarse, pos_c)
     dr.scatter(out, t_fine, pos_f)
     return out
+
+
+def near_far(o: mi.Point3f, d: mi.Vector3f, bounds) -> tuple:
+    """Per-ray sampling interval ``(near: mi.Float[R], far: mi.Float[R])`` for rays o
+    ``mi.Point3f[R]``, unit d ``mi.Vector3f[R]`` and :class:`drnerf.bounds.SceneBounds`:
+    the planes [near, far] intersected with the box's slab interval. Rays missing the box get
+    far = near (they render as background)."""
+    n = dr.width(o)
+    near = dr.full(mi.Float, bounds.near if bounds.near is not None else 0.0, n)
+    far = dr.full(mi.Float, bounds.far if bounds.far is not None else 1e30, n)
+    if bounds.aabb is not None:
+        t0, t1, hit = near_far_from_aabb(o, d, bounds.aabb[0], bounds.aabb[1])
+        near = dr.maximum(near, t0)
+        far = dr.select(hit, dr.minimum(far, t1), near)
+        far = dr.maximum(far, near)
+    return near, far

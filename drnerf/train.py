@@ -7,13 +7,18 @@ One optimizer step (every quantity a Dr.Jit array, one kernel set reused every s
 2. rays through them (:func:`drnerf.camera.rays_for_pixels`), ground truth gathered from one
    flat array of every training pixel; background b per ray (white, black, or uniform random;
    the target is composited on the same b: C_gt = c a + b (1 - a));
-3. render with the field's estimator (:mod:`drnerf.render_image`), loss
+3. render with the :class:`drnerf.model.Model` (its sampler and the one integral), loss
    L = mean ||C - C_gt||² (+ the coarse network's term for hierarchical sampling);
 4. Adam step with the learning rate η_k = η_0 γ^p, p = k / iters (or elapsed / max_time,
    whichever is larger, with ``--max-time``) and γ = ``lr_final``.
 
-Random numbers come from (seed, step) (:func:`drnerf.render_image.step_key`) through opaque
-kernel inputs: nothing recompiles per step, and a resumed run repeats an uninterrupted one.
+Random numbers come from (seed, step) (:func:`drnerf.rng.step_key`) through opaque kernel
+inputs: nothing recompiles per step. A checkpoint holds every piece of training state (step,
+the clock of the learning-rate schedule, the model's parameters and sampler state, the
+batch-size controller, Adam's moments and step counts), so a resumed run repeats an
+uninterrupted one: bitwise with one Dr.Jit thread (``DRNERF_THREADS=1``); with more threads,
+floating-point sums split over threads add up in a varying order, and two uninterrupted runs
+differ by as much.
 
 Outputs in the run folder: ``config.json`` (resolved config), ``checkpoint.npz`` +
 ``checkpoint.json`` (periodic, atomic; also on Ctrl-C / SIGTERM), ``metrics.jsonl`` (one line
@@ -41,6 +46,8 @@ DEFAULT_ADAM = {"classic": (5e-4, (0.9, 0.999), 1e-8), "mlp": (1e-2, (0.9, 0.999
                 "fast": (3e-2, (0.9, 0.99), 1e-15), "hashgrid": (3e-2, (0.9, 0.99), 1e-15)}
 #: Default learning rate per field config.
 DEFAULT_LR = {name: adam[0] for name, adam in DEFAULT_ADAM.items()}
+
+
 class TrainingDiverged(UserError):
     """The loss became NaN or infinite; the last good checkpoint is kept."""
 
@@ -53,7 +60,7 @@ class TrainConfig:
     field: str = "fast"
     #: Optimizer steps.
     iters: int = 2000
-    #: Rays per step (the first step's, for estimators that adapt it).
+    #: Rays per step (the first step's, for samplers that adapt it).
     batch_rays: int = 1024
     #: Initial Adam learning rate (None: DEFAULT_LR of the field).
     lr: float | None = None
@@ -139,12 +146,38 @@ def lr_at(config: TrainConfig, step: int, elapsed: float) -> float:
     - else p = min(1, max(step / iters, elapsed / max_time)): the decay fitted to the run.
 
     Example: η_0 = 1e-3, γ = 0.1, iters = 100: step 50 → 3.16e-4."""
+    from drnerf.optim import exponential_decay
+
     if config.lr_decay_steps:
-        return config.learning_rate * config.lr_final ** (step / config.lr_decay_steps)
+        return exponential_decay(config.learning_rate, config.lr_final,
+                                 step / config.lr_decay_steps)
     p = step / config.iters
     if config.max_time:
         p = max(p, elapsed / config.max_time)
-    return config.learning_rate * config.lr_final ** min(1.0, p)
+    return exponential_decay(config.learning_rate, config.lr_final, min(1.0, p))
+
+
+class RaysPerStep:
+    """Rays per step that keep the evaluated samples per step near ``target_samples``
+    (instant-NGP's sample-count batching), for samplers that cull.
+
+    After a step of R rays that evaluated N samples: s ← 0.7 s + 0.3 N / R (a running average
+    of samples per ray, starting at the sampler's candidates per ray), and the next step takes
+    R' = target / max(s, 1/4) rays, rounded up to :func:`drnerf.occupancy.bucket_size` (few
+    kernel shapes) and at most 2^16. ``samples_per_ray`` is its whole state.
+    """
+
+    def __init__(self, target_samples: int, samples_per_ray: float):
+        self.target_samples = int(target_samples)
+        self.samples_per_ray = float(samples_per_ray)
+
+    def next_rays(self, n_rays: int, n_evaluated: int) -> int:
+        from drnerf.occupancy import bucket_size
+
+        per_ray = max(n_evaluated, 1) / max(n_rays, 1)
+        self.samples_per_ray = 0.7 * self.samples_per_ray + 0.3 * per_ray
+        want = self.target_samples / max(self.samples_per_ray, 0.25)
+        return int(min(bucket_size(int(want), 256), 1 << 16))
 
 
 # --------------------------------------------------------------------------------------------
@@ -185,7 +218,7 @@ class RayBatcher:
         import mitsuba as mi
 
         from drnerf.camera import rays_for_pixels
-        from drnerf.render_image import uniform, uniform_index
+        from drnerf.rng import uniform, uniform_index
 
         x0, y0, w, h = self.crop_window(crop)
         r = uniform_index(key, n_rays, 10, self.n * w * h)   # flat index into the n crops
@@ -220,29 +253,37 @@ def mse_loss(pred, target):
 # --------------------------------------------------------------------------------------------
 
 class Trainer:
-    """Holds a run: field, estimator, Adam, training rays, validation views, the run folder.
+    """Trains a :class:`drnerf.model.Model`: Adam, training rays, validation, the run folder.
 
     Build with :func:`build_trainer` (new run or ``resume=True``); call :meth:`run`.
+
+    Args:
+        model: the model to train (its field's parameters go to Adam).
+        config: the run's :class:`TrainConfig`.
+        data: :class:`TrainingData` (training and validation views, dataset path).
+        run_dir: the run folder (exists).
+        state: :class:`drnerf.checkpoint.TrainState` to start from (a resume) and its
+            step; ``opt_state``: Adam's arrays (``drnerf.optim.adam_state_arrays``).
     """
 
-    def __init__(self, config: TrainConfig, run_dir: Path, data_path: Path, train_ds, val_ds,
-                 val_note: str, field, estimator, step: int = 0, elapsed: float = 0.0,
-                 opt_state: dict | None = None, progress: bool = True):
-        import drjit as dr
+    def __init__(self, model, config: TrainConfig, data: "TrainingData", run_dir: Path,
+                 step: int = 0, state=None, opt_state: dict | None = None,
+                 progress: bool = True):
+        from drnerf.checkpoint import TrainState
+        from drnerf.optim import load_adam_state, make_adam
 
-        from drnerf.checkpoint import load_adam_state
-
-        self.config, self.run_dir, self.data_path = config, Path(run_dir), Path(data_path)
-        self.train_ds, self.val_ds, self.val_note = train_ds, val_ds, val_note
-        self.field, self.estimator = field, estimator
-        self.step, self.elapsed = int(step), float(elapsed)
-        self.scene = train_ds.scene_bounds()
-        self.batcher = RayBatcher(train_ds)
-        self.opt = dr.opt.Adam(lr=config.learning_rate, params=field.params,
-                               beta_1=config.betas[0], beta_2=config.betas[1], epsilon=config.eps)
+        state = state or TrainState()
+        self.model, self.config, self.data = model, config, data
+        self.run_dir = Path(run_dir)
+        self.step, self.elapsed = int(step), float(state.elapsed_s)
+        self.batcher = RayBatcher(data.train)
+        self.opt = make_adam(model.field.params, config.learning_rate, config.betas, config.eps)
         if opt_state:
             load_adam_state(self.opt, opt_state)
-        self.n_rays = config.batch_rays
+        self.n_rays = int(state.n_rays or config.batch_rays)
+        target = getattr(model.sampler, "target_samples", None)
+        self.rays_per_step = None if target is None else RaysPerStep(
+            target, state.samples_per_ray or model.sampler.samples_per_ray)
         self.progress = progress
         self.last_ckpt_step = step if opt_state else None
         self._stop = None
@@ -252,22 +293,28 @@ class Trainer:
             (self.run_dir / "metrics.jsonl").write_text(
                 "".join(json.dumps(h) + "\n" for h in self.history))
 
+    @property
+    def field(self):
+        return self.model.field
+
     # ------------------------------------------------------------------ one step
     def train_step(self) -> dict:
-        """One optimizer step; returns {'loss', 'psnr', 'rays'} (Python floats / int). Adds its
-        wall time to :attr:`elapsed` (the clock of ``--max-time`` and its lr schedule)."""
+        """One optimizer step; returns {'loss', 'psnr', 'rays'} (Python floats / int) and, from
+        samplers that count them, 'evaluated' (samples) and 'buckets' (padded batch sizes).
+        Adds its wall time to :attr:`elapsed` (the clock of ``--max-time`` and its schedule)."""
         import drjit as dr
 
-        from drnerf.render_image import render_rays_batch, step_key
+        from drnerf.metrics import psnr_from_mse
+        from drnerf.rng import step_key
 
         t0 = time.perf_counter()
         cfg = self.config
         key = step_key(cfg.seed, self.step)
         self.opt.set_learning_rate(lr_at(cfg, self.step, self.elapsed))
-        self.field.load_params(self.opt)
+        self.model.field.load_params(self.opt)
         crop = cfg.precrop_frac if self.step < cfg.precrop_iters else 1.0
         o, d, target, b = self.batcher.sample(key, self.n_rays, cfg.bg, crop)
-        out = render_rays_batch(self.field, self.estimator, self.scene, o, d, b, key)
+        out = self.model.render_rays(o, d, key, b, step=self.step)
         loss_fine = mse_loss(out["rgb"], target)
         loss = loss_fine + mse_loss(out["rgb_coarse"], target) if "rgb_coarse" in out \
             else loss_fine
@@ -279,47 +326,61 @@ class Trainer:
         self.opt.step()
         rays = self.n_rays
         self.step += 1
-        self.field.load_params(self.opt)
-        self.estimator.update(self.step, self.field)
-        if hasattr(self.estimator, "next_batch_rays") and "n_evaluated" in out:
-            self.n_rays = self.estimator.next_batch_rays(rays, int(out["n_evaluated"]))
+        self.model.field.load_params(self.opt)
+        self.model.update(self.step)
+        if self.rays_per_step is not None and "n_evaluated" in out:
+            self.n_rays = self.rays_per_step.next_rays(rays, out["n_evaluated"])
         self.elapsed += time.perf_counter() - t0
-        return {"loss": value, "psnr": -10.0 * math.log10(max(fine, 1e-12)), "rays": rays}
+        stats = {"loss": value, "psnr": psnr_from_mse(max(fine, 1e-12)), "rays": rays}
+        stats.update({k: out[k] for k in ("buckets",) if k in out})
+        if "n_evaluated" in out:
+            stats["evaluated"] = out["n_evaluated"]
+        return stats
 
     # ------------------------------------------------------------------ validation
     def validate(self) -> float:
         """Mean PSNR (dB) over the validation views, rendered on the evaluation background."""
-        from drnerf.loaders import eval_background
+        from drnerf.metrics import psnr_clipped
 
-        self.field.load_params(self.opt)
-        bg = eval_background(self.config.bg)
-        gt = self.val_ds.composited(bg)
-        values = []
-        for i in range(len(self.val_ds)):
-            img = render_view(self.field, self.estimator, self.val_ds, i, bg)["rgb"]
-            values.append(psnr_clipped(img, gt[i]))
-        return float(np.mean(values))
+        self.model.field.load_params(self.opt)
+        ds = self.data.val
+        gt = ds.composited(self.model.bg)
+        return float(np.mean([psnr_clipped(self.model.render_camera(
+            ds.c2w[i], ds.intrinsics[i], bg="model")["rgb"], gt[i]) for i in range(len(ds))]))
 
     # ------------------------------------------------------------------ checkpoints
+    def train_state(self):
+        """The :class:`drnerf.checkpoint.TrainState` of now."""
+        from drnerf.checkpoint import TrainState
+
+        return TrainState(self.elapsed, self.n_rays, None if self.rays_per_step is None
+                          else self.rays_per_step.samples_per_ray)
+
+    def record(self):
+        """The :class:`drnerf.checkpoint.RunRecord` of the run at this step."""
+        from drnerf.checkpoint import RunRecord
+
+        m, ds = self.model, self.data.train
+        return RunRecord(step=self.step, field=dataclasses.asdict(m.field.config),
+                         sampler=m.sampler.to_dict(), bounds=m.bounds, bg=m.bg,
+                         colorspace=m.colorspace, data=str(Path(self.data.path).resolve()),
+                         downscale=self.config.downscale, image_size=(ds.width, ds.height),
+                         train=dataclasses.asdict(self.config), train_state=self.train_state())
+
+    def state_arrays(self) -> dict:
+        """Model and optimizer arrays, named as in the checkpoint."""
+        from drnerf.optim import adam_state_arrays
+
+        self.model.field.load_params(self.opt)
+        arrays = self.model.state_arrays()
+        arrays.update({f"opt/{k}": v for k, v in adam_state_arrays(self.opt).items()})
+        return arrays
+
     def save(self) -> None:
-        from drnerf.checkpoint import adam_state_arrays, save_checkpoint
+        from drnerf.checkpoint import save_checkpoint
 
-        self.field.load_params(self.opt)
-        save_checkpoint(self.run_dir, self.step, self.field, adam_state_arrays(self.opt),
-                        extra=self.meta(), estimator=self.estimator)
+        save_checkpoint(self.run_dir, self.record(), self.state_arrays())
         self.last_ckpt_step = self.step
-
-    def meta(self) -> dict:
-        """Checkpoint meta: scene bounds (also flattened), background, colour space, data."""
-        from drnerf.loaders import eval_background
-
-        scene = self.scene.to_dict()
-        return {"scene": scene, **scene, "bg": list(eval_background(self.config.bg)),
-                "bg_name": self.config.bg, "colorspace": self.config.colorspace,
-                "data": str(self.data_path.resolve()), "downscale": self.config.downscale,
-                "train": dataclasses.asdict(self.config), "elapsed_s": self.elapsed,
-                "n_rays": self.n_rays,
-                "image_size": [self.train_ds.width, self.train_ds.height]}
 
     # ------------------------------------------------------------------ the loop
     def log(self, msg: str) -> None:
@@ -401,34 +462,18 @@ class Trainer:
         val = self.validate()
         entry = {"step": self.step, "time_s": round(self.elapsed, 3),
                  "loss": stats.get("loss"), "train_psnr": stats.get("psnr"), "val_psnr": val,
-                 "val_views": len(self.val_ds), "lr": lr_at(self.config, self.step, self.elapsed)}
+                 "val_views": len(self.data.val), "lr": lr_at(self.config, self.step, self.elapsed)}
         self.history.append(entry)
         _append_jsonl(self.run_dir / "metrics.jsonl", entry)
         plot_psnr(self.history, self.run_dir / "psnr.png")
-        log(f"step {self.step}: val PSNR {val:.2f} dB ({self.val_note}), "
+        log(f"step {self.step}: val PSNR {val:.2f} dB ({self.data.val_note}), "
             f"{self.elapsed:.1f} s training")
         return val
 
 
 # --------------------------------------------------------------------------------------------
-# Helpers: rendering a dataset view, PSNR, logs, plots, signals, progress bar
+# Helpers: logs, plots, signals, progress bar
 # --------------------------------------------------------------------------------------------
-
-def render_view(field, estimator, dataset, i: int, bg) -> dict:
-    """Render view ``i`` of ``dataset`` (its pose and intrinsics) over ``bg`` (3 floats).
-    Returns :func:`drnerf.render_image.render_image`'s dict of numpy arrays."""
-    from drnerf.render_image import render_image
-
-    return render_image(field, dataset.c2w[i], dataset.intrinsics[i], dataset.scene_bounds(),
-                        bg=bg, estimator=estimator)
-
-
-def psnr_clipped(pred: np.ndarray, gt: np.ndarray) -> float:
-    """PSNR (peak 1) after clipping the prediction to [0, 1] (the NeRF evaluation protocol)."""
-    from drnerf.metrics import psnr
-
-    return float(psnr(np.clip(pred, 0.0, 1.0), np.clip(gt, 0.0, 1.0)))
-
 
 def _append_jsonl(path: Path, entry: dict) -> None:
     with open(path, "a") as f:
@@ -523,52 +568,72 @@ def load_val_split(data, config: TrainConfig):
     raise UserError(f"dataset '{data}' has no images to validate on")
 
 
-def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool = False,
-                  progress: bool = True, overrides: dict | None = None) -> Trainer:
-    """A :class:`Trainer` for a new run (``config``) or continuing ``run_dir`` (``resume``:
-    the saved config, with ``overrides`` such as iters / max_time applied)."""
-    from drnerf.checkpoint import load_checkpoint, write_json
-    from drnerf.field import make_field
+@dataclass
+class TrainingData:
+    """The views a run trains and validates on: ``train`` and ``val``
+    (:class:`drnerf.loaders.Dataset`), the dataset folder ``path`` and a note saying which
+    views validate."""
+
+    train: object
+    val: object
+    path: Path
+    val_note: str
+
+
+def load_training_data(data, config: TrainConfig) -> TrainingData:
+    """The training split and the validation views of ``data`` for ``config``."""
     from drnerf.loaders import load_dataset
-    from drnerf.render_image import make_estimator
+
+    train = load_dataset(data, "train", downscale=config.downscale, bg=config.bg,
+                         colorspace=config.colorspace)
+    val, note = load_val_split(data, config)
+    return TrainingData(train, val, Path(data), note)
+
+
+def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool = False,
+                  progress: bool = True, overrides: dict | None = None,
+                  model=None) -> Trainer:
+    """A :class:`Trainer` for a new run (``config``; ``model``: train this model instead of
+    a fresh one of ``config.field``) or continuing ``run_dir`` (``resume``: the saved config,
+    with ``overrides`` such as iters / max_time applied, and every piece of saved state)."""
+    from drnerf.checkpoint import load_checkpoint
+    from drnerf.config import eval_background
+    from drnerf.io import write_json
+    from drnerf.model import model_from_checkpoint, new_model
 
     run_dir = Path(run_dir)
     ckpt = None
     if resume:
         ckpt = load_checkpoint(run_dir)
-        saved = ckpt.meta.get("train")
-        if not isinstance(saved, dict):
+        if not isinstance(ckpt.record.train, dict):
             raise UserError(f"checkpoint in '{run_dir}' has no training config; cannot resume")
-        config = dataclasses.replace(TrainConfig.from_dict(saved), **(overrides or {}))
-        if data is None:
-            data = ckpt.meta.get("data")
+        config = dataclasses.replace(TrainConfig.from_dict(ckpt.record.train),
+                                     **(overrides or {}))
+        data = ckpt.record.data if data is None else data
     config = config or TrainConfig()
     if data is None:
         raise UserError("no dataset given")
-    train_ds = load_dataset(data, "train", downscale=config.downscale, bg=config.bg,
-                            colorspace=config.colorspace)
-    val_ds, note = load_val_split(data, config)
-    msgs = [f"data: {len(train_ds)} training views {train_ds.width}x{train_ds.height} "
-        f"({train_ds.format}, {train_ds.colorspace}); validation: {note}"]
+    td = load_training_data(data, config)
+    msgs = [f"data: {len(td.train)} training views {td.train.width}x{td.train.height} "
+            f"({td.train.format}, {td.train.colorspace}); validation: {td.val_note}"]
     run_dir.mkdir(parents=True, exist_ok=True)
     if ckpt is not None:
-        field, estimator, step = ckpt.field, ckpt.estimator, int(ckpt.meta["step"])
-        elapsed, opt_state = float(ckpt.meta.get("elapsed_s", 0.0)), ckpt.optimizer_state
+        model = model_from_checkpoint(ckpt)
+        step, state, opt_state = ckpt.record.step, ckpt.record.train_state, \
+            ckpt.arrays_with("opt/")
         msgs.append(f"resuming from step {step}")
     else:
-        field = make_field(config.field, aabb=train_ds.aabb, seed=config.seed)
-        estimator = make_estimator(field, train_ds.scene_bounds())
-        step, elapsed, opt_state = 0, 0.0, None
+        if model is None:
+            model = new_model(config.field, td.train.scene_bounds(), config.seed,
+                              eval_background(config.bg), config.colorspace)
+        step, state, opt_state = 0, None, None
         for name in ("metrics.jsonl", "train.log"):
             (run_dir / name).unlink(missing_ok=True)
     write_json(run_dir / "config.json", {
-        "train": dataclasses.asdict(config), "field": dataclasses.asdict(field.config),
-        "estimator": estimator.to_dict(), "data": str(Path(data).resolve()),
-        "scene": train_ds.scene_bounds().to_dict(), "validation": note})
-    trainer = Trainer(config, run_dir, Path(data), train_ds, val_ds, note, field, estimator,
-                      step, elapsed, opt_state, progress)
-    if ckpt is not None and ckpt.meta.get("n_rays"):
-        trainer.n_rays = int(ckpt.meta["n_rays"])        # estimators may adapt the batch size
+        "train": dataclasses.asdict(config), "field": dataclasses.asdict(model.field.config),
+        "sampler": model.sampler.to_dict(), "data": str(Path(data).resolve()),
+        "scene": model.bounds.to_dict(), "validation": td.val_note})
+    trainer = Trainer(model, config, td, run_dir, step, state, opt_state, progress)
     for m in msgs:
         trainer.log(m)
     return trainer
@@ -585,35 +650,35 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print) -> dict:
     prediction and ground truth clipped to [0, 1], metrics on the dataset's colour values.
     Writes ``RUN/eval_<split>.json`` {psnr, ssim (means), per_view: [{view, psnr, ssim}], ...}.
     """
-    from drnerf.checkpoint import bg_from_meta, load_checkpoint, write_json
+    from drnerf.io import write_json
     from drnerf.loaders import load_dataset
-    from drnerf.metrics import ssim
+    from drnerf.metrics import psnr_clipped, ssim
+    from drnerf.model import load_model
 
     run_dir = Path(run_dir)
-    ckpt = load_checkpoint(run_dir)
-    meta = ckpt.meta
-    data = data if data is not None else meta.get("data")
+    model = load_model(run_dir)
+    rec = model.record
+    data = data if data is not None else rec.data
     if data is None:
         raise UserError(f"run '{run_dir}' does not record its dataset: pass --data DATA")
-    bg = bg_from_meta(meta)
-    ds = load_dataset(data, split, downscale=int(meta.get("downscale", 1)),
-                      colorspace=meta.get("colorspace", "srgb"))
-    gt = np.clip(ds.composited(bg), 0.0, 1.0)
+    ds = load_dataset(data, split, downscale=rec.downscale, colorspace=rec.colorspace)
+    gt = np.clip(ds.composited(model.bg), 0.0, 1.0)
     with_ssim = min(ds.height, ds.width) >= 11      # SSIM's 11x11 Gaussian window
     if not with_ssim:
         log(f"images are {ds.width}x{ds.height}: too small for SSIM (11x11 window), "
             "reporting PSNR only")
     rows = []
     for i in range(len(ds)):
-        img = np.clip(render_view(ckpt.field, ckpt.estimator, ds, i, bg)["rgb"], 0.0, 1.0)
+        img = np.clip(model.render_camera(ds.c2w[i], ds.intrinsics[i], bg="model")["rgb"],
+                      0.0, 1.0)
         rows.append({"view": ds.names[i] if ds.names else str(i),
                      "psnr": psnr_clipped(img, gt[i]),
                      "ssim": float(ssim(img, gt[i])) if with_ssim else None})
     result = {"psnr": float(np.mean([r["psnr"] for r in rows])),
               "ssim": float(np.mean([r["ssim"] for r in rows])) if with_ssim else None,
               "per_view": rows,
-              "split": split, "step": int(meta["step"]), "data": str(Path(data).resolve()),
-              "bg": list(bg), "n_views": len(rows)}
+              "split": split, "step": rec.step, "data": str(Path(data).resolve()),
+              "bg": list(model.bg), "n_views": len(rows)}
     write_json(run_dir / f"eval_{split}.json", result)
     return result
 

@@ -1,9 +1,9 @@
 """Rendering a trained run to files: dataset-split views, orbits, PNG/EXR/depth/opacity, videos.
 
 The library behind ``drnerf render`` (and the demo's orbit video). Every pixel comes from
-:func:`drnerf.render_image.render_image` (chunked, so an 800x800 frame fits in memory) with
-the run's own ray estimator (the one used in training and evaluation, occupancy grid
-included) and deterministic samples. The field is rendered once *without* a background
+:meth:`drnerf.model.Model.render_camera` (chunked, so an 800x800 frame fits in memory) with
+the run's own sampler (the one used in training and evaluation, occupancy grid included)
+and deterministic samples. The field is rendered once *without* a background
 (premultiplied colour C = sum_k w_k c_k, opacity a = sum_k w_k); the outputs follow from it:
 
     <name>.png          sRGB, composited over the background: C + (1 - a) bg (no background:
@@ -31,12 +31,16 @@ from pathlib import Path
 import numpy as np
 
 from drnerf.errors import UserError
-from drnerf.integrator import MIN_OPACITY as _MIN_OPACITY
+from drnerf.render import MIN_OPACITY as _MIN_OPACITY
 
 #: Blender's default horizontal field of view (radians), for orbits of runs without a dataset.
 DEFAULT_ANGLE_X = 0.6911112070083618
 DEFAULT_SIZE = (200, 200)
 VIDEO_SUFFIXES = (".mp4", ".gif")
+#: Peak bytes per pixel of rendering and writing one view: the render's 20, the composited,
+#: linear and display copies (float32), the depth colour map (float64 RGBA) and the 8-bit
+#: images; checked against the free memory before anything is rendered.
+WRITE_BYTES_PER_PIXEL = 160
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,21 +118,6 @@ def orbit_defaults(dataset=None, bounds=None) -> dict:
 
 # ------------------------------------------------------------------------------------- rendering
 
-def render_view(field, view: View, setup) -> dict:
-    """Render ``field`` from ``view`` with a :class:`drnerf.integrator.RenderSetup`.
-
-    Returns numpy float32 ``{'rgb': [H, W, 3] premultiplied (no background), 'opacity':
-    [H, W], 'depth': [H, W] (distance from the camera centre, 0 where opacity < 1e-4)}``.
-    """
-    from drnerf.render_image import render_image
-
-    out = render_image(field, view.c2w, view.K, setup.bounds, bg=None,
-                       estimator=setup.estimator, chunk_samples=setup.chunk_samples)
-    a = out["opacity"]
-    depth = np.where(a > _MIN_OPACITY, out["depth"] / np.maximum(a, _MIN_OPACITY), 0.0)
-    return {"rgb": out["rgb"], "opacity": a, "depth": depth.astype(np.float32)}
-
-
 def composite(rgb: np.ndarray, opacity: np.ndarray, bg) -> np.ndarray:
     """C + (1 - a) bg for premultiplied rgb [H, W, 3], opacity [H, W], bg 3 floats or None."""
     if bg is None:
@@ -145,9 +134,14 @@ def linear_premultiplied(rgb: np.ndarray, opacity: np.ndarray, colorspace: str) 
 
     if colorspace == "linear":
         return rgb
+    straight = straight_alpha(rgb, opacity)
+    return (srgb_to_linear(np.clip(straight, 0.0, None)) * opacity[..., None]).astype(np.float32)
+
+
+def straight_alpha(rgb: np.ndarray, opacity: np.ndarray) -> np.ndarray:
+    """C / a per pixel for premultiplied rgb [H, W, 3] (0 where a < 1e-4)."""
     a = opacity[..., None]
-    straight = np.where(a > _MIN_OPACITY, rgb / np.maximum(a, _MIN_OPACITY), 0.0)
-    return (srgb_to_linear(np.clip(straight, 0.0, None)) * a).astype(np.float32)
+    return np.where(a > _MIN_OPACITY, rgb / np.maximum(a, _MIN_OPACITY), 0.0)
 
 
 def display_rgb(rgb: np.ndarray, opacity: np.ndarray, bg, colorspace: str) -> np.ndarray:
@@ -162,10 +156,9 @@ def display_rgb(rgb: np.ndarray, opacity: np.ndarray, bg, colorspace: str) -> np
 
 def display_rgba(rgb: np.ndarray, opacity: np.ndarray, colorspace: str) -> np.ndarray:
     """sRGB straight-alpha RGBA [H, W, 4] in [0, 1] (the PNG when there is no background)."""
-    a = opacity[..., None]
-    straight = np.where(a > _MIN_OPACITY, rgb / np.maximum(a, _MIN_OPACITY), 0.0)
+    straight = straight_alpha(rgb, opacity)
     rgb_out = display_rgb(straight.astype(np.float32), np.ones_like(opacity), None, colorspace)
-    return np.concatenate([rgb_out, np.clip(a, 0.0, 1.0)], axis=-1)
+    return np.concatenate([rgb_out, np.clip(opacity[..., None], 0.0, 1.0)], axis=-1)
 
 
 def depth_colormap(depth: np.ndarray, opacity: np.ndarray, lo: float | None = None,
@@ -263,23 +256,34 @@ def write_video(path, frames: list, fps: float = 24.0) -> Path:
 
 # ------------------------------------------------------------------------------------- a run
 
-def render_views(field, setup, views: list, out_dir, colorspace: str = "srgb",
-                 video=None, fps: float = 24.0, log=print) -> dict:
-    """Render and write every view; optionally a video of the sRGB frames.
+def render_views(model, views: list, out_dir, bg="model", video=None, fps: float = 24.0,
+                 chunk_samples: int | None = None, log=print) -> dict:
+    """Render every view of ``model`` (:class:`drnerf.model.Model`) and write its files;
+    optionally a video of the sRGB frames. ``bg``: 'model' (the run's), None (straight-alpha
+    PNGs) or 3 floats. A view too large for the free memory raises :class:`UserError` before
+    anything is rendered.
 
     Returns ``{'views': [{name: paths}], 'video': path | None, 'seconds_per_view': float}``.
     """
+    from drnerf.model import require_memory
+
     out_dir = Path(out_dir)
     if video is not None:
         video = check_video_path(video)
+    bg = model.bg if isinstance(bg, str) and bg == "model" else bg
+    largest = max((v for v in views), key=lambda v: v.K.width * v.K.height, default=None)
+    if largest is not None:
+        frames = 3 * len(views) if video is not None else 0     # uint8 video frames kept
+        require_memory(largest.K.width * largest.K.height * (WRITE_BYTES_PER_PIXEL + frames),
+                       f"rendering a {largest.K.width}x{largest.K.height} view")
     for sub in ("depth", "opacity"):
         (out_dir / sub).mkdir(parents=True, exist_ok=True)
     frames, written, t0 = [], [], time.perf_counter()
     for i, view in enumerate(views):
-        result = render_view(field, view, setup)
-        written.append(write_view(out_dir, view.name, result, setup.bg, colorspace))
+        result = model.render_camera(view.c2w, view.K, bg=None, chunk_samples=chunk_samples)
+        written.append(write_view(out_dir, view.name, result, bg, model.colorspace))
         if video is not None:
-            img = display_rgb(result["rgb"], result["opacity"], setup.bg, colorspace)
+            img = display_rgb(result["rgb"], result["opacity"], bg, model.colorspace)
             frames.append(np.round(img * 255.0).astype(np.uint8))
         log(f"  {view.name}: {view.K.width}x{view.K.height} "
             f"({i + 1}/{len(views)}, {time.perf_counter() - t0:.1f} s)")

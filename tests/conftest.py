@@ -18,3 +18,14 @@ def rng():
 
 def pytest_report_header(config):
     return f"drnerf variant: {VARIANT}; DRNERF_VARIANT={os.environ.get('DRNERF_VARIANT')}"
+
+
+@pytest.fixture(autouse=True)
+def restore_expand_threshold():
+    """Every test leaves Dr.Jit's global expand threshold as it found it (building a hash-grid
+    field raises it: drnerf.backend.ensure_expand_threshold)."""
+    import drjit as dr
+
+    before = dr.expand_threshold()
+    yield
+    dr.set_expand_threshold(before)

@@ -11,12 +11,14 @@ import mitsuba as mi
 import numpy as np
 import pytest
 
-from drnerf.checkpoint import (adam_state_arrays, load_adam_state, load_checkpoint, load_field,
-                               save_checkpoint)
+from drnerf.bounds import SceneBounds
+from drnerf.checkpoint import load_checkpoint
 from drnerf.errors import UserError
-from drnerf.field import (CLASSIC, FAST, FIELDS, MLPField, MLPFieldConfig, expected_shapes,
+from drnerf.field import (CLASSIC, FIELDS, MLP, MLPField, MLPFieldConfig, expected_shapes,
                           field_spec, make_config, make_field, mlp_shapes)
-from drnerf.render_image import HierarchicalEstimator, StratifiedEstimator, make_estimator
+from drnerf.model import Model, load_model
+from drnerf.optim import adam_state_arrays, load_adam_state
+from drnerf.samplers import HierarchicalSampler, StratifiedSampler, make_sampler
 
 TINY = MLPFieldConfig(name="classic", pos_freqs=2, dir_freqs=1, depth=3, width=8, skips=(2,),
                       colour_width=4, density_activation="softplus", n_samples=8,
@@ -150,7 +152,7 @@ def test_seed_changes_weights_deterministically():
     assert np.abs(a).max() <= bound
 
 
-def test_registry_and_estimators():
+def test_registry_and_samplers():
     assert set(FIELDS) >= {"classic", "mlp"}
     with pytest.raises(UserError, match="unknown field config"):
         field_spec("nope")
@@ -162,10 +164,10 @@ def test_registry_and_estimators():
     spec = field_spec("fast")
     assert spec.field_cls is HashGridField and spec.default_config == HASH_FAST
     assert field_spec("hashgrid").default_config.log2_table_size == 19
-    est = make_estimator(make_field("classic"))
-    assert isinstance(est, HierarchicalEstimator) and est.samples_per_ray == 192
-    est = make_estimator(MLPField(FAST))
-    assert type(est) is StratifiedEstimator and est.samples_per_ray == FAST.n_samples
+    est = make_sampler(make_field("classic"))
+    assert isinstance(est, HierarchicalSampler) and est.samples_per_ray == 192
+    est = make_sampler(MLPField(MLP))
+    assert type(est) is StratifiedSampler and est.samples_per_ray == MLP.n_samples
     with pytest.raises(UserError):
         MLPFieldConfig(density_activation="tanh")
     with pytest.raises(UserError, match="no coarse"):
@@ -183,22 +185,23 @@ def _saved(tmp_path):
     dr.backward(dr.sum(sigma) + dr.sum(rgb.x))
     opt.step()
     field.load_params(opt)
-    save_checkpoint(tmp_path, 1, field, adam_state_arrays(opt), extra={"near": 2.0, "far": 6.0},
-                    estimator=StratifiedEstimator(8))
+    model = Model(field, StratifiedSampler(8), SceneBounds(2.0, 6.0))
+    model.save(tmp_path, 1, {f"opt/{k}": v for k, v in adam_state_arrays(opt).items()})
     return field, opt
 
 
 def test_checkpoint_round_trip(tmp_path):
     field, opt = _saved(tmp_path)
-    loaded, meta = load_field(tmp_path)
-    assert meta["step"] == 1 and meta["near"] == 2.0 and meta["n_samples"] == 8
-    assert meta["field"] == json.loads(json.dumps(dataclasses.asdict(TINY)))
+    model = load_model(tmp_path)
+    rec = model.record
+    assert rec.step == 1 and rec.bounds == SceneBounds(2.0, 6.0) and rec.version == 2
+    assert rec.field == json.loads(json.dumps(dataclasses.asdict(TINY)))
     for k, v in field.state_arrays().items():
-        np.testing.assert_array_equal(loaded.state_arrays()[k], v)
+        np.testing.assert_array_equal(model.field.state_arrays()[k], v)
     ckpt = load_checkpoint(tmp_path / "checkpoint.npz")
-    assert isinstance(ckpt.estimator, StratifiedEstimator) and ckpt.estimator.n_samples == 8
-    opt2 = dr.opt.Adam(lr=1e-2, params=loaded.params)
-    load_adam_state(opt2, ckpt.optimizer_state)
+    assert isinstance(model.sampler, StratifiedSampler) and model.sampler.n_samples == 8
+    opt2 = dr.opt.Adam(lr=1e-2, params=model.field.params)
+    load_adam_state(opt2, ckpt.arrays_with("opt/"))
     for k in opt.state:
         np.testing.assert_array_equal(opt.state[k][3][1].numpy(), opt2.state[k][3][1].numpy())
         assert int(opt2.state[k][3][0].numpy()[0]) == 1
@@ -207,22 +210,22 @@ def test_checkpoint_round_trip(tmp_path):
 
 def test_bad_checkpoints_are_user_errors(tmp_path):
     with pytest.raises(UserError, match="no checkpoint"):
-        load_field(tmp_path)
+        load_model(tmp_path)
     _saved(tmp_path)
     meta = json.loads((tmp_path / "checkpoint.json").read_text())
     (tmp_path / "checkpoint.json").write_text(json.dumps({**meta, "step": 7}))
     with pytest.raises(UserError, match="does not match"):
-        load_field(tmp_path)
+        load_model(tmp_path)
     (tmp_path / "checkpoint.json").write_text(json.dumps({"format": "other"}))
     with pytest.raises(UserError, match="not a drnerf checkpoint"):
-        load_field(tmp_path)
+        load_model(tmp_path)
     (tmp_path / "checkpoint.json").write_text("{broken")
     with pytest.raises(UserError, match="not valid JSON"):
-        load_field(tmp_path)
+        load_model(tmp_path)
     (tmp_path / "checkpoint.json").write_text(json.dumps(meta))
     (tmp_path / "checkpoint.npz").write_bytes(b"PK\x03\x04 not a zip")
     with pytest.raises(UserError, match="corrupt"):
-        load_field(tmp_path)
+        load_model(tmp_path)
     from drnerf.cli import main
     assert main(["eval", str(tmp_path)]) == 2
 
@@ -240,17 +243,15 @@ class SphereField:
         return sigma, dr.zeros(mi.Color3f, dr.width(points)) + mi.Color3f(0.2, 0.5, 0.8)
 
 
-def test_render_image_of_an_analytic_sphere():
+def test_render_camera_of_an_analytic_sphere():
     from drnerf.camera import Intrinsics, rays_numpy, spherical_pose
-    from drnerf.render_image import SceneBounds, render_image
 
     K = Intrinsics.from_camera_angle_x(0.9, 12, 10)
     c2w = spherical_pose(40.0, 25.0, 3.0)
-    scene = SceneBounds(2.0, 6.0)
-    est = StratifiedEstimator(400)
-    out = render_image(SphereField(), c2w, K, scene, bg=(1.0, 1.0, 1.0), estimator=est)
-    small = render_image(SphereField(), c2w, K, scene, bg=(1.0, 1.0, 1.0), estimator=est,
-                         chunk_samples=400 * 7)             # 7 rays per chunk, ragged end
+    model = Model(SphereField(), StratifiedSampler(400), SceneBounds(2.0, 6.0))
+    out = model.render_camera(c2w, K, bg="model")
+    small = model.render_camera(c2w, K, bg=(1.0, 1.0, 1.0),
+                                chunk_samples=400 * 7)      # 7 rays per chunk, ragged end
     for k in out:
         np.testing.assert_allclose(small[k], out[k], atol=1e-6)
     i, j = np.meshgrid(np.arange(12) + 0.5, np.arange(10) + 0.5)
@@ -263,8 +264,10 @@ def test_render_image_of_an_analytic_sphere():
     assert solid.sum() > 20 and empty.sum() > 20
     np.testing.assert_allclose(out["opacity"][solid], 1.0, atol=1e-3)
     np.testing.assert_allclose(out["opacity"][empty], 0.0, atol=1e-7)
-    # expected depth: first bin (width 0.01) inside, plus the mean free path 1/200
+    # expected depth: first bin (width 0.01) inside, plus the mean free path 1/200; none where
+    # nothing is hit
     np.testing.assert_allclose(out["depth"][solid], t_hit[solid] + 0.005, atol=0.012)
+    np.testing.assert_array_equal(out["depth"][empty], 0.0)
     np.testing.assert_allclose(out["rgb"][solid], np.tile([0.2, 0.5, 0.8], (solid.sum(), 1)),
                                atol=2e-3)
     np.testing.assert_allclose(out["rgb"][empty], 1.0, atol=1e-6)   # white background

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from drnerf.errors import UserError
-from drnerf.hashgrid import TABLE_KEY, HashGridConfig, HashGridField, ensure_expand_threshold
+from drnerf.backend import ensure_expand_threshold
+from drnerf.hashgrid import TABLE_KEY, HashGridConfig, HashGridField
 
 TINY = HashGridConfig(n_levels=3, n_features_per_level=2, log2_table_size=10, base_resolution=4,
                       finest_resolution=16, density_hidden=8, geo_features=4, colour_hidden=8,
@@ -217,11 +218,25 @@ def test_config_validation_and_levels():
 
 
 def test_expand_threshold_raised_above_table():
+    """Raised to the next power of two above the table, never lowered (the conftest fixture
+    restores the global value after the test)."""
+    dr.set_expand_threshold(1 << 20)
     ensure_expand_threshold(3_000_000)
-    assert dr.expand_threshold() > 3_000_000
-    before = dr.expand_threshold()
+    assert dr.expand_threshold() == 1 << 22
     ensure_expand_threshold(10)                               # never lowered
-    assert dr.expand_threshold() == before
+    assert dr.expand_threshold() == 1 << 22
+    HashGridField(TINY)                                       # a small table: unchanged
+    assert dr.expand_threshold() == 1 << 22
+
+
+def test_legacy_flat_occupancy_keys_are_read():
+    """Version-1 checkpoints kept the occupancy settings flat in the field config."""
+    old = {k: v for k, v in dataclasses.asdict(HashGridConfig()).items() if k != "occupancy"}
+    old.update(n_samples=48, grid_resolution=32, grid_decay=0.8, termination_start=8)
+    cfg = HashGridConfig.from_dict(old)
+    assert (cfg.occupancy.n_samples, cfg.occupancy.resolution, cfg.occupancy.decay,
+            cfg.occupancy.termination_start) == (48, 32, 0.8, 8)
+    assert HashGridConfig.from_dict(dataclasses.asdict(cfg)) == cfg
 
 
 def test_inference_path_matches_training_path(rng):

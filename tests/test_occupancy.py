@@ -9,8 +9,11 @@ import numpy as np
 import pytest
 
 from drnerf.errors import UserError
-from drnerf.occupancy import (OccupancyConfig, OccupancyEstimator, OccupancyGrid, bucket_size,
+from drnerf.bounds import SceneBounds
+from drnerf.model import Model
+from drnerf.occupancy import (OccupancyConfig, OccupancyGrid, OccupancySampler, bucket_size,
                               compact_indices, pack_bits)
+from drnerf.samplers import StratifiedSampler
 
 BOX = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
 
@@ -52,17 +55,19 @@ def camera_rays(eye, width):
 
 
 def near_far(o, d):
-    from drnerf.render_image import SceneBounds, near_far as nf
+    from drnerf.sampling import near_far as nf
 
     return nf(o, d, SceneBounds(aabb=BOX))
 
 
-def render_plain(field, o, d, S):
-    """Reference: every candidate evaluated (no grid, no termination), bin midpoints."""
-    from drnerf.render_image import StratifiedEstimator
+def render(field, sampler, o, d, bg=(1.0, 1.0, 1.0)):
+    """Model.render_rays with bin midpoints inside BOX."""
+    return Model(field, sampler, SceneBounds(aabb=BOX), bg).render_rays(o, d, None)
 
-    near, far = near_far(o, d)
-    return StratifiedEstimator(S).render(field, o, d, near, far, mi.Color3f(1.0), None)
+
+def render_plain(field, o, d, S, bg=(1.0, 1.0, 1.0)):
+    """Reference: every candidate evaluated (no grid, no termination), bin midpoints."""
+    return render(field, StratifiedSampler(S), o, d, bg)
 
 
 # ------------------------------------------------------------------------------------------
@@ -137,12 +142,12 @@ def test_partial_updates_visit_every_cell_once_per_sweep():
 
 def test_empty_region_produces_no_samples():
     field = balls()
-    est = OccupancyEstimator(*BOX, OccupancyConfig(resolution=64, n_samples=96))
+    est = OccupancySampler(*BOX, OccupancyConfig(resolution=64, n_samples=96))
     est.grid.update(field.density, est.sigma_min, 0.95)                # every cell once
     o, d = camera_rays((2.5, -2.0, 1.5), 48)
     near, far = near_far(o, d)
     t, points, dirs = est.candidates(o, d, near, far, key=None)
-    keep = est.keep_mask(field, t, far, points).numpy()
+    keep = est.sample(field, o, d, near, far).keep.numpy()
     p = np.asarray(points.numpy()).T[keep]
     assert len(p) > 500
     cell_diag = math.sqrt(3) * 2.0 / 64
@@ -165,12 +170,12 @@ def test_culled_render_matches_plain_render(refresh):
     estimate, as in instant-NGP): >= 99 % of pixels within 1e-3."""
     field = balls()
     S = 96
-    est = OccupancyEstimator(*BOX, OccupancyConfig(resolution=64, n_samples=S))
+    est = OccupancySampler(*BOX, OccupancyConfig(resolution=64, n_samples=S))
     for k in range(4 if refresh else 0):
         est.grid.update(field.density, est.sigma_min, 0.95, seed=k)
     o, d = camera_rays((0.5, -3.0, 1.0), 40)
     near, far = near_far(o, d)
-    ours = est.render(field, o, d, near, far, mi.Color3f(1.0), None)
+    ours = render(field, est, o, d)
     ref = render_plain(field, o, d, S)
     err = np.abs(np.asarray(ours["rgb"].numpy()) - np.asarray(ref["rgb"].numpy())).max(axis=0)
     if refresh:
@@ -189,21 +194,21 @@ def test_hashgrid_field_culled_render_and_gradients_match():
     from drnerf.hashgrid import TABLE_KEY, HashGridConfig, HashGridField
 
     cfg = HashGridConfig(n_levels=4, log2_table_size=12, finest_resolution=64, density_hidden=16,
-                         colour_hidden=16, aabb_min=BOX[0], aabb_max=BOX[1], n_samples=64)
+                         colour_hidden=16, aabb_min=BOX[0], aabb_max=BOX[1],
+                         occupancy=OccupancyConfig(n_samples=64))
     field = HashGridField(cfg)
     rng = np.random.default_rng(3)
     field.load_params({TABLE_KEY: mi.TensorXf(
         rng.normal(0, 1.5, field.n_table_params).astype(np.float32))})
-    est = field.make_estimator()
+    est = field.make_sampler()
     o, d = camera_rays((0.0, -3.0, 0.5), 24)
-    near, far = near_far(o, d)
     images, grads = [], []
-    for render in (lambda: est.render(field, o, d, near, far, mi.Color3f(1.0), None)["rgb"],
-                   lambda: render_plain(field, o, d, 64)["rgb"]):
+    for run in (lambda: render(field, est, o, d)["rgb"],
+                lambda: render_plain(field, o, d, 64)["rgb"]):
         w = dr.detach(field.params["colour.layers.4.weights"])
         dr.enable_grad(w)
         field.load_params({"colour.layers.4.weights": w})
-        rgb = render()
+        rgb = run()
         dr.backward(dr.sum(dr.sum(rgb)))
         images.append(np.asarray(rgb.numpy()))
         grads.append(np.asarray(dr.grad(w).numpy()))
@@ -215,18 +220,23 @@ def test_hashgrid_field_culled_render_and_gradients_match():
 # Persistence
 # ------------------------------------------------------------------------------------------
 
-def test_estimator_round_trip():
-    from drnerf.render_image import estimator_from_dict
+def test_sampler_round_trip_keeps_grid_and_refresh_counter():
+    from drnerf.samplers import sampler_from_dict
 
     field = balls()
-    est = OccupancyEstimator(*BOX, OccupancyConfig(resolution=32, n_samples=64))
-    est.grid.update(field.density, est.sigma_min, 0.95)
-    back = estimator_from_dict(json.loads(json.dumps(est.to_dict())))
-    assert isinstance(back, OccupancyEstimator) and back.config == est.config
+    est = OccupancySampler(*BOX, OccupancyConfig(resolution=32, n_samples=64))
+    est.grid.update(field.density, est.sigma_min, 0.95, count=1000)
+    est.grid.update(field.density, est.sigma_min, 0.95, count=1000)
+    back = sampler_from_dict(json.loads(json.dumps(est.to_dict())))
+    assert isinstance(back, OccupancySampler) and back.config == est.config
     back.load_state(est.state_arrays())
     np.testing.assert_array_equal(back.grid.bits.numpy(), est.grid.bits.numpy())
+    np.testing.assert_array_equal(back.grid.density.numpy(), est.grid.density.numpy())
+    assert back.grid.n_updates == est.grid.n_updates == 2
+    np.testing.assert_array_equal(back.grid.cells_for_update(1000).numpy(),
+                                  est.grid.cells_for_update(1000).numpy())
     with pytest.raises(UserError, match="cells"):
-        OccupancyEstimator(*BOX, OccupancyConfig(resolution=16)).load_state(est.state_arrays())
+        OccupancySampler(*BOX, OccupancyConfig(resolution=16)).load_state(est.state_arrays())
 
 
 # ------------------------------------------------------------------------------------------
@@ -239,7 +249,6 @@ def balls_dataset(n, width, seed):
 
     from drnerf.camera import Intrinsics, image_rays, spherical_pose
     from drnerf.loaders import Dataset
-    from drnerf.render_image import StratifiedEstimator
 
     field, rng = balls(), np.random.default_rng(seed)
     c2w = spherical_pose(rng.uniform(0, 360, n), rng.uniform(-20, 60, n), 3.2)
@@ -247,8 +256,7 @@ def balls_dataset(n, width, seed):
     images = []
     for k in range(n):
         o, d = image_rays(c2w[k], K)
-        near, far = near_far(o, d)
-        r = StratifiedEstimator(256).render(field, o, d, near, far, None, None)
+        r = render_plain(field, o, d, 256, bg=None)
         a = np.asarray(r["opacity"].numpy())
         rgb = np.asarray(r["rgb"].numpy()).T / np.maximum(a, 1e-6)[:, None]
         images.append(np.concatenate([rgb, a[:, None]], 1).reshape(width, width, 4))
@@ -265,39 +273,41 @@ class MirroredGrid(OccupancyGrid):
 
 def tiny_trainer(tmp_path, iters, grid_cls=OccupancyGrid, width=16):
     from drnerf.hashgrid import HashGridConfig, HashGridField
-    from drnerf.train import TrainConfig, Trainer
+    from drnerf.train import TrainConfig, Trainer, TrainingData
 
     cfg = HashGridConfig(n_levels=8, log2_table_size=14, base_resolution=8,
                          finest_resolution=128, density_hidden=32, colour_hidden=32,
-                         aabb_min=BOX[0], aabb_max=BOX[1], n_samples=64, target_samples=1 << 12)
-    est = OccupancyEstimator(*BOX, OccupancyConfig(resolution=32, n_samples=64, warmup_steps=16,
+                         aabb_min=BOX[0], aabb_max=BOX[1], target_samples=1 << 12,
+                         occupancy=OccupancyConfig(n_samples=64))
+    est = OccupancySampler(*BOX, OccupancyConfig(resolution=32, n_samples=64, warmup_steps=16,
                                                    update_every=8, cells_per_update=1 << 15,
                                                    decay=0.8, termination_start=8),
                               target_samples=1 << 12)
     est.grid = grid_cls(*BOX, 32)
     tc = TrainConfig(field="hashgrid", iters=iters, batch_rays=256, lr=2e-2, val_every=0,
                      ckpt_every=0, betas=(0.9, 0.99))
-    return Trainer(tc, tmp_path, tmp_path, balls_dataset(20, width, 0), balls_dataset(3, width, 1),
-                   "test views", HashGridField(cfg), est, progress=False)
+    data = TrainingData(balls_dataset(20, width, 0), balls_dataset(3, width, 1), tmp_path,
+                        "test views")
+    model = Model(HashGridField(cfg), est, SceneBounds(aabb=BOX))
+    return Trainer(model, tc, data, tmp_path, progress=False)
 
 
 def test_steady_state_steps_compile_nothing(tmp_path):
     """Seeds, counts and learning rates are opaque and sizes bucketed: a step whose shapes
     (rays, compacted buckets, grid refresh or not) were seen before compiles no kernel."""
     trainer = tiny_trainer(tmp_path, 40)
-    est = trainer.estimator
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     dr.kernel_history_clear()
     seen, repeats = set(), 0
     try:
         for _ in range(40):
             rays, step = trainer.n_rays, trainer.step + 1
-            trainer.train_step()
+            stats = trainer.train_step()
             history = dr.kernel_history()
             compiled = sum(1 for k in history if k["type"] == dr.KernelType.JIT
                            and (not k["cache_hit"] or k["cache_disk"]))
             refresh = step >= 16 and (step - 16) % 8 == 0
-            shape = (rays, tuple(est.last_buckets), bucket_size(est.last_counts[1]), refresh)
+            shape = (rays, stats.get("buckets", ()), bucket_size(stats["evaluated"]), refresh)
             if shape in seen:
                 repeats += 1
                 assert compiled == 0, (step, shape)
@@ -321,36 +331,37 @@ def test_short_training_reaches_psnr_that_broken_culling_cannot(tmp_path):
         broken.train_step()
     bad = broken.validate()
     assert good >= 21.0 > bad, (good, bad)
-    assert ok.estimator.grid.occupied_fraction() < 0.3       # the grid really culls
+    assert ok.model.sampler.grid.occupied_fraction() < 0.3   # the grid really culls
 
 
 def test_checkpoint_round_trip_keeps_grid_and_renders_the_same(tmp_path):
-    """save_checkpoint / load_checkpoint (drnerf.checkpoint) restore the hash-grid field and
-    its occupancy estimator: the reloaded run renders the same pixels."""
-    from drnerf.checkpoint import load_checkpoint, save_checkpoint
+    """Model.save / load_model restore the hash-grid field and its occupancy sampler: the
+    reloaded run renders the same pixels."""
     from drnerf.hashgrid import TABLE_KEY, HashGridConfig, HashGridField
+    from drnerf.model import load_model
 
     cfg = HashGridConfig(n_levels=4, log2_table_size=12, finest_resolution=64, density_hidden=16,
-                         colour_hidden=16, aabb_min=BOX[0], aabb_max=BOX[1], n_samples=48,
-                         grid_resolution=32)
+                         colour_hidden=16, aabb_min=BOX[0], aabb_max=BOX[1],
+                         occupancy=OccupancyConfig(n_samples=48, resolution=32))
     field = HashGridField(cfg)
     field.load_params({TABLE_KEY: mi.TensorXf(
         np.random.default_rng(5).normal(0, 1.5, field.n_table_params).astype(np.float32))})
     bias = np.zeros(16, np.float32)
     bias[0] = -3.0                                  # σ = e^(g_0 - 3): parts of the box empty
     field.load_params({"density.layers.2.bias": mi.TensorXf(bias)})
-    est = field.make_estimator()
+    model = Model(field, None, SceneBounds(aabb=BOX))
+    est = model.sampler
     est.grid.update(field.density, est.sigma_min, 0.95)
     assert est.grid.occupied_fraction() < 1.0
-    save_checkpoint(tmp_path, 7, field, None, {"scene": {"near": None, "far": None,
-                                                         "aabb": [list(BOX[0]), list(BOX[1])]}},
-                    estimator=est)
-    ckpt = load_checkpoint(tmp_path)
-    assert isinstance(ckpt.estimator, OccupancyEstimator)
-    np.testing.assert_array_equal(ckpt.estimator.grid.bits.numpy(), est.grid.bits.numpy())
+    model.save(tmp_path, 7)
+    loaded = load_model(tmp_path)
+    assert isinstance(loaded.sampler, OccupancySampler) and loaded.record.step == 7
+    np.testing.assert_array_equal(loaded.sampler.grid.bits.numpy(), est.grid.bits.numpy())
+    cells = loaded.occupied_cells()
+    assert len(cells) == round(est.grid.occupied_fraction() * 32 ** 3)
+    assert np.all(loaded.density(cells[:50]) >= 0)
     o, d = camera_rays((0.0, -3.0, 0.5), 16)
-    near, far = near_far(o, d)
     with dr.suspend_grad():
-        a = est.render(field, o, d, near, far, mi.Color3f(1.0), None)["rgb"].numpy()
-        b = ckpt.estimator.render(ckpt.field, o, d, near, far, mi.Color3f(1.0), None)["rgb"].numpy()
-    np.testing.assert_allclose(a, b, atol=1e-6)
+        a = model.render_rays(o, d)["rgb"].numpy()
+        b = loaded.render_rays(o, d)["rgb"].numpy()
+    np.testing.assert_array_equal(a, b)

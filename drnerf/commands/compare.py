@@ -111,10 +111,9 @@ def _is_folder(args) -> bool:
 
 def _write_json(path, args, opts, results, means, unpaired, failures) -> None:
     import dataclasses
-    import json
 
     from drnerf.compare import json_number
-    from drnerf.io import atomic_output
+    from drnerf.io import write_json
 
     doc = {"a": args.a, "b": args.b, "reference": "a", "options": dataclasses.asdict(opts),
            "pairs": [r.to_json() for r in results],
@@ -123,8 +122,7 @@ def _write_json(path, args, opts, results, means, unpaired, failures) -> None:
            "thresholds": {"fail_below_psnr": args.fail_below_psnr,
                           "fail_above_flip": args.fail_above_flip},
            "failures": failures, "passed": not failures}
-    with atomic_output(path) as tmp:
-        tmp.write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
+    write_json(path, doc, allow_nan=False)
 
 
 def run(args) -> int:

@@ -16,7 +16,7 @@ HELP = "Render a dataset of the bundled scene, train a fast NeRF, evaluate, make
 #: Scene file (in the repository's scenes/ folder) and dataset size of the demo.
 SCENE = "lego.xml"
 N_TRAIN, N_VAL, N_TEST = 100, 4, 10
-#: Field config the demo trains (issue 7: the occupancy-grid hash grid is drnerf's fast one).
+#: Field config the demo trains (the occupancy-grid hash grid, drnerf's fast one).
 FIELD = "fast"
 
 
@@ -158,28 +158,26 @@ def _evaluate(run_dir, data, timings):
 def _orbit(args, run_dir, out, timings):
     import time
 
-    from drnerf.checkpoint import load_checkpoint
-    from drnerf.integrator import setup_from_meta
     from drnerf.loaders import load_dataset
+    from drnerf.model import load_model
     from drnerf.views import orbit_defaults, orbit_views, render_views
 
-    ckpt = load_checkpoint(run_dir)
-    setup = setup_from_meta(ckpt.field, ckpt.meta, estimator=ckpt.estimator)
-    ds = load_dataset(ckpt.meta["data"], "test")
-    d = orbit_defaults(ds, setup.bounds)
+    model = load_model(run_dir)
+    ds = load_dataset(model.record.data, "test")
+    d = orbit_defaults(ds, model.bounds)
     views = orbit_views(args.frames, 30.0, d["radius"], d["K"], d["target"])
     video = out / "orbit.mp4"
     print(f"[4/4] orbit: {args.frames} frames -> {out / 'orbit'}, {video}")
     t = time.perf_counter()
-    res = render_views(ckpt.field, setup, views, out / "orbit", ckpt.meta.get("colorspace", "srgb"),
-                       video=video, fps=12.0, log=lambda msg: None)
+    res = render_views(model, views, out / "orbit", video=video, fps=12.0,
+                       log=lambda msg: None)
     timings["orbit_s"] = time.perf_counter() - t
     print(f"      {res['seconds_per_view']:.2f} s per frame ({timings['orbit_s']:.1f} s)")
     return res["video"]
 
 
 def _summary(out, data, run_dir, video, result, timings, total):
-    from drnerf.checkpoint import write_json
+    from drnerf.io import write_json
 
     summary = {"test_psnr": result["psnr"], "test_ssim": result["ssim"], "data": str(data),
                "run": str(run_dir), "video": str(video), "orbit_frames": str(out / "orbit"),

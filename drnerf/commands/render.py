@@ -39,7 +39,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--limit", type=int, default=None, metavar="K",
                         help="render only the first K views of the split")
     parser.add_argument("--n-samples", type=int, default=None, metavar="S",
-                        help="samples per ray (default: the run's estimator)")
+                        help="samples per ray (default: the run's sampler)")
     parser.add_argument("--chunk-samples", type=int, default=1 << 21, metavar="M",
                         help="samples evaluated at a time; lower it to save memory "
                              "(default 2097152: an 800x800 frame then needs ~0.5 GB)")
@@ -48,9 +48,9 @@ def add_arguments(parser) -> None:
 def run(args) -> int:
     from pathlib import Path
 
-    from drnerf.checkpoint import load_checkpoint
+    from drnerf.config import parse_background
     from drnerf.errors import UserError
-    from drnerf.integrator import parse_bg, setup_from_meta
+    from drnerf.model import load_model
     from drnerf.views import check_video_path, render_views
 
     if args.split is not None and args.orbit is not None:
@@ -61,31 +61,27 @@ def run(args) -> int:
         raise UserError(f"--chunk-samples must be positive, got {args.chunk_samples}")
     if args.video is not None:
         check_video_path(args.video)
-    ckpt = load_checkpoint(args.run)
-    meta = ckpt.meta
-    bg = "meta" if args.bg is None else parse_bg(args.bg)
-    try:
-        setup = setup_from_meta(ckpt.field, meta, estimator=ckpt.estimator, bg=bg,
-                                n_samples=args.n_samples, chunk_samples=args.chunk_samples)
-    except ValueError as exc:
-        raise UserError(str(exc)) from None
-    views = _views(args, meta, setup)
+    model = load_model(args.run)
+    if args.n_samples is not None:
+        model = model.with_n_samples(args.n_samples)
+    bg = "model" if args.bg is None else parse_background(args.bg, "--bg")
+    views = _views(args, model)
     out = Path(args.out)
-    print(f"rendering {len(views)} view(s) of '{args.run}' (step {meta.get('step')}) "
+    print(f"rendering {len(views)} view(s) of '{args.run}' (step {model.record.step}) "
           f"into {out}")
-    result = render_views(ckpt.field, setup, views, out, meta.get("colorspace", "srgb"),
-                          video=args.video, fps=args.fps)
+    result = render_views(model, views, out, bg, video=args.video, fps=args.fps,
+                          chunk_samples=args.chunk_samples)
     print(f"done: {len(views)} view(s), {result['seconds_per_view']:.2f} s per view; "
           f"files in {out}" + (f"; video {result['video']}" if result["video"] else ""))
     return 0
 
 
-def _dataset_path(args, meta, required: bool):
+def _dataset_path(args, record, required: bool):
     from pathlib import Path
 
     from drnerf.errors import UserError
 
-    data = args.data if args.data is not None else meta.get("data")
+    data = args.data if args.data is not None else record.data
     if data is None or not Path(data).is_dir():
         if required:
             where = "--data" if args.data is not None else "the checkpoint"
@@ -95,25 +91,26 @@ def _dataset_path(args, meta, required: bool):
     return data
 
 
-def _views(args, meta, setup) -> list:
+def _views(args, model) -> list:
     from drnerf.loaders import has_split, load_dataset
     from drnerf.errors import UserError
     from drnerf.views import orbit_defaults, orbit_views, resize_intrinsics, split_views
 
-    kw = dict(downscale=int(meta.get("downscale", 1)), colorspace=meta.get("colorspace", "srgb"))
+    rec = model.record
+    kw = dict(downscale=rec.downscale, colorspace=rec.colorspace)
     if args.orbit is None:
         split = args.split or "test"
-        data = _dataset_path(args, meta, required=True)
+        data = _dataset_path(args, rec, required=True)
         if not has_split(data, split):
             raise UserError(f"dataset '{data}' has no {split!r} split: choose another --split")
         views = split_views(load_dataset(data, split, **kw), args.width, args.height)
         return views[:args.limit] if args.limit else views
-    data = _dataset_path(args, meta, required=False)
+    data = _dataset_path(args, rec, required=False)
     ds = None
     if data is not None:
         split = next((s for s in ("test", "val", "train") if has_split(data, s)), None)
         ds = load_dataset(data, split, **kw) if split else None
-    d = orbit_defaults(ds, setup.bounds)
+    d = orbit_defaults(ds, model.bounds)
     radius = args.radius if args.radius is not None else d["radius"]
     K = resize_intrinsics(d["K"], args.width, args.height)
     return orbit_views(args.orbit, args.elevation, radius, K, d["target"])

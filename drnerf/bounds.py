@@ -1,0 +1,53 @@
+"""Scene bounds: where rays are sampled (near/far planes and/or an axis-aligned box).
+
+Pure numpy (no Dr.Jit), so dataset loaders can describe their scenes without importing any
+rendering code; :func:`drnerf.sampling.near_far` turns bounds into per-ray intervals.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from drnerf.errors import UserError
+
+#: The box used when neither the run nor the field gives one: the bundled scenes fit in it.
+DEFAULT_AABB = ((-1.5, -1.5, -1.5), (1.5, 1.5, 1.5))
+
+
+@dataclass(frozen=True)
+class SceneBounds:
+    """Fixed planes ``near``/``far`` (Blender: 2, 6) and/or a box ``aabb``.
+
+    With both, the box-clipped segment is intersected with [near, far]. ``aabb``:
+    ``((xmin, ymin, zmin), (xmax, ymax, zmax))`` or None.
+    """
+
+    near: float | None = None
+    far: float | None = None
+    aabb: tuple | None = None
+
+    def __post_init__(self):
+        if self.aabb is None and (self.near is None or self.far is None):
+            raise UserError("scene bounds: need near and far, or an aabb")
+        if self.aabb is not None:
+            box = np.asarray(self.aabb, dtype=np.float64).reshape(2, 3)
+            if not np.all(np.isfinite(box)) or not np.all(box[0] < box[1]):
+                raise UserError(f"scene bounds: aabb {self.aabb} needs finite min < max")
+            object.__setattr__(self, "aabb", tuple(tuple(float(v) for v in r) for r in box))
+        if self.near is not None and self.far is not None and not (0 <= self.near < self.far):
+            raise UserError(f"scene bounds: need 0 <= near < far, got {self.near}, {self.far}")
+
+    def to_dict(self) -> dict:
+        return {"near": self.near, "far": self.far,
+                "aabb": None if self.aabb is None else [list(r) for r in self.aabb]}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SceneBounds":
+        """Inverse of :meth:`to_dict` (UserError for anything else)."""
+        if not isinstance(d, dict):
+            raise UserError(f"scene bounds: expected {{near, far, aabb}}, got {d!r}")
+        try:
+            return cls(d.get("near"), d.get("far"), d.get("aabb"))
+        except (TypeError, ValueError) as exc:
+            raise UserError(f"scene bounds: bad values {d}: {exc}") from None

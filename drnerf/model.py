@@ -1,0 +1,361 @@
+"""The Model: a field with its sampler, scene bounds, background and colour space.
+
+Everything that turns rays or cameras into colours goes through a :class:`Model`: training,
+``drnerf eval``, ``drnerf render``, the demo, the ``nerf`` Mitsuba plugin and the benchmarks.
+One ray batch renders as
+
+1. near/far per ray from the scene bounds (:func:`drnerf.sampling.near_far`);
+2. the sampler says where to evaluate (:mod:`drnerf.samplers`, :mod:`drnerf.occupancy`);
+3. the field runs there (only on the kept samples, compacted, when the sampler culls);
+4. the one volume-rendering integral :func:`drnerf.render.render_rays`::
+
+       C(r) = Σ_i T_i (1 - exp(-σ_i δ_i)) c_i + (1 - Σ_i w_i) c_bg,   T_i = exp(-Σ_{j<i} σ_j δ_j)
+
+:func:`load_model` reads a checkpoint (its :class:`drnerf.checkpoint.RunRecord` and arrays);
+:meth:`Model.state_arrays` / :meth:`Model.load_state` are the model's whole state (field
+parameters and sampler state, e.g. the occupancy grid and its refresh counter).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from drnerf.bounds import DEFAULT_AABB, SceneBounds
+from drnerf.errors import UserError
+
+#: Points per field call in :meth:`Model.density` / :meth:`Model.query`.
+QUERY_CHUNK = 1 << 18
+#: Bytes of the output of :meth:`Model.render_camera` per pixel (rgb, opacity, depth float32).
+BYTES_PER_PIXEL = 20
+#: Rough working memory per sample of one render chunk (points, directions, field values, the
+#: integral's arrays), for the memory check of :meth:`Model.render_camera`.
+BYTES_PER_SAMPLE = 128
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available to new allocations (``MemAvailable``), None if unknown."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        import os
+
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def require_memory(nbytes: int, what: str) -> None:
+    """Raise :class:`UserError` (before anything is allocated) when ``nbytes`` exceed the
+    available memory."""
+    avail = available_memory()
+    if avail is not None and nbytes > avail:
+        raise UserError(f"{what} needs about {nbytes / 2 ** 30:.1f} GiB of memory and "
+                        f"{avail / 2 ** 30:.1f} GiB are available: use a smaller size "
+                        "(--width/--height)")
+
+
+def _field_aabb(field):
+    cfg = getattr(field, "config", None)
+    if getattr(cfg, "aabb_min", None) is not None:
+        return (tuple(cfg.aabb_min), tuple(cfg.aabb_max))
+    return None
+
+
+class Model:
+    """A radiance field ready to render: ``field``, ``sampler``, ``bounds``, ``bg``,
+    ``colorspace`` and the run ``record`` it came from (None for an in-memory model).
+
+    Args:
+        field: any :class:`drnerf.field.Field`.
+        sampler: default :func:`drnerf.samplers.make_sampler` of the field.
+        bounds: :class:`drnerf.bounds.SceneBounds`; default the field's box, else
+            :data:`drnerf.bounds.DEFAULT_AABB`.
+        bg: the evaluation background, 3 floats in the dataset's colour space, or None.
+        colorspace: 'srgb' | 'linear', the colour space the field predicts.
+    """
+
+    def __init__(self, field, sampler=None, bounds: SceneBounds | None = None,
+                 bg=(1.0, 1.0, 1.0), colorspace: str = "srgb", record=None):
+        from drnerf.samplers import make_sampler
+
+        if bounds is None:
+            bounds = SceneBounds(aabb=_field_aabb(field) or DEFAULT_AABB)
+        self.field, self.bounds, self.record = field, bounds, record
+        self.sampler = sampler if sampler is not None else make_sampler(field, bounds)
+        self.bg = None if bg is None else tuple(float(v) for v in bg)
+        self.colorspace = colorspace
+
+    @property
+    def aabb(self) -> np.ndarray:
+        """float64 (2, 3): the scene box for queries (bounds, else the field's, else default)."""
+        box = self.bounds.aabb or _field_aabb(self.field) or DEFAULT_AABB
+        return np.asarray(box, dtype=np.float64).reshape(2, 3)
+
+    def replace(self, sampler=None, bg="model") -> "Model":
+        """A model sharing this one's field and bounds with another sampler and/or bg."""
+        return Model(self.field, sampler if sampler is not None else self.sampler, self.bounds,
+                     self.bg if isinstance(bg, str) and bg == "model" else bg,
+                     self.colorspace, self.record)
+
+    def with_n_samples(self, n_samples: int) -> "Model":
+        """This model with ``n_samples`` samples per ray (sampler state carried over)."""
+        from drnerf.samplers import with_n_samples
+
+        return self.replace(sampler=with_n_samples(self.sampler, n_samples))
+
+    # ------------------------------------------------------------------ rays
+    def _bg_color(self, bg):
+        import mitsuba as mi
+
+        if isinstance(bg, str) and bg == "model":
+            bg = self.bg
+        if bg is None or isinstance(bg, mi.Color3f):
+            return bg
+        return mi.Color3f(*[float(v) for v in bg])
+
+    def render_rays(self, o, d, key: int | None = None, bg="model", step: int | None = None):
+        """Render rays o ``mi.Point3f[R]``, unit d ``mi.Vector3f[R]``; differentiable w.r.t.
+        the field's parameters and o, d.
+
+        ``key``: jittered training samples (int) or None (deterministic). ``bg``: 'model'
+        (:attr:`bg`), None (premultiplied), 3 floats or a ``mi.Color3f`` (width 1 or R).
+        ``step``: the training step, for samplers that change during training.
+        Returns ``{'rgb': mi.Color3f[R], 'opacity', 'depth': mi.Float[R]`` (Σ w t / Σ w, 0 where
+        opacity < 1e-4), ``'hit': mi.Bool[R]`` (non-empty interval), ``'weights'``} plus the
+        sampler's extras (``rgb_coarse``), ``n_evaluated`` (int) when it counts samples and
+        ``buckets`` (padded batch sizes of a marching pass, a tuple) when it marched.
+        """
+        from drnerf.occupancy import evaluate_compacted
+        from drnerf.render import render_rays
+        from drnerf.sampling import near_far
+
+        b = self._bg_color(bg)
+        near, far = near_far(o, d, self.bounds)
+        s = self.sampler.sample(self.field, o, d, near, far, key=key, step=step, bg=b)
+        counted = {"n": s.n_evaluated}
+        if s.values is not None:
+            field_fn = lambda _p, _d: s.values             # noqa: E731
+        elif s.keep is not None:
+            def field_fn(points, dirs):
+                sigma, rgb, counted["n"] = evaluate_compacted(self.field, points, dirs, s.keep)
+                return sigma, rgb
+        else:
+            field_fn = self.field
+        out = render_rays(field_fn, o, d, s.t, s.far, s.n_samples, b)
+        res = {"rgb": out["rgb"], "opacity": out["opacity"], "depth": out["depth_normalized"],
+               "hit": far > near, "weights": out["weights"], **s.extra}
+        if counted["n"] is not None:
+            res["n_evaluated"] = int(counted["n"])
+        if s.buckets:
+            res["buckets"] = s.buckets
+        return res
+
+    def render_rays_chunked(self, o, d, bg="model", chunk_samples: int | None = None) -> dict:
+        """:meth:`render_rays` (deterministic, primal only) about ``chunk_samples`` samples at
+        a time: rgb, opacity, depth, hit as evaluated arrays of width R. The chunk offset is an
+        opaque kernel input, so all full chunks share kernels."""
+        import drjit as dr
+        import mitsuba as mi
+
+        n, chunk = dr.width(o), self._chunk_rays(chunk_samples)
+        keys = ("rgb", "opacity", "depth", "hit")
+        if n <= chunk:
+            out = self.render_rays(o, d, None, bg)
+            out = {k: out[k] for k in keys}
+            dr.eval(out)
+            return out
+        dr.eval(o, d)
+        res = {"rgb": dr.zeros(mi.Color3f, n), "depth": dr.zeros(mi.Float, n),
+               "opacity": dr.zeros(mi.Float, n), "hit": dr.zeros(mi.Bool, n)}
+        for start in range(0, n, chunk):
+            idx = dr.arange(mi.UInt32, min(chunk, n - start)) + dr.opaque(mi.UInt32, start)
+            part = self.render_rays(dr.gather(mi.Point3f, o, idx), dr.gather(mi.Vector3f, d, idx),
+                                    None, bg)
+            for k in keys:
+                dr.scatter(res[k], part[k], idx)
+            dr.eval(res)
+        return res
+
+    def _chunk_samples(self, chunk_samples: int | None) -> int:
+        if chunk_samples is None:
+            chunk_samples = getattr(self.sampler, "render_chunk_samples", 1 << 18)
+        if int(chunk_samples) < 1:
+            raise UserError(f"chunk_samples must be >= 1, got {chunk_samples}")
+        return int(chunk_samples)
+
+    def _chunk_rays(self, chunk_samples: int | None) -> int:
+        return max(1, self._chunk_samples(chunk_samples) // max(1, self.sampler.samples_per_ray))
+
+    # ------------------------------------------------------------------ images
+    def render_camera(self, c2w: np.ndarray, K, bg=None, chunk_samples: int | None = None,
+                      progress: bool = False) -> dict:
+        """Render the image of camera (``c2w`` (4, 4) OpenGL camera-to-world, ``K``
+        :class:`drnerf.camera.Intrinsics`): deterministic samples, no gradients, rays through
+        pixel centres (index j W + i, row 0 at the top).
+
+        Streams chunks of about ``chunk_samples`` samples (default: the sampler's
+        ``render_chunk_samples``, else 2^18) straight into the output, so memory is the output
+        plus one chunk; a size that cannot fit raises :class:`UserError` before allocating.
+
+        ``bg``: None (rgb premultiplied), 'model' or 3 floats (composited).
+        Returns float32 numpy ``{'rgb': [H, W, 3], 'opacity': [H, W], 'depth': [H, W]}``
+        (depth from the camera centre, 0 where opacity < 1e-4).
+        """
+        import drjit as dr
+        import mitsuba as mi
+
+        from drnerf.camera import CameraArrays, rays_for_pixels
+
+        W, H = int(K.width), int(K.height)
+        n, chunk_samples = W * H, self._chunk_samples(chunk_samples)
+        chunk = self._chunk_rays(chunk_samples)
+        require_memory(n * BYTES_PER_PIXEL + chunk_samples * BYTES_PER_SAMPLE,
+                       f"a {W}x{H} image")
+        b = self._bg_color(bg)
+        cams = CameraArrays.from_numpy(np.asarray(c2w, dtype=np.float64).reshape(1, 4, 4), K)
+        out = {"rgb": np.empty((H, W, 3), np.float32), "opacity": np.empty((H, W), np.float32),
+               "depth": np.empty((H, W), np.float32)}
+        flat = {"rgb": out["rgb"].reshape(n, 3), "opacity": out["opacity"].reshape(n),
+                "depth": out["depth"].reshape(n)}
+        bar = _chunk_bar(progress, n, chunk)
+        with dr.suspend_grad():
+            for start in range(0, n, chunk):
+                m = min(chunk, n - start)
+                idx = dr.arange(mi.UInt32, m) + dr.opaque(mi.UInt32, start)
+                px, py = mi.Float(idx % W) + 0.5, mi.Float(idx // W) + 0.5
+                o, d = rays_for_pixels(cams, dr.zeros(mi.UInt32, m), px, py)
+                res = self.render_rays(o, d, None, b)
+                dr.eval(res["rgb"], res["depth"], res["opacity"])
+                flat["rgb"][start:start + m] = np.asarray(res["rgb"].numpy()).reshape(3, m).T
+                flat["opacity"][start:start + m] = res["opacity"].numpy()
+                flat["depth"][start:start + m] = res["depth"].numpy()
+                if bar is not None:
+                    bar.update(m)
+        if bar is not None:
+            bar.close()
+        return out
+
+    # ------------------------------------------------------------------ point queries
+    def density(self, points: np.ndarray) -> np.ndarray:
+        """σ float32 (N,) at world points (N, 3), in chunks of :data:`QUERY_CHUNK`."""
+        return self._query(points, None)[0]
+
+    def query(self, points: np.ndarray, dirs: np.ndarray) -> tuple:
+        """(σ float32 (N,), rgb float32 (N, 3)) at points (N, 3) seen along unit dirs (N, 3)."""
+        return self._query(points, dirs)
+
+    def _query(self, points, dirs) -> tuple:
+        import drjit as dr
+        import mitsuba as mi
+
+        p = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+        dd = None if dirs is None else np.asarray(dirs, dtype=np.float32).reshape(-1, 3)
+        if dd is not None and dd.shape != p.shape:
+            raise UserError(f"query: {len(p)} points but {len(dd)} directions")
+        sigma = np.empty(len(p), np.float32)
+        rgb = None if dd is None else np.empty((len(p), 3), np.float32)
+        with dr.suspend_grad():
+            for s in range(0, len(p), QUERY_CHUNK):
+                pc = mi.Point3f(*[mi.Float(np.ascontiguousarray(p[s:s + QUERY_CHUNK, k]))
+                                  for k in range(3)])
+                if dd is None and hasattr(self.field, "density"):
+                    sig = self.field.density(pc)
+                else:
+                    dc = mi.Vector3f(0, 0, 1) if dd is None else mi.Vector3f(
+                        *[mi.Float(np.ascontiguousarray(dd[s:s + QUERY_CHUNK, k]))
+                          for k in range(3)])
+                    sig, col = self.field(pc, dc + dr.zeros(mi.Vector3f, dr.width(pc)))
+                    if rgb is not None:
+                        dr.eval(col)
+                        rgb[s:s + QUERY_CHUNK] = np.asarray(col.numpy()).reshape(3, -1).T
+                dr.eval(sig)
+                sigma[s:s + QUERY_CHUNK] = sig.numpy()
+        return sigma, rgb
+
+    def occupied_cells(self):
+        """float32 (M, 3) world centres of the occupied occupancy-grid cells, or None."""
+        fn = getattr(self.sampler, "occupied_cells", None)
+        return None if fn is None else fn()
+
+    # ------------------------------------------------------------------ training and state
+    def update(self, step: int) -> bool:
+        """After optimizer step ``step``: refresh the sampler (e.g. the occupancy grid)."""
+        return bool(self.sampler.update(step, self.field))
+
+    def state_arrays(self) -> dict:
+        """The whole state as numpy arrays: ``field/<param>`` and ``sampler/<name>``."""
+        out = {f"field/{k}": v for k, v in self.field.state_arrays().items()}
+        out.update({f"sampler/{k}": v for k, v in self.sampler.state_arrays().items()})
+        return out
+
+    def save(self, run_dir, step: int | None = None, extra_arrays: dict | None = None):
+        """Write this model as a checkpoint into ``run_dir`` (``checkpoint.json`` +
+        ``.npz``); ``step`` defaults to the record's (0 without one), ``extra_arrays`` (e.g.
+        ``opt/...``) are stored beside the state. Returns the :class:`RunRecord` written."""
+        import dataclasses
+
+        from drnerf.checkpoint import RunRecord, save_checkpoint
+
+        rec = self.record
+        step = (rec.step if rec is not None else 0) if step is None else int(step)
+        keep = {} if rec is None else {k: getattr(rec, k) for k in (
+            "data", "downscale", "image_size", "train", "train_state")}
+        new = RunRecord(step=step, field=dataclasses.asdict(self.field.config),
+                        sampler=self.sampler.to_dict(), bounds=self.bounds,
+                        bg=self.bg if self.bg is not None else (1.0, 1.0, 1.0),
+                        colorspace=self.colorspace, **keep)
+        save_checkpoint(run_dir, new, {**self.state_arrays(), **(extra_arrays or {})})
+        return new
+
+    def load_state(self, arrays: dict) -> None:
+        """Inverse of :meth:`state_arrays` (into a model of the same configuration)."""
+        import mitsuba as mi
+
+        field = {k[6:]: v for k, v in arrays.items() if k.startswith("field/")}
+        self.field.load_params({k: mi.TensorXf(np.asarray(v, np.float32))
+                                for k, v in field.items()})
+        self.sampler.load_state({k[8:]: v for k, v in arrays.items()
+                                 if k.startswith("sampler/")})
+
+
+def _chunk_bar(enabled: bool, n: int, chunk: int):
+    if not enabled or n <= chunk:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=n, unit="px", unit_scale=True, leave=False, dynamic_ncols=True)
+
+
+def new_model(field_name: str, bounds: SceneBounds, seed: int = 0, bg=(1.0, 1.0, 1.0),
+              colorspace: str = "srgb") -> Model:
+    """A freshly initialised model of registered field config ``field_name`` for a scene."""
+    from drnerf.field import make_field
+
+    field = make_field(field_name, aabb=bounds.aabb, seed=seed)
+    return Model(field, None, bounds, bg, colorspace)
+
+
+def model_from_checkpoint(ckpt) -> Model:
+    """The :class:`Model` of a loaded :class:`drnerf.checkpoint.Checkpoint`."""
+    from drnerf.field import field_from_state
+    from drnerf.samplers import sampler_from_dict
+
+    rec = ckpt.record
+    field = field_from_state(rec.field, ckpt.arrays_with("field/"))
+    sampler = sampler_from_dict(rec.sampler)
+    sampler.load_state(ckpt.arrays_with("sampler/"))
+    return Model(field, sampler, rec.bounds, rec.bg, rec.colorspace, rec)
+
+
+def load_model(path) -> Model:
+    """The model saved in a run folder, ``checkpoint.json`` or ``checkpoint.npz``.
+
+    Raises :class:`UserError` (one line) for a missing, corrupt, foreign or newer-version
+    checkpoint, or a pair of files not written together (a run still being written)."""
+    from drnerf.checkpoint import load_checkpoint
+
+    return model_from_checkpoint(load_checkpoint(path))

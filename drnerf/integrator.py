@@ -198,7 +198,7 @@ def _overrides_from_props(props) -> dict:
     out = {}
     if "bg" in props:
         out["bg"] = parse_background(props.get("bg") if not _is_color(props.get("bg"))
-                                     else list(props.get("bg")), "integrator 'nerf': bg")
+                                     else list(props.get("bg")), "integrator 'nerf': background")
     for key in ("n_samples", "chunk_samples"):
         if key in props:
             out[key] = int(props.get(key))

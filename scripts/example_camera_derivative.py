@@ -65,12 +65,12 @@ def train_tiny_run(out: Path, seconds: float) -> Path:
     return run
 
 
-def new_sensor(meta: dict, args):
-    """A Mitsuba sensor dict (pixel centres, box filter, no jitter) and its OpenGL c2w."""
+def new_sensor(model, args):
+    """A Mitsuba sensor dict (pixel centres, box filter, no jitter) and its OpenGL c2w,
+    looking at the centre of the model's scene box."""
     from drnerf.camera import Intrinsics, mitsuba_sensor_dict, spherical_pose
 
-    box = np.asarray(meta.get("aabb") or [[-1.5] * 3, [1.5] * 3], dtype=np.float64)
-    target = box.mean(axis=0)
+    target = model.aabb.mean(axis=0)
     radius = args.radius or 4.0
     c2w = spherical_pose(args.azimuth, args.elevation, radius, target)
     K = Intrinsics.from_camera_angle_x(0.6911112070083618, args.res, args.res)
@@ -116,20 +116,20 @@ def false_colour(x: np.ndarray) -> tuple:
 def camera_derivative(run: Path, out: Path, args) -> dict:
     """Write render.png, dI_dx.exr, dI_dx.png for ``run`` into ``out``; returns
     {'scale': false-colour scale, 'rel_error': mean |AD - FD| / mean |FD| over RGB}."""
-    from drnerf.checkpoint import load_checkpoint
     from drnerf.io import linear_to_srgb, write_exr, write_png
+    from drnerf.model import load_model
 
-    meta = load_checkpoint(run).meta
-    if args.radius is None and meta.get("data"):
-        dataset_json = Path(meta["data"]) / "dataset.json"
+    model = load_model(run)
+    if args.radius is None and model.record.data:
+        dataset_json = Path(model.record.data) / "dataset.json"
         if dataset_json.is_file():
             import json
             args.radius = float(json.loads(dataset_json.read_text()).get("radius", 4.0))
-    sensor, c2w = new_sensor(meta, args)
+    sensor, c2w = new_sensor(model, args)
     image, deriv, render = render_with_derivative(run, sensor, c2w)
 
     rgb = image[..., :3]
-    if meta.get("colorspace", "srgb") == "linear":
+    if model.colorspace == "linear":
         rgb = linear_to_srgb(np.clip(rgb, 0, None))
     write_png(out / "render.png", rgb)
     names = ["R", "G", "B", "depth", "opacity"][: deriv.shape[-1]]

@@ -13,15 +13,21 @@ import pytest
 
 from drnerf import integrator as nerf_plugin
 from drnerf.camera import Intrinsics, image_rays, look_at, mitsuba_sensor_dict, rays_numpy
+from drnerf.bounds import SceneBounds
+from drnerf.model import Model
 from drnerf.render import render_rays
+from drnerf.samplers import StratifiedSampler
 from drnerf.sampling import near_far_from_aabb, stratified_samples
 
 W, H, S = 16, 12, 24
 BOX = ((-1.2, -1.2, -1.2), (1.2, 1.2, 1.2))
 BG = (0.2, 0.3, 0.4)
 BLOB_WIDTH = 0.5
-META = {"scene": {"near": None, "far": None, "aabb": BOX},
-        "estimator": {"type": "stratified", "n_samples": S}}
+
+
+def blob_model(field=None, bg=(1.0, 1.0, 1.0)):
+    """BlobField with S midpoint samples inside BOX."""
+    return Model(field or BlobField(), StratifiedSampler(S), SceneBounds(aabb=BOX), bg)
 A0 = np.array([[1.0, 0.0, 0.0, 0.2], [0.0, 1.0, 0.0, -0.1], [0.0, 0.0, 1.0, 0.3]], np.float32)
 
 
@@ -100,7 +106,7 @@ def sensor_dict(c2w, K, near_clip=0.01):
 
 def make_scene(field, c2w, K, near_clip=0.01, **props):
     props.setdefault("bg", list(BG))
-    integ = nerf_plugin.nerf_integrator(field, META, **props)
+    integ = nerf_plugin.nerf_integrator(blob_model(field), **props)
     return mi.load_dict({"type": "scene", "integrator": integ,
                          "sensor": sensor_dict(c2w, K, near_clip)})
 
@@ -145,10 +151,10 @@ def test_background_override_and_rays_that_miss():
         assert img[0, 0, 4] == 0.0
 
 
-def test_bg_from_meta_when_no_property():
+def test_bg_from_the_model_when_no_property():
     c2w, K = camera()
-    integ = nerf_plugin.nerf_integrator(BlobField(), {**META, "bg": "black"})
-    assert integ.setup.bg == (0.0, 0.0, 0.0)
+    integ = nerf_plugin.nerf_integrator(blob_model(bg=(0.0, 0.0, 0.0)))
+    assert integ.model.bg == (0.0, 0.0, 0.0)
     img = np.array(mi.render(mi.load_dict({"type": "scene", "integrator": integ,
                                            "sensor": sensor_dict(c2w, K)})))
     np.testing.assert_allclose(img[..., :3], reference_image(c2w, K, bg=(0, 0, 0))[..., :3],
@@ -183,19 +189,19 @@ def test_bad_properties_raise():
 def test_register_is_idempotent():
     nerf_plugin.register()
     nerf_plugin.register()
-    integ = nerf_plugin.nerf_integrator(BlobField(), META, n_samples=7)
-    assert integ.setup.estimator.n_samples == 7
+    integ = nerf_plugin.nerf_integrator(blob_model(), n_samples=7)
+    assert integ.model.sampler.n_samples == 7
     assert isinstance(integ, nerf_plugin.integrator_class())
 
 
-def test_xml_properties_reach_the_setup():
+def test_xml_properties_reach_the_model():
     integ = mi.load_string("""<integrator version="3.0.0" type="nerf">
         <rgb name="bg" value="0.1, 0.2, 0.3"/><integer name="n_samples" value="5"/>
         <string name="aovs" value="opacity"/></integrator>""")
-    integ.set_field(BlobField(), META)
-    np.testing.assert_allclose(integ.setup.bg, (0.1, 0.2, 0.3))
-    assert integ.setup.estimator.n_samples == 5 and integ.aov_names() == ["opacity"]
-    assert "n_samples" in str(integ.setup.estimator.to_dict())
+    integ.set_model(blob_model())
+    np.testing.assert_allclose(integ.model.bg, (0.1, 0.2, 0.3))
+    assert integ.model.sampler.n_samples == 5 and integ.aov_names() == ["opacity"]
+    assert "n_samples" in str(integ.model.sampler.to_dict())
 
 
 # ------------------------------------------------------------------------------ derivatives
@@ -301,24 +307,20 @@ TINY_CLASSIC = dict(name="classic", pos_freqs=2, dir_freqs=1, depth=2, width=16,
 
 def save_tiny_run(run_dir, bg=(0.0, 0.0, 0.0)):
     """A classic (coarse + fine, hierarchical sampling) field saved as a drnerf checkpoint."""
-    from drnerf.checkpoint import save_checkpoint
     from drnerf.field import MLPField, MLPFieldConfig
-    from drnerf.render_image import HierarchicalEstimator
+    from drnerf.samplers import HierarchicalSampler
 
-    field = MLPField(MLPFieldConfig(**TINY_CLASSIC))
-    est = HierarchicalEstimator(8, 8)
-    save_checkpoint(run_dir, 0, field, None,
-                    {"scene": {"near": 0.5, "far": 8.0, "aabb": BOX}, "bg": list(bg)}, est)
-    return field, est
+    model = Model(MLPField(MLPFieldConfig(**TINY_CLASSIC)), HierarchicalSampler(8, 8),
+                  SceneBounds(0.5, 8.0, BOX), bg)
+    model.save(run_dir, 0)
+    return model
 
 
-def test_checkpoint_from_xml_renders_like_render_image(tmp_path):
-    from drnerf.render_image import SceneBounds, render_image
-
-    field, est = save_tiny_run(tmp_path, bg=(0.0, 0.0, 0.0))
+def test_checkpoint_from_xml_renders_like_render_camera(tmp_path):
+    model = save_tiny_run(tmp_path, bg=(0.0, 0.0, 0.0))
+    field = model.field
     c2w, K = camera()
-    ref = render_image(field, c2w, K, SceneBounds(0.5, 8.0, BOX), bg=(0.0, 0.0, 0.0),
-                       estimator=est)
+    ref = model.render_camera(c2w, K, bg=None)
     assert ref["opacity"].max() > 0.05          # the random field is visible
 
     xml = f"""<scene version="3.0.0">
@@ -337,9 +339,8 @@ def test_checkpoint_from_xml_renders_like_render_image(tmp_path):
     img = np.array(mi.render(mi.load_string(xml)))
     np.testing.assert_allclose(img[..., :3], ref["rgb"], atol=1e-4)
     np.testing.assert_allclose(img[..., 4], ref["opacity"], atol=1e-4)
-    depth = ref["depth"] / np.maximum(ref["opacity"], 1e-10)
     seen = ref["opacity"] > 1e-2
-    np.testing.assert_allclose(img[..., 3][seen], depth[seen], rtol=1e-3)
+    np.testing.assert_allclose(img[..., 3][seen], ref["depth"][seen], rtol=1e-3)
 
     # the same from a Python dict, with the background overridden
     scene = mi.load_dict({"type": "scene", "sensor": sensor_dict(c2w, K),
@@ -365,13 +366,14 @@ def tiny_hashgrid_run():
     """A tiny hash-grid field and an occupancy estimator whose grid marks x > 0 empty."""
     import drjit as dr
     from drnerf.hashgrid import HashGridConfig, HashGridField
-    from drnerf.occupancy import OccupancyConfig, OccupancyEstimator, pack_bits
+    from drnerf.occupancy import OccupancyConfig, OccupancySampler, pack_bits
 
     cfg = HashGridConfig(n_levels=2, log2_table_size=10, base_resolution=4,
                          finest_resolution=8, density_hidden=8, geo_features=4,
-                         colour_hidden=8, colour_layers=1, sh_degree=2, n_samples=16,
+                         colour_hidden=8, colour_layers=1, sh_degree=2,
+                         occupancy=OccupancyConfig(resolution=G_OCC, n_samples=16),
                          target_samples=1024, aabb_min=BOX[0], aabb_max=BOX[1], seed=1)
-    est = OccupancyEstimator(BOX[0], BOX[1], OccupancyConfig(resolution=G_OCC, n_samples=16))
+    est = OccupancySampler(BOX[0], BOX[1], OccupancyConfig(resolution=G_OCC, n_samples=16))
     ix = np.arange(G_OCC ** 3) // (G_OCC * G_OCC)            # cell c = (ix G + iy) G + iz
     est.grid.bits = pack_bits(mi.Bool(ix < G_OCC // 2))
     dr.eval(est.grid.bits)
@@ -380,19 +382,17 @@ def tiny_hashgrid_run():
 
 def test_checkpointed_occupancy_grid_is_used_by_the_plugin(tmp_path):
     """A hash-grid run whose occupancy grid marks the x > 0 half empty: mi.render equals
-    render_image with that estimator, and differs from the all-occupied render."""
-    from drnerf.checkpoint import save_checkpoint
-    from drnerf.occupancy import OccupancyConfig, OccupancyEstimator
-    from drnerf.render_image import SceneBounds, render_image
+    Model.render_camera with that sampler, and differs from the all-occupied render."""
+    from drnerf.occupancy import OccupancyConfig, OccupancySampler
 
     field, est = tiny_hashgrid_run()
-    full = OccupancyEstimator(BOX[0], BOX[1], OccupancyConfig(resolution=G_OCC, n_samples=16))
-    bounds = SceneBounds(aabb=BOX)
-    save_checkpoint(tmp_path, 3, field, None, {"scene": bounds.to_dict(), "bg": [1, 1, 1]}, est)
+    full = OccupancySampler(BOX[0], BOX[1], OccupancyConfig(resolution=G_OCC, n_samples=16))
+    model = Model(field, est, SceneBounds(aabb=BOX))
+    model.save(tmp_path, 3)
 
     c2w, K = camera(eye=(0.3, -3.0, 0.8))
-    ref = render_image(field, c2w, K, bounds, bg=(1, 1, 1), estimator=est)
-    unculled = render_image(field, c2w, K, bounds, bg=(1, 1, 1), estimator=full)
+    ref = model.render_camera(c2w, K, bg="model")
+    unculled = model.replace(sampler=full).render_camera(c2w, K, bg="model")
     scene = mi.load_dict({"type": "scene", "sensor": sensor_dict(c2w, K),
                           "integrator": {"type": "nerf", "checkpoint": str(tmp_path)}})
     img = np.array(mi.render(scene))
@@ -403,15 +403,11 @@ def test_checkpointed_occupancy_grid_is_used_by_the_plugin(tmp_path):
 
 def test_reverse_mode_through_occupancy_equals_the_direct_ray_path(rng):
     """Two code paths, one gradient: dr.backward through mi.render (plugin) and through
-    render_rays_batch on camera.image_rays give the same hash-table and MLP gradients."""
-    from drnerf.render_image import SceneBounds, render_rays_batch
-
+    Model.render_rays on camera.image_rays give the same hash-table and MLP gradients."""
     field, est = tiny_hashgrid_run()
     c2w, K = camera(eye=(0.3, -3.0, 0.8))
     wts = rng.uniform(size=(H, W, 3)).astype(np.float32)
-    meta = {"scene": SceneBounds(aabb=BOX).to_dict(), "bg": [1, 1, 1]}
-    integ = nerf_plugin.nerf_integrator(field, meta, aovs="")
-    integ.set_field(field, meta, estimator=est)
+    integ = nerf_plugin.nerf_integrator(Model(field, est, SceneBounds(aabb=BOX)), aovs="")
     scene = mi.load_dict({"type": "scene", "integrator": integ, "sensor": sensor_dict(c2w, K)})
     params = mi.traverse(scene)
     keys = [k for k in params.keys() if k.startswith("integrator.")]
@@ -428,7 +424,7 @@ def test_reverse_mode_through_occupancy_equals_the_direct_ray_path(rng):
         dr.enable_grad(v)
     direct_field.load_params(p)
     o, d = image_rays(c2w, K)
-    out = render_rays_batch(direct_field, est, SceneBounds(aabb=BOX), o, d, mi.Color3f(1, 1, 1))
+    out = Model(direct_field, est, SceneBounds(aabb=BOX)).render_rays(o, d)
     w = wts.reshape(-1, 3)
     loss = dr.sum(dr.sum(out["rgb"] * mi.Color3f(w[:, 0], w[:, 1], w[:, 2])))
     dr.backward(loss)

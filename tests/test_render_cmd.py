@@ -29,32 +29,33 @@ def make_dataset(root, n=2, w=10, h=8):
 
 
 def make_run(run_dir, data=None, colorspace="srgb", bg=BG):
-    from drnerf.checkpoint import save_checkpoint
+    """A classic-field run (hierarchical sampling) saved at step 7; returns its Model."""
+    import dataclasses
+
+    from drnerf.bounds import SceneBounds
     from drnerf.field import MLPField, MLPFieldConfig
-    from drnerf.render_image import HierarchicalEstimator
+    from drnerf.model import Model
+    from drnerf.samplers import HierarchicalSampler
 
     run_dir.mkdir(parents=True, exist_ok=True)
-    field = MLPField(MLPFieldConfig(**TINY))
-    est = HierarchicalEstimator(8, 8)
-    scene = {"near": None, "far": None, "aabb": [list(BOX[0]), list(BOX[1])]}
-    extra = {"scene": scene, **scene, "bg": list(bg), "colorspace": colorspace,
-             "downscale": 1}
+    model = Model(MLPField(MLPFieldConfig(**TINY)), HierarchicalSampler(8, 8),
+                  SceneBounds(aabb=BOX), bg, colorspace)
+    record = model.save(run_dir, 7)
     if data is not None:
-        extra["data"] = str(data)
-    save_checkpoint(run_dir, 7, field, None, extra, est)
-    return field, est
+        from drnerf.checkpoint import save_checkpoint
+        model.record = dataclasses.replace(record, data=str(data))
+        save_checkpoint(run_dir, model.record, model.state_arrays())
+    return model
 
 
-def reference(field, est, c2w, K, bg):
-    from drnerf.render_image import SceneBounds, render_image
-
-    return render_image(field, c2w, K, SceneBounds(aabb=BOX), bg=bg, estimator=est)
+def reference(model, c2w, K, bg):
+    return model.render_camera(c2w, K, bg=bg)
 
 
 # ----------------------------------------------------------------------------- orbit
 
 def test_orbit_files_match_render_image(tmp_path):
-    field, est = make_run(tmp_path / "run")
+    model = make_run(tmp_path / "run")
     out = tmp_path / "out"
     rc = main(["render", str(tmp_path / "run"), "--orbit", "3", "--radius", "3.5",
                "--elevation", "25", "--width", "16", "--height", "12", "--out", str(out),
@@ -64,8 +65,8 @@ def test_orbit_files_match_render_image(tmp_path):
     K = views.resize_intrinsics(K, 16, 12)
     poses = orbit_poses(3, 25.0, 3.5)
     for k in range(3):
-        ref = reference(field, est, poses[k], K, BG)
-        premult = reference(field, est, poses[k], K, None)
+        ref = reference(model, poses[k], K, BG)
+        premult = reference(model, poses[k], K, None)
         assert ref["opacity"].max() > 0.05
         png = read_image(out / f"orbit_{k:03d}.png")
         np.testing.assert_allclose(png, np.clip(ref["rgb"], 0, 1), atol=0.5 / 255 + 1e-4)
@@ -75,7 +76,7 @@ def test_orbit_files_match_render_image(tmp_path):
         straight = premult["rgb"][..., 0] / np.maximum(a, 1e-4)
         np.testing.assert_allclose(exr["R"], srgb_to_linear(straight) * a, atol=1e-4)
         seen = a > 1e-2
-        np.testing.assert_allclose(exr["Z"][seen], ref["depth"][seen] / a[seen], rtol=1e-4)
+        np.testing.assert_allclose(exr["Z"][seen], ref["depth"][seen], rtol=1e-4)
         opacity_png = read_image(out / "opacity" / f"orbit_{k:03d}.png")[..., 0]
         np.testing.assert_allclose(opacity_png, a, atol=0.5 / 255 + 1e-4)
         assert read_image(out / "depth" / f"orbit_{k:03d}.png").shape == (12, 16, 3)
@@ -86,11 +87,11 @@ def test_orbit_files_match_render_image(tmp_path):
 
 def test_split_views_use_the_dataset_cameras_and_resize(tmp_path):
     poses, K = make_dataset(tmp_path / "data")
-    field, est = make_run(tmp_path / "run", data=tmp_path / "data")
+    model = make_run(tmp_path / "run", data=tmp_path / "data")
     out = tmp_path / "out"
     assert main(["render", str(tmp_path / "run"), "--split", "test", "--out", str(out)]) == 0
     for i in range(2):
-        ref = reference(field, est, poses[i], K, BG)
+        ref = reference(model, poses[i], K, BG)
         np.testing.assert_allclose(read_image(out / f"r_{i}.png"),
                                    np.clip(ref["rgb"], 0, 1), atol=0.5 / 255 + 1e-4)
     small = tmp_path / "small"
@@ -98,10 +99,26 @@ def test_split_views_use_the_dataset_cameras_and_resize(tmp_path):
                  "--limit", "1", "--chunk-samples", "64"]) == 0
     assert sorted(p.relative_to(small).as_posix() for p in small.rglob("*.png")) == [
         "depth/r_0.png", "opacity/r_0.png", "r_0.png"]
-    ref = reference(field, est, poses[0], views.resize_intrinsics(K, 5), BG)
+    ref = reference(model, poses[0], views.resize_intrinsics(K, 5), BG)
     assert ref["rgb"].shape == (4, 5, 3)
     np.testing.assert_allclose(read_image(small / "r_0.png"), np.clip(ref["rgb"], 0, 1),
                                atol=0.5 / 255 + 1e-4)
+
+
+def test_impossible_size_is_refused_before_allocating(tmp_path, capsys):
+    """100000 x 100000 pixels would need ~200 GB for the image alone: one line, status 2,
+    nothing written."""
+    make_run(tmp_path / "run")
+    out = tmp_path / "out"
+    assert main(["render", str(tmp_path / "run"), "--orbit", "3", "--width", "100000",
+                 "--height", "100000", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "100000x100000" in err[0] and "GiB" in err[0]
+    assert not out.exists() or not any(out.rglob("*.png"))
+    from drnerf.errors import UserError
+    with pytest.raises(UserError, match="GiB"):
+        make_run(tmp_path / "r2").render_camera(np.eye(4), Intrinsics(1e5, 1e5, 5e4, 5e4,
+                                                                       100000, 100000))
 
 
 def test_mp4_video(tmp_path):
@@ -190,9 +207,10 @@ def test_example_camera_derivative_matches_finite_differences(tmp_path):
     import importlib.util
     from pathlib import Path
 
-    from drnerf.checkpoint import save_checkpoint
+    from drnerf.bounds import SceneBounds
     from drnerf.hashgrid import HashGridConfig, HashGridField
-    from drnerf.occupancy import OccupancyConfig, OccupancyEstimator
+    from drnerf.model import Model
+    from drnerf.occupancy import OccupancyConfig
 
     script = Path(__file__).parent.parent / "scripts" / "example_camera_derivative.py"
     spec = importlib.util.spec_from_file_location("example_camera_derivative", script)
@@ -201,12 +219,10 @@ def test_example_camera_derivative_matches_finite_differences(tmp_path):
 
     cfg = HashGridConfig(n_levels=2, log2_table_size=10, base_resolution=4,
                          finest_resolution=8, density_hidden=8, geo_features=4,
-                         colour_hidden=8, colour_layers=1, sh_degree=2, n_samples=32,
+                         colour_hidden=8, colour_layers=1, sh_degree=2,
+                         occupancy=OccupancyConfig(resolution=8, n_samples=32),
                          target_samples=1024, aabb_min=BOX[0], aabb_max=BOX[1], seed=2)
-    est = OccupancyEstimator(BOX[0], BOX[1], OccupancyConfig(resolution=8, n_samples=32))
-    scene = {"near": None, "far": None, "aabb": [list(BOX[0]), list(BOX[1])]}
-    save_checkpoint(tmp_path, 1, HashGridField(cfg), None,
-                    {"scene": scene, **scene, "bg": [1, 1, 1]}, est)
+    Model(HashGridField(cfg), None, SceneBounds(aabb=BOX)).save(tmp_path, 1)
     args = example.parse_args([str(tmp_path), "--res", "16", "--radius", "3.0"])
     res = example.camera_derivative(tmp_path, tmp_path, args)
     assert res["rel_error"] < 0.02
@@ -249,13 +265,13 @@ def test_demo_end_to_end_tiny(tmp_path):
 
 
 def test_no_background_writes_straight_alpha_rgba(tmp_path):
-    field, est = make_run(tmp_path / "run")
+    model = make_run(tmp_path / "run")
     out = tmp_path / "out"
     assert main(["render", str(tmp_path / "run"), "--orbit", "1", "--width", "8", "--height",
                  "8", "--bg", "none", "--out", str(out)]) == 0
     png = read_image(out / "orbit_000.png")
     K = views.resize_intrinsics(Intrinsics.from_camera_angle_x(views.DEFAULT_ANGLE_X, 200, 200), 8, 8)
-    ref = reference(field, est, orbit_poses(1, 30.0, 4.0)[0], K, None)
+    ref = reference(model, orbit_poses(1, 30.0, 4.0)[0], K, None)
     a = ref["opacity"]
     np.testing.assert_allclose(png[..., 3], a, atol=0.5 / 255 + 1e-4)
     seen = a > 0.2

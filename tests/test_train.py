@@ -300,10 +300,14 @@ def test_precrop_applies_to_the_first_steps_only(sphere, tmp_path):
 def test_train_step_keeps_the_clock_of_the_max_time_schedule(sphere, tmp_path):
     """train_step itself advances Trainer.elapsed (callers that bypass run(), such as the
     benchmarks, get a decaying --max-time schedule too)."""
-    cfg = TrainConfig(field="tiny", iters=10 ** 9, max_time=1e-3, batch_rays=16, val_every=0,
+    cfg = TrainConfig(field="tiny", iters=10 ** 9, max_time=10.0, batch_rays=16, val_every=0,
                       ckpt_every=0, lr=1e-3, lr_final=0.1)
     trainer = build_trainer(sphere, tmp_path / "run", cfg, progress=False)
+    t0 = time.perf_counter()
     trainer.train_step()
-    assert trainer.elapsed > 1e-3          # one step (with compilation) outlasts the budget
+    wall = time.perf_counter() - t0
+    assert 0 < trainer.elapsed <= wall     # the step's own wall time, nothing else
+    trainer.elapsed = 5.0                  # half the budget: the next step's rate is 10^-0.5
     trainer.train_step()
-    assert trainer.opt.learning_rate() == pytest.approx(1e-4)   # the rate read that clock
+    assert trainer.opt.learning_rate() == pytest.approx(1e-3 * 10 ** -0.5)
+    assert trainer.elapsed > 5.0

@@ -7,6 +7,14 @@ from typing import Mapping
 from drnerf.errors import UserError
 
 
+def check_config(checks, where: str) -> None:
+    """Raise :class:`UserError` ``'<where>: <message>'`` for the first ``(ok, message)`` of
+    ``checks`` that is not ok (the validation of every config dataclass)."""
+    for ok, msg in checks:
+        if not ok:
+            raise UserError(f"{where}: {msg}")
+
+
 def dataclass_from_dict(cls, d: Mapping):
     """Inverse of ``dataclasses.asdict`` for a flat config: JSON lists become tuples, and an
     unknown key raises :class:`UserError` naming the class (e.g. a checkpoint from another

@@ -37,7 +37,7 @@ from typing import Callable, Mapping, Protocol, runtime_checkable
 
 import numpy as np
 
-from drnerf.config import dataclass_from_dict
+from drnerf.config import check_config, dataclass_from_dict
 from drnerf.errors import UserError
 
 
@@ -134,9 +134,7 @@ class MLPFieldConfig:
             (self.n_samples >= 2, "n_samples must be >= 2"),
             (self.n_importance >= 0, "n_importance must be >= 0"),
         ]
-        for ok, msg in checks:
-            if not ok:
-                raise UserError(f"MLPFieldConfig: {msg} (got {self})")
+        check_config([(ok, f"{msg} (got {self})") for ok, msg in checks], "MLPFieldConfig")
 
     @classmethod
     def from_dict(cls, d: Mapping) -> "MLPFieldConfig":

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drnerf.backend import ensure_expand_threshold
-from drnerf.config import dataclass_from_dict
+from drnerf.config import check_config, dataclass_from_dict
 from drnerf.errors import UserError
 from drnerf.field import sigmoid
 from drnerf.occupancy import OccupancyConfig
@@ -95,9 +95,7 @@ class HashGridConfig:
              "aabb_min/aabb_max need 3 values"),
             (all(a < b for a, b in zip(self.aabb_min, self.aabb_max)), "need aabb_min < aabb_max"),
         ]
-        for ok, msg in checks:
-            if not ok:
-                raise UserError(f"HashGridConfig: {msg} (got {self})")
+        check_config([(ok, f"{msg} (got {self})") for ok, msg in checks], "HashGridConfig")
         object.__setattr__(self, "aabb_min", tuple(float(v) for v in self.aabb_min))
         object.__setattr__(self, "aabb_max", tuple(float(v) for v in self.aabb_max))
 

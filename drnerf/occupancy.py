@@ -35,6 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drnerf.config import check_config
 from drnerf.errors import UserError
 from drnerf.rng import uniform
 
@@ -84,9 +85,7 @@ class OccupancyConfig:
             (self.termination_start >= 0, "termination_start must be >= 0"),
             (self.termination_segments >= 1, "termination_segments must be >= 1"),
         ]
-        for ok, msg in checks:
-            if not ok:
-                raise UserError(f"OccupancyConfig: {msg} (got {self})")
+        check_config([(ok, f"{msg} (got {self})") for ok, msg in checks], "OccupancyConfig")
 
 
 def bucket_size(n: int, minimum: int = 1024) -> int:

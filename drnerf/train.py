@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from drnerf.config import check_config
 from drnerf.errors import UserError
 
 #: Default Adam settings per field config: (lr, (beta_1, beta_2), eps). The classic one is the
@@ -123,9 +124,7 @@ class TrainConfig:
             (self.val_views >= 1, "val_views must be >= 1"),
             (self.max_time is None or self.max_time > 0, "max-time must be > 0 seconds"),
         ]
-        for ok, msg in checks:
-            if not ok:
-                raise UserError(f"train config: {msg}")
+        check_config(checks, "train config")
 
     @property
     def learning_rate(self) -> float:

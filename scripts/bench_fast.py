@@ -25,12 +25,13 @@ import numpy as np
 DEFAULT_TIMES = (5, 10, 15, 20, 30, 45, 60, 90, 120, 180, 240, 300)
 
 
-def test_psnr(field, estimator, test_ds, gt) -> float:
-    """Mean PSNR over the test views (drnerf.train's protocol)."""
-    from drnerf.train import psnr_clipped, render_view
+def test_psnr(model, test_ds, gt) -> float:
+    """Mean PSNR over the test views (drnerf.train's protocol: white, clipped)."""
+    from drnerf.metrics import psnr_clipped
 
-    return float(np.mean([psnr_clipped(render_view(field, estimator, test_ds, i, (1, 1, 1))["rgb"],
-                                       gt[i]) for i in range(len(test_ds))]))
+    return float(np.mean([psnr_clipped(model.render_camera(test_ds.c2w[i], test_ds.intrinsics[i],
+                                                           bg=(1.0, 1.0, 1.0))["rgb"], gt[i])
+                          for i in range(len(test_ds))]))
 
 
 def run_timed(step_fn, eval_fn, max_time: float, times, log, stop_at: float | None = None) -> dict:
@@ -59,32 +60,32 @@ def run_timed(step_fn, eval_fn, max_time: float, times, log, stop_at: float | No
 
 def bench_drnerf(data, args, test_ds, gt, log) -> dict:
     """Train drnerf's fast hash-grid field (drnerf.hashgrid.FAST + --set overrides) with the
-    pipeline's Trainer (its train_step: random rays, occupancy estimator, Adam)."""
+    pipeline's Trainer (its train_step: random rays, occupancy sampler, Adam)."""
     import dataclasses
 
-    import drjit as dr
-
-    from drnerf.hashgrid import ADAM, FAST, HashGridField
+    from drnerf.config import eval_background
+    from drnerf.field import make_config
+    from drnerf.hashgrid import ADAM, HashGridConfig, HashGridField
+    from drnerf.loaders import load_dataset
+    from drnerf.model import Model
     from drnerf.train import TrainConfig, build_trainer
 
     lr, betas, eps = ADAM
-    cfg = TrainConfig(field="hashgrid", iters=10 ** 9, max_time=args.max_time, val_every=0,
+    cfg = TrainConfig(field="fast", iters=10 ** 9, max_time=args.max_time, val_every=0,
                       ckpt_every=0, lr=args.lr or lr, betas=betas, eps=eps, seed=args.seed)
-    trainer = build_trainer(data, Path(args.run_dir) / "drnerf", cfg, progress=False)
-    base = trainer.field.config          # carries the dataset's scene box
-    config = dataclasses.replace(FAST, aabb_min=base.aabb_min, aabb_max=base.aabb_max,
-                                 seed=args.seed, **parse_overrides(args.set))
-    field = HashGridField(config)
-    trainer.field, trainer.estimator = field, field.make_estimator(trainer.scene)
-    trainer.opt = dr.opt.Adam(lr=cfg.learning_rate, params=field.params, beta_1=betas[0],
-                              beta_2=betas[1], epsilon=eps)
+    bounds = load_dataset(data, "train").scene_bounds()
+    base = make_config("fast", aabb=bounds.aabb, seed=args.seed)   # the dataset's scene box
+    config = HashGridConfig.from_dict({**dataclasses.asdict(base), **parse_overrides(args.set)})
+    model = Model(HashGridField(config), None, bounds, eval_background(cfg.bg))
+    trainer = build_trainer(data, Path(args.run_dir) / "drnerf", cfg, progress=False,
+                            model=model)
     log(f"  field: {config}")
     result = run_timed(trainer.train_step,   # it keeps the trainer's clock (lr schedule)
-                       lambda: test_psnr(trainer.field, trainer.estimator, test_ds, gt),
+                       lambda: test_psnr(trainer.model, test_ds, gt),
                        args.max_time, args.times, log)
     trainer.field.load_params(trainer.opt)
-    result["render_200"] = render_time(trainer.field, trainer.estimator, test_ds, 200)
-    grid = getattr(trainer.estimator, "grid", None)
+    result["render_200"] = render_time(trainer.model, test_ds, 200)
+    grid = getattr(trainer.model.sampler, "grid", None)
     if grid is not None:
         result["occupied_fraction"] = grid.occupied_fraction()
         log(f"  occupancy grid: {100 * result['occupied_fraction']:.1f} % of cells occupied")
@@ -100,27 +101,26 @@ def bench_peer(data, args, train_ds, test_ds, gt, log) -> dict:
     aabb = train_ds.aabb if train_ds.aabb is not None else np.array([[-1.5] * 3, [1.5] * 3])
     peer = PeerTrainer(train_ds, aabb, batch_rays=args.peer_rays, lr=args.peer_lr, seed=args.seed)
     result = run_timed(peer.train_step,
-                       lambda: test_psnr(peer.field, peer.estimator(), test_ds, gt),
+                       lambda: test_psnr(peer.model(), test_ds, gt),
                        args.max_time, args.times, log)
-    result["render_200"] = render_time(peer.field, peer.estimator(), test_ds, 200)
+    result["render_200"] = render_time(peer.model(), test_ds, 200)
     return result
 
 
-def render_time(field, estimator, ds, size: int) -> dict:
+def render_time(model, ds, size: int) -> dict:
     """Seconds to render test view 0 at size x size: first call (compiles) and a repeat."""
-    from drnerf.render_image import render_image
-
-    K = ds.intrinsics[0].scaled(ds.width / size) if hasattr(ds.intrinsics[0], "scaled") else None
+    K = ds.intrinsics[0].scaled(ds.width / size)
     out = {}
     for name in ("first_s", "warm_s"):
         t0 = time.perf_counter()
-        render_image(field, ds.c2w[0], K, ds.scene_bounds(), estimator=estimator)
+        model.render_camera(ds.c2w[0], K, bg=(1.0, 1.0, 1.0))
         out[name] = round(time.perf_counter() - t0, 3)
     return out
 
 
 def parse_overrides(items) -> dict:
-    """['log2_table_size=19', 'grid_decay=0.9'] → {'log2_table_size': 19, 'grid_decay': 0.9}."""
+    """['log2_table_size=19', 'grid_decay=0.9'] → {'log2_table_size': 19, 'grid_decay': 0.9}
+    (the flat ``grid_*`` names of HashGridConfig.from_dict reach its occupancy settings)."""
     out = {}
     for item in items:
         key, _, value = item.partition("=")

@@ -140,7 +140,7 @@ def drjit_step_fn(cfg, n: int, raise_threshold: bool = True):
     import mitsuba as mi
 
     from drnerf.hashgrid import HashGridField
-    from drnerf.render_image import uniform
+    from drnerf.rng import uniform
 
     before = dr.expand_threshold()
     field = HashGridField(cfg)

@@ -140,20 +140,21 @@ def drjit_step_fn(field, o, d, target, lr):
     import drjit as dr
     import mitsuba as mi
 
-    from drnerf.render_image import HierarchicalEstimator
+    from drnerf.bounds import SceneBounds
+    from drnerf.model import Model
+    from drnerf.samplers import HierarchicalSampler
     from drnerf.train import mse_loss
 
-    est = HierarchicalEstimator(field.config.n_samples, field.config.n_importance)
+    model = Model(field, HierarchicalSampler(field.config.n_samples, field.config.n_importance),
+                  SceneBounds(2.0, 6.0))
     opt = dr.opt.Adam(lr=lr, params=field.params)
     to_mi = lambda a, T: T(*[mi.Float(np.ascontiguousarray(a[:, i])) for i in range(3)])
     o, d, target = to_mi(o, mi.Point3f), to_mi(d, mi.Vector3f), to_mi(target, mi.Color3f)
-    n = dr.width(o)
-    near, far = dr.full(mi.Float, 2.0, n), dr.full(mi.Float, 6.0, n)
     white = mi.Color3f(1.0)
 
     def step():
         field.load_params(opt)
-        out = est.render(field, o, d, near, far, white, None)
+        out = model.render_rays(o, d, None, white)
         loss = mse_loss(out["rgb"], target) + mse_loss(out["rgb_coarse"], target)
         dr.backward(loss)
         opt.step()
@@ -202,17 +203,18 @@ def bench_step(args) -> dict:
 
 def bench_render(args) -> dict:
     from drnerf.camera import Intrinsics, spherical_pose
+    from drnerf.bounds import SceneBounds
     from drnerf.field import make_field
-    from drnerf.render_image import SceneBounds, render_image
+    from drnerf.model import Model
 
     K = Intrinsics.from_camera_angle_x(0.69, args.size, args.size)
     c2w = spherical_pose(30.0, 30.0, 4.0)
     scene = SceneBounds(2.0, 6.0)
     out = {}
     for name in args.render_fields.split(","):
-        field = make_field(name)
-        first, _ = time_call(lambda: render_image(field, c2w, K, scene))
-        again, img = time_call(lambda: render_image(field, c2w, K, scene))
+        model = Model(make_field(name), None, scene)
+        first, _ = time_call(lambda: model.render_camera(c2w, K, bg="model"))
+        again, img = time_call(lambda: model.render_camera(c2w, K, bg="model"))
         print(f"render {args.size}x{args.size} {name}: {again:.2f} s "
               f"(first call, compile included: {first:.2f} s)")
         out[name] = {"s": again, "first_s": first}
@@ -252,7 +254,7 @@ def bench_race(args) -> dict:
         trainer = build_trainer(args.race, Path(args.race_dir) / name, cfg, progress=False)
         print(f"{name}: budget {budget:.0f} s, {trainer.n_rays} rays/step (first step)")
         r = run_timed(trainer.train_step,
-                      lambda: test_psnr(trainer.field, trainer.estimator, test_ds, gt),
+                      lambda: test_psnr(trainer.model, test_ds, gt),
                       budget, times, print, stop_at=target)
         r["t_target"] = time_to(r["curve"], target)
         r["budget_s"] = budget

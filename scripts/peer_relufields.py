@@ -155,10 +155,12 @@ class PeerTrainer:
         self.opt = dr.opt.Adam(lr=lr, params=self.field.params)
         self.step = 0
 
-    def estimator(self):
-        from drnerf.render_image import StratifiedEstimator
+    def model(self):
+        """The current field as a :class:`drnerf.model.Model` (stratified samples, white)."""
+        from drnerf.model import Model
+        from drnerf.samplers import StratifiedSampler
 
-        return StratifiedEstimator(self.n_samples)
+        return Model(self.field, StratifiedSampler(self.n_samples), self.scene)
 
     def _maybe_upsample(self) -> None:
         import drjit as dr
@@ -172,13 +174,13 @@ class PeerTrainer:
     def train_step(self) -> float:
         import drjit as dr
 
-        from drnerf.render_image import render_rays_batch, step_key
+        from drnerf.rng import step_key
 
         self._maybe_upsample()
         key = step_key(self.seed, self.step)
         self.field.load_params(self.opt)
         o, d, target, b = self.batcher.sample(key, self.batch_rays, "white")
-        out = render_rays_batch(self.field, self.estimator(), self.scene, o, d, b, key)
+        out = self.model().render_rays(o, d, key, b)
         loss = l1_loss(out["rgb"], target)
         dr.backward(loss)
         self.opt.step()

@@ -195,14 +195,16 @@ def _distance(a, b):
 
 def _wait_for_step(proc, run, step, sig):
     """Send ``sig`` once ``run``'s checkpoint reaches ``step``; returns the output."""
-    deadline = time.time() + 120
-    while time.time() < deadline and proc.poll() is None:
+    deadline = time.time() + 400
+    while proc.poll() is None:
+        assert time.time() < deadline, f"no checkpoint of step {step} in {run} after 400 s"
         try:
             if json.loads((run / "checkpoint.json").read_text())["step"] >= step:
                 break
         except (OSError, ValueError):
             pass
         time.sleep(0.05)
+    assert proc.poll() is None, proc.communicate()[0]
     proc.send_signal(sig)
     return proc.communicate(timeout=120)[0]
 
@@ -225,6 +227,7 @@ def test_fast_resume_after_sigterm_and_sigkill_equals_an_uninterrupted_run(spher
     proc = subprocess.Popen(_train_cmd(sphere, term, N, ckpt_every=20), env=_env(1),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     out = _wait_for_step(proc, term, 20, signal.SIGTERM)
+    assert (term / "checkpoint.json").is_file(), (proc.returncode, out)
     stopped = json.loads((term / "checkpoint.json").read_text())["step"]
     assert proc.returncode == 143 and "stopped by SIGTERM" in out and 20 <= stopped < N
 

@@ -255,7 +255,14 @@ def test_demo_end_to_end_tiny(tmp_path):
     summary = json.loads((out / "demo.json").read_text())
     evaluation = json.loads((out / "run" / "eval_test.json").read_text())
     assert summary["test_psnr"] == evaluation["psnr"] and evaluation["n_views"] == 10
-    assert np.isfinite(summary["test_psnr"]) and summary["test_psnr"] > 5.0
+    # better than the best constant image (every pixel the mean test colour), which an
+    # untrained field cannot beat
+    from drnerf.loaders import load_dataset
+    from drnerf.metrics import psnr
+    gt = np.clip(load_dataset(out / "data" / "lego_16px", "test").composited((1.0, 1.0, 1.0)),
+                 0, 1)
+    constant = psnr(gt, np.broadcast_to(gt.mean(axis=(0, 1, 2)), gt.shape))
+    assert summary["test_psnr"] > constant + 1.0, (summary["test_psnr"], constant)
     assert (out / "orbit.mp4").is_file() and (out / "orbit" / "orbit_001.exr").is_file()
     assert (out / "data" / "lego_16px" / "transforms_train.json").is_file()
     # the cached dataset is reused by a second run

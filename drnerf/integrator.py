@@ -47,7 +47,6 @@ Derivatives: the field's parameters appear in ``mi.traverse(scene)`` as
 """
 from __future__ import annotations
 
-import dataclasses
 
 import drjit as dr
 import mitsuba as mi

@@ -282,7 +282,7 @@ class OccupancySampler:
     """Sampler (:mod:`drnerf.samplers` protocol) with occupancy culling and early ray
     termination; see the module docstring.
 
-    ``sample(field, o, d, near, far, key, step)`` returns a :class:`drnerf.samplers.RaySamples`
+    ``sample(field, o, d, near, far, key, step)`` returns a :class:`drnerf.sampling.RaySamples`
     whose ``keep`` mask marks the samples to evaluate (``n_evaluated`` of them) or, without
     gradients, whose ``values`` already hold the field there. ``update(step, field)`` refreshes
     the grid when due; the field needs ``density(points)``.
@@ -400,7 +400,7 @@ class OccupancySampler:
         """Where to evaluate ``field`` along rays ``o: mi.Point3f[R]``, unit
         ``d: mi.Vector3f[R]`` over [near, far] (``mi.Float[R]``). ``key``: jitter (None: bin
         midpoints); ``step``: the training step (early termination starts at
-        ``termination_start``; None: always on). Returns :class:`drnerf.samplers.RaySamples`.
+        ``termination_start``; None: always on). Returns :class:`drnerf.sampling.RaySamples`.
 
         Without gradients (e.g. inside ``dr.suspend_grad()``) the marching pass evaluates the
         whole field and its values are returned (one pass); with gradients the kept samples
@@ -408,7 +408,7 @@ class OccupancySampler:
         """
         import drjit as dr
 
-        from drnerf.samplers import RaySamples
+        from drnerf.sampling import RaySamples
 
         c = self.config
         t, points, dirs = self.candidates(o, d, near, far, key)

@@ -4,7 +4,7 @@ A sampler only places samples; :class:`drnerf.model.Model` evaluates the field t
 calls the one volume-rendering integral :func:`drnerf.render.render_rays`. Protocol
 (duck-typed)::
 
-    s.sample(field, o, d, near, far, key=None, step=None, bg=None) -> RaySamples
+    s.sample(field, o, d, near, far, key=None, step=None, bg=None) -> sampling.RaySamples
     s.update(step, field)                    # after each optimizer step (a grid refresh, ...)
     s.samples_per_ray                        # S, for chunk sizes
     s.to_dict() / Sampler.from_dict(d)       # JSON, with a 'type' key
@@ -20,37 +20,10 @@ training samples, or None for deterministic ones (bin midpoints: evaluation and 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field as dataclass_field
-
 from drnerf.errors import UserError
 from drnerf.occupancy import OccupancySampler
 from drnerf.rng import uniform
-
-
-@dataclass
-class RaySamples:
-    """Where to evaluate the field along R rays, S samples each (index r S + i).
-
-    - ``t``: ``mi.Float[R*S]`` sorted per ray; ``far``: ``mi.Float[R]`` (end of the last
-      interval); ``n_samples``: S.
-    - ``keep``: ``mi.Bool[R*S]``, the samples to evaluate (σ = 0 at the others), or None: all.
-    - ``values``: ``(sigma mi.Float[R*S], rgb mi.Color3f[R*S])`` when the sampler already
-      evaluated the field at the ``keep`` samples without gradients (they are used as they
-      are), else None.
-    - ``n_evaluated``: samples evaluated for ``values`` (None otherwise); ``n_marched`` and
-      ``buckets``: samples and padded batch sizes of a marching pass (diagnostics).
-    - ``extra``: more outputs for the caller (``rgb_coarse`` of hierarchical sampling).
-    """
-
-    t: object
-    far: object
-    n_samples: int
-    keep: object = None
-    values: tuple | None = None
-    n_evaluated: int | None = None
-    n_marched: int | None = None
-    buckets: tuple = ()
-    extra: dict = dataclass_field(default_factory=dict)
+from drnerf.sampling import RaySamples  # noqa: F401  (what every sampler returns)
 
 
 def _stratified(near, far, n: int, key: int | None, stream: int):

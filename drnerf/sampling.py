@@ -10,6 +10,7 @@ configuration; ``R`` may change from call to call without recompiling.
 - :func:`stratified_samples`: one sample per equal bin (jittered, midpoint or left edge).
 - :func:`sample_pdf`: inverse-CDF (hierarchical) samples from coarse weights.
 - :func:`merge_sorted`: per-ray merge of two sorted sample lists (coarse + fine).
+- :class:`RaySamples`: what a sampler (:mod:`drnerf.samplers`) returns.
 
 Sorting strategy (:func:`merge_sorted`): both lists are already sorted per ray, so each
 element's place in the merged list is ``its index in its own list + the number of elements
@@ -20,10 +21,40 @@ atomics, and differentiable (scatter/gather) with respect to the sample values.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, field as dataclass_field
+
 import drjit as dr
 import mitsuba as mi
 
 from drnerf.errors import UserError
+
+
+@dataclass
+class RaySamples:
+    """Where to evaluate the field along R rays, S samples each (index r S + i).
+
+    - ``t``: ``mi.Float[R*S]`` sorted per ray; ``far``: ``mi.Float[R]`` (end of the last
+      interval); ``n_samples``: S.
+    - ``keep``: ``mi.Bool[R*S]``, the samples to evaluate (σ = 0 at the others), or None: all.
+    - ``values``: ``(sigma mi.Float[R*S], rgb mi.Color3f[R*S])`` when the sampler already
+      evaluated the field at the ``keep`` samples without gradients (they are used as they
+      are), else None.
+    - ``n_evaluated``: samples evaluated for ``values`` (None otherwise); ``n_marched`` and
+      ``buckets``: samples and padded batch sizes of a marching pass (diagnostics).
+    - ``extra``: more outputs for the caller (``rgb_coarse`` of hierarchical sampling).
+    """
+
+    t: object
+    far: object
+    n_samples: int
+    keep: object = None
+    values: tuple | None = None
+    n_evaluated: int | None = None
+    n_marched: int | None = None
+    buckets: tuple = ()
+    extra: dict = dataclass_field(default_factory=dict)
+
+
 
 def sample_index(n_rays: int, n_samples: int) -> mi.UInt32:
     """Index of each sample within its ray, ``i mod S`` for i < R*S (``mi.UInt32[R*S]``).

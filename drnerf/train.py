@@ -261,34 +261,34 @@ class Trainer:
         config: the run's :class:`TrainConfig`.
         data: :class:`TrainingData` (training and validation views, dataset path).
         run_dir: the run folder (exists).
-        state: :class:`drnerf.checkpoint.TrainState` to start from (a resume) and its
-            step; ``opt_state``: Adam's arrays (``drnerf.optim.adam_state_arrays``).
+        opt: the optimizer over ``model.field.params`` (default: a fresh Adam of ``config``).
+        step, state: the step and :class:`drnerf.checkpoint.TrainState` to start from (a
+            resume: :func:`build_trainer` restores both and Adam's moments).
     """
 
     def __init__(self, model, config: TrainConfig, data: "TrainingData", run_dir: Path,
-                 step: int = 0, state=None, opt_state: dict | None = None,
-                 progress: bool = True):
+                 opt=None, step: int = 0, state=None, progress: bool = True):
         from drnerf.checkpoint import TrainState
-        from drnerf.optim import load_adam_state, make_adam
+        from drnerf.optim import make_adam
 
         state = state or TrainState()
         self.model, self.config, self.data = model, config, data
         self.run_dir = Path(run_dir)
         self.step, self.elapsed = int(step), float(state.elapsed_s)
         self.batcher = RayBatcher(data.train)
-        self.opt = make_adam(model.field.params, config.learning_rate, config.betas, config.eps)
-        if opt_state:
-            load_adam_state(self.opt, opt_state)
+        self.opt = opt if opt is not None else make_adam(
+            model.field.params, config.learning_rate, config.betas, config.eps)
+        resumed = step > 0
         self.n_rays = int(state.n_rays or config.batch_rays)
         target = getattr(model.sampler, "target_samples", None)
         self.rays_per_step = None if target is None else RaysPerStep(
             target, state.samples_per_ray or model.sampler.samples_per_ray)
         self.progress = progress
-        self.last_ckpt_step = step if opt_state else None
+        self.last_ckpt_step = step if resumed else None
         self._stop = None
         self.history = [h for h in _read_metrics(self.run_dir / "metrics.jsonl")
                         if h.get("step", 0) <= self.step]
-        if opt_state:  # resumed: forget validations after the checkpoint
+        if resumed:  # forget validations after the checkpoint
             (self.run_dir / "metrics.jsonl").write_text(
                 "".join(json.dumps(h) + "\n" for h in self.history))
 
@@ -599,6 +599,7 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
     from drnerf.config import eval_background
     from drnerf.io import write_json
     from drnerf.model import model_from_checkpoint, new_model
+    from drnerf.optim import load_adam_state, make_adam
 
     run_dir = Path(run_dir)
     ckpt = None
@@ -632,7 +633,10 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
         "train": dataclasses.asdict(config), "field": dataclasses.asdict(model.field.config),
         "sampler": model.sampler.to_dict(), "data": str(Path(data).resolve()),
         "scene": model.bounds.to_dict(), "validation": td.val_note})
-    trainer = Trainer(model, config, td, run_dir, step, state, opt_state, progress)
+    opt = make_adam(model.field.params, config.learning_rate, config.betas, config.eps)
+    if opt_state:
+        load_adam_state(opt, opt_state)
+    trainer = Trainer(model, config, td, run_dir, opt, step, state, progress)
     for m in msgs:
         trainer.log(m)
     return trainer

@@ -246,3 +246,30 @@ def test_fast_resume_after_sigterm_and_sigkill_equals_an_uninterrupted_run(spher
         assert _distance(_weights(ref), _weights(run)) <= floor
     rec = json.loads((ref / "checkpoint.json").read_text())
     assert rec["train_state"]["samples_per_ray"] > 0 and rec["version"] == 2
+
+
+# ------------------------------------------------------------------ module layering
+
+def _drnerf_imports(path):
+    import ast
+
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("drnerf"):
+            names.add(node.module)
+        elif isinstance(node, ast.Import):
+            names.update(a.name for a in node.names if a.name.startswith("drnerf"))
+    return names
+
+
+def test_core_modules_import_no_workflow_and_loaders_no_rendering():
+    """camera, encoding, sampling, render (and bounds, rng) import only each other and errors;
+    the dataset loaders import no rendering code."""
+    root = Path(__file__).parent.parent / "drnerf"
+    core = {"camera", "encoding", "sampling", "render", "bounds", "rng"}
+    allowed = {f"drnerf.{m}" for m in core | {"errors"}}
+    for name in core:
+        assert _drnerf_imports(root / f"{name}.py") <= allowed, name
+    rendering = {"drnerf.render", "drnerf.sampling", "drnerf.samplers", "drnerf.model",
+                 "drnerf.occupancy", "drnerf.integrator", "drnerf.views"}
+    assert not _drnerf_imports(root / "loaders.py") & rendering

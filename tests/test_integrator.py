@@ -363,7 +363,7 @@ G_OCC = 8
 
 
 def tiny_hashgrid_run():
-    """A tiny hash-grid field and an occupancy estimator whose grid marks x > 0 empty."""
+    """A tiny hash-grid field and an occupancy sampler whose grid marks x > 0 empty."""
     import drjit as dr
     from drnerf.hashgrid import HashGridConfig, HashGridField
     from drnerf.occupancy import OccupancyConfig, OccupancySampler, pack_bits

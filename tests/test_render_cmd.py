@@ -54,7 +54,7 @@ def reference(model, c2w, K, bg):
 
 # ----------------------------------------------------------------------------- orbit
 
-def test_orbit_files_match_render_image(tmp_path):
+def test_orbit_files_match_render_camera(tmp_path):
     model = make_run(tmp_path / "run")
     out = tmp_path / "out"
     rc = main(["render", str(tmp_path / "run"), "--orbit", "3", "--radius", "3.5",

@@ -51,6 +51,7 @@ import numpy as np
 
 from drnerf.camera import (Intrinsics, gl_to_mitsuba, mitsuba_sensor_dict, orbit_poses,
                            spherical_pose)
+from drnerf.io import write_json
 from drnerf.errors import UserError
 from drnerf.framing import DEFAULT_FILL, parse_center, parse_radius, parse_up
 
@@ -446,13 +447,6 @@ def prepare_out_folder(out: Path, splits=SPLITS) -> None:
                         "(choose another --out)") from None
 
 
-def _write_json(path: Path, data: dict) -> None:
-    from drnerf.io import atomic_output
-
-    with atomic_output(path) as tmp:
-        tmp.write_text(json.dumps(data, indent=2) + "\n")
-
-
 #: Settings that datasets written by earlier drnerf versions lack, with the value they had.
 #: (those versions looked at the origin with +Z up).
 _LATER_SETTINGS = {"up": [0.0, 0.0, 1.0], "center": [0.0, 0.0, 0.0], "fill": DEFAULT_FILL,
@@ -475,7 +469,7 @@ def check_settings(out: Path, settings: dict) -> None:
                             f"({', '.join(diff) or 'unreadable settings'} differ): use another "
                             "--out or delete that folder")
     else:
-        _write_json(path, settings)
+        write_json(path, settings)
 
 
 def scene_box(scene, where: str = "scene") -> tuple[np.ndarray, np.ndarray]:
@@ -574,7 +568,7 @@ def write_transforms(out: Path, cfg: DatasetConfig, cameras: dict, framing, aabb
         else:
             data = transforms_dict([c for c, _ in cams], split, cfg.intrinsics, framing.near,
                                    framing.far, aabb)
-        _write_json(out / f"transforms_{split}.json", data)
+        write_json(out / f"transforms_{split}.json", data)
 
 
 def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
@@ -612,7 +606,7 @@ def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
     if missing == 0:
         lo, hi = scene_box(scene, cfg.scene)
         write_transforms(out, cfg, cameras, framing, (lo, hi))
-        _write_json(out / "dataset.json", dataset_metadata(cfg, scene, framing, cameras))
+        write_json(out / "dataset.json", dataset_metadata(cfg, scene, framing, cameras))
     return {"rendered": len(todo), "skipped": len(mine) - len(todo), "missing": missing,
             "complete": missing == 0, "framing": framing,
             "splits": {split: len(c) for split, c in cameras.items()},

@@ -6,9 +6,11 @@ configuration; ``R`` may change from call to call without recompiling.
 
 - :func:`near_far_from_aabb`: slab test, per-ray ``[near, far]`` inside a box.
 - :func:`near_far_planes`: constant near/far planes.
+- :func:`near_far`: the interval of a :class:`drnerf.bounds.SceneBounds` (planes and/or box).
 - :func:`stratified_samples`: one sample per equal bin (jittered, midpoint or left edge).
 - :func:`sample_pdf`: inverse-CDF (hierarchical) samples from coarse weights.
 - :func:`merge_sorted`: per-ray merge of two sorted sample lists (coarse + fine).
+- :class:`RaySamples`: what a sampler (:mod:`drnerf.samplers`) returns.
 
 Sorting strategy (:func:`merge_sorted`): both lists are already sorted per ray, so each
 element's place in the merged list is ``its index in its own list + the number of elements
@@ -19,10 +21,40 @@ atomics, and differentiable (scatter/gather) with respect to the sample values.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, field as dataclass_field
+
 import drjit as dr
 import mitsuba as mi
 
 from drnerf.errors import UserError
+
+
+@dataclass
+class RaySamples:
+    """Where to evaluate the field along R rays, S samples each (index r S + i).
+
+    - ``t``: ``mi.Float[R*S]`` sorted per ray; ``far``: ``mi.Float[R]`` (end of the last
+      interval); ``n_samples``: S.
+    - ``keep``: ``mi.Bool[R*S]``, the samples to evaluate (σ = 0 at the others), or None: all.
+    - ``values``: ``(sigma mi.Float[R*S], rgb mi.Color3f[R*S])`` when the sampler already
+      evaluated the field at the ``keep`` samples without gradients (they are used as they
+      are), else None.
+    - ``n_evaluated``: samples evaluated for ``values`` (None otherwise); ``n_marched`` and
+      ``buckets``: samples and padded batch sizes of a marching pass (diagnostics).
+    - ``extra``: more outputs for the caller (``rgb_coarse`` of hierarchical sampling).
+    """
+
+    t: object
+    far: object
+    n_samples: int
+    keep: object = None
+    values: tuple | None = None
+    n_evaluated: int | None = None
+    n_marched: int | None = None
+    buckets: tuple = ()
+    extra: dict = dataclass_field(default_factory=dict)
+
+
 
 def sample_index(n_rays: int, n_samples: int) -> mi.UInt32:
     """Index of each sample within its ray, ``i mod S`` for i < R*S (``mi.UInt32[R*S]``).
@@ -241,3 +273,19 @@ def merge_sorted(t_coarse: mi.Float, t_fine: mi.Float, n_coarse: int, n_fine: in
     dr.scatter(out, t_coarse, pos_c)
     dr.scatter(out, t_fine, pos_f)
     return out
+
+
+def near_far(o: mi.Point3f, d: mi.Vector3f, bounds) -> tuple:
+    """Per-ray sampling interval ``(near: mi.Float[R], far: mi.Float[R])`` for rays o
+    ``mi.Point3f[R]``, unit d ``mi.Vector3f[R]`` and :class:`drnerf.bounds.SceneBounds`:
+    the planes [near, far] intersected with the box's slab interval. Rays missing the box get
+    far = near (they render as background)."""
+    n = dr.width(o)
+    near = dr.full(mi.Float, bounds.near if bounds.near is not None else 0.0, n)
+    far = dr.full(mi.Float, bounds.far if bounds.far is not None else 1e30, n)
+    if bounds.aabb is not None:
+        t0, t1, hit = near_far_from_aabb(o, d, bounds.aabb[0], bounds.aabb[1])
+        near = dr.maximum(near, t0)
+        far = dr.select(hit, dr.minimum(far, t1), near)
+        far = dr.maximum(far, near)
+    return near, far

@@ -93,7 +93,7 @@ def scene_cameras(scene, size=None, where: str = "scene", strict: bool = False) 
 
 # --------------------------------------------------------------------------------- rendering
 
-def _image_size(args, meta):
+def _image_size(args, data):
     """--width or --height (the other side keeps the sensor's aspect), else the longer side
     of the run's dataset (dataset.json), else None (the film's own size)."""
     import json
@@ -108,7 +108,7 @@ def _image_size(args, meta):
         return ("width", int(args.width))
     if args.height is not None:
         return ("height", int(args.height))
-    data = args.data if args.data is not None else meta.get("data")
+    data = args.data if args.data is not None else data
     info = Path(data) / "dataset.json" if data else None
     if info is not None and info.is_file():
         try:
@@ -192,21 +192,21 @@ def run_render_command(args) -> int:
     """``drnerf render RUN --scene SCENE.xml --out DIR [--width W | --height H] [--bg ...]``:
     image size from --width or --height, else the run's dataset's resolution (longer side),
     else the sensor's film; background the run's unless --bg."""
-    from drnerf.checkpoint import bg_from_meta, load_checkpoint
-    from drnerf.integrator import parse_bg
+    from drnerf.checkpoint import read_record
+    from drnerf.config import parse_background
 
     for flag in ("split", "orbit", "video", "limit"):
         if getattr(args, flag, None) is not None:
             raise UserError(f"--scene renders the scene file's sensors: drop --{flag}")
     if args.chunk_samples < 1:
         raise UserError(f"--chunk-samples must be positive, got {args.chunk_samples}")
-    meta = load_checkpoint(args.run).meta
-    bg = bg_from_meta(meta) if args.bg is None else parse_bg(args.bg)
+    record = read_record(args.run)
+    bg = record.bg if args.bg is None else parse_background(args.bg, "--bg")
     props = {"chunk_samples": int(args.chunk_samples)}
     if args.n_samples is not None:
         props["n_samples"] = int(args.n_samples)
-    rendered = render_scene_sensors(args.run, args.scene, args.out, _image_size(args, meta), bg,
-                                    meta.get("colorspace", "srgb"), **props)
+    rendered = render_scene_sensors(args.run, args.scene, args.out, _image_size(args, record.data),
+                                    bg, record.colorspace, **props)
     print(f"done: {len(rendered)} sensor view(s) of '{args.scene}' rendered by '{args.run}' "
           f"into {args.out}")
     return 0

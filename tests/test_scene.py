@@ -312,9 +312,9 @@ def test_training_grids_cover_the_recorded_box(community, tmp_path):
     trainer = build_trainer(community, tmp_path / "run", TrainConfig(iters=1), progress=False)
     cfg = trainer.field.config
     np.testing.assert_allclose([cfg.aabb_min, cfg.aabb_max], box, rtol=1e-6)
-    grid = trainer.estimator.grid
+    grid = trainer.model.sampler.grid
     np.testing.assert_allclose([grid.aabb_min, grid.aabb_max], box, rtol=1e-6)
-    np.testing.assert_allclose(trainer.scene.aabb, box, rtol=1e-6)
+    np.testing.assert_allclose(trainer.model.bounds.aabb, box, rtol=1e-6)
 
 
 def test_nerfstudio_file_carries_its_box(tmp_path):
@@ -380,39 +380,42 @@ TINY = dict(name="classic", pos_freqs=2, dir_freqs=1, depth=2, width=16, skips=(
 
 
 def _tiny_run(run_dir, data, box):
-    from drnerf.checkpoint import save_checkpoint
+    """A tiny classic-field run over ``box`` saved as a checkpoint; returns its Model."""
+    import dataclasses
+
+    from drnerf.bounds import SceneBounds
+    from drnerf.checkpoint import RunRecord, save_checkpoint
     from drnerf.field import MLPField, MLPFieldConfig
-    from drnerf.render_image import HierarchicalEstimator
+    from drnerf.model import Model
+    from drnerf.samplers import HierarchicalSampler
 
     run_dir.mkdir(parents=True, exist_ok=True)
-    field, est = MLPField(MLPFieldConfig(**TINY)), HierarchicalEstimator(8, 8)
-    scene = {"near": None, "far": None, "aabb": box}
-    save_checkpoint(run_dir, 3, field, None, {"scene": scene, **scene, "bg": [1.0, 1.0, 1.0],
-                                              "colorspace": "srgb", "downscale": 1,
-                                              "data": str(data)}, est)
-    return field, est
+    field = MLPField(MLPFieldConfig(**TINY))
+    model = Model(field, HierarchicalSampler(8, 8), SceneBounds(aabb=box))
+    record = RunRecord(step=3, field=dataclasses.asdict(field.config),
+                       sampler=model.sampler.to_dict(), bounds=model.bounds, data=str(data))
+    save_checkpoint(run_dir, record, model.state_arrays())
+    return model
 
 
 def test_render_scene_equals_the_run_at_the_sensor(community, tmp_path, capsys):
     from drnerf.dataset import load_scene
-    from drnerf.render_image import SceneBounds, render_image
     from drnerf.scene_sensors import scene_cameras
 
     box = [[0.2, -0.05, 0.2], [0.8, 1.05, 0.8]]
-    field, est = _tiny_run(tmp_path / "run", community, box)
+    model = _tiny_run(tmp_path / "run", community, box)
     out = tmp_path / "out"
     assert main(["render", str(tmp_path / "run"), "--scene", str(COMMUNITY_XML), "--out",
                  str(out)]) == 0
     (_, c2w, K), = scene_cameras(load_scene(COMMUNITY_XML), 40)
     assert (K.width, K.height) == (40, 30)   # the dataset's resolution, like its scene split
-    ref = render_image(field, c2w, K, SceneBounds(aabb=box), bg=None, estimator=est)
+    ref = model.render_camera(c2w, K, bg=None)
     exr = read_exr(out / "r_0.exr")
     assert exr["A"].shape == (30, 40) and all(np.all(np.isfinite(v)) for v in exr.values())
     assert ref["opacity"].max() > 0.05 and ref["opacity"].min() < ref["opacity"].max() - 0.01
     np.testing.assert_allclose(exr["A"], ref["opacity"], atol=1e-5)
     seen = ref["opacity"] > 1e-2
-    np.testing.assert_allclose(exr["Z"][seen], ref["depth"][seen] / ref["opacity"][seen],
-                               rtol=1e-4)
+    np.testing.assert_allclose(exr["Z"][seen], ref["depth"][seen], rtol=1e-4)
     png = read_image(out / "r_0.png")
     white = ref["rgb"] + (1.0 - ref["opacity"][..., None])
     np.testing.assert_allclose(png, np.clip(white, 0, 1), atol=0.5 / 255 + 1e-4)

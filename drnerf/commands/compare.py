@@ -135,10 +135,9 @@ def _is_folder(args) -> bool:
 
 def _write_json(path, args, opts, results, means, unpaired, thresholds, failures) -> None:
     import dataclasses
-    import json
 
     from drnerf.compare import json_number
-    from drnerf.io import atomic_output
+    from drnerf.io import write_json
 
     doc = {"a": args.a, "b": args.b, "reference": "a", "options": dataclasses.asdict(opts),
            "pairs": [r.to_json() for r in results],
@@ -148,8 +147,7 @@ def _write_json(path, args, opts, results, means, unpaired, thresholds, failures
            "thresholds": {"fail_below_psnr": thresholds["psnr"],
                           "fail_above_flip": thresholds["flip"]},
            "failures": failures, "passed": not failures}
-    with atomic_output(path) as tmp:
-        tmp.write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
+    write_json(path, doc, allow_nan=False)
 
 
 def _warn_unpaired(warn, only_a, only_b, shown: int = 5) -> None:

@@ -1,0 +1,103 @@
+"""``drnerf export RUN``: a mesh, a point cloud and/or a Mitsuba scene of a trained run."""
+from __future__ import annotations
+
+HELP = ("Export geometry of a trained run: a coloured mesh (PLY), a point cloud (PLY) and a "
+        "Mitsuba scene of the mesh")
+
+
+def add_arguments(p) -> None:
+    p.add_argument("run", help="run folder written by 'drnerf train'")
+    p.add_argument("--mesh", default=None, help="write the mesh here (PLY with vertex colours)")
+    p.add_argument("--pointcloud", default=None,
+                   help="write a point cloud here (PLY): expected-depth points of the training "
+                        "views' pixels with opacity >= 0.9, with their rendered colours")
+    p.add_argument("--mitsuba", default=None,
+                   help="write a Mitsuba scene (XML) holding the --mesh, its vertex colours as "
+                        "a diffuse mesh_attribute texture")
+    p.add_argument("--resolution", type=int, default=256,
+                   help="grid samples along the longest side of the box (default 256, min 16)")
+    p.add_argument("--surface", default="tsdf", choices=["tsdf", "density", "carve"],
+                   help="tsdf (default): fuse the training views' rendered depths; density: "
+                        "the field's density at --level; carve: the density with the space in "
+                        "front of the rendered depths emptied and the hidden space filled")
+    p.add_argument("--level", default="auto",
+                   help="density level for --surface density/carve: auto (the median density "
+                        "at the training views' rendered surface points) or a number")
+    p.add_argument("--bbox", default="auto",
+                   help="box x0,y0,z0,x1,y1,z1 in world units (default auto: the run's scene "
+                        "box grown by 2%% of its longest side)")
+    p.add_argument("--keep-floaters", action="store_true",
+                   help="keep small disconnected pieces (default: drop components with fewer "
+                        "than --min-component of the faces)")
+    p.add_argument("--min-component", type=float, default=0.005,
+                   help="floater size limit, fraction of the mesh's faces (default 0.005)")
+    p.add_argument("--points", type=int, default=1_000_000,
+                   help="points in the --pointcloud (default 1000000; fewer if fewer pixels "
+                        "are opaque)")
+    p.add_argument("--views", type=int, default=50,
+                   help="render at most this many training views, spread evenly, at most 200 "
+                        "pixels wide (default 50; 0: all)")
+    p.add_argument("--data", default=None,
+                   help="the training dataset (default: the one the run was trained on)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _level(text: str):
+    from drnerf.errors import UserError
+
+    if str(text).strip().lower() == "auto":
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise UserError(f"--level must be auto or a number, got {text!r}") from None
+
+
+def run(args) -> int:
+    import os
+    from pathlib import Path
+
+    from drnerf import export as ex
+    from drnerf.errors import UserError
+    from drnerf.model import load_model
+
+    if not (args.mesh or args.pointcloud):
+        raise UserError("nothing to export: give --mesh OUT.ply and/or --pointcloud OUT.ply")
+    if args.mitsuba and not args.mesh:
+        raise UserError("--mitsuba needs --mesh OUT.ply (the scene references the mesh file)")
+    for path in (args.mesh, args.pointcloud, args.mitsuba):
+        if path:
+            ex.check_writable(path)
+    level = _level(args.level)
+    settings = ex.MeshSettings(
+        resolution=args.resolution, level=level, surface=args.surface,
+        bbox=None if str(args.bbox).strip().lower() == "auto" else ex.parse_bbox(args.bbox, None),
+        min_component=0.0 if args.keep_floaters else args.min_component)
+    model = load_model(args.run)
+    box = ex.auto_box(model.aabb) if settings.bbox is None else settings.bbox
+    ex.grid_spec(box, settings.resolution)
+    cameras = ex.training_cameras(model, args.data, args.views or None)
+    progress = not args.quiet
+    if args.mesh:
+        res = ex.export_mesh(model, cameras, settings, progress)
+        srgb, linear = ex.display_and_linear(res["rgb"], model.colorspace)
+        ex.write_ply(args.mesh, res["verts"], srgb, res["faces"],
+                     linear if args.mitsuba else None)
+        t = res["timings"]
+        print(f"wrote {args.mesh}: {len(res['verts'])} vertices, {len(res['faces'])} faces "
+              f"({settings.surface}, grid {'x'.join(map(str, res['grid']))}"
+              + (f", level {res['level']:.4g}" if settings.surface != "tsdf" else "")
+              + f", {res['removed_components']} floaters removed, {t['total_s']:.1f} s)")
+        if args.mitsuba:
+            rel = os.path.relpath(Path(args.mesh).resolve(), Path(args.mitsuba).resolve().parent)
+            from drnerf.io import atomic_output
+            with atomic_output(args.mitsuba) as tmp:
+                Path(tmp).write_text(ex.mitsuba_scene_xml(rel))
+            print(f"wrote {args.mitsuba} (Mitsuba scene of {rel})")
+    if args.pointcloud:
+        pc = ex.export_pointcloud(model, cameras, args.points, progress)
+        ex.write_ply(args.pointcloud, pc["points"],
+                     ex.display_and_linear(pc["rgb"], model.colorspace)[0])
+        print(f"wrote {args.pointcloud}: {len(pc['points'])} points (of {pc['total']} opaque "
+              "training pixels)")
+    return 0

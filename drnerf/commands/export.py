@@ -61,10 +61,10 @@ def run(args) -> int:
     from drnerf.errors import UserError
     from drnerf.model import load_model
 
-    if not (args.mesh or args.pointcloud):
-        raise UserError("nothing to export: give --mesh OUT.ply and/or --pointcloud OUT.ply")
     if args.mitsuba and not args.mesh:
         raise UserError("--mitsuba needs --mesh OUT.ply (the scene references the mesh file)")
+    if not (args.mesh or args.pointcloud):
+        raise UserError("nothing to export: give --mesh OUT.ply and/or --pointcloud OUT.ply")
     for path in (args.mesh, args.pointcloud, args.mitsuba):
         if path:
             ex.check_writable(path)

@@ -202,7 +202,8 @@ def occupied_mask_fn(cells: np.ndarray | None, aabb: np.ndarray, margin_cells: i
     """A ``keep`` callable for :func:`density_grid` from occupied cell centres (M, 3), or None.
 
     The cell size is the smallest gap between distinct centre x coordinates (None when fewer
-    than two distinct x occur: no masking); a point is kept when its cell or a neighbour within ``margin_cells`` is occupied.
+    than two distinct x occur: no masking); a point is kept when its cell or a neighbour
+    within ``margin_cells`` is occupied.
     """
     if cells is None or len(cells) == 0:
         return None
@@ -241,12 +242,14 @@ def value_range_text(values: np.ndarray) -> str:
     return f"{float(v.min()):.4g} .. {float(v.max()):.4g} (median {float(np.median(v)):.4g})"
 
 
-def mesh_from_grid(values: np.ndarray, level: float, spec: GridSpec, what: str = "density"):
+def mesh_from_grid(values: np.ndarray, level: float, spec: GridSpec, what: str = "density",
+                   fix: str = "choose --level inside that range"):
     """Marching cubes of ``values`` (``spec.shape``, larger = inside) at ``level``.
 
     Returns ``(verts float64 (V, 3) world, faces int64 (F, 3))``; faces are wound so that
     their normals (v1 - v0) x (v2 - v0) point outward (towards smaller values).
-    UserError when the level gives no surface, naming the range of ``values`` (``what``).
+    UserError when the level gives no surface, naming the range of ``values`` (``what``) and
+    the ``fix``.
     """
     from skimage.measure import marching_cubes
 
@@ -254,7 +257,7 @@ def mesh_from_grid(values: np.ndarray, level: float, spec: GridSpec, what: str =
     lo, hi = float(v.min()), float(v.max())
     if not (lo < level < hi):
         raise UserError(f"level {level:.4g} gives an empty mesh: the {what} on the grid spans "
-                        f"{value_range_text(values)}; choose --level inside that range")
+                        f"{value_range_text(values)}; {fix}")
     verts, faces, _, _ = marching_cubes(v.astype(np.float32), level=float(level),
                                         spacing=(spec.spacing,) * 3,
                                         gradient_direction="ascent", allow_degenerate=False)
@@ -671,18 +674,19 @@ def export_mesh(model, cameras, settings: MeshSettings = MeshSettings(),
         f, _ = fuse_tsdf(spec, views, settings.tau_voxels * spec.spacing, progress)
         timings["fuse_s"] = time.perf_counter() - t
         values, level, what = f, 0.0, "fused signed distance"
+        fix = "no training view sees a surface in the box (check --bbox, or train longer)"
     else:
         t = time.perf_counter()
         keep = occupied_mask_fn(model.occupied_cells(), model.aabb)
         values = density_grid(model.density, spec, progress=progress, keep=keep)
         timings["density_s"] = time.perf_counter() - t
         level = auto_level(model.density, views) if settings.level is None else settings.level
-        what = "density"
+        what, fix = "density", "choose --level inside that range"
         if settings.surface == "carve":
             f, _ = fuse_tsdf(spec, views, settings.tau_voxels * spec.spacing, progress)
             values = carve_density(values, f)
     t = time.perf_counter()
-    verts, faces = mesh_from_grid(values, level, spec, what)
+    verts, faces = mesh_from_grid(values, level, spec, what, fix)
     verts, faces, removed = remove_small_components(verts, faces, settings.min_component)
     timings["marching_cubes_s"] = time.perf_counter() - t
     t = time.perf_counter()

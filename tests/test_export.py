@@ -60,7 +60,8 @@ def sphere_cameras(n=14, size=40):
     k = np.arange(n) + 0.5
     z = 1 - 2 * k / n
     phi = np.pi * (1 + 5 ** 0.5) * k
-    eyes = 3.0 * np.stack([np.sqrt(1 - z * z) * np.cos(phi), np.sqrt(1 - z * z) * np.sin(phi), z], 1)
+    rho = np.sqrt(1 - z * z)
+    eyes = 3.0 * np.stack([rho * np.cos(phi), rho * np.sin(phi), z], 1)
     return [(look_at(e, up=(0, 0, 1) if abs(e[2]) < 2.9 else (0, 1, 0)), K) for e in eyes]
 
 
@@ -109,15 +110,13 @@ def test_density_grid_chunks_and_mask():
 
 
 def test_occupied_mask_from_cell_centres():
-    aabb = np.array([[0, 0, 0], [1, 1, 1.0]])
-    G = 4
+    aabb = np.array([[0, 0, 0], [1, 1, 1.0]])   # a 4^3 grid of cells 0.25 wide
     cells = np.array([[0.125, 0.125, 0.125], [0.375, 0.125, 0.125]])   # cells (0,0,0), (1,0,0)
     keep = ex.occupied_mask_fn(cells, aabb, margin_cells=0)
     p = np.array([[0.1, 0.1, 0.1], [0.3, 0.2, 0.2], [0.6, 0.1, 0.1], [0.9, 0.9, 0.9]])
     assert keep(p).tolist() == [True, True, False, False]
     keep1 = ex.occupied_mask_fn(cells, aabb, margin_cells=1)
     assert keep1(p).tolist() == [True, True, True, False]
-    assert G == 4
 
 
 # ----------------------------------------------------------------------------- marching cubes
@@ -408,6 +407,9 @@ def test_cli_density_surface_at_a_given_level(tmp_path, capsys):
                                                  "spans"),
     (["--level", "5"], "--level applies to --surface density or carve"),
     (["--views", "-1"], "--views must be positive"),
+    (["--bbox", "5,5,5,6,6,6"], "no training view sees a surface in the box"),
+    (["--pointcloud", "p.ply", "--points", "0"], "--points must be positive"),
+    (["--data", "/nonexistent_data"], "is not there: give it with --data"),
     (["--level", "abc"], "auto or a number"),
     (["--mitsuba", "x.xml", "--mesh", "/nonexistent_dir/m.ply"], "does not exist"),
 ])

@@ -54,9 +54,6 @@ def _level(text: str):
 
 
 def run(args) -> int:
-    import os
-    from pathlib import Path
-
     from drnerf import export as ex
     from drnerf.errors import UserError
     from drnerf.model import load_model
@@ -69,6 +66,8 @@ def run(args) -> int:
         if path:
             ex.check_writable(path)
     level = _level(args.level)
+    if args.pointcloud and args.points < 1:
+        raise UserError(f"--points must be positive, got {args.points}")
     settings = ex.MeshSettings(
         resolution=args.resolution, level=level, surface=args.surface,
         bbox=None if str(args.bbox).strip().lower() == "auto" else ex.parse_bbox(args.bbox, None),
@@ -76,24 +75,11 @@ def run(args) -> int:
     model = load_model(args.run)
     box = ex.auto_box(model.aabb) if settings.bbox is None else settings.bbox
     ex.grid_spec(box, settings.resolution)
-    cameras = ex.training_cameras(model, args.data, args.views or None)
+    needs_views = args.pointcloud or settings.surface != "density" or settings.level is None
+    cameras = ex.training_cameras(model, args.data, args.views or None) if needs_views else []
     progress = not args.quiet
     if args.mesh:
-        res = ex.export_mesh(model, cameras, settings, progress)
-        srgb, linear = ex.display_and_linear(res["rgb"], model.colorspace)
-        ex.write_ply(args.mesh, res["verts"], srgb, res["faces"],
-                     linear if args.mitsuba else None)
-        t = res["timings"]
-        print(f"wrote {args.mesh}: {len(res['verts'])} vertices, {len(res['faces'])} faces "
-              f"({settings.surface}, grid {'x'.join(map(str, res['grid']))}"
-              + (f", level {res['level']:.4g}" if settings.surface != "tsdf" else "")
-              + f", {res['removed_components']} floaters removed, {t['total_s']:.1f} s)")
-        if args.mitsuba:
-            rel = os.path.relpath(Path(args.mesh).resolve(), Path(args.mitsuba).resolve().parent)
-            from drnerf.io import atomic_output
-            with atomic_output(args.mitsuba) as tmp:
-                Path(tmp).write_text(ex.mitsuba_scene_xml(rel))
-            print(f"wrote {args.mitsuba} (Mitsuba scene of {rel})")
+        _write_mesh(args, model, cameras, settings, progress)
     if args.pointcloud:
         pc = ex.export_pointcloud(model, cameras, args.points, progress)
         ex.write_ply(args.pointcloud, pc["points"],
@@ -101,3 +87,27 @@ def run(args) -> int:
         print(f"wrote {args.pointcloud}: {len(pc['points'])} points (of {pc['total']} opaque "
               "training pixels)")
     return 0
+
+
+def _write_mesh(args, model, cameras, settings, progress: bool) -> None:
+    """--mesh (and --mitsuba): build, write and report the mesh."""
+    import os
+    from pathlib import Path
+
+    from drnerf import export as ex
+    from drnerf.io import atomic_output
+
+    res = ex.export_mesh(model, cameras, settings, progress)
+    srgb, linear = ex.display_and_linear(res["rgb"], model.colorspace)
+    ex.write_ply(args.mesh, res["verts"], srgb, res["faces"],
+                 linear if args.mitsuba else None)
+    t = res["timings"]
+    print(f"wrote {args.mesh}: {len(res['verts'])} vertices, {len(res['faces'])} faces "
+          f"({settings.surface}, grid {'x'.join(map(str, res['grid']))}"
+          + (f", level {res['level']:.4g}" if settings.surface != "tsdf" else "")
+          + f", {res['removed_components']} floaters removed, {t['total_s']:.1f} s)")
+    if args.mitsuba:
+        rel = os.path.relpath(Path(args.mesh).resolve(), Path(args.mitsuba).resolve().parent)
+        with atomic_output(args.mitsuba) as tmp:
+            Path(tmp).write_text(ex.mitsuba_scene_xml(rel))
+        print(f"wrote {args.mitsuba} (Mitsuba scene of {rel})")

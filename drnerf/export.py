@@ -6,8 +6,9 @@ The library behind ``drnerf export``. Everything here takes a *model* (an object
 
 Mesh (``--mesh``), in world coordinates (the dataset's frame):
 
-1. **Grid.** The box (``--bbox``; default the model's scene box) is sampled on a grid of cubic
-   voxels with ``resolution`` samples along its longest side (:func:`grid_spec`).
+1. **Grid.** The box (``--bbox``; default the model's scene box grown by 2 %, :func:`auto_box`)
+   is sampled on a grid of cubic voxels with ``resolution`` samples along its longest side
+   (:func:`grid_spec`).
 2. **Surface field** ``f`` on the grid, one of (``--surface``):
 
    - ``tsdf`` (default): truncated signed distances to the surfaces seen in the training
@@ -16,7 +17,8 @@ Mesh (``--mesh``), in world coordinates (the dataset's frame):
      distance r from the camera along the ray of pixel p gets s = min(1, (z_p - r) / tau)
      when the pixel is opaque (a_p >= 0.5) and s = 1 when it is background; views with
      s <= -1 (the voxel hides behind the surface) do not vote. f = -mean(s), so f > 0 inside;
-     voxels no view votes on count as inside (f = 1). The surface is f = 0.
+     voxels no view votes on count as inside (f = 1) when some view has them in its image
+     (hidden in all) and as empty (f = -1) when none does. The surface is f = 0.
    - ``density``: the field's density sigma itself, at ``--level`` (see :func:`auto_level`).
    - ``carve``: sigma, emptied (0) where the fused views say "free" (mean s > 0.5) and filled
      (+inf) where no view sees the voxel in front of a surface; surface at ``--level``.
@@ -35,9 +37,10 @@ Point cloud (``--pointcloud``): the expected-depth points of the training views'
 opacity >= 0.9, coloured with the rendered colour C / a (:func:`depth_points`).
 
 Files: PLY written with ``plyfile`` (binary little endian; vertex ``x y z`` float,
-``red green blue`` uchar; faces ``vertex_indices`` int lists), which Blender, MeshLab and
-Mitsuba read; a Mitsuba XML scene with the mesh and its vertex colours as a diffuse
-``mesh_attribute`` texture (:func:`mitsuba_scene_xml`). All writes are atomic.
+``red green blue`` uchar sRGB-encoded, optionally ``linear_r linear_g linear_b`` float; faces
+``vertex_indices`` int lists), which Blender, MeshLab and Mitsuba read; a Mitsuba XML scene
+with the mesh and its linear vertex colours as a diffuse ``mesh_attribute`` texture
+(:func:`mitsuba_scene_xml`). All writes are atomic.
 """
 from __future__ import annotations
 
@@ -253,12 +256,15 @@ def mesh_from_grid(values: np.ndarray, level: float, spec: GridSpec, what: str =
     """
     from skimage.measure import marching_cubes
 
-    v = np.where(np.isfinite(values), values, np.float32(np.finfo(np.float32).max))
+    v = np.asarray(values, np.float32)
+    if not np.all(np.isfinite(v)):   # carve's +inf (filled space): the largest float32
+        v = np.where(np.isfinite(v), v, np.float32(np.finfo(np.float32).max))
+    v = np.ascontiguousarray(v)
     lo, hi = float(v.min()), float(v.max())
     if not (lo < level < hi):
         raise UserError(f"level {level:.4g} gives an empty mesh: the {what} on the grid spans "
                         f"{value_range_text(values)}; {fix}")
-    verts, faces, _, _ = marching_cubes(v.astype(np.float32), level=float(level),
+    verts, faces, _, _ = marching_cubes(v, level=float(level),
                                         spacing=(spec.spacing,) * 3,
                                         gradient_direction="ascent", allow_degenerate=False)
     verts = verts.astype(np.float64) + spec.lo

@@ -402,6 +402,7 @@ def test_cli_density_surface_at_a_given_level(tmp_path, capsys):
 @pytest.mark.parametrize("extra, message", [
     (["--resolution", "8"], "at least 16"),
     (["--bbox", "0,0,0,0,1,1"], "box is empty"),
+    (["--bbox=-1,-1,-1,-2,1,1"], "box is empty"),
     (["--bbox", "0,0,0,inf,1,1"], "not finite"),
     (["--surface", "density", "--level", "1e9"], "gives an empty mesh: the density on the grid "
                                                  "spans"),

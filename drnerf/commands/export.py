@@ -7,11 +7,11 @@ HELP = ("Export geometry of a trained run: a coloured mesh (PLY), a point cloud 
 
 def add_arguments(p) -> None:
     p.add_argument("run", help="run folder written by 'drnerf train'")
-    p.add_argument("--mesh", default=None, help="write the mesh here (PLY with vertex colours)")
-    p.add_argument("--pointcloud", default=None,
+    p.add_argument("--mesh", default=None, metavar="OUT.ply", help="write the mesh here (PLY with vertex colours)")
+    p.add_argument("--pointcloud", default=None, metavar="OUT.ply",
                    help="write a point cloud here (PLY): expected-depth points of the training "
                         "views' pixels with opacity >= 0.9, with their rendered colours")
-    p.add_argument("--mitsuba", default=None,
+    p.add_argument("--mitsuba", default=None, metavar="OUT.xml",
                    help="write a Mitsuba scene (XML) holding the --mesh, its vertex colours as "
                         "a diffuse mesh_attribute texture")
     p.add_argument("--resolution", type=int, default=256,
@@ -20,12 +20,12 @@ def add_arguments(p) -> None:
                    help="tsdf (default): fuse the training views' rendered depths; density: "
                         "the field's density at --level; carve: the density with the space in "
                         "front of the rendered depths emptied and the hidden space filled")
-    p.add_argument("--level", default="auto",
+    p.add_argument("--level", default="auto", metavar="auto|SIGMA",
                    help="density level for --surface density/carve: auto (the median density "
                         "at the training views' rendered surface points) or a number")
-    p.add_argument("--bbox", default="auto",
-                   help="box x0,y0,z0,x1,y1,z1 in world units (default auto: the run's scene "
-                        "box grown by 2%% of its longest side)")
+    p.add_argument("--bbox", default="auto", metavar="auto|x0,y0,z0,x1,y1,z1",
+                   help="box in world units (default auto: the run's scene box grown by 2%% of "
+                        "its longest side); write --bbox=-1,... when it starts with a minus")
     p.add_argument("--keep-floaters", action="store_true",
                    help="keep small disconnected pieces (default: drop components with fewer "
                         "than --min-component of the faces)")

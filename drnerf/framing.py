@@ -55,6 +55,26 @@ class Framing:
         return {"up": list(self.up), "center": list(self.center), "radius": self.radius,
                 "near": self.near, "far": self.far, "sphere_radius": self.sphere_radius}
 
+    @classmethod
+    def from_dict(cls, d, where: str) -> "Framing":
+        """Inverse of :meth:`to_dict` (extra keys ignored); UserError naming ``where`` unless
+        up is a non-zero 3-vector (normalised here), center 3 finite numbers and radius,
+        near, far, sphere_radius finite with radius > 0."""
+        try:
+            up = np.asarray(d["up"], dtype=np.float64).reshape(3)
+            center = np.asarray(d["center"], dtype=np.float64).reshape(3)
+            scalars = [float(d[k]) for k in ("radius", "near", "far", "sphere_radius")]
+        except (KeyError, TypeError, ValueError):
+            raise UserError(f"{where}: 'framing' needs up and center (3 numbers each), radius, "
+                            "near, far and sphere_radius") from None
+        norm = float(np.linalg.norm(up))
+        if not (np.all(np.isfinite(np.concatenate([up, center, scalars]))) and norm > 0
+                and scalars[0] > 0):
+            raise UserError(f"{where}: 'framing' needs a non-zero up, finite numbers and a "
+                            f"positive radius, got {d!r}")
+        return cls(tuple(float(v) for v in up / norm), tuple(float(v) for v in center),
+                   *scalars)
+
 
 # ------------------------------------------------------------------------------ parsing flags
 

@@ -281,18 +281,39 @@ def _blender_entries(root: Path, meta: dict, where: str, ext: str) -> list:
     return entries
 
 
-def _drnerf_aabb(root: Path):
-    """The scene box from drnerf's optional ``dataset.json`` (None if absent or not drnerf's)."""
+def _drnerf_meta(root: Path) -> dict | None:
+    """drnerf's optional ``dataset.json`` (None if absent, unreadable or not drnerf's)."""
     path = root / "dataset.json"
     if not path.is_file():
         return None
     try:
         meta = json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError):
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
         return None
     if not (isinstance(meta, dict) and str(meta.get("format", "")).startswith("drnerf-dataset")):
         return None
-    return _bounds_from_meta({"aabb": meta.get("aabb")}, str(path))[2]
+    return meta
+
+
+def _drnerf_aabb(root: Path):
+    """The scene box from drnerf's optional ``dataset.json`` (None if absent or not drnerf's)."""
+    meta = _drnerf_meta(root)
+    if meta is None:
+        return None
+    return _bounds_from_meta({"aabb": meta.get("aabb")}, str(root / "dataset.json"))[2]
+
+
+def recorded_framing(path):
+    """The :class:`drnerf.framing.Framing` (up axis, centre, camera distance) that
+    ``drnerf dataset`` recorded in ``path/dataset.json``; None for datasets without one
+    (published data, nerfstudio, drnerf datasets older than the framing record)."""
+    from drnerf.framing import Framing
+
+    root = Path(path)
+    meta = _drnerf_meta(root)
+    if meta is None or meta.get("framing") is None:
+        return None
+    return Framing.from_dict(meta["framing"], str(root / "dataset.json"))
 
 
 def _load_blender(root: Path, split: str, downscale: int, colorspace: str) -> Dataset:

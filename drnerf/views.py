@@ -25,6 +25,7 @@ All writes are atomic (temporary file in the same folder, then rename).
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from pathlib import Path
 
@@ -86,34 +87,50 @@ def split_views(dataset, width: int | None = None, height: int | None = None) ->
             for i in range(len(dataset))]
 
 
-def orbit_views(n: int, elevation_deg: float, radius: float, K, target=(0.0, 0.0, 0.0)) -> list:
-    """``n`` cameras circling ``target`` at a fixed elevation (world +Z up), named ``orbit_<k:03d>``."""
+def orbit_views(n: int, elevation_deg: float, radius: float, K, target=(0.0, 0.0, 0.0),
+                up=(0.0, 0.0, 1.0)) -> list:
+    """``n`` cameras circling ``target`` at a fixed elevation above the plane normal to ``up``
+    (default world +Z), image up towards ``up``, named ``orbit_<k:03d>``
+    (:func:`drnerf.camera.orbit_poses`)."""
     from drnerf.camera import orbit_poses
 
     if int(n) < 1:
         raise UserError(f"--orbit needs a positive number of frames, got {n}")
-    if not radius > 0:
-        raise UserError(f"--radius must be positive, got {radius}")
+    if not (math.isfinite(radius) and radius > 0):
+        raise UserError(f"--radius must be a positive distance, got {radius}")
     if not -90.0 < elevation_deg < 90.0:
         raise UserError(f"--elevation must be in (-90, 90) degrees, got {elevation_deg}")
-    poses = orbit_poses(int(n), float(elevation_deg), float(radius), target)
+    poses = orbit_poses(int(n), float(elevation_deg), float(radius), target, up)
     return [View(f"orbit_{k:03d}", poses[k], K) for k in range(int(n))]
 
 
 def orbit_defaults(dataset=None, bounds=None) -> dict:
-    """Radius, target and intrinsics for an orbit: from a dataset's cameras when given
-    (mean distance of the camera centres from the box centre, first camera's intrinsics),
-    else 4 units and a 200x200 camera with Blender's default field of view."""
-    from drnerf.camera import Intrinsics
+    """Radius, target, up axis and intrinsics of an orbit: ``{'radius', 'target', 'up', 'K'}``.
 
+    * a dataset whose ``dataset.json`` records its framing (``drnerf dataset``): that up axis,
+      centre and camera distance, so an orbit at the dataset's test elevation and view count
+      repeats its test cameras;
+    * else up +Z, target the centre of ``bounds.aabb`` (else the origin), radius the mean
+      distance of the dataset's camera centres from the target (else 4 units).
+
+    K: the dataset's first camera, else 200x200 with Blender's default field of view.
+    """
+    from drnerf.camera import Intrinsics
+    from drnerf.loaders import recorded_framing
+
+    K = (dataset.intrinsics[0] if dataset is not None and len(dataset)
+         else Intrinsics.from_camera_angle_x(DEFAULT_ANGLE_X, *DEFAULT_SIZE))
+    framing = recorded_framing(dataset.path) if dataset is not None else None
+    if framing is not None:
+        return {"radius": framing.radius, "target": np.asarray(framing.center),
+                "up": np.asarray(framing.up), "K": K}
     target = np.zeros(3)
     if bounds is not None and bounds.aabb is not None:
         target = 0.5 * (np.asarray(bounds.aabb[0]) + np.asarray(bounds.aabb[1]))
+    radius = 4.0
     if dataset is not None and len(dataset):
         radius = float(np.mean(np.linalg.norm(dataset.c2w[:, :3, 3] - target, axis=-1)))
-        return {"radius": radius, "target": target, "K": dataset.intrinsics[0]}
-    return {"radius": 4.0, "target": target,
-            "K": Intrinsics.from_camera_angle_x(DEFAULT_ANGLE_X, *DEFAULT_SIZE)}
+    return {"radius": radius, "target": target, "up": np.array([0.0, 0.0, 1.0]), "K": K}
 
 
 # ------------------------------------------------------------------------------------- rendering

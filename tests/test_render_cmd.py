@@ -285,3 +285,37 @@ def test_no_background_writes_straight_alpha_rgba(tmp_path):
     assert seen.sum() >= 4
     straight = ref["rgb"] / np.maximum(a, 1e-4)[..., None]
     np.testing.assert_allclose(png[..., :3][seen], np.clip(straight, 0, 1)[seen], atol=0.5 / 255 + 1e-4)
+
+
+def test_orbit_without_recorded_framing_keeps_the_z_up_defaults(tmp_path):
+    """A dataset with no dataset.json: up +Z, target the box centre, radius the mean camera
+    distance (3, make_dataset's circle); passing that up changes no bit of the poses."""
+    from drnerf.bounds import SceneBounds
+    from drnerf.loaders import load_dataset
+
+    poses, K = make_dataset(tmp_path / "data", n=3)
+    d = views.orbit_defaults(load_dataset(tmp_path / "data", "test"), SceneBounds(aabb=BOX))
+    np.testing.assert_array_equal(d["up"], [0.0, 0.0, 1.0])
+    np.testing.assert_array_equal(d["target"], [0.0, 0.0, 0.0])
+    assert d["radius"] == pytest.approx(3.0, rel=1e-12) and d["K"] == K
+    with_up = views.orbit_views(5, 30.0, d["radius"], K, d["target"], d["up"])
+    without = views.orbit_views(5, 30.0, d["radius"], K, d["target"])
+    for a, b in zip(with_up, without):
+        assert np.array_equal(a.c2w, b.c2w)
+    np.testing.assert_array_equal(without[0].c2w, orbit_poses(5, 30.0, d["radius"])[0])
+    no_data = views.orbit_defaults(None, None)
+    assert no_data["radius"] == 4.0 and no_data["K"].width == 200
+    np.testing.assert_array_equal(no_data["up"], [0.0, 0.0, 1.0])
+
+
+def test_corrupt_recorded_framing_is_one_line(tmp_path):
+    from drnerf.errors import UserError
+    from drnerf.loaders import load_dataset
+
+    make_dataset(tmp_path / "data", n=2)
+    (tmp_path / "data" / "dataset.json").write_text(json.dumps(
+        {"format": "drnerf-dataset/1", "framing": {"up": [0, 0, 0], "center": [0, 0, 0],
+                                                    "radius": 2, "near": 1, "far": 3,
+                                                    "sphere_radius": 1}}))
+    with pytest.raises(UserError, match="non-zero up"):
+        views.orbit_defaults(load_dataset(tmp_path / "data", "test"))

@@ -431,6 +431,41 @@ def test_render_scene_equals_the_run_at_the_sensor(community, tmp_path, capsys):
     assert pairs["r_0.png"]["values"]["psnr"] == pytest.approx(10 * math.log10(1 / mse), rel=1e-4)
 
 
+def test_orbit_of_a_y_up_dataset_circles_its_recorded_up_axis(community, tmp_path):
+    """Orbit defaults come from dataset.json's framing: at the dataset's test elevation and
+    count they repeat its test cameras; every frame has image up towards +Y, no roll, and
+    sits at the recorded distance from the recorded centre, 30 degrees above the XZ plane."""
+    from drnerf.loaders import load_dataset
+    from drnerf.views import orbit_defaults, orbit_views
+
+    f = json.loads((community / "dataset.json").read_text())["framing"]
+    ds = load_dataset(community, "test")
+    d = orbit_defaults(ds, None)
+    np.testing.assert_array_equal(d["up"], [0.0, 1.0, 0.0])
+    np.testing.assert_array_equal(d["target"], f["center"])
+    assert d["radius"] == f["radius"]
+    vs = orbit_views(6, 30.0, d["radius"], d["K"], d["target"], d["up"])
+    np.testing.assert_allclose(np.stack([v.c2w for v in vs]), ds.c2w, atol=1e-12)
+    for v in orbit_views(7, 45.0, 2.0, d["K"], d["target"], d["up"]):
+        rel = v.c2w[:3, 3] - np.asarray(f["center"])
+        assert np.linalg.norm(rel) == pytest.approx(2.0, rel=1e-12)
+        assert rel[1] == pytest.approx(2.0 * math.sin(math.radians(45.0)), rel=1e-12)
+        assert v.c2w[1, 1] == pytest.approx(math.cos(math.radians(45.0)), rel=1e-12)  # image up
+        assert abs(v.c2w[1, 0]) < 1e-12                    # image x horizontal: no roll
+    # drnerf render --orbit renders exactly those cameras (not the +Z orbit about the box)
+    from drnerf.views import resize_intrinsics
+
+    model = _tiny_run(tmp_path / "run", community, [[0.2, -0.05, 0.2], [0.8, 1.05, 0.8]])
+    assert main(["render", str(tmp_path / "run"), "--orbit", "3", "--elevation", "10",
+                 "--width", "8", "--out", str(tmp_path / "o")]) == 0
+    K8 = resize_intrinsics(d["K"], 8)
+    for v in orbit_views(3, 10.0, f["radius"], K8, f["center"], (0.0, 1.0, 0.0)):
+        exr = read_exr(tmp_path / "o" / f"{v.name}.exr")
+        ref = model.render_camera(v.c2w, K8, bg=None)
+        np.testing.assert_allclose(exr["A"], ref["opacity"], atol=1e-5)
+        np.testing.assert_allclose(exr["Z"], ref["depth"], atol=1e-4)
+
+
 def test_render_scene_refuses_sensors_it_cannot_render(tmp_path, capsys, community):
     _tiny_run(tmp_path / "run", community, [[0, 0, 0], [1, 1, 1]])
     xml = tmp_path / "ortho.xml"

@@ -172,7 +172,7 @@ def _orbit(args, run_dir, out, timings):
     model = load_model(run_dir)
     ds = load_dataset(model.record.data, "test")
     d = orbit_defaults(ds, model.bounds)
-    views = orbit_views(args.frames, 30.0, d["radius"], d["K"], d["target"])
+    views = orbit_views(args.frames, 30.0, d["radius"], d["K"], d["target"], d["up"])
     video = out / "orbit.mp4"
     print(f"[4/4] orbit: {args.frames} frames -> {out / 'orbit'}, {video}")
     t = time.perf_counter()

@@ -24,10 +24,13 @@ def add_arguments(parser) -> None:
     parser.add_argument("--orbit", type=int, default=None, metavar="N",
                         help="render N frames on a circle around the scene instead")
     parser.add_argument("--elevation", type=float, default=30.0, metavar="DEG",
-                        help="orbit elevation above the horizon in degrees (default 30)")
+                        help="orbit elevation in degrees above the plane normal to the "
+                             "dataset's up axis (the one drnerf dataset recorded, else +Z; "
+                             "default 30)")
     parser.add_argument("--radius", type=float, default=None, metavar="R",
-                        help="orbit radius (default: mean camera distance of the dataset, "
-                             "else 4)")
+                        help="orbit radius about the dataset's centre (default: the camera "
+                             "distance drnerf dataset recorded, else the mean camera distance "
+                             "of the dataset, else 4)")
     parser.add_argument("--width", type=int, default=None, metavar="W",
                         help="image width (default: the dataset's; height keeps the aspect)")
     parser.add_argument("--height", type=int, default=None, metavar="H",
@@ -121,4 +124,4 @@ def _views(args, model) -> list:
     d = orbit_defaults(ds, model.bounds)
     radius = args.radius if args.radius is not None else d["radius"]
     K = resize_intrinsics(d["K"], args.width, args.height)
-    return orbit_views(args.orbit, args.elevation, radius, K, d["target"])
+    return orbit_views(args.orbit, args.elevation, radius, K, d["target"], d["up"])

@@ -108,16 +108,22 @@ def _bg(value) -> tuple:
     return tuple(float(v) for v in value)
 
 
-def _record_v2(d: dict) -> RunRecord:
-    names = {f.name for f in dataclasses.fields(TrainState)}
-    state = TrainState(**{k: v for k, v in (d.get("train_state") or {}).items() if k in names})
+def _record(d: dict, sampler: dict, bounds: dict, state: TrainState) -> RunRecord:
+    """The RunRecord of the keys every format version spells alike, plus the three it does
+    not (sampler, bounds, train state)."""
     size = d.get("image_size")
-    return RunRecord(step=int(d["step"]), field=dict(d["field"]), sampler=dict(d["sampler"]),
-                     bounds=SceneBounds.from_dict(d["bounds"]), bg=_bg(d.get("bg", (1, 1, 1))),
+    return RunRecord(step=int(d["step"]), field=dict(d["field"]), sampler=dict(sampler),
+                     bounds=SceneBounds.from_dict(bounds), bg=_bg(d.get("bg", (1, 1, 1))),
                      colorspace=str(d.get("colorspace", "srgb")), data=d.get("data"),
                      downscale=int(d.get("downscale", 1)),
                      image_size=None if size is None else tuple(size), train=d.get("train"),
                      train_state=state, version=VERSION)
+
+
+def _record_v2(d: dict) -> RunRecord:
+    names = {f.name for f in dataclasses.fields(TrainState)}
+    state = TrainState(**{k: v for k, v in (d.get("train_state") or {}).items() if k in names})
+    return _record(d, d["sampler"], d["bounds"], state)
 
 
 def _record_v1(d: dict) -> RunRecord:
@@ -125,15 +131,9 @@ def _record_v1(d: dict) -> RunRecord:
     scene = d.get("scene") or {k: d.get(k) for k in ("near", "far", "aabb")}
     sampler = d.get("estimator") or {"type": "stratified", "n_samples": int(d.get("n_samples",
                                                                                   128))}
-    size = d.get("image_size")
     state = TrainState(float(d.get("elapsed_s", 0.0)),
                        None if d.get("n_rays") is None else int(d["n_rays"]), None)
-    return RunRecord(step=int(d["step"]), field=dict(d["field"]), sampler=dict(sampler),
-                     bounds=SceneBounds.from_dict(scene), bg=_bg(d.get("bg", (1, 1, 1))),
-                     colorspace=str(d.get("colorspace", "srgb")), data=d.get("data"),
-                     downscale=int(d.get("downscale", 1)),
-                     image_size=None if size is None else tuple(size), train=d.get("train"),
-                     train_state=state, version=VERSION)
+    return _record(d, sampler, scene, state)
 
 
 # --------------------------------------------------------------------------------------------

@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from drnerf import metrics as M
+from drnerf.config import BACKGROUNDS, parse_background
 from drnerf.errors import UserError
 from drnerf.io import IMAGE_EXTENSIONS, LDR_EXTENSIONS, read_exr, read_image, srgb_to_linear
 
@@ -55,7 +56,6 @@ NAN_POLICIES = ("fail", "exclude")
 #: What to compare when both files have alpha (one side only: always 'composite').
 ALPHA_MODES = ("composite", "premultiplied")
 #: Named backgrounds of ``--bg`` (display values, sRGB-encoded).
-BACKGROUNDS = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0)}
 #: File types of ``--prefer`` (``jpg`` also stands for ``.jpeg``).
 PREFER_TYPES = ("exr", "png", "jpg")
 #: Candidate channel names of the ``depth`` group, first match wins.
@@ -111,18 +111,17 @@ class CompareOptions:
 
 
 def parse_bg(text: str) -> tuple:
-    """``--bg`` text to (r, g, b): 'white', 'black' or 'R,G,B' (display values in [0, 1]).
+    """``--bg`` text to (r, g, b): 'white', 'black', 'R,G,B' or one grey value, in [0, 1]
+    (display values; :func:`drnerf.config.parse_background` reads the text).
 
     >>> parse_bg('white'), parse_bg('0.5,0.5,1')
     ((1.0, 1.0, 1.0), (0.5, 0.5, 1.0))
     """
-    if text.lower() in BACKGROUNDS:
-        return BACKGROUNDS[text.lower()]
     try:
-        rgb = tuple(float(t) for t in text.split(","))
-    except ValueError:
-        rgb = ()
-    if len(rgb) != 3 or not all(math.isfinite(v) and 0 <= v <= 1 for v in rgb):
+        rgb = parse_background(text, "--bg")
+    except UserError:
+        rgb = None
+    if rgb is None or not all(0 <= v <= 1 for v in rgb):
         raise UserError(f"--bg '{text}': give white, black or R,G,B with three values in "
                         "[0, 1] (e.g. --bg 0.5,0.5,0.5)")
     return rgb

@@ -32,8 +32,8 @@ BACKGROUNDS = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0), "none": None}
 
 
 def parse_background(value, where: str = "background"):
-    """A background given as a name (:data:`BACKGROUNDS`), one number or 3 numbers ->
-    (r, g, b) floats, or None for ``'none'`` / None. Anything else raises :class:`UserError`.
+    """A background given as a name (:data:`BACKGROUNDS`), one number or 3 numbers (or their
+    text, ``'0.5'`` / ``'1,0,0'``) -> (r, g, b) floats, or None for ``'none'`` / None. Anything else raises :class:`UserError`.
 
     >>> parse_background('white'), parse_background(0.5), parse_background([1, 0, 0])
     ((1.0, 1.0, 1.0), (0.5, 0.5, 0.5), (1.0, 0.0, 0.0))
@@ -43,10 +43,14 @@ def parse_background(value, where: str = "background"):
     if value is None:
         return None
     if isinstance(value, str):
-        if value.lower() not in BACKGROUNDS:
+        if value.strip().lower() in BACKGROUNDS:
+            return BACKGROUNDS[value.strip().lower()]
+        try:
+            parts = [float(t) for t in value.split(",")]
+        except ValueError:
             raise UserError(f"{where} {value!r} is not one of {', '.join(BACKGROUNDS)} "
-                            "(or give a number or 3 numbers)")
-        return BACKGROUNDS[value.lower()]
+                            "(or give a number or R,G,B)") from None
+        value = parts[0] if len(parts) == 1 else parts
     try:
         rgb = (float(value),) * 3 if isinstance(value, (int, float)) else \
             tuple(float(v) for v in value)

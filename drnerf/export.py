@@ -51,6 +51,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drnerf.errors import UserError
+from drnerf.model import available_memory
 
 #: Smallest grid resolution accepted (samples along the longest box side).
 MIN_RESOLUTION = 16
@@ -133,25 +134,14 @@ def auto_box(aabb, pad: float = 0.02) -> np.ndarray:
     return np.stack([box[0] - m, box[1] + m])
 
 
-def available_memory() -> int:
-    """Bytes of memory available now (MemAvailable of /proc/meminfo; else physical pages)."""
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-
-
 def grid_spec(box: np.ndarray, resolution: int, memory: int | None = None) -> GridSpec:
     """Cubic voxels over ``box`` (2, 3) with ``resolution`` samples along its longest side.
 
     spacing h = L_max / (resolution - 1); axis a gets round(L_a / h) + 1 samples (at least 2),
     so a box 2 x 1 x 1 at resolution 17 gives h = 0.125 and shape (17, 9, 9).
     UserError if resolution < 16, or the grid needs more than ``memory`` bytes
-    (:data:`BYTES_PER_SAMPLE` per sample; default: :func:`available_memory`).
+    (:data:`BYTES_PER_SAMPLE` per sample; default: :func:`drnerf.model.available_memory`,
+    no check when that is unknown).
     """
     resolution = int(resolution)
     if resolution < MIN_RESOLUTION:
@@ -163,7 +153,7 @@ def grid_spec(box: np.ndarray, resolution: int, memory: int | None = None) -> Gr
     spec = GridSpec(np.asarray(box[0], np.float64), h, shape)
     memory = available_memory() if memory is None else int(memory)
     need = spec.n * BYTES_PER_SAMPLE
-    if need > memory:
+    if memory is not None and need > memory:
         fit = int(resolution * (memory / need) ** (1 / 3))
         raise UserError(f"--resolution {resolution}: a {'x'.join(map(str, shape))} grid needs "
                         f"about {need / 2**30:.1f} GiB, {memory / 2**30:.1f} GiB are available "

@@ -37,12 +37,18 @@ SSIM_MIN_SIZE = 11
 
 # ---------------------------------------------------------------------------- helpers
 
-def _values(a, b, mask=None):
-    """(a, b) as float64 1-D arrays of the compared values; checks shapes."""
+def _same_shape(a, b) -> tuple:
+    """(a, b) as float64 arrays; UserError unless they have the same shape."""
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
     if a.shape != b.shape:
         raise UserError(f"images have different shapes {a.shape} and {b.shape}")
+    return a, b
+
+
+def _values(a, b, mask=None):
+    """(a, b) as float64 1-D arrays of the compared values; checks shapes."""
+    a, b = _same_shape(a, b)
     if mask is not None:
         mask = np.asarray(mask, dtype=bool)
         if mask.shape != a.shape[:2]:
@@ -126,10 +132,7 @@ def ssim_map(a, b, data_range: float = 1.0) -> np.ndarray:
     """
     from skimage.metrics import structural_similarity
 
-    a = np.asarray(a, dtype=np.float64)
-    b = np.asarray(b, dtype=np.float64)
-    if a.shape != b.shape:
-        raise UserError(f"images have different shapes {a.shape} and {b.shape}")
+    a, b = _same_shape(a, b)
     if min(a.shape[:2]) < SSIM_MIN_SIZE:
         raise UserError(f"SSIM needs images of at least {SSIM_MIN_SIZE}x{SSIM_MIN_SIZE} pixels "
                         f"(Gaussian window, sigma 1.5), got {a.shape[1]}x{a.shape[0]}; "

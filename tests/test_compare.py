@@ -506,3 +506,21 @@ def test_bad_input_exits_2_with_one_line(tmp_path, capsys, rng, case):
     assert len(err) == 1 and err[0].startswith("drnerf: error:") and expected in err[0], err
     assert "Traceback" not in out
     assert not list(tmp_path.glob("*.json")) and not (tmp_path / "h.jpg").exists()
+
+
+def test_one_background_parser_for_compare_and_render():
+    """compare's --bg reads its text with config.parse_background (the one render and the
+    plugin use) and adds the display range [0, 1]; 'none' is not a background to compare on."""
+    from drnerf.compare import bg_label, parse_bg
+    from drnerf.config import parse_background
+    from drnerf.errors import UserError
+
+    assert parse_background("0.25,0.5,1", "--bg") == (0.25, 0.5, 1.0)
+    assert parse_background(" White ") == (1.0, 1.0, 1.0) and parse_background("none") is None
+    assert parse_bg("0.5") == (0.5, 0.5, 0.5) and parse_bg("black") == (0.0, 0.0, 0.0)
+    assert bg_label((1.0, 1.0, 1.0)) == "white" and bg_label((0.5, 0.25, 1.0)) == "0.5,0.25,1"
+    for bad in ("none", "1,0", "0,0,2", "nan,0,0", "grey"):
+        with pytest.raises(UserError, match=r"--bg '.*': give white, black or R,G,B"):
+            parse_bg(bad)
+    with pytest.raises(UserError, match="not one of white, black, none"):
+        parse_background("grey", "--bg")

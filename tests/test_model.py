@@ -251,25 +251,55 @@ def test_fast_resume_after_sigterm_and_sigkill_equals_an_uninterrupted_run(spher
 # ------------------------------------------------------------------ module layering
 
 def _drnerf_imports(path):
+    """drnerf modules a file imports anywhere (top level or inside functions)."""
     import ast
 
     names = set()
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("drnerf"):
             names.add(node.module)
+            if node.module == "drnerf":       # from drnerf import metrics
+                names.update(f"drnerf.{a.name}" for a in node.names)
         elif isinstance(node, ast.Import):
             names.update(a.name for a in node.names if a.name.startswith("drnerf"))
     return names
 
 
-def test_core_modules_import_no_workflow_and_loaders_no_rendering():
-    """camera, encoding, sampling, render (and bounds, rng) import only each other and errors;
-    the dataset loaders import no rendering code."""
+def _import_graph():
+    """{module: drnerf modules it imports} for every .py file of the package (subpackages
+    included), module names like 'drnerf.commands.render'."""
     root = Path(__file__).parent.parent / "drnerf"
-    core = {"camera", "encoding", "sampling", "render", "bounds", "rng"}
-    allowed = {f"drnerf.{m}" for m in core | {"errors"}}
+    graph = {}
+    for path in sorted(root.rglob("*.py")):
+        parts = path.relative_to(root).with_suffix("").parts
+        name = ".".join(("drnerf",) + (parts[:-1] if parts[-1] == "__init__" else parts))
+        graph[name] = _drnerf_imports(path) - {"drnerf"}
+    return graph
+
+
+def _reach(graph, module):
+    seen, todo = set(), [module]
+    while todo:
+        for m in graph.get(todo.pop(), ()):
+            if m not in seen:
+                seen.add(m)
+                todo.append(m)
+    return seen
+
+
+def test_core_modules_import_no_workflow_and_loaders_no_rendering():
+    """camera, encoding, sampling, render, bounds, rng and framing reach (through every import,
+    lazy ones included) only each other and errors; the dataset loaders reach only the data
+    layer (file formats, colour conversions, cameras, bounds, framing), so no rendering code
+    and no workflow: every other module of the package, present or added later, counts as
+    one."""
+    graph = _import_graph()
+    core = {f"drnerf.{m}" for m in ("camera", "encoding", "sampling", "render", "bounds",
+                                     "rng", "framing")}
+    assert core <= set(graph) and "drnerf.export" in graph and "drnerf.commands.export" in graph
     for name in core:
-        assert _drnerf_imports(root / f"{name}.py") <= allowed, name
-    rendering = {"drnerf.render", "drnerf.sampling", "drnerf.samplers", "drnerf.model",
-                 "drnerf.occupancy", "drnerf.integrator", "drnerf.views"}
-    assert not _drnerf_imports(root / "loaders.py") & rendering
+        assert _reach(graph, name) <= core | {"drnerf.errors"}, (name, _reach(graph, name))
+    data_layer = core | {f"drnerf.{m}" for m in ("errors", "io", "config")}
+    assert _reach(graph, "drnerf.loaders") <= data_layer, _reach(graph, "drnerf.loaders")
+    # the check can fail: the dataset module renders with Mitsuba and reaches workflows
+    assert _reach(graph, "drnerf.dataset") - data_layer

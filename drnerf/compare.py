@@ -603,8 +603,9 @@ def mean_rows(results: list, opts: CompareOptions) -> list:
     return out
 
 
-def parse_threshold(text: str, flag: str) -> dict:
-    """A threshold flag's text to ``{kind: value}`` ('*' = every kind not named).
+def parse_threshold(text: str, flag: str, valid: tuple | None = None) -> dict:
+    """A threshold flag's text to ``{kind: value}`` ('*' = every kind not named); ``valid``
+    (lo, hi): the range every value must lie in (FLIP's [0, 1]).
 
     >>> parse_threshold('30', '--fail-below-psnr'), parse_threshold('png=30,exr=28', '-')
     ({'*': 30.0}, {'png': 30.0, 'exr': 28.0})
@@ -623,6 +624,8 @@ def parse_threshold(text: str, flag: str) -> dict:
     if not out:
         raise UserError(f"{flag} '{text}': give a number (every pair) or KIND=X per kind of "
                         f"pair, e.g. {flag} png=30,exr=28")
+    if valid is not None and not all(valid[0] <= v <= valid[1] for v in out.values()):
+        raise UserError(f"{flag} '{text}': every value must be in [{valid[0]:g}, {valid[1]:g}]")
     return out
 
 

@@ -42,6 +42,8 @@ VIDEO_SUFFIXES = (".mp4", ".gif")
 #: linear and display copies (float32), the depth colour map (float64 RGBA) and the 8-bit
 #: images; checked against the free memory before anything is rendered.
 WRITE_BYTES_PER_PIXEL = 160
+#: Most frames an orbit may have (4 files each; at 24 frames a second over an hour of video).
+MAX_ORBIT_FRAMES = 100_000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,6 +98,8 @@ def orbit_views(n: int, elevation_deg: float, radius: float, K, target=(0.0, 0.0
 
     if int(n) < 1:
         raise UserError(f"--orbit needs a positive number of frames, got {n}")
+    if int(n) > MAX_ORBIT_FRAMES:
+        raise UserError(f"--orbit {n}: at most {MAX_ORBIT_FRAMES} frames (4 files each)")
     if not (math.isfinite(radius) and radius > 0):
         raise UserError(f"--radius must be a positive distance, got {radius}")
     if not -90.0 < elevation_deg < 90.0:

@@ -489,13 +489,17 @@ def _bad_cases(tmp_path, rng):
         "bg out of range": (["a.exr", "a.exr", "--bg", "0,0,2"], "[0, 1]"),
         "bad threshold": (["a.exr", "a.exr", "--fail-below-psnr", "png=x"], "KIND=X"),
         "unknown kind": (["a.exr", "a.exr", "--fail-above-flip", "png=0.1"], "no pair of kind"),
+        "flip out of range": (["a.exr", "a.exr", "--fail-above-flip", "-1"], "in [0, 1]"),
+        "flip kind out of range": (["a.exr", "a.exr", "--fail-above-flip", "exr=1.5"],
+                                   "in [0, 1]"),
     }
 
 
 @pytest.mark.parametrize("case", ["sizes", "missing channel", "missing alpha", "corrupt",
                                   "non-image", "empty folder", "missing file", "file vs folder",
                                   "bad metric", "bad heatmap", "ssim too small", "bad bg",
-                                  "bg out of range", "bad threshold", "unknown kind"])
+                                  "bg out of range", "bad threshold", "unknown kind",
+                                  "flip out of range", "flip kind out of range"])
 def test_bad_input_exits_2_with_one_line(tmp_path, capsys, rng, case):
     argv, expected = _bad_cases(tmp_path, rng)[case]
     argv = [str(tmp_path / x) if i < 2 else x for i, x in enumerate(argv)]

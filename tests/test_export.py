@@ -416,6 +416,10 @@ def test_cli_density_surface_at_a_given_level(tmp_path, capsys):
     (["--data", "/nonexistent_data"], "is not there: give it with --data"),
     (["--level", "abc"], "auto or a number"),
     (["--mitsuba", "x.xml", "--mesh", "/nonexistent_dir/m.ply"], "does not exist"),
+    (["--mesh", "m.txt"], "--mesh 'm.txt': give a file name ending in .ply"),
+    (["--pointcloud", "p.xyz"], "--pointcloud 'p.xyz': give a file name ending in .ply"),
+    (["--mitsuba", "s.txt"], "--mitsuba 's.txt': give a file name ending in .xml"),
+    (["--mesh", "same.ply", "--pointcloud", "./same.ply"], "name the same file"),
 ])
 def test_cli_bad_input_exits_2_with_one_line(tmp_path, capsys, extra, message):
     run = make_slab_run(tmp_path)

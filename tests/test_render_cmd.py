@@ -141,6 +141,10 @@ def test_mp4_video(tmp_path):
     (["--split", "test"], "not found"),
     (["--split", "test", "--orbit", "3"], "either --split or --orbit"),
     (["--orbit", "2", "--elevation", "90"], "--elevation"),
+    (["--orbit", "100000000"], "at most 100000 frames"),
+    (["--orbit", "2", "--radius", "inf"], "--radius must be a positive distance"),
+    (["--orbit", "2", "--fps", "0"], "--fps must be a positive"),
+    (["--orbit", "2", "--fps", "nan", "--video", "v.gif"], "--fps must be a positive"),
 ])
 def test_bad_input_exits_2_with_one_line(tmp_path, capsys, extra, message):
     make_run(tmp_path / "run", data=tmp_path / "missing")
@@ -242,6 +246,8 @@ def test_demo_bad_input_exits_2(tmp_path, capsys):
     assert main(["demo", "--out", str(tmp_path), "--scene", str(tmp_path / "none.xml")]) == 2
     assert "not found" in capsys.readouterr().err
     assert main(["demo", "--out", str(tmp_path), "--max-time", "0"]) == 2
+    assert main(["demo", "--out", str(tmp_path), "--frames", "100000000"]) == 2
+    assert "--frames must be in [1, 100000]" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
 
 

@@ -63,8 +63,8 @@ def add_arguments(parser) -> None:
                         help="exit 1 if a pair's PSNR is below X dB; per kind of pair with "
                              "e.g. png=30,exr=28 (kinds: png, exr, jpg, exr+png, ...)")
     parser.add_argument("--fail-above-flip", default=None, metavar="Y|KIND=Y,...",
-                        help="exit 1 if a pair's mean FLIP is above Y, or per kind as for "
-                             "--fail-below-psnr (adds flip to metrics)")
+                        help="exit 1 if a pair's mean FLIP (in [0, 1]) is above Y, or per kind "
+                             "as for --fail-below-psnr (adds flip to metrics)")
     parser.add_argument("--fail-on-unpaired", action="store_true",
                         help="exit 1 if a folder file has no partner")
 
@@ -86,9 +86,10 @@ def _thresholds(args) -> dict:
     """{'psnr': {kind: X} or None, 'flip': ...} from the threshold flags."""
     from drnerf.compare import parse_threshold
 
-    return {m: None if text is None else parse_threshold(text, flag)
-            for m, text, flag in (("psnr", args.fail_below_psnr, "--fail-below-psnr"),
-                                  ("flip", args.fail_above_flip, "--fail-above-flip"))}
+    return {m: None if text is None else parse_threshold(text, flag, valid)
+            for m, text, flag, valid in (
+                ("psnr", args.fail_below_psnr, "--fail-below-psnr", None),
+                ("flip", args.fail_above_flip, "--fail-above-flip", (0.0, 1.0)))}
 
 
 def _check_outputs(args, is_folder: bool) -> None:

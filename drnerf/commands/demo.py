@@ -47,6 +47,7 @@ def run(args) -> int:
     from pathlib import Path
 
     from drnerf.errors import UserError
+    from drnerf.views import MAX_ORBIT_FRAMES
 
     if args.res < 8:
         raise UserError(f"--res must be at least 8 pixels, got {args.res}")
@@ -54,8 +55,8 @@ def run(args) -> int:
         raise UserError(f"--max-time must be positive, got {args.max_time}")
     if args.iters is not None and args.iters < 1:
         raise UserError(f"--iters must be positive, got {args.iters}")
-    if args.frames < 1:
-        raise UserError(f"--frames must be positive, got {args.frames}")
+    if not 1 <= args.frames <= MAX_ORBIT_FRAMES:
+        raise UserError(f"--frames must be in [1, {MAX_ORBIT_FRAMES}], got {args.frames}")
     out = Path(args.out)
     t0 = time.perf_counter()
     timings = {}

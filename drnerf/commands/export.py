@@ -54,6 +54,8 @@ def _level(text: str):
 
 
 def run(args) -> int:
+    from pathlib import Path
+
     from drnerf import export as ex
     from drnerf.errors import UserError
     from drnerf.model import load_model
@@ -62,9 +64,16 @@ def run(args) -> int:
         raise UserError("--mitsuba needs --mesh OUT.ply (the scene references the mesh file)")
     if not (args.mesh or args.pointcloud):
         raise UserError("nothing to export: give --mesh OUT.ply and/or --pointcloud OUT.ply")
-    for path in (args.mesh, args.pointcloud, args.mitsuba):
+    for flag, path, suffix in (("--mesh", args.mesh, ".ply"),
+                               ("--pointcloud", args.pointcloud, ".ply"),
+                               ("--mitsuba", args.mitsuba, ".xml")):
         if path:
+            if Path(path).suffix.lower() != suffix:
+                raise UserError(f"{flag} '{path}': give a file name ending in {suffix}")
             ex.check_writable(path)
+    if args.mesh and args.pointcloud and Path(args.mesh).resolve() == \
+            Path(args.pointcloud).resolve():
+        raise UserError(f"--mesh and --pointcloud name the same file '{args.mesh}': give two")
     level = _level(args.level)
     if args.pointcloud and args.points < 1:
         raise UserError(f"--points must be positive, got {args.points}")

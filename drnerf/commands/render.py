@@ -54,6 +54,7 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
+    import math
     from pathlib import Path
 
     from drnerf.config import parse_background
@@ -70,6 +71,8 @@ def run(args) -> int:
         raise UserError(f"--limit must be positive, got {args.limit}")
     if args.chunk_samples < 1:
         raise UserError(f"--chunk-samples must be positive, got {args.chunk_samples}")
+    if not (math.isfinite(args.fps) and args.fps > 0):
+        raise UserError(f"--fps must be a positive number of frames per second, got {args.fps}")
     if args.video is not None:
         check_video_path(args.video)
     model = load_model(args.run)

@@ -61,6 +61,13 @@ SCENE_SPLIT = "scene"
 SETTINGS_FILE = ".drnerf-settings.json"
 #: The Blender lego scene's horizontal field of view (0.6911 rad).
 DEFAULT_FOV_X_DEG = math.degrees(0.6911112070083618)
+#: Most views a split may have (two files each).
+MAX_VIEWS = 100_000
+#: Peak bytes per pixel of the numpy side of one view (pixel-centre offsets and the AOV pass
+#: in float64, the float32 film, depth and normals, the PNG and EXR conversions); checked
+#: against the free memory before anything is rendered. Mitsuba's own sample arrays are not
+#: counted (it splits a view into passes of at most 2^32 samples).
+BYTES_PER_PIXEL = 256
 
 
 # ---------------------------------------------------------------------------------------------
@@ -104,6 +111,10 @@ class DatasetConfig:
             v = getattr(self, name)
             if int(v) != v or v <= 0:
                 raise UserError(f"{_flag(name)} must be a positive integer, got {v}")
+        for name in ("n_train", "n_val", "n_test"):
+            if getattr(self, name) > MAX_VIEWS:
+                raise UserError(f"{_flag(name)} {getattr(self, name)}: at most {MAX_VIEWS} "
+                                "views per split")
         if not 0 < self.fov_x_deg < 180:
             raise UserError(f"--fov-x must be between 0 and 180 degrees, got {self.fov_x_deg}")
         if self.radius is not None:
@@ -582,9 +593,15 @@ def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
 
     from tqdm import tqdm
 
+    from drnerf.model import require_memory
+
     scene = load_scene(cfg.scene)
     framing = scene_framing(cfg, scene)
     cameras = dataset_cameras(cfg, scene, framing)
+    big = max((K for cams in cameras.values() for _, K in cams),
+              key=lambda K: K.width * K.height)
+    require_memory(big.width * big.height * BYTES_PER_PIXEL,
+                   f"rendering a {big.width}x{big.height} view")
     out = Path(cfg.out)
     prepare_out_folder(out, tuple(cameras))
     check_settings(out, cfg.settings())

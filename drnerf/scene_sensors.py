@@ -165,7 +165,8 @@ def render_scene_sensors(run, scene_path, out_dir, size, bg, colorspace: str,
     UserError for a scene without sensors or with a sensor type the integrator cannot render.
     """
     from drnerf.dataset import load_scene
-    from drnerf.views import write_view
+    from drnerf.model import require_memory
+    from drnerf.views import WRITE_BYTES_PER_PIXEL, write_view
 
     scene_path = str(scene_path)
     cams = scene_cameras(load_scene(scene_path, need_shapes=False), size,
@@ -173,6 +174,9 @@ def render_scene_sensors(run, scene_path, out_dir, size, bg, colorspace: str,
     if not cams:
         raise UserError(f"scene '{scene_path}' has no sensor to render (add a <sensor "
                         "type=\"perspective\">)")
+    largest = max((K for _, _, K in cams), key=lambda K: K.width * K.height)
+    require_memory(largest.width * largest.height * WRITE_BYTES_PER_PIXEL,
+                   f"rendering a {largest.width}x{largest.height} view")
     sensors = [nerf_sensor_dict(c2w, K) for _, c2w, K in cams]
     scene = nerf_scene(run, sensors[0], **props)
     try:

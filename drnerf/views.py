@@ -44,6 +44,9 @@ VIDEO_SUFFIXES = (".mp4", ".gif")
 WRITE_BYTES_PER_PIXEL = 160
 #: Most frames an orbit may have (4 files each; at 24 frames a second over an hour of video).
 MAX_ORBIT_FRAMES = 100_000
+#: Most samples per ray ``--n-samples`` may ask for: one ray's samples are evaluated in one
+#: chunk, and Dr.Jit arrays hold at most 2^32 entries (a few dozen per sample).
+MAX_SAMPLES_PER_RAY = 1 << 16
 
 
 @dataclasses.dataclass(frozen=True)

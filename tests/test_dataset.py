@@ -383,6 +383,9 @@ def test_bad_scene_files(tmp_path, capsys):
     (["--shard", "x"], "--shard must look like I/N"),
     (["--res", "32", "--width", "16"], "either --res or --width/--height"),
     (["--sphere", "--hemisphere"], "not allowed with argument"),
+    (["--test", "100000000000"], "--test 100000000000: at most 100000 views per split"),
+    (["--width", "100000", "--height", "100000", "--train", "1", "--val", "1", "--test", "1"],
+     "rendering a 100000x100000 view needs about"),
 ])
 def test_bad_numbers(tmp_path, capsys, argv, expect):
     _bad(tmp_path, capsys, [str(ANALYTIC_XML), "--out", str(tmp_path / "o")] + argv, expect)

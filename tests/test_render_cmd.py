@@ -145,6 +145,7 @@ def test_mp4_video(tmp_path):
     (["--orbit", "2", "--radius", "inf"], "--radius must be a positive distance"),
     (["--orbit", "2", "--fps", "0"], "--fps must be a positive"),
     (["--orbit", "2", "--fps", "nan", "--video", "v.gif"], "--fps must be a positive"),
+    (["--orbit", "2", "--n-samples", "100000000"], "--n-samples must be in [1, 65536]"),
 ])
 def test_bad_input_exits_2_with_one_line(tmp_path, capsys, extra, message):
     make_run(tmp_path / "run", data=tmp_path / "missing")

@@ -479,6 +479,10 @@ def test_render_scene_refuses_sensors_it_cannot_render(tmp_path, capsys, communi
     xml.write_text('<scene version="3.0.0"><shape type="sphere"/></scene>')
     _bad(capsys, ["render", str(tmp_path / "run"), "--scene", str(xml), "--out",
                   str(tmp_path / "o")], "has no sensor")
+    _bad(capsys, ["render", str(tmp_path / "run"), "--scene", str(COMMUNITY_XML), "--out",
+                  str(tmp_path / "o"), "--width", "100000"],
+         "rendering a 100000x75000 view needs about")
+    assert not (tmp_path / "o").exists()
 
 
 # ---------------------------------------------------------------------------------------------

@@ -60,8 +60,11 @@ def run(args) -> int:
     from drnerf.config import parse_background
     from drnerf.errors import UserError
     from drnerf.model import load_model
-    from drnerf.views import check_video_path, render_views
+    from drnerf.views import MAX_SAMPLES_PER_RAY, check_video_path, render_views
 
+    if args.n_samples is not None and not 1 <= args.n_samples <= MAX_SAMPLES_PER_RAY:
+        raise UserError(f"--n-samples must be in [1, {MAX_SAMPLES_PER_RAY}], got "
+                        f"{args.n_samples}")
     if args.scene is not None:
         from drnerf.scene_sensors import run_render_command
         return run_render_command(args)

@@ -1,7 +1,7 @@
 """``drnerf render RUN --out DIR``: render a trained run's test/val/train views or an orbit.
 
 Per view: ``<name>.png`` (sRGB, composited on the run's background), ``<name>.exr`` (linear
-RGBA premultiplied + Z depth), ``<name>_depth.png`` (colour-mapped), ``<name>_opacity.png``;
+RGBA premultiplied + Z depth), ``depth/<name>.png`` (colour-mapped), ``opacity/<name>.png``;
 with ``--video`` an .mp4 (imageio-ffmpeg) or .gif of the frames. See :mod:`drnerf.views`.
 """
 from __future__ import annotations

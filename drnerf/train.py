@@ -246,11 +246,24 @@ class Trainer:
         self.progress = progress
         self.last_ckpt_step = step if opt_state else None
         self._stop = None
+        #: Optional observer called between steps: ``on_step(step, model, stats)`` after each
+        #: step and ``on_validation(step, val_psnr)`` (e.g. drnerf.viewer.training.TrainingViewer).
+        self.viewer = None
         self.history = [h for h in _read_metrics(self.run_dir / "metrics.jsonl")
                         if h.get("step", 0) <= self.step]
         if opt_state:  # resumed: forget validations after the checkpoint
             (self.run_dir / "metrics.jsonl").write_text(
                 "".join(json.dumps(h) + "\n" for h in self.history))
+
+    @property
+    def model(self):
+        """The field, estimator, scene bounds and evaluation background as a Model (no copy)."""
+        from drnerf.loaders import eval_background
+        from drnerf.model import Model, RunRecord
+
+        record = RunRecord(self.run_dir, str(self.data_path), self.step, {})
+        return Model(self.field, self.estimator, self.scene, eval_background(self.config.bg),
+                     self.config.colorspace, record)
 
     # ------------------------------------------------------------------ one step
     def train_step(self) -> dict:
@@ -356,6 +369,8 @@ class Trainer:
                 if not math.isfinite(stats["loss"]):
                     self._diverged(log)
                 _update_bar(bar, stats, dt)
+                if self.viewer is not None:
+                    self.viewer.on_step(self.step, self.model, stats)
                 if cfg.val_every and self.step % cfg.val_every == 0 and self._continue():
                     val_psnr = self._record(stats, log)
                 if cfg.ckpt_every and self.step % cfg.ckpt_every == 0:
@@ -405,6 +420,8 @@ class Trainer:
         self.history.append(entry)
         _append_jsonl(self.run_dir / "metrics.jsonl", entry)
         plot_psnr(self.history, self.run_dir / "psnr.png")
+        if self.viewer is not None:
+            self.viewer.on_validation(self.step, val)
         log(f"step {self.step}: val PSNR {val:.2f} dB ({self.val_note}), "
             f"{self.elapsed:.1f} s training")
         return val

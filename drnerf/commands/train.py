@@ -57,6 +57,13 @@ def add_arguments(parser) -> None:
                         help="continue the run in --out from its last checkpoint (same result "
                              "as an uninterrupted run)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--viewer", action="store_true",
+                        help="serve a live web viewer while training (see 'drnerf view'); "
+                             "it takes at most ~10%% of the training time")
+    parser.add_argument("--port", type=int, default=None,
+                        help="the viewer's port (default 8080; needs --viewer)")
+    parser.add_argument("--host", default=None,
+                        help="the viewer's address (default 127.0.0.1; needs --viewer)")
 
 
 _FIELDS = {"config": "field", "iters": "iters", "batch_rays": "batch_rays", "lr": "lr",
@@ -86,6 +93,12 @@ def run(args) -> int:
     from drnerf.train import build_trainer
 
     out = Path(args.out)
+    if not args.viewer and (args.port is not None or args.host is not None):
+        raise UserError("--port and --host set up the viewer: add --viewer")
+    host, port = args.host or "127.0.0.1", args.port if args.port is not None else 8080
+    if args.viewer:
+        from drnerf.viewer.app import check_port_free
+        check_port_free(host, port)
     if args.resume:
         allowed = {"iters", "max_time", "val_every", "ckpt_every", "val_views"}
         given = {k for k in _FIELDS if getattr(args, k) is not None}
@@ -102,7 +115,12 @@ def run(args) -> int:
                             "choose another --out")
         trainer = build_trainer(args.data, out, config_from_args(args),
                                 progress=not args.no_progress)
-    result = trainer.run()
+    viewer = _start_viewer(trainer, host, port) if args.viewer else None
+    try:
+        result = trainer.run()
+    finally:
+        if viewer is not None:
+            viewer.close()
     val = result["val_psnr"]
     print(f"{result['status']}: {result['step']} steps in {result['elapsed_s']:.1f} s"
           + (f", validation PSNR {val:.2f} dB" if val is not None else "")
@@ -110,3 +128,14 @@ def run(args) -> int:
     if result["status"] == "interrupted":
         return 130 if result.get("signal") == "SIGINT" else 143
     return 0
+
+
+def _start_viewer(trainer, host: str, port: int):
+    """A TrainingViewer on the trainer's dataset, hooked into the trainer."""
+    from drnerf.viewer.training import TrainingViewer
+
+    viewer = TrainingViewer.start(host, port, trainer.data_path, trainer.run_dir,
+                                  downscale=trainer.config.downscale)
+    trainer.viewer = viewer
+    trainer.log(f"viewer: open {viewer.url} in a browser")
+    return viewer

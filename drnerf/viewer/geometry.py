@@ -1,0 +1,191 @@
+"""What the viewer draws and how its camera maps to drnerf's: pure numpy functions.
+
+The browser (viser, three.js underneath) describes a camera by a rotation quaternion ``wxyz``,
+a position, a *vertical* field of view and an aspect ratio, in the **OpenCV** convention:
+the camera looks down +Z, +Y points down the image, +X right, and ``P_world = R p_cam + t``.
+drnerf's poses are OpenGL camera-to-world matrices (looks down -Z, +Y up), so
+
+    c2w_gl = [[R, t], [0, 1]] @ diag(1, -1, -1, 1)       (drnerf.camera.opencv_to_gl)
+
+and back with the same diagonal matrix. Quaternions are unit, scalar first (w, x, y, z).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+
+# -------------------------------------------------------------------------------- quaternions
+
+def matrix_from_wxyz(wxyz) -> np.ndarray:
+    """Rotation matrix ``(3, 3)`` float64 of a quaternion (w, x, y, z) (normalised first).
+
+    Example: (cos 45°, 0, 0, sin 45°), a quarter turn about +Z, maps +X to +Y.
+    """
+    w, x, y, z = np.asarray(wxyz, np.float64) / np.linalg.norm(wxyz)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def wxyz_from_matrix(R) -> np.ndarray:
+    """Unit quaternion (w, x, y, z), w >= 0, of a rotation matrix ``(3, 3)`` (Shepperd's
+    method: divide by the largest of 4w², 4x², 4y², 4z² for accuracy)."""
+    R = np.asarray(R, np.float64)
+    tr = np.trace(R)
+    cands = [tr, R[0, 0], R[1, 1], R[2, 2]]
+    k = int(np.argmax(cands))
+    if k == 0:
+        s = 2.0 * math.sqrt(max(1.0 + tr, 0.0))
+        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
+    else:
+        i, j, m = k - 1, k % 3, (k + 1) % 3
+        s = 2.0 * math.sqrt(max(1.0 + R[i, i] - R[j, j] - R[m, m], 0.0))
+        q = [0.0] * 4
+        q[0] = (R[m, j] - R[j, m]) / s
+        q[1 + i] = 0.25 * s
+        q[1 + j] = (R[j, i] + R[i, j]) / s
+        q[1 + m] = (R[m, i] + R[i, m]) / s
+    q = np.asarray(q) / np.linalg.norm(q)
+    return q if q[0] >= 0 else -q
+
+
+# -------------------------------------------------------------------------------- cameras
+
+@dataclasses.dataclass(frozen=True)
+class BrowserCamera:
+    """A camera as the browser holds it: OpenCV ``wxyz`` (4,), ``position`` (3,), vertical
+    field of view ``fov_y`` (radians) and ``aspect`` = width / height."""
+
+    wxyz: np.ndarray
+    position: np.ndarray
+    fov_y: float
+    aspect: float
+
+
+def browser_camera_from_pose(c2w_gl, K) -> BrowserCamera:
+    """The browser camera (and frustum placement) of an OpenGL pose ``(4, 4)`` and
+    :class:`drnerf.camera.Intrinsics`: fov_y = 2 atan(H / (2 fy)), aspect = W / H."""
+    from drnerf.camera import gl_to_opencv
+
+    c2w_cv = gl_to_opencv(np.asarray(c2w_gl, np.float64))
+    return BrowserCamera(wxyz_from_matrix(c2w_cv[:3, :3]), c2w_cv[:3, 3].copy(),
+                         K.camera_angle_y, K.width / K.height)
+
+
+def pose_from_browser_camera(cam: BrowserCamera, height: int):
+    """``(c2w_gl (4, 4) float64, Intrinsics)`` that render what the browser camera shows, as an
+    image ``height`` pixels high and ``round(aspect height)`` wide: square pixels, centred
+    principal point, fy = H / (2 tan(fov_y / 2)).
+
+    Example: fov_y = 90°, height 100, aspect 2: 200x100 image, fx = fy = 50, (cx, cy) = (100, 50).
+    """
+    from drnerf.camera import Intrinsics, opencv_to_gl
+
+    H = max(1, int(height))
+    W = max(1, int(round(cam.aspect * H)))
+    f = 0.5 * H / math.tan(0.5 * float(cam.fov_y))
+    c2w_cv = np.eye(4)
+    c2w_cv[:3, :3] = matrix_from_wxyz(cam.wxyz)
+    c2w_cv[:3, 3] = np.asarray(cam.position, np.float64)
+    return opencv_to_gl(c2w_cv), Intrinsics(f, f, 0.5 * W, 0.5 * H, W, H)
+
+
+def frustum_corners(c2w_gl, K, distance: float = 1.0) -> np.ndarray:
+    """World positions ``(4, 3)`` of the image corners at ``distance`` along the optical axis
+    (z = -distance in OpenGL camera space): top-left, top-right, bottom-right, bottom-left
+    pixel *edges* (0, 0), (W, 0), (W, H), (0, H). Corner (i, j) sits at camera-space
+    ``distance * ((i - cx) / fx, -(j - cy) / fy, -1)``."""
+    c2w = np.asarray(c2w_gl, np.float64)
+    px = np.array([0.0, K.width, K.width, 0.0])
+    py = np.array([0.0, 0.0, K.height, K.height])
+    cam = distance * np.stack([(px - K.cx) / K.fx, -(py - K.cy) / K.fy, -np.ones(4)], axis=-1)
+    return cam @ c2w[:3, :3].T + c2w[:3, 3]
+
+
+def frustum_scale(c2w: np.ndarray, centre) -> float:
+    """A frustum size that reads well: 1/10 of the median camera distance from ``centre``
+    (0.1 when there are no cameras or they sit on it)."""
+    if len(c2w) == 0:
+        return 0.1
+    dist = np.linalg.norm(np.asarray(c2w)[:, :3, 3] - np.asarray(centre), axis=-1)
+    med = float(np.median(dist))
+    return 0.1 * med if med > 0 else 0.1
+
+
+def up_direction(c2w: np.ndarray) -> np.ndarray:
+    """The scene's up: the normalised mean of the cameras' up axes (OpenGL +Y, column 1);
+    +Z when there are no cameras or they cancel. Cameras on the upper hemisphere of a +Z-up
+    scene give about +Z."""
+    if len(c2w):
+        up = np.asarray(c2w, np.float64)[:, :3, 1].sum(axis=0)
+        n = np.linalg.norm(up)
+        if n > 1e-6 * len(c2w):
+            return up / n
+    return np.array([0.0, 0.0, 1.0])
+
+
+def orbit_start(c2w: np.ndarray, centre, factor: float = 1.8) -> np.ndarray:
+    """A first viewpoint that shows every camera and the scene: ``factor`` times the first
+    camera's offset from ``centre`` (the centre plus (0, -4, 2) without cameras)."""
+    centre = np.asarray(centre, np.float64)
+    if len(c2w) == 0:
+        return centre + np.array([0.0, -4.0, 2.0])
+    return centre + factor * (np.asarray(c2w)[0, :3, 3] - centre)
+
+
+# -------------------------------------------------------------------------------- scene pieces
+
+def box_edges(aabb) -> np.ndarray:
+    """The 12 edges of an axis-aligned box ``((xmin, ymin, zmin), (xmax, ymax, zmax))`` as
+    segments ``(12, 2, 3)`` float32: corners c_k = lo + bits(k) (hi - lo), joined when their
+    indices differ in one bit."""
+    lo, hi = np.asarray(aabb, np.float64).reshape(2, 3)
+    bits = np.array([[(k >> a) & 1 for a in range(3)] for k in range(8)], np.float64)
+    corners = lo + bits * (hi - lo)
+    pairs = [(k, k | (1 << a)) for k in range(8) for a in range(3) if not k & (1 << a)]
+    return corners[np.array(pairs)].astype(np.float32)
+
+
+def thumbnail(rgba: np.ndarray, max_side: int = 64) -> np.ndarray:
+    """A small uint8 RGB ``[h, w, 3]`` of a straight-alpha image ``[H, W, 4]`` in [0, 1],
+    composited on white, shrunk by block averaging with the integer factor
+    ceil(max(H, W) / max_side)."""
+    img = np.asarray(rgba, np.float32)
+    rgb = img[..., :3] * img[..., 3:4] + (1.0 - img[..., 3:4]) if img.shape[-1] == 4 \
+        else img[..., :3]
+    k = max(1, math.ceil(max(rgb.shape[:2]) / max_side))
+    h, w = rgb.shape[0] // k * k, rgb.shape[1] // k * k
+    small = rgb[:h, :w].reshape(h // k, k, w // k, k, 3).mean(axis=(1, 3))
+    return np.round(np.clip(small, 0.0, 1.0) * 255).astype(np.uint8)
+
+
+def random_pixel_rays(c2w: np.ndarray, intrinsics: list, n_rays: int, seed: int = 0) -> tuple:
+    """``n_rays`` rays through uniformly random pixel centres of random cameras, like one
+    training batch: ``(o (n, 3), d (n, 3) unit)`` float64."""
+    from drnerf.camera import rays_numpy
+
+    rng = np.random.default_rng(seed)
+    cam = rng.integers(0, len(c2w), n_rays)
+    K0 = intrinsics[0]
+    px = rng.integers(0, K0.width, n_rays) + 0.5
+    py = rng.integers(0, K0.height, n_rays) + 0.5
+    o = np.zeros((n_rays, 3))
+    d = np.zeros((n_rays, 3))
+    for c in np.unique(cam):
+        sel = cam == c
+        o[sel], d[sel] = rays_numpy(c2w[c], intrinsics[c], px[sel], py[sel])
+    return o, d
+
+
+def weight_colours(w: np.ndarray) -> np.ndarray:
+    """uint8 RGB ``(N, 3)`` of weights: turbo colour map of w / max(w) (all dark blue when
+    every weight is 0)."""
+    from matplotlib import colormaps
+
+    w = np.asarray(w, np.float64)
+    x = w / w.max() if w.size and w.max() > 0 else np.zeros_like(w)
+    return np.round(colormaps["turbo"](x)[..., :3] * 255).astype(np.uint8)

@@ -1,0 +1,135 @@
+"""The viewer during training: an object the trainer calls between optimizer steps.
+
+    viewer = TrainingViewer.start(host, port, data, run_dir)
+    trainer.viewer = viewer          # the trainer calls viewer.on_step(step, model, stats)
+    ...                              # after each step, viewer.on_validation(step, psnr)
+    viewer.close()
+
+Ownership: every call comes from the training thread, between two steps, and the viewer only
+reads the model (renders without gradients, with a shallow copy of the sampler so that its
+bookkeeping attributes are not touched). The browser's requests are served from
+:meth:`on_step` only while the viewer's share of the time stays under ``budget``
+(viewer seconds <= budget x training seconds), so an open browser slows training by at most
+about that fraction; with no browser connected :meth:`on_step` records the PSNR and returns.
+"""
+from __future__ import annotations
+
+import copy
+import time
+
+import numpy as np
+
+#: Largest share of the training time the viewer may take.
+DEFAULT_BUDGET = 0.10
+#: The PSNR curve is sent to the browser at most this often (seconds).
+PLOT_EVERY_S = 1.0
+#: Points of the PSNR curve (a running mean of the training PSNR).
+PLOT_POINTS = 400
+
+
+def running_mean(values: np.ndarray, window: int) -> np.ndarray:
+    """Mean of the last ``window`` values at each index (fewer at the start).
+    Example: (1, 2, 3, 4), window 2 -> (1, 1.5, 2.5, 3.5)."""
+    v = np.asarray(values, np.float64)
+    c = np.concatenate([[0.0], np.cumsum(v)])
+    i = np.arange(1, len(v) + 1)
+    lo = np.maximum(0, i - int(window))
+    return (c[i] - c[lo]) / (i - lo)
+
+
+class TrainingViewer:
+    """Live render and PSNR curve of a training run (see the module docstring)."""
+
+    def __init__(self, viewer, run_dir=None, budget: float = DEFAULT_BUDGET):
+        self.viewer, self.run_dir, self.budget = viewer, run_dir, float(budget)
+        self.steps, self.psnr, self.val = [], [], []
+        self.train_s = self.viewer_s = 0.0
+        self._left = None                       # when on_step last returned
+        self._plot_at = 0.0
+        self._model = None
+        self._plot = None
+
+    @classmethod
+    def start(cls, host: str, port: int, data, run_dir, downscale: int = 1,
+              budget: float = DEFAULT_BUDGET) -> "TrainingViewer":
+        """A viewer showing ``data``'s cameras; the model appears with the first step."""
+        from drnerf.viewer.app import Viewer, load_splits
+
+        viewer = Viewer(host, port, title="drnerf train")
+        splits = load_splits(data, downscale)
+        viewer.show_dataset(splits)
+        self = cls(viewer, run_dir, budget)
+        self.height = max(64, min(400, next(iter(splits.values())).height)) if splits else 200
+        return self
+
+    @property
+    def url(self) -> str:
+        return self.viewer.url
+
+    def on_step(self, step: int, model, stats: dict) -> None:
+        """After optimizer step ``step``: record stats['psnr']; serve the browsers if the time
+        budget allows."""
+        now = time.perf_counter()
+        if self._left is not None:
+            self.train_s += now - self._left
+        self.steps.append(int(step))
+        self.psnr.append(float(stats.get("psnr", np.nan)))
+        if self._model is None:
+            self._attach(model)
+        if self.viewer.n_clients and self.viewer_s <= self.budget * self.train_s:
+            self.viewer.set_version(step)
+            self.viewer.poll()
+            self._update_plot(step)
+        self._left = time.perf_counter()
+        self.viewer_s += self._left - now
+
+    def on_validation(self, step: int, val_psnr: float) -> None:
+        """After a validation: add it to the panel's text."""
+        self.val.append((int(step), float(val_psnr)))
+        if self._plot is not None:
+            self._text.content = self._summary()
+
+    def _attach(self, model) -> None:
+        from drnerf.model import Model
+
+        view = Model(model.field, copy.copy(model.sampler), model.bounds, model.bg,
+                     model.colorspace, model.record)
+        self._model = view
+        out = None if self.run_dir is None else self.run_dir / "views"
+        gui = self.viewer.server.gui
+        self._text = gui.add_markdown(self._summary())
+        self._plot = self._make_plot(gui)
+        self.viewer.attach_model(view, out, height=getattr(self, "height", 200))
+
+    def _summary(self) -> str:
+        step = self.steps[-1] if self.steps else 0
+        val = f"; validation PSNR {self.val[-1][1]:.2f} dB at step {self.val[-1][0]}" \
+            if self.val else ""
+        return f"**training**: step {step}{val}"
+
+    def _make_plot(self, gui):
+        from viser import uplot
+
+        x, y = self._curve()
+        return gui.add_uplot((x, y), (uplot.Series(label="step"),
+                                      uplot.Series(label="train PSNR (dB)", stroke="#d04020",
+                                                   width=2)),
+                             title="training PSNR", aspect=1.6)
+
+    def _curve(self) -> tuple:
+        n = len(self.psnr)
+        if n == 0:
+            return np.zeros(1), np.zeros(1)
+        y = running_mean(np.nan_to_num(np.asarray(self.psnr), nan=0.0), max(1, n // 50))
+        idx = np.unique(np.linspace(0, n - 1, min(n, PLOT_POINTS)).round().astype(int))
+        return np.asarray(self.steps, np.float64)[idx], y[idx]
+
+    def _update_plot(self, step: int) -> None:
+        if time.monotonic() - self._plot_at < PLOT_EVERY_S:
+            return
+        self._plot_at = time.monotonic()
+        self._plot.data = self._curve()
+        self._text.content = self._summary()
+
+    def close(self) -> None:
+        self.viewer.close()

@@ -1,0 +1,333 @@
+"""The viewer: camera conversions and scene pieces (hand values, viser's own transforms as an
+independent reference, drnerf render of the same pose), display images, batch samples,
+saving a view, the training hook (training is unchanged with the viewer), and the command's
+errors."""
+import math
+import socket
+
+import numpy as np
+import pytest
+
+from drnerf.camera import Intrinsics, look_at, orbit_poses, rays_numpy
+from drnerf.cli import main
+from drnerf.io import read_exr, read_image
+from drnerf.viewer import geometry as g
+from drnerf.viewer.display import background_in_model_space, display_image
+
+import viewer_data
+
+
+# ------------------------------------------------------------------------------- quaternions
+
+def test_quaternion_hand_values():
+    q = (math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4))      # 90 deg about +Z
+    R = g.matrix_from_wxyz(q)
+    np.testing.assert_allclose(R @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+    np.testing.assert_allclose(R @ [0, 1, 0], [-1, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(g.wxyz_from_matrix(R), q, atol=1e-12)
+    # 180 deg about +X (w = 0: the branch that divides by 4x^2)
+    np.testing.assert_allclose(g.wxyz_from_matrix(np.diag([1.0, -1.0, -1.0])), [0, 1, 0, 0],
+                               atol=1e-12)
+
+
+def test_quaternions_match_viser_transforms(rng):
+    from viser.transforms import SO3
+
+    for _ in range(20):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        R_ref = SO3(q).as_matrix()
+        np.testing.assert_allclose(g.matrix_from_wxyz(q), R_ref, atol=1e-12)
+        back = g.wxyz_from_matrix(R_ref)
+        assert abs(abs(np.dot(back, q)) - 1.0) < 1e-12              # q and -q: one rotation
+
+
+# ------------------------------------------------------------------------------- cameras
+
+def test_browser_camera_of_a_pose():
+    c2w = look_at([0.0, -4.0, 1.0], [0.0, 0.0, 0.0])
+    K = Intrinsics(50.0, 40.0, 32.0, 24.0, 64, 48)
+    cam = g.browser_camera_from_pose(c2w, K)
+    R = g.matrix_from_wxyz(cam.wxyz)
+    np.testing.assert_allclose(R[:, 2], -c2w[:3, 2], atol=1e-12)     # OpenCV +Z = forward
+    np.testing.assert_allclose(R[:, 1], -c2w[:3, 1], atol=1e-12)     # OpenCV +Y = image down
+    np.testing.assert_allclose(R[:, 0], c2w[:3, 0], atol=1e-12)
+    np.testing.assert_allclose(cam.position, [0.0, -4.0, 1.0])
+    assert cam.fov_y == pytest.approx(2 * math.atan(24.0 / 40.0))
+    assert cam.aspect == pytest.approx(64 / 48)
+
+
+def test_pose_from_browser_camera_hand_example():
+    cam = g.BrowserCamera(np.array([1.0, 0, 0, 0]), np.array([1.0, 2.0, 3.0]),
+                          math.radians(90.0), 2.0)
+    c2w, K = g.pose_from_browser_camera(cam, 100)
+    assert (K.width, K.height) == (200, 100)
+    assert K.fx == pytest.approx(50.0) and K.fy == pytest.approx(50.0)
+    assert (K.cx, K.cy) == (100.0, 50.0)
+    # identity OpenCV rotation: OpenGL axes x, -y, -z
+    np.testing.assert_allclose(c2w, [[1, 0, 0, 1], [0, -1, 0, 2], [0, 0, -1, 3], [0, 0, 0, 1]])
+
+
+def test_pose_round_trip_through_the_browser_camera():
+    poses = orbit_poses(5, 35.0, 4.0, target=(0.2, -0.1, 0.3))
+    K = Intrinsics.from_camera_angle_x(0.7, 40, 30)
+    for c2w in poses:
+        back, K2 = g.pose_from_browser_camera(g.browser_camera_from_pose(c2w, K), 30)
+        np.testing.assert_allclose(back, c2w, atol=1e-12)
+        assert (K2.width, K2.height) == (40, 30)
+        assert K2.fx == pytest.approx(K.fx) and K2.fy == pytest.approx(K.fy)
+
+
+def test_frustum_corners_lie_on_the_corner_pixel_rays():
+    c2w = orbit_poses(3, 20.0, 3.0)[1]
+    K = Intrinsics(30.0, 28.0, 17.0, 11.0, 32, 24)           # off-centre principal point
+    corners = g.frustum_corners(c2w, K, distance=2.0)
+    o, d = rays_numpy(c2w, K, np.array([0.0, 32.0, 32.0, 0.0]), np.array([0.0, 0.0, 24.0, 24.0]))
+    v = corners - o
+    np.testing.assert_allclose(v / np.linalg.norm(v, axis=-1, keepdims=True), d, atol=1e-12)
+    np.testing.assert_allclose(v @ -c2w[:3, 2], 2.0, atol=1e-12)    # depth along the axis
+    # hand value: top-left corner in camera space is 2 (-cx/fx, cy/fy, -1)
+    cam_tl = np.linalg.inv(c2w) @ np.append(corners[0], 1.0)
+    np.testing.assert_allclose(cam_tl[:3], [-2 * 17 / 30, 2 * 11 / 28, -2.0], atol=1e-12)
+
+
+def test_dataset_frustums_cover_the_dataset_images():
+    """The frustum viser draws (fov_y, aspect, pose) spans exactly the image's pixel rays."""
+    c2w = orbit_poses(4, 30.0, 3.5)[2]
+    K = Intrinsics.from_camera_angle_x(0.8, 16, 12)
+    cam = g.browser_camera_from_pose(c2w, K)
+    R = g.matrix_from_wxyz(cam.wxyz)
+    half_h = math.tan(cam.fov_y / 2)
+    half_w = cam.aspect * half_h
+    tl_cv = R @ [-half_w, -half_h, 1.0]                       # OpenCV: +Y down, +Z forward
+    _, d = rays_numpy(c2w, K, np.array([0.0]), np.array([0.0]))
+    np.testing.assert_allclose(tl_cv / np.linalg.norm(tl_cv), d[0], atol=1e-12)
+
+
+def test_scene_pieces():
+    edges = g.box_edges([[-1, -2, -3], [1, 2, 3]])
+    assert edges.shape == (12, 2, 3)
+    lengths = np.sort(np.linalg.norm(edges[:, 1] - edges[:, 0], axis=-1))
+    np.testing.assert_allclose(lengths, [2] * 4 + [4] * 4 + [6] * 4)
+    ring = orbit_poses(8, 30.0, 4.0)
+    np.testing.assert_allclose(g.up_direction(ring), [0, 0, 1], atol=1e-12)
+    assert g.frustum_scale(ring, (0, 0, 0)) == pytest.approx(0.4)
+    np.testing.assert_allclose(g.orbit_start(ring, (0, 0, 0), 2.0), 2 * ring[0, :3, 3])
+
+
+def test_thumbnail_and_weight_colours():
+    img = np.zeros((4, 6, 4), np.float32)
+    img[..., 0] = 1.0
+    img[:, :3, 3] = 1.0                                        # left half opaque red
+    th = g.thumbnail(img, max_side=3)                          # factor 2 -> 2x3
+    assert th.shape == (2, 3, 3) and th.dtype == np.uint8
+    np.testing.assert_array_equal(th[:, 0], [[255, 0, 0]] * 2)
+    np.testing.assert_array_equal(th[:, 1], [[255, 128, 128]] * 2)   # half red, half white
+    np.testing.assert_array_equal(th[:, 2], [[255, 255, 255]] * 2)
+    from matplotlib import colormaps
+    c = g.weight_colours(np.array([0.0, 0.5, 2.0]))
+    np.testing.assert_array_equal(c[2], np.round(np.array(colormaps["turbo"](1.0)[:3]) * 255))
+    np.testing.assert_array_equal(c[0], np.round(np.array(colormaps["turbo"](0.0)[:3]) * 255))
+
+
+def test_random_pixel_rays_go_through_pixel_centres():
+    poses = orbit_poses(3, 30.0, 3.5)
+    Ks = [Intrinsics.from_camera_angle_x(0.8, 16, 12)] * 3
+    o, d = g.random_pixel_rays(poses, Ks, 50, seed=3)
+    K = Ks[0]
+    for r in range(50):
+        c = int(np.argmin(np.linalg.norm(poses[:, :3, 3] - o[r], axis=-1)))
+        cam = np.linalg.inv(poses[c])[:3, :3] @ d[r]
+        px, py = K.cx + K.fx * cam[0] / -cam[2], K.cy - K.fy * cam[1] / -cam[2]
+        assert abs(px - round(px - 0.5) - 0.5) < 1e-9 and 0 < px < 16
+        assert abs(py - round(py - 0.5) - 0.5) < 1e-9 and 0 < py < 12
+
+
+# ------------------------------------------------------------------------------- display
+
+def test_display_modes_and_background():
+    out = {"rgb": np.array([[[0.2, 0.4, 0.0], [0.0, 0.0, 0.0]]], np.float32),
+           "opacity": np.array([[0.5, 0.0]], np.float32),
+           "depth": np.array([[3.0, 0.0]], np.float32)}
+    img = display_image(out, "RGB", (0.8, 0.0, 0.0), "srgb")
+    np.testing.assert_array_equal(img[0, 0], [153, 102, 0])      # 0.2 + 0.5 * 0.8 = 0.6 -> 153
+    np.testing.assert_array_equal(img[0, 1], [204, 0, 0])
+    np.testing.assert_array_equal(display_image(out, "opacity", None, "srgb")[0, :, 0], [128, 0])
+    assert display_image(out, "depth", None, "srgb")[0, 1].tolist() == [255, 255, 255]
+    assert background_in_model_space((128, 0, 255), "linear") == pytest.approx(
+        (0.21586, 0.0, 1.0), abs=1e-4)
+    assert background_in_model_space((255, 0, 51), "srgb") == pytest.approx((1.0, 0.0, 0.2))
+
+
+# ------------------------------------------------------------------------------- with a model
+
+@pytest.fixture
+def tiny_run(tmp_path):
+    data, run = tmp_path / "data", tmp_path / "run"
+    viewer_data.make_dataset(data)
+    field, est = viewer_data.make_run(run, data)
+    return run, data
+
+
+def _look_at_browser_camera(eye, target, K):
+    """A browser camera built with viser's own rotation code (not drnerf's): OpenCV axes
+    right = forward x up, down = forward x right."""
+    from viser.transforms import SO3
+
+    z = np.asarray(target, float) - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    wxyz = SO3.from_matrix(np.stack([x, y, z], axis=1)).wxyz
+    return g.BrowserCamera(wxyz, np.asarray(eye, float), K.camera_angle_y, K.width / K.height)
+
+
+def test_browser_camera_renders_what_drnerf_render_renders(tiny_run, tmp_path):
+    from drnerf.model import load_model
+
+    run, _ = tiny_run
+    out = tmp_path / "orbit"
+    assert main(["render", str(run), "--orbit", "1", "--elevation", "25", "--radius", "3.5",
+                 "--width", "16", "--height", "12", "--out", str(out)]) == 0
+    ref = read_image(out / "orbit_000.png")[..., :3]
+    assert np.abs(ref - ref[:, ::-1]).max() > 0.02      # not mirror-symmetric: a flip shows
+    assert np.abs(ref - ref[::-1]).max() > 0.02
+    e = math.radians(25.0)
+    eye = 3.5 * np.array([math.cos(e), 0.0, math.sin(e)])    # the orbit's first camera
+    K = viewer_data.intrinsics(16, 12)         # an orbit takes the run's dataset's camera
+    cam = _look_at_browser_camera(eye, (0, 0, 0), K)
+    c2w, K2 = g.pose_from_browser_camera(cam, 12)
+    np.testing.assert_allclose(c2w, orbit_poses(1, 25.0, 3.5)[0], atol=1e-9)
+    model = load_model(run)
+    img = model.render_camera(c2w, K2, bg=model.bg)["rgb"]
+    np.testing.assert_allclose(np.clip(img, 0, 1), ref, atol=0.5 / 255 + 1e-4)
+
+
+def test_batch_samples_weights(tiny_run):
+    from drnerf.model import load_model
+    from drnerf.viewer.samples import batch_samples
+
+    run, _ = tiny_run
+    model = load_model(run)
+    o = np.array([[0.0, -3.0, 0.0], [0.0, -3.0, 5.0]])
+    d = np.array([[0.0, 1.0, 0.0], [0.0, 1.0, 0.0]])          # through the box; misses it
+    s = batch_samples(model, o, d, 8)
+    np.testing.assert_allclose(s["segments"][0], [[0, -1, 0], [0, 1, 0]], atol=1e-5)
+    t = -1.0 + (np.arange(8) + 0.5) * 2.0 / 8                  # midpoints of [-1, 1] in y
+    np.testing.assert_allclose(s["points"][:8, 1], t, atol=1e-5)
+    sigma = model.density(s["points"][:8]).astype(np.float64)
+    delta = np.append(np.diff(t), 1.0 - t[-1])
+    tau = sigma * delta
+    w_ref = np.exp(-np.concatenate([[0.0], np.cumsum(tau)[:-1]])) * (1 - np.exp(-tau))
+    np.testing.assert_allclose(s["weights"][:8], w_ref, rtol=1e-4, atol=1e-6)
+    assert w_ref.sum() > 0.01
+    np.testing.assert_array_equal(s["weights"][8:], 0.0)
+
+
+def _viewer_with_camera(model, out_dir, cam, height):
+    from drnerf.viewer.app import Viewer, _ClientView
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    viewer = Viewer("127.0.0.1", port)
+    viewer.attach_model(model, out_dir, height=height)
+    viewer._clients[1] = _ClientView(cam, height, 0.0)        # a browser tab, camera still
+    return viewer
+
+
+def test_render_this_view_writes_png_and_exr(tiny_run):
+    from drnerf.model import load_model
+
+    run, _ = tiny_run
+    model = load_model(run)
+    K = Intrinsics.from_camera_angle_x(0.8, 16, 12)
+    c2w = orbit_poses(2, 20.0, 3.5)[1]
+    viewer = _viewer_with_camera(model, run / "views", g.browser_camera_from_pose(c2w, K), 16)
+    try:
+        viewer._queue_save(1)
+        viewer.poll()
+    finally:
+        viewer.close()
+    pngs = sorted((run / "views").glob("view_*.png"))
+    assert len(pngs) == 1
+    c2w2, K2 = g.pose_from_browser_camera(g.browser_camera_from_pose(c2w, K), 16)
+    ref = model.render_camera(c2w2, K2, bg=model.bg)
+    np.testing.assert_allclose(read_image(pngs[0])[..., :3], np.clip(ref["rgb"], 0, 1),
+                               atol=0.5 / 255 + 1e-4)
+    exr = read_exr(pngs[0].with_suffix(".exr"))
+    np.testing.assert_allclose(exr["A"], ref["opacity"], atol=1e-5)
+    assert exr["A"].shape == (16, 21)                          # 16 rows, aspect 4:3
+
+
+def test_training_is_unchanged_by_the_viewer(tmp_path):
+    """The same run with and without a viewer that renders, draws the batch's samples and
+    serves a client after every step: bit-identical weights."""
+    from drnerf.train import TrainConfig, build_trainer
+    from drnerf.viewer.training import TrainingViewer
+
+    data = tmp_path / "data"
+    viewer_data.make_dataset(data)
+    cfg = TrainConfig(field="mlp", iters=3, batch_rays=64, val_every=2, ckpt_every=0)
+    weights = []
+    for with_viewer in (False, True):
+        trainer = build_trainer(data, tmp_path / f"run{int(with_viewer)}", cfg, progress=False)
+        tv = None
+        if with_viewer:
+            K = trainer.train_ds.intrinsics[0]
+            cam = g.browser_camera_from_pose(trainer.train_ds.c2w[0], K)
+            with socket.socket() as s:
+                s.bind(("127.0.0.1", 0))
+                port = s.getsockname()[1]
+            tv = TrainingViewer.start("127.0.0.1", port, data, trainer.run_dir,
+                                      budget=float("inf"))
+            from drnerf.viewer.app import _ClientView
+            tv.viewer._clients[1] = _ClientView(cam, 12, 0.0)
+            tv._attach(trainer.model)
+            tv.viewer.gui["rays"].value = True
+            trainer.viewer = tv
+        try:
+            trainer.run()
+        finally:
+            if tv is not None:
+                tv.close()
+        if with_viewer:
+            assert tv.viewer.renders == 3                  # one per step (new version)
+            assert "rays" in tv.viewer._handles
+            assert tv.steps == [1, 2, 3] and [s for s, _ in tv.val] == [2, 3]
+            assert tv.viewer_s > 0
+        weights.append({k: np.array(v) for k, v in trainer.field.state_arrays().items()})
+    for k in weights[0]:
+        np.testing.assert_array_equal(weights[0][k], weights[1][k])
+
+
+def test_running_mean():
+    from drnerf.viewer.training import running_mean
+
+    np.testing.assert_allclose(running_mean([1, 2, 3, 4], 2), [1, 1.5, 2.5, 3.5])
+
+
+# ------------------------------------------------------------------------------- the command
+
+def test_view_errors_are_one_line(tmp_path, capsys):
+    data = tmp_path / "data"
+    viewer_data.make_dataset(data)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen(1)
+        port = s.getsockname()[1]
+        assert main(["view", str(data), "--port", str(port)]) == 2
+        err = capsys.readouterr().err
+        assert f"127.0.0.1:{port}" in err and "in use" in err and err.count("\n") == 1
+    assert main(["view", str(tmp_path / "missing"), "--port", str(port)]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    writing = tmp_path / "writing"
+    writing.mkdir()
+    (writing / "config.json").write_text("{}")
+    assert main(["view", str(writing), "--port", str(port)]) == 2
+    assert "still being written" in capsys.readouterr().err
+    assert main(["view", str(tmp_path), "--port", str(port)]) == 2
+    assert "not a dataset folder" in capsys.readouterr().err
+    assert main(["train", str(data), "--out", str(tmp_path / "r"), "--port", "9000"]) == 2
+    assert "--viewer" in capsys.readouterr().err

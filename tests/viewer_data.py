@@ -1,0 +1,56 @@
+"""A tiny dataset (train/val/test) and an untrained run on it, for the viewer's tests."""
+import json
+
+import numpy as np
+
+from drnerf.camera import Intrinsics, orbit_poses
+from drnerf.io import write_png
+
+BOX = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
+ANGLE_X = 0.8
+TINY = dict(name="classic", pos_freqs=2, dir_freqs=1, depth=2, width=16, skips=(1,),
+            colour_width=8, n_samples=8, n_importance=8, seed=5)
+SPLIT_VIEWS = {"train": (6, 30.0), "val": (2, 10.0), "test": (3, 50.0)}
+
+
+def make_dataset(root, w=16, h=12):
+    """Blender layout: each split a ring of cameras at radius 3.5 (elevations 30/10/50°),
+    images a horizontal colour ramp with a transparent left third. Returns {split: poses}."""
+    poses = {}
+    x = np.linspace(0.0, 1.0, w, dtype=np.float32)
+    img = np.zeros((h, w, 4), np.float32)
+    img[..., 0], img[..., 1], img[..., 2] = x, 1.0 - x, 0.5
+    img[:, w // 3:, 3] = 1.0
+    for split, (n, elev) in SPLIT_VIEWS.items():
+        (root / split).mkdir(parents=True, exist_ok=True)
+        poses[split] = orbit_poses(n, elev, 3.5)
+        frames = []
+        for i in range(n):
+            write_png(root / split / f"r_{i}.png", img)
+            frames.append({"file_path": f"./{split}/r_{i}",
+                           "transform_matrix": poses[split][i].tolist()})
+        (root / f"transforms_{split}.json").write_text(json.dumps(
+            {"camera_angle_x": ANGLE_X, "frames": frames}))
+    return poses
+
+
+def intrinsics(w=16, h=12):
+    return Intrinsics.from_camera_angle_x(ANGLE_X, w, h)
+
+
+def make_run(run_dir, data=None, bg=(1.0, 1.0, 1.0)):
+    """An untrained tiny classic field (coarse + fine, 8 + 8 samples) in the box [-1, 1]^3,
+    saved as a run at step 7. Returns (field, estimator)."""
+    from drnerf.checkpoint import save_checkpoint
+    from drnerf.field import MLPField, MLPFieldConfig
+    from drnerf.render_image import HierarchicalEstimator
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    field = MLPField(MLPFieldConfig(**TINY))
+    est = HierarchicalEstimator(8, 8)
+    scene = {"near": None, "far": None, "aabb": [list(BOX[0]), list(BOX[1])]}
+    extra = {"scene": scene, **scene, "bg": list(bg), "colorspace": "srgb", "downscale": 1}
+    if data is not None:
+        extra["data"] = str(data)
+    save_checkpoint(run_dir, 7, field, None, extra, est)
+    return field, est

@@ -58,6 +58,7 @@ class _ClientView:
     height: int = 0
     moved_at: float = 0.0
     shown: tuple | None = None
+    shown_at: float = 0.0
 
 
 class Viewer:
@@ -159,9 +160,11 @@ class Viewer:
             client.camera.wxyz = cam.wxyz
 
     # ------------------------------------------------------------------ the model and its GUI
-    def attach_model(self, model, out_dir=None, height: int = 200) -> None:
+    def attach_model(self, model, out_dir=None, height: int = 200,
+                     refresh_s: float | None = None) -> None:
         """Render ``model`` live; "render this view" writes into ``out_dir`` (None: no
-        button)."""
+        button). ``refresh_s`` (a model that changes, i.e. training): a still view follows the
+        model at most this often (a control in the panel)."""
         gui = self.server.gui
         self.model, self.out_dir = model, None if out_dir is None else Path(out_dir)
         bg = model.bg if model.bg is not None else (1.0, 1.0, 1.0)
@@ -177,6 +180,10 @@ class Viewer:
                                             disabled=self._train_cams is None,
                                             hint="one batch of training rays; samples "
                                                  "coloured by weight")
+        if refresh_s is not None:
+            self.gui["refresh"] = gui.add_slider(
+                "Refresh (s)", 1.0, 60.0, 1.0, float(refresh_s),
+                hint="while training, a still view re-renders at most this often")
         if self.out_dir is not None:
             button = gui.add_button("Render this view")
             button.on_click(lambda event: self._queue_save(event.client_id))
@@ -220,6 +227,10 @@ class Viewer:
                 round(cam.fov_y, 6), round(cam.aspect, 4), self._settings(), self.version)
         if view.shown == (base, "full") or (moving and view.shown == (base, "low")):
             return
+        if (not moving and "refresh" in self.gui and view.shown is not None
+                and view.shown[1] == "full" and view.shown[0][:-1] == base[:-1]
+                and time.monotonic() - view.shown_at < float(self.gui["refresh"].value)):
+            return                                   # only the model changed: not yet
         key = (base, "low" if moving else "full")
         full = int(self.gui["res"].value)
         height = max(8, full // LOW_RES_DIVISOR) if moving else full
@@ -230,7 +241,7 @@ class Viewer:
         client.scene.set_background_image(img, format="jpeg", jpeg_quality=90)
         with self._lock:
             if cid in self._clients:
-                self._clients[cid].shown = key
+                self._clients[cid].shown, self._clients[cid].shown_at = key, time.monotonic()
 
     def _render(self, cam: BrowserCamera, height: int, raw: bool = False):
         c2w, K = pose_from_browser_camera(cam, height)

@@ -9,18 +9,24 @@ Ownership: every call comes from the training thread, between two steps, and the
 reads the model (renders without gradients, with a shallow copy of the sampler so that its
 bookkeeping attributes are not touched). The browser's requests are served from
 :meth:`on_step` only while the viewer's share of the time stays under ``budget``
-(viewer seconds <= budget x training seconds), so an open browser slows training by at most
-about that fraction; with no browser connected :meth:`on_step` records the PSNR and returns.
+(viewer seconds <= budget x training seconds), and a still view re-renders at most every
+``DEFAULT_REFRESH_S`` seconds; with no browser connected :meth:`on_step` records the PSNR and
+returns.
 """
 from __future__ import annotations
 
 import copy
+import math
 import time
 
 import numpy as np
 
-#: Largest share of the training time the viewer may take.
-DEFAULT_BUDGET = 0.10
+#: Largest share of the training thread's time the viewer may take.
+DEFAULT_BUDGET = 0.05
+#: A still view follows the training at most this often (seconds; a control in the panel).
+#: Each new image also costs the browser: headless Chromium with software WebGL (2 loaded
+#: cores) used 0.12 CPU s per second idle and 0.37 with a new image every 2 s.
+DEFAULT_REFRESH_S = 5.0
 #: The PSNR curve is sent to the browser at most this often (seconds).
 PLOT_EVERY_S = 1.0
 #: Points of the PSNR curve (a running mean of the training PSNR).
@@ -76,12 +82,16 @@ class TrainingViewer:
         self.psnr.append(float(stats.get("psnr", np.nan)))
         if self._model is None:
             self._attach(model)
-        if self.viewer.n_clients and self.viewer_s <= self.budget * self.train_s:
+        if self.viewer.n_clients and self._within_budget():
             self.viewer.set_version(step)
             self.viewer.poll()
             self._update_plot(step)
         self._left = time.perf_counter()
         self.viewer_s += self._left - now
+
+    def _within_budget(self) -> bool:
+        """viewer seconds <= budget x training seconds (always for an infinite budget)."""
+        return math.isinf(self.budget) or self.viewer_s <= self.budget * self.train_s
 
     def on_validation(self, step: int, val_psnr: float) -> None:
         """After a validation: add it to the panel's text."""
@@ -99,7 +109,8 @@ class TrainingViewer:
         gui = self.viewer.server.gui
         self._text = gui.add_markdown(self._summary())
         self._plot = self._make_plot(gui)
-        self.viewer.attach_model(view, out, height=getattr(self, "height", 200))
+        self.viewer.attach_model(view, out, height=getattr(self, "height", 200),
+                                 refresh_s=DEFAULT_REFRESH_S)
 
     def _summary(self) -> str:
         step = self.steps[-1] if self.steps else 0

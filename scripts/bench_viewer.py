@@ -1,6 +1,7 @@
 """Training speed with and without `drnerf train --viewer` open in a browser.
 
     python scripts/bench_viewer.py DATA [--config fast] [--steps 300] [--rounds 2] [--no-browser]
+                                        [--budget 0.05]
 
 Each round trains the same run twice from scratch, back to back in one process (kernels
 compiled by a warm-up run first): once without a viewer, once with a TrainingViewer and a
@@ -60,12 +61,12 @@ def _train(data, run_dir, cfg, steps, viewer=None) -> float:
     return (time.perf_counter() - t0) / steps * 1e3
 
 
-def _with_viewer(data, run_dir, cfg, steps, browser: bool) -> tuple:
+def _with_viewer(data, run_dir, cfg, steps, browser: bool, budget: float) -> tuple:
     from drnerf.viewer.app import _ClientView
     from drnerf.viewer.geometry import browser_camera_from_pose
     from drnerf.viewer.training import TrainingViewer
 
-    tv = TrainingViewer.start("127.0.0.1", _port(), data, run_dir)
+    tv = TrainingViewer.start("127.0.0.1", _port(), data, run_dir, budget=budget)
     driver = None
     try:
         if browser:
@@ -100,6 +101,8 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--no-browser", action="store_true")
+    ap.add_argument("--budget", type=float, default=None,
+                    help="the viewer's share of the training thread (default: TrainingViewer's)")
     args = ap.parse_args(argv)
 
     import drnerf  # noqa: F401
@@ -107,6 +110,9 @@ def main(argv=None) -> int:
     from drnerf.train import TrainConfig
 
     set_variant()
+    from drnerf.viewer.training import DEFAULT_BUDGET
+    if args.budget is None:
+        args.budget = DEFAULT_BUDGET
     cfg = TrainConfig(field=args.config, iters=args.steps, val_every=0, ckpt_every=0)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -115,7 +121,7 @@ def main(argv=None) -> int:
         for r in range(args.rounds):
             base = _train(args.data, tmp / f"a{r}", cfg, args.steps)
             ms, share, renders, browser_cpu = _with_viewer(args.data, tmp / f"b{r}", cfg, args.steps,
-                                              not args.no_browser)
+                                              not args.no_browser, args.budget)
             rows.append((base, ms, share, renders))
             cpu = f", browser {browser_cpu:.2f} CPU s per s" if not args.no_browser else ""
             print(f"round {r}: without viewer {base:.1f} ms/step, with viewer {ms:.1f} "

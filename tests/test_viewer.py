@@ -111,8 +111,15 @@ def test_scene_pieces():
     np.testing.assert_allclose(lengths, [2] * 4 + [4] * 4 + [6] * 4)
     ring = orbit_poses(8, 30.0, 4.0)
     np.testing.assert_allclose(g.up_direction(ring), [0, 0, 1], atol=1e-12)
-    assert g.frustum_scale(ring, (0, 0, 0)) == pytest.approx(0.4)
-    np.testing.assert_allclose(g.orbit_start(ring, (0, 0, 0), 2.0), 2 * ring[0, :3, 3])
+    assert g.frustum_scale(ring, (0, 0, 0)) == pytest.approx(0.25)
+    # cameras every 45 deg at elevation 30: the start is halfway between two of them in
+    # azimuth (22.5 deg off, the largest gap), at twice their distance
+    start = g.orbit_start(ring, (0, 0, 0), (0, 0, 1), 2.0)
+    assert np.linalg.norm(start) == pytest.approx(8.0)
+    az = math.degrees(math.atan2(start[1], start[0])) % 45.0
+    assert abs(az - 22.5) <= 5.0
+    cos_min = (ring[:, :3, 3] @ start / (4.0 * 8.0)).max()
+    assert cos_min < math.cos(math.radians(15.0))
 
 
 def test_thumbnail_and_weight_colours():
@@ -225,14 +232,31 @@ def test_batch_samples_weights(tiny_run):
     np.testing.assert_array_equal(s["weights"][8:], 0.0)
 
 
-def _viewer_with_camera(model, out_dir, cam, height):
+def test_free_camera_view_ignores_the_dataset_near_far(tmp_path):
+    """A browser camera 6 units from the box, beyond the dataset's far plane (0.5 .. 4):
+    the run's bounds see nothing there, the viewer's (box only) see the field."""
+    from drnerf.camera import look_at
+    from drnerf.model import load_model
+    from drnerf.viewer.app import free_camera_view
+
+    viewer_data.make_run(tmp_path / "run", near_far=(0.5, 4.0))
+    model = load_model(tmp_path / "run")
+    c2w, K = look_at([6.0, 0.0, 1.0], [0.0, 0.0, 0.0]), viewer_data.intrinsics()
+    assert model.render_camera(c2w, K)["opacity"].max() < 1e-6
+    view = free_camera_view(model)
+    assert view.render_camera(c2w, K)["opacity"].max() > 0.05
+    assert model.bounds.far == 4.0 and view.sampler is not model.sampler
+    assert view.field is model.field
+
+
+def _viewer_with_camera(model, out_dir, cam, height, refresh_s=None):
     from drnerf.viewer.app import Viewer, _ClientView
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     viewer = Viewer("127.0.0.1", port)
-    viewer.attach_model(model, out_dir, height=height)
+    viewer.attach_model(model, out_dir, height=height, refresh_s=refresh_s)
     viewer._clients[1] = _ClientView(cam, height, 0.0)        # a browser tab, camera still
     return viewer
 
@@ -259,6 +283,55 @@ def test_render_this_view_writes_png_and_exr(tiny_run):
     exr = read_exr(pngs[0].with_suffix(".exr"))
     np.testing.assert_allclose(exr["A"], ref["opacity"], atol=1e-5)
     assert exr["A"].shape == (16, 21)                          # 16 rows, aspect 4:3
+
+
+def test_progressive_and_refresh_schedule(tiny_run):
+    """Still camera: one full render per (camera, settings, model version), a new model version
+    only after the refresh interval; a moving camera: a low-resolution render, then the full
+    one once it is still."""
+    import time
+
+    from drnerf.model import load_model
+
+    run, _ = tiny_run
+    model = load_model(run)
+    K = Intrinsics.from_camera_angle_x(0.8, 16, 12)
+    cam = g.browser_camera_from_pose(orbit_poses(2, 20.0, 3.5)[0], K)
+    viewer = _viewer_with_camera(model, None, cam, 16, refresh_s=5.0)
+    heights = []
+    render = viewer._render
+    viewer._render = lambda c, h, raw=False: heights.append(h) or render(c, h, raw)
+    viewer.server.get_clients = lambda: {1: _RecordingClient()}
+    try:
+        viewer.poll()
+        viewer.poll()                                           # nothing new
+        assert heights == [16]
+        viewer.set_version(1)
+        viewer.poll()
+        assert heights == [16]                                  # refresh interval not over
+        viewer._clients[1].shown_at -= 10.0
+        viewer.poll()
+        assert heights == [16, 16]
+        moved = g.BrowserCamera(cam.wxyz, cam.position + 0.1, cam.fov_y, cam.aspect)
+        viewer._clients[1].camera, viewer._clients[1].moved_at = moved, time.monotonic()
+        viewer.poll()
+        assert heights == [16, 16, 8]                           # moving: max(8, 16 // 4)
+        viewer._clients[1].moved_at -= 1.0
+        viewer.poll()
+        assert heights == [16, 16, 8, 16]                       # still again: full
+    finally:
+        viewer.close()
+
+
+class _RecordingClient:
+    """Stands in for a connected browser tab: keeps the images the viewer sends it."""
+
+    def __init__(self):
+        self.scene = self
+        self.images = []
+
+    def set_background_image(self, img, **kw):
+        self.images.append(img)
 
 
 def test_training_is_unchanged_by_the_viewer(tmp_path):
@@ -300,6 +373,32 @@ def test_training_is_unchanged_by_the_viewer(tmp_path):
         weights.append({k: np.array(v) for k, v in trainer.field.state_arrays().items()})
     for k in weights[0]:
         np.testing.assert_array_equal(weights[0][k], weights[1][k])
+
+
+def test_closed_browser_means_no_work(tiny_run):
+    """A tab that disconnects (closes) stops all rendering; the steps are still recorded."""
+    from drnerf.model import load_model
+    from drnerf.viewer.app import _ClientView
+    from drnerf.viewer.training import TrainingViewer
+
+    run, data = tiny_run
+    model = load_model(run)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    tv = TrainingViewer.start("127.0.0.1", port, data, run, budget=float("inf"))
+    try:
+        cam = g.browser_camera_from_pose(orbit_poses(2, 20.0, 3.5)[0], viewer_data.intrinsics())
+        tv.viewer._clients[1] = _ClientView(cam, 12, 0.0)
+        tv.on_step(1, model, {"psnr": 10.0})
+        assert tv.viewer.renders == 1
+        tv.viewer._disconnect(type("Tab", (), {"client_id": 1})())
+        for step in (2, 3, 4):
+            tv.on_step(step, model, {"psnr": 11.0})
+        assert tv.viewer.renders == 1 and tv.viewer.n_clients == 0
+        assert tv.steps == [1, 2, 3, 4] and tv.psnr == [10.0, 11.0, 11.0, 11.0]
+    finally:
+        tv.close()
 
 
 def test_running_mean():

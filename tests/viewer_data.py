@@ -38,7 +38,7 @@ def intrinsics(w=16, h=12):
     return Intrinsics.from_camera_angle_x(ANGLE_X, w, h)
 
 
-def make_run(run_dir, data=None, bg=(1.0, 1.0, 1.0)):
+def make_run(run_dir, data=None, bg=(1.0, 1.0, 1.0), near_far=(None, None)):
     """An untrained tiny classic field (coarse + fine, 8 + 8 samples) in the box [-1, 1]^3,
     saved as a run at step 7. Returns (field, estimator)."""
     from drnerf.checkpoint import save_checkpoint
@@ -48,7 +48,7 @@ def make_run(run_dir, data=None, bg=(1.0, 1.0, 1.0)):
     run_dir.mkdir(parents=True, exist_ok=True)
     field = MLPField(MLPFieldConfig(**TINY))
     est = HierarchicalEstimator(8, 8)
-    scene = {"near": None, "far": None, "aabb": [list(BOX[0]), list(BOX[1])]}
+    scene = {"near": near_far[0], "far": near_far[1], "aabb": [list(BOX[0]), list(BOX[1])]}
     extra = {"scene": scene, **scene, "bg": list(bg), "colorspace": "srgb", "downscale": 1}
     if data is not None:
         extra["data"] = str(data)

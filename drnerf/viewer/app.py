@@ -12,6 +12,7 @@ resolution, once per (camera, settings, model version).
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import socket
 import threading
@@ -36,6 +37,18 @@ MAX_GRID_POINTS = 60000
 BATCH_RAYS, BATCH_SAMPLES = 64, 48
 #: While training, the grid and the batch's samples are redrawn at most this often (s).
 REFRESH_S = 5.0
+
+
+def free_camera_view(model):
+    """The model as the viewer renders it: a shallow copy whose rays are bounded by the scene
+    box alone (a browser camera may stand anywhere, so the dataset's near/far planes, measured
+    from the dataset's cameras, do not apply), with its own shallow copy of the sampler (so
+    rendering never touches the owner's sampler attributes). Field and grid are shared, read
+    only."""
+    view = copy.copy(model)
+    view.bounds = type(model.bounds)(near=None, far=None, aabb=np.asarray(model.aabb).tolist())
+    view.sampler = copy.copy(model.sampler)
+    return view
 
 
 def check_port_free(host: str, port: int) -> None:
@@ -145,7 +158,7 @@ class Viewer:
         scene.add_line_segments("/up", np.array([[centre, centre + 0.6 * size * up]], np.float32),
                                 (230, 200, 0), thickness=4.0, thickness_units="screen")
         scene.add_label("/up/label", "up", position=tuple(centre + 0.65 * size * up))
-        start = orbit_start(all_c2w, centre)
+        start = orbit_start(all_c2w, centre, up)
         cam = self.server.initial_camera
         cam.position, cam.look_at = tuple(start), tuple(centre)
         cam.up = tuple(float(v) for v in up)
@@ -166,6 +179,7 @@ class Viewer:
         button). ``refresh_s`` (a model that changes, i.e. training): a still view follows the
         model at most this often (a control in the panel)."""
         gui = self.server.gui
+        model = free_camera_view(model)
         self.model, self.out_dir = model, None if out_dir is None else Path(out_dir)
         bg = model.bg if model.bg is not None else (1.0, 1.0, 1.0)
         from drnerf.io import linear_to_srgb

@@ -107,13 +107,13 @@ def frustum_corners(c2w_gl, K, distance: float = 1.0) -> np.ndarray:
 
 
 def frustum_scale(c2w: np.ndarray, centre) -> float:
-    """A frustum size that reads well: 1/10 of the median camera distance from ``centre``
+    """A frustum size that reads well: 1/16 of the median camera distance from ``centre``
     (0.1 when there are no cameras or they sit on it)."""
     if len(c2w) == 0:
         return 0.1
     dist = np.linalg.norm(np.asarray(c2w)[:, :3, 3] - np.asarray(centre), axis=-1)
     med = float(np.median(dist))
-    return 0.1 * med if med > 0 else 0.1
+    return med / 16.0 if med > 0 else 0.1
 
 
 def up_direction(c2w: np.ndarray) -> np.ndarray:
@@ -128,13 +128,27 @@ def up_direction(c2w: np.ndarray) -> np.ndarray:
     return np.array([0.0, 0.0, 1.0])
 
 
-def orbit_start(c2w: np.ndarray, centre, factor: float = 1.8) -> np.ndarray:
-    """A first viewpoint that shows every camera and the scene: ``factor`` times the first
-    camera's offset from ``centre`` (the centre plus (0, -4, 2) without cameras)."""
-    centre = np.asarray(centre, np.float64)
+def orbit_start(c2w: np.ndarray, centre, up, factor: float = 1.8) -> np.ndarray:
+    """A first viewpoint that shows the cameras and the scene with no camera in the way:
+    ``factor`` times the median camera distance from ``centre``, in the direction, among
+    azimuths every 10° at elevations 15°, 30° and 45° above the plane normal to ``up``, whose
+    smallest angle to any camera's direction from the centre is largest. Without cameras:
+    distance 4."""
+    centre, up = np.asarray(centre, np.float64), np.asarray(up, np.float64)
+    up = up / np.linalg.norm(up)
+    side = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    side /= np.linalg.norm(side)
+    other = np.cross(up, side)
+    az, el = np.meshgrid(np.radians(np.arange(0, 360, 10)), np.radians([15.0, 30.0, 45.0]))
+    dirs = (np.cos(el)[..., None] * (np.cos(az)[..., None] * side + np.sin(az)[..., None] * other)
+            + np.sin(el)[..., None] * up).reshape(-1, 3)
     if len(c2w) == 0:
-        return centre + np.array([0.0, -4.0, 2.0])
-    return centre + factor * (np.asarray(c2w)[0, :3, 3] - centre)
+        return centre + 4.0 * dirs[0]
+    offsets = np.asarray(c2w)[:, :3, 3] - centre
+    dist = np.linalg.norm(offsets, axis=-1)
+    unit = offsets / np.maximum(dist, 1e-12)[:, None]
+    best = dirs[int(np.argmin((dirs @ unit.T).max(axis=1)))]       # min over cos = max angle
+    return centre + factor * float(np.median(dist)) * best
 
 
 # -------------------------------------------------------------------------------- scene pieces

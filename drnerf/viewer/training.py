@@ -6,7 +6,8 @@
     viewer.close()
 
 Ownership: every call comes from the training thread, between two steps, and the viewer only
-reads the model (renders without gradients, with a shallow copy of the sampler so that its
+reads the model (renders without gradients, through
+:func:`drnerf.viewer.app.free_camera_view`: a shallow copy of the sampler, so that its
 bookkeeping attributes are not touched). The browser's requests are served from
 :meth:`on_step` only while the viewer's share of the time stays under ``budget``
 (viewer seconds <= budget x training seconds), and a still view re-renders at most every
@@ -15,7 +16,6 @@ returns.
 """
 from __future__ import annotations
 
-import copy
 import math
 import time
 
@@ -100,16 +100,12 @@ class TrainingViewer:
             self._text.content = self._summary()
 
     def _attach(self, model) -> None:
-        from drnerf.model import Model
-
-        view = Model(model.field, copy.copy(model.sampler), model.bounds, model.bg,
-                     model.colorspace, model.record)
-        self._model = view
+        self._model = model
         out = None if self.run_dir is None else self.run_dir / "views"
         gui = self.viewer.server.gui
         self._text = gui.add_markdown(self._summary())
         self._plot = self._make_plot(gui)
-        self.viewer.attach_model(view, out, height=getattr(self, "height", 200),
+        self.viewer.attach_model(model, out, height=getattr(self, "height", 200),
                                  refresh_s=DEFAULT_REFRESH_S)
 
     def _summary(self) -> str:

@@ -1,7 +1,7 @@
 """Training speed with and without `drnerf train --viewer` open in a browser.
 
     python scripts/bench_viewer.py DATA [--config fast] [--steps 300] [--rounds 2] [--no-browser]
-                                        [--budget 0.05]
+                                        [--budget 0.05] [--browser-cost]
 
 Each round trains the same run twice from scratch, back to back in one process (kernels
 compiled by a warm-up run first): once without a viewer, once with a TrainingViewer and a
@@ -94,6 +94,45 @@ def _with_viewer(data, run_dir, cfg, steps, browser: bool, budget: float) -> tup
         tv.close()
 
 
+def browser_cost(data, seconds: float = 15.0) -> None:
+    """Chromium's CPU use with a `drnerf view`-like page of DATA's cameras and an untrained
+    tiny field: idle, and with a new image every 2 s and every 1 s."""
+    from test_viewer_browser import _browser
+
+    import viewer_data
+    from drnerf.model import load_model
+    from drnerf.viewer.app import Viewer, load_splits
+
+    with tempfile.TemporaryDirectory() as tmp:
+        viewer_data.make_run(Path(tmp) / "run")
+        model = load_model(Path(tmp) / "run")
+        v = Viewer("127.0.0.1", _port())
+        v.show_dataset(load_splits(data), aabb=model.aabb)
+        v.attach_model(model, None, height=64)
+        driver = _browser()
+        try:
+            driver.get(v.url)
+            t_end = time.monotonic() + 20.0                  # page load and first image
+            while time.monotonic() < t_end:
+                v.poll()
+                time.sleep(0.05)
+            pid = driver.service.process.pid
+            for label, every in (("idle", None), ("an image every 2 s", 2.0),
+                                 ("an image every 1 s", 1.0)):
+                c0, t0, last = _tree_cpu_s(pid), time.perf_counter(), 0.0
+                while time.perf_counter() - t0 < seconds:
+                    if every and time.perf_counter() - last > every:
+                        v.set_version(v.version + 1)
+                        last = time.perf_counter()
+                    v.poll()
+                    time.sleep(0.05)
+                rate = (_tree_cpu_s(pid) - c0) / (time.perf_counter() - t0)
+                print(f"browser, {label}: {rate:.2f} CPU s per s", flush=True)
+        finally:
+            driver.quit()
+            v.close()
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("data")
@@ -103,6 +142,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-browser", action="store_true")
     ap.add_argument("--budget", type=float, default=None,
                     help="the viewer's share of the training thread (default: TrainingViewer's)")
+    ap.add_argument("--browser-cost", action="store_true",
+                    help="only measure the browser's CPU use, idle and per new image")
     args = ap.parse_args(argv)
 
     import drnerf  # noqa: F401
@@ -110,6 +151,9 @@ def main(argv=None) -> int:
     from drnerf.train import TrainConfig
 
     set_variant()
+    if args.browser_cost:
+        browser_cost(args.data)
+        return 0
     from drnerf.viewer.training import DEFAULT_BUDGET
     if args.budget is None:
         args.budget = DEFAULT_BUDGET

@@ -138,16 +138,7 @@ class Viewer:
         box = np.asarray(aabb if aabb is not None else _dataset_box(splits), np.float64)
         centre = 0.5 * (box[0] + box[1])
         size = float(np.max(box[1] - box[0]))
-        scale = frustum_scale(all_c2w, centre)
-        for split, ds in splits.items():
-            for i in range(len(ds)):
-                cam = browser_camera_from_pose(ds.c2w[i], ds.intrinsics[i])
-                h = scene.add_camera_frustum(
-                    f"/cameras/{split}/{i}", cam.fov_y, cam.aspect, scale=scale,
-                    color=SPLIT_COLOURS.get(split, (128, 128, 128)),
-                    image=thumbnail(ds.images[i]), wxyz=cam.wxyz, position=cam.position,
-                    thickness=1.5, thickness_units="screen")
-                h.on_click(lambda event, cam=cam: self._go_to(event.client, cam))
+        self._add_frustums(splits, frustum_scale(all_c2w, centre))
         if "train" in splits:
             self._train_cams = (splits["train"].c2w, splits["train"].intrinsics)
         scene.add_line_segments("/scene_box", box_edges(box), (90, 90, 90), thickness=1.5,
@@ -164,7 +155,19 @@ class Viewer:
         cam.up = tuple(float(v) for v in up)
         cam.fov = float(np.radians(60.0))
 
+    def _add_frustums(self, splits: dict, scale: float) -> None:
+        for split, ds in splits.items():
+            for i in range(len(ds)):
+                cam = browser_camera_from_pose(ds.c2w[i], ds.intrinsics[i])
+                h = self.server.scene.add_camera_frustum(
+                    f"/cameras/{split}/{i}", cam.fov_y, cam.aspect, scale=scale,
+                    color=SPLIT_COLOURS.get(split, (128, 128, 128)),
+                    image=thumbnail(ds.images[i]), wxyz=cam.wxyz, position=cam.position,
+                    thickness=1.5, thickness_units="screen")
+                h.on_click(lambda event, cam=cam: self._go_to(event.client, cam))
+
     def _go_to(self, client, cam: BrowserCamera) -> None:
+        """Put the browser's camera on a dataset camera (pose and field of view)."""
         if client is None:
             return
         with client.atomic():

@@ -24,8 +24,9 @@ import numpy as np
 #: Largest share of the training thread's time the viewer may take.
 DEFAULT_BUDGET = 0.05
 #: A still view follows the training at most this often (seconds; a control in the panel).
-#: Each new image also costs the browser: headless Chromium with software WebGL (2 loaded
-#: cores) used 0.12 CPU s per second idle and 0.37 with a new image every 2 s.
+#: Each new image also costs the browser: headless Chromium with software WebGL used about
+#: 0.25 CPU s per image on top of 0.11 CPU s per second idle (scripts/bench_viewer.py
+#: --browser-cost, 2 loaded cores).
 DEFAULT_REFRESH_S = 5.0
 #: The PSNR curve is sent to the browser at most this often (seconds).
 PLOT_EVERY_S = 1.0

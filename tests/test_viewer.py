@@ -323,6 +323,46 @@ def test_progressive_and_refresh_schedule(tiny_run):
         viewer.close()
 
 
+def test_clicking_a_frustum_puts_the_camera_on_it(tmp_path):
+    """The click handler of a dataset frustum sets the tab's camera to that camera's pose and
+    vertical field of view, which convert back to the dataset's c2w."""
+    import contextlib
+
+    from drnerf.viewer.app import Viewer, load_splits
+
+    data = tmp_path / "data"
+    poses = viewer_data.make_dataset(data)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    viewer = Viewer("127.0.0.1", port)
+    clicked = []
+    add = viewer.server.scene.add_camera_frustum
+
+    def add_and_keep(name, *a, **kw):
+        handle = add(name, *a, **kw)
+        on_click = handle.on_click
+        handle.on_click = lambda cb: clicked.append((name, cb)) or on_click(cb)
+        return handle
+
+    viewer.server.scene.add_camera_frustum = add_and_keep
+    try:
+        viewer.show_dataset(load_splits(data))
+    finally:
+        viewer.close()
+    assert [n for n, _ in clicked][:2] == ["/cameras/train/0", "/cameras/train/1"]
+    assert len(clicked) == sum(n for n, _ in viewer_data.SPLIT_VIEWS.values())
+    tab = type("Tab", (), {})()
+    tab.camera = type("Camera", (), {})()
+    tab.atomic = contextlib.nullcontext
+    name, callback = clicked[7]                                   # val/1
+    callback(type("Click", (), {"client": tab})())
+    cam = g.BrowserCamera(tab.camera.wxyz, tab.camera.position, tab.camera.fov, 16 / 12)
+    c2w, K = g.pose_from_browser_camera(cam, 12)
+    np.testing.assert_allclose(c2w, poses["val"][1], atol=1e-12)
+    assert name == "/cameras/val/1" and K.fx == pytest.approx(viewer_data.intrinsics().fx)
+
+
 class _RecordingClient:
     """Stands in for a connected browser tab: keeps the images the viewer sends it."""
 

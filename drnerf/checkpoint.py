@@ -187,6 +187,10 @@ def checkpoint_paths(path) -> tuple:
 def read_record(path) -> RunRecord:
     """The :class:`RunRecord` of a checkpoint (run folder, ``.json`` or ``.npz`` path)."""
     json_path, _ = checkpoint_paths(path)
+    if not json_path.is_file() and (json_path.parent / "config.json").is_file():
+        raise UserError(f"run '{path}' has no checkpoint yet: it is still being written "
+                        "(training saves one every --ckpt-every steps and when it stops); "
+                        "wait for it, or resume it with 'drnerf train --resume'")
     if not json_path.is_file():
         raise UserError(f"no checkpoint at '{path}': train first ('drnerf train DATA --out "
                         f"RUN') or give a run folder that has {JSON_NAME}")

@@ -286,6 +286,9 @@ class Trainer:
         self.progress = progress
         self.last_ckpt_step = step if resumed else None
         self._stop = None
+        #: Optional observer called between steps: ``on_step(step, model, stats)`` after each
+        #: step and ``on_validation(step, val_psnr)`` (e.g. drnerf.viewer.training.TrainingViewer).
+        self.viewer = None
         self.history = [h for h in _read_metrics(self.run_dir / "metrics.jsonl")
                         if h.get("step", 0) <= self.step]
         if resumed:  # forget validations after the checkpoint
@@ -416,6 +419,8 @@ class Trainer:
                 if not math.isfinite(stats["loss"]):
                     self._diverged(log)
                 _update_bar(bar, stats, dt, self.step, self.elapsed)
+                if self.viewer is not None:
+                    self.viewer.on_step(self.step, self.model, stats)
                 if cfg.val_every and self.step % cfg.val_every == 0 and self._continue():
                     val_psnr = self._record(stats, log)
                 if cfg.ckpt_every and self.step % cfg.ckpt_every == 0:
@@ -465,6 +470,8 @@ class Trainer:
         self.history.append(entry)
         _append_jsonl(self.run_dir / "metrics.jsonl", entry)
         plot_psnr(self.history, self.run_dir / "psnr.png")
+        if self.viewer is not None:
+            self.viewer.on_validation(self.step, val)
         log(f"step {self.step}: val PSNR {val:.2f} dB ({self.data.val_note}), "
             f"{self.elapsed:.1f} s training")
         return val

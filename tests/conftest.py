@@ -29,3 +29,15 @@ def restore_expand_threshold():
     before = dr.expand_threshold()
     yield
     dr.set_expand_threshold(before)
+
+
+@pytest.fixture
+def one_thread():
+    """One Dr.Jit thread for the test (floating-point sums in a fixed order, so two runs are
+    bitwise equal), then the previous count restored."""
+    import drjit as dr
+
+    before = dr.thread_count()
+    dr.set_thread_count(1)
+    yield
+    dr.set_thread_count(before)

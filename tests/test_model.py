@@ -33,15 +33,6 @@ def sphere(tmp_path_factory):
     return write_sphere_dataset(tmp_path_factory.mktemp("sphere"), n_train=8, n_test=1, size=12)
 
 
-@pytest.fixture
-def one_thread():
-    """One Dr.Jit thread for the test (floating-point sums in a fixed order), then restored."""
-    before = dr.thread_count()
-    dr.set_thread_count(1)
-    yield
-    dr.set_thread_count(before)
-
-
 # ------------------------------------------------------------------ version-1 checkpoints
 
 @pytest.mark.parametrize("name", ["mlp", "hashgrid"])

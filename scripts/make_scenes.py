@@ -1,4 +1,4 @@
-"""Write the drnerf scenes (scenes/lego.xml, scenes/glossy.xml, scenes/analytic.xml).
+"""Write the drnerf scenes (scenes/lego.xml, crane.xml, glossy.xml, analytic.xml).
 
 The XML files are committed; this script is how they were made (deterministic, no downloads:
 Mitsuba built-in shapes, BSDFs and the procedural 'checkerboard' texture only). Re-run it
@@ -170,6 +170,43 @@ def lighting(constant: float, directional: list[tuple]) -> list[str]:
 
 def lego_scene() -> str:
     """A brick-built bulldozer on a studded base plate (~300 parts, 8 materials)."""
+    p = _bulldozer_parts(plate=True)
+    return scene("lego: a brick-built bulldozer on a studded base plate.", merged(p))
+
+
+def crane_scene() -> str:
+    """The lego bulldozer without its base plate, carrying a thin lattice crane: like the
+    published NeRF-synthetic lego, a thin object floating in empty space, so most of every
+    image is background (about 30 % of the pixels of a view hit it)."""
+    p = _bulldozer_parts(plate=False)
+    p.append("  <!-- crane: a lattice boom of thin struts, a hook on a cable -->")
+    base, tip = np.array([-0.2, 0.0, 0.53]), np.array([0.75, 0.0, 1.25])
+    axis = (tip - base) / np.linalg.norm(tip - base)
+    side = np.array([0.0, 1.0, 0.0])
+    up = np.cross(axis, side)
+    corners = [0.07 * (a * side + b * up) for a, b in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
+    n_bays = 6
+    for k, c in enumerate(corners):
+        p.append(cylinder(f"boom_chord_{k}", base + c, tip + c, 0.012, "yellow"))
+    for j in range(n_bays + 1):
+        centre = base + (tip - base) * j / n_bays
+        for k in range(4):
+            a, b = centre + corners[k], centre + corners[(k + 1) % 4]
+            p.append(cylinder(f"boom_ring_{j}_{k}", a, b, 0.008, "grey"))
+            if j < n_bays:   # diagonal brace of this bay's face
+                nxt = base + (tip - base) * (j + 1) / n_bays
+                p.append(cylinder(f"boom_brace_{j}_{k}", a, nxt + corners[(k + 1) % 4], 0.006,
+                                  "grey"))
+    p.append(cylinder("cable", tip, tip - np.array([0.0, 0.0, 0.85]), 0.006, "black"))
+    p.append(sphere("hook_block", tip - np.array([0.0, 0.0, 0.88]), 0.05, "red"))
+    p.append(cylinder("antenna", (0.45, -0.3, 0.54), (0.45, -0.3, 1.0), 0.008, "black"))
+    p.append(sphere("antenna_tip", (0.45, -0.3, 1.01), 0.02, "red"))
+    return scene("crane: the lego bulldozer without its base plate, with a thin lattice crane.",
+                 merged(p))
+
+
+def _bulldozer_parts(plate: bool) -> list[str]:
+    """Materials, lighting and parts of the bulldozer (with or without the studded plate)."""
     p = ["  <!-- materials -->",
          plastic("yellow", (0.8, 0.55, 0.02)), plastic("red", (0.7, 0.05, 0.03)),
          plastic("black", (0.02, 0.02, 0.02), rough=0.3), plastic("grey", (0.35, 0.35, 0.37), rough=0.2),
@@ -182,8 +219,10 @@ def lego_scene() -> str:
 
     # base plate: 2.4 x 2.4, top at z = -0.5, with a 10 x 10 grid of studs
     top = -0.5
-    p += ["  <!-- base plate with 10 x 10 studs -->", box("plate", (0, 0, top - 0.06), (1.2, 1.2, 0.06), "plate_mat")]
-    for a in range(10):
+    if plate:
+        p += ["  <!-- base plate with 10 x 10 studs -->",
+              box("plate", (0, 0, top - 0.06), (1.2, 1.2, 0.06), "plate_mat")]
+    for a in range(10 if plate else 0):
         for b in range(10):
             x, y = -1.08 + 0.24 * a, -1.08 + 0.24 * b
             if abs(x) < 0.8 and abs(y) < 0.9:
@@ -247,7 +286,7 @@ def lego_scene() -> str:
     p.append(box("ripper_bar", (-0.72, 0.0, top + 0.42), (0.04, 0.34, 0.03), "yellow"))
     for k, y in enumerate((-0.3, 0.3)):
         p.append(sphere(f"headlight_{k}", (0.63, y, z0 + 0.12), 0.04, "steel"))
-    return scene("lego: a brick-built bulldozer on a studded base plate.", merged(p))
+    return p
 
 
 def studio_envmap(width: int = 128, height: int = 64) -> np.ndarray:
@@ -346,7 +385,8 @@ def main(argv=None) -> int:
     (out / "meshes" / "cylinder.obj").write_text(cylinder_obj())
     (out / "textures").mkdir(parents=True, exist_ok=True)
     write_rgb_exr(out / "textures" / "studio.exr", studio_envmap())
-    for name, make in (("lego", lego_scene), ("glossy", glossy_scene), ("analytic", analytic_scene)):
+    for name, make in (("lego", lego_scene), ("crane", crane_scene), ("glossy", glossy_scene),
+                       ("analytic", analytic_scene)):
         (out / f"{name}.xml").write_text(make())
         print(f"wrote {out / (name + '.xml')}")
     return 0

@@ -2,9 +2,10 @@
 
     x̂ = (p - aabb_min) / (aabb_max - aabb_min) ∈ [0, 1]^3
     h = HashGrid(x̂)                                  L levels x F features → TensorXf[L*F, N]
-    g = W2 relu(W1 h + b1) + b2                       density MLP (one hidden layer) → [16, N]
+    g = W2 a(W1 h + b1) + b2                          density MLP (one hidden layer) → [16, N]
     σ = exp(min(g_0, σ_clip))                         truncated exponential (instant-NGP)
     c = sigmoid(MLP_c([g; SH_4(d)]))                  colour MLP (two hidden layers) → [3, N]
+    a(x) = max(x, 0.01 x)                             leaky ReLU (``activation``; or ReLU)
 
 Level l scales x̂ by s_l = N_min b^l - 1 (res_l = ceil(s_l) + 1 vertices per axis) with
 b = (N_max / N_min)^(1 / (L - 1)); levels with res_l^3 > T use a spatial hash into a table of
@@ -61,6 +62,12 @@ class HashGridConfig:
     colour_layers: int = 2
     #: Degree of the view-direction spherical harmonics (degree**2 features).
     sh_degree: int = 4
+    #: Hidden activation of both MLPs: leaky_relu (max(x, 0.01 x)) or relu. With ReLU the
+    #: colour MLP can die for good in the first ~50 steps (every hidden unit negative for
+    #: every input, zero gradient from then on: the image keeps one flat colour while the
+    #: geometry trains; on thin objects in empty space that held test PSNR at ~20 dB for
+    #: hundreds of steps in 4 of 5 seeds). A leaky unit always passes gradient back.
+    activation: str = "leaky_relu"
     #: Scene box: points outside have σ = 0.
     aabb_min: tuple = (-1.5, -1.5, -1.5)
     aabb_max: tuple = (1.5, 1.5, 1.5)
@@ -94,6 +101,7 @@ class HashGridConfig:
             (self.geo_features >= 1, "geo_features must be >= 1"),
             (self.colour_layers >= 1, "colour_layers must be >= 1"),
             (1 <= self.sh_degree <= 4, "sh_degree must be 1..4"),
+            (self.activation in ("relu", "leaky_relu"), "activation must be relu or leaky_relu"),
             (self.n_samples >= 2 and self.target_samples >= 1024,
              "need n_samples >= 2 and target_samples >= 1024"),
             (len(self.aabb_min) == 3 and len(self.aabb_max) == 3,
@@ -120,8 +128,9 @@ class HashGridConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "HashGridConfig":
-        """Inverse of ``dataclasses.asdict`` (JSON lists become tuples)."""
-        return dataclass_from_dict(cls, d)
+        """Inverse of ``dataclasses.asdict`` (JSON lists become tuples). A dict without
+        ``activation`` (saved before that option existed) was trained with ReLU."""
+        return dataclass_from_dict(cls, {"activation": "relu", **d})
 
 
 #: drnerf's fast CPU config (measured on the detailed scene at 100x100, see
@@ -148,12 +157,14 @@ def sigmoid(x):
     return dr.rcp(1.0 + dr.exp(-x))
 
 
-def _mlp(n_in: int, width: int, n_hidden: int, n_out: int):
-    """Sequential tensor-mode MLP: n_hidden ReLU layers of ``width``, linear output."""
+def _mlp(n_in: int, width: int, n_hidden: int, n_out: int, activation: str = "relu"):
+    """Sequential tensor-mode MLP: n_hidden layers of ``width`` (ReLU or leaky ReLU),
+    linear output."""
     from drjit import nn
+    act = nn.ReLU if activation == "relu" else nn.LeakyReLU
     layers = []
     for i in range(n_hidden):
-        layers += [nn.Linear(n_in if i == 0 else width, width), nn.ReLU()]
+        layers += [nn.Linear(n_in if i == 0 else width, width), act()]
     layers.append(nn.Linear(width, n_out))
     return nn.Sequential(*layers)
 
@@ -179,9 +190,10 @@ class HashGridField:
             per_level_scale=config.per_level_scale, rng=rng)
         n_sh = config.sh_degree ** 2
         self.density_net = _mlp(config.n_encoding_features, config.density_hidden, 1,
-                                config.geo_features).alloc(mi.TensorXf, rng=rng)
+                                config.geo_features, config.activation).alloc(mi.TensorXf, rng=rng)
         self.colour_net = _mlp(config.geo_features + n_sh, config.colour_hidden,
-                               config.colour_layers, 3).alloc(mi.TensorXf, rng=rng)
+                               config.colour_layers, 3, config.activation).alloc(mi.TensorXf,
+                                                                                 rng=rng)
         self._table = mi.TensorXf(self.encoding.data)
         self._packed = None          # CoopVec copies of the MLPs for inference (lazily made)
         self._aabb = (mi.ScalarPoint3f(config.aabb_min), mi.ScalarPoint3f(config.aabb_max))

@@ -156,9 +156,9 @@ def test_mlp_weight_gradient_matches_finite_differences(rng):
         fd = []
         for sgn in (1, -1):
             w2 = w0.copy()
-            w2[r, c] += sgn * 1e-3      # small: ReLU kinks make larger steps inexact
+            w2[r, c] += sgn * 3e-4      # small: activation kinks make larger steps inexact
             fd.append(loss64(mi.TensorXf(w2.astype(np.float32))))
-        fd = (fd[0] - fd[1]) / 2e-3
+        fd = (fd[0] - fd[1]) / 6e-4
         assert abs(fd - g[r, c]) <= 2e-2 * abs(g[r, c]) + 2e-4
 
 
@@ -174,6 +174,58 @@ def test_identical_seeds_identical_fields_and_outputs(rng):
     np.testing.assert_array_equal(sa.numpy(), sb.numpy())
     np.testing.assert_array_equal(ca.numpy(), cb.numpy())
     assert np.max(np.abs(cc.numpy() - ca.numpy())) > 1e-4
+
+
+def test_mlp_matches_float64_reference(rng):
+    """g = W2 a(W1 h + b1) + b2, c = sigmoid(MLP_c([g; SH(d)])) with a(x) = max(x, 0.01 x),
+    recomputed in numpy from the encoding's features and the weights."""
+    field = HashGridField(TINY)
+    for key, v in field.params.items():   # non-zero biases, so the negative branch is hit
+        if key.endswith("bias"):
+            field.load_params({key: mi.TensorXf(rng.uniform(-1, 1, v.shape).astype(np.float32))})
+    p, d = points_dirs(rng, 40)
+    P, D = to_mi(p, d)
+    sigma, rgb = field(P, D)
+    prm = {k: np.asarray(v.numpy(), np.float64) for k, v in field.params.items()}
+    act = lambda x: np.where(x >= 0, x, 0.01 * x)
+    lin = lambda name, i, x: prm[f"{name}.layers.{i}.weights"] @ x + \
+        prm[f"{name}.layers.{i}.bias"][:, None]
+    h = np.asarray(mi.TensorXf(mi.ArrayXf(field._features(P)[0])).numpy(), np.float64)
+    g = lin("density", 2, act(lin("density", 0, h)))
+    sh = np.asarray(mi.TensorXf(mi.ArrayXf(field._sh(D, 40))).numpy(), np.float64)
+    x = np.concatenate([g, sh], axis=0)
+    for i in range(TINY.colour_layers):
+        x = act(lin("colour", 2 * i, x))
+    c = 1 / (1 + np.exp(-lin("colour", 2 * TINY.colour_layers, x)))
+    np.testing.assert_allclose(sigma.numpy(), np.exp(g[0]), rtol=1e-4)
+    np.testing.assert_allclose(rgb.numpy(), c, atol=1e-5)
+
+
+@pytest.mark.parametrize("activation", [None, "relu"], ids=["default", "relu"])
+def test_hidden_units_pass_gradient_when_every_input_is_negative(rng, activation):
+    """The colour MLP must not be able to die: with every first-layer pre-activation pushed
+    below 0 (bias -100) the colour still sends gradient to those biases with the default
+    (leaky) activation; with ReLU the gradient is exactly 0 (a dead layer never recovers),
+    while the same units with bias +100 do get gradient."""
+    cfg = TINY if activation is None else dataclasses.replace(TINY, activation=activation)
+    field = HashGridField(cfg)
+    P, D = to_mi(*points_dirs(rng, 64))
+    key = "colour.layers.0.bias"
+    n = field.params[key].shape[0]
+    grads = []
+    for b in (-100.0, 100.0):
+        bias = dr.full(mi.TensorXf, b, (n,))
+        dr.enable_grad(bias)
+        field.load_params({key: bias})
+        _, rgb = field(P, D)
+        dr.backward(dr.sum(rgb.x + rgb.y + rgb.z))
+        grads.append(np.asarray(dr.grad(bias).numpy(), np.float64))
+    neg, pos = grads
+    assert np.all(pos != 0)
+    if activation == "relu":
+        assert np.all(neg == 0)
+    else:
+        assert np.all(neg != 0)
 
 
 def test_outputs_ranges_and_outside_box(rng):

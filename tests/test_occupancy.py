@@ -354,3 +354,45 @@ def test_checkpoint_round_trip_keeps_grid_and_renders_the_same(tmp_path):
         a = est.render(field, o, d, near, far, mi.Color3f(1.0), None)["rgb"].numpy()
         b = ckpt.estimator.render(ckpt.field, o, d, near, far, mi.Color3f(1.0), None)["rgb"].numpy()
     np.testing.assert_allclose(a, b, atol=1e-6)
+
+
+def colour_spread_after_training(tmp_path, seed, steps=80, **overrides):
+    """Train the fast config's recipe (its Adam: lr 3e-2, betas (0.9, 0.99), eps 1e-15) on a
+    small version of the field for ``steps`` steps on 20 views of 16x16 :func:`balls` (13 %
+    of the pixels covered); return the smallest per-channel standard deviation of the colour
+    at 20k random points with σ > 1 (inside the balls)."""
+    from drnerf.hashgrid import HashGridConfig, HashGridField
+    from drnerf.train import TrainConfig, Trainer
+
+    cfg = HashGridConfig(n_levels=8, log2_table_size=14, base_resolution=8,
+                         finest_resolution=128, density_hidden=32, colour_hidden=32,
+                         aabb_min=BOX[0], aabb_max=BOX[1], n_samples=64, target_samples=1 << 12,
+                         seed=seed, **overrides)
+    est = OccupancyEstimator(*BOX, OccupancyConfig(resolution=32, n_samples=64, warmup_steps=16,
+                                                   update_every=8, cells_per_update=1 << 15,
+                                                   termination_start=8),
+                             target_samples=1 << 12)
+    tc = TrainConfig(field="fast", iters=1000, batch_rays=256, val_every=0, ckpt_every=0,
+                     seed=seed)
+    trainer = Trainer(tc, tmp_path, tmp_path, balls_dataset(20, 16, 0), balls_dataset(1, 16, 1),
+                      "test views", HashGridField(cfg), est, progress=False)
+    for _ in range(steps):
+        trainer.train_step()
+    trainer.field.load_params(trainer.opt)
+    p = np.random.default_rng(0).uniform(BOX[0], BOX[1], (20000, 3)).astype(np.float32)
+    with dr.suspend_grad():
+        sigma, rgb = trainer.field(mi.Point3f(*[mi.Float(p[:, k]) for k in range(3)]),
+                                   mi.Vector3f(0, 0, 1))
+    inside = sigma.numpy() > 1
+    assert inside.sum() > 500                   # the geometry did train
+    return float(np.min(rgb.numpy().T[inside].std(axis=0)))
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_colour_mlp_does_not_collapse_early(tmp_path, seed):
+    """The 20 dB stall on thin objects: the colour MLP died (every hidden unit of its first
+    layer negative for every input) within ~50 steps, so the image kept one flat colour while
+    the geometry trained. Measured with this helper after 80 steps, seeds 0-4: ReLU hidden
+    units gave a smallest channel spread of 0.13, 0.008, 0.000, 0.010, 0.35 (three dead),
+    leaky ReLU (the default) 0.29, 0.23, 0.14, 0.27, 0.28."""
+    assert colour_spread_after_training(tmp_path, seed) > 0.05

@@ -76,6 +76,9 @@ class TrainConfig:
     eps: float | None = None
     #: Training background: white | black | random (per ray).
     bg: str = "white"
+    #: Training rays through a uniform random point of their pixel (True) or its centre.
+    #: The ground truth is the pixel's box-filtered average, which random points estimate.
+    pixel_jitter: bool = False
     #: Seed of the weights and of every random number of the run.
     seed: int = 0
     #: Image downscale factor (1, 2, 4, 8; area filter).
@@ -177,10 +180,11 @@ class RayBatcher:
         h = max(1, min(self.H, int(round(self.H * frac))))
         return (self.W - w) // 2, (self.H - h) // 2, w, h
 
-    def sample(self, key: int, n_rays: int, bg: str, crop: float = 1.0):
+    def sample(self, key: int, n_rays: int, bg: str, crop: float = 1.0, jitter: bool = False):
         """R random rays: ``(o mi.Point3f[R], d mi.Vector3f[R], target mi.Color3f[R],
         bg mi.Color3f[R or 1])``, the target composited over bg. ``crop`` < 1: pixels only from
-        the central :meth:`crop_window` of each image (uniform over those pixels)."""
+        the central :meth:`crop_window` of each image (uniform over those pixels). ``jitter``:
+        through (i + u, j + v), u, v uniform in [0, 1), instead of the centre (i + ½, j + ½)."""
         import drjit as dr
         import mitsuba as mi
 
@@ -193,8 +197,8 @@ class RayBatcher:
         rest = r - cam * (w * h)
         i, j = rest % w + x0, rest // w + y0
         q = (cam * self.H + j) * self.W + i                   # = r for the whole image
-        px = mi.Float(i) + 0.5
-        py = mi.Float(j) + 0.5
+        px = mi.Float(i) + (uniform(key, n_rays, 14) if jitter else 0.5)
+        py = mi.Float(j) + (uniform(key, n_rays, 15) if jitter else 0.5)
         o, d = rays_for_pixels(self.cams, cam, px, py)
         c = dr.gather(mi.Vector4f, self.rgba, q)
         if bg == "random":
@@ -266,7 +270,7 @@ class Trainer:
         self.opt.set_learning_rate(lr_at(cfg, self.step, self.elapsed))
         self.field.load_params(self.opt)
         crop = cfg.precrop_frac if self.step < cfg.precrop_iters else 1.0
-        o, d, target, b = self.batcher.sample(key, self.n_rays, cfg.bg, crop)
+        o, d, target, b = self.batcher.sample(key, self.n_rays, cfg.bg, crop, cfg.pixel_jitter)
         out = render_rays_batch(self.field, self.estimator, self.scene, o, d, b, key)
         loss_fine = mse_loss(out["rgb"], target)
         loss = loss_fine + mse_loss(out["rgb_coarse"], target) if "rgb_coarse" in out \

@@ -307,3 +307,27 @@ def test_train_step_keeps_the_clock_of_the_max_time_schedule(sphere, tmp_path):
     assert trainer.elapsed > 1e-3          # one step (with compilation) outlasts the budget
     trainer.train_step()
     assert trainer.opt.learning_rate() == pytest.approx(1e-4)   # the rate read that clock
+
+
+def test_pixel_jitter_draws_rays_through_uniform_points_of_their_pixel():
+    """With jitter each ray, projected back through its camera, lands inside the pixel whose
+    colour it carries, at a uniform sub-pixel offset (mean 1/2, variance 1/12); without, at
+    the centre (the test above)."""
+    from drnerf.train import RayBatcher
+
+    ds = _coded_dataset()
+    K = ds.intrinsics[0]
+    o, d, target, _ = RayBatcher(ds).sample(99, 20000, "white", 1.0, jitter=True)
+    rgb = np.stack([np.asarray(target[k]) for k in range(3)], axis=1)
+    i, j, cam = (np.rint(rgb[:, 0] * 12), np.rint(rgb[:, 1] * 10),
+                 np.rint(rgb[:, 2] * 3).astype(int))
+    dw = np.stack([np.asarray(d[k], np.float64) for k in range(3)], 1)
+    dc = np.einsum("nji,nj->ni", ds.c2w[cam][:, :3, :3], dw)    # R^T d: OpenGL camera frame
+    px = K.cx + K.fx * dc[:, 0] / -dc[:, 2]
+    py = K.cy - K.fy * dc[:, 1] / -dc[:, 2]
+    u, v = px - i, py - j
+    assert u.min() > -1e-4 and u.max() < 1 + 1e-4 and v.min() > -1e-4 and v.max() < 1 + 1e-4
+    for w in (u, v):
+        assert abs(w.mean() - 0.5) < 0.01 and abs(w.var() - 1 / 12) < 0.003
+    np.testing.assert_allclose(np.stack([np.asarray(o[k]) for k in range(3)], 1),
+                               ds.c2w[cam][:, :3, 3], atol=1e-5)

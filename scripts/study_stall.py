@@ -6,6 +6,7 @@ speed) and prints, at each of ``--at`` steps: test PSNR, training PSNR, rays per
 occupied fraction of the occupancy grid and the median density at the grid's cell centres.
 
     python scripts/study_stall.py DATA --iters 600 --seeds 0,1,2,3,4 [--set KEY=VALUE]
+    python scripts/study_stall.py DATA --iters 2000 --stop 120 --at 60 --test-views 3
 
 ``--set`` overrides a field config entry (drnerf.hashgrid.HashGridConfig), ``--train-set`` a
 TrainConfig entry (e.g. lr=0.01). ``--bench`` builds the trainer the way
@@ -15,7 +16,6 @@ replaced by the ``fast`` ones).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
@@ -79,7 +79,7 @@ def run_seed(data, seed, args, test_ds, gt, log):
     at = sorted(args.at)
     rows, t_train, last = [], 0.0, {}
     log(f"seed {seed}: init median sigma {median_density(trainer):.3g}")
-    while trainer.step < args.iters:
+    while trainer.step < (args.stop or args.iters):
         t0 = time.perf_counter()
         last = trainer.train_step()
         t_train += time.perf_counter() - t0
@@ -103,7 +103,9 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("data")
     p.add_argument("--iters", type=int, default=600)
-    p.add_argument("--at", default="50,100,200,400,600")
+    p.add_argument("--at", default="50,100,200,400,600", help="steps at which to measure")
+    p.add_argument("--stop", type=int, default=None,
+                   help="stop after this many steps (the lr schedule still follows --iters)")
     p.add_argument("--seeds", default="0")
     p.add_argument("--set", action="append", default=[])
     p.add_argument("--train-set", action="append", default=[])
@@ -112,7 +114,7 @@ def main(argv=None) -> int:
     p.add_argument("--run-dir", default="runs/study_stall")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
-    args.at = [int(s) for s in args.at.split(",")] + [args.iters]
+    args.at = [int(s) for s in args.at.split(",")] + [args.stop or args.iters]
 
     from drnerf.backend import set_variant
 
@@ -126,7 +128,7 @@ def main(argv=None) -> int:
     rows = []
     for seed in [int(s) for s in args.seeds.split(",")]:
         rows += run_seed(args.data, seed, args, test_ds, gt, log)
-    finals = [r["test"] for r in rows if r["step"] == args.iters]
+    finals = [r["test"] for r in rows if r["step"] == (args.stop or args.iters)]
     log(f"final test PSNR over seeds: min {min(finals):.2f} median {np.median(finals):.2f} "
         f"max {max(finals):.2f}")
     if args.json:

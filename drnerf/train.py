@@ -270,7 +270,8 @@ class Trainer:
         self.opt.set_learning_rate(lr_at(cfg, self.step, self.elapsed))
         self.field.load_params(self.opt)
         crop = cfg.precrop_frac if self.step < cfg.precrop_iters else 1.0
-        o, d, target, b = self.batcher.sample(key, self.n_rays, cfg.bg, crop, cfg.pixel_jitter)
+        o, d, target, b = self.batcher.sample(key, self.n_rays, cfg.bg, crop,
+                                              jitter=cfg.pixel_jitter)
         out = render_rays_batch(self.field, self.estimator, self.scene, o, d, b, key)
         loss_fine = mse_loss(out["rgb"], target)
         loss = loss_fine + mse_loss(out["rgb_coarse"], target) if "rgb_coarse" in out \

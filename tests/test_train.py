@@ -290,7 +290,8 @@ def test_precrop_applies_to_the_first_steps_only(sphere, tmp_path):
                       precrop_iters=2, precrop_frac=0.5)
     trainer = build_trainer(sphere, tmp_path / "run", cfg, progress=False)
     crops, sample = [], trainer.batcher.sample
-    trainer.batcher.sample = lambda key, n, bg, crop=1.0: crops.append(crop) or sample(key, n, bg, crop)
+    trainer.batcher.sample = lambda key, n, bg, crop=1.0, **kw: crops.append(crop) or \
+        sample(key, n, bg, crop, **kw)
     for _ in range(4):
         trainer.train_step()
     assert crops == [0.5, 0.5, 1.0, 1.0]

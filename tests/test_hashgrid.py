@@ -296,3 +296,13 @@ def test_inference_path_matches_training_path(rng):
     np.testing.assert_allclose(s_in.numpy(), s_ad.numpy(), rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(d_in.numpy(), d_ad.numpy(), rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(c_in.numpy(), c_ad.numpy(), atol=1e-5)
+
+
+def test_config_dicts_without_activation_are_relu_fields():
+    """Checkpoints saved before the activation option existed were trained with ReLU."""
+    d = dataclasses.asdict(TINY)
+    assert HashGridConfig.from_dict(d).activation == "leaky_relu" == TINY.activation
+    del d["activation"]
+    assert HashGridConfig.from_dict(d).activation == "relu"
+    with pytest.raises(UserError, match="activation"):
+        dataclasses.replace(TINY, activation="tanh")

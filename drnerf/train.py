@@ -90,6 +90,16 @@ class TrainConfig:
     ckpt_every: int = 500
     #: Stop after this many seconds of training (compilation included, validation excluded).
     max_time: float | None = None
+    #: Learn an SE(3) correction of every training pose jointly with the field
+    #: (:class:`drnerf.poses.PoseCorrections`); refined poses go to transforms_train_refined.json.
+    pose_refine: bool = False
+    #: Initial Adam learning rate of the pose corrections (radians and scene units per step);
+    #: it decays with the field's schedule.
+    pose_lr: float = 1e-3
+    #: Weight of the penalty mean_k |ξ_k|² that keeps the corrected cameras in the dataset's frame.
+    pose_reg: float = 1e-4
+    #: First steps that train the field only (the poses wait for a blurry scene).
+    pose_warmup: int = 100
 
     def __post_init__(self):
         default_adam = DEFAULT_ADAM.get(self.field, (1e-3, (0.9, 0.999), 1e-8))
@@ -115,6 +125,9 @@ class TrainConfig:
             (self.val_every >= 0 and self.ckpt_every >= 0, "val/ckpt intervals must be >= 0"),
             (self.val_views >= 1, "val_views must be >= 1"),
             (self.max_time is None or self.max_time > 0, "max-time must be > 0 seconds"),
+            (math.isfinite(self.pose_lr) and self.pose_lr > 0, "pose-lr must be > 0"),
+            (math.isfinite(self.pose_reg) and self.pose_reg >= 0, "pose-reg must be >= 0"),
+            (self.pose_warmup >= 0, "pose-warmup must be >= 0"),
         ]
         for ok, msg in checks:
             if not ok:
@@ -177,10 +190,11 @@ class RayBatcher:
         h = max(1, min(self.H, int(round(self.H * frac))))
         return (self.W - w) // 2, (self.H - h) // 2, w, h
 
-    def sample(self, key: int, n_rays: int, bg: str, crop: float = 1.0):
+    def sample(self, key: int, n_rays: int, bg: str, crop: float = 1.0, cams=None):
         """R random rays: ``(o mi.Point3f[R], d mi.Vector3f[R], target mi.Color3f[R],
         bg mi.Color3f[R or 1])``, the target composited over bg. ``crop`` < 1: pixels only from
-        the central :meth:`crop_window` of each image (uniform over those pixels)."""
+        the central :meth:`crop_window` of each image (uniform over those pixels). ``cams``:
+        cameras to use instead of the dataset's (e.g. pose-corrected ones, under AD)."""
         import drjit as dr
         import mitsuba as mi
 
@@ -195,7 +209,7 @@ class RayBatcher:
         q = (cam * self.H + j) * self.W + i                   # = r for the whole image
         px = mi.Float(i) + 0.5
         py = mi.Float(j) + 0.5
-        o, d = rays_for_pixels(self.cams, cam, px, py)
+        o, d = rays_for_pixels(self.cams if cams is None else cams, cam, px, py)
         c = dr.gather(mi.Vector4f, self.rgba, q)
         if bg == "random":
             b = mi.Color3f(uniform(key, n_rays, 11), uniform(key, n_rays, 12),
@@ -227,7 +241,7 @@ class Trainer:
 
     def __init__(self, config: TrainConfig, run_dir: Path, data_path: Path, train_ds, val_ds,
                  val_note: str, field, estimator, step: int = 0, elapsed: float = 0.0,
-                 opt_state: dict | None = None, progress: bool = True):
+                 opt_state: dict | None = None, progress: bool = True, poses=None):
         import drjit as dr
 
         from drnerf.checkpoint import load_adam_state
@@ -242,6 +256,7 @@ class Trainer:
                                beta_1=config.betas[0], beta_2=config.betas[1], epsilon=config.eps)
         if opt_state:
             load_adam_state(self.opt, opt_state)
+        self.poses = poses        # drnerf.poses.PoseCorrections or None
         self.n_rays = config.batch_rays
         self.progress = progress
         self.last_ckpt_step = step if opt_state else None
@@ -266,17 +281,22 @@ class Trainer:
         self.opt.set_learning_rate(lr_at(cfg, self.step, self.elapsed))
         self.field.load_params(self.opt)
         crop = cfg.precrop_frac if self.step < cfg.precrop_iters else 1.0
-        o, d, target, b = self.batcher.sample(key, self.n_rays, cfg.bg, crop)
+        cams = self.poses.cameras(self.batcher.cams) if self.poses is not None else None
+        o, d, target, b = self.batcher.sample(key, self.n_rays, cfg.bg, crop, cams)
         out = render_rays_batch(self.field, self.estimator, self.scene, o, d, b, key)
         loss_fine = mse_loss(out["rgb"], target)
         loss = loss_fine + mse_loss(out["rgb_coarse"], target) if "rgb_coarse" in out \
             else loss_fine
+        if self.poses is not None:
+            loss = loss + self.poses.penalty()
         dr.backward(loss)
         value, fine = float(loss.numpy()[0]), float(loss_fine.numpy()[0])
         if not math.isfinite(value):
             self.elapsed += time.perf_counter() - t0
             return {"loss": value, "psnr": float("nan"), "rays": self.n_rays}
         self.opt.step()
+        if self.poses is not None:
+            self.poses.step(self.step, lr_at(cfg, self.step, self.elapsed) / cfg.learning_rate)
         rays = self.n_rays
         self.step += 1
         self.field.load_params(self.opt)
@@ -305,7 +325,13 @@ class Trainer:
         from drnerf.checkpoint import adam_state_arrays, save_checkpoint
 
         self.field.load_params(self.opt)
-        save_checkpoint(self.run_dir, self.step, self.field, adam_state_arrays(self.opt),
+        state = adam_state_arrays(self.opt)
+        if self.poses is not None:    # stored in the .npz as opt/poses/...
+            from drnerf.poses import write_refined_transforms
+            state.update({f"poses/{k}": v for k, v in self.poses.state_arrays().items()})
+            write_refined_transforms(self.data_path, self.run_dir / "transforms_train_refined.json",
+                                     self.poses.refined(self.train_ds.c2w))
+        save_checkpoint(self.run_dir, self.step, self.field, state,
                         extra=self.meta(), estimator=self.estimator)
         self.last_ckpt_step = self.step
 
@@ -565,13 +591,35 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
         "train": dataclasses.asdict(config), "field": dataclasses.asdict(field.config),
         "estimator": estimator.to_dict(), "data": str(Path(data).resolve()),
         "scene": train_ds.scene_bounds().to_dict(), "validation": note})
+    poses = pose_corrections_for(config, train_ds, Path(data),
+                                 opt_state if ckpt is not None else None)
     trainer = Trainer(config, run_dir, Path(data), train_ds, val_ds, note, field, estimator,
-                      step, elapsed, opt_state, progress)
+                      step, elapsed, opt_state, progress, poses)
     if ckpt is not None and ckpt.meta.get("n_rays"):
         trainer.n_rays = int(ckpt.meta["n_rays"])        # estimators may adapt the batch size
     for m in msgs:
         trainer.log(m)
     return trainer
+
+
+def pose_corrections_for(config: TrainConfig, train_ds, data: Path, saved: dict | None):
+    """The :class:`drnerf.poses.PoseCorrections` of a ``--pose-refine`` run (None otherwise),
+    restored from a checkpoint's ``opt/poses/...`` arrays when resuming; UserError for a
+    dataset it cannot refine (no Blender-style transforms_train.json to write refined poses
+    to, or a single image)."""
+    if not config.pose_refine:
+        return None
+    from drnerf.poses import PoseCorrections
+
+    if not (Path(data) / "transforms_train.json").is_file():
+        raise UserError(f"--pose-refine needs a Blender-style dataset (transforms_train.json) "
+                        f"to write refined poses beside; '{data}' is {train_ds.format}")
+    if len(train_ds) < 2:
+        raise UserError("--pose-refine needs at least 2 training images")
+    poses = PoseCorrections(len(train_ds), config.pose_lr, config.pose_reg, config.pose_warmup)
+    if saved is not None:
+        poses.load_state({k[6:]: v for k, v in saved.items() if k.startswith("poses/")})
+    return poses
 
 
 # --------------------------------------------------------------------------------------------

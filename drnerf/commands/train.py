@@ -53,6 +53,17 @@ def add_arguments(parser) -> None:
     parser.add_argument("--max-time", type=float, default=None,
                         help="stop after this many seconds of training (compilation included); "
                              "the learning-rate schedule is fitted to the budget")
+    parser.add_argument("--pose-refine", action="store_true", default=None,
+                        help="learn an SE(3) correction of every training pose jointly with the "
+                             "field; refined poses are written to RUN/transforms_train_refined.json")
+    parser.add_argument("--pose-lr", type=float, default=None,
+                        help="with --pose-refine: Adam learning rate of the pose corrections "
+                             "(default 1e-3; decays with the field's)")
+    parser.add_argument("--pose-reg", type=float, default=None,
+                        help="with --pose-refine: weight of the penalty on the corrections that "
+                             "keeps the cameras in the dataset's frame (default 1e-4)")
+    parser.add_argument("--pose-warmup", type=int, default=None,
+                        help="with --pose-refine: steps that train the field only (default 100)")
     parser.add_argument("--resume", action="store_true",
                         help="continue the run in --out from its last checkpoint (same result "
                              "as an uninterrupted run)")
@@ -64,16 +75,22 @@ _FIELDS = {"config": "field", "iters": "iters", "batch_rays": "batch_rays", "lr"
            "val_every": "val_every", "ckpt_every": "ckpt_every", "max_time": "max_time",
            "lr_final": "lr_final", "lr_decay_steps": "lr_decay_steps", "betas": "betas",
            "eps": "eps", "val_views": "val_views", "precrop_iters": "precrop_iters",
-           "precrop_frac": "precrop_frac"}
+           "precrop_frac": "precrop_frac", "pose_refine": "pose_refine", "pose_lr": "pose_lr",
+           "pose_reg": "pose_reg", "pose_warmup": "pose_warmup"}
 
 
 def config_from_args(args):
     """A TrainConfig from the given flags (defaults elsewhere); ``--max-time`` alone means
     no step limit."""
+    from drnerf.errors import UserError
     from drnerf.train import TrainConfig
 
     kw = {dst: getattr(args, src) for src, dst in _FIELDS.items()
           if getattr(args, src) is not None}
+    pose_flags = [f"--{k.replace('_', '-')}" for k in ("pose_lr", "pose_reg", "pose_warmup")
+                  if getattr(args, k) is not None]
+    if pose_flags and not args.pose_refine:
+        raise UserError(f"{', '.join(pose_flags)} only apply with --pose-refine")
     if args.max_time is not None and args.iters is None:
         kw["iters"] = 10 ** 9
     return TrainConfig(**kw)

@@ -1,0 +1,413 @@
+"""Camera poses as parameters: SE(3) corrections, pose noise, alignment and pose errors.
+
+A pose correction is a twist ξ = (ω, ρ): a rotation vector ω (radians, axis times angle) and a
+translation part ρ, both in the *camera's* frame. It acts on an OpenGL camera-to-world pose by
+right multiplication,
+
+    c2w' = c2w · exp(ξ),      exp(ξ) = [[R(ω), V(ω) ρ], [0, 1]],
+    R(ω) = I + A [ω]× + B [ω]×²,      V(ω) = I + B [ω]× + C [ω]×²,
+    A = sin θ / θ,  B = (1 - cos θ) / θ²,  C = (θ - sin θ) / θ³,  θ = |ω|,
+
+so ω turns the camera about its own centre and ρ moves it along its own axes (V ρ = ρ when
+ω = 0). Example: ω = (0, π/2, 0), ρ = 0 turns an identity camera to look down world -X.
+
+Two twins of each formula: Dr.Jit (differentiable in forward and reverse mode, exact at
+θ = 0 through Taylor series below θ² < 0.01) for training and localisation, numpy float64 for
+references and file output. :class:`PoseCorrections` holds one learned correction per training
+image (with its own Adam), for ``drnerf train --pose-refine``.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from drnerf.errors import UserError
+
+_AXES = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+#: Below this θ² the exp-map coefficients use Taylor series (error < 1e-9 at the threshold).
+SERIES_THETA2 = 1e-2
+
+
+# ---------------------------------------------------------------------------------------------
+# numpy float64
+# ---------------------------------------------------------------------------------------------
+
+def skew_np(w: np.ndarray) -> np.ndarray:
+    """``[w]×`` of w ``(..., 3)`` → ``(..., 3, 3)``, so that ``[w]× v = w × v``."""
+    w = np.asarray(w, dtype=np.float64)
+    z = np.zeros(w.shape[:-1])
+    return np.stack([np.stack([z, -w[..., 2], w[..., 1]], -1),
+                     np.stack([w[..., 2], z, -w[..., 0]], -1),
+                     np.stack([-w[..., 1], w[..., 0], z], -1)], -2)
+
+
+def _coefficients_np(theta2: np.ndarray):
+    """(A, B, C) of the module docstring as functions of θ² (series near 0)."""
+    small = theta2 < SERIES_THETA2
+    t2 = np.where(small, 1.0, theta2)
+    t = np.sqrt(t2)
+    A = np.where(small, 1 - theta2 / 6 + theta2 ** 2 / 120, np.sin(t) / t)
+    B = np.where(small, 0.5 - theta2 / 24 + theta2 ** 2 / 720, (1 - np.cos(t)) / t2)
+    C = np.where(small, 1 / 6 - theta2 / 120 + theta2 ** 2 / 5040, (t - np.sin(t)) / (t2 * t))
+    return A, B, C
+
+
+def se3_exp_np(omega, rho) -> np.ndarray:
+    """``exp(ξ)`` as float64 ``(..., 4, 4)`` from ω, ρ ``(..., 3)`` (module docstring)."""
+    omega, rho = np.broadcast_arrays(np.asarray(omega, np.float64), np.asarray(rho, np.float64))
+    A, B, C = (c[..., None, None] for c in _coefficients_np(np.sum(omega * omega, -1)))
+    W = skew_np(omega)
+    W2 = W @ W
+    eye = np.eye(3)
+    T = np.zeros(omega.shape[:-1] + (4, 4))
+    T[..., :3, :3] = eye + A * W + B * W2
+    T[..., :3, 3] = np.einsum("...ij,...j->...i", eye + B * W + C * W2, rho)
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def so3_log_np(R: np.ndarray) -> np.ndarray:
+    """The rotation vector ω with R(ω) = R, |ω| ≤ π: ``(..., 3, 3)`` → ``(..., 3)``."""
+    R = np.asarray(R, dtype=np.float64)
+    cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
+    theta = np.arccos(cos)
+    v = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
+                  R[..., 1, 0] - R[..., 0, 1]], -1)
+    s = np.sin(theta)
+    scale = np.where(s > 1e-8, theta / np.where(s > 1e-8, 2 * s, 1.0), 0.5)
+    return v * scale[..., None]
+
+
+def apply_correction_np(c2w, omega, rho) -> np.ndarray:
+    """``c2w · exp(ξ)``: c2w ``(..., 4, 4)``, ω, ρ ``(..., 3)`` → ``(..., 4, 4)`` float64."""
+    return np.asarray(c2w, dtype=np.float64) @ se3_exp_np(omega, rho)
+
+
+def random_unit_vectors(n: int, rng: np.random.Generator) -> np.ndarray:
+    """n directions uniform on the unit sphere, ``(n, 3)``."""
+    v = rng.normal(size=(n, 3))
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def perturb_poses(c2w, degrees: float, units: float, rng: np.random.Generator) -> np.ndarray:
+    """Each pose turned by exactly ``degrees`` about a random axis through its centre and its
+    centre moved by exactly ``units`` in a random world direction: ``(n, 4, 4)`` float64.
+
+    Example: degrees 2, units 0.1 gives rotation_errors = 2 and translation_errors = 0.1 for
+    every pose."""
+    c2w = np.asarray(c2w, dtype=np.float64).reshape(-1, 4, 4)
+    n = c2w.shape[0]
+    omega = random_unit_vectors(n, rng) * math.radians(degrees)
+    out = apply_correction_np(c2w, omega, np.zeros((n, 3)))
+    out[:, :3, 3] += random_unit_vectors(n, rng) * units
+    return out
+
+
+def rotation_errors(c2w_a, c2w_b) -> np.ndarray:
+    """Angle in degrees of ``R_a^T R_b`` per pose pair: ``(n, 4, 4)`` x 2 → ``(n,)``."""
+    Ra = np.asarray(c2w_a, dtype=np.float64).reshape(-1, 4, 4)[:, :3, :3]
+    Rb = np.asarray(c2w_b, dtype=np.float64).reshape(-1, 4, 4)[:, :3, :3]
+    rel = np.swapaxes(Ra, -1, -2) @ Rb
+    cos = np.clip((np.trace(rel, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
+    return np.degrees(np.arccos(cos))
+
+
+def translation_errors(c2w_a, c2w_b) -> np.ndarray:
+    """Distance between camera centres per pose pair: ``(n,)``."""
+    a = np.asarray(c2w_a, dtype=np.float64).reshape(-1, 4, 4)[:, :3, 3]
+    b = np.asarray(c2w_b, dtype=np.float64).reshape(-1, 4, 4)[:, :3, 3]
+    return np.linalg.norm(a - b, axis=-1)
+
+
+def umeyama(x: np.ndarray, y: np.ndarray, with_scale: bool = True) -> tuple:
+    """The similarity ``y ≈ s R x + t`` minimising Σ |y_i - (s R x_i + t)|² (Umeyama 1991).
+
+    x, y: ``(n, 3)``, n ≥ 3 points not on a line. With centred points x̃, ỹ and
+    ``Σ = ỹᵀ x̃ / n = U D Vᵀ``: ``R = U S Vᵀ`` (S = diag(1, 1, det(U V) sign) keeps R a
+    rotation), ``s = tr(D S) / var(x)``, ``t = ȳ - s R x̄``. Returns (s, R (3, 3), t (3,)).
+    """
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    if x.shape != y.shape or x.ndim != 2 or x.shape[1] != 3 or x.shape[0] < 3:
+        raise ValueError(f"umeyama: need two (n >= 3, 3) arrays, got {x.shape} and {y.shape}")
+    mx, my = x.mean(0), y.mean(0)
+    xc, yc = x - mx, y - my
+    U, D, Vt = np.linalg.svd(yc.T @ xc / len(x))
+    S = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
+    R = U @ S @ Vt
+    var = np.mean(np.sum(xc * xc, -1))
+    s = float(np.trace(np.diag(D) @ S) / var) if with_scale else 1.0
+    return s, R, my - s * R @ mx
+
+
+def align_poses(c2w_est, c2w_ref, with_scale: bool = True) -> np.ndarray:
+    """Estimated poses mapped by the similarity that best aligns their centres to the
+    reference centres (:func:`umeyama`): rotations ``R_sim R_i``, centres ``s R_sim c_i + t``.
+    ``(n, 4, 4)`` → ``(n, 4, 4)``."""
+    est = np.asarray(c2w_est, np.float64).reshape(-1, 4, 4)
+    ref = np.asarray(c2w_ref, np.float64).reshape(-1, 4, 4)
+    s, R, t = umeyama(est[:, :3, 3], ref[:, :3, 3], with_scale)
+    out = est.copy()
+    out[:, :3, :3] = R @ est[:, :3, :3]
+    out[:, :3, 3] = s * est[:, :3, 3] @ R.T + t
+    return out
+
+
+def pose_error_summary(c2w_est, c2w_ref, align: bool = True) -> dict:
+    """Mean and max rotation (degrees) and translation errors, after :func:`align_poses`
+    when ``align`` (needs ≥ 3 poses)."""
+    est = align_poses(c2w_est, c2w_ref) if align else np.asarray(c2w_est, np.float64)
+    r, t = rotation_errors(est, c2w_ref), translation_errors(est, c2w_ref)
+    return {"rot_mean_deg": float(r.mean()), "rot_max_deg": float(r.max()),
+            "trans_mean": float(t.mean()), "trans_max": float(t.max()), "aligned": bool(align)}
+
+
+# ---------------------------------------------------------------------------------------------
+# Dr.Jit
+# ---------------------------------------------------------------------------------------------
+
+def se3_coefficients(theta2):
+    """(A, B, C) of the module docstring from θ² (``mi.Float``), differentiable at θ = 0.
+
+    The closed forms see a θ² that is 1 where the series is used, so neither branch makes a
+    NaN derivative (d sqrt(θ²) is infinite at 0)."""
+    import drjit as dr
+
+    small = theta2 < SERIES_THETA2
+    t2 = dr.select(small, 1.0, theta2)
+    t = dr.sqrt(t2)
+    s, c = dr.sin(t), dr.cos(t)
+    A = dr.select(small, 1 - theta2 / 6 + theta2 * theta2 / 120, s / t)
+    B = dr.select(small, 0.5 - theta2 / 24 + theta2 * theta2 / 720, (1 - c) / t2)
+    C = dr.select(small, 1 / 6 - theta2 / 120 + theta2 * theta2 / 5040, (t - s) / (t2 * t))
+    return A, B, C
+
+
+def se3_act(omega, rho, v):
+    """``R(ω) v`` and ``V(ω) ρ``: ω, ρ, v ``mi.Vector3f`` (width n or 1) → (Vector3f, Vector3f).
+
+    Uses ``[ω]× v = ω × v``: R v = v + A ω × v + B ω × (ω × v)."""
+    import drjit as dr
+
+    A, B, C = se3_coefficients(dr.squared_norm(omega))
+    wv = dr.cross(omega, v)
+    wr = dr.cross(omega, rho)
+    Rv = v + A * wv + B * dr.cross(omega, wv)
+    Vrho = rho + B * wr + C * dr.cross(omega, wr)
+    return Rv, Vrho
+
+
+def se3_exp(omega, rho):
+    """``exp(ξ)`` as ``mi.Matrix4f`` from ω, ρ ``mi.Vector3f`` (module docstring)."""
+    import mitsuba as mi
+
+    cols = [se3_act(omega, rho, mi.Vector3f(*e))[0] for e in _AXES]
+    t = se3_act(omega, rho, mi.Vector3f(0.0))[1]
+    return mi.Matrix4f(cols[0].x, cols[1].x, cols[2].x, t.x,
+                       cols[0].y, cols[1].y, cols[2].y, t.y,
+                       cols[0].z, cols[1].z, cols[2].z, t.z,
+                       0.0, 0.0, 0.0, 1.0)
+
+
+def corrected_cameras(cams, omega, rho):
+    """The cameras of :class:`drnerf.camera.CameraArrays` ``cams`` with ``c2w_k · exp(ξ_k)``.
+
+    omega, rho: ``mi.Vector3f`` of width ``cams.count`` (camera frame). New axes
+    ``x' = R_k R(ω_k) e_x`` (etc.) and centre ``o' = o_k + R_k V(ω_k) ρ_k``, where R_k has
+    columns (right, up, back). Returns a CameraArrays whose arrays depend on ω, ρ under AD.
+    """
+    import drjit as dr
+    import mitsuba as mi
+
+    from drnerf.camera import CameraArrays
+
+    idx = dr.arange(mi.UInt32, cams.count)
+    X, Y, Z, o = (dr.gather(mi.Vector3f, a, idx) for a in (cams.right, cams.up, cams.back,
+                                                            cams.origin))
+
+    def world(v):
+        return v.x * X + v.y * Y + v.z * Z
+
+    axes = [world(se3_act(omega, rho, mi.Vector3f(*e))[0]) for e in _AXES]
+    centre = o + world(se3_act(omega, rho, mi.Vector3f(0.0))[1])
+    flat = [dr.ravel(a) for a in (*axes, centre)]
+    return CameraArrays(*flat, cams.focal, cams.count)
+
+
+class PoseCorrections:
+    """One learned SE(3) correction per training image, with its own Adam optimizer.
+
+    Parameters (``params``): ``'poses/omega'`` and ``'poses/rho'``, ``mi.Float`` of width 3n
+    (camera k's ω at [3k, 3k + 3)), zero at the start: the dataset poses. Regulariser
+    ``reg · mean_k (|ω_k|² + |ρ_k|²)`` added to the loss keeps the corrections small, so the
+    cameras cannot drift together with the field (a common rotation/translation of every camera
+    and of the scene renders the same images). Usage per step: ``cams = pc.cameras(base)``,
+    rays from ``cams``, ``loss += pc.penalty()``, ``dr.backward``, ``pc.step(lr)``.
+    """
+
+    def __init__(self, n: int, lr: float, reg: float, warmup: int = 0):
+        import drjit as dr
+        import mitsuba as mi
+
+        self.n, self.lr, self.reg, self.warmup = int(n), float(lr), float(reg), int(warmup)
+        self.opt = dr.opt.Adam(lr=self.lr, params={"poses/omega": dr.zeros(mi.Float, 3 * n),
+                                                   "poses/rho": dr.zeros(mi.Float, 3 * n)})
+
+    def _vectors(self):
+        import drjit as dr
+        import mitsuba as mi
+
+        idx = dr.arange(mi.UInt32, self.n)
+        return (dr.gather(mi.Vector3f, self.opt["poses/omega"], idx),
+                dr.gather(mi.Vector3f, self.opt["poses/rho"], idx))
+
+    def cameras(self, base):
+        """:func:`corrected_cameras` of ``base`` with the current corrections (under AD)."""
+        return corrected_cameras(base, *self._vectors())
+
+    def penalty(self):
+        """``reg · mean_k (|ω_k|² + |ρ_k|²)`` as ``mi.Float[1]``."""
+        import drjit as dr
+
+        w, r = self.opt["poses/omega"], self.opt["poses/rho"]
+        return self.reg * (dr.sum(w * w) + dr.sum(r * r)) * (1.0 / self.n)
+
+    def step(self, step: int, lr_scale: float = 1.0) -> None:
+        """Adam step (learning rate ``lr · lr_scale``); the first ``warmup`` steps only clear
+        the gradients, so the field first learns a blurry scene from the given poses."""
+        import drjit as dr
+
+        if step < self.warmup:
+            for key in ("poses/omega", "poses/rho"):
+                dr.clear_grad(self.opt[key])
+            return
+        self.opt.set_learning_rate(self.lr * lr_scale)
+        self.opt.step()
+
+    def numpy(self) -> tuple:
+        """(ω, ρ) as float64 ``(n, 3)`` arrays."""
+        return tuple(np.asarray(self.opt[k].numpy(), np.float64).reshape(self.n, 3)
+                     for k in ("poses/omega", "poses/rho"))
+
+    def refined(self, c2w: np.ndarray) -> np.ndarray:
+        """The refined poses ``c2w_k · exp(ξ_k)``, float64 ``(n, 4, 4)``."""
+        return apply_correction_np(c2w, *self.numpy())
+
+    def state_arrays(self) -> dict:
+        """Corrections and Adam moments as numpy arrays (names without a prefix)."""
+        from drnerf.checkpoint import adam_state_arrays
+
+        w, r = self.numpy()
+        return {"omega": w.astype(np.float32).ravel(), "rho": r.astype(np.float32).ravel(),
+                **{f"adam/{k}": v for k, v in adam_state_arrays(self.opt).items()}}
+
+    def load_state(self, arrays: dict) -> None:
+        """Restore :meth:`state_arrays` (UserError when missing or of another size)."""
+        import mitsuba as mi
+
+        from drnerf.checkpoint import load_adam_state
+
+        for key in ("omega", "rho"):
+            if key not in arrays or arrays[key].size != 3 * self.n:
+                raise UserError(f"checkpoint: pose corrections '{key}' missing or not for "
+                                f"{self.n} training images")
+        for key in ("omega", "rho"):
+            self.opt[f"poses/{key}"] = mi.Float(arrays[key].astype(np.float32))
+        load_adam_state(self.opt, {k[5:]: v for k, v in arrays.items() if k.startswith("adam/")})
+
+
+# ---------------------------------------------------------------------------------------------
+# Files
+# ---------------------------------------------------------------------------------------------
+
+def read_pose_file(path) -> tuple:
+    """A camera pose from JSON: a 4x4 list, ``{"transform_matrix": ...}`` or a transforms
+    file (its first frame). Returns (c2w float64 (4, 4), the dict holding intrinsics or {}).
+    UserError (one line) when the file is unreadable or the matrix is not a finite rigid 4x4.
+    """
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise UserError(f"pose file '{path}' does not exist") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise UserError(f"pose file '{path}' is not valid JSON ({exc})") from None
+    meta = {}
+    if isinstance(data, dict) and isinstance(data.get("frames"), list) and data["frames"]:
+        meta, data = data, data["frames"][0]
+    if isinstance(data, dict):
+        meta = {**data, **meta} if meta else data
+        data = data.get("transform_matrix")
+    return check_pose(data, f"pose file '{path}'"), meta
+
+
+def check_pose(value, where: str) -> np.ndarray:
+    """``value`` as a float64 (4, 4) rigid camera-to-world, or UserError naming ``where``."""
+    try:
+        m = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        m = None
+    if m is None or m.shape != (4, 4) or not np.all(np.isfinite(m)):
+        raise UserError(f"{where}: expected a finite 4x4 camera-to-world matrix "
+                        "(a 4x4 list, {\"transform_matrix\": ...} or a transforms file)")
+    R = m[:3, :3]
+    if (not np.allclose(m[3], [0, 0, 0, 1], atol=1e-6)
+            or not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0):
+        raise UserError(f"{where}: the matrix is not a rigid pose (last row 0 0 0 1, "
+                        "orthonormal rotation with determinant +1)")
+    return m
+
+
+def perturb_transforms_file(folder, split: str, degrees: float, units: float,
+                            seed: int = 0) -> dict:
+    """Make ``folder/transforms_<split>.json`` a pose-refinement benchmark.
+
+    Keeps the exact poses in ``transforms_<split>_exact.json`` (created on the first call and
+    the source on every later one, so reruns do not accumulate noise) and writes
+    :func:`perturb_poses` of them to ``transforms_<split>.json`` with ``"pose_noise":
+    {"degrees", "units", "seed"}``. Returns that dict.
+    """
+    from drnerf.checkpoint import write_json
+
+    folder = Path(folder)
+    target, exact = folder / f"transforms_{split}.json", folder / f"transforms_{split}_exact.json"
+    if not exact.is_file():
+        if not target.is_file():
+            raise UserError(f"--pose-noise: '{target}' does not exist")
+        write_json(exact, json.loads(target.read_text()))
+    meta = json.loads(exact.read_text())
+    poses = np.array([f["transform_matrix"] for f in meta["frames"]], dtype=np.float64)
+    noisy = perturb_poses(poses, degrees, units, np.random.default_rng([seed, 0x9053]))
+    for frame, c2w in zip(meta["frames"], noisy):
+        frame["transform_matrix"] = c2w.tolist()
+    note = {"degrees": float(degrees), "units": float(units), "seed": int(seed)}
+    meta["pose_noise"] = note
+    write_json(target, meta)
+    return note
+
+
+def parse_pose_noise(text: str) -> tuple:
+    """``'DEG,UNITS'`` → (degrees, units), both finite and ≥ 0, else UserError."""
+    try:
+        deg, units = (float(v) for v in str(text).split(","))
+    except ValueError:
+        raise UserError(f"--pose-noise: expected DEG,UNITS (e.g. 2,0.1), got {text!r}") from None
+    if not (math.isfinite(deg) and math.isfinite(units) and deg >= 0 and units >= 0):
+        raise UserError(f"--pose-noise: DEG and UNITS must be finite and >= 0, got {text!r}")
+    return deg, units
+
+
+def write_refined_transforms(data, out_path, refined: np.ndarray, split: str = "train") -> None:
+    """``transforms_<split>.json`` of ``data`` with each frame's ``transform_matrix`` replaced
+    by ``refined`` (n, 4, 4), written to ``out_path`` (same frames, same ``file_path``)."""
+    from drnerf.checkpoint import write_json
+
+    meta = json.loads((Path(data) / f"transforms_{split}.json").read_text())
+    frames = meta["frames"]
+    if len(frames) != len(refined):
+        raise UserError(f"'{data}': {len(frames)} {split} frames but {len(refined)} poses")
+    for frame, c2w in zip(frames, refined):
+        frame["transform_matrix"] = np.asarray(c2w, np.float64).tolist()
+    write_json(out_path, meta)

@@ -16,7 +16,7 @@ from drnerf import __version__
 from drnerf.errors import UserError
 
 #: Subcommands in the order ``drnerf --help`` lists them; each is drnerf.commands.<name>.
-COMMANDS = ["info", "demo", "dataset", "train", "render", "eval", "compare", "fit2d"]
+COMMANDS = ["info", "demo", "dataset", "train", "render", "eval", "localize", "compare", "fit2d"]
 
 
 class _Parser(argparse.ArgumentParser):

@@ -34,6 +34,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--shard", default="0/1",
                    help="I/N: render only views g with g %% N == I (I from 0), to split the work; "
                         "JSON files appear once all views exist")
+    p.add_argument("--pose-noise", default=None, metavar="DEG,UNITS",
+                   help="perturb the training poses (each turned by DEG degrees about a random "
+                        "axis through its centre, moved UNITS in a random direction): "
+                        "transforms_train.json gets the noisy poses, "
+                        "transforms_train_exact.json keeps the exact ones")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -52,7 +57,9 @@ def run(args) -> int:
     import sys
 
     from drnerf.dataset import DEFAULT_FOV_X_DEG, DatasetConfig, generate_dataset, parse_shard
+    from drnerf.poses import parse_pose_noise, perturb_transforms_file
 
+    noise = parse_pose_noise(args.pose_noise) if args.pose_noise is not None else None
     width, height = _size(args)
     shard_index, shard_count = parse_shard(args.shard)
     cfg = DatasetConfig(
@@ -67,6 +74,10 @@ def run(args) -> int:
     print(f"rendered {summary['rendered']} views, skipped {summary['skipped']} complete{rate}")
     if summary["complete"]:
         print(f"dataset complete: {args.out}")
+        if noise is not None:
+            perturb_transforms_file(args.out, "train", *noise, seed=args.seed)
+            print(f"training poses perturbed by {noise[0]:g} deg, {noise[1]:g} units "
+                  "(exact ones in transforms_train_exact.json)")
     else:
         print(f"{summary['missing']} views of other shards still missing: the transforms JSON "
               "files are written when every view exists (run the other shards, or rerun without "

@@ -1,0 +1,69 @@
+"""``drnerf localize RUN IMAGE --init POSE.json``: find an image's camera pose (see
+:mod:`drnerf.localize`)."""
+from __future__ import annotations
+
+HELP = ("Find the camera pose of an image from a trained run, by differentiating mi.render "
+        "with the nerf integrator w.r.t. the sensor's to_world")
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("run", help="run folder written by 'drnerf train'")
+    parser.add_argument("image", help="the image (PNG with straight alpha, or EXR), composited "
+                                      "on the run's background")
+    parser.add_argument("--init", required=True,
+                        help="starting pose: JSON with a 4x4 OpenGL camera-to-world (a list, "
+                             "{\"transform_matrix\": ...} or a transforms file: its first frame); "
+                             "its camera_angle_x / fl_x... give the intrinsics (else the run's "
+                             "dataset)")
+    parser.add_argument("--iters", type=int, default=100,
+                        help="Adam iterations (default 100)")
+    parser.add_argument("--lr", type=float, default=0.01,
+                        help="initial Adam learning rate of the correction (radians and scene "
+                             "units; default 0.01, decaying to 5%%)")
+    parser.add_argument("--gt", default=None,
+                        help="true pose (same formats as --init): print rotation and "
+                             "translation errors")
+    parser.add_argument("--out", default=None,
+                        help="write the found pose as a transforms-style JSON (default: print "
+                             "only)")
+    parser.add_argument("--every", type=int, default=10,
+                        help="print the loss every N iterations (default 10)")
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from drnerf.checkpoint import bg_from_meta, load_checkpoint, write_json
+    from drnerf.io import read_image
+    from drnerf.localize import (check_settings, intrinsics_for, load_target, localize,
+                                 pose_errors, pose_json)
+    from drnerf.poses import read_pose_file
+
+    check_settings(args.iters, args.lr)
+    c2w_init, pose_meta = read_pose_file(args.init)
+    c2w_gt = read_pose_file(args.gt)[0] if args.gt else None
+    meta = load_checkpoint(args.run).meta
+    h, w = read_image(args.image).shape[:2]
+    K = intrinsics_for(pose_meta, meta, w, h)
+    target = load_target(args.image, K, bg_from_meta(meta))
+
+    def log(it, loss):
+        if it % max(1, args.every) == 0 or it == args.iters - 1:
+            print(f"iter {it:4d}  loss {loss:.6f}", flush=True)
+
+    result = localize(Path(args.run), target, c2w_init, K, iters=args.iters, lr=args.lr, log=log)
+    print(f"localized in {result['seconds']:.1f} s; camera-to-world (OpenGL):")
+    for row in result["c2w"]:
+        print("  " + "  ".join(f"{v: .6f}" for v in row))
+    extra = {"localize": {"iters": args.iters, "lr": args.lr, "loss": result["loss"],
+                          "seconds": result["seconds"],
+                          "init_errors": pose_errors(result["c2w"], c2w_init)}}
+    if c2w_gt is not None:
+        before, after = pose_errors(c2w_init, c2w_gt), pose_errors(result["c2w"], c2w_gt)
+        extra["localize"].update(errors_before=before, errors=after)
+        print(f"error vs --gt: rotation {before['rot_deg']:.3f} -> {after['rot_deg']:.3f} deg, "
+              f"translation {before['trans']:.4f} -> {after['trans']:.4f}")
+    if args.out:
+        write_json(args.out, pose_json(result["c2w"], K, args.image, extra))
+        print(f"wrote {args.out}")
+    return 0

@@ -1,0 +1,160 @@
+"""Camera localisation from a trained field, by differentiating ``mi.render`` (iNeRF).
+
+The image's pose is ``c2w = c2w_init · exp(ξ)`` (:mod:`drnerf.poses`, ξ = (ω, ρ) in the
+initial camera's frame). Each iteration sets the Mitsuba sensor's
+
+    to_world = c2w_init · exp(ξ) · diag(-1, 1, -1, 1)
+
+(:data:`drnerf.camera.GL_TO_MITSUBA`), renders the scene (a ``perspective`` sensor from
+:func:`drnerf.camera.mitsuba_sensor_dict`, the ``nerf`` integrator of the run) with
+``mi.render(scene, params)``, takes the photometric loss L = mean (I - I_target)² over pixels
+and channels, back-propagates it to ξ through Mitsuba's ray generation and Adam-steps ξ with a
+learning rate decaying exponentially from ``lr`` to ``lr · lr_final``. The first ``coarse``
+fraction of the iterations run on the image and film downscaled by 2 (a wider basin).
+"""
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from drnerf.errors import UserError
+
+
+def sensor_to_world(c2w_init: np.ndarray, omega, rho):
+    """``mi.Transform4f`` of ``c2w_init · exp(ξ) · diag(-1, 1, -1, 1)``; differentiable in
+    ω, ρ (``mi.Vector3f`` of width 1)."""
+    import mitsuba as mi
+
+    from drnerf.camera import GL_TO_MITSUBA
+    from drnerf.poses import se3_exp
+
+    init = mi.Matrix4f(np.asarray(c2w_init, np.float64).astype(np.float32))
+    flip = mi.Matrix4f(GL_TO_MITSUBA.astype(np.float32))
+    return mi.Transform4f(init @ se3_exp(omega, rho) @ flip)
+
+
+def load_target(path, K, bg) -> np.ndarray:
+    """The image at ``path`` composited over ``bg`` (3 floats): float32 ``[H, W, 3]``.
+
+    UserError when its size differs from the intrinsics K."""
+    from drnerf.loaders import _rgba
+
+    rgba = _rgba(Path(path), "localize")
+    h, w = rgba.shape[:2]
+    if (w, h) != (K.width, K.height):
+        raise UserError(f"image '{path}' is {w}x{h} but the intrinsics are for "
+                        f"{K.width}x{K.height}: give the image the camera was described for")
+    a = rgba[..., 3:4]
+    return (rgba[..., :3] * a + np.asarray(bg, np.float32) * (1 - a)).astype(np.float32)
+
+
+def intrinsics_for(pose_meta: dict, run_meta: dict, width: int, height: int):
+    """Intrinsics from the pose file (``camera_angle_x`` or ``fl_x``..., with ``w``/``h`` if
+    given), else from the run's dataset (its transforms_train.json), for a W x H image."""
+    import json
+
+    from drnerf.camera import Intrinsics
+
+    meta = pose_meta if ("camera_angle_x" in pose_meta or "fl_x" in pose_meta) else None
+    if meta is None and run_meta.get("data"):
+        path = Path(run_meta["data"]) / "transforms_train.json"
+        if path.is_file():
+            meta = json.loads(path.read_text())
+    if meta is None:
+        raise UserError("localize: no intrinsics: put 'camera_angle_x' (or fl_x, cx, cy, w, h) "
+                        "in the --init pose file")
+    if ("w" in meta and int(meta["w"]) != width) or ("h" in meta and int(meta["h"]) != height):
+        raise UserError(f"localize: the image is {width}x{height} but the intrinsics are for "
+                        f"{meta.get('w')}x{meta.get('h')}")
+    try:
+        return Intrinsics.from_transforms({**meta, "w": width, "h": height})
+    except ValueError as exc:
+        raise UserError(f"localize: bad intrinsics: {exc}") from None
+
+
+def _scene(run, c2w, K, spp: int):
+    import mitsuba as mi
+
+    from drnerf.camera import mitsuba_sensor_dict
+
+    return mi.load_dict({"type": "scene",
+                         "integrator": {"type": "nerf", "checkpoint": str(run), "aovs": ""},
+                         "sensor": mitsuba_sensor_dict(c2w, K, spp)})
+
+
+def _downscaled(K, target: np.ndarray):
+    from drnerf.loaders import downscale_rgba
+
+    h, w = (K.height // 2) * 2, (K.width // 2) * 2
+    rgba = np.concatenate([target[:h, :w], np.ones_like(target[:h, :w, :1])], -1)
+    return K.scaled(2), downscale_rgba(rgba, 2)[..., :3]
+
+
+def localize(run, target: np.ndarray, c2w_init: np.ndarray, K, iters: int = 100,
+             lr: float = 0.01, lr_final: float = 0.05, coarse: float = 0.3, spp: int = 1,
+             log=None) -> dict:
+    """Optimise the pose of ``target`` (float32 [H, W, 3], on the run's background).
+
+    Returns {'c2w': float64 (4, 4), 'loss': [per iteration], 'seconds': float}.
+    """
+    import drjit as dr
+    import mitsuba as mi
+
+    from drnerf.integrator import register
+    from drnerf.poses import apply_correction_np
+
+    register()
+    t0 = time.perf_counter()
+    opt = dr.opt.Adam(lr=lr, params={"xi": dr.zeros(mi.Float, 6)})
+    n_coarse = int(round(coarse * iters)) if min(K.width, K.height) >= 16 else 0
+    stages = [(n_coarse, *_downscaled(K, target)), (iters - n_coarse, K, target)]
+    losses, it = [], 0
+    for n, Ks, tgt in stages:
+        if n <= 0:
+            continue
+        scene = _scene(run, c2w_init, Ks, spp)
+        params = mi.traverse(scene)
+        ref = mi.TensorXf(tgt)
+        for _ in range(n):
+            opt.set_learning_rate(lr * lr_final ** (it / max(1, iters - 1)))
+            xi = opt["xi"]
+            omega, rho = dr.gather(mi.Vector3f, xi, 0), dr.gather(mi.Vector3f, xi, 1)
+            params["sensor.to_world"] = sensor_to_world(c2w_init, omega, rho)
+            params.update()
+            img = mi.render(scene, params, seed=it, spp=spp)
+            loss = dr.mean(dr.square(img - ref), axis=None)
+            dr.backward(loss)
+            opt.step()
+            losses.append(float(loss.numpy().reshape(-1)[0]))
+            if log is not None:
+                log(it, losses[-1])
+            it += 1
+    xi = np.asarray(opt["xi"].numpy(), np.float64)
+    c2w = apply_correction_np(c2w_init, xi[:3], xi[3:])
+    return {"c2w": c2w, "loss": losses, "seconds": time.perf_counter() - t0}
+
+
+def pose_json(c2w: np.ndarray, K, image: str, extra: dict) -> dict:
+    """A transforms-style dict holding one frame (readable by :func:`drnerf.poses.read_pose_file`)."""
+    return {"camera_angle_x": K.camera_angle_x, "fl_x": K.fx, "fl_y": K.fy, "cx": K.cx,
+            "cy": K.cy, "w": K.width, "h": K.height,
+            "frames": [{"file_path": str(image), "transform_matrix": np.asarray(c2w).tolist()}],
+            **extra}
+
+
+def pose_errors(c2w, c2w_gt) -> dict:
+    """{'rot_deg', 'trans'}: rotation angle between the poses and distance of the centres."""
+    from drnerf.poses import rotation_errors, translation_errors
+
+    return {"rot_deg": float(rotation_errors(c2w, c2w_gt)[0]),
+            "trans": float(translation_errors(c2w, c2w_gt)[0])}
+
+
+def check_settings(iters: int, lr: float) -> None:
+    if iters < 1:
+        raise UserError(f"localize: --iters must be >= 1, got {iters}")
+    if not (math.isfinite(lr) and lr > 0):
+        raise UserError(f"localize: --lr must be > 0, got {lr}")

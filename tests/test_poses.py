@@ -1,0 +1,322 @@
+"""Camera poses as parameters (drnerf.poses): the SE(3) exponential map against float64
+references, alignment, pose noise, corrected rays, and derivatives of the training and
+localisation losses with respect to pose corrections against central finite differences."""
+import json
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import pytest
+import scipy.linalg
+
+from drnerf import poses as P
+from drnerf.camera import CameraArrays, Intrinsics, rays_numpy, spherical_pose
+from drnerf.cli import main
+
+#: rotation vectors of several sizes: 0, inside the Taylor-series range (θ² < 0.01), at its
+#: border, and large angles
+OMEGAS = np.array([[0.0, 0.0, 0.0], [1e-4, -2e-4, 3e-5], [0.05, 0.07, -0.03],
+                   [0.1, 0.0, 0.0], [0.3, -0.5, 0.8], [-1.2, 2.0, 0.7]])
+RHOS = np.array([[0.5, -0.2, 0.1], [1.0, 2.0, 3.0], [-0.3, 0.1, 0.9], [0.0, 1.0, 0.0],
+                 [0.2, 0.2, -0.4], [1.5, -0.5, 0.25]])
+
+
+def twist_matrix(omega, rho):
+    """The 4x4 Lie-algebra matrix [[ [ω]×, ρ ], [0, 0]] whose matrix exponential is exp(ξ)."""
+    m = np.zeros((4, 4))
+    m[:3, :3] = P.skew_np(omega)
+    m[:3, 3] = rho
+    return m
+
+
+def test_numpy_exp_map_is_the_matrix_exponential_of_the_twist():
+    for w, r in zip(OMEGAS, RHOS):
+        ref = scipy.linalg.expm(twist_matrix(w, r))
+        np.testing.assert_allclose(P.se3_exp_np(w, r), ref, atol=1e-12)
+
+
+def test_hand_worked_exp_map():
+    # a quarter turn about +Y (θ = π/2): x -> -z, z -> x. For ρ = (0, 0, 1):
+    # ω × ρ = (π/2, 0, 0), ω × (ω × ρ) = (0, 0, -π²/4), B = 4/π², C = (π/2 - 1) / (π/2)³,
+    # V ρ = ρ + B ω × ρ + C ω × (ω × ρ) = (2/π, 0, 1 - (1 - 2/π)) = (2/π, 0, 2/π)
+    T = P.se3_exp_np([0.0, np.pi / 2, 0.0], [0.0, 0.0, 1.0])
+    np.testing.assert_allclose(T[:3, :3], [[0, 0, 1], [0, 1, 0], [-1, 0, 0]], atol=1e-15)
+    np.testing.assert_allclose(T[:3, 3], [2 / np.pi, 0.0, 2 / np.pi], atol=1e-15)
+
+
+def test_drjit_exp_map_matches_numpy_float64():
+    T = P.se3_exp(mi.Vector3f(OMEGAS.T.astype(np.float32)), mi.Vector3f(RHOS.T.astype(np.float32)))
+    got = np.array(T).transpose(2, 0, 1)
+    np.testing.assert_allclose(got, P.se3_exp_np(OMEGAS, RHOS), atol=2e-6)
+
+
+def test_drjit_exp_map_derivative_at_zero_is_the_twist():
+    # d exp(ξ)/dξ at ξ = 0 is the generator: d R / d ω_x = [e_x]×, d t / d ρ = I. Both AD modes.
+    for k in range(6):
+        xi = dr.zeros(mi.Float, 6)
+        dr.enable_grad(xi)
+        T = P.se3_exp(dr.gather(mi.Vector3f, xi, 0), dr.gather(mi.Vector3f, xi, 1))
+        e = np.zeros(6)
+        e[k] = 1
+        dr.set_grad(xi, mi.Float(e.astype(np.float32)))
+        dr.enqueue(dr.ADMode.Forward, xi)
+        dr.traverse(dr.ADMode.Forward)
+        fwd = np.array(dr.grad(T))[..., 0]
+        np.testing.assert_allclose(fwd, twist_matrix(e[:3], e[3:]), atol=1e-6)
+    xi = dr.zeros(mi.Float, 6)
+    dr.enable_grad(xi)
+    T = P.se3_exp(dr.gather(mi.Vector3f, xi, 0), dr.gather(mi.Vector3f, xi, 1))
+    # reverse: d (T[2,1] + 2 T[0,3]) / dξ = ([e_x]×)[2,1] e_ωx + 2 e_ρx = (1, 0, 0, 2, 0, 0)
+    dr.backward(T[2, 1] + 2 * T[0, 3])
+    np.testing.assert_allclose(dr.grad(xi).numpy(), [1, 0, 0, 2, 0, 0], atol=1e-6)
+
+
+def test_so3_log_inverts_the_rotation():
+    R = P.se3_exp_np(OMEGAS, RHOS)[:, :3, :3]
+    np.testing.assert_allclose(P.so3_log_np(R), OMEGAS, atol=1e-9)
+
+
+def test_umeyama_recovers_a_similarity_in_closed_form(rng):
+    x = rng.normal(size=(20, 3))
+    R = P.se3_exp_np([0.4, -1.1, 0.6], [0, 0, 0])[:3, :3]
+    s, t = 1.7, np.array([0.3, -2.0, 5.0])
+    y = s * x @ R.T + t
+    s2, R2, t2 = P.umeyama(x, y)
+    assert s2 == pytest.approx(s, abs=1e-12)
+    np.testing.assert_allclose(R2, R, atol=1e-12)
+    np.testing.assert_allclose(t2, t, atol=1e-12)
+    # a mirror image is not a rotation: the best rotation keeps det +1
+    assert np.linalg.det(P.umeyama(x, x * [1, 1, -1])[1]) == pytest.approx(1.0)
+
+
+def test_align_poses_undoes_a_global_similarity():
+    ref = spherical_pose(np.arange(8) * 45.0, 10.0 + 5 * np.arange(8), 4.0)
+    G = P.se3_exp_np([0.1, 0.2, -0.3], [0.5, -0.2, 0.1])
+    moved = G @ ref
+    moved[:, :3, 3] *= 1.3
+    assert P.rotation_errors(moved, ref).min() > 5
+    summary = P.pose_error_summary(moved, ref)
+    assert summary["rot_max_deg"] < 1e-5 and summary["trans_max"] < 1e-9
+
+
+def test_perturbed_poses_have_the_exact_noise_magnitudes(rng):
+    ref = spherical_pose(np.arange(10) * 36.0, 30.0, 4.0)
+    noisy = P.perturb_poses(ref, 2.0, 0.1, rng)
+    np.testing.assert_allclose(P.rotation_errors(noisy, ref), 2.0, atol=1e-9)
+    np.testing.assert_allclose(P.translation_errors(noisy, ref), 0.1, atol=1e-12)
+
+
+def test_corrected_camera_rays_match_numpy():
+    K = Intrinsics.from_camera_angle_x(0.8, 12, 10)
+    c2w = spherical_pose([10.0, 100.0, 230.0], [20.0, 35.0, 60.0], 4.0)
+    w, r = OMEGAS[[2, 4, 5]], RHOS[[2, 4, 5]]
+    cams = P.corrected_cameras(CameraArrays.from_numpy(c2w, K),
+                               mi.Vector3f(w.T.astype(np.float32)),
+                               mi.Vector3f(r.T.astype(np.float32)))
+    from drnerf.camera import rays_for_pixels
+
+    cam = np.array([0, 1, 2, 2, 1])
+    px, py = np.array([0.5, 3.5, 11.5, 6.0, 2.25]), np.array([0.5, 9.5, 4.5, 5.0, 7.75])
+    o, d = rays_for_pixels(cams, mi.UInt32(cam), mi.Float(px), mi.Float(py))
+    o_ref, d_ref = rays_numpy(P.apply_correction_np(c2w, w, r)[cam], K, px, py)
+    np.testing.assert_allclose(np.array(o).T, o_ref, atol=2e-6)
+    np.testing.assert_allclose(np.array(d).T, d_ref, atol=2e-6)
+
+
+# ------------------------------------------------------------------------------ files and CLI
+
+def _transforms(folder, n=5):
+    poses = spherical_pose(np.arange(n) * 72.0, 30.0, 4.0)
+    meta = {"camera_angle_x": 0.7, "frames": [{"file_path": f"./train/r_{k}",
+                                               "transform_matrix": c.tolist()}
+                                              for k, c in enumerate(poses)]}
+    (folder / "transforms_train.json").write_text(json.dumps(meta))
+    return poses
+
+
+def test_pose_noise_file_keeps_the_exact_poses_and_does_not_accumulate(tmp_path):
+    exact = _transforms(tmp_path)
+    first = tmp_path / "transforms_train.json"
+    P.perturb_transforms_file(tmp_path, "train", 2.0, 0.1, seed=3)
+    once = json.loads(first.read_text())
+    P.perturb_transforms_file(tmp_path, "train", 2.0, 0.1, seed=3)
+    twice = json.loads(first.read_text())
+    assert once == twice and once["pose_noise"] == {"degrees": 2.0, "units": 0.1, "seed": 3}
+    kept = json.loads((tmp_path / "transforms_train_exact.json").read_text())
+    np.testing.assert_array_equal([f["transform_matrix"] for f in kept["frames"]], exact)
+    noisy = np.array([f["transform_matrix"] for f in once["frames"]])
+    np.testing.assert_allclose(P.rotation_errors(noisy, exact), 2.0, atol=1e-9)
+    np.testing.assert_allclose(P.translation_errors(noisy, exact), 0.1, atol=1e-12)
+    assert [f["file_path"] for f in once["frames"]] == [f["file_path"] for f in kept["frames"]]
+
+
+@pytest.mark.parametrize("text", ["2", "a,b", "-1,0.1", "2,nan", "1,2,3"])
+def test_bad_pose_noise_is_one_line_and_exit_2(text, tmp_path, capsys):
+    assert main(["dataset", "scenes/analytic.xml", "--out", str(tmp_path / "d"),
+                 "--pose-noise", text]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--pose-noise" in err[0]
+
+
+@pytest.mark.parametrize("content, words", [
+    ("not json", "not valid JSON"),
+    ("[[1, 0, 0], [0, 1, 0], [0, 0, 1]]", "finite 4x4"),
+    (json.dumps({"transform_matrix": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, float("nan")],
+                                      [0, 0, 0, 1]]}), "finite 4x4"),
+    (json.dumps([[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]), "not a rigid pose"),
+    (json.dumps([[-1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]), "not a rigid pose"),
+])
+def test_read_pose_file_rejects_bad_matrices(tmp_path, content, words):
+    from drnerf.errors import UserError
+
+    path = tmp_path / "pose.json"
+    path.write_text(content)
+    with pytest.raises(UserError, match=words):
+        P.read_pose_file(path)
+
+
+def test_read_pose_file_forms(tmp_path):
+    c2w = spherical_pose(30.0, 20.0, 4.0)
+    for i, content in enumerate([c2w.tolist(), {"transform_matrix": c2w.tolist()},
+                                 {"camera_angle_x": 0.5,
+                                  "frames": [{"transform_matrix": c2w.tolist()}]}]):
+        path = tmp_path / f"p{i}.json"
+        path.write_text(json.dumps(content))
+        got, meta = P.read_pose_file(path)
+        np.testing.assert_array_equal(got, c2w)
+    assert meta["camera_angle_x"] == 0.5
+
+
+# ------------------------------------------------------------------------------ derivatives
+
+@pytest.fixture(scope="module")
+def sphere_run(tmp_path_factory):
+    """The analytic-sphere dataset of test_train and a tiny MLP field trained 40 steps on it."""
+    from test_train import write_sphere_dataset
+
+    from drnerf.train import TrainConfig, build_trainer
+
+    root = write_sphere_dataset(tmp_path_factory.mktemp("sphere"), n_train=6, n_test=2,
+                                size=12)
+    run = root / "run"
+    cfg = TrainConfig(field="tiny", iters=40, batch_rays=128, val_every=0, ckpt_every=0)
+    trainer = build_trainer(root, run, cfg, progress=False)
+    trainer.run()
+    return root, run, trainer
+
+
+def _directional(loss_fn, x0: np.ndarray, v: np.ndarray):
+    """Reverse-mode <∇L, v>, forward-mode dL·v and the central difference of L along v."""
+    x = mi.Float(x0.astype(np.float32))
+    dr.enable_grad(x)
+    loss = loss_fn(x)
+    dr.backward(loss)
+    rev = float(np.dot(dr.grad(x).numpy(), v))
+    x = mi.Float(x0.astype(np.float32))
+    dr.enable_grad(x)
+    loss = loss_fn(x)
+    dr.set_grad(x, mi.Float(v.astype(np.float32)))
+    dr.enqueue(dr.ADMode.Forward, x)
+    dr.traverse(dr.ADMode.Forward)
+    fwd = float(dr.grad(loss).numpy().reshape(-1)[0])
+    eps = 2e-3
+    lp, lm = (float(loss_fn(mi.Float((x0 + s * eps * v).astype(np.float32))).numpy().reshape(-1)[0])
+              for s in (1, -1))
+    return rev, fwd, (lp - lm) / (2 * eps)
+
+
+class BlobField:
+    """A smooth analytic field (Field protocol): σ = 8 exp(-|x|² / 0.6), rgb = 0.5 + 0.4 sin(3x)
+    per channel. Smooth everywhere, so central differences converge (a ReLU MLP has kinks)."""
+
+    params: dict = {}
+    config = None
+
+    def load_params(self, params) -> None:
+        """No parameters."""
+
+    def density(self, points):
+        return 8.0 * dr.exp(-dr.squared_norm(mi.Vector3f(points)) / 0.6)
+
+    def __call__(self, points, dirs):
+        p = mi.Vector3f(points)
+        rgb = mi.Color3f(0.5 + 0.4 * dr.sin(3 * p.x), 0.5 + 0.4 * dr.sin(3 * p.y + 1),
+                         0.5 + 0.4 * dr.sin(3 * p.z + 2))
+        return self.density(points), rgb
+
+
+def test_training_loss_derivative_wrt_pose_corrections_matches_finite_differences(sphere_run,
+                                                                                    rng):
+    from drnerf.render_image import StratifiedEstimator, render_rays_batch
+    from drnerf.train import mse_loss
+
+    _, _, trainer = sphere_run
+    n = trainer.batcher.n
+    idx = dr.arange(mi.UInt32, n)
+    field, estimator = BlobField(), StratifiedEstimator(32)
+    reg = 0.05
+
+    def loss_fn(x):       # x = (ω of every camera, ρ of every camera), width 6n
+        w = dr.gather(mi.Vector3f, x, idx)
+        r = dr.gather(mi.Vector3f, x, idx + n)
+        cams = P.corrected_cameras(trainer.batcher.cams, w, r)
+        o, d, target, b = trainer.batcher.sample(7, 96, "white", 1.0, cams)
+        out = render_rays_batch(field, estimator, trainer.scene, o, d, b, 7)   # jittered
+        return mse_loss(out["rgb"], target) + reg * dr.sum(x * x) / n
+
+    x0 = rng.normal(size=6 * n) * 0.02
+    for _ in range(2):
+        v = rng.normal(size=6 * n)
+        rev, fwd, fd = _directional(loss_fn, x0, v)
+        assert abs(fwd - rev) <= 1e-4 * abs(rev) + 1e-7
+        assert fd == pytest.approx(rev, rel=1e-2, abs=1e-5)
+        assert abs(rev) > 1e-3       # the check is not a trivial 0 = 0
+
+
+def test_pose_corrections_penalty_and_step(sphere_run):
+    pc = P.PoseCorrections(2, lr=0.1, reg=0.5)
+    pc.opt["poses/omega"] = mi.Float([0.1, 0.0, 0.0, 0.0, 0.2, 0.0])
+    # 0.5 · (0.1² + 0.2²) / 2 = 0.0125
+    assert float(pc.penalty().numpy()[0]) == pytest.approx(0.0125, rel=1e-6)
+    dr.backward(pc.penalty())
+    pc.step(0)                         # Adam's first step moves each nonzero entry by lr
+    np.testing.assert_allclose(pc.numpy()[0].ravel(), [0.0, 0, 0, 0, 0.1, 0], atol=1e-6)
+    arrays = pc.state_arrays()
+    other = P.PoseCorrections(2, lr=0.1, reg=0.5)
+    other.load_state(arrays)
+    np.testing.assert_array_equal(other.numpy()[0], pc.numpy()[0])
+    c2w = spherical_pose([0.0, 90.0], [10.0, 20.0], 4.0)
+    np.testing.assert_allclose(pc.refined(c2w),
+                               P.apply_correction_np(c2w, *pc.numpy()), atol=1e-12)
+
+
+def test_localisation_loss_derivative_wrt_sensor_transform_matches_finite_differences(
+        rng):
+    from drnerf.camera import mitsuba_sensor_dict
+    from drnerf.integrator import nerf_integrator, register
+    from drnerf.localize import sensor_to_world
+
+    register()
+    K = Intrinsics.from_camera_angle_x(0.7, 10, 8)
+    c2w0 = spherical_pose(40.0, 25.0, 3.0)
+    sensor = mitsuba_sensor_dict(c2w0, K, 1, sampler="stratified")
+    sensor["sampler"]["jitter"] = False       # pixel centres: every pass sees the same rays
+    meta = {"scene": {"near": 2.0, "far": 6.0, "aabb": None}, "n_samples": 48, "bg": [1, 1, 1]}
+    scene = mi.load_dict({"type": "scene", "sensor": sensor,
+                          "integrator": nerf_integrator(BlobField(), meta, aovs="")})
+    params = mi.traverse(scene)
+    target = mi.TensorXf(rng.uniform(size=(8, 10, 3)).astype(np.float32))
+
+    def loss_fn(x):
+        params["sensor.to_world"] = sensor_to_world(c2w0, dr.gather(mi.Vector3f, x, 0),
+                                                    dr.gather(mi.Vector3f, x, 1))
+        params.update()
+        img = mi.render(scene, params, spp=1, seed=0)
+        return dr.mean(dr.square(img - target), axis=None)
+
+    x0 = np.array([0.01, -0.02, 0.015, 0.05, -0.03, 0.02])
+    for v in (np.array([1.0, 0, 0, 0, 0, 0]), np.array([0, 0, 0, 0, 0, 1.0]), rng.normal(size=6)):
+        rev, fwd, fd = _directional(loss_fn, x0, v)
+        assert fwd == pytest.approx(rev, rel=1e-3, abs=1e-7)
+        assert fd == pytest.approx(rev, rel=3e-2, abs=1e-5)
+        assert abs(rev) > 1e-3

@@ -320,3 +320,112 @@ def test_localisation_loss_derivative_wrt_sensor_transform_matches_finite_differ
         assert fwd == pytest.approx(rev, rel=1e-3, abs=1e-7)
         assert fd == pytest.approx(rev, rel=3e-2, abs=1e-5)
         assert abs(rev) > 1e-3
+
+
+# ------------------------------------------------------------------------------ train --pose-refine
+
+def _train_args(data, out, *extra):
+    return ["train", str(data), "--out", str(out), "--config", "tiny", "--batch-rays", "64",
+            "--val-every", "0", "--ckpt-every", "0", "--no-progress", *extra]
+
+
+def test_pose_refine_resume_repeats_the_uninterrupted_run(sphere_run, tmp_path):
+    from drnerf.train import TrainConfig, build_trainer
+
+    root, _, _ = sphere_run
+    cfg = TrainConfig(field="tiny", iters=6, batch_rays=64, val_every=0, ckpt_every=0,
+                      pose_refine=True, pose_warmup=2, pose_lr=0.01)
+    assert build_trainer(root, tmp_path / "a", cfg, progress=False).run()["status"] == "done"
+    assert build_trainer(root, tmp_path / "b", cfg, progress=False).run(max_steps=3)["status"] \
+        == "paused"
+    assert build_trainer(root, tmp_path / "b", resume=True, progress=False).run()["step"] == 6
+    za, zb = (np.load(tmp_path / r / "checkpoint.npz") for r in "ab")
+    for key in ("opt/poses/omega", "opt/poses/rho"):
+        np.testing.assert_allclose(za[key], zb[key], rtol=1e-5, atol=1e-7)
+        assert np.abs(za[key]).max() > 1e-3          # the corrections moved
+    refined = json.loads((tmp_path / "a" / "transforms_train_refined.json").read_text())
+    given = json.loads((root / "transforms_train.json").read_text())
+    assert [f["file_path"] for f in refined["frames"]] == [f["file_path"] for f in given["frames"]]
+    expect = P.apply_correction_np(np.array([f["transform_matrix"] for f in given["frames"]]),
+                                   za["opt/poses/omega"].reshape(-1, 3),
+                                   za["opt/poses/rho"].reshape(-1, 3))
+    np.testing.assert_allclose([f["transform_matrix"] for f in refined["frames"]], expect,
+                               atol=1e-6)
+
+
+def _nerfstudio_copy(root, dst):
+    meta = json.loads((root / "transforms_train.json").read_text())
+    K = Intrinsics.from_camera_angle_x(meta["camera_angle_x"], 12, 12)
+    dst.mkdir()
+    frames = []
+    for f in meta["frames"]:
+        name = f["file_path"].split("/")[-1] + ".png"
+        (dst / name).write_bytes((root / "train" / name).read_bytes())
+        frames.append({"file_path": name, "transform_matrix": f["transform_matrix"]})
+    (dst / "transforms.json").write_text(json.dumps(
+        {"fl_x": K.fx, "fl_y": K.fy, "cx": K.cx, "cy": K.cy, "w": 12, "h": 12, "frames": frames}))
+    return dst
+
+
+@pytest.mark.parametrize("extra, words", [
+    (("--pose-lr", "0.01"), "only apply with --pose-refine"),
+    (("--pose-refine", "--pose-lr", "0"), "pose-lr must be > 0"),
+    (("--pose-refine", "--pose-reg", "-1"), "pose-reg must be >= 0"),
+    (("--pose-refine", "NERFSTUDIO"), "Blender-style"),
+])
+def test_bad_pose_refine_config_is_one_line_and_exit_2(sphere_run, tmp_path, capsys, extra, words):
+    root, _, _ = sphere_run
+    if "NERFSTUDIO" in extra:
+        root, extra = _nerfstudio_copy(root, tmp_path / "ns"), extra[:1]
+    assert main(_train_args(root, tmp_path / "run", "--iters", "2", *extra)) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and words in err[0]
+
+
+# ------------------------------------------------------------------------------ localize CLI
+
+def _pose_file(path, c2w, **extra):
+    path.write_text(json.dumps({**extra, "frames": [{"transform_matrix": np.asarray(c2w).tolist()}]}))
+    return str(path)
+
+
+def test_localize_cli_writes_a_pose_and_reports_errors(sphere_run, tmp_path, capsys):
+    root, run, _ = sphere_run
+    meta = json.loads((root / "transforms_test.json").read_text())
+    gt = np.array(meta["frames"][0]["transform_matrix"])
+    init = P.perturb_poses(gt, 3.0, 0.1, np.random.default_rng(0))[0]
+    out = tmp_path / "pose.json"
+    assert main(["localize", str(run), str(root / "test" / "r_0.png"),
+                 "--init", _pose_file(tmp_path / "init.json", init),
+                 "--gt", _pose_file(tmp_path / "gt.json", gt), "--iters", "3",
+                 "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "error vs --gt: rotation 3.000 ->" in text and "translation 0.1000 ->" in text
+    saved = json.loads(out.read_text())
+    c2w, _ = P.read_pose_file(out)
+    assert len(saved["localize"]["loss"]) == 3 and saved["w"] == 12
+    assert saved["localize"]["errors"]["rot_deg"] == pytest.approx(
+        float(P.rotation_errors(c2w, gt)[0]), abs=1e-4)
+    # camera_angle_x from the run's dataset (the init file has none): 0.7 rad
+    assert saved["camera_angle_x"] == pytest.approx(0.7)
+
+
+@pytest.mark.parametrize("case, words", [
+    ("not4x4", "finite 4x4"), ("nan", "finite 4x4"), ("size", "intrinsics are for 16x16"),
+    ("iters", "--iters must be >= 1"), ("gt", "finite 4x4"),
+])
+def test_localize_bad_input_is_one_line_and_exit_2(sphere_run, tmp_path, capsys, case, words):
+    root, run, _ = sphere_run
+    good = spherical_pose(10.0, 20.0, 3.0)
+    bad = good.copy()
+    bad[0, 3] = np.nan
+    init = {"not4x4": good[:3], "nan": bad}.get(case, good)
+    extra = {"w": 16, "h": 16, "camera_angle_x": 0.7} if case == "size" else {}
+    args = ["localize", str(run), str(root / "test" / "r_0.png"),
+            "--init", _pose_file(tmp_path / "init.json", init, **extra), "--iters",
+            "0" if case == "iters" else "2"]
+    if case == "gt":
+        args += ["--gt", _pose_file(tmp_path / "gt.json", good[:2])]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and words in err[0]

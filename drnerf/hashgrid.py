@@ -184,6 +184,10 @@ class HashGridField:
                                config.colour_layers, 3).alloc(mi.TensorXf, rng=rng)
         self._table = mi.TensorXf(self.encoding.data)
         self._packed = None          # CoopVec copies of the MLPs for inference (lazily made)
+        #: None, or an evaluated mi.Float[L] weighting each level's features (coarse-to-fine
+        #: training, drnerf.poses.c2f_level_weights); read from memory, so changing it
+        #: compiles nothing.
+        self.level_weights = None
         self._aabb = (mi.ScalarPoint3f(config.aabb_min), mi.ScalarPoint3f(config.aabb_max))
         ensure_expand_threshold(self.n_table_params)
 
@@ -286,8 +290,15 @@ class HashGridField:
 
     def _features(self, points):
         """Hash features (list of L*F mi.Float[N]) and the inside mask mi.Bool[N]."""
+        import drjit as dr
+        import mitsuba as mi
         x, inside = self.normalized(points)
-        return list(self.encoding([x.x, x.y, x.z])), inside
+        h = list(self.encoding([x.x, x.y, x.z]))
+        if self.level_weights is not None:
+            F = self.config.n_features_per_level
+            h = [v * dr.gather(mi.Float, self.level_weights, mi.UInt32(i // F))
+                 for i, v in enumerate(h)]
+        return h, inside
 
     def geometry(self, points):
         """Density-MLP output g: TensorXf[geo_features, N] and the inside mask mi.Bool[N]."""

@@ -318,6 +318,18 @@ class PoseCorrections:
         load_adam_state(self.opt, {k[5:]: v for k, v in arrays.items() if k.startswith("adam/")})
 
 
+def c2f_level_weights(step: int, n_levels: int, steps: int) -> np.ndarray:
+    """Coarse-to-fine weights of L encoding levels (BARF, Lin et al. 2021) at ``step``.
+
+    α = 1 + (L - 1) min(1, step / steps) and w_l = (1 - cos(π clip(α - l, 0, 1))) / 2 for
+    levels l = 0..L-1: level 0 always counts fully, the finer ones fade in one after another
+    over ``steps``. Example: L = 4, steps = 30, step 10 → α = 2: w = (1, 1, 0, 0).
+    Returns float32 ``(L,)``."""
+    alpha = 1.0 + (n_levels - 1) * min(1.0, step / max(1, steps))
+    x = np.clip(alpha - np.arange(n_levels), 0.0, 1.0)
+    return ((1.0 - np.cos(np.pi * x)) / 2).astype(np.float32)
+
+
 # ---------------------------------------------------------------------------------------------
 # Files
 # ---------------------------------------------------------------------------------------------

@@ -100,6 +100,9 @@ class TrainConfig:
     pose_reg: float = 1e-4
     #: First steps that train the field only (the poses wait for a blurry scene).
     pose_warmup: int = 100
+    #: With --pose-refine and a hash-grid field: the finer hash levels fade in over this many
+    #: first steps (coarse-to-fine, :func:`drnerf.poses.c2f_level_weights`); 0: off.
+    pose_c2f: int = 0
 
     def __post_init__(self):
         default_adam = DEFAULT_ADAM.get(self.field, (1e-3, (0.9, 0.999), 1e-8))
@@ -128,6 +131,7 @@ class TrainConfig:
             (math.isfinite(self.pose_lr) and self.pose_lr > 0, "pose-lr must be > 0"),
             (math.isfinite(self.pose_reg) and self.pose_reg >= 0, "pose-reg must be >= 0"),
             (self.pose_warmup >= 0, "pose-warmup must be >= 0"),
+            (self.pose_c2f >= 0, "pose-c2f must be >= 0"),
         ]
         for ok, msg in checks:
             if not ok:
@@ -281,6 +285,8 @@ class Trainer:
         self.opt.set_learning_rate(lr_at(cfg, self.step, self.elapsed))
         self.field.load_params(self.opt)
         crop = cfg.precrop_frac if self.step < cfg.precrop_iters else 1.0
+        if cfg.pose_c2f:
+            set_level_weights(self.field, self.step, cfg.pose_c2f)
         cams = self.poses.cameras(self.batcher.cams) if self.poses is not None else None
         o, d, target, b = self.batcher.sample(key, self.n_rays, cfg.bg, crop, cams)
         out = render_rays_batch(self.field, self.estimator, self.scene, o, d, b, key)
@@ -592,7 +598,7 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
         "estimator": estimator.to_dict(), "data": str(Path(data).resolve()),
         "scene": train_ds.scene_bounds().to_dict(), "validation": note})
     poses = pose_corrections_for(config, train_ds, Path(data),
-                                 opt_state if ckpt is not None else None)
+                                 opt_state if ckpt is not None else None, field)
     trainer = Trainer(config, run_dir, Path(data), train_ds, val_ds, note, field, estimator,
                       step, elapsed, opt_state, progress, poses)
     if ckpt is not None and ckpt.meta.get("n_rays"):
@@ -602,11 +608,28 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
     return trainer
 
 
-def pose_corrections_for(config: TrainConfig, train_ds, data: Path, saved: dict | None):
+def set_level_weights(field, step: int, steps: int) -> None:
+    """Coarse-to-fine: the field's hash levels weighted by
+    :func:`drnerf.poses.c2f_level_weights` until ``steps``, then all levels (None)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from drnerf.poses import c2f_level_weights
+
+    if step >= steps:
+        field.level_weights = None
+        return
+    w = mi.Float(c2f_level_weights(step, field.config.n_levels, steps))
+    dr.make_opaque(w)
+    field.level_weights = w
+
+
+def pose_corrections_for(config: TrainConfig, train_ds, data: Path, saved: dict | None,
+                         field=None):
     """The :class:`drnerf.poses.PoseCorrections` of a ``--pose-refine`` run (None otherwise),
     restored from a checkpoint's ``opt/poses/...`` arrays when resuming; UserError for a
     dataset it cannot refine (no Blender-style transforms_train.json to write refined poses
-    to, or a single image)."""
+    to, or a single image) and for ``pose_c2f`` with a field without hash levels."""
     if not config.pose_refine:
         return None
     from drnerf.poses import PoseCorrections
@@ -614,6 +637,9 @@ def pose_corrections_for(config: TrainConfig, train_ds, data: Path, saved: dict 
     if not (Path(data) / "transforms_train.json").is_file():
         raise UserError(f"--pose-refine needs a Blender-style dataset (transforms_train.json) "
                         f"to write refined poses beside; '{data}' is {train_ds.format}")
+    if config.pose_c2f and not hasattr(field, "level_weights"):
+        raise UserError(f"--pose-c2f needs a hash-grid field (fast, hashgrid), not "
+                        f"{config.field!r}")
     if len(train_ds) < 2:
         raise UserError("--pose-refine needs at least 2 training images")
     poses = PoseCorrections(len(train_ds), config.pose_lr, config.pose_reg, config.pose_warmup)

@@ -429,3 +429,34 @@ def test_localize_bad_input_is_one_line_and_exit_2(sphere_run, tmp_path, capsys,
     assert main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and words in err[0]
+
+
+# ------------------------------------------------------------------------------ coarse-to-fine
+
+def test_c2f_level_weights_hand_worked():
+    # L = 4, 30 steps: α = 1 + 3 step / 30
+    np.testing.assert_allclose(P.c2f_level_weights(0, 4, 30), [1, 0, 0, 0])
+    np.testing.assert_allclose(P.c2f_level_weights(10, 4, 30), [1, 1, 0, 0], atol=1e-7)
+    # step 15: α = 2.5, level 2 at (1 - cos(π/2)) / 2 = 0.5
+    np.testing.assert_allclose(P.c2f_level_weights(15, 4, 30), [1, 1, 0.5, 0], atol=1e-7)
+    np.testing.assert_allclose(P.c2f_level_weights(99, 4, 30), [1, 1, 1, 1])
+
+
+def test_level_weights_scale_the_hash_features():
+    from drnerf.hashgrid import HashGridConfig, HashGridField
+
+    field = HashGridField(HashGridConfig(n_levels=3, log2_table_size=10, finest_resolution=64))
+    p = mi.Point3f(mi.Float([0.1, -0.4]), mi.Float([0.3, 0.2]), mi.Float([-0.7, 0.5]))
+    full = [np.array(v) for v in field._features(p)[0]]
+    field.level_weights = mi.Float([1.0, 0.25, 0.0])
+    part = [np.array(v) for v in field._features(p)[0]]
+    for i, (a, b) in enumerate(zip(full, part)):         # F = 2 features per level
+        np.testing.assert_allclose(b, a * [1.0, 0.25, 0.0][i // 2], rtol=1e-6)
+    assert np.abs(full[2]).max() > 0
+
+
+def test_pose_c2f_needs_a_hash_grid_field(sphere_run, tmp_path, capsys):
+    root, _, _ = sphere_run
+    assert main(_train_args(root, tmp_path / "run", "--iters", "2", "--pose-refine",
+                            "--pose-c2f", "10")) == 2
+    assert "needs a hash-grid field" in capsys.readouterr().err

@@ -64,6 +64,10 @@ def add_arguments(parser) -> None:
                              "keeps the cameras in the dataset's frame (default 1e-4)")
     parser.add_argument("--pose-warmup", type=int, default=None,
                         help="with --pose-refine: steps that train the field only (default 100)")
+    parser.add_argument("--pose-c2f", type=int, default=None,
+                        help="with --pose-refine and a hash-grid field: fade the finer hash "
+                             "levels in over this many first steps (coarse-to-fine; default 0: "
+                             "off)")
     parser.add_argument("--resume", action="store_true",
                         help="continue the run in --out from its last checkpoint (same result "
                              "as an uninterrupted run)")
@@ -76,7 +80,7 @@ _FIELDS = {"config": "field", "iters": "iters", "batch_rays": "batch_rays", "lr"
            "lr_final": "lr_final", "lr_decay_steps": "lr_decay_steps", "betas": "betas",
            "eps": "eps", "val_views": "val_views", "precrop_iters": "precrop_iters",
            "precrop_frac": "precrop_frac", "pose_refine": "pose_refine", "pose_lr": "pose_lr",
-           "pose_reg": "pose_reg", "pose_warmup": "pose_warmup"}
+           "pose_reg": "pose_reg", "pose_warmup": "pose_warmup", "pose_c2f": "pose_c2f"}
 
 
 def config_from_args(args):
@@ -87,7 +91,7 @@ def config_from_args(args):
 
     kw = {dst: getattr(args, src) for src, dst in _FIELDS.items()
           if getattr(args, src) is not None}
-    pose_flags = [f"--{k.replace('_', '-')}" for k in ("pose_lr", "pose_reg", "pose_warmup")
+    pose_flags = [f"--{k.replace('_', '-')}" for k in ("pose_lr", "pose_reg", "pose_warmup", "pose_c2f")
                   if getattr(args, k) is not None]
     if pose_flags and not args.pose_refine:
         raise UserError(f"{', '.join(pose_flags)} only apply with --pose-refine")

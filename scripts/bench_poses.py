@@ -1,0 +1,100 @@
+"""Pose benchmarks: refined training poses against the exact ones, and localisation of test views.
+
+    # errors of the noisy and the refined training poses (dataset made with --pose-noise)
+    python scripts/bench_poses.py refine DATA RUN [RUN2 ...]
+    # localise test views from poses perturbed by DEG degrees and UNITS units
+    python scripts/bench_poses.py localize RUN DATA [--views 10] [--deg 5] [--units 0.2]
+                                  [--iters 60] [--lr 0.01] [--json OUT.json]
+
+``refine`` prints mean / max rotation (degrees) and translation errors, raw and after a
+similarity alignment of the camera centres (Umeyama). ``localize`` perturbs each test pose
+with seed = view index, runs :func:`drnerf.localize.localize` and reports the errors before
+and after, the time, and how many views reach ≤ 0.5° and ≤ 0.02 units.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def _poses(path: Path) -> np.ndarray:
+    return np.array([f["transform_matrix"] for f in json.loads(path.read_text())["frames"]])
+
+
+def refine(args) -> None:
+    from drnerf.poses import pose_error_summary
+
+    data = Path(args.data)
+    exact = _poses(data / "transforms_train_exact.json")
+    rows = [("given (noisy)", _poses(data / "transforms_train.json"))]
+    rows += [(run, _poses(Path(run) / "transforms_train_refined.json")) for run in args.runs]
+    print(f"{'poses':<40} {'rot mean':>9} {'rot max':>8} {'t mean':>8} {'t max':>8}  aligned")
+    for name, poses in rows:
+        for align in (False, True):
+            s = pose_error_summary(poses, exact, align=align)
+            print(f"{name:<40} {s['rot_mean_deg']:9.4f} {s['rot_max_deg']:8.4f} "
+                  f"{s['trans_mean']:8.5f} {s['trans_max']:8.5f}  {align}")
+
+
+def localize_views(args) -> None:
+    from drnerf.backend import set_variant
+
+    set_variant()
+    from drnerf.camera import Intrinsics
+    from drnerf.checkpoint import bg_from_meta, load_checkpoint
+    from drnerf.localize import load_target, localize, pose_errors
+    from drnerf.poses import perturb_poses
+
+    data = Path(args.data)
+    meta = json.loads((data / "transforms_test.json").read_text())
+    bg = bg_from_meta(load_checkpoint(args.run).meta)
+    rows = []
+    for k, frame in enumerate(meta["frames"][:args.views]):
+        gt = np.array(frame["transform_matrix"])
+        init = perturb_poses(gt, args.deg, args.units, np.random.default_rng(k))[0]
+        image = data / (frame["file_path"] + ".png")
+        from drnerf.io import read_image
+        h, w = read_image(image).shape[:2]
+        K = Intrinsics.from_camera_angle_x(meta["camera_angle_x"], w, h)
+        res = localize(args.run, load_target(image, K, bg), init, K, iters=args.iters, lr=args.lr)
+        err = pose_errors(res["c2w"], gt)
+        ok = err["rot_deg"] <= 0.5 and err["trans"] <= 0.02 and res["seconds"] <= 60
+        rows.append({"view": k, **err, "seconds": res["seconds"], "ok": ok,
+                     "loss_first": res["loss"][0], "loss_last": res["loss"][-1]})
+        print(f"view {k}: {args.deg:g} deg / {args.units:g} -> {err['rot_deg']:.3f} deg / "
+              f"{err['trans']:.4f} in {res['seconds']:.1f} s, loss {res['loss'][0]:.5f} -> "
+              f"{res['loss'][-1]:.5f} {'ok' if ok else 'MISS'}", flush=True)
+    n_ok = sum(r["ok"] for r in rows)
+    print(f"{n_ok}/{len(rows)} views within 0.5 deg, 0.02 units and 60 s; median time "
+          f"{np.median([r['seconds'] for r in rows]):.1f} s")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"settings": vars(args), "views": rows}, indent=2))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="mode", required=True)
+    r = sub.add_parser("refine")
+    r.add_argument("data")
+    r.add_argument("runs", nargs="*")
+    q = sub.add_parser("localize")
+    q.add_argument("run")
+    q.add_argument("data")
+    q.add_argument("--views", type=int, default=10)
+    q.add_argument("--deg", type=float, default=5.0)
+    q.add_argument("--units", type=float, default=0.2)
+    q.add_argument("--iters", type=int, default=60)
+    q.add_argument("--lr", type=float, default=0.01)
+    q.add_argument("--json", default=None)
+    args = p.parse_args()
+    (refine if args.mode == "refine" else localize_views)(args)
+
+
+if __name__ == "__main__":
+    main()

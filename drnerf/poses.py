@@ -81,9 +81,18 @@ def so3_log_np(R: np.ndarray) -> np.ndarray:
     return v * scale[..., None]
 
 
-def apply_correction_np(c2w, omega, rho) -> np.ndarray:
-    """``c2w · exp(ξ)``: c2w ``(..., 4, 4)``, ω, ρ ``(..., 3)`` → ``(..., 4, 4)`` float64."""
-    return np.asarray(c2w, dtype=np.float64) @ se3_exp_np(omega, rho)
+def apply_correction_np(c2w, omega, rho, pivot=None) -> np.ndarray:
+    """``c2w · T(p) exp(ξ) T(-p)``: c2w ``(..., 4, 4)``, ω, ρ and the pivot p ``(..., 3)``
+    (camera coordinates; None: the camera centre, T(p) = I) → ``(..., 4, 4)`` float64.
+
+    With a pivot the rotation turns the camera about the point p instead of its centre:
+    ``T(p) exp(ξ) T(-p) = [[R, V ρ + p - R p], [0, 1]]``."""
+    E = se3_exp_np(omega, rho)
+    if pivot is not None:
+        p = np.broadcast_to(np.asarray(pivot, np.float64), E.shape[:-2] + (3,))
+        E = E.copy()
+        E[..., :3, 3] += p - np.einsum("...ij,...j->...i", E[..., :3, :3], p)
+    return np.asarray(c2w, dtype=np.float64) @ E
 
 
 def random_unit_vectors(n: int, rng: np.random.Generator) -> np.ndarray:
@@ -211,11 +220,13 @@ def se3_exp(omega, rho):
                        0.0, 0.0, 0.0, 1.0)
 
 
-def corrected_cameras(cams, omega, rho):
-    """The cameras of :class:`drnerf.camera.CameraArrays` ``cams`` with ``c2w_k · exp(ξ_k)``.
+def corrected_cameras(cams, omega, rho, pivot=None):
+    """The cameras of :class:`drnerf.camera.CameraArrays` ``cams`` with
+    ``c2w_k · T(p_k) exp(ξ_k) T(-p_k)`` (:func:`apply_correction_np`).
 
-    omega, rho: ``mi.Vector3f`` of width ``cams.count`` (camera frame). New axes
-    ``x' = R_k R(ω_k) e_x`` (etc.) and centre ``o' = o_k + R_k V(ω_k) ρ_k``, where R_k has
+    omega, rho: ``mi.Vector3f`` of width ``cams.count`` (camera frame); pivot: ``mi.Vector3f``
+    (camera coordinates) or None (the camera centres). New axes ``x' = R_k R(ω_k) e_x``
+    (etc.) and centre ``o' = o_k + R_k (V(ω_k) ρ_k + p_k - R(ω_k) p_k)``, where R_k has
     columns (right, up, back). Returns a CameraArrays whose arrays depend on ω, ρ under AD.
     """
     import drjit as dr
@@ -231,7 +242,10 @@ def corrected_cameras(cams, omega, rho):
         return v.x * X + v.y * Y + v.z * Z
 
     axes = [world(se3_act(omega, rho, mi.Vector3f(*e))[0]) for e in _AXES]
-    centre = o + world(se3_act(omega, rho, mi.Vector3f(0.0))[1])
+    offset = se3_act(omega, rho, mi.Vector3f(0.0))[1]
+    if pivot is not None:
+        offset = offset + pivot - se3_act(omega, rho, pivot)[0]
+    centre = o + world(offset)
     flat = [dr.ravel(a) for a in (*axes, centre)]
     return CameraArrays(*flat, cams.focal, cams.count)
 
@@ -247,11 +261,13 @@ class PoseCorrections:
     rays from ``cams``, ``loss += pc.penalty()``, ``dr.backward``, ``pc.step(lr)``.
     """
 
-    def __init__(self, n: int, lr: float, reg: float, warmup: int = 0):
+    def __init__(self, n: int, lr: float, reg: float, warmup: int = 0, pivot=None):
         import drjit as dr
         import mitsuba as mi
 
         self.n, self.lr, self.reg, self.warmup = int(n), float(lr), float(reg), int(warmup)
+        #: float64 (n, 3) pivots in camera coordinates, or None (see :func:`corrected_cameras`)
+        self.pivot = None if pivot is None else np.asarray(pivot, np.float64).reshape(n, 3)
         self.opt = dr.opt.Adam(lr=self.lr, params={"poses/omega": dr.zeros(mi.Float, 3 * n),
                                                    "poses/rho": dr.zeros(mi.Float, 3 * n)})
 
@@ -265,7 +281,10 @@ class PoseCorrections:
 
     def cameras(self, base):
         """:func:`corrected_cameras` of ``base`` with the current corrections (under AD)."""
-        return corrected_cameras(base, *self._vectors())
+        import mitsuba as mi
+
+        pivot = None if self.pivot is None else mi.Vector3f(self.pivot.T.astype(np.float32))
+        return corrected_cameras(base, *self._vectors(), pivot)
 
     def penalty(self):
         """``reg · mean_k (|ω_k|² + |ρ_k|²)`` as ``mi.Float[1]``."""
@@ -293,7 +312,7 @@ class PoseCorrections:
 
     def refined(self, c2w: np.ndarray) -> np.ndarray:
         """The refined poses ``c2w_k · exp(ξ_k)``, float64 ``(n, 4, 4)``."""
-        return apply_correction_np(c2w, *self.numpy())
+        return apply_correction_np(c2w, *self.numpy(), self.pivot)
 
     def state_arrays(self) -> dict:
         """Corrections and Adam moments as numpy arrays (names without a prefix)."""
@@ -316,6 +335,16 @@ class PoseCorrections:
         for key in ("omega", "rho"):
             self.opt[f"poses/{key}"] = mi.Float(arrays[key].astype(np.float32))
         load_adam_state(self.opt, {k[5:]: v for k, v in arrays.items() if k.startswith("adam/")})
+
+
+def scene_pivots(c2w: np.ndarray, centre) -> np.ndarray:
+    """Pivots ``(0, 0, -D_k)`` in camera coordinates, ``D_k = |c_k - centre|``: the point on
+    each camera's optical axis as far away as the scene centre. Turning a camera about it
+    orbits the scene, which the image separates from a sideways move far better than a turn
+    about the camera centre (both mostly shift the image). ``(n, 4, 4)`` → ``(n, 3)``."""
+    c2w = np.asarray(c2w, np.float64).reshape(-1, 4, 4)
+    D = np.linalg.norm(c2w[:, :3, 3] - np.asarray(centre, np.float64), axis=-1)
+    return np.stack([np.zeros_like(D), np.zeros_like(D), -D], -1)
 
 
 def c2f_level_weights(step: int, n_levels: int, steps: int) -> np.ndarray:

@@ -103,6 +103,9 @@ class TrainConfig:
     #: With --pose-refine and a hash-grid field: the finer hash levels fade in over this many
     #: first steps (coarse-to-fine, :func:`drnerf.poses.c2f_level_weights`); 0: off.
     pose_c2f: int = 0
+    #: What a pose correction's rotation turns the camera about: 'camera' (its centre) or
+    #: 'scene' (the point on its optical axis at the scene centre's distance).
+    pose_pivot: str = "camera"
 
     def __post_init__(self):
         default_adam = DEFAULT_ADAM.get(self.field, (1e-3, (0.9, 0.999), 1e-8))
@@ -132,6 +135,7 @@ class TrainConfig:
             (math.isfinite(self.pose_reg) and self.pose_reg >= 0, "pose-reg must be >= 0"),
             (self.pose_warmup >= 0, "pose-warmup must be >= 0"),
             (self.pose_c2f >= 0, "pose-c2f must be >= 0"),
+            (self.pose_pivot in ("camera", "scene"), "pose-pivot must be camera or scene"),
         ]
         for ok, msg in checks:
             if not ok:
@@ -632,7 +636,7 @@ def pose_corrections_for(config: TrainConfig, train_ds, data: Path, saved: dict 
     to, or a single image) and for ``pose_c2f`` with a field without hash levels."""
     if not config.pose_refine:
         return None
-    from drnerf.poses import PoseCorrections
+    from drnerf.poses import PoseCorrections, scene_pivots
 
     if not (Path(data) / "transforms_train.json").is_file():
         raise UserError(f"--pose-refine needs a Blender-style dataset (transforms_train.json) "
@@ -642,7 +646,12 @@ def pose_corrections_for(config: TrainConfig, train_ds, data: Path, saved: dict 
                         f"{config.field!r}")
     if len(train_ds) < 2:
         raise UserError("--pose-refine needs at least 2 training images")
-    poses = PoseCorrections(len(train_ds), config.pose_lr, config.pose_reg, config.pose_warmup)
+    pivot = None
+    if config.pose_pivot == "scene":
+        centre = np.zeros(3) if train_ds.aabb is None else np.mean(train_ds.aabb, axis=0)
+        pivot = scene_pivots(train_ds.c2w, centre)
+    poses = PoseCorrections(len(train_ds), config.pose_lr, config.pose_reg, config.pose_warmup,
+                            pivot)
     if saved is not None:
         poses.load_state({k[6:]: v for k, v in saved.items() if k.startswith("poses/")})
     return poses

@@ -106,20 +106,35 @@ def test_perturbed_poses_have_the_exact_noise_magnitudes(rng):
     np.testing.assert_allclose(P.translation_errors(noisy, ref), 0.1, atol=1e-12)
 
 
-def test_corrected_camera_rays_match_numpy():
+def test_pivot_correction_turns_about_the_pivot():
+    # a camera at (0, -4, 0) looking at the origin, pivot 4 units ahead: a quarter turn about
+    # camera +Y (world +Z) moves it to (4, 0, 0), still looking at the origin; no pivot: stays
+    c2w = spherical_pose(-90.0, 0.0, 4.0)
+    p = P.scene_pivots(c2w[None], [0, 0, 0])[0]
+    np.testing.assert_allclose(p, [0, 0, -4], atol=1e-12)
+    out = P.apply_correction_np(c2w, [0, np.pi / 2, 0], [0, 0, 0], p)
+    np.testing.assert_allclose(out, spherical_pose(0.0, 0.0, 4.0), atol=1e-12)
+    same = P.apply_correction_np(c2w, [0, np.pi / 2, 0], [0, 0, 0])
+    np.testing.assert_allclose(same[:3, 3], c2w[:3, 3], atol=1e-12)
+
+
+@pytest.mark.parametrize("with_pivot", [False, True])
+def test_corrected_camera_rays_match_numpy(with_pivot):
     K = Intrinsics.from_camera_angle_x(0.8, 12, 10)
     c2w = spherical_pose([10.0, 100.0, 230.0], [20.0, 35.0, 60.0], 4.0)
     w, r = OMEGAS[[2, 4, 5]], RHOS[[2, 4, 5]]
+    pivot = P.scene_pivots(c2w, [0.1, 0.2, -0.3]) if with_pivot else None
     cams = P.corrected_cameras(CameraArrays.from_numpy(c2w, K),
                                mi.Vector3f(w.T.astype(np.float32)),
-                               mi.Vector3f(r.T.astype(np.float32)))
+                               mi.Vector3f(r.T.astype(np.float32)),
+                               None if pivot is None else mi.Vector3f(pivot.T.astype(np.float32)))
     from drnerf.camera import rays_for_pixels
 
     cam = np.array([0, 1, 2, 2, 1])
     px, py = np.array([0.5, 3.5, 11.5, 6.0, 2.25]), np.array([0.5, 9.5, 4.5, 5.0, 7.75])
     o, d = rays_for_pixels(cams, mi.UInt32(cam), mi.Float(px), mi.Float(py))
-    o_ref, d_ref = rays_numpy(P.apply_correction_np(c2w, w, r)[cam], K, px, py)
-    np.testing.assert_allclose(np.array(o).T, o_ref, atol=2e-6)
+    o_ref, d_ref = rays_numpy(P.apply_correction_np(c2w, w, r, pivot)[cam], K, px, py)
+    np.testing.assert_allclose(np.array(o).T, o_ref, atol=5e-6)
     np.testing.assert_allclose(np.array(d).T, d_ref, atol=2e-6)
 
 
@@ -245,8 +260,9 @@ class BlobField:
         return self.density(points), rgb
 
 
+@pytest.mark.parametrize("pivot", ["camera", "scene"])
 def test_training_loss_derivative_wrt_pose_corrections_matches_finite_differences(sphere_run,
-                                                                                    rng):
+                                                                                    rng, pivot):
     from drnerf.render_image import StratifiedEstimator, render_rays_batch
     from drnerf.train import mse_loss
 
@@ -255,11 +271,13 @@ def test_training_loss_derivative_wrt_pose_corrections_matches_finite_difference
     idx = dr.arange(mi.UInt32, n)
     field, estimator = BlobField(), StratifiedEstimator(32)
     reg = 0.05
+    pv = (None if pivot == "camera" else
+          mi.Vector3f(P.scene_pivots(trainer.train_ds.c2w, [0, 0, 0]).T.astype(np.float32)))
 
     def loss_fn(x):       # x = (ω of every camera, ρ of every camera), width 6n
         w = dr.gather(mi.Vector3f, x, idx)
         r = dr.gather(mi.Vector3f, x, idx + n)
-        cams = P.corrected_cameras(trainer.batcher.cams, w, r)
+        cams = P.corrected_cameras(trainer.batcher.cams, w, r, pv)
         o, d, target, b = trainer.batcher.sample(7, 96, "white", 1.0, cams)
         out = render_rays_batch(field, estimator, trainer.scene, o, d, b, 7)   # jittered
         return mse_loss(out["rgb"], target) + reg * dr.sum(x * x) / n

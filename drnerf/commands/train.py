@@ -68,6 +68,10 @@ def add_arguments(parser) -> None:
                         help="with --pose-refine and a hash-grid field: fade the finer hash "
                              "levels in over this many first steps (coarse-to-fine; default 0: "
                              "off)")
+    parser.add_argument("--pose-pivot", choices=["camera", "scene"], default=None,
+                        help="with --pose-refine: a correction turns the camera about its centre "
+                             "(camera, default) or about the point on its axis at the scene "
+                             "centre's distance (scene)")
     parser.add_argument("--resume", action="store_true",
                         help="continue the run in --out from its last checkpoint (same result "
                              "as an uninterrupted run)")
@@ -80,7 +84,8 @@ _FIELDS = {"config": "field", "iters": "iters", "batch_rays": "batch_rays", "lr"
            "lr_final": "lr_final", "lr_decay_steps": "lr_decay_steps", "betas": "betas",
            "eps": "eps", "val_views": "val_views", "precrop_iters": "precrop_iters",
            "precrop_frac": "precrop_frac", "pose_refine": "pose_refine", "pose_lr": "pose_lr",
-           "pose_reg": "pose_reg", "pose_warmup": "pose_warmup", "pose_c2f": "pose_c2f"}
+           "pose_reg": "pose_reg", "pose_warmup": "pose_warmup", "pose_c2f": "pose_c2f",
+           "pose_pivot": "pose_pivot"}
 
 
 def config_from_args(args):
@@ -91,7 +96,8 @@ def config_from_args(args):
 
     kw = {dst: getattr(args, src) for src, dst in _FIELDS.items()
           if getattr(args, src) is not None}
-    pose_flags = [f"--{k.replace('_', '-')}" for k in ("pose_lr", "pose_reg", "pose_warmup", "pose_c2f")
+    pose_flags = [f"--{k.replace('_', '-')}" for k in ("pose_lr", "pose_reg", "pose_warmup", "pose_c2f",
+                                                       "pose_pivot")
                   if getattr(args, k) is not None]
     if pose_flags and not args.pose_refine:
         raise UserError(f"{', '.join(pose_flags)} only apply with --pose-refine")

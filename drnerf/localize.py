@@ -9,8 +9,9 @@ initial camera's frame). Each iteration sets the Mitsuba sensor's
 :func:`drnerf.camera.mitsuba_sensor_dict`, the ``nerf`` integrator of the run) with
 ``mi.render(scene, params)``, takes the photometric loss L = mean (I - I_target)² over pixels
 and channels, back-propagates it to ξ through Mitsuba's ray generation and Adam-steps ξ with a
-learning rate decaying exponentially from ``lr`` to ``lr · lr_final``. The first ``coarse``
-fraction of the iterations run on the image and film downscaled by 2 (a wider basin).
+learning rate decaying exponentially from ``lr`` to ``lr · lr_final``. The iterations run
+coarse to fine on an image pyramid (:data:`PYRAMID`: image and film downscaled by 4, then 2,
+then full size): a wider basin of convergence, and cheaper early iterations.
 """
 from __future__ import annotations
 
@@ -75,49 +76,68 @@ def intrinsics_for(pose_meta: dict, run_meta: dict, width: int, height: int):
         raise UserError(f"localize: bad intrinsics: {exc}") from None
 
 
-def _scene(run, c2w, K, spp: int):
+#: Image pyramid of :func:`localize`: (downscale factor, fraction of the iterations), coarse first.
+PYRAMID = ((4, 0.4), (2, 0.4), (1, 0.2))
+
+
+def nerf_integrator_of_run(run):
+    """The ``nerf`` integrator of a run, loaded once (its estimator with the occupancy grid)."""
     import mitsuba as mi
 
-    from drnerf.camera import mitsuba_sensor_dict
+    from drnerf.checkpoint import load_checkpoint
+    from drnerf.integrator import PLUGIN_NAME, register
 
-    return mi.load_dict({"type": "scene",
-                         "integrator": {"type": "nerf", "checkpoint": str(run), "aovs": ""},
-                         "sensor": mitsuba_sensor_dict(c2w, K, spp)})
+    register()
+    ckpt = load_checkpoint(run)
+    integrator = mi.load_dict({"type": PLUGIN_NAME, "aovs": ""})
+    return integrator.set_field(ckpt.field, ckpt.meta, estimator=ckpt.estimator)
 
 
-def _downscaled(K, target: np.ndarray):
+def pyramid_levels(K, target: np.ndarray, iters: int, pyramid=PYRAMID) -> list:
+    """[(iterations, intrinsics, target image)] per level of ``pyramid``; a level whose factor
+    does not divide the image size is left out (its iterations go to the next level)."""
     from drnerf.loaders import downscale_rgba
 
-    h, w = (K.height // 2) * 2, (K.width // 2) * 2
-    rgba = np.concatenate([target[:h, :w], np.ones_like(target[:h, :w, :1])], -1)
-    return K.scaled(2), downscale_rgba(rgba, 2)[..., :3]
+    levels, carry = [], 0
+    counts = [int(round(frac * iters)) for _, frac in pyramid]
+    counts[-1] = iters - sum(counts[:-1])
+    for (f, _), n in zip(pyramid, counts):
+        n += carry
+        if f > 1 and (K.width % f or K.height % f or min(K.width, K.height) // f < 8):
+            carry = n
+            continue
+        carry = 0
+        if n <= 0:
+            continue
+        img = target if f == 1 else downscale_rgba(
+            np.concatenate([target, np.ones_like(target[..., :1])], -1), f)[..., :3]
+        levels.append((n, K.scaled(f) if f > 1 else K, img))
+    return levels
 
 
 def localize(run, target: np.ndarray, c2w_init: np.ndarray, K, iters: int = 100,
-             lr: float = 0.01, lr_final: float = 0.05, coarse: float = 0.3, spp: int = 1,
+             lr: float = 0.01, lr_final: float = 0.05, pyramid=PYRAMID, spp: int = 1,
              log=None) -> dict:
     """Optimise the pose of ``target`` (float32 [H, W, 3], on the run's background).
 
+    Iterations run coarse to fine over ``pyramid`` (image and film downscaled together).
     Returns {'c2w': float64 (4, 4), 'loss': [per iteration], 'seconds': float}.
     """
     import drjit as dr
     import mitsuba as mi
 
-    from drnerf.integrator import register
+    from drnerf.camera import mitsuba_sensor_dict
     from drnerf.poses import apply_correction_np
 
-    register()
     t0 = time.perf_counter()
+    integrator = nerf_integrator_of_run(run)
     opt = dr.opt.Adam(lr=lr, params={"xi": dr.zeros(mi.Float, 6)})
-    n_coarse = int(round(coarse * iters)) if min(K.width, K.height) >= 16 else 0
-    stages = [(n_coarse, *_downscaled(K, target)), (iters - n_coarse, K, target)]
     losses, it = [], 0
-    for n, Ks, tgt in stages:
-        if n <= 0:
-            continue
-        scene = _scene(run, c2w_init, Ks, spp)
+    for n, Ks, tgt in pyramid_levels(K, target, iters, pyramid):
+        scene = mi.load_dict({"type": "scene", "integrator": integrator,
+                              "sensor": mitsuba_sensor_dict(c2w_init, Ks, spp)})
         params = mi.traverse(scene)
-        ref = mi.TensorXf(tgt)
+        ref = mi.TensorXf(np.ascontiguousarray(tgt, dtype=np.float32))
         for _ in range(n):
             opt.set_learning_rate(lr * lr_final ** (it / max(1, iters - 1)))
             xi = opt["xi"]

@@ -478,3 +478,19 @@ def test_pose_c2f_needs_a_hash_grid_field(sphere_run, tmp_path, capsys):
     assert main(_train_args(root, tmp_path / "run", "--iters", "2", "--pose-refine",
                             "--pose-c2f", "10")) == 2
     assert "needs a hash-grid field" in capsys.readouterr().err
+
+
+def test_localize_pyramid_levels(rng):
+    from drnerf.localize import pyramid_levels
+
+    K = Intrinsics.from_camera_angle_x(0.7, 100, 60)
+    img = rng.uniform(size=(60, 100, 3)).astype(np.float32)
+    levels = pyramid_levels(K, img, 10)
+    assert [(n, k.width, k.height) for n, k, _ in levels] == [(4, 25, 15), (4, 50, 30),
+                                                              (2, 100, 60)]
+    np.testing.assert_allclose(levels[0][2][1, 2], img[4:8, 8:12].mean((0, 1)), rtol=1e-5)
+    assert levels[0][1].fx == pytest.approx(K.fx / 4)
+    # 36 px: 36 / 4 = 9 and 36 / 2 = 18 pixels are fine; 28 px: no factor-4 level (28/4 = 7 < 8)
+    K = Intrinsics.from_camera_angle_x(0.7, 28, 28)
+    levels = pyramid_levels(K, img[:28, :28], 10)
+    assert [(n, k.width) for n, k, _ in levels] == [(8, 14), (2, 28)]

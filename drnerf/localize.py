@@ -24,17 +24,22 @@ import numpy as np
 from drnerf.errors import UserError
 
 
-def sensor_to_world(c2w_init: np.ndarray, omega, rho):
-    """``mi.Transform4f`` of ``c2w_init · exp(ξ) · diag(-1, 1, -1, 1)``; differentiable in
-    ω, ρ (``mi.Vector3f`` of width 1)."""
+def sensor_to_world(c2w_init: np.ndarray, omega, rho, pivot=None):
+    """``mi.Transform4f`` of ``c2w_init · T(p) exp(ξ) T(-p) · diag(-1, 1, -1, 1)``;
+    differentiable in ω, ρ (``mi.Vector3f`` of width 1). pivot: p (3,) in camera
+    coordinates, or None (the camera centre, T(p) = I)."""
     import mitsuba as mi
 
     from drnerf.camera import GL_TO_MITSUBA
     from drnerf.poses import se3_exp
 
-    init = mi.Matrix4f(np.asarray(c2w_init, np.float64).astype(np.float32))
-    flip = mi.Matrix4f(GL_TO_MITSUBA.astype(np.float32))
-    return mi.Transform4f(init @ se3_exp(omega, rho) @ flip)
+    T = np.eye(4)
+    if pivot is not None:
+        T[:3, 3] = pivot
+    left = mi.Matrix4f((np.asarray(c2w_init, np.float64) @ T).astype(np.float32))
+    T[:3, 3] *= -1
+    right = mi.Matrix4f((T @ GL_TO_MITSUBA).astype(np.float32))
+    return mi.Transform4f(left @ se3_exp(omega, rho) @ right)
 
 
 def load_target(path, K, bg) -> np.ndarray:
@@ -74,6 +79,17 @@ def intrinsics_for(pose_meta: dict, run_meta: dict, width: int, height: int):
         return Intrinsics.from_transforms({**meta, "w": width, "h": height})
     except ValueError as exc:
         raise UserError(f"localize: bad intrinsics: {exc}") from None
+
+
+def run_pivot(integrator, c2w_init: np.ndarray) -> np.ndarray:
+    """The pivot of the correction: the point on the initial camera's axis at the distance of
+    the run's scene centre (its box centre, else the origin): ``(0, 0, -D)``
+    (:func:`drnerf.poses.scene_pivots`)."""
+    from drnerf.poses import scene_pivots
+
+    aabb = integrator.setup.bounds.aabb
+    centre = np.zeros(3) if aabb is None else np.mean(np.asarray(aabb, np.float64), axis=0)
+    return scene_pivots(c2w_init[None], centre)[0]
 
 
 #: Image pyramid of :func:`localize`: (downscale factor, fraction of the iterations), coarse first.
@@ -117,10 +133,11 @@ def pyramid_levels(K, target: np.ndarray, iters: int, pyramid=PYRAMID) -> list:
 
 def localize(run, target: np.ndarray, c2w_init: np.ndarray, K, iters: int = 100,
              lr: float = 0.01, lr_final: float = 0.05, pyramid=PYRAMID, spp: int = 1,
-             log=None) -> dict:
+             pivot: str = "scene", log=None) -> dict:
     """Optimise the pose of ``target`` (float32 [H, W, 3], on the run's background).
 
     Iterations run coarse to fine over ``pyramid`` (image and film downscaled together).
+    ``pivot``: 'scene' turns the camera about :func:`run_pivot`, 'camera' about its centre.
     Returns {'c2w': float64 (4, 4), 'loss': [per iteration], 'seconds': float}.
     """
     import drjit as dr
@@ -131,6 +148,7 @@ def localize(run, target: np.ndarray, c2w_init: np.ndarray, K, iters: int = 100,
 
     t0 = time.perf_counter()
     integrator = nerf_integrator_of_run(run)
+    p = run_pivot(integrator, c2w_init) if pivot == "scene" else None
     opt = dr.opt.Adam(lr=lr, params={"xi": dr.zeros(mi.Float, 6)})
     losses, it = [], 0
     for n, Ks, tgt in pyramid_levels(K, target, iters, pyramid):
@@ -142,7 +160,7 @@ def localize(run, target: np.ndarray, c2w_init: np.ndarray, K, iters: int = 100,
             opt.set_learning_rate(lr * lr_final ** (it / max(1, iters - 1)))
             xi = opt["xi"]
             omega, rho = dr.gather(mi.Vector3f, xi, 0), dr.gather(mi.Vector3f, xi, 1)
-            params["sensor.to_world"] = sensor_to_world(c2w_init, omega, rho)
+            params["sensor.to_world"] = sensor_to_world(c2w_init, omega, rho, p)
             params.update()
             img = mi.render(scene, params, seed=it, spp=spp)
             loss = dr.mean(dr.square(img - ref), axis=None)
@@ -153,7 +171,7 @@ def localize(run, target: np.ndarray, c2w_init: np.ndarray, K, iters: int = 100,
                 log(it, losses[-1])
             it += 1
     xi = np.asarray(opt["xi"].numpy(), np.float64)
-    c2w = apply_correction_np(c2w_init, xi[:3], xi[3:])
+    c2w = apply_correction_np(c2w_init, xi[:3], xi[3:], p)
     return {"c2w": c2w, "loss": losses, "seconds": time.perf_counter() - t0}
 
 

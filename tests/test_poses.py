@@ -308,8 +308,9 @@ def test_pose_corrections_penalty_and_step(sphere_run):
                                P.apply_correction_np(c2w, *pc.numpy()), atol=1e-12)
 
 
+@pytest.mark.parametrize("pivot", [None, (0.0, 0.0, -3.0)])
 def test_localisation_loss_derivative_wrt_sensor_transform_matches_finite_differences(
-        rng):
+        rng, pivot):
     from drnerf.camera import mitsuba_sensor_dict
     from drnerf.integrator import nerf_integrator, register
     from drnerf.localize import sensor_to_world
@@ -327,7 +328,7 @@ def test_localisation_loss_derivative_wrt_sensor_transform_matches_finite_differ
 
     def loss_fn(x):
         params["sensor.to_world"] = sensor_to_world(c2w0, dr.gather(mi.Vector3f, x, 0),
-                                                    dr.gather(mi.Vector3f, x, 1))
+                                                    dr.gather(mi.Vector3f, x, 1), pivot)
         params.update()
         img = mi.render(scene, params, spp=1, seed=0)
         return dr.mean(dr.square(img - target), axis=None)
@@ -478,6 +479,17 @@ def test_pose_c2f_needs_a_hash_grid_field(sphere_run, tmp_path, capsys):
     assert main(_train_args(root, tmp_path / "run", "--iters", "2", "--pose-refine",
                             "--pose-c2f", "10")) == 2
     assert "needs a hash-grid field" in capsys.readouterr().err
+
+
+def test_sensor_to_world_is_the_corrected_pose_in_mitsuba_axes():
+    from drnerf.camera import gl_to_mitsuba
+    from drnerf.localize import sensor_to_world
+
+    c2w = spherical_pose(30.0, 20.0, 4.0)
+    w, r, p = OMEGAS[4], RHOS[4], np.array([0.0, 0.0, -4.0])
+    T = sensor_to_world(c2w, mi.Vector3f(*map(float, w)), mi.Vector3f(*map(float, r)), p)
+    np.testing.assert_allclose(np.array(T.matrix)[..., 0],
+                               gl_to_mitsuba(P.apply_correction_np(c2w, w, r, p)), atol=5e-6)
 
 
 def test_localize_pyramid_levels(rng):

@@ -20,6 +20,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--lr", type=float, default=0.01,
                         help="initial Adam learning rate of the correction (radians and scene "
                              "units; default 0.01, decaying to 5%%)")
+    parser.add_argument("--pivot", choices=["scene", "camera"], default="scene",
+                        help="the correction turns the camera about the point on its axis at the "
+                             "scene centre's distance (scene, default) or about its centre")
     parser.add_argument("--gt", default=None,
                         help="true pose (same formats as --init): print rotation and "
                              "translation errors")
@@ -51,11 +54,13 @@ def run(args) -> int:
         if it % max(1, args.every) == 0 or it == args.iters - 1:
             print(f"iter {it:4d}  loss {loss:.6f}", flush=True)
 
-    result = localize(Path(args.run), target, c2w_init, K, iters=args.iters, lr=args.lr, log=log)
+    result = localize(Path(args.run), target, c2w_init, K, iters=args.iters, lr=args.lr,
+                      pivot=args.pivot, log=log)
     print(f"localized in {result['seconds']:.1f} s; camera-to-world (OpenGL):")
     for row in result["c2w"]:
         print("  " + "  ".join(f"{v: .6f}" for v in row))
-    extra = {"localize": {"iters": args.iters, "lr": args.lr, "loss": result["loss"],
+    extra = {"localize": {"iters": args.iters, "lr": args.lr, "pivot": args.pivot,
+                          "loss": result["loss"],
                           "seconds": result["seconds"],
                           "init_errors": pose_errors(result["c2w"], c2w_init)}}
     if c2w_gt is not None:

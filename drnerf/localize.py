@@ -97,16 +97,14 @@ PYRAMID = ((4, 0.4), (2, 0.4), (1, 0.2))
 
 
 def nerf_integrator_of_run(run):
-    """The ``nerf`` integrator of a run, loaded once (its estimator with the occupancy grid)."""
+    """The ``nerf`` integrator ``{'type': 'nerf', 'checkpoint': run}`` without AOVs, loaded
+    once and shared by the scenes of every pyramid level."""
     import mitsuba as mi
 
-    from drnerf.checkpoint import load_checkpoint
     from drnerf.integrator import PLUGIN_NAME, register
 
     register()
-    ckpt = load_checkpoint(run)
-    integrator = mi.load_dict({"type": PLUGIN_NAME, "aovs": ""})
-    return integrator.set_field(ckpt.field, ckpt.meta, estimator=ckpt.estimator)
+    return mi.load_dict({"type": PLUGIN_NAME, "checkpoint": str(run), "aovs": ""})
 
 
 def pyramid_levels(K, target: np.ndarray, iters: int, pyramid=PYRAMID) -> list:

@@ -136,7 +136,8 @@ def localize(run, target: np.ndarray, c2w_init: np.ndarray, K, iters: int = 100,
 
     Iterations run coarse to fine over ``pyramid`` (image and film downscaled together).
     ``pivot``: 'scene' turns the camera about :func:`run_pivot`, 'camera' about its centre.
-    Returns {'c2w': float64 (4, 4), 'loss': [per iteration], 'seconds': float}.
+    Returns {'c2w': float64 (4, 4), 'loss': [per iteration], 'seconds' (wall clock),
+    'cpu_seconds' (CPU time of all threads)}.
     """
     import drjit as dr
     import mitsuba as mi
@@ -144,7 +145,7 @@ def localize(run, target: np.ndarray, c2w_init: np.ndarray, K, iters: int = 100,
     from drnerf.camera import mitsuba_sensor_dict
     from drnerf.poses import apply_correction_np
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     integrator = nerf_integrator_of_run(run)
     p = run_pivot(integrator, c2w_init) if pivot == "scene" else None
     opt = dr.opt.Adam(lr=lr, params={"xi": dr.zeros(mi.Float, 6)})
@@ -170,7 +171,8 @@ def localize(run, target: np.ndarray, c2w_init: np.ndarray, K, iters: int = 100,
             it += 1
     xi = np.asarray(opt["xi"].numpy(), np.float64)
     c2w = apply_correction_np(c2w_init, xi[:3], xi[3:], p)
-    return {"c2w": c2w, "loss": losses, "seconds": time.perf_counter() - t0}
+    return {"c2w": c2w, "loss": losses, "seconds": time.perf_counter() - t0,
+            "cpu_seconds": time.process_time() - c0}
 
 
 def pose_json(c2w: np.ndarray, K, image: str, extra: dict) -> dict:

@@ -65,14 +65,17 @@ def localize_views(args) -> None:
         res = localize(args.run, load_target(image, K, bg), init, K, iters=args.iters, lr=args.lr)
         err = pose_errors(res["c2w"], gt)
         ok = err["rot_deg"] <= 0.5 and err["trans"] <= 0.02 and res["seconds"] <= 60
-        rows.append({"view": k, **err, "seconds": res["seconds"], "ok": ok,
+        rows.append({"view": k, **err, "seconds": res["seconds"], "cpu_s": res["cpu_seconds"],
+                     "ok": ok,
                      "loss_first": res["loss"][0], "loss_last": res["loss"][-1]})
         print(f"view {k}: {args.deg:g} deg / {args.units:g} -> {err['rot_deg']:.3f} deg / "
-              f"{err['trans']:.4f} in {res['seconds']:.1f} s, loss {res['loss'][0]:.5f} -> "
+              f"{err['trans']:.4f} in {res['seconds']:.1f} s ({res['cpu_seconds']:.1f} s CPU), loss {res['loss'][0]:.5f} -> "
               f"{res['loss'][-1]:.5f} {'ok' if ok else 'MISS'}", flush=True)
     n_ok = sum(r["ok"] for r in rows)
-    print(f"{n_ok}/{len(rows)} views within 0.5 deg, 0.02 units and 60 s; median time "
-          f"{np.median([r['seconds'] for r in rows]):.1f} s")
+    n_pose = sum(r["rot_deg"] <= 0.5 and r["trans"] <= 0.02 for r in rows)
+    print(f"{n_ok}/{len(rows)} views within 0.5 deg, 0.02 units and 60 s ({n_pose}/{len(rows)} "
+          f"within the pose bounds at any time); median {np.median([r['seconds'] for r in rows]):.1f}"
+          f" s wall, {np.median([r['cpu_s'] for r in rows]):.1f} s CPU")
     if args.json:
         Path(args.json).write_text(json.dumps({"settings": vars(args), "views": rows}, indent=2))
 

@@ -266,6 +266,8 @@ class PoseCorrections:
         import mitsuba as mi
 
         self.n, self.lr, self.reg, self.warmup = int(n), float(lr), float(reg), int(warmup)
+        #: steps of coarse-to-fine training of the field that go with these poses (0: none)
+        self.c2f_steps = 0
         #: float64 (n, 3) pivots in camera coordinates, or None (see :func:`corrected_cameras`)
         self.pivot = None if pivot is None else np.asarray(pivot, np.float64).reshape(n, 3)
         self.opt = dr.opt.Adam(lr=self.lr, params={"poses/omega": dr.zeros(mi.Float, 3 * n),

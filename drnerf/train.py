@@ -41,6 +41,11 @@ DEFAULT_ADAM = {"classic": (5e-4, (0.9, 0.999), 1e-8), "mlp": (1e-2, (0.9, 0.999
                 "fast": (3e-2, (0.9, 0.99), 1e-15), "hashgrid": (3e-2, (0.9, 0.99), 1e-15)}
 #: Default learning rate per field config.
 DEFAULT_LR = {name: adam[0] for name, adam in DEFAULT_ADAM.items()}
+#: Coarse-to-fine steps of --pose-refine on hash-grid fields (lego 100x100, 2° / 0.1 noise,
+#: 700 steps: mean rotation error 0.95° with it, 1.99° without at the same pose rate 5e-3).
+DEFAULT_POSE_C2F = 400
+
+
 class TrainingDiverged(UserError):
     """The loss became NaN or infinite; the last good checkpoint is kept."""
 
@@ -95,14 +100,15 @@ class TrainConfig:
     pose_refine: bool = False
     #: Initial Adam learning rate of the pose corrections (radians and scene units per step);
     #: it decays with the field's schedule.
-    pose_lr: float = 1e-3
+    pose_lr: float = 5e-3
     #: Weight of the penalty mean_k |ξ_k|² that keeps the corrected cameras in the dataset's frame.
     pose_reg: float = 1e-4
     #: First steps that train the field only (the poses wait for a blurry scene).
     pose_warmup: int = 100
     #: With --pose-refine and a hash-grid field: the finer hash levels fade in over this many
-    #: first steps (coarse-to-fine, :func:`drnerf.poses.c2f_level_weights`); 0: off.
-    pose_c2f: int = 0
+    #: first steps (coarse-to-fine, :func:`drnerf.poses.c2f_level_weights`); 0: off; None:
+    #: 400 for hash-grid fields, off for others.
+    pose_c2f: int | None = None
     #: What a pose correction's rotation turns the camera about: 'camera' (its centre) or
     #: 'scene' (the point on its optical axis at the scene centre's distance).
     pose_pivot: str = "camera"
@@ -134,7 +140,7 @@ class TrainConfig:
             (math.isfinite(self.pose_lr) and self.pose_lr > 0, "pose-lr must be > 0"),
             (math.isfinite(self.pose_reg) and self.pose_reg >= 0, "pose-reg must be >= 0"),
             (self.pose_warmup >= 0, "pose-warmup must be >= 0"),
-            (self.pose_c2f >= 0, "pose-c2f must be >= 0"),
+            (self.pose_c2f is None or self.pose_c2f >= 0, "pose-c2f must be >= 0"),
             (self.pose_pivot in ("camera", "scene"), "pose-pivot must be camera or scene"),
         ]
         for ok, msg in checks:
@@ -289,8 +295,8 @@ class Trainer:
         self.opt.set_learning_rate(lr_at(cfg, self.step, self.elapsed))
         self.field.load_params(self.opt)
         crop = cfg.precrop_frac if self.step < cfg.precrop_iters else 1.0
-        if cfg.pose_c2f:
-            set_level_weights(self.field, self.step, cfg.pose_c2f)
+        if self.poses is not None and self.poses.c2f_steps:
+            set_level_weights(self.field, self.step, self.poses.c2f_steps)
         cams = self.poses.cameras(self.batcher.cams) if self.poses is not None else None
         o, d, target, b = self.batcher.sample(key, self.n_rays, cfg.bg, crop, cams)
         out = render_rays_batch(self.field, self.estimator, self.scene, o, d, b, key)
@@ -641,7 +647,8 @@ def pose_corrections_for(config: TrainConfig, train_ds, data: Path, saved: dict 
     if not (Path(data) / "transforms_train.json").is_file():
         raise UserError(f"--pose-refine needs a Blender-style dataset (transforms_train.json) "
                         f"to write refined poses beside; '{data}' is {train_ds.format}")
-    if config.pose_c2f and not hasattr(field, "level_weights"):
+    hash_levels = hasattr(field, "level_weights")
+    if config.pose_c2f and not hash_levels:
         raise UserError(f"--pose-c2f needs a hash-grid field (fast, hashgrid), not "
                         f"{config.field!r}")
     if len(train_ds) < 2:
@@ -652,6 +659,8 @@ def pose_corrections_for(config: TrainConfig, train_ds, data: Path, saved: dict 
         pivot = scene_pivots(train_ds.c2w, centre)
     poses = PoseCorrections(len(train_ds), config.pose_lr, config.pose_reg, config.pose_warmup,
                             pivot)
+    poses.c2f_steps = (config.pose_c2f if config.pose_c2f is not None
+                       else DEFAULT_POSE_C2F if hash_levels else 0)
     if saved is not None:
         poses.load_state({k[6:]: v for k, v in saved.items() if k.startswith("poses/")})
     return poses

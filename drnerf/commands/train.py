@@ -58,7 +58,7 @@ def add_arguments(parser) -> None:
                              "field; refined poses are written to RUN/transforms_train_refined.json")
     parser.add_argument("--pose-lr", type=float, default=None,
                         help="with --pose-refine: Adam learning rate of the pose corrections "
-                             "(default 1e-3; decays with the field's)")
+                             "(default 5e-3; decays with the field's)")
     parser.add_argument("--pose-reg", type=float, default=None,
                         help="with --pose-refine: weight of the penalty on the corrections that "
                              "keeps the cameras in the dataset's frame (default 1e-4)")
@@ -66,8 +66,8 @@ def add_arguments(parser) -> None:
                         help="with --pose-refine: steps that train the field only (default 100)")
     parser.add_argument("--pose-c2f", type=int, default=None,
                         help="with --pose-refine and a hash-grid field: fade the finer hash "
-                             "levels in over this many first steps (coarse-to-fine; default 0: "
-                             "off)")
+                             "levels in over this many first steps (coarse-to-fine; default 400 "
+                             "for hash-grid fields; 0: off)")
     parser.add_argument("--pose-pivot", choices=["camera", "scene"], default=None,
                         help="with --pose-refine: a correction turns the camera about its centre "
                              "(camera, default) or about the point on its axis at the scene "

@@ -131,7 +131,7 @@ def pyramid_levels(K, target: np.ndarray, iters: int, pyramid=PYRAMID) -> list:
 
 def localize(run, target: np.ndarray, c2w_init: np.ndarray, K, iters: int = 100,
              lr: float = 0.01, lr_final: float = 0.05, pyramid=PYRAMID, spp: int = 1,
-             pivot: str = "scene", log=None) -> dict:
+             pivot: str = "camera", log=None) -> dict:
     """Optimise the pose of ``target`` (float32 [H, W, 3], on the run's background).
 
     Iterations run coarse to fine over ``pyramid`` (image and film downscaled together).
@@ -151,8 +151,9 @@ def localize(run, target: np.ndarray, c2w_init: np.ndarray, K, iters: int = 100,
     opt = dr.opt.Adam(lr=lr, params={"xi": dr.zeros(mi.Float, 6)})
     losses, it = [], 0
     for n, Ks, tgt in pyramid_levels(K, target, iters, pyramid):
-        scene = mi.load_dict({"type": "scene", "integrator": integrator,
-                              "sensor": mitsuba_sensor_dict(c2w_init, Ks, spp)})
+        sensor = mitsuba_sensor_dict(c2w_init, Ks, spp, sampler="stratified")
+        sensor["sampler"]["jitter"] = False     # pixel centres, as in training: no noise
+        scene = mi.load_dict({"type": "scene", "integrator": integrator, "sensor": sensor})
         params = mi.traverse(scene)
         ref = mi.TensorXf(np.ascontiguousarray(tgt, dtype=np.float32))
         for _ in range(n):

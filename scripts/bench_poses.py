@@ -4,7 +4,8 @@
     python scripts/bench_poses.py refine DATA RUN [RUN2 ...]
     # localise test views from poses perturbed by DEG degrees and UNITS units
     python scripts/bench_poses.py localize RUN DATA [--views 10] [--deg 5] [--units 0.2]
-                                  [--iters 60] [--lr 0.01] [--json OUT.json]
+                                  [--iters 60] [--lr 0.02] [--first 0] [--pivot camera]
+                                  [--json OUT.json]
 
 ``refine`` prints mean / max rotation (degrees) and translation errors, raw and after a
 similarity alignment of the camera centres (Umeyama). ``localize`` perturbs each test pose
@@ -55,14 +56,15 @@ def localize_views(args) -> None:
     meta = json.loads((data / "transforms_test.json").read_text())
     bg = bg_from_meta(load_checkpoint(args.run).meta)
     rows = []
-    for k, frame in enumerate(meta["frames"][:args.views]):
+    for k, frame in list(enumerate(meta["frames"]))[args.first:args.first + args.views]:
         gt = np.array(frame["transform_matrix"])
         init = perturb_poses(gt, args.deg, args.units, np.random.default_rng(k))[0]
         image = data / (frame["file_path"] + ".png")
         from drnerf.io import read_image
         h, w = read_image(image).shape[:2]
         K = Intrinsics.from_camera_angle_x(meta["camera_angle_x"], w, h)
-        res = localize(args.run, load_target(image, K, bg), init, K, iters=args.iters, lr=args.lr)
+        res = localize(args.run, load_target(image, K, bg), init, K, iters=args.iters, lr=args.lr,
+                       pivot=args.pivot)
         err = pose_errors(res["c2w"], gt)
         ok = err["rot_deg"] <= 0.5 and err["trans"] <= 0.02 and res["seconds"] <= 60
         rows.append({"view": k, **err, "seconds": res["seconds"], "cpu_s": res["cpu_seconds"],
@@ -90,10 +92,12 @@ def main() -> None:
     q.add_argument("run")
     q.add_argument("data")
     q.add_argument("--views", type=int, default=10)
+    q.add_argument("--first", type=int, default=0, help="first test view")
+    q.add_argument("--pivot", choices=["camera", "scene"], default="camera")
     q.add_argument("--deg", type=float, default=5.0)
     q.add_argument("--units", type=float, default=0.2)
     q.add_argument("--iters", type=int, default=60)
-    q.add_argument("--lr", type=float, default=0.01)
+    q.add_argument("--lr", type=float, default=0.02)
     q.add_argument("--json", default=None)
     args = p.parse_args()
     (refine if args.mode == "refine" else localize_views)(args)

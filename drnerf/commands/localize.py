@@ -17,12 +17,13 @@ def add_arguments(parser) -> None:
                              "dataset)")
     parser.add_argument("--iters", type=int, default=100,
                         help="Adam iterations (default 100)")
-    parser.add_argument("--lr", type=float, default=0.01,
+    parser.add_argument("--lr", type=float, default=0.02,
                         help="initial Adam learning rate of the correction (radians and scene "
-                             "units; default 0.01, decaying to 5%%)")
-    parser.add_argument("--pivot", choices=["scene", "camera"], default="scene",
-                        help="the correction turns the camera about the point on its axis at the "
-                             "scene centre's distance (scene, default) or about its centre")
+                             "units; default 0.02, decaying to 5%%)")
+    parser.add_argument("--pivot", choices=["camera", "scene"], default="camera",
+                        help="the correction turns the camera about its centre (camera, default) "
+                             "or about the point on its axis at the scene centre's distance "
+                             "(scene)")
     parser.add_argument("--gt", default=None,
                         help="true pose (same formats as --init): print rotation and "
                              "translation errors")

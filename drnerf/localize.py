@@ -129,8 +129,20 @@ def pyramid_levels(K, target: np.ndarray, iters: int, pyramid=PYRAMID) -> list:
     return levels
 
 
+def _render_loss(scene, params, c2w_init, x, p, ref, seed: int):
+    """(loss mi.Float[1], image) at the correction x (mi.Float[6], maybe grad-enabled)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    params["sensor.to_world"] = sensor_to_world(c2w_init, dr.gather(mi.Vector3f, x, 0),
+                                                dr.gather(mi.Vector3f, x, 1), p)
+    params.update()
+    img = mi.render(scene, params, seed=seed)
+    return dr.mean(dr.square(img - ref), axis=None), img
+
+
 def localize(run, target: np.ndarray, c2w_init: np.ndarray, K, iters: int = 100,
-             lr: float = 0.01, lr_final: float = 0.05, pyramid=PYRAMID, spp: int = 1,
+             lr: float = 0.02, lr_final: float = 0.05, pyramid=PYRAMID, spp: int = 1,
              pivot: str = "camera", log=None) -> dict:
     """Optimise the pose of ``target`` (float32 [H, W, 3], on the run's background).
 
@@ -151,19 +163,17 @@ def localize(run, target: np.ndarray, c2w_init: np.ndarray, K, iters: int = 100,
     opt = dr.opt.Adam(lr=lr, params={"xi": dr.zeros(mi.Float, 6)})
     losses, it = [], 0
     for n, Ks, tgt in pyramid_levels(K, target, iters, pyramid):
-        sensor = mitsuba_sensor_dict(c2w_init, Ks, spp, sampler="stratified")
-        sensor["sampler"]["jitter"] = False     # pixel centres, as in training: no noise
+        # f x f samples per pixel of a level downscaled by f, on a regular grid (no jitter):
+        # the box average of the full-size pixel centres, as the downscaled target
+        f = int(round(K.width / Ks.width))
+        sensor = mitsuba_sensor_dict(c2w_init, Ks, spp * f * f, sampler="stratified")
+        sensor["sampler"]["jitter"] = False
         scene = mi.load_dict({"type": "scene", "integrator": integrator, "sensor": sensor})
         params = mi.traverse(scene)
         ref = mi.TensorXf(np.ascontiguousarray(tgt, dtype=np.float32))
         for _ in range(n):
             opt.set_learning_rate(lr * lr_final ** (it / max(1, iters - 1)))
-            xi = opt["xi"]
-            omega, rho = dr.gather(mi.Vector3f, xi, 0), dr.gather(mi.Vector3f, xi, 1)
-            params["sensor.to_world"] = sensor_to_world(c2w_init, omega, rho, p)
-            params.update()
-            img = mi.render(scene, params, seed=it, spp=spp)
-            loss = dr.mean(dr.square(img - ref), axis=None)
+            loss, _ = _render_loss(scene, params, c2w_init, opt["xi"], p, ref, it)
             dr.backward(loss)
             opt.step()
             losses.append(float(loss.numpy().reshape(-1)[0]))

@@ -110,8 +110,10 @@ class TrainConfig:
     #: 400 for hash-grid fields, off for others.
     pose_c2f: int | None = None
     #: What a pose correction's rotation turns the camera about: 'camera' (its centre) or
-    #: 'scene' (the point on its optical axis at the scene centre's distance).
-    pose_pivot: str = "camera"
+    #: 'scene' (the point on its optical axis at the scene centre's distance). On lego 100x100
+    #: (2° / 0.1 noise, 700 steps) 'scene' gave mean rotation error 0.85° (median 0.69°, test
+    #: PSNR 21.9 dB) against 0.95° (0.92°, 19.8 dB), with a few cameras worse (max 6.3° vs 2.2°).
+    pose_pivot: str = "scene"
 
     def __post_init__(self):
         default_adam = DEFAULT_ADAM.get(self.field, (1e-3, (0.9, 0.999), 1e-8))

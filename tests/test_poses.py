@@ -365,9 +365,10 @@ def test_pose_refine_resume_repeats_the_uninterrupted_run(sphere_run, tmp_path):
     refined = json.loads((tmp_path / "a" / "transforms_train_refined.json").read_text())
     given = json.loads((root / "transforms_train.json").read_text())
     assert [f["file_path"] for f in refined["frames"]] == [f["file_path"] for f in given["frames"]]
-    expect = P.apply_correction_np(np.array([f["transform_matrix"] for f in given["frames"]]),
-                                   za["opt/poses/omega"].reshape(-1, 3),
-                                   za["opt/poses/rho"].reshape(-1, 3))
+    c2w = np.array([f["transform_matrix"] for f in given["frames"]])
+    expect = P.apply_correction_np(c2w, za["opt/poses/omega"].reshape(-1, 3),
+                                   za["opt/poses/rho"].reshape(-1, 3),
+                                   P.scene_pivots(c2w, [0, 0, 0]))    # no box: the origin
     np.testing.assert_allclose([f["transform_matrix"] for f in refined["frames"]], expect,
                                atol=1e-6)
 

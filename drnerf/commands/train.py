@@ -69,9 +69,9 @@ def add_arguments(parser) -> None:
                              "levels in over this many first steps (coarse-to-fine; default 400 "
                              "for hash-grid fields; 0: off)")
     parser.add_argument("--pose-pivot", choices=["camera", "scene"], default=None,
-                        help="with --pose-refine: a correction turns the camera about its centre "
-                             "(camera, default) or about the point on its axis at the scene "
-                             "centre's distance (scene)")
+                        help="with --pose-refine: a correction turns the camera about the point "
+                             "on its axis at the scene centre's distance (scene, default) or about "
+                             "its centre (camera)")
     parser.add_argument("--resume", action="store_true",
                         help="continue the run in --out from its last checkpoint (same result "
                              "as an uninterrupted run)")

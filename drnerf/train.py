@@ -299,8 +299,8 @@ class Trainer:
         crop = cfg.precrop_frac if self.step < cfg.precrop_iters else 1.0
         if self.poses is not None and self.poses.c2f_steps:
             set_level_weights(self.field, self.step, self.poses.c2f_steps)
-        cams = self.poses.cameras(self.batcher.cams) if self.poses is not None else None
-        o, d, target, b = self.batcher.sample(key, self.n_rays, cfg.bg, crop, cams)
+        kw = {} if self.poses is None else {"cams": self.poses.cameras(self.batcher.cams)}
+        o, d, target, b = self.batcher.sample(key, self.n_rays, cfg.bg, crop, **kw)
         out = render_rays_batch(self.field, self.estimator, self.scene, o, d, b, key)
         loss_fine = mse_loss(out["rgb"], target)
         loss = loss_fine + mse_loss(out["rgb_coarse"], target) if "rgb_coarse" in out \

@@ -9,6 +9,8 @@ Array names in the ``.npz`` (format version 2):
     ``sampler/<name>``                the sampler's ``state_arrays()`` (occupancy grid and its
                                       refresh counter)
     ``opt/<param>/m``, ``/v``, ``/t`` Adam first/second moments and step count
+    ``poses/omega``, ``poses/rho``    with ``--pose-refine``: the per-image pose corrections,
+                                      and ``poses/adam/...`` their Adam moments
     ``__step__``                      the step, for the consistency check
 
 ``checkpoint.json`` is one :class:`RunRecord` (see its fields). Version 1 (an untyped dict with

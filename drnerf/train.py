@@ -47,6 +47,9 @@ DEFAULT_ADAM = {"classic": (5e-4, (0.9, 0.999), 1e-8), "mlp": (1e-2, (0.9, 0.999
                 "fast": (3e-2, (0.9, 0.99), 1e-15), "hashgrid": (3e-2, (0.9, 0.99), 1e-15)}
 #: Default learning rate per field config.
 DEFAULT_LR = {name: adam[0] for name, adam in DEFAULT_ADAM.items()}
+#: Coarse-to-fine steps of --pose-refine on hash-grid fields (lego 100x100, 2° / 0.1 noise,
+#: 700 steps: mean rotation error 0.95° with it, 1.99° without at the same pose rate 5e-3).
+DEFAULT_POSE_C2F = 400
 
 
 class TrainingDiverged(UserError):
@@ -98,6 +101,25 @@ class TrainConfig:
     ckpt_every: int = 500
     #: Stop after this many seconds of training (compilation included, validation excluded).
     max_time: float | None = None
+    #: Learn an SE(3) correction of every training pose jointly with the field
+    #: (:class:`drnerf.poses.PoseCorrections`); refined poses go to transforms_train_refined.json.
+    pose_refine: bool = False
+    #: Initial Adam learning rate of the pose corrections (radians and scene units per step);
+    #: it decays with the field's schedule.
+    pose_lr: float = 5e-3
+    #: Weight of the penalty mean_k |ξ_k|² that keeps the corrected cameras in the dataset's frame.
+    pose_reg: float = 1e-4
+    #: First steps that train the field only (the poses wait for a blurry scene).
+    pose_warmup: int = 100
+    #: With --pose-refine and a hash-grid field: the finer hash levels fade in over this many
+    #: first steps (coarse-to-fine, :func:`drnerf.poses.c2f_level_weights`); 0: off; None:
+    #: 400 for hash-grid fields, off for others.
+    pose_c2f: int | None = None
+    #: What a pose correction's rotation turns the camera about: 'camera' (its centre) or
+    #: 'scene' (the point on its optical axis at the scene centre's distance). On lego 100x100
+    #: (2° / 0.1 noise, 700 steps) 'scene' gave mean rotation error 0.85° (median 0.69°, test
+    #: PSNR 21.9 dB) against 0.95° (0.92°, 19.8 dB), with a few cameras worse (max 6.3° vs 2.2°).
+    pose_pivot: str = "scene"
 
     def __post_init__(self):
         default_adam = DEFAULT_ADAM.get(self.field, (1e-3, (0.9, 0.999), 1e-8))
@@ -123,6 +145,11 @@ class TrainConfig:
             (self.val_every >= 0 and self.ckpt_every >= 0, "val/ckpt intervals must be >= 0"),
             (self.val_views >= 1, "val_views must be >= 1"),
             (self.max_time is None or self.max_time > 0, "max-time must be > 0 seconds"),
+            (math.isfinite(self.pose_lr) and self.pose_lr > 0, "pose-lr must be > 0"),
+            (math.isfinite(self.pose_reg) and self.pose_reg >= 0, "pose-reg must be >= 0"),
+            (self.pose_warmup >= 0, "pose-warmup must be >= 0"),
+            (self.pose_c2f is None or self.pose_c2f >= 0, "pose-c2f must be >= 0"),
+            (self.pose_pivot in ("camera", "scene"), "pose-pivot must be camera or scene"),
         ]
         check_config(checks, "train config")
 
@@ -209,10 +236,11 @@ class RayBatcher:
         h = max(1, min(self.H, int(round(self.H * frac))))
         return (self.W - w) // 2, (self.H - h) // 2, w, h
 
-    def sample(self, key: int, n_rays: int, bg: str, crop: float = 1.0):
+    def sample(self, key: int, n_rays: int, bg: str, crop: float = 1.0, cams=None):
         """R random rays: ``(o mi.Point3f[R], d mi.Vector3f[R], target mi.Color3f[R],
         bg mi.Color3f[R or 1])``, the target composited over bg. ``crop`` < 1: pixels only from
-        the central :meth:`crop_window` of each image (uniform over those pixels)."""
+        the central :meth:`crop_window` of each image (uniform over those pixels). ``cams``:
+        cameras to use instead of the dataset's (e.g. pose-corrected ones, under AD)."""
         import drjit as dr
         import mitsuba as mi
 
@@ -227,7 +255,7 @@ class RayBatcher:
         q = (cam * self.H + j) * self.W + i                   # = r for the whole image
         px = mi.Float(i) + 0.5
         py = mi.Float(j) + 0.5
-        o, d = rays_for_pixels(self.cams, cam, px, py)
+        o, d = rays_for_pixels(self.cams if cams is None else cams, cam, px, py)
         c = dr.gather(mi.Vector4f, self.rgba, q)
         if bg == "random":
             b = mi.Color3f(uniform(key, n_rays, 11), uniform(key, n_rays, 12),
@@ -267,7 +295,7 @@ class Trainer:
     """
 
     def __init__(self, model, config: TrainConfig, data: "TrainingData", run_dir: Path,
-                 opt=None, step: int = 0, state=None, progress: bool = True):
+                 opt=None, step: int = 0, state=None, progress: bool = True, poses=None):
         from drnerf.checkpoint import TrainState
         from drnerf.optim import make_adam
 
@@ -283,6 +311,7 @@ class Trainer:
         target = getattr(model.sampler, "target_samples", None)
         self.rays_per_step = None if target is None else RaysPerStep(
             target, state.samples_per_ray or model.sampler.samples_per_ray)
+        self.poses = poses        # drnerf.poses.PoseCorrections or None
         self.progress = progress
         self.last_ckpt_step = step if resumed else None
         self._stop = None
@@ -315,17 +344,24 @@ class Trainer:
         self.opt.set_learning_rate(lr_at(cfg, self.step, self.elapsed))
         self.model.field.load_params(self.opt)
         crop = cfg.precrop_frac if self.step < cfg.precrop_iters else 1.0
-        o, d, target, b = self.batcher.sample(key, self.n_rays, cfg.bg, crop)
+        if self.poses is not None and self.poses.c2f_steps:
+            set_level_weights(self.model.field, self.step, self.poses.c2f_steps)
+        kw = {} if self.poses is None else {"cams": self.poses.cameras(self.batcher.cams)}
+        o, d, target, b = self.batcher.sample(key, self.n_rays, cfg.bg, crop, **kw)
         out = self.model.render_rays(o, d, key, b, step=self.step)
         loss_fine = mse_loss(out["rgb"], target)
         loss = loss_fine + mse_loss(out["rgb_coarse"], target) if "rgb_coarse" in out \
             else loss_fine
+        if self.poses is not None:
+            loss = loss + self.poses.penalty()
         dr.backward(loss)
         value, fine = float(loss.numpy()[0]), float(loss_fine.numpy()[0])
         if not math.isfinite(value):
             self.elapsed += time.perf_counter() - t0
             return {"loss": value, "psnr": float("nan"), "rays": self.n_rays}
         self.opt.step()
+        if self.poses is not None:
+            self.poses.step(self.step, lr_at(cfg, self.step, self.elapsed) / cfg.learning_rate)
         rays = self.n_rays
         self.step += 1
         self.model.field.load_params(self.opt)
@@ -370,17 +406,24 @@ class Trainer:
                          train=dataclasses.asdict(self.config), train_state=self.train_state())
 
     def state_arrays(self) -> dict:
-        """Model and optimizer arrays, named as in the checkpoint."""
+        """Model and optimizer arrays, named as in the checkpoint (with ``--pose-refine``
+        also the pose corrections and their Adam moments, ``poses/...``)."""
         from drnerf.optim import adam_state_arrays
 
         self.model.field.load_params(self.opt)
         arrays = self.model.state_arrays()
         arrays.update({f"opt/{k}": v for k, v in adam_state_arrays(self.opt).items()})
+        if self.poses is not None:
+            arrays.update({f"poses/{k}": v for k, v in self.poses.state_arrays().items()})
         return arrays
 
     def save(self) -> None:
         from drnerf.checkpoint import save_checkpoint
 
+        if self.poses is not None:
+            from drnerf.poses import write_refined_transforms
+            write_refined_transforms(self.data.path, self.run_dir / "transforms_train_refined.json",
+                                     self.poses.refined(self.data.train.c2w))
         save_checkpoint(self.run_dir, self.record(), self.state_arrays())
         self.last_ckpt_step = self.step
 
@@ -651,10 +694,62 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
     opt = make_adam(model.field.params, config.learning_rate, config.betas, config.eps)
     if opt_state:
         load_adam_state(opt, opt_state)
-    trainer = Trainer(model, config, td, run_dir, opt, step, state, progress)
+    poses = pose_corrections_for(config, td.train, Path(data),
+                                 ckpt.arrays_with("poses/") if ckpt is not None else None,
+                                 model.field)
+    trainer = Trainer(model, config, td, run_dir, opt, step, state, progress, poses)
     for m in msgs:
         trainer.log(m)
     return trainer
+
+
+def set_level_weights(field, step: int, steps: int) -> None:
+    """Coarse-to-fine: the field's hash levels weighted by
+    :func:`drnerf.poses.c2f_level_weights` until ``steps``, then all levels (None)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from drnerf.poses import c2f_level_weights
+
+    if step >= steps:
+        field.level_weights = None
+        return
+    w = mi.Float(c2f_level_weights(step, field.config.n_levels, steps))
+    dr.make_opaque(w)
+    field.level_weights = w
+
+
+def pose_corrections_for(config: TrainConfig, train_ds, data: Path, saved: dict | None,
+                         field=None):
+    """The :class:`drnerf.poses.PoseCorrections` of a ``--pose-refine`` run (None otherwise),
+    restored from a checkpoint's ``poses/...`` arrays (``saved``: them without the prefix) when
+    resuming; UserError for a
+    dataset it cannot refine (no Blender-style transforms_train.json to write refined poses
+    to, or a single image) and for ``pose_c2f`` with a field without hash levels."""
+    if not config.pose_refine:
+        return None
+    from drnerf.poses import PoseCorrections, scene_pivots
+
+    if not (Path(data) / "transforms_train.json").is_file():
+        raise UserError(f"--pose-refine needs a Blender-style dataset (transforms_train.json) "
+                        f"to write refined poses beside; '{data}' is {train_ds.format}")
+    hash_levels = hasattr(field, "level_weights")
+    if config.pose_c2f and not hash_levels:
+        raise UserError(f"--pose-c2f needs a hash-grid field (fast, hashgrid), not "
+                        f"{config.field!r}")
+    if len(train_ds) < 2:
+        raise UserError("--pose-refine needs at least 2 training images")
+    pivot = None
+    if config.pose_pivot == "scene":
+        centre = np.zeros(3) if train_ds.aabb is None else np.mean(train_ds.aabb, axis=0)
+        pivot = scene_pivots(train_ds.c2w, centre)
+    poses = PoseCorrections(len(train_ds), config.pose_lr, config.pose_reg, config.pose_warmup,
+                            pivot)
+    poses.c2f_steps = (config.pose_c2f if config.pose_c2f is not None
+                       else DEFAULT_POSE_C2F if hash_levels else 0)
+    if saved is not None:
+        poses.load_state(saved)
+    return poses
 
 
 # --------------------------------------------------------------------------------------------

@@ -162,6 +162,40 @@ def test_fast_state_round_trip_is_exact(sphere, tmp_path, one_thread):
             np.testing.assert_array_equal(_trainer_state(b)[k], v, err_msg=k)
 
 
+def test_fast_pose_refine_round_trip_is_exact(sphere, tmp_path, one_thread):
+    """--pose-refine on a hash grid: save at step 30 (pose warm-up over at 10, coarse-to-fine
+    still fading levels in until 40), resume in a fresh trainer: the corrections, their Adam
+    moments and the level weights compare equal, and the next two steps give the same losses,
+    weights and corrections."""
+    cfg = _fast_config(pose_refine=True, pose_warmup=10, pose_c2f=40, pose_lr=0.01)
+    a = build_trainer(sphere, tmp_path / "run", cfg, progress=False)
+    for _ in range(30):
+        a.train_step()
+    a.save()
+    b = build_trainer(None, tmp_path / "run", resume=True, progress=False)
+    assert b.poses is not None and b.poses.c2f_steps == 40
+    pa, pb = a.poses.state_arrays(), b.poses.state_arrays()
+    assert pa.keys() == pb.keys() and np.abs(pa["omega"]).max() > 1e-4   # the poses moved
+    for k in pa:
+        np.testing.assert_array_equal(pb[k], pa[k], err_msg=k)
+    sa, sb = _trainer_state(a), _trainer_state(b)
+    for k in sa:
+        np.testing.assert_array_equal(np.asarray(sb[k]), np.asarray(sa[k]), err_msg=k)
+    for _ in range(2):
+        assert a.train_step() == b.train_step()
+    from drnerf.poses import c2f_level_weights
+
+    expect = c2f_level_weights(31, a.field.config.n_levels, 40)     # set by step 31
+    assert expect.min() < 1                                         # finer levels still fading
+    for t in (a, b):
+        np.testing.assert_allclose(t.field.level_weights.numpy(), expect, rtol=1e-6)
+    for k, v in a.poses.state_arrays().items():
+        np.testing.assert_array_equal(b.poses.state_arrays()[k], v, err_msg=k)
+    for k, v in _trainer_state(a).items():
+        if k.startswith(("model/", "opt/")):
+            np.testing.assert_array_equal(_trainer_state(b)[k], v, err_msg=k)
+
+
 # ------------------------------------------------------------------ exact resume, killed
 
 def _train_cmd(data, run, iters, ckpt_every=0):

@@ -418,7 +418,10 @@ class OccupancySampler:
         params = getattr(field, "params", {})
         if not terminate:
             return RaySamples(t, far, c.n_samples, keep=keep, n_marched=None)
-        grad = any(dr.grad_enabled(v) for v in params.values())
+        # values from the gradient-free pass are detached: evaluate again with AD when the
+        # field's parameters or the rays themselves (camera poses) are differentiated
+        grad = (any(dr.grad_enabled(v) for v in params.values()) or dr.grad_enabled(o)
+                or dr.grad_enabled(d))
         T, sigma, rgb, n, buckets = self.march(field, t, far, points, dirs, keep,
                                                colour=not grad)
         alive = keep & (T >= c.min_transmittance)

@@ -216,6 +216,34 @@ def test_hashgrid_field_culled_render_and_gradients_match():
     np.testing.assert_allclose(grads[0], grads[1], rtol=2e-3, atol=1e-3)
 
 
+def test_ray_gradients_match_without_parameter_gradients():
+    """Derivatives with respect to the rays (a camera pose) while the field's parameters are
+    not differentiated, as in localisation: the culled, terminated render gives the plain
+    render's gradient (the one-pass render's values are detached, so it must not be used)."""
+    from drnerf.hashgrid import TABLE_KEY, HashGridConfig, HashGridField
+
+    cfg = HashGridConfig(n_levels=4, log2_table_size=12, finest_resolution=64, density_hidden=16,
+                         colour_hidden=16, aabb_min=BOX[0], aabb_max=BOX[1],
+                         occupancy=OccupancyConfig(n_samples=64))
+    field = HashGridField(cfg)
+    rng = np.random.default_rng(3)
+    field.load_params({TABLE_KEY: mi.TensorXf(
+        rng.normal(0, 1.5, field.n_table_params).astype(np.float32))})
+    assert not any(dr.grad_enabled(v) for v in field.params.values())
+    est = field.make_sampler()
+    o, d = camera_rays((0.0, -3.0, 0.5), 24)
+    grads = []
+    for run in (lambda o_: render(field, est, o_, d)["rgb"],
+                lambda o_: render_plain(field, o_, d, 64)["rgb"]):
+        shift = mi.Vector3f(0.0, 0.0, 0.0)
+        dr.enable_grad(shift)
+        rgb = run(o + shift)
+        dr.backward(dr.sum(rgb.x + 2 * rgb.y + 3 * rgb.z))
+        grads.append(np.asarray(dr.grad(shift)).ravel())
+    assert np.abs(grads[1]).max() > 1.0                  # the rays' derivative is not ~0
+    np.testing.assert_allclose(grads[0], grads[1], rtol=2e-3, atol=1e-2)
+
+
 # ------------------------------------------------------------------------------------------
 # Persistence
 # ------------------------------------------------------------------------------------------

@@ -25,14 +25,11 @@ import numpy as np
 
 
 def parse_overrides(items) -> dict:
-    out = {}
-    for item in items:
-        key, _, value = item.partition("=")
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
-    return out
+    """KEY=VALUE strings -> dict (values parsed as JSON where they can be); bench_fast's."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from bench_fast import parse_overrides as parse
+
+    return parse(items)
 
 
 def build(data, seed, args):

@@ -12,6 +12,7 @@ import pytest
 from drnerf.camera import Intrinsics, look_at, rays_numpy
 from drnerf.cli import main
 from drnerf.io import read_exr, read_image
+from test_dataset import _ray_sphere
 
 ROOT = Path(__file__).resolve().parent.parent
 COMMUNITY_XML = ROOT / "scenes" / "community.xml"
@@ -39,15 +40,6 @@ def _rotation(axis: str, deg: float) -> np.ndarray:
     if axis == "y":
         return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _ray_sphere(o, d, centre, radius):
-    oc = o - np.asarray(centre)
-    b = np.sum(oc * d, axis=-1)
-    disc = b * b - (np.sum(oc * oc, axis=-1) - radius**2)
-    s = np.sqrt(np.maximum(disc, 0.0))
-    t = np.where(-b - s > 0, -b - s, -b + s)
-    return np.where((disc >= 0) & (t > 0), t, np.inf)
 
 
 def _ray_box(o, d, centre, half, rot):

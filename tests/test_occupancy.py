@@ -188,9 +188,9 @@ def test_culled_render_matches_plain_render(refresh):
     assert evaluated < (0.4 if refresh else 0.95) * candidates
 
 
-def test_hashgrid_field_culled_render_and_gradients_match():
-    """A trained-looking hash-grid field, all-occupied grid: images and parameter gradients
-    with compaction + termination match the plain render."""
+def random_hashgrid_field():
+    """A small hash-grid field in BOX whose table holds N(0, 1.5) values (a trained-looking
+    mix of empty and dense space), seeded."""
     from drnerf.hashgrid import TABLE_KEY, HashGridConfig, HashGridField
 
     cfg = HashGridConfig(n_levels=4, log2_table_size=12, finest_resolution=64, density_hidden=16,
@@ -200,6 +200,13 @@ def test_hashgrid_field_culled_render_and_gradients_match():
     rng = np.random.default_rng(3)
     field.load_params({TABLE_KEY: mi.TensorXf(
         rng.normal(0, 1.5, field.n_table_params).astype(np.float32))})
+    return field
+
+
+def test_hashgrid_field_culled_render_and_gradients_match():
+    """A trained-looking hash-grid field, all-occupied grid: images and parameter gradients
+    with compaction + termination match the plain render."""
+    field = random_hashgrid_field()
     est = field.make_sampler()
     o, d = camera_rays((0.0, -3.0, 0.5), 24)
     images, grads = [], []
@@ -220,15 +227,7 @@ def test_ray_gradients_match_without_parameter_gradients():
     """Derivatives with respect to the rays (a camera pose) while the field's parameters are
     not differentiated, as in localisation: the culled, terminated render gives the plain
     render's gradient (the one-pass render's values are detached, so it must not be used)."""
-    from drnerf.hashgrid import TABLE_KEY, HashGridConfig, HashGridField
-
-    cfg = HashGridConfig(n_levels=4, log2_table_size=12, finest_resolution=64, density_hidden=16,
-                         colour_hidden=16, aabb_min=BOX[0], aabb_max=BOX[1],
-                         occupancy=OccupancyConfig(n_samples=64))
-    field = HashGridField(cfg)
-    rng = np.random.default_rng(3)
-    field.load_params({TABLE_KEY: mi.TensorXf(
-        rng.normal(0, 1.5, field.n_table_params).astype(np.float32))})
+    field = random_hashgrid_field()
     assert not any(dr.grad_enabled(v) for v in field.params.values())
     est = field.make_sampler()
     o, d = camera_rays((0.0, -3.0, 0.5), 24)

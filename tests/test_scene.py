@@ -1,7 +1,6 @@
 """Any Mitsuba scene -> dataset -> NeRF -> the scene's own camera: framing from the scene (up
 axis, centre, distance), depth against float64 ray casting for a +Y-up and a +Z-up scene, the
 scene's own sensors as the 'scene' split, --poses, bad input, and ``drnerf render --scene``."""
-import importlib.util
 import json
 import math
 from pathlib import Path
@@ -12,21 +11,14 @@ import pytest
 from drnerf.camera import Intrinsics, look_at, rays_numpy
 from drnerf.cli import main
 from drnerf.io import read_exr, read_image
-from test_dataset import _ray_sphere
+from test_dataset import _make_scenes_module, _ray_sphere
 
 ROOT = Path(__file__).resolve().parent.parent
 COMMUNITY_XML = ROOT / "scenes" / "community.xml"
 ANALYTIC_XML = ROOT / "scenes" / "analytic.xml"
 
 
-def _make_scenes():
-    spec = importlib.util.spec_from_file_location("make_scenes", ROOT / "scripts" / "make_scenes.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-SCENES = _make_scenes()
+SCENES = _make_scenes_module()
 COMMUNITY, ANALYTIC = SCENES.COMMUNITY, SCENES.ANALYTIC
 
 

@@ -155,17 +155,16 @@ class Model:
         return res
 
     def render_rays_chunked(self, o, d, bg="model", chunk_samples: int | None = None) -> dict:
-        """:meth:`render_rays` (deterministic, primal only) about ``chunk_samples`` samples at
-        a time: rgb, opacity, depth, hit as evaluated arrays of width R. The chunk offset is an
-        opaque kernel input, so all full chunks share kernels."""
+        """:meth:`render_inference` (deterministic, primal only) about ``chunk_samples``
+        samples at a time: rgb, opacity, depth, hit as evaluated arrays of width R. The chunk
+        offset is an opaque kernel input, so all full chunks share kernels."""
         import drjit as dr
         import mitsuba as mi
 
         n, chunk = dr.width(o), self._chunk_rays(chunk_samples)
         keys = ("rgb", "opacity", "depth", "hit")
         if n <= chunk:
-            out = self.render_rays(o, d, None, bg)
-            out = {k: out[k] for k in keys}
+            out = self.render_inference(o, d, bg)
             dr.eval(out)
             return out
         dr.eval(o, d)
@@ -173,12 +172,35 @@ class Model:
                "opacity": dr.zeros(mi.Float, n), "hit": dr.zeros(mi.Bool, n)}
         for start in range(0, n, chunk):
             idx = dr.arange(mi.UInt32, min(chunk, n - start)) + dr.opaque(mi.UInt32, start)
-            part = self.render_rays(dr.gather(mi.Point3f, o, idx), dr.gather(mi.Vector3f, d, idx),
-                                    None, bg)
+            part = self.render_inference(dr.gather(mi.Point3f, o, idx),
+                                         dr.gather(mi.Vector3f, d, idx), bg)
             for k in keys:
                 dr.scatter(res[k], part[k], idx)
             dr.eval(res)
         return res
+
+    def render_inference(self, o, d, bg="model") -> dict:
+        """Deterministic primal rendering of rays o ``mi.Point3f[R]``, unit d
+        ``mi.Vector3f[R]``, without gradients: ``{'rgb': mi.Color3f[R], 'opacity',
+        'depth': mi.Float[R], 'hit': mi.Bool[R]}`` as :meth:`render_rays` gives them (equal
+        up to float rounding, tests/test_occupancy.py). A sampler with a marched
+        renderer of its own (``sampler.render``, e.g.
+        :meth:`drnerf.occupancy.OccupancySampler.render`) renders them; otherwise
+        :meth:`render_rays` does."""
+        import drjit as dr
+
+        from drnerf.sampling import near_far
+
+        b = self._bg_color(bg)
+        render = getattr(self.sampler, "render", None)
+        with dr.suspend_grad():
+            if render is None:
+                out = self.render_rays(o, d, None, b)
+                return {k: out[k] for k in ("rgb", "opacity", "depth", "hit")}
+            near, far = near_far(o, d, self.bounds)
+            out = render(self.field, o, d, near, far, b)
+            return {"rgb": out["rgb"], "opacity": out["opacity"], "depth": out["depth"],
+                    "hit": far > near}
 
     def _chunk_samples(self, chunk_samples: int | None) -> int:
         if chunk_samples is None:
@@ -188,7 +210,10 @@ class Model:
         return int(chunk_samples)
 
     def _chunk_rays(self, chunk_samples: int | None) -> int:
-        return max(1, self._chunk_samples(chunk_samples) // max(1, self.sampler.samples_per_ray))
+        """Rays per chunk of :meth:`render_inference`: chunk_samples over the samples per ray
+        it holds at once (the sampler's ``render_samples_per_ray``, else all of them)."""
+        per_ray = getattr(self.sampler, "render_samples_per_ray", self.sampler.samples_per_ray)
+        return max(1, self._chunk_samples(chunk_samples) // max(1, per_ray))
 
     # ------------------------------------------------------------------ images
     def render_camera(self, c2w: np.ndarray, K, bg=None, chunk_samples: int | None = None,
@@ -228,7 +253,7 @@ class Model:
                 idx = dr.arange(mi.UInt32, m) + dr.opaque(mi.UInt32, start)
                 px, py = mi.Float(idx % W) + 0.5, mi.Float(idx // W) + 0.5
                 o, d = rays_for_pixels(cams, dr.zeros(mi.UInt32, m), px, py)
-                res = self.render_rays(o, d, None, b)
+                res = self.render_inference(o, d, b)
                 dr.eval(res["rgb"], res["depth"], res["opacity"])
                 flat["rgb"][start:start + m] = np.asarray(res["rgb"].numpy()).reshape(3, m).T
                 flat["opacity"][start:start + m] = res["opacity"].numpy()

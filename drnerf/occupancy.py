@@ -432,6 +432,120 @@ class OccupancySampler:
         dr.eval(alive)
         return RaySamples(t, far, c.n_samples, keep=alive, n_marched=n, buckets=buckets)
 
+    # ------------------------------------------------------------------ rendering
+    def render(self, field, o, d, near, far, bg=None, n_segments: int | None = None) -> dict:
+        """Inference-only rendering of rays ``o: mi.Point3f[R]``, unit ``d: mi.Vector3f[R]``
+        over [near, far] (``mi.Float[R]``): the quadrature of :func:`drnerf.render.render_rays`
+        on the deterministic candidates (bin midpoints) of :meth:`sample`, with culling and
+        early termination, marched one segment of samples at a time.
+
+        Segment k holds samples i ∈ [k S / K, (k + 1) S / K) (K = ``n_segments``, default
+        ``render_segments``) of the rays still transparent at its start (Σ_{j<i} σ_j δ_j
+        carried per ray, T_i = exp(-that sum)); only its kept candidates (``candidate_mask``)
+        are evaluated, compacted without padding, and samples with T_i < T_min get w_i = 0,
+        exactly as :meth:`sample` + :func:`render_rays` do. No array is R S wide: memory is
+        one segment (R S / K samples) and terminated or missing rays cost nothing later.
+
+        Returns ``{'rgb': mi.Color3f[R]`` (composited over bg when given), ``'opacity'``,
+        ``'depth'`` (Σ w t / Σ w, 0 where opacity < 1e-4): ``mi.Float[R]``,
+        ``'n_evaluated'``: int}``. Must run without gradients (inside ``dr.suspend_grad()``).
+        """
+        import drjit as dr
+        import mitsuba as mi
+
+        from drnerf.render import composite_background, normalized_depth
+
+        S, R, T_min = self.config.n_samples, dr.width(o), self.config.min_transmittance
+        K = max(1, min(S, self.render_segments if n_segments is None else int(n_segments)))
+        tau_ray = dr.zeros(mi.Float, R)              # optical depth before the segment
+        acc = [dr.zeros(mi.Float, R) for _ in range(5)]     # Σ w r, Σ w g, Σ w b, Σ w, Σ w t
+        n_evaluated = 0
+        alive = far > near
+        for k in range(K):
+            rays = dr.compress(alive if T_min <= 0 else alive & (dr.exp(-tau_ray) >= T_min))
+            if dr.width(rays) == 0:
+                break
+            part, n = self._render_segment(field, o, d, near, far, rays, S * k // K,
+                                           S * (k + 1) // K, tau_ray)
+            n_evaluated += n
+            for a, v in zip(acc + [tau_ray], part):        # rays are distinct: no atomics
+                dr.scatter(a, dr.gather(mi.Float, a, rays) + v, rays)
+            dr.eval(acc, tau_ray)
+        rgb, opacity = mi.Color3f(acc[0], acc[1], acc[2]), acc[3]
+        if bg is not None:
+            rgb = composite_background(rgb, opacity, bg)
+        return {"rgb": rgb, "opacity": opacity, "depth": normalized_depth(acc[4], opacity),
+                "n_evaluated": n_evaluated}
+
+    #: Segments of :meth:`render`'s march: more segments stop rays closer to where they turn
+    #: opaque but launch more kernels.
+    render_segments = 8
+
+    @property
+    def render_samples_per_ray(self) -> int:
+        """Candidate samples per ray that :meth:`render` holds at once (one segment): what a
+        render chunk's memory scales with."""
+        return -(-self.config.n_samples // max(1, min(self.config.n_samples,
+                                                       self.render_segments)))
+
+    def _render_segment(self, field, o, d, near, far, rays, i0: int, i1: int, tau_ray):
+        """Samples i0 <= i < i1 of the rays ``rays`` (``mi.UInt32[A]``): per-ray partial sums
+        (Σ w r, Σ w g, Σ w b, Σ w, Σ w t, Σ σ δ), each ``mi.Float[A]``, and the number of
+        samples evaluated. t_i and δ_i are those of :func:`stratified_samples` (midpoints)
+        and :func:`deltas_from_t` (δ_{S-1} = far - t_{S-1}); the weights those of
+        :func:`drnerf.render.render_weights_from_density`, accumulated in one per-ray loop."""
+        import drjit as dr
+        import mitsuba as mi
+
+        L, A = i1 - i0, dr.width(rays)
+        start = dr.opaque(mi.UInt32, i0)      # one set of kernels for every segment
+        j = dr.arange(mi.UInt32, A * L)
+        t, delta, ray = self._segment_t(near, far, dr.gather(mi.UInt32, rays, j // L),
+                                        j % L + start)
+        dirs = dr.gather(mi.Vector3f, d, ray)
+        points = mi.Point3f(dr.fma(dirs, t, dr.gather(mi.Point3f, o, ray)))
+        keep = delta > 0
+        if self.culling:
+            keep &= self.grid.occupied(points)
+        idx = dr.compress(keep)
+        n = dr.width(idx)
+        # written only where kept and read only there (no memset of the A L samples)
+        sigma, rgb = dr.empty(mi.Float, A * L), dr.empty(mi.Color3f, A * L)
+        if n:
+            sigma_c, rgb_c = field(dr.gather(mi.Point3f, points, idx),
+                                   dr.gather(mi.Vector3f, dirs, idx))
+            dr.scatter(sigma, sigma_c, idx)
+            dr.scatter(rgb, rgb_c, idx)
+            dr.eval(sigma, rgb)
+        # the quadrature along each ray's L samples (unrolled: one kernel per segment)
+        tau = dr.gather(mi.Float, tau_ray, rays)
+        sums = [dr.zeros(mi.Float, A) for _ in range(5)]
+        base = dr.arange(mi.UInt32, A) * L
+        for k in range(L):
+            t_k, delta_k, _ = self._segment_t(near, far, rays, start + k)
+            kept = dr.gather(mi.Bool, keep, base + k)
+            sigma_k = dr.gather(mi.Float, sigma, base + k, kept)
+            T = dr.exp(-tau)
+            tau = dr.fma(sigma_k, delta_k, tau)
+            w = dr.select(T >= self.config.min_transmittance, T * (1.0 - dr.exp(-sigma_k * delta_k)),
+                          0.0)
+            c = dr.gather(mi.Color3f, rgb, base + k, kept)
+            sums = [dr.fma(w, v, acc) for v, acc in zip((c.x, c.y, c.z, 1.0, t_k), sums)]
+        return sums + [tau - dr.gather(mi.Float, tau_ray, rays)], n
+
+    def _segment_t(self, near, far, ray, i):
+        """Midpoint candidate t_i of ray ``ray`` (``mi.UInt32``, index into near/far) and its
+        interval δ_i = t_{i+1} - t_i (far - t_{S-1} for the last): ``(t, δ, ray)``."""
+        import drjit as dr
+        import mitsuba as mi
+
+        S = self.config.n_samples
+        n0, f0 = dr.gather(mi.Float, near, ray), dr.gather(mi.Float, far, ray)
+        step = (f0 - n0) * (1.0 / S)
+        t = dr.fma(mi.Float(i) + 0.5, step, n0)
+        t_next = dr.select(i == S - 1, f0, dr.fma(mi.Float(i + 1) + 0.5, step, n0))
+        return t, t_next - t, ray
+
     # ------------------------------------------------------------------ persistence
     def to_dict(self) -> dict:
         d = {"type": self.type, "aabb": [list(self.grid.aabb_min), list(self.grid.aabb_max)],

@@ -244,6 +244,124 @@ def test_ray_gradients_match_without_parameter_gradients():
 
 
 # ------------------------------------------------------------------------------------------
+# The segment-marching renderer (inference)
+# ------------------------------------------------------------------------------------------
+
+def culled_hashgrid_field():
+    """:func:`random_hashgrid_field` made denser (density logit + 2.5: most rays turn opaque)
+    and its sampler, whose grid (one full refresh at σ_min = 12) culls about a quarter of the
+    cells."""
+    field = random_hashgrid_field()
+    b = field.params["density.layers.2.bias"].numpy()
+    b[0] += 2.5
+    field.load_params({"density.layers.2.bias": mi.TensorXf(b)})
+    est = field.make_sampler()
+    est.grid.update(field.density, 12.0, 0.95, seed=0)
+    assert 0.5 < est.grid.occupied_fraction() < 0.9
+    return field, est
+
+
+@pytest.mark.parametrize("n_segments", [1, 3, 8, 64])
+def test_marched_render_equals_sample_and_render_rays(n_segments):
+    """OccupancySampler.render (segments of candidates, rays compacted, the quadrature summed
+    per ray) gives Model.render_rays' culled and terminated image (the same samples, weights
+    and cut-off T_min): rgb and opacity within 2e-6, depth within 2e-5 (float rounding: the
+    optical depths are summed in another order), for segment counts that do (1, 8, 64) and do
+    not (3) divide S = 64, on a culling grid. With one segment it evaluates every kept
+    candidate; with at least render_rays' termination segments (4), no more than it does."""
+    field, est = culled_hashgrid_field()
+    o, d = camera_rays((0.3, -3.0, 0.8), 32)
+    near, far = near_far(o, d)
+    with dr.suspend_grad():
+        ref = render(field, est, o, d)
+        ours = est.render(field, o, d, near, far, mi.Color3f(1.0, 1.0, 1.0), n_segments)
+    rgb_ref, rgb = np.asarray(ref["rgb"].numpy()), np.asarray(ours["rgb"].numpy())
+    assert np.abs(rgb - rgb_ref).max() <= 2e-6
+    assert np.abs(ours["opacity"].numpy() - ref["opacity"].numpy()).max() <= 2e-6
+    assert np.abs(ours["depth"].numpy() - ref["depth"].numpy()).max() <= 2e-5
+    opacity = ref["opacity"].numpy()
+    assert opacity.max() > 0.9 and opacity.min() < 0.1      # opaque and empty pixels both
+    t, points, _ = est.candidates(o, d, near, far, None)
+    kept = int(dr.count(est.candidate_mask(t, far, points))[0])
+    if n_segments == 1:                  # one segment: every kept candidate, nothing stops
+        assert ours["n_evaluated"] == kept
+    if n_segments >= est.config.termination_segments:     # a finer march stops rays sooner
+        assert ours["n_evaluated"] <= ref["n_evaluated"] < kept
+
+
+def test_segment_samples_are_the_midpoint_candidates_and_their_deltas():
+    """The marcher's t_i and δ_i (computed per sample from near, far) are exactly
+    stratified_samples' midpoints and deltas_from_t's intervals (δ_{S-1} = far - t_{S-1})."""
+    from drnerf.render import deltas_from_t
+    from drnerf.sampling import stratified_samples
+
+    S = 8
+    est = OccupancySampler(*BOX, OccupancyConfig(resolution=16, n_samples=S))
+    near, far = mi.Float(0.5, 2.0, 1.0), mi.Float(3.5, 2.25, 7.0)
+    t_ref = stratified_samples(near, far, S)
+    delta_ref = deltas_from_t(t_ref, far, S)
+    j = dr.arange(mi.UInt32, 3 * S)
+    t, delta, _ = est._segment_t(near, far, j // S, j % S)
+    np.testing.assert_array_equal(t.numpy(), t_ref.numpy())
+    np.testing.assert_array_equal(delta.numpy(), delta_ref.numpy())
+    assert delta.numpy()[S - 1] == np.float32(3.5) - t_ref.numpy()[S - 1]   # 0.1875, not 0.375
+
+
+def test_marched_render_of_analytic_balls_and_missing_rays():
+    """Balls (opaque, T falls below T_min inside them): the marched render equals the plain
+    render (every candidate, no termination) within 1e-3 (the T_min cut-off) on a fresh
+    all-occupied grid, and rays that miss the box are pure background (opacity 0, depth 0)."""
+    field = balls()
+    S = 96
+    est = OccupancySampler(*BOX, OccupancyConfig(resolution=64, n_samples=S))
+    o, d = camera_rays((0.5, -3.0, 1.0), 40)
+    k = np.linspace(-3.0, 3.0, 16)
+    o_miss = np.stack([np.full(16, 2.5), k, 0.3 * k])   # x = 2.5 > 1 moving along y: misses
+    d_miss = np.tile([[0.0], [1.0], [0.0]], (1, 16))
+    o = mi.Point3f(np.concatenate([np.asarray(o.numpy()), o_miss], axis=1).astype(np.float32))
+    d = mi.Vector3f(np.concatenate([np.asarray(d.numpy()), d_miss], axis=1).astype(np.float32))
+    near, far = near_far(o, d)
+    with dr.suspend_grad():
+        ours = est.render(field, o, d, near, far, mi.Color3f(0.2, 0.4, 0.6))
+    ref = render_plain(field, o, d, S, bg=(0.2, 0.4, 0.6))
+    err = np.abs(np.asarray(ours["rgb"].numpy()) - np.asarray(ref["rgb"].numpy())).max()
+    assert err <= 1e-3
+    miss = ~(far > near).numpy()
+    assert miss.sum() >= 16
+    np.testing.assert_array_equal(ours["opacity"].numpy()[miss], 0.0)
+    np.testing.assert_array_equal(ours["depth"].numpy()[miss], 0.0)
+    np.testing.assert_allclose(np.asarray(ours["rgb"].numpy())[:, miss].T,
+                               np.tile([0.2, 0.4, 0.6], (miss.sum(), 1)), atol=1e-7)
+    hit_pixels = (ref["opacity"].numpy() > 0.99).sum()
+    assert hit_pixels > 100                           # the balls are really in the image
+
+
+def test_render_camera_uses_the_marched_renderer_and_matches_render_rays():
+    """Model.render_camera (chunks of the marched renderer, here 5 chunks) and
+    Model.render_rays_chunked equal Model.render_rays over the same pixel-centre rays within
+    2e-6 (rgb, opacity) and 2e-5 (depth)."""
+    from drnerf.camera import Intrinsics, image_rays, look_at
+
+    field, est = culled_hashgrid_field()
+    model = Model(field, est, SceneBounds(aabb=BOX), (1.0, 1.0, 1.0))
+    K = Intrinsics.from_camera_angle_x(0.8, 20, 16)
+    c2w = look_at(np.array((0.3, -3.0, 0.8)))
+    chunk = 64 * est.render_samples_per_ray                 # 64 rays a chunk: 5 chunks
+    img = model.render_camera(c2w, K, bg="model", chunk_samples=chunk)
+    o, d = image_rays(c2w, K)
+    with dr.suspend_grad():
+        ref = model.render_rays(o, d, None)
+        chunked = model.render_rays_chunked(o, d, chunk_samples=chunk)
+    rgb_ref = np.asarray(ref["rgb"].numpy()).T.reshape(16, 20, 3)
+    assert np.abs(img["rgb"] - rgb_ref).max() <= 2e-6
+    assert np.abs(img["opacity"] - ref["opacity"].numpy().reshape(16, 20)).max() <= 2e-6
+    assert np.abs(img["depth"] - ref["depth"].numpy().reshape(16, 20)).max() <= 2e-5
+    assert np.abs(np.asarray(chunked["rgb"].numpy()) - np.asarray(ref["rgb"].numpy())).max() \
+        <= 2e-6
+    np.testing.assert_array_equal(chunked["hit"].numpy(), ref["hit"].numpy())
+
+
+# ------------------------------------------------------------------------------------------
 # Persistence
 # ------------------------------------------------------------------------------------------
 

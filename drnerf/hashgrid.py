@@ -284,13 +284,32 @@ class HashGridField:
                     or any(dr.grad_enabled(v) for v in self.colour_net.values()))
 
     def _packed_nets(self):
+        """CoopVec copies (density MLP, colour MLP, density MLP reduced to its row 0, the
+        σ logit) of the current weights, made once per :meth:`load_params`."""
         import drjit as dr
         from drjit import nn
         if self._packed is None:
             # pack detached copies (packing AD-attached weights crashes Dr.Jit 1.5)
             self._packed = (nn.pack(dr.detach(self.density_net), layout="inference"),
-                            nn.pack(dr.detach(self.colour_net), layout="inference"))
+                            nn.pack(dr.detach(self.colour_net), layout="inference"),
+                            nn.pack(dr.detach(self._sigma_net()), layout="inference"))
         return self._packed
+
+    def _sigma_net(self):
+        """The density MLP with only its first output (the σ logit g_0): what density-only
+        passes need (occupancy refresh, early termination), 1 output row of the last layer
+        instead of ``geo_features`` (density ~10 % faster on the CPU, the same values)."""
+        import mitsuba as mi
+        cfg = self.config
+        net = _mlp(cfg.n_encoding_features, cfg.density_hidden, 1, 1, cfg.activation)
+        net = net.alloc(mi.TensorXf)
+        last = max(int(k.split(".")[1]) for k in self.density_net.keys())
+        for k, v in self.density_net.items():
+            if k.startswith(f"layers.{last}."):
+                v = mi.TensorXf(v.array[:v.shape[1]] if v.ndim == 2 else v.array[:1],
+                                (1, v.shape[1]) if v.ndim == 2 else (1,))
+            net[k] = v
+        return net
 
     def _features(self, points):
         """Hash features (list of L*F mi.Float[N]) and the inside mask mi.Bool[N]."""
@@ -328,7 +347,7 @@ class HashGridField:
         from drjit import nn
         if self._inference():
             h, inside = self._features(points)
-            g = self._packed_nets()[0](nn.CoopVec(h))
+            g = self._packed_nets()[2](nn.CoopVec(h))
             return self._sigma(mi.Float(list(g)[0]), inside)
         g, inside = self.geometry(points)
         return self._sigma(g[0].array, inside)
@@ -340,7 +359,7 @@ class HashGridField:
         from drjit import nn
         n = dr.width(points)
         if self._inference():
-            dens, col = self._packed_nets()
+            dens, col, _ = self._packed_nets()
             h, inside = self._features(points)
             g = list(dens(nn.CoopVec(h)))
             c = list(col(nn.CoopVec(g + list(self._sh(dirs, n)))))

@@ -292,7 +292,8 @@ def test_legacy_flat_occupancy_keys_are_read():
 
 
 def test_inference_path_matches_training_path(rng):
-    """Without gradients the MLPs run as cooperative vectors: same σ and colour."""
+    """Without gradients the MLPs run as cooperative vectors: same σ and colour (and
+    density() gives the σ of the whole field)."""
     field = HashGridField(TINY)
     field.load_params({TABLE_KEY: mi.TensorXf(
         rng.uniform(-1, 1, size=field.n_table_params).astype(np.float32))})
@@ -311,6 +312,9 @@ def test_inference_path_matches_training_path(rng):
     np.testing.assert_allclose(s_in.numpy(), s_ad.numpy(), rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(d_in.numpy(), d_ad.numpy(), rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(c_in.numpy(), c_ad.numpy(), atol=1e-5)
+    # density() runs the density MLP cut to its σ row: the same values as the whole MLP's
+    np.testing.assert_array_equal(d_in.numpy(), s_in.numpy())
+    assert field._sigma_net()["layers.2.weights"].shape == (1, TINY.density_hidden)
 
 
 def test_config_dicts_without_activation_are_relu_fields():

@@ -289,6 +289,38 @@ def test_marched_render_equals_sample_and_render_rays(n_segments):
         assert ours["n_evaluated"] <= ref["n_evaluated"] < kept
 
 
+def test_termination_segments_change_cost_only():
+    """The marching pass of training (gradients on) keeps the same samples whatever its
+    number of segments: a sample is alive iff its transmittance, which only the samples
+    before it decide, is >= T_min. Kept masks are equal, and the render with gradients and
+    its parameter gradient agree within float rounding; fewer segments only evaluate more
+    samples in the density-only pass."""
+    import dataclasses
+
+    field, est = culled_hashgrid_field()
+    o, d = camera_rays((0.3, -3.0, 0.8), 24)
+    near, far = near_far(o, d)
+    runs = []
+    for n_seg in (1, 2, 4, 7):
+        est.config = dataclasses.replace(est.config, termination_segments=n_seg)
+        w = dr.detach(field.params["colour.layers.4.weights"])
+        dr.enable_grad(w)
+        field.load_params({"colour.layers.4.weights": w})
+        s = est.sample(field, o, d, near, far, key=None, step=None)
+        rgb = render(field, est, o, d)["rgb"]
+        dr.backward(dr.sum(dr.sum(rgb)))
+        runs.append((s.keep.numpy(), s.n_marched, np.asarray(rgb.numpy()),
+                     np.asarray(dr.grad(w).numpy())))
+    keep0, marched0, rgb0, grad0 = runs[0]
+    assert 0 < keep0.sum() < marched0                  # termination drops marched samples
+    for keep, marched, rgb, grad in runs[1:]:
+        np.testing.assert_array_equal(keep, keep0)
+        assert marched <= marched0
+        np.testing.assert_allclose(rgb, rgb0, atol=1e-6)
+        np.testing.assert_allclose(grad, grad0, rtol=1e-5, atol=1e-6)
+    assert runs[-1][1] < marched0                      # more segments march fewer samples
+
+
 def test_segment_samples_are_the_midpoint_candidates_and_their_deltas():
     """The marcher's t_i and δ_i (computed per sample from near, far) are exactly
     stratified_samples' midpoints and deltas_from_t's intervals (δ_{S-1} = far - t_{S-1})."""
@@ -334,6 +366,28 @@ def test_marched_render_of_analytic_balls_and_missing_rays():
                                np.tile([0.2, 0.4, 0.6], (miss.sum(), 1)), atol=1e-7)
     hit_pixels = (ref["opacity"].numpy() > 0.99).sum()
     assert hit_pixels > 100                           # the balls are really in the image
+
+
+def test_marched_render_of_another_view_compiles_nothing():
+    """Segments share kernels (the segment start is opaque) and batch sizes are not padded,
+    yet a second view, with other ray and sample counts in every segment, compiles no kernel:
+    Dr.Jit kernels do not depend on array sizes."""
+    from drnerf.camera import Intrinsics, look_at
+
+    field, est = culled_hashgrid_field()
+    model = Model(field, est, SceneBounds(aabb=BOX), (1.0, 1.0, 1.0))
+    K = Intrinsics.from_camera_angle_x(0.8, 24, 20)
+    model.render_camera(look_at(np.array((0.3, -3.0, 0.8))), K)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    dr.kernel_history_clear()
+    try:
+        img = model.render_camera(look_at(np.array((-2.5, 1.0, -1.5))), K)
+        history = dr.kernel_history()
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    jit = [k for k in history if k["type"] == dr.KernelType.JIT]
+    assert len(jit) > 10 and 0.05 < img["opacity"].mean() < 0.95
+    assert [k for k in jit if not k["cache_hit"] or k["cache_disk"]] == []
 
 
 def test_render_camera_uses_the_marched_renderer_and_matches_render_rays():

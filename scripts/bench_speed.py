@@ -1,0 +1,148 @@
+"""Benchmark: render and training-step speed of a trained run, old path against new, A/B in
+one process (arms alternate, so machine load hits both alike).
+
+    python scripts/bench_speed.py RUN [--size 200] [--repeats 7] [--steps 8]
+
+- render: ``Model.render_camera`` of test view 0 at size x size (the segment-marching
+  renderer, :meth:`drnerf.occupancy.OccupancySampler.render`) against the same rays through
+  :meth:`drnerf.model.Model.render_rays` in chunks of ``render_chunk_samples`` candidates
+  (the sampler's own marching pass + the one integral, as ``render_camera`` did before);
+  also the largest pixel difference between the two;
+- train: ms per training step of the run's field on its dataset (fresh Adam, the field and
+  occupancy grid of the run) with the early-termination march in 1 and in 4 segments
+  (``--segments``), which keep the same samples (tests/test_occupancy.py).
+
+Reports medians of wall and process CPU seconds per arm and their ratios.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import tempfile
+import time
+
+import numpy as np
+
+
+def timed(fn):
+    """(wall s, process CPU s, result) of fn(), Dr.Jit's queue drained before and after."""
+    import drjit as dr
+
+    dr.sync_thread()
+    t0, c0 = time.perf_counter(), time.process_time()
+    out = fn()
+    dr.sync_thread()
+    return time.perf_counter() - t0, time.process_time() - c0, out
+
+
+def render_via_render_rays(model, c2w, K) -> np.ndarray:
+    """rgb [H, W, 3] of one camera through Model.render_rays, chunked as render_camera was."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from drnerf.camera import image_rays
+
+    o, d = image_rays(np.asarray(c2w, np.float64), K)
+    n = dr.width(o)
+    chunk = max(1, model.sampler.render_chunk_samples // model.sampler.samples_per_ray)
+    rgb = np.empty((n, 3), np.float32)
+    with dr.suspend_grad():
+        for s in range(0, n, chunk):
+            idx = dr.arange(mi.UInt32, min(chunk, n - s)) + dr.opaque(mi.UInt32, s)
+            out = model.render_rays(dr.gather(mi.Point3f, o, idx),
+                                    dr.gather(mi.Vector3f, d, idx), None, (1.0, 1.0, 1.0))
+            rgb[s:s + dr.width(idx)] = np.asarray(out["rgb"].numpy()).T
+    return rgb.reshape(K.height, K.width, 3)
+
+
+def summarise(arms: dict) -> dict:
+    out = {name: {"wall_s": float(np.median([w for w, _ in v])),
+                  "cpu_s": float(np.median([c for _, c in v]))} for name, v in arms.items()}
+    return out
+
+
+def bench_render(model, ds, size: int, repeats: int) -> dict:
+    K = ds.intrinsics[0].scaled(ds.width / size)
+    arms = {"render_rays (before)": lambda: render_via_render_rays(model, ds.c2w[0], K),
+            "render_camera (marched)": lambda: model.render_camera(ds.c2w[0], K,
+                                                                   bg=(1.0, 1.0, 1.0))["rgb"]}
+    images = {name: fn() for name, fn in arms.items()}           # compile both
+    diff = float(np.abs(images["render_rays (before)"] -
+                        images["render_camera (marched)"]).max())
+    times = {name: [] for name in arms}
+    for _ in range(repeats):
+        for name, fn in arms.items():
+            w, c, _ = timed(fn)
+            times[name].append((w, c))
+    return {"size": size, "max_abs_diff": diff, "arms": summarise(times)}
+
+
+def bench_train(run, model, data, steps: int, repeats: int, segments) -> dict:
+    from drnerf.train import TrainConfig, build_trainer
+
+    cfg = TrainConfig(field=model.field.config.name, iters=10 ** 9, val_every=0, ckpt_every=0)
+    with tempfile.TemporaryDirectory() as tmp:
+        trainer = build_trainer(data, tmp, cfg, progress=False, model=model)
+        trainer.step = 10 ** 4           # past warm-up and termination_start: steady state
+        base = model.sampler.config
+
+        def block(n_seg, n):
+            model.sampler.config = dataclasses.replace(base, termination_segments=n_seg)
+            w, c, _ = timed(lambda: [trainer.train_step() for _ in range(n)])
+            return w / n, c / n
+
+        for n_seg in segments:
+            block(n_seg, 3)                               # compile
+        times = {f"{n_seg} segment(s)": [] for n_seg in segments}
+        for _ in range(repeats):
+            for n_seg in segments:
+                times[f"{n_seg} segment(s)"].append(block(n_seg, steps))
+        model.sampler.config = base
+    return {"steps_per_block": steps, "arms": summarise(times)}
+
+
+def print_arms(title: str, result: dict, unit: float, unit_name: str) -> None:
+    arms = result["arms"]
+    first = next(iter(arms.values()))
+    print(title)
+    for name, v in arms.items():
+        print(f"  {name:26s} wall {unit * v['wall_s']:8.1f} {unit_name}  "
+              f"cpu {unit * v['cpu_s']:8.1f} {unit_name}  "
+              f"(first arm / this: wall {first['wall_s'] / v['wall_s']:.2f}x, "
+              f"cpu {first['cpu_s'] / v['cpu_s']:.2f}x)")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("run", help="trained run folder (occupancy-grid field)")
+    p.add_argument("--data", default=None, help="dataset (default: the run's)")
+    p.add_argument("--size", type=int, default=200, help="render width and height (200)")
+    p.add_argument("--repeats", type=int, default=7, help="A/B rounds (7)")
+    p.add_argument("--steps", type=int, default=8, help="training steps per timed block (8)")
+    p.add_argument("--segments", default="4,1", help="march segments to compare (4,1)")
+    p.add_argument("--skip", default="", help="comma list of parts to skip: render, train")
+    args = p.parse_args(argv)
+
+    import drnerf  # noqa: F401
+    from drnerf.backend import set_variant
+
+    set_variant()
+    from drnerf.loaders import load_dataset
+    from drnerf.model import load_model
+
+    model = load_model(args.run)
+    data = args.data or model.record.data
+    skip = {s.strip() for s in args.skip.split(",") if s.strip()}
+    if "render" not in skip:
+        res = bench_render(model, load_dataset(data, "test"), args.size, args.repeats)
+        print_arms(f"render {args.size}x{args.size} (largest pixel difference "
+                   f"{res['max_abs_diff']:.2e}):", res, 1.0, "s ")
+    if "train" not in skip:
+        segs = [int(s) for s in args.segments.split(",") if s]
+        res = bench_train(args.run, model, data, args.steps, args.repeats, segs)
+        print_arms(f"training step ({args.steps} steps per block):", res, 1e3, "ms")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

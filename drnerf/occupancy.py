@@ -14,7 +14,7 @@ field along each ray with the grid, in training and rendering:
 
 1. S stratified candidate samples per ray inside the box;
 2. cull: keep samples in occupied cells;
-3. early termination: a density-only, gradient-free pass marches the kept samples in a few
+3. early termination: a density-only, gradient-free pass marches the kept samples in
    segments along the rays (a segment only for rays still transparent at its start) and
    gives the transmittance T_i before each sample; samples with T_i < T_min are dropped
    (the colour lost per ray is at most T_min times the largest colour). In training it
@@ -22,6 +22,10 @@ field along each ray with the grid, in training and rendering:
 4. the surviving samples are returned as a mask; :class:`drnerf.model.Model` compacts them
    (:func:`evaluate_compacted`: ``dr.compress``, count padded to a bucket size), runs the
    field only on them and integrates with :func:`drnerf.render.render_rays` (σ = 0 elsewhere).
+
+Whole images without gradients take :meth:`OccupancySampler.render` instead: the same
+candidates, culling, cut-off and quadrature, marched segment by segment over the rays still
+transparent, so that no array holds all R·S candidates and opaque rays cost nothing later.
 
 Kernel shapes depend on array sizes, so sizes that change from step to step are padded to
 a small ladder of buckets (:func:`bucket_size`) and counts/seeds enter kernels through
@@ -69,8 +73,12 @@ class OccupancyConfig:
     #: Training steps before early termination starts (while the field is still a fog its
     #: extra density pass costs more than it saves); rendering always terminates early.
     termination_start: int = 256
-    #: Segments of the marching density pass (rays stop one segment after turning opaque).
-    termination_segments: int = 4
+    #: Segments of the gradient-free marching pass (rays stop one segment after turning
+    #: opaque). The samples it keeps do not depend on this, only its cost: more segments
+    #: evaluate fewer samples behind opaque points but launch more kernels and wait on more
+    #: compactions. One segment made a training step of the fast field 1.17x cheaper than 4
+    #: (scripts/bench_speed.py on a trained lego field, 2 cores).
+    termination_segments: int = 1
 
     def __post_init__(self):
         g = self.resolution
@@ -354,7 +362,8 @@ class OccupancySampler:
     def march(self, field, t, far, points, dirs, keep, colour: bool = False):
         """Gradient-free marching pass for early termination.
 
-        The S samples of each ray are split into ``termination_segments`` consecutive
+        The S samples of each ray are split into ``termination_segments`` (density only,
+        training) or :attr:`render_segments` (with ``colour``) consecutive
         segments; segment k evaluates the ``keep`` samples of the rays whose transmittance
         at the segment's start is still >= T_min, so rays stop being marched one segment
         after they turn opaque. Evaluates σ only (``field.density``) or, with ``colour``,
@@ -370,7 +379,8 @@ class OccupancySampler:
         from drnerf.render import deltas_from_t, render_weights_from_density
 
         S, M = self.config.n_samples, dr.width(t)
-        n_seg = max(1, min(self.config.termination_segments, S))
+        n_seg = max(1, min(self.render_segments if colour else self.config.termination_segments,
+                           S))
         seg = dr.tile(dr.arange(mi.UInt32, S), M // S) * n_seg // S
         delta = deltas_from_t(t, far, S)
         T_min = self.config.min_transmittance
@@ -477,8 +487,10 @@ class OccupancySampler:
         return {"rgb": rgb, "opacity": opacity, "depth": normalized_depth(acc[4], opacity),
                 "n_evaluated": n_evaluated}
 
-    #: Segments of :meth:`render`'s march: more segments stop rays closer to where they turn
-    #: opaque but launch more kernels.
+    #: Segments of gradient-free rendering (:meth:`render`, and :meth:`sample` without
+    #: gradients): more segments stop rays closer to where they turn opaque but launch more
+    #: kernels; 8 rendered a trained 200x200 frame faster than 4 or 16. Like
+    #: ``termination_segments`` it changes the cost, not the image.
     render_segments = 8
 
     @property

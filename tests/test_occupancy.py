@@ -268,7 +268,7 @@ def test_marched_render_equals_sample_and_render_rays(n_segments):
     and cut-off T_min): rgb and opacity within 2e-6, depth within 2e-5 (float rounding: the
     optical depths are summed in another order), for segment counts that do (1, 8, 64) and do
     not (3) divide S = 64, on a culling grid. With one segment it evaluates every kept
-    candidate; with at least render_rays' termination segments (4), no more than it does."""
+    candidate; with at least render_rays' segments (render_segments, 8), no more than it does."""
     field, est = culled_hashgrid_field()
     o, d = camera_rays((0.3, -3.0, 0.8), 32)
     near, far = near_far(o, d)
@@ -285,7 +285,7 @@ def test_marched_render_equals_sample_and_render_rays(n_segments):
     kept = int(dr.count(est.candidate_mask(t, far, points))[0])
     if n_segments == 1:                  # one segment: every kept candidate, nothing stops
         assert ours["n_evaluated"] == kept
-    if n_segments >= est.config.termination_segments:     # a finer march stops rays sooner
+    if n_segments >= est.render_segments:          # as fine a march as render_rays' or finer
         assert ours["n_evaluated"] <= ref["n_evaluated"] < kept
 
 

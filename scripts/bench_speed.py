@@ -35,8 +35,10 @@ def timed(fn):
     return time.perf_counter() - t0, time.process_time() - c0, out
 
 
-def render_via_render_rays(model, c2w, K) -> np.ndarray:
-    """rgb [H, W, 3] of one camera through Model.render_rays, chunked as render_camera was."""
+def render_via_render_rays(model, c2w, K, segments: int = 4) -> np.ndarray:
+    """rgb [H, W, 3] of one camera through Model.render_rays, chunked as render_camera was
+    before the segment-marching renderer (chunks of ``render_chunk_samples`` candidates, the
+    sampler's marching pass in ``segments`` segments, 4 then)."""
     import drjit as dr
     import mitsuba as mi
 
@@ -46,12 +48,16 @@ def render_via_render_rays(model, c2w, K) -> np.ndarray:
     n = dr.width(o)
     chunk = max(1, model.sampler.render_chunk_samples // model.sampler.samples_per_ray)
     rgb = np.empty((n, 3), np.float32)
-    with dr.suspend_grad():
-        for s in range(0, n, chunk):
-            idx = dr.arange(mi.UInt32, min(chunk, n - s)) + dr.opaque(mi.UInt32, s)
-            out = model.render_rays(dr.gather(mi.Point3f, o, idx),
-                                    dr.gather(mi.Vector3f, d, idx), None, (1.0, 1.0, 1.0))
-            rgb[s:s + dr.width(idx)] = np.asarray(out["rgb"].numpy()).T
+    saved, model.sampler.render_segments = model.sampler.render_segments, segments
+    try:
+        with dr.suspend_grad():
+            for s in range(0, n, chunk):
+                idx = dr.arange(mi.UInt32, min(chunk, n - s)) + dr.opaque(mi.UInt32, s)
+                out = model.render_rays(dr.gather(mi.Point3f, o, idx),
+                                        dr.gather(mi.Vector3f, d, idx), None, (1.0, 1.0, 1.0))
+                rgb[s:s + dr.width(idx)] = np.asarray(out["rgb"].numpy()).T
+    finally:
+        model.sampler.render_segments = saved
     return rgb.reshape(K.height, K.width, 3)
 
 

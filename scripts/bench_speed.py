@@ -112,8 +112,8 @@ def print_arms(title: str, result: dict, unit: float, unit_name: str) -> None:
     first = next(iter(arms.values()))
     print(title)
     for name, v in arms.items():
-        print(f"  {name:26s} wall {unit * v['wall_s']:8.1f} {unit_name}  "
-              f"cpu {unit * v['cpu_s']:8.1f} {unit_name}  "
+        print(f"  {name:26s} wall {unit * v['wall_s']:8.3f} {unit_name}  "
+              f"cpu {unit * v['cpu_s']:8.3f} {unit_name}  "
               f"(first arm / this: wall {first['wall_s'] / v['wall_s']:.2f}x, "
               f"cpu {first['cpu_s'] / v['cpu_s']:.2f}x)")
 

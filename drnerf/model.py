@@ -11,6 +11,10 @@ One ray batch renders as
 
        C(r) = Σ_i T_i (1 - exp(-σ_i δ_i)) c_i + (1 - Σ_i w_i) c_bg,   T_i = exp(-Σ_{j<i} σ_j δ_j)
 
+Whole images without gradients (:meth:`Model.render_camera`, :meth:`Model.render_rays_chunked`)
+go through :meth:`Model.render_inference`: a sampler with a renderer of its own (the occupancy
+grid's segment marcher) sums the same quadrature per ray without holding all R·S candidates.
+
 :func:`load_model` reads a checkpoint (its :class:`drnerf.checkpoint.RunRecord` and arrays);
 :meth:`Model.state_arrays` / :meth:`Model.load_state` are the model's whole state (field
 parameters and sampler state, e.g. the occupancy grid and its refresh counter).

@@ -537,10 +537,10 @@ class OccupancySampler:
             t_k, delta_k, _ = self._segment_t(near, far, rays, start + k)
             kept = dr.gather(mi.Bool, keep, base + k)
             sigma_k = dr.gather(mi.Float, sigma, base + k, kept)
-            T = dr.exp(-tau)
+            T = dr.exp(-tau)                          # T_i = exp(-Σ_{j<i} σ_j δ_j)
             tau = dr.fma(sigma_k, delta_k, tau)
-            w = dr.select(T >= self.config.min_transmittance, T * (1.0 - dr.exp(-sigma_k * delta_k)),
-                          0.0)
+            alpha = 1.0 - dr.exp(-sigma_k * delta_k)
+            w = dr.select(T >= self.config.min_transmittance, T * alpha, 0.0)
             c = dr.gather(mi.Color3f, rgb, base + k, kept)
             sums = [dr.fma(w, v, acc) for v, acc in zip((c.x, c.y, c.z, 1.0, t_k), sums)]
         return sums + [tau - dr.gather(mi.Float, tau_ray, rays)], n

@@ -123,6 +123,10 @@ class TrainConfig:
     #: (2° / 0.1 noise, 700 steps) 'scene' gave mean rotation error 0.85° (median 0.69°, test
     #: PSNR 21.9 dB) against 0.95° (0.92°, 19.8 dB), with a few cameras worse (max 6.3° vs 2.2°).
     pose_pivot: str = "scene"
+    #: 'fixed': every step removes the common motion of all cameras, so the refined poses stay
+    #: in the dataset's world frame (:func:`drnerf.poses.remove_common_motion`); 'free': the
+    #: regulariser alone holds the frame.
+    pose_frame: str = "fixed"
 
     def __post_init__(self):
         default_adam = DEFAULT_ADAM.get(self.field, (1e-3, (0.9, 0.999), 1e-8))
@@ -153,6 +157,7 @@ class TrainConfig:
             (self.pose_warmup >= 0, "pose-warmup must be >= 0"),
             (self.pose_c2f is None or self.pose_c2f >= 0, "pose-c2f must be >= 0"),
             (self.pose_pivot in ("camera", "scene"), "pose-pivot must be camera or scene"),
+            (self.pose_frame in ("fixed", "free"), "pose-frame must be fixed or free"),
         ]
         check_config(checks, "train config")
 
@@ -750,7 +755,7 @@ def pose_corrections_for(config: TrainConfig, train_ds, data: Path, saved: dict 
         centre = np.zeros(3) if train_ds.aabb is None else np.mean(train_ds.aabb, axis=0)
         pivot = scene_pivots(train_ds.c2w, centre)
     poses = PoseCorrections(len(train_ds), config.pose_lr, config.pose_reg, config.pose_warmup,
-                            pivot)
+                            pivot, train_ds.c2w if config.pose_frame == "fixed" else None)
     poses.c2f_steps = (config.pose_c2f if config.pose_c2f is not None
                        else DEFAULT_POSE_C2F if hash_levels else 0)
     if saved is not None:

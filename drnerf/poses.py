@@ -211,17 +211,22 @@ def umeyama(x: np.ndarray, y: np.ndarray, with_scale: bool = True) -> tuple:
     return s, R, my - s * R @ mx
 
 
+def apply_similarity(c2w, s: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Poses moved with the world by ``x → s R x + t``: rotations ``R R_i``, centres
+    ``s R c_i + t``. ``(n, 4, 4)`` → ``(n, 4, 4)`` float64."""
+    out = np.array(c2w, np.float64).reshape(-1, 4, 4)
+    out[:, :3, :3] = R @ out[:, :3, :3]
+    out[:, :3, 3] = s * out[:, :3, 3] @ np.asarray(R).T + t
+    return out
+
+
 def align_poses(c2w_est, c2w_ref, with_scale: bool = True) -> np.ndarray:
     """Estimated poses mapped by the similarity that best aligns their centres to the
-    reference centres (:func:`umeyama`): rotations ``R_sim R_i``, centres ``s R_sim c_i + t``.
-    ``(n, 4, 4)`` → ``(n, 4, 4)``."""
+    reference centres (:func:`umeyama`, :func:`apply_similarity`). ``(n, 4, 4)`` →
+    ``(n, 4, 4)``."""
     est = np.asarray(c2w_est, np.float64).reshape(-1, 4, 4)
     ref = np.asarray(c2w_ref, np.float64).reshape(-1, 4, 4)
-    s, R, t = umeyama(est[:, :3, 3], ref[:, :3, 3], with_scale)
-    out = est.copy()
-    out[:, :3, :3] = R @ est[:, :3, :3]
-    out[:, :3, 3] = s * est[:, :3, 3] @ R.T + t
-    return out
+    return apply_similarity(est, *umeyama(est[:, :3, 3], ref[:, :3, 3], with_scale))
 
 
 def pose_error_summary(c2w_est, c2w_ref, align: bool = True) -> dict:
@@ -527,3 +532,41 @@ def write_refined_transforms(data, out_path, refined: np.ndarray, split: str = "
     for frame, c2w in zip(frames, refined):
         frame["transform_matrix"] = np.asarray(c2w, np.float64).tolist()
     write_json(out_path, meta)
+
+
+def frame_poses(path, what: str) -> dict:
+    """``{file_path: c2w (4, 4)}`` of a transforms-style JSON, UserError (naming ``what``)
+    when it cannot be read or holds no frames."""
+    path = Path(path)
+    try:
+        frames = json.loads(path.read_text())["frames"]
+        return {str(f["file_path"]): check_pose(f["transform_matrix"], f"{what} '{path}'")
+                for f in frames}
+    except FileNotFoundError:
+        raise UserError(f"{what} '{path}' does not exist") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise UserError(f"{what} '{path}' is not a transforms JSON with frames "
+                        f"({type(exc).__name__}: {exc})") from None
+
+
+def refined_frame_similarity(run_dir, reference) -> tuple:
+    """The similarity ``(s, R, t)`` that takes the world frame of ``reference`` (a transforms
+    JSON of the run's training frames, e.g. the exact poses beside a ``--pose-noise``
+    dataset) to the frame of the run's refined poses (``RUN/transforms_train_refined.json``):
+    the :func:`umeyama` fit of the reference camera centres onto the refined ones, frames
+    matched by ``file_path``. UserError when the run has no refined poses or the frames
+    differ."""
+    refined_path = Path(run_dir) / "transforms_train_refined.json"
+    if not refined_path.is_file():
+        raise UserError(f"run '{run_dir}' has no refined poses (transforms_train_refined.json): "
+                        "pose alignment needs a run trained with --pose-refine")
+    refined = frame_poses(refined_path, "refined poses")
+    ref = frame_poses(reference, "reference poses")
+    if set(ref) != set(refined):
+        raise UserError(f"reference poses '{reference}' do not hold the run's "
+                        f"{len(refined)} training frames (matched by file_path)")
+    names = sorted(refined)
+    src = np.array([ref[k][:3, 3] for k in names])
+    dst = np.array([refined[k][:3, 3] for k in names])
+    return umeyama(src, dst)
+

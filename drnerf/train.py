@@ -767,12 +767,20 @@ def pose_corrections_for(config: TrainConfig, train_ds, data: Path, saved: dict 
 # Evaluation of a trained run
 # --------------------------------------------------------------------------------------------
 
-def evaluate_run(run_dir, data=None, split: str = "test", log=print) -> dict:
+def evaluate_run(run_dir, data=None, split: str = "test", log=print,
+                 align_poses=None) -> dict:
     """PSNR and SSIM of every view of ``split``, rendered from the run's checkpoint.
 
     Protocol: pixel centres, the run's evaluation background (white unless trained on black),
-    prediction and ground truth clipped to [0, 1], metrics on the dataset's colour values.
-    Writes ``RUN/eval_<split>.json`` {psnr, ssim (means), per_view: [{view, psnr, ssim}], ...}.
+    prediction and ground truth clipped to [0, 1], metrics on the dataset's colour values, the
+    dataset's poses. Writes ``RUN/eval_<split>.json`` {psnr, ssim (means), per_view: [{view,
+    psnr, ssim}], poses: 'dataset', ...}.
+
+    ``align_poses`` (a ``--pose-refine`` run only): a transforms JSON of the training frames
+    in the split's world frame (e.g. the exact poses of a ``--pose-noise`` dataset). The
+    split's poses are then moved into the refined frame by
+    :func:`drnerf.poses.refined_frame_similarity` first, and the result goes to
+    ``RUN/eval_<split>_aligned.json`` (poses: 'aligned', with the similarity).
     """
     from drnerf.io import write_json
     from drnerf.loaders import load_dataset
@@ -791,9 +799,18 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print) -> dict:
     if not with_ssim:
         log(f"images are {ds.width}x{ds.height}: too small for SSIM (11x11 window), "
             "reporting PSNR only")
+    c2w, poses = ds.c2w, {"poses": "dataset"}
+    if align_poses is not None:
+        from drnerf.poses import apply_similarity, refined_frame_similarity
+
+        sim = refined_frame_similarity(run_dir, align_poses)
+        c2w = apply_similarity(ds.c2w, *sim)
+        poses = {"poses": "aligned", "aligned_to": str(Path(align_poses).resolve()),
+                 "similarity": {"scale": float(sim[0]), "rotation": sim[1].tolist(),
+                                "translation": sim[2].tolist()}}
     rows = []
     for i in range(len(ds)):
-        img = np.clip(model.render_camera(ds.c2w[i], ds.intrinsics[i], bg="model")["rgb"],
+        img = np.clip(model.render_camera(c2w[i], ds.intrinsics[i], bg="model")["rgb"],
                       0.0, 1.0)
         rows.append({"view": ds.names[i] if ds.names else str(i),
                      "psnr": psnr_clipped(img, gt[i]),
@@ -802,8 +819,9 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print) -> dict:
               "ssim": float(np.mean([r["ssim"] for r in rows])) if with_ssim else None,
               "per_view": rows,
               "split": split, "step": rec.step, "data": str(Path(data).resolve()),
-              "bg": list(model.bg), "n_views": len(rows)}
-    write_json(run_dir / f"eval_{split}.json", result)
+              "bg": list(model.bg), "n_views": len(rows), **poses}
+    suffix = "_aligned" if align_poses is not None else ""
+    write_json(run_dir / f"eval_{split}{suffix}.json", result)
     return result
 
 

@@ -121,3 +121,64 @@ def test_pose_refine_keeps_the_dataset_frame_unless_told_otherwise(sphere_data, 
         common[frame] = np.abs(g).max()
     assert common["fixed"] < 2e-5                             # float32 and second order only
     assert common["free"] > 20 * common["fixed"]
+
+
+# ------------------------------------------------------------------- evaluation in the refined frame
+
+def _moved_copy(root, dst, s, R, t):
+    """The dataset at ``root`` with every pose moved by the world similarity x -> s R x + t."""
+    import json
+    import shutil
+
+    shutil.copytree(root, dst)
+    for split in ("train", "test"):
+        path = dst / f"transforms_{split}.json"
+        meta = json.loads(path.read_text())
+        c2w = P.apply_similarity([f["transform_matrix"] for f in meta["frames"]], s, R, t)
+        for f, m in zip(meta["frames"], c2w):
+            f["transform_matrix"] = m.tolist()
+        path.write_text(json.dumps(meta))
+    return dst
+
+
+def test_eval_with_aligned_poses_renders_in_the_refined_frame(sphere_data, tmp_path, capsys):
+    """A run whose 'refined' poses are the dataset's own, evaluated on a copy of the dataset in
+    another world frame: with --align-poses it scores what it scores on the original."""
+    import json
+    import shutil
+
+    from drnerf.cli import main
+    from drnerf.train import TrainConfig, build_trainer
+
+    run = tmp_path / "run"
+    cfg = TrainConfig(field="tiny", iters=250, batch_rays=256, lr=1e-2, val_every=0,
+                      ckpt_every=0)
+    build_trainer(sphere_data, run, cfg, progress=False).run()
+    shutil.copy(sphere_data / "transforms_train.json", run / "transforms_train_refined.json")
+    R = P.se3_exp_np(np.array([0.3, -0.2, 0.5]), np.zeros(3))[:3, :3]
+    s, t = 1.25, np.array([0.4, -1.0, 0.7])
+    moved = _moved_copy(sphere_data, tmp_path / "moved", s, R, t)
+    sim = P.refined_frame_similarity(run, moved / "transforms_train.json")   # moved -> original
+    assert sim[0] == pytest.approx(1 / s, rel=1e-9)
+    np.testing.assert_allclose(sim[1], R.T, atol=1e-9)
+    np.testing.assert_allclose(sim[2], -R.T @ t / s, atol=1e-9)
+
+    assert main(["eval", str(run)]) == 0
+    plain = json.loads((run / "eval_test.json").read_text())
+    assert main(["eval", str(run), "--data", str(moved), "--align-poses",
+                 str(moved / "transforms_train.json")]) == 0
+    aligned = json.loads((run / "eval_test_aligned.json").read_text())
+    assert main(["eval", str(run), "--data", str(moved)]) == 0
+    unaligned = json.loads((run / "eval_test.json").read_text())
+    assert (plain["poses"], aligned["poses"]) == ("dataset", "aligned")
+    assert aligned["psnr"] == pytest.approx(plain["psnr"], abs=0.01)
+    assert unaligned["psnr"] < plain["psnr"] - 3          # the moved poses miss the field
+    assert aligned["similarity"]["scale"] == pytest.approx(1 / s, rel=1e-9)
+    capsys.readouterr()
+
+    assert main(["eval", str(run), "--align-poses", str(tmp_path / "nope.json")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    (run / "transforms_train_refined.json").unlink()
+    assert main(["eval", str(run), "--align-poses", str(moved / "transforms_train.json")]) == 2
+    err = capsys.readouterr().err
+    assert "--pose-refine" in err and len(err.strip().splitlines()) == 1

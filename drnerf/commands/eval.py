@@ -10,6 +10,11 @@ def add_arguments(parser) -> None:
                         help="dataset folder (default: the one the run was trained on)")
     parser.add_argument("--split", default="test", choices=["train", "val", "test"],
                         help="split to evaluate (default test)")
+    parser.add_argument("--align-poses", default=None, metavar="POSES.json",
+                        help="for a --pose-refine run: first move the split's poses into the "
+                             "refined frame, by the similarity that aligns the training poses "
+                             "in POSES.json (e.g. DATA/transforms_train_exact.json) to the "
+                             "refined ones; writes RUN/eval_<split>_aligned.json")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
 
 
@@ -18,11 +23,13 @@ def run(args) -> int:
 
     from drnerf.train import evaluate_run, format_eval_table
 
-    result = evaluate_run(args.run, data=args.data, split=args.split)
+    result = evaluate_run(args.run, data=args.data, split=args.split,
+                          align_poses=args.align_poses)
     if args.json:
         print(json.dumps(result, indent=2))
     else:
         print(format_eval_table(result))
-        print(f"wrote {args.run}/eval_{args.split}.json (step {result['step']}, "
-              f"background {result['bg']})")
+        suffix = "_aligned" if args.align_poses else ""
+        print(f"wrote {args.run}/eval_{args.split}{suffix}.json (step {result['step']}, "
+              f"background {result['bg']}, {result['poses']} poses)")
     return 0

@@ -6,9 +6,14 @@
     python scripts/bench_poses.py localize RUN DATA [--views 10] [--deg 5] [--units 0.2]
                                   [--iters 60] [--lr 0.02] [--first 0] [--pivot camera]
                                   [--json OUT.json]
+    # test PSNR of an exact-pose run at test poses in the best frame the noisy poses allow
+    python scripts/bench_poses.py floor RUN DATA
 
 ``refine`` prints mean / max rotation (degrees) and translation errors, raw and after a
-similarity alignment of the camera centres (Umeyama). ``localize`` perturbs each test pose
+similarity alignment of the camera centres (Umeyama), of the noisy poses, of the best poses
+that keep the noisy poses' world frame (the exact corrections less their common motion: the
+images cannot tell a motion of the whole world, so this is the floor of the unaligned error),
+and of each run's refined poses. ``localize`` perturbs each test pose
 with seed = view index, runs :func:`drnerf.localize.localize` and reports the errors before
 and after, the time, and how many views reach ≤ 0.5° and ≤ 0.02 units.
 """
@@ -16,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -28,12 +34,26 @@ def _poses(path: Path) -> np.ndarray:
     return np.array([f["transform_matrix"] for f in json.loads(path.read_text())["frames"]])
 
 
+def best_in_given_frame(noisy: np.ndarray, exact: np.ndarray) -> np.ndarray:
+    """The exact corrections less their common motion (drnerf.poses.remove_common_motion),
+    applied to the noisy poses: what pose refinement that keeps the given world frame reaches
+    at best, since no image tells a motion of the whole world apart."""
+    from drnerf.poses import apply_correction_np, remove_common_motion, se3_exp_np, so3_log_np
+
+    E = np.linalg.inv(noisy) @ exact
+    w = np.array([so3_log_np(e[:3, :3]) for e in E])
+    V = np.stack([se3_exp_np(w, np.broadcast_to(e, w.shape))[:, :3, 3] for e in np.eye(3)], -1)
+    rho = np.linalg.solve(V, E[:, :3, 3][..., None])[..., 0]
+    return apply_correction_np(noisy, *remove_common_motion(noisy, w, rho))
+
+
 def refine(args) -> None:
     from drnerf.poses import pose_error_summary
 
     data = Path(args.data)
     exact = _poses(data / "transforms_train_exact.json")
-    rows = [("given (noisy)", _poses(data / "transforms_train.json"))]
+    noisy = _poses(data / "transforms_train.json")
+    rows = [("given (noisy)", noisy), ("best in the given frame", best_in_given_frame(noisy, exact))]
     rows += [(run, _poses(Path(run) / "transforms_train_refined.json")) for run in args.runs]
     print(f"{'poses':<40} {'rot mean':>9} {'rot max':>8} {'t mean':>8} {'t max':>8}  aligned")
     for name, poses in rows:
@@ -82,6 +102,37 @@ def localize_views(args) -> None:
         Path(args.json).write_text(json.dumps({"settings": vars(args), "views": rows}, indent=2))
 
 
+def frame_floor(args) -> None:
+    """Test PSNR of a run trained on the exact poses, rendered at the test poses moved by the
+    frame offset of :func:`best_in_given_frame`: the test PSNR at the dataset's test poses of
+    a pose refinement that finds every camera exactly and keeps the noisy poses' frame."""
+    from drnerf.backend import set_variant
+
+    set_variant()
+    from drnerf.poses import apply_similarity, umeyama
+    from drnerf.train import evaluate_run
+
+    data = Path(args.data)
+    exact = _poses(data / "transforms_train_exact.json")
+    best = best_in_given_frame(_poses(data / "transforms_train.json"), exact)
+    sim = umeyama(exact[:, :3, 3], best[:, :3, 3])
+    print(f"frame offset: scale {sim[0]:.5f}, rotation "
+          f"{np.degrees(np.arccos(np.clip((np.trace(sim[1]) - 1) / 2, -1, 1))):.4f} deg, "
+          f"translation {np.linalg.norm(sim[2]):.5f}")
+    test = data / "transforms_test.json"
+    meta = json.loads(test.read_text())
+    moved = apply_similarity([f["transform_matrix"] for f in meta["frames"]], *sim)
+    out = Path(args.out)
+    shutil.rmtree(out, ignore_errors=True)
+    shutil.copytree(data, out, ignore=shutil.ignore_patterns("train", "val"))
+    for f, m in zip(meta["frames"], moved):
+        f["transform_matrix"] = m.tolist()
+    (out / "transforms_test.json").write_text(json.dumps(meta))
+    for name, folder in (("exact test poses", data), ("test poses in the best frame", out)):
+        res = evaluate_run(args.run, data=folder, split="test", log=lambda m: None)
+        print(f"{name}: {res['psnr']:.2f} dB")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="mode", required=True)
@@ -99,8 +150,12 @@ def main() -> None:
     q.add_argument("--iters", type=int, default=60)
     q.add_argument("--lr", type=float, default=0.02)
     q.add_argument("--json", default=None)
+    f = sub.add_parser("floor")
+    f.add_argument("run", help="a run trained on DATA's exact training poses")
+    f.add_argument("data", help="a dataset made with --pose-noise")
+    f.add_argument("--out", default="/tmp/drnerf_frame_floor")
     args = p.parse_args()
-    (refine if args.mode == "refine" else localize_views)(args)
+    {"refine": refine, "localize": localize_views, "floor": frame_floor}[args.mode](args)
 
 
 if __name__ == "__main__":

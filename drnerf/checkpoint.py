@@ -64,6 +64,8 @@ class RunRecord:
       ``image_size``: (width, height) of the training images.
     - ``train``: the :class:`drnerf.train.TrainConfig` as a dict (None: not a training run);
       ``train_state``: :class:`TrainState`.
+    - ``frame``: None, or (a ``--pose-refine`` run) the similarity from the dataset's world
+      frame to the field's (:meth:`drnerf.poses.Similarity.to_dict`).
     """
 
     step: int
@@ -77,6 +79,7 @@ class RunRecord:
     image_size: tuple | None = None
     train: dict | None = None
     train_state: TrainState = TrainState()
+    frame: dict | None = None
     version: int = VERSION
 
     def to_json(self) -> dict:
@@ -119,7 +122,7 @@ def _record(d: dict, sampler: dict, bounds: dict, state: TrainState) -> RunRecor
                      colorspace=str(d.get("colorspace", "srgb")), data=d.get("data"),
                      downscale=int(d.get("downscale", 1)),
                      image_size=None if size is None else tuple(size), train=d.get("train"),
-                     train_state=state, version=VERSION)
+                     train_state=state, frame=d.get("frame"), version=VERSION)
 
 
 def _record_v2(d: dict) -> RunRecord:

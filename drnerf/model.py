@@ -76,10 +76,14 @@ class Model:
             :data:`drnerf.bounds.DEFAULT_AABB`.
         bg: the evaluation background, 3 floats in the dataset's colour space, or None.
         colorspace: 'srgb' | 'linear', the colour space the field predicts.
+        frame: None, or a :class:`drnerf.poses.Similarity` from the world frame of the
+            cameras and points given to this model to the field's frame (a pose-refined run:
+            the dataset's frame to the refined one). Rays, points and depths are mapped
+            through it; the trainer renders in the field's frame (None).
     """
 
     def __init__(self, field, sampler=None, bounds: SceneBounds | None = None,
-                 bg=(1.0, 1.0, 1.0), colorspace: str = "srgb", record=None):
+                 bg=(1.0, 1.0, 1.0), colorspace: str = "srgb", record=None, frame=None):
         from drnerf.samplers import make_sampler
 
         if bounds is None:
@@ -88,6 +92,7 @@ class Model:
         self.sampler = sampler if sampler is not None else make_sampler(field, bounds)
         self.bg = None if bg is None else tuple(float(v) for v in bg)
         self.colorspace = colorspace
+        self.frame = frame
 
     @property
     def aabb(self) -> np.ndarray:
@@ -99,7 +104,7 @@ class Model:
         """A model sharing this one's field and bounds with another sampler and/or bg."""
         return Model(self.field, sampler if sampler is not None else self.sampler, self.bounds,
                      self.bg if isinstance(bg, str) and bg == "model" else bg,
-                     self.colorspace, self.record)
+                     self.colorspace, self.record, self.frame)
 
     def with_n_samples(self, n_samples: int) -> "Model":
         """This model with ``n_samples`` samples per ray (sampler state carried over)."""
@@ -134,6 +139,8 @@ class Model:
         from drnerf.sampling import near_far
 
         b = self._bg_color(bg)
+        if self.frame is not None:
+            o, d = self.frame.rays(o, d)
         near, far = near_far(o, d, self.bounds)
         s = self.sampler.sample(self.field, o, d, near, far, key=key, step=step, bg=b)
         counted = {"n": s.n_evaluated}
@@ -146,7 +153,9 @@ class Model:
         else:
             field_fn = self.field
         out = render_rays(field_fn, o, d, s.t, s.far, s.n_samples, b)
-        res = {"rgb": out["rgb"], "opacity": out["opacity"], "depth": out["depth_normalized"],
+        depth = out["depth_normalized"] if self.frame is None else \
+            out["depth_normalized"] * (1.0 / self.frame.s)
+        res = {"rgb": out["rgb"], "opacity": out["opacity"], "depth": depth,
                "hit": far > near, "weights": out["weights"], **s.extra}
         if counted["n"] is not None:
             res["n_evaluated"] = int(counted["n"])
@@ -252,8 +261,13 @@ class Model:
         import drjit as dr
         import mitsuba as mi
 
-        p = np.asarray(points, dtype=np.float32).reshape(-1, 3)
-        dd = None if dirs is None else np.asarray(dirs, dtype=np.float32).reshape(-1, 3)
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        dd = None if dirs is None else np.asarray(dirs, dtype=np.float64).reshape(-1, 3)
+        if self.frame is not None:
+            p = self.frame.points(p)
+            dd = None if dd is None else dd @ self.frame.R.T
+        p = p.astype(np.float32)
+        dd = None if dd is None else dd.astype(np.float32)
         if dd is not None and dd.shape != p.shape:
             raise UserError(f"query: {len(p)} points but {len(dd)} directions")
         sigma = np.empty(len(p), np.float32)
@@ -279,7 +293,10 @@ class Model:
     def occupied_cells(self):
         """float32 (M, 3) world centres of the occupied occupancy-grid cells, or None."""
         fn = getattr(self.sampler, "occupied_cells", None)
-        return None if fn is None else fn()
+        cells = None if fn is None else fn()
+        if cells is None or self.frame is None:
+            return cells
+        return self.frame.inverse().points(cells).astype(np.float32)
 
     # ------------------------------------------------------------------ training and state
     def update(self, step: int) -> bool:
@@ -307,7 +324,8 @@ class Model:
         new = RunRecord(step=step, field=dataclasses.asdict(self.field.config),
                         sampler=self.sampler.to_dict(), bounds=self.bounds,
                         bg=self.bg if self.bg is not None else (1.0, 1.0, 1.0),
-                        colorspace=self.colorspace, **keep)
+                        colorspace=self.colorspace,
+                        frame=None if self.frame is None else self.frame.to_dict(), **keep)
         save_checkpoint(run_dir, new, {**self.state_arrays(), **(extra_arrays or {})})
         return new
 
@@ -348,7 +366,10 @@ def model_from_checkpoint(ckpt) -> Model:
     field = field_from_state(rec.field, ckpt.arrays_with("field/"))
     sampler = sampler_from_dict(rec.sampler)
     sampler.load_state(ckpt.arrays_with("sampler/"))
-    return Model(field, sampler, rec.bounds, rec.bg, rec.colorspace, rec)
+    from drnerf.poses import Similarity
+
+    return Model(field, sampler, rec.bounds, rec.bg, rec.colorspace, rec,
+                 Similarity.from_dict(rec.frame))
 
 
 def load_model(path) -> Model:

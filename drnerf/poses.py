@@ -95,66 +95,6 @@ def apply_correction_np(c2w, omega, rho, pivot=None) -> np.ndarray:
     return np.asarray(c2w, dtype=np.float64) @ E
 
 
-def common_motion_basis(c2w) -> np.ndarray:
-    """The motions of all cameras together that no image can see, as camera-frame changes.
-
-    Turning, moving and scaling the whole world (cameras and scene alike) renders the same
-    images, so pose corrections learned from images alone are free along 7 directions. For a
-    small world twist (ω_g, t_g) and scale σ (about the origin), camera k (rotation R_k, centre
-    c_k) turns by ``Δω_k = R_kᵀ ω_g`` about its centre and its centre moves by
-    ``Δc_k = R_kᵀ (t_g + ω_g × c_k + σ c_k)`` (camera frame). Returns the linear map
-    g = (ω_g, t_g, σ) → (Δω_k, Δc_k) per camera: float64 ``(n, 6, 7)``.
-
-    Example: an identity camera at c = (0, 0, 4) and ω_g = (0, 1, 0) (a small turn about world
-    y): Δω = (0, 1, 0), Δc = ω_g × c = (4, 0, 0)."""
-    c2w = np.asarray(c2w, np.float64).reshape(-1, 4, 4)
-    Rt, c = np.swapaxes(c2w[:, :3, :3], 1, 2), c2w[:, :3, 3]
-    n = len(c2w)
-    B = np.zeros((n, 6, 7))
-    for j, e in enumerate(np.eye(3)):
-        B[:, :3, j] = Rt @ e
-        B[:, 3:, j] = np.einsum("nij,nj->ni", Rt, np.cross(e, c))
-        B[:, 3:, 3 + j] = Rt @ e
-    B[:, 3:, 6] = np.einsum("nij,nj->ni", Rt, c)
-    return B
-
-
-def _rotation_and_v(omega) -> tuple:
-    """R(ω) and V(ω) of the module docstring, float64 ``(n, 3, 3)`` each."""
-    w = np.asarray(omega, np.float64)
-    R = se3_exp_np(w, np.zeros_like(w))[:, :3, :3]
-    V = np.stack([se3_exp_np(w, np.broadcast_to(e, w.shape))[:, :3, 3] for e in np.eye(3)], -1)
-    return R, V
-
-
-def remove_common_motion(c2w, omega, rho, pivot=None) -> tuple:
-    """Corrections ``(ω_k, ρ_k)`` (camera frame, :func:`apply_correction_np`) less their part
-    along :func:`common_motion_basis`, so the corrected cameras keep the world frame of the
-    given poses ``c2w``: ``(n, 4, 4), (n, 3), (n, 3)[, (n, 3)]`` → ``(ω', ρ')`` float64.
-
-    Each correction is read exactly as a turn ``ω_k`` about the camera centre and a centre
-    move ``d_k = V(ω_k) ρ_k + p_k - R(ω_k) p_k`` (p_k the pivot, camera frame). The common
-    motion g is the least-squares fit ``min_g Σ_k |(ω_k, d_k) - B_k g|²``; the corrections
-    with ``(ω_k, d_k) - B_k g`` are returned. Afterwards ``Σ_k B_kᵀ (ω'_k, d'_k) = 0``: no
-    rotation, translation or scale of the whole set of cameras is left (up to terms of second
-    order in g, as B is the derivative at the given poses)."""
-    B = common_motion_basis(c2w)
-    w = np.asarray(omega, np.float64).reshape(-1, 3)
-    p = np.zeros_like(w) if pivot is None else np.broadcast_to(np.asarray(pivot, np.float64),
-                                                                w.shape)
-    R, V = _rotation_and_v(w)
-    d = np.einsum("nij,nj->ni", V, np.asarray(rho, np.float64).reshape(-1, 3)) + p \
-        - np.einsum("nij,nj->ni", R, p)
-    u = np.concatenate([w, d], axis=-1)
-    A = np.einsum("nia,nib->ab", B, B)
-    g = np.linalg.lstsq(A, np.einsum("nia,ni->a", B, u), rcond=None)[0]
-    u = u - B @ g
-    w2 = u[:, :3]
-    R2, V2 = _rotation_and_v(w2)
-    rhs = u[:, 3:] - p + np.einsum("nij,nj->ni", R2, p)
-    return w2, np.linalg.solve(V2, rhs[..., None])[..., 0]
-
-
 def random_unit_vectors(n: int, rng: np.random.Generator) -> np.ndarray:
     """n directions uniform on the unit sphere, ``(n, 3)``."""
     v = rng.normal(size=(n, 3))
@@ -218,6 +158,72 @@ def apply_similarity(c2w, s: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     out[:, :3, :3] = R @ out[:, :3, :3]
     out[:, :3, 3] = s * out[:, :3, 3] @ np.asarray(R).T + t
     return out
+
+
+class Similarity:
+    """A similarity transform ``x → s R x + t`` of world points (s > 0, R a rotation).
+
+    A pose-refined field lives in a frame of its own: moving every camera and the scene
+    together renders the same images, so nothing holds the refined cameras to the dataset's
+    frame. :func:`field_frame` fits the similarity from the dataset's frame to the field's;
+    :class:`drnerf.model.Model` maps rays and points of the dataset's frame through it.
+    """
+
+    def __init__(self, s: float, R, t):
+        self.s = float(s)
+        self.R = np.asarray(R, np.float64).reshape(3, 3)
+        self.t = np.asarray(t, np.float64).reshape(3)
+
+    def points(self, p: np.ndarray) -> np.ndarray:
+        """``s R p + t`` of points ``(..., 3)``."""
+        return self.s * np.asarray(p, np.float64) @ self.R.T + self.t
+
+    def inverse(self) -> "Similarity":
+        """``x → R^T (x - t) / s``."""
+        return Similarity(1.0 / self.s, self.R.T, -self.R.T @ self.t / self.s)
+
+    def poses(self, c2w) -> np.ndarray:
+        """Camera poses moved with the world (:func:`apply_similarity`)."""
+        return apply_similarity(c2w, self.s, self.R, self.t)
+
+    def rays(self, o, d):
+        """Rays (``mi.Point3f``, ``mi.Vector3f``) mapped: ``(s R o + t, R d)`` (still unit);
+        differentiable in o and d."""
+        import mitsuba as mi
+
+        R = mi.Matrix3f(self.R.astype(np.float32))
+        return (mi.Point3f(self.s * (R @ mi.Vector3f(o)) + mi.Vector3f(self.t.astype(np.float32))),
+                mi.Vector3f(R @ mi.Vector3f(d)))
+
+    def to_dict(self) -> dict:
+        return {"scale": self.s, "rotation": self.R.tolist(), "translation": self.t.tolist()}
+
+    @classmethod
+    def from_dict(cls, d) -> "Similarity | None":
+        """None for None; UserError for anything but a finite similarity."""
+        if d is None:
+            return None
+        try:
+            sim = cls(d["scale"], d["rotation"], d["translation"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise UserError(f"bad field frame {d!r} ({exc})") from None
+        ok = (np.all(np.isfinite(sim.R)) and np.all(np.isfinite(sim.t))
+              and math.isfinite(sim.s) and sim.s > 0
+              and np.allclose(sim.R.T @ sim.R, np.eye(3), atol=1e-5) and np.linalg.det(sim.R) > 0)
+        if not ok:
+            raise UserError(f"bad field frame {d!r}: need scale > 0, a rotation and a finite "
+                            "translation")
+        return sim
+
+
+def field_frame(c2w_given, c2w_refined) -> Similarity:
+    """The similarity from the frame of the given poses to the frame of the refined ones: the
+    :func:`umeyama` fit of the given camera centres onto the refined centres. Refinement moves
+    each camera a little and all cameras together freely; this is the common part, so the
+    dataset's frame is kept as well as the given (noisy) poses define it."""
+    a = np.asarray(c2w_given, np.float64).reshape(-1, 4, 4)[:, :3, 3]
+    b = np.asarray(c2w_refined, np.float64).reshape(-1, 4, 4)[:, :3, 3]
+    return Similarity(*umeyama(a, b))
 
 
 def align_poses(c2w_est, c2w_ref, with_scale: bool = True) -> np.ndarray:
@@ -322,21 +328,18 @@ class PoseCorrections:
     (camera k's ω at [3k, 3k + 3)), zero at the start: the dataset poses. Regulariser
     ``reg · mean_k (|ω_k|² + |ρ_k|²)`` added to the loss keeps the corrections small. A common
     rotation, translation or scale of every camera and of the scene renders the same images, so
-    the images say nothing about it and Adam's noisy steps let all cameras drift together (with
-    lego 100², 300 s: 0.55° / 0.046 units off the dataset frame). With ``frame`` (the dataset
-    poses) each step removes that common motion (:func:`remove_common_motion`). Usage per step: ``cams = pc.cameras(base)``,
-    rays from ``cams``, ``loss += pc.penalty()``, ``dr.backward``, ``pc.step(lr)``.
+    the images say nothing about it and the cameras drift together with the field (lego 100²,
+    300 s: 0.55° / 0.046 units). The run therefore records the similarity between the
+    dataset's frame and the field's (:func:`field_frame`), and renders cameras of the dataset's
+    frame through it. Usage per step: ``cams = pc.cameras(base)``, rays from ``cams``,
+    ``loss += pc.penalty()``, ``dr.backward``, ``pc.step(lr)``.
     """
 
-    def __init__(self, n: int, lr: float, reg: float, warmup: int = 0, pivot=None,
-                 frame=None):
+    def __init__(self, n: int, lr: float, reg: float, warmup: int = 0, pivot=None):
         import drjit as dr
         import mitsuba as mi
 
         self.n, self.lr, self.reg, self.warmup = int(n), float(lr), float(reg), int(warmup)
-        #: float64 (n, 4, 4) dataset poses whose world frame every step keeps
-        #: (:func:`remove_common_motion`), or None: the regulariser alone holds it
-        self.frame = None if frame is None else np.asarray(frame, np.float64).reshape(n, 4, 4)
         #: steps of coarse-to-fine training of the field that go with these poses (0: none)
         self.c2f_steps = 0
         #: float64 (n, 3) pivots in camera coordinates, or None (see :func:`corrected_cameras`)
@@ -367,9 +370,8 @@ class PoseCorrections:
         return self.reg * (dr.sum(w * w) + dr.sum(r * r)) * (1.0 / self.n)
 
     def step(self, step: int, lr_scale: float = 1.0) -> None:
-        """Adam step (learning rate ``lr · lr_scale``), then, with ``frame``, the common
-        motion of all cameras removed; the first ``warmup`` steps only clear the gradients, so
-        the field first learns a blurry scene from the given poses."""
+        """Adam step (learning rate ``lr · lr_scale``); the first ``warmup`` steps only clear
+        the gradients, so the field first learns a blurry scene from the given poses."""
         import drjit as dr
 
         if step < self.warmup:
@@ -378,12 +380,6 @@ class PoseCorrections:
             return
         self.opt.set_learning_rate(self.lr * lr_scale)
         self.opt.step()
-        if self.frame is not None:
-            import mitsuba as mi
-
-            w, r = remove_common_motion(self.frame, *self.numpy(), self.pivot)
-            self.opt["poses/omega"] = mi.Float(w.astype(np.float32).ravel())
-            self.opt["poses/rho"] = mi.Float(r.astype(np.float32).ravel())
 
     def numpy(self) -> tuple:
         """(ω, ρ) as float64 ``(n, 3)`` arrays."""

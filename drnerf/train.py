@@ -123,10 +123,6 @@ class TrainConfig:
     #: (2° / 0.1 noise, 700 steps) 'scene' gave mean rotation error 0.85° (median 0.69°, test
     #: PSNR 21.9 dB) against 0.95° (0.92°, 19.8 dB), with a few cameras worse (max 6.3° vs 2.2°).
     pose_pivot: str = "scene"
-    #: 'fixed': every step removes the common motion of all cameras, so the refined poses stay
-    #: in the dataset's world frame (:func:`drnerf.poses.remove_common_motion`); 'free': the
-    #: regulariser alone holds the frame.
-    pose_frame: str = "fixed"
 
     def __post_init__(self):
         default_adam = DEFAULT_ADAM.get(self.field, (1e-3, (0.9, 0.999), 1e-8))
@@ -157,7 +153,6 @@ class TrainConfig:
             (self.pose_warmup >= 0, "pose-warmup must be >= 0"),
             (self.pose_c2f is None or self.pose_c2f >= 0, "pose-c2f must be >= 0"),
             (self.pose_pivot in ("camera", "scene"), "pose-pivot must be camera or scene"),
-            (self.pose_frame in ("fixed", "free"), "pose-frame must be fixed or free"),
         ]
         check_config(checks, "train config")
 
@@ -394,8 +389,21 @@ class Trainer:
         self.model.field.load_params(self.opt)
         ds = self.data.val
         gt = ds.composited(self.model.bg)
-        return float(np.mean([psnr_clipped(self.model.render_camera(
+        model = self.model.replace()
+        model.frame = self.field_frame()       # the validation poses are the dataset's
+        return float(np.mean([psnr_clipped(model.render_camera(
             ds.c2w[i], ds.intrinsics[i], bg="model")["rgb"], gt[i]) for i in range(len(ds))]))
+
+    def field_frame(self):
+        """With ``--pose-refine``: the :class:`drnerf.poses.Similarity` from the dataset's
+        frame to the field's now (:func:`drnerf.poses.field_frame` of the given and the
+        refined training poses); None otherwise."""
+        if self.poses is None:
+            return None
+        from drnerf.poses import field_frame
+
+        c2w = self.data.train.c2w
+        return field_frame(c2w, self.poses.refined(c2w))
 
     # ------------------------------------------------------------------ checkpoints
     def train_state(self):
@@ -414,7 +422,8 @@ class Trainer:
                          sampler=m.sampler.to_dict(), bounds=m.bounds, bg=m.bg,
                          colorspace=m.colorspace, data=str(Path(self.data.path).resolve()),
                          downscale=self.config.downscale, image_size=(ds.width, ds.height),
-                         train=dataclasses.asdict(self.config), train_state=self.train_state())
+                         train=dataclasses.asdict(self.config), train_state=self.train_state(),
+                         frame=None if self.poses is None else self.field_frame().to_dict())
 
     def state_arrays(self) -> dict:
         """Model and optimizer arrays, named as in the checkpoint (with ``--pose-refine``
@@ -431,10 +440,11 @@ class Trainer:
     def save(self) -> None:
         from drnerf.checkpoint import save_checkpoint
 
-        if self.poses is not None:
+        if self.poses is not None:      # the refined poses in the dataset's frame
             from drnerf.poses import write_refined_transforms
             write_refined_transforms(self.data.path, self.run_dir / "transforms_train_refined.json",
-                                     self.poses.refined(self.data.train.c2w))
+                                     self.field_frame().inverse().poses(
+                                         self.poses.refined(self.data.train.c2w)))
         save_checkpoint(self.run_dir, self.record(), self.state_arrays())
         self.last_ckpt_step = self.step
 
@@ -688,6 +698,7 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
     run_dir.mkdir(parents=True, exist_ok=True)
     if ckpt is not None:
         model = model_from_checkpoint(ckpt)
+        model.frame = None            # training renders the cameras in the field's frame
         step, state, opt_state = ckpt.record.step, ckpt.record.train_state, \
             ckpt.arrays_with("opt/")
         msgs.append(f"resuming from step {step}")
@@ -755,7 +766,7 @@ def pose_corrections_for(config: TrainConfig, train_ds, data: Path, saved: dict 
         centre = np.zeros(3) if train_ds.aabb is None else np.mean(train_ds.aabb, axis=0)
         pivot = scene_pivots(train_ds.c2w, centre)
     poses = PoseCorrections(len(train_ds), config.pose_lr, config.pose_reg, config.pose_warmup,
-                            pivot, train_ds.c2w if config.pose_frame == "fixed" else None)
+                            pivot)
     poses.c2f_steps = (config.pose_c2f if config.pose_c2f is not None
                        else DEFAULT_POSE_C2F if hash_levels else 0)
     if saved is not None:

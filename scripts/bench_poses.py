@@ -35,16 +35,12 @@ def _poses(path: Path) -> np.ndarray:
 
 
 def best_in_given_frame(noisy: np.ndarray, exact: np.ndarray) -> np.ndarray:
-    """The exact corrections less their common motion (drnerf.poses.remove_common_motion),
-    applied to the noisy poses: what pose refinement that keeps the given world frame reaches
-    at best, since no image tells a motion of the whole world apart."""
-    from drnerf.poses import apply_correction_np, remove_common_motion, se3_exp_np, so3_log_np
+    """The poses a perfect ``--pose-refine`` run writes: the exact poses in the frame of the
+    noisy ones (drnerf.poses.field_frame), since no image tells a motion of the whole world
+    apart. The floor of the error without alignment."""
+    from drnerf.poses import field_frame
 
-    E = np.linalg.inv(noisy) @ exact
-    w = np.array([so3_log_np(e[:3, :3]) for e in E])
-    V = np.stack([se3_exp_np(w, np.broadcast_to(e, w.shape))[:, :3, 3] for e in np.eye(3)], -1)
-    rho = np.linalg.solve(V, E[:, :3, 3][..., None])[..., 0]
-    return apply_correction_np(noisy, *remove_common_motion(noisy, w, rho))
+    return field_frame(noisy, exact).inverse().poses(exact)
 
 
 def refine(args) -> None:
@@ -104,24 +100,23 @@ def localize_views(args) -> None:
 
 def frame_floor(args) -> None:
     """Test PSNR of a run trained on the exact poses, rendered at the test poses moved by the
-    frame offset of :func:`best_in_given_frame`: the test PSNR at the dataset's test poses of
-    a pose refinement that finds every camera exactly and keeps the noisy poses' frame."""
+    offset between the noisy poses' frame and the exact one (drnerf.poses.field_frame): what a
+    pose refinement that finds every camera exactly scores at the dataset's test poses."""
     from drnerf.backend import set_variant
 
     set_variant()
-    from drnerf.poses import apply_similarity, umeyama
+    from drnerf.poses import field_frame
     from drnerf.train import evaluate_run
 
     data = Path(args.data)
     exact = _poses(data / "transforms_train_exact.json")
-    best = best_in_given_frame(_poses(data / "transforms_train.json"), exact)
-    sim = umeyama(exact[:, :3, 3], best[:, :3, 3])
-    print(f"frame offset: scale {sim[0]:.5f}, rotation "
-          f"{np.degrees(np.arccos(np.clip((np.trace(sim[1]) - 1) / 2, -1, 1))):.4f} deg, "
-          f"translation {np.linalg.norm(sim[2]):.5f}")
+    sim = field_frame(_poses(data / "transforms_train.json"), exact)
+    print(f"frame offset: scale {sim.s:.5f}, rotation "
+          f"{np.degrees(np.arccos(np.clip((np.trace(sim.R) - 1) / 2, -1, 1))):.4f} deg, "
+          f"translation {np.linalg.norm(sim.t):.5f}")
     test = data / "transforms_test.json"
     meta = json.loads(test.read_text())
-    moved = apply_similarity([f["transform_matrix"] for f in meta["frames"]], *sim)
+    moved = sim.poses([f["transform_matrix"] for f in meta["frames"]])
     out = Path(args.out)
     shutil.rmtree(out, ignore_errors=True)
     shutil.copytree(data, out, ignore=shutil.ignore_patterns("train", "val"))

@@ -1,11 +1,16 @@
-"""The world frame of pose refinement: the common motion of all cameras (a rotation,
-translation and scale of the whole world, which no image can see) and its removal, against
-exact similarity transforms in float64."""
+"""The world frame of a pose-refined run: the similarity between the dataset's frame and the
+field's, fitted from the given and refined training cameras, recorded in the run, and applied by
+the Model (rays, points, depths) and so by the nerf plugin, eval and render; against exact
+similarity transforms in float64 and renders at the mapped cameras."""
+import json
+
+import mitsuba as mi
 import numpy as np
 import pytest
 
 from drnerf import poses as P
 from drnerf.camera import spherical_pose
+from drnerf.errors import UserError
 
 
 def ring_of_cameras(n=7):
@@ -13,79 +18,97 @@ def ring_of_cameras(n=7):
     return spherical_pose(np.linspace(-40.0, 60.0, n), np.linspace(0.0, 300.0, n), 4.0)
 
 
-def world_similarity(c2w, omega_g, t_g, sigma):
-    """The poses after x -> (1 + σ) R(ω_g) x + t_g of the whole world (cameras included)."""
-    S = P.se3_exp_np(np.asarray(omega_g, float), np.zeros(3))[:3, :3]
-    out = np.array(c2w, np.float64)
-    out[:, :3, :3] = S @ out[:, :3, :3]
-    out[:, :3, 3] = (1 + sigma) * out[:, :3, 3] @ S.T + np.asarray(t_g, float)
-    return out
+SIM = P.Similarity(1.25, P.se3_exp_np(np.array([0.3, -0.2, 0.5]), np.zeros(3))[:3, :3],
+                   np.array([0.4, -1.0, 0.7]))
 
 
-def camera_frame_change(c2w, moved):
-    """(turn about the centre, centre move), both in the camera frame: (n, 6)."""
-    Rt = np.swapaxes(c2w[:, :3, :3], 1, 2)
-    w = np.array([P.so3_log_np(r) for r in Rt @ moved[:, :3, :3]])
-    return np.concatenate([w, np.einsum("nij,nj->ni", Rt, moved[:, :3, 3] - c2w[:, :3, 3])], -1)
-
-
-def test_common_motion_basis_hand_worked():
-    c2w = np.eye(4)[None].copy()
-    c2w[0, 2, 3] = 4.0                         # identity rotation, centre (0, 0, 4)
-    B = P.common_motion_basis(c2w)[0]
-    np.testing.assert_allclose(B[:, 1], [0, 1, 0, 4, 0, 0])     # turn about y: ω_g × c = (4, 0, 0)
-    np.testing.assert_allclose(B[:, 0], [1, 0, 0, 0, -4, 0])    # e_x × c = (0, -4, 0)
-    np.testing.assert_allclose(B[:, 4], [0, 0, 0, 0, 1, 0])     # a world move along y
-    np.testing.assert_allclose(B[:, 6], [0, 0, 0, 0, 0, 4])     # scale: the centre moves by c
-
-
-def test_common_motion_basis_is_the_first_order_change_of_a_world_similarity(rng):
+def test_similarity_maps_points_poses_and_rays_consistently(rng):
+    p = rng.normal(size=(5, 3))
+    np.testing.assert_allclose(SIM.points(p), 1.25 * p @ SIM.R.T + SIM.t, atol=1e-12)
+    np.testing.assert_allclose(SIM.inverse().points(SIM.points(p)), p, atol=1e-12)
     c2w = ring_of_cameras()
-    B = P.common_motion_basis(c2w)
-    g = rng.normal(size=7)
-    errs = []
-    for eps in (1e-3, 1e-4):
-        got = camera_frame_change(c2w, world_similarity(c2w, eps * g[:3], eps * g[3:6],
-                                                        eps * g[6]))
-        errs.append(np.abs(got - B @ (eps * g)).max())
-        assert np.abs(B @ (eps * g)).max() > 200 * errs[-1]   # first order dominates
-    assert errs[1] < 0.02 * errs[0]          # the rest is second order: B is the derivative
+    moved = SIM.poses(c2w)
+    np.testing.assert_allclose(moved[:, :3, 3], SIM.points(c2w[:, :3, 3]), atol=1e-12)
+    np.testing.assert_allclose(moved[:, :3, :3], SIM.R @ c2w[:, :3, :3], atol=1e-12)
+    d = rng.normal(size=(5, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o2, d2 = SIM.rays(mi.Point3f(p.T.astype(np.float32)), mi.Vector3f(d.T.astype(np.float32)))
+    np.testing.assert_allclose(np.array(o2.numpy()).reshape(3, -1).T, SIM.points(p), atol=1e-5)
+    np.testing.assert_allclose(np.array(d2.numpy()).reshape(3, -1).T, d @ SIM.R.T, atol=1e-6)
+    back = P.Similarity.from_dict(json.loads(json.dumps(SIM.to_dict())))
+    np.testing.assert_allclose(back.points(p), SIM.points(p), atol=1e-12)
+    assert P.Similarity.from_dict(None) is None
 
 
-@pytest.mark.parametrize("with_pivot", [False, True])
-def test_remove_common_motion_cancels_a_world_similarity(with_pivot):
+@pytest.mark.parametrize("bad", [{"scale": -1.0, "rotation": np.eye(3).tolist(),
+                                  "translation": [0, 0, 0]},
+                                 {"scale": 1.0, "rotation": (2 * np.eye(3)).tolist(),
+                                  "translation": [0, 0, 0]},
+                                 {"scale": 1.0, "rotation": np.eye(3).tolist()}])
+def test_bad_frames_are_refused(bad):
+    with pytest.raises(UserError, match="field frame"):
+        P.Similarity.from_dict(bad)
+
+
+def test_field_frame_recovers_a_similarity_of_all_cameras():
     c2w = ring_of_cameras()
-    n = len(c2w)
-    pivot = P.scene_pivots(c2w, [0.1, -0.2, 0.3]) if with_pivot else np.zeros((n, 3))
-    moved = world_similarity(c2w, [2e-4, -1e-4, 3e-4], [1e-4, 2e-4, -1e-4], 5e-5)
-    # the corrections that reach the moved poses exactly: with E = c2w⁻¹ moved = [[R, t]],
-    # ω = log R and V(ω) ρ = t - p + R p
-    E = np.linalg.inv(c2w) @ moved
-    w = np.array([P.so3_log_np(e[:3, :3]) for e in E])
-    V = np.stack([P.se3_exp_np(w, np.broadcast_to(e, w.shape))[:, :3, 3] for e in np.eye(3)], -1)
-    rho = np.linalg.solve(V, (E[:, :3, 3] + np.einsum("nij,nj->ni", E[:, :3, :3], pivot)
-                              - pivot)[..., None])[..., 0]
-    np.testing.assert_allclose(P.apply_correction_np(c2w, w, rho, pivot), moved, atol=1e-12)
-    w2, r2 = P.remove_common_motion(c2w, w, rho, pivot if with_pivot else None)
-    assert np.abs(np.concatenate([w, rho])).max() > 3e-4
-    assert np.abs(np.concatenate([w2, r2])).max() < 1e-6       # terms of second order in g
+    sim = P.field_frame(c2w, SIM.poses(c2w))
+    assert sim.s == pytest.approx(SIM.s, rel=1e-12)
+    np.testing.assert_allclose(sim.R, SIM.R, atol=1e-12)
+    np.testing.assert_allclose(sim.t, SIM.t, atol=1e-12)
 
 
-def test_remove_common_motion_is_an_orthogonal_projection(rng):
-    c2w = ring_of_cameras()
-    n = len(c2w)
-    pivot = P.scene_pivots(c2w, [0, 0, 0])
-    w, r = rng.normal(size=(n, 3)) * 0.3, rng.normal(size=(n, 3))
-    w2, r2 = P.remove_common_motion(c2w, w, r, pivot)
-    B = P.common_motion_basis(c2w)
-    u = camera_frame_change(c2w, P.apply_correction_np(c2w, w2, r2, pivot))
-    u0 = camera_frame_change(c2w, P.apply_correction_np(c2w, w, r, pivot))
-    np.testing.assert_allclose(np.einsum("nia,ni->a", B, u), 0, atol=1e-10)   # nothing common
-    g = np.linalg.lstsq(B.reshape(-1, 7), (u0 - u).ravel(), rcond=None)[0]
-    np.testing.assert_allclose(B @ g, u0 - u, atol=1e-10)       # only common motion removed
-    w3, r3 = P.remove_common_motion(c2w, w2, r2, pivot)
-    np.testing.assert_allclose(w3, w2, atol=1e-12)
-    np.testing.assert_allclose(r3, r2, atol=1e-12)
+def test_a_model_with_a_frame_renders_and_queries_the_field_through_it(tmp_path):
+    """The frame model at camera C equals the plain model at the mapped camera (depth in the
+    dataset's units); density at p is the field's at the mapped point; the frame goes through
+    the checkpoint, and the nerf plugin renders with it."""
+    from test_integrator import camera, save_tiny_run
+
+    from drnerf.model import load_model
+
+    for name in ("plain", "framed"):
+        (tmp_path / name).mkdir()
+    plain = save_tiny_run(tmp_path / "plain")
+    framed = plain.replace()
+    framed.frame = P.Similarity(1.1, P.se3_exp_np(np.array([0.05, 0.1, -0.08]),
+                                                  np.zeros(3))[:3, :3], [0.1, -0.05, 0.02])
+    framed.save(tmp_path / "framed", 0)
+    loaded = load_model(tmp_path / "framed")
+    np.testing.assert_allclose(loaded.frame.R, framed.frame.R, atol=1e-12)
+    c2w, K = camera()
+    ref = plain.render_camera(framed.frame.poses(c2w[None])[0], K, bg=None)
+    got = loaded.render_camera(c2w, K, bg=None)
+    assert ref["opacity"].max() > 0.05
+    np.testing.assert_allclose(got["rgb"], ref["rgb"], atol=2e-5)
+    seen = ref["opacity"] > 1e-2
+    np.testing.assert_allclose(got["depth"][seen], ref["depth"][seen] / 1.1, rtol=1e-4)
+    pts = np.random.default_rng(1).uniform(-1, 1, size=(64, 3))
+    np.testing.assert_allclose(loaded.density(pts), plain.density(framed.frame.points(pts)),
+                               rtol=1e-4, atol=1e-5)
+    from test_integrator import sensor_dict
+
+    scene = mi.load_dict({"type": "scene", "sensor": sensor_dict(c2w, K),
+                          "integrator": {"type": "nerf", "checkpoint": str(tmp_path / "framed")}})
+    img = np.array(mi.render(scene))
+    np.testing.assert_allclose(img[..., :3], ref["rgb"], atol=1e-4)
+
+
+def test_occupied_cells_come_back_in_the_models_frame():
+    from drnerf.model import Model
+
+    class Cells:
+        samples_per_ray = 1
+
+        def occupied_cells(self):
+            return np.array([[0.1, 0.2, 0.3], [-0.5, 0.0, 0.25]], np.float32)
+
+    class NoField:
+        config = None
+
+    m = Model(NoField(), Cells())
+    m.frame = SIM
+    np.testing.assert_allclose(SIM.points(m.occupied_cells()), Cells().occupied_cells(),
+                               atol=1e-5)
 
 
 @pytest.fixture(scope="module")
@@ -95,32 +118,34 @@ def sphere_data(tmp_path_factory):
     return write_sphere_dataset(tmp_path_factory.mktemp("sphere"), n_train=6, n_test=2, size=12)
 
 
-def _common_part(run, root):
-    """Size of the common motion left in a run's refined poses (least-squares g, (7,))."""
-    import json
-
-    given = np.array([f["transform_matrix"] for f in
-                      json.loads((root / "transforms_train.json").read_text())["frames"]])
-    refined = np.array([f["transform_matrix"] for f in
-                        json.loads((run / "transforms_train_refined.json").read_text())["frames"]])
-    u = camera_frame_change(given, refined)
-    B = P.common_motion_basis(given)
-    return np.linalg.lstsq(B.reshape(-1, 7), u.ravel(), rcond=None)[0], np.abs(u).max()
+def _poses_of(path):
+    return np.array([f["transform_matrix"] for f in json.loads(path.read_text())["frames"]])
 
 
-def test_pose_refine_keeps_the_dataset_frame_unless_told_otherwise(sphere_data, tmp_path):
+def test_pose_refine_records_the_field_frame_and_writes_poses_in_the_datasets(sphere_data,
+                                                                              tmp_path):
+    from drnerf.model import load_model
     from drnerf.train import TrainConfig, build_trainer
 
-    common = {}
-    for frame in ("fixed", "free"):
-        cfg = TrainConfig(field="tiny", iters=30, batch_rays=64, val_every=0, ckpt_every=0,
-                          pose_refine=True, pose_warmup=5, pose_lr=0.01, pose_frame=frame)
-        build_trainer(sphere_data, tmp_path / frame, cfg, progress=False).run()
-        g, moved = _common_part(tmp_path / frame, sphere_data)
-        assert moved > 1e-3                                   # the corrections moved
-        common[frame] = np.abs(g).max()
-    assert common["fixed"] < 2e-5                             # float32 and second order only
-    assert common["free"] > 20 * common["fixed"]
+    cfg = TrainConfig(field="tiny", iters=30, batch_rays=64, val_every=0, ckpt_every=0,
+                      pose_refine=True, pose_warmup=5, pose_lr=0.01)
+    build_trainer(sphere_data, tmp_path / "run", cfg, progress=False).run()
+    given = _poses_of(sphere_data / "transforms_train.json")
+    z = np.load(tmp_path / "run" / "checkpoint.npz")
+    raw = P.apply_correction_np(given, z["poses/omega"].reshape(-1, 3),
+                                z["poses/rho"].reshape(-1, 3), P.scene_pivots(given, [0, 0, 0]))
+    sim = P.field_frame(given, raw)
+    assert P.pose_error_summary(raw, given, align=False)["rot_mean_deg"] > 0.05   # they moved
+    model = load_model(tmp_path / "run")
+    np.testing.assert_allclose(model.frame.R, sim.R, atol=1e-6)
+    np.testing.assert_allclose(model.frame.t, sim.t, atol=1e-6)
+    assert model.frame.s == pytest.approx(sim.s, rel=1e-6)
+    written = _poses_of(tmp_path / "run" / "transforms_train_refined.json")
+    np.testing.assert_allclose(written, sim.inverse().poses(raw), atol=1e-6)
+    left = P.field_frame(given, written)         # no common motion left in the written poses
+    assert left.s == pytest.approx(1.0, abs=1e-9)
+    np.testing.assert_allclose(left.R, np.eye(3), atol=1e-9)
+    np.testing.assert_allclose(left.t, 0.0, atol=1e-9)
 
 
 # ------------------------------------------------------------------- evaluation in the refined frame

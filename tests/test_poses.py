@@ -371,9 +371,10 @@ def test_pose_refine_resume_repeats_the_uninterrupted_run(sphere_run, tmp_path):
     given = json.loads((root / "transforms_train.json").read_text())
     assert [f["file_path"] for f in refined["frames"]] == [f["file_path"] for f in given["frames"]]
     c2w = np.array([f["transform_matrix"] for f in given["frames"]])
-    expect = P.apply_correction_np(c2w, za["poses/omega"].reshape(-1, 3),
-                                   za["poses/rho"].reshape(-1, 3),
-                                   P.scene_pivots(c2w, [0, 0, 0]))    # no box: the origin
+    raw = P.apply_correction_np(c2w, za["poses/omega"].reshape(-1, 3),
+                                za["poses/rho"].reshape(-1, 3),
+                                P.scene_pivots(c2w, [0, 0, 0]))    # no box: the origin
+    expect = P.field_frame(c2w, raw).inverse().poses(raw)         # in the dataset's frame
     np.testing.assert_allclose([f["transform_matrix"] for f in refined["frames"]], expect,
                                atol=1e-6)
 

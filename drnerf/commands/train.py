@@ -68,10 +68,6 @@ def add_arguments(parser) -> None:
                         help="with --pose-refine and a hash-grid field: fade the finer hash "
                              "levels in over this many first steps (coarse-to-fine; default 400 "
                              "for hash-grid fields; 0: off)")
-    parser.add_argument("--pose-frame", choices=["fixed", "free"], default=None,
-                        help="with --pose-refine: 'fixed' (default) removes the common motion of "
-                             "all cameras every step, so the refined poses keep the dataset's "
-                             "world frame; 'free' leaves it to the regulariser")
     parser.add_argument("--pose-pivot", choices=["camera", "scene"], default=None,
                         help="with --pose-refine: a correction turns the camera about the point "
                              "on its axis at the scene centre's distance (scene, default) or about "
@@ -96,7 +92,7 @@ _FIELDS = {"config": "field", "iters": "iters", "batch_rays": "batch_rays", "lr"
            "eps": "eps", "val_views": "val_views", "precrop_iters": "precrop_iters",
            "precrop_frac": "precrop_frac", "pose_refine": "pose_refine", "pose_lr": "pose_lr",
            "pose_reg": "pose_reg", "pose_warmup": "pose_warmup", "pose_c2f": "pose_c2f",
-           "pose_pivot": "pose_pivot", "pose_frame": "pose_frame"}
+           "pose_pivot": "pose_pivot"}
 
 
 def config_from_args(args):
@@ -108,7 +104,7 @@ def config_from_args(args):
     kw = {dst: getattr(args, src) for src, dst in _FIELDS.items()
           if getattr(args, src) is not None}
     pose_flags = [f"--{k.replace('_', '-')}" for k in ("pose_lr", "pose_reg", "pose_warmup", "pose_c2f",
-                                                       "pose_pivot", "pose_frame")
+                                                       "pose_pivot")
                   if getattr(args, k) is not None]
     if pose_flags and not args.pose_refine:
         raise UserError(f"{', '.join(pose_flags)} only apply with --pose-refine")

@@ -151,17 +151,88 @@ def umeyama(x: np.ndarray, y: np.ndarray, with_scale: bool = True) -> tuple:
     return s, R, my - s * R @ mx
 
 
+def apply_similarity(c2w, s: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Poses moved with the world by ``x → s R x + t``: rotations ``R R_i``, centres
+    ``s R c_i + t``. ``(n, 4, 4)`` → ``(n, 4, 4)`` float64."""
+    out = np.array(c2w, np.float64).reshape(-1, 4, 4)
+    out[:, :3, :3] = R @ out[:, :3, :3]
+    out[:, :3, 3] = s * out[:, :3, 3] @ np.asarray(R).T + t
+    return out
+
+
+class Similarity:
+    """A similarity transform ``x → s R x + t`` of world points (s > 0, R a rotation).
+
+    A pose-refined field lives in a frame of its own: moving every camera and the scene
+    together renders the same images, so nothing holds the refined cameras to the dataset's
+    frame. :func:`field_frame` fits the similarity from the dataset's frame to the field's;
+    :class:`drnerf.model.Model` maps rays and points of the dataset's frame through it.
+    """
+
+    def __init__(self, s: float, R, t):
+        self.s = float(s)
+        self.R = np.asarray(R, np.float64).reshape(3, 3)
+        self.t = np.asarray(t, np.float64).reshape(3)
+
+    def points(self, p: np.ndarray) -> np.ndarray:
+        """``s R p + t`` of points ``(..., 3)``."""
+        return self.s * np.asarray(p, np.float64) @ self.R.T + self.t
+
+    def inverse(self) -> "Similarity":
+        """``x → R^T (x - t) / s``."""
+        return Similarity(1.0 / self.s, self.R.T, -self.R.T @ self.t / self.s)
+
+    def poses(self, c2w) -> np.ndarray:
+        """Camera poses moved with the world (:func:`apply_similarity`)."""
+        return apply_similarity(c2w, self.s, self.R, self.t)
+
+    def rays(self, o, d):
+        """Rays (``mi.Point3f``, ``mi.Vector3f``) mapped: ``(s R o + t, R d)`` (still unit);
+        differentiable in o and d."""
+        import mitsuba as mi
+
+        R = mi.Matrix3f(self.R.astype(np.float32))
+        return (mi.Point3f(self.s * (R @ mi.Vector3f(o)) + mi.Vector3f(self.t.astype(np.float32))),
+                mi.Vector3f(R @ mi.Vector3f(d)))
+
+    def to_dict(self) -> dict:
+        return {"scale": self.s, "rotation": self.R.tolist(), "translation": self.t.tolist()}
+
+    @classmethod
+    def from_dict(cls, d) -> "Similarity | None":
+        """None for None; UserError for anything but a finite similarity."""
+        if d is None:
+            return None
+        try:
+            sim = cls(d["scale"], d["rotation"], d["translation"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise UserError(f"bad field frame {d!r} ({exc})") from None
+        ok = (np.all(np.isfinite(sim.R)) and np.all(np.isfinite(sim.t))
+              and math.isfinite(sim.s) and sim.s > 0
+              and np.allclose(sim.R.T @ sim.R, np.eye(3), atol=1e-5) and np.linalg.det(sim.R) > 0)
+        if not ok:
+            raise UserError(f"bad field frame {d!r}: need scale > 0, a rotation and a finite "
+                            "translation")
+        return sim
+
+
+def field_frame(c2w_given, c2w_refined) -> Similarity:
+    """The similarity from the frame of the given poses to the frame of the refined ones: the
+    :func:`umeyama` fit of the given camera centres onto the refined centres. Refinement moves
+    each camera a little and all cameras together freely; this is the common part, so the
+    dataset's frame is kept as well as the given (noisy) poses define it."""
+    a = np.asarray(c2w_given, np.float64).reshape(-1, 4, 4)[:, :3, 3]
+    b = np.asarray(c2w_refined, np.float64).reshape(-1, 4, 4)[:, :3, 3]
+    return Similarity(*umeyama(a, b))
+
+
 def align_poses(c2w_est, c2w_ref, with_scale: bool = True) -> np.ndarray:
     """Estimated poses mapped by the similarity that best aligns their centres to the
-    reference centres (:func:`umeyama`): rotations ``R_sim R_i``, centres ``s R_sim c_i + t``.
-    ``(n, 4, 4)`` → ``(n, 4, 4)``."""
+    reference centres (:func:`umeyama`, :func:`apply_similarity`). ``(n, 4, 4)`` →
+    ``(n, 4, 4)``."""
     est = np.asarray(c2w_est, np.float64).reshape(-1, 4, 4)
     ref = np.asarray(c2w_ref, np.float64).reshape(-1, 4, 4)
-    s, R, t = umeyama(est[:, :3, 3], ref[:, :3, 3], with_scale)
-    out = est.copy()
-    out[:, :3, :3] = R @ est[:, :3, :3]
-    out[:, :3, 3] = s * est[:, :3, 3] @ R.T + t
-    return out
+    return apply_similarity(est, *umeyama(est[:, :3, 3], ref[:, :3, 3], with_scale))
 
 
 def pose_error_summary(c2w_est, c2w_ref, align: bool = True) -> dict:
@@ -255,10 +326,13 @@ class PoseCorrections:
 
     Parameters (``params``): ``'poses/omega'`` and ``'poses/rho'``, ``mi.Float`` of width 3n
     (camera k's ω at [3k, 3k + 3)), zero at the start: the dataset poses. Regulariser
-    ``reg · mean_k (|ω_k|² + |ρ_k|²)`` added to the loss keeps the corrections small, so the
-    cameras cannot drift together with the field (a common rotation/translation of every camera
-    and of the scene renders the same images). Usage per step: ``cams = pc.cameras(base)``,
-    rays from ``cams``, ``loss += pc.penalty()``, ``dr.backward``, ``pc.step(lr)``.
+    ``reg · mean_k (|ω_k|² + |ρ_k|²)`` added to the loss keeps the corrections small. A common
+    rotation, translation or scale of every camera and of the scene renders the same images, so
+    the images say nothing about it and the cameras drift together with the field (lego 100²,
+    300 s: 0.55° / 0.046 units). The run therefore records the similarity between the
+    dataset's frame and the field's (:func:`field_frame`), and renders cameras of the dataset's
+    frame through it. Usage per step: ``cams = pc.cameras(base)``, rays from ``cams``,
+    ``loss += pc.penalty()``, ``dr.backward``, ``pc.step(lr)``.
     """
 
     def __init__(self, n: int, lr: float, reg: float, warmup: int = 0, pivot=None):
@@ -454,3 +528,41 @@ def write_refined_transforms(data, out_path, refined: np.ndarray, split: str = "
     for frame, c2w in zip(frames, refined):
         frame["transform_matrix"] = np.asarray(c2w, np.float64).tolist()
     write_json(out_path, meta)
+
+
+def frame_poses(path, what: str) -> dict:
+    """``{file_path: c2w (4, 4)}`` of a transforms-style JSON, UserError (naming ``what``)
+    when it cannot be read or holds no frames."""
+    path = Path(path)
+    try:
+        frames = json.loads(path.read_text())["frames"]
+        return {str(f["file_path"]): check_pose(f["transform_matrix"], f"{what} '{path}'")
+                for f in frames}
+    except FileNotFoundError:
+        raise UserError(f"{what} '{path}' does not exist") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise UserError(f"{what} '{path}' is not a transforms JSON with frames "
+                        f"({type(exc).__name__}: {exc})") from None
+
+
+def refined_frame_similarity(run_dir, reference) -> tuple:
+    """The similarity ``(s, R, t)`` that takes the world frame of ``reference`` (a transforms
+    JSON of the run's training frames, e.g. the exact poses beside a ``--pose-noise``
+    dataset) to the frame of the run's refined poses (``RUN/transforms_train_refined.json``):
+    the :func:`umeyama` fit of the reference camera centres onto the refined ones, frames
+    matched by ``file_path``. UserError when the run has no refined poses or the frames
+    differ."""
+    refined_path = Path(run_dir) / "transforms_train_refined.json"
+    if not refined_path.is_file():
+        raise UserError(f"run '{run_dir}' has no refined poses (transforms_train_refined.json): "
+                        "pose alignment needs a run trained with --pose-refine")
+    refined = frame_poses(refined_path, "refined poses")
+    ref = frame_poses(reference, "reference poses")
+    if set(ref) != set(refined):
+        raise UserError(f"reference poses '{reference}' do not hold the run's "
+                        f"{len(refined)} training frames (matched by file_path)")
+    names = sorted(refined)
+    src = np.array([ref[k][:3, 3] for k in names])
+    dst = np.array([refined[k][:3, 3] for k in names])
+    return umeyama(src, dst)
+

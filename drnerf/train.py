@@ -389,8 +389,21 @@ class Trainer:
         self.model.field.load_params(self.opt)
         ds = self.data.val
         gt = ds.composited(self.model.bg)
-        return float(np.mean([psnr_clipped(self.model.render_camera(
+        model = self.model.replace()
+        model.frame = self.field_frame()       # the validation poses are the dataset's
+        return float(np.mean([psnr_clipped(model.render_camera(
             ds.c2w[i], ds.intrinsics[i], bg="model")["rgb"], gt[i]) for i in range(len(ds))]))
+
+    def field_frame(self):
+        """With ``--pose-refine``: the :class:`drnerf.poses.Similarity` from the dataset's
+        frame to the field's now (:func:`drnerf.poses.field_frame` of the given and the
+        refined training poses); None otherwise."""
+        if self.poses is None:
+            return None
+        from drnerf.poses import field_frame
+
+        c2w = self.data.train.c2w
+        return field_frame(c2w, self.poses.refined(c2w))
 
     # ------------------------------------------------------------------ checkpoints
     def train_state(self):
@@ -409,7 +422,8 @@ class Trainer:
                          sampler=m.sampler.to_dict(), bounds=m.bounds, bg=m.bg,
                          colorspace=m.colorspace, data=str(Path(self.data.path).resolve()),
                          downscale=self.config.downscale, image_size=(ds.width, ds.height),
-                         train=dataclasses.asdict(self.config), train_state=self.train_state())
+                         train=dataclasses.asdict(self.config), train_state=self.train_state(),
+                         frame=None if self.poses is None else self.field_frame().to_dict())
 
     def state_arrays(self) -> dict:
         """Model and optimizer arrays, named as in the checkpoint (with ``--pose-refine``
@@ -426,10 +440,11 @@ class Trainer:
     def save(self) -> None:
         from drnerf.checkpoint import save_checkpoint
 
-        if self.poses is not None:
+        if self.poses is not None:      # the refined poses in the dataset's frame
             from drnerf.poses import write_refined_transforms
             write_refined_transforms(self.data.path, self.run_dir / "transforms_train_refined.json",
-                                     self.poses.refined(self.data.train.c2w))
+                                     self.field_frame().inverse().poses(
+                                         self.poses.refined(self.data.train.c2w)))
         save_checkpoint(self.run_dir, self.record(), self.state_arrays())
         self.last_ckpt_step = self.step
 
@@ -683,6 +698,7 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
     run_dir.mkdir(parents=True, exist_ok=True)
     if ckpt is not None:
         model = model_from_checkpoint(ckpt)
+        model.frame = None            # training renders the cameras in the field's frame
         step, state, opt_state = ckpt.record.step, ckpt.record.train_state, \
             ckpt.arrays_with("opt/")
         msgs.append(f"resuming from step {step}")
@@ -762,12 +778,20 @@ def pose_corrections_for(config: TrainConfig, train_ds, data: Path, saved: dict 
 # Evaluation of a trained run
 # --------------------------------------------------------------------------------------------
 
-def evaluate_run(run_dir, data=None, split: str = "test", log=print) -> dict:
+def evaluate_run(run_dir, data=None, split: str = "test", log=print,
+                 align_poses=None) -> dict:
     """PSNR and SSIM of every view of ``split``, rendered from the run's checkpoint.
 
     Protocol: pixel centres, the run's evaluation background (white unless trained on black),
-    prediction and ground truth clipped to [0, 1], metrics on the dataset's colour values.
-    Writes ``RUN/eval_<split>.json`` {psnr, ssim (means), per_view: [{view, psnr, ssim}], ...}.
+    prediction and ground truth clipped to [0, 1], metrics on the dataset's colour values, the
+    dataset's poses. Writes ``RUN/eval_<split>.json`` {psnr, ssim (means), per_view: [{view,
+    psnr, ssim}], poses: 'dataset', ...}.
+
+    ``align_poses`` (a ``--pose-refine`` run only): a transforms JSON of the training frames
+    in the split's world frame (e.g. the exact poses of a ``--pose-noise`` dataset). The
+    split's poses are then moved into the refined frame by
+    :func:`drnerf.poses.refined_frame_similarity` first, and the result goes to
+    ``RUN/eval_<split>_aligned.json`` (poses: 'aligned', with the similarity).
     """
     from drnerf.io import write_json
     from drnerf.loaders import load_dataset
@@ -786,9 +810,18 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print) -> dict:
     if not with_ssim:
         log(f"images are {ds.width}x{ds.height}: too small for SSIM (11x11 window), "
             "reporting PSNR only")
+    c2w, poses = ds.c2w, {"poses": "dataset"}
+    if align_poses is not None:
+        from drnerf.poses import apply_similarity, refined_frame_similarity
+
+        sim = refined_frame_similarity(run_dir, align_poses)
+        c2w = apply_similarity(ds.c2w, *sim)
+        poses = {"poses": "aligned", "aligned_to": str(Path(align_poses).resolve()),
+                 "similarity": {"scale": float(sim[0]), "rotation": sim[1].tolist(),
+                                "translation": sim[2].tolist()}}
     rows = []
     for i in range(len(ds)):
-        img = np.clip(model.render_camera(ds.c2w[i], ds.intrinsics[i], bg="model")["rgb"],
+        img = np.clip(model.render_camera(c2w[i], ds.intrinsics[i], bg="model")["rgb"],
                       0.0, 1.0)
         rows.append({"view": ds.names[i] if ds.names else str(i),
                      "psnr": psnr_clipped(img, gt[i]),
@@ -797,8 +830,9 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print) -> dict:
               "ssim": float(np.mean([r["ssim"] for r in rows])) if with_ssim else None,
               "per_view": rows,
               "split": split, "step": rec.step, "data": str(Path(data).resolve()),
-              "bg": list(model.bg), "n_views": len(rows)}
-    write_json(run_dir / f"eval_{split}.json", result)
+              "bg": list(model.bg), "n_views": len(rows), **poses}
+    suffix = "_aligned" if align_poses is not None else ""
+    write_json(run_dir / f"eval_{split}{suffix}.json", result)
     return result
 
 

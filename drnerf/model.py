@@ -210,9 +210,12 @@ class Model:
             if render is None:
                 out = self.render_rays(o, d, None, b)
                 return {k: out[k] for k in ("rgb", "opacity", "depth", "hit")}
+            if self.frame is not None:
+                o, d = self.frame.rays(o, d)
             near, far = near_far(o, d, self.bounds)
             out = render(self.field, o, d, near, far, b)
-            return {"rgb": out["rgb"], "opacity": out["opacity"], "depth": out["depth"],
+            depth = out["depth"] if self.frame is None else out["depth"] * (1.0 / self.frame.s)
+            return {"rgb": out["rgb"], "opacity": out["opacity"], "depth": depth,
                     "hit": far > near}
 
     def _chunk_samples(self, chunk_samples: int | None) -> int:

@@ -58,17 +58,23 @@ def test_field_frame_recovers_a_similarity_of_all_cameras():
     np.testing.assert_allclose(sim.t, SIM.t, atol=1e-12)
 
 
-def test_a_model_with_a_frame_renders_and_queries_the_field_through_it(tmp_path):
+@pytest.mark.parametrize("kind", ["classic", "hashgrid"])
+def test_a_model_with_a_frame_renders_and_queries_the_field_through_it(tmp_path, kind):
     """The frame model at camera C equals the plain model at the mapped camera (depth in the
     dataset's units); density at p is the field's at the mapped point; the frame goes through
-    the checkpoint, and the nerf plugin renders with it."""
-    from test_integrator import camera, save_tiny_run
+    the checkpoint, and the nerf plugin renders with it. 'classic': rays through render_rays
+    (hierarchical sampler); 'hashgrid': the occupancy sampler's marched renderer."""
+    from test_integrator import BOX, camera, save_tiny_run, tiny_hashgrid_run
 
-    from drnerf.model import load_model
+    from drnerf.bounds import SceneBounds
+    from drnerf.model import Model, load_model
 
     for name in ("plain", "framed"):
         (tmp_path / name).mkdir()
-    plain = save_tiny_run(tmp_path / "plain")
+    if kind == "classic":
+        plain = save_tiny_run(tmp_path / "plain")
+    else:
+        plain = Model(*tiny_hashgrid_run(), SceneBounds(aabb=BOX), (0.0, 0.0, 0.0))
     framed = plain.replace()
     framed.frame = P.Similarity(1.1, P.se3_exp_np(np.array([0.05, 0.1, -0.08]),
                                                   np.zeros(3))[:3, :3], [0.1, -0.05, 0.02])

@@ -141,11 +141,38 @@ def _render_loss(scene, params, c2w_init, x, p, ref, seed: int):
     return dr.mean(dr.square(img - ref), axis=None), img
 
 
-def localize(model, target: np.ndarray, c2w_init: np.ndarray, K, iters: int = 100,
-             lr: float = 0.02, lr_final: float = 0.05, pyramid=PYRAMID, spp: int = 1,
-             pivot: str = "camera", log=None) -> dict:
+def level_scene(integrator, c2w, Ks, spp: int):
+    """(scene, params): a ``perspective`` sensor at ``c2w`` with intrinsics Ks and spp
+    samples per pixel on a regular non-jittered grid (the same rays on every pass), and the
+    ``nerf`` integrator."""
+    import mitsuba as mi
+
+    from drnerf.camera import mitsuba_sensor_dict
+
+    sensor = mitsuba_sensor_dict(c2w, Ks, spp, sampler="stratified")
+    sensor["sampler"]["jitter"] = False
+    scene = mi.load_dict({"type": "scene", "integrator": integrator, "sensor": sensor})
+    return scene, mi.traverse(scene)
+
+
+def localize(model, target: np.ndarray, c2w_init: np.ndarray, K, iters: int | None = None,
+             method: str = "lm", **kwargs) -> dict:
+    """Pose of ``target`` in the field of ``model``: :func:`localize_lm` (``method='lm'``,
+    default) or :func:`localize_adam` (``'adam'``); ``iters`` None takes the method's
+    default. Returns their dict: {'c2w', 'loss', 'seconds', 'cpu_seconds', ...}."""
+    if method == "lm":
+        return localize_lm(model, target, c2w_init, K, iters=iters or LM_ITERS, **kwargs)
+    if method == "adam":
+        return localize_adam(model, target, c2w_init, K, iters=iters or 100, **kwargs)
+    raise UserError(f"localize: unknown method {method!r}: choose lm or adam")
+
+
+def localize_adam(model, target: np.ndarray, c2w_init: np.ndarray, K, iters: int = 100,
+                  lr: float = 0.02, lr_final: float = 0.05, pyramid=PYRAMID, spp: int = 1,
+                  pivot: str = "camera", log=None) -> dict:
     """Optimise the pose of ``target`` (float32 [H, W, 3], on the model's background) in
-    the field of ``model`` (:class:`drnerf.model.Model`).
+    the field of ``model`` (:class:`drnerf.model.Model`) with Adam on the reverse-mode
+    gradient of the loss.
 
     Iterations run coarse to fine over ``pyramid`` (image and film downscaled together).
     ``pivot``: 'scene' turns the camera about :func:`run_pivot`, 'camera' about its centre.
@@ -155,7 +182,6 @@ def localize(model, target: np.ndarray, c2w_init: np.ndarray, K, iters: int = 10
     import drjit as dr
     import mitsuba as mi
 
-    from drnerf.camera import mitsuba_sensor_dict
     from drnerf.poses import apply_correction_np
 
     t0, c0 = time.perf_counter(), time.process_time()
@@ -167,10 +193,7 @@ def localize(model, target: np.ndarray, c2w_init: np.ndarray, K, iters: int = 10
         # f x f samples per pixel of a level downscaled by f, on a regular grid (no jitter):
         # the box average of the full-size pixel centres, as the downscaled target
         f = int(round(K.width / Ks.width))
-        sensor = mitsuba_sensor_dict(c2w_init, Ks, spp * f * f, sampler="stratified")
-        sensor["sampler"]["jitter"] = False
-        scene = mi.load_dict({"type": "scene", "integrator": integrator, "sensor": sensor})
-        params = mi.traverse(scene)
+        scene, params = level_scene(integrator, c2w_init, Ks, spp * f * f)
         ref = mi.TensorXf(np.ascontiguousarray(tgt, dtype=np.float32))
         for _ in range(n):
             opt.set_learning_rate(lr * lr_final ** (it / max(1, iters - 1)))
@@ -185,6 +208,225 @@ def localize(model, target: np.ndarray, c2w_init: np.ndarray, K, iters: int = 10
     c2w = apply_correction_np(c2w_init, xi[:3], xi[3:], p)
     return {"c2w": c2w, "loss": losses, "seconds": time.perf_counter() - t0,
             "cpu_seconds": time.process_time() - c0}
+
+
+# ------------------------------------------------------------------ Levenberg-Marquardt
+
+def gaussian_taps(sigma: float) -> np.ndarray:
+    """Normalised 1-D Gaussian weights w_k ∝ exp(-k² / 2σ²), k = -R..R, R = int(3σ + 0.5)
+    (scipy.ndimage's default truncation). Example: σ = 0.5 gives R = 2,
+    w = (e⁻⁸, e⁻², 1, e⁻², e⁻⁸) / 1.2713 ≈ (0.0003, 0.1065, 0.7866, 0.1065, 0.0003)."""
+    R = int(3.0 * sigma + 0.5)
+    k = np.arange(-R, R + 1, dtype=np.float64)
+    w = np.exp(-0.5 * (k / sigma) ** 2)
+    return w / w.sum()
+
+
+def gaussian_blur(img, sigma: float):
+    """Separable Gaussian blur of ``img`` (``mi.TensorXf`` [H, W, C]) with standard deviation
+    ``sigma`` pixels, edges clamped (scipy's mode 'nearest'); differentiable in forward and
+    reverse mode (weighted gathers). sigma <= 0 returns img."""
+    import drjit as dr
+    import mitsuba as mi
+
+    if sigma <= 0:
+        return img
+    H, W, C = img.shape
+    w = gaussian_taps(sigma)
+    R = len(w) // 2
+    y, x, c = np.meshgrid(np.arange(H), np.arange(W), np.arange(C), indexing="ij")
+    flat = img.array
+    for axis in (1, 0):                       # along x, then along y
+        out = dr.zeros(mi.Float, H * W * C)
+        for k, wk in zip(range(-R, R + 1), w):
+            yy = np.clip(y + k, 0, H - 1) if axis == 0 else y
+            xx = np.clip(x + k, 0, W - 1) if axis == 1 else x
+            idx = mi.UInt32(((yy * W + xx) * C + c).ravel().astype(np.uint32))
+            out += float(wk) * dr.gather(mi.Float, flat, idx)
+        flat = out
+    return mi.TensorXf(flat, (H, W, C))
+
+
+def lm_step(JtJ: np.ndarray, g: np.ndarray, lam: float) -> np.ndarray:
+    """Levenberg-Marquardt step δ = -(JᵀJ + λ diag(JᵀJ))⁻¹ g for the loss ½|r + J δ|²
+    (g = Jᵀ r its gradient), float64 (6, 6), (6,) → (6,). λ → 0 gives the Gauss-Newton
+    step (exact minimiser of the quadratic model), large λ a short step along the
+    diagonally scaled gradient, -g / (λ diag(JᵀJ)). Marquardt's diagonal scaling makes it
+    independent of the units of each parameter (radians, scene units)."""
+    A = np.asarray(JtJ, np.float64)
+    D = np.diag(np.maximum(np.diag(A), 1e-12 * max(1.0, np.abs(A).max())))
+    return -np.linalg.solve(A + lam * D, np.asarray(g, np.float64))
+
+
+def clip_step(delta: np.ndarray, max_rot: float, max_trans: float) -> np.ndarray:
+    """δ = (ω, ρ) scaled down (direction kept) so that |ω| <= max_rot (radians) and
+    |ρ| <= max_trans (scene units): a trust region on the pose, not on the pixels."""
+    s = max(np.linalg.norm(delta[:3]) / max_rot, np.linalg.norm(delta[3:]) / max_trans, 1.0)
+    return delta / s
+
+
+class _LevelProblem:
+    """The loss of one pyramid level as a function of a pose c2w: the scene (film Ks, spp
+    grid samples per pixel) and the blurred target; the loss is the mean over pixels and
+    channels of (B I(c2w) - B I_target)², B the Gaussian blur of ``sigma`` pixels."""
+
+    def __init__(self, integrator, c2w, Ks, spp, sigma, target, pivot_fn):
+        import mitsuba as mi
+
+        self.scene, self.params = level_scene(integrator, c2w, Ks, spp)
+        self.sigma, self.pivot_fn = sigma, pivot_fn
+        self.ref = gaussian_blur(mi.TensorXf(np.ascontiguousarray(target, np.float32)), sigma)
+
+    def _render(self, c2w, x):
+        import drjit as dr
+        import mitsuba as mi
+
+        self.params["sensor.to_world"] = sensor_to_world(
+            c2w, dr.gather(mi.Vector3f, x, 0), dr.gather(mi.Vector3f, x, 1), self.pivot_fn(c2w))
+        self.params.update()
+        img = gaussian_blur(mi.render(self.scene, self.params, seed=0), self.sigma)
+        return img, dr.mean(dr.square(img - self.ref), axis=None)
+
+    def loss(self, c2w) -> float:
+        """L(c2w), one primal render."""
+        import drjit as dr
+        import mitsuba as mi
+
+        return float(self._render(c2w, dr.zeros(mi.Float, 6))[1].numpy().reshape(-1)[0])
+
+    def gradient(self, c2w) -> tuple:
+        """(L, ∂L/∂ξ at ξ = 0 (6,)): reverse mode, ``dr.backward`` through mi.render."""
+        import drjit as dr
+        import mitsuba as mi
+
+        x = dr.zeros(mi.Float, 6)
+        dr.enable_grad(x)
+        _, L = self._render(c2w, x)
+        dr.backward(L)
+        return float(L.numpy().reshape(-1)[0]), np.asarray(dr.grad(x).numpy(), np.float64)
+
+    def jacobian(self, c2w) -> np.ndarray:
+        """∂(B I)/∂ξ at ξ = 0, float64 (H·W·C, 6): one forward-mode pass (``dr.forward``
+        through mi.render) per pose parameter."""
+        import drjit as dr
+        import mitsuba as mi
+
+        cols = []
+        for k in range(6):
+            x = dr.zeros(mi.Float, 6)
+            dr.enable_grad(x)
+            img, _ = self._render(c2w, x)
+            e = np.zeros(6, np.float32)
+            e[k] = 1.0
+            dr.set_grad(x, mi.Float(e))
+            dr.enqueue(dr.ADMode.Forward, x)
+            # keep the tangent of the image, an interior node (the loss is computed from it)
+            dr.traverse(dr.ADMode.Forward, flags=dr.ADFlag.ClearEdges | dr.ADFlag.ClearInput)
+            cols.append(np.asarray(dr.grad(img).numpy(), np.float64).reshape(-1))
+        return np.stack(cols, 1)
+
+
+#: Levels of :func:`localize_lm`, coarse first: (downscale factor f, samples per pixel on a
+#: regular grid, blur σ in level pixels, fraction of the iterations, initial damping λ).
+LM_LEVELS = ((4, 4, 1.5, 0.6, 1.0), (1, 1, 1.0, 0.2, 0.01), (1, 1, 0.0, 0.2, 0.01))
+#: Default iteration budget of :func:`localize_lm` (Jacobian refreshes count as iterations).
+LM_ITERS = 30
+
+
+def lm_levels(K, target: np.ndarray, iters: int, levels=LM_LEVELS) -> list:
+    """[(iterations, intrinsics, spp, σ, λ0, target image)] per level; a level whose factor
+    does not divide the image size (or leaves fewer than 8 pixels) is left out, and its
+    iterations go to the next level."""
+    from drnerf.loaders import downscale_rgba
+
+    out, carry = [], 0
+    counts = [int(round(lv[3] * iters)) for lv in levels]
+    counts[-1] = iters - sum(counts[:-1])
+    for (f, spp, sigma, _, lam0), n in zip(levels, counts):
+        n += carry
+        if f > 1 and (K.width % f or K.height % f or min(K.width, K.height) // f < 8):
+            carry = n
+            continue
+        carry = 0
+        if n <= 0:
+            continue
+        img = target if f == 1 else downscale_rgba(
+            np.concatenate([target, np.ones_like(target[..., :1])], -1), f)[..., :3]
+        out.append((n, K.scaled(f) if f > 1 else K, spp, sigma, lam0, img))
+    return out
+
+
+def localize_lm(model, target: np.ndarray, c2w_init: np.ndarray, K, iters: int = LM_ITERS,
+                levels=LM_LEVELS, pivot: str = "camera", max_rot_deg: float = 3.0,
+                max_trans: float = 0.1, lam_down: float = 1.5, lam_min: float = 1e-2,
+                refresh: int = 1, tol_deg: float = 0.005, tol_trans: float = 2e-4,
+                max_seconds: float | None = None, log=None) -> dict:
+    """Levenberg-Marquardt localisation of ``target`` (float32 [H, W, 3], on the model's
+    background), coarse to fine over ``levels`` (:data:`LM_LEVELS`).
+
+    Each iteration linearises the blurred image around the current pose c2w and takes
+    c2w ← c2w · T(p) exp(δ) T(-p) (p: the pivot, :func:`run_pivot` for 'scene'), with
+    δ = :func:`lm_step` (JᵀJ, g, λ) clipped to ``max_rot_deg`` / ``max_trans``
+    (:func:`clip_step`). g = ∂L/∂ξ comes from a reverse-mode pass through mi.render, JᵀJ
+    from the forward-mode Jacobian (6 passes), refreshed every ``refresh`` accepted steps.
+    A step that lowers L (one primal render) is taken and λ ← max(λ / lam_down, lam_min);
+    otherwise λ ← 4 λ and the step is retried. A level ends when a taken step is below
+    ``tol_deg`` and ``tol_trans``, after 5 rejections in a row, or when its iterations run
+    out; the whole run stops after ``max_seconds`` (wall clock; None: no limit).
+    Returns {'c2w': float64 (4, 4), 'loss': [L after each iteration, on its level's
+    blurred image], 'levels': [(factor, σ, iterations run)], 'seconds', 'cpu_seconds'}.
+    """
+    t0, c0 = time.perf_counter(), time.process_time()
+    integrator = nerf_integrator_of(model)
+    pivot_fn = (lambda c: run_pivot(model, c)) if pivot == "scene" else (lambda c: None)
+    c2w = np.asarray(c2w_init, np.float64)
+    losses, ran, it = [], [], 0
+    for n, Ks, spp, sigma, lam, tgt in lm_levels(K, target, iters, levels):
+        prob = _LevelProblem(integrator, c2w, Ks, spp, sigma, tgt, pivot_fn)
+        c2w, k = _lm_level(prob, c2w, n, lam, locals_=dict(
+            max_rot=math.radians(max_rot_deg), max_trans=max_trans, lam_down=lam_down,
+            lam_min=lam_min, refresh=refresh, tol_rot=math.radians(tol_deg),
+            tol_trans=tol_trans, deadline=None if max_seconds is None else t0 + max_seconds,
+            losses=losses, log=log, it0=it))
+        it += k
+        ran.append((int(round(K.width / Ks.width)), sigma, k))
+        if max_seconds is not None and time.perf_counter() > t0 + max_seconds:
+            break
+    return {"c2w": c2w, "loss": losses, "levels": ran, "seconds": time.perf_counter() - t0,
+            "cpu_seconds": time.process_time() - c0}
+
+
+def _lm_level(prob, c2w, n: int, lam: float, locals_: dict) -> tuple:
+    """Up to n Levenberg-Marquardt iterations of one level (see :func:`localize_lm`);
+    returns (c2w, iterations run)."""
+    from drnerf.poses import apply_correction_np
+
+    o = locals_
+    loss, g = prob.gradient(c2w)
+    JtJ, since, fails, k = None, 0, 0, 0
+    while k < n:
+        if JtJ is None or since >= o["refresh"]:
+            J = prob.jacobian(c2w)
+            JtJ, since = 2.0 * J.T @ J / J.shape[0], 0     # L = mean r²: Hessian ≈ 2 JᵀJ / N
+        d = clip_step(lm_step(JtJ, g, lam), o["max_rot"], o["max_trans"])
+        p = prob.pivot_fn(c2w)
+        c_try = apply_correction_np(c2w, d[:3], d[3:], p)
+        l_try, g_try = prob.gradient(c_try)      # the trial's loss and, if taken, its gradient
+        k += 1
+        if l_try < loss:
+            c2w, loss, g = c_try, l_try, g_try
+            lam, fails, since = max(lam / o["lam_down"], o["lam_min"]), 0, since + 1
+        else:
+            lam, fails = 4.0 * lam, fails + 1
+        o["losses"].append(loss)
+        if o["log"] is not None:
+            o["log"](o["it0"] + k - 1, loss)
+        small = np.linalg.norm(d[:3]) < o["tol_rot"] and np.linalg.norm(d[3:]) < o["tol_trans"]
+        if (fails == 0 and small) or fails >= 5:
+            break
+        if o["deadline"] is not None and time.perf_counter() > o["deadline"]:
+            break
+    return c2w, k
 
 
 def pose_json(c2w: np.ndarray, K, image: str, extra: dict) -> dict:

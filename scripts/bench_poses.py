@@ -4,7 +4,8 @@
     python scripts/bench_poses.py refine DATA RUN [RUN2 ...]
     # localise test views from poses perturbed by DEG degrees and UNITS units
     python scripts/bench_poses.py localize RUN DATA [--views 10] [--deg 5] [--units 0.2]
-                                  [--iters 60] [--lr 0.02] [--first 0] [--pivot camera]
+                                  [--method lm|adam] [--iters N] [--lr 0.02] [--first 0]
+                                  [--pivot camera] [--set JSON]
                                   [--json OUT.json]
 
 ``refine`` prints mean / max rotation (degrees) and translation errors, raw and after a
@@ -63,8 +64,11 @@ def localize_views(args) -> None:
         image = data / (frame["file_path"] + ".png")
         h, w = read_image(image).shape[:2]
         K = Intrinsics.from_camera_angle_x(meta["camera_angle_x"], w, h)
-        res = localize(model, load_target(image, K, model.bg), init, K, iters=args.iters, lr=args.lr,
-                       pivot=args.pivot)
+        opts = {"lr": args.lr} if args.method == "adam" else {}
+        if args.set:
+            opts.update(json.loads(args.set))
+        res = localize(model, load_target(image, K, model.bg), init, K, iters=args.iters,
+                       method=args.method, pivot=args.pivot, **opts)
         err = pose_errors(res["c2w"], gt)
         ok = err["rot_deg"] <= 0.5 and err["trans"] <= 0.02 and res["seconds"] <= 60
         rows.append({"view": k, **err, "seconds": res["seconds"], "cpu_s": res["cpu_seconds"],
@@ -96,7 +100,10 @@ def main() -> None:
     q.add_argument("--pivot", choices=["camera", "scene"], default="camera")
     q.add_argument("--deg", type=float, default=5.0)
     q.add_argument("--units", type=float, default=0.2)
-    q.add_argument("--iters", type=int, default=60)
+    q.add_argument("--method", choices=["lm", "adam"], default="lm")
+    q.add_argument("--iters", type=int, default=None, help="default: the method's")
+    q.add_argument("--set", default=None,
+                   help="more keyword arguments of the method, as JSON (e.g. '{\"refresh\": 2}')")
     q.add_argument("--lr", type=float, default=0.02)
     q.add_argument("--json", default=None)
     args = p.parse_args()

@@ -512,3 +512,111 @@ def test_localize_pyramid_levels(rng):
     K = Intrinsics.from_camera_angle_x(0.7, 28, 28)
     levels = pyramid_levels(K, img[:28, :28], 10)
     assert [(n, k.width) for n, k, _ in levels] == [(8, 14), (2, 28)]
+
+
+# ------------------------------------------------------------------------------ Levenberg-Marquardt
+
+def test_lm_step_solves_a_quadratic_exactly_and_damps_towards_scaled_gradient(rng):
+    from drnerf.localize import lm_step
+
+    J = rng.normal(size=(40, 6)) * [1, 2, 3, 0.1, 0.2, 5]
+    r0 = rng.normal(size=40)
+    JtJ, g = J.T @ J, J.T @ r0
+    # λ = 0: the minimiser of |r0 + J δ|², i.e. least squares of J δ = -r0
+    np.testing.assert_allclose(lm_step(JtJ, g, 0.0), np.linalg.lstsq(J, -r0, rcond=None)[0],
+                               rtol=1e-9, atol=1e-12)
+    # large λ: -g / (λ diag(JᵀJ)) to first order in 1/λ
+    lam = 1e7
+    np.testing.assert_allclose(lm_step(JtJ, g, lam), -g / (lam * np.diag(JtJ)), rtol=1e-5)
+    # hand-worked 2 x 2 (zero-padded to 6): A = diag(2, 8), g = (2, 4), λ = 1: δ = -(1, 0.25)
+    A = np.diag([2.0, 8.0, 1, 1, 1, 1])
+    np.testing.assert_allclose(lm_step(A, [2.0, 4.0, 0, 0, 0, 0], 1.0)[:2], [-0.5, -0.25])
+
+
+def test_clip_step_keeps_the_direction_within_the_trust_region():
+    from drnerf.localize import clip_step
+
+    d = np.array([0.3, 0.0, 0.4, 0.0, 0.02, 0.0])        # |ω| = 0.5, |ρ| = 0.02
+    np.testing.assert_allclose(clip_step(d, 0.1, 1.0), d / 5)      # rotation bound: / 5
+    np.testing.assert_allclose(clip_step(d, 1.0, 0.01), d / 2)     # translation bound: / 2
+    np.testing.assert_allclose(clip_step(d, 1.0, 1.0), d)          # inside: unchanged
+
+
+def test_gaussian_blur_matches_scipy(rng):
+    import scipy.ndimage as nd
+
+    from drnerf.localize import gaussian_blur, gaussian_taps
+
+    # σ = 0.5, R = 2: (e^-8, e^-2, 1, e^-2, e^-8) / 1.271341
+    np.testing.assert_allclose(gaussian_taps(0.5), [0.000264, 0.106451, 0.786570, 0.106451,
+                                                    0.000264], atol=1e-6)
+    img = rng.uniform(size=(7, 9, 3)).astype(np.float32)
+    for sigma in (0.7, 1.5):
+        got = gaussian_blur(mi.TensorXf(img), sigma).numpy()
+        # float64 reference: the separable correlation with the (hand-checked) taps
+        w = gaussian_taps(sigma)
+        ref = nd.correlate1d(nd.correlate1d(img.astype(np.float64), w, axis=1, mode="nearest"),
+                             w, axis=0, mode="nearest")
+        np.testing.assert_allclose(got, ref, atol=2e-6)
+    np.testing.assert_array_equal(gaussian_blur(mi.TensorXf(img), 0.0).numpy(), img)
+
+
+def _blob_problem(rng, c2w0, sigma=1.0):
+    """A level problem on the BlobField scene (10x8 film, 1 spp at pixel centres) whose
+    target is rendered at ``c2w0`` moved by a small known correction."""
+    from drnerf.bounds import SceneBounds
+    from drnerf.integrator import register
+    from drnerf.localize import _LevelProblem, level_scene, nerf_integrator_of
+    from drnerf.model import Model
+    from drnerf.samplers import StratifiedSampler
+
+    register()
+    K = Intrinsics.from_camera_angle_x(0.7, 10, 8)
+    model = Model(BlobField(), StratifiedSampler(48), SceneBounds(near=2.0, far=6.0),
+                  bg=(1.0, 1.0, 1.0))
+    integ = nerf_integrator_of(model)
+    scene, params = level_scene(integ, c2w0, K, 1)
+    params["sensor.to_world"] = mi.ScalarTransform4f(
+        __import__("drnerf.camera", fromlist=["x"]).gl_to_mitsuba(c2w0).tolist())
+    params.update()
+    target = mi.render(scene, params, seed=0).numpy()
+    return model, K, integ, target
+
+
+def test_lm_jacobian_and_gradient_match_central_differences(rng):
+    from drnerf.localize import _LevelProblem
+
+    c2w0 = spherical_pose(40.0, 25.0, 3.0)
+    _, K, integ, target = _blob_problem(rng, c2w0)
+    target = target + rng.uniform(-0.05, 0.05, size=target.shape).astype(np.float32)
+    prob = _LevelProblem(integ, c2w0, K, 1, 1.0, target, lambda c: None)
+    c2w = P.apply_correction_np(c2w0, [0.01, -0.02, 0.015], [0.05, -0.03, 0.02])
+    J = prob.jacobian(c2w)                                  # forward mode, (10·8·3, 6)
+    eps = 2e-3
+    for k in range(6):
+        e = np.zeros(6)
+        e[k] = eps
+        Ip, Im = (prob._render(P.apply_correction_np(c2w, s * e[:3], s * e[3:]),
+                               dr.zeros(mi.Float, 6))[0].numpy().reshape(-1) for s in (1, -1))
+        fd = (Ip.astype(np.float64) - Im) / (2 * eps)
+        assert np.linalg.norm(J[:, k] - fd) <= 2e-2 * np.linalg.norm(fd)
+        assert np.linalg.norm(fd) > 1e-2
+    # the reverse-mode gradient of L = mean r² is 2 Jᵀ r / N
+    L, g = prob.gradient(c2w)
+    img = prob._render(c2w, dr.zeros(mi.Float, 6))[0].numpy().reshape(-1).astype(np.float64)
+    r = img - prob.ref.numpy().reshape(-1)
+    assert L == pytest.approx(np.mean(r ** 2), rel=1e-5)
+    np.testing.assert_allclose(g, 2 * J.T @ r / r.size, rtol=1e-3, atol=1e-6)
+
+
+def test_localize_lm_recovers_a_perturbed_pose(rng):
+    from drnerf.localize import localize_lm
+
+    gt = spherical_pose(40.0, 25.0, 3.0)
+    model, K, _, target = _blob_problem(rng, gt)
+    init = P.perturb_poses(gt, 2.0, 0.05, np.random.default_rng(3))[0]
+    res = localize_lm(model, target, init, K, iters=20,
+                      levels=((1, 1, 1.0, 0.5, 1.0), (1, 1, 0.0, 0.5, 0.1)))
+    assert res["loss"][-1] < 1e-3 * res["loss"][0]
+    assert P.rotation_errors(res["c2w"], gt)[0] < 0.05
+    assert P.translation_errors(res["c2w"], gt)[0] < 2e-3

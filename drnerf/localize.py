@@ -1,17 +1,30 @@
 """Camera localisation from a trained field, by differentiating ``mi.render`` (iNeRF).
 
-The image's pose is ``c2w = c2w_init · exp(ξ)`` (:mod:`drnerf.poses`, ξ = (ω, ρ) in the
-initial camera's frame). Each iteration sets the Mitsuba sensor's
+The image's pose is a correction of a pose c2w, ``c2w · T(p) exp(ξ) T(-p)`` (:mod:`drnerf.poses`,
+ξ = (ω, ρ) in the camera's frame, p the pivot). Every pass sets the Mitsuba sensor's
 
-    to_world = c2w_init · exp(ξ) · diag(-1, 1, -1, 1)
+    to_world = c2w · T(p) exp(ξ) T(-p) · diag(-1, 1, -1, 1)
 
-(:data:`drnerf.camera.GL_TO_MITSUBA`), renders the scene (a ``perspective`` sensor from
-:func:`drnerf.camera.mitsuba_sensor_dict`, the ``nerf`` integrator of the run) with
-``mi.render(scene, params)``, takes the photometric loss L = mean (I - I_target)² over pixels
-and channels, back-propagates it to ξ through Mitsuba's ray generation and Adam-steps ξ with a
-learning rate decaying exponentially from ``lr`` to ``lr · lr_final``. The iterations run
-coarse to fine on an image pyramid (:data:`PYRAMID`: image and film downscaled by 4, then 2,
-then full size): a wider basin of convergence, and cheaper early iterations.
+(:data:`drnerf.camera.GL_TO_MITSUBA`) with ξ a grad-enabled Dr.Jit variable and renders the
+scene (a ``perspective`` sensor from :func:`drnerf.camera.mitsuba_sensor_dict`, the run's
+``nerf`` integrator) with ``mi.render(scene, params)``; derivatives reach ξ through Mitsuba's
+ray generation, so nothing here depends on the sensor being a pinhole.
+
+Two optimisers:
+
+- ``lm`` (default, :func:`localize_lm`): Levenberg-Marquardt. The loss of a level is
+  L = mean over pixels and channels of (B I - B I_target)², B a Gaussian blur. Its gradient
+  g = ∂L/∂ξ comes from a reverse-mode pass (``dr.backward`` through mi.render), the
+  Gauss-Newton curvature 2 JᵀJ / N from the Jacobian J = ∂(B I)/∂ξ of six forward-mode
+  passes (``dr.forward`` of each pose parameter). The step solves
+  (JᵀJ + λ diag JᵀJ) δ = -g (scaled), is clipped to a trust region in angle and distance,
+  and is taken only if it lowers L (λ shrinks), else λ grows. Levels
+  (:data:`LM_LEVELS`) run coarse to fine: 1/4 size with 2 x 2 grid samples per pixel and a
+  blur, full size with a blur, full size sharp; a strongly damped start (λ = 1) follows the
+  scaled gradient before Gauss-Newton steps take over.
+- ``adam`` (:func:`localize_adam`): Adam on the reverse-mode gradient of the unblurred loss,
+  coarse to fine on an image pyramid (:data:`PYRAMID`), learning rate decaying from ``lr`` to
+  ``lr · lr_final``.
 """
 from __future__ import annotations
 
@@ -328,9 +341,9 @@ class _LevelProblem:
 
 #: Levels of :func:`localize_lm`, coarse first: (downscale factor f, samples per pixel on a
 #: regular grid, blur σ in level pixels, fraction of the iterations, initial damping λ).
-LM_LEVELS = ((4, 4, 1.5, 0.6, 1.0), (1, 1, 1.0, 0.2, 0.01), (1, 1, 0.0, 0.2, 0.01))
+LM_LEVELS = ((4, 4, 1.5, 0.5, 1.0), (1, 1, 1.0, 0.25, 0.01), (1, 1, 0.0, 0.25, 0.01))
 #: Default iteration budget of :func:`localize_lm` (Jacobian refreshes count as iterations).
-LM_ITERS = 30
+LM_ITERS = 40
 
 
 def lm_levels(K, target: np.ndarray, iters: int, levels=LM_LEVELS) -> list:
@@ -359,7 +372,7 @@ def lm_levels(K, target: np.ndarray, iters: int, levels=LM_LEVELS) -> list:
 def localize_lm(model, target: np.ndarray, c2w_init: np.ndarray, K, iters: int = LM_ITERS,
                 levels=LM_LEVELS, pivot: str = "camera", max_rot_deg: float = 3.0,
                 max_trans: float = 0.1, lam_down: float = 1.5, lam_min: float = 1e-2,
-                refresh: int = 1, tol_deg: float = 0.005, tol_trans: float = 2e-4,
+                refresh: int = 2, tol_deg: float = 0.005, tol_trans: float = 2e-4,
                 max_seconds: float | None = None, log=None) -> dict:
     """Levenberg-Marquardt localisation of ``target`` (float32 [H, W, 3], on the model's
     background), coarse to fine over ``levels`` (:data:`LM_LEVELS`).
@@ -372,7 +385,8 @@ def localize_lm(model, target: np.ndarray, c2w_init: np.ndarray, K, iters: int =
     A step that lowers L (one primal render) is taken and λ ← max(λ / lam_down, lam_min);
     otherwise λ ← 4 λ and the step is retried. A level ends when a taken step is below
     ``tol_deg`` and ``tol_trans``, after 5 rejections in a row, or when its iterations run
-    out; the whole run stops after ``max_seconds`` (wall clock; None: no limit).
+    out, or when its share of ``max_seconds`` (wall clock, in proportion to its iterations;
+    None: no limit) is used up.
     Returns {'c2w': float64 (4, 4), 'loss': [L after each iteration, on its level's
     blurred image], 'levels': [(factor, σ, iterations run)], 'seconds', 'cpu_seconds'}.
     """
@@ -381,27 +395,30 @@ def localize_lm(model, target: np.ndarray, c2w_init: np.ndarray, K, iters: int =
     pivot_fn = (lambda c: run_pivot(model, c)) if pivot == "scene" else (lambda c: None)
     c2w = np.asarray(c2w_init, np.float64)
     losses, ran, it = [], [], 0
-    for n, Ks, spp, sigma, lam, tgt in lm_levels(K, target, iters, levels):
+    plan = lm_levels(K, target, iters, levels)
+    total = sum(n for n, *_ in plan)
+    done = 0
+    for n, Ks, spp, sigma, lam, tgt in plan:
+        done += n
+        # each level may use the share of max_seconds its iterations have
+        deadline = None if max_seconds is None else t0 + max_seconds * done / total
         prob = _LevelProblem(integrator, c2w, Ks, spp, sigma, tgt, pivot_fn)
-        c2w, k = _lm_level(prob, c2w, n, lam, locals_=dict(
+        c2w, k = _lm_level(prob, c2w, n, lam, opts=dict(
             max_rot=math.radians(max_rot_deg), max_trans=max_trans, lam_down=lam_down,
             lam_min=lam_min, refresh=refresh, tol_rot=math.radians(tol_deg),
-            tol_trans=tol_trans, deadline=None if max_seconds is None else t0 + max_seconds,
-            losses=losses, log=log, it0=it))
+            tol_trans=tol_trans, deadline=deadline, losses=losses, log=log, it0=it))
         it += k
         ran.append((int(round(K.width / Ks.width)), sigma, k))
-        if max_seconds is not None and time.perf_counter() > t0 + max_seconds:
-            break
     return {"c2w": c2w, "loss": losses, "levels": ran, "seconds": time.perf_counter() - t0,
             "cpu_seconds": time.process_time() - c0}
 
 
-def _lm_level(prob, c2w, n: int, lam: float, locals_: dict) -> tuple:
+def _lm_level(prob, c2w, n: int, lam: float, opts: dict) -> tuple:
     """Up to n Levenberg-Marquardt iterations of one level (see :func:`localize_lm`);
     returns (c2w, iterations run)."""
     from drnerf.poses import apply_correction_np
 
-    o = locals_
+    o = opts
     loss, g = prob.gradient(c2w)
     JtJ, since, fails, k = None, 0, 0, 0
     while k < n:
@@ -445,8 +462,12 @@ def pose_errors(c2w, c2w_gt) -> dict:
             "trans": float(translation_errors(c2w, c2w_gt)[0])}
 
 
-def check_settings(iters: int, lr: float) -> None:
-    if iters < 1:
+def check_settings(iters: int | None, lr: float, max_time: float | None = None) -> None:
+    """UserError (one line) for iterations < 1, a learning rate or time limit that is not
+    a positive finite number; None means the default."""
+    if iters is not None and iters < 1:
         raise UserError(f"localize: --iters must be >= 1, got {iters}")
     if not (math.isfinite(lr) and lr > 0):
         raise UserError(f"localize: --lr must be > 0, got {lr}")
+    if max_time is not None and not (math.isfinite(max_time) and max_time > 0):
+        raise UserError(f"localize: --max-time must be > 0 seconds, got {max_time}")

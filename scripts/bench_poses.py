@@ -4,7 +4,7 @@
     python scripts/bench_poses.py refine DATA RUN [RUN2 ...]
     # localise test views from poses perturbed by DEG degrees and UNITS units
     python scripts/bench_poses.py localize RUN DATA [--views 10] [--deg 5] [--units 0.2]
-                                  [--method lm|adam] [--iters N] [--lr 0.02] [--first 0]
+                                  [--method lm|adam] [--iters N] [--max-time 55] [--lr 0.02] [--first 0]
                                   [--pivot camera] [--set JSON]
                                   [--json OUT.json]
 
@@ -64,7 +64,7 @@ def localize_views(args) -> None:
         image = data / (frame["file_path"] + ".png")
         h, w = read_image(image).shape[:2]
         K = Intrinsics.from_camera_angle_x(meta["camera_angle_x"], w, h)
-        opts = {"lr": args.lr} if args.method == "adam" else {}
+        opts = {"lr": args.lr} if args.method == "adam" else {"max_seconds": args.max_time}
         if args.set:
             opts.update(json.loads(args.set))
         res = localize(model, load_target(image, K, model.bg), init, K, iters=args.iters,
@@ -102,6 +102,8 @@ def main() -> None:
     q.add_argument("--units", type=float, default=0.2)
     q.add_argument("--method", choices=["lm", "adam"], default="lm")
     q.add_argument("--iters", type=int, default=None, help="default: the method's")
+    q.add_argument("--max-time", type=float, default=55.0,
+                   help="lm: wall-clock budget per view in seconds (default 55; the target is 60)")
     q.add_argument("--set", default=None,
                    help="more keyword arguments of the method, as JSON (e.g. '{\"refresh\": 2}')")
     q.add_argument("--lr", type=float, default=0.02)

@@ -414,7 +414,8 @@ def _pose_file(path, c2w, **extra):
     return str(path)
 
 
-def test_localize_cli_writes_a_pose_and_reports_errors(sphere_run, tmp_path, capsys):
+@pytest.mark.parametrize("method", ["lm", "adam"])
+def test_localize_cli_writes_a_pose_and_reports_errors(sphere_run, tmp_path, capsys, method):
     root, run, _ = sphere_run
     meta = json.loads((root / "transforms_test.json").read_text())
     gt = np.array(meta["frames"][0]["transform_matrix"])
@@ -423,12 +424,15 @@ def test_localize_cli_writes_a_pose_and_reports_errors(sphere_run, tmp_path, cap
     assert main(["localize", str(run), str(root / "test" / "r_0.png"),
                  "--init", _pose_file(tmp_path / "init.json", init),
                  "--gt", _pose_file(tmp_path / "gt.json", gt), "--iters", "3",
-                 "--out", str(out)]) == 0
+                 "--method", method, "--out", str(out)]) == 0
     text = capsys.readouterr().out
     assert "error vs --gt: rotation 3.000 ->" in text and "translation 0.1000 ->" in text
     saved = json.loads(out.read_text())
     c2w, _ = P.read_pose_file(out)
-    assert len(saved["localize"]["loss"]) == 3 and saved["w"] == 12
+    # Adam runs every iteration; LM may stop a level early (no smaller loss in 5 tries)
+    n = len(saved["localize"]["loss"])
+    assert (n == 3 if method == "adam" else 1 <= n <= 3) and saved["w"] == 12
+    assert saved["localize"]["method"] == method
     assert saved["localize"]["errors"]["rot_deg"] == pytest.approx(
         float(P.rotation_errors(c2w, gt)[0]), abs=1e-4)
     # camera_angle_x from the run's dataset (the init file has none): 0.7 rad
@@ -438,6 +442,7 @@ def test_localize_cli_writes_a_pose_and_reports_errors(sphere_run, tmp_path, cap
 @pytest.mark.parametrize("case, words", [
     ("not4x4", "finite 4x4"), ("nan", "finite 4x4"), ("size", "intrinsics are for 16x16"),
     ("iters", "--iters must be >= 1"), ("gt", "finite 4x4"),
+    ("max_time", "--max-time must be > 0"),
 ])
 def test_localize_bad_input_is_one_line_and_exit_2(sphere_run, tmp_path, capsys, case, words):
     root, run, _ = sphere_run
@@ -451,6 +456,8 @@ def test_localize_bad_input_is_one_line_and_exit_2(sphere_run, tmp_path, capsys,
             "0" if case == "iters" else "2"]
     if case == "gt":
         args += ["--gt", _pose_file(tmp_path / "gt.json", good[:2])]
+    if case == "max_time":
+        args += ["--max-time", "0"]
     assert main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and words in err[0]

@@ -15,11 +15,20 @@ def add_arguments(parser) -> None:
                              "{\"transform_matrix\": ...} or a transforms file: its first frame); "
                              "its camera_angle_x / fl_x... give the intrinsics (else the run's "
                              "dataset)")
-    parser.add_argument("--iters", type=int, default=100,
-                        help="Adam iterations (default 100)")
+    parser.add_argument("--method", choices=["lm", "adam"], default="lm",
+                        help="optimiser: lm (Levenberg-Marquardt with the reverse-mode gradient "
+                             "and the forward-mode Jacobian of mi.render, coarse to fine on "
+                             "blurred images; default) or adam (Adam on the reverse-mode "
+                             "gradient, image pyramid)")
+    parser.add_argument("--iters", type=int, default=None,
+                        help="iterations (default: 30 for lm, each a Jacobian and a trial "
+                             "step; 100 for adam)")
     parser.add_argument("--lr", type=float, default=0.02,
-                        help="initial Adam learning rate of the correction (radians and scene "
-                             "units; default 0.02, decaying to 5%%)")
+                        help="adam only: initial learning rate of the correction (radians and "
+                             "scene units; default 0.02, decaying to 5%%)")
+    parser.add_argument("--max-time", type=float, default=None,
+                        help="lm only: stop after this many seconds (wall clock; default: no "
+                             "limit)")
     parser.add_argument("--pivot", choices=["camera", "scene"], default="camera",
                         help="the correction turns the camera about its centre (camera, default) "
                              "or about the point on its axis at the scene centre's distance "
@@ -41,7 +50,7 @@ def run(args) -> int:
     from drnerf.model import load_model
     from drnerf.poses import read_pose_file
 
-    check_settings(args.iters, args.lr)
+    check_settings(args.iters, args.lr, args.max_time)
     c2w_init, pose_meta = read_pose_file(args.init)
     c2w_gt = read_pose_file(args.gt)[0] if args.gt else None
     model = load_model(args.run)
@@ -50,15 +59,19 @@ def run(args) -> int:
     target = load_target(args.image, K, model.bg)
 
     def log(it, loss):
-        if it % max(1, args.every) == 0 or it == args.iters - 1:
+        if it % max(1, args.every) == 0:
             print(f"iter {it:4d}  loss {loss:.6f}", flush=True)
 
-    result = localize(model, target, c2w_init, K, iters=args.iters, lr=args.lr,
-                      pivot=args.pivot, log=log)
+    opts = ({"lr": args.lr} if args.method == "adam" else {"max_seconds": args.max_time})
+    result = localize(model, target, c2w_init, K, iters=args.iters, method=args.method,
+                      pivot=args.pivot, log=log, **opts)
+    print(f"iter {len(result['loss']) - 1:4d}  loss {result['loss'][-1]:.6f}  (last)")
     print(f"localized in {result['seconds']:.1f} s; camera-to-world (OpenGL):")
     for row in result["c2w"]:
         print("  " + "  ".join(f"{v: .6f}" for v in row))
-    extra = {"localize": {"iters": args.iters, "lr": args.lr, "pivot": args.pivot,
+    extra = {"localize": {"method": args.method, "iters": len(result["loss"]),
+                          "lr": args.lr if args.method == "adam" else None,
+                          "pivot": args.pivot,
                           "loss": result["loss"],
                           "seconds": result["seconds"],
                           "init_errors": pose_errors(result["c2w"], c2w_init)}}

@@ -21,8 +21,8 @@ def add_arguments(parser) -> None:
                              "blurred images; default) or adam (Adam on the reverse-mode "
                              "gradient, image pyramid)")
     parser.add_argument("--iters", type=int, default=None,
-                        help="iterations (default: 30 for lm, each a Jacobian and a trial "
-                             "step; 100 for adam)")
+                        help="iterations (default: 40 for lm, each a trial step, with a Jacobian "
+                             "every second one; 100 for adam)")
     parser.add_argument("--lr", type=float, default=0.02,
                         help="adam only: initial learning rate of the correction (radians and "
                              "scene units; default 0.02, decaying to 5%%)")

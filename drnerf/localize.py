@@ -342,7 +342,7 @@ class _LevelProblem:
 #: Levels of :func:`localize_lm`, coarse first: (downscale factor f, samples per pixel on a
 #: regular grid, blur σ in level pixels, fraction of the iterations, initial damping λ).
 LM_LEVELS = ((4, 4, 1.5, 0.5, 1.0), (1, 1, 1.0, 0.25, 0.01), (1, 1, 0.0, 0.25, 0.01))
-#: Default iteration budget of :func:`localize_lm` (Jacobian refreshes count as iterations).
+#: Default iteration budget of :func:`localize_lm` (trial steps, taken or rejected).
 LM_ITERS = 40
 
 
@@ -382,8 +382,8 @@ def localize_lm(model, target: np.ndarray, c2w_init: np.ndarray, K, iters: int =
     δ = :func:`lm_step` (JᵀJ, g, λ) clipped to ``max_rot_deg`` / ``max_trans``
     (:func:`clip_step`). g = ∂L/∂ξ comes from a reverse-mode pass through mi.render, JᵀJ
     from the forward-mode Jacobian (6 passes), refreshed every ``refresh`` accepted steps.
-    A step that lowers L (one primal render) is taken and λ ← max(λ / lam_down, lam_min);
-    otherwise λ ← 4 λ and the step is retried. A level ends when a taken step is below
+    The trial pose's L and g come from one reverse-mode pass; a trial that lowers L is taken
+    and λ ← max(λ / lam_down, lam_min), otherwise λ ← 4 λ and a shorter step is tried. A level ends when a taken step is below
     ``tol_deg`` and ``tol_trans``, after 5 rejections in a row, or when its iterations run
     out, or when its share of ``max_seconds`` (wall clock, in proportion to its iterations;
     None: no limit) is used up.

@@ -385,8 +385,8 @@ def localize_lm(model, target: np.ndarray, c2w_init: np.ndarray, K, iters: int =
     The trial pose's L and g come from one reverse-mode pass; a trial that lowers L is taken
     and λ ← max(λ / lam_down, lam_min), otherwise λ ← 4 λ and a shorter step is tried. A level ends when a taken step is below
     ``tol_deg`` and ``tol_trans``, after 5 rejections in a row, or when its iterations run
-    out, or when its share of ``max_seconds`` (wall clock, in proportion to its iterations;
-    None: no limit) is used up.
+    out, or when the next iteration (timed as the longest so far) would end after its share of
+    ``max_seconds`` (wall clock, in proportion to its iterations; None: no limit).
     Returns {'c2w': float64 (4, 4), 'loss': [L after each iteration, on its level's
     blurred image], 'levels': [(factor, σ, iterations run)], 'seconds', 'cpu_seconds'}.
     """
@@ -421,7 +421,11 @@ def _lm_level(prob, c2w, n: int, lam: float, opts: dict) -> tuple:
     o = opts
     loss, g = prob.gradient(c2w)
     JtJ, since, fails, k = None, 0, 0, 0
+    t_last, dt = time.perf_counter(), 0.0
     while k < n:
+        # stop when the next iteration (as long as the longest so far) would end too late
+        if o["deadline"] is not None and time.perf_counter() + dt > o["deadline"]:
+            break
         if JtJ is None or since >= o["refresh"]:
             J = prob.jacobian(c2w)
             JtJ, since = 2.0 * J.T @ J / J.shape[0], 0     # L = mean r²: Hessian ≈ 2 JᵀJ / N
@@ -441,8 +445,7 @@ def _lm_level(prob, c2w, n: int, lam: float, opts: dict) -> tuple:
         small = np.linalg.norm(d[:3]) < o["tol_rot"] and np.linalg.norm(d[3:]) < o["tol_trans"]
         if (fails == 0 and small) or fails >= 5:
             break
-        if o["deadline"] is not None and time.perf_counter() > o["deadline"]:
-            break
+        dt, t_last = max(dt, time.perf_counter() - t_last), time.perf_counter()
     return c2w, k
 
 

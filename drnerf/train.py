@@ -45,6 +45,8 @@ from drnerf.errors import UserError
 #: paper's; the hash-grid ones are instant-NGP's (drnerf.hashgrid.ADAM, tuned on lego 100x100).
 DEFAULT_ADAM = {"classic": (5e-4, (0.9, 0.999), 1e-8), "mlp": (1e-2, (0.9, 0.999), 1e-8),
                 "fast": (3e-2, (0.9, 0.99), 1e-15), "hashgrid": (3e-2, (0.9, 0.99), 1e-15)}
+#: Default training background per field config (TrainConfig.bg).
+DEFAULT_BG = {}
 #: Default learning rate per field config.
 DEFAULT_LR = {name: adam[0] for name, adam in DEFAULT_ADAM.items()}
 #: Coarse-to-fine steps of --pose-refine on hash-grid fields (lego 100x100, 2° / 0.1 noise,
@@ -70,6 +72,11 @@ class TrainConfig:
     lr: float | None = None
     #: Learning rate at the end as a fraction of the initial one (exponential decay).
     lr_final: float = 0.1
+    #: First steps over which η ramps up linearly, η_k · min(1, (k + 1) / lr_warmup); 0: off.
+    lr_warmup: int = 0
+    #: Weight λ of the L2 penalty λ Σ w² on the MLP weights (every parameter but the hash
+    #: table), added to the loss; 0: off.
+    mlp_l2: float = 0.0
     #: Steps over which η decays by ``lr_final``; 0: over the whole run (``iters``, or
     #: ``max_time`` when that comes first). The paper's classic schedule is 250000 (5e-4 → 5e-5
     #: over 250k steps); it was worse for short runs: 1,000 classic steps of 128 rays on lego
@@ -85,8 +92,10 @@ class TrainConfig:
     #: Adam β1, β2, ε (None: DEFAULT_ADAM of the field).
     betas: tuple | None = None
     eps: float | None = None
-    #: Training background: white | black | random (per ray).
-    bg: str = "white"
+    #: Training background: white | black | random (a uniform random colour per ray; the
+    #: field must then get alpha right, not just the colour over white). None: DEFAULT_BG of
+    #: the field.
+    bg: str | None = None
     #: Training rays through a uniform random point of their pixel (True) or its centre.
     #: The ground truth is the pixel's box-filtered average, which random points estimate.
     pixel_jitter: bool = False
@@ -130,6 +139,8 @@ class TrainConfig:
             object.__setattr__(self, "betas", default_adam[1])
         if self.eps is None:
             object.__setattr__(self, "eps", default_adam[2])
+        if self.bg is None:
+            object.__setattr__(self, "bg", DEFAULT_BG.get(self.field, "white"))
         object.__setattr__(self, "betas", tuple(float(b) for b in self.betas))
         checks = [
             (self.iters >= 1, "iters must be >= 1"),
@@ -137,6 +148,8 @@ class TrainConfig:
             (self.lr is None or (math.isfinite(self.lr) and self.lr > 0), "lr must be > 0"),
             (0 < self.lr_final <= 1, "lr_final must be in (0, 1]"),
             (self.lr_decay_steps >= 0, "lr_decay_steps must be >= 0"),
+            (self.lr_warmup >= 0, "lr_warmup must be >= 0"),
+            (math.isfinite(self.mlp_l2) and self.mlp_l2 >= 0, "mlp_l2 must be >= 0"),
             (self.precrop_iters >= 0, "precrop_iters must be >= 0"),
             (len(self.betas) == 2 and all(0 <= b < 1 for b in self.betas),
              "betas must be two numbers in [0, 1)"),
@@ -168,22 +181,41 @@ class TrainConfig:
 
 
 def lr_at(config: TrainConfig, step: int, elapsed: float) -> float:
-    """η = η_0 γ^p with γ = ``lr_final`` and
+    """η = w_k η_0 γ^p with γ = ``lr_final``, the warm-up factor
+    w_k = min(1, (step + 1) / lr_warmup) (1 without warm-up) and
 
     - p = step / lr_decay_steps when ``lr_decay_steps`` > 0 (a fixed horizon, as the paper's
       classic schedule; p may pass 1 in a longer run, the decay goes on);
     - else p = min(1, max(step / iters, elapsed / max_time)): the decay fitted to the run.
 
-    Example: η_0 = 1e-3, γ = 0.1, iters = 100: step 50 → 3.16e-4."""
+    Example: η_0 = 1e-3, γ = 0.1, iters = 100: step 50 → 3.16e-4; with lr_warmup = 10,
+    step 4 → 0.5 · 1e-3 · 0.1^0.04 = 4.56e-4."""
     from drnerf.optim import exponential_decay
 
+    warm = min(1.0, (step + 1) / config.lr_warmup) if config.lr_warmup else 1.0
     if config.lr_decay_steps:
-        return exponential_decay(config.learning_rate, config.lr_final,
-                                 step / config.lr_decay_steps)
+        return warm * exponential_decay(config.learning_rate, config.lr_final,
+                                        step / config.lr_decay_steps)
     p = step / config.iters
     if config.max_time:
         p = max(p, elapsed / config.max_time)
-    return exponential_decay(config.learning_rate, config.lr_final, min(1.0, p))
+    return warm * exponential_decay(config.learning_rate, config.lr_final, min(1.0, p))
+
+
+def l2_penalty(params: dict, weight: float, skip=None):
+    """λ Σ_k Σ_i w_ki² over the parameters ``params`` ({name: mi.TensorXf}) not named in
+    ``skip`` (default: the hash table, :data:`drnerf.hashgrid.TABLE_KEY`) → mi.Float[1]
+    (differentiable; its gradient is 2 λ w). Example: λ = 0.5, w = (1, 2), (3,) → 7."""
+    import drjit as dr
+
+    from drnerf.hashgrid import TABLE_KEY
+
+    skip = (TABLE_KEY,) if skip is None else skip
+    total = 0.0
+    for name, v in params.items():
+        if name not in skip:
+            total = total + dr.sum(dr.square(v.array))
+    return total * weight
 
 
 class RaysPerStep:
@@ -360,6 +392,8 @@ class Trainer:
             else loss_fine
         if self.poses is not None:
             loss = loss + self.poses.penalty()
+        if cfg.mlp_l2:
+            loss = loss + l2_penalty(self.model.field.params, cfg.mlp_l2)
         dr.backward(loss)
         value, fine = float(loss.numpy()[0]), float(loss_fine.numpy()[0])
         if not math.isfinite(value):

@@ -5,11 +5,17 @@ budget (compilation included); test PSNR is measured at fixed training times on 
 split (white background, pixel centres, clipped to [0, 1]), evaluation time excluded.
 
     python scripts/bench_fast.py DATA [--max-time 300] [--methods drnerf,peer]
+    python scripts/bench_fast.py DATA --methods drnerf --ablate all --times 60,300
 
 DATA: a drnerf/Blender dataset, e.g. ``drnerf dataset scenes/lego.xml --out data/lego100
 --res 100 --train 100 --val 4 --test 10``. Prints a table (time to 25 dB, PSNR at each
 time), the 200x200 render time of the trained drnerf field and the peak resident memory;
 writes everything as JSON with ``--json FILE``.
+
+``--ablate LEVER`` (repeatable, or ``all``) also trains the fast config minus one of the
+levers it keeps on by default (:data:`LEVERS`: the overrides that turn it off), one drnerf
+run per lever, and prints an ablation table: test PSNR of the full config and of each
+"minus lever" run at 60 and 300 s.
 """
 from __future__ import annotations
 
@@ -23,6 +29,13 @@ from pathlib import Path
 import numpy as np
 
 DEFAULT_TIMES = (5, 10, 15, 20, 30, 45, 60, 90, 120, 180, 240, 300)
+
+
+#: Levers the default fast config keeps on, each with the overrides that turn it off:
+#: {'train': TrainConfig entries, 'field': HashGridConfig entries}.
+LEVERS = {
+    "random_bg": {"train": {"bg": "white"}, "field": {}},
+}
 
 
 def test_psnr(model, test_ds, gt) -> float:
@@ -58,9 +71,11 @@ def run_timed(step_fn, eval_fn, max_time: float, times, log, stop_at: float | No
     return {"curve": curve, "steps": steps, "train_s": elapsed}
 
 
-def bench_drnerf(data, args, test_ds, gt, log) -> dict:
-    """Train drnerf's fast hash-grid field (drnerf.hashgrid.FAST + --set overrides) with the
-    pipeline's Trainer (its train_step: random rays, occupancy sampler, Adam)."""
+def bench_drnerf(data, args, test_ds, gt, log, ablate: str | None = None) -> dict:
+    """Train drnerf's fast hash-grid field (drnerf.hashgrid.FAST + --set overrides, the
+    TrainConfig defaults of ``fast`` + --train-set overrides) with the pipeline's Trainer (its
+    train_step: random rays, occupancy sampler, Adam); ``ablate``: a :data:`LEVERS` name
+    whose overrides turn that lever off."""
     import dataclasses
 
     from drnerf.config import eval_background
@@ -70,16 +85,22 @@ def bench_drnerf(data, args, test_ds, gt, log) -> dict:
     from drnerf.model import Model
     from drnerf.train import TrainConfig, build_trainer
 
+    lever = LEVERS[ablate] if ablate else {"train": {}, "field": {}}
     lr, betas, eps = ADAM
-    cfg = TrainConfig(field="fast", iters=10 ** 9, max_time=args.max_time, val_every=0,
-                      ckpt_every=0, lr=args.lr or lr, betas=betas, eps=eps, seed=args.seed)
+    cfg = TrainConfig(**{"field": "fast", "iters": 10 ** 9, "max_time": args.max_time,
+                         "val_every": 0, "ckpt_every": 0, "lr": args.lr or lr, "betas": betas,
+                         "eps": eps, "seed": args.seed, **parse_overrides(args.train_set),
+                         **lever["train"]})
     bounds = load_dataset(data, "train").scene_bounds()
     base = make_config("fast", aabb=bounds.aabb, seed=args.seed)   # the dataset's scene box
-    config = HashGridConfig.from_dict({**dataclasses.asdict(base), **parse_overrides(args.set)})
+    config = HashGridConfig.from_dict({**dataclasses.asdict(base), **parse_overrides(args.set),
+                                       **lever["field"]})
     model = Model(HashGridField(config), None, bounds, eval_background(cfg.bg))
-    trainer = build_trainer(data, Path(args.run_dir) / "drnerf", cfg, progress=False,
-                            model=model)
+    trainer = build_trainer(data, Path(args.run_dir) / ("drnerf" + (f"-{ablate}" if ablate
+                                                                   else "")),
+                            cfg, progress=False, model=model)
     log(f"  field: {config}")
+    log(f"  train: {cfg}")
     result = run_timed(trainer.train_step,   # it keeps the trainer's clock (lr schedule)
                        lambda: test_psnr(trainer.model, test_ds, gt),
                        args.max_time, args.times, log)
@@ -160,6 +181,32 @@ def table(results: dict, times=(30, 60, 120, 300)) -> str:
     return "\n".join("  ".join(v.ljust(w) for v, w in zip(row, widths)) for row in rows)
 
 
+def ablation_table(results: dict, times=(60, 300)) -> str:
+    """Test PSNR at ``times`` of the full config ('drnerf') and of each 'drnerf-LEVER' run
+    (the full config minus that lever): one column per run."""
+    names = [n for n in results if n == "drnerf" or n.startswith("drnerf-")]
+    head = ["PSNR"] + ["full" if n == "drnerf" else "- " + n[len("drnerf-"):] for n in names]
+    rows = [head] + [[f"@{t:g}s"] + ["-" if psnr_at(results[n]["curve"], t) is None
+                                     else f"{psnr_at(results[n]['curve'], t):.2f}"
+                                     for n in names] for t in times]
+    widths = [max(len(row[i]) for row in rows) for i in range(len(head))]
+    return "\n".join("  ".join(v.ljust(w) for v, w in zip(row, widths)) for row in rows)
+
+
+def ablations(names) -> list:
+    """--ablate values → lever names (``all``: every :data:`LEVERS` entry); an unknown name
+    exits with the list of known ones."""
+    out = []
+    for name in names:
+        picked = list(LEVERS) if name == "all" else [name]
+        for lever in picked:
+            if lever not in LEVERS:
+                raise SystemExit(f"--ablate {lever!r}: choose from {', '.join(LEVERS)} or all")
+            if lever not in out:
+                out.append(lever)
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("data", help="dataset folder (train and test splits)")
@@ -173,6 +220,12 @@ def main(argv=None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a field config entry, e.g. --set log2_table_size=19 "
                         "(repeatable)")
+    p.add_argument("--train-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a drnerf TrainConfig entry, e.g. --train-set lr_final=0.3 "
+                        "(repeatable)")
+    p.add_argument("--ablate", action="append", default=[], metavar="LEVER",
+                   help="also train the fast config minus this lever (one of "
+                        f"{', '.join(LEVERS)}, or all; repeatable)")
     p.add_argument("--peer-rays", type=int, default=2048, help="peer rays per step (default 2048)")
     p.add_argument("--peer-lr", type=float, default=0.05, help="peer Adam rate (default 0.05)")
     p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
@@ -183,6 +236,7 @@ def main(argv=None) -> int:
                         "machine that other jobs keep busy)")
     args = p.parse_args(argv)
     args.times = [float(t) for t in args.times.split(",") if t]
+    args.ablate = ablations(args.ablate)
 
     import drnerf  # noqa: F401
     from drnerf.backend import set_variant
@@ -204,6 +258,10 @@ def main(argv=None) -> int:
         print(f"{method}:")
         if method == "drnerf":
             results[method] = bench_drnerf(args.data, args, test_ds, gt, print)
+            for lever in args.ablate:
+                print(f"drnerf-{lever} (the fast config minus {lever}):")
+                results[f"drnerf-{lever}"] = bench_drnerf(args.data, args, test_ds, gt, print,
+                                                          ablate=lever)
         elif method == "peer":
             results[method] = bench_peer(args.data, args, train_ds, test_ds, gt, print)
         else:
@@ -211,6 +269,9 @@ def main(argv=None) -> int:
     rss_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
     print()
     print(table(results))
+    if args.ablate:
+        print()
+        print(ablation_table(results))
     print(f"peak resident memory of this process: {rss_gb:.2f} GB")
     if args.json:
         Path(args.json).write_text(json.dumps({"results": results, "peak_rss_gb": rss_gb,

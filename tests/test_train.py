@@ -76,6 +76,39 @@ def test_lr_schedule_is_exponential():
     assert lr_at(timed, 3, 5.0) == pytest.approx(1e-3 * 10 ** -0.5)
 
 
+def test_lr_warmup_ramps_linearly_then_decays():
+    """lr_warmup=W: η_k = min(1, (k + 1) / W) η_0 0.1^(k / iters). Hand-worked, η_0 = 1e-3,
+    iters 100, W 10: step 0 → 1e-4 · 0.1^0 = 1e-4; step 4 → 0.5e-3 · 0.1^0.04 = 4.5601e-4;
+    step 9 → 1e-3 · 0.1^0.09 = 8.1283e-4 (ramp over); step 50 → 3.1623e-4 (as without)."""
+    cfg = TrainConfig(field="tiny", iters=100, lr=1e-3, lr_final=0.1, lr_warmup=10)
+    assert lr_at(cfg, 0, 0.0) == pytest.approx(1.0e-4, rel=1e-6)
+    assert lr_at(cfg, 4, 0.0) == pytest.approx(4.5601e-4, rel=1e-4)
+    assert lr_at(cfg, 9, 0.0) == pytest.approx(8.1283e-4, rel=1e-4)
+    assert lr_at(cfg, 50, 0.0) == pytest.approx(3.1623e-4, rel=1e-4)
+    with pytest.raises(UserError, match="lr_warmup"):
+        TrainConfig(field="tiny", lr_warmup=-1)
+
+
+def test_l2_penalty_value_and_gradient_skip_the_table():
+    """λ Σ w² over every parameter but the hash table: λ = 0.5, w = (1, 2) and (3,) → 7;
+    gradient 2 λ w = (1, 2), (3,); the table (10, 10) gets none."""
+    from drnerf.hashgrid import TABLE_KEY
+    from drnerf.train import l2_penalty
+
+    params = {"a": mi.TensorXf([1.0, 2.0]), "b": mi.TensorXf([3.0]),
+              TABLE_KEY: mi.TensorXf([10.0, 10.0])}
+    for v in params.values():
+        dr.enable_grad(v)
+    pen = l2_penalty(params, 0.5)
+    dr.backward(pen)
+    assert pen.numpy()[0] == pytest.approx(7.0)
+    assert np.allclose(dr.grad(params["a"]).numpy(), [1.0, 2.0])
+    assert np.allclose(dr.grad(params["b"]).numpy(), [3.0])
+    assert np.allclose(dr.grad(params[TABLE_KEY]).numpy(), [0.0, 0.0])
+    with pytest.raises(UserError, match="mlp_l2"):
+        TrainConfig(field="tiny", mlp_l2=-1.0)
+
+
 def test_lr_decay_horizon_in_steps():
     """lr_decay_steps=K: η_0 · 0.1^(k / K) whatever --iters or --max-time say, going on past K
     (the paper's classic schedule is K = 250000); 0 (the default): the decay fitted to the run."""

@@ -45,8 +45,11 @@ from drnerf.errors import UserError
 #: paper's; the hash-grid ones are instant-NGP's (drnerf.hashgrid.ADAM, tuned on lego 100x100).
 DEFAULT_ADAM = {"classic": (5e-4, (0.9, 0.999), 1e-8), "mlp": (1e-2, (0.9, 0.999), 1e-8),
                 "fast": (3e-2, (0.9, 0.99), 1e-15), "hashgrid": (3e-2, (0.9, 0.99), 1e-15)}
-#: Default training background per field config (TrainConfig.bg).
-DEFAULT_BG = {}
+#: Default training background per field config (TrainConfig.bg), else white. A random
+#: background per ray makes the field learn opacity, not only the colour over white (empty
+#: space that renders white is wrong against a random colour): on lego 100x100, 500 steps of
+#: fast gave test PSNR 27.03 dB with it against 25.04 dB on white.
+DEFAULT_BG = {"fast": "random"}
 #: Default learning rate per field config.
 DEFAULT_LR = {name: adam[0] for name, adam in DEFAULT_ADAM.items()}
 #: Coarse-to-fine steps of --pose-refine on hash-grid fields (lego 100x100, 2° / 0.1 noise,

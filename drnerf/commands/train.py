@@ -37,8 +37,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--eps", type=float, default=None,
                         help="Adam epsilon (default: fast/hashgrid 1e-15, others 1e-8)")
     parser.add_argument("--bg", choices=["white", "black", "random"], default=None,
-                        help="training background (default white; random: a random colour "
-                             "per ray, evaluated on white)")
+                        help="training background (default: random for the fast config, "
+                             "white for the others; random: a random colour per ray, evaluated "
+                             "on white)")
     parser.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
     parser.add_argument("--downscale", type=int, choices=[1, 2, 4, 8], default=None,
                         help="shrink images by this factor (area filter)")

@@ -1,0 +1,56 @@
+"""scripts/bench_fast.py: the ablation levers and the ablation table (pure parts, no training)."""
+import dataclasses
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+from drnerf.field import make_config
+from drnerf.train import TrainConfig
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _bench():
+    spec = importlib.util.spec_from_file_location("bench_fast", ROOT / "scripts" / "bench_fast.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_every_lever_turns_off_a_default_of_the_fast_config():
+    """Each LEVERS entry names TrainConfig / fast HashGridConfig entries whose override differs
+    from the fast default (an ablation that changed nothing would be a silent no-op)."""
+    bench = _bench()
+    train, field = TrainConfig(field="fast"), make_config("fast")
+    flat_field = {**dataclasses.asdict(field), **dataclasses.asdict(field.occupancy)}
+    assert bench.LEVERS
+    for name, lever in bench.LEVERS.items():
+        assert lever["train"] or lever["field"], name
+        for key, off in lever["train"].items():
+            assert getattr(train, key) != off, (name, key)
+            dataclasses.replace(train, **{key: off})          # a valid config
+        for key, off in lever["field"].items():
+            assert flat_field[key] != off, (name, key)
+
+
+def test_ablations_expand_all_and_reject_unknown_names():
+    bench = _bench()
+    names = list(bench.LEVERS)
+    assert bench.ablations(["all"]) == names
+    assert bench.ablations([names[0], names[0]]) == [names[0]]
+    with pytest.raises(SystemExit, match="choose from"):
+        bench.ablations(["no_such_lever"])
+
+
+def test_ablation_table_has_one_column_per_run():
+    """Curves (time, step, PSNR): the full run at 60 s reads 28.5, at 300 s 31.25; the ablated
+    run has no evaluation near 300 s (it stopped at 120 s) and reads '-' there."""
+    bench = _bench()
+    results = {"drnerf": {"curve": [(60.1, 900, 28.5), (300.2, 4800, 31.25)]},
+               "drnerf-random_bg": {"curve": [(60.3, 910, 27.0), (120.0, 1800, 29.0)]},
+               "peer": {"curve": [(60.0, 100, 21.0)]}}
+    lines = bench.ablation_table(results).splitlines()
+    assert lines[0].split() == ["PSNR", "full", "-", "random_bg"]
+    assert lines[1].split() == ["@60s", "28.50", "27.00"]
+    assert lines[2].split() == ["@300s", "31.25", "-"]

@@ -137,10 +137,12 @@ def test_cli_flags_reach_the_train_config():
     train_cmd.add_arguments(parser)
     args = parser.parse_args(["DATA", "--out", "RUN", "--config", "classic", "--lr-final", "0.5",
                               "--lr-decay-steps", "100", "--betas", "0.8", "0.95", "--eps",
-                              "1e-6", "--val-views", "2", "--batch-rays", "64"])
+                              "1e-6", "--val-views", "2", "--batch-rays", "64",
+                              "--lr-warmup", "20", "--mlp-l2", "1e-6"])
     cfg = train_cmd.config_from_args(args)
     assert (cfg.field, cfg.lr_final, cfg.lr_decay_steps) == ("classic", 0.5, 100)
     assert (cfg.betas, cfg.eps, cfg.val_views, cfg.batch_rays) == ((0.8, 0.95), 1e-6, 2, 64)
+    assert (cfg.lr_warmup, cfg.mlp_l2) == (20, 1e-6)
     assert lr_at(cfg, 100, 0.0) == pytest.approx(5e-4 * 0.5)
     defaults = train_cmd.config_from_args(parser.parse_args(["DATA", "--out", "RUN"]))
     assert defaults == TrainConfig()

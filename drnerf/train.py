@@ -49,7 +49,7 @@ DEFAULT_ADAM = {"classic": (5e-4, (0.9, 0.999), 1e-8), "mlp": (1e-2, (0.9, 0.999
 #: background per ray makes the field learn opacity, not only the colour over white (empty
 #: space that renders white is wrong against a random colour): on lego 100x100, 500 steps of
 #: fast gave test PSNR 27.03 dB with it against 25.04 dB on white (seed 1: 27.11 vs 25.45);
-#: over 4800 steps it gave 31.09 dB, no gain on white's 31.29.
+#: over 4800 steps it gave 31.09 dB against 31.45 on white (a short-run lever).
 DEFAULT_BG = {"fast": "random"}
 #: Default learning rate per field config.
 DEFAULT_LR = {name: adam[0] for name, adam in DEFAULT_ADAM.items()}

@@ -120,15 +120,17 @@ def nerf_integrator_of(model):
     return nerf_integrator(model, aovs="")
 
 
-def pyramid_levels(K, target: np.ndarray, iters: int, pyramid=PYRAMID) -> list:
-    """[(iterations, intrinsics, target image)] per level of ``pyramid``; a level whose factor
-    does not divide the image size is left out (its iterations go to the next level)."""
+def split_levels(K, target: np.ndarray, iters: int, factors, fractions) -> list:
+    """[(level index, iterations, intrinsics, target image)] for downscale ``factors`` sharing
+    ``iters`` by ``fractions`` (the last level takes the rounding rest). A level whose factor
+    does not divide the image size, or leaves fewer than 8 pixels, is left out and its
+    iterations go to the next level; levels with no iterations are left out."""
     from drnerf.loaders import downscale_rgba
 
-    levels, carry = [], 0
-    counts = [int(round(frac * iters)) for _, frac in pyramid]
+    out, carry = [], 0
+    counts = [int(round(frac * iters)) for frac in fractions]
     counts[-1] = iters - sum(counts[:-1])
-    for (f, _), n in zip(pyramid, counts):
+    for k, (f, n) in enumerate(zip(factors, counts)):
         n += carry
         if f > 1 and (K.width % f or K.height % f or min(K.width, K.height) // f < 8):
             carry = n
@@ -138,8 +140,15 @@ def pyramid_levels(K, target: np.ndarray, iters: int, pyramid=PYRAMID) -> list:
             continue
         img = target if f == 1 else downscale_rgba(
             np.concatenate([target, np.ones_like(target[..., :1])], -1), f)[..., :3]
-        levels.append((n, K.scaled(f) if f > 1 else K, img))
-    return levels
+        out.append((k, n, K.scaled(f) if f > 1 else K, img))
+    return out
+
+
+def pyramid_levels(K, target: np.ndarray, iters: int, pyramid=PYRAMID) -> list:
+    """[(iterations, intrinsics, target image)] per level of ``pyramid`` ((factor, fraction)
+    pairs), as :func:`split_levels` keeps them."""
+    return [(n, Kf, img) for _, n, Kf, img in
+            split_levels(K, target, iters, [f for f, _ in pyramid], [fr for _, fr in pyramid])]
 
 
 def _render_loss(scene, params, c2w_init, x, p, ref, seed: int):
@@ -347,26 +356,11 @@ LM_ITERS = 40
 
 
 def lm_levels(K, target: np.ndarray, iters: int, levels=LM_LEVELS) -> list:
-    """[(iterations, intrinsics, spp, σ, λ0, target image)] per level; a level whose factor
-    does not divide the image size (or leaves fewer than 8 pixels) is left out, and its
-    iterations go to the next level."""
-    from drnerf.loaders import downscale_rgba
-
-    out, carry = [], 0
-    counts = [int(round(lv[3] * iters)) for lv in levels]
-    counts[-1] = iters - sum(counts[:-1])
-    for (f, spp, sigma, _, lam0), n in zip(levels, counts):
-        n += carry
-        if f > 1 and (K.width % f or K.height % f or min(K.width, K.height) // f < 8):
-            carry = n
-            continue
-        carry = 0
-        if n <= 0:
-            continue
-        img = target if f == 1 else downscale_rgba(
-            np.concatenate([target, np.ones_like(target[..., :1])], -1), f)[..., :3]
-        out.append((n, K.scaled(f) if f > 1 else K, spp, sigma, lam0, img))
-    return out
+    """[(iterations, intrinsics, spp, σ, λ0, target image)] per level of ``levels``, as
+    :func:`split_levels` keeps them (a level that does not fit the image gives its
+    iterations to the next)."""
+    kept = split_levels(K, target, iters, [lv[0] for lv in levels], [lv[3] for lv in levels])
+    return [(n, Kf, levels[k][1], levels[k][2], levels[k][4], img) for k, n, Kf, img in kept]
 
 
 def localize_lm(model, target: np.ndarray, c2w_init: np.ndarray, K, iters: int = LM_ITERS,

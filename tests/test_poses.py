@@ -522,6 +522,23 @@ def test_localize_pyramid_levels(rng):
     assert [(n, k.width) for n, k, _ in levels] == [(8, 14), (2, 28)]
 
 
+def test_lm_levels_share_the_iterations_and_carry_a_dropped_level(rng):
+    from drnerf.localize import LM_LEVELS, lm_levels
+
+    K = Intrinsics.from_camera_angle_x(0.7, 32, 32)
+    img = rng.uniform(size=(32, 32, 3)).astype(np.float32)
+    # LM_LEVELS: (factor, spp, sigma, fraction, lambda0); 40 iterations at 50 / 25 / 25 %
+    plan = lm_levels(K, img, 40)
+    assert [(n, k.width, spp, sig, lam) for n, k, spp, sig, lam, _ in plan] == [
+        (20, 8, 4, 1.5, 1.0), (10, 32, 1, 1.0, 0.01), (10, 32, 1, 0.0, 0.01)]
+    np.testing.assert_allclose(plan[0][5][0, 0], img[:4, :4].mean((0, 1)), rtol=1e-5)
+    assert plan[1][5] is img
+    # 30 px is not divisible by 4: the coarse level's 20 iterations go to the next level
+    K = Intrinsics.from_camera_angle_x(0.7, 30, 30)
+    plan = lm_levels(K, img[:30, :30], 40, LM_LEVELS)
+    assert [(n, k.width, sig) for n, k, _, sig, _, _ in plan] == [(30, 30, 1.0), (10, 30, 0.0)]
+
+
 # ------------------------------------------------------------------------------ Levenberg-Marquardt
 
 def test_lm_step_solves_a_quadratic_exactly_and_damps_towards_scaled_gradient(rng):

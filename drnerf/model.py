@@ -143,8 +143,7 @@ class Model:
         from drnerf.sampling import near_far
 
         b = self._bg_color(bg)
-        if self.frame is not None:
-            o, d = self.frame.rays(o, d)
+        o, d = self._field_rays(o, d)
         near, far = near_far(o, d, self.bounds)
         s = self.sampler.sample(self.field, o, d, near, far, key=key, step=step, bg=b)
         counted = {"n": s.n_evaluated}
@@ -157,9 +156,8 @@ class Model:
         else:
             field_fn = self.field
         out = render_rays(field_fn, o, d, s.t, s.far, s.n_samples, b)
-        depth = out["depth_normalized"] if self.frame is None else \
-            out["depth_normalized"] * (1.0 / self.frame.s)
-        res = {"rgb": out["rgb"], "opacity": out["opacity"], "depth": depth,
+        res = {"rgb": out["rgb"], "opacity": out["opacity"],
+               "depth": self._caller_depth(out["depth_normalized"]),
                "hit": far > near, "weights": out["weights"], **s.extra}
         if counted["n"] is not None:
             res["n_evaluated"] = int(counted["n"])
@@ -210,13 +208,19 @@ class Model:
             if render is None:
                 out = self.render_rays(o, d, None, b)
                 return {k: out[k] for k in ("rgb", "opacity", "depth", "hit")}
-            if self.frame is not None:
-                o, d = self.frame.rays(o, d)
+            o, d = self._field_rays(o, d)
             near, far = near_far(o, d, self.bounds)
             out = render(self.field, o, d, near, far, b)
-            depth = out["depth"] if self.frame is None else out["depth"] * (1.0 / self.frame.s)
-            return {"rgb": out["rgb"], "opacity": out["opacity"], "depth": depth,
-                    "hit": far > near}
+            return {"rgb": out["rgb"], "opacity": out["opacity"],
+                    "depth": self._caller_depth(out["depth"]), "hit": far > near}
+
+    def _field_rays(self, o, d):
+        """Rays of the caller's frame in the field's (:attr:`frame`; unchanged without one)."""
+        return (o, d) if self.frame is None else self.frame.rays(o, d)
+
+    def _caller_depth(self, depth):
+        """Depths along the field's rays in the caller's units (divided by the frame's scale)."""
+        return depth if self.frame is None else depth * (1.0 / self.frame.s)
 
     def _chunk_samples(self, chunk_samples: int | None) -> int:
         if chunk_samples is None:

@@ -545,12 +545,11 @@ def frame_poses(path, what: str) -> dict:
                         f"({type(exc).__name__}: {exc})") from None
 
 
-def refined_frame_similarity(run_dir, reference) -> tuple:
-    """The similarity ``(s, R, t)`` that takes the world frame of ``reference`` (a transforms
+def refined_frame_similarity(run_dir, reference) -> Similarity:
+    """The :class:`Similarity` that takes the world frame of ``reference`` (a transforms
     JSON of the run's training frames, e.g. the exact poses beside a ``--pose-noise``
     dataset) to the frame of the run's refined poses (``RUN/transforms_train_refined.json``):
-    the :func:`umeyama` fit of the reference camera centres onto the refined ones, frames
-    matched by ``file_path``. UserError when the run has no refined poses or the frames
+    :func:`field_frame` of the two, frames matched by ``file_path``. UserError when the run has no refined poses or the frames
     differ."""
     refined_path = Path(run_dir) / "transforms_train_refined.json"
     if not refined_path.is_file():
@@ -562,7 +561,5 @@ def refined_frame_similarity(run_dir, reference) -> tuple:
         raise UserError(f"reference poses '{reference}' do not hold the run's "
                         f"{len(refined)} training frames (matched by file_path)")
     names = sorted(refined)
-    src = np.array([ref[k][:3, 3] for k in names])
-    dst = np.array([refined[k][:3, 3] for k in names])
-    return umeyama(src, dst)
+    return field_frame([ref[k] for k in names], [refined[k] for k in names])
 

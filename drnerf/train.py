@@ -850,13 +850,12 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print,
             "reporting PSNR only")
     c2w, poses = ds.c2w, {"poses": "dataset"}
     if align_poses is not None:
-        from drnerf.poses import apply_similarity, refined_frame_similarity
+        from drnerf.poses import refined_frame_similarity
 
         sim = refined_frame_similarity(run_dir, align_poses)
-        c2w = apply_similarity(ds.c2w, *sim)
+        c2w = sim.poses(ds.c2w)
         poses = {"poses": "aligned", "aligned_to": str(Path(align_poses).resolve()),
-                 "similarity": {"scale": float(sim[0]), "rotation": sim[1].tolist(),
-                                "translation": sim[2].tolist()}}
+                 "similarity": sim.to_dict()}
     rows = []
     for i in range(len(ds)):
         img = np.clip(model.render_camera(c2w[i], ds.intrinsics[i], bg="model")["rgb"],

@@ -190,9 +190,9 @@ def test_eval_with_aligned_poses_renders_in_the_refined_frame(sphere_data, tmp_p
     s, t = 1.25, np.array([0.4, -1.0, 0.7])
     moved = _moved_copy(sphere_data, tmp_path / "moved", s, R, t)
     sim = P.refined_frame_similarity(run, moved / "transforms_train.json")   # moved -> original
-    assert sim[0] == pytest.approx(1 / s, rel=1e-9)
-    np.testing.assert_allclose(sim[1], R.T, atol=1e-9)
-    np.testing.assert_allclose(sim[2], -R.T @ t / s, atol=1e-9)
+    assert sim.s == pytest.approx(1 / s, rel=1e-9)
+    np.testing.assert_allclose(sim.R, R.T, atol=1e-9)
+    np.testing.assert_allclose(sim.t, -R.T @ t / s, atol=1e-9)
 
     assert main(["eval", str(run)]) == 0
     plain = json.loads((run / "eval_test.json").read_text())

@@ -67,8 +67,9 @@ def add_arguments(parser) -> None:
                         help="with --pose-refine: Adam learning rate of the pose corrections "
                              "(default 5e-3; decays with the field's)")
     parser.add_argument("--pose-reg", type=float, default=None,
-                        help="with --pose-refine: weight of the penalty on the corrections that "
-                             "keeps the cameras in the dataset's frame (default 1e-4)")
+                        help="with --pose-refine: weight of the penalty that keeps the "
+                             "corrections small (default 1e-4); the run's frame is recorded "
+                             "apart from it")
     parser.add_argument("--pose-warmup", type=int, default=None,
                         help="with --pose-refine: steps that train the field only (default 100)")
     parser.add_argument("--pose-c2f", type=int, default=None,

@@ -6,6 +6,7 @@ the variant's types through ``mi.Float``, ``mi.TensorXf``, ... so the same code 
 """
 from __future__ import annotations
 
+import contextlib
 import os
 
 from drnerf import _llvm
@@ -61,6 +62,25 @@ def _set_threads() -> None:
     if not value.isdigit() or int(value) < 1:
         raise UserError(f"${THREADS_ENV_VAR}={value!r}: give a positive number of threads")
     dr.set_thread_count(int(value))
+
+
+@contextlib.contextmanager
+def loading_threads():
+    """At least 2 Dr.Jit worker threads while Mitsuba loads a scene, then the previous count.
+
+    With a single worker thread (``$DRNERF_THREADS=1``) Mitsuba 3.9 never returns from loading
+    a scene with an ``envmap`` emitter (the call waits with the CPU idle); with 2 it loads."""
+    import drjit as dr
+
+    n = dr.thread_count()
+    if n >= 2:
+        yield
+        return
+    dr.set_thread_count(2)
+    try:
+        yield
+    finally:
+        dr.set_thread_count(n)
 
 
 def ensure_expand_threshold(n_entries: int) -> None:

@@ -310,8 +310,11 @@ def load_scene(path, need_shapes: bool = True):
         raise UserError(f"scene file '{path}' does not exist")
     if not path.is_file():
         raise UserError(f"scene '{path}' is not a file (give a Mitsuba XML scene)")
+    from drnerf.backend import loading_threads
+
     try:
-        scene = mi.load_file(str(path))
+        with loading_threads():
+            scene = mi.load_file(str(path))
     except Exception as exc:  # Mitsuba raises RuntimeError with a multi-line parser message
         raise UserError(f"Mitsuba cannot load scene '{path}': {_one_line(exc)}") from None
     if need_shapes and len(scene.shapes()) == 0:

@@ -237,10 +237,15 @@ class Model:
 
     # ------------------------------------------------------------------ images
     def render_camera(self, c2w: np.ndarray, K, bg=None, chunk_samples: int | None = None,
-                      progress: bool = False) -> dict:
+                      progress: bool = False, supersample: int = 1) -> dict:
         """Render the image of camera (``c2w`` (4, 4) OpenGL camera-to-world, ``K``
         :class:`drnerf.camera.Intrinsics`): deterministic samples, no gradients, rays through
         pixel centres (index j W + i, row 0 at the top).
+
+        ``supersample`` s > 1: s x s rays per pixel, through the centres of an s x s grid of
+        sub-pixels (pixel (i, j) gets (i + (a + ½)/s, j + (b + ½)/s), a, b = 0..s-1), averaged:
+        the box-filtered pixel, as a ground truth rendered with a box filter is. Colour and
+        opacity are the means; depth is the opacity-weighted mean of the sub-rays' depths.
 
         Streams chunks of about ``chunk_samples`` samples (default: the sampler's
         ``render_chunk_samples``, else 2^18) straight into the output, so memory is the output
@@ -256,8 +261,12 @@ class Model:
         from drnerf.camera import CameraArrays, rays_for_pixels
 
         W, H = int(K.width), int(K.height)
+        s = int(supersample)
+        if s < 1:
+            raise UserError(f"supersample must be >= 1 rays per pixel side, got {supersample}")
+        ss = s * s
         n, chunk_samples = W * H, self._chunk_samples(chunk_samples)
-        chunk = self._chunk_rays(chunk_samples)
+        chunk = max(1, self._chunk_rays(chunk_samples) // ss)     # pixels per chunk
         require_memory(n * BYTES_PER_PIXEL + chunk_samples * BYTES_PER_SAMPLE,
                        f"a {W}x{H} image")
         b = self._bg_color(bg)
@@ -270,14 +279,22 @@ class Model:
         with dr.suspend_grad():
             for start in range(0, n, chunk):
                 m = min(chunk, n - start)
-                idx = dr.arange(mi.UInt32, m) + dr.opaque(mi.UInt32, start)
-                px, py = mi.Float(idx % W) + 0.5, mi.Float(idx // W) + 0.5
-                o, d = rays_for_pixels(cams, dr.zeros(mi.UInt32, m), px, py)
+                r = dr.arange(mi.UInt32, m * ss)
+                idx = r // ss + dr.opaque(mi.UInt32, start)
+                sub = r % ss
+                px = mi.Float(idx % W) + (mi.Float(sub % s) + 0.5) * (1.0 / s)
+                py = mi.Float(idx // W) + (mi.Float(sub // s) + 0.5) * (1.0 / s)
+                o, d = rays_for_pixels(cams, dr.zeros(mi.UInt32, m * ss), px, py)
                 res = self.render_inference(o, d, b)
                 dr.eval(res["rgb"], res["depth"], res["opacity"])
-                flat["rgb"][start:start + m] = np.asarray(res["rgb"].numpy()).reshape(3, m).T
-                flat["opacity"][start:start + m] = res["opacity"].numpy()
-                flat["depth"][start:start + m] = res["depth"].numpy()
+                rgb = np.asarray(res["rgb"].numpy()).reshape(3, m, ss)
+                alpha = np.asarray(res["opacity"].numpy()).reshape(m, ss)
+                depth = np.asarray(res["depth"].numpy()).reshape(m, ss)
+                a = alpha.mean(1)
+                flat["rgb"][start:start + m] = rgb.mean(2).T
+                flat["opacity"][start:start + m] = a
+                flat["depth"][start:start + m] = depth[:, 0] if ss == 1 else np.where(
+                    a >= 1e-4, (depth * alpha).sum(1) / np.maximum(alpha.sum(1), 1e-12), 0.0)
                 if bar is not None:
                     bar.update(m)
         if bar is not None:

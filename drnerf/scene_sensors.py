@@ -119,13 +119,16 @@ def _image_size(args, data):
     return None
 
 
-def nerf_sensor_dict(c2w_gl: np.ndarray, K) -> dict:
+def nerf_sensor_dict(c2w_gl: np.ndarray, K, supersample: int = 1) -> dict:
     """A perspective sensor at (c2w_gl, K) with one sample per pixel at the pixel centre
     (stratified, no jitter) and a box filter, so ``mi.render`` with the nerf integrator equals
-    the run's pixel-centre renders (``drnerf render``, ``drnerf eval``)."""
+    the run's pixel-centre renders (``drnerf render``, ``drnerf eval``). ``supersample`` s:
+    s² samples per pixel at the centres of its s x s strata (the stratified sampler without
+    jitter), averaged by the box filter, as ``Model.render_camera(..., supersample=s)``."""
     from drnerf.camera import mitsuba_sensor_dict
 
-    sensor = mitsuba_sensor_dict(c2w_gl, K, 1, {"pixel_format": "rgb"}, sampler="stratified")
+    sensor = mitsuba_sensor_dict(c2w_gl, K, int(supersample) ** 2, {"pixel_format": "rgb"},
+                                 sampler="stratified")
     sensor["sampler"]["jitter"] = False
     return sensor
 
@@ -152,15 +155,18 @@ def render_nerf_sensor(scene, sensor: dict) -> dict:
     (the layout of :func:`drnerf.views.render_view`)."""
     import mitsuba as mi
 
-    img = np.array(mi.render(scene, sensor=mi.load_dict(sensor), spp=1), dtype=np.float32)
+    spp = int(sensor["sampler"]["sample_count"])
+    img = np.array(mi.render(scene, sensor=mi.load_dict(sensor), spp=spp), dtype=np.float32)
     return {"rgb": img[..., :3], "depth": img[..., 3], "opacity": img[..., 4]}
 
 
 def render_scene_sensors(run, scene_path, out_dir, size, bg, colorspace: str,
-                         log=print, **props) -> list:
+                         log=print, supersample: int = 1, **props) -> list:
     """Render every sensor of ``scene_path`` with ``run``; write ``r_k.png``, ``r_k.exr``,
     ``depth/r_k.png``, ``opacity/r_k.png`` into ``out_dir`` (:func:`drnerf.views.write_view`,
-    PNG composited on ``bg``); ``size`` as in :func:`scaled_size`. Returns [(name, Intrinsics)].
+    PNG composited on ``bg``); ``size`` as in :func:`scaled_size`; ``supersample``: see
+    :func:`nerf_sensor_dict` (depth is then the plain mean of the samples' depths, 0 for
+    samples that miss). Returns [(name, Intrinsics)].
 
     UserError for a scene without sensors or with a sensor type the integrator cannot render.
     """
@@ -177,7 +183,7 @@ def render_scene_sensors(run, scene_path, out_dir, size, bg, colorspace: str,
     largest = max((K for _, _, K in cams), key=lambda K: K.width * K.height)
     require_memory(largest.width * largest.height * WRITE_BYTES_PER_PIXEL,
                    f"rendering a {largest.width}x{largest.height} view")
-    sensors = [nerf_sensor_dict(c2w, K) for _, c2w, K in cams]
+    sensors = [nerf_sensor_dict(c2w, K, supersample) for _, c2w, K in cams]
     scene = nerf_scene(run, sensors[0], **props)
     try:
         for sub in ("depth", "opacity"):
@@ -210,7 +216,7 @@ def run_render_command(args) -> int:
     if args.n_samples is not None:
         props["n_samples"] = int(args.n_samples)
     rendered = render_scene_sensors(args.run, args.scene, args.out, _image_size(args, record.data),
-                                    bg, record.colorspace, **props)
+                                    bg, record.colorspace, supersample=args.supersample, **props)
     print(f"done: {len(rendered)} sensor view(s) of '{args.scene}' rendered by '{args.run}' "
           f"into {args.out}")
     return 0

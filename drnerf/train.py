@@ -103,6 +103,14 @@ class TrainConfig:
     #: Training rays through a uniform random point of their pixel (True) or its centre.
     #: The ground truth is the pixel's box-filtered average, which random points estimate.
     pixel_jitter: bool = False
+    #: Rays per pixel side s: each training pixel is predicted as the mean of s x s rays
+    #: through the centres of its sub-pixels (with ``pixel_jitter``: uniform points of them),
+    #: the box filter the ground truth was rendered with. 1: one ray per pixel.
+    supersample: int = 1
+    #: Fraction of each step's rays drawn in proportion to their pixel's squared error when it
+    #: was last drawn (instant-NGP's error map; never-drawn pixels count as error 1); the
+    #: rest are uniform over all pixels. 0: all uniform.
+    error_rays: float = 0.0
     #: Seed of the weights and of every random number of the run.
     seed: int = 0
     #: Image downscale factor (1, 2, 4, 8; area filter).
@@ -155,6 +163,8 @@ class TrainConfig:
             (self.lr_warmup >= 0, "lr_warmup must be >= 0"),
             (math.isfinite(self.mlp_l2) and self.mlp_l2 >= 0, "mlp_l2 must be >= 0"),
             (self.precrop_iters >= 0, "precrop_iters must be >= 0"),
+            (0 <= self.error_rays <= 1, "error_rays must be in [0, 1]"),
+            (1 <= self.supersample <= 8, "supersample must be 1..8"),
             (len(self.betas) == 2 and all(0 <= b < 1 for b in self.betas),
              "betas must be two numbers in [0, 1)"),
             (math.isfinite(self.eps) and self.eps > 0, "eps must be > 0"),
@@ -249,6 +259,10 @@ class RaysPerStep:
 # Training data on the device
 # --------------------------------------------------------------------------------------------
 
+#: Checkpoint name of the per-pixel error map (runs with ``error_rays`` > 0).
+ERROR_MAP_KEY = "batcher/error"
+
+
 class RayBatcher:
     """All training pixels in one Dr.Jit array and the cameras, to draw random rays from.
 
@@ -266,7 +280,28 @@ class RayBatcher:
         flat = dataset.images.reshape(-1, 4).T
         self.rgba = mi.Vector4f(*[mi.Float(np.ascontiguousarray(flat[c])) for c in range(4)])
         self.cams = CameraArrays.from_numpy(dataset.c2w, dataset.intrinsics)
+        #: Squared error of each pixel when last drawn (error-proportional rays), or None.
+        self.error = None
+        #: Flat pixel indices of the last :meth:`sample`'s rays.
+        self.last_pixels = None
         dr.eval(self.rgba)
+
+    def enable_error_map(self, values=None) -> None:
+        """Start (or restore, ``values``) the per-pixel error map; unseen pixels count 1."""
+        import drjit as dr
+        import mitsuba as mi
+
+        n = self.n * self.H * self.W
+        self.error = dr.full(mi.Float, 1.0, n) if values is None else \
+            mi.Float(np.asarray(values, np.float32).ravel())
+        dr.eval(self.error)
+
+    def record_errors(self, errors) -> None:
+        """Store each ray's squared error (``mi.Float[R]``, detached) at its pixel."""
+        import drjit as dr
+
+        if self.error is not None:
+            dr.scatter(self.error, dr.detach(errors), self.last_pixels)
 
     def crop_window(self, frac: float) -> tuple:
         """The central crop ``(x0, y0, w, h)`` in pixels covering ``frac`` of the width and
@@ -276,12 +311,16 @@ class RayBatcher:
         return (self.W - w) // 2, (self.H - h) // 2, w, h
 
     def sample(self, key: int, n_rays: int, bg: str, crop: float = 1.0, jitter: bool = False,
-               cams=None):
+               cams=None, error_rays: float = 0.0, supersample: int = 1):
         """R random rays: ``(o mi.Point3f[R], d mi.Vector3f[R], target mi.Color3f[R],
         bg mi.Color3f[R or 1])``, the target composited over bg. ``crop`` < 1: pixels only from
         the central :meth:`crop_window` of each image (uniform over those pixels). ``jitter``:
         through (i + u, j + v), u, v uniform in [0, 1), instead of the centre (i + ½, j + ½).
-        ``cams``: cameras to use instead of the dataset's (e.g. pose-corrected ones, under AD)."""
+        ``cams``: cameras to use instead of the dataset's (e.g. pose-corrected ones, under AD).
+        ``error_rays``: that fraction of the pixels drawn in proportion to the error map
+        (:meth:`enable_error_map`). ``supersample`` s > 1: R pixels, s² rays each (o, d and
+        a random bg have width R s², ray k s² + m belongs to pixel k; the target has width R);
+        the pixel's prediction is the mean of its rays (:func:`pixel_means`)."""
         import drjit as dr
         import mitsuba as mi
 
@@ -290,13 +329,16 @@ class RayBatcher:
 
         x0, y0, w, h = self.crop_window(crop)
         r = uniform_index(key, n_rays, 10, self.n * w * h)   # flat index into the n crops
+        if error_rays > 0 and crop >= 1.0 and self.error is not None:
+            dist = mi.DiscreteDistribution(self.error)
+            by_error = dist.sample(uniform(key, n_rays, 16))
+            first = int(round((1.0 - error_rays) * n_rays))
+            r = dr.select(dr.arange(mi.UInt32, n_rays) < first, r, by_error)
         cam = r // (w * h)
         rest = r - cam * (w * h)
         i, j = rest % w + x0, rest // w + y0
         q = (cam * self.H + j) * self.W + i                   # = r for the whole image
-        px = mi.Float(i) + (uniform(key, n_rays, 14) if jitter else 0.5)
-        py = mi.Float(j) + (uniform(key, n_rays, 15) if jitter else 0.5)
-        o, d = rays_for_pixels(self.cams if cams is None else cams, cam, px, py)
+        self.last_pixels = q
         c = dr.gather(mi.Vector4f, self.rgba, q)
         if bg == "random":
             b = mi.Color3f(uniform(key, n_rays, 11), uniform(key, n_rays, 12),
@@ -305,7 +347,39 @@ class RayBatcher:
             b = mi.Color3f(1.0 if bg == "white" else 0.0)
         a = c.w
         target = mi.Color3f(c.x, c.y, c.z) * a + b * (1.0 - a)
+        s = int(supersample)
+        if s > 1:       # s x s rays per pixel: sub-pixel (a, b) of pixel k is ray k s² + b s + a
+            n_sub = n_rays * s * s
+            k = dr.arange(mi.UInt32, n_sub)
+            pix, sub = k // (s * s), k % (s * s)
+            cam, i, j = (dr.gather(mi.UInt32, v, pix) for v in (cam, i, j))
+            if bg == "random":
+                b = dr.gather(mi.Color3f, b, pix)
+            du = uniform(key, n_sub, 14) if jitter else 0.5
+            dv = uniform(key, n_sub, 15) if jitter else 0.5
+            px = mi.Float(i) + (mi.Float(sub % s) + du) * (1.0 / s)
+            py = mi.Float(j) + (mi.Float(sub // s) + dv) * (1.0 / s)
+        else:
+            px = mi.Float(i) + (uniform(key, n_rays, 14) if jitter else 0.5)
+            py = mi.Float(j) + (uniform(key, n_rays, 15) if jitter else 0.5)
+        o, d = rays_for_pixels(self.cams if cams is None else cams, cam, px, py)
         return o, d, target, b
+
+
+def pixel_means(rgb, s: int):
+    """Mean of each pixel's s² consecutive rays: ``mi.Color3f[R s²]`` → ``mi.Color3f[R]``
+    (differentiable; s = 1 returns ``rgb``)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    if s == 1:
+        return rgb
+    n = dr.width(rgb) // (s * s)
+    first = dr.arange(mi.UInt32, n) * (s * s)
+    total = dr.gather(mi.Color3f, rgb, first)
+    for m in range(1, s * s):
+        total = total + dr.gather(mi.Color3f, rgb, first + m)
+    return total * (1.0 / (s * s))
 
 
 def mse_loss(pred, target):
@@ -345,6 +419,8 @@ class Trainer:
         self.run_dir = Path(run_dir)
         self.step, self.elapsed = int(step), float(state.elapsed_s)
         self.batcher = RayBatcher(data.train)
+        if config.error_rays:
+            self.batcher.enable_error_map()
         self.opt = opt if opt is not None else make_adam(
             model.field.params, config.learning_rate, config.betas, config.eps)
         resumed = step > 0
@@ -388,12 +464,18 @@ class Trainer:
         if self.poses is not None and self.poses.c2f_steps:
             set_level_weights(self.model.field, self.step, self.poses.c2f_steps)
         kw = {} if self.poses is None else {"cams": self.poses.cameras(self.batcher.cams)}
-        o, d, target, b = self.batcher.sample(key, self.n_rays, cfg.bg, crop,
-                                              jitter=cfg.pixel_jitter, **kw)
+        ss = cfg.supersample
+        pixels = max(1, self.n_rays // (ss * ss))
+        o, d, target, b = self.batcher.sample(key, pixels, cfg.bg, crop,
+                                              jitter=cfg.pixel_jitter,
+                                              error_rays=cfg.error_rays, supersample=ss, **kw)
         out = self.model.render_rays(o, d, key, b, step=self.step)
-        loss_fine = mse_loss(out["rgb"], target)
-        loss = loss_fine + mse_loss(out["rgb_coarse"], target) if "rgb_coarse" in out \
-            else loss_fine
+        pred = pixel_means(out["rgb"], ss)
+        loss_fine = mse_loss(pred, target)
+        if cfg.error_rays:
+            self.batcher.record_errors(dr.squared_norm(dr.detach(pred) - target))
+        loss = loss_fine + mse_loss(pixel_means(out["rgb_coarse"], ss), target) \
+            if "rgb_coarse" in out else loss_fine
         if self.poses is not None:
             loss = loss + self.poses.penalty()
         if cfg.mlp_l2:
@@ -406,7 +488,7 @@ class Trainer:
         self.opt.step()
         if self.poses is not None:
             self.poses.step(self.step, lr_at(cfg, self.step, self.elapsed) / cfg.learning_rate)
-        rays = self.n_rays
+        rays = pixels * ss * ss
         self.step += 1
         self.model.field.load_params(self.opt)
         self.model.update(self.step)
@@ -473,6 +555,8 @@ class Trainer:
         arrays.update({f"opt/{k}": v for k, v in adam_state_arrays(self.opt).items()})
         if self.poses is not None:
             arrays.update({f"poses/{k}": v for k, v in self.poses.state_arrays().items()})
+        if self.batcher.error is not None:
+            arrays[ERROR_MAP_KEY] = np.asarray(self.batcher.error.numpy(), np.float32)
         return arrays
 
     def save(self) -> None:
@@ -758,6 +842,8 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
                                  ckpt.arrays_with("poses/") if ckpt is not None else None,
                                  model.field)
     trainer = Trainer(model, config, td, run_dir, opt, step, state, progress, poses)
+    if ckpt is not None and config.error_rays and ERROR_MAP_KEY in ckpt.arrays:
+        trainer.batcher.enable_error_map(ckpt.arrays[ERROR_MAP_KEY])
     for m in msgs:
         trainer.log(m)
     return trainer
@@ -816,14 +902,25 @@ def pose_corrections_for(config: TrainConfig, train_ds, data: Path, saved: dict 
 # Evaluation of a trained run
 # --------------------------------------------------------------------------------------------
 
+def eval_filename(split: str, aligned: bool = False, supersample: int = 1) -> str:
+    """``eval_<split>[_aligned][_ss<s>].json``: results of different protocols never share
+    a file."""
+    return (f"eval_{split}" + ("_aligned" if aligned else "")
+            + (f"_ss{supersample}" if supersample > 1 else "") + ".json")
+
+
 def evaluate_run(run_dir, data=None, split: str = "test", log=print,
-                 align_poses=None) -> dict:
+                 align_poses=None, supersample: int = 1) -> dict:
     """PSNR and SSIM of every view of ``split``, rendered from the run's checkpoint.
 
-    Protocol: pixel centres, the run's evaluation background (white unless trained on black),
-    prediction and ground truth clipped to [0, 1], metrics on the dataset's colour values, the
-    dataset's poses. Writes ``RUN/eval_<split>.json`` {psnr, ssim (means), per_view: [{view,
-    psnr, ssim}], poses: 'dataset', ...}.
+    Protocol: one ray through each pixel centre, the run's evaluation background (white
+    unless trained on black), prediction and ground truth clipped to [0, 1], metrics on the
+    dataset's colour values, the dataset's poses. Writes ``RUN/eval_<split>.json`` {psnr, ssim
+    (means), per_view: [{view, psnr, ssim}], poses: 'dataset', protocol, rays_per_pixel, ...}.
+
+    ``supersample`` s > 1: each pixel is the mean of s x s rays through the centres of its
+    sub-pixels (:meth:`drnerf.model.Model.render_camera`), which is what a ground truth
+    rendered with a box filter holds; the result goes to ``RUN/eval_<split>_ss<s>.json``.
 
     ``align_poses`` (a ``--pose-refine`` run only): a transforms JSON of the training frames
     in the split's world frame (e.g. the exact poses of a ``--pose-noise`` dataset). The
@@ -858,8 +955,8 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print,
                  "similarity": sim.to_dict()}
     rows = []
     for i in range(len(ds)):
-        img = np.clip(model.render_camera(c2w[i], ds.intrinsics[i], bg="model")["rgb"],
-                      0.0, 1.0)
+        img = np.clip(model.render_camera(c2w[i], ds.intrinsics[i], bg="model",
+                                          supersample=supersample)["rgb"], 0.0, 1.0)
         rows.append({"view": ds.names[i] if ds.names else str(i),
                      "psnr": psnr_clipped(img, gt[i]),
                      "ssim": float(ssim(img, gt[i])) if with_ssim else None})
@@ -867,9 +964,11 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print,
               "ssim": float(np.mean([r["ssim"] for r in rows])) if with_ssim else None,
               "per_view": rows,
               "split": split, "step": rec.step, "data": str(Path(data).resolve()),
-              "bg": list(model.bg), "n_views": len(rows), **poses}
-    suffix = "_aligned" if align_poses is not None else ""
-    write_json(run_dir / f"eval_{split}{suffix}.json", result)
+              "bg": list(model.bg), "n_views": len(rows), **poses,
+              "protocol": "pixel centres" if supersample == 1 else
+              f"{supersample}x{supersample} sub-pixel centres, averaged",
+              "rays_per_pixel": supersample * supersample}
+    write_json(run_dir / eval_filename(split, align_poses is not None, supersample), result)
     return result
 
 

@@ -281,11 +281,12 @@ def write_video(path, frames: list, fps: float = 24.0) -> Path:
 # ------------------------------------------------------------------------------------- a run
 
 def render_views(model, views: list, out_dir, bg="model", video=None, fps: float = 24.0,
-                 chunk_samples: int | None = None, log=print) -> dict:
+                 chunk_samples: int | None = None, log=print, supersample: int = 1) -> dict:
     """Render every view of ``model`` (:class:`drnerf.model.Model`) and write its files;
     optionally a video of the sRGB frames. ``bg``: 'model' (the run's), None (straight-alpha
-    PNGs) or 3 floats. A view too large for the free memory raises :class:`UserError` before
-    anything is rendered.
+    PNGs) or 3 floats. ``supersample``: s x s rays per pixel, averaged (a box filter). A
+    view too large for the free memory raises :class:`UserError` before anything is
+    rendered.
 
     Returns ``{'views': [{name: paths}], 'video': path | None, 'seconds_per_view': float}``.
     """
@@ -304,7 +305,8 @@ def render_views(model, views: list, out_dir, bg="model", video=None, fps: float
         (out_dir / sub).mkdir(parents=True, exist_ok=True)
     frames, written, t0 = [], [], time.perf_counter()
     for i, view in enumerate(views):
-        result = model.render_camera(view.c2w, view.K, bg=None, chunk_samples=chunk_samples)
+        result = model.render_camera(view.c2w, view.K, bg=None, chunk_samples=chunk_samples,
+                                     supersample=supersample)
         written.append(write_view(out_dir, view.name, result, bg, model.colorspace))
         if video is not None:
             img = display_rgb(result["rgb"], result["opacity"], bg, model.colorspace)

@@ -521,3 +521,46 @@ def test_scene_integrator_without_hide_emitters_is_refused(tmp_path, capsys):
                                 '</integrator>')
     _bad(capsys, ["dataset", str(xml), "--out", str(tmp_path / "o"), "--integrator", "scene",
                   "--res", "8", "--quiet"], "returned 1 channels, not RGBA")
+
+
+def test_render_scene_supersampled_equals_the_run_supersampled(community, tmp_path):
+    """--supersample 2 with --scene (4 non-jittered stratified samples per pixel through the
+    nerf integrator) gives what Model.render_camera(..., supersample=2) gives, and differs from
+    the pixel-centre render."""
+    from drnerf.dataset import load_scene
+    from drnerf.scene_sensors import scene_cameras
+
+    box = [[0.2, -0.05, 0.2], [0.8, 1.05, 0.8]]
+    model = _tiny_run(tmp_path / "run", community, box)
+    out = tmp_path / "out"
+    assert main(["render", str(tmp_path / "run"), "--scene", str(COMMUNITY_XML), "--out",
+                 str(out), "--supersample", "2"]) == 0
+    (_, c2w, K), = scene_cameras(load_scene(COMMUNITY_XML), 40)
+    ref = model.render_camera(c2w, K, bg=None, supersample=2)
+    centre = model.render_camera(c2w, K, bg=None)
+    exr = read_exr(out / "r_0.exr")
+    np.testing.assert_allclose(exr["A"], ref["opacity"], atol=1e-5)
+    assert np.abs(exr["A"] - centre["opacity"]).max() > 1e-3
+    png = read_image(out / "r_0.png")
+    white = ref["rgb"] + (1.0 - ref["opacity"][..., None])
+    np.testing.assert_allclose(png, np.clip(white, 0, 1), atol=0.5 / 255 + 1e-4)
+
+
+def test_a_scene_with_an_envmap_loads_with_one_worker_thread(tmp_path):
+    """With $DRNERF_THREADS=1 Mitsuba alone never finishes loading a scene with an envmap
+    emitter; drnerf loads scenes with 2 threads and goes back to 1 for the rest."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "DRNERF_THREADS": "1"}
+    code = ("import sys; from drnerf.cli import main; "
+            "from drnerf.backend import set_variant; set_variant(); import drjit as dr; "
+            f"rc = main(['dataset', {str(COMMUNITY_XML)!r}, '--out', {str(tmp_path / 'd')!r}, "
+            "'--res', '8', '--train', '1', '--val', '1', '--test', '1', '--spp', '1', "
+            "'--quiet']); print('threads', dr.thread_count()); sys.exit(rc)")
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "threads 1" in proc.stdout
+    assert (tmp_path / "d" / "transforms_train.json").is_file()

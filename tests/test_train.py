@@ -395,3 +395,101 @@ def test_pixel_jitter_draws_rays_through_uniform_points_of_their_pixel():
         assert abs(w.mean() - 0.5) < 0.01 and abs(w.var() - 1 / 12) < 0.003
     np.testing.assert_allclose(np.stack([np.asarray(o[k]) for k in range(3)], 1),
                                ds.c2w[cam][:, :3, 3], atol=1e-5)
+
+
+def _decode(target):
+    """(i, j, camera) of each ray of a _coded_dataset target."""
+    rgb = np.stack([np.asarray(target[k]) for k in range(3)], axis=1)
+    return (np.rint(rgb[:, 0] * 12).astype(int), np.rint(rgb[:, 1] * 10).astype(int),
+            np.rint(rgb[:, 2] * 3).astype(int))
+
+
+def _pixel_positions(ds, cam, d):
+    K = ds.intrinsics[0]
+    dw = np.stack([np.asarray(d[k], np.float64) for k in range(3)], 1)
+    dc = np.einsum("nji,nj->ni", ds.c2w[cam][:, :3, :3], dw)
+    return K.cx + K.fx * dc[:, 0] / -dc[:, 2], K.cy - K.fy * dc[:, 1] / -dc[:, 2]
+
+
+def test_supersampled_batch_has_s_squared_rays_through_each_pixels_sub_centres():
+    """supersample=2: 4 rays per drawn pixel, ray 4k + 2b + a through (i + (a + ½)/2,
+    j + (b + ½)/2) of pixel k's camera; the target stays one per pixel and a random
+    background is shared by a pixel's rays."""
+    from drnerf.train import RayBatcher
+
+    ds = _coded_dataset()
+    o, d, target, b = RayBatcher(ds).sample(5, 300, "random", 1.0, supersample=2)
+    i, j, cam = _decode(target)
+    assert len(i) == 300 and dr.width(d) == 1200 and dr.width(b) == 1200
+    cam4 = np.repeat(cam, 4)
+    px, py = _pixel_positions(ds, cam4, d)
+    a, bb = np.tile([0, 1, 0, 1], 300), np.tile([0, 0, 1, 1], 300)
+    np.testing.assert_allclose(px, np.repeat(i, 4) + (a + 0.5) / 2, atol=2e-4)
+    np.testing.assert_allclose(py, np.repeat(j, 4) + (bb + 0.5) / 2, atol=2e-4)
+    bg = np.asarray(b.x).reshape(300, 4)
+    assert np.all(bg == bg[:, :1]) and bg[:, 0].std() > 0.1
+
+
+def test_pixel_means_averages_consecutive_rays_with_gradient():
+    import mitsuba as mi
+
+    from drnerf.train import pixel_means
+
+    v = np.arange(12, dtype=np.float32) ** 2
+    x = mi.Float(v)
+    dr.enable_grad(x)
+    m = pixel_means(mi.Color3f(x, 2 * x, x), 2)
+    np.testing.assert_allclose(np.asarray(m.x), v.reshape(3, 4).mean(1), rtol=1e-6)
+    dr.backward(dr.sum(m.x) + dr.sum(m.y))
+    np.testing.assert_allclose(np.asarray(dr.grad(x)), np.full(12, 0.75), rtol=1e-6)
+
+
+def test_error_rays_follow_the_error_map():
+    """error_rays=1 with all error on two pixels draws only those two, in proportion to their
+    errors (3:1); error_rays=0.5 draws the first half uniformly, the rest from the map; the
+    map then holds each drawn pixel's recorded error."""
+    import mitsuba as mi
+
+    from drnerf.train import RayBatcher
+
+    ds = _coded_dataset()
+    batcher = RayBatcher(ds)
+    err = np.zeros(3 * 10 * 12, np.float32)
+    p1, p2 = (1 * 10 + 4) * 12 + 7, (2 * 10 + 9) * 12 + 0   # (cam, j, i) = (1, 4, 7), (2, 9, 0)
+    err[p1], err[p2] = 3.0, 1.0
+    batcher.enable_error_map(err)
+    _, _, target, _ = batcher.sample(3, 8000, "white", error_rays=1.0)
+    i, j, cam = _decode(target)
+    q = (cam * 10 + j) * 12 + i
+    assert set(q) == {p1, p2} and abs(np.mean(q == p1) - 0.75) < 0.02
+    _, _, target, _ = batcher.sample(4, 8000, "white", error_rays=0.5)
+    i, j, cam = _decode(target)
+    q = (cam * 10 + j) * 12 + i
+    assert set(q[4000:]) <= {p1, p2} and len(set(q[:4000])) > 300
+    batcher.record_errors(mi.Float(np.arange(8000, dtype=np.float32)))
+    e = np.asarray(batcher.error.numpy())
+    drawn = q[:4000]
+    last = {p: k for k, p in enumerate(q)}              # a pixel drawn twice keeps one error
+    assert all(e[p] in np.nonzero(q == p)[0] for p in drawn[:200])
+    assert e[[p for p in range(360) if p not in last]].tolist() == \
+        [0.0] * (360 - len(last))
+
+
+def test_resume_with_error_rays_and_supersample_gives_the_uninterrupted_result(sphere,
+                                                                               tmp_path):
+    """The error map is saved with the checkpoint: a run stopped at step 4 and resumed ends
+    with the weights of an uninterrupted run (1 thread: sums in a fixed order)."""
+    cfg = TrainConfig(field="tiny", iters=8, batch_rays=64, lr=5e-3, bg="random",
+                      val_every=0, ckpt_every=0, seed=7, error_rays=0.5, supersample=2)
+    full = build_trainer(sphere, tmp_path / "full", cfg, progress=False)
+    assert full.run()["status"] == "done"
+    half = build_trainer(sphere, tmp_path / "half", cfg, progress=False)
+    assert half.run(max_steps=4)["status"] == "paused"
+    from drnerf.checkpoint import load_checkpoint
+    assert "batcher/error" in load_checkpoint(tmp_path / "half").arrays
+    rest = build_trainer(sphere, tmp_path / "half", resume=True, progress=False)
+    assert rest.run()["status"] == "done"
+    a, b = _params(full), _params(rest)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+    np.testing.assert_array_equal(full.batcher.error.numpy(), rest.batcher.error.numpy())

@@ -15,21 +15,30 @@ def add_arguments(parser) -> None:
                              "refined frame, by the similarity that aligns the training poses "
                              "in POSES.json (e.g. DATA/transforms_train_exact.json) to the "
                              "refined ones; writes RUN/eval_<split>_aligned.json")
+    parser.add_argument("--supersample", type=int, default=1, metavar="S",
+                        help="average S x S rays per pixel, through the centres of its "
+                             "sub-pixels (the box filter a rendered ground truth uses); "
+                             "default 1: one ray through the pixel centre. S > 1 writes "
+                             "RUN/eval_<split>_ssS.json")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
 
 
 def run(args) -> int:
     import json
 
-    from drnerf.train import evaluate_run, format_eval_table
+    from drnerf.errors import UserError
+    from drnerf.train import eval_filename, evaluate_run, format_eval_table
 
+    if not 1 <= args.supersample <= 16:
+        raise UserError(f"--supersample must be 1..16 rays per pixel side, got "
+                        f"{args.supersample}")
     result = evaluate_run(args.run, data=args.data, split=args.split,
-                          align_poses=args.align_poses)
+                          align_poses=args.align_poses, supersample=args.supersample)
     if args.json:
         print(json.dumps(result, indent=2))
     else:
         print(format_eval_table(result))
-        suffix = "_aligned" if args.align_poses else ""
-        print(f"wrote {args.run}/eval_{args.split}{suffix}.json (step {result['step']}, "
-              f"background {result['bg']}, {result['poses']} poses)")
+        name = eval_filename(args.split, bool(args.align_poses), args.supersample)
+        print(f"wrote {args.run}/{name} (step {result['step']}, background {result['bg']}, "
+              f"{result['poses']} poses, {result['protocol']})")
     return 0

@@ -48,6 +48,10 @@ def add_arguments(parser) -> None:
                         help="render only the first K views of the split")
     parser.add_argument("--n-samples", type=int, default=None, metavar="S",
                         help="samples per ray (default: the run's sampler)")
+    parser.add_argument("--supersample", type=int, default=1, metavar="S",
+                        help="average S x S rays per pixel through its sub-pixel centres (a "
+                             "box filter, as Mitsuba's ground truth with a box rfilter; "
+                             "default 1: the pixel centre)")
     parser.add_argument("--chunk-samples", type=int, default=1 << 21, metavar="M",
                         help="samples evaluated at a time; lower it to save memory "
                              "(default 2097152: an 800x800 frame then needs ~0.5 GB)")
@@ -65,6 +69,9 @@ def run(args) -> int:
     if args.n_samples is not None and not 1 <= args.n_samples <= MAX_SAMPLES_PER_RAY:
         raise UserError(f"--n-samples must be in [1, {MAX_SAMPLES_PER_RAY}], got "
                         f"{args.n_samples}")
+    if not 1 <= args.supersample <= 16:
+        raise UserError(f"--supersample must be 1..16 rays per pixel side, got "
+                        f"{args.supersample}")
     if args.scene is not None:
         from drnerf.scene_sensors import run_render_command
         return run_render_command(args)
@@ -87,7 +94,7 @@ def run(args) -> int:
     print(f"rendering {len(views)} view(s) of '{args.run}' (step {model.record.step}) "
           f"into {out}")
     result = render_views(model, views, out, bg, video=args.video, fps=args.fps,
-                          chunk_samples=args.chunk_samples)
+                          chunk_samples=args.chunk_samples, supersample=args.supersample)
     print(f"done: {len(views)} view(s), {result['seconds_per_view']:.2f} s per view; "
           f"files in {out}" + (f"; video {result['video']}" if result["video"] else ""))
     return 0

@@ -297,11 +297,14 @@ class RayBatcher:
         dr.eval(self.error)
 
     def record_errors(self, errors) -> None:
-        """Store each ray's squared error (``mi.Float[R]``, detached) at its pixel."""
+        """Store each ray's squared error (``mi.Float[R]``, detached) at its pixel; a pixel
+        drawn twice in the step keeps the larger error (a maximum, so the result does not
+        depend on the order in which threads write)."""
         import drjit as dr
 
         if self.error is not None:
-            dr.scatter(self.error, dr.detach(errors), self.last_pixels)
+            dr.scatter(self.error, 0.0, self.last_pixels)
+            dr.scatter_reduce(dr.ReduceOp.Max, self.error, dr.detach(errors), self.last_pixels)
 
     def crop_window(self, frac: float) -> tuple:
         """The central crop ``(x0, y0, w, h)`` in pixels covering ``frac`` of the width and

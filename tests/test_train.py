@@ -469,8 +469,8 @@ def test_error_rays_follow_the_error_map():
     batcher.record_errors(mi.Float(np.arange(8000, dtype=np.float32)))
     e = np.asarray(batcher.error.numpy())
     drawn = q[:4000]
-    last = {p: k for k, p in enumerate(q)}              # a pixel drawn twice keeps one error
-    assert all(e[p] in np.nonzero(q == p)[0] for p in drawn[:200])
+    last = {p: k for k, p in enumerate(q)}   # a pixel drawn twice keeps its largest error
+    assert all(e[p] == np.nonzero(q == p)[0].max() for p in drawn[:200])
     assert e[[p for p in range(360) if p not in last]].tolist() == \
         [0.0] * (360 - len(last))
 

@@ -290,6 +290,18 @@ class CameraArrays:
                    flat(c2w[:, :3, 3]), flat(focal), n)
 
 
+def subpixel_positions(i, j, sub, s: int, du=0.5, dv=0.5):
+    """Positions in pixel (i, j) of its sub-pixel ``sub`` = b s + a of an s x s grid (a the
+    column, b the row): ``(i + (a + du) / s, j + (b + dv) / s)``, ``du, dv`` the offsets inside
+    the sub-pixel (½: its centre; ``mi.Float`` for jitter). i, j, sub: ``mi.UInt32``; returns
+    ``(px, py)`` as ``mi.Float``. Example: s = 2, sub = 3 → (i + ¾, j + ¾)."""
+    import mitsuba as mi
+
+    px = mi.Float(i) + (mi.Float(sub % s) + du) * (1.0 / s)
+    py = mi.Float(j) + (mi.Float(sub // s) + dv) * (1.0 / s)
+    return px, py
+
+
 def rays_for_pixels(cams: CameraArrays, cam_index, px, py):
     """Rays through pixel positions of many cameras at once (one gather per quantity).
 

@@ -31,6 +31,17 @@ def dataclass_from_dict(cls, d: Mapping):
 BACKGROUNDS = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0), "none": None}
 
 
+#: Largest ``--supersample`` (rays per pixel side) the commands accept.
+MAX_SUPERSAMPLE = 16
+
+
+def check_supersample(value: int, where: str = "--supersample") -> int:
+    """``value`` if it is 1..:data:`MAX_SUPERSAMPLE` rays per pixel side, else UserError."""
+    if not 1 <= value <= MAX_SUPERSAMPLE:
+        raise UserError(f"{where} must be 1..{MAX_SUPERSAMPLE} rays per pixel side, got {value}")
+    return value
+
+
 def parse_background(value, where: str = "background"):
     """A background given as a name (:data:`BACKGROUNDS`), one number or 3 numbers (or their
     text, ``'0.5'`` / ``'1,0,0'``) -> (r, g, b) floats, or None for ``'none'`` / None. Anything else raises :class:`UserError`.

@@ -258,7 +258,7 @@ class Model:
         import drjit as dr
         import mitsuba as mi
 
-        from drnerf.camera import CameraArrays, rays_for_pixels
+        from drnerf.camera import CameraArrays, rays_for_pixels, subpixel_positions
 
         W, H = int(K.width), int(K.height)
         s = int(supersample)
@@ -282,8 +282,7 @@ class Model:
                 r = dr.arange(mi.UInt32, m * ss)
                 idx = r // ss + dr.opaque(mi.UInt32, start)
                 sub = r % ss
-                px = mi.Float(idx % W) + (mi.Float(sub % s) + 0.5) * (1.0 / s)
-                py = mi.Float(idx // W) + (mi.Float(sub // s) + 0.5) * (1.0 / s)
+                px, py = subpixel_positions(idx % W, idx // W, sub, s)
                 o, d = rays_for_pixels(cams, dr.zeros(mi.UInt32, m * ss), px, py)
                 res = self.render_inference(o, d, b)
                 dr.eval(res["rgb"], res["depth"], res["opacity"])

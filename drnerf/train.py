@@ -327,7 +327,7 @@ class RayBatcher:
         import drjit as dr
         import mitsuba as mi
 
-        from drnerf.camera import rays_for_pixels
+        from drnerf.camera import rays_for_pixels, subpixel_positions
         from drnerf.rng import uniform, uniform_index
 
         x0, y0, w, h = self.crop_window(crop)
@@ -358,10 +358,9 @@ class RayBatcher:
             cam, i, j = (dr.gather(mi.UInt32, v, pix) for v in (cam, i, j))
             if bg == "random":
                 b = dr.gather(mi.Color3f, b, pix)
-            du = uniform(key, n_sub, 14) if jitter else 0.5
-            dv = uniform(key, n_sub, 15) if jitter else 0.5
-            px = mi.Float(i) + (mi.Float(sub % s) + du) * (1.0 / s)
-            py = mi.Float(j) + (mi.Float(sub // s) + dv) * (1.0 / s)
+            px, py = subpixel_positions(i, j, sub, s,
+                                        uniform(key, n_sub, 14) if jitter else 0.5,
+                                        uniform(key, n_sub, 15) if jitter else 0.5)
         else:
             px = mi.Float(i) + (uniform(key, n_rays, 14) if jitter else 0.5)
             py = mi.Float(j) + (uniform(key, n_rays, 15) if jitter else 0.5)

@@ -45,7 +45,6 @@ def main(argv=None) -> int:
     from drnerf.backend import set_variant
 
     set_variant()
-    from drnerf.camera import Intrinsics
     from drnerf.dataset import ViewRenderer, load_scene
     from drnerf.loaders import load_dataset
     from drnerf.metrics import psnr_clipped
@@ -60,11 +59,10 @@ def main(argv=None) -> int:
     rows, renderers = [], {}
     for i in range(min(args.views, len(ds))):
         K = ds.intrinsics[i]
-        fine = Intrinsics(K.fx * f, K.fy * f, K.cx * f, K.cy * f, K.width * f, K.height * f)
-        key = (fine.fx, fine.fy, fine.cx, fine.cy, fine.width, fine.height)
-        if key not in renderers:
-            renderers[key] = ViewRenderer(scene, fine, args.spp, int(info["max_depth"]))
-        rgba = renderers[key].render(ds.c2w[i], seed=1000 + i)["rgba"].astype(np.float64)
+        fine = K.scaled(1.0 / f)                 # f times the pixels, the same field of view
+        if fine not in renderers:
+            renderers[fine] = ViewRenderer(scene, fine, args.spp, int(info["max_depth"]))
+        rgba = renderers[fine].render(ds.c2w[i], seed=1000 + i)["rgba"].astype(np.float64)
         centre = rgba[h::f, h::f]
         box = rgba.reshape(K.height, f, K.width, f, 4).mean(axis=(1, 3))
         rows.append({"view": i, "centre": psnr_clipped(to_display(centre), gt[i]),

@@ -260,3 +260,17 @@ def test_image_rays_are_row_major_from_the_top_left():
     # row 0 looks up (camera +Y), column 0 looks left (camera -X)
     first = np.array(d)[:, 0] @ c2w[:3, :3]
     assert first[0] < 0 and first[1] > 0
+
+
+def test_subpixel_positions_are_the_centres_of_an_s_by_s_grid():
+    """s = 2: sub-pixels 0..3 of pixel (5, 7) sit at (5¼, 7¼), (5¾, 7¼), (5¼, 7¾), (5¾, 7¾);
+    with offsets (0, 1) instead of ½ the first one spans (5, 7.5)."""
+    import mitsuba as mi
+
+    from drnerf.camera import subpixel_positions
+
+    px, py = subpixel_positions(mi.UInt32(5), mi.UInt32(7), mi.UInt32([0, 1, 2, 3]), 2)
+    np.testing.assert_allclose(np.asarray(px), [5.25, 5.75, 5.25, 5.75])
+    np.testing.assert_allclose(np.asarray(py), [7.25, 7.25, 7.75, 7.75])
+    px, py = subpixel_positions(mi.UInt32(5), mi.UInt32(7), mi.UInt32(0), 2, 0.0, 1.0)
+    np.testing.assert_allclose([px[0], py[0]], [5.0, 7.5])

@@ -26,12 +26,10 @@ def add_arguments(parser) -> None:
 def run(args) -> int:
     import json
 
-    from drnerf.errors import UserError
+    from drnerf.config import check_supersample
     from drnerf.train import eval_filename, evaluate_run, format_eval_table
 
-    if not 1 <= args.supersample <= 16:
-        raise UserError(f"--supersample must be 1..16 rays per pixel side, got "
-                        f"{args.supersample}")
+    check_supersample(args.supersample)
     result = evaluate_run(args.run, data=args.data, split=args.split,
                           align_poses=args.align_poses, supersample=args.supersample)
     if args.json:

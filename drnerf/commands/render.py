@@ -61,7 +61,7 @@ def run(args) -> int:
     import math
     from pathlib import Path
 
-    from drnerf.config import parse_background
+    from drnerf.config import check_supersample, parse_background
     from drnerf.errors import UserError
     from drnerf.model import load_model
     from drnerf.views import MAX_SAMPLES_PER_RAY, check_video_path, render_views
@@ -69,9 +69,7 @@ def run(args) -> int:
     if args.n_samples is not None and not 1 <= args.n_samples <= MAX_SAMPLES_PER_RAY:
         raise UserError(f"--n-samples must be in [1, {MAX_SAMPLES_PER_RAY}], got "
                         f"{args.n_samples}")
-    if not 1 <= args.supersample <= 16:
-        raise UserError(f"--supersample must be 1..16 rays per pixel side, got "
-                        f"{args.supersample}")
+    check_supersample(args.supersample)
     if args.scene is not None:
         from drnerf.scene_sensors import run_render_command
         return run_render_command(args)

@@ -50,6 +50,11 @@ BITS_KEY = "occupancy.bits"
 UPDATES_KEY = "occupancy.n_updates"
 
 
+#: Settings saved before the grid had a late refresh schedule lack ``late_start``; such runs
+#: refreshed the same way throughout, and they resume that way.
+SINGLE_PHASE = {"late_start": 0}
+
+
 @dataclass(frozen=True)
 class OccupancyConfig:
     """Occupancy grid and marching settings (saved in checkpoints)."""
@@ -68,6 +73,16 @@ class OccupancyConfig:
     warmup_steps: int = 16
     #: Cells visited per refresh (all G^3 cells are visited once every G^3 / this refreshes).
     cells_per_update: int = 1 << 18
+    #: From this training step on (0: never), refreshes come every ``late_update_every``
+    #: steps over ``late_cells_per_update`` cells, with the decay λ^(late cells / cells) per
+    #: refresh, so a cell decays by the same factor between two of its visits. While the
+    #: field takes shape the grid must learn fast where empty space is (a refresh of 2^18
+    #: cells is a fifth of a step's time); later the occupied set changes slowly and a
+    #: quarter of the refresh work keeps it (lego 100x100, 2 cores: steps 1.15x faster, the
+    #: same test PSNR after 1200 steps, 0.5 dB less after 500 when used from step 0).
+    late_start: int = 512
+    late_update_every: int = 16
+    late_cells_per_update: int = 1 << 17
     #: Early ray termination: drop samples whose transmittance is below this (0: off).
     min_transmittance: float = 1e-4
     #: Training steps before early termination starts (while the field is still a fog its
@@ -89,6 +104,10 @@ class OccupancyConfig:
             (0 < self.decay <= 1, "decay must be in (0, 1]"),
             (self.update_every >= 1 and self.warmup_steps >= 0, "bad update_every/warmup_steps"),
             (0 < self.cells_per_update, "cells_per_update must be > 0"),
+            (self.late_start == 0 or self.late_start >= self.warmup_steps,
+             "late_start must be 0 (off) or >= warmup_steps"),
+            (self.late_update_every >= 1 and self.late_cells_per_update > 0,
+             "late_update_every and late_cells_per_update must be > 0"),
             (0 <= self.min_transmittance < 1, "min_transmittance must be in [0, 1)"),
             (self.termination_start >= 0, "termination_start must be >= 0"),
             (self.termination_segments >= 1, "termination_segments must be >= 1"),
@@ -327,13 +346,29 @@ class OccupancySampler:
         return -math.log1p(-self.config.alpha_min) / self.step_size
 
     # ------------------------------------------------------------------ training hook
-    def update(self, step: int, field) -> bool:
-        """Refresh the grid if ``step`` is due (after warm-up, every ``update_every``)."""
+    def refresh_schedule(self, step: int) -> tuple | None:
+        """``(cells, decay)`` of the refresh due at training step ``step``, or None: every
+        ``update_every`` steps after the warm-up, every ``late_update_every`` steps from
+        ``late_start`` on (see :class:`OccupancyConfig`)."""
         c = self.config
-        if step < c.warmup_steps or (step - c.warmup_steps) % c.update_every != 0:
+        if step < c.warmup_steps:
+            return None
+        if c.late_start and step >= c.late_start:
+            if (step - c.late_start) % c.late_update_every:
+                return None
+            return (c.late_cells_per_update,
+                    c.decay ** (c.late_cells_per_update / c.cells_per_update))
+        if (step - c.warmup_steps) % c.update_every:
+            return None
+        return c.cells_per_update, c.decay
+
+    def update(self, step: int, field) -> bool:
+        """Refresh the grid if ``step`` is due (:meth:`refresh_schedule`)."""
+        due = self.refresh_schedule(step)
+        if due is None:
             return False
-        self.grid.update(field.density, self.sigma_min, c.decay, c.cells_per_update,
-                         seed=step)
+        cells, decay = due
+        self.grid.update(field.density, self.sigma_min, decay, cells, seed=step)
         return True
 
     # ------------------------------------------------------------------ marching
@@ -568,7 +603,7 @@ class OccupancySampler:
     @classmethod
     def from_dict(cls, d: dict) -> "OccupancySampler":
         names = {f.name for f in dataclasses.fields(OccupancyConfig)}
-        cfg = OccupancyConfig(**{k: v for k, v in d.items() if k in names})
+        cfg = OccupancyConfig(**{k: v for k, v in {**SINGLE_PHASE, **d}.items() if k in names})
         lo, hi = d["aabb"]
         return cls(lo, hi, cfg, int(d.get("target_samples", 1 << 16)))
 

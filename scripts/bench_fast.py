@@ -32,10 +32,30 @@ DEFAULT_TIMES = (5, 10, 15, 20, 30, 45, 60, 90, 120, 180, 240, 300)
 
 
 #: Levers the default fast config keeps on, each with the overrides that turn it off:
-#: {'train': TrainConfig entries, 'field': HashGridConfig entries}.
+#: {'train': TrainConfig entries, 'field': HashGridConfig or OccupancyConfig entries}.
 LEVERS = {
     "random_bg": {"train": {"bg": "white"}, "field": {}},
+    "late_refresh": {"train": {}, "field": {"late_start": 0}},
 }
+
+
+def field_config(base, overrides: dict):
+    """``base`` (a HashGridConfig) with ``overrides`` applied; keys that name an
+    OccupancyConfig entry (``late_start``, ``update_every``, ...) go to its occupancy
+    settings, the flat ``grid_*`` names as HashGridConfig.from_dict reads them."""
+    import dataclasses
+
+    from drnerf.hashgrid import HashGridConfig
+    from drnerf.occupancy import OccupancyConfig
+
+    occ_names = {f.name for f in dataclasses.fields(OccupancyConfig)}
+    d = dataclasses.asdict(base)
+    for key, value in overrides.items():
+        if key in occ_names:
+            d["occupancy"][key] = value
+        else:
+            d[key] = value
+    return HashGridConfig.from_dict(d)
 
 
 def test_psnr(model, test_ds, gt) -> float:
@@ -80,7 +100,7 @@ def bench_drnerf(data, args, test_ds, gt, log, ablate: str | None = None) -> dic
 
     from drnerf.config import eval_background
     from drnerf.field import make_config
-    from drnerf.hashgrid import ADAM, HashGridConfig, HashGridField
+    from drnerf.hashgrid import ADAM, HashGridField
     from drnerf.loaders import load_dataset
     from drnerf.model import Model
     from drnerf.train import TrainConfig, build_trainer
@@ -93,8 +113,7 @@ def bench_drnerf(data, args, test_ds, gt, log, ablate: str | None = None) -> dic
                          **lever["train"]})
     bounds = load_dataset(data, "train").scene_bounds()
     base = make_config("fast", aabb=bounds.aabb, seed=args.seed)   # the dataset's scene box
-    config = HashGridConfig.from_dict({**dataclasses.asdict(base), **parse_overrides(args.set),
-                                       **lever["field"]})
+    config = field_config(base, {**parse_overrides(args.set), **lever["field"]})
     model = Model(HashGridField(config), None, bounds, eval_background(cfg.bg))
     trainer = build_trainer(data, Path(args.run_dir) / ("drnerf" + (f"-{ablate}" if ablate
                                                                    else "")),

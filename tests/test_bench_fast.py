@@ -34,6 +34,16 @@ def test_every_lever_turns_off_a_default_of_the_fast_config():
             assert flat_field[key] != off, (name, key)
 
 
+def test_field_overrides_reach_the_occupancy_settings():
+    bench = _bench()
+    base = make_config("fast")
+    cfg = bench.field_config(base, {"late_start": 0, "log2_table_size": 16,
+                                    "grid_update_every": 4})
+    assert (cfg.occupancy.late_start, cfg.occupancy.update_every) == (0, 4)
+    assert cfg.log2_table_size == 16 and base.occupancy.late_start == 512
+    assert dataclasses.replace(cfg.occupancy, late_start=512, update_every=8) == base.occupancy
+
+
 def test_ablations_expand_all_and_reject_unknown_names():
     bench = _bench()
     names = list(bench.LEVERS)

@@ -1,5 +1,6 @@
 """Tests of drnerf.occupancy: bit packing, buckets, compaction, grid refresh, culling and early
 termination against plain rendering, kernel reuse, and a short training run."""
+import dataclasses
 import json
 import math
 
@@ -129,6 +130,45 @@ def test_update_rule_ema_of_max_density():
     for _ in range(7):
         grid.update(const(0.0), sigma_min=0.5, decay=0.9)
     assert grid.occupied_fraction() == 0.0                              # 1.8·0.9^13 = 0.458
+
+
+def test_refresh_schedule_switches_to_the_late_phase():
+    """Every 2 steps over 1024 cells from step 4, every 4 over 256 from step 10; the late
+    decay per refresh is λ^(256/1024), so a cell decays by λ^32 between two visits in both
+    phases (32^3 cells: a visit every 32 early refreshes, every 128 late ones)."""
+    cfg = OccupancyConfig(resolution=32, warmup_steps=4, update_every=2, cells_per_update=1024,
+                          decay=0.81, late_start=10, late_update_every=4,
+                          late_cells_per_update=256)
+    est = OccupancySampler(*BOX, cfg)
+    due = {s: est.refresh_schedule(s) for s in range(24)}
+    assert [s for s, v in due.items() if v] == [4, 6, 8, 10, 14, 18, 22]
+    assert due[8] == (1024, 0.81)
+    assert due[10][0] == due[22][0] == 256
+    assert due[14][1] == pytest.approx(0.81 ** 0.25) == pytest.approx(0.948683, abs=1e-6)
+    assert due[14][1] ** 128 == pytest.approx(0.81 ** 32)
+    single = OccupancySampler(*BOX, dataclasses.replace(cfg, late_start=0))
+    assert [s for s in range(24) if single.refresh_schedule(s)] == list(range(4, 24, 2))
+    field = balls()
+    assert est.update(14, field) and not est.update(16, field)
+    assert est.grid.n_updates == 1
+    with pytest.raises(UserError, match="late_start"):
+        OccupancyConfig(warmup_steps=16, late_start=8)
+
+
+def test_settings_saved_without_a_late_phase_keep_one_schedule():
+    """A sampler or field config written before the late refresh schedule existed resumes
+    with its one schedule (late_start 0); a new one has the late phase."""
+    from drnerf.hashgrid import HashGridConfig
+
+    d = OccupancySampler(*BOX).to_dict()
+    assert d["late_start"] == 512
+    old = {k: v for k, v in d.items() if not k.startswith("late_")}
+    assert OccupancySampler.from_dict(old).config.late_start == 0
+    assert OccupancySampler.from_dict(d).config == OccupancyConfig()
+    f = dataclasses.asdict(HashGridConfig())
+    assert HashGridConfig.from_dict(f).occupancy.late_start == 512
+    f["occupancy"] = {k: v for k, v in f["occupancy"].items() if not k.startswith("late_")}
+    assert HashGridConfig.from_dict(f).occupancy.late_start == 0
 
 
 def test_partial_updates_visit_every_cell_once_per_sweep():

@@ -78,8 +78,8 @@ class OccupancyConfig:
     #: refresh, so a cell decays by the same factor between two of its visits. While the
     #: field takes shape the grid must learn fast where empty space is (a refresh of 2^18
     #: cells is a fifth of a step's time); later the occupied set changes slowly and a
-    #: quarter of the refresh work keeps it (lego 100x100, 2 cores: steps 1.15x faster, the
-    #: same test PSNR after 1200 steps, 0.5 dB less after 500 when used from step 0).
+    #: quarter of the refresh work keeps it (lego 100x100, 2 cores: steps 1.09-1.15x faster,
+    #: the same test PSNR per step over 2100 steps; used from step 0 it cost 0.5 dB after 500).
     late_start: int = 512
     late_update_every: int = 16
     late_cells_per_update: int = 1 << 17

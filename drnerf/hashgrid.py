@@ -34,7 +34,7 @@ from drnerf.backend import ensure_expand_threshold
 from drnerf.config import check_config, dataclass_from_dict
 from drnerf.errors import UserError
 from drnerf.field import sigmoid
-from drnerf.occupancy import SINGLE_PHASE, OccupancyConfig
+from drnerf.occupancy import OccupancyConfig
 
 #: Name of the flattened hash table in :attr:`HashGridField.params`.
 TABLE_KEY = "hash.table"
@@ -125,14 +125,13 @@ class HashGridConfig:
         spelling of checkpoint version 1 (``n_samples``, ``grid_resolution``, ...). A dict
         without ``activation`` (saved before that option existed) was trained with ReLU; one
         without ``occupancy.late_start`` refreshed its grid on one schedule throughout
-        (``drnerf.occupancy.SINGLE_PHASE``)."""
+        (``OccupancyConfig.from_dict``)."""
         d = {"activation": "relu", **d}
-        occ = {**SINGLE_PHASE, **dict(d.pop("occupancy", None) or {})}
+        occ = dict(d.pop("occupancy", None) or {})
         for old, new in LEGACY_OCCUPANCY_KEYS.items():
             if old in d:
                 occ[new] = d.pop(old)
-        return dataclass_from_dict(cls, {**d, "occupancy": dataclass_from_dict(OccupancyConfig,
-                                                                                occ)})
+        return dataclass_from_dict(cls, {**d, "occupancy": OccupancyConfig.from_dict(occ)})
 
 
 #: Version-1 checkpoints kept the occupancy settings flat in the field config, under these

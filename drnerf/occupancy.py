@@ -39,7 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drnerf.config import check_config
+from drnerf.config import check_config, dataclass_from_dict
 from drnerf.errors import UserError
 from drnerf.rng import uniform
 
@@ -113,6 +113,13 @@ class OccupancyConfig:
             (self.termination_segments >= 1, "termination_segments must be >= 1"),
         ]
         check_config([(ok, f"{msg} (got {self})") for ok, msg in checks], "OccupancyConfig")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "OccupancyConfig":
+        """Inverse of ``dataclasses.asdict`` (an unknown key raises UserError). Settings saved
+        before the late refresh phase lack ``late_start`` and keep one schedule
+        (:data:`SINGLE_PHASE`)."""
+        return dataclass_from_dict(cls, {**SINGLE_PHASE, **d})
 
 
 def bucket_size(n: int, minimum: int = 1024) -> int:
@@ -603,7 +610,7 @@ class OccupancySampler:
     @classmethod
     def from_dict(cls, d: dict) -> "OccupancySampler":
         names = {f.name for f in dataclasses.fields(OccupancyConfig)}
-        cfg = OccupancyConfig(**{k: v for k, v in {**SINGLE_PHASE, **d}.items() if k in names})
+        cfg = OccupancyConfig.from_dict({k: v for k, v in d.items() if k in names})
         lo, hi = d["aabb"]
         return cls(lo, hi, cfg, int(d.get("target_samples", 1 << 16)))
 

@@ -165,6 +165,9 @@ def test_settings_saved_without_a_late_phase_keep_one_schedule():
     old = {k: v for k, v in d.items() if not k.startswith("late_")}
     assert OccupancySampler.from_dict(old).config.late_start == 0
     assert OccupancySampler.from_dict(d).config == OccupancyConfig()
+    assert OccupancyConfig.from_dict({}) == OccupancyConfig(late_start=0)
+    with pytest.raises(UserError, match="OccupancyConfig: unknown keys"):
+        OccupancyConfig.from_dict({"late_begin": 4})
     f = dataclasses.asdict(HashGridConfig())
     assert HashGridConfig.from_dict(f).occupancy.late_start == 512
     f["occupancy"] = {k: v for k, v in f["occupancy"].items() if not k.startswith("late_")}

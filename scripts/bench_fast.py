@@ -58,13 +58,14 @@ def field_config(base, overrides: dict):
     return HashGridConfig.from_dict(d)
 
 
-def test_psnr(model, test_ds, gt) -> float:
-    """Mean PSNR over the test views (drnerf.train's protocol: white, clipped)."""
+def test_psnr(model, test_ds, gt, supersample: int = 1) -> float:
+    """Mean PSNR over the test views (drnerf.train's protocol: white, clipped); with
+    ``supersample`` S > 1 each pixel is the mean of S x S rays (``drnerf eval --supersample``)."""
     from drnerf.metrics import psnr_clipped
 
-    return float(np.mean([psnr_clipped(model.render_camera(test_ds.c2w[i], test_ds.intrinsics[i],
-                                                           bg=(1.0, 1.0, 1.0))["rgb"], gt[i])
-                          for i in range(len(test_ds))]))
+    return float(np.mean([psnr_clipped(model.render_camera(
+        test_ds.c2w[i], test_ds.intrinsics[i], bg=(1.0, 1.0, 1.0),
+        supersample=supersample)["rgb"], gt[i]) for i in range(len(test_ds))]))
 
 
 def run_timed(step_fn, eval_fn, max_time: float, times, log, stop_at: float | None = None) -> dict:
@@ -120,9 +121,21 @@ def bench_drnerf(data, args, test_ds, gt, log, ablate: str | None = None) -> dic
                             cfg, progress=False, model=model)
     log(f"  field: {config}")
     log(f"  train: {cfg}")
+    supersampled = []                        # (time, step, PSNR) under --supersample
+
+    def evaluate():
+        psnr = test_psnr(trainer.model, test_ds, gt)
+        if args.supersample > 1:
+            ss = test_psnr(trainer.model, test_ds, gt, args.supersample)
+            supersampled.append((round(trainer.elapsed, 2), trainer.step, round(ss, 3)))
+            log(f"  {trainer.elapsed:7.1f} s  {args.supersample}x{args.supersample} test PSNR "
+                f"{ss:6.2f} dB")
+        return psnr
+
     result = run_timed(trainer.train_step,   # it keeps the trainer's clock (lr schedule)
-                       lambda: test_psnr(trainer.model, test_ds, gt),
-                       args.max_time, args.times, log)
+                       evaluate, args.max_time, args.times, log)
+    if supersampled:
+        result["supersampled"] = {"supersample": args.supersample, "curve": supersampled}
     trainer.field.load_params(trainer.opt)
     result["render_200"] = render_time(trainer.model, test_ds, 200)
     grid = getattr(trainer.model.sampler, "grid", None)
@@ -212,6 +225,21 @@ def ablation_table(results: dict, times=(60, 300)) -> str:
     return "\n".join("  ".join(v.ljust(w) for v, w in zip(row, widths)) for row in rows)
 
 
+def supersampled_table(results: dict, times=(30, 60, 120, 300)) -> str:
+    """Test PSNR at ``times`` under --supersample of every run that measured it, one row
+    per run (the main table's protocol is the pixel centre)."""
+    runs = {n: r["supersampled"] for n, r in results.items() if r.get("supersampled")}
+    if not runs:
+        return ""
+    s = next(iter(runs.values()))["supersample"]
+    head = [f"method ({s}x{s} rays per pixel)"] + [f"PSNR@{t:g}s" for t in times]
+    rows = [head] + [[n] + ["-" if psnr_at(r["curve"], t) is None
+                            else f"{psnr_at(r['curve'], t):.2f}" for t in times]
+                     for n, r in runs.items()]
+    widths = [max(len(row[i]) for row in rows) for i in range(len(head))]
+    return "\n".join("  ".join(v.ljust(w) for v, w in zip(row, widths)) for row in rows)
+
+
 def ablations(names) -> list:
     """--ablate values → lever names (``all``: every :data:`LEVERS` entry); an unknown name
     exits with the list of known ones."""
@@ -247,6 +275,10 @@ def main(argv=None) -> int:
                         f"{', '.join(LEVERS)}, or all; repeatable)")
     p.add_argument("--peer-rays", type=int, default=2048, help="peer rays per step (default 2048)")
     p.add_argument("--peer-lr", type=float, default=0.05, help="peer Adam rate (default 0.05)")
+    p.add_argument("--supersample", type=int, default=1, metavar="S",
+                   help="also measure drnerf's test PSNR with S x S rays per pixel, the "
+                        "box-filter protocol of 'drnerf eval --supersample S' (default 1: "
+                        "pixel centres only)")
     p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     p.add_argument("--run-dir", default="runs/bench_fast", help="scratch run folder")
     p.add_argument("--json", default=None, metavar="FILE", help="also write results as JSON")
@@ -256,6 +288,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     args.times = [float(t) for t in args.times.split(",") if t]
     args.ablate = ablations(args.ablate)
+    if not 1 <= args.supersample <= 8:
+        p.error(f"--supersample must be 1..8 rays per pixel side, got {args.supersample}")
 
     import drnerf  # noqa: F401
     from drnerf.backend import set_variant
@@ -288,6 +322,9 @@ def main(argv=None) -> int:
     rss_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
     print()
     print(table(results))
+    if args.supersample > 1:
+        print()
+        print(supersampled_table(results))
     if args.ablate:
         print()
         print(ablation_table(results))

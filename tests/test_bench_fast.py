@@ -64,3 +64,19 @@ def test_ablation_table_has_one_column_per_run():
     assert lines[0].split() == ["PSNR", "full", "-", "random_bg"]
     assert lines[1].split() == ["@60s", "28.50", "27.00"]
     assert lines[2].split() == ["@300s", "31.25", "-"]
+
+
+def test_supersampled_table_lists_the_runs_that_measured_it():
+    """Only runs with a 'supersampled' curve get a row; '-' where no evaluation came near the
+    time (psnr_at's rule); no run with one → an empty string."""
+    bench = _bench()
+    results = {"drnerf": {"curve": [(30.0, 400, 26.0)],
+                          "supersampled": {"supersample": 2,
+                                           "curve": [(30.0, 400, 26.4), (300.1, 4000, 31.9)]}},
+               "peer": {"curve": [(30.0, 100, 20.0)]}}
+    lines = bench.supersampled_table(results, times=(30, 120, 300)).splitlines()
+    assert lines[0].split() == ["method", "(2x2", "rays", "per", "pixel)", "PSNR@30s",
+                                "PSNR@120s", "PSNR@300s"]
+    assert lines[1].split() == ["drnerf", "26.40", "-", "31.90"]
+    assert len(lines) == 2
+    assert bench.supersampled_table({"peer": results["peer"]}) == ""

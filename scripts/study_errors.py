@@ -1,0 +1,102 @@
+"""Study: where a trained run's test error lies — silhouettes against the rest.
+
+For every view of a split, render the run (white background, clipped, as ``drnerf eval``
+scores) and split the squared error between two pixel sets of the ground truth:
+
+- ``edge``: partial coverage, alpha in (0.02, 0.98) — pixels a silhouette crosses, whose
+  box-filtered ground truth mixes object and background;
+- ``texture``: the 10 % of pixels with the largest ground-truth gradient (central differences
+  of the grey value), i.e. edges of any kind, silhouettes included.
+
+For each set: the share of pixels, the share of the summed squared error, its own PSNR and
+the PSNR of the rest (what the run would score if that set were perfect).
+
+    python scripts/study_errors.py RUN [--data DATA] [--split test] [--supersample 1]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+
+#: Ground-truth alpha strictly inside this interval marks a partially covered pixel.
+EDGE_ALPHA = (0.02, 0.98)
+#: Fraction of pixels (largest ground-truth gradient) in the ``texture`` set.
+TEXTURE_FRACTION = 0.10
+
+
+def pixel_sets(gt_rgb: np.ndarray, alpha: np.ndarray) -> dict:
+    """Boolean [H, W] masks ``edge`` and ``texture`` of one view (see the module docstring);
+    gt_rgb [H, W, 3] composited, alpha [H, W] straight."""
+    edge = (alpha > EDGE_ALPHA[0]) & (alpha < EDGE_ALPHA[1])
+    gy, gx = np.gradient(gt_rgb.mean(-1).astype(np.float64))
+    g = np.hypot(gx, gy)
+    k = max(1, int(round(TEXTURE_FRACTION * g.size)))
+    texture = np.zeros(g.size, bool)
+    texture[np.argsort(g.ravel(), kind="stable")[-k:]] = True
+    return {"edge": edge, "texture": texture.reshape(g.shape)}
+
+
+def error_breakdown(errors: list, masks: list) -> dict:
+    """errors: per-view squared-error maps [H, W] (mean over channels); masks: per-view dicts
+    of boolean maps (:func:`pixel_sets`). Returns ``{'psnr': all pixels, name: {'pixels':
+    share, 'error': share of Σ e, 'psnr': of the set, 'psnr_rest': of the other pixels}}``
+    over all views pooled (PSNR of the mean squared error, peak 1)."""
+    e = np.concatenate([x.ravel() for x in errors]).astype(np.float64)
+
+    def db(m):
+        return float(-10.0 * np.log10(max(m, 1e-20)))
+
+    out = {"psnr": db(e.mean())}
+    for name in masks[0]:
+        m = np.concatenate([x[name].ravel() for x in masks])
+        rest = e[~m]
+        out[name] = {"pixels": float(m.mean()), "error": float(e[m].sum() / max(e.sum(), 1e-30)),
+                     "psnr": db(e[m].mean()) if m.any() else None,
+                     "psnr_rest": db(rest.mean()) if rest.size else None}
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("run", help="trained run folder")
+    p.add_argument("--data", default=None, help="dataset (default: the run's)")
+    p.add_argument("--split", default="test", choices=("train", "val", "test"))
+    p.add_argument("--supersample", type=int, default=1, help="rays per pixel side (1)")
+    p.add_argument("--json", default=None, help="also write the result here")
+    args = p.parse_args(argv)
+
+    from drnerf.backend import set_variant
+
+    set_variant()
+    from drnerf.loaders import load_dataset
+    from drnerf.model import load_model
+
+    model = load_model(args.run)
+    ds = load_dataset(args.data or model.record.data, args.split)
+    gt = np.clip(ds.composited((1.0, 1.0, 1.0)), 0.0, 1.0)
+    errors, masks = [], []
+    for i in range(len(ds)):
+        img = model.render_camera(ds.c2w[i], ds.intrinsics[i], bg=(1.0, 1.0, 1.0),
+                                  supersample=args.supersample)["rgb"]
+        errors.append(((np.clip(img, 0.0, 1.0) - gt[i]) ** 2).mean(-1))
+        rgba = ds.images[i]
+        alpha = rgba[..., 3] if rgba.shape[-1] == 4 else np.ones(rgba.shape[:2], np.float32)
+        masks.append(pixel_sets(gt[i], alpha))
+    res = error_breakdown(errors, masks)
+    print(f"{args.split}: {len(ds)} views, PSNR {res['psnr']:.2f} dB "
+          f"(supersample {args.supersample})")
+    for name in masks[0]:
+        r = res[name]
+        print(f"  {name:8s} {100 * r['pixels']:5.1f} % of pixels, {100 * r['error']:5.1f} % of "
+              f"the squared error; PSNR there {r['psnr']:.2f} dB, elsewhere "
+              f"{r['psnr_rest']:.2f} dB")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"split": args.split, "supersample": args.supersample, **res}, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

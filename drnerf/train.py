@@ -351,6 +351,7 @@ class RayBatcher:
         a = c.w
         target = mi.Color3f(c.x, c.y, c.z) * a + b * (1.0 - a)
         s = int(supersample)
+        n_sub, sub = n_rays, 0            # one ray per pixel: its only sub-pixel, the pixel
         if s > 1:       # s x s rays per pixel: sub-pixel (a, b) of pixel k is ray k s² + b s + a
             n_sub = n_rays * s * s
             k = dr.arange(mi.UInt32, n_sub)
@@ -358,12 +359,8 @@ class RayBatcher:
             cam, i, j = (dr.gather(mi.UInt32, v, pix) for v in (cam, i, j))
             if bg == "random":
                 b = dr.gather(mi.Color3f, b, pix)
-            px, py = subpixel_positions(i, j, sub, s,
-                                        uniform(key, n_sub, 14) if jitter else 0.5,
-                                        uniform(key, n_sub, 15) if jitter else 0.5)
-        else:
-            px = mi.Float(i) + (uniform(key, n_rays, 14) if jitter else 0.5)
-            py = mi.Float(j) + (uniform(key, n_rays, 15) if jitter else 0.5)
+        px, py = subpixel_positions(i, j, sub, s, uniform(key, n_sub, 14) if jitter else 0.5,
+                                    uniform(key, n_sub, 15) if jitter else 0.5)
         o, d = rays_for_pixels(self.cams if cams is None else cams, cam, px, py)
         return o, d, target, b
 

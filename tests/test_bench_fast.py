@@ -1,21 +1,15 @@
 """scripts/bench_fast.py: the ablation levers and the ablation table (pure parts, no training)."""
 import dataclasses
-import importlib.util
-from pathlib import Path
 
 import pytest
 
 from drnerf.field import make_config
 from drnerf.train import TrainConfig
-
-ROOT = Path(__file__).resolve().parent.parent
+from script_module import load_script
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("bench_fast", ROOT / "scripts" / "bench_fast.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("bench_fast")
 
 
 def test_every_lever_turns_off_a_default_of_the_fast_config():

@@ -1,5 +1,4 @@
 """scripts/bench_protocol.py: the pixel-centre reference against a dataset's box filter."""
-import importlib.util
 import json
 from pathlib import Path
 
@@ -7,16 +6,14 @@ import numpy as np
 import pytest
 
 from drnerf.cli import main
+from script_module import load_script
+
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("bench_protocol",
-                                                  ROOT / "scripts" / "bench_protocol.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("bench_protocol")
 
 
 @pytest.fixture(scope="module")

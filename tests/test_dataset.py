@@ -1,7 +1,6 @@
 """`drnerf dataset`: geometry checked end to end on the analytic scene, file formats, resume,
 shards and bad input."""
 import hashlib
-import importlib.util
 import json
 import math
 import subprocess
@@ -17,16 +16,15 @@ from drnerf.camera import Intrinsics, rays_numpy
 from drnerf.cli import main
 from drnerf.dataset import DatasetConfig, camera_poses, generate_dataset
 from drnerf.io import linear_to_srgb, read_exr
+from script_module import load_script
+
 
 ROOT = Path(__file__).resolve().parent.parent
 ANALYTIC_XML = ROOT / "scenes" / "analytic.xml"
 
 
 def _make_scenes_module():
-    spec = importlib.util.spec_from_file_location("make_scenes", ROOT / "scripts" / "make_scenes.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("make_scenes")
 
 
 ANALYTIC = _make_scenes_module().ANALYTIC

@@ -1,8 +1,6 @@
 """drnerf fit2d: the 2D neural field, its training loop, its outputs and its CLI errors."""
-import importlib.util
 import json
 import math
-from pathlib import Path
 
 import drjit as dr
 import mitsuba as mi
@@ -14,6 +12,8 @@ from drnerf.errors import UserError
 from drnerf.fit2d import (Fit2DConfig, Fit2DTrainer, default_image_path, encoding_dim,
                           fit_image, learning_rate_at, pixel_coordinates, psnr, target_from_array)
 from drnerf.io import read_exr, read_image, write_exr, write_png
+from script_module import load_script
+
 
 # A 64x64 crop of the bundled image over the radial chirp (ring periods ~9-40 px).
 CROP = (slice(109, 173), slice(51, 115))
@@ -38,10 +38,7 @@ def test_bundled_image_is_256_rgb_with_detail():
     img = read_image(default_image_path())
     assert img.shape == (256, 256, 3)
     # it is exactly what scripts/make_fit2d_image.py makes
-    spec = importlib.util.spec_from_file_location(
-        "make_fit2d_image", Path(__file__).resolve().parents[1] / "scripts" / "make_fit2d_image.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_script("make_fit2d_image")
     np.testing.assert_array_equal(np.round(module.make_image() * 255), np.round(img * 255))
     # detail: more than 10% of the pixels differ from their right neighbour by > 8/255
     assert np.mean(np.abs(np.diff(img, axis=1)).max(-1) > 8 / 255) > 0.10

@@ -3,7 +3,6 @@
 The version-1 fixtures in tests/fixtures were written by drnerf before the run record existed
 (tests/fixtures/make_legacy_v1.py), together with the pixels that code rendered from them.
 """
-import dataclasses
 import json
 import os
 import signal
@@ -20,7 +19,7 @@ import pytest
 from drnerf.camera import Intrinsics
 from drnerf.cli import main
 from drnerf.errors import UserError
-from drnerf.model import Model, load_model
+from drnerf.model import load_model
 from drnerf.train import TrainConfig, build_trainer, lr_at
 
 from test_train import write_sphere_dataset

@@ -591,7 +591,7 @@ def _blob_problem(rng, c2w0, sigma=1.0):
     target is rendered at ``c2w0`` moved by a small known correction."""
     from drnerf.bounds import SceneBounds
     from drnerf.integrator import register
-    from drnerf.localize import _LevelProblem, level_scene, nerf_integrator_of
+    from drnerf.localize import level_scene, nerf_integrator_of
     from drnerf.model import Model
     from drnerf.samplers import StratifiedSampler
 

@@ -8,6 +8,8 @@ from drnerf.camera import Intrinsics, look_at, orbit_poses
 from drnerf.cli import main
 from drnerf.io import read_exr, read_image, srgb_to_linear, write_png
 from drnerf import views
+from script_module import load_script
+
 
 BOX = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
 BG = (1.0, 1.0, 1.0)
@@ -209,18 +211,12 @@ def test_orbit_views_look_at_the_target():
 
 def test_example_camera_derivative_matches_finite_differences(tmp_path):
     """scripts/example_camera_derivative.py on a tiny box-bounded hash-grid run."""
-    import importlib.util
-    from pathlib import Path
-
     from drnerf.bounds import SceneBounds
     from drnerf.hashgrid import HashGridConfig, HashGridField
     from drnerf.model import Model
     from drnerf.occupancy import OccupancyConfig
 
-    script = Path(__file__).parent.parent / "scripts" / "example_camera_derivative.py"
-    spec = importlib.util.spec_from_file_location("example_camera_derivative", script)
-    example = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(example)
+    example = load_script("example_camera_derivative")
 
     cfg = HashGridConfig(n_levels=2, log2_table_size=10, base_resolution=4,
                          finest_resolution=8, density_hidden=8, geo_features=4,

@@ -1,24 +1,17 @@
 """scripts/study_errors.py: the squared error split between silhouettes and the rest."""
-import importlib.util
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from drnerf.cli import main
 from test_compare_run import write_ball_dataset
-
-ROOT = Path(__file__).resolve().parent.parent
+from script_module import load_script
 
 
 def _study():
-    spec = importlib.util.spec_from_file_location("study_errors",
-                                                  ROOT / "scripts" / "study_errors.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("study_errors")
 
 
 def test_pixel_sets_hand_worked():

@@ -493,3 +493,31 @@ def test_resume_with_error_rays_and_supersample_gives_the_uninterrupted_result(s
     for k in a:
         np.testing.assert_array_equal(a[k], b[k])
     np.testing.assert_array_equal(full.batcher.error.numpy(), rest.batcher.error.numpy())
+
+
+@pytest.mark.parametrize("jitter", [False, True])
+def test_batcher_rays_pass_through_their_pixels(sphere, jitter):
+    """One ray per pixel: projected back into its camera (px = cx + fx (d·x) / (-d·z),
+    py = cy - fy (d·y) / (-d·z)), each drawn ray passes through its pixel's centre
+    (i + ½, j + ½), or with jitter through a point inside the pixel, not all at the centre."""
+    from drnerf.loaders import load_dataset
+    from drnerf.train import RayBatcher
+
+    ds = load_dataset(sphere, "train")
+    batcher = RayBatcher(ds)
+    o, d, _, _ = batcher.sample(3, 256, "white", jitter=jitter)
+    q = batcher.last_pixels.numpy().astype(np.int64)
+    H, W = ds.height, ds.width
+    cam, j, i = q // (H * W), (q // W) % H, q % W
+    c2w, K = ds.c2w[cam], ds.intrinsics[0]
+    dirs = np.asarray(d.numpy(), np.float64).T
+    np.testing.assert_allclose(np.asarray(o.numpy()).T, c2w[:, :3, 3], atol=1e-5)
+    x, y, z = (np.einsum("rk,rk->r", dirs, c2w[:, :3, a]) for a in range(3))
+    px, py = K.cx + K.fx * x / -z, K.cy - K.fy * y / -z
+    if not jitter:
+        np.testing.assert_allclose(px, i + 0.5, atol=2e-3)
+        np.testing.assert_allclose(py, j + 0.5, atol=2e-3)
+    else:
+        assert np.all((px > i - 1e-3) & (px < i + 1 + 1e-3))
+        assert np.all((py > j - 1e-3) & (py < j + 1 + 1e-3))
+        assert np.abs(px - i - 0.5).max() > 0.3 and np.abs(py - j - 0.5).max() > 0.3

@@ -73,7 +73,6 @@ def start_viewer(host: str, port: int, model, data, out_dir, resolution=None,
 def run(args) -> int:
     import signal
     import time
-    from pathlib import Path
 
     from drnerf.errors import UserError
     from drnerf.viewer.app import check_port_free

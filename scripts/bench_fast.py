@@ -121,21 +121,21 @@ def bench_drnerf(data, args, test_ds, gt, log, ablate: str | None = None) -> dic
                             cfg, progress=False, model=model)
     log(f"  field: {config}")
     log(f"  train: {cfg}")
-    supersampled = []                        # (time, step, PSNR) under --supersample
+    supersampled = []                        # PSNR under --supersample, one per evaluation
 
     def evaluate():
         psnr = test_psnr(trainer.model, test_ds, gt)
         if args.supersample > 1:
-            ss = test_psnr(trainer.model, test_ds, gt, args.supersample)
-            supersampled.append((round(trainer.elapsed, 2), trainer.step, round(ss, 3)))
-            log(f"  {trainer.elapsed:7.1f} s  {args.supersample}x{args.supersample} test PSNR "
-                f"{ss:6.2f} dB")
+            supersampled.append(round(test_psnr(trainer.model, test_ds, gt, args.supersample), 3))
+            log(f"  step {trainer.step:6d}  {args.supersample}x{args.supersample} test PSNR "
+                f"{supersampled[-1]:6.2f} dB")
         return psnr
 
     result = run_timed(trainer.train_step,   # it keeps the trainer's clock (lr schedule)
                        evaluate, args.max_time, args.times, log)
-    if supersampled:
-        result["supersampled"] = {"supersample": args.supersample, "curve": supersampled}
+    if supersampled:            # the times and steps of run_timed's curve, evaluation by evaluation
+        result["supersampled"] = {"supersample": args.supersample,
+                                  "curve": supersampled_curve(result["curve"], supersampled)}
     trainer.field.load_params(trainer.opt)
     result["render_200"] = render_time(trainer.model, test_ds, 200)
     grid = getattr(trainer.model.sampler, "grid", None)
@@ -223,6 +223,13 @@ def ablation_table(results: dict, times=(60, 300)) -> str:
                                      for n in names] for t in times]
     widths = [max(len(row[i]) for row in rows) for i in range(len(head))]
     return "\n".join("  ".join(v.ljust(w) for v, w in zip(row, widths)) for row in rows)
+
+
+def supersampled_curve(curve, values) -> list:
+    """``(time, step, PSNR)`` under --supersample for each evaluation of a run: the times and
+    steps of its ``curve`` (run_timed's training clock, which ``psnr_at`` reads) with
+    ``values``, the supersampled PSNRs in evaluation order."""
+    return [(t, step, v) for (t, step, _), v in zip(curve, values)]
 
 
 def supersampled_table(results: dict, times=(30, 60, 120, 300)) -> str:

@@ -74,3 +74,13 @@ def test_supersampled_table_lists_the_runs_that_measured_it():
     assert lines[1].split() == ["drnerf", "26.40", "-", "31.90"]
     assert len(lines) == 2
     assert bench.supersampled_table({"peer": results["peer"]}) == ""
+
+
+def test_supersampled_curve_takes_the_times_of_the_main_curve():
+    """The supersampled PSNRs get run_timed's times and steps, evaluation by evaluation, so
+    psnr_at finds the one at 300 s (an evaluation at training time 300.1 s)."""
+    bench = _bench()
+    curve = [(30.02, 400, 26.0), (300.1, 4000, 30.9)]
+    ss = bench.supersampled_curve(curve, [26.4, 31.9])
+    assert ss == [(30.02, 400, 26.4), (300.1, 4000, 31.9)]
+    assert bench.psnr_at(ss, 300) == 31.9

@@ -198,6 +198,12 @@ def psnr_at(curve, t: float):
     return vals[0][1]
 
 
+def format_rows(rows) -> str:
+    """Rows of strings as left-aligned columns two spaces apart (the first row the header)."""
+    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
+    return "\n".join("  ".join(v.ljust(w) for v, w in zip(row, widths)) for row in rows)
+
+
 def table(results: dict, times=(30, 60, 120, 300)) -> str:
     head = ["method", "t(25 dB) s"] + [f"PSNR@{t}s" for t in times] + ["steps", "ms/step",
                                                                        "render 200² s"]
@@ -209,8 +215,7 @@ def table(results: dict, times=(30, 60, 120, 300)) -> str:
                     ["-" if psnr_at(c, t) is None else f"{psnr_at(c, t):.2f}" for t in times] +
                     [str(r["steps"]), f"{1000 * r['train_s'] / max(r['steps'], 1):.0f}",
                      f"{r['render_200']['warm_s']:.2f} ({r['render_200']['first_s']:.2f} first)"])
-    widths = [max(len(row[i]) for row in rows) for i in range(len(head))]
-    return "\n".join("  ".join(v.ljust(w) for v, w in zip(row, widths)) for row in rows)
+    return format_rows(rows)
 
 
 def ablation_table(results: dict, times=(60, 300)) -> str:
@@ -221,8 +226,7 @@ def ablation_table(results: dict, times=(60, 300)) -> str:
     rows = [head] + [[f"@{t:g}s"] + ["-" if psnr_at(results[n]["curve"], t) is None
                                      else f"{psnr_at(results[n]['curve'], t):.2f}"
                                      for n in names] for t in times]
-    widths = [max(len(row[i]) for row in rows) for i in range(len(head))]
-    return "\n".join("  ".join(v.ljust(w) for v, w in zip(row, widths)) for row in rows)
+    return format_rows(rows)
 
 
 def supersampled_curve(curve, values) -> list:
@@ -243,8 +247,7 @@ def supersampled_table(results: dict, times=(30, 60, 120, 300)) -> str:
     rows = [head] + [[n] + ["-" if psnr_at(r["curve"], t) is None
                             else f"{psnr_at(r['curve'], t):.2f}" for t in times]
                      for n, r in runs.items()]
-    widths = [max(len(row[i]) for row in rows) for i in range(len(head))]
-    return "\n".join("  ".join(v.ljust(w) for v, w in zip(row, widths)) for row in rows)
+    return format_rows(rows)
 
 
 def ablations(names) -> list:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 import numpy as np
 
@@ -68,13 +69,18 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
 
     from drnerf.backend import set_variant
+    from drnerf.errors import UserError
 
     set_variant()
     from drnerf.loaders import load_dataset
     from drnerf.model import load_model
 
-    model = load_model(args.run)
-    ds = load_dataset(args.data or model.record.data, args.split)
+    try:
+        model = load_model(args.run)
+        ds = load_dataset(args.data or model.record.data, args.split)
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     gt = np.clip(ds.composited((1.0, 1.0, 1.0)), 0.0, 1.0)
     errors, masks = [], []
     for i in range(len(ds)):
@@ -87,11 +93,14 @@ def main(argv=None) -> int:
     res = error_breakdown(errors, masks)
     print(f"{args.split}: {len(ds)} views, PSNR {res['psnr']:.2f} dB "
           f"(supersample {args.supersample})")
+    def db(v):
+        return "-" if v is None else f"{v:.2f}"
+
     for name in masks[0]:
         r = res[name]
         print(f"  {name:8s} {100 * r['pixels']:5.1f} % of pixels, {100 * r['error']:5.1f} % of "
-              f"the squared error; PSNR there {r['psnr']:.2f} dB, elsewhere "
-              f"{r['psnr_rest']:.2f} dB")
+              f"the squared error; PSNR there {db(r['psnr'])} dB, elsewhere "
+              f"{db(r['psnr_rest'])} dB")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"split": args.split, "supersample": args.supersample, **res}, f, indent=1)

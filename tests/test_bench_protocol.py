@@ -8,7 +8,6 @@ import pytest
 from drnerf.cli import main
 from script_module import load_script
 
-
 ROOT = Path(__file__).resolve().parent.parent
 
 

@@ -18,7 +18,6 @@ from drnerf.dataset import DatasetConfig, camera_poses, generate_dataset
 from drnerf.io import linear_to_srgb, read_exr
 from script_module import load_script
 
-
 ROOT = Path(__file__).resolve().parent.parent
 ANALYTIC_XML = ROOT / "scenes" / "analytic.xml"
 

@@ -13,7 +13,7 @@ import importlib.util
 import sys
 
 from drnerf import __version__
-from drnerf.errors import UserError
+from drnerf.errors import UserError, exit_status
 
 #: Subcommands in the order ``drnerf --help`` lists them; each is drnerf.commands.<name>.
 COMMANDS = ["info", "demo", "dataset", "train", "render", "eval", "localize", "compare", "fit2d",
@@ -56,7 +56,8 @@ def main(argv: list[str] | None = None) -> int:
 
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser()
-    try:
+
+    def run() -> int:
         args = parser.parse_args(argv)
         if not getattr(args, "command", None):
             parser.print_help()
@@ -64,15 +65,5 @@ def main(argv: list[str] | None = None) -> int:
         from drnerf.backend import set_variant
         set_variant(getattr(args, "variant", None))
         return int(args._run(args) or 0)
-    except UserError as exc:
-        print(f"drnerf: error: {exc}", file=sys.stderr)
-        return 2
-    except (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError) as exc:
-        where = f": {exc.filename}" if getattr(exc, "filename", None) else ""
-        print(f"drnerf: error: {exc.strerror or exc}{where}", file=sys.stderr)
-        return 2
-    except BrokenPipeError:  # e.g. 'drnerf info | head'
-        return 0
-    except KeyboardInterrupt:
-        print("drnerf: interrupted", file=sys.stderr)
-        return 130
+
+    return exit_status(run, "drnerf")

@@ -1,10 +1,38 @@
-"""The one exception type for user mistakes.
+"""The one exception type for user mistakes, and how a command reports it.
 
 Raise :class:`UserError` (a ``ValueError``) for bad input: a wrong path, a corrupt file, a
-nonsense number. The message names the input, the bad value and the fix. The CLI prints it as
-one line and exits with status 2; library users can catch it as ``ValueError``.
+nonsense number. The message names the input, the bad value and the fix. The CLI (and every
+script under ``scripts/``, through :func:`exit_status`) prints it as one line and exits with
+status 2; library users can catch it as ``ValueError``.
 """
+from __future__ import annotations
+
+import sys
+
+#: Errors of the file system that a wrong path given by the user raises.
+PATH_ERRORS = (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError)
 
 
 class UserError(ValueError):
     """Bad input from the user: printed as one line by the CLI, exit status 2."""
+
+
+def exit_status(fn, prog: str) -> int:
+    """Run ``fn()`` and return the process exit status: its return value (None: 0), or 2 with
+    one line ``<prog>: error: <message>`` on stderr for a :class:`UserError` or a missing or
+    unreadable file, 0 for a closed pipe (``... | head``), 130 for Ctrl-C. Other exceptions
+    (bugs) propagate with their traceback."""
+    try:
+        return int(fn() or 0)
+    except UserError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    except PATH_ERRORS as exc:
+        where = f": {exc.filename}" if getattr(exc, "filename", None) else ""
+        print(f"{prog}: error: {exc.strerror or exc}{where}", file=sys.stderr)
+        return 2
+    except BrokenPipeError:
+        return 0
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130

@@ -99,10 +99,24 @@ class Model:
         self.frame = frame
 
     @property
-    def aabb(self) -> np.ndarray:
-        """float64 (2, 3): the scene box for queries (bounds, else the field's, else default)."""
+    def field_aabb(self) -> np.ndarray:
+        """float64 (2, 3): the scene box in the field's frame, where the sampler marches
+        (bounds, else the field's, else default)."""
         box = self.bounds.aabb or _field_aabb(self.field) or DEFAULT_AABB
         return np.asarray(box, dtype=np.float64).reshape(2, 3)
+
+    @property
+    def aabb(self) -> np.ndarray:
+        """float64 (2, 3): the scene box in the caller's frame, the frame of point queries,
+        meshes and drawings: :attr:`field_aabb`, or with a :attr:`frame` the axis-aligned
+        bounds of its 8 corners mapped back into the caller's frame (a box that holds it)."""
+        box = self.field_aabb
+        if self.frame is None:
+            return box
+        corners = np.array([[box[i, 0], box[j, 1], box[k, 2]]
+                            for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+        back = self.frame.inverse().points(corners)
+        return np.stack([back.min(axis=0), back.max(axis=0)])
 
     def replace(self, sampler=None, bg="model") -> "Model":
         """A model sharing this one's field and bounds with another sampler and/or bg."""

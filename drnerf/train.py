@@ -604,8 +604,9 @@ class Trainer:
                 if not math.isfinite(stats["loss"]):
                     self._diverged(log)
                 _update_bar(bar, stats, dt, self.step, self.elapsed)
-                if self.viewer is not None:
-                    self.viewer.on_step(self.step, self.model, stats)
+                if self.viewer is not None:     # a viewer shows the dataset's frame
+                    self.viewer.on_step(self.step, self.model, stats,
+                                        self.field_frame if self.poses is not None else None)
                 if cfg.val_every and self.step % cfg.val_every == 0 and self._continue():
                     val_psnr = self._record(stats, log)
                 if cfg.ckpt_every and self.step % cfg.ckpt_every == 0:

@@ -252,13 +252,15 @@ def supersampled_table(results: dict, times=(30, 60, 120, 300)) -> str:
 
 def ablations(names) -> list:
     """--ablate values → lever names (``all``: every :data:`LEVERS` entry); an unknown name
-    exits with the list of known ones."""
+    is a UserError naming the known ones."""
+    from drnerf.errors import UserError
+
     out = []
     for name in names:
         picked = list(LEVERS) if name == "all" else [name]
         for lever in picked:
             if lever not in LEVERS:
-                raise SystemExit(f"--ablate {lever!r}: choose from {', '.join(LEVERS)} or all")
+                raise UserError(f"--ablate {lever!r}: choose from {', '.join(LEVERS)} or all")
             if lever not in out:
                 out.append(lever)
     return out
@@ -346,4 +348,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from drnerf.errors import exit_status
+
+    raise SystemExit(exit_status(main, "bench_fast.py"))

@@ -163,4 +163,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from drnerf.errors import exit_status
+
+    raise SystemExit(exit_status(main, "bench_poses.py"))

@@ -178,4 +178,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from drnerf.errors import exit_status
+
+    raise SystemExit(exit_status(main, "bench_viewer.py"))

@@ -154,4 +154,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from drnerf.errors import exit_status
+
+    raise SystemExit(exit_status(main, "eval_export.py"))

@@ -22,7 +22,6 @@ against a central finite difference of two more renders and prints the relative 
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -164,4 +163,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from drnerf.errors import exit_status
+
+    raise SystemExit(exit_status(main, "example_camera_derivative.py"))

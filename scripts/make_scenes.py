@@ -444,4 +444,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from drnerf.errors import exit_status
+
+    raise SystemExit(exit_status(main, "make_scenes.py"))

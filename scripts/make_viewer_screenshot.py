@@ -9,7 +9,6 @@ Needs Debian's chromium and chromium-driver.
 from __future__ import annotations
 
 import argparse
-import os
 import signal
 import subprocess
 import sys
@@ -43,7 +42,10 @@ def main(argv=None) -> int:
         while url is None:
             line = server.stdout.readline()
             if not line:
-                raise SystemExit("drnerf view exited")
+                from drnerf.errors import UserError
+
+                raise UserError(f"drnerf view {args.run} exited with status {server.wait()} "
+                                "(its message is above)")
             if line.startswith("open http://"):
                 url = line.split()[1]
         driver = tb._browser()
@@ -59,10 +61,13 @@ def main(argv=None) -> int:
     finally:
         if driver is not None:
             driver.quit()
-        os.kill(server.pid, signal.SIGTERM)
-        server.wait(timeout=30)
+        if server.poll() is None:
+            server.send_signal(signal.SIGTERM)
+            server.wait(timeout=30)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from drnerf.errors import exit_status
+
+    raise SystemExit(exit_status(main, "make_viewer_screenshot.py"))

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 
 import numpy as np
 
@@ -69,18 +68,13 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
 
     from drnerf.backend import set_variant
-    from drnerf.errors import UserError
 
     set_variant()
     from drnerf.loaders import load_dataset
     from drnerf.model import load_model
 
-    try:
-        model = load_model(args.run)
-        ds = load_dataset(args.data or model.record.data, args.split)
-    except UserError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    model = load_model(args.run)
+    ds = load_dataset(args.data or model.record.data, args.split)
     gt = np.clip(ds.composited((1.0, 1.0, 1.0)), 0.0, 1.0)
     errors, masks = [], []
     for i in range(len(ds)):
@@ -108,4 +102,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from drnerf.errors import exit_status
+
+    raise SystemExit(exit_status(main, "study_errors.py"))

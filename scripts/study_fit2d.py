@@ -152,4 +152,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from drnerf.errors import exit_status
+
+    raise SystemExit(exit_status(main, "study_fit2d.py"))

@@ -9,9 +9,7 @@ occupied fraction of the occupancy grid and the median density at the grid's cel
     python scripts/study_stall.py DATA --iters 2000 --stop 120 --at 60 --test-views 3
 
 ``--set`` overrides a field config entry (drnerf.hashgrid.HashGridConfig), ``--train-set`` a
-TrainConfig entry (e.g. lr=0.01). ``--bench`` builds the trainer the way
-scripts/bench_fast.py does (a ``hashgrid`` trainer whose field, estimator and Adam are then
-replaced by the ``fast`` ones).
+TrainConfig entry (e.g. lr=0.01). ``--test-views K``: test PSNR over the first K test views.
 """
 from __future__ import annotations
 
@@ -24,33 +22,44 @@ from pathlib import Path
 import numpy as np
 
 
+sys.path.insert(0, str(Path(__file__).parent))      # bench_fast, beside this script
+
+
 def parse_overrides(items) -> dict:
     """KEY=VALUE strings -> dict (values parsed as JSON where they can be); bench_fast's."""
-    sys.path.insert(0, str(Path(__file__).parent))
     from bench_fast import parse_overrides as parse
 
     return parse(items)
 
 
-def build(data, seed, args):
-    import drjit as dr
+def first_views(ds, k: int):
+    """The dataset ``ds`` cut to its first ``k`` views (in place; returns it)."""
+    ds.images, ds.c2w, ds.intrinsics = ds.images[:k], ds.c2w[:k], ds.intrinsics[:k]
+    ds.names = ds.names[:k]
+    return ds
 
-    from drnerf.field import make_config
+
+def build(data, seed, args):
+    """A Trainer of the ``fast`` config as ``drnerf train`` makes it (its field config with
+    the ``--set`` overrides, the TrainConfig with ``--train-set``)."""
+    from bench_fast import field_config
+
+    from drnerf.config import eval_background
     from drnerf.hashgrid import HashGridField
+    from drnerf.loaders import load_dataset
+    from drnerf.field import make_config
+    from drnerf.model import Model
     from drnerf.train import TrainConfig, build_trainer
 
     tkw = dict(iters=args.iters, val_every=0, ckpt_every=0, seed=seed)
     tkw.update(parse_overrides(args.train_set))
-    cfg = TrainConfig(field="hashgrid" if args.bench else "fast", **tkw)
-    trainer = build_trainer(data, Path(args.run_dir) / f"s{seed}", cfg, progress=False)
-    base = trainer.field.config
-    config = make_config("fast", seed=seed, aabb=(base.aabb_min, base.aabb_max),
-                         **parse_overrides(args.set))
-    field = HashGridField(config)
-    trainer.field, trainer.estimator = field, field.make_estimator(trainer.scene)
-    trainer.opt = dr.opt.Adam(lr=cfg.learning_rate, params=field.params, beta_1=cfg.betas[0],
-                              beta_2=cfg.betas[1], epsilon=cfg.eps)
-    return trainer
+    cfg = TrainConfig(field="fast", **tkw)
+    bounds = load_dataset(data, "train").scene_bounds()
+    base = make_config("fast", aabb=bounds.aabb, seed=seed)
+    config = field_config(base, parse_overrides(args.set))
+    model = Model(HashGridField(config), None, bounds, eval_background(cfg.bg))
+    return build_trainer(data, Path(args.run_dir) / f"s{seed}", cfg, progress=False,
+                         model=model)
 
 
 def median_density(trainer) -> float:
@@ -70,7 +79,7 @@ def median_density(trainer) -> float:
 
 
 def run_seed(data, seed, args, test_ds, gt, log):
-    from drnerf.train import psnr_clipped, render_view
+    from bench_fast import test_psnr
 
     trainer = build(data, seed, args)
     at = sorted(args.at)
@@ -82,11 +91,8 @@ def run_seed(data, seed, args, test_ds, gt, log):
         t_train += time.perf_counter() - t0
         if trainer.step in at:
             trainer.field.load_params(trainer.opt)
-            views = range(min(len(test_ds), args.test_views))
-            p = float(np.mean([psnr_clipped(render_view(trainer.field, trainer.estimator,
-                                                        test_ds, i, (1, 1, 1))["rgb"], gt[i])
-                               for i in views]))
-            occ = trainer.estimator.grid.occupied_fraction()
+            p = test_psnr(trainer.model, test_ds, gt)
+            occ = trainer.model.sampler.grid.occupied_fraction()
             row = dict(seed=seed, step=trainer.step, test=round(p, 2),
                        train=round(last["psnr"], 2), rays=last["rays"],
                        occ=round(occ, 4), med_sigma=round(median_density(trainer), 4),
@@ -106,7 +112,6 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", default="0")
     p.add_argument("--set", action="append", default=[])
     p.add_argument("--train-set", action="append", default=[])
-    p.add_argument("--bench", action="store_true")
     p.add_argument("--test-views", type=int, default=5)
     p.add_argument("--run-dir", default="runs/study_stall")
     p.add_argument("--json", default=None)
@@ -118,10 +123,10 @@ def main(argv=None) -> int:
     set_variant()
     from drnerf.loaders import load_dataset
 
-    test_ds = load_dataset(args.data, "test")
+    test_ds = first_views(load_dataset(args.data, "test"), args.test_views)
     gt = np.clip(test_ds.composited((1.0, 1.0, 1.0)), 0, 1)
     log = lambda m: (print(m), sys.stdout.flush())
-    log(f"{args.data} set={args.set} train_set={args.train_set} bench={args.bench}")
+    log(f"{args.data} set={args.set} train_set={args.train_set}")
     rows = []
     for seed in [int(s) for s in args.seeds.split(",")]:
         rows += run_seed(args.data, seed, args, test_ds, gt, log)
@@ -134,4 +139,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from drnerf.errors import exit_status
+
+    raise SystemExit(exit_status(main, "study_stall.py"))

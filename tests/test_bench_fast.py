@@ -3,6 +3,7 @@ import dataclasses
 
 import pytest
 
+from drnerf.errors import UserError
 from drnerf.field import make_config
 from drnerf.train import TrainConfig
 from script_module import load_script
@@ -43,7 +44,7 @@ def test_ablations_expand_all_and_reject_unknown_names():
     names = list(bench.LEVERS)
     assert bench.ablations(["all"]) == names
     assert bench.ablations([names[0], names[0]]) == [names[0]]
-    with pytest.raises(SystemExit, match="choose from"):
+    with pytest.raises(UserError, match="choose from"):
         bench.ablations(["no_such_lever"])
 
 

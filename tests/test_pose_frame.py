@@ -117,6 +117,34 @@ def test_occupied_cells_come_back_in_the_models_frame():
                                atol=1e-5)
 
 
+def test_the_models_box_is_given_in_the_callers_frame():
+    """Field box [-1, 1]^3, frame x → 2 R x + (1, 0, 0) with R a quarter turn about z
+    (x → y): back in the caller's frame p = R^T (f - t) / 2, so x in [-0.5, 0.5], y in [0, 1],
+    z in [-0.5, 0.5]. The sampler (and the viewer's free-camera view) keep the field's box."""
+    from drnerf.bounds import SceneBounds
+    from drnerf.model import Model
+    from drnerf.viewer.app import free_camera_view
+
+    class NoField:
+        config = None
+
+    class Sampler:
+        samples_per_ray = 1
+
+    box = [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]
+    m = Model(NoField(), Sampler(), SceneBounds(aabb=box))
+    np.testing.assert_array_equal(m.aabb, box)
+    m.frame = P.Similarity(2.0, [[0, -1, 0], [1, 0, 0], [0, 0, 1]], [1.0, 0.0, 0.0])
+    np.testing.assert_allclose(m.aabb, [[-0.5, 0.0, -0.5], [0.5, 1.0, 0.5]], atol=1e-12)
+    np.testing.assert_array_equal(m.field_aabb, box)
+    np.testing.assert_array_equal(np.asarray(free_camera_view(m).bounds.aabb), box)
+    m.frame = SIM                                  # any frame: the mapped box holds the field's
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+    back = SIM.inverse().points(corners)
+    assert np.all(back >= m.aabb[0] - 1e-12) and np.all(back <= m.aabb[1] + 1e-12)
+    np.testing.assert_allclose(m.aabb, [back.min(0), back.max(0)], atol=1e-12)
+
+
 @pytest.fixture(scope="module")
 def sphere_data(tmp_path_factory):
     from test_train import write_sphere_dataset

@@ -63,9 +63,3 @@ def test_study_of_a_tiny_run_pools_evals_per_view_errors(tmp_path, capsys):
     assert res["texture"]["pixels"] == pytest.approx(0.10, abs=0.01)
     assert "PSNR" in capsys.readouterr().out
 
-
-def test_study_of_a_missing_run_is_one_line_and_status_2(tmp_path, capsys):
-    study = _study()
-    assert study.main([str(tmp_path / "no_run")]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("error:") and "no_run" in err[0]

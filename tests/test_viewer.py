@@ -471,3 +471,55 @@ def test_view_errors_are_one_line(tmp_path, capsys):
     assert "not a dataset folder" in capsys.readouterr().err
     assert main(["train", str(data), "--out", str(tmp_path / "r"), "--port", "9000"]) == 2
     assert "--viewer" in capsys.readouterr().err
+
+
+def test_batch_samples_of_a_framed_model_are_the_fields_mapped_back(tiny_run):
+    """A model with a frame x → s R x + t samples a ray o, d where the plain model samples
+    the mapped ray (s R o + t, R d): the same weights, points mapped back, segments too."""
+    from drnerf.model import load_model
+    from drnerf.poses import Similarity, se3_exp_np
+    from drnerf.viewer.samples import batch_samples
+
+    run, _ = tiny_run
+    plain = load_model(run)
+    framed = plain.replace()
+    framed.frame = Similarity(1.2, se3_exp_np(np.array([0.1, -0.2, 0.15]), np.zeros(3))[:3, :3],
+                              [0.05, -0.1, 0.08])
+    rng = np.random.default_rng(3)
+    o = rng.normal(size=(16, 3)) * 0.2 + np.array([0.0, -3.0, 0.5])
+    d = -o / np.linalg.norm(o, axis=1, keepdims=True)
+    o_f, d_f = framed.frame.points(o), d @ framed.frame.R.T
+    ref = batch_samples(plain, o_f, d_f, 24)
+    got = batch_samples(framed, o, d, 24)
+    assert ref["weights"].max() > 0.05
+    np.testing.assert_allclose(got["weights"], ref["weights"], atol=2e-4)
+    back = framed.frame.inverse()
+    np.testing.assert_allclose(got["points"], back.points(ref["points"]), atol=2e-4)
+    np.testing.assert_allclose(got["segments"], back.points(ref["segments"]), atol=2e-4)
+
+
+def test_training_viewer_renders_through_the_frame_it_is_given(tiny_run):
+    """With --pose-refine the trainer gives the viewer the dataset-to-field similarity: the
+    viewer's view renders through it, the trainer's model keeps no frame."""
+    from drnerf.model import load_model
+    from drnerf.poses import Similarity
+    from drnerf.viewer.app import _ClientView
+    from drnerf.viewer.training import TrainingViewer
+
+    run, data = tiny_run
+    model = load_model(run)
+    sim = Similarity(1.1, np.eye(3), [0.1, 0.0, 0.0])
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    tv = TrainingViewer.start("127.0.0.1", port, data, run, budget=float("inf"))
+    try:
+        cam = g.browser_camera_from_pose(orbit_poses(2, 20.0, 3.5)[0], viewer_data.intrinsics())
+        tv.viewer._clients[1] = _ClientView(cam, 12, 0.0)
+        tv.on_step(1, model, {"psnr": 10.0}, frame=lambda: sim)
+        assert tv.viewer.renders == 1
+        assert tv.viewer.model.frame is sim and model.frame is None
+        tv.on_step(2, model, {"psnr": 10.0})
+        assert tv.viewer.model.frame is None
+    finally:
+        tv.close()

@@ -46,7 +46,8 @@ def free_camera_view(model):
     rendering never touches the owner's sampler attributes). Field and grid are shared, read
     only."""
     view = copy.copy(model)
-    view.bounds = type(model.bounds)(near=None, far=None, aabb=np.asarray(model.aabb).tolist())
+    view.bounds = type(model.bounds)(near=None, far=None,
+                                     aabb=np.asarray(model.field_aabb).tolist())
     view.sampler = copy.copy(model.sampler)
     return view
 

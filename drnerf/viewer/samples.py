@@ -3,7 +3,9 @@
 For rays o, d (numpy ``(R, 3)``), S samples at the bin midpoints of each ray's [near, far]
 inside the model's scene bounds, the model's density σ there and the volume-rendering
 weights w_i = T_i (1 - exp(-σ_i δ_i)) of :func:`drnerf.render.render_weights_from_density`
-(the same integral the renderer uses).
+(the same integral the renderer uses). Rays, points and segments are in the caller's frame;
+a model with a frame (a pose-refined run) samples its rays in the field's, where distances
+are s times the caller's.
 """
 from __future__ import annotations
 
@@ -24,11 +26,14 @@ def batch_samples(model, o: np.ndarray, d: np.ndarray, n_samples: int = 32) -> d
     R, S = len(o), int(n_samples)
     o_mi = mi.Point3f(*[mi.Float(np.ascontiguousarray(o[:, k], np.float32)) for k in range(3)])
     d_mi = mi.Vector3f(*[mi.Float(np.ascontiguousarray(d[:, k], np.float32)) for k in range(3)])
+    frame = getattr(model, "frame", None)
+    scale = 1.0 if frame is None else frame.s            # field distance / caller distance
     with dr.suspend_grad():
-        near, far = near_far(o_mi, d_mi, model.bounds)
+        o_f, d_f = (o_mi, d_mi) if frame is None else frame.rays(o_mi, d_mi)
+        near, far = near_far(o_f, d_f, model.bounds)
         far = dr.minimum(far, near + 1e4)                 # no box and no far plane
         t = stratified_samples(near, far, S, None, mode="mid")
-        near_np, far_np, t_np = near.numpy(), far.numpy(), t.numpy()
+        near_np, far_np, t_np = (v.numpy() / scale for v in (near, far, t))
     pts = (o[:, None, :] + t_np.reshape(R, S)[..., None] * d[:, None, :]).reshape(-1, 3)
     sigma = model.density(pts)
     with dr.suspend_grad():

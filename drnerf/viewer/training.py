@@ -12,7 +12,9 @@ bookkeeping attributes are not touched). The browser's requests are served from
 :meth:`on_step` only while the viewer's share of the time stays under ``budget``
 (viewer seconds <= budget x training seconds), and a still view re-renders at most every
 ``DEFAULT_REFRESH_S`` seconds; with no browser connected :meth:`on_step` records the PSNR and
-returns.
+returns. The viewer draws the dataset's cameras in the dataset's frame; while poses are refined
+the field lives in a frame of its own, so each served step sets the dataset-to-field
+similarity of that moment on the viewer's copy of the model (never on the trainer's).
 """
 from __future__ import annotations
 
@@ -73,9 +75,12 @@ class TrainingViewer:
     def url(self) -> str:
         return self.viewer.url
 
-    def on_step(self, step: int, model, stats: dict) -> None:
+    def on_step(self, step: int, model, stats: dict, frame=None) -> None:
         """After optimizer step ``step``: record stats['psnr']; serve the browsers if the time
-        budget allows."""
+        budget allows. ``frame``: None, or a function giving the
+        :class:`drnerf.poses.Similarity` from the dataset's frame (the viewer's cameras) to
+        the field's now (a pose-refined run); the viewer's own view of the model renders
+        through it, the trainer's model is not touched."""
         now = time.perf_counter()
         if self._left is not None:
             self.train_s += now - self._left
@@ -84,6 +89,7 @@ class TrainingViewer:
         if self._model is None:
             self._attach(model)
         if self.viewer.n_clients and self._within_budget():
+            self.viewer.model.frame = None if frame is None else frame()
             self.viewer.set_version(step)
             self.viewer.poll()
             self._update_plot(step)

@@ -1,0 +1,59 @@
+"""Every benchmark and study script answers a wrong path the way the CLI does: one line on
+stderr naming the path, exit status 2, no traceback (drnerf.errors.exit_status)."""
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+#: (script, arguments); MISSING stands for a path that does not exist.
+CASES = [
+    ("bench_fast", ["MISSING"]),
+    ("bench_protocol", ["MISSING"]),
+    ("bench_speed", ["MISSING"]),
+    ("bench_viewer", ["MISSING"]),
+    ("bench_poses", ["refine", "MISSING"]),
+    ("bench_poses", ["localize", "MISSING", "MISSING"]),
+    ("example_camera_derivative", ["MISSING"]),
+    ("peer_relufields", ["MISSING"]),
+    ("study_errors", ["MISSING"]),
+    ("study_stall", ["MISSING"]),
+]
+
+
+@pytest.mark.parametrize("script,args", CASES, ids=[" ".join([s] + a[:1]) for s, a in CASES])
+def test_script_reports_a_missing_path_in_one_line_with_status_2(tmp_path, script, args):
+    missing = str(tmp_path / "no_such_folder")
+    argv = [missing if a == "MISSING" else a for a in args]
+    res = subprocess.run([sys.executable, str(ROOT / "scripts" / f"{script}.py"), *argv],
+                         capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 2, res.stderr
+    assert len(lines) == 1, res.stderr
+    assert lines[0].startswith(f"{script}.py: error: ") and "no_such_folder" in lines[0]
+
+
+def test_exit_status_maps_errors_to_statuses(capsys):
+    from drnerf.errors import UserError, exit_status
+
+    assert exit_status(lambda: None, "p") == 0
+    assert exit_status(lambda: 1, "p") == 1
+
+    def bad():
+        raise UserError("width -3 is not > 0: give --width 1 or more")
+
+    def missing():
+        open("/nonexistent-dir/file.json")
+
+    def bug():
+        raise RuntimeError("a bug")
+
+    assert exit_status(bad, "p") == 2
+    assert capsys.readouterr().err == "p: error: width -3 is not > 0: give --width 1 or more\n"
+    assert exit_status(missing, "p") == 2
+    assert capsys.readouterr().err == ("p: error: No such file or directory: "
+                                       "/nonexistent-dir/file.json\n")
+    with pytest.raises(RuntimeError):
+        exit_status(bug, "p")

@@ -70,7 +70,8 @@ class TrainConfig:
     field: str = "fast"
     #: Optimizer steps.
     iters: int = 2000
-    #: Rays per step (the first step's, for samplers that adapt it).
+    #: Rays per step; for samplers that adapt it (the occupancy grid's), the first step's at
+    #: most (it starts at the rays its target of samples asks for).
     batch_rays: int = 1024
     #: Initial Adam learning rate (None: DEFAULT_LR of the field).
     lr: float | None = None
@@ -247,10 +248,16 @@ class RaysPerStep:
         self.samples_per_ray = float(samples_per_ray)
 
     def next_rays(self, n_rays: int, n_evaluated: int) -> int:
-        from drnerf.occupancy import bucket_size
-
         per_ray = max(n_evaluated, 1) / max(n_rays, 1)
         self.samples_per_ray = 0.7 * self.samples_per_ray + 0.3 * per_ray
+        return self.first_rays()
+
+    def first_rays(self) -> int:
+        """target / max(s, 1/4) rays for the current running average s, on the bucket
+        ladder, at most 2^16. Example: target 2^14, s = 128 (nothing culled yet) → 256 (the
+        ladder's smallest, for 128)."""
+        from drnerf.occupancy import bucket_size
+
         want = self.target_samples / max(self.samples_per_ray, 0.25)
         return int(min(bucket_size(int(want), 256), 1 << 16))
 
@@ -423,10 +430,14 @@ class Trainer:
         self.opt = opt if opt is not None else make_adam(
             model.field.params, config.learning_rate, config.betas, config.eps)
         resumed = step > 0
-        self.n_rays = int(state.n_rays or config.batch_rays)
         target = getattr(model.sampler, "target_samples", None)
         self.rays_per_step = None if target is None else RaysPerStep(
             target, state.samples_per_ray or model.sampler.samples_per_ray)
+        # a sampler that adapts the rays starts at its target (at most batch_rays), so the
+        # first steps' batches have the size of the later ones (one set of kernel shapes)
+        first = config.batch_rays if self.rays_per_step is None else min(
+            config.batch_rays, self.rays_per_step.first_rays())
+        self.n_rays = int(state.n_rays or first)
         self.poses = poses        # drnerf.poses.PoseCorrections or None
         self.progress = progress
         self.last_ckpt_step = step if resumed else None

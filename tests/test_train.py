@@ -521,3 +521,35 @@ def test_batcher_rays_pass_through_their_pixels(sphere, jitter):
         assert np.all((px > i - 1e-3) & (px < i + 1 + 1e-3))
         assert np.all((py > j - 1e-3) & (py < j + 1 + 1e-3))
         assert np.abs(px - i - 0.5).max() > 0.3 and np.abs(py - j - 0.5).max() > 0.3
+
+
+def test_adaptive_rays_start_at_the_samplers_target():
+    """2^14 samples per step at 128 candidates per ray: 128 rays wanted, the ladder's smallest
+    bucket 256; after a step of 256 rays that evaluated 4096 samples (16 per ray) the running
+    average is 0.7 · 128 + 0.3 · 16 = 94.4, so 2^14 / 94.4 = 173.6 → 256 again; with the
+    average at 8 samples per ray, 2048 rays."""
+    from drnerf.train import RaysPerStep
+
+    rps = RaysPerStep(1 << 14, 128.0)
+    assert rps.first_rays() == 256
+    assert rps.next_rays(256, 4096) == 256 and rps.samples_per_ray == pytest.approx(94.4)
+    rps.samples_per_ray = 8.0
+    assert rps.first_rays() == 2048
+
+
+def test_a_fast_run_starts_with_the_rays_of_its_target(sphere, tmp_path):
+    """The fast field's sampler adapts its rays: the first step takes what 2^14 samples at 128
+    candidates per ray ask for (256 rays, the ladder's smallest), not batch_rays' 1024; a field
+    without it (tiny) keeps batch_rays."""
+    fast = build_trainer(sphere, tmp_path / "fast", TrainConfig(field="fast", iters=1,
+                                                               val_every=0, ckpt_every=0),
+                         progress=False)
+    assert fast.n_rays == 256 and fast.train_step()["rays"] == 256
+    few = build_trainer(sphere, tmp_path / "few", TrainConfig(field="fast", iters=1,
+                                                             batch_rays=64, val_every=0,
+                                                             ckpt_every=0), progress=False)
+    assert few.n_rays == 64
+    tiny = build_trainer(sphere, tmp_path / "tiny", TrainConfig(field="tiny", iters=1,
+                                                               batch_rays=100, val_every=0,
+                                                               ckpt_every=0), progress=False)
+    assert tiny.n_rays == 100

@@ -92,6 +92,24 @@ def run_timed(step_fn, eval_fn, max_time: float, times, log, stop_at: float | No
     return {"curve": curve, "steps": steps, "train_s": elapsed}
 
 
+def fast_trainer(data, run_dir, cfg, field_overrides: dict, seed: int):
+    """A Trainer of ``cfg`` (a TrainConfig) on a fresh ``fast`` field (weights seeded by
+    ``seed``) over the dataset's scene box, with ``field_overrides`` (:func:`field_config`)
+    applied. Returns (trainer, field config)."""
+    from drnerf.config import eval_background
+    from drnerf.field import make_config
+    from drnerf.hashgrid import HashGridField
+    from drnerf.loaders import load_dataset
+    from drnerf.model import Model
+    from drnerf.train import build_trainer
+
+    bounds = load_dataset(data, "train").scene_bounds()
+    base = make_config("fast", aabb=bounds.aabb, seed=seed)   # the dataset's scene box
+    config = field_config(base, field_overrides)
+    model = Model(HashGridField(config), None, bounds, eval_background(cfg.bg))
+    return build_trainer(data, run_dir, cfg, progress=False, model=model), config
+
+
 def bench_drnerf(data, args, test_ds, gt, log, ablate: str | None = None) -> dict:
     """Train drnerf's fast hash-grid field (drnerf.hashgrid.FAST + --set overrides, the
     TrainConfig defaults of ``fast`` + --train-set overrides) with the pipeline's Trainer (its
@@ -99,12 +117,8 @@ def bench_drnerf(data, args, test_ds, gt, log, ablate: str | None = None) -> dic
     whose overrides turn that lever off."""
     import dataclasses
 
-    from drnerf.config import eval_background
-    from drnerf.field import make_config
-    from drnerf.hashgrid import ADAM, HashGridField
-    from drnerf.loaders import load_dataset
-    from drnerf.model import Model
-    from drnerf.train import TrainConfig, build_trainer
+    from drnerf.hashgrid import ADAM
+    from drnerf.train import TrainConfig
 
     lever = LEVERS[ablate] if ablate else {"train": {}, "field": {}}
     lr, betas, eps = ADAM
@@ -112,13 +126,9 @@ def bench_drnerf(data, args, test_ds, gt, log, ablate: str | None = None) -> dic
                          "val_every": 0, "ckpt_every": 0, "lr": args.lr or lr, "betas": betas,
                          "eps": eps, "seed": args.seed, **parse_overrides(args.train_set),
                          **lever["train"]})
-    bounds = load_dataset(data, "train").scene_bounds()
-    base = make_config("fast", aabb=bounds.aabb, seed=args.seed)   # the dataset's scene box
-    config = field_config(base, {**parse_overrides(args.set), **lever["field"]})
-    model = Model(HashGridField(config), None, bounds, eval_background(cfg.bg))
-    trainer = build_trainer(data, Path(args.run_dir) / ("drnerf" + (f"-{ablate}" if ablate
-                                                                   else "")),
-                            cfg, progress=False, model=model)
+    run_dir = Path(args.run_dir) / ("drnerf" + (f"-{ablate}" if ablate else ""))
+    trainer, config = fast_trainer(data, run_dir, cfg,
+                                   {**parse_overrides(args.set), **lever["field"]}, args.seed)
     log(f"  field: {config}")
     log(f"  train: {cfg}")
     supersampled = []                        # PSNR under --supersample, one per evaluation

@@ -25,13 +25,6 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).parent))      # bench_fast, beside this script
 
 
-def parse_overrides(items) -> dict:
-    """KEY=VALUE strings -> dict (values parsed as JSON where they can be); bench_fast's."""
-    from bench_fast import parse_overrides as parse
-
-    return parse(items)
-
-
 def first_views(ds, k: int):
     """The dataset ``ds`` cut to its first ``k`` views (in place; returns it)."""
     ds.images, ds.c2w, ds.intrinsics = ds.images[:k], ds.c2w[:k], ds.intrinsics[:k]
@@ -42,24 +35,14 @@ def first_views(ds, k: int):
 def build(data, seed, args):
     """A Trainer of the ``fast`` config as ``drnerf train`` makes it (its field config with
     the ``--set`` overrides, the TrainConfig with ``--train-set``)."""
-    from bench_fast import field_config
+    from bench_fast import fast_trainer, parse_overrides
 
-    from drnerf.config import eval_background
-    from drnerf.hashgrid import HashGridField
-    from drnerf.loaders import load_dataset
-    from drnerf.field import make_config
-    from drnerf.model import Model
-    from drnerf.train import TrainConfig, build_trainer
+    from drnerf.train import TrainConfig
 
-    tkw = dict(iters=args.iters, val_every=0, ckpt_every=0, seed=seed)
-    tkw.update(parse_overrides(args.train_set))
-    cfg = TrainConfig(field="fast", **tkw)
-    bounds = load_dataset(data, "train").scene_bounds()
-    base = make_config("fast", aabb=bounds.aabb, seed=seed)
-    config = field_config(base, parse_overrides(args.set))
-    model = Model(HashGridField(config), None, bounds, eval_background(cfg.bg))
-    return build_trainer(data, Path(args.run_dir) / f"s{seed}", cfg, progress=False,
-                         model=model)
+    cfg = TrainConfig(**{"field": "fast", "iters": args.iters, "val_every": 0, "ckpt_every": 0,
+                         "seed": seed, **parse_overrides(args.train_set)})
+    return fast_trainer(data, Path(args.run_dir) / f"s{seed}", cfg,
+                        parse_overrides(args.set), seed)[0]
 
 
 def median_density(trainer) -> float:

@@ -416,21 +416,29 @@ def test_training_is_unchanged_by_the_viewer(tmp_path, one_thread):
         np.testing.assert_array_equal(weights[0][k], weights[1][k])
 
 
-def test_closed_browser_means_no_work(tiny_run):
-    """A tab that disconnects (closes) stops all rendering; the steps are still recorded."""
-    from drnerf.model import load_model
+def _training_viewer_with_a_client(run, data):
+    """A TrainingViewer on a free 127.0.0.1 port, no time budget, one browser client at an
+    orbit camera (close it when done)."""
     from drnerf.viewer.app import _ClientView
     from drnerf.viewer.training import TrainingViewer
 
-    run, data = tiny_run
-    model = load_model(run)
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     tv = TrainingViewer.start("127.0.0.1", port, data, run, budget=float("inf"))
+    cam = g.browser_camera_from_pose(orbit_poses(2, 20.0, 3.5)[0], viewer_data.intrinsics())
+    tv.viewer._clients[1] = _ClientView(cam, 12, 0.0)
+    return tv
+
+
+def test_closed_browser_means_no_work(tiny_run):
+    """A tab that disconnects (closes) stops all rendering; the steps are still recorded."""
+    from drnerf.model import load_model
+
+    run, data = tiny_run
+    model = load_model(run)
+    tv = _training_viewer_with_a_client(run, data)
     try:
-        cam = g.browser_camera_from_pose(orbit_poses(2, 20.0, 3.5)[0], viewer_data.intrinsics())
-        tv.viewer._clients[1] = _ClientView(cam, 12, 0.0)
         tv.on_step(1, model, {"psnr": 10.0})
         assert tv.viewer.renders == 1
         tv.viewer._disconnect(type("Tab", (), {"client_id": 1})())
@@ -503,19 +511,12 @@ def test_training_viewer_renders_through_the_frame_it_is_given(tiny_run):
     viewer's view renders through it, the trainer's model keeps no frame."""
     from drnerf.model import load_model
     from drnerf.poses import Similarity
-    from drnerf.viewer.app import _ClientView
-    from drnerf.viewer.training import TrainingViewer
 
     run, data = tiny_run
     model = load_model(run)
     sim = Similarity(1.1, np.eye(3), [0.1, 0.0, 0.0])
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    tv = TrainingViewer.start("127.0.0.1", port, data, run, budget=float("inf"))
+    tv = _training_viewer_with_a_client(run, data)
     try:
-        cam = g.browser_camera_from_pose(orbit_poses(2, 20.0, 3.5)[0], viewer_data.intrinsics())
-        tv.viewer._clients[1] = _ClientView(cam, 12, 0.0)
         tv.on_step(1, model, {"psnr": 10.0}, frame=lambda: sim)
         assert tv.viewer.renders == 1
         assert tv.viewer.model.frame is sim and model.frame is None

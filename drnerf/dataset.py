@@ -24,7 +24,8 @@ Layout written under the output folder (NeRF-synthetic / Blender, readable by ev
   through the pixel centre, **0 where the ray hits nothing**, and world-space shading normals
   ``N.X N.Y N.Z`` (half, 0 where no hit). Depth and normals come from a separate pass at the
   pixel centre (aov integrator, box filter, one non-jittered sample) so they are exact, not
-  blended at silhouettes; colour is the box-filtered pixel average at ``spp`` samples, by
+  blended at silhouettes; colour is the box-filtered pixel average at ``spp`` samples
+  (``test_spp`` for the test split, the reference that evaluation compares with), by
   drnerf's path tracer or (``integrator='scene'``) the scene file's own integrator, emitters
   hidden unless ``show_emitters``.
 
@@ -90,6 +91,7 @@ class DatasetConfig:
     width: int = 200                #: image width in pixels
     height: int = 200               #: image height in pixels
     spp: int = 256                  #: samples per pixel of the colour pass
+    test_spp: int | None = None     #: samples per pixel of the test split (None: spp)
     fov_x_deg: float = DEFAULT_FOV_X_DEG  #: horizontal field of view in degrees
     radius: float | None = None     #: camera distance from the centre (None: auto)
     sphere: bool = False            #: random views on the full sphere instead of the upper hemisphere
@@ -111,6 +113,9 @@ class DatasetConfig:
             v = getattr(self, name)
             if int(v) != v or v <= 0:
                 raise UserError(f"{_flag(name)} must be a positive integer, got {v}")
+        if self.test_spp is not None and (int(self.test_spp) != self.test_spp
+                                          or self.test_spp <= 0):
+            raise UserError(f"--test-spp must be a positive integer, got {self.test_spp}")
         for name in ("n_train", "n_val", "n_test"):
             if getattr(self, name) > MAX_VIEWS:
                 raise UserError(f"{_flag(name)} {getattr(self, name)}: at most {MAX_VIEWS} "
@@ -150,6 +155,11 @@ class DatasetConfig:
         d["center"] = "auto" if center is None else list(center)
         d["poses_sha256"] = None if self.poses is None else file_sha256(self.poses)
         return d
+
+    def split_spp(self, split: str) -> int:
+        """Samples per pixel of a split's colour pass: ``test_spp`` for the test split (when
+        given), ``spp`` for the others."""
+        return self.spp if split != "test" or self.test_spp is None else int(self.test_spp)
 
 
 def _flag(field: str) -> str:
@@ -464,7 +474,8 @@ def prepare_out_folder(out: Path, splits=SPLITS) -> None:
 #: Settings that datasets written by earlier drnerf versions lack, with the value they had.
 #: (those versions looked at the origin with +Z up).
 _LATER_SETTINGS = {"up": [0.0, 0.0, 1.0], "center": [0.0, 0.0, 0.0], "fill": DEFAULT_FILL,
-                   "poses_sha256": None, "integrator": "path", "show_emitters": False}
+                   "poses_sha256": None, "integrator": "path", "show_emitters": False,
+                   "test_spp": None}
 
 
 def check_settings(out: Path, settings: dict) -> None:
@@ -478,7 +489,8 @@ def check_settings(out: Path, settings: dict) -> None:
         if isinstance(old, dict):  # settings added since that run took their default values
             old = {**{k: v for k, v in _LATER_SETTINGS.items() if k in settings}, **old}
         if old != settings:
-            diff = sorted(k for k in settings if not old or old.get(k) != settings[k])
+            diff = sorted(k for k in set(settings) | set(old or {})
+                          if not old or old.get(k) != settings.get(k))
             raise UserError(f"'{out}' holds a dataset rendered with other settings "
                             f"({', '.join(diff) or 'unreadable settings'} differ): use another "
                             "--out or delete that folder")
@@ -551,7 +563,8 @@ def dataset_metadata(cfg: DatasetConfig, scene, framing, cameras: dict) -> dict:
         "format": "drnerf-dataset/1",
         "scene": os.path.abspath(cfg.scene),
         "scene_sha256": file_sha256(cfg.scene),
-        "spp": cfg.spp, "seed": cfg.seed, "width": cfg.width, "height": cfg.height,
+        "spp": cfg.spp, "test_spp": cfg.split_spp("test"), "seed": cfg.seed,
+        "width": cfg.width, "height": cfg.height,
         "camera_angle_x": cfg.intrinsics.camera_angle_x, "fov_x_deg": cfg.fov_x_deg,
         "radius": framing.radius, "cameras": "sphere" if cfg.sphere else "hemisphere",
         "test_elevation_deg": cfg.test_elevation_deg, "max_depth": cfg.max_depth,
@@ -616,9 +629,10 @@ def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
     t0 = time.perf_counter()
     bar = tqdm(todo, unit="view", desc=Path(cfg.scene).stem, disable=not progress, dynamic_ncols=True)
     for split, k, c2w, K, g in bar:
-        if K not in renderers:  # one pair of sensors per image size (kernels are reused)
-            renderers[K] = ViewRenderer(scene, K, cfg.spp, cfg.max_depth, integrator)
-        write_view(out, split, k, renderers[K].render(c2w, view_seed(cfg.seed, g)))
+        key = (K, cfg.split_spp(split))    # one pair of sensors per image size and spp
+        if key not in renderers:
+            renderers[key] = ViewRenderer(scene, K, key[1], cfg.max_depth, integrator)
+        write_view(out, split, k, renderers[key].render(c2w, view_seed(cfg.seed, g)))
     bar.close()
     elapsed = time.perf_counter() - t0
     remove_stale_temp_files(out, tuple(cameras))

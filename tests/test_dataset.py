@@ -338,6 +338,31 @@ def test_resume_with_other_settings_is_refused(reference_dataset, capsys):
     assert err.count("\n") == 1 and "other settings (spp differ)" in err
 
 
+def test_test_split_renders_with_its_own_samples(tmp_path, capsys):
+    """--test-spp N: the test views are the ones --spp N renders (same seeds), the training and
+    validation views those of --spp; dataset.json records both; resuming without it is refused."""
+    base = ["--train", "1", "--val", "1", "--test", "1", "--res", "16", "--seed", "5",
+            "--radius", "4", "--center", "0,0,0", "--quiet"]
+    runs = {"mixed": ["--spp", "4", "--test-spp", "64"], "high": ["--spp", "64"],
+            "low": ["--spp", "4"]}
+    for name, extra in runs.items():
+        assert main(["dataset", str(ANALYTIC_XML), "--out", str(tmp_path / name)]
+                    + base + extra) == 0
+    f = {name: _files(tmp_path / name) for name in runs}
+    for ext in ("png", "exr"):
+        assert f["mixed"][f"test/r_0.{ext}"] == f["high"][f"test/r_0.{ext}"]
+        assert f["mixed"][f"test/r_0.{ext}"] != f["low"][f"test/r_0.{ext}"]
+        for view in ("train/r_0", "val/r_0"):
+            assert f["mixed"][f"{view}.{ext}"] == f["low"][f"{view}.{ext}"]
+    meta = {name: json.loads(f[name]["dataset.json"]) for name in runs}
+    assert (meta["mixed"]["spp"], meta["mixed"]["test_spp"]) == (4, 64)
+    assert (meta["low"]["spp"], meta["low"]["test_spp"]) == (4, 4)
+    capsys.readouterr()
+    assert main(["dataset", str(ANALYTIC_XML), "--out", str(tmp_path / "mixed")]
+                + base + ["--spp", "4"]) == 2
+    assert "other settings (test_spp differ)" in capsys.readouterr().err
+
+
 # ---------------------------------------------------------------------------------------------
 # Bad input: one line, exit status 2
 # ---------------------------------------------------------------------------------------------
@@ -376,6 +401,7 @@ def test_bad_scene_files(tmp_path, capsys):
     (["--center", "1,2"], "--center must be auto or three numbers"),
     (["--center", "1,2,nan"], "--center must be auto or three numbers"),
     (["--fill", "1"], "--fill must be between 0 and 1"),
+    (["--test-spp", "0"], "--test-spp must be a positive integer"),
     (["--poses", "missing.json"], "--poses file 'missing.json' does not exist"),
     (["--shard", "2/2"], "--shard"),
     (["--shard", "x"], "--shard must look like I/N"),

@@ -18,6 +18,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--width", type=int, default=None, help="image width (instead of --res)")
     p.add_argument("--height", type=int, default=None, help="image height (instead of --res)")
     p.add_argument("--spp", type=int, default=256, help="samples per pixel (default 256)")
+    p.add_argument("--test-spp", type=int, default=None,
+                   help="samples per pixel of the test split, the reference evaluation "
+                        "compares with (default: --spp); more samples make it less noisy")
     p.add_argument("--fov-x", type=float, default=None,
                    help="horizontal field of view in degrees (default 39.6, the Blender lego's)")
     p.add_argument("--radius", default="auto",
@@ -87,7 +90,7 @@ def run(args) -> int:
     shard_index, shard_count = parse_shard(args.shard)
     cfg = DatasetConfig(
         scene=args.scene, out=args.out, n_train=args.train, n_val=args.val, n_test=args.test,
-        width=width, height=height, spp=args.spp,
+        width=width, height=height, spp=args.spp, test_spp=args.test_spp,
         fov_x_deg=DEFAULT_FOV_X_DEG if args.fov_x is None else args.fov_x,
         radius=parse_radius(args.radius), sphere=args.sphere, seed=args.seed,
         test_elevation_deg=args.test_elevation, max_depth=args.max_depth,

@@ -555,8 +555,8 @@ def find_pairs(a, b, pair_by_stem: bool = False, prefer: str | None = None):
     pair_by_stem by relative path without extension: like with like when a stem has several
     types on both sides (``r_0.png`` with ``r_0.png``, ``r_0.exr`` with ``r_0.exr``), else
     ``r_0.png`` with ``r_0.exr``. ``prefer`` ('exr', 'png', 'jpg'; implies pair_by_stem): one
-    pair per stem, each side's file of that type when it has several. The name of a pair is
-    B's relative path.
+    pair per stem, each side's file of that type when it has several (the stem's other files
+    are not reported as unpaired). The name of a pair is B's relative path.
     """
     a, b = Path(a), Path(b)
     for p in (a, b):
@@ -570,9 +570,12 @@ def find_pairs(a, b, pair_by_stem: bool = False, prefer: str | None = None):
     ka, kb = _by_key(a, by_stem), _by_key(b, by_stem)
     pairs = [(rb, ra) for k in sorted(set(ka) & set(kb))
              for ra, rb in _stem_pairs(k, ka[k], kb[k], prefer)]
-    only_a = sorted({r.as_posix() for f in ka.values() for r in f.values()}
+    # with prefer, a paired stem's other types were left out on purpose: not unpaired
+    skip_a = set(kb) if prefer is not None else set()
+    skip_b = set(ka) if prefer is not None else set()
+    only_a = sorted({r.as_posix() for k, f in ka.items() if k not in skip_a for r in f.values()}
                     - {ra.as_posix() for _, ra in pairs})
-    only_b = sorted({r.as_posix() for f in kb.values() for r in f.values()}
+    only_b = sorted({r.as_posix() for k, f in kb.items() if k not in skip_b for r in f.values()}
                     - {rb.as_posix() for rb, _ in pairs})
     if not pairs:
         hint = "" if by_stem else " (pair PNG with EXR by name with --pair-by-stem)"

@@ -451,8 +451,9 @@ def test_pair_by_stem_with_both_types_on_a_side(tmp_path, capsys, rng):
     doc = _json(tmp_path / "p.json")
     got = [(p["name"], p["a"].rsplit("/", 1)[-1], p["kind"]) for p in doc["pairs"]]
     assert got == [("r_0.png", "r_0.png", "png"), ("r_1.exr", "r_1.png", "exr+png")]
-    assert doc["unpaired"] == {"only_in_a": ["r_0.exr", "r_1.exr"],
-                               "only_in_b": ["opacity/r_0.png", "opacity/r_1.png", "r_0.exr"]}
+    # the stems' other types were left out on purpose: only the opacity images are unpaired
+    assert doc["unpaired"] == {"only_in_a": [],
+                               "only_in_b": ["opacity/r_0.png", "opacity/r_1.png"]}
     # no type in common and several on a side: ask for --prefer
     write_png(tmp_path / "A" / "v.png", np.zeros((12, 12, 3)))
     write_png(tmp_path / "A" / "v.jpg", np.zeros((12, 12, 3)))

@@ -140,7 +140,8 @@ class Model:
             return bg
         return mi.Color3f(*[float(v) for v in bg])
 
-    def render_rays(self, o, d, key: int | None = None, bg="model", step: int | None = None):
+    def render_rays(self, o, d, key: int | None = None, bg="model", step: int | None = None,
+                    distortion: bool = False):
         """Render rays o ``mi.Point3f[R]``, unit d ``mi.Vector3f[R]``; differentiable w.r.t.
         the field's parameters and o, d.
 
@@ -152,10 +153,12 @@ class Model:
         sampler's extras (``rgb_coarse``), ``n_evaluated`` (int) when it counts samples,
         ``buckets`` (padded batch sizes of a marching pass, a tuple) when it marched, and
         ``ray_mask`` (``mi.Bool[R]``) when only those rays fit a training step's sample budget
-        (the others rendered no sample and belong to no loss).
+        (the others rendered no sample and belong to no loss). ``distortion``: also return
+        ``'distortion'`` (``mi.Float[R]``, :func:`drnerf.render.distortion_loss` of each ray's
+        weights over its [near, far]).
         """
         from drnerf.occupancy import evaluate_compacted
-        from drnerf.render import render_rays
+        from drnerf.render import distortion_loss, render_rays
         from drnerf.sampling import near_far
 
         b = self._bg_color(bg)
@@ -182,6 +185,9 @@ class Model:
             res["buckets"] = s.buckets
         if s.ray_mask is not None:
             res["ray_mask"] = s.ray_mask
+        if distortion:
+            res["distortion"] = distortion_loss(out["weights"], s.t, out["deltas"], near, s.far,
+                                                s.n_samples)
         return res
 
     def render_rays_chunked(self, o, d, bg="model", chunk_samples: int | None = None) -> dict:

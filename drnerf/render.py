@@ -99,6 +99,37 @@ def accumulate_along_rays(weights: mi.Float, values, n_samples: int):
     return dr.block_sum(weights if values is None else weights * values, n_samples)
 
 
+def distortion_loss(weights: mi.Float, t: mi.Float, deltas: mi.Float, near, far,
+                    n_samples: int) -> mi.Float:
+    """Per-ray distortion (Barron et al. 2022, mip-NeRF 360, eq. 15) of the weights along
+    each ray, in ray-normalised distance s = (t - near) / (far - near):
+
+        L = sum_{i,j} w_i w_j |m_i - m_j| + 1/3 sum_i w_i^2 d_i
+
+    with interval i = [s_i, s_i + d_i] (d_i = delta_i / (far - near)) and midpoint
+    m_i = s_i + d_i / 2. It is small when a ray's weight sits in one short stretch (a sharp
+    surface) and grows with weight spread along the ray (fog, a surface many samples
+    thick). The double sum is 2 sum_i w_i (m_i W_i - M_i) with the exclusive prefix sums
+    W_i = sum_{j<i} w_j and M_i = sum_{j<i} w_j m_j, so the cost is linear in S.
+
+    Args: weights, t, deltas ``mi.Float[R*S]`` (t sorted per ray), near, far ``mi.Float[R]``
+    (or floats), n_samples S. Returns ``mi.Float[R]``; differentiable in both modes.
+
+    Example: one ray over [0, 1] with w = (0.5, 0.5) on intervals [0, 0.5], [0.5, 1]:
+    2 * 0.25 * 0.5 + 1/3 * (0.25 * 0.5 + 0.25 * 0.5) = 0.25 + 0.0833 = 0.3333.
+    """
+    S = n_samples
+    n_rays = _n_rays(weights, S, "distortion_loss")
+    lo = dr.repeat(mi.Float(near) + dr.zeros(mi.Float, n_rays), S)
+    scale = dr.repeat(1.0 / dr.maximum(mi.Float(far) - mi.Float(near), 1e-12), S)
+    d = deltas * scale
+    m = dr.fma(t - lo, scale, 0.5 * d)
+    w_before = dr.block_prefix_reduce(dr.ReduceOp.Add, weights, S)
+    wm_before = dr.block_prefix_reduce(dr.ReduceOp.Add, weights * m, S)
+    per_sample = 2.0 * weights * (m * w_before - wm_before) + (1.0 / 3.0) * weights * weights * d
+    return dr.block_sum(per_sample, S)
+
+
 def composite_background(rgb, opacity: mi.Float, bg):
     """Composite over a background: C + (1 - opacity) bg.
 
@@ -136,7 +167,7 @@ def render_rays(field_fn, o: mi.Point3f, d: mi.Vector3f, t: mi.Float, far, n_sam
         (``mi.Float[R]``, sum w_i t_i, NOT normalized by opacity: an empty ray has depth 0;
         see ``depth_normalized``), ``depth_normalized`` (``mi.Float[R]``,
         :func:`normalized_depth`: the depth of the visible surface), ``opacity``
-        (``mi.Float[R]``) and ``weights`` (``mi.Float[R*S]``).
+        (``mi.Float[R]``), ``weights`` and ``deltas`` (``mi.Float[R*S]``).
 
     Differentiable in both modes through the field's outputs (and so its parameters), t, o, d.
     Forward mode: ``dr.forward(x)`` keeps gradients only at leaves of the graph; ``weights``
@@ -156,7 +187,8 @@ def render_rays(field_fn, o: mi.Point3f, d: mi.Vector3f, t: mi.Float, far, n_sam
     origins = dr.repeat(o, S) if dr.width(o) != 1 else o + dr.zeros(mi.Point3f, n_rays * S)
     points = dr.fma(dirs, t, origins)
     sigmas, colors = field_fn(mi.Point3f(points), mi.Vector3f(dirs))
-    weights, _, _ = render_weights_from_density(sigmas, deltas_from_t(t, far, S, last_delta), S)
+    deltas = deltas_from_t(t, far, S, last_delta)
+    weights, _, _ = render_weights_from_density(sigmas, deltas, S)
     rgb = accumulate_along_rays(weights, mi.Color3f(colors), S)
     opacity = accumulate_along_rays(weights, None, S)
     depth = accumulate_along_rays(weights, t, S)
@@ -166,4 +198,4 @@ def render_rays(field_fn, o: mi.Point3f, d: mi.Vector3f, t: mi.Float, far, n_sam
     depth_normalized = normalized_depth(accumulate_along_rays(weights, t, S),
                                         accumulate_along_rays(weights, None, S))
     return {"rgb": rgb, "depth": depth, "opacity": opacity, "weights": weights,
-            "depth_normalized": depth_normalized}
+            "deltas": deltas, "depth_normalized": depth_normalized}

@@ -82,6 +82,9 @@ class TrainConfig:
     #: Weight λ of the L2 penalty λ Σ w² on the MLP weights (every parameter but the hash
     #: table), added to the loss; 0: off.
     mlp_l2: float = 0.0
+    #: Weight λ of the distortion loss (:func:`drnerf.render.distortion_loss`, the mean over
+    #: the step's rays), which pulls each ray's weights together into a thin surface; 0: off.
+    distortion: float = 0.0
     #: Steps over which η decays by ``lr_final``; 0: over the whole run (``iters``, or
     #: ``max_time`` when that comes first). The paper's classic schedule is 250000 (5e-4 → 5e-5
     #: over 250k steps); it was worse for short runs: 1,000 classic steps of 128 rays on lego
@@ -163,6 +166,8 @@ class TrainConfig:
             (self.lr_decay_steps >= 0, "lr_decay_steps must be >= 0"),
             (self.lr_warmup >= 0, "lr_warmup must be >= 0"),
             (math.isfinite(self.mlp_l2) and self.mlp_l2 >= 0, "mlp_l2 must be >= 0"),
+            (math.isfinite(self.distortion) and self.distortion >= 0,
+             "distortion must be >= 0"),
             (self.precrop_iters >= 0, "precrop_iters must be >= 0"),
             (0 <= self.error_rays <= 1, "error_rays must be in [0, 1]"),
             (1 <= self.supersample <= 8, "supersample must be 1..8"),
@@ -415,6 +420,18 @@ def mse_loss(pred, target, mask=None):
     return dr.sum(dr.select(mask, err, 0.0)) / n * (1.0 / 3.0)
 
 
+def masked_mean(values, mask=None):
+    """Mean of ``values`` (``mi.Float[R]``) over the rays where ``mask`` (``mi.Bool[R]``, or
+    None: all) is True, as mi.Float[1]; 0 when there are none."""
+    import drjit as dr
+    import mitsuba as mi
+
+    if mask is None:
+        return dr.mean(values)
+    n = dr.maximum(mi.Float(dr.count(mask)), 1.0)
+    return dr.sum(dr.select(mask, values, 0.0)) / n
+
+
 def pixel_mask(ray_mask, s: int):
     """Pixels all of whose s x s rays are in ``ray_mask`` (``mi.Bool[R s²]``, ray k s² + m of
     pixel k; a prefix of the rays when it comes from a sample budget) → ``mi.Bool[R]``."""
@@ -513,7 +530,8 @@ class Trainer:
         o, d, target, b = self.batcher.sample(key, pixels, cfg.bg, crop,
                                               jitter=cfg.pixel_jitter,
                                               error_rays=cfg.error_rays, supersample=ss, **kw)
-        out = self.model.render_rays(o, d, key, b, step=self.step)
+        out = self.model.render_rays(o, d, key, b, step=self.step,
+                                     distortion=bool(cfg.distortion))
         pred = pixel_means(out["rgb"], ss)
         # a sampler with a sample budget renders only the rays that fit it (a prefix)
         used = pixel_mask(out["ray_mask"], ss) if "ray_mask" in out else None
@@ -527,6 +545,8 @@ class Trainer:
             loss = loss + self.poses.penalty()
         if cfg.mlp_l2:
             loss = loss + l2_penalty(self.model.field.params, cfg.mlp_l2)
+        if cfg.distortion:
+            loss = loss + cfg.distortion * masked_mean(out["distortion"], out.get("ray_mask"))
         dr.backward(loss)
         value, fine = float(loss.numpy()[0]), float(loss_fine.numpy()[0])
         if not math.isfinite(value):

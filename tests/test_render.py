@@ -7,7 +7,7 @@ import pytest
 
 from drnerf.errors import UserError
 from drnerf.render import (accumulate_along_rays, composite_background, deltas_from_t,
-                           render_rays, render_weights_from_density)
+                           distortion_loss, render_rays, render_weights_from_density)
 
 # --------------------------------------------------------------------------------------------
 # float64 numpy reference
@@ -326,3 +326,67 @@ def test_float32_self_consistency_finite_differences(rng):
         hi = dr_outputs(F32(sigma + e), C3(c), F32(t), F32(far), S)["rgb"].x.numpy()[0]
         lo = dr_outputs(F32(sigma - e), C3(c), F32(t), F32(far), S)["rgb"].x.numpy()[0]
         assert g[i] == pytest.approx((hi - lo) / (2 * eps), rel=1e-2, abs=1e-3)
+
+
+# --------------------------------------------------------------------------------------------
+# Distortion loss
+# --------------------------------------------------------------------------------------------
+
+
+def np_distortion(w, t, delta, near, far):
+    """The double sum of the distortion loss in float64, O(S²) per ray: w, t, delta [R, S]."""
+    out = []
+    for r in range(w.shape[0]):
+        L = far[r] - near[r]
+        d = delta[r] / L
+        m = (t[r] - near[r]) / L + d / 2
+        out.append(np.sum(w[r][:, None] * w[r][None, :] * np.abs(m[:, None] - m[None, :]))
+                   + np.sum(w[r] ** 2 * d) / 3)
+    return np.array(out)
+
+
+def test_distortion_worked_values():
+    # w = (0.5, 0.5) on [0, 0.5], [0.5, 1]: 2 * 0.25 * 0.5 + (0.125 + 0.125) / 3 = 1/3
+    got = distortion_loss(F32([0.5, 0.5]), F32([0.0, 0.5]), F32([0.5, 0.5]), 0.0, 1.0, 2)
+    np.testing.assert_allclose(got.numpy(), [1 / 3], rtol=1e-6)
+    # the same weights 4x closer together cost 4x less; all weight in one interval of 0.1
+    # costs only its own term, 0.1 / 3
+    got = distortion_loss(F32([0.5, 0.5, 0.0, 1.0, 0.0, 0.0]),
+                          F32([0.0, 0.125, 0.5, 0.2, 0.3, 0.4]),
+                          F32([0.125, 0.125, 0.5, 0.1, 0.1, 0.6]), F32([0.0, 0.0]),
+                          F32([1.0, 1.0]), 3)
+    np.testing.assert_allclose(got.numpy(), [1 / 12, 0.1 / 3], rtol=1e-6)
+    # it is measured in ray-normalised distance: scaling [near, far] and t changes nothing
+    got = distortion_loss(F32([0.5, 0.5]), F32([2.0, 3.0]), F32([1.0, 1.0]), 2.0, 4.0, 2)
+    np.testing.assert_allclose(got.numpy(), [1 / 3], rtol=1e-6)
+
+
+def test_distortion_matches_numpy(rng):
+    sigma, c, t, far = random_problem(rng, R=4, S=9)
+    near = t[:, 0] - rng.uniform(0.1, 0.5, size=4)
+    ref = np_render(sigma, c, t, far)
+    got = distortion_loss(F32(ref["weights"]), F32(t), F32(ref["delta"]), F32(near), F32(far), 9)
+    np.testing.assert_allclose(got.numpy(), np_distortion(ref["weights"], t, ref["delta"],
+                                                          near, far), rtol=1e-5)
+
+
+def test_distortion_gradient_through_density(rng):
+    """d/dσ of Σ_r a_r L_r, σ → weights → distortion in Dr.Jit reverse mode, against central
+    differences of the float64 reference."""
+    R, S = 2, 5
+    sigma, c, t, far = random_problem(rng, R, S)
+    near = t[:, 0] - 0.3
+    a = rng.normal(size=R)
+
+    def np_loss(x):
+        ref = np_render(x, c, t, far)
+        return np.sum(a * np_distortion(ref["weights"], t, ref["delta"], near, far))
+
+    s_dr = F32(sigma)
+    dr.enable_grad(s_dr)
+    deltas = deltas_from_t(F32(t), F32(far), S)
+    w, _, _ = render_weights_from_density(s_dr, deltas, S)
+    dr.backward(dr.sum(distortion_loss(w, F32(t), deltas, F32(near), F32(far), S) * F32(a)))
+    ref = fd_grad(np_loss, sigma)
+    np.testing.assert_allclose(dr.grad(s_dr).numpy().reshape(R, S), ref, rtol=2e-3, atol=2e-5)
+    assert np.abs(ref).max() > 1e-2

@@ -107,6 +107,8 @@ def test_l2_penalty_value_and_gradient_skip_the_table():
     assert np.allclose(dr.grad(params[TABLE_KEY]).numpy(), [0.0, 0.0])
     with pytest.raises(UserError, match="mlp_l2"):
         TrainConfig(field="tiny", mlp_l2=-1.0)
+    with pytest.raises(UserError, match="distortion"):
+        TrainConfig(field="tiny", distortion=-0.01)
 
 
 def test_lr_decay_horizon_in_steps():
@@ -138,11 +140,12 @@ def test_cli_flags_reach_the_train_config():
     args = parser.parse_args(["DATA", "--out", "RUN", "--config", "classic", "--lr-final", "0.5",
                               "--lr-decay-steps", "100", "--betas", "0.8", "0.95", "--eps",
                               "1e-6", "--val-views", "2", "--batch-rays", "64",
-                              "--lr-warmup", "20", "--mlp-l2", "1e-6"])
+                              "--lr-warmup", "20", "--mlp-l2", "1e-6",
+                              "--distortion", "0.004"])
     cfg = train_cmd.config_from_args(args)
     assert (cfg.field, cfg.lr_final, cfg.lr_decay_steps) == ("classic", 0.5, 100)
     assert (cfg.betas, cfg.eps, cfg.val_views, cfg.batch_rays) == ((0.8, 0.95), 1e-6, 2, 64)
-    assert (cfg.lr_warmup, cfg.mlp_l2) == (20, 1e-6)
+    assert (cfg.lr_warmup, cfg.mlp_l2, cfg.distortion) == (20, 1e-6, 0.004)
     assert lr_at(cfg, 100, 0.0) == pytest.approx(5e-4 * 0.5)
     defaults = train_cmd.config_from_args(parser.parse_args(["DATA", "--out", "RUN"]))
     assert defaults == TrainConfig()
@@ -447,6 +450,17 @@ def test_masked_loss_and_pixel_mask_hand_values():
     assert pixel_mask(m, 1) is m
 
 
+def test_masked_mean_hand_values():
+    import mitsuba as mi
+
+    from drnerf.train import masked_mean
+
+    v = mi.Float([1.0, 2.0, 6.0])
+    assert masked_mean(v).numpy()[0] == pytest.approx(3.0)
+    assert masked_mean(v, mi.Bool([True, False, True])).numpy()[0] == pytest.approx(3.5)
+    assert masked_mean(v, mi.Bool([False] * 3)).numpy()[0] == 0.0
+
+
 def test_pixel_means_averages_consecutive_rays_with_gradient():
     import mitsuba as mi
 
@@ -586,3 +600,18 @@ def test_a_fast_run_starts_with_the_rays_of_its_target(sphere, tmp_path):
                                                                batch_rays=100, val_every=0,
                                                                ckpt_every=0), progress=False)
     assert tiny.n_rays == 100
+
+
+def test_distortion_weight_adds_its_share_to_the_loss(sphere, tmp_path):
+    """The first step of three fresh fast trainers (same rays, same field) with distortion
+    weights 0, λ and 3λ: loss - mse is 0, λ D and 3 λ D for the same D > 0 (the mean
+    distortion of the step's rays that fit its budget)."""
+    extra = []
+    for k, lam in enumerate((0.0, 0.01, 0.03)):
+        tr = build_trainer(sphere, tmp_path / f"d{k}", TrainConfig(
+            field="fast", iters=1, val_every=0, ckpt_every=0, distortion=lam), progress=False)
+        st = tr.train_step()
+        extra.append(st["loss"] - 10 ** (-st["psnr"] / 10))
+    assert extra[0] == pytest.approx(0.0, abs=1e-9)
+    assert extra[1] > 1e-5
+    assert extra[2] == pytest.approx(3 * extra[1], rel=1e-3)

@@ -31,6 +31,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--mlp-l2", type=float, default=None,
                         help="weight of an L2 penalty on the MLP weights (not the hash table) "
                              "added to the loss (default 0: off)")
+    parser.add_argument("--distortion", type=float, default=None,
+                        help="weight of the distortion loss, which pulls each ray's weights "
+                             "together into a thin surface (default 0: off)")
     parser.add_argument("--precrop-iters", type=int, default=None,
                         help="first steps draw rays from the image centres only (default 0; "
                              "the NeRF paper's code uses 500 for its Blender scenes)")
@@ -100,7 +103,8 @@ _FIELDS = {"config": "field", "iters": "iters", "batch_rays": "batch_rays", "lr"
            "eps": "eps", "val_views": "val_views", "precrop_iters": "precrop_iters",
            "precrop_frac": "precrop_frac", "pose_refine": "pose_refine", "pose_lr": "pose_lr",
            "pose_reg": "pose_reg", "pose_warmup": "pose_warmup", "pose_c2f": "pose_c2f",
-           "pose_pivot": "pose_pivot", "lr_warmup": "lr_warmup", "mlp_l2": "mlp_l2"}
+           "pose_pivot": "pose_pivot", "lr_warmup": "lr_warmup", "mlp_l2": "mlp_l2",
+           "distortion": "distortion"}
 
 
 def config_from_args(args):

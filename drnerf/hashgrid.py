@@ -13,7 +13,8 @@ T = 2^log2_table_size entries (Müller et al. 2022). The encoding is
 :class:`drjit.nn.HashGridEncoding`. With gradients the MLPs run in tensor mode (batched
 GEMMs: fastest for training on the LLVM backend); without (inside
 ``dr.suspend_grad()``: occupancy refresh, early-termination pass, rendering) they run as
-cooperative vectors, ~2.5x faster there.
+cooperative vectors, ~2.5x faster there, and that gradient-free field is a frozen function
+(``dr.freeze``, :data:`FREEZE_INFERENCE`): traced once, then replayed at any batch width.
 
 Configs: :class:`HashGridConfig` defaults are instant-NGP-like (64-wide MLPs, 2^19 table);
 :data:`FAST` is the tuned CPU preset (32-wide, 2^17, 20480 samples per step) with the Adam
@@ -154,6 +155,15 @@ LEGACY_OCCUPANCY_KEYS = {"n_samples": "n_samples", "grid_resolution": "resolutio
 FAST = HashGridConfig(name="fast", log2_table_size=17, density_hidden=32, colour_hidden=32,
                       target_samples=5 << 12)
 
+#: Evaluate the gradient-free field through frozen functions (:meth:`HashGridField._frozen`);
+#: False traces it on every call (the same values, tested).
+FREEZE_INFERENCE = True
+
+#: Input layouts a frozen field keeps (least recently used dropped). Dr.Jit records a new
+#: layout for some batch widths (about 7 over 36 random widths from 1 to 50000, measured), and
+#: for width 1.
+FROZEN_LIMIT = 16
+
 #: Recommended Adam settings for hash-grid fields (lr, (beta_1, beta_2), eps).
 ADAM = (3e-2, (0.9, 0.99), 1e-15)
 
@@ -203,6 +213,7 @@ class HashGridField:
                                                                                  rng=rng)
         self._table = mi.TensorXf(self.encoding.data)
         self._packed = None          # CoopVec copies of the MLPs for inference (lazily made)
+        self._frozen_fns = {}        # kind -> frozen primal field (see _frozen)
         #: None, or an evaluated mi.Float[L] weighting each level's features (coarse-to-fine
         #: training, drnerf.poses.c2f_level_weights); read from memory, so changing it
         #: compiles nothing.
@@ -345,11 +356,64 @@ class HashGridField:
             dirs = dr.zeros(mi.Vector3f, n) + dirs
         return dr.sh_eval(dirs, self.config.sh_degree - 1)
 
+    def _frozen(self, kind: str, points, dirs) -> tuple:
+        """The primal field as a frozen function (``dr.freeze``): traced once per kind and
+        input layout, then replayed whatever the number of points, so a pass of gradient-free
+        evaluations (a rendered segment, the occupancy refresh, the early-termination march)
+        costs its kernels and not the Python tracing of the encoding (about 1,500 operations).
+        Everything the body reads is an argument: the table, the packed MLPs, the level
+        weights. Returns (σ,) for 'density', (σ, r, g, b) for 'full'."""
+        import drjit as dr
+        import mitsuba as mi
+
+        fn = self._frozen_fns.get(kind)
+        if fn is None:
+            fn = self._frozen_fns[kind] = dr.freeze(self._frozen_body(kind),
+                                                    limit=FROZEN_LIMIT, warn_after=1 << 30)
+        dens, col, sig = self._packed_nets()
+        nets = (sig,) if kind == "density" else (dens, col)
+        if dirs is not None and dr.width(dirs) != dr.width(points):
+            dirs = dr.zeros(mi.Vector3f, dr.width(points)) + dirs   # no width inside the body
+        d = () if dirs is None else (mi.Float(dirs.x), mi.Float(dirs.y), mi.Float(dirs.z))
+        return fn(self.encoding.data, self.level_weights, nets, mi.Float(points.x),
+                  mi.Float(points.y), mi.Float(points.z), *d)
+
+    def _frozen_body(self, kind: str):
+        import weakref
+
+        import drjit as dr
+        import mitsuba as mi
+        from drjit import nn
+
+        # a weak reference: the field owns its frozen functions, and a cycle through this
+        # closure would leave their destruction to the garbage collector
+        field_ref = weakref.ref(self)
+
+        def body(table, level_weights, nets, x, y, z, *d):
+            field = field_ref()
+            saved = (field.encoding.data, field.level_weights)
+            field.encoding.data, field.level_weights = table, level_weights
+            try:
+                h, inside = field._features(mi.Point3f(x, y, z))
+            finally:
+                field.encoding.data, field.level_weights = saved
+            g = list(nets[0](nn.CoopVec(h)))
+            sigma = field._sigma(mi.Float(g[0]), inside)
+            if kind == "density":
+                return (sigma,)
+            sh = dr.sh_eval(mi.Vector3f(*d), field.config.sh_degree - 1)
+            c = list(nets[1](nn.CoopVec(g + list(sh))))
+            return (sigma,) + tuple(sigmoid(mi.Float(v)) for v in c)
+        return body
+
     def density(self, points):
         """σ(p): mi.Float[N] for points mi.Point3f[N] (0 outside the box)."""
+        import drjit as dr
         import mitsuba as mi
         from drjit import nn
         if self._inference():
+            if FREEZE_INFERENCE and not dr.grad_enabled(points):
+                return self._frozen("density", points, None)[0]
             h, inside = self._features(points)
             g = self._packed_nets()[2](nn.CoopVec(h))
             return self._sigma(mi.Float(list(g)[0]), inside)
@@ -363,6 +427,9 @@ class HashGridField:
         from drjit import nn
         n = dr.width(points)
         if self._inference():
+            if FREEZE_INFERENCE and not dr.grad_enabled(points, dirs):
+                sigma, r, g, b = self._frozen("full", points, dirs)
+                return sigma, mi.Color3f(r, g, b)
             dens, col, _ = self._packed_nets()
             h, inside = self._features(points)
             g = list(dens(nn.CoopVec(h)))

@@ -6,11 +6,13 @@ one process (arms alternate, so machine load hits both alike).
 - render: ``Model.render_camera`` of test view 0 at size x size (the segment-marching
   renderer, :meth:`drnerf.occupancy.OccupancySampler.render`) against the same rays through
   :meth:`drnerf.model.Model.render_rays` in chunks of ``render_chunk_samples`` candidates
-  (the sampler's own marching pass + the one integral, as ``render_camera`` did before);
-  also the largest pixel difference between the two;
+  (the sampler's own marching pass + the one integral, as ``render_camera`` did before),
+  the marched renderer with its field traced on every call and frozen
+  (``drnerf.hashgrid.FREEZE_INFERENCE``); also the largest pixel difference to the first;
 - train: ms per training step of the run's field on its dataset (fresh Adam, the field and
   occupancy grid of the run) with the early-termination march in 1 and in 4 segments
-  (``--segments``), which keep the same samples (tests/test_occupancy.py).
+  (``--segments``), which keep the same samples (tests/test_occupancy.py), and with the
+  first of those and the gradient-free field traced on every call instead of frozen.
 
 Reports medians of wall and process CPU seconds per arm and their ratios.
 """
@@ -69,12 +71,23 @@ def summarise(arms: dict) -> dict:
 
 def bench_render(model, ds, size: int, repeats: int) -> dict:
     K = ds.intrinsics[0].scaled(ds.width / size)
+    import drnerf.hashgrid as hg
+
+    def marched(frozen: bool):
+        def run():
+            saved, hg.FREEZE_INFERENCE = hg.FREEZE_INFERENCE, frozen
+            try:
+                return model.render_camera(ds.c2w[0], K, bg=(1.0, 1.0, 1.0))["rgb"]
+            finally:
+                hg.FREEZE_INFERENCE = saved
+        return run
+
     arms = {"render_rays (before)": lambda: render_via_render_rays(model, ds.c2w[0], K),
-            "render_camera (marched)": lambda: model.render_camera(ds.c2w[0], K,
-                                                                   bg=(1.0, 1.0, 1.0))["rgb"]}
+            "render_camera (traced)": marched(False),
+            "render_camera (frozen)": marched(True)}
     images = {name: fn() for name, fn in arms.items()}           # compile both
-    diff = float(np.abs(images["render_rays (before)"] -
-                        images["render_camera (marched)"]).max())
+    diff = max(float(np.abs(images["render_rays (before)"] - images[k]).max())
+               for k in ("render_camera (traced)", "render_camera (frozen)"))
     times = {name: [] for name in arms}
     for _ in range(repeats):
         for name, fn in arms.items():
@@ -92,17 +105,25 @@ def bench_train(run, model, data, steps: int, repeats: int, segments) -> dict:
         trainer.step = 10 ** 4           # past warm-up and termination_start: steady state
         base = model.sampler.config
 
-        def block(n_seg, n):
+        import drnerf.hashgrid as hg
+
+        def block(n_seg, frozen, n):
             model.sampler.config = dataclasses.replace(base, termination_segments=n_seg)
-            w, c, _ = timed(lambda: [trainer.train_step() for _ in range(n)])
+            saved, hg.FREEZE_INFERENCE = hg.FREEZE_INFERENCE, frozen
+            try:
+                w, c, _ = timed(lambda: [trainer.train_step() for _ in range(n)])
+            finally:
+                hg.FREEZE_INFERENCE = saved
             return w / n, c / n
 
-        for n_seg in segments:
-            block(n_seg, 3)                               # compile
-        times = {f"{n_seg} segment(s)": [] for n_seg in segments}
+        arms = {f"{n_seg} segment(s)": (n_seg, True) for n_seg in segments}
+        arms[f"{segments[0]} segment(s), traced"] = (segments[0], False)
+        for n_seg, frozen in arms.values():
+            block(n_seg, frozen, 3)                       # compile
+        times = {name: [] for name in arms}
         for _ in range(repeats):
-            for n_seg in segments:
-                times[f"{n_seg} segment(s)"].append(block(n_seg, steps))
+            for name, (n_seg, frozen) in arms.items():
+                times[name].append(block(n_seg, frozen, steps))
         model.sampler.config = base
     return {"steps_per_block": steps, "arms": summarise(times)}
 

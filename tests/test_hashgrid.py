@@ -317,6 +317,50 @@ def test_inference_path_matches_training_path(rng):
     assert field._sigma_net()["layers.2.weights"].shape == (1, TINY.density_hidden)
 
 
+def _traced_and_frozen(field, P, D, monkeypatch):
+    """(σ, rgb, density) of the gradient-free field traced every call, then frozen."""
+    import drnerf.hashgrid as hg
+
+    out = []
+    for frozen in (False, True):
+        monkeypatch.setattr(hg, "FREEZE_INFERENCE", frozen)
+        with dr.suspend_grad():
+            s, c = field(P, D)
+            d = field.density(P)
+            out.append((s.numpy(), c.numpy(), d.numpy()))
+    return out
+
+
+def test_frozen_inference_equals_traced_at_any_width_and_follows_new_weights(rng, monkeypatch):
+    """The frozen primal field (dr.freeze, replayed at other batch widths) returns exactly
+    the traced field's values, for one direction per point or one for all, and after new
+    weights are loaded it returns the new field's values, not replayed old ones."""
+    field = HashGridField(TINY)
+    for n in (300, 37, 1000, 1):
+        P, D = to_mi(*points_dirs(rng, n))
+        for dirs in (D, mi.Vector3f(0.0, 0.6, 0.8)):
+            traced, frozen = _traced_and_frozen(field, P, dirs, monkeypatch)
+            for a, b in zip(traced, frozen):
+                np.testing.assert_array_equal(a, b)
+    before = frozen
+    new = {k: mi.TensorXf(np.asarray(v.numpy()) + rng.normal(0, 0.3, size=v.shape)
+                          .astype(np.float32)) for k, v in field.params.items()}
+    field.load_params(new)
+    traced, frozen = _traced_and_frozen(field, P, mi.Vector3f(0.0, 0.6, 0.8), monkeypatch)
+    for a, b, old in zip(traced, frozen, before):
+        np.testing.assert_array_equal(a, b)
+        assert not np.array_equal(b, old)
+    # coarse-to-fine level weights (read by the body as an input) take effect too
+    P, D = to_mi(*points_dirs(rng, 500))
+    plain = _traced_and_frozen(field, P, D, monkeypatch)[1]
+    field.level_weights = mi.Float([1.0, 0.5, 0.0])
+    traced, frozen = _traced_and_frozen(field, P, D, monkeypatch)
+    for a, b, old in zip(traced, frozen, plain):
+        np.testing.assert_array_equal(a, b)
+        assert not np.array_equal(b, old)
+    assert set(field._frozen_fns) == {"full", "density"}
+
+
 def test_config_dicts_without_activation_are_relu_fields():
     """Checkpoints saved before the activation option existed were trained with ReLU."""
     d = dataclasses.asdict(TINY)

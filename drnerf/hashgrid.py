@@ -155,7 +155,7 @@ LEGACY_OCCUPANCY_KEYS = {"n_samples": "n_samples", "grid_resolution": "resolutio
 FAST = HashGridConfig(name="fast", log2_table_size=17, density_hidden=32, colour_hidden=32,
                       target_samples=5 << 12)
 
-#: Evaluate the gradient-free field through frozen functions (:meth:`HashGridField._frozen`);
+#: Evaluate the gradient-free field through frozen functions (:meth:`HashGridField._primal`);
 #: False traces it on every call (the same values, tested).
 FREEZE_INFERENCE = True
 
@@ -213,7 +213,7 @@ class HashGridField:
                                                                                  rng=rng)
         self._table = mi.TensorXf(self.encoding.data)
         self._packed = None          # CoopVec copies of the MLPs for inference (lazily made)
-        self._frozen_fns = {}        # kind -> frozen primal field (see _frozen)
+        self._frozen_fns = {}        # kind -> frozen primal field (see _primal)
         #: None, or an evaluated mi.Float[L] weighting each level's features (coarse-to-fine
         #: training, drnerf.poses.c2f_level_weights); read from memory, so changing it
         #: compiles nothing.
@@ -356,27 +356,34 @@ class HashGridField:
             dirs = dr.zeros(mi.Vector3f, n) + dirs
         return dr.sh_eval(dirs, self.config.sh_degree - 1)
 
-    def _frozen(self, kind: str, points, dirs) -> tuple:
-        """The primal field as a frozen function (``dr.freeze``): traced once per kind and
-        input layout, then replayed whatever the number of points, so a pass of gradient-free
-        evaluations (a rendered segment, the occupancy refresh, the early-termination march)
-        costs its kernels and not the Python tracing of the encoding (about 1,500 operations).
-        Everything the body reads is an argument: the table, the packed MLPs, the level
-        weights. Returns (σ,) for 'density', (σ, r, g, b) for 'full'."""
+    def _primal(self, kind: str, points, dirs) -> tuple:
+        """The gradient-free field (cooperative-vector MLPs): (σ,) for 'density', (σ, r, g, b)
+        for 'full'. With :data:`FREEZE_INFERENCE` and inputs that carry no gradient it runs
+        as a frozen function (``dr.freeze``): traced once per kind and input layout, then
+        replayed whatever the number of points, so a pass of gradient-free evaluations (a
+        rendered segment, the occupancy refresh, the early-termination march) costs its
+        kernels and not the Python tracing of the encoding (about 1,500 operations).
+        Otherwise (inputs under AD, e.g. camera derivatives through the ``nerf`` integrator)
+        the same body is traced. Everything the body reads is an argument: the table, the
+        packed MLPs, the level weights."""
         import drjit as dr
         import mitsuba as mi
 
-        fn = self._frozen_fns.get(kind)
-        if fn is None:
-            fn = self._frozen_fns[kind] = dr.freeze(self._frozen_body(kind),
-                                                    limit=FROZEN_LIMIT, warn_after=1 << 30)
         dens, col, sig = self._packed_nets()
         nets = (sig,) if kind == "density" else (dens, col)
         if dirs is not None and dr.width(dirs) != dr.width(points):
             dirs = dr.zeros(mi.Vector3f, dr.width(points)) + dirs   # no width inside the body
         d = () if dirs is None else (mi.Float(dirs.x), mi.Float(dirs.y), mi.Float(dirs.z))
-        return fn(self.encoding.data, self.level_weights, nets, mi.Float(points.x),
-                  mi.Float(points.y), mi.Float(points.z), *d)
+        args = (self.encoding.data, self.level_weights, nets, mi.Float(points.x),
+                mi.Float(points.y), mi.Float(points.z), *d)
+        if not FREEZE_INFERENCE or dr.grad_enabled(points) or (
+                dirs is not None and dr.grad_enabled(dirs)):
+            return self._frozen_body(kind)(*args)
+        fn = self._frozen_fns.get(kind)
+        if fn is None:
+            fn = self._frozen_fns[kind] = dr.freeze(self._frozen_body(kind),
+                                                    limit=FROZEN_LIMIT, warn_after=1 << 30)
+        return fn(*args)
 
     def _frozen_body(self, kind: str):
         import weakref
@@ -408,15 +415,8 @@ class HashGridField:
 
     def density(self, points):
         """σ(p): mi.Float[N] for points mi.Point3f[N] (0 outside the box)."""
-        import drjit as dr
-        import mitsuba as mi
-        from drjit import nn
         if self._inference():
-            if FREEZE_INFERENCE and not dr.grad_enabled(points):
-                return self._frozen("density", points, None)[0]
-            h, inside = self._features(points)
-            g = self._packed_nets()[2](nn.CoopVec(h))
-            return self._sigma(mi.Float(list(g)[0]), inside)
+            return self._primal("density", points, None)[0]
         g, inside = self.geometry(points)
         return self._sigma(g[0].array, inside)
 
@@ -424,18 +424,10 @@ class HashGridField:
         """(σ mi.Float[N], rgb mi.Color3f[N]) at points mi.Point3f[N], unit dirs mi.Vector3f[N]."""
         import drjit as dr
         import mitsuba as mi
-        from drjit import nn
         n = dr.width(points)
         if self._inference():
-            if FREEZE_INFERENCE and not dr.grad_enabled(points, dirs):
-                sigma, r, g, b = self._frozen("full", points, dirs)
-                return sigma, mi.Color3f(r, g, b)
-            dens, col, _ = self._packed_nets()
-            h, inside = self._features(points)
-            g = list(dens(nn.CoopVec(h)))
-            c = list(col(nn.CoopVec(g + list(self._sh(dirs, n)))))
-            rgb = mi.Color3f(*[sigmoid(mi.Float(v)) for v in c])
-            return self._sigma(mi.Float(g[0]), inside), rgb
+            sigma, r, g, b = self._primal("full", points, dirs)
+            return sigma, mi.Color3f(r, g, b)
         g, inside = self.geometry(points)
         sh = mi.TensorXf(mi.ArrayXf(self._sh(dirs, n)))
         c = sigmoid(self.colour_net(dr.concat([g, sh], axis=0)))

@@ -19,6 +19,7 @@ Reports medians of wall and process CPU seconds per arm and their ratios.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import tempfile
 import time
@@ -35,6 +36,19 @@ def timed(fn):
     out = fn()
     dr.sync_thread()
     return time.perf_counter() - t0, time.process_time() - c0, out
+
+
+@contextlib.contextmanager
+def freeze_inference(frozen: bool):
+    """Run the block with the hash-grid field's gradient-free passes frozen or traced
+    (``drnerf.hashgrid.FREEZE_INFERENCE``), restoring the setting afterwards."""
+    import drnerf.hashgrid as hg
+
+    saved, hg.FREEZE_INFERENCE = hg.FREEZE_INFERENCE, frozen
+    try:
+        yield
+    finally:
+        hg.FREEZE_INFERENCE = saved
 
 
 def render_via_render_rays(model, c2w, K, segments: int = 4) -> np.ndarray:
@@ -71,15 +85,10 @@ def summarise(arms: dict) -> dict:
 
 def bench_render(model, ds, size: int, repeats: int) -> dict:
     K = ds.intrinsics[0].scaled(ds.width / size)
-    import drnerf.hashgrid as hg
-
     def marched(frozen: bool):
         def run():
-            saved, hg.FREEZE_INFERENCE = hg.FREEZE_INFERENCE, frozen
-            try:
+            with freeze_inference(frozen):
                 return model.render_camera(ds.c2w[0], K, bg=(1.0, 1.0, 1.0))["rgb"]
-            finally:
-                hg.FREEZE_INFERENCE = saved
         return run
 
     arms = {"render_rays (before)": lambda: render_via_render_rays(model, ds.c2w[0], K),
@@ -105,15 +114,10 @@ def bench_train(run, model, data, steps: int, repeats: int, segments) -> dict:
         trainer.step = 10 ** 4           # past warm-up and termination_start: steady state
         base = model.sampler.config
 
-        import drnerf.hashgrid as hg
-
         def block(n_seg, frozen, n):
             model.sampler.config = dataclasses.replace(base, termination_segments=n_seg)
-            saved, hg.FREEZE_INFERENCE = hg.FREEZE_INFERENCE, frozen
-            try:
+            with freeze_inference(frozen):
                 w, c, _ = timed(lambda: [trainer.train_step() for _ in range(n)])
-            finally:
-                hg.FREEZE_INFERENCE = saved
             return w / n, c / n
 
         arms = {f"{n_seg} segment(s)": (n_seg, True) for n_seg in segments}

@@ -108,14 +108,11 @@ class DatasetConfig:
     show_emitters: bool = False     #: let camera rays see emitters (opaque background)
 
     def __post_init__(self):
-        for name in ("n_train", "n_val", "n_test", "width", "height", "spp", "max_depth",
-                     "shard_count"):
+        for name in ("n_train", "n_val", "n_test", "width", "height", "spp", "test_spp",
+                     "max_depth", "shard_count"):
             v = getattr(self, name)
-            if int(v) != v or v <= 0:
+            if v is not None and (int(v) != v or v <= 0):   # test_spp None: the spp
                 raise UserError(f"{_flag(name)} must be a positive integer, got {v}")
-        if self.test_spp is not None and (int(self.test_spp) != self.test_spp
-                                          or self.test_spp <= 0):
-            raise UserError(f"--test-spp must be a positive integer, got {self.test_spp}")
         for name in ("n_train", "n_val", "n_test"):
             if getattr(self, name) > MAX_VIEWS:
                 raise UserError(f"{_flag(name)} {getattr(self, name)}: at most {MAX_VIEWS} "

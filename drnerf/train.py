@@ -411,13 +411,8 @@ def mse_loss(pred, target, mask=None):
     mi.Float[1]. ``mask`` (``mi.Bool[R]``): the mean over the rays where it is True only (0
     when there are none)."""
     import drjit as dr
-    import mitsuba as mi
 
-    err = dr.squared_norm(pred - target)
-    if mask is None:
-        return dr.mean(err) * (1.0 / 3.0)
-    n = dr.maximum(mi.Float(dr.count(mask)), 1.0)
-    return dr.sum(dr.select(mask, err, 0.0)) / n * (1.0 / 3.0)
+    return masked_mean(dr.squared_norm(pred - target), mask) * (1.0 / 3.0)
 
 
 def masked_mean(values, mask=None):

@@ -26,6 +26,8 @@ Implements the drnerf Field protocol: ``field(points, dirs) -> (sigma, rgb)``, `
 """
 from __future__ import annotations
 
+import functools
+import gc
 import math
 from dataclasses import dataclass
 
@@ -159,6 +161,10 @@ FAST = HashGridConfig(name="fast", log2_table_size=17, density_hidden=32, colour
 #: False traces it on every call (the same values, tested).
 FREEZE_INFERENCE = True
 
+#: Gradient-free passes encode one hash level per kernel (:func:`encode_by_level`); False:
+#: Dr.Jit's encoding, all levels in one kernel (the same values, tested).
+BY_LEVEL = True
+
 #: Input layouts a frozen field keeps (least recently used dropped). Dr.Jit records a new
 #: layout for some batch widths (about 7 over 36 random widths from 1 to 50000, measured), and
 #: for width 1.
@@ -166,6 +172,123 @@ FROZEN_LIMIT = 16
 
 #: Recommended Adam settings for hash-grid fields (lr, (beta_1, beta_2), eps).
 ADAM = (3e-2, (0.9, 0.99), 1e-15)
+
+
+#: Hash primes of the spatial hash (x, y, z), tiny-cuda-nn's and drjit.nn.HashGridEncoding's.
+HASH_PRIMES = (1, 2654435761, 805459861)
+
+
+def _levels(encoding):
+    """Per level of a ``drjit.nn.HashGridEncoding``: (scale s_l, vertices per axis r, first
+    entry, entries, dense?). Its table holds the levels' entries one after another, F
+    floats per entry."""
+    import drjit as dr
+
+    log2_b = dr.log2(encoding.per_level_scale)
+    out = []
+    for level in range(encoding.n_levels):
+        scale = dr.exp2(level * log2_b) * encoding.base_resolution - 1.0
+        res = int(dr.ceil(scale)) + 1
+        first = encoding.level_offset(level)
+        size = encoding.level_offset(level + 1) - first
+        out.append((scale, res, first, size, res ** 3 <= size))
+    return out
+
+
+def _corners(p, scale, res, size, dense):
+    """The 8 corners of each point's cell at one level: (entry within the level
+    ``mi.UInt32[N]``, trilinear weight ``mi.Float[N]``) for each corner."""
+    import drjit as dr
+    import mitsuba as mi
+
+    pos = dr.fma(p, scale, 0.5)
+    pos0 = mi.ArrayXu(dr.floor(pos))
+    w1 = pos - pos0
+    w0 = 1.0 - w1
+    for i in range(8):
+        c = mi.ArrayXu([(i >> j) & 1 for j in range(3)])
+        key = pos0 + c
+        weight = dr.prod(dr.select(c == 0, w0, w1), axis=0)
+        if dense:
+            index = key[0] + key[1] * res + key[2] * (res * res)
+        else:
+            index = mi.UInt32(0)
+            for d in range(3):
+                index ^= key[d] * mi.UInt32(HASH_PRIMES[d])
+        yield index % mi.UInt32(size), weight
+
+
+def encode_by_level(encoding, x, data=None) -> list:
+    """The multiresolution hash encoding of points ``x`` (3 ``mi.Float[N]`` in [0, 1]),
+    computed and evaluated one level at a time: the same values, bit for bit, as
+    ``encoding(x)`` (``drjit.nn.HashGridEncoding``; ``tests/test_hashgrid.py``), which traces
+    all levels into one kernel. ``data``: the table to read (default ``encoding.data``).
+
+    Level l scales x by s_l = 2^(l log2 b) N_min - 1, takes the cell ⌊s_l x + ½⌋ and blends
+    the F features of its 8 corners trilinearly; a corner's entry is its dense index
+    (x + y r + z r², r = ⌈s_l⌉ + 1) when the level's grid fits its share of the table, else
+    the spatial hash x·π_1 ⊕ y·π_2 ⊕ z·π_3, modulo the level's size. A hashed level of a 2^17
+    table is 1 MB of random reads: one level per kernel keeps them in a core's L2 cache,
+    where one kernel for all 16 levels reads from the whole table (11 MB) at once. Measured
+    on 2^16 random points (2 cores): 156 against 318 ns per point.
+    Returns L*F ``mi.Float[N]`` (level-major)."""
+    return _encode(tuple(_levels(encoding)), encoding.n_features_per_level,
+                   encoding.data if data is None else data, x)
+
+
+def _encode(levels, F: int, data, x) -> list:
+    """:func:`encode_by_level` from the levels' geometry (:func:`_levels`), F and the table."""
+    import drjit as dr
+    import mitsuba as mi
+
+    p = mi.ArrayXf(x)
+    out = []
+    for scale, res, first, size, dense in levels:
+        acc = [mi.Float(0.0)] * F
+        for index, weight in _corners(p, scale, res, size, dense):
+            v = dr.gather(mi.ArrayXf, data, first + index, shape=(F, dr.width(index)))
+            acc = [dr.fma(v[k], weight, acc[k]) for k in range(F)]
+        dr.eval(acc)
+        out += acc
+    return out
+
+
+@functools.lru_cache(maxsize=None)
+def _level_encoding_op():
+    """The ``dr.CustomOp`` (a class, made once a variant is set) of :func:`encode_by_level` with respect to the table (the points
+    carry no gradient): forward, the encoding of the table's tangent; backward, each level's
+    gradient scattered into an array of that level's size, one level per kernel, then joined
+    in the table's order. Dr.Jit's own backward pass scatters all levels from one kernel into
+    the whole table (and, on the CPU, into a copy of it per thread)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    class LevelEncoding(dr.CustomOp):
+        def eval(self, data, x, y, z, levels=(), n_features=2):
+            self.levels, self.F, self.x = levels, n_features, [x, y, z]
+            return _encode(levels, n_features, data, self.x)
+
+        def forward(self):
+            self.set_grad_out(_encode(self.levels, self.F, self.grad_in("data"), self.x))
+
+        def backward(self):
+            F = self.F
+            grad = list(self.grad_out())
+            p = mi.ArrayXf(self.x)
+            parts = []
+            for level, (scale, res, first, size, dense) in enumerate(self.levels):
+                g = dr.zeros(mi.Float, size * F)
+                go = grad[level * F:(level + 1) * F]
+                for index, weight in _corners(p, scale, res, size, dense):
+                    dr.scatter_add(g, mi.ArrayXf([v * weight for v in go]), index)
+                dr.eval(g)
+                parts.append(g)
+            self.set_grad_in("data", dr.concat(parts))
+
+        def name(self):
+            return "LevelEncoding"
+
+    return LevelEncoding
 
 
 def trunc_exp(x, clip: float):
@@ -213,7 +336,7 @@ class HashGridField:
                                                                                  rng=rng)
         self._table = mi.TensorXf(self.encoding.data)
         self._packed = None          # CoopVec copies of the MLPs for inference (lazily made)
-        self._frozen_fns = {}        # kind -> frozen primal field (see _primal)
+        self._frozen_fns = {}        # (kind, by level) -> frozen primal field (see _primal)
         #: None, or an evaluated mi.Float[L] weighting each level's features (coarse-to-fine
         #: training, drnerf.poses.c2f_level_weights); read from memory, so changing it
         #: compiles nothing.
@@ -326,12 +449,20 @@ class HashGridField:
             net[k] = v
         return net
 
-    def _features(self, points):
-        """Hash features (list of L*F mi.Float[N]) and the inside mask mi.Bool[N]."""
+    def _features(self, points, by_level: bool = False):
+        """Hash features (list of L*F mi.Float[N]) and the inside mask mi.Bool[N]; with
+        ``by_level`` one kernel per level (:func:`encode_by_level`, the same values)."""
         import drjit as dr
         import mitsuba as mi
         x, inside = self.normalized(points)
-        h = list(self.encoding([x.x, x.y, x.z]))
+        if by_level and dr.grad_enabled(self.encoding.data) and not dr.grad_enabled(x):
+            h = list(dr.custom(_level_encoding_op(), self.encoding.data, x.x, x.y, x.z,
+                               levels=tuple(_levels(self.encoding)),
+                               n_features=self.config.n_features_per_level))
+        elif by_level:
+            h = encode_by_level(self.encoding, [x.x, x.y, x.z])
+        else:
+            h = list(self.encoding([x.x, x.y, x.z]))
         if self.level_weights is not None:
             F = self.config.n_features_per_level
             h = [v * dr.gather(mi.Float, self.level_weights, mi.UInt32(i // F))
@@ -341,7 +472,7 @@ class HashGridField:
     def geometry(self, points):
         """Density-MLP output g: TensorXf[geo_features, N] and the inside mask mi.Bool[N]."""
         import mitsuba as mi
-        h, inside = self._features(points)
+        h, inside = self._features(points, by_level=BY_LEVEL)
         return self.density_net(mi.TensorXf(mi.ArrayXf(h))), inside
 
     def _sigma(self, g0, inside):
@@ -378,14 +509,23 @@ class HashGridField:
                 mi.Float(points.y), mi.Float(points.z), *d)
         if not FREEZE_INFERENCE or dr.grad_enabled(points) or (
                 dirs is not None and dr.grad_enabled(dirs)):
-            return self._frozen_body(kind)(*args)
-        fn = self._frozen_fns.get(kind)
+            return self._frozen_body(kind, BY_LEVEL)(*args)
+        fn = self._frozen_fns.get((kind, BY_LEVEL))
         if fn is None:
-            fn = self._frozen_fns[kind] = dr.freeze(self._frozen_body(kind),
-                                                    limit=FROZEN_LIMIT, warn_after=1 << 30)
-        return fn(*args)
+            fn = self._frozen_fns[kind, BY_LEVEL] = dr.freeze(
+                self._frozen_body(kind, BY_LEVEL), limit=FROZEN_LIMIT, warn_after=1 << 30)
+        # no garbage collection while Dr.Jit records or replays: objects that die in reference
+        # cycles elsewhere (drjit.nn's modules hold some) must not be destroyed in the middle
+        # of a recording, which aborted the process
+        collecting = gc.isenabled()
+        gc.disable()
+        try:
+            return fn(*args)
+        finally:
+            if collecting:
+                gc.enable()
 
-    def _frozen_body(self, kind: str):
+    def _frozen_body(self, kind: str, by_level: bool):
         import weakref
 
         import drjit as dr
@@ -401,7 +541,7 @@ class HashGridField:
             saved = (field.encoding.data, field.level_weights)
             field.encoding.data, field.level_weights = table, level_weights
             try:
-                h, inside = field._features(mi.Point3f(x, y, z))
+                h, inside = field._features(mi.Point3f(x, y, z), by_level=by_level)
             finally:
                 field.encoding.data, field.level_weights = saved
             g = list(nets[0](nn.CoopVec(h)))

@@ -8,11 +8,14 @@ one process (arms alternate, so machine load hits both alike).
   :meth:`drnerf.model.Model.render_rays` in chunks of ``render_chunk_samples`` candidates
   (the sampler's own marching pass + the one integral, as ``render_camera`` did before),
   the marched renderer with its field traced on every call and frozen
-  (``drnerf.hashgrid.FREEZE_INFERENCE``); also the largest pixel difference to the first;
+  (``drnerf.hashgrid.FREEZE_INFERENCE``), frozen with the hash encoding in one kernel for
+  all levels instead of one per level (``drnerf.hashgrid.BY_LEVEL``); also the largest
+  pixel difference to the first;
 - train: ms per training step of the run's field on its dataset (fresh Adam, the field and
   occupancy grid of the run) with the early-termination march in 1 and in 4 segments
   (``--segments``), which keep the same samples (tests/test_occupancy.py), and with the
-  first of those and the gradient-free field traced on every call instead of frozen.
+  first of those and the gradient-free field traced on every call instead of frozen, or
+  with the encoding (and its gradient) in one kernel.
 
 Reports medians of wall and process CPU seconds per arm and their ratios.
 """
@@ -36,6 +39,19 @@ def timed(fn):
     out = fn()
     dr.sync_thread()
     return time.perf_counter() - t0, time.process_time() - c0, out
+
+
+@contextlib.contextmanager
+def encoding_by_level(by_level: bool):
+    """Run the block with the hash encoding evaluated one level per kernel or all levels in
+    one kernel (``drnerf.hashgrid.BY_LEVEL``), restoring the setting afterwards."""
+    import drnerf.hashgrid as hg
+
+    saved, hg.BY_LEVEL = hg.BY_LEVEL, by_level
+    try:
+        yield
+    finally:
+        hg.BY_LEVEL = saved
 
 
 @contextlib.contextmanager
@@ -85,18 +101,19 @@ def summarise(arms: dict) -> dict:
 
 def bench_render(model, ds, size: int, repeats: int) -> dict:
     K = ds.intrinsics[0].scaled(ds.width / size)
-    def marched(frozen: bool):
+    def marched(frozen: bool, by_level: bool = True):
         def run():
-            with freeze_inference(frozen):
+            with freeze_inference(frozen), encoding_by_level(by_level):
                 return model.render_camera(ds.c2w[0], K, bg=(1.0, 1.0, 1.0))["rgb"]
         return run
 
     arms = {"render_rays (before)": lambda: render_via_render_rays(model, ds.c2w[0], K),
             "render_camera (traced)": marched(False),
+            "frozen, one encoding kernel": marched(True, by_level=False),
             "render_camera (frozen)": marched(True)}
     images = {name: fn() for name, fn in arms.items()}           # compile both
     diff = max(float(np.abs(images["render_rays (before)"] - images[k]).max())
-               for k in ("render_camera (traced)", "render_camera (frozen)"))
+               for k in arms if k != "render_rays (before)")
     times = {name: [] for name in arms}
     for _ in range(repeats):
         for name, fn in arms.items():
@@ -114,20 +131,21 @@ def bench_train(run, model, data, steps: int, repeats: int, segments) -> dict:
         trainer.step = 10 ** 4           # past warm-up and termination_start: steady state
         base = model.sampler.config
 
-        def block(n_seg, frozen, n):
+        def block(n_seg, frozen, by_level, n):
             model.sampler.config = dataclasses.replace(base, termination_segments=n_seg)
-            with freeze_inference(frozen):
+            with freeze_inference(frozen), encoding_by_level(by_level):
                 w, c, _ = timed(lambda: [trainer.train_step() for _ in range(n)])
             return w / n, c / n
 
-        arms = {f"{n_seg} segment(s)": (n_seg, True) for n_seg in segments}
-        arms[f"{segments[0]} segment(s), traced"] = (segments[0], False)
-        for n_seg, frozen in arms.values():
-            block(n_seg, frozen, 3)                       # compile
+        arms = {f"{n_seg} segment(s)": (n_seg, True, True) for n_seg in segments}
+        arms[f"{segments[0]} segment(s), traced"] = (segments[0], False, True)
+        arms[f"{segments[0]} segment(s), one encoding kernel"] = (segments[0], True, False)
+        for arm in arms.values():
+            block(*arm, 3)                                # compile
         times = {name: [] for name in arms}
         for _ in range(repeats):
-            for name, (n_seg, frozen) in arms.items():
-                times[name].append(block(n_seg, frozen, steps))
+            for name, arm in arms.items():
+                times[name].append(block(*arm, steps))
         model.sampler.config = base
     return {"steps_per_block": steps, "arms": summarise(times)}
 

@@ -9,7 +9,7 @@ import pytest
 
 from drnerf.errors import UserError
 from drnerf.backend import ensure_expand_threshold
-from drnerf.hashgrid import TABLE_KEY, HashGridConfig, HashGridField
+from drnerf.hashgrid import FAST, TABLE_KEY, HashGridConfig, HashGridField, encode_by_level
 
 TINY = HashGridConfig(n_levels=3, n_features_per_level=2, log2_table_size=10, base_resolution=4,
                       finest_resolution=16, density_hidden=8, geo_features=4, colour_hidden=8,
@@ -93,6 +93,87 @@ def test_encoding_matches_float64_reference(rng):
                       .numpy()).T
     ref = reference_encoding(table.astype(np.float32).astype(np.float64), cfg, x01)
     np.testing.assert_allclose(ours, ref, atol=2e-5)
+
+
+def _random_table_field(rng, cfg):
+    field = HashGridField(cfg)
+    field.load_params({TABLE_KEY: mi.TensorXf(
+        rng.uniform(-1, 1, size=field.n_table_params).astype(np.float32))})
+    return field
+
+
+def _unit_points(rng, n):
+    x = rng.uniform(0, 1, size=(n, 3))
+    x[:3] = [[0, 0, 0], [1, 1, 1], [0, 1, 0.5]]          # the box's faces and corners
+    return x, [mi.Float(x[:, k]) for k in range(3)]
+
+
+def test_encoding_by_level_equals_drjit_encoding_bit_for_bit_and_the_reference(rng):
+    """encode_by_level (one kernel per level) computes drjit.nn.HashGridEncoding's values
+    exactly, on dense and hashed levels, at the fast config's 16 levels and 2^17 table too,
+    and matches the float64 reference."""
+    tiny = dataclasses.replace(TINY, n_levels=4, finest_resolution=32)   # levels 3, 4 hashed
+    for cfg in (tiny, FAST):
+        field = _random_table_field(rng, cfg)
+        x01, x = _unit_points(rng, 2000)
+        ours = encode_by_level(field.encoding, x)
+        theirs = list(field.encoding(x))
+        assert len(ours) == cfg.n_levels * cfg.n_features_per_level
+        for a, b in zip(ours, theirs):
+            np.testing.assert_array_equal(a.numpy(), b.numpy())
+    field = _random_table_field(rng, tiny)
+    x01, x = _unit_points(rng, 300)
+    table = np.asarray(field.encoding.data.numpy(), np.float64)
+    ours = np.stack([v.numpy() for v in encode_by_level(field.encoding, x)], axis=1)
+    np.testing.assert_allclose(ours, reference_encoding(table, tiny, x01), atol=2e-5)
+
+
+def _features_and_grads(field, x, weights, tangent, by_level, point_grads=False):
+    """Features, d(Σ weights·features)/d table (reverse mode), the features' tangent for a
+    table tangent (forward mode) and, with ``point_grads``, d(...)/d points."""
+    table = field.encoding.data
+    pts = mi.Point3f(*[mi.Float(v) for v in x])
+    if point_grads:
+        dr.enable_grad(pts)
+    dr.enable_grad(table)
+    h, _ = field._features(pts * 2.0 - 1.0, by_level=by_level)    # TINY's box is [-1, 1]^3
+    dr.backward(dr.sum(sum(w * v for w, v in zip(weights, h))))
+    grads = [np.asarray(dr.grad(table).numpy())]
+    if point_grads:
+        grads.append(np.stack([dr.grad(pts)[k].numpy() for k in range(3)]))
+    dr.disable_grad(table)
+    dr.enable_grad(table)
+    h, _ = field._features(mi.Point3f(*[mi.Float(v) for v in x]) * 2.0 - 1.0,
+                           by_level=by_level)
+    dr.set_grad(table, tangent)
+    dr.forward_to(*h)
+    tangents = [np.asarray(dr.grad(v).numpy()) for v in h]
+    dr.disable_grad(table)
+    return [np.asarray(v.numpy()) for v in h], grads, tangents
+
+
+def test_level_encoding_derivatives_equal_drjit_autodiff(rng):
+    """The encoding's custom derivative (table gradients scattered one level per kernel)
+    against Dr.Jit's automatic one of its own encoding: the same reverse-mode table gradient
+    up to float rounding (the sums run in another order), the same forward-mode tangent, and,
+    when the points carry gradients too (camera derivatives, pose refinement; the custom
+    operation is not used then), the same point gradients."""
+    field = _random_table_field(rng, dataclasses.replace(TINY, n_levels=4, finest_resolution=32))
+    _, x = _unit_points(rng, 3000)
+    x = [dr.clip(v, 0.01, 0.99) for v in x]
+    n = field.config.n_levels * field.config.n_features_per_level
+    weights = [mi.Float(rng.normal(size=3000).astype(np.float32)) for _ in range(n)]
+    tangent = mi.Float(rng.normal(size=field.n_table_params).astype(np.float32))
+    for point_grads in (False, True):
+        h_dr, g_dr, t_dr = _features_and_grads(field, x, weights, tangent, False, point_grads)
+        h_lv, g_lv, t_lv = _features_and_grads(field, x, weights, tangent, True, point_grads)
+        for a, b in zip(h_dr, h_lv):
+            np.testing.assert_array_equal(a, b)
+        for a, b in zip(g_dr, g_lv):
+            assert np.abs(a).max() > 1.0
+            np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5 * np.abs(a).max())
+        for a, b in zip(t_dr, t_lv):
+            np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)
 
 
 def test_table_gradient_matches_finite_differences(rng):
@@ -358,7 +439,25 @@ def test_frozen_inference_equals_traced_at_any_width_and_follows_new_weights(rng
     for a, b, old in zip(traced, frozen, plain):
         np.testing.assert_array_equal(a, b)
         assert not np.array_equal(b, old)
-    assert set(field._frozen_fns) == {"full", "density"}
+    assert set(field._frozen_fns) == {("full", True), ("density", True)}
+
+
+def test_gradient_free_field_by_level_equals_one_encoding_kernel(rng, monkeypatch):
+    """The gradient-free field (frozen or traced) with its encoding one level per kernel
+    returns the values of Dr.Jit's one-kernel encoding, bit for bit; each setting keeps its
+    own frozen recordings."""
+    import drnerf.hashgrid as hg
+
+    field = _random_table_field(rng, dataclasses.replace(TINY, n_levels=4, finest_resolution=32))
+    P, D = to_mi(*points_dirs(rng, 700))
+    out = {}
+    for by_level in (False, True):
+        monkeypatch.setattr(hg, "BY_LEVEL", by_level)
+        out[by_level] = _traced_and_frozen(field, P, D, monkeypatch)
+    for a, b in zip(out[False], out[True]):
+        for u, v in zip(a, b):
+            np.testing.assert_array_equal(u, v)
+    assert set(field._frozen_fns) == {(k, b) for k in ("full", "density") for b in (False, True)}
 
 
 def test_config_dicts_without_activation_are_relu_fields():

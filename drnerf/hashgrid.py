@@ -9,8 +9,11 @@
 
 Level l scales x̂ by s_l = N_min b^l - 1 (res_l = ceil(s_l) + 1 vertices per axis) with
 b = (N_max / N_min)^(1 / (L - 1)); levels with res_l^3 > T use a spatial hash into a table of
-T = 2^log2_table_size entries (Müller et al. 2022). The encoding is
-:class:`drjit.nn.HashGridEncoding`. With gradients the MLPs run in tensor mode (batched
+T = 2^log2_table_size entries (Müller et al. 2022). The table and its layout are
+:class:`drjit.nn.HashGridEncoding`'s; the encoding is evaluated one level per kernel
+(:func:`encode_by_level`, the same values; in training a custom derivative scatters each
+level's gradient on its own), which keeps each kernel's random reads in one level's share of
+the table. With gradients the MLPs run in tensor mode (batched
 GEMMs: fastest for training on the LLVM backend); without (inside
 ``dr.suspend_grad()``: occupancy refresh, early-termination pass, rendering) they run as
 cooperative vectors, ~2.5x faster there, and that gradient-free field is a frozen function
@@ -161,8 +164,9 @@ FAST = HashGridConfig(name="fast", log2_table_size=17, density_hidden=32, colour
 #: False traces it on every call (the same values, tested).
 FREEZE_INFERENCE = True
 
-#: Gradient-free passes encode one hash level per kernel (:func:`encode_by_level`); False:
-#: Dr.Jit's encoding, all levels in one kernel (the same values, tested).
+#: The hash encoding runs one level per kernel (:func:`encode_by_level`; in training with
+#: a custom derivative); False: Dr.Jit's encoding, all levels in one kernel (the same
+#: values, tested). Read on every call.
 BY_LEVEL = True
 
 #: Input layouts a frozen field keeps (least recently used dropped). Dr.Jit records a new
@@ -255,11 +259,11 @@ def _encode(levels, F: int, data, x) -> list:
 
 @functools.lru_cache(maxsize=None)
 def _level_encoding_op():
-    """The ``dr.CustomOp`` (a class, made once a variant is set) of :func:`encode_by_level` with respect to the table (the points
-    carry no gradient): forward, the encoding of the table's tangent; backward, each level's
-    gradient scattered into an array of that level's size, one level per kernel, then joined
-    in the table's order. Dr.Jit's own backward pass scatters all levels from one kernel into
-    the whole table (and, on the CPU, into a copy of it per thread)."""
+    """The ``dr.CustomOp`` class (made once a variant is set) of :func:`encode_by_level`
+    with respect to the table, for points that carry no gradient. Forward mode: the encoding
+    of the table's tangent. Reverse mode: each level's gradient scattered into an array of
+    that level's size, one level per kernel, then joined in the table's order; Dr.Jit's own
+    derivative scatters all levels from one kernel into the whole table."""
     import drjit as dr
     import mitsuba as mi
 
@@ -514,9 +518,9 @@ class HashGridField:
         if fn is None:
             fn = self._frozen_fns[kind, BY_LEVEL] = dr.freeze(
                 self._frozen_body(kind, BY_LEVEL), limit=FROZEN_LIMIT, warn_after=1 << 30)
-        # no garbage collection while Dr.Jit records or replays: objects that die in reference
-        # cycles elsewhere (drjit.nn's modules hold some) must not be destroyed in the middle
-        # of a recording, which aborted the process
+        # no garbage collection while Dr.Jit records or replays: in the test suite a collection
+        # that ran inside a recording (cyclic garbage from earlier tests, drjit.nn modules
+        # among it) aborted the process
         collecting = gc.isenabled()
         gc.disable()
         try:

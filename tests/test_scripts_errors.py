@@ -20,6 +20,7 @@ CASES = [
     ("peer_relufields", ["MISSING"]),
     ("study_errors", ["MISSING"]),
     ("study_stall", ["MISSING"]),
+    ("study_steps", ["MISSING"]),
 ]
 
 

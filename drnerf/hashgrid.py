@@ -234,7 +234,8 @@ def encode_by_level(encoding, x, data=None) -> list:
     the spatial hash x·π_1 ⊕ y·π_2 ⊕ z·π_3, modulo the level's size. A hashed level of a 2^17
     table is 1 MB of random reads: one level per kernel keeps them in a core's L2 cache,
     where one kernel for all 16 levels reads from the whole table (11 MB) at once. Measured
-    on 2^16 random points (2 cores): 156 against 318 ns per point.
+    on 2^16 random points, 2 cores (``scripts/bench_speed.py RUN --skip render,train``):
+    156 to 197 against 278 to 585 ns per point.
     Returns L*F ``mi.Float[N]`` (level-major)."""
     return _encode(tuple(_levels(encoding)), encoding.n_features_per_level,
                    encoding.data if data is None else data, x)

@@ -11,6 +11,8 @@ one process (arms alternate, so machine load hits both alike).
   (``drnerf.hashgrid.FREEZE_INFERENCE``), frozen with the hash encoding in one kernel for
   all levels instead of one per level (``drnerf.hashgrid.BY_LEVEL``); also the largest
   pixel difference to the first;
+- encoding: the run's hash encoding alone at ``--points`` random points, Dr.Jit's one
+  kernel for all levels against one kernel per level (``encode_by_level``);
 - train: ms per training step of the run's field on its dataset (fresh Adam, the field and
   occupancy grid of the run) with the early-termination march in 1 and in 4 segments
   (``--segments``), which keep the same samples (tests/test_occupancy.py), and with the
@@ -122,6 +124,32 @@ def bench_render(model, ds, size: int, repeats: int) -> dict:
     return {"size": size, "max_abs_diff": diff, "arms": summarise(times)}
 
 
+def bench_encoding(model, n_points: int, repeats: int) -> dict:
+    """The run's hash encoding alone (its table) at ``n_points`` uniform random points of
+    [0, 1]^3, gradient-free: Dr.Jit's one kernel for all levels against
+    :func:`drnerf.hashgrid.encode_by_level` (one kernel per level); seconds per call."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from drnerf.hashgrid import encode_by_level
+
+    enc = model.field.encoding
+    rng = np.random.default_rng(0)
+    x = [mi.Float(rng.uniform(0, 1, n_points).astype(np.float32)) for _ in range(3)]
+    dr.eval(x)
+    arms = {"one kernel": lambda: dr.eval(list(enc(x))),
+            "one level per kernel": lambda: dr.eval(encode_by_level(enc, x))}
+    with dr.suspend_grad():
+        for fn in arms.values():
+            fn()                                          # compile
+        times = {name: [] for name in arms}
+        for _ in range(repeats):
+            for name, fn in arms.items():
+                w, c, _ = timed(fn)
+                times[name].append((w, c))
+    return {"n_points": n_points, "arms": summarise(times)}
+
+
 def bench_train(run, model, data, steps: int, repeats: int, segments) -> dict:
     from drnerf.train import TrainConfig, build_trainer
 
@@ -169,8 +197,14 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=7, help="A/B rounds (7)")
     p.add_argument("--steps", type=int, default=8, help="training steps per timed block (8)")
     p.add_argument("--segments", default="4,1", help="march segments to compare (4,1)")
-    p.add_argument("--skip", default="", help="comma list of parts to skip: render, train")
+    p.add_argument("--points", type=int, default=1 << 16,
+                   help="random points of the encoding part (65536)")
+    p.add_argument("--skip", default="",
+                   help="comma list of parts to skip: encoding, render, train")
     args = p.parse_args(argv)
+    if args.points < 1:
+        from drnerf.errors import UserError
+        raise UserError(f"--points must be >= 1, got {args.points}")
 
     import drnerf  # noqa: F401
     from drnerf.backend import set_variant
@@ -182,6 +216,10 @@ def main(argv=None) -> int:
     model = load_model(args.run)
     data = args.data or model.record.data
     skip = {s.strip() for s in args.skip.split(",") if s.strip()}
+    if "encoding" not in skip:
+        res = bench_encoding(model, args.points, args.repeats)
+        print_arms(f"hash encoding of {args.points} random points:", res,
+                   1e9 / args.points, "ns")
     if "render" not in skip:
         res = bench_render(model, load_dataset(data, "test"), args.size, args.repeats)
         print_arms(f"render {args.size}x{args.size} (largest pixel difference "

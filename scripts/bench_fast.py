@@ -94,6 +94,20 @@ def run_timed(step_fn, eval_fn, max_time: float, times, log, stop_at: float | No
     return {"curve": curve, "steps": steps, "train_s": elapsed}
 
 
+def fast_train_config(**entries):
+    """The TrainConfig the benchmarks train the ``fast`` field with: drnerf.hashgrid.ADAM's
+    Adam (``lr`` None: its rate), no validation or periodic checkpoints, ``entries`` (any
+    TrainConfig entries) on top."""
+    from drnerf.hashgrid import ADAM
+    from drnerf.train import TrainConfig
+
+    lr, betas, eps = ADAM
+    entries = {"field": "fast", "val_every": 0, "ckpt_every": 0, "betas": betas, "eps": eps,
+               **entries}
+    entries["lr"] = entries.get("lr") or lr
+    return TrainConfig(**entries)
+
+
 def fast_trainer(data, run_dir, cfg, field_overrides: dict, seed: int):
     """A Trainer of ``cfg`` (a TrainConfig) on a fresh ``fast`` field (weights seeded by
     ``seed``) over the dataset's scene box, with ``field_overrides`` (:func:`field_config`)
@@ -119,15 +133,10 @@ def bench_drnerf(data, args, test_ds, gt, log, ablate: str | None = None) -> dic
     whose overrides turn that lever off."""
     import dataclasses
 
-    from drnerf.hashgrid import ADAM
-    from drnerf.train import TrainConfig
-
     lever = LEVERS[ablate] if ablate else {"train": {}, "field": {}}
-    lr, betas, eps = ADAM
-    cfg = TrainConfig(**{"field": "fast", "iters": 10 ** 9, "max_time": args.max_time,
-                         "val_every": 0, "ckpt_every": 0, "lr": args.lr or lr, "betas": betas,
-                         "eps": eps, "seed": args.seed, **parse_overrides(args.train_set),
-                         **lever["train"]})
+    cfg = fast_train_config(**{"iters": 10 ** 9, "max_time": args.max_time, "lr": args.lr,
+                               "seed": args.seed, **parse_overrides(args.train_set),
+                               **lever["train"]})
     run_dir = Path(args.run_dir) / ("drnerf" + (f"-{ablate}" if ablate else ""))
     trainer, config = fast_trainer(data, run_dir, cfg,
                                    {**parse_overrides(args.set), **lever["field"]}, args.seed)

@@ -34,11 +34,13 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 
 
-def parse_value(text: str):
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError:
-        return text
+def _bench_fast():
+    """scripts/bench_fast.py as a module (its trainer, overrides and test PSNR)."""
+    if str(HERE) not in sys.path:
+        sys.path.insert(0, str(HERE))
+    import bench_fast
+
+    return bench_fast
 
 
 def parse_arm(text: str) -> tuple:
@@ -49,12 +51,13 @@ def parse_arm(text: str) -> tuple:
     if not sep or not name.strip() or not rest.strip():
         raise UserError(f"--arm {text!r}: give NAME:KEY=VALUE[,KEY=VALUE...], e.g. "
                         "table16:log2_table_size=16")
-    overrides = {}
+    items = []
     for item in rest.split(","):
         key, eq, value = item.partition("=")
         if not eq or not key.strip():
             raise UserError(f"--arm {text!r}: {item!r} is not KEY=VALUE")
-        overrides[key.strip()] = parse_value(value.strip())
+        items.append(f"{key.strip()}={value.strip()}")
+    overrides = _bench_fast().parse_overrides(items)
     if name.strip() == "default":
         raise UserError("--arm: 'default' is the name of the unchanged config; pick another")
     return name.strip(), overrides
@@ -90,17 +93,12 @@ def run_one(data: str, run_dir: str, iters: int, seed: int, overrides: dict) -> 
     from drnerf.backend import set_variant
 
     set_variant()
-    sys.path.insert(0, str(HERE))
-    from bench_fast import fast_trainer, test_psnr
-
-    from drnerf.hashgrid import ADAM
     from drnerf.loaders import load_dataset
-    from drnerf.train import TrainConfig
 
+    bench_fast = _bench_fast()
+    fast_trainer, test_psnr = bench_fast.fast_trainer, bench_fast.test_psnr
     train, field = split_overrides(overrides)
-    lr, betas, eps = ADAM
-    cfg = TrainConfig(**{"field": "fast", "iters": iters, "val_every": 0, "ckpt_every": 0,
-                         "lr": lr, "betas": betas, "eps": eps, "seed": seed, **train})
+    cfg = bench_fast.fast_train_config(**{"iters": iters, "seed": seed, **train})
     trainer, _ = fast_trainer(data, run_dir, cfg, field, seed)
     status = trainer.run()
     test_ds = load_dataset(data, "test")

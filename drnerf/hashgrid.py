@@ -40,6 +40,7 @@ from drnerf.backend import ensure_expand_threshold
 from drnerf.config import check_config, dataclass_from_dict
 from drnerf.errors import UserError
 from drnerf.field import sigmoid
+from drnerf.fused_mlp import mlp_rows
 from drnerf.occupancy import OccupancyConfig
 
 #: Name of the flattened hash table in :attr:`HashGridField.params`.
@@ -168,6 +169,12 @@ FREEZE_INFERENCE = True
 #: a custom derivative); False: Dr.Jit's encoding, all levels in one kernel (the same
 #: values, tested). Read on every call.
 BY_LEVEL = True
+
+#: The MLPs of a training step (weights with gradients) run per point as cooperative vectors
+#: with a custom derivative (:func:`drnerf.fused_mlp.mlp_rows`: one GEMM per layer, for the
+#: weight gradient); False: Dr.Jit's tensor mode (three GEMMs per layer). The same values
+#: up to the order of float sums (tested). Read on every call.
+FUSED_MLP = True
 
 #: Input layouts a frozen field keeps (least recently used dropped). Dr.Jit records a new
 #: layout for some batch widths (about 7 over 36 random widths from 1 to 50000, measured), and
@@ -477,8 +484,17 @@ class HashGridField:
     def geometry(self, points):
         """Density-MLP output g: TensorXf[geo_features, N] and the inside mask mi.Bool[N]."""
         import mitsuba as mi
+        g, inside = self._geometry_rows(points)
+        return mi.TensorXf(mi.ArrayXf(g)), inside
+
+    def _geometry_rows(self, points):
+        """Density-MLP output g as a list of geo_features ``mi.Float[N]``, and the inside mask."""
+        import mitsuba as mi
         h, inside = self._features(points, by_level=BY_LEVEL)
-        return self.density_net(mi.TensorXf(mi.ArrayXf(h))), inside
+        if FUSED_MLP:
+            return mlp_rows(self.density_net, h), inside
+        g = self.density_net(mi.TensorXf(mi.ArrayXf(h)))
+        return [mi.Float(g[i].array) for i in range(g.shape[0])], inside
 
     def _sigma(self, g0, inside):
         import drjit as dr
@@ -562,8 +578,8 @@ class HashGridField:
         """σ(p): mi.Float[N] for points mi.Point3f[N] (0 outside the box)."""
         if self._inference():
             return self._primal("density", points, None)[0]
-        g, inside = self.geometry(points)
-        return self._sigma(g[0].array, inside)
+        g, inside = self._geometry_rows(points)
+        return self._sigma(g[0], inside)
 
     def __call__(self, points, dirs):
         """(σ mi.Float[N], rgb mi.Color3f[N]) at points mi.Point3f[N], unit dirs mi.Vector3f[N]."""
@@ -573,9 +589,13 @@ class HashGridField:
         if self._inference():
             sigma, r, g, b = self._primal("full", points, dirs)
             return sigma, mi.Color3f(r, g, b)
-        g, inside = self.geometry(points)
-        sh = mi.TensorXf(mi.ArrayXf(self._sh(dirs, n)))
-        c = sigmoid(self.colour_net(dr.concat([g, sh], axis=0)))
-        rgb = mi.Color3f(c[0].array, c[1].array, c[2].array)
-        return self._sigma(g[0].array, inside), rgb
+        g, inside = self._geometry_rows(points)
+        rows = g + list(self._sh(dirs, n))
+        if FUSED_MLP:
+            c = mlp_rows(self.colour_net, rows)
+        else:
+            t = self.colour_net(mi.TensorXf(mi.ArrayXf(rows)))
+            c = [t[i].array for i in range(3)]
+        rgb = mi.Color3f(*[sigmoid(mi.Float(v)) for v in c])
+        return self._sigma(g[0], inside), rgb
 

@@ -170,8 +170,8 @@ class Model:
             field_fn = lambda _p, _d: s.values             # noqa: E731
         elif s.keep is not None:
             def field_fn(points, dirs):
-                sigma, rgb, counted["n"] = evaluate_compacted(self.field, points, dirs, s.keep,
-                                                              s.n_pad)
+                sigma, rgb, counted["n"] = evaluate_compacted(
+                    self.field, points, dirs, s.keep, s.n_pad, rays=(o, d, s.t, s.n_samples))
                 return sigma, rgb
         else:
             field_fn = self.field

@@ -433,7 +433,7 @@ class OccupancySampler:
         keep = deltas_from_t(t, far, self.config.n_samples) > 0
         return keep & self.grid.occupied(points) if self.culling else keep
 
-    def march(self, field, t, far, points, dirs, keep, colour: bool = False):
+    def march(self, field, t, far, points, dirs, keep, colour: bool = False, rays=None):
         """Gradient-free marching pass for early termination.
 
         The S samples of each ray are split into ``termination_segments`` (density only,
@@ -446,6 +446,7 @@ class OccupancySampler:
         Returns ``(T, sigma, rgb, n_marched, buckets)``: transmittance before each sample and
         the field values (0 where not evaluated; rgb None without ``colour``), all of width
         R*S; the number of samples evaluated and the padded size of each segment's batch.
+        ``rays``: optional ``(o, d)`` the candidates come from (:func:`gather_samples`).
         """
         import drjit as dr
         import mitsuba as mi
@@ -468,9 +469,10 @@ class OccupancySampler:
                 buckets.append(bucket_size(n) if n else 0)
                 if n == 0:
                     continue
-                p = dr.gather(mi.Point3f, points, idx)
+                p, dirs_c = gather_samples(points, dirs, idx,
+                                           None if rays is None else (*rays, t, S))
                 if colour:
-                    sigma_c, rgb_c = field(p, dr.gather(mi.Vector3f, dirs, idx))
+                    sigma_c, rgb_c = field(p, dirs_c)
                     dr.scatter(rgb, rgb_c, idx, valid)
                 else:
                     sigma_c = field.density(p)
@@ -507,7 +509,7 @@ class OccupancySampler:
         n, buckets = None, ()
         if terminate:
             T, sigma, rgb, n, buckets = self.march(field, t, far, points, dirs, keep,
-                                                   colour=not grad)
+                                                   colour=not grad, rays=(o, d))
             keep = keep & (T >= c.min_transmittance)
             if not grad:
                 values = (dr.select(keep, sigma, 0.0), dr.select(keep, rgb, 0.0))
@@ -591,11 +593,16 @@ class OccupancySampler:
 
         L, A = i1 - i0, dr.width(rays)
         start = dr.opaque(mi.UInt32, i0)      # one set of kernels for every segment
-        j = dr.arange(mi.UInt32, A * L)
-        t, delta, ray = self._segment_t(near, far, dr.gather(mi.UInt32, rays, j // L),
-                                        j % L + start)
-        dirs = dr.gather(mi.Vector3f, d, ray)
-        points = mi.Point3f(dr.fma(dirs, t, dr.gather(mi.Point3f, o, ray)))
+
+        def candidate(j):
+            """Point, direction and δ of candidate j of the segment (sample j % L of ray
+            j // L of ``rays``)."""
+            t, delta, ray = self._segment_t(near, far, dr.gather(mi.UInt32, rays, j // L),
+                                            j % L + start)
+            dirs = dr.gather(mi.Vector3f, d, ray)
+            return mi.Point3f(dr.fma(dirs, t, dr.gather(mi.Point3f, o, ray))), dirs, delta
+
+        points, _, delta = candidate(dr.arange(mi.UInt32, A * L))
         keep = delta > 0
         if self.culling:
             keep &= self.grid.occupied(points)
@@ -604,8 +611,10 @@ class OccupancySampler:
         # written only where kept and read only there (no memset of the A L samples)
         sigma, rgb = dr.empty(mi.Float, A * L), dr.empty(mi.Color3f, A * L)
         if n:
-            sigma_c, rgb_c = field(dr.gather(mi.Point3f, points, idx),
-                                   dr.gather(mi.Vector3f, dirs, idx))
+            # the kept candidates computed again from their index, with the same arithmetic:
+            # only the mask is stored for all A L candidates, not their points and directions
+            points_c, dirs_c, _ = candidate(idx)
+            sigma_c, rgb_c = field(points_c, dirs_c)
             dr.scatter(sigma, sigma_c, idx)
             dr.scatter(rgb, rgb_c, idx)
             dr.eval(sigma, rgb)
@@ -665,11 +674,34 @@ class OccupancySampler:
         return self.grid.occupied_cells()
 
 
-def evaluate_compacted(field, points, dirs, keep, n_pad: int | None = None):
+def gather_samples(points, dirs, idx, rays=None):
+    """Points and directions of samples ``idx`` (``mi.UInt32``) of ``points``, ``dirs``
+    (``mi.Point3f[M]``, ``mi.Vector3f[M]``). With ``rays = (o, d, t, S)``, where the samples
+    are ``points = o_r + t d_r`` of ray r = index // S (as :func:`drnerf.render.render_rays`
+    and :meth:`OccupancySampler.candidates` make them), the chosen samples are computed from
+    the rays with the same arithmetic instead: the same values, and the M points are never
+    stored (a gather from a lazy array evaluates all of it first)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    if rays is None:
+        return dr.gather(mi.Point3f, points, idx), dr.gather(mi.Vector3f, dirs, idx)
+    o, d, t, S = rays
+    ray = idx // S
+    dirs_c = d + dr.zeros(type(d), dr.width(idx)) if dr.width(d) == 1 else \
+        dr.gather(type(d), d, ray)
+    o_c = o if dr.width(o) == 1 else dr.gather(type(o), o, ray)
+    points_c, dirs_c = mi.Point3f(dr.fma(dirs_c, dr.gather(mi.Float, t, idx), o_c)), mi.Vector3f(dirs_c)
+    dr.eval(points_c, dirs_c)       # once, not again in each kernel of the field that reads them
+    return points_c, dirs_c
+
+
+def evaluate_compacted(field, points, dirs, keep, n_pad: int | None = None, rays=None):
     """Run ``field`` only where ``keep`` is True; σ = 0, rgb = 0 elsewhere.
 
     Args: points ``mi.Point3f[M]``, dirs ``mi.Vector3f[M]``, keep ``mi.Bool[M]``; ``n_pad``:
-    the padded batch size (at least the count; None: :func:`bucket_size` of the count).
+    the padded batch size (at least the count; None: :func:`bucket_size` of the count);
+    ``rays``: optional ``(o, d, t, S)`` the samples come from (see :func:`gather_samples`).
     Returns: ``(sigma mi.Float[M], rgb mi.Color3f[M], n_kept int)``; differentiable w.r.t.
     the field (the scatter back is a gather through the inverse index map).
     """
@@ -680,7 +712,7 @@ def evaluate_compacted(field, points, dirs, keep, n_pad: int | None = None):
     idx, valid, n = compact_indices(keep, n_pad)
     if n == 0:
         return dr.zeros(mi.Float, M), dr.zeros(mi.Color3f, M), 0
-    sigma_c, rgb_c = field(dr.gather(mi.Point3f, points, idx), dr.gather(mi.Vector3f, dirs, idx))
+    sigma_c, rgb_c = field(*gather_samples(points, dirs, idx, rays))
     slot = dr.zeros(mi.UInt32, M)
     dr.scatter(slot, dr.arange(mi.UInt32, dr.width(idx)), idx, valid)
     sigma = dr.gather(mi.Float, sigma_c, slot, keep)

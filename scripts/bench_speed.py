@@ -16,8 +16,10 @@ one process (arms alternate, so machine load hits both alike).
 - train: ms per training step of the run's field on its dataset (fresh Adam, the field and
   occupancy grid of the run) with the early-termination march in 1 and in 4 segments
   (``--segments``), which keep the same samples (tests/test_occupancy.py), and with the
-  first of those and the gradient-free field traced on every call instead of frozen, or
-  with the encoding (and its gradient) in one kernel.
+  first of those and the gradient-free field traced on every call instead of frozen, with
+  the encoding (and its gradient) in one kernel, or with the MLPs in Dr.Jit's tensor mode
+  (three GEMMs per layer) instead of :func:`drnerf.fused_mlp.mlp_rows`
+  (``drnerf.hashgrid.FUSED_MLP``).
 
 Reports medians of wall and process CPU seconds per arm and their ratios.
 """
@@ -54,6 +56,19 @@ def encoding_by_level(by_level: bool):
         yield
     finally:
         hg.BY_LEVEL = saved
+
+
+@contextlib.contextmanager
+def fused_mlp(fused: bool):
+    """Run the block with the training MLPs per point with a custom derivative or in Dr.Jit's
+    tensor mode (``drnerf.hashgrid.FUSED_MLP``), restoring the setting afterwards."""
+    import drnerf.hashgrid as hg
+
+    saved, hg.FUSED_MLP = hg.FUSED_MLP, fused
+    try:
+        yield
+    finally:
+        hg.FUSED_MLP = saved
 
 
 @contextlib.contextmanager
@@ -159,15 +174,16 @@ def bench_train(run, model, data, steps: int, repeats: int, segments) -> dict:
         trainer.step = 10 ** 4           # past warm-up and termination_start: steady state
         base = model.sampler.config
 
-        def block(n_seg, frozen, by_level, n):
+        def block(n_seg, frozen, by_level, fused, n):
             model.sampler.config = dataclasses.replace(base, termination_segments=n_seg)
-            with freeze_inference(frozen), encoding_by_level(by_level):
+            with freeze_inference(frozen), encoding_by_level(by_level), fused_mlp(fused):
                 w, c, _ = timed(lambda: [trainer.train_step() for _ in range(n)])
             return w / n, c / n
 
-        arms = {f"{n_seg} segment(s)": (n_seg, True, True) for n_seg in segments}
-        arms[f"{segments[0]} segment(s), traced"] = (segments[0], False, True)
-        arms[f"{segments[0]} segment(s), one encoding kernel"] = (segments[0], True, False)
+        arms = {f"{n_seg} segment(s)": (n_seg, True, True, True) for n_seg in segments}
+        arms[f"{segments[0]} segment(s), traced"] = (segments[0], False, True, True)
+        arms[f"{segments[0]} segment(s), one encoding kernel"] = (segments[0], True, False, True)
+        arms[f"{segments[0]} segment(s), tensor-mode MLPs"] = (segments[0], True, True, False)
         for arm in arms.values():
             block(*arm, 3)                                # compile
         times = {name: [] for name in arms}

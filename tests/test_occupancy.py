@@ -13,7 +13,7 @@ from drnerf.errors import UserError
 from drnerf.bounds import SceneBounds
 from drnerf.model import Model
 from drnerf.occupancy import (OccupancyConfig, OccupancyGrid, OccupancySampler, bucket_size,
-                              compact_indices, fit_to_budget, pack_bits)
+                              compact_indices, fit_to_budget, gather_samples, pack_bits)
 from drnerf.samplers import StratifiedSampler
 
 BOX = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
@@ -103,6 +103,30 @@ def test_compact_indices_positions_and_padding():
     assert list(valid.numpy()[:5]) == [True, True, True, False, False]
     idx, valid, n = compact_indices(mi.Bool([False, False]))
     assert n == 0 and not dr.any(valid)
+
+
+def test_gather_samples_from_rays_equals_gathering_the_stored_samples():
+    """Samples chosen by index and computed from their rays (o_r + t d_r, r = index // S)
+    are bit for bit those gathered from the stored R S points, also for one broadcast ray."""
+    rng = np.random.default_rng(3)
+    R, S = 7, 5
+    for width in (R, 1):
+        o = mi.Point3f(*[mi.Float(rng.normal(size=width).astype(np.float32)) for _ in range(3)])
+        d = mi.Vector3f(*[mi.Float(rng.normal(size=width).astype(np.float32)) for _ in range(3)])
+        t = mi.Float(rng.uniform(2, 6, R * S).astype(np.float32))
+        dirs = dr.repeat(d, S) if width == R else d + dr.zeros(mi.Vector3f, R * S)
+        points = mi.Point3f(dr.fma(dirs, t, dr.repeat(o, S) if width == R
+                                   else o + dr.zeros(mi.Point3f, R * S)))
+        dr.eval(points, dirs)
+        idx = mi.UInt32([0, 4, 5, 17, 34, 34])
+        ref_p, ref_d = gather_samples(points, dirs, idx)
+        got_p, got_d = gather_samples(points, dirs, idx, rays=(o, d, t, S))
+        assert dr.width(got_p) == 6 and dr.width(got_d) == 6
+        for a, b in ((ref_p, got_p), (ref_d, got_d)):
+            np.testing.assert_array_equal(np.asarray(a.numpy()), np.asarray(b.numpy()))
+        # sample 17 is sample 2 of ray 3
+        want = o.numpy()[:, 3 if width == R else 0] + t.numpy()[17] * d.numpy()[:, 3 if width == R else 0]
+        np.testing.assert_allclose(np.asarray(got_p.numpy())[:, 3], want, rtol=1e-6)
 
 
 def test_compact_indices_refuses_a_padded_size_below_the_count():

@@ -13,10 +13,11 @@ T = 2^log2_table_size entries (Müller et al. 2022). The table and its layout ar
 :class:`drjit.nn.HashGridEncoding`'s; the encoding is evaluated one level per kernel
 (:func:`encode_by_level`, the same values; in training a custom derivative scatters each
 level's gradient on its own), which keeps each kernel's random reads in one level's share of
-the table. With gradients the MLPs run in tensor mode (batched
-GEMMs: fastest for training on the LLVM backend); without (inside
+the table. With gradients the MLPs run per point as cooperative vectors with a custom
+derivative (:func:`drnerf.fused_mlp.mlp_rows`: one GEMM per layer, for the weight gradient;
+:data:`FUSED_MLP`; Dr.Jit's tensor mode needs three). Without gradients (inside
 ``dr.suspend_grad()``: occupancy refresh, early-termination pass, rendering) they run as
-cooperative vectors, ~2.5x faster there, and that gradient-free field is a frozen function
+plain cooperative vectors, and that gradient-free field is a frozen function
 (``dr.freeze``, :data:`FREEZE_INFERENCE`): traced once, then replayed at any batch width.
 
 Configs: :class:`HashGridConfig` defaults are instant-NGP-like (64-wide MLPs, 2^19 table);

@@ -46,42 +46,19 @@ def timed(fn):
 
 
 @contextlib.contextmanager
-def encoding_by_level(by_level: bool):
-    """Run the block with the hash encoding evaluated one level per kernel or all levels in
-    one kernel (``drnerf.hashgrid.BY_LEVEL``), restoring the setting afterwards."""
+def hashgrid_setting(name: str, value: bool):
+    """Run the block with the hash-grid field's switch ``drnerf.hashgrid.<name>`` set to
+    ``value``, restoring it afterwards: ``BY_LEVEL`` (the encoding one level per kernel, or
+    all levels in one), ``FREEZE_INFERENCE`` (the gradient-free passes frozen, or traced),
+    ``FUSED_MLP`` (the training MLPs per point, or in Dr.Jit's tensor mode)."""
     import drnerf.hashgrid as hg
 
-    saved, hg.BY_LEVEL = hg.BY_LEVEL, by_level
+    saved = getattr(hg, name)
+    setattr(hg, name, value)
     try:
         yield
     finally:
-        hg.BY_LEVEL = saved
-
-
-@contextlib.contextmanager
-def fused_mlp(fused: bool):
-    """Run the block with the training MLPs per point with a custom derivative or in Dr.Jit's
-    tensor mode (``drnerf.hashgrid.FUSED_MLP``), restoring the setting afterwards."""
-    import drnerf.hashgrid as hg
-
-    saved, hg.FUSED_MLP = hg.FUSED_MLP, fused
-    try:
-        yield
-    finally:
-        hg.FUSED_MLP = saved
-
-
-@contextlib.contextmanager
-def freeze_inference(frozen: bool):
-    """Run the block with the hash-grid field's gradient-free passes frozen or traced
-    (``drnerf.hashgrid.FREEZE_INFERENCE``), restoring the setting afterwards."""
-    import drnerf.hashgrid as hg
-
-    saved, hg.FREEZE_INFERENCE = hg.FREEZE_INFERENCE, frozen
-    try:
-        yield
-    finally:
-        hg.FREEZE_INFERENCE = saved
+        setattr(hg, name, saved)
 
 
 def render_via_render_rays(model, c2w, K, segments: int = 4) -> np.ndarray:
@@ -120,7 +97,8 @@ def bench_render(model, ds, size: int, repeats: int) -> dict:
     K = ds.intrinsics[0].scaled(ds.width / size)
     def marched(frozen: bool, by_level: bool = True):
         def run():
-            with freeze_inference(frozen), encoding_by_level(by_level):
+            with hashgrid_setting("FREEZE_INFERENCE", frozen), \
+                    hashgrid_setting("BY_LEVEL", by_level):
                 return model.render_camera(ds.c2w[0], K, bg=(1.0, 1.0, 1.0))["rgb"]
         return run
 
@@ -176,7 +154,8 @@ def bench_train(run, model, data, steps: int, repeats: int, segments) -> dict:
 
         def block(n_seg, frozen, by_level, fused, n):
             model.sampler.config = dataclasses.replace(base, termination_segments=n_seg)
-            with freeze_inference(frozen), encoding_by_level(by_level), fused_mlp(fused):
+            with hashgrid_setting("FREEZE_INFERENCE", frozen), \
+                    hashgrid_setting("BY_LEVEL", by_level), hashgrid_setting("FUSED_MLP", fused):
                 w, c, _ = timed(lambda: [trainer.train_step() for _ in range(n)])
             return w / n, c / n
 

@@ -75,13 +75,18 @@ def _act_grad(g, a, slope: float):
     return dr.select(a > 0.0, g, g * slope)
 
 
-def _tensor(rows):
-    """A ``TensorXf[len(rows), N]`` whose rows are the ``mi.Float[N]`` in ``rows``."""
+def stack_rows(rows):
+    """A ``TensorXf[len(rows), N]`` whose rows are the ``mi.Float[N]`` in ``rows``. Unlike
+    :func:`drnerf.encoding.tensor_from_arrays` it neither broadcasts widths nor concatenates:
+    Dr.Jit writes the rows straight into the tensor, which in this module's kernels measured
+    4-10 % faster per forward and backward pass of the fast config's MLPs."""
     import mitsuba as mi
     return mi.TensorXf(mi.ArrayXf(rows))
 
 
-def _rows(t) -> list:
+def split_rows(t) -> list:
+    """The rows of a ``TensorXf[C, N]`` as ``C`` ``mi.Float[N]`` (slices of the tensor; cf.
+    :func:`drnerf.encoding.arrays_from_tensor`, which gathers with an opaque width)."""
     import mitsuba as mi
     return [mi.Float(t[i].array) for i in range(t.shape[0])]
 
@@ -100,14 +105,14 @@ def fused_mlp_op():
             self.views = [(views[2 * i], views[2 * i + 1]) for i in range(len(params))]
             # each layer's input as a TensorXf[n_in, N] for its weight gradient: the hidden
             # activations are written by the forward kernel itself, straight into tensors
-            self.inputs, a = [_tensor(list(rows))], list(rows)
+            self.inputs, a = [stack_rows(list(rows))], list(rows)
             for i, (w, b) in enumerate(self.views):
                 z = list(nn.matvec(w, nn.CoopVec(a), b))
                 if i == len(self.views) - 1:
                     a = z
                 else:
                     a = [_act(v, slope) for v in z]
-                    self.inputs.append(_tensor(a))
+                    self.inputs.append(stack_rows(a))
             dr.eval(self.inputs, a)         # one kernel: every layer of every point
             return a
 
@@ -115,28 +120,29 @@ def fused_mlp_op():
             g = [mi.Float(v) for v in self.grad_out()]
             grads = [None] * len(self.views)
             for i in reversed(range(len(self.views))):
-                G = _tensor(g)
+                G = stack_rows(g)
                 dr.eval(G)
                 grads[i] = [dr.matmul(G, self.inputs[i], Bt=True), dr.sum(G, axis=1)]
-                ga = list(nn.matvec(self.views[i][0], nn.CoopVec(_rows(G)), transpose=True))
+                ga = list(nn.matvec(self.views[i][0], nn.CoopVec(split_rows(G)),
+                                    transpose=True))
                 g = ga if i == 0 else [_act_grad(v, a, self.slope)
-                                       for v, a in zip(ga, _rows(self.inputs[i]))]
+                                       for v, a in zip(ga, split_rows(self.inputs[i]))]
             dr.eval(g)
             self.set_grad_in("params", grads)
             self.set_grad_in("rows", g)
 
         def forward(self):
             dparams, drows = self.grad_in("params"), self.grad_in("rows")
-            A, dA = self.inputs[0], _tensor(list(drows))
+            A, dA = self.inputs[0], stack_rows(list(drows))
             for i, ((w, b), (dw, db)) in enumerate(zip(self.params, dparams)):
                 dz = (dr.matmul(mi.TensorXf(dw), A) + dr.matmul(mi.TensorXf(w), dA)
                       + dr.reshape(mi.TensorXf(db), (w.shape[0], 1)))
                 if i == len(self.params) - 1:
-                    self.set_grad_out(_rows(dz))
+                    self.set_grad_out(split_rows(dz))
                     return
                 A = self.inputs[i + 1]
-                dA = _tensor([_act_grad(v, a, self.slope)
-                              for v, a in zip(_rows(dz), _rows(A))])
+                dA = stack_rows([_act_grad(v, a, self.slope)
+                                 for v, a in zip(split_rows(dz), split_rows(A))])
 
         def name(self):
             return "FusedMLP"

@@ -41,7 +41,7 @@ from drnerf.backend import ensure_expand_threshold
 from drnerf.config import check_config, dataclass_from_dict
 from drnerf.errors import UserError
 from drnerf.field import sigmoid
-from drnerf.fused_mlp import mlp_rows
+from drnerf.fused_mlp import mlp_rows, split_rows, stack_rows
 from drnerf.occupancy import OccupancyConfig
 
 #: Name of the flattened hash table in :attr:`HashGridField.params`.
@@ -310,6 +310,14 @@ def trunc_exp(x, clip: float):
     return dr.exp(dr.minimum(x, clip))
 
 
+def _run_mlp(net, rows: list) -> list:
+    """A training MLP's outputs (list of ``mi.Float[N]``) at the inputs ``rows``: per point
+    with the custom derivative (:data:`FUSED_MLP`) or in Dr.Jit's tensor mode."""
+    if FUSED_MLP:
+        return mlp_rows(net, rows)
+    return split_rows(net(stack_rows(rows)))
+
+
 def _mlp(n_in: int, width: int, n_hidden: int, n_out: int, activation: str = "relu"):
     """Sequential tensor-mode MLP: n_hidden layers of ``width`` (ReLU or leaky ReLU),
     linear output."""
@@ -482,20 +490,10 @@ class HashGridField:
                  for i, v in enumerate(h)]
         return h, inside
 
-    def geometry(self, points):
-        """Density-MLP output g: TensorXf[geo_features, N] and the inside mask mi.Bool[N]."""
-        import mitsuba as mi
-        g, inside = self._geometry_rows(points)
-        return mi.TensorXf(mi.ArrayXf(g)), inside
-
     def _geometry_rows(self, points):
         """Density-MLP output g as a list of geo_features ``mi.Float[N]``, and the inside mask."""
-        import mitsuba as mi
         h, inside = self._features(points, by_level=BY_LEVEL)
-        if FUSED_MLP:
-            return mlp_rows(self.density_net, h), inside
-        g = self.density_net(mi.TensorXf(mi.ArrayXf(h)))
-        return [mi.Float(g[i].array) for i in range(g.shape[0])], inside
+        return _run_mlp(self.density_net, h), inside
 
     def _sigma(self, g0, inside):
         import drjit as dr
@@ -591,12 +589,7 @@ class HashGridField:
             sigma, r, g, b = self._primal("full", points, dirs)
             return sigma, mi.Color3f(r, g, b)
         g, inside = self._geometry_rows(points)
-        rows = g + list(self._sh(dirs, n))
-        if FUSED_MLP:
-            c = mlp_rows(self.colour_net, rows)
-        else:
-            t = self.colour_net(mi.TensorXf(mi.ArrayXf(rows)))
-            c = [t[i].array for i in range(3)]
-        rgb = mi.Color3f(*[sigmoid(mi.Float(v)) for v in c])
+        c = _run_mlp(self.colour_net, g + list(self._sh(dirs, n)))
+        rgb = mi.Color3f(*[sigmoid(v) for v in c])
         return self._sigma(g[0], inside), rgb
 

@@ -691,7 +691,8 @@ def gather_samples(points, dirs, idx, rays=None):
     dirs_c = d + dr.zeros(type(d), dr.width(idx)) if dr.width(d) == 1 else \
         dr.gather(type(d), d, ray)
     o_c = o if dr.width(o) == 1 else dr.gather(type(o), o, ray)
-    points_c, dirs_c = mi.Point3f(dr.fma(dirs_c, dr.gather(mi.Float, t, idx), o_c)), mi.Vector3f(dirs_c)
+    points_c = mi.Point3f(dr.fma(dirs_c, dr.gather(mi.Float, t, idx), o_c))
+    dirs_c = mi.Vector3f(dirs_c)
     dr.eval(points_c, dirs_c)       # once, not again in each kernel of the field that reads them
     return points_c, dirs_c
 

@@ -27,7 +27,8 @@ def make_net(rng, sizes, act):
     net = nn.Sequential(*layers).alloc(mi.TensorXf)
     for i in range(0, len(net.layers), 2):
         n_out, n_in = net.layers[i].weights.shape
-        net[f"layers.{i}.weights"] = mi.TensorXf(rng.normal(0, 0.7, (n_out, n_in)).astype(np.float32))
+        w = rng.normal(0, 0.7, (n_out, n_in)).astype(np.float32)
+        net[f"layers.{i}.weights"] = mi.TensorXf(w)
         net[f"layers.{i}.bias"] = mi.TensorXf(rng.uniform(-0.5, 0.5, n_out).astype(np.float32))
     return net
 
@@ -35,8 +36,9 @@ def make_net(rng, sizes, act):
 def numpy_backprop(net, X, C, slope):
     """Float64 y = MLP(X) (X [n_in, N]) and the gradients of loss = sum(C * y) with respect to
     every weight, bias and X, by the chain rule."""
-    Ws = [np.asarray(net.layers[i].weights.numpy(), np.float64) for i in range(0, len(net.layers), 2)]
-    bs = [np.asarray(net.layers[i].bias.numpy(), np.float64) for i in range(0, len(net.layers), 2)]
+    linear = net.layers[0::2]
+    Ws = [np.asarray(layer.weights.numpy(), np.float64) for layer in linear]
+    bs = [np.asarray(layer.bias.numpy(), np.float64) for layer in linear]
     A, Z = [X], []
     for i, (W, b) in enumerate(zip(Ws, bs)):
         z = W @ A[-1] + b[:, None]

@@ -125,7 +125,8 @@ def test_gather_samples_from_rays_equals_gathering_the_stored_samples():
         for a, b in ((ref_p, got_p), (ref_d, got_d)):
             np.testing.assert_array_equal(np.asarray(a.numpy()), np.asarray(b.numpy()))
         # sample 17 is sample 2 of ray 3
-        want = o.numpy()[:, 3 if width == R else 0] + t.numpy()[17] * d.numpy()[:, 3 if width == R else 0]
+        r = 3 if width == R else 0
+        want = o.numpy()[:, r] + t.numpy()[17] * d.numpy()[:, r]
         np.testing.assert_allclose(np.asarray(got_p.numpy())[:, 3], want, rtol=1e-6)
 
 

@@ -470,13 +470,17 @@ def test_segment_samples_are_the_midpoint_candidates_and_their_deltas():
     assert delta.numpy()[S - 1] == np.float32(3.5) - t_ref.numpy()[S - 1]   # 0.1875, not 0.375
 
 
-def test_marched_render_of_analytic_balls_and_missing_rays():
+@pytest.mark.parametrize("t_min", [1e-4, 1e-3])
+def test_marched_render_of_analytic_balls_and_missing_rays(t_min):
     """Balls (opaque, T falls below T_min inside them): the marched render equals the plain
-    render (every candidate, no termination) within 1e-3 (the T_min cut-off) on a fresh
-    all-occupied grid, and rays that miss the box are pure background (opacity 0, depth 0)."""
+    render (every candidate, no termination) within T_min on a fresh all-occupied grid (the
+    samples it drops hold the weight T left at the cut-off, below T_min, so a pixel moves by at
+    most T_min |c - bg| <= T_min), and rays that miss the box are pure background (opacity 0,
+    depth 0). 1e-3 is the fast config's cut-off."""
     field = balls()
     S = 96
-    est = OccupancySampler(*BOX, OccupancyConfig(resolution=64, n_samples=S))
+    est = OccupancySampler(*BOX, OccupancyConfig(resolution=64, n_samples=S,
+                                                 min_transmittance=t_min))
     o, d = camera_rays((0.5, -3.0, 1.0), 40)
     k = np.linspace(-3.0, 3.0, 16)
     o_miss = np.stack([np.full(16, 2.5), k, 0.3 * k])   # x = 2.5 > 1 moving along y: misses
@@ -488,7 +492,7 @@ def test_marched_render_of_analytic_balls_and_missing_rays():
         ours = est.render(field, o, d, near, far, mi.Color3f(0.2, 0.4, 0.6))
     ref = render_plain(field, o, d, S, bg=(0.2, 0.4, 0.6))
     err = np.abs(np.asarray(ours["rgb"].numpy()) - np.asarray(ref["rgb"].numpy())).max()
-    assert err <= 1e-3
+    assert err <= t_min + 2e-6
     miss = ~(far > near).numpy()
     assert miss.sum() >= 16
     np.testing.assert_array_equal(ours["opacity"].numpy()[miss], 0.0)

@@ -160,9 +160,10 @@ LEGACY_OCCUPANCY_KEYS = {"n_samples": "n_samples", "grid_resolution": "resolutio
 #: sample of rays chosen for 2^14, about 18.5k padded to 20480; the budget fills that size.
 #: Rays end at transmittance 10^-3 (the default 10^-4): the samples after that point hold at
 #: most 10^-3 of a pixel (a rendered pixel moves by less than 10^-3, a quarter of an 8-bit
-#: step); a 200x200 frame took 0.91x the time, and the test PSNR after 1200 steps moved by
-#: +0.11, +0.03, -0.02 and -0.03 dB on lego, the analytic scene, the crane and the glossy scene
-#: (two seeds each, scripts/study_steps.py). Train it with Adam lr 3e-2, betas (0.9, 0.99).
+#: step); a 200x200 frame took 0.83-0.97x the time (scripts/bench_speed.py), and the test PSNR
+#: after 1200 steps moved by +0.11, +0.03, -0.02 and -0.03 dB on lego, the analytic scene, the
+#: crane and the glossy scene (two seeds each, scripts/study_steps.py).
+#: Train it with Adam lr 3e-2, betas (0.9, 0.99).
 FAST = HashGridConfig(name="fast", log2_table_size=17, density_hidden=32, colour_hidden=32,
                       target_samples=5 << 12,
                       occupancy=OccupancyConfig(min_transmittance=1e-3))

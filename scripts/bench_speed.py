@@ -9,8 +9,9 @@ one process (arms alternate, so machine load hits both alike).
   (the sampler's own marching pass + the one integral, as ``render_camera`` did before),
   the marched renderer with its field traced on every call and frozen
   (``drnerf.hashgrid.FREEZE_INFERENCE``), frozen with the hash encoding in one kernel for
-  all levels instead of one per level (``drnerf.hashgrid.BY_LEVEL``); also the largest
-  pixel difference to the first;
+  all levels instead of one per level (``drnerf.hashgrid.BY_LEVEL``), and frozen with rays
+  ending at transmittance 1e-4 instead of the run's 1e-3 (or 1e-3 for a run at 1e-4); also
+  the largest pixel difference to the first, and that of the other cut-off to the run's;
 - encoding: the run's hash encoding alone at ``--points`` random points, Dr.Jit's one
   kernel for all levels against one kernel per level (``encode_by_level``);
 - train: ms per training step of the run's field on its dataset (fresh Adam, the field and
@@ -102,19 +103,35 @@ def bench_render(model, ds, size: int, repeats: int) -> dict:
                 return model.render_camera(ds.c2w[0], K, bg=(1.0, 1.0, 1.0))["rgb"]
         return run
 
+    base = model.sampler.config
+    other = 1e-4 if base.min_transmittance != 1e-4 else 1e-3
+
+    def cut_off(t_min: float):
+        def run():
+            model.sampler.config = dataclasses.replace(base, min_transmittance=t_min)
+            try:
+                return marched(True)()
+            finally:
+                model.sampler.config = base
+        return run
+
+    cut_name = f"frozen, rays end at {other:g}"
     arms = {"render_rays (before)": lambda: render_via_render_rays(model, ds.c2w[0], K),
             "render_camera (traced)": marched(False),
             "frozen, one encoding kernel": marched(True, by_level=False),
-            "render_camera (frozen)": marched(True)}
+            "render_camera (frozen)": marched(True),
+            cut_name: cut_off(other)}
     images = {name: fn() for name, fn in arms.items()}           # compile both
     diff = max(float(np.abs(images["render_rays (before)"] - images[k]).max())
-               for k in arms if k != "render_rays (before)")
+               for k in arms if k not in ("render_rays (before)", cut_name))
+    cut_diff = float(np.abs(images[cut_name] - images["render_camera (frozen)"]).max())
     times = {name: [] for name in arms}
     for _ in range(repeats):
         for name, fn in arms.items():
             w, c, _ = timed(fn)
             times[name].append((w, c))
-    return {"size": size, "max_abs_diff": diff, "arms": summarise(times)}
+    return {"size": size, "max_abs_diff": diff, "cut_off": base.min_transmittance,
+            "other_cut_off": other, "cut_off_max_abs_diff": cut_diff, "arms": summarise(times)}
 
 
 def bench_encoding(model, n_points: int, repeats: int) -> dict:
@@ -218,7 +235,9 @@ def main(argv=None) -> int:
     if "render" not in skip:
         res = bench_render(model, load_dataset(data, "test"), args.size, args.repeats)
         print_arms(f"render {args.size}x{args.size} (largest pixel difference "
-                   f"{res['max_abs_diff']:.2e}):", res, 1.0, "s ")
+                   f"{res['max_abs_diff']:.2e}; rays ending at {res['other_cut_off']:g} instead "
+                   f"of the run's {res['cut_off']:g}: {res['cut_off_max_abs_diff']:.2e}):",
+                   res, 1.0, "s ")
     if "train" not in skip:
         segs = [int(s) for s in args.segments.split(",") if s]
         res = bench_train(args.run, model, data, args.steps, args.repeats, segs)

@@ -9,7 +9,10 @@ scores) and split the squared error between two pixel sets of the ground truth:
   of the grey value), i.e. edges of any kind, silhouettes included.
 
 For each set: the share of pixels, the share of the summed squared error, its own PSNR and
-the PSNR of the rest (what the run would score if that set were perfect).
+the PSNR of the rest (what the run would score if that set were perfect). Then how hard the
+rendered silhouettes are: of the pixels whose ground-truth alpha lies in each band of
+``ALPHA_BANDS``, the mean rendered opacity and the share rendered almost empty (< 0.02) or
+almost opaque (> 0.98); a field that renders each pixel's coverage has neither.
 
     python scripts/study_errors.py RUN [--data DATA] [--split test] [--supersample 1]
 """
@@ -36,6 +39,28 @@ def pixel_sets(gt_rgb: np.ndarray, alpha: np.ndarray) -> dict:
     texture = np.zeros(g.size, bool)
     texture[np.argsort(g.ravel(), kind="stable")[-k:]] = True
     return {"edge": edge, "texture": texture.reshape(g.shape)}
+
+
+#: Bands of ground-truth alpha (partly covered pixels) for :func:`edge_opacity`.
+ALPHA_BANDS = ((0.02, 0.2), (0.2, 0.4), (0.4, 0.6), (0.6, 0.8), (0.8, 0.98))
+
+
+def edge_opacity(alphas: list, opacities: list) -> list:
+    """Per band (lo, hi) of ``ALPHA_BANDS``, over the pixels of all views with lo < alpha <
+    hi: ``{'band', 'pixels' (count), 'mean' (rendered opacity), 'empty' (share < 0.02),
+    'opaque' (share > 0.98)}``; None for the three shares of an empty band. alphas:
+    ground-truth alpha maps, opacities: rendered opacity maps, [H, W] each."""
+    a = np.concatenate([x.ravel() for x in alphas]).astype(np.float64)
+    o = np.concatenate([x.ravel() for x in opacities]).astype(np.float64)
+    out = []
+    for lo, hi in ALPHA_BANDS:
+        v = o[(a > lo) & (a < hi)]
+        n = int(v.size)
+        out.append({"band": [lo, hi], "pixels": n,
+                    "mean": float(v.mean()) if n else None,
+                    "empty": float((v < 0.02).mean()) if n else None,
+                    "opaque": float((v > 0.98).mean()) if n else None})
+    return out
 
 
 def error_breakdown(errors: list, masks: list) -> dict:
@@ -76,15 +101,18 @@ def main(argv=None) -> int:
     model = load_model(args.run)
     ds = load_dataset(args.data or model.record.data, args.split)
     gt = np.clip(ds.composited((1.0, 1.0, 1.0)), 0.0, 1.0)
-    errors, masks = [], []
+    errors, masks, alphas, opacities = [], [], [], []
     for i in range(len(ds)):
-        img = model.render_camera(ds.c2w[i], ds.intrinsics[i], bg=(1.0, 1.0, 1.0),
-                                  supersample=args.supersample)["rgb"]
-        errors.append(((np.clip(img, 0.0, 1.0) - gt[i]) ** 2).mean(-1))
+        out = model.render_camera(ds.c2w[i], ds.intrinsics[i], bg=(1.0, 1.0, 1.0),
+                                  supersample=args.supersample)
+        errors.append(((np.clip(out["rgb"], 0.0, 1.0) - gt[i]) ** 2).mean(-1))
         rgba = ds.images[i]
         alpha = rgba[..., 3] if rgba.shape[-1] == 4 else np.ones(rgba.shape[:2], np.float32)
         masks.append(pixel_sets(gt[i], alpha))
+        alphas.append(alpha)
+        opacities.append(out["opacity"])
     res = error_breakdown(errors, masks)
+    res["edge_opacity"] = edge_opacity(alphas, opacities)
     print(f"{args.split}: {len(ds)} views, PSNR {res['psnr']:.2f} dB "
           f"(supersample {args.supersample})")
     def db(v):
@@ -95,6 +123,13 @@ def main(argv=None) -> int:
         print(f"  {name:8s} {100 * r['pixels']:5.1f} % of pixels, {100 * r['error']:5.1f} % of "
               f"the squared error; PSNR there {db(r['psnr'])} dB, elsewhere "
               f"{db(r['psnr_rest'])} dB")
+    print("  rendered opacity where the ground-truth alpha is partial:")
+    for r in res["edge_opacity"]:
+        lo, hi = r["band"]
+        if r["pixels"]:
+            print(f"    alpha in ({lo:.2f}, {hi:.2f}): {r['pixels']:6d} pixels, mean opacity "
+                  f"{r['mean']:.3f}, {100 * r['empty']:5.1f} % below 0.02, "
+                  f"{100 * r['opaque']:5.1f} % above 0.98")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"split": args.split, "supersample": args.supersample, **res}, f, indent=1)

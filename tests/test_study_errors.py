@@ -43,6 +43,23 @@ def test_error_breakdown_hand_worked():
     assert r["edge"]["psnr_rest"] == pytest.approx(24.7712, abs=1e-4)
 
 
+def test_edge_opacity_hand_worked():
+    """Ground-truth alphas 0.1, 0.3, 0.3, 0.9, 0.5 and 1.0 rendered as 0.0, 0.01, 0.5, 0.99,
+    0.5 and 0.2: band (0.02, 0.2) holds 1 pixel (empty); (0.2, 0.4) 2 pixels, mean 0.255,
+    half empty; (0.4, 0.6) 1 pixel at 0.5; (0.8, 0.98) 1 pixel, opaque; (0.6, 0.8) none;
+    alpha 1.0 lies in no band."""
+    study = _study()
+    alphas = [np.array([[0.1, 0.3], [0.3, 0.9]]), np.array([[0.5, 1.0]])]
+    opacities = [np.array([[0.0, 0.01], [0.5, 0.99]]), np.array([[0.5, 0.2]])]
+    r = study.edge_opacity(alphas, opacities)
+    assert [b["pixels"] for b in r] == [1, 2, 1, 0, 1]
+    assert (r[0]["empty"], r[0]["opaque"]) == (1.0, 0.0)
+    assert r[1]["mean"] == pytest.approx(0.255) and r[1]["empty"] == 0.5
+    assert r[2]["mean"] == pytest.approx(0.5) and (r[2]["empty"], r[2]["opaque"]) == (0.0, 0.0)
+    assert r[3]["mean"] is None and r[3]["empty"] is None
+    assert (r[4]["empty"], r[4]["opaque"]) == (0.0, 1.0)
+
+
 def test_study_of_a_tiny_run_pools_evals_per_view_errors(tmp_path, capsys):
     """On a tiny trained run the pooled PSNR is -10 log10 of the mean of drnerf eval's
     per-view MSEs (the views have equal size), and the edge and texture shares are fractions."""
@@ -61,5 +78,8 @@ def test_study_of_a_tiny_run_pools_evals_per_view_errors(tmp_path, capsys):
     for name in ("edge", "texture"):
         assert 0 < res[name]["pixels"] < 1 and 0 < res[name]["error"] < 1
     assert res["texture"]["pixels"] == pytest.approx(0.10, abs=0.01)
+    bands = res["edge_opacity"]
+    assert [b["band"] for b in bands] == [list(b) for b in study.ALPHA_BANDS]
+    assert sum(b["pixels"] for b in bands) > 0
     assert "PSNR" in capsys.readouterr().out
 

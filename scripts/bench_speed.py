@@ -121,7 +121,7 @@ def bench_render(model, ds, size: int, repeats: int) -> dict:
             "frozen, one encoding kernel": marched(True, by_level=False),
             "render_camera (frozen)": marched(True),
             cut_name: cut_off(other)}
-    images = {name: fn() for name, fn in arms.items()}           # compile both
+    images = {name: fn() for name, fn in arms.items()}           # compile every arm
     diff = max(float(np.abs(images["render_rays (before)"] - images[k]).max())
                for k in arms if k not in ("render_rays (before)", cut_name))
     cut_diff = float(np.abs(images[cut_name] - images["render_camera (frozen)"]).max())

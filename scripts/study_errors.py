@@ -41,15 +41,18 @@ def pixel_sets(gt_rgb: np.ndarray, alpha: np.ndarray) -> dict:
     return {"edge": edge, "texture": texture.reshape(g.shape)}
 
 
-#: Bands of ground-truth alpha (partly covered pixels) for :func:`edge_opacity`.
-ALPHA_BANDS = ((0.02, 0.2), (0.2, 0.4), (0.4, 0.6), (0.6, 0.8), (0.8, 0.98))
+#: Bands of ground-truth alpha (partly covered pixels, ``EDGE_ALPHA`` split in five) for
+#: :func:`edge_opacity`.
+ALPHA_BANDS = ((EDGE_ALPHA[0], 0.2), (0.2, 0.4), (0.4, 0.6), (0.6, 0.8), (0.8, EDGE_ALPHA[1]))
 
 
 def edge_opacity(alphas: list, opacities: list) -> list:
     """Per band (lo, hi) of ``ALPHA_BANDS``, over the pixels of all views with lo < alpha <
-    hi: ``{'band', 'pixels' (count), 'mean' (rendered opacity), 'empty' (share < 0.02),
-    'opaque' (share > 0.98)}``; None for the three shares of an empty band. alphas:
-    ground-truth alpha maps, opacities: rendered opacity maps, [H, W] each."""
+    hi: ``{'band', 'pixels' (count), 'mean' (rendered opacity), 'empty' (share below
+    ``EDGE_ALPHA[0]`` = 0.02), 'opaque' (share above ``EDGE_ALPHA[1]`` = 0.98)}``: a pixel
+    rendered as one the edge set leaves out; None for the three shares of an empty band.
+    alphas: ground-truth alpha maps, opacities: rendered opacity maps, [H, W] each."""
+    empty, opaque = EDGE_ALPHA
     a = np.concatenate([x.ravel() for x in alphas]).astype(np.float64)
     o = np.concatenate([x.ravel() for x in opacities]).astype(np.float64)
     out = []
@@ -58,8 +61,8 @@ def edge_opacity(alphas: list, opacities: list) -> list:
         n = int(v.size)
         out.append({"band": [lo, hi], "pixels": n,
                     "mean": float(v.mean()) if n else None,
-                    "empty": float((v < 0.02).mean()) if n else None,
-                    "opaque": float((v > 0.98).mean()) if n else None})
+                    "empty": float((v < empty).mean()) if n else None,
+                    "opaque": float((v > opaque).mean()) if n else None})
     return out
 
 

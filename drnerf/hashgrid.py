@@ -21,9 +21,9 @@ plain cooperative vectors, and that gradient-free field is a frozen function
 (``dr.freeze``, :data:`FREEZE_INFERENCE`): traced once, then replayed at any batch width.
 
 Configs: :class:`HashGridConfig` defaults are instant-NGP-like (64-wide MLPs, 2^19 table);
-:data:`FAST` is the tuned CPU preset (32-wide, 2^17, 20480 samples per step) with the Adam
-settings :data:`ADAM`. :meth:`HashGridField.make_sampler` gives the occupancy-grid sampler
-(:mod:`drnerf.occupancy`) that training and rendering use.
+:data:`FAST` is the tuned CPU preset (32-wide, 2^17, 20480 samples per step, 96 candidates
+per ray) with the Adam settings :data:`ADAM`. :meth:`HashGridField.make_sampler` gives the
+occupancy-grid sampler (:mod:`drnerf.occupancy`) that training and rendering use.
 
 Implements the drnerf Field protocol: ``field(points, dirs) -> (sigma, rgb)``, ``.params``,
 ``.load_params``, ``.config``, ``.state_arrays()`` / ``HashGridField.from_state``.
@@ -163,10 +163,16 @@ LEGACY_OCCUPANCY_KEYS = {"n_samples": "n_samples", "grid_resolution": "resolutio
 #: step); a 200x200 frame took 0.83-0.97x the time (scripts/bench_speed.py), and the test PSNR
 #: after 1200 steps moved by +0.11, +0.03, -0.02 and -0.03 dB on lego, the analytic scene, the
 #: crane and the glossy scene (two seeds each, scripts/study_steps.py).
+#: 96 candidate samples per ray (the default 128): the budget then holds about 4/3 the rays,
+#: a step costs the same, and a trained field's frame evaluates about 3/4 of the samples
+#: (a 200x200 frame in 0.71-0.75x the time). After 1200 steps the test PSNR moved by
+#: +0.15 dB on lego (four seeds), -0.02 on the crane, +0.03 on the glossy scene and +0.02 on the
+#: analytic one; 64 candidates gained more on lego (+0.23) but lost 0.39 dB on the crane,
+#: whose thin parts a coarser step misses.
 #: Train it with Adam lr 3e-2, betas (0.9, 0.99).
 FAST = HashGridConfig(name="fast", log2_table_size=17, density_hidden=32, colour_hidden=32,
                       target_samples=5 << 12,
-                      occupancy=OccupancyConfig(min_transmittance=1e-3))
+                      occupancy=OccupancyConfig(n_samples=96, min_transmittance=1e-3))
 
 #: Evaluate the gradient-free field through frozen functions (:meth:`HashGridField._primal`);
 #: False traces it on every call (the same values, tested).

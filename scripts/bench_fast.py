@@ -38,6 +38,8 @@ LEVERS = {
     "late_refresh": {"train": {}, "field": {"late_start": 0}},
     # the bucketed batches this budget replaced: every kept sample of rays chosen for 2^14
     "sample_budget": {"train": {}, "field": {"fill_budget": False, "target_samples": 1 << 14}},
+    # 96 candidate samples per ray instead of the occupancy default's 128
+    "candidates_96": {"train": {}, "field": {"n_samples": 128}},
 }
 
 

@@ -163,12 +163,12 @@ LEGACY_OCCUPANCY_KEYS = {"n_samples": "n_samples", "grid_resolution": "resolutio
 #: step); a 200x200 frame took 0.83-0.97x the time (scripts/bench_speed.py), and the test PSNR
 #: after 1200 steps moved by +0.11, +0.03, -0.02 and -0.03 dB on lego, the analytic scene, the
 #: crane and the glossy scene (two seeds each, scripts/study_steps.py).
-#: 96 candidate samples per ray (the default 128): the budget then holds about 4/3 the rays,
-#: a step costs the same, and a trained field's frame evaluates about 3/4 of the samples
-#: (a 200x200 frame in 0.71-0.75x the time). After 1200 steps the test PSNR moved by
-#: +0.15 dB on lego (four seeds), -0.02 on the crane, +0.03 on the glossy scene and +0.02 on the
-#: analytic one; 64 candidates gained more on lego (+0.23) but lost 0.39 dB on the crane,
-#: whose thin parts a coarser step misses.
+#: 96 candidate samples per ray (the default 128): the budget then holds more rays, a step
+#: costs the same, and a trained field's frame evaluates fewer samples (a 200x200 frame in
+#: 0.71-0.82x the time, fields of 1200 steps and of 5 minutes). After 1200 steps the test
+#: PSNR moved by +0.15 dB on lego (four seeds), -0.02 on the crane, +0.03 on the glossy scene
+#: and +0.02 on the analytic one; 64 candidates gained more on lego (+0.23) but lost 0.39 dB
+#: on the crane, whose thin parts a coarser step misses.
 #: Train it with Adam lr 3e-2, betas (0.9, 0.99).
 FAST = HashGridConfig(name="fast", log2_table_size=17, density_hidden=32, colour_hidden=32,
                       target_samples=5 << 12,

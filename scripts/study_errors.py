@@ -131,8 +131,8 @@ def main(argv=None) -> int:
         lo, hi = r["band"]
         if r["pixels"]:
             print(f"    alpha in ({lo:.2f}, {hi:.2f}): {r['pixels']:6d} pixels, mean opacity "
-                  f"{r['mean']:.3f}, {100 * r['empty']:5.1f} % below 0.02, "
-                  f"{100 * r['opaque']:5.1f} % above 0.98")
+                  f"{r['mean']:.3f}, {100 * r['empty']:5.1f} % below {EDGE_ALPHA[0]:g}, "
+                  f"{100 * r['opaque']:5.1f} % above {EDGE_ALPHA[1]:g}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"split": args.split, "supersample": args.supersample, **res}, f, indent=1)

@@ -29,9 +29,12 @@ Layout written under the output folder (NeRF-synthetic / Blender, readable by ev
   drnerf's path tracer or (``integrator='scene'``) the scene file's own integrator, emitters
   hidden unless ``show_emitters``.
 
-Cameras (:mod:`drnerf.framing`): train and val views look at the framing centre from uniformly
-random directions on the upper hemisphere about the up axis (or the full sphere) at the
-framing radius; test views orbit at a fixed elevation about the same axis; with ``poses`` the
+Cameras (:mod:`drnerf.framing`, :func:`plan_views`): in an orbit, train and val views look at
+the framing centre from uniformly random directions on the upper hemisphere about the up axis
+(or the full sphere) at the framing radius, and test views orbit at a fixed elevation about the
+same axis. Views around the scene's sensor (rooms, boxes, backdrops: ``views``) sit near the
+scene file's first perspective sensor and look at its focus point, with its field of view and
+aspect; their frames carry per-frame intrinsics and the box they see. With ``poses`` the
 test split is the cameras of that transforms file instead (no train/val). Poses stay in the
 scene's world frame. All come from ``seed``; view ``g`` (counted over the splits in order,
 ``scene`` last) is rendered with Mitsuba seed ``seed * 100003 + g``, so shards and resumed
@@ -54,7 +57,8 @@ from drnerf.camera import (Intrinsics, gl_to_mitsuba, mitsuba_sensor_dict, orbit
                            spherical_pose)
 from drnerf.io import write_json
 from drnerf.errors import UserError
-from drnerf.framing import DEFAULT_FILL, parse_center, parse_radius, parse_up
+from drnerf.framing import (DEFAULT_FILL, DEFAULT_SPREAD, VIEW_MODES, parse_center,
+                            parse_radius, parse_spread, parse_up)
 
 SPLITS = ("train", "val", "test")
 #: The scene file's own sensors (``transforms_scene.json``), rendered after the other splits.
@@ -106,6 +110,8 @@ class DatasetConfig:
     poses: str | None = None        #: transforms file: render its cameras (as 'test') instead
     integrator: str = "path"        #: 'path' (drnerf's path tracer) or 'scene' (the file's own)
     show_emitters: bool = False     #: let camera rays see emitters (opaque background)
+    views: str = "auto"             #: auto | orbit | sensor (cameras around the scene's sensor)
+    spread: float = DEFAULT_SPREAD  #: views around the sensor: ball radius / focus distance
 
     def __post_init__(self):
         for name in ("n_train", "n_val", "n_test", "width", "height", "spp", "test_spp",
@@ -125,6 +131,9 @@ class DatasetConfig:
         parse_center(self.center)
         if not 0 < self.fill < 1:
             raise UserError(f"--fill must be between 0 and 1 (exclusive), got {self.fill}")
+        if self.views not in VIEW_MODES:
+            raise UserError(f"--views must be {', '.join(VIEW_MODES)}, got {self.views!r}")
+        parse_spread(self.spread)
         if self.integrator not in ("path", "scene"):
             raise UserError(f"--integrator must be path or scene, got {self.integrator!r}")
         if self.poses is not None and not Path(self.poses).is_file():
@@ -333,14 +342,56 @@ def load_scene(path, need_shapes: bool = True):
 # Rendering one view
 # ---------------------------------------------------------------------------------------------
 
-class ViewRenderer:
-    """Renders colour (spp samples) and exact depth/normals (one centred sample) for one K.
+class DepthPass:
+    """Exact depth and normals for one K: one non-jittered sample at each pixel centre (aov
+    integrator, box filter). The sensor is built once and re-posed through ``mi.traverse``."""
 
-    The two sensors are built once and re-posed through ``mi.traverse`` so every view reuses
+    NEAR_CLIP = 0.01
+
+    def __init__(self, K: Intrinsics):
+        import mitsuba as mi
+
+        self.K = K
+        depth_dict = mitsuba_sensor_dict(np.eye(4), K, 1, {"pixel_format": "rgba"},
+                                         near_clip=self.NEAR_CLIP, sampler="stratified")
+        depth_dict["sampler"]["jitter"] = False  # the one sample sits at the pixel centre
+        self.sensor = mi.load_dict(depth_dict)
+        self.aov = mi.load_dict({"type": "aov", "aovs": "dd:depth,nn:sh_normal"})
+        # depth AOV starts at the near plane: add back near_clip / cos(theta) = near |(u, v, 1)|
+        i, j = np.meshgrid(np.arange(K.width) + 0.5, np.arange(K.height) + 0.5)
+        self.near_offset = self.NEAR_CLIP * np.sqrt(
+            ((i - K.cx) / K.fx) ** 2 + ((j - K.cy) / K.fy) ** 2 + 1.0)
+
+    def render(self, scene, c2w_gl: np.ndarray, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """(depth [H, W] float32, 0 where no hit; world normals [H, W, 3] float32)."""
+        import mitsuba as mi
+
+        _pose(self.sensor, c2w_gl)
+        aov = np.array(mi.render(scene, sensor=self.sensor, integrator=self.aov, spp=1,
+                                 seed=seed), dtype=np.float64)
+        t = aov[..., 0]
+        hit = t > 0
+        depth = np.where(hit, t + self.near_offset, 0.0).astype(np.float32)
+        normals = np.where(hit[..., None], aov[..., 1:4], 0.0).astype(np.float32)
+        return depth, normals
+
+
+def _pose(sensor, c2w_gl) -> None:
+    import mitsuba as mi
+
+    params = mi.traverse(sensor)
+    params["to_world"] = mi.Transform4f(gl_to_mitsuba(c2w_gl).tolist())
+    params.update()
+
+
+class ViewRenderer:
+    """Renders colour (spp samples) and exact depth/normals (:class:`DepthPass`) for one K.
+
+    The sensors are built once and re-posed through ``mi.traverse`` so every view reuses
     the same compiled kernels.
     """
 
-    NEAR_CLIP = 0.01
+    NEAR_CLIP = DepthPass.NEAR_CLIP
 
     def __init__(self, scene, K: Intrinsics, spp: int, max_depth: int, integrator=None):
         """integrator: a loaded Mitsuba integrator for the colour pass (default: 'path' with
@@ -348,46 +399,24 @@ class ViewRenderer:
         import mitsuba as mi
 
         self.scene, self.K, self.spp = scene, K, spp
-        film = {"pixel_format": "rgba"}
         self.colour_sensor = mi.load_dict(mitsuba_sensor_dict(
-            np.eye(4), K, spp, film, near_clip=self.NEAR_CLIP))
-        depth_dict = mitsuba_sensor_dict(np.eye(4), K, 1, film, near_clip=self.NEAR_CLIP,
-                                         sampler="stratified")
-        depth_dict["sampler"]["jitter"] = False  # the one sample sits at the pixel centre
-        self.depth_sensor = mi.load_dict(depth_dict)
+            np.eye(4), K, spp, {"pixel_format": "rgba"}, near_clip=self.NEAR_CLIP))
+        self.depth = DepthPass(K)
         self.path = integrator or mi.load_dict({"type": "path", "max_depth": max_depth,
                                                  "hide_emitters": True})
-        self.aov = mi.load_dict({"type": "aov", "aovs": "dd:depth,nn:sh_normal"})
-        # depth AOV starts at the near plane: add back near_clip / cos(theta) = near |(u, v, 1)|
-        i, j = np.meshgrid(np.arange(K.width) + 0.5, np.arange(K.height) + 0.5)
-        self.near_offset = self.NEAR_CLIP * np.sqrt(
-            ((i - K.cx) / K.fx) ** 2 + ((j - K.cy) / K.fy) ** 2 + 1.0)
-
-    def _pose(self, sensor, c2w_gl):
-        import mitsuba as mi
-
-        params = mi.traverse(sensor)
-        params["to_world"] = mi.Transform4f(gl_to_mitsuba(c2w_gl).tolist())
-        params.update()
 
     def render(self, c2w_gl: np.ndarray, seed: int) -> dict:
         """{'rgba': [H, W, 4] premultiplied linear, 'depth': [H, W], 'normals': [H, W, 3]}."""
         import mitsuba as mi
 
-        self._pose(self.colour_sensor, c2w_gl)
-        self._pose(self.depth_sensor, c2w_gl)
+        _pose(self.colour_sensor, c2w_gl)
         rgba = np.array(mi.render(self.scene, sensor=self.colour_sensor, integrator=self.path,
                                   spp=self.spp, seed=seed), dtype=np.float32)
         if rgba.shape[-1] != 4:
             raise UserError(f"the colour integrator ({type(self.path).__name__}) returned "
                             f"{rgba.shape[-1]} channels, not RGBA: it renders no colour (use "
                             "--integrator path)")
-        aov = np.array(mi.render(self.scene, sensor=self.depth_sensor, integrator=self.aov,
-                                 spp=1, seed=seed), dtype=np.float64)
-        t = aov[..., 0]
-        hit = t > 0
-        depth = np.where(hit, t + self.near_offset, 0.0).astype(np.float32)
-        normals = np.where(hit[..., None], aov[..., 1:4], 0.0).astype(np.float32)
+        depth, normals = self.depth.render(self.scene, c2w_gl, seed)
         return {"rgba": rgba, "depth": depth, "normals": normals}
 
 
@@ -472,7 +501,7 @@ def prepare_out_folder(out: Path, splits=SPLITS) -> None:
 #: (those versions looked at the origin with +Z up).
 _LATER_SETTINGS = {"up": [0.0, 0.0, 1.0], "center": [0.0, 0.0, 0.0], "fill": DEFAULT_FILL,
                    "poses_sha256": None, "integrator": "path", "show_emitters": False,
-                   "test_spp": None}
+                   "test_spp": None, "views": "orbit", "spread": DEFAULT_SPREAD}
 
 
 def check_settings(out: Path, settings: dict) -> None:
@@ -515,17 +544,118 @@ def scene_framing(cfg: DatasetConfig, scene):
                            scene_up=sensor_up(scene), fill=cfg.fill)
 
 
-def dataset_cameras(cfg: DatasetConfig, scene, framing) -> dict:
+#: Longer image side of the depth passes that place views around a sensor (its focus,
+#: ``--views auto``, the box the cameras see).
+PROBE_SIZE = 64
+
+
+def _probe(scene, depth_pass: DepthPass, c2w) -> tuple:
+    """(origin (3,), unit rays (H, W, 3), depth (H, W), normals (H, W, 3)) of one pass."""
+    from drnerf.camera import rays_numpy
+
+    K = depth_pass.K
+    depth, normals = depth_pass.render(scene, c2w)
+    i, j = np.meshgrid(np.arange(K.width) + 0.5, np.arange(K.height) + 0.5)
+    o, d = rays_numpy(c2w, K, i, j)
+    return np.asarray(c2w, dtype=np.float64)[:3, 3], d, depth, normals
+
+
+def _orbit_flags(cfg: DatasetConfig) -> list:
+    """The orbit-only flags this config sets (``--up``, ``--center``, ``--radius``)."""
+    return [flag for flag, given in (("--up", parse_up(cfg.up) is not None),
+                                     ("--center", parse_center(cfg.center) is not None),
+                                     ("--radius", cfg.radius is not None)) if given]
+
+
+def plan_views(cfg: DatasetConfig, scene) -> dict:
+    """Where this dataset's cameras go: ``{'mode': 'orbit' | 'sensor', 'reason': str,
+    'framing': Framing, 'poses': {split: (n, 4, 4)}, 'K': Intrinsics, 'aabb': (lo, hi)}``.
+
+    ``cfg.views`` 'orbit': the bounding-box orbit (:func:`scene_framing`, :func:`camera_poses`;
+    ``aabb`` the scene box). 'sensor': views around the scene file's first perspective sensor
+    (:mod:`drnerf.framing`; K the sensor's, its longer side max(width, height); ``aabb`` the
+    box the cameras see). 'auto': 'sensor' when that sensor's view is enclosed
+    (:func:`drnerf.framing.encloses`) and no orbit flag is given, else 'orbit'. With
+    ``poses`` no train/val/test poses are planned (the file's cameras are the test split).
+    """
+    from drnerf.framing import (Framing, around_sensor_poses, encloses, probe_statistics,
+                                sensor_circle_poses, sensor_focus, visible_box)
+    from drnerf.scene_sensors import scene_cameras
+
+    lo, hi = scene_box(scene, cfg.scene)
+    orbit = {"mode": "orbit", "K": cfg.intrinsics, "aabb": (lo, hi)}
+    if cfg.poses is not None:
+        return {**orbit, "reason": "--poses", "framing": scene_framing(cfg, scene), "poses": {}}
+    flags = _orbit_flags(cfg)
+    if cfg.views == "sensor" and flags:
+        raise UserError(f"{', '.join(flags)} place orbit cameras; with --views sensor the "
+                        "cameras go around the scene's own sensor (drop them, or use --views "
+                        "orbit)")
+    probe_cams = scene_cameras(scene, PROBE_SIZE)
+    if cfg.views == "sensor" and not probe_cams:
+        raise UserError(f"--views sensor: scene '{cfg.scene}' has no perspective sensor to "
+                        "place the cameras around (use --views orbit)")
+
+    def orbit_plan(reason):
+        framing = scene_framing(cfg, scene)
+        return {**orbit, "reason": reason, "framing": framing,
+                "poses": camera_poses(cfg, framing)}
+
+    if cfg.views == "orbit":
+        return orbit_plan("--views orbit")
+    if not probe_cams:
+        return orbit_plan("the scene has no perspective sensor")
+    if flags and cfg.views == "auto":
+        return orbit_plan(f"{', '.join(flags)} given")
+    _, c2w, K_probe = probe_cams[0]
+    probe = DepthPass(K_probe)
+    stats = probe_statistics(*_probe(scene, probe, c2w), 0.5 * (lo + hi))
+    seen = (f"its sensor's rays hit geometry at {stats['coverage']:.0%} of the pixels, "
+            f"{stats['inward']:.0%} of them facing the box's interior")
+    if cfg.views == "auto" and not encloses(stats):
+        return orbit_plan(seen)
+    if stats["focus"] is None:
+        raise UserError(f"--views sensor: the first sensor of '{cfg.scene}' sees no geometry "
+                        "(check its to_world and field of view, or use --views orbit)")
+    f = stats["focus"]
+    q = sensor_focus(c2w, f)
+    r = cfg.spread * f
+    train_seq, val_seq = np.random.SeedSequence(cfg.seed).spawn(2)
+    poses = {"train": around_sensor_poses(c2w, q, r, cfg.n_train, np.random.default_rng(train_seq)),
+             "val": around_sensor_poses(c2w, q, r, cfg.n_val, np.random.default_rng(val_seq)),
+             "test": sensor_circle_poses(c2w, q, r, cfg.n_test)}
+    points, depths = [], []
+    for pose in np.concatenate(list(poses.values())):
+        o, d, depth, _ = _probe(scene, probe, pose)
+        hit = depth > 0
+        points.append(o + depth[hit][:, None] * d[hit])
+        depths.append(depth[hit])
+    depths = np.concatenate(depths)
+    box = visible_box(np.concatenate(points), lo, hi)
+    if box is None:
+        raise UserError(f"the views around the sensor of '{cfg.scene}' see no geometry "
+                        "(use --views orbit)")
+    K = scene_cameras(scene, max(cfg.width, cfg.height))[0][2]
+    up = c2w[:3, 1] / np.linalg.norm(c2w[:3, 1])
+    framing = Framing(tuple(float(v) for v in up), tuple(float(v) for v in q), float(f),
+                      max(0.01, 0.9 * float(depths.min())), 1.1 * float(depths.max()),
+                      0.5 * float(np.linalg.norm(box[1] - box[0])))
+    reason = seen if cfg.views == "auto" else "--views sensor"
+    return {"mode": "sensor", "reason": reason, "framing": framing, "poses": poses, "K": K,
+            "aabb": box}
+
+
+def dataset_cameras(cfg: DatasetConfig, scene, plan: dict) -> dict:
     """{split: [(c2w, Intrinsics)]} in render order: train, val, test (or, with --poses, the
-    file's cameras as 'test'), then the scene file's perspective sensors as 'scene'."""
+    file's cameras as 'test'), then the scene file's perspective sensors as 'scene'.
+    plan: :func:`plan_views`."""
     from drnerf.scene_sensors import scene_cameras
 
     if cfg.poses is not None:
         cams = {"test": read_poses_file(cfg.poses, cfg.width, cfg.height)}
     else:
-        K = cfg.intrinsics
-        cams = {split: [(c2w, K) for c2w in poses]
-                for split, poses in camera_poses(cfg, framing).items()}
+        cams = {split: [(c2w, plan["K"]) for c2w in poses]
+                for split, poses in plan["poses"].items()}
     own = scene_cameras(scene, max(cfg.width, cfg.height))
     if own:
         cams[SCENE_SPLIT] = [(c2w, K) for _, c2w, K in own]
@@ -549,28 +679,35 @@ def colour_integrator(cfg: DatasetConfig, scene):
                          "hide_emitters": not cfg.show_emitters})
 
 
-def dataset_metadata(cfg: DatasetConfig, scene, framing, cameras: dict) -> dict:
+def dataset_metadata(cfg: DatasetConfig, scene, plan: dict, cameras: dict) -> dict:
     import drjit as dr
     import mitsuba as mi
 
     import drnerf
 
+    framing = plan["framing"]
     lo, hi = scene_box(scene, cfg.scene)
+    sensor = plan["mode"] == "sensor"
     return {
         "format": "drnerf-dataset/1",
         "scene": os.path.abspath(cfg.scene),
         "scene_sha256": file_sha256(cfg.scene),
         "spp": cfg.spp, "test_spp": cfg.split_spp("test"), "seed": cfg.seed,
-        "width": cfg.width, "height": cfg.height,
-        "camera_angle_x": cfg.intrinsics.camera_angle_x, "fov_x_deg": cfg.fov_x_deg,
-        "radius": framing.radius, "cameras": "sphere" if cfg.sphere else "hemisphere",
+        "width": plan["K"].width, "height": plan["K"].height,
+        "camera_angle_x": plan["K"].camera_angle_x,
+        "fov_x_deg": math.degrees(plan["K"].camera_angle_x) if sensor else cfg.fov_x_deg,
+        "radius": framing.radius,
+        "views": plan["mode"], "views_reason": plan["reason"],
+        "cameras": "around the sensor" if sensor else "sphere" if cfg.sphere else "hemisphere",
+        "spread": cfg.spread if sensor else None,
         "test_elevation_deg": cfg.test_elevation_deg, "max_depth": cfg.max_depth,
         "integrator": cfg.integrator, "show_emitters": cfg.show_emitters,
         "poses": None if cfg.poses is None else os.path.abspath(cfg.poses),
         "counts": {split: len(c) for split, c in cameras.items()},
         "framing": {**framing.to_dict(), "fill": cfg.fill,
                     "up_flag": cfg.up, "center_flag": cfg.center},
-        "aabb": [lo.tolist(), hi.tolist()],
+        "aabb": [list(map(float, plan["aabb"][0])), list(map(float, plan["aabb"][1]))],
+        "scene_aabb": [lo.tolist(), hi.tolist()],
         "near": framing.near, "far": framing.far,
         "png": "8-bit sRGB RGBA, straight alpha, transparent background",
         "exr": {"R,G,B,A": "linear, premultiplied alpha, half",
@@ -582,12 +719,13 @@ def dataset_metadata(cfg: DatasetConfig, scene, framing, cameras: dict) -> dict:
     }
 
 
-def write_transforms(out: Path, cfg: DatasetConfig, cameras: dict, framing, aabb) -> None:
+def write_transforms(out: Path, cfg: DatasetConfig, cameras: dict, plan: dict) -> None:
     """transforms_<split>.json for every split (atomic). Orbit splits: Blender layout with
-    the framing's near/far; --poses and scene splits: per-frame intrinsics (their cameras
-    are not on the orbit, so only the box bounds them)."""
+    the framing's near/far; --poses, scene splits and views around the sensor: per-frame
+    intrinsics (their cameras are not on the orbit, so only the box bounds them)."""
+    framing, aabb = plan["framing"], plan["aabb"]
     for split, cams in cameras.items():
-        if split == SCENE_SPLIT or cfg.poses is not None:
+        if split == SCENE_SPLIT or cfg.poses is not None or plan["mode"] == "sensor":
             data = per_frame_transforms(cams, split, aabb)
         else:
             data = transforms_dict([c for c, _ in cams], split, cfg.intrinsics, framing.near,
@@ -609,15 +747,15 @@ def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
     from drnerf.model import require_memory
 
     scene = load_scene(cfg.scene)
-    framing = scene_framing(cfg, scene)
-    cameras = dataset_cameras(cfg, scene, framing)
+    plan = plan_views(cfg, scene)
+    cameras = dataset_cameras(cfg, scene, plan)
     big = max((K for cams in cameras.values() for _, K in cams),
               key=lambda K: K.width * K.height)
     require_memory(big.width * big.height * BYTES_PER_PIXEL,
                    f"rendering a {big.width}x{big.height} view")
     out = Path(cfg.out)
     prepare_out_folder(out, tuple(cameras))
-    check_settings(out, cfg.settings())
+    check_settings(out, {**cfg.settings(), "views": plan["mode"]})
     views = view_list(cameras)
     mine = [v for v in views if v[4] % cfg.shard_count == cfg.shard_index]
     todo = [v for v in mine if not view_complete(out, v[0], v[1])]
@@ -635,10 +773,10 @@ def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
     remove_stale_temp_files(out, tuple(cameras))
     missing = sum(not view_complete(out, s, k) for s, k, *_ in views)
     if missing == 0:
-        lo, hi = scene_box(scene, cfg.scene)
-        write_transforms(out, cfg, cameras, framing, (lo, hi))
-        write_json(out / "dataset.json", dataset_metadata(cfg, scene, framing, cameras))
+        write_transforms(out, cfg, cameras, plan)
+        write_json(out / "dataset.json", dataset_metadata(cfg, scene, plan, cameras))
     return {"rendered": len(todo), "skipped": len(mine) - len(todo), "missing": missing,
-            "complete": missing == 0, "framing": framing,
+            "complete": missing == 0, "framing": plan["framing"], "views": plan["mode"],
+            "views_reason": plan["reason"],
             "splits": {split: len(c) for split, c in cameras.items()},
             "seconds_per_view": elapsed / len(todo) if todo else None}

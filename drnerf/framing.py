@@ -201,3 +201,133 @@ def resolve_framing(lo, hi, K, *, up=None, center=None, radius=None, scene_up=No
     near, far = depth_bounds(D, rho)
     return Framing(tuple(float(v) for v in u), tuple(float(v) for v in c), float(D),
                    float(near), float(far), rho)
+
+
+# ------------------------------------------------------------------------------ views around a sensor
+#
+# Orbiting a scene's bounding box suits an object in empty space. A room, a Cornell box or an
+# object in front of a backdrop is different: its shapes enclose the scene's own camera or
+# fill its view, and cameras on a sphere around the box see the outside of the walls. For
+# such scenes ``drnerf dataset`` places its cameras around the scene file's first perspective
+# sensor instead ("views around the sensor"):
+#
+# * the **focus point** ``q = p + f d``: the sensor's centre ``p`` moved along its viewing
+#   direction ``d`` by the median depth ``f`` of what its pixel centres hit;
+# * **train and val**: eyes uniform in the ball of radius ``s = spread * f`` about ``p``, each
+#   looking at ``q`` with the sensor's image-up;
+# * **test**: eyes on the circle of radius ``s`` about ``p`` in the sensor's image plane
+#   (``p + s (cos a x + sin a y)``, a = 360 k / n degrees), looking at ``q``;
+# * images keep the sensor's field of view and aspect ratio.
+#
+# ``--views auto`` decides from one pass of the sensor's pixel centres: around the sensor
+# when its rays hit geometry in at least ENCLOSED_COVERAGE of the pixels *and* at least
+# ENCLOSED_INWARD of the hits see a surface that faces the box's interior (the normal turned
+# towards the camera points away from the point's offset from the box centre, n_f . (x - c)
+# < 0: the inside of a wall, a floor below the centre); otherwise the orbit.
+
+#: Radius of the ball the cameras around a sensor are drawn from, as a fraction of its focus
+#: distance.
+DEFAULT_SPREAD = 0.1
+#: ``--views auto``: least share of the sensor's pixels that hit geometry, and least share of
+#: those hits on surfaces facing the box's interior, for views around the sensor.
+ENCLOSED_COVERAGE = 0.9
+ENCLOSED_INWARD = 0.5
+VIEW_MODES = ("auto", "orbit", "sensor")
+
+
+def parse_spread(value) -> float:
+    """``--spread``: a finite number in (0, 1]."""
+    try:
+        s = float(value)
+    except (TypeError, ValueError):
+        s = float("nan")
+    if not (math.isfinite(s) and 0 < s <= 1):
+        raise UserError(f"--spread must be a fraction of the focus distance in (0, 1], got "
+                        f"{value!r}")
+    return s
+
+
+def probe_statistics(origin, dirs, depth, normals, center) -> dict:
+    """What a sensor's pixel-centre pass saw: ``{'coverage', 'inward', 'focus'}``.
+
+    origin (3,), dirs (..., 3) unit rays, depth (...) distance along them (0: no hit), normals
+    (..., 3) (any orientation), center (3,) the box centre. coverage: share of rays that hit;
+    inward: share of hits whose normal, turned to face the camera (n_f = -sign(n . d) n),
+    satisfies n_f . (x - c) < 0; focus: the median hit depth (None without hits).
+    Example: a camera at (0, 0, 3) looking at a wall z = -1 (c = 0): coverage 1, inward 1, focus 4.
+    """
+    dirs = np.asarray(dirs, dtype=np.float64).reshape(-1, 3)
+    depth = np.asarray(depth, dtype=np.float64).reshape(-1)
+    normals = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+    hit = depth > 0
+    if not np.any(hit):
+        return {"coverage": 0.0, "inward": 0.0, "focus": None}
+    d, t, n = dirs[hit], depth[hit], normals[hit]
+    x = np.asarray(origin, dtype=np.float64) + t[:, None] * d
+    facing = -np.sign(np.sum(n * d, axis=1))[:, None] * n
+    inward = np.sum(facing * (x - np.asarray(center, dtype=np.float64)), axis=1) < 0
+    return {"coverage": float(np.mean(hit)), "inward": float(np.mean(inward)),
+            "focus": float(np.median(t))}
+
+
+def encloses(stats: dict) -> bool:
+    """``--views auto``: True (views around the sensor) when the probe ``stats``
+    (:func:`probe_statistics`) reach ENCLOSED_COVERAGE and ENCLOSED_INWARD."""
+    return stats["coverage"] >= ENCLOSED_COVERAGE and stats["inward"] >= ENCLOSED_INWARD
+
+
+def sensor_focus(c2w, focus_distance: float) -> np.ndarray:
+    """q = p + f d: the point ``focus_distance`` ahead of an OpenGL camera (it looks down -z)."""
+    c2w = np.asarray(c2w, dtype=np.float64)
+    return c2w[:3, 3] - float(focus_distance) * c2w[:3, 2] / np.linalg.norm(c2w[:3, 2])
+
+
+def around_sensor_poses(c2w, focus, radius: float, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` OpenGL poses (n, 4, 4) with eyes uniform in the ball of ``radius`` about the
+    camera centre of ``c2w``, each looking at ``focus`` with the camera's image-up.
+
+    Uniform in the ball: a direction uniform on the sphere and a distance ``radius u^(1/3)``."""
+    from drnerf.camera import look_at
+
+    c2w = np.asarray(c2w, dtype=np.float64)
+    v = rng.normal(size=(n, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    eye = c2w[:3, 3] + (radius * rng.uniform(0.0, 1.0, n) ** (1.0 / 3.0))[:, None] * v
+    return look_at(eye, np.asarray(focus, dtype=np.float64), c2w[:3, 1])
+
+
+def sensor_circle_poses(c2w, focus, radius: float, n: int) -> np.ndarray:
+    """``n`` OpenGL poses (n, 4, 4) on the circle of ``radius`` about the camera centre in its
+    image plane, ``p + radius (cos a x + sin a y)`` at a = 360 k / n degrees, looking at
+    ``focus`` with the camera's image-up (``x``, ``y``: columns 0 and 1 of ``c2w``)."""
+    from drnerf.camera import look_at
+
+    c2w = np.asarray(c2w, dtype=np.float64)
+    a = 2.0 * np.pi * np.arange(n) / max(n, 1)
+    x = c2w[:3, 0] / np.linalg.norm(c2w[:3, 0])
+    y = c2w[:3, 1] / np.linalg.norm(c2w[:3, 1])
+    eye = c2w[:3, 3] + radius * (np.cos(a)[:, None] * x + np.sin(a)[:, None] * y)
+    return look_at(eye, np.asarray(focus, dtype=np.float64), c2w[:3, 1])
+
+
+def visible_box(points, lo, hi, margin: float = 0.02, quantile: float = 0.005,
+                max_growth: float = 1.5):
+    """The box of the world points the cameras see (points (N, 3)), within the scene box
+    [lo, hi], grown on every side by ``margin`` times its diagonal: ``(lo', hi')`` float64.
+
+    The box spans every point, unless a few far points would stretch it: when the box of all
+    points has more than ``max_growth`` times the diagonal of the box between the
+    ``quantile`` and ``1 - quantile`` quantiles on each axis (a floor or backdrop that runs far
+    beyond the scene, seen past its edges by a few pixels), it spans the quantiles. None
+    without points."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(p) == 0:
+        return None
+    lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    a, b = p.min(axis=0), p.max(axis=0)
+    qa, qb = np.quantile(p, quantile, axis=0), np.quantile(p, 1.0 - quantile, axis=0)
+    if np.linalg.norm(b - a) > max_growth * np.linalg.norm(qb - qa):
+        a, b = qa, qb
+    a, b = np.clip(a, lo, hi), np.clip(b, lo, hi)
+    e = margin * float(np.linalg.norm(b - a)) + 1e-6
+    return a - e, b + e

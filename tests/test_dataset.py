@@ -113,7 +113,7 @@ def analytic_dataset(tmp_path_factory):
 def test_committed_scenes_match_their_generator(tmp_path):
     _make_scenes_module().main(["--out", str(tmp_path)])
     for name in ("lego.xml", "crane.xml", "glossy.xml", "analytic.xml", "community.xml",
-                 "meshes/cylinder.obj"):
+                 "room.xml", "meshes/cylinder.obj"):
         assert (tmp_path / name).read_text() == (ROOT / "scenes" / name).read_text(), name
     new, old = (read_exr(p / "textures" / "studio.exr") for p in (tmp_path, ROOT / "scenes"))
     assert set(new) == set(old) == {"R", "G", "B"}

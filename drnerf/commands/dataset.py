@@ -13,7 +13,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--train", type=int, default=100, help="random training views (default 100)")
     p.add_argument("--val", type=int, default=10, help="random validation views (default 10)")
     p.add_argument("--test", type=int, default=60,
-                   help="test views on an orbit at fixed elevation (default 60)")
+                   help="test views on an orbit at fixed elevation, or on a circle about "
+                        "the sensor with --views sensor (default 60)")
     p.add_argument("--res", type=int, default=None, help="square image size (default 200)")
     p.add_argument("--width", type=int, default=None, help="image width (instead of --res)")
     p.add_argument("--height", type=int, default=None, help="image height (instead of --res)")
@@ -22,7 +23,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="samples per pixel of the test split, the reference evaluation "
                         "compares with (default: --spp); more samples make it less noisy")
     p.add_argument("--fov-x", type=float, default=None,
-                   help="horizontal field of view in degrees (default 39.6, the Blender lego's)")
+                   help="horizontal field of view in degrees of orbit views (default 39.6, the "
+                        "Blender lego's; views around the sensor keep the sensor's)")
     p.add_argument("--radius", default="auto",
                    help="camera distance from the centre, or auto (default): the distance at "
                         "which the scene's bounding sphere fills --fill of the half field of view")
@@ -64,6 +66,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "axis through its centre, moved UNITS in a random direction): "
                         "transforms_train.json gets the noisy poses, "
                         "transforms_train_exact.json keeps the exact ones")
+    p.add_argument("--views", choices=["auto", "orbit", "sensor"], default="auto",
+                   help="where the train/val/test cameras go: orbit (around the scene's "
+                        "bounding box), sensor (around the scene file's first perspective "
+                        "sensor, with its field of view and aspect ratio: rooms, boxes, "
+                        "backdrops) or auto (default: sensor when that sensor's view is full of "
+                        "surfaces facing the box's interior and no --up/--center/--radius is "
+                        "given, else orbit)")
+    p.add_argument("--spread", type=float, default=None,
+                   help="views around the sensor: the cameras lie within this fraction of the "
+                        "sensor's focus distance (the median depth it sees) of the sensor "
+                        "(default 0.1)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -82,7 +95,7 @@ def run(args) -> int:
     import sys
 
     from drnerf.dataset import DEFAULT_FOV_X_DEG, DatasetConfig, generate_dataset, parse_shard
-    from drnerf.framing import DEFAULT_FILL, parse_radius
+    from drnerf.framing import DEFAULT_FILL, DEFAULT_SPREAD, parse_radius
     from drnerf.poses import parse_pose_noise, perturb_transforms_file
 
     noise = parse_pose_noise(args.pose_noise) if args.pose_noise is not None else None
@@ -96,12 +109,18 @@ def run(args) -> int:
         test_elevation_deg=args.test_elevation, max_depth=args.max_depth,
         shard_index=shard_index, shard_count=shard_count, up=args.up, center=args.center,
         fill=DEFAULT_FILL if args.fill is None else args.fill, poses=args.poses,
-        integrator=args.integrator, show_emitters=args.show_emitters)
+        integrator=args.integrator, show_emitters=args.show_emitters, views=args.views,
+        spread=DEFAULT_SPREAD if args.spread is None else args.spread)
     summary = generate_dataset(cfg, progress=not args.quiet)
     f = summary["framing"]
-    print(f"framing: up {_vec(f.up)}, centre {_vec(f.center)}, radius {f.radius:.4g}, "
-          f"near {f.near:.4g}, far {f.far:.4g}; splits "
-          + ", ".join(f"{k} {v}" for k, v in summary["splits"].items()))
+    splits = ", ".join(f"{k} {v}" for k, v in summary["splits"].items())
+    if summary["views"] == "sensor":
+        print(f"views around the scene's sensor ({summary['views_reason']}; --views orbit to "
+              f"orbit the box instead): focus {_vec(f.center)} at {f.radius:.4g}, cameras "
+              f"within {cfg.spread * f.radius:.4g} of the sensor; splits {splits}")
+    else:
+        print(f"framing: up {_vec(f.up)}, centre {_vec(f.center)}, radius {f.radius:.4g}, "
+              f"near {f.near:.4g}, far {f.far:.4g}; splits {splits}")
     rate = (f", {summary['seconds_per_view']:.2f} s/view" if summary["seconds_per_view"] else "")
     print(f"rendered {summary['rendered']} views, skipped {summary['skipped']} complete{rate}")
     if summary["complete"]:

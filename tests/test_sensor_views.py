@@ -1,0 +1,251 @@
+"""Views around a scene's own sensor (``drnerf dataset --views``): the placement in closed
+form, ``--views auto`` on a room and on an object, the room's depth against float64 ray
+casting, the box the cameras see, and bad input."""
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drnerf.camera import look_at
+from drnerf.cli import main
+from drnerf.framing import (DEFAULT_SPREAD, around_sensor_poses, encloses, probe_statistics,
+                            sensor_circle_poses, sensor_focus, visible_box)
+from drnerf.io import read_exr
+from test_dataset import _make_scenes_module
+from test_scene import COMMUNITY_XML, _bad, depth_check
+
+ROOT = Path(__file__).resolve().parent.parent
+ROOM_XML = ROOT / "scenes" / "room.xml"
+ROOM = _make_scenes_module().ROOM
+ROOM_ARGS = ["--res", "32", "--train", "4", "--val", "1", "--test", "4", "--spp", "2",
+             "--quiet"]
+
+
+def room_shapes() -> dict:
+    """ROOM's rectangles (boxes of zero thickness), light and boxes for test_scene.cast."""
+    boxes = {name: (c, h, 0.0) for name, (c, h, _) in ROOM["walls"].items()}
+    boxes["light"] = (ROOM["light"][0], ROOM["light"][1], 0.0)
+    boxes.update(ROOM["boxes"])
+    return {"spheres": {}, "boxes": boxes}
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory):
+    out = tmp_path_factory.mktemp("room")
+    assert main(["dataset", str(ROOM_XML), "--out", str(out)] + ROOM_ARGS) == 0
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Closed forms
+# ---------------------------------------------------------------------------------------------
+
+def test_probe_statistics_of_a_wall_a_ball_and_the_sky():
+    # a camera at (0, 0, 3) looking down -z at the wall z = -1 (box centre at the origin)
+    dirs = np.tile([0.0, 0.0, -1.0], (4, 1))
+    depth = np.full(4, 4.0)
+    for n in ((0.0, 0.0, 1.0), (0.0, 0.0, -1.0)):        # either orientation of the normal
+        s = probe_statistics((0, 0, 3), dirs, depth, np.tile(n, (4, 1)), (0, 0, 0))
+        assert s == {"coverage": 1.0, "inward": 1.0, "focus": 4.0}
+    # the near side of a unit ball about the centre: every hit faces away from the centre
+    d = np.array([[0.0, 0.0, -1.0], [0.1, 0.0, -1.0], [0.0, 0.2, -1.0]])
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o = np.array([0.0, 0.0, 3.0])
+    b = d @ o
+    t = -b - np.sqrt(b * b - (o @ o - 1.0))
+    x = o + t[:, None] * d
+    s = probe_statistics(o, d, t, x, (0, 0, 0))
+    assert s["coverage"] == 1.0 and s["inward"] == 0.0
+    assert s["focus"] == pytest.approx(np.median(t))
+    # half of the rays see nothing: coverage 1/2, the median over the hits only
+    s = probe_statistics(o, np.tile([0.0, 0.0, -1.0], (4, 1)), [4.0, 6.0, 0.0, 0.0],
+                         np.tile([0.0, 0.0, 1.0], (4, 1)), (0, 0, 0))
+    assert (s["coverage"], s["inward"], s["focus"]) == (0.5, 1.0, 5.0)
+    assert probe_statistics(o, dirs, np.zeros(4), np.zeros((4, 3)), (0, 0, 0))["focus"] is None
+    assert encloses({"coverage": 0.9, "inward": 0.5}) and not encloses(
+        {"coverage": 0.89, "inward": 1.0}) and not encloses({"coverage": 1.0, "inward": 0.49})
+
+
+def test_views_around_a_sensor_lie_in_its_ball_and_look_at_the_focus():
+    c2w = look_at((1.0, 2.0, 5.0), (0.0, 1.0, 0.0), (0.0, 1.0, 0.0))
+    f = 4.0
+    q = sensor_focus(c2w, f)
+    np.testing.assert_allclose(q, c2w[:3, 3] - f * c2w[:3, 2], atol=1e-12)
+    assert np.linalg.norm(q - c2w[:3, 3]) == pytest.approx(f)
+    r = 0.5
+    poses = around_sensor_poses(c2w, q, r, 4000, np.random.default_rng(0))
+    off = poses[:, :3, 3] - c2w[:3, 3]
+    dist = np.linalg.norm(off, axis=1)
+    assert dist.max() <= r + 1e-12
+    # uniform in the ball: (|v| / r)^3 is uniform in [0, 1), the mean offset is the centre
+    assert np.mean((dist / r) ** 3) == pytest.approx(0.5, abs=0.02)
+    np.testing.assert_allclose(off.mean(axis=0), 0.0, atol=0.02)
+    to_q = q - poses[:, :3, 3]
+    np.testing.assert_allclose(-poses[:, :3, 2], to_q / np.linalg.norm(to_q, axis=1)[:, None],
+                               atol=1e-12)
+    assert np.all(poses[:, :3, 1] @ c2w[:3, 1] > 0.98)   # the sensor's image-up kept
+    # the test path: 4 views at +x, +y, -x, -y of the sensor in its image plane
+    ring = sensor_circle_poses(c2w, q, r, 4)
+    expect = c2w[:3, 3] + r * np.stack([c2w[:3, 0], c2w[:3, 1], -c2w[:3, 0], -c2w[:3, 1]])
+    np.testing.assert_allclose(ring[:, :3, 3], expect, atol=1e-12)
+    to_q = q - ring[:, :3, 3]
+    np.testing.assert_allclose(-ring[:, :3, 2], to_q / np.linalg.norm(to_q, axis=1)[:, None],
+                               atol=1e-12)
+
+
+def test_visible_box_is_clipped_to_the_scene_and_grown_by_its_margin():
+    pts = np.array([[0.0, 0.0, 0.0], [1.0, 2.0, 2.0], [5.0, 0.5, 1.0]])   # x = 5 outside
+    lo, hi = visible_box(pts, (-1, -1, -1), (2, 2, 2), margin=0.1)
+    # clipped: [0, 2] x [0, 2] x [0, 2], diagonal 2 sqrt(3), grown by 0.2 sqrt(3)
+    e = 0.2 * math.sqrt(3.0)
+    np.testing.assert_allclose(lo, [-e] * 3, atol=1e-5)
+    np.testing.assert_allclose(hi, [2 + e] * 3, atol=1e-5)
+    assert visible_box(np.zeros((0, 3)), (0, 0, 0), (1, 1, 1)) is None
+
+
+def test_visible_box_leaves_out_a_few_far_points():
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(0.0, 1.0, (10000, 3))
+    pts[0] = 1.2                               # near: the box spans every point
+    lo, hi = visible_box(pts, (-50, -50, -50), (50, 50, 50), margin=0.0)
+    np.testing.assert_allclose(hi, 1.2, atol=1e-5)
+    assert np.all(lo < 1e-3)
+    pts[:20] = 40.0                            # 0.2 % of the points far away: the quantiles
+    lo, hi = visible_box(pts, (-50, -50, -50), (50, 50, 50), margin=0.0, quantile=0.005)
+    np.testing.assert_allclose(hi, np.quantile(pts, 0.995, axis=0), atol=1e-5)
+    assert np.all(hi < 1.0) and np.all(lo > 0.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# The room: auto picks views around its sensor
+# ---------------------------------------------------------------------------------------------
+
+def test_room_gets_views_around_its_sensor_that_see_its_inside(room):
+    meta = json.loads((room / "dataset.json").read_text())
+    assert meta["views"] == "sensor" and meta["cameras"] == "around the sensor"
+    assert "100% of the pixels" in meta["views_reason"], meta["views_reason"]
+    origin, target, up, fov, (w, h) = ROOM["sensor"]
+    assert (meta["width"], meta["height"]) == (32, 24)       # the sensor's 4:3, longer side --res
+    assert meta["fov_x_deg"] == pytest.approx(fov, abs=1e-5)    # Mitsuba keeps it in float32
+    f = meta["framing"]
+    sensor_c2w = look_at(origin, target, up)
+    np.testing.assert_allclose(f["up"], sensor_c2w[:3, 1], atol=1e-6)
+    focus = np.asarray(f["center"])
+    # the focus lies on the sensor's axis, at the median depth: between the boxes and the back wall
+    np.testing.assert_allclose(focus, sensor_focus(sensor_c2w, f["radius"]), atol=1e-6)
+    assert 3.2 < f["radius"] < 4.7
+    for split, n in (("train", 4), ("val", 1), ("test", 4)):
+        tf = json.loads((room / f"transforms_{split}.json").read_text())
+        assert len(tf["frames"]) == n and tf["aabb"] == meta["aabb"]
+        for fr in tf["frames"]:
+            c2w = np.array(fr["transform_matrix"])
+            assert (fr["w"], fr["h"]) == (32, 24)
+            assert np.linalg.norm(c2w[:3, 3] - np.asarray(origin)) <= (
+                DEFAULT_SPREAD * f["radius"] + 1e-9)
+            to_q = focus - c2w[:3, 3]
+            np.testing.assert_allclose(-c2w[:3, 2], to_q / np.linalg.norm(to_q), atol=1e-9)
+            z = read_exr(room / (fr["file_path"] + ".exr"))["Z"]
+            assert np.mean(z > 0) >= 0.9, (split, fr["file_path"])      # the inside, not a wall's back
+
+
+def test_room_depth_matches_ray_casting(room):
+    worst, mask_bad, checked = depth_check(room, room_shapes(), "y",
+                                           ("train", "val", "test", "scene"))
+    assert checked > 2000 and mask_bad == 0
+    assert worst < 2e-3, worst
+
+
+def test_room_box_is_what_the_cameras_see(room, tmp_path):
+    from drnerf.train import TrainConfig, build_trainer
+
+    meta = json.loads((room / "dataset.json").read_text())
+    lo, hi = np.array(meta["aabb"])
+    slo, shi = np.array(meta["scene_aabb"])
+    np.testing.assert_allclose([slo, shi], [[-0.5, 0.0, -1.5], [1.5, 2.0, 0.5]], atol=1e-6)
+    # every wall is seen, so the box is the room grown by 2 % of its diagonal on each side
+    e = 0.02 * np.linalg.norm(shi - slo)
+    np.testing.assert_allclose(lo, slo - e, atol=2e-3)
+    np.testing.assert_allclose(hi, shi + e, atol=2e-3)
+    trainer = build_trainer(room, tmp_path / "run", TrainConfig(iters=1), progress=False)
+    np.testing.assert_allclose([trainer.field.config.aabb_min, trainer.field.config.aabb_max],
+                               [lo, hi], rtol=1e-6)
+
+
+def test_a_floor_beyond_the_views_does_not_stretch_the_box(tmp_path):
+    """The room on a 40-unit floor, seen past the room's edges by a few pixels: the scene box
+    grows, the box of the views stays near the room's."""
+    xml = tmp_path / "room_on_floor.xml"
+    floor = ('  <shape type="rectangle" id="ground"><transform name="to_world">'
+             '<scale x="20" y="20" z="1"/><rotate x="1" y="0" z="0" angle="-90"/>'
+             '<translate x="0.5" y="-0.01" z="-0.5"/></transform>'
+             '<bsdf type="diffuse"/></shape>\n</scene>')
+    xml.write_text(ROOM_XML.read_text().replace("</scene>", floor))
+    out = tmp_path / "d"
+    assert main(["dataset", str(xml), "--out", str(out), "--res", "24", "--train", "3",
+                 "--val", "1", "--test", "2", "--spp", "1", "--quiet"]) == 0
+    meta = json.loads((out / "dataset.json").read_text())
+    assert meta["views"] == "sensor"
+    assert meta["scene_aabb"][0][0] == pytest.approx(-19.5)
+    lo, hi = np.array(meta["aabb"])
+    room_lo, room_hi = np.array([-0.5, 0.0, -1.5]), np.array([1.5, 2.0, 0.5])
+    assert np.all(lo <= room_lo) and np.all(hi >= room_hi), meta["aabb"]     # the room inside
+    assert np.linalg.norm(hi - lo) < 2.0 * np.linalg.norm(room_hi - room_lo), meta["aabb"]
+
+
+def test_orbit_views_of_the_room_on_request(tmp_path):
+    out = tmp_path / "orbit"
+    assert main(["dataset", str(ROOM_XML), "--out", str(out), "--views", "orbit"]
+                + ROOM_ARGS) == 0
+    meta = json.loads((out / "dataset.json").read_text())
+    assert meta["views"] == "orbit" and meta["cameras"] == "hemisphere"
+    assert meta["aabb"] == meta["scene_aabb"]
+    tf = json.loads((out / "transforms_train.json").read_text())
+    assert "camera_angle_x" in tf and "near" in tf               # the Blender layout
+    # an orbit flag means the orbit under --views auto as well
+    out2 = tmp_path / "radius"
+    assert main(["dataset", str(ROOM_XML), "--out", str(out2), "--radius", "6"]
+                + ROOM_ARGS) == 0
+    assert json.loads((out2 / "dataset.json").read_text())["views"] == "orbit"
+
+
+def test_an_object_keeps_the_orbit_under_auto(tmp_path):
+    out = tmp_path / "community"
+    assert main(["dataset", str(COMMUNITY_XML), "--out", str(out), "--res", "16", "--train",
+                 "1", "--val", "1", "--test", "1", "--spp", "1", "--quiet"]) == 0
+    meta = json.loads((out / "dataset.json").read_text())
+    assert meta["views"] == "orbit", meta["views_reason"]
+    cover = float(meta["views_reason"].split("at ")[1].split("%")[0])
+    assert cover < 90.0
+
+
+def test_resuming_with_other_views_is_refused(tmp_path, capsys):
+    out = tmp_path / "d"
+    args = ["dataset", str(ROOM_XML), "--out", str(out), "--res", "16", "--train", "1",
+            "--val", "1", "--test", "1", "--spp", "1", "--quiet"]
+    assert main(args + ["--views", "orbit"]) == 0
+    capsys.readouterr()
+    _bad(capsys, args, "views differ")                           # auto: around the sensor
+
+
+@pytest.mark.parametrize("extra,scene,expect", [
+    (["--views", "sensor"], "analytic", "has no perspective sensor"),
+    (["--views", "sensor", "--radius", "4"], "room", "--radius place orbit cameras"),
+    (["--views", "sensor", "--up", "y", "--center", "0,0,0"], "room",
+     "--up, --center place orbit cameras"),
+    (["--spread", "0"], "room", "--spread must be a fraction of the focus distance in (0, 1]"),
+    (["--spread", "1.5"], "room", "--spread must be"),
+    (["--spread", "nan"], "room", "--spread must be"),
+])
+def test_bad_views(tmp_path, capsys, extra, scene, expect):
+    xml = ROOM_XML if scene == "room" else ROOT / "scenes" / "analytic.xml"
+    _bad(capsys, ["dataset", str(xml), "--out", str(tmp_path / "o"), "--quiet"] + extra, expect)
+    assert not (tmp_path / "o" / "dataset.json").exists()
+
+
+def test_a_sensor_that_sees_nothing_is_refused(tmp_path, capsys):
+    xml = tmp_path / "away.xml"
+    xml.write_text(ROOM_XML.read_text().replace('target="0.5, 1, -0.5"', 'target="0.5, 1, 9"'))
+    _bad(capsys, ["dataset", str(xml), "--out", str(tmp_path / "o"), "--views", "sensor",
+                  "--quiet"], "sees no geometry")

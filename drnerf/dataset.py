@@ -642,7 +642,8 @@ def plan_views(cfg: DatasetConfig, scene) -> dict:
                       0.5 * float(np.linalg.norm(box[1] - box[0])))
     reason = seen if cfg.views == "auto" else "--views sensor"
     return {"mode": "sensor", "reason": reason, "framing": framing, "poses": poses, "K": K,
-            "aabb": box}
+            "aabb": box, "circle": {"transform_matrix": np.asarray(c2w).tolist(),
+                                    "focus": [float(v) for v in q], "radius": float(r)}}
 
 
 def dataset_cameras(cfg: DatasetConfig, scene, plan: dict) -> dict:
@@ -700,6 +701,9 @@ def dataset_metadata(cfg: DatasetConfig, scene, plan: dict, cameras: dict) -> di
         "views": plan["mode"], "views_reason": plan["reason"],
         "cameras": "around the sensor" if sensor else "sphere" if cfg.sphere else "hemisphere",
         "spread": cfg.spread if sensor else None,
+        # views around the sensor: the sensor's pose, focus point and the radius of the test
+        # circle (drnerf render --orbit follows that circle)
+        "sensor_circle": plan.get("circle"),
         "test_elevation_deg": cfg.test_elevation_deg, "max_depth": cfg.max_depth,
         "integrator": cfg.integrator, "show_emitters": cfg.show_emitters,
         "poses": None if cfg.poses is None else os.path.abspath(cfg.poses),

@@ -29,6 +29,7 @@ ymax, zmax]]``); nothing drnerf-specific is required. Bad input raises
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -314,6 +315,29 @@ def recorded_framing(path):
     if meta is None or meta.get("framing") is None:
         return None
     return Framing.from_dict(meta["framing"], str(root / "dataset.json"))
+
+
+def recorded_sensor_circle(path) -> dict | None:
+    """For a dataset of views around a scene's sensor (``drnerf dataset --views sensor``): the
+    circle its test views lie on, ``{'c2w': (4, 4) OpenGL pose of the sensor, 'focus': (3,),
+    'radius': float}`` (float64); None for other datasets. UserError if the record is broken."""
+    root = Path(path)
+    meta = _drnerf_meta(root)
+    if meta is None or meta.get("sensor_circle") is None:
+        return None
+    where = str(root / "dataset.json")
+    rec = meta["sensor_circle"]
+    try:
+        c2w = np.asarray(rec["transform_matrix"], dtype=np.float64).reshape(4, 4)
+        focus = np.asarray(rec["focus"], dtype=np.float64).reshape(3)
+        radius = float(rec["radius"])
+    except (KeyError, TypeError, ValueError):
+        raise UserError(f"{where}: 'sensor_circle' needs a 4x4 transform_matrix, a focus "
+                        "(3 numbers) and a radius") from None
+    if not (np.all(np.isfinite(c2w)) and np.all(np.isfinite(focus)) and math.isfinite(radius)
+            and radius > 0):
+        raise UserError(f"{where}: 'sensor_circle' needs finite numbers and a positive radius")
+    return {"c2w": c2w, "focus": focus, "radius": radius}
 
 
 def _load_blender(root: Path, split: str, downscale: int, colorspace: str) -> Dataset:

@@ -92,6 +92,16 @@ def split_views(dataset, width: int | None = None, height: int | None = None) ->
             for i in range(len(dataset))]
 
 
+def _check_orbit(n: int, radius: float) -> None:
+    """UserError unless 1 <= n <= MAX_ORBIT_FRAMES and radius is a positive distance."""
+    if int(n) < 1:
+        raise UserError(f"--orbit needs a positive number of frames, got {n}")
+    if int(n) > MAX_ORBIT_FRAMES:
+        raise UserError(f"--orbit {n}: at most {MAX_ORBIT_FRAMES} frames (4 files each)")
+    if not (math.isfinite(radius) and radius > 0):
+        raise UserError(f"--radius must be a positive distance, got {radius}")
+
+
 def orbit_views(n: int, elevation_deg: float, radius: float, K, target=(0.0, 0.0, 0.0),
                 up=(0.0, 0.0, 1.0)) -> list:
     """``n`` cameras circling ``target`` at a fixed elevation above the plane normal to ``up``
@@ -99,20 +109,31 @@ def orbit_views(n: int, elevation_deg: float, radius: float, K, target=(0.0, 0.0
     (:func:`drnerf.camera.orbit_poses`)."""
     from drnerf.camera import orbit_poses
 
-    if int(n) < 1:
-        raise UserError(f"--orbit needs a positive number of frames, got {n}")
-    if int(n) > MAX_ORBIT_FRAMES:
-        raise UserError(f"--orbit {n}: at most {MAX_ORBIT_FRAMES} frames (4 files each)")
-    if not (math.isfinite(radius) and radius > 0):
-        raise UserError(f"--radius must be a positive distance, got {radius}")
+    _check_orbit(n, radius)
     if not -90.0 < elevation_deg < 90.0:
         raise UserError(f"--elevation must be in (-90, 90) degrees, got {elevation_deg}")
     poses = orbit_poses(int(n), float(elevation_deg), float(radius), target, up)
     return [View(f"orbit_{k:03d}", poses[k], K) for k in range(int(n))]
 
 
+def sensor_circle_views(n: int, sensor_c2w, focus, radius: float, K) -> list:
+    """``n`` cameras on the circle of ``radius`` about a sensor in its image plane, looking at
+    ``focus`` (:func:`drnerf.framing.sensor_circle_poses`), named ``orbit_<k:03d>``: the orbit
+    of a dataset of views around a scene's sensor."""
+    from drnerf.framing import sensor_circle_poses
+
+    _check_orbit(n, radius)
+    poses = sensor_circle_poses(sensor_c2w, focus, float(radius), int(n))
+    return [View(f"orbit_{k:03d}", poses[k], K) for k in range(int(n))]
+
+
 def orbit_defaults(dataset=None, bounds=None) -> dict:
-    """Radius, target, up axis and intrinsics of an orbit: ``{'radius', 'target', 'up', 'K'}``.
+    """Radius, target, up axis and intrinsics of an orbit: ``{'radius', 'target', 'up', 'K'}``
+    (and ``'sensor'``, the sensor's pose, for views around a sensor).
+
+    * a dataset of views around a scene's sensor (``drnerf dataset --views sensor``): the
+      circle its test views lie on (radius, focus point as the target, the sensor's pose), so
+      an orbit of the dataset's test view count repeats its test cameras;
 
     * a dataset whose ``dataset.json`` records its framing (``drnerf dataset``): that up axis,
       centre and camera distance, so an orbit at the dataset's test elevation and view count
@@ -123,12 +144,16 @@ def orbit_defaults(dataset=None, bounds=None) -> dict:
     K: the dataset's first camera, else 200x200 with Blender's default field of view.
     """
     from drnerf.camera import Intrinsics
-    from drnerf.loaders import recorded_framing
+    from drnerf.loaders import recorded_framing, recorded_sensor_circle
 
     K = (dataset.intrinsics[0] if dataset is not None and len(dataset)
          else Intrinsics.from_camera_angle_x(DEFAULT_ANGLE_X, *DEFAULT_SIZE))
     framing = recorded_framing(dataset.path) if dataset is not None else None
     if framing is not None:
+        circle = recorded_sensor_circle(dataset.path)
+        if circle is not None:
+            return {"radius": circle["radius"], "target": circle["focus"],
+                    "up": np.asarray(framing.up), "K": K, "sensor": circle["c2w"]}
         return {"radius": framing.radius, "target": np.asarray(framing.center),
                 "up": np.asarray(framing.up), "K": K}
     target = np.zeros(3)

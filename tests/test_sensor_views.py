@@ -249,3 +249,64 @@ def test_a_sensor_that_sees_nothing_is_refused(tmp_path, capsys):
     xml.write_text(ROOM_XML.read_text().replace('target="0.5, 1, -0.5"', 'target="0.5, 1, 9"'))
     _bad(capsys, ["dataset", str(xml), "--out", str(tmp_path / "o"), "--views", "sensor",
                   "--quiet"], "sees no geometry")
+
+
+def test_a_camera_inside_the_room(tmp_path):
+    """The scene's camera inside the room, as in most interior scenes: views around it stay
+    inside (the ball about it is within the walls) and their depth is the ray-cast one."""
+    xml = tmp_path / "inside.xml"
+    xml.write_text(ROOM_XML.read_text()
+                   .replace('lookat origin="0.5, 1, 3.2" target="0.5, 1, -0.5"',
+                            'lookat origin="0.9, 1.1, 0.35" target="0.3, 0.8, -1.2"')
+                   .replace('<float name="fov" value="39.3"/>', '<float name="fov" value="70"/>'))
+    out = tmp_path / "d"
+    assert main(["dataset", str(xml), "--out", str(out)] + ROOM_ARGS) == 0
+    meta = json.loads((out / "dataset.json").read_text())
+    assert meta["views"] == "sensor"
+    for split in ("train", "val", "test"):
+        for fr in json.loads((out / f"transforms_{split}.json").read_text())["frames"]:
+            eye = np.array(fr["transform_matrix"])[:3, 3]
+            assert np.all(eye > [-0.5, 0.0, -1.5]) and np.all(eye < [1.5, 2.0, 0.5]), eye
+            assert np.mean(read_exr(out / (fr["file_path"] + ".exr"))["Z"] > 0) == 1.0
+    worst, mask_bad, checked = depth_check(out, room_shapes(), "y", ("train", "test", "scene"))
+    assert checked > 1500 and mask_bad == 0 and worst < 2e-3, (worst, mask_bad, checked)
+
+
+def test_orbit_of_a_room_is_the_circle_about_its_sensor(room, tmp_path):
+    """``drnerf render --orbit`` of views around a sensor follows their test circle: with the
+    test split's count it repeats the test cameras, and it renders exactly those cameras."""
+    from drnerf.loaders import load_dataset
+    from drnerf.views import orbit_defaults, resize_intrinsics, sensor_circle_views
+    from test_scene import _tiny_run
+
+    ds = load_dataset(room, "test")
+    d = orbit_defaults(ds, None)
+    meta = json.loads((room / "dataset.json").read_text())
+    assert d["radius"] == pytest.approx(DEFAULT_SPREAD * meta["framing"]["radius"])
+    np.testing.assert_allclose(d["target"], meta["framing"]["center"])
+    vs = sensor_circle_views(4, d["sensor"], d["target"], d["radius"], d["K"])
+    np.testing.assert_allclose(np.stack([v.c2w for v in vs]), ds.c2w, atol=1e-6)
+    model = _tiny_run(tmp_path / "run", room, meta["aabb"])
+    assert main(["render", str(tmp_path / "run"), "--orbit", "3", "--width", "8", "--out",
+                 str(tmp_path / "o")]) == 0
+    K8 = resize_intrinsics(d["K"], 8)
+    for v in sensor_circle_views(3, d["sensor"], d["target"], d["radius"], K8):
+        exr = read_exr(tmp_path / "o" / f"{v.name}.exr")
+        ref = model.render_camera(v.c2w, K8, bg=None)
+        np.testing.assert_allclose(exr["A"], ref["opacity"], atol=1e-5)
+        np.testing.assert_allclose(exr["Z"], ref["depth"], atol=1e-4)
+
+
+def test_broken_sensor_circle_record_is_one_error_line(room, tmp_path, capsys):
+    import shutil
+
+    from test_scene import _tiny_run
+
+    data = tmp_path / "data"
+    shutil.copytree(room, data)
+    meta = json.loads((data / "dataset.json").read_text())
+    meta["sensor_circle"]["radius"] = -1.0
+    (data / "dataset.json").write_text(json.dumps(meta))
+    _tiny_run(tmp_path / "run", data, meta["aabb"])
+    _bad(capsys, ["render", str(tmp_path / "run"), "--orbit", "2", "--out", str(tmp_path / "o")],
+         "'sensor_circle' needs finite numbers and a positive radius")

@@ -22,7 +22,9 @@ def add_arguments(parser) -> None:
                              "dataset's 'scene' split; size: --width or --height with the "
                              "sensor's aspect, else the dataset's resolution)")
     parser.add_argument("--orbit", type=int, default=None, metavar="N",
-                        help="render N frames on a circle around the scene instead")
+                        help="render N frames on a circle around the scene instead (for a "
+                             "dataset of views around a scene's sensor: the circle about the "
+                             "sensor its test views lie on; --elevation does not apply)")
     parser.add_argument("--elevation", type=float, default=30.0, metavar="DEG",
                         help="orbit elevation in degrees above the plane normal to the "
                              "dataset's up axis (the one drnerf dataset recorded, else +Z; "
@@ -30,7 +32,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--radius", type=float, default=None, metavar="R",
                         help="orbit radius about the dataset's centre (default: the camera "
                              "distance drnerf dataset recorded, else the mean camera distance "
-                             "of the dataset, else 4)")
+                             "of the dataset, else 4; views around a sensor: the radius of "
+                             "their circle)")
     parser.add_argument("--width", type=int, default=None, metavar="W",
                         help="image width (default: the dataset's; height keeps the aspect)")
     parser.add_argument("--height", type=int, default=None, metavar="H",
@@ -116,7 +119,8 @@ def _dataset_path(args, record, required: bool):
 def _views(args, model) -> list:
     from drnerf.loaders import has_split, load_dataset
     from drnerf.errors import UserError
-    from drnerf.views import orbit_defaults, orbit_views, resize_intrinsics, split_views
+    from drnerf.views import (orbit_defaults, orbit_views, resize_intrinsics,
+                              sensor_circle_views, split_views)
 
     rec = model.record
     kw = dict(downscale=rec.downscale, colorspace=rec.colorspace)
@@ -135,4 +139,6 @@ def _views(args, model) -> list:
     d = orbit_defaults(ds, model.bounds)
     radius = args.radius if args.radius is not None else d["radius"]
     K = resize_intrinsics(d["K"], args.width, args.height)
+    if "sensor" in d:
+        return sensor_circle_views(args.orbit, d["sensor"], d["target"], radius, K)
     return orbit_views(args.orbit, args.elevation, radius, K, d["target"], d["up"])

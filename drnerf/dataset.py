@@ -609,7 +609,10 @@ def plan_views(cfg: DatasetConfig, scene) -> dict:
         return orbit_plan(f"{', '.join(flags)} given")
     _, c2w, K_probe = probe_cams[0]
     probe = DepthPass(K_probe)
-    stats = probe_statistics(*_probe(scene, probe, c2w), 0.5 * (lo + hi))
+    H, W = K_probe.height, K_probe.width
+    j, i = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
+    central = (np.abs(i + 0.5 - 0.5 * W) <= 0.25 * W) & (np.abs(j + 0.5 - 0.5 * H) <= 0.25 * H)
+    stats = probe_statistics(*_probe(scene, probe, c2w), 0.5 * (lo + hi), central)
     seen = (f"its sensor's rays hit geometry at {stats['coverage']:.0%} of the pixels, "
             f"{stats['inward']:.0%} of them facing the box's interior")
     if cfg.views == "auto" and not encloses(stats):

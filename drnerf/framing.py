@@ -212,7 +212,8 @@ def resolve_framing(lo, hi, K, *, up=None, center=None, radius=None, scene_up=No
 # sensor instead ("views around the sensor"):
 #
 # * the **focus point** ``q = p + f d``: the sensor's centre ``p`` moved along its viewing
-#   direction ``d`` by the median depth ``f`` of what its pixel centres hit;
+#   direction ``d`` by the median depth ``f`` of what the pixel centres of the middle of its
+#   image (the central half of its width and height) hit;
 # * **train and val**: eyes uniform in the ball of radius ``s = spread * f`` about ``p``, each
 #   looking at ``q`` with the sensor's image-up;
 # * **test**: eyes on the circle of radius ``s`` about ``p`` in the sensor's image plane
@@ -247,13 +248,15 @@ def parse_spread(value) -> float:
     return s
 
 
-def probe_statistics(origin, dirs, depth, normals, center) -> dict:
+def probe_statistics(origin, dirs, depth, normals, center, central=None) -> dict:
     """What a sensor's pixel-centre pass saw: ``{'coverage', 'inward', 'focus'}``.
 
     origin (3,), dirs (..., 3) unit rays, depth (...) distance along them (0: no hit), normals
-    (..., 3) (any orientation), center (3,) the box centre. coverage: share of rays that hit;
-    inward: share of hits whose normal, turned to face the camera (n_f = -sign(n . d) n),
-    satisfies n_f . (x - c) < 0; focus: the median hit depth (None without hits).
+    (..., 3) (any orientation), center (3,) the box centre; central (...) bool, the rays the
+    focus is taken from (None: all). coverage: share of rays that hit; inward: share of hits
+    whose normal, turned to face the camera (n_f = -sign(n . d) n), satisfies n_f . (x - c)
+    < 0; focus: the median depth of the central rays' hits (of all hits when none of them
+    hits; None without hits).
     Example: a camera at (0, 0, 3) looking at a wall z = -1 (c = 0): coverage 1, inward 1, focus 4.
     """
     dirs = np.asarray(dirs, dtype=np.float64).reshape(-1, 3)
@@ -262,12 +265,13 @@ def probe_statistics(origin, dirs, depth, normals, center) -> dict:
     hit = depth > 0
     if not np.any(hit):
         return {"coverage": 0.0, "inward": 0.0, "focus": None}
+    mid = hit if central is None else hit & np.asarray(central, dtype=bool).reshape(-1)
+    focus = float(np.median(depth[mid if np.any(mid) else hit]))
     d, t, n = dirs[hit], depth[hit], normals[hit]
     x = np.asarray(origin, dtype=np.float64) + t[:, None] * d
     facing = -np.sign(np.sum(n * d, axis=1))[:, None] * n
     inward = np.sum(facing * (x - np.asarray(center, dtype=np.float64)), axis=1) < 0
-    return {"coverage": float(np.mean(hit)), "inward": float(np.mean(inward)),
-            "focus": float(np.median(t))}
+    return {"coverage": float(np.mean(hit)), "inward": float(np.mean(inward)), "focus": focus}
 
 
 def encloses(stats: dict) -> bool:

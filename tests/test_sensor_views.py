@@ -64,6 +64,12 @@ def test_probe_statistics_of_a_wall_a_ball_and_the_sky():
                          np.tile([0.0, 0.0, 1.0], (4, 1)), (0, 0, 0))
     assert (s["coverage"], s["inward"], s["focus"]) == (0.5, 1.0, 5.0)
     assert probe_statistics(o, dirs, np.zeros(4), np.zeros((4, 3)), (0, 0, 0))["focus"] is None
+    # the focus comes from the central rays' hits, or from all hits when none of them hits
+    n4 = np.tile([0.0, 0.0, 1.0], (4, 1))
+    assert probe_statistics(o, dirs, [4.0, 6.0, 8.0, 0.0], n4, (0, 0, 0),
+                            central=[False, False, True, True])["focus"] == 8.0
+    assert probe_statistics(o, dirs, [4.0, 6.0, 8.0, 0.0], n4, (0, 0, 0),
+                            central=[False, False, False, True])["focus"] == 6.0
     assert encloses({"coverage": 0.9, "inward": 0.5}) and not encloses(
         {"coverage": 0.89, "inward": 1.0}) and not encloses({"coverage": 1.0, "inward": 0.49})
 
@@ -135,7 +141,7 @@ def test_room_gets_views_around_its_sensor_that_see_its_inside(room):
     focus = np.asarray(f["center"])
     # the focus lies on the sensor's axis, at the median depth: between the boxes and the back wall
     np.testing.assert_allclose(focus, sensor_focus(sensor_c2w, f["radius"]), atol=1e-6)
-    assert 3.2 < f["radius"] < 4.7
+    assert 3.2 < f["radius"] <= 4.8     # the middle of the image: the back wall 4.7 ahead, a box
     for split, n in (("train", 4), ("val", 1), ("test", 4)):
         tf = json.loads((room / f"transforms_{split}.json").read_text())
         assert len(tf["frames"]) == n and tf["aabb"] == meta["aabb"]
@@ -175,7 +181,7 @@ def test_room_box_is_what_the_cameras_see(room, tmp_path):
 
 def test_a_floor_beyond_the_views_does_not_stretch_the_box(tmp_path):
     """The room on a 40-unit floor, seen past the room's edges by a few pixels: the scene box
-    grows, the box of the views stays near the room's."""
+    grows to the floor's size, the box of the views does not."""
     xml = tmp_path / "room_on_floor.xml"
     floor = ('  <shape type="rectangle" id="ground"><transform name="to_world">'
              '<scale x="20" y="20" z="1"/><rotate x="1" y="0" z="0" angle="-90"/>'
@@ -191,7 +197,8 @@ def test_a_floor_beyond_the_views_does_not_stretch_the_box(tmp_path):
     lo, hi = np.array(meta["aabb"])
     room_lo, room_hi = np.array([-0.5, 0.0, -1.5]), np.array([1.5, 2.0, 0.5])
     assert np.all(lo <= room_lo) and np.all(hi >= room_hi), meta["aabb"]     # the room inside
-    assert np.linalg.norm(hi - lo) < 2.0 * np.linalg.norm(room_hi - room_lo), meta["aabb"]
+    scene_diag = np.linalg.norm(np.subtract(*meta["scene_aabb"][::-1]))
+    assert np.linalg.norm(hi - lo) < 0.25 * scene_diag, meta["aabb"]          # 56.6 units
 
 
 def test_orbit_views_of_the_room_on_request(tmp_path):

@@ -75,7 +75,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "given, else orbit)")
     p.add_argument("--spread", type=float, default=None,
                    help="views around the sensor: the cameras lie within this fraction of the "
-                        "sensor's focus distance (the median depth it sees) of the sensor "
+                        "sensor's focus distance (the median depth the middle of its image "
+                        "sees) of the sensor "
                         "(default 0.1)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 

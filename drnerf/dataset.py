@@ -578,8 +578,9 @@ def plan_views(cfg: DatasetConfig, scene) -> dict:
     (:func:`drnerf.framing.encloses`) and no orbit flag is given, else 'orbit'. With
     ``poses`` no train/val/test poses are planned (the file's cameras are the test split).
     """
-    from drnerf.framing import (Framing, around_sensor_poses, encloses, probe_statistics,
-                                sensor_circle_poses, sensor_focus, visible_box)
+    from drnerf.framing import (FAR_ORBIT, Framing, around_sensor_poses, encloses,
+                                probe_statistics, sensor_circle_poses, sensor_focus,
+                                visible_box)
     from drnerf.scene_sensors import scene_cameras
 
     lo, hi = scene_box(scene, cfg.scene)
@@ -612,11 +613,16 @@ def plan_views(cfg: DatasetConfig, scene) -> dict:
     H, W = K_probe.height, K_probe.width
     j, i = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
     central = (np.abs(i + 0.5 - 0.5 * W) <= 0.25 * W) & (np.abs(j + 0.5 - 0.5 * H) <= 0.25 * H)
-    stats = probe_statistics(*_probe(scene, probe, c2w), 0.5 * (lo + hi), central)
+    o, d, depth, normals = _probe(scene, probe, c2w)
+    stats = probe_statistics(o, d, depth, normals, 0.5 * (lo + hi), central)
     seen = (f"its sensor's rays hit geometry at {stats['coverage']:.0%} of the pixels, "
             f"{stats['inward']:.0%} of them facing the box's interior")
     if cfg.views == "auto" and not encloses(stats):
-        return orbit_plan(seen)
+        orbit_radius = scene_framing(cfg, scene).radius
+        if stats["focus"] is None or orbit_radius <= FAR_ORBIT * stats["focus"]:
+            return orbit_plan(seen)
+        seen = (f"an orbit would stand {orbit_radius / stats['focus']:.1f} times as far from "
+                f"the box as its sensor from what it looks at; {seen}")
     if stats["focus"] is None:
         raise UserError(f"--views sensor: the first sensor of '{cfg.scene}' sees no geometry "
                         "(check its to_world and field of view, or use --views orbit)")

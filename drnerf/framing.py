@@ -224,7 +224,9 @@ def resolve_framing(lo, hi, K, *, up=None, center=None, radius=None, scene_up=No
 # when its rays hit geometry in at least ENCLOSED_COVERAGE of the pixels *and* at least
 # ENCLOSED_INWARD of the hits see a surface that faces the box's interior (the normal turned
 # towards the camera points away from the point's offset from the box centre, n_f . (x - c)
-# < 0: the inside of a wall, a floor below the centre); otherwise the orbit.
+# < 0: the inside of a wall, a floor below the centre), or when the orbit's distance is more
+# than FAR_ORBIT times the sensor's focus distance (a ground plane far larger than the object
+# makes the box, and so the orbit, huge); otherwise the orbit.
 
 #: Radius of the ball the cameras around a sensor are drawn from, as a fraction of its focus
 #: distance.
@@ -233,6 +235,10 @@ DEFAULT_SPREAD = 0.1
 #: those hits on surfaces facing the box's interior, for views around the sensor.
 ENCLOSED_COVERAGE = 0.9
 ENCLOSED_INWARD = 0.5
+#: ``--views auto``: views around the sensor also when an orbit's cameras would stand more
+#: than this many times farther from the box centre than the sensor is from what the middle
+#: of its image sees (its focus distance): a floor or backdrop far larger than the object.
+FAR_ORBIT = 4.0
 VIEW_MODES = ("auto", "orbit", "sensor")
 
 

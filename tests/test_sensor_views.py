@@ -223,7 +223,7 @@ def test_an_object_keeps_the_orbit_under_auto(tmp_path):
                  "1", "--val", "1", "--test", "1", "--spp", "1", "--quiet"]) == 0
     meta = json.loads((out / "dataset.json").read_text())
     assert meta["views"] == "orbit", meta["views_reason"]
-    cover = float(meta["views_reason"].split("at ")[1].split("%")[0])
+    cover = float(meta["views_reason"].split("geometry at ")[1].split("%")[0])
     assert cover < 90.0
 
 
@@ -317,3 +317,30 @@ def test_broken_sensor_circle_record_is_one_error_line(room, tmp_path, capsys):
     _tiny_run(tmp_path / "run", data, meta["aabb"])
     _bad(capsys, ["render", str(tmp_path / "run"), "--orbit", "2", "--out", str(tmp_path / "o")],
          "'sensor_circle' needs finite numbers and a positive radius")
+
+
+def test_an_object_on_a_huge_floor_gets_views_around_its_sensor(tmp_path):
+    """The community object on a 40-unit ground plane, its camera lowered so the sky shows:
+    the sensor's view is not enclosed, but an orbit of the floor-sized box would stand about
+    100 units away from a 1-unit object, over 4 times the sensor's focus distance."""
+    xml = tmp_path / "ground.xml"
+    ground = ('  <shape type="rectangle" id="ground"><transform name="to_world">'
+              '<scale x="20" y="20" z="1"/><rotate x="1" y="0" z="0" angle="-90"/>'
+              '<translate x="0.5" y="0" z="0.5"/></transform><bsdf type="diffuse"/></shape>\n'
+              '</scene>')
+    text = (COMMUNITY_XML.read_text().replace("</scene>", ground)
+            .replace('lookat origin="2, 1.4, 2.3"', 'lookat origin="2, 0.7, 2.3"')
+            .replace('"textures/studio.exr"', f'"{COMMUNITY_XML.parent / "textures/studio.exr"}"'))
+    xml.write_text(text)
+    args = ["--res", "24", "--train", "3", "--val", "1", "--test", "2", "--spp", "1", "--quiet"]
+    assert main(["dataset", str(xml), "--out", str(tmp_path / "auto")] + args) == 0
+    meta = json.loads((tmp_path / "auto" / "dataset.json").read_text())
+    assert meta["views"] == "sensor", meta["views_reason"]
+    assert meta["views_reason"].startswith("an orbit would stand"), meta["views_reason"]
+    assert float(meta["views_reason"].split("stand ")[1].split(" times")[0]) > 4.0
+    coverage = float(meta["views_reason"].split("geometry at ")[1].split("%")[0])
+    assert coverage < 90.0                                        # the sky: not enclosed
+    assert main(["dataset", str(xml), "--out", str(tmp_path / "orbit"), "--views", "orbit"]
+                + args) == 0
+    orbit = json.loads((tmp_path / "orbit" / "dataset.json").read_text())["framing"]
+    assert orbit["radius"] > 4.0 * meta["framing"]["radius"] and orbit["radius"] > 50.0

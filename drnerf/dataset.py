@@ -574,13 +574,12 @@ def plan_views(cfg: DatasetConfig, scene) -> dict:
     ``cfg.views`` 'orbit': the bounding-box orbit (:func:`scene_framing`, :func:`camera_poses`;
     ``aabb`` the scene box). 'sensor': views around the scene file's first perspective sensor
     (:mod:`drnerf.framing`; K the sensor's, its longer side max(width, height); ``aabb`` the
-    box the cameras see). 'auto': 'sensor' when that sensor's view is enclosed
-    (:func:`drnerf.framing.encloses`) and no orbit flag is given, else 'orbit'. With
-    ``poses`` no train/val/test poses are planned (the file's cameras are the test split).
+    box the cameras see). 'auto': 'sensor' when no orbit flag is given and that sensor's view
+    is enclosed (:func:`drnerf.framing.encloses`) or an orbit would stand more than
+    FAR_ORBIT times its focus distance away; else 'orbit'. With ``poses`` no train/val/test
+    poses are planned (the file's cameras are the test split).
     """
-    from drnerf.framing import (FAR_ORBIT, Framing, around_sensor_poses, encloses,
-                                probe_statistics, sensor_circle_poses, sensor_focus,
-                                visible_box)
+    from drnerf.framing import FAR_ORBIT, encloses, probe_statistics
     from drnerf.scene_sensors import scene_cameras
 
     lo, hi = scene_box(scene, cfg.scene)
@@ -626,7 +625,18 @@ def plan_views(cfg: DatasetConfig, scene) -> dict:
     if stats["focus"] is None:
         raise UserError(f"--views sensor: the first sensor of '{cfg.scene}' sees no geometry "
                         "(check its to_world and field of view, or use --views orbit)")
-    f = stats["focus"]
+    reason = seen if cfg.views == "auto" else "--views sensor"
+    return _sensor_plan(cfg, scene, c2w, stats["focus"], probe, reason)
+
+
+def _sensor_plan(cfg: DatasetConfig, scene, c2w, f: float, probe: DepthPass, reason: str) -> dict:
+    """:func:`plan_views`' views around the sensor at ``c2w`` (OpenGL) with focus distance
+    ``f``; ``probe``: the depth pass that finds the box the cameras see."""
+    from drnerf.framing import (Framing, around_sensor_poses, sensor_circle_poses,
+                                sensor_focus, visible_box)
+    from drnerf.scene_sensors import scene_cameras
+
+    lo, hi = scene_box(scene, cfg.scene)
     q = sensor_focus(c2w, f)
     r = cfg.spread * f
     train_seq, val_seq = np.random.SeedSequence(cfg.seed).spawn(2)
@@ -649,7 +659,6 @@ def plan_views(cfg: DatasetConfig, scene) -> dict:
     framing = Framing(tuple(float(v) for v in up), tuple(float(v) for v in q), float(f),
                       max(0.01, 0.9 * float(depths.min())), 1.1 * float(depths.max()),
                       0.5 * float(np.linalg.norm(box[1] - box[0])))
-    reason = seen if cfg.views == "auto" else "--views sensor"
     return {"mode": "sensor", "reason": reason, "framing": framing, "poses": poses, "K": K,
             "aabb": box, "circle": {"transform_matrix": np.asarray(c2w).tolist(),
                                     "focus": [float(v) for v in q], "radius": float(r)}}

@@ -344,3 +344,22 @@ def test_an_object_on_a_huge_floor_gets_views_around_its_sensor(tmp_path):
                 + args) == 0
     orbit = json.loads((tmp_path / "orbit" / "dataset.json").read_text())["framing"]
     assert orbit["radius"] > 4.0 * meta["framing"]["radius"] and orbit["radius"] > 50.0
+
+
+def test_viewer_starts_at_the_sensor_of_a_room(room):
+    """The web viewer's first viewpoint on views around a sensor is the sensor itself looking
+    at the focus point (an orbit start would look at the outside of the walls)."""
+    import viewer_data
+
+    from drnerf.viewer.app import Viewer, load_splits
+
+    viewer = Viewer("127.0.0.1", viewer_data.free_port())
+    try:
+        viewer.show_dataset(load_splits(room))
+        cam = viewer.server.initial_camera
+        position, look_at = np.array(cam.position), np.array(cam.look_at)
+    finally:
+        viewer.close()
+    meta = json.loads((room / "dataset.json").read_text())
+    np.testing.assert_allclose(position, ROOM["sensor"][0], atol=1e-6)
+    np.testing.assert_allclose(look_at, meta["framing"]["center"], atol=1e-6)

@@ -150,9 +150,12 @@ class Viewer:
         scene.add_line_segments("/up", np.array([[centre, centre + 0.6 * size * up]], np.float32),
                                 (230, 200, 0), thickness=4.0, thickness_units="screen")
         scene.add_label("/up/label", "up", position=tuple(centre + 0.65 * size * up))
-        start = orbit_start(all_c2w, centre, up)
+        start, target = orbit_start(all_c2w, centre, up), centre
+        circle = _sensor_circle(splits)
+        if circle is not None:   # views around a scene's sensor (a room): start at the sensor
+            start, target = circle["c2w"][:3, 3], circle["focus"]
         cam = self.server.initial_camera
-        cam.position, cam.look_at = tuple(start), tuple(centre)
+        cam.position, cam.look_at = tuple(float(v) for v in start), tuple(float(v) for v in target)
         cam.up = tuple(float(v) for v in up)
         cam.fov = float(np.radians(60.0))
 
@@ -338,6 +341,17 @@ def _dataset_box(splits: dict) -> np.ndarray:
         if ds.aabb is not None:
             return np.asarray(ds.aabb, np.float64).reshape(2, 3)
     return np.array([[-1.5] * 3, [1.5] * 3])
+
+
+def _sensor_circle(splits: dict):
+    """The recorded circle about the scene's sensor of a dataset of views around it
+    (:func:`drnerf.loaders.recorded_sensor_circle`), else None."""
+    from drnerf.loaders import recorded_sensor_circle
+
+    for ds in splits.values():
+        if getattr(ds, "path", None) is not None:
+            return recorded_sensor_circle(ds.path)
+    return None
 
 
 def load_splits(data, downscale: int = 1) -> dict:

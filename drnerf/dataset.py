@@ -596,8 +596,8 @@ def plan_views(cfg: DatasetConfig, scene) -> dict:
         raise UserError(f"--views sensor: scene '{cfg.scene}' has no perspective sensor to "
                         "place the cameras around (use --views orbit)")
 
-    def orbit_plan(reason):
-        framing = scene_framing(cfg, scene)
+    def orbit_plan(reason, framing=None):
+        framing = framing or scene_framing(cfg, scene)
         return {**orbit, "reason": reason, "framing": framing,
                 "poses": camera_poses(cfg, framing)}
 
@@ -617,26 +617,29 @@ def plan_views(cfg: DatasetConfig, scene) -> dict:
     seen = (f"its sensor's rays hit geometry at {stats['coverage']:.0%} of the pixels, "
             f"{stats['inward']:.0%} of them facing the box's interior")
     if cfg.views == "auto" and not encloses(stats):
-        orbit_radius = scene_framing(cfg, scene).radius
+        framing = scene_framing(cfg, scene)
+        orbit_radius = framing.radius
         if stats["focus"] is None or orbit_radius <= FAR_ORBIT * stats["focus"]:
-            return orbit_plan(seen)
+            return orbit_plan(seen, framing)
         seen = (f"an orbit would stand {orbit_radius / stats['focus']:.1f} times as far from "
                 f"the box as its sensor from what it looks at; {seen}")
     if stats["focus"] is None:
         raise UserError(f"--views sensor: the first sensor of '{cfg.scene}' sees no geometry "
                         "(check its to_world and field of view, or use --views orbit)")
     reason = seen if cfg.views == "auto" else "--views sensor"
-    return _sensor_plan(cfg, scene, c2w, stats["focus"], probe, reason)
+    return _sensor_plan(cfg, scene, (lo, hi), c2w, stats["focus"], probe, reason)
 
 
-def _sensor_plan(cfg: DatasetConfig, scene, c2w, f: float, probe: DepthPass, reason: str) -> dict:
+def _sensor_plan(cfg: DatasetConfig, scene, scene_bbox, c2w, f: float, probe: DepthPass,
+                 reason: str) -> dict:
     """:func:`plan_views`' views around the sensor at ``c2w`` (OpenGL) with focus distance
-    ``f``; ``probe``: the depth pass that finds the box the cameras see."""
+    ``f``; ``scene_bbox``: the scene's (lo, hi); ``probe``: the depth pass that finds the box the
+    cameras see."""
     from drnerf.framing import (Framing, around_sensor_poses, sensor_circle_poses,
                                 sensor_focus, visible_box)
     from drnerf.scene_sensors import scene_cameras
 
-    lo, hi = scene_box(scene, cfg.scene)
+    lo, hi = scene_bbox
     q = sensor_focus(c2w, f)
     r = cfg.spread * f
     train_seq, val_seq = np.random.SeedSequence(cfg.seed).spawn(2)

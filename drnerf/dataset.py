@@ -267,42 +267,14 @@ def per_frame_transforms(cams: list, split: str, aabb=None, extra=None) -> dict:
 
 
 def read_poses_file(path, width: int, height: int) -> list:
-    """[(c2w (4, 4) OpenGL, Intrinsics)] for every frame of a transforms file.
+    """[(c2w (4, 4) OpenGL, Intrinsics)] for every camera of a transforms file or a nerfstudio
+    camera path (:func:`drnerf.camera_path.read_cameras`): Blender ``camera_angle_x`` frames
+    and camera paths without a size get ``width`` x ``height``; every frame must give its
+    intrinsics, with square pixels (Mitsuba's perspective camera). UserError (one line)
+    otherwise."""
+    from drnerf.camera_path import read_cameras
 
-    Intrinsics per frame or global: nerfstudio ``fl_x`` (``fl_y``, ``cx``, ``cy`` optional) with
-    ``w``, ``h``; or Blender ``camera_angle_x`` at ``width`` x ``height`` (the file gives no
-    image size). UserError (one line) for a non-4x4 or non-finite matrix, missing intrinsics,
-    lens distortion or non-square pixels (Mitsuba's perspective camera has square pixels).
-    """
-    from drnerf.loaders import _check_distortion, _pose, _read_json
-
-    path = Path(path)
-    meta = _read_json(path)
-    frames = meta.get("frames")
-    if not isinstance(frames, list) or not frames:
-        raise UserError(f"--poses '{path}': no 'frames' list")
-    keys = ("fl_x", "fl_y", "cx", "cy", "w", "h", "camera_angle_x", "k1", "k2", "k3", "k4", "p1", "p2")
-    cams = []
-    for i, fr in enumerate(frames):
-        where = f"--poses '{path}' frame {i}"
-        if not isinstance(fr, dict):
-            raise UserError(f"{where}: expected an object with transform_matrix")
-        src = {**{k: meta[k] for k in keys if k in meta}, **{k: fr[k] for k in keys if k in fr}}
-        _check_distortion(src, where)
-        if "fl_x" in src and not ("w" in src and "h" in src):
-            raise UserError(f"{where}: fl_x needs the image size 'w' and 'h'")
-        if "fl_x" not in src and "camera_angle_x" not in src:
-            raise UserError(f"{where}: no intrinsics: expected 'camera_angle_x' (Blender) or "
-                            "'fl_x', 'w', 'h' (nerfstudio)")
-        try:
-            K = Intrinsics.from_transforms(src, width, height)
-        except (TypeError, ValueError) as exc:
-            raise UserError(f"{where}: bad intrinsics: {exc}") from None
-        if abs(K.fx - K.fy) > 1e-6 * K.fx:
-            raise UserError(f"{where}: fl_x={K.fx} != fl_y={K.fy}: Mitsuba's perspective "
-                            "camera needs square pixels")
-        cams.append((_pose(fr, where), K))
-    return cams
+    return [(v.c2w, v.K) for v in read_cameras(path, size=(width, height), square=True)]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -525,11 +497,29 @@ def check_settings(out: Path, settings: dict) -> None:
 
 
 def scene_box(scene, where: str = "scene") -> tuple[np.ndarray, np.ndarray]:
-    """The scene's bounding box (lo, hi) float64 (3,); UserError if infinite or empty."""
+    """The scene's bounding box (lo, hi) float64 (3,); UserError if infinite or empty.
+
+    The union of its shapes' boxes, each mesh's from its vertices. Not ``scene.bbox()``:
+    Mitsuba (3.9) merges shapes without an id that share a BSDF into one mesh while loading,
+    and that mesh keeps the box of its first part, or an invalid one, so a Cornell box
+    written with anonymous walls reported only its two blocks (tested)."""
     from drnerf.framing import check_box
 
-    bbox = scene.bbox()
-    lo, hi = np.array(bbox.min, dtype=np.float64), np.array(bbox.max, dtype=np.float64)
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for shape in scene.shapes():
+        if shape.is_mesh() and shape.vertex_count() > 0:
+            v = np.asarray(shape.vertex_positions_buffer(), dtype=np.float64).reshape(-1, 3)
+            s_lo, s_hi = v.min(axis=0), v.max(axis=0)
+        else:
+            bbox = shape.bbox()
+            if not bbox.valid():
+                continue
+            s_lo = np.array(bbox.min, dtype=np.float64)
+            s_hi = np.array(bbox.max, dtype=np.float64)
+        lo, hi = np.minimum(lo, s_lo), np.maximum(hi, s_hi)
+    if not np.all(np.isfinite(lo) & np.isfinite(hi)):
+        bbox = scene.bbox()          # no finite shape box: let check_box name the problem
+        lo, hi = np.array(bbox.min, dtype=np.float64), np.array(bbox.max, dtype=np.float64)
     check_box(lo, hi, where)
     return lo, hi
 
@@ -593,8 +583,8 @@ def plan_views(cfg: DatasetConfig, scene) -> dict:
                         "orbit)")
     probe_cams = scene_cameras(scene, PROBE_SIZE)
     if cfg.views == "sensor" and not probe_cams:
-        raise UserError(f"--views sensor: scene '{cfg.scene}' has no perspective sensor to "
-                        "place the cameras around (use --views orbit)")
+        raise UserError(f"--views sensor: scene '{cfg.scene}' has no perspective (or "
+                        "thinlens) sensor to place the cameras around (use --views orbit)")
 
     def orbit_plan(reason, framing=None):
         framing = framing or scene_framing(cfg, scene)
@@ -604,7 +594,7 @@ def plan_views(cfg: DatasetConfig, scene) -> dict:
     if cfg.views == "orbit":
         return orbit_plan("--views orbit")
     if not probe_cams:
-        return orbit_plan("the scene has no perspective sensor")
+        return orbit_plan("the scene has no perspective or thinlens sensor")
     if flags and cfg.views == "auto":
         return orbit_plan(f"{', '.join(flags)} given")
     _, c2w, K_probe = probe_cams[0]
@@ -763,7 +753,7 @@ def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
 
     Returns {'rendered': n, 'skipped': n, 'missing': n (views of any shard still absent),
     'complete': bool, 'seconds_per_view': float | None, 'framing': Framing,
-    'splits': {split: n}}.
+    'splits': {split: n}, 'notes': [line] (thin-lens sensors taken as pinholes)}.
     """
     import time
 
@@ -800,8 +790,11 @@ def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
     if missing == 0:
         write_transforms(out, cfg, cameras, plan)
         write_json(out / "dataset.json", dataset_metadata(cfg, scene, plan, cameras))
+    from drnerf.scene_sensors import pinhole_notes
+
     return {"rendered": len(todo), "skipped": len(mine) - len(todo), "missing": missing,
             "complete": missing == 0, "framing": plan["framing"], "views": plan["mode"],
+            "notes": pinhole_notes(scene),
             "views_reason": plan["reason"],
             "splits": {split: len(c) for split, c in cameras.items()},
             "seconds_per_view": elapsed / len(todo) if todo else None}

@@ -1,6 +1,6 @@
 """A Mitsuba scene file's own cameras: as drnerf cameras, and rendered by a trained run.
 
-* :func:`scene_cameras` turns every ``perspective`` sensor of a loaded scene into an OpenGL
+* :func:`scene_cameras` turns every ``perspective`` (or ``thinlens``) sensor of a loaded scene into an OpenGL
   camera-to-world and :class:`~drnerf.camera.Intrinsics`, resized with its aspect ratio kept
   (by default the longer image side becomes the dataset's; the horizontal field of view and
   the principal point, as a fraction of the image, are kept). ``drnerf dataset`` renders them as the ``scene`` split.
@@ -15,6 +15,11 @@ A sensor's ``to_world`` (Mitsuba camera frame: +Z forward, +X to the image's lef
 scaled ``to_world`` renders the same rays). Mitsuba perspective cameras have square pixels:
 ``fx = fy = 0.5 W / tan(x_fov / 2)``, ``cx = W (0.5 - principal_point_offset_x)``,
 ``cy = H (0.5 - principal_point_offset_y)``.
+
+A ``thinlens`` sensor is taken as the pinhole camera at its pose and field of view (its
+aperture shrunk to a point): a NeRF dataset's cameras are pinholes, so its images are sharp
+everywhere where the file's own render would blur what lies off its focus distance.
+:func:`pinhole_notes` says so for each such sensor.
 """
 from __future__ import annotations
 
@@ -26,7 +31,7 @@ import numpy as np
 from drnerf.errors import UserError
 
 #: Mitsuba sensor plugins these functions can turn into pinhole cameras.
-SUPPORTED_SENSORS = ("perspective",)
+SUPPORTED_SENSORS = ("perspective", "thinlens")
 _CLASS_TO_PLUGIN = {"PerspectiveCamera": "perspective", "ThinLensCamera": "thinlens",
                     "OrthographicCamera": "orthographic", "RadianceMeter": "radiancemeter",
                     "IrradianceMeter": "irradiancemeter", "DistantSensor": "distant",
@@ -61,14 +66,28 @@ def sensor_camera(sensor, size=None):
 
     params = mi.traverse(sensor)
     x_fov = math.radians(float(params["x_fov"][0]))
-    ppx = float(params["principal_point_offset_x"][0])
-    ppy = float(params["principal_point_offset_y"][0])
+    # a thin lens has no principal point offset
+    ppx = float(params["principal_point_offset_x"][0]) if "principal_point_offset_x" in params else 0.0
+    ppy = float(params["principal_point_offset_y"][0]) if "principal_point_offset_y" in params else 0.0
     w, h = scaled_size(*sensor.film().size(), size)
     f = 0.5 * w / math.tan(0.5 * x_fov)
     K = Intrinsics(f, f, w * (0.5 - ppx), h * (0.5 - ppy), w, h)
     to_world = np.array(sensor.world_transform().matrix, dtype=np.float64).reshape(4, 4)
     to_world[:3, :3] /= np.linalg.norm(to_world[:3, :3], axis=0, keepdims=True)
     return mitsuba_to_gl(to_world), K
+
+
+def pinhole_notes(scene) -> list:
+    """One line for each ``thinlens`` sensor of a loaded scene: it is taken as a pinhole."""
+    import mitsuba as mi
+
+    notes = []
+    for i, sensor in enumerate(scene.sensors()):
+        if sensor_type(sensor) == "thinlens":
+            r = float(mi.traverse(sensor)["aperture_radius"][0])
+            notes.append(f"sensor {i} is a thin lens (aperture radius {r:g}): taken as the "
+                         "pinhole camera at its pose and field of view, without depth of field")
+    return notes
 
 
 def scene_cameras(scene, size=None, where: str = "scene", strict: bool = False) -> list:
@@ -175,8 +194,10 @@ def render_scene_sensors(run, scene_path, out_dir, size, bg, colorspace: str,
     from drnerf.views import WRITE_BYTES_PER_PIXEL, write_view
 
     scene_path = str(scene_path)
-    cams = scene_cameras(load_scene(scene_path, need_shapes=False), size,
-                         where=f"scene '{scene_path}'", strict=True)
+    scene = load_scene(scene_path, need_shapes=False)
+    cams = scene_cameras(scene, size, where=f"scene '{scene_path}'", strict=True)
+    for note in pinhole_notes(scene):
+        log(note)
     if not cams:
         raise UserError(f"scene '{scene_path}' has no sensor to render (add a <sensor "
                         "type=\"perspective\">)")
@@ -184,7 +205,7 @@ def render_scene_sensors(run, scene_path, out_dir, size, bg, colorspace: str,
     require_memory(largest.width * largest.height * WRITE_BYTES_PER_PIXEL,
                    f"rendering a {largest.width}x{largest.height} view")
     sensors = [nerf_sensor_dict(c2w, K, supersample) for _, c2w, K in cams]
-    scene = nerf_scene(run, sensors[0], **props)
+    scene = nerf_scene(run, sensors[0], **props)       # the file's scene is not needed again
     try:
         for sub in ("depth", "opacity"):
             (Path(out_dir) / sub).mkdir(parents=True, exist_ok=True)

@@ -141,7 +141,7 @@ def test_mp4_video(tmp_path):
     (["--orbit", "0"], "positive number of frames"),
     (["--orbit", "2", "--width", "0"], "--width must be a positive"),
     (["--split", "test"], "not found"),
-    (["--split", "test", "--orbit", "3"], "either --split or --orbit"),
+    (["--split", "test", "--orbit", "3"], "give one of --split, --orbit and --poses"),
     (["--orbit", "2", "--elevation", "90"], "--elevation"),
     (["--orbit", "100000000"], "at most 100000 frames"),
     (["--orbit", "2", "--radius", "inf"], "--radius must be a positive distance"),

@@ -341,7 +341,7 @@ def test_scene_box_must_be_finite_and_not_empty(tmp_path, capsys, body, expect):
 
 @pytest.mark.parametrize("frame,expect", [
     ({"camera_angle_x": 0.7, "transform_matrix": np.eye(4)[:3].tolist()},
-     "transform_matrix must be a 4x4 matrix, got shape (3, 4)"),
+     "transform_matrix must be a 4x4 matrix (or 16 numbers row by row), got shape (3, 4)"),
     ({"camera_angle_x": 0.7, "transform_matrix": [[float("nan")] * 4] * 4}, "NaN or inf"),
     ({"transform_matrix": np.eye(4).tolist()}, "frame 0: no intrinsics"),
     ({"fl_x": 20.0, "transform_matrix": np.eye(4).tolist()}, "needs the image size"),
@@ -457,7 +457,7 @@ def test_render_scene_refuses_sensors_it_cannot_render(tmp_path, capsys, communi
                    '<shape type="sphere"/></scene>')
     _bad(capsys, ["render", str(tmp_path / "run"), "--scene", str(xml), "--out",
                   str(tmp_path / "o")], "sensor 0 is of type 'orthographic', which the nerf "
-                                        "integrator cannot render (supported: perspective)")
+                                        "integrator cannot render (supported: perspective, thinlens)")
     _bad(capsys, ["render", str(tmp_path / "run"), "--scene", str(COMMUNITY_XML), "--out",
                   str(tmp_path / "o"), "--width", "8", "--height", "8"], "not both")
     xml.write_text('<scene version="3.0.0"><shape type="sphere"/></scene>')
@@ -564,3 +564,31 @@ def test_a_scene_with_an_envmap_loads_with_one_worker_thread(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "threads 1" in proc.stdout
     assert (tmp_path / "d" / "transforms_train.json").is_file()
+
+
+def test_render_scene_takes_a_thin_lens_as_its_pinhole(community, tmp_path, capsys):
+    """The community scene with its sensor made a thin lens renders, with a one-line note,
+    the same image as the perspective sensor at that pose and field of view."""
+    text = COMMUNITY_XML.read_text().replace('value="textures/',
+                                             f'value="{COMMUNITY_XML.parent}/textures/')
+    thin = text.replace('<sensor type="perspective"', '<sensor type="thinlens"', 1).replace(
+        '<float name="fov"', '<float name="aperture_radius" value="0.02"/>'
+        '<float name="focus_distance" value="2"/><float name="fov"', 1)
+    assert thin.count("thinlens") == 1 and "aperture_radius" in thin
+    xml = tmp_path / "thin.xml"
+    xml.write_text(thin)
+    _tiny_run(tmp_path / "run", community, [[0.2, -0.05, 0.2], [0.8, 1.05, 0.8]])
+    pin = tmp_path / "pin.xml"
+    pin.write_text(text)
+    for name, scene in (("p", pin), ("t", xml)):
+        capsys.readouterr()
+        assert main(["render", str(tmp_path / "run"), "--scene", str(scene), "--out",
+                     str(tmp_path / name)]) == 0
+        notes = [l for l in capsys.readouterr().out.splitlines() if "thin lens" in l]
+        assert notes == ([] if name == "p" else [
+            "sensor 0 is a thin lens (aperture radius 0.02): taken as the pinhole camera at "
+            "its pose and field of view, without depth of field"])
+    a, b = (read_exr(tmp_path / n / "r_0.exr") for n in ("p", "t"))
+    assert a["A"].max() > 0.05
+    for ch in ("R", "A", "Z"):
+        np.testing.assert_allclose(b[ch], a[ch], atol=1e-5)

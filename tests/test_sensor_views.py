@@ -237,7 +237,7 @@ def test_resuming_with_other_views_is_refused(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("extra,scene,expect", [
-    (["--views", "sensor"], "analytic", "has no perspective sensor"),
+    (["--views", "sensor"], "analytic", "has no perspective (or thinlens) sensor"),
     (["--views", "sensor", "--radius", "4"], "room", "--radius place orbit cameras"),
     (["--views", "sensor", "--up", "y", "--center", "0,0,0"], "room",
      "--up, --center place orbit cameras"),
@@ -363,3 +363,65 @@ def test_viewer_starts_at_the_sensor_of_a_room(room):
     meta = json.loads((room / "dataset.json").read_text())
     np.testing.assert_allclose(position, ROOM["sensor"][0], atol=1e-6)
     np.testing.assert_allclose(look_at, meta["framing"]["center"], atol=1e-6)
+
+
+def test_a_thin_lens_room_is_a_pinhole_at_its_pose(room, tmp_path, capsys):
+    """A thin-lens sensor (common in shared interiors) gives the same views as the perspective
+    sensor at its pose and field of view, and says that it is taken as a pinhole."""
+    from drnerf.dataset import load_scene
+    from drnerf.scene_sensors import pinhole_notes, scene_cameras
+
+    thin = ROOM_XML.read_text().replace(
+        '<sensor type="perspective" id="camera"><float name="fov" value="39.3"/>',
+        '<sensor type="thinlens" id="camera"><float name="fov" value="39.3"/>'
+        '<float name="aperture_radius" value="0.05"/><float name="focus_distance" value="4"/>')
+    assert "thinlens" in thin
+    xml = tmp_path / "thin.xml"
+    xml.write_text(thin)
+    ((_, c2w_t, K_t),) = scene_cameras(load_scene(xml), 32)
+    ((_, c2w_p, K_p),) = scene_cameras(load_scene(ROOM_XML), 32)
+    assert K_t == K_p and (K_t.width, K_t.height) == (32, 24)
+    np.testing.assert_allclose(c2w_t, c2w_p, atol=1e-7)
+    assert pinhole_notes(load_scene(xml)) == [
+        "sensor 0 is a thin lens (aperture radius 0.05): taken as the pinhole camera at its "
+        "pose and field of view, without depth of field"]
+    assert pinhole_notes(load_scene(ROOM_XML)) == []
+    out = tmp_path / "d"
+    capsys.readouterr()
+    assert main(["dataset", str(xml), "--out", str(out)] + ROOM_ARGS) == 0
+    assert "sensor 0 is a thin lens" in capsys.readouterr().out
+    meta, ref = (json.loads((d / "dataset.json").read_text()) for d in (out, room))
+    assert meta["views"] == "sensor" and meta["aabb"] == ref["aabb"]
+    for split in ("train", "test", "scene"):
+        a, b = (json.loads((d / f"transforms_{split}.json").read_text())["frames"]
+                for d in (out, room))
+        for fa, fb in zip(a, b):
+            np.testing.assert_allclose(fa["transform_matrix"], fb["transform_matrix"], atol=1e-9)
+    # the scene split is the pinhole's sharp image: the perspective room's, up to noise
+    za, zb = (read_exr(d / "scene" / "r_0.exr")["Z"] for d in (out, room))
+    np.testing.assert_allclose(za, zb, atol=1e-4)
+
+
+def test_anonymous_walls_sharing_a_material_are_in_the_scene_box(tmp_path):
+    """Shared scenes often leave shapes without an id; Mitsuba then merges those with one
+    BSDF into a single mesh whose own box is stale or invalid (here ``scene.bbox()`` gave
+    only the blocks and the light). The scene box still holds every wall: the same box as
+    the room with named walls, the room's closed-form box."""
+    import re
+
+    from drnerf.dataset import load_scene, scene_box
+
+    text = re.sub(r'<shape type="(rectangle|cube)" id="\w+"', r'<shape type="\1"',
+                  ROOM_XML.read_text())
+    text = text.replace('<ref id="red"/>', '<ref id="white"/>').replace('<ref id="green"/>',
+                                                                       '<ref id="white"/>')
+    assert ' id="floor"' not in text and text.count('<shape type="rectangle">') == 6
+    xml = tmp_path / "anonymous.xml"
+    xml.write_text(text)
+    lo, hi = scene_box(load_scene(xml))
+    lo_named, hi_named = scene_box(load_scene(ROOM_XML))
+    np.testing.assert_allclose(lo, lo_named, atol=1e-6)
+    np.testing.assert_allclose(hi, hi_named, atol=1e-6)
+    # the walls: x in [-0.5, 1.5], y in [0, 2], z in [-1.5, 0.5] (scenes/README.md)
+    np.testing.assert_allclose(lo, [-0.5, 0.0, -1.5], atol=1e-6)
+    np.testing.assert_allclose(hi, [1.5, 2.0, 0.5], atol=1e-6)

@@ -113,6 +113,8 @@ def run(args) -> int:
         integrator=args.integrator, show_emitters=args.show_emitters, views=args.views,
         spread=DEFAULT_SPREAD if args.spread is None else args.spread)
     summary = generate_dataset(cfg, progress=not args.quiet)
+    for note in summary["notes"]:
+        print(note)
     f = summary["framing"]
     splits = ", ".join(f"{k} {v}" for k, v in summary["splits"].items())
     if summary["views"] == "sensor":

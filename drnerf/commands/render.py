@@ -21,6 +21,12 @@ def add_arguments(parser) -> None:
                              "mi.render and the nerf integrator (files r_0, r_1, ... like the "
                              "dataset's 'scene' split; size: --width or --height with the "
                              "sensor's aspect, else the dataset's resolution)")
+    parser.add_argument("--poses", default=None, metavar="FILE.json",
+                        help="render the cameras of a JSON file: a transforms file (frames "
+                             "with transform_matrix; camera_angle_x or fl_x, w, h, else the "
+                             "dataset's camera) or a nerfstudio viewer camera path "
+                             "(camera_path with camera_to_world and fov), in the dataset's "
+                             "world frame")
     parser.add_argument("--orbit", type=int, default=None, metavar="N",
                         help="render N frames on a circle around the scene instead (for a "
                              "dataset of views around a scene's sensor: the circle about the "
@@ -73,11 +79,14 @@ def run(args) -> int:
         raise UserError(f"--n-samples must be in [1, {MAX_SAMPLES_PER_RAY}], got "
                         f"{args.n_samples}")
     check_supersample(args.supersample)
+    if args.scene is not None and args.poses is not None:
+        raise UserError("give either --scene or --poses, not both")
     if args.scene is not None:
         from drnerf.scene_sensors import run_render_command
         return run_render_command(args)
-    if args.split is not None and args.orbit is not None:
-        raise UserError("give either --split or --orbit, not both")
+    given = [f"--{k}" for k in ("split", "orbit", "poses") if getattr(args, k) is not None]
+    if len(given) > 1:
+        raise UserError(f"give one of --split, --orbit and --poses, not {' and '.join(given)}")
     if args.limit is not None and args.limit < 1:
         raise UserError(f"--limit must be positive, got {args.limit}")
     if args.chunk_samples < 1:
@@ -124,6 +133,8 @@ def _views(args, model) -> list:
 
     rec = model.record
     kw = dict(downscale=rec.downscale, colorspace=rec.colorspace)
+    if args.poses is not None:
+        return _path_views(args, model, kw)
     if args.orbit is None:
         split = args.split or "test"
         data = _dataset_path(args, rec, required=True)
@@ -142,3 +153,27 @@ def _views(args, model) -> list:
     if "sensor" in d:
         return sensor_circle_views(args.orbit, d["sensor"], d["target"], radius, K)
     return orbit_views(args.orbit, args.elevation, radius, K, d["target"], d["up"])
+
+
+def _path_views(args, model, kw) -> list:
+    """The cameras of ``--poses FILE`` (:func:`drnerf.camera_path.read_cameras`), sized
+    by --width/--height; where the file gives no image size or field of view, the run's
+    dataset's first camera (else 200x200 at Blender's default field of view) gives them."""
+    from drnerf.camera_path import read_cameras
+    from drnerf.errors import UserError
+    from drnerf.loaders import has_split, load_dataset
+    from drnerf.views import orbit_defaults, resize_intrinsics, View
+
+    data = _dataset_path(args, model.record, required=False)
+    ds = None
+    if data is not None:
+        split = next((s for s in ("test", "val", "train") if has_split(data, s)), None)
+        ds = load_dataset(data, split, **kw) if split else None
+    fallback = orbit_defaults(ds, model.bounds)["K"]
+    views = [View(v.name, v.c2w, resize_intrinsics(v.K, args.width, args.height))
+             for v in read_cameras(args.poses, fallback_K=fallback)]
+    views = views[:args.limit] if args.limit else views
+    if args.video is not None and len({(v.K.width, v.K.height) for v in views}) > 1:
+        raise UserError(f"--poses {args.poses}: the cameras have different image sizes, so "
+                        "they make no video: give --width and --height, or drop --video")
+    return views

@@ -501,8 +501,8 @@ def scene_box(scene, where: str = "scene") -> tuple[np.ndarray, np.ndarray]:
 
     The union of its shapes' boxes, each mesh's from its vertices. Not ``scene.bbox()``:
     Mitsuba (3.9) merges shapes without an id that share a BSDF into one mesh while loading,
-    and that mesh keeps the box of its first part, or an invalid one, so a Cornell box
-    written with anonymous walls reported only its two blocks (tested)."""
+    and that mesh keeps a stale box (one part's) or an invalid one (rectangles only), so a
+    Cornell box written with anonymous walls reported only its two blocks (tested)."""
     from drnerf.framing import check_box
 
     lo, hi = np.full(3, np.inf), np.full(3, -np.inf)

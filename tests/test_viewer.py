@@ -516,3 +516,79 @@ def test_training_viewer_renders_through_the_frame_it_is_given(tiny_run):
         assert tv.viewer.model.frame is None
     finally:
         tv.close()
+
+
+# ------------------------------------------------------------------------------- camera paths
+
+def test_slerp_and_keyframe_interpolation_by_hand():
+    half = g.slerp([1, 0, 0, 0], [0, 0, 1, 0], 0.5)          # identity -> half turn about +Y
+    np.testing.assert_allclose(half, [math.cos(math.pi / 4), 0, math.sin(math.pi / 4), 0],
+                               atol=1e-12)
+    # the shorter arc: -q is the same rotation
+    np.testing.assert_allclose(g.slerp([1, 0, 0, 0], [-math.cos(0.3), 0, -math.sin(0.3), 0], 0.5),
+                               [math.cos(0.15), 0, math.sin(0.15), 0], atol=1e-12)
+    a = g.BrowserCamera(np.array([1.0, 0, 0, 0]), np.zeros(3), math.radians(40), 4 / 3)
+    q90 = np.array([math.cos(math.pi / 4), 0, math.sin(math.pi / 4), 0])   # 90 deg about +Y
+    b = g.BrowserCamera(q90, np.array([2.0, 0, 0]), math.radians(60), 2.0)
+    c = g.BrowserCamera(q90, np.array([2.0, 4.0, 0]), math.radians(60), 2.0)
+    frames = g.interpolate_keyframes([a, b, c], 5)             # u = 0, 0.5, 1, 1.5, 2
+    np.testing.assert_allclose(frames[0].wxyz, a.wxyz, atol=1e-12)
+    np.testing.assert_allclose(frames[1].wxyz, [math.cos(math.pi / 8), 0, math.sin(math.pi / 8), 0],
+                               atol=1e-12)                     # 45 deg about +Y
+    np.testing.assert_allclose([f.position for f in frames],
+                               [[0, 0, 0], [1, 0, 0], [2, 0, 0], [2, 2, 0], [2, 4, 0]], atol=1e-12)
+    np.testing.assert_allclose([math.degrees(f.fov_y) for f in frames], [40, 50, 60, 60, 60],
+                               atol=1e-9)
+    assert all(f.aspect == 4 / 3 for f in frames)
+    np.testing.assert_allclose(frames[-1].wxyz, q90, atol=1e-12)
+    with pytest.raises(ValueError):
+        g.interpolate_keyframes([a], 5)
+
+
+def test_saved_camera_path_renders_what_the_viewer_showed(tiny_run, tmp_path):
+    """Two keyframes from the tab's camera, saved as a camera path of 4 frames: the file reads
+    back (drnerf render --poses) as the browser cameras' poses at the chosen height (16), and its
+    first frame renders the image the viewer renders at that camera."""
+    import json
+
+    from drnerf.camera_path import read_cameras
+    from drnerf.model import load_model
+
+    run, _ = tiny_run
+    model = load_model(run)
+    K = Intrinsics.from_camera_angle_x(0.8, 16, 12)
+    poses = orbit_poses(4, 20.0, 3.5)
+    cams = [g.browser_camera_from_pose(poses[k], K) for k in (0, 1)]
+    viewer = _viewer_with_camera(model, run / "views", cams[0], 16)
+    try:
+        assert viewer.save_camera_path() is None                 # no keyframes yet
+        viewer.add_keyframe(1)
+        assert viewer.save_camera_path() is None                 # one is not a path
+        viewer._clients[1].camera = cams[1]
+        viewer.add_keyframe(1)
+        viewer.gui["path_frames"].value = 4
+        path = viewer.save_camera_path()
+        shown = viewer._render(cams[0], 16, raw=True)
+        viewer.clear_keyframes()
+        assert viewer.keyframes == [] and viewer.save_camera_path() is None
+    finally:
+        viewer.close()
+    doc = json.loads(path.read_text())
+    assert (doc["render_width"], doc["render_height"], len(doc["camera_path"])) == (21, 16, 4)
+    assert len(doc["keyframes"]) == 2
+    views = read_cameras(path)
+    assert [v.name for v in views] == [f"path_{k:03d}" for k in range(4)]
+    for k, cam in ((0, cams[0]), (3, cams[1])):
+        c2w, Kb = g.pose_from_browser_camera(cam, 16)
+        np.testing.assert_allclose(views[k].c2w, c2w, atol=1e-12)
+        np.testing.assert_allclose(views[k].c2w, poses[k // 3], atol=1e-9)
+        assert math.isclose(views[k].K.fy, Kb.fy, rel_tol=1e-12) and views[k].K.width == 21
+    # the middle frames lie on the arc between the keyframes: same distance from the target
+    for v in views[1:3]:
+        assert np.linalg.norm(v.c2w[:3, 3]) < 3.5                # a chord, inside the orbit
+    out = tmp_path / "out"
+    assert main(["render", str(run), "--poses", str(path), "--out", str(out)]) == 0
+    ref = model.render_camera(views[0].c2w, views[0].K, bg=None)
+    np.testing.assert_allclose(read_exr(out / "path_000.exr")["A"], ref["opacity"], atol=1e-5)
+    np.testing.assert_allclose(ref["opacity"], shown["opacity"], atol=1e-6)
+    assert ref["opacity"].max() > 0.05

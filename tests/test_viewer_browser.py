@@ -5,6 +5,7 @@ pixels, then the server stopped by its process id.
 Needs Debian's ``chromium`` and ``chromium-driver`` (``.ci/run`` installs them); without them
 the test is skipped with that reason, except under CI (``CI`` set), where it fails.
 """
+import json
 import os
 import shutil
 import signal
@@ -99,6 +100,20 @@ def test_view_in_headless_chromium(tmp_path):
             shutil.copy(shot, out_copy)
         assert _drawn(stats), f"scene not drawn within {TIMEOUT_S:.0f} s: {stats}"
         assert stats["centre_std"] > 5.0, stats
+        # the camera-path buttons: two keyframes of this view, then save (the server prints
+        # where the file went)
+        from selenium.webdriver.common.by import By
+
+        def click(label):
+            button = browser.find_element(By.XPATH, f"//button[normalize-space()='{label}']")
+            browser.execute_script("arguments[0].scrollIntoView(true);", button)
+            button.click()
+            time.sleep(1.0)
+
+        for label in ("Add keyframe", "Add keyframe", "Save camera path"):
+            click(label)
+        while time.monotonic() < deadline and not list((run / "views").glob("camera_path_*.json")):
+            time.sleep(0.5)
     finally:
         if browser is not None:
             browser.quit()
@@ -110,3 +125,7 @@ def test_view_in_headless_chromium(tmp_path):
             rest, _ = server.communicate()
     assert server.returncode == 0, rest
     assert "drnerf view: stopped" in rest
+    (path,) = (run / "views").glob("camera_path_*.json")
+    assert f"saved camera path {path} (120 frames)" in rest, rest
+    doc = json.loads(path.read_text())
+    assert len(doc["camera_path"]) == 120 and len(doc["keyframes"]) == 2

@@ -24,9 +24,9 @@ import numpy as np
 from drnerf.errors import UserError
 from drnerf.viewer.display import MODES, background_in_model_space, display_image
 from drnerf.viewer.geometry import (BrowserCamera, box_edges, browser_camera_from_pose,
-                                    frustum_scale, orbit_start, pose_from_browser_camera,
-                                    random_pixel_rays, thumbnail, up_direction,
-                                    weight_colours)
+                                    camera_path_dict, frustum_scale, interpolate_keyframes,
+                                    orbit_start, pose_from_browser_camera, random_pixel_rays,
+                                    thumbnail, up_direction, weight_colours)
 
 #: Frustum colours per split (RGB 0-255).
 SPLIT_COLOURS = {"train": (230, 70, 30), "val": (40, 170, 60), "test": (40, 90, 230)}
@@ -95,6 +95,9 @@ class Viewer:
         self._clients: dict[int, _ClientView] = {}
         self._lock = threading.Lock()
         self._saves: list[int] = []
+        #: Keyframes of the camera path being built (browser cameras, in order).
+        self.keyframes: list[BrowserCamera] = []
+        self._frustum_scale = 0.1
         self._train_cams = None
         self._drawn = {"grid": None, "rays": None}          # version and time drawn
         self._handles = {}
@@ -139,7 +142,8 @@ class Viewer:
         box = np.asarray(aabb if aabb is not None else _dataset_box(splits), np.float64)
         centre = 0.5 * (box[0] + box[1])
         size = float(np.max(box[1] - box[0]))
-        self._add_frustums(splits, frustum_scale(all_c2w, centre))
+        self._frustum_scale = frustum_scale(all_c2w, centre)
+        self._add_frustums(splits, self._frustum_scale)
         if "train" in splits:
             self._train_cams = (splits["train"].c2w, splits["train"].intrinsics)
         scene.add_line_segments("/scene_box", box_edges(box), (90, 90, 90), thickness=1.5,
@@ -208,6 +212,80 @@ class Viewer:
         if self.out_dir is not None:
             button = gui.add_button("Render this view")
             button.on_click(lambda event: self._queue_save(event.client_id))
+            with gui.add_folder("Camera path"):
+                self.gui["keys"] = gui.add_markdown("No keyframes")
+                add = gui.add_button("Add keyframe", hint="the current view")
+                add.on_click(lambda event: self.add_keyframe(event.client_id))
+                clear = gui.add_button("Clear keyframes")
+                clear.on_click(lambda event: self.clear_keyframes())
+                self.gui["path_frames"] = gui.add_slider("Path frames", 2, 1200, 1, 120)
+                save = gui.add_button("Save camera path",
+                                      hint="for drnerf render RUN --poses FILE --video F.mp4")
+                save.on_click(lambda event: self.save_camera_path(event.client_id))
+
+    # ------------------------------------------------------------------ camera paths
+    def add_keyframe(self, client_id: int) -> BrowserCamera | None:
+        """Append the tab's current camera to the path's keyframes (drawn as a frustum)."""
+        with self._lock:
+            view = self._clients.get(client_id)
+            cam = None if view is None else view.camera
+            if cam is not None:
+                self.keyframes.append(cam)
+            n = len(self.keyframes)
+        if cam is None:
+            return None
+        self._handles[f"key{n}"] = self.server.scene.add_camera_frustum(
+            f"/camera_path/{n - 1}", cam.fov_y, cam.aspect, scale=self._frustum_scale,
+            color=(200, 40, 200), wxyz=cam.wxyz, position=cam.position, thickness=2.0,
+            thickness_units="screen")
+        self._show_keyframes()
+        return cam
+
+    def clear_keyframes(self) -> None:
+        with self._lock:
+            self.keyframes = []
+        for name in [k for k in self._handles if k.startswith("key")]:
+            self._handles.pop(name).remove()
+        self._show_keyframes()
+
+    def _show_keyframes(self) -> None:
+        if "keys" in self.gui:
+            n = len(self.keyframes)
+            self.gui["keys"].content = f"{n} keyframe{'s' if n != 1 else ''}" if n else \
+                "No keyframes"
+
+    def save_camera_path(self, client_id: int | None = None) -> Path | None:
+        """Write the keyframes, interpolated into the "Path frames" count
+        (:func:`drnerf.viewer.geometry.interpolate_keyframes`) at the chosen resolution, as a
+        camera path (:func:`drnerf.viewer.geometry.camera_path_dict`, plus the keyframes) to
+        ``<out_dir>/camera_path_<date-time>.json``; None, with a notification, with fewer than
+        2 keyframes."""
+        from drnerf.io import write_json
+
+        with self._lock:
+            keys = list(self.keyframes)
+        client = self.server.get_clients().get(client_id) if client_id is not None else None
+        if len(keys) < 2:
+            if client is not None:
+                client.add_notification("Camera path", "add at least 2 keyframes first",
+                                        auto_close_seconds=5.0)
+            return None
+        height = int(self.gui["res"].value)
+        doc = camera_path_dict(interpolate_keyframes(keys, int(self.gui["path_frames"].value)),
+                               height)
+        doc["keyframes"] = camera_path_dict(keys, height)["camera_path"]
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        name = time.strftime("camera_path_%Y%m%d-%H%M%S")
+        k = 1
+        while (self.out_dir / f"{name}.json").exists():
+            name, k = f"{time.strftime('camera_path_%Y%m%d-%H%M%S')}_{k}", k + 1
+        path = self.out_dir / f"{name}.json"
+        write_json(path, doc, allow_nan=False)
+        print(f"saved camera path {path} ({len(doc['camera_path'])} frames): render it with "
+              f"drnerf render RUN --poses {path} --video path.mp4", flush=True)
+        if client is not None:
+            client.add_notification("Saved", str(path), auto_close_seconds=5.0)
+        return path
 
     def _queue_save(self, client_id: int) -> None:
         with self._lock:

@@ -94,6 +94,63 @@ def pose_from_browser_camera(cam: BrowserCamera, height: int):
     return opencv_to_gl(c2w_cv), Intrinsics(f, f, 0.5 * W, 0.5 * H, W, H)
 
 
+def slerp(q0, q1, s: float) -> np.ndarray:
+    """The unit quaternion a fraction ``s`` in [0, 1] of the way from ``q0`` to ``q1`` along the
+    shorter arc (q and -q are one rotation). Example: from the identity to a half turn about
+    +Y, s = 0.5 gives a quarter turn, (cos 45°, 0, sin 45°, 0)."""
+    a = np.asarray(q0, np.float64) / np.linalg.norm(q0)
+    b = np.asarray(q1, np.float64) / np.linalg.norm(q1)
+    dot = float(a @ b)
+    if dot < 0.0:
+        b, dot = -b, -dot
+    if dot > 1.0 - 1e-12:                      # the same rotation: nothing to interpolate
+        q = a + s * (b - a)
+        return q / np.linalg.norm(q)
+    theta = math.acos(min(1.0, dot))
+    q = (math.sin((1.0 - s) * theta) * a + math.sin(s * theta) * b) / math.sin(theta)
+    return q / np.linalg.norm(q)
+
+
+def interpolate_keyframes(keys: list, n: int) -> list:
+    """``n`` >= 2 browser cameras through keyframes ``keys`` (>= 2 :class:`BrowserCamera`), the
+    first and last on the first and last keyframe: frame i sits at u = i (K - 1) / (n - 1)
+    along the K keyframes, between keyframes k = floor(u) and k + 1 at s = u - k, with the
+    position and the vertical field of view linear in s and the rotation :func:`slerp`-ed.
+    Every frame has the first keyframe's aspect ratio."""
+    if len(keys) < 2 or int(n) < 2:
+        raise ValueError("interpolate_keyframes needs at least 2 keyframes and 2 frames")
+    out = []
+    last = len(keys) - 1
+    for i in range(int(n)):
+        u = i * last / (int(n) - 1)
+        k = min(int(math.floor(u)), last - 1)
+        s = u - k
+        a, b = keys[k], keys[k + 1]
+        pos = (1.0 - s) * np.asarray(a.position, np.float64) + s * np.asarray(b.position,
+                                                                             np.float64)
+        out.append(BrowserCamera(slerp(a.wxyz, b.wxyz, s), pos,
+                                 (1.0 - s) * float(a.fov_y) + s * float(b.fov_y),
+                                 float(keys[0].aspect)))
+    return out
+
+
+def camera_path_dict(cams: list, height: int, fps: float = 24.0) -> dict:
+    """The nerfstudio viewer's camera-path layout of browser cameras rendered ``height`` pixels
+    high (the width from the first camera's aspect): ``render_width``, ``render_height``,
+    ``fps``, ``seconds`` and ``camera_path`` entries with the OpenGL ``camera_to_world`` (16
+    numbers row by row), the vertical ``fov`` in degrees and the ``aspect``; what ``drnerf
+    render --poses`` reads (:func:`drnerf.camera_path.read_cameras`)."""
+    H = max(1, int(height))
+    W = max(1, int(round(float(cams[0].aspect) * H)))
+    path = []
+    for cam in cams:
+        c2w, _ = pose_from_browser_camera(cam, H)
+        path.append({"camera_to_world": c2w.reshape(-1).tolist(),
+                     "fov": math.degrees(float(cam.fov_y)), "aspect": W / H})
+    return {"camera_type": "perspective", "render_width": W, "render_height": H,
+            "fps": float(fps), "seconds": len(cams) / float(fps), "camera_path": path}
+
+
 def frustum_corners(c2w_gl, K, distance: float = 1.0) -> np.ndarray:
     """World positions ``(4, 3)`` of the image corners at ``distance`` along the optical axis
     (z = -distance in OpenGL camera space): top-left, top-right, bottom-right, bottom-left

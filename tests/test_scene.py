@@ -592,3 +592,29 @@ def test_render_scene_takes_a_thin_lens_as_its_pinhole(community, tmp_path, caps
     assert a["A"].max() > 0.05
     for ch in ("R", "A", "Z"):
         np.testing.assert_allclose(b[ch], a[ch], atol=1e-5)
+
+
+def test_poses_from_a_camera_path_render_its_cameras(tmp_path):
+    """A nerfstudio viewer camera path as --poses: the test split holds its cameras, at its
+    render size and vertical field of view (f = H / (2 tan(fov / 2)))."""
+    centre = np.array([0.5, 0.5, 0.5])
+    c2w = [look_at(centre + [1.4, 0.9, 1.1], centre, (0, 1, 0)),
+           look_at(centre + [-1.2, 0.4, 1.5], centre, (0, 1, 0))]
+    path = tmp_path / "camera_path.json"
+    path.write_text(json.dumps({"camera_type": "perspective", "render_width": 36,
+                                "render_height": 24, "camera_path": [
+                                    {"camera_to_world": m.reshape(-1).tolist(), "fov": 30.0}
+                                    for m in c2w]}))
+    out = tmp_path / "ds"
+    assert main(["dataset", str(COMMUNITY_XML), "--out", str(out), "--poses", str(path),
+                 "--res", "40", "--spp", "1", "--quiet"]) == 0
+    tf = json.loads((out / "transforms_test.json").read_text())
+    f = 12.0 / math.tan(math.radians(15.0))
+    for k in range(2):
+        fr = tf["frames"][k]
+        np.testing.assert_allclose(fr["transform_matrix"], c2w[k], atol=1e-12)
+        assert (fr["w"], fr["h"]) == (36, 24)
+        assert fr["fl_x"] == pytest.approx(f, rel=1e-9) and fr["cx"] == 18.0
+    assert read_exr(out / "test" / "r_1.exr")["Z"].shape == (24, 36)
+    worst, mask_bad, checked = depth_check(out, COMMUNITY, "y", ("test",))
+    assert checked > 60 and mask_bad == 0 and worst < 1e-3

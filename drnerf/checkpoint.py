@@ -66,6 +66,8 @@ class RunRecord:
       ``train_state``: :class:`TrainState`.
     - ``frame``: None, or (a ``--pose-refine`` run) the similarity from the dataset's world
       frame to the field's (:meth:`drnerf.poses.Similarity.to_dict`).
+    - ``environment``: None, or the :class:`drnerf.environment.EnvironmentConfig` (as a
+      dict) of the learned environment behind the field (its texture: ``environment/texture``).
     """
 
     step: int
@@ -80,6 +82,7 @@ class RunRecord:
     train: dict | None = None
     train_state: TrainState = TrainState()
     frame: dict | None = None
+    environment: dict | None = None
     version: int = VERSION
 
     def to_json(self) -> dict:
@@ -122,7 +125,8 @@ def _record(d: dict, sampler: dict, bounds: dict, state: TrainState) -> RunRecor
                      colorspace=str(d.get("colorspace", "srgb")), data=d.get("data"),
                      downscale=int(d.get("downscale", 1)),
                      image_size=None if size is None else tuple(size), train=d.get("train"),
-                     train_state=state, frame=d.get("frame"), version=VERSION)
+                     train_state=state, frame=d.get("frame"),
+                     environment=d.get("environment"), version=VERSION)
 
 
 def _record_v2(d: dict) -> RunRecord:

@@ -87,7 +87,8 @@ class Model:
     """
 
     def __init__(self, field, sampler=None, bounds: SceneBounds | None = None,
-                 bg=(1.0, 1.0, 1.0), colorspace: str = "srgb", record=None, frame=None):
+                 bg=(1.0, 1.0, 1.0), colorspace: str = "srgb", record=None, frame=None,
+                 environment=None):
         from drnerf.samplers import make_sampler
 
         if bounds is None:
@@ -97,6 +98,39 @@ class Model:
         self.bg = None if bg is None else tuple(float(v) for v in bg)
         self.colorspace = colorspace
         self.frame = frame
+        #: None, or the :class:`drnerf.environment.EnvironmentMap` behind the field: rays
+        #: then end on it instead of a background (opacity 1 everywhere).
+        self.environment = environment
+
+    @property
+    def params(self) -> dict:
+        """Everything training optimizes: the field's parameters and the environment's."""
+        out = dict(self.field.params)
+        if self.environment is not None:
+            out.update(self.environment.params)
+        return out
+
+    def load_params(self, params) -> None:
+        """Take new parameter values from a dict or an optimizer (field and environment)."""
+        self.field.load_params(params)
+        if self.environment is not None:
+            self.environment.load_params(params)
+
+    def _behind(self, d, bg):
+        """The background of rays ``d`` (caller's frame): the environment's colour where
+        there is one, else ``bg`` as given."""
+        return bg if self.environment is None else self.environment.lookup(d)
+
+    def _opaque(self, res: dict) -> dict:
+        """With an environment every ray ends on it: opacity 1 and every ray a hit."""
+        import drjit as dr
+        import mitsuba as mi
+
+        if self.environment is not None:
+            n = dr.width(res["opacity"])
+            res["opacity"] = dr.full(mi.Float, 1.0, n)
+            res["hit"] = dr.full(mi.Bool, True, n)
+        return res
 
     @property
     def field_aabb(self) -> np.ndarray:
@@ -122,7 +156,7 @@ class Model:
         """A model sharing this one's field and bounds with another sampler and/or bg."""
         return Model(self.field, sampler if sampler is not None else self.sampler, self.bounds,
                      self.bg if isinstance(bg, str) and bg == "model" else bg,
-                     self.colorspace, self.record, self.frame)
+                     self.colorspace, self.record, self.frame, self.environment)
 
     def with_n_samples(self, n_samples: int) -> "Model":
         """This model with ``n_samples`` samples per ray (sampler state carried over)."""
@@ -161,7 +195,7 @@ class Model:
         from drnerf.render import distortion_loss, render_rays
         from drnerf.sampling import near_far
 
-        b = self._bg_color(bg)
+        b = self._behind(d, self._bg_color(bg))
         o, d = self._field_rays(o, d)
         near, far = near_far(o, d, self.bounds)
         s = self.sampler.sample(self.field, o, d, near, far, key=key, step=step, bg=b)
@@ -188,7 +222,7 @@ class Model:
         if distortion:
             res["distortion"] = distortion_loss(out["weights"], s.t, out["deltas"], near, s.far,
                                                 s.n_samples)
-        return res
+        return self._opaque(res)
 
     def render_rays_chunked(self, o, d, bg="model", chunk_samples: int | None = None) -> dict:
         """:meth:`render_inference` (deterministic, primal only) about ``chunk_samples``
@@ -233,11 +267,12 @@ class Model:
             if render is None:
                 out = self.render_rays(o, d, None, b)
                 return {k: out[k] for k in ("rgb", "opacity", "depth", "hit")}
+            b = self._behind(d, b)
             o, d = self._field_rays(o, d)
             near, far = near_far(o, d, self.bounds)
             out = render(self.field, o, d, near, far, b)
-            return {"rgb": out["rgb"], "opacity": out["opacity"],
-                    "depth": self._caller_depth(out["depth"]), "hit": far > near}
+            return self._opaque({"rgb": out["rgb"], "opacity": out["opacity"],
+                                 "depth": self._caller_depth(out["depth"]), "hit": far > near})
 
     def _field_rays(self, o, d):
         """Rays of the caller's frame in the field's (:attr:`frame`; unchanged without one)."""
@@ -384,6 +419,9 @@ class Model:
         """The whole state as numpy arrays: ``field/<param>`` and ``sampler/<name>``."""
         out = {f"field/{k}": v for k, v in self.field.state_arrays().items()}
         out.update({f"sampler/{k}": v for k, v in self.sampler.state_arrays().items()})
+        if self.environment is not None:
+            out.update({f"environment/{k}": v
+                        for k, v in self.environment.state_arrays().items()})
         return out
 
     def save(self, run_dir, step: int | None = None, extra_arrays: dict | None = None):
@@ -402,7 +440,9 @@ class Model:
                         sampler=self.sampler.to_dict(), bounds=self.bounds,
                         bg=self.bg if self.bg is not None else (1.0, 1.0, 1.0),
                         colorspace=self.colorspace,
-                        frame=None if self.frame is None else self.frame.to_dict(), **keep)
+                        frame=None if self.frame is None else self.frame.to_dict(),
+                        environment=None if self.environment is None
+                        else self.environment.to_dict(), **keep)
         save_checkpoint(run_dir, new, {**self.state_arrays(), **(extra_arrays or {})})
         return new
 
@@ -415,6 +455,9 @@ class Model:
                                 for k, v in field.items()})
         self.sampler.load_state({k[8:]: v for k, v in arrays.items()
                                  if k.startswith("sampler/")})
+        if self.environment is not None and "environment/texture" in arrays:
+            self.environment.load_params({"environment.texture": mi.TensorXf(
+                np.asarray(arrays["environment/texture"], np.float32))})
 
 
 def _chunk_bar(enabled: bool, n: int, chunk: int):
@@ -445,8 +488,13 @@ def model_from_checkpoint(ckpt) -> Model:
     sampler.load_state(ckpt.arrays_with("sampler/"))
     from drnerf.poses import Similarity
 
+    env = None
+    if rec.environment is not None:
+        from drnerf.environment import EnvironmentMap
+
+        env = EnvironmentMap.from_state(rec.environment, ckpt.arrays_with("environment/"))
     return Model(field, sampler, rec.bounds, rec.bg, rec.colorspace, rec,
-                 Similarity.from_dict(rec.frame))
+                 Similarity.from_dict(rec.frame), env)
 
 
 def load_model(path) -> Model:

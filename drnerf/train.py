@@ -148,6 +148,9 @@ class TrainConfig:
     #: (2° / 0.1 noise, 700 steps) 'scene' gave mean rotation error 0.85° (median 0.69°, test
     #: PSNR 21.9 dB) against 0.95° (0.92°, 19.8 dB), with a few cameras worse (max 6.3° vs 2.2°).
     pose_pivot: str = "scene"
+    #: A learned environment map behind the field (:mod:`drnerf.environment`): 'auto' (when
+    #: every training pixel is opaque), 'on' or 'off'.
+    environment: str = "auto"
 
     def __post_init__(self):
         default_adam = DEFAULT_ADAM.get(self.field, (1e-3, (0.9, 0.999), 1e-8))
@@ -186,6 +189,7 @@ class TrainConfig:
             (self.pose_warmup >= 0, "pose-warmup must be >= 0"),
             (self.pose_c2f is None or self.pose_c2f >= 0, "pose-c2f must be >= 0"),
             (self.pose_pivot in ("camera", "scene"), "pose-pivot must be camera or scene"),
+            (self.environment in ("auto", "on", "off"), "environment must be auto, on or off"),
         ]
         check_config(checks, "train config")
 
@@ -470,7 +474,7 @@ class Trainer:
         if config.error_rays:
             self.batcher.enable_error_map()
         self.opt = opt if opt is not None else make_adam(
-            model.field.params, config.learning_rate, config.betas, config.eps)
+            model.params, config.learning_rate, config.betas, config.eps)
         resumed = step > 0
         target = getattr(model.sampler, "target_samples", None)
         # a sampler that fills a fixed budget drops the rays that do not fit: ask for 5 %
@@ -515,7 +519,7 @@ class Trainer:
         cfg = self.config
         key = step_key(cfg.seed, self.step)
         self.opt.set_learning_rate(lr_at(cfg, self.step, self.elapsed))
-        self.model.field.load_params(self.opt)
+        self.model.load_params(self.opt)
         crop = cfg.precrop_frac if self.step < cfg.precrop_iters else 1.0
         if self.poses is not None and self.poses.c2f_steps:
             set_level_weights(self.model.field, self.step, self.poses.c2f_steps)
@@ -553,7 +557,7 @@ class Trainer:
         rays = pixels * ss * ss
         rays_used = rays if n_used is None else int(n_used[0]) * ss * ss
         self.step += 1
-        self.model.field.load_params(self.opt)
+        self.model.load_params(self.opt)
         self.model.update(self.step)
         if self.rays_per_step is not None and "n_evaluated" in out:
             self.n_rays = self.rays_per_step.next_rays(rays_used, out["n_evaluated"])
@@ -570,7 +574,7 @@ class Trainer:
         """Mean PSNR (dB) over the validation views, rendered on the evaluation background."""
         from drnerf.metrics import psnr_clipped
 
-        self.model.field.load_params(self.opt)
+        self.model.load_params(self.opt)
         ds = self.data.val
         gt = ds.composited(self.model.bg)
         model = self.model.replace()
@@ -607,14 +611,16 @@ class Trainer:
                          colorspace=m.colorspace, data=str(Path(self.data.path).resolve()),
                          downscale=self.config.downscale, image_size=(ds.width, ds.height),
                          train=dataclasses.asdict(self.config), train_state=self.train_state(),
-                         frame=None if self.poses is None else self.field_frame().to_dict())
+                         frame=None if self.poses is None else self.field_frame().to_dict(),
+                         environment=None if m.environment is None
+                         else m.environment.to_dict())
 
     def state_arrays(self) -> dict:
         """Model and optimizer arrays, named as in the checkpoint (with ``--pose-refine``
         also the pose corrections and their Adam moments, ``poses/...``)."""
         from drnerf.optim import adam_state_arrays
 
-        self.model.field.load_params(self.opt)
+        self.model.load_params(self.opt)
         arrays = self.model.state_arrays()
         arrays.update({f"opt/{k}": v for k, v in adam_state_arrays(self.opt).items()})
         if self.poses is not None:
@@ -893,6 +899,15 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
         if model is None:
             model = new_model(config.field, td.train.scene_bounds(), config.seed,
                               eval_background(config.bg), config.colorspace)
+        env = environment_for(config, td.train)
+        if env is not None:
+            model.environment = env
+            msgs.append(f"environment: a learned {env.config.width}x{env.config.height} "
+                        "environment map behind the field, up "
+                        f"({', '.join(f'{v:.3g}' for v in env.config.up)}) ("
+                        + ("--environment on)" if config.environment == "on" else
+                           "every training pixel is opaque; --environment off to "
+                           "leave it out)"))
         step, state, opt_state = 0, None, None
         for name in ("metrics.jsonl", "train.log"):
             (run_dir / name).unlink(missing_ok=True)
@@ -900,7 +915,7 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
         "train": dataclasses.asdict(config), "field": dataclasses.asdict(model.field.config),
         "sampler": model.sampler.to_dict(), "data": str(Path(data).resolve()),
         "scene": model.bounds.to_dict(), "validation": td.val_note})
-    opt = make_adam(model.field.params, config.learning_rate, config.betas, config.eps)
+    opt = make_adam(model.params, config.learning_rate, config.betas, config.eps)
     if opt_state:
         load_adam_state(opt, opt_state)
     poses = pose_corrections_for(config, td.train, Path(data),
@@ -912,6 +927,24 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
     for m in msgs:
         trainer.log(m)
     return trainer
+
+
+def environment_for(config: TrainConfig, train_ds):
+    """The :class:`drnerf.environment.EnvironmentMap` a new run trains behind its field, or
+    None: with ``environment`` 'on', or 'auto' and training images that are opaque at every
+    pixel (nothing transparent to composite a background into: a visible environment map, a
+    photograph). Its up axis is the training cameras' mean image-up (world +Z if they
+    cancel); its size :func:`drnerf.environment.texture_size` of the training pixels."""
+    from drnerf.environment import EnvironmentConfig, EnvironmentMap, opaque_images, texture_size
+
+    if config.environment == "off" or (config.environment == "auto"
+                                       and not opaque_images(train_ds.images)):
+        return None
+    up = np.asarray(train_ds.c2w, np.float64)[:, :3, 1].mean(axis=0)
+    if not np.linalg.norm(up) > 1e-6:
+        up = np.array([0.0, 0.0, 1.0])
+    w, h = texture_size(int(np.prod(train_ds.images.shape[:3])))
+    return EnvironmentMap(EnvironmentConfig(w, h, tuple(up / np.linalg.norm(up))))
 
 
 def set_level_weights(field, step: int, steps: int) -> None:

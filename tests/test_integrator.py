@@ -432,3 +432,27 @@ def test_reverse_mode_through_occupancy_equals_the_direct_ray_path(rng):
     for k in keys:
         ref = np.array(dr.grad(p[k[len("integrator."):].replace("/", ".")]))
         np.testing.assert_allclose(plugin[k], ref, rtol=1e-3, atol=1e-5 * np.abs(ref).max())
+
+
+def test_a_learned_environment_shows_behind_the_field_through_mi_render(rng):
+    """With an environment map the plugin's image is the premultiplied field colour plus
+    (1 - opacity) E(d), and every pixel is opaque, also where the rays miss the box."""
+    from drnerf.environment import EnvironmentConfig, EnvironmentMap, lookup_numpy
+
+    c2w, K = camera(eye=(0.0, -6.0, 0.0))
+    K = Intrinsics.from_camera_angle_x(1.2, W, H)         # wide: corners miss the box
+    cfg = EnvironmentConfig(16, 8, (0.0, 0.0, 1.0))
+    tex = rng.uniform(size=(8, 16, 3))
+    model = blob_model()
+    model.environment = EnvironmentMap(cfg, tex)
+    integ = nerf_plugin.nerf_integrator(model)
+    img = np.array(mi.render(mi.load_dict({"type": "scene", "integrator": integ,
+                                           "sensor": sensor_dict(c2w, K)})))
+    ref = reference_image(c2w, K, bg=(0.0, 0.0, 0.0))
+    j, i = np.mgrid[0:K.height, 0:K.width]
+    d = rays_numpy(c2w, K, i + 0.5, j + 0.5)[1].reshape(-1, 3)
+    E = lookup_numpy(tex, cfg, d).reshape(K.height, K.width, 3)
+    want = ref[..., :3] + (1.0 - ref[..., 4:5]) * E
+    assert ref[0, 0, 4] == 0.0 and ref[..., 4].max() > 0.5
+    np.testing.assert_allclose(img[..., :3], want, atol=2e-4)
+    np.testing.assert_allclose(img[..., 4], 1.0)

@@ -83,6 +83,10 @@ def add_arguments(parser) -> None:
                         help="with --pose-refine: a correction turns the camera about the point "
                              "on its axis at the scene centre's distance (scene, default) or about "
                              "its centre (camera)")
+    parser.add_argument("--environment", choices=["auto", "on", "off"], default=None,
+                        help="learn an environment map behind the field, for images without a "
+                             "transparent background (a visible environment map, photos): "
+                             "auto (default) when every training pixel is opaque")
     parser.add_argument("--resume", action="store_true",
                         help="continue the run in --out from its last checkpoint (same result "
                              "as an uninterrupted run)")
@@ -104,7 +108,7 @@ _FIELDS = {"config": "field", "iters": "iters", "batch_rays": "batch_rays", "lr"
            "precrop_frac": "precrop_frac", "pose_refine": "pose_refine", "pose_lr": "pose_lr",
            "pose_reg": "pose_reg", "pose_warmup": "pose_warmup", "pose_c2f": "pose_c2f",
            "pose_pivot": "pose_pivot", "lr_warmup": "lr_warmup", "mlp_l2": "mlp_l2",
-           "distortion": "distortion"}
+           "distortion": "distortion", "environment": "environment"}
 
 
 def config_from_args(args):

@@ -1,0 +1,192 @@
+"""The learned environment behind the field: the lookup against a float64 reference and by
+hand, its gradient in closed form, the model's image with it, checkpoints, and training on
+opaque images (auto-detected) against training without it."""
+import json
+import math
+
+import numpy as np
+import pytest
+
+from drnerf.camera import Intrinsics, orbit_poses, rays_numpy
+from drnerf.environment import (EnvironmentConfig, EnvironmentMap, PARAM, lookup_numpy,
+                                opaque_images)
+from drnerf.errors import UserError
+from drnerf.io import write_png
+
+
+def _pixel_dirs(c2w, K) -> np.ndarray:
+    """Unit ray directions (H, W, 3) through the pixel centres."""
+    j, i = np.mgrid[0:K.height, 0:K.width]
+    return rays_numpy(c2w, K, i + 0.5, j + 0.5)[1]
+
+
+def _dirs(rng, n):
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    # the poles, the seam (azimuth ±π) and the equator along e1
+    extra = np.array([[0, 0, 1], [0, 0, -1], [-1, 1e-7, 0], [-1, -1e-7, 0], [1, 0, 0]], float)
+    return np.concatenate([d, extra])
+
+
+def _lookup(env, d):
+    import mitsuba as mi
+
+    c = env.lookup(mi.Vector3f(*[mi.Float(d[:, k].astype(np.float32)) for k in range(3)]))
+    return np.stack([np.asarray(c[k].numpy()) for k in range(3)], axis=1)
+
+
+@pytest.mark.parametrize("up", [(0.0, 0.0, 1.0), (0.0, 1.0, 0.0), (0.3, -0.5, 0.8)])
+def test_lookup_matches_the_float64_reference(rng, up):
+    cfg = EnvironmentConfig(16, 8, up)
+    tex = rng.uniform(size=(8, 16, 3))
+    env = EnvironmentMap(cfg, tex)
+    d = _dirs(rng, 400)
+    np.testing.assert_allclose(_lookup(env, d), lookup_numpy(tex, cfg, d), atol=2e-5)
+
+
+def test_lookup_by_hand():
+    cfg = EnvironmentConfig(8, 4)                 # up +Z: e1 = +X, e2 = +Y
+    np.testing.assert_allclose(cfg.basis(), np.eye(3))
+    tex = np.zeros((4, 8, 3))
+    tex[..., 0] = np.arange(8)[None, :]           # red = column index
+    tex[..., 1] = np.arange(4)[:, None]           # green = row index
+    env = EnvironmentMap(cfg, tex)
+    # +X: azimuth 0, polar 90°: u = 0.5 * 8 - 0.5 = 3.5, v = 0.5 * 4 - 0.5 = 1.5
+    # -Y: azimuth -90°: u = 0.25 * 8 - 0.5 = 1.5; straight up: v clamped to row 0
+    d = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, 1.0]])
+    out = _lookup(env, d)
+    np.testing.assert_allclose(out[0], [3.5, 1.5, 0], atol=1e-5)
+    np.testing.assert_allclose(out[1], [1.5, 1.5, 0], atol=1e-5)
+    assert out[2, 1] == pytest.approx(0.0, abs=1e-6)
+    # across the seam (azimuth π): halfway between the last column and the first
+    out = _lookup(env, np.array([[-1.0, 0, 0]]))
+    np.testing.assert_allclose(out[0, 0], 0.5 * (7 + 0), atol=1e-4)
+
+
+def test_gradient_is_the_bilinear_weights():
+    import drjit as dr
+    import mitsuba as mi
+
+    cfg = EnvironmentConfig(8, 4)
+    env = EnvironmentMap(cfg)
+    tex = env.params[PARAM]
+    dr.enable_grad(tex)
+    env.load_params({PARAM: tex})
+    d = np.array([[math.cos(0.3), math.sin(0.3), 0.2]])
+    d /= np.linalg.norm(d)
+    c = env.lookup(mi.Vector3f(*[mi.Float(float(v)) for v in d[0]]))
+    dr.backward(c.x * 2.0 + c.z * 3.0)
+    g = np.asarray(dr.grad(tex).numpy()).reshape(4, 8, 3)
+    # the same weights from the reference: the response to a unit texel, per texel
+    w = np.zeros((4, 8))
+    for j in range(4):
+        for i in range(8):
+            t = np.zeros((4, 8, 3))
+            t[j, i] = 1.0
+            w[j, i] = lookup_numpy(t, cfg, d)[0, 0]
+    assert np.count_nonzero(w > 1e-9) == 4 and w.sum() == pytest.approx(1.0)
+    np.testing.assert_allclose(g[..., 0], 2.0 * w, atol=1e-6)
+    np.testing.assert_allclose(g[..., 2], 3.0 * w, atol=1e-6)
+    assert np.all(g[..., 1] == 0.0)
+
+
+def test_bad_configs_are_one_line():
+    with pytest.raises(UserError, match="width and height"):
+        EnvironmentConfig(1, 4)
+    with pytest.raises(UserError, match="up must be"):
+        EnvironmentConfig(8, 4, (0.0, 0.0, 0.0))
+    with pytest.raises(UserError, match="needs 96"):
+        EnvironmentMap(EnvironmentConfig(8, 4), np.zeros(10))
+
+
+def _tiny_model(tmp_path):
+    from test_render_cmd import make_run
+
+    return make_run(tmp_path / "run")
+
+
+def test_the_image_ends_on_the_environment_and_survives_a_checkpoint(tmp_path, rng):
+    """rgb = premultiplied field colour + (1 - opacity) E(d), opacity 1, also for rays that
+    miss the box; saved and loaded, the model renders the same image."""
+    from drnerf.model import load_model
+
+    model = _tiny_model(tmp_path)
+    K = Intrinsics.from_camera_angle_x(1.6, 12, 10)      # wide: some rays miss the box
+    c2w = orbit_poses(3, 20.0, 3.0)[1]
+    plain = model.render_camera(c2w, K, bg=None)
+    assert plain["opacity"].max() > 0.05 and plain["opacity"].min() < 1e-4
+    cfg = EnvironmentConfig(16, 8, (0.0, 0.2, 1.0))
+    tex = rng.uniform(size=(8, 16, 3))
+    model.environment = EnvironmentMap(cfg, tex)
+    out = model.render_camera(c2w, K, bg=(1.0, 1.0, 1.0))
+    d = _pixel_dirs(c2w, K)
+    E = lookup_numpy(tex, cfg, d.reshape(-1, 3)).reshape(10, 12, 3)
+    want = plain["rgb"] + (1.0 - plain["opacity"][..., None]) * E
+    np.testing.assert_allclose(out["rgb"], want, atol=2e-5)
+    assert np.all(out["opacity"] == 1.0)
+    (tmp_path / "run2").mkdir()
+    model.save(tmp_path / "run2", 3)
+    rec = json.loads((tmp_path / "run2" / "checkpoint.json").read_text())
+    assert rec["environment"]["width"] == 16 and rec["environment"]["height"] == 8
+    again = load_model(tmp_path / "run2").render_camera(c2w, K, bg=(1.0, 1.0, 1.0))
+    np.testing.assert_array_equal(again["rgb"], out["rgb"])
+
+
+def _sky_dataset(root, n=12, w=24, h=18):
+    """Opaque views of nothing but a sky: colour 0.5 + 0.4 d of each pixel's ray direction
+    (what an environment map at infinity looks like), on a ring of cameras about a small
+    scene box that most of their rays miss."""
+    angle = 0.9
+    K = Intrinsics.from_camera_angle_x(angle, w, h)
+    frames = {"train": [], "val": []}
+    for split, elev in (("train", 25.0), ("val", 20.0)):
+        (root / split).mkdir(parents=True)
+        poses = orbit_poses(n if split == "train" else 2, elev, 3.0)
+        if split == "val":                # between the training cameras' azimuths
+            turn = np.eye(4)
+            a = math.pi / n
+            turn[:2, :2] = [[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]]
+            poses = turn @ poses
+        for i, c2w in enumerate(poses):
+            d = _pixel_dirs(c2w, K)
+            img = np.ones((h, w, 4), np.float32)
+            img[..., :3] = 0.5 + 0.4 * d
+            write_png(root / split / f"r_{i}.png", img)
+            frames[split].append({"file_path": f"./{split}/r_{i}",
+                                  "transform_matrix": c2w.tolist()})
+    for split, fr in frames.items():
+        (root / f"transforms_{split}.json").write_text(json.dumps(
+            {"camera_angle_x": angle, "frames": fr, "aabb": [[-0.3] * 3, [0.3] * 3]}))
+
+
+def test_opaque_images_train_an_environment_and_beat_training_without(tmp_path):
+    from drnerf.loaders import load_dataset
+    from drnerf.train import TrainConfig, build_trainer
+
+    data = tmp_path / "sky"
+    _sky_dataset(data)
+    assert opaque_images(load_dataset(data, "train").images)
+    assert not opaque_images(np.concatenate([np.ones((1, 2, 2, 4)), np.zeros((1, 2, 2, 4))]))
+    psnr, logs = {}, {}
+    for mode in ("auto", "off"):
+        cfg = TrainConfig(field="fast", iters=150, val_every=0, ckpt_every=0, environment=mode)
+        lines = []
+        trainer = build_trainer(data, tmp_path / mode, cfg, progress=False)
+        trainer.log = lines.append
+        trainer.run()
+        psnr[mode], logs[mode] = trainer.validate(), trainer.model.environment
+    assert logs["auto"] is not None and logs["off"] is None
+    up = np.asarray(logs["auto"].config.up)
+    np.testing.assert_allclose(up, [0.0, 0.0, 1.0], atol=0.05)    # the cameras' mean image-up
+    # without it the rays that miss the small box render the background instead of the sky
+    assert psnr["auto"] > 30.0 and psnr["off"] < 15.0, psnr
+    rec = json.loads((tmp_path / "auto" / "checkpoint.json").read_text())
+    assert rec["environment"] is not None and rec["train"]["environment"] == "auto"
+
+
+def test_texture_size_by_hand():
+    from drnerf.environment import texture_size
+
+    assert texture_size(100 * 100 * 100) == (128, 64)     # sqrt(1e6 / 32) = 176.8 -> 64
+    assert texture_size(12 * 24 * 18) == (24, 12)         # sqrt(5184 / 32) = 12.7
+    assert texture_size(10) == (16, 8)

@@ -402,7 +402,9 @@ def test_mixed_folder_means_and_thresholds_per_kind(tmp_path, capsys, rng):
     # r_0.png and r_0.exr share a stem: their maps are told apart by type
     assert sorted(p.name for p in (tmp_path / "maps").iterdir()) == [
         "r_0_exr.png", "r_0_png.png", "r_1_exr.png", "r_1_png.png"]
-    assert err == [f"drnerf: warning: unpaired: only in B: opacity/r_{k}.png" for k in range(2)]
+    # drnerf render's opacity/ folder, which A lacks, is one line (the JSON lists its files)
+    assert err == ["drnerf: warning: unpaired: only in B: opacity/ (2 images; A has no such "
+                   "folder)"]
     pairs = {p["name"]: p for p in doc["pairs"]}
     assert sorted(pairs) == ["r_0.exr", "r_0.png", "r_1.exr", "r_1.png"]
     for name, mse in expected.items():
@@ -529,3 +531,17 @@ def test_one_background_parser_for_compare_and_render():
             parse_bg(bad)
     with pytest.raises(UserError, match="not one of white, black, none"):
         parse_background("grey", "--bg")
+
+
+def test_unpaired_files_in_a_folder_both_sides_have_are_listed_one_by_one(tmp_path, capsys, rng):
+    img = rng.uniform(size=(12, 12, 3)).astype(np.float32)
+    for side, names in (("A", ("sub/x.png", "sub/y.png", "extra/z.png")), ("B", ("sub/x.png",))):
+        for n in names:
+            (tmp_path / side / n).parent.mkdir(parents=True, exist_ok=True)
+            write_png(tmp_path / side / n, img)
+    status, _, err = _run(capsys, tmp_path / "A", tmp_path / "B", "--json", tmp_path / "r.json")
+    assert status == 0
+    assert err == ["drnerf: warning: unpaired: only in A: extra/ (1 image; B has no such folder)",
+                   "drnerf: warning: unpaired: only in A: sub/y.png"]
+    assert _json(tmp_path / "r.json")["unpaired"] == {"only_in_a": ["extra/z.png", "sub/y.png"],
+                                                     "only_in_b": []}

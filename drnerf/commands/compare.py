@@ -151,16 +151,38 @@ def _write_json(path, args, opts, results, means, unpaired, thresholds, failures
     write_json(path, doc, allow_nan=False)
 
 
-def _warn_unpaired(warn, only_a, only_b, shown: int = 5) -> None:
-    """One warning per unpaired file, at most ``shown`` per side, then a count."""
-    for label, files in (("A", only_a), ("B", only_b)):
-        for f in files[:shown]:
+def _top_folders(files) -> set:
+    """The first folder of each relative path that has one (``depth/r_0.png`` → ``depth``)."""
+    from pathlib import PurePosixPath
+
+    return {PurePosixPath(f).parts[0] for f in files if len(PurePosixPath(f).parts) > 1}
+
+
+def _warn_unpaired(warn, only_a, only_b, folders_a=(), folders_b=(), shown: int = 5) -> None:
+    """Unpaired files on stderr. The files of a subfolder that the other side does not have
+    at all (``drnerf render``'s ``depth/`` and ``opacity/`` beside a dataset split) make one
+    line per side; every other file one warning, at most ``shown`` per side, then a count."""
+    from pathlib import PurePosixPath
+
+    for label, other, files, theirs in (("A", "B", only_a, folders_b),
+                                        ("B", "A", only_b, folders_a)):
+        alone = sorted(_top_folders(files) - set(theirs))
+        inside = [f for f in files if len(PurePosixPath(f).parts) > 1
+                  and PurePosixPath(f).parts[0] in alone]
+        if alone:
+            warn(f"unpaired: only in {label}: {', '.join(d + '/' for d in alone)} "
+                 f"({len(inside)} image{'s' if len(inside) != 1 else ''}; {other} has no such "
+                 f"folder)")
+        rest = [f for f in files if f not in set(inside)]
+        for f in rest[:shown]:
             warn(f"unpaired: only in {label}: {f}")
-        if len(files) > shown:
-            warn(f"unpaired: {len(files) - shown} more only in {label} (all listed in --json)")
+        if len(rest) > shown:
+            warn(f"unpaired: {len(rest) - shown} more only in {label} (all listed in --json)")
 
 
 def run(args) -> int:
+    from pathlib import Path
+
     from drnerf import compare as C
 
     opts = _options(args)
@@ -171,7 +193,9 @@ def run(args) -> int:
         C.check_threshold_kinds(thresholds[m], kinds, flag)
     _check_outputs(args, _is_folder(args))
     warn = lambda msg: print(f"drnerf: warning: {msg}", file=sys.stderr)  # noqa: E731
-    _warn_unpaired(warn, only_a, only_b)
+    folders = [_top_folders(p.as_posix() for p in C.list_images(Path(x))) if Path(x).is_dir() else set()
+               for x in (args.a, args.b)]
+    _warn_unpaired(warn, only_a, only_b, *folders)
     results = _compare_all(args, opts, pairs, warn)
     means = C.mean_rows(results, opts) if _is_folder(args) else []
     print(C.format_table(results, means, opts))

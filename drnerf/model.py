@@ -117,8 +117,8 @@ class Model:
             self.environment.load_params(params)
 
     def _behind(self, d, bg):
-        """The background of rays ``d`` (caller's frame): the environment's colour where
-        there is one, else ``bg`` as given."""
+        """The background of rays ``d`` (unit, in the field's frame, where training learned
+        the environment): the environment's colour where there is one, else ``bg``."""
         return bg if self.environment is None else self.environment.lookup(d)
 
     def _opaque(self, res: dict) -> dict:
@@ -195,8 +195,8 @@ class Model:
         from drnerf.render import distortion_loss, render_rays
         from drnerf.sampling import near_far
 
-        b = self._behind(d, self._bg_color(bg))
         o, d = self._field_rays(o, d)
+        b = self._behind(d, self._bg_color(bg))
         near, far = near_far(o, d, self.bounds)
         s = self.sampler.sample(self.field, o, d, near, far, key=key, step=step, bg=b)
         counted = {"n": s.n_evaluated}
@@ -267,8 +267,8 @@ class Model:
             if render is None:
                 out = self.render_rays(o, d, None, b)
                 return {k: out[k] for k in ("rgb", "opacity", "depth", "hit")}
-            b = self._behind(d, b)
             o, d = self._field_rays(o, d)
+            b = self._behind(d, b)
             near, far = near_far(o, d, self.bounds)
             out = render(self.field, o, d, near, far, b)
             return self._opaque({"rgb": out["rgb"], "opacity": out["opacity"],

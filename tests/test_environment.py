@@ -211,3 +211,28 @@ def test_resume_with_an_environment_gives_the_uninterrupted_result(tmp_path):
     b = resumed.model.environment.state_arrays()["texture"]
     np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)
     assert not np.allclose(a, 0.5)                         # it did train
+
+
+@pytest.mark.parametrize("kind", ["classic", "fast"])
+def test_a_pose_refined_frame_looks_the_environment_up_in_the_field_frame(tmp_path, rng, kind):
+    """Training learns the environment in the field's frame: a model with a frame renders at
+    a camera what the frameless model renders at that camera moved into the field's frame
+    (through render_rays, and through the occupancy sampler's own marched renderer)."""
+    from drnerf.bounds import SceneBounds
+    from drnerf.model import new_model
+    from drnerf.poses import Similarity
+
+    model = _tiny_model(tmp_path) if kind == "classic" else new_model(
+        "fast", SceneBounds(aabb=((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))), 0)
+    assert (getattr(model.sampler, "render", None) is not None) == (kind == "fast")
+    model.environment = EnvironmentMap(EnvironmentConfig(16, 8), rng.uniform(size=(8, 16, 3)))
+    a = 0.7
+    R = np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1.0]])
+    sim = Similarity(1.0, R, [0.1, -0.2, 0.05])
+    K = Intrinsics.from_camera_angle_x(1.6, 12, 10)
+    c2w = orbit_poses(3, 20.0, 3.0)[2]
+    want = model.render_camera(sim.poses(c2w), K, bg=(1.0, 1.0, 1.0))
+    model.frame = sim
+    got = model.render_camera(c2w, K, bg=(1.0, 1.0, 1.0))
+    assert want["rgb"].std() > 0.05
+    np.testing.assert_allclose(got["rgb"], want["rgb"], atol=2e-5)

@@ -15,7 +15,9 @@ Formats (detected from the files present):
   ``train_filenames`` / ``val_filenames`` / ``test_filenames`` when present, else
   deterministic: frames sorted by path, every 8th (index 0, 8, 16, ...) is ``test``, the rest
   ``train``, no ``val``. Bounds: the JSON's ``aabb`` (or ``near``/``far``) if given, else a cube
-  centred at the origin with half-size half the mean camera distance (object-centric captures).
+  about the point the cameras look at (:func:`attention_centre`; the origin for
+  forward-facing cameras) with half-size half their mean distance from it (object-centric
+  captures).
   Lens distortion (k1, k2, p1, p2 != 0) is not supported.
 - **drnerf EXR** (``colorspace='linear'``): a Blender-layout dataset written by
   ``drnerf dataset`` also has ``<file_path>.exr`` per view (linear RGBA, premultiplied alpha as
@@ -417,14 +419,41 @@ def _load_nerfstudio(root: Path, split: str, downscale: int) -> Dataset:
     c2w = np.stack([e[2] for e in entries])
     near, far, aabb = _bounds_from_meta(meta, where)
     if aabb is None and (near is None or far is None):
-        all_pos = np.stack([_pose(f, where)[:3, 3] for f in frames])
-        half = 0.5 * float(np.mean(np.linalg.norm(all_pos, axis=1)))
-        if not half > 0:
-            raise UserError(f"{where}: cannot guess the scene box (cameras at the origin); add "
-                            "'aabb' or 'near'/'far' to the file")
-        aabb = np.array([[-half] * 3, [half] * 3])
+        aabb = guess_box(np.stack([_pose(f, where) for f in frames]), where)
     return Dataset(images, c2w, Ks, near, far, aabb, "srgb", split, root, "nerfstudio",
                    names=[str(e[0].relative_to(root.resolve())) for e in entries])
+
+
+def attention_centre(c2w: np.ndarray):
+    """The point nearest to every camera's optical axis in the least-squares sense,
+    c = argmin Σ_k |(I - d_k d_k^T)(c - o_k)|² (o_k the centre, d_k = -z_k the viewing
+    direction of OpenGL pose k), or None when the axes are close to parallel (the smallest
+    eigenvalue of Σ_k (I - d_k d_k^T) below 5 % of the camera count: a forward-facing
+    capture) or c lies behind most cameras."""
+    c2w = np.asarray(c2w, np.float64)
+    o = c2w[:, :3, 3]
+    d = -c2w[:, :3, 2] / np.linalg.norm(c2w[:, :3, 2], axis=1, keepdims=True)
+    P = np.eye(3)[None] - d[:, :, None] * d[:, None, :]
+    A, b = P.sum(axis=0), np.einsum("kij,kj->i", P, o)
+    if np.linalg.eigvalsh(A)[0] < 0.05 * len(c2w):
+        return None
+    c = np.linalg.solve(A, b)
+    if np.mean(np.einsum("ki,ki->k", c - o, d) > 0) < 0.5:
+        return None
+    return c
+
+
+def guess_box(c2w: np.ndarray, where: str) -> np.ndarray:
+    """The scene box of an object-centric capture whose file gives none: a cube about the
+    cameras' :func:`attention_centre` (else the origin) of half-size half the cameras' mean
+    distance from that centre. UserError when the cameras sit on it."""
+    c = attention_centre(c2w)
+    c = np.zeros(3) if c is None else c
+    half = 0.5 * float(np.mean(np.linalg.norm(np.asarray(c2w)[:, :3, 3] - c, axis=1)))
+    if not half > 0:
+        raise UserError(f"{where}: cannot guess the scene box (cameras at its centre); add "
+                        "'aabb' or 'near'/'far' to the file")
+    return np.stack([c - half, c + half])
 
 
 # --------------------------------------------------------------------------------------------

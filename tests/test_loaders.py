@@ -192,3 +192,32 @@ def test_bad_sizes_and_folders(tmp_path, rng):
     (tmp_path / "bl" / "train" / "r_1.png").write_bytes(b"not a png")
     with pytest.raises(UserError, match="r_1.png"):
         load_dataset(tmp_path / "bl", "train")
+
+
+def test_nerfstudio_box_of_an_off_centre_capture_is_about_what_the_cameras_look_at(tmp_path, rng):
+    """Cameras on a tilted ring of radius 3 about (5, -2, 1), each looking at it, no bounds in
+    the file: the box is the cube of half-size 1.5 about that point. Parallel cameras (the
+    test above) keep the cube about the origin."""
+    from drnerf.camera import look_at
+    from drnerf.loaders import attention_centre
+
+    centre = np.array([5.0, -2.0, 1.0])
+    frames = []
+    for i in range(8):
+        a = 2 * math.pi * i / 8
+        eye = centre + 3.0 * np.array([math.cos(a) * math.cos(0.4), math.sin(a) * math.cos(0.4),
+                                       math.sin(0.4)])
+        name = f"images/f_{i:02d}.png"
+        (tmp_path / "images").mkdir(exist_ok=True)
+        write_png(tmp_path / name, rgba_image(rng, 4, 5)[..., :3])
+        frames.append({"file_path": name, "transform_matrix": look_at(eye, centre).tolist()})
+    (tmp_path / "transforms.json").write_text(json.dumps(
+        {"fl_x": 10.0, "w": 5, "h": 4, "frames": frames}))
+    ds = load_dataset(tmp_path, "train")
+    np.testing.assert_allclose(ds.aabb, [centre - 1.5, centre + 1.5], atol=1e-9)
+    # parallel axes (a forward-facing capture) and a point behind the cameras: no centre
+    assert attention_centre(np.stack([pose(i) for i in range(4)])) is None
+    away = np.stack([look_at(centre + [3.0 * math.cos(a), 3.0 * math.sin(a), 0.0],
+                             centre + [6.0 * math.cos(a), 6.0 * math.sin(a), 0.0])
+                     for a in np.linspace(0, 2 * math.pi, 6, endpoint=False)])
+    assert attention_centre(away) is None

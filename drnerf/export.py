@@ -375,12 +375,15 @@ class DepthView:
 
 def render_depth_views(model, cameras, progress: bool = False,
                        max_width: int | None = MAX_VIEW_WIDTH) -> list:
-    """Render ``cameras`` (list of (c2w, K)) with ``model.render_camera`` (no background);
-    views wider than ``max_width`` are rendered at that width (same field of view)."""
+    """Render ``cameras`` (list of (c2w, K)) with ``model.render_camera`` (no background, and
+    the field alone: a learned environment would make every pixel opaque); views wider than
+    ``max_width`` are rendered at that width (same field of view)."""
     from tqdm import tqdm
 
     from drnerf.views import resize_intrinsics
 
+    if getattr(model, "environment", None) is not None:
+        model = model.without_environment()
     views = []
     for c2w, K in tqdm(cameras, desc="views", unit="view", disable=not progress, leave=False):
         if max_width is not None and K.width > max_width:

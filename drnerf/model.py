@@ -158,6 +158,13 @@ class Model:
                      self.bg if isinstance(bg, str) and bg == "model" else bg,
                      self.colorspace, self.record, self.frame, self.environment)
 
+    def without_environment(self) -> "Model":
+        """This model with no environment behind its field (the field's own opacity and
+        premultiplied colour, e.g. for geometry)."""
+        m = self.replace()
+        m.environment = None
+        return m
+
     def with_n_samples(self, n_samples: int) -> "Model":
         """This model with ``n_samples`` samples per ray (sampler state carried over)."""
         from drnerf.samplers import with_n_samples

@@ -236,3 +236,21 @@ def test_a_pose_refined_frame_looks_the_environment_up_in_the_field_frame(tmp_pa
     got = model.render_camera(c2w, K, bg=(1.0, 1.0, 1.0))
     assert want["rgb"].std() > 0.05
     np.testing.assert_allclose(got["rgb"], want["rgb"], atol=2e-5)
+
+
+def test_geometry_export_sees_the_field_alone(tmp_path, rng):
+    """Exported geometry comes from the field's own opacity and depth: the environment that
+    makes every rendered pixel opaque is left out of the depth views."""
+    from drnerf import export as ex
+
+    model = _tiny_model(tmp_path)
+    K = Intrinsics.from_camera_angle_x(1.6, 12, 10)
+    c2w = orbit_poses(3, 20.0, 3.0)[1]
+    plain = model.render_camera(c2w, K, bg=None)
+    model.environment = EnvironmentMap(EnvironmentConfig(16, 8), rng.uniform(size=(8, 16, 3)))
+    assert np.all(model.render_camera(c2w, K, bg=None)["opacity"] == 1.0)
+    (view,) = ex.render_depth_views(model, [(c2w, K)])
+    assert view.opacity.min() < 1e-4
+    np.testing.assert_array_equal(view.opacity, plain["opacity"])
+    np.testing.assert_array_equal(view.rgb, plain["rgb"])
+    assert model.environment is not None                  # the model itself is unchanged

@@ -592,3 +592,32 @@ def test_saved_camera_path_renders_what_the_viewer_showed(tiny_run, tmp_path):
     np.testing.assert_allclose(read_exr(out / "path_000.exr")["A"], ref["opacity"], atol=1e-5)
     np.testing.assert_allclose(ref["opacity"], shown["opacity"], atol=1e-6)
     assert ref["opacity"].max() > 0.05
+
+
+def test_depth_and_opacity_modes_show_the_field_without_its_environment(tiny_run, rng):
+    """On a run with an environment the RGB view includes it (every pixel opaque), while the
+    depth and opacity views show the field's own."""
+    from drnerf.environment import EnvironmentConfig, EnvironmentMap
+    from drnerf.model import load_model
+
+    run, _ = tiny_run
+    model = load_model(run)
+    K = Intrinsics.from_camera_angle_x(1.4, 16, 12)
+    c2w = orbit_poses(2, 20.0, 3.5)[1]
+    cam = g.browser_camera_from_pose(c2w, K)
+    c2w2, K2 = g.pose_from_browser_camera(cam, 16)
+    plain = model.render_camera(c2w2, K2, bg=None)
+    assert plain["opacity"].min() < 1e-4 and plain["opacity"].max() > 0.05
+    model.environment = EnvironmentMap(EnvironmentConfig(16, 8), rng.uniform(size=(8, 16, 3)))
+    viewer = _viewer_with_camera(model, None, cam, 16)
+    try:
+        viewer.gui["mode"].value = "opacity"
+        shown = viewer._render(cam, 16)
+        np.testing.assert_array_equal(shown, display_image(plain, "opacity", None, "srgb"))
+        viewer.gui["mode"].value = "RGB"
+        rgb = viewer._render(cam, 16)
+        full = model.render_camera(c2w2, K2, bg=None)
+        assert np.all(full["opacity"] == 1.0)
+        np.testing.assert_array_equal(rgb, display_image(full, "RGB", (1.0, 1.0, 1.0), "srgb"))
+    finally:
+        viewer.close()

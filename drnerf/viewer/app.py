@@ -344,11 +344,14 @@ class Viewer:
 
     def _render(self, cam: BrowserCamera, height: int, raw: bool = False):
         c2w, K = pose_from_browser_camera(cam, height)
-        out = self.model.render_camera(c2w, K, bg=None)
+        mode, bg_u8, _ = self._settings()
+        model = self.model
+        if not raw and mode != "RGB" and getattr(model, "environment", None) is not None:
+            model = model.without_environment()    # depth and opacity of the field itself
+        out = model.render_camera(c2w, K, bg=None)
         self.renders += 1
         if raw:
             return out
-        mode, bg_u8, _ = self._settings()
         bg = background_in_model_space(bg_u8, self.model.colorspace)
         return display_image(out, mode, bg, self.model.colorspace)
 

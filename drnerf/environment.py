@@ -160,6 +160,23 @@ def texture_size(n_pixels: int, per_texel: int = 16, largest: int = 64) -> tuple
     return 2 * h, h
 
 
+def opaque_backdrop(images: np.ndarray, tol: float = 0.02, share: float = 0.5) -> str | None:
+    """'white' or 'black' when the images are opaque (:func:`opaque_images`) and at least
+    ``share`` of their border pixels are within ``tol`` of that colour in every channel: a
+    scene composited onto a plain backdrop, whose exact model is that constant background
+    (no environment needed); else None. The object may cross the border (lego on white at
+    100x100: 89 % of the border is white; the studio environment of ``community.xml``:
+    0.5 %)."""
+    if not opaque_images(images):
+        return None
+    rgb = np.asarray(images)[..., :3]
+    border = np.concatenate([rgb[:, 0], rgb[:, -1], rgb[:, :, 0], rgb[:, :, -1]], axis=1)
+    for name, value in (("white", 1.0), ("black", 0.0)):
+        if np.mean(np.all(np.abs(border - value) <= tol, axis=-1)) >= share:
+            return name
+    return None
+
+
 def opaque_images(images: np.ndarray, threshold: float = 0.999) -> bool:
     """Whether every pixel of ``images`` (float ``[n, H, W, 4]``, straight alpha) is opaque:
     the images have no transparent background to learn, so an environment must stand behind

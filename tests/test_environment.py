@@ -254,3 +254,58 @@ def test_geometry_export_sees_the_field_alone(tmp_path, rng):
     np.testing.assert_array_equal(view.opacity, plain["opacity"])
     np.testing.assert_array_equal(view.rgb, plain["rgb"])
     assert model.environment is not None                  # the model itself is unchanged
+
+
+def test_opaque_images_on_a_plain_backdrop_train_on_that_background(tmp_path):
+    """Opaque views whose borders are white (a scene composited onto white, alpha dropped)
+    train on a white background without an environment; black borders on black; a sky keeps
+    the environment."""
+    import test_train        # noqa: F401  (registers the 'tiny' field config)
+    from drnerf.environment import opaque_backdrop
+    from drnerf.train import TrainConfig, build_trainer
+
+    img = np.ones((2, 9, 12, 4))
+    img[:, 3:6, 4:8, :3] = 0.3                               # the object, inside the frame
+    assert opaque_backdrop(img) == "white"
+    assert opaque_backdrop(np.concatenate([1.0 - img[..., :3], img[..., 3:]], -1)) == "black"
+    assert opaque_backdrop(img * np.array([1, 1, 1, 0.5])) is None          # not opaque
+    grey = img.copy()
+    grey[..., :3] = 0.6
+    assert opaque_backdrop(grey) is None
+    crossing = img.copy()
+    crossing[:, :, :5, :3] = 0.3     # the object crosses the border: 19 of its 42 pixels
+    assert opaque_backdrop(crossing) == "white"
+    crossing[:, :, :9, :3] = 0.3     # 27 of 42: 36 % white is not a backdrop
+    assert opaque_backdrop(crossing) is None
+    for colour, value in (("white", 1.0), ("black", 0.0)):
+        root = tmp_path / colour
+        frames = {"train": [], "val": []}
+        for split in frames:
+            (root / split).mkdir(parents=True)
+            for i, c2w in enumerate(orbit_poses(3, 20.0, 3.0)):
+                rgb = np.full((9, 12, 3), value, np.float32)
+                rgb[3:6, 4:8] = 0.4
+                write_png(root / split / f"r_{i}.png", rgb)
+                frames[split].append({"file_path": f"./{split}/r_{i}",
+                                      "transform_matrix": c2w.tolist()})
+            (root / f"transforms_{split}.json").write_text(json.dumps(
+                {"camera_angle_x": 0.8, "frames": frames[split]}))
+        cfg = TrainConfig(field="tiny", iters=2, batch_rays=16, val_every=0, ckpt_every=0,
+                          bg="random")
+        trainer = build_trainer(root, tmp_path / f"run_{colour}", cfg, progress=False)
+        assert trainer.config.bg == colour and trainer.model.environment is None
+        assert trainer.model.bg == (value,) * 3
+        kept = build_trainer(root, tmp_path / f"on_{colour}", dataclasses_replace(
+            cfg, environment="on"), progress=False)
+        assert kept.config.bg == "random" and kept.model.environment is not None
+    sky = tmp_path / "sky"
+    _sky_dataset(sky, n=3, w=12, h=9)
+    trainer = build_trainer(sky, tmp_path / "run_sky", TrainConfig(
+        field="tiny", iters=2, batch_rays=16, val_every=0, ckpt_every=0), progress=False)
+    assert trainer.model.environment is not None
+
+
+def dataclasses_replace(cfg, **kw):
+    import dataclasses
+
+    return dataclasses.replace(cfg, **kw)

@@ -131,25 +131,6 @@ class EnvironmentMap:
         return mi.Color3f(*out)
 
 
-def lookup_numpy(texture: np.ndarray, config: EnvironmentConfig, d: np.ndarray) -> np.ndarray:
-    """float64 reference of :meth:`EnvironmentMap.lookup`: texture (height, width, 3), unit
-    directions (N, 3) → (N, 3)."""
-    W, H = config.width, config.height
-    local = np.asarray(d, np.float64) @ config.basis().T
-    theta = np.arccos(np.clip(local[:, 2], -1.0, 1.0))
-    phi = np.arctan2(local[:, 1], local[:, 0])
-    u = (phi / (2 * math.pi) + 0.5) * W - 0.5
-    v = np.clip(theta * H / math.pi - 0.5, 0.0, H - 1.0)
-    i0, j0 = np.floor(u).astype(int), np.floor(v).astype(int)
-    fu, fv = (u - i0)[:, None], (v - j0)[:, None]
-    i0 %= W
-    i1, j1 = (i0 + 1) % W, np.minimum(j0 + 1, H - 1)
-    t = np.asarray(texture, np.float64)
-    top = t[j0, i0] * (1 - fu) + t[j0, i1] * fu
-    bottom = t[j1, i0] * (1 - fu) + t[j1, i1] * fu
-    return top * (1 - fv) + bottom * fv
-
-
 def texture_size(n_pixels: int, per_texel: int = 16, largest: int = 64) -> tuple:
     """(width, height) = (2 h, h) of the environment texture for ``n_pixels`` training
     pixels: h = sqrt(n_pixels / (2 per_texel)), within [8, largest], so that there are at

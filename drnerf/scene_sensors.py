@@ -194,9 +194,9 @@ def render_scene_sensors(run, scene_path, out_dir, size, bg, colorspace: str,
     from drnerf.views import WRITE_BYTES_PER_PIXEL, write_view
 
     scene_path = str(scene_path)
-    scene = load_scene(scene_path, need_shapes=False)
-    cams = scene_cameras(scene, size, where=f"scene '{scene_path}'", strict=True)
-    for note in pinhole_notes(scene):
+    source = load_scene(scene_path, need_shapes=False)
+    cams = scene_cameras(source, size, where=f"scene '{scene_path}'", strict=True)
+    for note in pinhole_notes(source):
         log(note)
     if not cams:
         raise UserError(f"scene '{scene_path}' has no sensor to render (add a <sensor "
@@ -205,7 +205,7 @@ def render_scene_sensors(run, scene_path, out_dir, size, bg, colorspace: str,
     require_memory(largest.width * largest.height * WRITE_BYTES_PER_PIXEL,
                    f"rendering a {largest.width}x{largest.height} view")
     sensors = [nerf_sensor_dict(c2w, K, supersample) for _, c2w, K in cams]
-    scene = nerf_scene(run, sensors[0], **props)       # the file's scene is not needed again
+    scene = nerf_scene(run, sensors[0], **props)
     try:
         for sub in ("depth", "opacity"):
             (Path(out_dir) / sub).mkdir(parents=True, exist_ok=True)

@@ -897,7 +897,7 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
         msgs.append(f"resuming from step {step}")
     else:
         backdrop = backdrop_for(config, td.train)
-        if backdrop is not None:
+        if backdrop is not None and config.bg == "random":
             config = dataclasses.replace(config, bg=backdrop)
             td.train.bg = td.val.bg = backdrop
             msgs.append(f"background: {backdrop} (every training pixel is opaque and the image "
@@ -905,7 +905,7 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
         if model is None:
             model = new_model(config.field, td.train.scene_bounds(), config.seed,
                               eval_background(config.bg), config.colorspace)
-        env = environment_for(config, td.train)
+        env = environment_for(config, td.train, backdrop)
         if env is not None:
             model.environment = env
             msgs.append(f"environment: a learned {env.config.width}x{env.config.height} "
@@ -936,31 +936,27 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
 
 
 def backdrop_for(config: TrainConfig, train_ds) -> str | None:
-    """With ``environment`` 'auto' and the random training background: 'white' or 'black'
-    when the training images are opaque with borders of that colour
-    (:func:`drnerf.environment.opaque_backdrop`, a scene composited onto a plain backdrop),
-    the background a new run then trains on; else None. A random background cannot be
-    composited into opaque images, and the constant one is their exact model."""
+    """With ``environment`` 'auto': 'white' or 'black' when the training images are opaque
+    with borders of that colour (:func:`drnerf.environment.opaque_backdrop`, a scene
+    composited onto a plain backdrop); else None. A new run on the random background trains
+    on that constant one instead: a random background cannot be composited into opaque
+    images, and the constant one is their exact model."""
     from drnerf.environment import opaque_backdrop
 
-    if config.environment != "auto" or config.bg != "random":
-        return None
-    return opaque_backdrop(train_ds.images)
+    return opaque_backdrop(train_ds.images) if config.environment == "auto" else None
 
 
-def environment_for(config: TrainConfig, train_ds):
+def environment_for(config: TrainConfig, train_ds, backdrop: str | None = None):
     """The :class:`drnerf.environment.EnvironmentMap` a new run trains behind its field, or
     None: with ``environment`` 'on', or 'auto' and training images that are opaque at every
     pixel (nothing transparent to composite a background into: a visible environment map, a
-    photograph) unless they lie on a plain white or black backdrop
-    (:func:`drnerf.environment.opaque_backdrop`). Its up axis is the training cameras' mean
-    image-up (world +Z if they cancel); its size :func:`drnerf.environment.texture_size` of
-    the training pixels."""
-    from drnerf.environment import (EnvironmentConfig, EnvironmentMap, opaque_backdrop,
-                                    opaque_images, texture_size)
+    photograph) unless they lie on a plain ``backdrop`` (:func:`backdrop_for`). Its up axis
+    is the training cameras' mean image-up (world +Z if they cancel); its size
+    :func:`drnerf.environment.texture_size` of the training pixels."""
+    from drnerf.environment import EnvironmentConfig, EnvironmentMap, opaque_images, texture_size
 
     if config.environment == "off" or (config.environment == "auto" and (
-            not opaque_images(train_ds.images) or opaque_backdrop(train_ds.images))):
+            backdrop is not None or not opaque_images(train_ds.images))):
         return None
     up = np.asarray(train_ds.c2w, np.float64)[:, :3, 1].mean(axis=0)
     if not np.linalg.norm(up) > 1e-6:

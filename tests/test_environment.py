@@ -8,10 +8,28 @@ import numpy as np
 import pytest
 
 from drnerf.camera import Intrinsics, orbit_poses, rays_numpy
-from drnerf.environment import (EnvironmentConfig, EnvironmentMap, PARAM, lookup_numpy,
-                                opaque_images)
+from drnerf.environment import EnvironmentConfig, EnvironmentMap, PARAM, opaque_images
 from drnerf.errors import UserError
 from drnerf.io import write_png
+
+
+def lookup_numpy(texture: np.ndarray, config: EnvironmentConfig, d: np.ndarray) -> np.ndarray:
+    """float64 reference of :meth:`drnerf.environment.EnvironmentMap.lookup`: texture
+    (height, width, 3), unit directions (N, 3) → (N, 3)."""
+    W, H = config.width, config.height
+    local = np.asarray(d, np.float64) @ config.basis().T
+    theta = np.arccos(np.clip(local[:, 2], -1.0, 1.0))
+    phi = np.arctan2(local[:, 1], local[:, 0])
+    u = (phi / (2 * math.pi) + 0.5) * W - 0.5
+    v = np.clip(theta * H / math.pi - 0.5, 0.0, H - 1.0)
+    i0, j0 = np.floor(u).astype(int), np.floor(v).astype(int)
+    fu, fv = (u - i0)[:, None], (v - j0)[:, None]
+    i0 %= W
+    i1, j1 = (i0 + 1) % W, np.minimum(j0 + 1, H - 1)
+    t = np.asarray(texture, np.float64)
+    top = t[j0, i0] * (1 - fu) + t[j0, i1] * fu
+    bottom = t[j1, i0] * (1 - fu) + t[j1, i1] * fu
+    return top * (1 - fv) + bottom * fv
 
 
 def _pixel_dirs(c2w, K) -> np.ndarray:

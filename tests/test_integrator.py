@@ -437,7 +437,8 @@ def test_reverse_mode_through_occupancy_equals_the_direct_ray_path(rng):
 def test_a_learned_environment_shows_behind_the_field_through_mi_render(rng):
     """With an environment map the plugin's image is the premultiplied field colour plus
     (1 - opacity) E(d), and every pixel is opaque, also where the rays miss the box."""
-    from drnerf.environment import EnvironmentConfig, EnvironmentMap, lookup_numpy
+    from drnerf.environment import EnvironmentConfig, EnvironmentMap
+    from test_environment import lookup_numpy
 
     c2w, K = camera(eye=(0.0, -6.0, 0.0))
     K = Intrinsics.from_camera_angle_x(1.2, W, H)         # wide: corners miss the box

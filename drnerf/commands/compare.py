@@ -151,29 +151,31 @@ def _write_json(path, args, opts, results, means, unpaired, thresholds, failures
     write_json(path, doc, allow_nan=False)
 
 
-def _top_folders(files) -> set:
-    """The first folder of each relative path that has one (``depth/r_0.png`` → ``depth``)."""
+def _top_folder(f: str) -> str | None:
+    """The first folder of a relative path (``depth/r_0.png`` → ``depth``), None at the top."""
     from pathlib import PurePosixPath
 
-    return {PurePosixPath(f).parts[0] for f in files if len(PurePosixPath(f).parts) > 1}
+    parts = PurePosixPath(f).parts
+    return parts[0] if len(parts) > 1 else None
+
+
+def _top_folders(files) -> set:
+    return {t for t in map(_top_folder, files) if t is not None}
 
 
 def _warn_unpaired(warn, only_a, only_b, folders_a=(), folders_b=(), shown: int = 5) -> None:
     """Unpaired files on stderr. The files of a subfolder that the other side does not have
     at all (``drnerf render``'s ``depth/`` and ``opacity/`` beside a dataset split) make one
     line per side; every other file one warning, at most ``shown`` per side, then a count."""
-    from pathlib import PurePosixPath
-
     for label, other, files, theirs in (("A", "B", only_a, folders_b),
                                         ("B", "A", only_b, folders_a)):
-        alone = sorted(_top_folders(files) - set(theirs))
-        inside = [f for f in files if len(PurePosixPath(f).parts) > 1
-                  and PurePosixPath(f).parts[0] in alone]
+        alone = _top_folders(files) - set(theirs)
+        inside = [f for f in files if _top_folder(f) in alone]
         if alone:
-            warn(f"unpaired: only in {label}: {', '.join(d + '/' for d in alone)} "
+            warn(f"unpaired: only in {label}: {', '.join(d + '/' for d in sorted(alone))} "
                  f"({len(inside)} image{'s' if len(inside) != 1 else ''}; {other} has no such "
                  f"folder)")
-        rest = [f for f in files if f not in set(inside)]
+        rest = [f for f in files if _top_folder(f) not in alone]
         for f in rest[:shown]:
             warn(f"unpaired: only in {label}: {f}")
         if len(rest) > shown:

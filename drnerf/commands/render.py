@@ -125,6 +125,18 @@ def _dataset_path(args, record, required: bool):
     return data
 
 
+def _first_split(args, record, kw):
+    """The run's dataset's first split of test, val, train (None without a dataset or split):
+    the camera and framing that orbits and camera paths fall back on."""
+    from drnerf.loaders import has_split, load_dataset
+
+    data = _dataset_path(args, record, required=False)
+    if data is None:
+        return None
+    split = next((s for s in ("test", "val", "train") if has_split(data, s)), None)
+    return load_dataset(data, split, **kw) if split else None
+
+
 def _views(args, model) -> list:
     from drnerf.loaders import has_split, load_dataset
     from drnerf.errors import UserError
@@ -142,12 +154,7 @@ def _views(args, model) -> list:
             raise UserError(f"dataset '{data}' has no {split!r} split: choose another --split")
         views = split_views(load_dataset(data, split, **kw), args.width, args.height)
         return views[:args.limit] if args.limit else views
-    data = _dataset_path(args, rec, required=False)
-    ds = None
-    if data is not None:
-        split = next((s for s in ("test", "val", "train") if has_split(data, s)), None)
-        ds = load_dataset(data, split, **kw) if split else None
-    d = orbit_defaults(ds, model.bounds)
+    d = orbit_defaults(_first_split(args, rec, kw), model.bounds)
     radius = args.radius if args.radius is not None else d["radius"]
     K = resize_intrinsics(d["K"], args.width, args.height)
     if "sensor" in d:
@@ -161,15 +168,9 @@ def _path_views(args, model, kw) -> list:
     dataset's first camera (else 200x200 at Blender's default field of view) gives them."""
     from drnerf.camera_path import read_cameras
     from drnerf.errors import UserError
-    from drnerf.loaders import has_split, load_dataset
     from drnerf.views import orbit_defaults, resize_intrinsics, View
 
-    data = _dataset_path(args, model.record, required=False)
-    ds = None
-    if data is not None:
-        split = next((s for s in ("test", "val", "train") if has_split(data, s)), None)
-        ds = load_dataset(data, split, **kw) if split else None
-    fallback = orbit_defaults(ds, model.bounds)["K"]
+    fallback = orbit_defaults(_first_split(args, model.record, kw), model.bounds)["K"]
     views = [View(v.name, v.c2w, resize_intrinsics(v.K, args.width, args.height))
              for v in read_cameras(args.poses, fallback_K=fallback)]
     views = views[:args.limit] if args.limit else views

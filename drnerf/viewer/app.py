@@ -275,11 +275,7 @@ class Viewer:
                                height)
         doc["keyframes"] = camera_path_dict(keys, height)["camera_path"]
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        name = time.strftime("camera_path_%Y%m%d-%H%M%S")
-        k = 1
-        while (self.out_dir / f"{name}.json").exists():
-            name, k = f"{time.strftime('camera_path_%Y%m%d-%H%M%S')}_{k}", k + 1
-        path = self.out_dir / f"{name}.json"
+        path = self.out_dir / f"{_unused_name(self.out_dir, 'camera_path', '.json')}.json"
         write_json(path, doc, allow_nan=False)
         print(f"saved camera path {path} ({len(doc['camera_path'])} frames): render it with "
               f"drnerf render RUN --poses {path} --video path.mp4", flush=True)
@@ -362,10 +358,7 @@ class Viewer:
         bg = background_in_model_space(self._settings()[1], self.model.colorspace)
         for sub in ("depth", "opacity"):
             (self.out_dir / sub).mkdir(parents=True, exist_ok=True)
-        name = time.strftime("view_%Y%m%d-%H%M%S")
-        k = 1
-        while (self.out_dir / f"{name}.png").exists():
-            name, k = f"{time.strftime('view_%Y%m%d-%H%M%S')}_{k}", k + 1
+        name = _unused_name(self.out_dir, "view", ".png")
         paths = write_view(self.out_dir, name, out, bg, self.model.colorspace)
         print(f"saved {paths['png']} and {paths['exr']}", flush=True)
         client = self.server.get_clients().get(cid)
@@ -414,6 +407,15 @@ class Viewer:
 
     def close(self) -> None:
         self.server.stop()
+
+
+def _unused_name(folder: Path, prefix: str, suffix: str) -> str:
+    """``<prefix>_<date-time>`` (then ``_1``, ``_2``, ...) with no ``<name><suffix>`` in
+    ``folder`` yet."""
+    name, k = time.strftime(f"{prefix}_%Y%m%d-%H%M%S"), 1
+    while (folder / f"{name}{suffix}").exists():
+        name, k = f"{time.strftime(f'{prefix}_%Y%m%d-%H%M%S')}_{k}", k + 1
+    return name
 
 
 def _dataset_box(splits: dict) -> np.ndarray:

@@ -68,6 +68,8 @@ class RunRecord:
       frame to the field's (:meth:`drnerf.poses.Similarity.to_dict`).
     - ``environment``: None, or the :class:`drnerf.environment.EnvironmentConfig` (as a
       dict) of the learned environment behind the field (its texture: ``environment/texture``).
+    - ``warp``: None, or (a field trained in normalised device coordinates) the
+      :meth:`drnerf.ndc.NDCWarp.to_dict` of its reference camera.
     """
 
     step: int
@@ -83,6 +85,7 @@ class RunRecord:
     train_state: TrainState = TrainState()
     frame: dict | None = None
     environment: dict | None = None
+    warp: dict | None = None
     version: int = VERSION
 
     def to_json(self) -> dict:
@@ -126,7 +129,7 @@ def _record(d: dict, sampler: dict, bounds: dict, state: TrainState) -> RunRecor
                      downscale=int(d.get("downscale", 1)),
                      image_size=None if size is None else tuple(size), train=d.get("train"),
                      train_state=state, frame=d.get("frame"),
-                     environment=d.get("environment"), version=VERSION)
+                     environment=d.get("environment"), warp=d.get("warp"), version=VERSION)
 
 
 def _record_v2(d: dict) -> RunRecord:

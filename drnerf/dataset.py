@@ -347,6 +347,31 @@ class DepthPass:
         normals = np.where(hit[..., None], aov[..., 1:4], 0.0).astype(np.float32)
         return depth, normals
 
+    def on_emitter(self, scene, c2w_gl) -> np.ndarray:
+        """bool [H, W]: the pixel-centre ray (from the near plane) first hits an emitting
+        shape (all False when the scene has none)."""
+        import drjit as dr
+        import mitsuba as mi
+
+        from drnerf.camera import rays_numpy
+
+        K = self.K
+        if not any(s.is_emitter() for s in scene.shapes()):
+            return np.zeros((K.height, K.width), dtype=bool)
+        i, j = np.meshgrid(np.arange(K.width) + 0.5, np.arange(K.height) + 0.5)
+        o, d = rays_numpy(c2w_gl, K, i, j)
+        o = np.broadcast_to(o, d.shape).reshape(-1, 3)
+        d = d.reshape(-1, 3)
+        start = o + self.near_offset.reshape(-1, 1) * d
+        ray = mi.Ray3f(mi.Point3f(*[mi.Float(np.ascontiguousarray(start[:, k], np.float32))
+                                    for k in range(3)]),
+                       mi.Vector3f(*[mi.Float(np.ascontiguousarray(d[:, k], np.float32))
+                                     for k in range(3)]))
+        si = scene.ray_intersect(ray)
+        light = si.is_valid() & (si.emitter(scene) != None)      # noqa: E711 (a pointer array)
+        dr.eval(light)
+        return np.asarray(light.numpy(), dtype=bool).reshape(K.height, K.width)
+
 
 def _pose(sensor, c2w_gl) -> None:
     import mitsuba as mi
@@ -373,9 +398,9 @@ class ViewRenderer:
         self.scene, self.K, self.spp = scene, K, spp
         self.colour_sensor = mi.load_dict(mitsuba_sensor_dict(
             np.eye(4), K, spp, {"pixel_format": "rgba"}, near_clip=self.NEAR_CLIP))
-        self.depth = DepthPass(K)
         self.path = integrator or mi.load_dict({"type": "path", "max_depth": max_depth,
                                                  "hide_emitters": True})
+        self.depth = DepthPass(K)
 
     def render(self, c2w_gl: np.ndarray, seed: int) -> dict:
         """{'rgba': [H, W, 4] premultiplied linear, 'depth': [H, W], 'normals': [H, W, 3]}."""
@@ -389,6 +414,11 @@ class ViewRenderer:
                             f"{rgba.shape[-1]} channels, not RGBA: it renders no colour (use "
                             "--integrator path)")
         depth, normals = self.depth.render(self.scene, c2w_gl, seed)
+        # with hidden emitters Mitsuba leaves an area light seen from its back empty (alpha 0),
+        # though its ray hits it: no depth there either
+        empty = (rgba[..., 3] == 0) & self.depth.on_emitter(self.scene, c2w_gl)
+        depth = np.where(empty, 0.0, depth).astype(np.float32)
+        normals = np.where(empty[..., None], 0.0, normals).astype(np.float32)
         return {"rgba": rgba, "depth": depth, "normals": normals}
 
 
@@ -496,17 +526,21 @@ def check_settings(out: Path, settings: dict) -> None:
         write_json(path, settings)
 
 
-def scene_box(scene, where: str = "scene") -> tuple[np.ndarray, np.ndarray]:
+def scene_box(scene, where: str = "scene", hide_emitters: bool = True) -> tuple[np.ndarray,
+                                                                              np.ndarray]:
     """The scene's bounding box (lo, hi) float64 (3,); UserError if infinite or empty.
 
-    The union of its shapes' boxes, each mesh's from its vertices. Not ``scene.bbox()``:
+    The union of its shapes' boxes, each mesh's from its vertices, without the emitting
+    shapes (area lights) when ``hide_emitters``: the images show them as empty, so a light
+    above the scene must not stretch its box (or its framing). Not ``scene.bbox()``:
     Mitsuba (3.9) merges shapes without an id that share a BSDF into one mesh while loading,
     and that mesh keeps a stale box (one part's) or an invalid one (rectangles only), so a
     Cornell box written with anonymous walls reported only its two blocks (tested)."""
     from drnerf.framing import check_box
 
     lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
-    for shape in scene.shapes():
+    shapes = [s for s in scene.shapes() if not (hide_emitters and s.is_emitter())]
+    for shape in shapes or scene.shapes():
         if shape.is_mesh() and shape.vertex_count() > 0:
             v = np.asarray(shape.vertex_positions_buffer(), dtype=np.float64).reshape(-1, 3)
             s_lo, s_hi = v.min(axis=0), v.max(axis=0)
@@ -528,7 +562,7 @@ def scene_framing(cfg: DatasetConfig, scene):
     """The :class:`drnerf.framing.Framing` of this dataset's orbit cameras."""
     from drnerf.framing import resolve_framing, sensor_up
 
-    lo, hi = scene_box(scene, cfg.scene)
+    lo, hi = scene_box(scene, cfg.scene, not cfg.show_emitters)
     return resolve_framing(lo, hi, cfg.intrinsics, up=parse_up(cfg.up),
                            center=parse_center(cfg.center), radius=parse_radius(cfg.radius),
                            scene_up=sensor_up(scene), fill=cfg.fill)
@@ -572,7 +606,7 @@ def plan_views(cfg: DatasetConfig, scene) -> dict:
     from drnerf.framing import FAR_ORBIT, encloses, probe_statistics
     from drnerf.scene_sensors import scene_cameras
 
-    lo, hi = scene_box(scene, cfg.scene)
+    lo, hi = scene_box(scene, cfg.scene, not cfg.show_emitters)
     orbit = {"mode": "orbit", "K": cfg.intrinsics, "aabb": (lo, hi)}
     if cfg.poses is not None:
         return {**orbit, "reason": "--poses", "framing": scene_framing(cfg, scene), "poses": {}}
@@ -620,6 +654,45 @@ def plan_views(cfg: DatasetConfig, scene) -> dict:
     return _sensor_plan(cfg, scene, (lo, hi), c2w, stats["focus"], probe, reason)
 
 
+#: A view around the sensor keeps at most this share of the free distance from the sensor to
+#: the first surface in its direction (so no camera stands in or behind a floor or a wall).
+FREE_SPACE_SHARE = 0.5
+
+
+def in_free_space(scene, c2w, poses: np.ndarray, focus) -> np.ndarray:
+    """``poses`` (n, 4, 4) around the sensor at ``c2w`` with every eye moved towards the
+    sensor until it lies within :data:`FREE_SPACE_SHARE` of the free distance from the sensor
+    to the scene's first surface along the way, each still looking at ``focus`` with the
+    sensor's image-up. Eyes already that clear are kept as they are.
+
+    Example: a sensor 1.2 above a floor and an eye 1.3 below it: the eye moves to 0.6 below."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from drnerf.camera import look_at
+
+    c2w = np.asarray(c2w, dtype=np.float64)
+    p = c2w[:3, 3]
+    v = np.asarray(poses, dtype=np.float64)[:, :3, 3] - p
+    length = np.linalg.norm(v, axis=1)
+    move = length > 0
+    if not np.any(move):
+        return np.asarray(poses, dtype=np.float64)
+    d = np.where(move[:, None], v / np.maximum(length, 1e-30)[:, None], [0.0, 0.0, 1.0])
+    ray = mi.Ray3f(mi.Point3f(*[mi.Float(np.full(len(d), p[k], np.float32)) for k in range(3)]),
+                   mi.Vector3f(*[mi.Float(np.ascontiguousarray(d[:, k], np.float32))
+                                 for k in range(3)]))
+    si = scene.ray_intersect(ray)
+    dr.eval(si.t)
+    free = np.asarray(si.t.numpy(), np.float64)          # inf where nothing is hit
+    keep = np.minimum(length, FREE_SPACE_SHARE * free)
+    if np.all(keep >= length):
+        return np.asarray(poses, dtype=np.float64)
+    eyes = p + keep[:, None] * d
+    out = look_at(eyes, np.asarray(focus, dtype=np.float64), c2w[:3, 1])
+    return np.where((keep < length)[:, None, None], out, poses)
+
+
 def _sensor_plan(cfg: DatasetConfig, scene, scene_bbox, c2w, f: float, probe: DepthPass,
                  reason: str) -> dict:
     """:func:`plan_views`' views around the sensor at ``c2w`` (OpenGL) with focus distance
@@ -636,6 +709,7 @@ def _sensor_plan(cfg: DatasetConfig, scene, scene_bbox, c2w, f: float, probe: De
     poses = {"train": around_sensor_poses(c2w, q, r, cfg.n_train, np.random.default_rng(train_seq)),
              "val": around_sensor_poses(c2w, q, r, cfg.n_val, np.random.default_rng(val_seq)),
              "test": sensor_circle_poses(c2w, q, r, cfg.n_test)}
+    poses = {split: in_free_space(scene, c2w, p, q) for split, p in poses.items()}
     points, depths = [], []
     for pose in np.concatenate(list(poses.values())):
         o, d, depth, _ = _probe(scene, probe, pose)
@@ -681,6 +755,9 @@ def colour_integrator(cfg: DatasetConfig, scene):
 
     if cfg.integrator == "scene":
         integrator = scene.integrator()
+        if integrator is None:
+            raise UserError(f"--integrator scene: '{cfg.scene}' has no <integrator>; add one "
+                            "or use --integrator path")
         if not hasattr(integrator, "hide_emitters"):
             raise UserError(f"--integrator scene: the integrator of '{cfg.scene}' "
                             f"({type(integrator).__name__}) has no hide_emitters setting; use "
@@ -698,7 +775,7 @@ def dataset_metadata(cfg: DatasetConfig, scene, plan: dict, cameras: dict) -> di
     import drnerf
 
     framing = plan["framing"]
-    lo, hi = scene_box(scene, cfg.scene)
+    lo, hi = scene_box(scene, cfg.scene, not cfg.show_emitters)
     sensor = plan["mode"] == "sensor"
     return {
         "format": "drnerf-dataset/1",

@@ -51,7 +51,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drnerf.errors import UserError
-from drnerf.model import available_memory
+from drnerf.io import available_memory
 
 #: Smallest grid resolution accepted (samples along the longest box side).
 MIN_RESOLUTION = 16
@@ -140,7 +140,7 @@ def grid_spec(box: np.ndarray, resolution: int, memory: int | None = None) -> Gr
     spacing h = L_max / (resolution - 1); axis a gets round(L_a / h) + 1 samples (at least 2),
     so a box 2 x 1 x 1 at resolution 17 gives h = 0.125 and shape (17, 9, 9).
     UserError if resolution < 16, or the grid needs more than ``memory`` bytes
-    (:data:`BYTES_PER_SAMPLE` per sample; default: :func:`drnerf.model.available_memory`,
+    (:data:`BYTES_PER_SAMPLE` per sample; default: :func:`drnerf.io.available_memory`,
     no check when that is unknown).
     """
     resolution = int(resolution)

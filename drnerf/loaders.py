@@ -1,4 +1,4 @@
-"""Multi-view datasets: NeRF-synthetic/Blender, nerfstudio ``transforms.json``, drnerf EXR.
+"""Multi-view datasets: NeRF-synthetic/Blender, nerfstudio ``transforms.json``, LLFF, drnerf EXR.
 
 :func:`load_dataset` reads one split into a :class:`Dataset`: images float32 ``[n, H, W, 4]``
 (RGB in the dataset's colour space, *straight* alpha), OpenGL camera-to-world poses
@@ -19,6 +19,12 @@ Formats (detected from the files present):
   forward-facing cameras) with half-size half their mean distance from it (object-centric
   captures).
   Lens distortion (k1, k2, p1, p2 != 0) is not supported.
+- **LLFF / COLMAP poses** (``poses_bounds.npy``, the original paper's real scenes, mip-NeRF
+  360): rows of a 3x5 pose (rotation columns down, right, back; centre; ``[H, W, focal]`` of
+  the full-size images) and near/far; images in ``images/`` (``images_<f>/`` for
+  ``downscale=f`` when present), sorted by name. Every 8th is ``test``, the rest ``train``,
+  no ``val``. The poses are moved into an upright frame (:func:`upright_frame`); the box holds
+  the cameras' frusta between their bounds (forward-facing), else it is :func:`guess_box`.
 - **drnerf EXR** (``colorspace='linear'``): a Blender-layout dataset written by
   ``drnerf dataset`` also has ``<file_path>.exr`` per view (linear RGBA, premultiplied alpha as
   is the EXR convention); those are read and converted to straight alpha. Its optional
@@ -67,6 +73,10 @@ class Dataset:
     format: str
     bg: str = "white"
     names: list = field(default_factory=list)
+    #: (nearest near, farthest far) depth bound of the capture's content (LLFF), or None.
+    depth_bounds: tuple | None = None
+    #: Whether every camera looks the same way (an LLFF-style forward-facing capture).
+    forward_facing: bool = False
 
     def __len__(self) -> int:
         return self.images.shape[0]
@@ -90,11 +100,15 @@ class Dataset:
         return self.images.shape[2]
 
     def scene_bounds(self):
-        """The :class:`drnerf.bounds.SceneBounds` rays are sampled in."""
+        """The :class:`drnerf.bounds.SceneBounds` rays are sampled in: the scene box when
+        there is one, else near/far. near/far are distances from this dataset's own cameras;
+        the box holds the scene for any camera (a scene file's own sensor may stand closer to
+        it than the orbit that set near/far), so with a box they are left out."""
         from drnerf.bounds import SceneBounds
 
-        aabb = None if self.aabb is None else self.aabb.tolist()
-        return SceneBounds(self.near, self.far, aabb)
+        if self.aabb is not None:
+            return SceneBounds(aabb=self.aabb.tolist())
+        return SceneBounds(self.near, self.far)
 
     def composited(self, bg=None) -> np.ndarray:
         """RGB over a constant background: ``rgb a + bg (1 - a)``, float32 ``[n, H, W, 3]``.
@@ -222,25 +236,24 @@ def downscale_rgba(img: np.ndarray, factor: int) -> np.ndarray:
 
 
 def _load_views(root: Path, entries: list, downscale: int, where: str) -> tuple:
-    """entries: (image path, declared Intrinsics or None, pose) → images, intrinsics list."""
+    """entries: (image path, declared Intrinsics or None, pose) → images, intrinsics list.
+
+    Each image is downscaled as soon as it is read, so a split of large photographs never
+    sits in memory at full resolution."""
     from drnerf.camera import Intrinsics
 
-    images, Ks = [], []
+    factor = int(downscale)
+    out_imgs, out_K, first = [], [], None
     for path, K, _ in entries:
         img = _rgba(path, where)
         h, w = img.shape[:2]
         if K is not None and (K.width, K.height) != (w, h):
             raise UserError(f"{where}: image '{path}' is {w}x{h} but the transforms declare "
                             f"{K.width}x{K.height}")
-        if images and img.shape != images[0].shape:
+        if first is not None and (w, h) != first:
             raise UserError(f"{where}: image '{path}' is {w}x{h}, the first image of the split "
-                            f"is {images[0].shape[1]}x{images[0].shape[0]} (one size per split)")
-        images.append(img)
-        Ks.append(K)
-    factor = int(downscale)
-    out_imgs, out_K = [], []
-    for img, K in zip(images, Ks):
-        h, w = img.shape[:2]
+                            f"is {first[0]}x{first[1]} (one size per split)")
+        first = (w, h)
         hc, wc = (h // factor) * factor, (w // factor) * factor
         if hc == 0 or wc == 0:
             raise UserError(f"{where}: --downscale {factor} is larger than the {w}x{h} images")
@@ -457,17 +470,170 @@ def guess_box(c2w: np.ndarray, where: str) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------------
+# LLFF / COLMAP poses (poses_bounds.npy): the original NeRF paper's real scenes, mip-NeRF 360
+# --------------------------------------------------------------------------------------------
+
+LLFF_POSES = "poses_bounds.npy"
+#: Every LLFF_HOLD-th image (index 0, 8, 16, ... of the sorted names) is the test split, the
+#: hold-out of the published LLFF and mip-NeRF 360 evaluations.
+LLFF_HOLD = 8
+_LLFF_EXTS = (".png", ".jpg", ".jpeg")
+
+
+def llff_to_opengl(poses: np.ndarray) -> np.ndarray:
+    """(n, 3, 5) LLFF pose rows (rotation columns down, right, back; then the centre; then
+    ``[H, W, focal]``) → (n, 4, 4) OpenGL camera-to-world (right, up, back, centre).
+
+    Example: columns down = -Y, right = +X, back = +Z give the identity rotation."""
+    n = poses.shape[0]
+    c2w = np.tile(np.eye(4), (n, 1, 1))
+    c2w[:, :3, 0] = poses[:, :, 1]
+    c2w[:, :3, 1] = -poses[:, :, 0]
+    c2w[:, :3, 2] = poses[:, :, 2]
+    c2w[:, :3, 3] = poses[:, :, 3]
+    return c2w
+
+
+def upright_frame(c2w: np.ndarray) -> np.ndarray:
+    """(4, 4) world-to-world transform that puts a capture in an upright frame: the origin at
+    the cameras' mean centre, +Z their mean up axis, +Y their mean viewing direction made
+    orthogonal to it (the first camera's where the viewing directions cancel, as on a ring
+    around an object), +X completing a right-handed frame. Applied as ``T @ c2w``.
+
+    Example: one camera at (0, 0, 1) looking along +X with up +Z gives a turn of +90° about Z
+    (its view becomes +Y) and a shift of -1 in Z."""
+    up = c2w[:, :3, 1].sum(axis=0)
+    if np.linalg.norm(up) < 1e-3 * len(c2w):
+        up = c2w[0, :3, 1]
+    up = up / np.linalg.norm(up)
+    view = -c2w[:, :3, 2].sum(axis=0)
+    if np.linalg.norm(view - up * (up @ view)) < 1e-3 * len(c2w):
+        view = -c2w[0, :3, 2]
+    view = view - up * (up @ view)
+    view /= np.linalg.norm(view)
+    rot = np.stack([np.cross(view, up), view, up])       # rows: new X, Y, Z in old coordinates
+    T = np.eye(4)
+    T[:3, :3] = rot
+    T[:3, 3] = -rot @ c2w[:, :3, 3].mean(axis=0)
+    return T
+
+
+def _llff_images(root: Path, downscale: int, n: int, where: str) -> tuple:
+    """(sorted image paths, factor still to apply): ``images_<f>/`` for ``--downscale f`` when
+    the dataset has it (the published pre-downscaled copies), else ``images/``."""
+    def listing(d: Path) -> list:
+        return sorted(p for p in d.iterdir() if p.is_file() and p.suffix.lower() in _LLFF_EXTS)
+
+    have = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith("images"))
+    pre = root / f"images_{downscale}"
+    if downscale > 1 and pre.is_dir() and len(listing(pre)) == n:
+        return listing(pre), 1
+    full = root / "images"
+    if not full.is_dir():
+        hint = f" (found {', '.join(have)}: pass --downscale with its factor)" if have else ""
+        raise UserError(f"{where}: no images/ folder beside it{hint}")
+    files = listing(full)
+    if len(files) != n:
+        raise UserError(f"{where}: {n} poses but {len(files)} images in '{full}' (PNG/JPG); "
+                        "each pose needs its image, in sorted name order")
+    return files, downscale
+
+
+def _check_memory(files: list, factor: int, where: str) -> None:
+    """One line, not an out-of-memory kill, when the split would not fit in memory."""
+    from drnerf.io import available_memory, read_image
+
+    h, w = read_image(files[0]).shape[:2]
+    need = len(files) * (h // factor) * (w // factor) * 16 + h * w * 24
+    free = available_memory()
+    if free is not None and need > 0.8 * free:
+        raise UserError(f"{where}: {len(files)} images of {w}x{h} need {need / 2**30:.1f} GB "
+                        f"at --downscale {factor}, {free / 2**30:.1f} GB is free: pass a larger "
+                        "--downscale")
+
+
+def _frustum_box(c2w: np.ndarray, Ks: list, near: np.ndarray, far: np.ndarray) -> np.ndarray:
+    """(2, 3): the axis-aligned box of every camera's view frustum between its near and far
+    bound (the depth range of the capture's content seen by that camera)."""
+    pts = []
+    for P, K, n0, f0 in zip(c2w, Ks, near, far):
+        for depth in (n0, f0):
+            for px, py in ((0, 0), (K.width, 0), (0, K.height), (K.width, K.height)):
+                cam = np.array([(px - K.cx) / K.fx, -(py - K.cy) / K.fy, -1.0]) * depth
+                pts.append(P[:3, :3] @ cam + P[:3, 3])
+    pts = np.asarray(pts)
+    return np.stack([pts.min(axis=0), pts.max(axis=0)])
+
+
+def _load_llff(root: Path, split: str, downscale: int) -> Dataset:
+    from drnerf.camera import Intrinsics
+    from drnerf.io import read_image
+
+    path = root / LLFF_POSES
+    where = str(path)
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise UserError(f"{where}: not a numpy array file ({exc})") from None
+    if arr.ndim != 2 or arr.shape[1] != 17 or arr.shape[0] == 0:
+        raise UserError(f"{where}: expected an (n, 17) array (3x5 pose and near, far per "
+                        f"image), got shape {arr.shape}")
+    arr = arr.astype(np.float64)
+    if not np.all(np.isfinite(arr)):
+        raise UserError(f"{where}: contains NaN or inf")
+    poses, bds = arr[:, :15].reshape(-1, 3, 5), arr[:, 15:]
+    if not (np.all(bds[:, 0] > 0) and np.all(bds[:, 1] > bds[:, 0])):
+        raise UserError(f"{where}: every image needs bounds 0 < near < far (the last two "
+                        "columns)")
+    n = arr.shape[0]
+    files, factor = _llff_images(root, int(downscale), n, where)
+    # COLMAP's world frame is arbitrary: drnerf's is upright about the cameras, so that the
+    # axis-aligned scene box fits the capture and orbits turn about its up axis.
+    c2w_all = llff_to_opengl(poses)
+    c2w_all = upright_frame(c2w_all) @ c2w_all
+    idx = np.arange(n)
+    chosen = {"test": idx[::LLFF_HOLD], "train": idx[idx % LLFF_HOLD != 0] if n > 1 else idx,
+              "val": idx[:0]}[split]
+    if len(chosen) == 0:
+        raise UserError(f"'{root}' has no split {split!r} (LLFF data: every {LLFF_HOLD}th image "
+                        "is test, the rest train)")
+    _check_memory([files[i] for i in chosen], factor, where)
+    h, w = read_image(files[chosen[0]]).shape[:2]
+    H0, W0, f0 = poses[0, :, 4]
+    if not (H0 > 0 and W0 > 0 and f0 > 0):
+        raise UserError(f"{where}: the fifth column must be [height, width, focal] > 0, got "
+                        f"{[H0, W0, f0]}")
+    K = Intrinsics(f0 * w / W0, f0 * h / H0, 0.5 * w, 0.5 * h, w, h)
+    entries = [(files[i], K, c2w_all[i]) for i in chosen]
+    images, Ks = _load_views(root, entries, factor, where)
+    K_all = [K] * n
+    forward = bool(np.linalg.norm(-c2w_all[:, :3, 2].mean(axis=0)) >= 0.7)
+    if forward:
+        aabb = _frustum_box(c2w_all, K_all, 0.9 * bds[:, 0], bds[:, 1])
+    else:                                               # cameras around the content: 360
+        aabb = guess_box(c2w_all, where)
+    return Dataset(images, c2w_all[chosen], Ks, None, None, aabb, "srgb", split, root, "llff",
+                   names=[str(files[i].relative_to(root)) for i in chosen],
+                   depth_bounds=(float(bds[:, 0].min()), float(bds[:, 1].max())),
+                   forward_facing=forward)
+
+
+# --------------------------------------------------------------------------------------------
 # Entry point
 # --------------------------------------------------------------------------------------------
 
 def detect_format(root: Path) -> str:
-    """'blender' (transforms_<split>.json present) or 'nerfstudio' (transforms.json)."""
+    """'blender' (transforms_<split>.json present), 'nerfstudio' (transforms.json) or 'llff'
+    (poses_bounds.npy)."""
     if any((root / f"transforms_{s}.json").is_file() for s in SPLITS):
         return "blender"
     if (root / "transforms.json").is_file():
         return "nerfstudio"
-    raise UserError(f"'{root}' has no transforms_train.json (Blender/NeRF-synthetic) or "
-                    "transforms.json (nerfstudio): not a dataset folder")
+    if (root / LLFF_POSES).is_file():
+        return "llff"
+    raise UserError(f"'{root}' has no transforms_train.json (Blender/NeRF-synthetic), "
+                    f"transforms.json (nerfstudio) or {LLFF_POSES} (LLFF/COLMAP): not a "
+                    "dataset folder")
 
 
 def has_split(path, split: str) -> bool:
@@ -476,6 +642,8 @@ def has_split(path, split: str) -> bool:
     fmt = detect_format(root)
     if fmt == "blender":
         return (root / f"transforms_{split}.json").is_file()
+    if fmt == "llff":
+        return split != "val"
     meta = _read_json(root / "transforms.json")
     return bool(nerfstudio_split(meta.get("frames") or [], meta, split))
 
@@ -505,7 +673,8 @@ def load_dataset(path, split: str = "train", downscale: int = 1, bg: str = "whit
     else:
         if colorspace == "linear":
             raise UserError("--colorspace linear needs a drnerf dataset (EXR per view); this "
-                            "is a nerfstudio transforms.json")
-        ds = _load_nerfstudio(root, split, int(downscale))
+                            f"is {'a nerfstudio transforms.json' if fmt == 'nerfstudio' else 'LLFF data'}")
+        load = _load_nerfstudio if fmt == "nerfstudio" else _load_llff
+        ds = load(root, split, int(downscale))
     ds.bg = bg
     return ds

@@ -25,6 +25,7 @@ import numpy as np
 
 from drnerf.bounds import DEFAULT_AABB, SceneBounds
 from drnerf.errors import UserError
+from drnerf.io import available_memory  # noqa: F401  (part of this module's API)
 
 #: Points per field call in :meth:`Model.density` / :meth:`Model.query`.
 QUERY_CHUNK = 1 << 18
@@ -33,23 +34,6 @@ BYTES_PER_PIXEL = 20
 #: Rough working memory per sample of one render chunk (points, directions, field values, the
 #: integral's arrays), for the memory check of :meth:`Model.render_camera`.
 BYTES_PER_SAMPLE = 128
-
-
-def available_memory() -> int | None:
-    """Bytes of memory available to new allocations (``MemAvailable``), None if unknown."""
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    try:
-        import os
-
-        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError, AttributeError):
-        return None
 
 
 def require_memory(nbytes: int, what: str) -> None:
@@ -84,11 +68,15 @@ class Model:
             cameras and points given to this model to the field's frame (a pose-refined run:
             the dataset's frame to the refined one). Rays, points and depths are mapped
             through it; the trainer renders in the field's frame (None).
+        environment: None, or the :class:`drnerf.environment.EnvironmentMap` behind the field.
+        warp: None, or a :class:`drnerf.ndc.NDCWarp`: the field lives in the normalised
+            device coordinates of a reference camera (forward-facing captures), applied after
+            ``frame``; ``bounds`` then give the box in NDC.
     """
 
     def __init__(self, field, sampler=None, bounds: SceneBounds | None = None,
                  bg=(1.0, 1.0, 1.0), colorspace: str = "srgb", record=None, frame=None,
-                 environment=None):
+                 environment=None, warp=None):
         from drnerf.samplers import make_sampler
 
         if bounds is None:
@@ -101,6 +89,7 @@ class Model:
         #: None, or the :class:`drnerf.environment.EnvironmentMap` behind the field: rays
         #: then end on it instead of a background (opacity 1 everywhere).
         self.environment = environment
+        self.warp = warp
 
     @property
     def params(self) -> dict:
@@ -117,8 +106,9 @@ class Model:
             self.environment.load_params(params)
 
     def _behind(self, d, bg):
-        """The background of rays ``d`` (unit, in the field's frame, where training learned
-        the environment): the environment's colour where there is one, else ``bg``."""
+        """The background of rays ``d`` (unit, in the field's frame before any NDC warp, where
+        training learned the environment): the environment's colour where there is one, else
+        ``bg``."""
         return bg if self.environment is None else self.environment.lookup(d)
 
     def _opaque(self, res: dict) -> dict:
@@ -135,16 +125,23 @@ class Model:
     @property
     def field_aabb(self) -> np.ndarray:
         """float64 (2, 3): the scene box in the field's frame, where the sampler marches
-        (bounds, else the field's, else default)."""
+        (bounds, else the field's, else default; in NDC with a :attr:`warp`)."""
         box = self.bounds.aabb or _field_aabb(self.field) or DEFAULT_AABB
         return np.asarray(box, dtype=np.float64).reshape(2, 3)
+
+    @property
+    def _frame_aabb(self) -> np.ndarray:
+        """The scene box in the field's frame before any warp (with an NDC warp: the world box
+        of the NDC box cut at the warp's far depth)."""
+        box = self.field_aabb
+        return box if self.warp is None else self.warp.world_box(box)
 
     @property
     def aabb(self) -> np.ndarray:
         """float64 (2, 3): the scene box in the caller's frame, the frame of point queries,
         meshes and drawings: :attr:`field_aabb`, or with a :attr:`frame` the axis-aligned
         bounds of its 8 corners mapped back into the caller's frame (a box that holds it)."""
-        box = self.field_aabb
+        box = self._frame_aabb
         if self.frame is None:
             return box
         corners = np.array([[box[i, 0], box[j, 1], box[k, 2]]
@@ -156,7 +153,7 @@ class Model:
         """A model sharing this one's field and bounds with another sampler and/or bg."""
         return Model(self.field, sampler if sampler is not None else self.sampler, self.bounds,
                      self.bg if isinstance(bg, str) and bg == "model" else bg,
-                     self.colorspace, self.record, self.frame, self.environment)
+                     self.colorspace, self.record, self.frame, self.environment, self.warp)
 
     def without_environment(self) -> "Model":
         """This model with no environment behind its field (the field's own opacity and
@@ -202,8 +199,9 @@ class Model:
         from drnerf.render import distortion_loss, render_rays
         from drnerf.sampling import near_far
 
-        o, d = self._field_rays(o, d)
-        b = self._behind(d, self._bg_color(bg))
+        rays = self._field_rays(o, d)
+        o, d = rays[2], rays[3]
+        b = self._behind(rays[1], self._bg_color(bg))
         near, far = near_far(o, d, self.bounds)
         s = self.sampler.sample(self.field, o, d, near, far, key=key, step=step, bg=b)
         counted = {"n": s.n_evaluated}
@@ -218,7 +216,7 @@ class Model:
             field_fn = self.field
         out = render_rays(field_fn, o, d, s.t, s.far, s.n_samples, b)
         res = {"rgb": out["rgb"], "opacity": out["opacity"],
-               "depth": self._caller_depth(out["depth_normalized"]),
+               "depth": self._caller_depth(out["depth_normalized"], rays),
                "hit": far > near, "weights": out["weights"], **s.extra}
         if counted["n"] is not None:
             res["n_evaluated"] = int(counted["n"])
@@ -274,19 +272,30 @@ class Model:
             if render is None:
                 out = self.render_rays(o, d, None, b)
                 return {k: out[k] for k in ("rgb", "opacity", "depth", "hit")}
-            o, d = self._field_rays(o, d)
-            b = self._behind(d, b)
+            rays = self._field_rays(o, d)
+            o, d = rays[2], rays[3]
+            b = self._behind(rays[1], b)
             near, far = near_far(o, d, self.bounds)
             out = render(self.field, o, d, near, far, b)
             return self._opaque({"rgb": out["rgb"], "opacity": out["opacity"],
-                                 "depth": self._caller_depth(out["depth"]), "hit": far > near})
+                                 "depth": self._caller_depth(out["depth"], rays),
+                                 "hit": far > near})
 
     def _field_rays(self, o, d):
-        """Rays of the caller's frame in the field's (:attr:`frame`; unchanged without one)."""
-        return (o, d) if self.frame is None else self.frame.rays(o, d)
+        """Rays of the caller's frame in the field's: ``(o, d)`` in the frame (:attr:`frame`;
+        unchanged without one), then ``(o, d)`` in the field's space (the frame's, or NDC with
+        a :attr:`warp`). Returns ``(o_frame, d_frame, o_field, d_field)``."""
+        of, df = (o, d) if self.frame is None else self.frame.rays(o, d)
+        if self.warp is None:
+            return of, df, of, df
+        on, dn, _ = self.warp.rays(of, df)
+        return of, df, on, dn
 
-    def _caller_depth(self, depth):
-        """Depths along the field's rays in the caller's units (divided by the frame's scale)."""
+    def _caller_depth(self, depth, rays):
+        """Depths along the field's rays (``rays``: :meth:`_field_rays`) in the caller's units:
+        through the warp back to the frame, divided by the frame's scale."""
+        if self.warp is not None:
+            depth = self.warp.depth(rays[0], rays[1], rays[2], rays[3], depth)
         return depth if self.frame is None else depth * (1.0 / self.frame.s)
 
     def _chunk_samples(self, chunk_samples: int | None) -> int:
@@ -385,6 +394,9 @@ class Model:
         if self.frame is not None:
             p = self.frame.points(p)
             dd = None if dd is None else dd @ self.frame.R.T
+        if self.warp is not None:
+            dd = None if dd is None else self.warp.directions(p, dd)
+            p = self.warp.points(p)
         p = p.astype(np.float32)
         dd = None if dd is None else dd.astype(np.float32)
         if dd is not None and dd.shape != p.shape:
@@ -413,8 +425,11 @@ class Model:
         """float32 (M, 3) world centres of the occupied occupancy-grid cells, or None."""
         fn = getattr(self.sampler, "occupied_cells", None)
         cells = None if fn is None else fn()
+        if cells is not None and self.warp is not None:
+            zf = 1.0 + 2.0 * self.warp.near / -self.warp.far
+            cells = self.warp.inverse_points(cells[cells[:, 2] <= zf])
         if cells is None or self.frame is None:
-            return cells
+            return None if cells is None else np.asarray(cells, np.float32)
         return self.frame.inverse().points(cells).astype(np.float32)
 
     # ------------------------------------------------------------------ training and state
@@ -449,7 +464,8 @@ class Model:
                         colorspace=self.colorspace,
                         frame=None if self.frame is None else self.frame.to_dict(),
                         environment=None if self.environment is None
-                        else self.environment.to_dict(), **keep)
+                        else self.environment.to_dict(),
+                        warp=None if self.warp is None else self.warp.to_dict(), **keep)
         save_checkpoint(run_dir, new, {**self.state_arrays(), **(extra_arrays or {})})
         return new
 
@@ -500,8 +516,15 @@ def model_from_checkpoint(ckpt) -> Model:
         from drnerf.environment import EnvironmentMap
 
         env = EnvironmentMap.from_state(rec.environment, ckpt.arrays_with("environment/"))
-    return Model(field, sampler, rec.bounds, rec.bg, rec.colorspace, rec,
-                 Similarity.from_dict(rec.frame), env)
+    from drnerf.ndc import NDCWarp
+
+    bounds = rec.bounds
+    if bounds.aabb is not None and (bounds.near is not None or bounds.far is not None):
+        # runs trained before near/far gave way to the box: near/far were distances from
+        # the dataset's cameras, the box holds the scene for any camera
+        bounds = SceneBounds(aabb=bounds.aabb)
+    return Model(field, sampler, bounds, rec.bg, rec.colorspace, rec,
+                 Similarity.from_dict(rec.frame), env, NDCWarp.from_dict(rec.warp))
 
 
 def load_model(path) -> Model:

@@ -19,7 +19,11 @@ scaled ``to_world`` renders the same rays). Mitsuba perspective cameras have squ
 A ``thinlens`` sensor is taken as the pinhole camera at its pose and field of view (its
 aperture shrunk to a point): a NeRF dataset's cameras are pinholes, so its images are sharp
 everywhere where the file's own render would blur what lies off its focus distance.
-:func:`pinhole_notes` says so for each such sensor.
+:func:`pinhole_notes` says so for each such sensor, and names what else of a sensor drnerf's
+cameras leave out: a ``near_clip`` beyond Mitsuba's default (drnerf's rays start at the eye,
+so geometry the file clips away shows), a reconstruction filter other than the box (drnerf's
+pixels are box-filtered, as its datasets'), and sensor types with no pinhole equivalent
+(``orthographic``, ...), which the ``scene`` split leaves out.
 """
 from __future__ import annotations
 
@@ -77,16 +81,35 @@ def sensor_camera(sensor, size=None):
     return mitsuba_to_gl(to_world), K
 
 
+#: Mitsuba's default ``near_clip``: a sensor's larger one is named by :func:`pinhole_notes`.
+DEFAULT_NEAR_CLIP = 0.01
+
+
 def pinhole_notes(scene) -> list:
-    """One line for each ``thinlens`` sensor of a loaded scene: it is taken as a pinhole."""
+    """One line for each thing of a loaded scene's sensors that drnerf's pinhole cameras do
+    not reproduce (module docstring): a thin lens, a larger near clip, a reconstruction filter
+    other than the box, an unsupported sensor type."""
     import mitsuba as mi
 
     notes = []
     for i, sensor in enumerate(scene.sensors()):
-        if sensor_type(sensor) == "thinlens":
+        kind = sensor_type(sensor)
+        if kind not in SUPPORTED_SENSORS:
+            notes.append(f"sensor {i} is of type '{kind}': no pinhole camera matches it, so "
+                         "the dataset's scene split leaves it out")
+            continue
+        if kind == "thinlens":
             r = float(mi.traverse(sensor)["aperture_radius"][0])
             notes.append(f"sensor {i} is a thin lens (aperture radius {r:g}): taken as the "
                          "pinhole camera at its pose and field of view, without depth of field")
+        clip = float(sensor.near_clip())
+        if clip > DEFAULT_NEAR_CLIP * 1.001:
+            notes.append(f"sensor {i} clips at near_clip {clip:g}: drnerf's rays start at the "
+                         "eye, so geometry nearer than that shows in its images")
+        filt = str(sensor.film().rfilter()).split("[")[0].strip()
+        if filt != "BoxFilter":
+            notes.append(f"sensor {i} reconstructs with a {filt}: drnerf's images are "
+                         "box-filtered (each pixel the mean over its square), as its datasets")
     return notes
 
 

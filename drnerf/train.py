@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from drnerf.bounds import SceneBounds
 from drnerf.config import check_config
 from drnerf.errors import UserError
 
@@ -151,6 +152,10 @@ class TrainConfig:
     #: A learned environment map behind the field (:mod:`drnerf.environment`): 'auto' (when
     #: every training pixel is opaque), 'on' or 'off'.
     environment: str = "auto"
+    #: Train the field in the normalised device coordinates of the cameras' mean pose
+    #: (:mod:`drnerf.ndc`, the original paper's forward-facing scenes): 'auto' (a forward-facing
+    #: capture with depth bounds, e.g. LLFF data), 'on' or 'off'.
+    ndc: str = "auto"
 
     def __post_init__(self):
         default_adam = DEFAULT_ADAM.get(self.field, (1e-3, (0.9, 0.999), 1e-8))
@@ -190,6 +195,7 @@ class TrainConfig:
             (self.pose_c2f is None or self.pose_c2f >= 0, "pose-c2f must be >= 0"),
             (self.pose_pivot in ("camera", "scene"), "pose-pivot must be camera or scene"),
             (self.environment in ("auto", "on", "off"), "environment must be auto, on or off"),
+            (self.ndc in ("auto", "on", "off"), "ndc must be auto, on or off"),
         ]
         check_config(checks, "train config")
 
@@ -613,7 +619,8 @@ class Trainer:
                          train=dataclasses.asdict(self.config), train_state=self.train_state(),
                          frame=None if self.poses is None else self.field_frame().to_dict(),
                          environment=None if m.environment is None
-                         else m.environment.to_dict())
+                         else m.environment.to_dict(),
+                         warp=None if m.warp is None else m.warp.to_dict())
 
     def state_arrays(self) -> dict:
         """Model and optimizer arrays, named as in the checkpoint (with ``--pose-refine``
@@ -902,10 +909,19 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
             td.train.bg = td.val.bg = backdrop
             msgs.append(f"background: {backdrop} (every training pixel is opaque and the image "
                         f"borders are {backdrop}: the images were composited on it)")
+        warp, note = ndc_warp_for(config, td.train)
+        if note is not None:
+            msgs.append(note)
         if model is None:
-            model = new_model(config.field, td.train.scene_bounds(), config.seed,
-                              eval_background(config.bg), config.colorspace)
-        env = environment_for(config, td.train, backdrop)
+            bounds = td.train.scene_bounds() if warp is None else SceneBounds(
+                aabb=warp.ndc_box(td.train.c2w, td.train.intrinsics))
+            model = new_model(config.field, bounds, config.seed, eval_background(config.bg),
+                              config.colorspace)
+        env = None
+        if warp is not None:
+            model.warp = warp
+        if warp is None or config.environment == "on":
+            env = environment_for(config, td.train, backdrop)
         if env is not None:
             model.environment = env
             msgs.append(f"environment: a learned {env.config.width}x{env.config.height} "
@@ -933,6 +949,50 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
     for m in msgs:
         trainer.log(m)
     return trainer
+
+
+#: ``--ndc auto`` trains in NDC only when the training cameras' frusta span at most this many
+#: times the mean camera's view in NDC (x' and y'): cameras spread far relative to the nearest
+#: depth reach far outside it, and the cube's grids then spend most cells where no camera
+#: looks. Measured on scenes/street.xml written as LLFF data (1500 steps): cameras within 3 %
+#: of the focus distance of its sensor span 1.7 / 2.0 times the view (x' / y') and NDC gained
+#: 0.56 dB; within 10 %, 8.3 / 9.2 times, and NDC lost 4.7 dB.
+NDC_MAX_SPREAD = 3.0
+
+
+def ndc_warp_for(config: TrainConfig, train_ds) -> tuple:
+    """(the :class:`drnerf.ndc.NDCWarp` a new run trains its field in, or None; a log line
+    or None). With ``ndc`` 'on', or 'auto' and a forward-facing capture (the dataset's
+    ``forward_facing``, e.g. LLFF data whose cameras all look one way) whose cameras span at
+    most :data:`NDC_MAX_SPREAD` times the mean camera's view. The reference camera is the
+    training cameras' mean pose (:func:`drnerf.loaders.upright_frame`) with the first
+    camera's intrinsics; the near plane lies at 0.75 × the capture's nearest depth bound, as
+    the original paper's."""
+    if config.ndc == "off" or (config.ndc == "auto" and not train_ds.forward_facing):
+        return None, None
+    if train_ds.depth_bounds is None:
+        raise UserError(f"--ndc on needs depth bounds for the near plane (LLFF's "
+                        f"poses_bounds.npy); '{train_ds.path}' is {train_ds.format} data")
+    from drnerf.loaders import upright_frame
+    from drnerf.ndc import NDCWarp
+
+    c2w = np.asarray(train_ds.c2w, np.float64)
+    ref = np.linalg.inv(upright_frame(c2w)) @ np.array(
+        [[1.0, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1]])
+    K = train_ds.intrinsics[0]
+    near, far = train_ds.depth_bounds
+    warp = NDCWarp(ref, K.fx, K.fy, K.width, K.height, 0.75 * near, far)
+    box = warp.ndc_box(c2w, train_ds.intrinsics, margin=0.0)
+    spread = float(np.max(box[1, :2] - box[0, :2]) / 2.0)
+    if config.ndc == "auto" and spread > NDC_MAX_SPREAD:
+        return None, (f"NDC: not used: the cameras span {spread:.1f} times the mean camera's "
+                      f"view in NDC (more than {NDC_MAX_SPREAD:g}: they stand far apart for "
+                      "the nearest depth); training in the scene box (--ndc on to force)")
+    return warp, (f"NDC: the field lives in the normalised device coordinates of the cameras' "
+                  f"mean pose, near plane at depth {warp.near:.4g}, the cameras spanning "
+                  f"{spread:.1f} times its view ("
+                  + ("--ndc on)" if config.ndc == "on" else
+                     "a forward-facing capture; --ndc off to train in its box)"))
 
 
 def backdrop_for(config: TrainConfig, train_ds) -> str | None:

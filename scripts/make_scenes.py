@@ -1,4 +1,4 @@
-"""Write the drnerf scenes (scenes/lego.xml, crane.xml, glossy.xml, analytic.xml, community.xml).
+"""Write the drnerf scenes (scenes/lego, crane, glossy, analytic, community, room, street .xml).
 
 The XML files are committed; this script is how they were made (deterministic, no downloads:
 Mitsuba built-in shapes, BSDFs and the procedural 'checkerboard' texture only). Re-run it
@@ -491,6 +491,47 @@ def room_scene() -> str:
                            "in.", p)
 
 
+#: street.xml: a forward-facing scene, things from 1.5 to 20 units ahead of its sensor.
+STREET = {
+    "sensor": ((0.0, 1.2, 0.0), (0.0, 1.0, -10.0), (0.0, 1.0, 0.0), 55.0, (400, 300)),
+    "floor": ((0.0, 0.0, -10.0), (12.0, 0.0, 12.0)),       # centre, half extents (y = 0)
+    "wall": ((0.0, 4.0, -20.0), (12.0, 4.0, 0.0)),          # facing +Z
+    "spheres": {"near_ball": ((-0.5, 0.9, -1.8), 0.25, "red"),
+                "far_ball": ((3.0, 1.5, -14.0), 1.5, "red")},
+    "boxes": {"crate": ((0.7, 0.3, -3.5), (0.3, 0.3, 0.3), 25.0)},
+    "post": ((-2.0, 0.0, -8.0), (-2.0, 3.0, -8.0), 0.4),    # cylinder from, to, radius
+}
+
+
+def street_scene() -> str:
+    c = STREET
+    p = ['  <default name="spp" value="64"/>',
+         '  <integrator type="path"><integer name="max_depth" value="6"/></integrator>',
+         lookat_sensor(*c["sensor"], id_="camera"),
+         "  <!-- materials -->",
+         checker("floor_mat", (0.2, 0.2, 0.22), (0.8, 0.75, 0.7), (24, 24)),
+         checker("wall_mat", (0.1, 0.3, 0.5), (0.9, 0.9, 0.85), (16, 6)),
+         plastic("red", (0.7, 0.1, 0.05), rough=0.2),
+         diffuse("green", (0.1, 0.6, 0.2)), diffuse("yellow", (0.8, 0.6, 0.1)),
+         "  <!-- geometry: see scenes/README.md for the exact values -->"]
+    centre, half = c["floor"]
+    p.append(_rectangle("floor", centre, half, (0, 1, 0), '<ref id="floor_mat"/>'))
+    centre, half = c["wall"]
+    p.append(_rectangle("wall", centre, half, (0, 0, 1), '<ref id="wall_mat"/>'))
+    for name, (centre, radius, mat) in c["spheres"].items():
+        p.append(sphere(name, centre, radius, mat))
+    for name, (centre, half, ry) in c["boxes"].items():
+        p.append(box(name, centre, half, "yellow", rotate_y_deg=ry))
+    p.append(cylinder("post", *c["post"], "green"))
+    p.append('  <emitter type="constant"><rgb name="radiance" value="0.6, 0.65, 0.8"/>'
+             '</emitter>')
+    p.append('  <emitter type="directional">' + _vec("direction", (-0.4, -1.0, -0.5), "vector")
+             + _rgb("irradiance", (2.5, 2.3, 2.0)) + "</emitter>")
+    return own_frame_scene("street: a forward-facing +Y-up scene, a ball, a crate, a post and "
+                           "a big ball from 1.5 to 15 units ahead of its camera on a checker "
+                           "floor, a checker wall at 20 units and a sky.", p)
+
+
 def write_rgb_exr(path: Path, img: np.ndarray) -> None:
     """[H, W, 3] float32 as a half-float RGB EXR (via drnerf.io)."""
     import drnerf.io
@@ -511,7 +552,7 @@ def main(argv=None) -> int:
     write_rgb_exr(out / "textures" / "studio.exr", studio_envmap())
     for name, make in (("lego", lego_scene), ("crane", crane_scene), ("glossy", glossy_scene),
                        ("analytic", analytic_scene), ("community", community_scene),
-                       ("room", room_scene)):
+                       ("room", room_scene), ("street", street_scene)):
         (out / f"{name}.xml").write_text(make())
         print(f"wrote {out / (name + '.xml')}")
     return 0

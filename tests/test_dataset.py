@@ -461,3 +461,39 @@ def test_glossy_scene_is_strongly_view_dependent():
     diffuse = _view_change(ANALYTIC_XML)
     glossy = _view_change(ROOT / "scenes" / "glossy.xml")
     assert glossy > 3 * diffuse and glossy > 0.05, (glossy, diffuse)
+
+
+def test_a_hidden_area_light_neither_stretches_the_box_nor_leaves_depth_where_nothing_shows(
+        tmp_path):
+    """A ball of radius 0.5 at the origin under a one-sided area light (a rectangle at z = 2
+    facing down): with emitters hidden the box is the ball's (the light is left out), and
+    where the colour pass leaves a pixel empty on the light (Mitsuba shows its back as nothing)
+    the EXR has no depth, though a depth pass alone hits the light there."""
+    from drnerf.dataset import DepthPass, load_scene
+
+    xml = tmp_path / "lit.xml"
+    xml.write_text(
+        '<scene version="3.0.0"><shape type="sphere"><float name="radius" value="0.5"/>'
+        '<bsdf type="diffuse"/></shape>'
+        '<shape type="rectangle"><transform name="to_world"><scale value="0.4"/>'
+        '<rotate x="1" angle="180"/><translate z="2"/></transform>'
+        '<emitter type="area"><rgb name="radiance" value="10"/></emitter></shape>'
+        '<emitter type="constant"><rgb name="radiance" value="0.3"/></emitter></scene>')
+    out = tmp_path / "d"
+    assert main(["dataset", str(xml), "--out", str(out), "--res", "24", "--train", "6",
+                 "--val", "1", "--test", "2", "--spp", "4", "--up", "z", "--quiet"]) == 0
+    aabb = np.array(json.loads((out / "dataset.json").read_text())["aabb"])
+    assert aabb[1, 2] < 1.0 and aabb[0, 2] > -1.0, aabb          # the ball's, not the light's
+    meta = json.loads((out / "transforms_train.json").read_text())
+    masked, scene = 0, load_scene(xml)
+    for fr in meta["frames"]:
+        exr = read_exr(out / (fr["file_path"] + ".exr"))
+        K = Intrinsics.from_transforms({**meta, **fr}, 24, 24)
+        c2w = np.array(fr["transform_matrix"])
+        passes = DepthPass(K)
+        raw, _ = passes.render(scene, c2w)
+        gone = (exr["A"] == 0) & passes.on_emitter(scene, c2w)
+        assert np.all(exr["Z"][gone] == 0)
+        np.testing.assert_array_equal(exr["Z"][~gone], raw[~gone])   # nothing else changes
+        masked += int(np.sum(gone & (raw > 0)))
+    assert masked > 0          # some camera above the light sees its back

@@ -221,3 +221,196 @@ def test_nerfstudio_box_of_an_off_centre_capture_is_about_what_the_cameras_look_
                              centre + [6.0 * math.cos(a), 6.0 * math.sin(a), 0.0])
                      for a in np.linspace(0, 2 * math.pi, 6, endpoint=False)])
     assert attention_centre(away) is None
+
+
+# --------------------------------------------------------------------------------------------
+# LLFF / COLMAP poses (poses_bounds.npy)
+# --------------------------------------------------------------------------------------------
+
+def write_llff(root, rng, c2w, h=6, w=8, focal=7.0, bounds=(1.0, 5.0), folders=("images",)):
+    """An LLFF folder: poses_bounds.npy rows (rotation columns down, right, back as LLFF
+    writes them, from OpenGL poses: down = -up), [H, W, focal] of the full-size images, and
+    near/far; RGB PNGs named so that their sorted order is the pose order."""
+    rows = []
+    for P in c2w:
+        drb = np.stack([-P[:3, 1], P[:3, 0], P[:3, 2]], axis=1)
+        rows.append(np.concatenate([np.concatenate([drb, P[:3, 3:4], [[h], [w], [focal]]],
+                                                   axis=1).ravel(), bounds]))
+    root.mkdir(parents=True, exist_ok=True)
+    np.save(root / "poses_bounds.npy", np.asarray(rows))
+    images = {}
+    for folder in folders:
+        f = 1 if folder == "images" else int(folder.split("_")[1])
+        (root / folder).mkdir()
+        for i in range(len(c2w)):
+            img = rgba_image(rng, h // f, w // f)[..., :3]
+            write_png(root / folder / f"IMG_{i:04d}.JPG.png", img)
+            images[(folder, i)] = img
+    return images
+
+
+def forward_poses(n, rng):
+    """n cameras near (1, 2, 3) looking roughly along -X (a forward-facing capture)."""
+    from drnerf.camera import look_at
+
+    eyes = np.array([1.0, 2.0, 3.0]) + rng.uniform(-0.3, 0.3, size=(n, 3))
+    return np.stack([look_at(e, e + np.array([-5.0, 0.3, 0.2])) for e in eyes])
+
+
+def test_llff_columns_down_right_back_become_opengl():
+    """Hand-worked: columns down = -Y, right = +X, back = +Z are the identity rotation; a
+    camera looking along +X with up +Z: down = -Z, right = -Y, back = -X."""
+    from drnerf.loaders import llff_to_opengl
+
+    P = np.zeros((2, 3, 5))
+    P[0, :, :3] = np.stack([[0, -1, 0], [1, 0, 0], [0, 0, 1]], axis=1)
+    P[1, :, :3] = np.stack([[0, 0, -1], [0, -1, 0], [-1, 0, 0]], axis=1)
+    P[:, :, 3] = [[1, 2, 3], [4, 5, 6]]
+    c2w = llff_to_opengl(P)
+    np.testing.assert_array_equal(c2w[0, :3, :3], np.eye(3))
+    np.testing.assert_array_equal(c2w[1, :3, :3], [[0, 0, -1], [-1, 0, 0], [0, 1, 0]])
+    np.testing.assert_array_equal(c2w[:, :3, 3], [[1, 2, 3], [4, 5, 6]])
+    np.testing.assert_array_equal(c2w[:, 3], [[0, 0, 0, 1]] * 2)
+
+
+def test_llff_split_poses_intrinsics_and_upright_frame(tmp_path, rng):
+    """Every 8th image (0, 8, 16) is test, the rest train, no val; the poses are the written
+    ones up to one rigid motion (relative poses kept) that puts the cameras' mean centre at
+    the origin, their mean up on +Z and their mean view on +Y; f and the centre from hwf."""
+    from drnerf.loaders import has_split
+
+    c2w = forward_poses(17, rng)
+    images = write_llff(tmp_path, rng, c2w)
+    train, test = load_dataset(tmp_path, "train"), load_dataset(tmp_path, "test")
+    assert train.format == "llff" and len(test) == 3 and len(train) == 14
+    assert test.names == [f"images/IMG_{i:04d}.JPG.png" for i in (0, 8, 16)]
+    assert not has_split(tmp_path, "val") and has_split(tmp_path, "test")
+    np.testing.assert_allclose(test.images[1, ..., :3], images[("images", 8)], atol=1e-6)
+    np.testing.assert_array_equal(test.images[..., 3], 1.0)
+    K = train.intrinsics[0]
+    assert (K.fx, K.fy, K.cx, K.cy, K.width, K.height) == (7.0, 7.0, 4.0, 3.0, 8, 6)
+    got = np.concatenate([test.c2w[:1], train.c2w[:7], test.c2w[1:2]])   # poses 0 .. 8
+    for i in range(9):
+        np.testing.assert_allclose(np.linalg.inv(got[0]) @ got[i],
+                                   np.linalg.inv(c2w[0]) @ c2w[i], atol=1e-9)
+    every = np.concatenate([got, train.c2w[7:], test.c2w[2:]])
+    np.testing.assert_allclose(every[:, :3, 3].mean(axis=0), 0.0, atol=1e-9)
+    up, view = every[:, :3, 1].mean(axis=0), -every[:, :3, 2].mean(axis=0)
+    np.testing.assert_allclose(up / np.linalg.norm(up), [0, 0, 1], atol=1e-9)
+    assert view[1] > 0.99 and abs(view[2]) < 0.2 and abs(view[0]) < 1e-9
+
+
+def test_llff_forward_facing_box_holds_every_frustum_between_its_bounds(tmp_path, rng):
+    """One camera (the frame is then the camera's own, looking along +Y with up +Z), f = 7
+    on 8x6 pixels, bounds 1 and 5: the box spans x in ±5·4/7, y in [0.9, 5], z in ±5·3/7."""
+    from drnerf.camera import look_at
+
+    write_llff(tmp_path, rng, look_at(np.array([3.0, 1.0, 0.0]), np.zeros(3))[None])
+    ds = load_dataset(tmp_path, "train")
+    np.testing.assert_allclose(ds.aabb, [[-20 / 7, 0.9, -15 / 7], [20 / 7, 5.0, 15 / 7]],
+                               atol=1e-9)
+    assert ds.near is None and ds.far is None
+
+
+def test_llff_cameras_around_an_object_get_the_cube_about_it(tmp_path, rng):
+    """A ring of 16 cameras of radius 4 about (5, -2, 1), looking at it: in the upright frame
+    that point is the origin and the box the cube of half-size 2 about it."""
+    from drnerf.camera import look_at
+
+    centre = np.array([5.0, -2.0, 1.0])
+    c2w = np.stack([look_at(centre + 4.0 * np.array([math.cos(a), math.sin(a), 0.2]), centre)
+                    for a in np.linspace(0, 2 * math.pi, 16, endpoint=False)])
+    write_llff(tmp_path, rng, c2w)
+    ds = load_dataset(tmp_path, "test")
+    r = 4.0 * math.sqrt(1.04)
+    np.testing.assert_allclose(ds.aabb, [[-r / 2, -r / 2, -0.8 - r / 2],
+                                         [r / 2, r / 2, -0.8 + r / 2]], atol=1e-9)
+
+
+def test_llff_downscale_prefers_the_published_smaller_images(tmp_path, rng):
+    """--downscale 2 reads images_2/ when it holds every image (focal and centre scaled by
+    its size); without it, images/ area-downscaled."""
+    c2w = forward_poses(3, rng)
+    images = write_llff(tmp_path / "a", rng, c2w, folders=("images", "images_2"))
+    ds = load_dataset(tmp_path / "a", "train", downscale=2)
+    np.testing.assert_allclose(ds.images[0, ..., :3], images[("images_2", 1)], atol=1e-6)
+    K = ds.intrinsics[0]
+    assert (K.fx, K.cx, K.cy, K.width, K.height) == (3.5, 2.0, 1.5, 4, 3)
+    images = write_llff(tmp_path / "b", rng, c2w)
+    ds = load_dataset(tmp_path / "b", "train", downscale=2)
+    full = np.concatenate([images[("images", 1)], np.ones((6, 8, 1), np.float32)], axis=-1)
+    np.testing.assert_allclose(ds.images[0], downscale_rgba(full, 2), atol=1e-6)
+    assert (ds.intrinsics[0].fx, ds.intrinsics[0].width) == (3.5, 4)
+
+
+def test_llff_bad_input_is_one_line(tmp_path, rng, monkeypatch, capsys):
+    c2w = forward_poses(3, rng)
+    write_llff(tmp_path, rng, c2w, folders=("images_4",))
+    with pytest.raises(UserError, match=r"no images/ folder.*images_4: pass --downscale"):
+        load_dataset(tmp_path, "train")
+    (tmp_path / "images").mkdir()
+    write_png(tmp_path / "images" / "a.png", rgba_image(rng, 6, 8)[..., :3])
+    with pytest.raises(UserError, match="3 poses but 1 images"):
+        load_dataset(tmp_path, "train")
+    assert main(["train", str(tmp_path), "--out", str(tmp_path / "run")]) == 2
+    assert "3 poses but 1 images" in capsys.readouterr().err
+    arr = np.load(tmp_path / "poses_bounds.npy")
+    np.save(tmp_path / "poses_bounds.npy", arr[:, :15])
+    with pytest.raises(UserError, match=r"expected an \(n, 17\) array"):
+        load_dataset(tmp_path, "train")
+    bad = arr.copy()
+    bad[1, 15:] = (2.0, 1.0)
+    np.save(tmp_path / "poses_bounds.npy", bad)
+    with pytest.raises(UserError, match="0 < near < far"):
+        load_dataset(tmp_path, "train")
+    bad[1, 15:], bad[0, 3] = (1.0, 2.0), np.nan
+    np.save(tmp_path / "poses_bounds.npy", bad)
+    with pytest.raises(UserError, match="NaN or inf"):
+        load_dataset(tmp_path, "train")
+    (tmp_path / "poses_bounds.npy").write_bytes(b"not numpy")
+    with pytest.raises(UserError, match="not a numpy array file"):
+        load_dataset(tmp_path, "train")
+    with pytest.raises(UserError, match="has no split 'val'"):
+        write_llff(tmp_path / "ok", rng, c2w)
+        load_dataset(tmp_path / "ok", "val")
+    import drnerf.io
+
+    monkeypatch.setattr(drnerf.io, "available_memory", lambda: 1000)
+    with pytest.raises(UserError, match=r"need .* GB at --downscale 1, .* free: pass a larger"):
+        load_dataset(tmp_path / "ok", "train")
+
+
+def test_make_llff_writes_a_dataset_the_llff_loader_reads_back(tmp_path, rng):
+    """scripts/make_llff.py on a drnerf-layout dataset (PNG, EXR with depth Z): the LLFF
+    folder's test split is views 0 and 8 of the split order train, test; their images, the
+    relative pose and the intrinsics are the source's, and the bounds are the depth's 0.1th
+    and 99.9th percentiles over the pixels that hit."""
+    from script_module import load_script
+
+    src, c2w, depths = tmp_path / "src", forward_poses(10, rng), []
+    for split, idx in (("train", range(8)), ("test", range(8, 10))):
+        (src / split).mkdir(parents=True)
+        frames = []
+        for i in idx:
+            img = rgba_image(rng, 6, 8)
+            img[..., 3] = 1.0
+            write_png(src / split / f"r_{i}.png", img)
+            z = rng.uniform(2, 4, size=(6, 8)).astype(np.float32)
+            z[0, 0] = 0.0                                          # a pixel that misses
+            depths.append(z)
+            write_exr(src / split / f"r_{i}.exr", {"R": img[..., 0], "G": img[..., 1],
+                                                  "B": img[..., 2], "A": img[..., 3], "Z": z},
+                      half=False)
+            frames.append({"file_path": f"./{split}/r_{i}", "transform_matrix": c2w[i].tolist()})
+        (src / f"transforms_{split}.json").write_text(json.dumps({"camera_angle_x": 1.0,
+                                                                  "frames": frames}))
+    assert load_script("make_llff").main([str(src), str(tmp_path / "llff")]) == 0
+    test = load_dataset(tmp_path / "llff", "test")
+    assert test.names == ["images/view_0000.png", "images/view_0008.png"]
+    np.testing.assert_allclose(test.images, load_dataset(src, "train").images[:1].tolist()
+                               + load_dataset(src, "test").images[:1].tolist(), atol=1e-6)
+    np.testing.assert_allclose(np.linalg.inv(test.c2w[0]) @ test.c2w[1],
+                               np.linalg.inv(c2w[0]) @ c2w[8], atol=1e-9)
+    assert test.intrinsics[0].fx == pytest.approx(4.0 / math.tan(0.5))
+    bds = np.load(tmp_path / "llff" / "poses_bounds.npy")[:, 15:]
+    np.testing.assert_allclose(bds[3], np.percentile(depths[3][depths[3] > 0], [0.1, 99.9]))

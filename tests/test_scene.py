@@ -618,3 +618,39 @@ def test_poses_from_a_camera_path_render_its_cameras(tmp_path):
     assert read_exr(out / "test" / "r_1.exr")["Z"].shape == (24, 36)
     worst, mask_bad, checked = depth_check(out, COMMUNITY, "y", ("test",))
     assert checked > 60 and mask_bad == 0 and worst < 1e-3
+
+
+def test_a_box_replaces_near_far_so_a_closer_camera_sees_the_scene(tmp_path):
+    """drnerf datasets record the orbit's near/far (distances from its cameras) with the box:
+    the run's bounds keep the box alone, so a camera closer than near (a scene's own sensor)
+    sees the field; a checkpoint written with both loads with the box alone."""
+    from drnerf.bounds import SceneBounds
+    from drnerf.camera import Intrinsics
+    from drnerf.loaders import Dataset
+    from drnerf.model import Model, load_model, new_model
+
+    box = np.array([[-0.5, -0.5, -0.5], [0.5, 0.5, 0.5]])
+    ds = Dataset(np.zeros((1, 2, 2, 4), np.float32), np.eye(4)[None], [None], 6.0, 11.0, box,
+                 "srgb", "train", tmp_path, "blender")
+    assert ds.scene_bounds() == SceneBounds(aabb=box.tolist())
+    ds.aabb = None
+    assert ds.scene_bounds() == SceneBounds(6.0, 11.0)
+    old = SceneBounds(6.0, 11.0, box.tolist())
+    model = new_model("hashgrid", old, seed=1)
+    K = Intrinsics.from_camera_angle_x(0.8, 8, 8)
+    near_cam = look_at((0.0, -3.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 1.0))
+    assert model.render_camera(near_cam, K)["opacity"].max() == 0.0     # cut by near = 6
+    model.save(tmp_path, 1)
+    back = load_model(tmp_path)
+    assert back.bounds == SceneBounds(aabb=box.tolist())
+    seen = back.render_camera(near_cam, K)["opacity"]
+    assert seen.max() > 0.05
+    same = Model(model.field, model.sampler, SceneBounds(aabb=box.tolist()))
+    np.testing.assert_array_equal(same.render_camera(near_cam, K)["opacity"], seen)
+
+
+def test_scene_integrator_of_a_file_without_one_is_refused(tmp_path, capsys):
+    xml = tmp_path / "bare.xml"
+    xml.write_text('<scene version="3.0.0"><shape type="sphere"/></scene>')
+    _bad(capsys, ["dataset", str(xml), "--out", str(tmp_path / "o"), "--integrator", "scene",
+                  "--quiet"], "has no <integrator>; add one or use --integrator path")

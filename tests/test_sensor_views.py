@@ -367,7 +367,8 @@ def test_viewer_starts_at_the_sensor_of_a_room(room):
 
 def test_a_thin_lens_room_is_a_pinhole_at_its_pose(room, tmp_path, capsys):
     """A thin-lens sensor (common in shared interiors) gives the same views as the perspective
-    sensor at its pose and field of view, and says that it is taken as a pinhole."""
+    sensor at its pose and field of view, and says that it is taken as a pinhole; so are a
+    near clip, a tent filter and an orthographic sensor named, each in one line."""
     from drnerf.dataset import load_scene
     from drnerf.scene_sensors import pinhole_notes, scene_cameras
 
@@ -382,10 +383,26 @@ def test_a_thin_lens_room_is_a_pinhole_at_its_pose(room, tmp_path, capsys):
     ((_, c2w_p, K_p),) = scene_cameras(load_scene(ROOM_XML), 32)
     assert K_t == K_p and (K_t.width, K_t.height) == (32, 24)
     np.testing.assert_allclose(c2w_t, c2w_p, atol=1e-7)
+    tent = ("sensor 0 reconstructs with a TentFilter: drnerf's images are box-filtered (each "
+            "pixel the mean over its square), as its datasets")
     assert pinhole_notes(load_scene(xml)) == [
         "sensor 0 is a thin lens (aperture radius 0.05): taken as the pinhole camera at its "
-        "pose and field of view, without depth of field"]
-    assert pinhole_notes(load_scene(ROOM_XML)) == []
+        "pose and field of view, without depth of field", tent]
+    assert pinhole_notes(load_scene(ROOM_XML)) == [tent]
+    clipped = ROOM_XML.read_text().replace('<float name="fov" value="39.3"/>',
+                                           '<float name="fov" value="39.3"/>'
+                                           '<float name="near_clip" value="1.5"/>')
+    ortho = ROOM_XML.read_text().replace(
+        "</scene>", '<sensor type="orthographic"><film type="hdrfilm">'
+        '<rfilter type="box"/></film></sensor></scene>')
+    for name, text in (("clip.xml", clipped), ("ortho.xml", ortho)):
+        (tmp_path / name).write_text(text)
+    assert pinhole_notes(load_scene(tmp_path / "clip.xml")) == [
+        "sensor 0 clips at near_clip 1.5: drnerf's rays start at the eye, so geometry nearer "
+        "than that shows in its images", tent]
+    assert pinhole_notes(load_scene(tmp_path / "ortho.xml"))[1:] == [
+        "sensor 1 is of type 'orthographic': no pinhole camera matches it, so the dataset's "
+        "scene split leaves it out"]
     out = tmp_path / "d"
     capsys.readouterr()
     assert main(["dataset", str(xml), "--out", str(out)] + ROOM_ARGS) == 0
@@ -425,3 +442,25 @@ def test_anonymous_walls_sharing_a_material_are_in_the_scene_box(tmp_path):
     # the walls: x in [-0.5, 1.5], y in [0, 2], z in [-1.5, 0.5] (scenes/README.md)
     np.testing.assert_allclose(lo, [-0.5, 0.0, -1.5], atol=1e-6)
     np.testing.assert_allclose(hi, [1.5, 2.0, 0.5], atol=1e-6)
+
+
+def test_views_around_a_sensor_stay_clear_of_a_floor_below_it():
+    """A sensor 1.2 above a floor (y = 0) looking along -z: an eye 1.3 below it moves to half
+    the free distance, 0.6 below (y = 0.6), still looking at the focus; an eye 0.3 to the
+    side and one 1.3 above (nothing there) keep their place."""
+    import mitsuba as mi
+
+    from drnerf.dataset import in_free_space
+
+    scene = mi.load_dict({"type": "scene", "floor": {
+        "type": "rectangle", "to_world": mi.ScalarTransform4f().rotate([1, 0, 0], -90)
+        .scale([20, 20, 1])}})
+    sensor = look_at(np.array([0.0, 1.2, 0.0]), np.array([0.0, 1.2, -5.0]), (0, 1, 0))
+    focus = np.array([0.0, 1.2, -5.0])
+    eyes = np.array([[0.0, -0.1, 0.0], [0.3, 1.2, 0.0], [0.0, 2.5, 0.0]])
+    poses = look_at(eyes, focus, (0, 1, 0))
+    out = in_free_space(scene, sensor, poses, focus)
+    np.testing.assert_allclose(out[0, :3, 3], [0.0, 0.6, 0.0], atol=1e-5)
+    np.testing.assert_allclose(out[0], look_at(np.array([0.0, 0.6, 0.0]), focus, (0, 1, 0)),
+                               atol=1e-5)
+    np.testing.assert_array_equal(out[1:], poses[1:])

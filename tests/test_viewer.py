@@ -234,19 +234,26 @@ def test_batch_samples_weights(tiny_run):
 
 def test_free_camera_view_ignores_the_dataset_near_far(tmp_path):
     """A browser camera 6 units from the box, beyond the dataset's far plane (0.5 .. 4):
-    the run's bounds see nothing there, the viewer's (box only) see the field."""
+    bounds with that plane see nothing there, the viewer's (box only) see the field. (A run
+    saved with both loads with its box alone, so it sees the field too.)"""
+    from drnerf.bounds import SceneBounds
     from drnerf.camera import look_at
     from drnerf.model import load_model
     from drnerf.viewer.app import free_camera_view
 
     viewer_data.make_run(tmp_path / "run", near_far=(0.5, 4.0))
-    model = load_model(tmp_path / "run")
+    loaded = load_model(tmp_path / "run")
+    model = loaded.replace()
+    model.bounds = SceneBounds(0.5, 4.0, loaded.bounds.aabb)
     c2w, K = look_at([6.0, 0.0, 1.0], [0.0, 0.0, 0.0]), viewer_data.intrinsics()
     assert model.render_camera(c2w, K)["opacity"].max() < 1e-6
     view = free_camera_view(model)
-    assert view.render_camera(c2w, K)["opacity"].max() > 0.05
+    seen = view.render_camera(c2w, K)["opacity"]
+    assert seen.max() > 0.05
     assert model.bounds.far == 4.0 and view.sampler is not model.sampler
     assert view.field is model.field
+    assert loaded.bounds.far is None
+    np.testing.assert_array_equal(loaded.render_camera(c2w, K)["opacity"], seen)
 
 
 def _viewer_with_camera(model, out_dir, cam, height, refresh_s=None):

@@ -87,6 +87,10 @@ def add_arguments(parser) -> None:
                         help="learn an environment map behind the field, for images without a "
                              "transparent background (a visible environment map, photos): "
                              "auto (default) when every training pixel is opaque")
+    parser.add_argument("--ndc", choices=["auto", "on", "off"], default=None,
+                        help="train in the normalised device coordinates of the cameras' mean "
+                             "pose, as the original paper's forward-facing scenes: auto "
+                             "(default) for a forward-facing capture with depth bounds (LLFF)")
     parser.add_argument("--resume", action="store_true",
                         help="continue the run in --out from its last checkpoint (same result "
                              "as an uninterrupted run)")
@@ -108,7 +112,7 @@ _FIELDS = {"config": "field", "iters": "iters", "batch_rays": "batch_rays", "lr"
            "precrop_frac": "precrop_frac", "pose_refine": "pose_refine", "pose_lr": "pose_lr",
            "pose_reg": "pose_reg", "pose_warmup": "pose_warmup", "pose_c2f": "pose_c2f",
            "pose_pivot": "pose_pivot", "lr_warmup": "lr_warmup", "mlp_l2": "mlp_l2",
-           "distortion": "distortion", "environment": "environment"}
+           "distortion": "distortion", "environment": "environment", "ndc": "ndc"}
 
 
 def config_from_args(args):

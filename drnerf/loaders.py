@@ -297,7 +297,7 @@ def _blender_entries(root: Path, meta: dict, where: str, ext: str) -> list:
     return entries
 
 
-def _drnerf_meta(root: Path) -> dict | None:
+def drnerf_meta(root: Path) -> dict | None:
     """drnerf's optional ``dataset.json`` (None if absent, unreadable or not drnerf's)."""
     path = root / "dataset.json"
     if not path.is_file():
@@ -313,7 +313,7 @@ def _drnerf_meta(root: Path) -> dict | None:
 
 def _drnerf_aabb(root: Path):
     """The scene box from drnerf's optional ``dataset.json`` (None if absent or not drnerf's)."""
-    meta = _drnerf_meta(root)
+    meta = drnerf_meta(root)
     if meta is None:
         return None
     return _bounds_from_meta({"aabb": meta.get("aabb")}, str(root / "dataset.json"))[2]
@@ -326,7 +326,7 @@ def recorded_framing(path):
     from drnerf.framing import Framing
 
     root = Path(path)
-    meta = _drnerf_meta(root)
+    meta = drnerf_meta(root)
     if meta is None or meta.get("framing") is None:
         return None
     return Framing.from_dict(meta["framing"], str(root / "dataset.json"))
@@ -337,7 +337,7 @@ def recorded_sensor_circle(path) -> dict | None:
     circle its test views lie on, ``{'c2w': (4, 4) OpenGL pose of the sensor, 'focus': (3,),
     'radius': float}`` (float64); None for other datasets. UserError if the record is broken."""
     root = Path(path)
-    meta = _drnerf_meta(root)
+    meta = drnerf_meta(root)
     if meta is None or meta.get("sensor_circle") is None:
         return None
     where = str(root / "dataset.json")
@@ -516,6 +516,13 @@ def upright_frame(c2w: np.ndarray) -> np.ndarray:
     T[:3, :3] = rot
     T[:3, 3] = -rot @ c2w[:, :3, 3].mean(axis=0)
     return T
+
+
+def mean_camera(c2w: np.ndarray) -> np.ndarray:
+    """(4, 4) OpenGL pose of the cameras' mean camera: at their mean centre, looking along
+    their mean viewing direction with their mean up (the frame of :func:`upright_frame`)."""
+    looks_y = np.array([[1.0, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1]])
+    return np.linalg.inv(upright_frame(np.asarray(c2w, np.float64))) @ looks_y
 
 
 def _llff_images(root: Path, downscale: int, n: int, where: str) -> tuple:

@@ -242,6 +242,22 @@ def render_scene_sensors(run, scene_path, out_dir, size, bg, colorspace: str,
     return out
 
 
+def other_scene_note(data, scene_path) -> str | None:
+    """One line when the run's dataset (``data``) was rendered by ``drnerf dataset`` from a
+    scene file other than ``scene_path`` (``dataset.json``'s sha256 differs); None when it is
+    the same file, or the dataset records none."""
+    from drnerf.dataset import file_sha256
+    from drnerf.loaders import drnerf_meta
+
+    meta = drnerf_meta(Path(data)) if data is not None and Path(data).is_dir() else None
+    if not meta or not meta.get("scene_sha256") or not Path(scene_path).is_file():
+        return None
+    if file_sha256(scene_path) == meta["scene_sha256"]:
+        return None
+    return (f"note: the run was trained on a dataset of '{meta.get('scene')}', and "
+            f"'{scene_path}' is another file: its sensors see what the run learned of that one")
+
+
 def run_render_command(args) -> int:
     """``drnerf render RUN --scene SCENE.xml --out DIR [--width W | --height H] [--bg ...]``:
     image size from --width or --height, else the run's dataset's resolution (longer side),
@@ -259,6 +275,9 @@ def run_render_command(args) -> int:
     props = {"chunk_samples": int(args.chunk_samples)}
     if args.n_samples is not None:
         props["n_samples"] = int(args.n_samples)
+    note = other_scene_note(record.data, args.scene)
+    if note is not None:
+        print(note)
     rendered = render_scene_sensors(args.run, args.scene, args.out, _image_size(args, record.data),
                                     bg, record.colorspace, supersample=args.supersample, **props)
     print(f"done: {len(rendered)} sensor view(s) of '{args.scene}' rendered by '{args.run}' "

@@ -965,7 +965,7 @@ def ndc_warp_for(config: TrainConfig, train_ds) -> tuple:
     or None). With ``ndc`` 'on', or 'auto' and a forward-facing capture (the dataset's
     ``forward_facing``, e.g. LLFF data whose cameras all look one way) whose cameras span at
     most :data:`NDC_MAX_SPREAD` times the mean camera's view. The reference camera is the
-    training cameras' mean pose (:func:`drnerf.loaders.upright_frame`) with the first
+    training cameras' mean pose (:func:`drnerf.loaders.mean_camera`) with the first
     camera's intrinsics; the near plane lies at 0.75 × the capture's nearest depth bound, as
     the original paper's."""
     if config.ndc == "off" or (config.ndc == "auto" and not train_ds.forward_facing):
@@ -973,12 +973,11 @@ def ndc_warp_for(config: TrainConfig, train_ds) -> tuple:
     if train_ds.depth_bounds is None:
         raise UserError(f"--ndc on needs depth bounds for the near plane (LLFF's "
                         f"poses_bounds.npy); '{train_ds.path}' is {train_ds.format} data")
-    from drnerf.loaders import upright_frame
+    from drnerf.loaders import mean_camera
     from drnerf.ndc import NDCWarp
 
     c2w = np.asarray(train_ds.c2w, np.float64)
-    ref = np.linalg.inv(upright_frame(c2w)) @ np.array(
-        [[1.0, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1]])
+    ref = mean_camera(c2w)
     K = train_ds.intrinsics[0]
     near, far = train_ds.depth_bounds
     warp = NDCWarp(ref, K.fx, K.fy, K.width, K.height, 0.75 * near, far)

@@ -135,6 +135,11 @@ def orbit_defaults(dataset=None, bounds=None) -> dict:
       circle its test views lie on (radius, focus point as the target, the sensor's pose), so
       an orbit of the dataset's test view count repeats its test cameras;
 
+    * a forward-facing capture (LLFF data): the circle in the image plane of the cameras'
+      mean camera (:func:`drnerf.loaders.mean_camera`) of radius the 90th percentile of their
+      distances from it in that plane, looking at the point on its axis at the focus depth
+      1 / (0.25 / near + 0.75 / far) of the capture's depth bounds (a spiral path's focus,
+      weighted towards the far bound in disparity);
     * a dataset whose ``dataset.json`` records its framing (``drnerf dataset``): that up axis,
       centre and camera distance, so an orbit at the dataset's test elevation and view count
       repeats its test cameras;
@@ -148,6 +153,16 @@ def orbit_defaults(dataset=None, bounds=None) -> dict:
 
     K = (dataset.intrinsics[0] if dataset is not None and len(dataset)
          else Intrinsics.from_camera_angle_x(DEFAULT_ANGLE_X, *DEFAULT_SIZE))
+    if dataset is not None and dataset.forward_facing and dataset.depth_bounds is not None:
+        from drnerf.loaders import mean_camera
+
+        ref = mean_camera(dataset.c2w)
+        offset = (dataset.c2w[:, :3, 3] - ref[:3, 3]) @ ref[:3, :2]     # in its image plane
+        radius = float(np.percentile(np.linalg.norm(offset, axis=1), 90))
+        near, far = dataset.depth_bounds
+        focus = ref[:3, 3] - ref[:3, 2] / (0.25 / near + 0.75 / far)
+        return {"radius": radius if radius > 0 else 0.1 * near, "target": focus,
+                "up": ref[:3, 1], "K": K, "sensor": ref}
     framing = recorded_framing(dataset.path) if dataset is not None else None
     if framing is not None:
         circle = recorded_sensor_circle(dataset.path)

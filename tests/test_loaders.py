@@ -414,3 +414,34 @@ def test_make_llff_writes_a_dataset_the_llff_loader_reads_back(tmp_path, rng):
     assert test.intrinsics[0].fx == pytest.approx(4.0 / math.tan(0.5))
     bds = np.load(tmp_path / "llff" / "poses_bounds.npy")[:, 15:]
     np.testing.assert_allclose(bds[3], np.percentile(depths[3][depths[3] > 0], [0.1, 99.9]))
+
+
+def test_llff_forward_facing_orbit_is_a_circle_about_the_mean_camera(tmp_path, rng):
+    """Nine cameras looking along -Z with up +Y, one at the origin and eight on a circle of
+    radius 0.2 about it, bounds 1 and 5. The upright frame maps (x, y, z) to (x, -z, y). The
+    train split (views 1-7) orbits its mean camera (their mean centre m, looking along +Y,
+    up +Z) with radius the 90th percentile of their distances from m, looking at the focus
+    depth 1 / (0.25 / 1 + 0.75 / 5) = 2.5 ahead; the orbit's cameras lie on that circle."""
+    from drnerf.views import orbit_defaults, sensor_circle_views
+
+    eyes = np.array([np.zeros(3)] + [0.2 * np.array([math.cos(a), math.sin(a), 0.0])
+                                     for a in np.linspace(0, 2 * math.pi, 8, endpoint=False)])
+    c2w = np.stack([np.eye(4)] * 9)
+    c2w[:, :3, 3] = eyes
+    write_llff(tmp_path, rng, c2w)
+    ds = load_dataset(tmp_path, "train")
+    assert ds.forward_facing and ds.depth_bounds == (1.0, 5.0)
+    upright = eyes[1:8][:, [0, 2, 1]] * [1.0, -1.0, 1.0]
+    m = upright.mean(axis=0)
+    d = orbit_defaults(ds)
+    want = np.eye(4)
+    want[:3, :3] = [[1, 0, 0], [0, 0, -1], [0, 1, 0]]
+    want[:3, 3] = m
+    np.testing.assert_allclose(d["sensor"], want, atol=1e-9)
+    r = np.percentile(np.linalg.norm(upright - m, axis=1), 90)
+    assert 0.19 < r < 0.23 and d["radius"] == pytest.approx(r)
+    np.testing.assert_allclose(d["target"], m + [0.0, 2.5, 0.0], atol=1e-9)
+    views = sensor_circle_views(6, d["sensor"], d["target"], d["radius"], d["K"])
+    eyes_out = np.array([v.c2w[:3, 3] for v in views]) - m
+    np.testing.assert_allclose(np.linalg.norm(eyes_out[:, [0, 2]], axis=1), r, atol=1e-9)
+    np.testing.assert_allclose(eyes_out[:, 1], 0.0, atol=1e-9)

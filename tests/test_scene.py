@@ -654,3 +654,16 @@ def test_scene_integrator_of_a_file_without_one_is_refused(tmp_path, capsys):
     xml.write_text('<scene version="3.0.0"><shape type="sphere"/></scene>')
     _bad(capsys, ["dataset", str(xml), "--out", str(tmp_path / "o"), "--integrator", "scene",
                   "--quiet"], "has no <integrator>; add one or use --integrator path")
+
+
+def test_render_scene_says_when_the_scene_file_is_not_the_datasets(community, tmp_path):
+    """The dataset records its scene file's sha256: the same file gives no note, another one
+    (or an edited copy) one line, a dataset without the record none."""
+    from drnerf.scene_sensors import other_scene_note
+
+    assert other_scene_note(community, COMMUNITY_XML) is None
+    edited = tmp_path / "edited.xml"
+    edited.write_text(COMMUNITY_XML.read_text().replace('value="40"', 'value="41"'))
+    note = other_scene_note(community, edited)
+    assert note.startswith("note: the run was trained on a dataset of ") and str(edited) in note
+    assert other_scene_note(tmp_path, edited) is None and other_scene_note(None, edited) is None

@@ -306,17 +306,21 @@ def around_sensor_poses(c2w, focus, radius: float, n: int, rng: np.random.Genera
     return look_at(eye, np.asarray(focus, dtype=np.float64), c2w[:3, 1])
 
 
-def sensor_circle_poses(c2w, focus, radius: float, n: int) -> np.ndarray:
+def sensor_circle_poses(c2w, focus, radius: float, n: int, depth: float = 0.0) -> np.ndarray:
     """``n`` OpenGL poses (n, 4, 4) on the circle of ``radius`` about the camera centre in its
     image plane, ``p + radius (cos a x + sin a y)`` at a = 360 k / n degrees, looking at
-    ``focus`` with the camera's image-up (``x``, ``y``: columns 0 and 1 of ``c2w``)."""
+    ``focus`` with the camera's image-up (``x``, ``y``: columns 0 and 1 of ``c2w``). With
+    ``depth`` the path also moves along the camera's axis, ``- depth sin(2a) z`` (a closed
+    spiral: forward and back twice per turn)."""
     from drnerf.camera import look_at
 
     c2w = np.asarray(c2w, dtype=np.float64)
     a = 2.0 * np.pi * np.arange(n) / max(n, 1)
     x = c2w[:3, 0] / np.linalg.norm(c2w[:3, 0])
     y = c2w[:3, 1] / np.linalg.norm(c2w[:3, 1])
-    eye = c2w[:3, 3] + radius * (np.cos(a)[:, None] * x + np.sin(a)[:, None] * y)
+    z = c2w[:3, 2] / np.linalg.norm(c2w[:3, 2])
+    eye = c2w[:3, 3] + radius * (np.cos(a)[:, None] * x + np.sin(a)[:, None] * y) \
+        - float(depth) * np.sin(2.0 * a)[:, None] * z
     return look_at(eye, np.asarray(focus, dtype=np.float64), c2w[:3, 1])
 
 

@@ -116,14 +116,15 @@ def orbit_views(n: int, elevation_deg: float, radius: float, K, target=(0.0, 0.0
     return [View(f"orbit_{k:03d}", poses[k], K) for k in range(int(n))]
 
 
-def sensor_circle_views(n: int, sensor_c2w, focus, radius: float, K) -> list:
+def sensor_circle_views(n: int, sensor_c2w, focus, radius: float, K, depth: float = 0.0) -> list:
     """``n`` cameras on the circle of ``radius`` about a sensor in its image plane, looking at
-    ``focus`` (:func:`drnerf.framing.sensor_circle_poses`), named ``orbit_<k:03d>``: the orbit
-    of a dataset of views around a scene's sensor."""
+    ``focus`` (:func:`drnerf.framing.sensor_circle_poses`; ``depth``: also forward and back
+    along its axis, a spiral), named ``orbit_<k:03d>``: the orbit of a dataset of views around
+    a scene's sensor, or of a forward-facing capture."""
     from drnerf.framing import sensor_circle_poses
 
     _check_orbit(n, radius)
-    poses = sensor_circle_poses(sensor_c2w, focus, float(radius), int(n))
+    poses = sensor_circle_poses(sensor_c2w, focus, float(radius), int(n), depth)
     return [View(f"orbit_{k:03d}", poses[k], K) for k in range(int(n))]
 
 
@@ -135,11 +136,12 @@ def orbit_defaults(dataset=None, bounds=None) -> dict:
       circle its test views lie on (radius, focus point as the target, the sensor's pose), so
       an orbit of the dataset's test view count repeats its test cameras;
 
-    * a forward-facing capture (LLFF data): the circle in the image plane of the cameras'
-      mean camera (:func:`drnerf.loaders.mean_camera`) of radius the 90th percentile of their
-      distances from it in that plane, looking at the point on its axis at the focus depth
-      1 / (0.25 / near + 0.75 / far) of the capture's depth bounds (a spiral path's focus,
-      weighted towards the far bound in disparity);
+    * a forward-facing capture (LLFF data): a spiral about the cameras' mean camera
+      (:func:`drnerf.loaders.mean_camera`): the circle in its image plane of radius the 90th
+      percentile of their distances from it in that plane, moving along its axis by the 90th
+      percentile of their offsets along it (``'depth'``), looking at the point on its axis at
+      the focus depth 1 / (0.25 / near + 0.75 / far) of the capture's depth bounds (weighted
+      towards the far bound in disparity);
     * a dataset whose ``dataset.json`` records its framing (``drnerf dataset``): that up axis,
       centre and camera distance, so an orbit at the dataset's test elevation and view count
       repeats its test cameras;
@@ -157,12 +159,13 @@ def orbit_defaults(dataset=None, bounds=None) -> dict:
         from drnerf.loaders import mean_camera
 
         ref = mean_camera(dataset.c2w)
-        offset = (dataset.c2w[:, :3, 3] - ref[:3, 3]) @ ref[:3, :2]     # in its image plane
-        radius = float(np.percentile(np.linalg.norm(offset, axis=1), 90))
+        offset = (dataset.c2w[:, :3, 3] - ref[:3, 3]) @ ref[:3, :3]     # in its frame
+        radius = float(np.percentile(np.linalg.norm(offset[:, :2], axis=1), 90))
         near, far = dataset.depth_bounds
         focus = ref[:3, 3] - ref[:3, 2] / (0.25 / near + 0.75 / far)
         return {"radius": radius if radius > 0 else 0.1 * near, "target": focus,
-                "up": ref[:3, 1], "K": K, "sensor": ref}
+                "up": ref[:3, 1], "K": K, "sensor": ref,
+                "depth": float(np.percentile(np.abs(offset[:, 2]), 90))}
     framing = recorded_framing(dataset.path) if dataset is not None else None
     if framing is not None:
         circle = recorded_sensor_circle(dataset.path)

@@ -416,16 +416,20 @@ def test_make_llff_writes_a_dataset_the_llff_loader_reads_back(tmp_path, rng):
     np.testing.assert_allclose(bds[3], np.percentile(depths[3][depths[3] > 0], [0.1, 99.9]))
 
 
-def test_llff_forward_facing_orbit_is_a_circle_about_the_mean_camera(tmp_path, rng):
+def test_llff_forward_facing_orbit_is_a_spiral_about_the_mean_camera(tmp_path, rng):
     """Nine cameras looking along -Z with up +Y, one at the origin and eight on a circle of
-    radius 0.2 about it, bounds 1 and 5. The upright frame maps (x, y, z) to (x, -z, y). The
-    train split (views 1-7) orbits its mean camera (their mean centre m, looking along +Y,
-    up +Z) with radius the 90th percentile of their distances from m, looking at the focus
-    depth 1 / (0.25 / 1 + 0.75 / 5) = 2.5 ahead; the orbit's cameras lie on that circle."""
+    radius 0.2 about it, 0.1 forward and back in turn, bounds 1 and 5. The upright frame
+    maps (x, y, z) to (x, -z, y). The train split (views 1-7) circles its mean camera (their
+    mean centre m, looking along +Y, up +Z) with radius the 90th percentile of their
+    distances from m across the view, moving along it by the 90th percentile of their
+    offsets along it (depth sin 2a), looking at the focus depth 1 / (0.25 / 1 + 0.75 / 5) =
+    2.5 ahead."""
     from drnerf.views import orbit_defaults, sensor_circle_views
 
-    eyes = np.array([np.zeros(3)] + [0.2 * np.array([math.cos(a), math.sin(a), 0.0])
-                                     for a in np.linspace(0, 2 * math.pi, 8, endpoint=False)])
+    eyes = np.array([np.zeros(3)] + [np.array([0.2 * math.cos(a), 0.2 * math.sin(a),
+                                               0.1 * (-1) ** k])
+                                     for k, a in enumerate(np.linspace(0, 2 * math.pi, 8,
+                                                                       endpoint=False))])
     c2w = np.stack([np.eye(4)] * 9)
     c2w[:, :3, 3] = eyes
     write_llff(tmp_path, rng, c2w)
@@ -438,10 +442,14 @@ def test_llff_forward_facing_orbit_is_a_circle_about_the_mean_camera(tmp_path, r
     want[:3, :3] = [[1, 0, 0], [0, 0, -1], [0, 1, 0]]
     want[:3, 3] = m
     np.testing.assert_allclose(d["sensor"], want, atol=1e-9)
-    r = np.percentile(np.linalg.norm(upright - m, axis=1), 90)
-    assert 0.19 < r < 0.23 and d["radius"] == pytest.approx(r)
+    r = np.percentile(np.linalg.norm((upright - m)[:, [0, 2]], axis=1), 90)
+    depth = np.percentile(np.abs((upright - m)[:, 1]), 90)
+    assert 0.19 < r < 0.23 and 0.09 < depth < 0.12
+    assert d["radius"] == pytest.approx(r) and d["depth"] == pytest.approx(depth)
     np.testing.assert_allclose(d["target"], m + [0.0, 2.5, 0.0], atol=1e-9)
-    views = sensor_circle_views(6, d["sensor"], d["target"], d["radius"], d["K"])
+    views = sensor_circle_views(6, d["sensor"], d["target"], d["radius"], d["K"], d["depth"])
     eyes_out = np.array([v.c2w[:3, 3] for v in views]) - m
-    np.testing.assert_allclose(np.linalg.norm(eyes_out[:, [0, 2]], axis=1), r, atol=1e-9)
-    np.testing.assert_allclose(eyes_out[:, 1], 0.0, atol=1e-9)
+    a = 2 * math.pi * np.arange(6) / 6
+    np.testing.assert_allclose(eyes_out[:, [0, 2]], r * np.stack([np.cos(a), np.sin(a)], 1),
+                               atol=1e-9)
+    np.testing.assert_allclose(eyes_out[:, 1], depth * np.sin(2 * a), atol=1e-9)

@@ -158,7 +158,8 @@ def _views(args, model) -> list:
     radius = args.radius if args.radius is not None else d["radius"]
     K = resize_intrinsics(d["K"], args.width, args.height)
     if "sensor" in d:
-        return sensor_circle_views(args.orbit, d["sensor"], d["target"], radius, K)
+        return sensor_circle_views(args.orbit, d["sensor"], d["target"], radius, K,
+                                   d.get("depth", 0.0))
     return orbit_views(args.orbit, args.elevation, radius, K, d["target"], d["up"])
 
 

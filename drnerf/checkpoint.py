@@ -70,6 +70,9 @@ class RunRecord:
       dict) of the learned environment behind the field (its texture: ``environment/texture``).
     - ``warp``: None, or (a field trained in normalised device coordinates) the
       :meth:`drnerf.ndc.NDCWarp.to_dict` of its reference camera.
+    - ``data_frame``: None, or the 4x4 (nested lists) from the world frame of the dataset's
+      files to the run's world (LLFF data: drnerf puts the capture upright), so poses and
+      geometry of the run map back as ``inverse(data_frame) @ pose``.
     """
 
     step: int
@@ -86,6 +89,7 @@ class RunRecord:
     frame: dict | None = None
     environment: dict | None = None
     warp: dict | None = None
+    data_frame: list | None = None
     version: int = VERSION
 
     def to_json(self) -> dict:
@@ -129,7 +133,8 @@ def _record(d: dict, sampler: dict, bounds: dict, state: TrainState) -> RunRecor
                      downscale=int(d.get("downscale", 1)),
                      image_size=None if size is None else tuple(size), train=d.get("train"),
                      train_state=state, frame=d.get("frame"),
-                     environment=d.get("environment"), warp=d.get("warp"), version=VERSION)
+                     environment=d.get("environment"), warp=d.get("warp"),
+                     data_frame=d.get("data_frame"), version=VERSION)
 
 
 def _record_v2(d: dict) -> RunRecord:

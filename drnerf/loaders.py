@@ -77,6 +77,9 @@ class Dataset:
     depth_bounds: tuple | None = None
     #: Whether every camera looks the same way (an LLFF-style forward-facing capture).
     forward_facing: bool = False
+    #: (4, 4) from the file's world frame to this dataset's (LLFF: :func:`upright_frame`),
+    #: or None when the file's poses are used as they are.
+    world_from_file: np.ndarray | None = None
 
     def __len__(self) -> int:
         return self.images.shape[0]
@@ -235,8 +238,10 @@ def downscale_rgba(img: np.ndarray, factor: int) -> np.ndarray:
     return np.concatenate([rgb, a], axis=-1).astype(np.float32)
 
 
-def _load_views(root: Path, entries: list, downscale: int, where: str) -> tuple:
-    """entries: (image path, declared Intrinsics or None, pose) → images, intrinsics list.
+def _load_views(root: Path, entries: list, downscale: int, where: str,
+                declared: str = "the transforms declare") -> tuple:
+    """entries: (image path, declared Intrinsics or None, pose) → images, intrinsics list;
+    ``declared``: who gave the intrinsics' size, for the message when an image differs.
 
     Each image is downscaled as soon as it is read, so a split of large photographs never
     sits in memory at full resolution."""
@@ -248,7 +253,7 @@ def _load_views(root: Path, entries: list, downscale: int, where: str) -> tuple:
         img = _rgba(path, where)
         h, w = img.shape[:2]
         if K is not None and (K.width, K.height) != (w, h):
-            raise UserError(f"{where}: image '{path}' is {w}x{h} but the transforms declare "
+            raise UserError(f"{where}: image '{path}' is {w}x{h} but {declared} "
                             f"{K.width}x{K.height}")
         if first is not None and (w, h) != first:
             raise UserError(f"{where}: image '{path}' is {w}x{h}, the first image of the split "
@@ -529,7 +534,8 @@ def _llff_images(root: Path, downscale: int, n: int, where: str) -> tuple:
     """(sorted image paths, factor still to apply): ``images_<f>/`` for ``--downscale f`` when
     the dataset has it (the published pre-downscaled copies), else ``images/``."""
     def listing(d: Path) -> list:
-        return sorted(p for p in d.iterdir() if p.is_file() and p.suffix.lower() in _LLFF_EXTS)
+        return sorted(p for p in d.iterdir() if p.is_file() and p.suffix.lower() in _LLFF_EXTS
+                      and not p.name.startswith("."))       # not macOS' ._IMG_0001.JPG
 
     have = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith("images"))
     pre = root / f"images_{downscale}"
@@ -572,48 +578,76 @@ def _frustum_box(c2w: np.ndarray, Ks: list, near: np.ndarray, far: np.ndarray) -
     return np.stack([pts.min(axis=0), pts.max(axis=0)])
 
 
+def _llff_array(path: Path, where: str) -> np.ndarray:
+    """The (n, 17) float64 rows of ``poses_bounds.npy``; UserError for anything else."""
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as exc:
+        raise UserError(f"{where}: not a numpy array file ({exc})") from None
+    if not isinstance(arr, np.ndarray):
+        raise UserError(f"{where}: a numpy archive (.npz), not one array: save the (n, 17) "
+                        "array with np.save")
+    if arr.ndim != 2 or arr.shape[1] != 17 or arr.shape[0] == 0:
+        raise UserError(f"{where}: expected an (n, 17) array (3x5 pose and near, far per "
+                        f"image), got shape {arr.shape}")
+    if not np.issubdtype(arr.dtype, np.floating):
+        raise UserError(f"{where}: stored as {arr.dtype}; the poses are floating-point numbers")
+    arr = arr.astype(np.float64)
+    if not np.all(np.isfinite(arr)):
+        raise UserError(f"{where}: contains NaN or inf")
+    if arr.shape[0] < 2:
+        raise UserError(f"{where}: one image; LLFF data needs at least 2 (every "
+                        f"{LLFF_HOLD}th is held out as test)")
+    return arr
+
+
 def _load_llff(root: Path, split: str, downscale: int) -> Dataset:
     from drnerf.camera import Intrinsics
     from drnerf.io import read_image
 
     path = root / LLFF_POSES
     where = str(path)
-    try:
-        arr = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise UserError(f"{where}: not a numpy array file ({exc})") from None
-    if arr.ndim != 2 or arr.shape[1] != 17 or arr.shape[0] == 0:
-        raise UserError(f"{where}: expected an (n, 17) array (3x5 pose and near, far per "
-                        f"image), got shape {arr.shape}")
-    arr = arr.astype(np.float64)
-    if not np.all(np.isfinite(arr)):
-        raise UserError(f"{where}: contains NaN or inf")
+    arr = _llff_array(path, where)
     poses, bds = arr[:, :15].reshape(-1, 3, 5), arr[:, 15:]
     if not (np.all(bds[:, 0] > 0) and np.all(bds[:, 1] > bds[:, 0])):
         raise UserError(f"{where}: every image needs bounds 0 < near < far (the last two "
                         "columns)")
     n = arr.shape[0]
+    c2w_all = llff_to_opengl(poses)
+    for i, P in enumerate(c2w_all):
+        R = P[:3, :3]
+        if not (np.allclose(R.T @ R, np.eye(3), atol=1e-3) and np.linalg.det(R) > 0):
+            raise UserError(f"{where}: row {i}'s pose is not a rotation (det "
+                            f"{np.linalg.det(R):.3g}): columns down, right, back must be "
+                            "orthonormal and right-handed")
+        if not np.all(poses[i, :, 4] > 0):
+            raise UserError(f"{where}: row {i}'s fifth column must be [height, width, focal] "
+                            f"> 0, got {poses[i, :, 4].tolist()}")
     files, factor = _llff_images(root, int(downscale), n, where)
     # COLMAP's world frame is arbitrary: drnerf's is upright about the cameras, so that the
     # axis-aligned scene box fits the capture and orbits turn about its up axis.
-    c2w_all = llff_to_opengl(poses)
-    c2w_all = upright_frame(c2w_all) @ c2w_all
+    world_from_file = upright_frame(c2w_all)
+    c2w_all = world_from_file @ c2w_all
     idx = np.arange(n)
-    chosen = {"test": idx[::LLFF_HOLD], "train": idx[idx % LLFF_HOLD != 0] if n > 1 else idx,
+    chosen = {"test": idx[::LLFF_HOLD], "train": idx[idx % LLFF_HOLD != 0],
               "val": idx[:0]}[split]
     if len(chosen) == 0:
         raise UserError(f"'{root}' has no split {split!r} (LLFF data: every {LLFF_HOLD}th image "
                         "is test, the rest train)")
     _check_memory([files[i] for i in chosen], factor, where)
-    h, w = read_image(files[chosen[0]]).shape[:2]
-    H0, W0, f0 = poses[0, :, 4]
-    if not (H0 > 0 and W0 > 0 and f0 > 0):
-        raise UserError(f"{where}: the fifth column must be [height, width, focal] > 0, got "
-                        f"{[H0, W0, f0]}")
-    K = Intrinsics(f0 * w / W0, f0 * h / H0, 0.5 * w, 0.5 * h, w, h)
-    entries = [(files[i], K, c2w_all[i]) for i in chosen]
-    images, Ks = _load_views(root, entries, factor, where)
-    K_all = [K] * n
+    first = files[chosen[0]]
+    h, w = read_image(first).shape[:2]
+    K_all = []
+    for i in range(n):
+        H0, W0, f0 = poses[i, :, 4]
+        if abs((w / h) / (W0 / H0) - 1.0) > 0.02:
+            raise UserError(f"{where}: row {i} declares {W0:g}x{H0:g} images, but "
+                            f"'{first.relative_to(root)}' is {w}x{h}, another aspect ratio "
+                            "(rotated images?)")
+        K_all.append(Intrinsics(f0 * w / W0, f0 * h / H0, 0.5 * w, 0.5 * h, w, h))
+    entries = [(files[i], K_all[i], c2w_all[i]) for i in chosen]
+    images, Ks = _load_views(root, entries, factor, where,
+                             declared=f"the split's first image ('{first.relative_to(root)}') is")
     forward = bool(np.linalg.norm(-c2w_all[:, :3, 2].mean(axis=0)) >= 0.7)
     if forward:
         aabb = _frustum_box(c2w_all, K_all, 0.9 * bds[:, 0], bds[:, 1])
@@ -622,7 +656,7 @@ def _load_llff(root: Path, split: str, downscale: int) -> Dataset:
     return Dataset(images, c2w_all[chosen], Ks, None, None, aabb, "srgb", split, root, "llff",
                    names=[str(files[i].relative_to(root)) for i in chosen],
                    depth_bounds=(float(bds[:, 0].min()), float(bds[:, 1].max())),
-                   forward_facing=forward)
+                   forward_facing=forward, world_from_file=world_from_file)
 
 
 # --------------------------------------------------------------------------------------------

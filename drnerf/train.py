@@ -620,7 +620,9 @@ class Trainer:
                          frame=None if self.poses is None else self.field_frame().to_dict(),
                          environment=None if m.environment is None
                          else m.environment.to_dict(),
-                         warp=None if m.warp is None else m.warp.to_dict())
+                         warp=None if m.warp is None else m.warp.to_dict(),
+                         data_frame=None if ds.world_from_file is None
+                         else np.asarray(ds.world_from_file).tolist())
 
     def state_arrays(self) -> dict:
         """Model and optimizer arrays, named as in the checkpoint (with ``--pose-refine``
@@ -895,6 +897,8 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
     td = load_training_data(data, config)
     msgs = [f"data: {len(td.train)} training views {td.train.width}x{td.train.height} "
             f"({td.train.format}, {td.train.colorspace}); validation: {td.val_note}"]
+    # before the run folder exists: a refused --ndc on leaves nothing behind
+    warp, note = ndc_warp_for(config, td.train) if ckpt is None else (None, None)
     run_dir.mkdir(parents=True, exist_ok=True)
     if ckpt is not None:
         model = model_from_checkpoint(ckpt)
@@ -909,7 +913,6 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
             td.train.bg = td.val.bg = backdrop
             msgs.append(f"background: {backdrop} (every training pixel is opaque and the image "
                         f"borders are {backdrop}: the images were composited on it)")
-        warp, note = ndc_warp_for(config, td.train)
         if note is not None:
             msgs.append(note)
         if model is None:
@@ -984,9 +987,11 @@ def ndc_warp_for(config: TrainConfig, train_ds) -> tuple:
     box = warp.ndc_box(c2w, train_ds.intrinsics, margin=0.0)
     spread = float(np.max(box[1, :2] - box[0, :2]) / 2.0)
     if config.ndc == "auto" and spread > NDC_MAX_SPREAD:
-        return None, (f"NDC: not used: the cameras span {spread:.1f} times the mean camera's "
-                      f"view in NDC (more than {NDC_MAX_SPREAD:g}: they stand far apart for "
-                      "the nearest depth); training in the scene box (--ndc on to force)")
+        return None, (f"NDC: not used: with the near plane at {warp.near:.4g} (0.75 x the "
+                      f"nearest depth bound) the cameras' frusta span {spread:.1f} times the "
+                      f"mean camera's view, more than {NDC_MAX_SPREAD:g} (cameras far apart "
+                      "for that depth, or one small near bound in poses_bounds.npy); "
+                      "training in the scene box (--ndc on to force)")
     return warp, (f"NDC: the field lives in the normalised device coordinates of the cameras' "
                   f"mean pose, near plane at depth {warp.near:.4g}, the cameras spanning "
                   f"{spread:.1f} times its view ("

@@ -301,11 +301,12 @@ def test_llff_split_poses_intrinsics_and_upright_frame(tmp_path, rng):
 
 
 def test_llff_forward_facing_box_holds_every_frustum_between_its_bounds(tmp_path, rng):
-    """One camera (the frame is then the camera's own, looking along +Y with up +Z), f = 7
-    on 8x6 pixels, bounds 1 and 5: the box spans x in ±5·4/7, y in [0.9, 5], z in ±5·3/7."""
+    """Two cameras at one pose (the frame is then the camera's own, looking along +Y with up
+    +Z), f = 7 on 8x6 pixels, bounds 1 and 5: the box spans x in ±5·4/7, y in [0.9, 5], z in
+    ±5·3/7."""
     from drnerf.camera import look_at
 
-    write_llff(tmp_path, rng, look_at(np.array([3.0, 1.0, 0.0]), np.zeros(3))[None])
+    write_llff(tmp_path, rng, np.stack([look_at(np.array([3.0, 1.0, 0.0]), np.zeros(3))] * 2))
     ds = load_dataset(tmp_path, "train")
     np.testing.assert_allclose(ds.aabb, [[-20 / 7, 0.9, -15 / 7], [20 / 7, 5.0, 15 / 7]],
                                atol=1e-9)
@@ -453,3 +454,47 @@ def test_llff_forward_facing_orbit_is_a_spiral_about_the_mean_camera(tmp_path, r
     np.testing.assert_allclose(eyes_out[:, [0, 2]], r * np.stack([np.cos(a), np.sin(a)], 1),
                                atol=1e-9)
     np.testing.assert_allclose(eyes_out[:, 1], depth * np.sin(2 * a), atol=1e-9)
+
+
+def test_llff_refuses_what_published_loaders_would_read_wrong(tmp_path, rng):
+    """Each in one line: an empty file, a .npz, integer poses, one image, a mirrored or
+    singular rotation, rotated images (another aspect ratio than [H, W]); a macOS '._' file
+    is not an image; each row's focal gives its own intrinsics; the run records the frame."""
+    c2w = forward_poses(4, rng)
+    write_llff(tmp_path / "ok", rng, c2w)
+    arr = np.load(tmp_path / "ok" / "poses_bounds.npy")
+
+    def refused(name, match, rows=None, raw=None, setup=None):
+        root = tmp_path / name
+        write_llff(root, rng, c2w)
+        if raw is not None:
+            (root / "poses_bounds.npy").write_bytes(raw)
+        elif rows is not None:
+            np.save(root / "poses_bounds.npy", rows)
+        if setup is not None:
+            setup(root)
+        with pytest.raises(UserError, match=match):
+            load_dataset(root, "train")
+
+    refused("empty", "not a numpy array file", raw=b"")
+    refused("npz", r"a numpy archive \(.npz\)",
+            setup=lambda r: np.savez(r / "x.npz", a=arr) or (r / "x.npz").replace(
+                r / "poses_bounds.npy"))
+    refused("int", "stored as int64", rows=arr.astype(np.int64))
+    refused("one", "one image; LLFF data needs at least 2", rows=arr[:1])
+    mirror = arr.copy()
+    mirror[1, [0, 5, 10, 1, 6, 11]] = mirror[1, [1, 6, 11, 0, 5, 10]]   # down <-> right
+    refused("mirror", "row 1's pose is not a rotation", rows=mirror)
+    zero = arr.copy()
+    zero[2, [0, 1, 2, 5, 6, 7, 10, 11, 12]] = 0.0
+    refused("zero", "row 2's pose is not a rotation", rows=zero)
+    tall = arr.copy()
+    tall[:, [4, 9]] = tall[:, [9, 4]]                                  # [W, H] for [H, W]
+    refused("rot90", "row 0 declares 6x8 images, but 'images/IMG_0001.JPG.png' is 8x6", rows=tall)
+    write_png(tmp_path / "ok" / "images" / "._IMG_0000.JPG.png", rgba_image(rng, 6, 8)[..., :3])
+    focal = arr.copy()
+    focal[2, 14] = 14.0                                                # row 2: twice the focal
+    np.save(tmp_path / "ok" / "poses_bounds.npy", focal)
+    ds = load_dataset(tmp_path / "ok", "train")
+    assert [K.fx for K in ds.intrinsics] == [7.0, 14.0, 7.0]
+    np.testing.assert_allclose(ds.world_from_file @ c2w[1], ds.c2w[0], atol=1e-9)

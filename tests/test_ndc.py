@@ -264,7 +264,8 @@ def test_a_forward_facing_llff_capture_trains_in_ndc_and_renders_world_depth(tmp
                          TrainConfig(field="fast", iters=1, val_every=0, ckpt_every=0),
                          progress=False)
     assert wide.model.warp is None
-    assert "NDC: not used: the cameras span" in (tmp_path / "run_wide" / "train.log").read_text()
+    assert "NDC: not used: with the near plane at" in (tmp_path / "run_wide" /
+                                                         "train.log").read_text()
 
 
 def test_ndc_on_without_depth_bounds_is_one_line(tmp_path, capsys):
@@ -277,3 +278,28 @@ def test_ndc_on_without_depth_bounds_is_one_line(tmp_path, capsys):
                  "--iters", "1"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--ndc on needs depth bounds" in err, err
+    assert not (tmp_path / "run").exists()           # nothing left behind
+
+
+def test_an_llff_run_records_the_frame_it_moved_the_capture_into(tmp_path):
+    """checkpoint.json's data_frame is the loader's upright transform, so a pose of the file
+    is the run's pose through it."""
+    import json
+
+    from drnerf.loaders import load_dataset, llff_to_opengl
+    from drnerf.train import TrainConfig, build_trainer
+    from test_loaders import forward_poses, write_llff
+
+    rng = np.random.default_rng(4)
+    c2w = forward_poses(9, rng)
+    write_llff(tmp_path / "L", rng, c2w, h=12, w=16, focal=14.0)
+    trainer = build_trainer(tmp_path / "L", tmp_path / "run",
+                            TrainConfig(field="fast", iters=2, val_every=0, ckpt_every=0),
+                            progress=False)
+    trainer.run()
+    rec = json.loads((tmp_path / "run" / "checkpoint.json").read_text())
+    frame = np.array(rec["data_frame"])
+    rows = np.load(tmp_path / "L" / "poses_bounds.npy")[:, :15].reshape(-1, 3, 5)
+    test = load_dataset(tmp_path / "L", "test")
+    np.testing.assert_allclose(frame @ llff_to_opengl(rows)[8], test.c2w[1], atol=1e-9)
+    np.testing.assert_allclose(llff_to_opengl(rows)[8], c2w[8], atol=1e-9)

@@ -5,8 +5,8 @@ HELP = "Train a NeRF on a multi-view dataset (Blender/NeRF-synthetic, nerfstudio
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("data", help="dataset folder (transforms_{train,val,test}.json or "
-                                     "transforms.json)")
+    parser.add_argument("data", help="dataset folder (Blender transforms_{train,val,test}.json, "
+                                     "nerfstudio transforms.json, or LLFF poses_bounds.npy)")
     parser.add_argument("--out", required=True, help="run folder (checkpoints, metrics, plots)")
     parser.add_argument("--config", default=None,
                         help="field: fast (default; hash grid + occupancy grid, 32-wide MLPs, "

@@ -14,7 +14,7 @@ IDLE_S = 0.03
 def add_arguments(parser) -> None:
     parser.add_argument("target", metavar="RUN|DATA",
                         help="a run folder (checkpoint.json) or a dataset folder "
-                             "(transforms_*.json or transforms.json)")
+                             "(transforms_*.json, transforms.json or poses_bounds.npy)")
     parser.add_argument("--port", type=int, default=8080, help="port to listen on (default 8080)")
     parser.add_argument("--host", default="127.0.0.1",
                         help="address to listen on (default 127.0.0.1: this machine only)")

@@ -20,8 +20,8 @@ A ``thinlens`` sensor is taken as the pinhole camera at its pose and field of vi
 aperture shrunk to a point): a NeRF dataset's cameras are pinholes, so its images are sharp
 everywhere where the file's own render would blur what lies off its focus distance.
 :func:`pinhole_notes` says so for each such sensor, and names what else of a sensor drnerf's
-cameras leave out: a ``near_clip`` beyond Mitsuba's default (drnerf's rays start at the eye,
-so geometry the file clips away shows), a reconstruction filter other than the box (drnerf's
+cameras leave out: a ``near_clip`` that removes geometry from the file's own render (drnerf's
+rays start at the eye, so that geometry shows), a reconstruction filter other than the box (drnerf's
 pixels are box-filtered, as its datasets'), and sensor types with no pinhole equivalent
 (``orthographic``, ...), which the ``scene`` split leaves out.
 """
@@ -85,6 +85,30 @@ def sensor_camera(sensor, size=None):
 DEFAULT_NEAR_CLIP = 0.01
 
 
+def _clips_geometry(scene, sensor, clip: float) -> bool:
+    """Whether any of a 32-pixel grid of the sensor's pixel-centre rays hits geometry nearer
+    than ``clip`` along its axis (what its near clip removes from the file's own render)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from drnerf.camera import rays_numpy
+
+    c2w, K = sensor_camera(sensor, 32)
+    i, j = np.meshgrid(np.arange(K.width) + 0.5, np.arange(K.height) + 0.5)
+    o, d = rays_numpy(c2w, K, i, j)
+    o = np.broadcast_to(o, d.shape).reshape(-1, 3)
+    d = d.reshape(-1, 3)
+    ray = mi.Ray3f(mi.Point3f(*[mi.Float(np.ascontiguousarray(o[:, k], np.float32))
+                                for k in range(3)]),
+                   mi.Vector3f(*[mi.Float(np.ascontiguousarray(d[:, k], np.float32))
+                                 for k in range(3)]))
+    si = scene.ray_intersect(ray)
+    dr.eval(si.t)
+    t = np.asarray(si.t.numpy(), np.float64)
+    along = t * (d @ -c2w[:3, 2])                    # depth along the sensor's axis
+    return bool(np.any(np.isfinite(t) & (along < clip)))
+
+
 def pinhole_notes(scene) -> list:
     """One line for each thing of a loaded scene's sensors that drnerf's pinhole cameras do
     not reproduce (module docstring): a thin lens, a larger near clip, a reconstruction filter
@@ -103,7 +127,7 @@ def pinhole_notes(scene) -> list:
             notes.append(f"sensor {i} is a thin lens (aperture radius {r:g}): taken as the "
                          "pinhole camera at its pose and field of view, without depth of field")
         clip = float(sensor.near_clip())
-        if clip > DEFAULT_NEAR_CLIP * 1.001:
+        if clip > DEFAULT_NEAR_CLIP * 1.001 and _clips_geometry(scene, sensor, clip):
             notes.append(f"sensor {i} clips at near_clip {clip:g}: drnerf's rays start at the "
                          "eye, so geometry nearer than that shows in its images")
         filt = str(sensor.film().rfilter()).split("[")[0].strip()

@@ -389,16 +389,20 @@ def test_a_thin_lens_room_is_a_pinhole_at_its_pose(room, tmp_path, capsys):
         "sensor 0 is a thin lens (aperture radius 0.05): taken as the pinhole camera at its "
         "pose and field of view, without depth of field", tent]
     assert pinhole_notes(load_scene(ROOM_XML)) == [tent]
-    clipped = ROOM_XML.read_text().replace('<float name="fov" value="39.3"/>',
-                                           '<float name="fov" value="39.3"/>'
-                                           '<float name="near_clip" value="1.5"/>')
+    # the room's walls begin 2.7 ahead of its sensor: a clip at 1.5 removes nothing, 3 does
+    clip_at = {c: ROOM_XML.read_text().replace('<float name="fov" value="39.3"/>',
+                                               '<float name="fov" value="39.3"/>'
+                                               f'<float name="near_clip" value="{c}"/>')
+               for c in ("1.5", "3")}
     ortho = ROOM_XML.read_text().replace(
         "</scene>", '<sensor type="orthographic"><film type="hdrfilm">'
         '<rfilter type="box"/></film></sensor></scene>')
-    for name, text in (("clip.xml", clipped), ("ortho.xml", ortho)):
+    for name, text in (("clip1.xml", clip_at["1.5"]), ("clip3.xml", clip_at["3"]),
+                       ("ortho.xml", ortho)):
         (tmp_path / name).write_text(text)
-    assert pinhole_notes(load_scene(tmp_path / "clip.xml")) == [
-        "sensor 0 clips at near_clip 1.5: drnerf's rays start at the eye, so geometry nearer "
+    assert pinhole_notes(load_scene(tmp_path / "clip1.xml")) == [tent]
+    assert pinhole_notes(load_scene(tmp_path / "clip3.xml")) == [
+        "sensor 0 clips at near_clip 3: drnerf's rays start at the eye, so geometry nearer "
         "than that shows in its images", tent]
     assert pinhole_notes(load_scene(tmp_path / "ortho.xml"))[1:] == [
         "sensor 1 is of type 'orthographic': no pinhole camera matches it, so the dataset's "

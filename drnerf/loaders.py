@@ -18,7 +18,9 @@ Formats (detected from the files present):
   about the point the cameras look at (:func:`attention_centre`; the origin for
   forward-facing cameras) with half-size half their mean distance from it (object-centric
   captures).
-  Lens distortion (k1, k2, p1, p2 != 0) is not supported.
+  Lens distortion of the OpenCV model (``k1, k2, k3, p1, p2``, as COLMAP and ns-process-data
+  write it for ``camera_model`` OPENCV) is removed as the images load
+  (:func:`undistort_image`); fisheye models are refused.
 - **LLFF / COLMAP poses** (``poses_bounds.npy``, the original paper's real scenes, mip-NeRF
   360): rows of a 3x5 pose (rotation columns down, right, back; centre; ``[H, W, focal]`` of
   the full-size images) and near/far; images in ``images/`` (``images_<f>/`` for
@@ -240,7 +242,8 @@ def downscale_rgba(img: np.ndarray, factor: int) -> np.ndarray:
 
 def _load_views(root: Path, entries: list, downscale: int, where: str,
                 declared: str = "the transforms declare") -> tuple:
-    """entries: (image path, declared Intrinsics or None, pose) → images, intrinsics list;
+    """entries: (image path, declared Intrinsics or None, pose[, OpenCV distortion
+    coefficients to remove, or None]) → images, intrinsics list;
     ``declared``: who gave the intrinsics' size, for the message when an image differs.
 
     Each image is downscaled as soon as it is read, so a split of large photographs never
@@ -249,7 +252,8 @@ def _load_views(root: Path, entries: list, downscale: int, where: str,
 
     factor = int(downscale)
     out_imgs, out_K, first = [], [], None
-    for path, K, _ in entries:
+    for entry in entries:
+        path, K = entry[0], entry[1]
         img = _rgba(path, where)
         h, w = img.shape[:2]
         if K is not None and (K.width, K.height) != (w, h):
@@ -259,6 +263,8 @@ def _load_views(root: Path, entries: list, downscale: int, where: str,
             raise UserError(f"{where}: image '{path}' is {w}x{h}, the first image of the split "
                             f"is {first[0]}x{first[1]} (one size per split)")
         first = (w, h)
+        if len(entry) > 3 and entry[3] is not None:        # lens distortion to remove
+            img = undistort_image(img, K, entry[3])
         hc, wc = (h // factor) * factor, (w // factor) * factor
         if hc == 0 or wc == 0:
             raise UserError(f"{where}: --downscale {factor} is larger than the {w}x{h} images")
@@ -385,10 +391,66 @@ def _load_blender(root: Path, split: str, downscale: int, colorspace: str) -> Da
 # --------------------------------------------------------------------------------------------
 
 def _check_distortion(meta: dict, where: str) -> None:
+    """UserError for cameras with lens distortion (a camera path to render, where drnerf's
+    pinhole cameras cannot follow it)."""
     for k in ("k1", "k2", "k3", "k4", "p1", "p2"):
         if float(meta.get(k, 0.0) or 0.0) != 0.0:
-            raise UserError(f"{where}: lens distortion ({k}={meta[k]}) is not supported; "
-                            "undistort the images first (e.g. ns-process-data)")
+            raise UserError(f"{where}: lens distortion ({k}={meta[k]}) is not supported for "
+                            "cameras to render; give pinhole cameras")
+
+
+#: The OpenCV distortion coefficients drnerf removes from nerfstudio images.
+OPENCV_COEFFS = ("k1", "k2", "k3", "p1", "p2")
+
+
+def opencv_distortion(meta: dict, where: str) -> tuple | None:
+    """(k1, k2, k3, p1, p2) of a nerfstudio camera (frame keys over file keys), None when
+    all are 0; UserError for a fisheye camera model or a nonzero k4 (not the OpenCV model)."""
+    model = str(meta.get("camera_model", "OPENCV")).upper()
+    if model not in ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE", "RADIAL", "SIMPLE_RADIAL"):
+        raise UserError(f"{where}: camera_model {model} is not supported (OpenCV and pinhole "
+                        "cameras are); undistort the images to pinhole ones first")
+    try:
+        c = tuple(float(meta.get(k, 0.0) or 0.0) for k in OPENCV_COEFFS)
+        k4 = float(meta.get("k4", 0.0) or 0.0)
+    except (TypeError, ValueError):
+        raise UserError(f"{where}: distortion coefficients must be numbers") from None
+    if k4 != 0.0:
+        raise UserError(f"{where}: k4={k4} is a fisheye coefficient, not of the OpenCV model; "
+                        "undistort the images to pinhole ones first")
+    if not all(math.isfinite(v) for v in c):
+        raise UserError(f"{where}: distortion coefficients must be finite")
+    return c if any(c) else None
+
+
+def distort_normalized(x: np.ndarray, y: np.ndarray, coeffs) -> tuple:
+    """OpenCV's lens model on normalised camera coordinates (x right, y down):
+    x_d = x (1 + k1 r² + k2 r⁴ + k3 r⁶) + 2 p1 x y + p2 (r² + 2 x²), y_d likewise with
+    p1 (r² + 2 y²) + 2 p2 x y. Example: k1 = 0.1 at (1, 0) gives (1.1, 0)."""
+    k1, k2, k3, p1, p2 = coeffs
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    return (x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x),
+            y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y)
+
+
+def undistort_image(img: np.ndarray, K, coeffs) -> np.ndarray:
+    """The pinhole image (same intrinsics ``K``) of a photograph ``img`` [H, W, C] taken
+    through OpenCV distortion ``coeffs``: each pixel centre's ray, distorted, lands at a point
+    of the photograph, sampled bilinearly (the border pixel where it lands outside)."""
+    h, w = img.shape[:2]
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    xd, yd = distort_normalized((u - K.cx) / K.fx, (v - K.cy) / K.fy, coeffs)
+    su = np.clip(K.fx * xd + K.cx - 0.5, 0.0, w - 1.0)
+    sv = np.clip(K.fy * yd + K.cy - 0.5, 0.0, h - 1.0)
+    i0, j0 = np.minimum(np.floor(su).astype(int), w - 2 if w > 1 else 0), \
+        np.minimum(np.floor(sv).astype(int), h - 2 if h > 1 else 0)
+    i1, j1 = np.minimum(i0 + 1, w - 1), np.minimum(j0 + 1, h - 1)
+    fu, fv = (su - i0)[..., None], (sv - j0)[..., None]
+    src = img.astype(np.float64)
+    top = src[j0, i0] * (1 - fu) + src[j0, i1] * fu
+    bottom = src[j1, i0] * (1 - fu) + src[j1, i1] * fu
+    return (top * (1 - fv) + bottom * fv).astype(np.float32)
 
 
 def nerfstudio_split(frames: list, meta: dict, split: str) -> list:
@@ -423,7 +485,7 @@ def _load_nerfstudio(root: Path, split: str, downscale: int) -> Dataset:
     for i, fr in enumerate(chosen):
         w_i = f"{where} frame {fr.get('file_path')!r}"
         src = {**meta, **fr}
-        _check_distortion(src, w_i)
+        coeffs = opencv_distortion(src, w_i)
         missing = [k for k in ("fl_x", "w", "h") if k not in src]
         if missing:
             raise UserError(f"{w_i}: missing intrinsics {missing} (nerfstudio needs fl_x, fl_y, "
@@ -432,7 +494,8 @@ def _load_nerfstudio(root: Path, split: str, downscale: int) -> Dataset:
             K = Intrinsics.from_transforms(src)
         except (ValueError, TypeError) as exc:
             raise UserError(f"{w_i}: bad intrinsics: {exc}") from None
-        entries.append((_image_file(root, fr.get("file_path"), w_i, None), K, _pose(fr, w_i)))
+        entries.append((_image_file(root, fr.get("file_path"), w_i, None), K, _pose(fr, w_i),
+                        coeffs))
     images, Ks = _load_views(root, entries, downscale, where)
     c2w = np.stack([e[2] for e in entries])
     near, far, aabb = _bounds_from_meta(meta, where)

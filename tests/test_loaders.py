@@ -498,3 +498,44 @@ def test_llff_refuses_what_published_loaders_would_read_wrong(tmp_path, rng):
     ds = load_dataset(tmp_path / "ok", "train")
     assert [K.fx for K in ds.intrinsics] == [7.0, 14.0, 7.0]
     np.testing.assert_allclose(ds.world_from_file @ c2w[1], ds.c2w[0], atol=1e-9)
+
+
+def test_nerfstudio_opencv_distortion_is_removed_as_images_load(tmp_path):
+    """A photograph through OpenCV distortion (k1, k2, p1, p2, as ns-process-data writes
+    them) of a smooth pattern f of the normalised ray: the loaded image is f at each pixel
+    centre's pinhole ray, to PNG precision and bilinear sampling. The photograph is made by
+    inverting the model by fixed-point iteration (the loader only applies it forwards).
+    Fisheye models and k4 are refused in one line."""
+    from drnerf.loaders import distort_normalized
+
+    w, h, fx, cx, cy = 32, 24, 20.0, 16.0, 12.0
+    coeffs = (-0.2, 0.05, 0.0, 0.01, -0.005)
+
+    def pattern(x, y):
+        return np.stack([0.5 + 0.4 * np.sin(3 * x) * np.cos(2 * y), 0.5 + 0.3 * x * y,
+                         0.5 + 0.4 * np.cos(2 * x + y)], axis=-1)
+
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    xd, yd = (u - cx) / fx, (v - cy) / fx
+    x, y = xd.copy(), yd.copy()
+    for _ in range(100):                                    # solve distort(x, y) = (xd, yd)
+        ex, ey = distort_normalized(x, y, coeffs)
+        x, y = x - (ex - xd), y - (ey - yd)
+    assert np.abs(np.stack(distort_normalized(x, y, coeffs)) - np.stack([xd, yd])).max() < 1e-9
+    (tmp_path / "images").mkdir()
+    write_png(tmp_path / "images" / "a.png", pattern(x, y).astype(np.float32))
+    meta = {"camera_model": "OPENCV", "fl_x": fx, "fl_y": fx, "cx": cx, "cy": cy, "w": w, "h": h,
+            "k1": coeffs[0], "k2": coeffs[1], "p1": coeffs[3], "p2": coeffs[4],
+            "frames": [{"file_path": "images/a.png", "transform_matrix": pose(0).tolist()}],
+            "test_filenames": ["images/a.png"]}
+    (tmp_path / "transforms.json").write_text(json.dumps(meta))
+    got = load_dataset(tmp_path, "test").images[0, ..., :3]
+    want = pattern((u - cx) / fx, (v - cy) / fx)
+    inside = (slice(3, -3), slice(3, -3))
+    assert np.abs(got[inside] - want[inside]).max() < 0.012
+    assert np.abs(load_dataset(tmp_path, "test").images[0, ..., :3] - pattern(x, y)).max() > 0.05
+    for extra, match in (({"camera_model": "OPENCV_FISHEYE"}, "camera_model OPENCV_FISHEYE"),
+                         ({"k4": 0.01}, "k4=0.01 is a fisheye coefficient")):
+        (tmp_path / "transforms.json").write_text(json.dumps({**meta, **extra}))
+        with pytest.raises(UserError, match=match):
+            load_dataset(tmp_path, "test")

@@ -375,6 +375,7 @@ def _load_blender(root: Path, split: str, downscale: int, colorspace: str) -> Da
     meta = _read_json(path)
     ext = ".exr" if colorspace == "linear" else ".png"
     entries = _blender_entries(root, meta, str(path), ext)
+    _check_memory([e[0] for e in entries], downscale, str(path))
     images, Ks = _load_views(root, entries, downscale, str(path))
     near, far, aabb = _bounds_from_meta(meta, str(path))
     if aabb is None:
@@ -496,6 +497,7 @@ def _load_nerfstudio(root: Path, split: str, downscale: int) -> Dataset:
             raise UserError(f"{w_i}: bad intrinsics: {exc}") from None
         entries.append((_image_file(root, fr.get("file_path"), w_i, None), K, _pose(fr, w_i),
                         coeffs))
+    _check_memory([e[0] for e in entries], downscale, where)
     images, Ks = _load_views(root, entries, downscale, where)
     c2w = np.stack([e[2] for e in entries])
     near, far, aabb = _bounds_from_meta(meta, where)
@@ -616,11 +618,12 @@ def _llff_images(root: Path, downscale: int, n: int, where: str) -> tuple:
 
 
 def _check_memory(files: list, factor: int, where: str) -> None:
-    """One line, not an out-of-memory kill, when the split would not fit in memory."""
+    """One line, not an out-of-memory kill, when the split would not fit in memory: float32
+    RGBA images held twice (the split and training's copy) and one full-size image."""
     from drnerf.io import available_memory, read_image
 
     h, w = read_image(files[0]).shape[:2]
-    need = len(files) * (h // factor) * (w // factor) * 16 + h * w * 24
+    need = 2 * len(files) * (h // factor) * (w // factor) * 16 + h * w * 24
     free = available_memory()
     if free is not None and need > 0.8 * free:
         raise UserError(f"{where}: {len(files)} images of {w}x{h} need {need / 2**30:.1f} GB "

@@ -539,3 +539,14 @@ def test_nerfstudio_opencv_distortion_is_removed_as_images_load(tmp_path):
         (tmp_path / "transforms.json").write_text(json.dumps({**meta, **extra}))
         with pytest.raises(UserError, match=match):
             load_dataset(tmp_path, "test")
+
+
+def test_a_split_too_large_for_memory_is_one_line_for_every_format(tmp_path, rng, monkeypatch):
+    import drnerf.io
+
+    write_blender(tmp_path / "bl", rng, splits=("train",))
+    write_nerfstudio(tmp_path / "ns", rng, n=3)
+    monkeypatch.setattr(drnerf.io, "available_memory", lambda: 1000)
+    for root in ("bl", "ns"):
+        with pytest.raises(UserError, match=r"images of .* need .* GB at --downscale 1"):
+            load_dataset(tmp_path / root, "train")

@@ -252,6 +252,12 @@ def _load_views(root: Path, entries: list, downscale: int, where: str,
 
     factor = int(downscale)
     out_imgs, out_K, first = [], [], None
+    bar = None
+    if len(entries) > 200:                              # a large capture: say how far it is
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(entries), unit="image", leave=False, dynamic_ncols=True,
+                   desc="loading")
     for entry in entries:
         path, K = entry[0], entry[1]
         img = _rgba(path, where)
@@ -271,6 +277,10 @@ def _load_views(root: Path, entries: list, downscale: int, where: str,
         Kc = Intrinsics(K.fx, K.fy, K.cx, K.cy, wc, hc)
         out_imgs.append(downscale_rgba(img, factor))
         out_K.append(Kc.scaled(factor) if factor > 1 else Kc)
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
     return np.stack(out_imgs), out_K
 
 
@@ -424,6 +434,22 @@ def opencv_distortion(meta: dict, where: str) -> tuple | None:
     return c if any(c) else None
 
 
+def check_distortion_monotone(coeffs, K, where: str) -> None:
+    """UserError when the radial part r (1 + k1 r² + k2 r⁴ + k3 r⁶) stops growing inside
+    the image (out to its farthest corner): the model then folds over on itself and no
+    undistortion exists (COLMAP does not estimate such lenses)."""
+    k1, k2, k3 = coeffs[:3]
+    corners = np.array([[0, 0], [K.width, 0], [0, K.height], [K.width, K.height]], np.float64)
+    r_max = float(np.max(np.hypot((corners[:, 0] - K.cx) / K.fx, (corners[:, 1] - K.cy) / K.fy)))
+    r = np.linspace(0.0, 1.05 * r_max, 512)
+    r2 = r * r
+    slope = 1.0 + 3.0 * k1 * r2 + 5.0 * k2 * r2 * r2 + 7.0 * k3 * r2 * r2 * r2
+    if np.any(slope <= 0):
+        raise UserError(f"{where}: the distortion k1={k1:g}, k2={k2:g}, k3={k3:g} folds over "
+                        f"inside the image (radius {float(r[np.argmax(slope <= 0)]):.3g} of "
+                        f"{r_max:.3g}): not a lens model that can be undone")
+
+
 def distort_normalized(x: np.ndarray, y: np.ndarray, coeffs) -> tuple:
     """OpenCV's lens model on normalised camera coordinates (x right, y down):
     x_d = x (1 + k1 r² + k2 r⁴ + k3 r⁶) + 2 p1 x y + p2 (r² + 2 x²), y_d likewise with
@@ -461,6 +487,11 @@ def nerfstudio_split(frames: list, meta: dict, split: str) -> list:
     if any(v is not None for v in lists.values()):
         wanted = lists.get(split) or []
         norm = {str(Path(p)) for p in wanted}
+        have = {str(Path(f.get("file_path", ""))) for f in frames}
+        unknown = sorted(norm - have)
+        if unknown:
+            raise UserError(f"transforms.json: {split}_filenames lists {len(unknown)} file(s) "
+                            f"no frame has (first: {unknown[0]!r}); list frames' file_path")
         return [f for f in frames if str(Path(f.get("file_path", ""))) in norm]
     ordered = sorted(frames, key=lambda f: str(f.get("file_path", "")))
     if split == "test":
@@ -468,6 +499,36 @@ def nerfstudio_split(frames: list, meta: dict, split: str) -> list:
     if split == "train":
         return [f for i, f in enumerate(ordered) if i % 8 != 0]
     return []
+
+
+def _nerfstudio_downscaled(root: Path, frames: list, entries: list, factor: int) -> tuple:
+    """(entries with their image files, factor still to apply). ``entries``: (where, K, pose,
+    coeffs) of ``frames``. With ``factor`` > 1 and ``images_<factor>/`` holding every frame's
+    image (nerfstudio's downscaled copies: ``images/a.png`` → ``images_<factor>/a.png``), those
+    images, with the intrinsics scaled to their size; otherwise each frame's own file, to be
+    area-downscaled (UserError naming a missing one)."""
+    from drnerf.camera import Intrinsics
+    from drnerf.io import read_image
+
+    small = []
+    for fr in frames if factor > 1 else []:
+        parts = Path(str(fr.get("file_path", ""))).parts
+        if not parts or parts[0] != "images":
+            break
+        p = root.joinpath(f"images_{factor}", *parts[1:]).resolve()
+        if not p.is_file():
+            break
+        small.append(p)
+    if not small or len(small) != len(frames):
+        return [(_image_file(root, fr.get("file_path"), where, None), K, pose, coeffs)
+                for fr, (where, K, pose, coeffs) in zip(frames, entries)], factor
+    h, w = read_image(small[0]).shape[:2]
+    out = []
+    for p, (_, K, pose, coeffs) in zip(small, entries):
+        sx, sy = w / K.width, h / K.height
+        out.append((p, Intrinsics(K.fx * sx, K.fy * sy, K.cx * sx, K.cy * sy, w, h), pose,
+                    coeffs))
+    return out, 1
 
 
 def _load_nerfstudio(root: Path, split: str, downscale: int) -> Dataset:
@@ -485,7 +546,7 @@ def _load_nerfstudio(root: Path, split: str, downscale: int) -> Dataset:
     entries = []
     for i, fr in enumerate(chosen):
         w_i = f"{where} frame {fr.get('file_path')!r}"
-        src = {**meta, **fr}
+        src = {**meta, **{k: v for k, v in fr.items() if v is not None}}
         coeffs = opencv_distortion(src, w_i)
         missing = [k for k in ("fl_x", "w", "h") if k not in src]
         if missing:
@@ -495,10 +556,12 @@ def _load_nerfstudio(root: Path, split: str, downscale: int) -> Dataset:
             K = Intrinsics.from_transforms(src)
         except (ValueError, TypeError) as exc:
             raise UserError(f"{w_i}: bad intrinsics: {exc}") from None
-        entries.append((_image_file(root, fr.get("file_path"), w_i, None), K, _pose(fr, w_i),
-                        coeffs))
-    _check_memory([e[0] for e in entries], downscale, where)
-    images, Ks = _load_views(root, entries, downscale, where)
+        if coeffs is not None:
+            check_distortion_monotone(coeffs, K, w_i)
+        entries.append((w_i, K, _pose(fr, w_i), coeffs))
+    entries, factor = _nerfstudio_downscaled(root, chosen, entries, int(downscale))
+    _check_memory([e[0] for e in entries], factor, where)
+    images, Ks = _load_views(root, entries, factor, where)
     c2w = np.stack([e[2] for e in entries])
     near, far, aabb = _bounds_from_meta(meta, where)
     if aabb is None and (near is None or far is None):

@@ -550,3 +550,47 @@ def test_a_split_too_large_for_memory_is_one_line_for_every_format(tmp_path, rng
     for root in ("bl", "ns"):
         with pytest.raises(UserError, match=r"images of .* need .* GB at --downscale 1"):
             load_dataset(tmp_path / root, "train")
+
+
+def test_nerfstudio_downscaled_folders_split_lists_and_coefficients(tmp_path, rng):
+    """--downscale 2 reads images_2/ when it holds every frame (intrinsics scaled to its
+    size), also without images/; a split list naming a file no frame has is one line; a
+    frame's "k1": null keeps the file's k1; a distortion that folds over in the image is
+    refused."""
+    write_nerfstudio(tmp_path / "ns", rng, n=3, h=8, w=10)
+    meta = json.loads((tmp_path / "ns" / "transforms.json").read_text())
+    (tmp_path / "ns" / "images_2").mkdir()
+    small = {}
+    for i in range(3):
+        small[i] = rgba_image(rng, 4, 5)[..., :3]
+        write_png(tmp_path / "ns" / "images_2" / f"f_{i:02d}.png", small[i])
+    for p in (tmp_path / "ns" / "images").iterdir():
+        p.unlink()
+    (tmp_path / "ns" / "images").rmdir()
+    ds = load_dataset(tmp_path / "ns", "train", downscale=2)
+    np.testing.assert_allclose(ds.images[0, ..., :3], small[1], atol=1e-6)
+    K = ds.intrinsics[0]
+    assert (K.fx, K.fy, K.cx, K.cy, K.width, K.height) == (5.0, 6.0, 1.0, 0.75, 5, 4)
+    with pytest.raises(UserError, match=r"f_01.png.* does not exist"):
+        load_dataset(tmp_path / "ns", "train")                     # images/ is gone
+    _rewrite(tmp_path / "ns" / "transforms.json",
+             lambda m: m.update(train_filenames=["images/f_01.png", "images/nope.png"]))
+    with pytest.raises(UserError, match=r"train_filenames lists 1 file\(s\) no frame has "
+                                        r"\(first: 'images/nope.png'\)"):
+        load_dataset(tmp_path / "ns", "train", downscale=2)
+    meta["k1"] = -2.0
+    (tmp_path / "ns2").mkdir()
+    (tmp_path / "ns2" / "images").mkdir()
+    for fr in meta["frames"]:
+        write_png(tmp_path / "ns2" / fr["file_path"], rgba_image(rng, 8, 10)[..., :3])
+    (tmp_path / "ns2" / "transforms.json").write_text(json.dumps(meta))
+    with pytest.raises(UserError, match=r"k1=-2.*folds over inside the image"):
+        load_dataset(tmp_path / "ns2", "train")
+    meta["k1"] = 0.1
+    meta["frames"][1]["k1"] = None                                  # inherits 0.1
+    (tmp_path / "ns2" / "transforms.json").write_text(json.dumps(meta))
+    ds = load_dataset(tmp_path / "ns2", "train")
+    plain = json.loads(json.dumps(meta))
+    plain["frames"][1].pop("k1")
+    (tmp_path / "ns2" / "transforms.json").write_text(json.dumps(plain))
+    np.testing.assert_array_equal(load_dataset(tmp_path / "ns2", "train").images, ds.images)

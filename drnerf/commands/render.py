@@ -30,7 +30,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--orbit", type=int, default=None, metavar="N",
                         help="render N frames on a circle around the scene instead (for a "
                              "dataset of views around a scene's sensor: the circle about the "
-                             "sensor its test views lie on; --elevation does not apply)")
+                             "sensor its test views lie on; for a forward-facing capture, LLFF "
+                             "data: a spiral about its mean camera; --elevation does not apply "
+                             "to either)")
     parser.add_argument("--elevation", type=float, default=30.0, metavar="DEG",
                         help="orbit elevation in degrees above the plane normal to the "
                              "dataset's up axis (the one drnerf dataset recorded, else +Z; "
@@ -39,7 +41,7 @@ def add_arguments(parser) -> None:
                         help="orbit radius about the dataset's centre (default: the camera "
                              "distance drnerf dataset recorded, else the mean camera distance "
                              "of the dataset, else 4; views around a sensor: the radius of "
-                             "their circle)")
+                             "their circle; a forward-facing capture: of its spiral)")
     parser.add_argument("--width", type=int, default=None, metavar="W",
                         help="image width (default: the dataset's; height keeps the aspect)")
     parser.add_argument("--height", type=int, default=None, metavar="H",

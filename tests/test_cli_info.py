@@ -24,3 +24,31 @@ def test_bad_variant_exits_2_with_one_line(capsys):
 def test_unknown_command_exits_2(capsys):
     assert main(["no-such-command"]) == 2
     assert "invalid choice" in capsys.readouterr().err
+
+
+def test_info_describes_a_run(tmp_path, capsys):
+    """drnerf info RUN: the record's field, steps, data, bounds and the evaluations beside it,
+    as JSON and as text; a folder without a checkpoint is one line, exit status 2."""
+    from test_loaders import write_blender
+    import numpy as np
+
+    write_blender(tmp_path / "data", np.random.default_rng(0), splits=("train", "test"))
+    run = tmp_path / "run"
+    assert main(["train", str(tmp_path / "data"), "--out", str(run), "--config", "fast",
+                 "--iters", "3", "--val-every", "0", "--no-progress"]) == 0
+    assert main(["eval", str(run)]) == 0
+    capsys.readouterr()
+    assert main(["info", str(run), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    record = json.loads((run / "checkpoint.json").read_text())
+    evaluation = json.loads((run / "eval_test.json").read_text())
+    assert (info["field"], info["step"], info["image_size"]) == ("fast", 3, [6, 8])
+    assert info["space"]["box"] == record["bounds"]["aabb"] and info["space"]["ndc"] is None
+    assert info["evaluations"]["test"]["psnr"] == evaluation["psnr"]
+    assert main(["info", str(run)]) == 0
+    text = capsys.readouterr().out
+    assert f"eval test: {evaluation['psnr']:.2f} dB at step 3" in text
+    assert "space: near/far [2.0, 6.0]" in text            # Blender data without a box
+    assert main(["info", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no checkpoint at" in err[0]

@@ -351,26 +351,37 @@ class DepthPass:
         """bool [H, W]: the pixel-centre ray (from the near plane) first hits an emitting
         shape (all False when the scene has none)."""
         import drjit as dr
-        import mitsuba as mi
-
-        from drnerf.camera import rays_numpy
 
         K = self.K
         if not any(s.is_emitter() for s in scene.shapes()):
             return np.zeros((K.height, K.width), dtype=bool)
-        i, j = np.meshgrid(np.arange(K.width) + 0.5, np.arange(K.height) + 0.5)
-        o, d = rays_numpy(c2w_gl, K, i, j)
-        o = np.broadcast_to(o, d.shape).reshape(-1, 3)
-        d = d.reshape(-1, 3)
-        start = o + self.near_offset.reshape(-1, 1) * d
-        ray = mi.Ray3f(mi.Point3f(*[mi.Float(np.ascontiguousarray(start[:, k], np.float32))
-                                    for k in range(3)]),
-                       mi.Vector3f(*[mi.Float(np.ascontiguousarray(d[:, k], np.float32))
-                                     for k in range(3)]))
-        si = scene.ray_intersect(ray)
+        o, d = pixel_centre_rays(c2w_gl, K)
+        si = first_hits(scene, o + self.near_offset.reshape(-1, 1) * d, d)
         light = si.is_valid() & (si.emitter(scene) != None)      # noqa: E711 (a pointer array)
         dr.eval(light)
         return np.asarray(light.numpy(), dtype=bool).reshape(K.height, K.width)
+
+
+def pixel_centre_rays(c2w_gl, K) -> tuple:
+    """(origins, unit directions), float64 (H W, 3) each, of the rays through the pixel
+    centres of camera (``c2w_gl`` OpenGL, ``K``), row by row from the top."""
+    from drnerf.camera import rays_numpy
+
+    i, j = np.meshgrid(np.arange(K.width) + 0.5, np.arange(K.height) + 0.5)
+    o, d = rays_numpy(c2w_gl, K, i, j)
+    return np.broadcast_to(o, d.shape).reshape(-1, 3), d.reshape(-1, 3)
+
+
+def first_hits(scene, o, d):
+    """Mitsuba's first intersections of the rays o + t d (numpy (N, 3); ``o`` may be one
+    point (3,)) with a loaded scene: its ``SurfaceInteraction3f`` (``t`` inf where none)."""
+    import mitsuba as mi
+
+    d = np.asarray(d, np.float32).reshape(-1, 3)
+    o = np.broadcast_to(np.asarray(o, np.float32), d.shape)
+    return scene.ray_intersect(mi.Ray3f(
+        mi.Point3f(*[mi.Float(np.ascontiguousarray(o[:, k])) for k in range(3)]),
+        mi.Vector3f(*[mi.Float(np.ascontiguousarray(d[:, k])) for k in range(3)])))
 
 
 def _pose(sensor, c2w_gl) -> None:
@@ -667,7 +678,6 @@ def in_free_space(scene, c2w, poses: np.ndarray, focus) -> np.ndarray:
 
     Example: a sensor 1.2 above a floor and an eye 1.3 below it: the eye moves to 0.6 below."""
     import drjit as dr
-    import mitsuba as mi
 
     from drnerf.camera import look_at
 
@@ -679,10 +689,7 @@ def in_free_space(scene, c2w, poses: np.ndarray, focus) -> np.ndarray:
     if not np.any(move):
         return np.asarray(poses, dtype=np.float64)
     d = np.where(move[:, None], v / np.maximum(length, 1e-30)[:, None], [0.0, 0.0, 1.0])
-    ray = mi.Ray3f(mi.Point3f(*[mi.Float(np.full(len(d), p[k], np.float32)) for k in range(3)]),
-                   mi.Vector3f(*[mi.Float(np.ascontiguousarray(d[:, k], np.float32))
-                                 for k in range(3)]))
-    si = scene.ray_intersect(ray)
+    si = first_hits(scene, p, d)
     dr.eval(si.t)
     free = np.asarray(si.t.numpy(), np.float64)          # inf where nothing is hit
     keep = np.minimum(length, FREE_SPACE_SHARE * free)

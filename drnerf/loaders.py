@@ -385,7 +385,8 @@ def _load_blender(root: Path, split: str, downscale: int, colorspace: str) -> Da
     meta = _read_json(path)
     ext = ".exr" if colorspace == "linear" else ".png"
     entries = _blender_entries(root, meta, str(path), ext)
-    _check_memory([e[0] for e in entries], downscale, str(path))
+    _check_memory(len(entries), entries[0][1].width, entries[0][1].height, downscale,
+                  str(path))
     images, Ks = _load_views(root, entries, downscale, str(path))
     near, far, aabb = _bounds_from_meta(meta, str(path))
     if aabb is None:
@@ -560,7 +561,7 @@ def _load_nerfstudio(root: Path, split: str, downscale: int) -> Dataset:
             check_distortion_monotone(coeffs, K, w_i)
         entries.append((w_i, K, _pose(fr, w_i), coeffs))
     entries, factor = _nerfstudio_downscaled(root, chosen, entries, int(downscale))
-    _check_memory([e[0] for e in entries], factor, where)
+    _check_memory(len(entries), entries[0][1].width, entries[0][1].height, factor, where)
     images, Ks = _load_views(root, entries, factor, where)
     c2w = np.stack([e[2] for e in entries])
     near, far, aabb = _bounds_from_meta(meta, where)
@@ -680,16 +681,16 @@ def _llff_images(root: Path, downscale: int, n: int, where: str) -> tuple:
     return files, downscale
 
 
-def _check_memory(files: list, factor: int, where: str) -> None:
-    """One line, not an out-of-memory kill, when the split would not fit in memory: float32
-    RGBA images held twice (the split and training's copy) and one full-size image."""
-    from drnerf.io import available_memory, read_image
+def _check_memory(n: int, w: int, h: int, factor: int, where: str) -> None:
+    """One line, not an out-of-memory kill, when a split of ``n`` images of ``w`` x ``h``
+    would not fit in memory: float32 RGBA images held twice (the split and training's copy)
+    and one full-size image."""
+    from drnerf.io import available_memory
 
-    h, w = read_image(files[0]).shape[:2]
-    need = 2 * len(files) * (h // factor) * (w // factor) * 16 + h * w * 24
+    need = 2 * n * (h // factor) * (w // factor) * 16 + h * w * 24
     free = available_memory()
     if free is not None and need > 0.8 * free:
-        raise UserError(f"{where}: {len(files)} images of {w}x{h} need {need / 2**30:.1f} GB "
+        raise UserError(f"{where}: {n} images of {w}x{h} need {need / 2**30:.1f} GB "
                         f"at --downscale {factor}, {free / 2**30:.1f} GB is free: pass a larger "
                         "--downscale")
 
@@ -763,9 +764,9 @@ def _load_llff(root: Path, split: str, downscale: int) -> Dataset:
     if len(chosen) == 0:
         raise UserError(f"'{root}' has no split {split!r} (LLFF data: every {LLFF_HOLD}th image "
                         "is test, the rest train)")
-    _check_memory([files[i] for i in chosen], factor, where)
     first = files[chosen[0]]
     h, w = read_image(first).shape[:2]
+    _check_memory(len(chosen), w, h, factor, where)
     K_all = []
     for i in range(n):
         H0, W0, f0 = poses[i, :, 4]

@@ -89,20 +89,12 @@ def _clips_geometry(scene, sensor, clip: float) -> bool:
     """Whether any of a 32-pixel grid of the sensor's pixel-centre rays hits geometry nearer
     than ``clip`` along its axis (what its near clip removes from the file's own render)."""
     import drjit as dr
-    import mitsuba as mi
 
-    from drnerf.camera import rays_numpy
+    from drnerf.dataset import first_hits, pixel_centre_rays
 
     c2w, K = sensor_camera(sensor, 32)
-    i, j = np.meshgrid(np.arange(K.width) + 0.5, np.arange(K.height) + 0.5)
-    o, d = rays_numpy(c2w, K, i, j)
-    o = np.broadcast_to(o, d.shape).reshape(-1, 3)
-    d = d.reshape(-1, 3)
-    ray = mi.Ray3f(mi.Point3f(*[mi.Float(np.ascontiguousarray(o[:, k], np.float32))
-                                for k in range(3)]),
-                   mi.Vector3f(*[mi.Float(np.ascontiguousarray(d[:, k], np.float32))
-                                 for k in range(3)]))
-    si = scene.ray_intersect(ray)
+    o, d = pixel_centre_rays(c2w, K)
+    si = first_hits(scene, o, d)
     dr.eval(si.t)
     t = np.asarray(si.t.numpy(), np.float64)
     along = t * (d @ -c2w[:3, 2])                    # depth along the sensor's axis

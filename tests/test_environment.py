@@ -211,20 +211,15 @@ def test_texture_size_by_hand():
 
 
 def test_resume_with_an_environment_gives_the_uninterrupted_result(tmp_path):
-    import test_train        # noqa: F401  (registers the 'tiny' field config)
-    from drnerf.train import TrainConfig, build_trainer
+    from drnerf.train import TrainConfig
+    from test_train import run_full_and_resumed    # also registers the 'tiny' field config
 
     data = tmp_path / "sky"
     _sky_dataset(data, n=4, w=12, h=9)
     cfg = TrainConfig(field="tiny", iters=8, batch_rays=64, lr=5e-3, val_every=0,
                       ckpt_every=0, seed=3)
-    full = build_trainer(data, tmp_path / "full", cfg, progress=False)
-    assert full.run()["status"] == "done"
-    half = build_trainer(data, tmp_path / "half", cfg, progress=False)
-    assert half.run(max_steps=4)["status"] == "paused"
-    resumed = build_trainer(data, tmp_path / "half", resume=True, progress=False)
-    assert resumed.step == 4 and resumed.model.environment is not None
-    assert resumed.run()["step"] == 8
+    full, resumed = run_full_and_resumed(data, tmp_path, cfg)
+    assert resumed.model.environment is not None
     a = full.model.environment.state_arrays()["texture"]
     b = resumed.model.environment.state_arrays()["texture"]
     np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)

@@ -179,17 +179,24 @@ def _params(trainer):
     return {k: np.asarray(v.numpy()) for k, v in trainer.field.params.items()}
 
 
+def run_full_and_resumed(data, tmp_path, cfg):
+    """(a trainer run through ``cfg.iters`` steps, one paused at half of them and resumed
+    from its checkpoint to the end), both checked to stop where they should."""
+    full = build_trainer(data, tmp_path / "full", cfg, progress=False)
+    assert full.run()["status"] == "done"
+    half = build_trainer(data, tmp_path / "half", cfg, progress=False)
+    assert half.run(max_steps=cfg.iters // 2)["status"] == "paused"
+    resumed = build_trainer(data, tmp_path / "half", resume=True, progress=False)
+    assert resumed.step == cfg.iters // 2
+    assert resumed.run()["step"] == cfg.iters
+    return full, resumed
+
+
 @pytest.mark.parametrize("field, bg", [("tiny", "random"), ("tiny_hier", "white")])
 def test_resume_gives_the_uninterrupted_result(sphere, tmp_path, field, bg):
     cfg = TrainConfig(field=field, iters=8, batch_rays=64, lr=5e-3, bg=bg, val_every=0,
                       ckpt_every=0, seed=7)
-    full = build_trainer(sphere, tmp_path / "full", cfg, progress=False)
-    assert full.run()["status"] == "done"
-    half = build_trainer(sphere, tmp_path / "half", cfg, progress=False)
-    assert half.run(max_steps=4)["status"] == "paused"
-    resumed = build_trainer(sphere, tmp_path / "half", resume=True, progress=False)
-    assert resumed.step == 4
-    assert resumed.run()["step"] == 8
+    full, resumed = run_full_and_resumed(sphere, tmp_path, cfg)
     a, b = _params(full), _params(resumed)
     start = MLPField(dataclass_for(field)).state_arrays()
     for k in a:

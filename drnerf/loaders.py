@@ -1,4 +1,5 @@
-"""Multi-view datasets: NeRF-synthetic/Blender, nerfstudio ``transforms.json``, LLFF, drnerf EXR.
+"""Multi-view datasets: NeRF-synthetic/Blender, nerfstudio ``transforms.json``, LLFF, COLMAP,
+drnerf EXR.
 
 :func:`load_dataset` reads one split into a :class:`Dataset`: images float32 ``[n, H, W, 4]``
 (RGB in the dataset's colour space, *straight* alpha), OpenGL camera-to-world poses
@@ -27,6 +28,14 @@ Formats (detected from the files present):
   ``downscale=f`` when present), sorted by name. Every 8th is ``test``, the rest ``train``,
   no ``val``. The poses are moved into an upright frame (:func:`upright_frame`); the box holds
   the cameras' frusta between their bounds (forward-facing), else it is :func:`guess_box`.
+- **COLMAP model** (``sparse/0/`` or ``sparse/``: ``cameras``, ``images``, ``points3D`` as
+  ``.bin`` or ``.txt``, read by :mod:`drnerf.colmap`; images in ``images/<name>``): raw COLMAP
+  output and the published Gaussian-splatting captures. Used when the folder has no
+  ``poses_bounds.npy`` (mip-NeRF 360 ships both; its published bounds are read then). The
+  registered images sorted by name, every 8th ``test``; pinhole and OpenCV cameras (lens
+  distortion removed as above), fisheye models refused. Each image's near/far are the 0.1th
+  and 99.9th percentiles of the depths of the 3D points it observes (what LLFF's tools write
+  into ``poses_bounds.npy``); the poses are put upright and boxed as LLFF's.
 - **drnerf EXR** (``colorspace='linear'``): a Blender-layout dataset written by
   ``drnerf dataset`` also has ``<file_path>.exr`` per view (linear RGBA, premultiplied alpha as
   is the EXR convention); those are read and converted to straight alpha. Its optional
@@ -330,6 +339,32 @@ def drnerf_meta(root: Path) -> dict | None:
     if not (isinstance(meta, dict) and str(meta.get("format", "")).startswith("drnerf-dataset")):
         return None
     return meta
+
+
+def views_with_depth(root) -> list:
+    """Every view of a drnerf-layout dataset in split order train, val, test: (OpenGL pose
+    (4, 4), Intrinsics, EXR depth ``Z`` (0 where the pixel misses), PNG path, frame name).
+    For tools that write a dataset again in another layout (``scripts/make_llff.py``,
+    ``make_colmap.py``); UserError when ``root`` has no ``transforms_<split>.json``."""
+    from drnerf.camera import Intrinsics
+    from drnerf.io import read_exr
+
+    root = Path(root)
+    views = []
+    for split in SPLITS:
+        path = root / f"transforms_{split}.json"
+        if not path.is_file():
+            continue
+        meta = _read_json(path)
+        for fr in meta.get("frames") or []:
+            depth = read_exr(root / (fr["file_path"] + ".exr"))["Z"]
+            h, w = depth.shape
+            K = Intrinsics.from_transforms({**meta, **fr}, width=w, height=h)
+            views.append((np.asarray(fr["transform_matrix"], np.float64), K, depth,
+                          root / (fr["file_path"] + ".png"), fr["file_path"]))
+    if not views:
+        raise UserError(f"{root}: no transforms_<split>.json: not a drnerf dataset")
+    return views
 
 
 def _drnerf_aabb(root: Path):
@@ -754,19 +789,9 @@ def _load_llff(root: Path, split: str, downscale: int) -> Dataset:
             raise UserError(f"{where}: row {i}'s fifth column must be [height, width, focal] "
                             f"> 0, got {poses[i, :, 4].tolist()}")
     files, factor = _llff_images(root, int(downscale), n, where)
-    # COLMAP's world frame is arbitrary: drnerf's is upright about the cameras, so that the
-    # axis-aligned scene box fits the capture and orbits turn about its up axis.
-    world_from_file = upright_frame(c2w_all)
-    c2w_all = world_from_file @ c2w_all
-    idx = np.arange(n)
-    chosen = {"test": idx[::LLFF_HOLD], "train": idx[idx % LLFF_HOLD != 0],
-              "val": idx[:0]}[split]
-    if len(chosen) == 0:
-        raise UserError(f"'{root}' has no split {split!r} (LLFF data: every {LLFF_HOLD}th image "
-                        "is test, the rest train)")
+    chosen = _held_out_split(n, split, root, "LLFF data")
     first = files[chosen[0]]
     h, w = read_image(first).shape[:2]
-    _check_memory(len(chosen), w, h, factor, where)
     K_all = []
     for i in range(n):
         H0, W0, f0 = poses[i, :, 4]
@@ -775,18 +800,162 @@ def _load_llff(root: Path, split: str, downscale: int) -> Dataset:
                             f"'{first.relative_to(root)}' is {w}x{h}, another aspect ratio "
                             "(rotated images?)")
         K_all.append(Intrinsics(f0 * w / W0, f0 * h / H0, 0.5 * w, 0.5 * h, w, h))
-    entries = [(files[i], K_all[i], c2w_all[i]) for i in chosen]
+    return _capture_dataset(root, split, "llff", where, c2w_all, K_all, files, chosen, bds,
+                            factor, [None] * n)
+
+
+#: A capture is forward-facing when its cameras' mean viewing direction (of unit vectors) is
+#: at least this long: they all look about one way (the published LLFF scenes: above 0.95); on
+#: a ring or a dome about an object the directions cancel out more.
+FORWARD_MIN_MEAN = 0.7
+
+
+def looks_one_way(c2w: np.ndarray) -> bool:
+    """Whether the OpenGL poses ``c2w`` are a forward-facing capture (:data:`FORWARD_MIN_MEAN`).
+
+    Example: a horizontal ring of cameras looking at its centre: mean direction 0, not
+    forward-facing."""
+    v = -np.asarray(c2w, np.float64)[:, :3, 2]
+    v = v / np.linalg.norm(v, axis=1, keepdims=True)
+    return bool(np.linalg.norm(v.mean(axis=0)) >= FORWARD_MIN_MEAN)
+
+
+def _held_out_split(n: int, split: str, root: Path, kind: str) -> np.ndarray:
+    """Indices of ``split`` among ``n`` images in name order: every LLFF_HOLD-th is test."""
+    idx = np.arange(n)
+    chosen = {"test": idx[::LLFF_HOLD], "train": idx[idx % LLFF_HOLD != 0],
+              "val": idx[:0]}[split]
+    if len(chosen) == 0:
+        raise UserError(f"'{root}' has no split {split!r} ({kind}: every {LLFF_HOLD}th image "
+                        "is test, the rest train)")
+    return chosen
+
+
+def _capture_dataset(root: Path, split: str, fmt: str, where: str, c2w_file: np.ndarray,
+                     K_all: list, files: list, chosen, bds: np.ndarray, factor: int,
+                     coeffs: list) -> Dataset:
+    """One split of a real capture whose poses are in an arbitrary world frame (LLFF,
+    COLMAP): the poses put upright (:func:`upright_frame`), the chosen images loaded (lens
+    distortion ``coeffs[i]`` removed), and the box: every frustum between 0.9 x its near
+    and its far bound ``bds[i]`` when the cameras all look one way (forward-facing), else
+    :func:`guess_box` (cameras around the content)."""
+    # COLMAP's world frame is arbitrary: drnerf's is upright about the cameras, so that the
+    # axis-aligned scene box fits the capture and orbits turn about its up axis.
+    world_from_file = upright_frame(c2w_file)
+    c2w_all = world_from_file @ c2w_file
+    K0 = K_all[chosen[0]]
+    _check_memory(len(chosen), K0.width, K0.height, factor, where)
+    entries = [(files[i], K_all[i], c2w_all[i], coeffs[i]) for i in chosen]
+    rel = [str(Path(f).resolve().relative_to(root.resolve())) for f in files]
     images, Ks = _load_views(root, entries, factor, where,
-                             declared=f"the split's first image ('{first.relative_to(root)}') is")
-    forward = bool(np.linalg.norm(-c2w_all[:, :3, 2].mean(axis=0)) >= 0.7)
+                             declared=f"the split's first image ('{rel[chosen[0]]}') is")
+    forward = looks_one_way(c2w_all)
     if forward:
         aabb = _frustum_box(c2w_all, K_all, 0.9 * bds[:, 0], bds[:, 1])
     else:                                               # cameras around the content: 360
         aabb = guess_box(c2w_all, where)
-    return Dataset(images, c2w_all[chosen], Ks, None, None, aabb, "srgb", split, root, "llff",
-                   names=[str(files[i].relative_to(root)) for i in chosen],
+    return Dataset(images, c2w_all[chosen], Ks, None, None, aabb, "srgb", split, root, fmt,
+                   names=[rel[i] for i in chosen],
                    depth_bounds=(float(bds[:, 0].min()), float(bds[:, 1].max())),
                    forward_facing=forward, world_from_file=world_from_file)
+
+
+# --------------------------------------------------------------------------------------------
+# COLMAP sparse models (sparse/0/*.bin|txt beside images/): raw COLMAP output, and the
+# published Gaussian-splatting and mip-NeRF 360 captures
+# --------------------------------------------------------------------------------------------
+
+#: Depth percentiles of the 3D points an image sees that bound its content (LLFF's tools
+#: record the same for poses_bounds.npy).
+COLMAP_BOUND_PERCENTILES = (0.1, 99.9)
+
+
+def _colmap_files(root: Path, names: list, downscale: int, where: str) -> tuple:
+    """(image paths in ``names`` order, factor still to apply): ``images_<f>/<name>`` for
+    ``--downscale f`` when every image is there, else ``images/<name>``."""
+    if downscale > 1:
+        pre = [_inside(root, f"images_{downscale}/{n}", where) for n in names]
+        if all(p.is_file() for p in pre):
+            return pre, 1
+    if not (root / "images").is_dir():
+        have = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith("images"))
+        hint = f" (found {', '.join(have)}: pass --downscale with its factor)" if have else ""
+        raise UserError(f"{where}: no images/ folder in '{root}'{hint}")
+    files = [_inside(root, f"images/{n}", where) for n in names]
+    missing = [n for n, f in zip(names, files) if not f.is_file()]
+    if missing:
+        raise UserError(f"{where}: {len(missing)} of the model's {len(names)} images are not in "
+                        f"'{root / 'images'}' (first: {missing[0]!r})")
+    return files, downscale
+
+
+def colmap_depth_bounds(images: list, points: dict, where: str) -> np.ndarray:
+    """(n, 2) near/far of each image: the 0.1th and 99.9th percentile of the depth (along
+    its optical axis) of the 3D points it observes; an image that observes none gets the
+    nearest near and farthest far of the others."""
+    order = np.argsort(points["ids"])
+    ids, xyz = points["ids"][order], points["xyz"][order]
+    bds = np.full((len(images), 2), np.nan)
+    for k, im in enumerate(images):
+        seen = im.point3d_ids[im.point3d_ids >= 0]
+        at = np.searchsorted(ids, seen)
+        ok = at < len(ids)
+        at = at[ok][ids[at[ok]] == seen[ok]]
+        if at.size == 0:
+            continue
+        w2c = im.world_to_camera()
+        z = xyz[at] @ w2c[2, :3] + w2c[2, 3]
+        z = z[z > 0]
+        if z.size:
+            bds[k] = np.percentile(z, COLMAP_BOUND_PERCENTILES)
+    if np.all(np.isnan(bds[:, 0])):
+        raise UserError(f"{where}: no image observes a 3D point in front of it; drnerf bounds a "
+                        "COLMAP capture by its points3D")
+    lonely = np.isnan(bds[:, 0])
+    bds[lonely] = (np.nanmin(bds[:, 0]), np.nanmax(bds[:, 1]))
+    bds[:, 1] = np.maximum(bds[:, 1], bds[:, 0] * 1.01)       # one point: a thin interval
+    return bds
+
+
+def _load_colmap(root: Path, split: str, downscale: int) -> Dataset:
+    from drnerf import colmap
+    from drnerf.camera import GL_TO_OPENCV, Intrinsics
+    from drnerf.io import read_image
+
+    folder = colmap.find_model(root)
+    where = str(folder)
+    cams, by_id, points = colmap.read_model(folder)
+    images = sorted(by_id.values(), key=lambda im: im.name)
+    if len(images) < 2:
+        raise UserError(f"{where}: {len(images)} registered image(s); a capture needs at least "
+                        f"2 (every {LLFF_HOLD}th is held out as test)")
+    if points is None:
+        raise UserError(f"{where}: no points3D.bin or points3D.txt; drnerf bounds a COLMAP "
+                        "capture by its 3D points")
+    files, factor = _colmap_files(root, [im.name for im in images], int(downscale), where)
+    chosen = _held_out_split(len(images), split, root, "COLMAP data")
+    c2w_file = np.stack([np.linalg.inv(im.world_to_camera()) @ GL_TO_OPENCV for im in images])
+    first = files[chosen[0]]
+    h, w = read_image(first).shape[:2]
+    cam0 = cams[images[chosen[0]].camera_id]
+    sx, sy = w / cam0.width, h / cam0.height
+    if abs(sx / sy - 1.0) > 0.02:
+        raise UserError(f"{where}: camera {cam0.id} is {cam0.width}x{cam0.height}, but "
+                        f"'{first.name}' is {w}x{h}, another aspect ratio (rotated images?)")
+    K_all, coeffs = [], []
+    for im in images:
+        cam = cams[im.camera_id]
+        fx, fy = cam.focal()
+        K = Intrinsics(fx * sx, fy * sy, cam.param("cx") * sx, cam.param("cy") * sy,
+                       round(cam.width * sx), round(cam.height * sy))
+        c = cam.opencv_coefficients(f"{folder / 'cameras'}")
+        if c is not None:
+            check_distortion_monotone(c, K, f"{where} camera {cam.id}")
+        K_all.append(K)
+        coeffs.append(c)
+    bds = colmap_depth_bounds(images, points, where)
+    return _capture_dataset(root, split, "colmap", where, c2w_file, K_all, files, chosen, bds,
+                            factor, coeffs)
 
 
 # --------------------------------------------------------------------------------------------
@@ -794,17 +963,21 @@ def _load_llff(root: Path, split: str, downscale: int) -> Dataset:
 # --------------------------------------------------------------------------------------------
 
 def detect_format(root: Path) -> str:
-    """'blender' (transforms_<split>.json present), 'nerfstudio' (transforms.json) or 'llff'
-    (poses_bounds.npy)."""
+    """'blender' (transforms_<split>.json present), 'nerfstudio' (transforms.json), 'llff'
+    (poses_bounds.npy) or 'colmap' (a COLMAP model in sparse/0/ or sparse/)."""
     if any((root / f"transforms_{s}.json").is_file() for s in SPLITS):
         return "blender"
     if (root / "transforms.json").is_file():
         return "nerfstudio"
     if (root / LLFF_POSES).is_file():
         return "llff"
+    from drnerf.colmap import find_model
+
+    if find_model(root) is not None:
+        return "colmap"
     raise UserError(f"'{root}' has no transforms_train.json (Blender/NeRF-synthetic), "
-                    f"transforms.json (nerfstudio) or {LLFF_POSES} (LLFF/COLMAP): not a "
-                    "dataset folder")
+                    f"transforms.json (nerfstudio), {LLFF_POSES} (LLFF) or sparse/0/ (a "
+                    "COLMAP model): not a dataset folder")
 
 
 def has_split(path, split: str) -> bool:
@@ -813,7 +986,7 @@ def has_split(path, split: str) -> bool:
     fmt = detect_format(root)
     if fmt == "blender":
         return (root / f"transforms_{split}.json").is_file()
-    if fmt == "llff":
+    if fmt in ("llff", "colmap"):
         return split != "val"
     meta = _read_json(root / "transforms.json")
     return bool(nerfstudio_split(meta.get("frames") or [], meta, split))
@@ -843,9 +1016,11 @@ def load_dataset(path, split: str = "train", downscale: int = 1, bg: str = "whit
         ds = _load_blender(root, split, int(downscale), colorspace)
     else:
         if colorspace == "linear":
-            raise UserError("--colorspace linear needs a drnerf dataset (EXR per view); this "
-                            f"is {'a nerfstudio transforms.json' if fmt == 'nerfstudio' else 'LLFF data'}")
-        load = _load_nerfstudio if fmt == "nerfstudio" else _load_llff
+            what = {"nerfstudio": "a nerfstudio transforms.json", "llff": "LLFF data",
+                    "colmap": "a COLMAP model"}[fmt]
+            raise UserError(f"--colorspace linear needs a drnerf dataset (EXR per view); this "
+                            f"is {what}")
+        load = {"nerfstudio": _load_nerfstudio, "llff": _load_llff, "colmap": _load_colmap}[fmt]
         ds = load(root, split, int(downscale))
     ds.bg = bg
     return ds

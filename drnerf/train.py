@@ -966,7 +966,7 @@ NDC_MAX_SPREAD = 3.0
 def ndc_warp_for(config: TrainConfig, train_ds) -> tuple:
     """(the :class:`drnerf.ndc.NDCWarp` a new run trains its field in, or None; a log line
     or None). With ``ndc`` 'on', or 'auto' and a forward-facing capture (the dataset's
-    ``forward_facing``, e.g. LLFF data whose cameras all look one way) whose cameras span at
+    ``forward_facing``, e.g. LLFF or COLMAP data whose cameras all look one way) whose cameras span at
     most :data:`NDC_MAX_SPREAD` times the mean camera's view. The reference camera is the
     training cameras' mean pose (:func:`drnerf.loaders.mean_camera`) with the first
     camera's intrinsics; the near plane lies at 0.75 × the capture's nearest depth bound, as
@@ -975,7 +975,8 @@ def ndc_warp_for(config: TrainConfig, train_ds) -> tuple:
         return None, None
     if train_ds.depth_bounds is None:
         raise UserError(f"--ndc on needs depth bounds for the near plane (LLFF's "
-                        f"poses_bounds.npy); '{train_ds.path}' is {train_ds.format} data")
+                        f"poses_bounds.npy, or a COLMAP model's 3D points); '{train_ds.path}' "
+                        f"is {train_ds.format} data")
     from drnerf.loaders import mean_camera
     from drnerf.ndc import NDCWarp
 

@@ -13,7 +13,6 @@ EXR's depth channel) over the pixels that hit the scene.
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 from pathlib import Path
 
@@ -30,7 +29,7 @@ def llff_row(c2w: np.ndarray, height: int, width: int, focal: float, near: float
 
 def main(argv=None) -> int:
     from drnerf.errors import UserError
-    from drnerf.io import read_exr
+    from drnerf.loaders import views_with_depth
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("data", type=Path, help="a drnerf dataset (PNG and EXR per view)")
@@ -39,26 +38,12 @@ def main(argv=None) -> int:
     if args.out.exists():
         raise UserError(f"{args.out} already exists: choose a new folder")
     rows, files = [], []
-    for split in ("train", "val", "test"):
-        path = args.data / f"transforms_{split}.json"
-        if not path.is_file():
-            continue
-        meta = json.loads(path.read_text())
-        for fr in meta["frames"]:
-            depth = read_exr(args.data / (fr["file_path"] + ".exr"))["Z"]
-            hit = depth[depth > 0]
-            if hit.size == 0:
-                raise UserError(f"{fr['file_path']}: no pixel hits the scene, no depth bounds")
-            h, w = depth.shape
-            focal = fr.get("fl_y", meta.get("fl_y"))
-            if focal is None:
-                focal = 0.5 * w / np.tan(0.5 * fr.get("camera_angle_x",
-                                                      meta.get("camera_angle_x")))
-            rows.append(llff_row(np.asarray(fr["transform_matrix"], dtype=np.float64), h, w,
-                                 float(focal), *np.percentile(hit, [0.1, 99.9])))
-            files.append(args.data / (fr["file_path"] + ".png"))
-    if not rows:
-        raise UserError(f"{args.data}: no transforms_<split>.json: not a drnerf dataset")
+    for c2w, K, depth, png, name in views_with_depth(args.data):
+        hit = depth[depth > 0]
+        if hit.size == 0:
+            raise UserError(f"{name}: no pixel hits the scene, no depth bounds")
+        rows.append(llff_row(c2w, K.height, K.width, K.fy, *np.percentile(hit, [0.1, 99.9])))
+        files.append(png)
     tmp = args.out.with_name(args.out.name + ".partial")
     shutil.rmtree(tmp, ignore_errors=True)
     (tmp / "images").mkdir(parents=True)

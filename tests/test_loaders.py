@@ -381,15 +381,12 @@ def test_llff_bad_input_is_one_line(tmp_path, rng, monkeypatch, capsys):
         load_dataset(tmp_path / "ok", "train")
 
 
-def test_make_llff_writes_a_dataset_the_llff_loader_reads_back(tmp_path, rng):
-    """scripts/make_llff.py on a drnerf-layout dataset (PNG, EXR with depth Z): the LLFF
-    folder's test split is views 0 and 8 of the split order train, test; their images, the
-    relative pose and the intrinsics are the source's, and the bounds are the depth's 0.1th
-    and 99.9th percentiles over the pixels that hit."""
-    from script_module import load_script
-
-    src, c2w, depths = tmp_path / "src", forward_poses(10, rng), []
-    for split, idx in (("train", range(8)), ("test", range(8, 10))):
+def write_depth_views(src, c2w, rng):
+    """A drnerf-layout dataset of 8x6 views at poses ``c2w``: the first 8 ``train``, the rest
+    ``test``, each an opaque PNG and an EXR with depth Z in [2, 4] (0 at pixel (0, 0), a miss).
+    Returns the depth maps in view order."""
+    depths = []
+    for split, idx in (("train", range(8)), ("test", range(8, len(c2w)))):
         (src / split).mkdir(parents=True)
         frames = []
         for i in idx:
@@ -397,7 +394,7 @@ def test_make_llff_writes_a_dataset_the_llff_loader_reads_back(tmp_path, rng):
             img[..., 3] = 1.0
             write_png(src / split / f"r_{i}.png", img)
             z = rng.uniform(2, 4, size=(6, 8)).astype(np.float32)
-            z[0, 0] = 0.0                                          # a pixel that misses
+            z[0, 0] = 0.0
             depths.append(z)
             write_exr(src / split / f"r_{i}.exr", {"R": img[..., 0], "G": img[..., 1],
                                                   "B": img[..., 2], "A": img[..., 3], "Z": z},
@@ -405,14 +402,33 @@ def test_make_llff_writes_a_dataset_the_llff_loader_reads_back(tmp_path, rng):
             frames.append({"file_path": f"./{split}/r_{i}", "transform_matrix": c2w[i].tolist()})
         (src / f"transforms_{split}.json").write_text(json.dumps({"camera_angle_x": 1.0,
                                                                   "frames": frames}))
-    assert load_script("make_llff").main([str(src), str(tmp_path / "llff")]) == 0
-    test = load_dataset(tmp_path / "llff", "test")
+    return depths
+
+
+def check_written_again(test, src, c2w):
+    """The test split of :func:`write_depth_views`' dataset written again as LLFF or COLMAP
+    data: views 0 and 8 of the split order, with the source's images, relative pose and
+    focal length."""
     assert test.names == ["images/view_0000.png", "images/view_0008.png"]
     np.testing.assert_allclose(test.images, load_dataset(src, "train").images[:1].tolist()
                                + load_dataset(src, "test").images[:1].tolist(), atol=1e-6)
     np.testing.assert_allclose(np.linalg.inv(test.c2w[0]) @ test.c2w[1],
                                np.linalg.inv(c2w[0]) @ c2w[8], atol=1e-9)
     assert test.intrinsics[0].fx == pytest.approx(4.0 / math.tan(0.5))
+
+
+def test_make_llff_writes_a_dataset_the_llff_loader_reads_back(tmp_path, rng):
+    """scripts/make_llff.py on a drnerf-layout dataset (PNG, EXR with depth Z): the LLFF
+    folder's test split is views 0 and 8 of the split order train, test; their images, the
+    relative pose and the intrinsics are the source's, and the bounds are the depth's 0.1th
+    and 99.9th percentiles over the pixels that hit."""
+    from script_module import load_script
+
+    src, c2w = tmp_path / "src", forward_poses(10, rng)
+    depths = write_depth_views(src, c2w, rng)
+    assert load_script("make_llff").main([str(src), str(tmp_path / "llff")]) == 0
+    test = load_dataset(tmp_path / "llff", "test")
+    check_written_again(test, src, c2w)
     bds = np.load(tmp_path / "llff" / "poses_bounds.npy")[:, 15:]
     np.testing.assert_allclose(bds[3], np.percentile(depths[3][depths[3] > 0], [0.1, 99.9]))
 

@@ -314,7 +314,7 @@ def _reach(graph, module):
 def test_core_modules_import_no_workflow_and_loaders_no_rendering():
     """camera, encoding, sampling, render, bounds, rng and framing reach (through every import,
     lazy ones included) only each other and errors; the dataset loaders reach only the data
-    layer (file formats, colour conversions, cameras, bounds, framing), so no rendering code
+    layer (file formats, COLMAP's among them, colour conversions, cameras, bounds, framing), so no rendering code
     and no workflow: every other module of the package, present or added later, counts as
     one."""
     graph = _import_graph()
@@ -323,7 +323,7 @@ def test_core_modules_import_no_workflow_and_loaders_no_rendering():
     assert core <= set(graph) and "drnerf.export" in graph and "drnerf.commands.export" in graph
     for name in core:
         assert _reach(graph, name) <= core | {"drnerf.errors"}, (name, _reach(graph, name))
-    data_layer = core | {f"drnerf.{m}" for m in ("errors", "io", "config")}
+    data_layer = core | {f"drnerf.{m}" for m in ("errors", "io", "config", "colmap")}
     assert _reach(graph, "drnerf.loaders") <= data_layer, _reach(graph, "drnerf.loaders")
     # the check can fail: the dataset module renders with Mitsuba and reaches workflows
     assert _reach(graph, "drnerf.dataset") - data_layer

@@ -1,0 +1,353 @@
+"""COLMAP sparse models (drnerf.colmap) and COLMAP captures (drnerf.loaders), on small models
+written in temporary folders: bytes packed by hand in COLMAP's layout, text files written by
+hand, and drnerf.colmap.write_model."""
+import math
+import struct
+
+import numpy as np
+import pytest
+
+from drnerf.camera import GL_TO_OPENCV, Intrinsics, look_at
+from drnerf.cli import main
+from drnerf.colmap import (Camera, Image, quaternion_to_rotation, read_model,
+                           rotation_to_quaternion, write_model)
+from drnerf.errors import UserError
+from drnerf.io import write_png
+from drnerf.loaders import load_dataset, looks_one_way, undistort_image
+
+
+def test_quaternions_by_hand_and_back():
+    """(cos 45°, 0, 0, sin 45°) turns +X onto +Y; (0, 1, 0, 0) is a half turn about X; every
+    rotation (half turns included, where the trace is -1) comes back from its quaternion."""
+    s = math.sqrt(0.5)
+    np.testing.assert_allclose(quaternion_to_rotation([s, 0, 0, s]),
+                               [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-15)
+    np.testing.assert_allclose(quaternion_to_rotation([0, 1, 0, 0]), np.diag([1, -1, -1]),
+                               atol=1e-15)
+    np.testing.assert_allclose(quaternion_to_rotation([2, 0, 0, 0]), np.eye(3))   # normalised
+    rng = np.random.default_rng(3)
+    rots = [np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]), np.diag([-1.0, -1, 1]), np.eye(3)]
+    for _ in range(200):
+        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        rots.append(q * np.sign(np.linalg.det(q)))
+    for R in rots:
+        q = rotation_to_quaternion(R)
+        assert q[0] >= 0 and abs(np.linalg.norm(q) - 1) < 1e-12
+        np.testing.assert_allclose(quaternion_to_rotation(q), R, atol=1e-12)
+
+
+def _pack_model(folder, trailing=b""):
+    """cameras.bin, images.bin, points3D.bin packed field by field as COLMAP writes them:
+    a PINHOLE camera 1 (40x30, fx 50, fy 52, cx 20.5, cy 14.5) and an OPENCV camera 7; two
+    images (ids 5 and 2) with 2D points naming 3D points 11, 12 and -1 (none)."""
+    folder.mkdir(parents=True)
+    cams = struct.pack("<Q", 2)
+    cams += struct.pack("<iiQQ", 1, 1, 40, 30) + struct.pack("<4d", 50, 52, 20.5, 14.5)
+    cams += struct.pack("<iiQQ", 7, 4, 40, 30) + struct.pack("<8d", 50, 50, 20, 15, 0.1,
+                                                             -0.01, 0.001, 0.002)
+    (folder / "cameras.bin").write_bytes(cams)
+    ims = struct.pack("<Q", 2)
+    ims += struct.pack("<idddddddi", 5, 1, 0, 0, 0, 0.5, -1, 2, 1) + b"b.png\0"
+    ims += struct.pack("<Q", 3) + struct.pack("<ddq", 1, 2, 11) + struct.pack("<ddq", 3, 4, -1)
+    ims += struct.pack("<ddq", 5, 6, 12)
+    ims += struct.pack("<idddddddi", 2, 0, 0, 1, 0, 0, 0, 3, 7) + b"a.png\0"
+    ims += struct.pack("<Q", 0)
+    (folder / "images.bin").write_bytes(ims + trailing)
+    pts = struct.pack("<Q", 2)
+    pts += struct.pack("<QdddBBBdQ", 11, 1, 2, 3, 9, 9, 9, 0.5, 1) + struct.pack("<ii", 5, 0)
+    pts += struct.pack("<QdddBBBdQ", 12, -1, 0, 7, 9, 9, 9, 0.5, 0)
+    (folder / "points3D.bin").write_bytes(pts)
+
+
+def test_binary_model_packed_by_hand():
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as d:
+        folder = Path(d) / "sparse" / "0"
+        _pack_model(folder)
+        cams, images, points = read_model(folder)
+    assert cams[1].model == "PINHOLE" and (cams[1].width, cams[1].height) == (40, 30)
+    assert cams[1].focal() == (50.0, 52.0) and cams[1].param("cx") == 20.5
+    assert cams[1].opencv_coefficients("here") is None
+    assert cams[7].model == "OPENCV"
+    assert cams[7].opencv_coefficients("here") == (0.1, -0.01, 0.0, 0.001, 0.002)
+    assert sorted(images) == [2, 5] and images[5].name == "b.png" and images[2].camera_id == 7
+    np.testing.assert_array_equal(images[5].point3d_ids, [11, -1, 12])
+    assert images[2].point3d_ids.size == 0
+    np.testing.assert_array_equal(images[5].world_to_camera()[:3, 3], [0.5, -1, 2])
+    # (0, 0, 1, 0): a half turn about Y
+    np.testing.assert_allclose(images[2].world_to_camera()[:3, :3], np.diag([-1, 1, -1]),
+                               atol=1e-15)
+    np.testing.assert_array_equal(points["ids"], [11, 12])
+    np.testing.assert_array_equal(points["xyz"], [[1, 2, 3], [-1, 0, 7]])
+
+
+def test_text_model_with_comments_and_an_empty_points_line(tmp_path):
+    """COLMAP's text layout: '#' comments, two lines per image, the second empty for an image
+    without 2D points; the same model as the binary one reads the same."""
+    folder = tmp_path / "sparse" / "0"
+    folder.mkdir(parents=True)
+    (folder / "cameras.txt").write_text(
+        "# Camera list with one line of data per camera:\n#   CAMERA_ID, MODEL, WIDTH, HEIGHT, "
+        "PARAMS[]\n# Number of cameras: 2\n1 PINHOLE 40 30 50 52 20.5 14.5\n"
+        "7 OPENCV 40 30 50 50 20 15 0.1 -0.01 0.001 0.002\n")
+    (folder / "images.txt").write_text(
+        "# Image list with two lines of data per image:\n"
+        "5 1 0 0 0 0.5 -1 2 1 b.png\n1 2 11 3 4 -1 5 6 12\n"
+        "2 0 0 1 0 0 0 3 7 a.png\n\n")
+    (folder / "points3D.txt").write_text("# 3D point list\n11 1 2 3 9 9 9 0.5 5 0\n"
+                                         "12 -1 0 7 9 9 9 0.5\n")
+    cams, images, points = read_model(folder)
+    packed = tmp_path / "bin" / "sparse" / "0"
+    _pack_model(packed)
+    cams_b, images_b, points_b = read_model(packed)
+    assert cams == cams_b
+    for k in (2, 5):
+        a, b = images[k], images_b[k]
+        assert (a.name, a.camera_id) == (b.name, b.camera_id)
+        np.testing.assert_array_equal(a.point3d_ids, b.point3d_ids)
+        np.testing.assert_array_equal(a.world_to_camera(), b.world_to_camera())
+    np.testing.assert_array_equal(points["xyz"], points_b["xyz"])
+
+
+@pytest.mark.parametrize("text", [False, True])
+def test_write_model_reads_back(tmp_path, text):
+    rng = np.random.default_rng(1)
+    cams = [Camera(1, "SIMPLE_RADIAL", 64, 48, (60.0, 32.0, 24.0, -0.05)),
+            Camera(3, "PINHOLE", 64, 48, (61.0, 62.0, 31.5, 23.5))]
+    ims = []
+    for k in range(3):
+        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        q *= np.sign(np.linalg.det(q))
+        ims.append(Image(10 + k, rotation_to_quaternion(q), rng.normal(size=3), 1 + 2 * (k % 2),
+                         f"dir/im {k}.jpg", np.array([k + 1, -1, 4], np.int64)))
+    pts = {"ids": np.arange(1, 5, dtype=np.int64), "xyz": rng.normal(size=(4, 3))}
+    write_model(tmp_path, cams, ims, pts, text=text)
+    c, i, p = read_model(tmp_path)
+    assert c == {cam.id: cam for cam in cams}
+    for im in ims:
+        got = i[im.id]
+        assert (got.name, got.camera_id) == (im.name, im.camera_id)
+        np.testing.assert_allclose(got.world_to_camera(), im.world_to_camera(), atol=1e-12)
+        np.testing.assert_array_equal(got.point3d_ids, im.point3d_ids)
+    np.testing.assert_allclose(p["xyz"], pts["xyz"], atol=1e-15)
+
+
+# ------------------------------------------------------------------ COLMAP captures
+
+def forward_c2w(n, rng):
+    """n OpenGL cameras near (1, 2, 3) looking roughly along -X (forward-facing)."""
+    eyes = np.array([1.0, 2.0, 3.0]) + rng.uniform(-0.3, 0.3, size=(n, 3))
+    return np.stack([look_at(e, e + np.array([-5.0, 0.3, 0.2])) for e in eyes])
+
+
+def write_capture(root, rng, c2w, h=6, w=8, fx=7.0, fy=7.5, model="PINHOLE", extra=(),
+                  depths=None, folders=("images",), text=False):
+    """A COLMAP capture of RGB PNGs: one camera, image ids in reverse name order (the loader
+    sorts by name), and for image k 3D points straight ahead at the depths ``depths[k]``
+    (default 2, 3, 4), each on the camera's optical axis."""
+    params = {"PINHOLE": (fx, fy, w / 2, h / 2)}.get(model, (fx, fy, w / 2, h / 2) + tuple(extra))
+    cam = Camera(1, model, w, h, params)
+    ims, ids, xyz, images = [], [], [], {}
+    n = len(c2w)
+    for k, P in enumerate(c2w):
+        w2c = np.linalg.inv(P @ GL_TO_OPENCV)
+        zs = (2.0, 3.0, 4.0) if depths is None else depths[k]
+        first = len(ids) + 1
+        for z in zs:
+            ids.append(len(ids) + 1)
+            xyz.append(P[:3, 3] - P[:3, 2] * z)            # z ahead along -Z of the OpenGL pose
+        ims.append(Image(n - k, rotation_to_quaternion(w2c[:3, :3]), w2c[:3, 3].copy(), 1,
+                         f"IMG_{k:04d}.jpg.png", np.arange(first, first + len(zs))))
+    write_model(root / "sparse" / "0", [cam], ims,
+                {"ids": np.asarray(ids), "xyz": np.asarray(xyz)}, text=text)
+    for folder in folders:
+        f = 1 if folder == "images" else int(folder.split("_")[1])
+        (root / folder).mkdir(parents=True)
+        for k in range(n):
+            img = np.round(rng.uniform(0, 1, size=(h // f, w // f, 3)) * 255) / 255
+            write_png(root / folder / f"IMG_{k:04d}.jpg.png", img.astype(np.float32))
+            images[(folder, k)] = img
+    return images
+
+
+@pytest.mark.parametrize("text", [False, True])
+def test_colmap_capture_split_poses_intrinsics_and_bounds(tmp_path, rng, text):
+    """Every 8th image by name is test; the poses are the written ones up to the upright
+    frame; the intrinsics are the camera's; each image's bounds are the 0.1th / 99.9th
+    percentiles of the depths of its points (2, 3, 4: 2.002 and 3.998); the forward-facing
+    box is every frustum between 0.9 x near and far."""
+    from drnerf.loaders import _frustum_box, has_split
+
+    c2w = forward_c2w(10, rng)
+    images = write_capture(tmp_path, rng, c2w, text=text)
+    train, test = load_dataset(tmp_path, "train"), load_dataset(tmp_path, "test")
+    assert train.format == "colmap" and len(train) == 8 and len(test) == 2
+    assert test.names == ["images/IMG_0000.jpg.png", "images/IMG_0008.jpg.png"]
+    assert not has_split(tmp_path, "val")
+    np.testing.assert_allclose(test.images[1, ..., :3], images[("images", 8)], atol=1e-6)
+    K = train.intrinsics[0]
+    assert (K.fx, K.fy, K.cx, K.cy, K.width, K.height) == (7.0, 7.5, 4.0, 3.0, 8, 6)
+    np.testing.assert_allclose(np.linalg.inv(test.c2w[0]) @ test.c2w[1],
+                               np.linalg.inv(c2w[0]) @ c2w[8], atol=1e-9)
+    np.testing.assert_allclose(test.world_from_file @ c2w[8], test.c2w[1], atol=1e-9)
+    assert test.forward_facing
+    near, far = np.percentile([2.0, 3.0, 4.0], [0.1, 99.9])
+    assert (near, far) == pytest.approx((2.002, 3.998))
+    assert test.depth_bounds == pytest.approx((near, far))
+    every = test.world_from_file @ c2w
+    box = _frustum_box(every, [K] * 10, np.full(10, 0.9 * near), np.full(10, far))
+    np.testing.assert_allclose(test.aabb, box, atol=1e-9)
+
+
+def test_colmap_bounds_use_only_points_in_front_and_fill_images_without_points(tmp_path, rng):
+    """Image 0 sees points at depths 1..100 (bounds: their percentiles), image 1 only a point
+    behind it (depth -2) and image 2 none: both get the nearest near and farthest far of the
+    others. Forward-facing: unit viewing directions averaging to at least 0.7."""
+    from drnerf.loaders import colmap_depth_bounds
+
+    c2w = forward_c2w(3, rng)
+    write_capture(tmp_path, rng, c2w, depths=[np.arange(1.0, 101.0), [-2.0], []])
+    from drnerf.colmap import find_model
+    cams, by_id, points = read_model(find_model(tmp_path))
+    ims = sorted(by_id.values(), key=lambda im: im.name)
+    bds = colmap_depth_bounds(ims, points, "here")
+    expect = np.percentile(np.arange(1.0, 101.0), [0.1, 99.9])
+    np.testing.assert_allclose(bds, [expect, expect, expect])
+    dome = np.stack([look_at(4.0 * np.array([math.cos(a) * math.cos(e), math.sin(a) * math.cos(e),
+                                             math.sin(e)]), np.zeros(3))
+                     for a in np.linspace(0, 2 * math.pi, 12, endpoint=False)
+                     for e in (math.radians(30), math.radians(60))])
+    # the dome's directions average to (0, 0, -(sin 30° + sin 60°) / 2): 0.683 long
+    assert not looks_one_way(dome) and looks_one_way(c2w)
+    assert looks_one_way(dome[1::2])                             # 60° alone: 0.866, one way
+
+
+def test_colmap_cameras_around_an_object_and_downscaled_images(tmp_path, rng):
+    """A ring of cameras about (5, -2, 1): the cube about it (as LLFF's); --downscale 2 reads
+    images_2/ with the intrinsics scaled to its size, and without it area-downscales."""
+    centre = np.array([5.0, -2.0, 1.0])
+    c2w = np.stack([look_at(centre + 4.0 * np.array([math.cos(a), math.sin(a), 0.2]), centre)
+                    for a in np.linspace(0, 2 * math.pi, 16, endpoint=False)])
+    images = write_capture(tmp_path, rng, c2w, folders=("images", "images_2"))
+    ds = load_dataset(tmp_path, "train", downscale=2)
+    assert not ds.forward_facing
+    r = 4.0 * math.sqrt(1.04)
+    np.testing.assert_allclose(ds.aabb, [[-r / 2, -r / 2, -0.8 - r / 2],
+                                         [r / 2, r / 2, -0.8 + r / 2]], atol=1e-9)
+    np.testing.assert_allclose(ds.images[0, ..., :3], images[("images_2", 1)], atol=1e-6)
+    K = ds.intrinsics[0]
+    assert (K.fx, K.fy, K.cx, K.cy, K.width, K.height) == (3.5, 3.75, 2.0, 1.5, 4, 3)
+    (tmp_path / "images_2" / "IMG_0003.jpg.png").unlink()        # incomplete: images/ then
+    ds = load_dataset(tmp_path, "train", downscale=2)
+    assert ds.images.shape[1:3] == (3, 4) and ds.intrinsics[0].fx == 3.5
+    np.testing.assert_allclose(ds.images[0, 0, 0, :3], images[("images", 1)][:2, :2].mean(axis=(0, 1)),
+                               atol=1e-6)
+
+
+def test_colmap_opencv_distortion_is_removed_and_fisheye_refused(tmp_path, rng):
+    c2w = forward_c2w(3, rng)
+    coeffs = (0.05, -0.01, 0.002, 0.001)                        # k1, k2, p1, p2
+    images = write_capture(tmp_path / "cv", rng, c2w, h=12, w=16, fx=14.0, fy=14.0,
+                           model="OPENCV", extra=coeffs)
+    ds = load_dataset(tmp_path / "cv", "train")
+    K = Intrinsics(14.0, 14.0, 8.0, 6.0, 16, 12)
+    want = undistort_image(images[("images", 1)].astype(np.float32), K,
+                           (0.05, -0.01, 0.0, 0.002, 0.001))
+    np.testing.assert_allclose(ds.images[0, ..., :3], want, atol=1e-6)
+    assert np.abs(want - images[("images", 1)]).max() > 0.05      # the distortion mattered
+    write_capture(tmp_path / "fish", rng, c2w, model="OPENCV_FISHEYE", extra=(0.1, 0, 0, 0))
+    with pytest.raises(UserError, match="OPENCV_FISHEYE, not supported.*image_undistorter"):
+        load_dataset(tmp_path / "fish", "train")
+    write_capture(tmp_path / "full", rng, c2w, model="FULL_OPENCV",
+                  extra=(0.1, 0, 0, 0, 0, 0.2, 0, 0))
+    with pytest.raises(UserError, match="FULL_OPENCV with k4..k6"):
+        load_dataset(tmp_path / "full", "train")
+
+
+def test_colmap_bad_input_is_one_line(tmp_path, rng, capsys):
+    c2w = forward_c2w(3, rng)
+
+    def capture(name, **kw):
+        root = tmp_path / name
+        write_capture(root, rng, c2w, **kw)
+        return root
+
+    def refused(root, match):
+        with pytest.raises(UserError, match=match):
+            load_dataset(root, "train")
+
+    root = capture("trunc")
+    data = (root / "sparse/0/images.bin").read_bytes()
+    (root / "sparse/0/images.bin").write_bytes(data[:-5])
+    refused(root, r"images.bin: the file ends early .*truncated or non-COLMAP")
+    (root / "sparse/0/images.bin").write_bytes(data + b"\0\0")
+    refused(root, r"images.bin: 2 bytes after the last record")
+    (root / "sparse/0/images.bin").unlink()
+    refused(root, "has cameras.bin but no images.bin")
+    root = capture("noimg")
+    (root / "images" / "IMG_0001.jpg.png").unlink()
+    refused(root, r"1 of the model's 3 images are not in .*first: 'IMG_0001.jpg.png'")
+    assert main(["train", str(root), "--out", str(tmp_path / "run")]) == 2
+    assert "1 of the model's 3 images are not in" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+    root = capture("cam", text=True)
+    txt = (root / "sparse/0/cameras.txt").read_text().replace("\n1 PINHOLE", "\n4 PINHOLE")
+    (root / "sparse/0/cameras.txt").write_text(txt)
+    refused(root, "uses camera 1, which cameras.txt does not define")
+    (root / "sparse/0/cameras.txt").write_text("1 PINHOLE_X 8 6 7 7 4 3\n")
+    refused(root, "unknown camera model 'PINHOLE_X'")
+    (root / "sparse/0/cameras.txt").write_text("1 PINHOLE 8 6 7 7 4\n")
+    refused(root, "PINHOLE has 4 parameters, the line gives 3")
+    (root / "sparse/0/cameras.txt").write_text("1 PINHOLE 8 6 0 7 4 3\n")
+    refused(root, "focal length 0, 7")
+    root = capture("one")
+    write_capture(root / "x", rng, c2w[:1])
+    (root / "sparse").rename(root / "old")
+    (root / "x" / "sparse").rename(root / "sparse")
+    refused(root, "1 registered image")
+    root = capture("nopts")
+    (root / "sparse/0/points3D.bin").unlink()
+    refused(root, "no points3D.bin or points3D.txt")
+    root = capture("behind", depths=[[-1.0], [-2.0], []])
+    refused(root, "no image observes a 3D point in front of it")
+    root = capture("tall")
+    for f in (root / "images").iterdir():
+        write_png(f, np.zeros((8, 6, 3), np.float32))
+    refused(root, r"camera 1 is 8x6, but 'IMG_0001.jpg.png' is 6x8, another aspect ratio")
+
+
+def test_make_colmap_writes_a_capture_the_loader_reads_back(tmp_path, rng):
+    """scripts/make_colmap.py on a drnerf-layout dataset (PNG, EXR with depth Z): view k of
+    the split order train, test is image view_<k>; the test split is views 0 and 8 with their
+    images and relative pose; each image's points lie at its depths, so its bounds are
+    percentiles of them; the text model reads the same."""
+    from script_module import load_script
+
+    from test_loaders import check_written_again, write_depth_views
+
+    src, c2w = tmp_path / "src", forward_c2w(10, rng)
+    depths = write_depth_views(src, c2w, rng)
+    script = load_script("make_colmap")
+    assert script.main([str(src), str(tmp_path / "cm"), "--points", "1000"]) == 0
+    assert script.main([str(src), str(tmp_path / "cmt"), "--text", "--points", "1000"]) == 0
+    test = load_dataset(tmp_path / "cm", "test")
+    check_written_again(test, src, c2w)
+    # every pixel that hits (47 per view, fewer than --points) is a point: depth along the
+    # ray is the EXR's, so the optical-axis depth is it times the ray's cosine
+    from drnerf.colmap import find_model
+    from drnerf.camera import rays_numpy
+    from drnerf.loaders import colmap_depth_bounds
+
+    K = test.intrinsics[0]
+    cams, by_id, points = read_model(find_model(tmp_path / "cm"))
+    ims = sorted(by_id.values(), key=lambda im: im.name)
+    j, i = np.nonzero(depths[3] > 0)
+    _, d = rays_numpy(c2w[3], K, i + 0.5, j + 0.5)
+    axial = depths[3][j, i] * (d @ -c2w[3][:3, 2])
+    np.testing.assert_allclose(colmap_depth_bounds(ims, points, "x")[3],
+                               np.percentile(axial, [0.1, 99.9]), rtol=1e-6)
+    text = load_dataset(tmp_path / "cmt", "test")
+    np.testing.assert_allclose(text.c2w, test.c2w, atol=1e-12)
+    assert text.depth_bounds == pytest.approx(test.depth_bounds)

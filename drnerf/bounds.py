@@ -26,10 +26,15 @@ class SceneBounds:
     near: float | None = None
     far: float | None = None
     aabb: tuple | None = None
+    #: All of space, contracted about ``aabb`` (:mod:`drnerf.contraction`): rays run from
+    #: ``near`` (default 0) to a far distance standing in for infinity, not only inside the box.
+    contract: bool = False
 
     def __post_init__(self):
         if self.aabb is None and (self.near is None or self.far is None):
             raise UserError("scene bounds: need near and far, or an aabb")
+        if self.contract and self.aabb is None:
+            raise UserError("scene bounds: a contracted scene needs its box (aabb)")
         if self.aabb is not None:
             box = np.asarray(self.aabb, dtype=np.float64).reshape(2, 3)
             if not np.all(np.isfinite(box)) or not np.all(box[0] < box[1]):
@@ -39,8 +44,11 @@ class SceneBounds:
             raise UserError(f"scene bounds: need 0 <= near < far, got {self.near}, {self.far}")
 
     def to_dict(self) -> dict:
-        return {"near": self.near, "far": self.far,
-                "aabb": None if self.aabb is None else [list(r) for r in self.aabb]}
+        d = {"near": self.near, "far": self.far,
+             "aabb": None if self.aabb is None else [list(r) for r in self.aabb]}
+        if self.contract:
+            d["contract"] = True
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "SceneBounds":
@@ -48,6 +56,6 @@ class SceneBounds:
         if not isinstance(d, dict):
             raise UserError(f"scene bounds: expected {{near, far, aabb}}, got {d!r}")
         try:
-            return cls(d.get("near"), d.get("far"), d.get("aabb"))
+            return cls(d.get("near"), d.get("far"), d.get("aabb"), bool(d.get("contract", False)))
         except (TypeError, ValueError) as exc:
             raise UserError(f"scene bounds: bad values {d}: {exc}") from None

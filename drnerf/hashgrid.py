@@ -438,8 +438,16 @@ class HashGridField:
     # ------------------------------------------------------------------ evaluation
     def normalized(self, points):
         """x̂ = (p - aabb_min) / (aabb_max - aabb_min) clamped to [0, 1] and the mask of
-        points inside the box. points: mi.Point3f[N] → (mi.Point3f[N], mi.Bool[N])."""
+        points inside the box; with a contracted occupancy config (``occupancy.contract``)
+        x̂ = (u + 2) / 4 of the contracted point u (:mod:`drnerf.contraction`), every point
+        inside. points: mi.Point3f[N] → (mi.Point3f[N], mi.Bool[N])."""
         import drjit as dr
+        import mitsuba as mi
+        if self.config.occupancy.contract:      # all of space, contracted into [-2, 2]^3
+            from drnerf.contraction import dr_contract
+
+            u = dr_contract(points, self.config.aabb_min, self.config.aabb_max)
+            return dr.clip((u + 2.0) * 0.25, 0.0, 1.0), dr.full(mi.Bool, True, dr.width(u))
         lo, hi = self._aabb
         x = (points - lo) / (hi - lo)
         inside = dr.all((x >= 0) & (x <= 1))

@@ -91,6 +91,9 @@ class Dataset:
     #: (4, 4) from the file's world frame to this dataset's (LLFF: :func:`upright_frame`),
     #: or None when the file's poses are used as they are.
     world_from_file: np.ndarray | None = None
+    #: Whether ``aabb`` is drnerf's guess (:func:`guess_box`: a capture of cameras around
+    #: something, whose file gives no box), not the file's: content may lie beyond it.
+    box_guessed: bool = False
 
     def __len__(self) -> int:
         return self.images.shape[0]
@@ -600,10 +603,12 @@ def _load_nerfstudio(root: Path, split: str, downscale: int) -> Dataset:
     images, Ks = _load_views(root, entries, factor, where)
     c2w = np.stack([e[2] for e in entries])
     near, far, aabb = _bounds_from_meta(meta, where)
-    if aabb is None and (near is None or far is None):
+    guessed = aabb is None and (near is None or far is None)
+    if guessed:
         aabb = guess_box(np.stack([_pose(f, where) for f in frames]), where)
     return Dataset(images, c2w, Ks, near, far, aabb, "srgb", split, root, "nerfstudio",
-                   names=[str(e[0].relative_to(root.resolve())) for e in entries])
+                   names=[str(e[0].relative_to(root.resolve())) for e in entries],
+                   box_guessed=guessed)
 
 
 def attention_centre(c2w: np.ndarray):
@@ -857,7 +862,8 @@ def _capture_dataset(root: Path, split: str, fmt: str, where: str, c2w_file: np.
     return Dataset(images, c2w_all[chosen], Ks, None, None, aabb, "srgb", split, root, fmt,
                    names=[rel[i] for i in chosen],
                    depth_bounds=(float(bds[:, 0].min()), float(bds[:, 1].max())),
-                   forward_facing=forward, world_from_file=world_from_file)
+                   forward_facing=forward, world_from_file=world_from_file,
+                   box_guessed=not forward)
 
 
 # --------------------------------------------------------------------------------------------

@@ -494,9 +494,18 @@ def _chunk_bar(enabled: bool, n: int, chunk: int):
 def new_model(field_name: str, bounds: SceneBounds, seed: int = 0, bg=(1.0, 1.0, 1.0),
               colorspace: str = "srgb") -> Model:
     """A freshly initialised model of registered field config ``field_name`` for a scene."""
-    from drnerf.field import make_field
+    import dataclasses
 
-    field = make_field(field_name, aabb=bounds.aabb, seed=seed)
+    from drnerf.field import make_config, make_field
+
+    config = make_config(field_name, aabb=bounds.aabb, seed=seed)
+    if bounds.contract:
+        if not hasattr(config, "occupancy"):
+            raise UserError(f"field {field_name!r} cannot contract space: --contract needs an "
+                            "occupancy-grid field (--config fast or hashgrid)")
+        config = dataclasses.replace(config, occupancy=dataclasses.replace(
+            config.occupancy, contract=True))
+    field = make_field(config)
     return Model(field, None, bounds, bg, colorspace)
 
 
@@ -522,7 +531,7 @@ def model_from_checkpoint(ckpt) -> Model:
     if bounds.aabb is not None and (bounds.near is not None or bounds.far is not None):
         # runs trained before near/far gave way to the box: near/far were distances from
         # the dataset's cameras, the box holds the scene for any camera
-        bounds = SceneBounds(aabb=bounds.aabb)
+        bounds = SceneBounds(aabb=bounds.aabb, contract=bounds.contract)
     return Model(field, sampler, bounds, rec.bg, rec.colorspace, rec,
                  Similarity.from_dict(rec.frame), env, NDCWarp.from_dict(rec.warp))
 

@@ -102,6 +102,10 @@ class OccupancyConfig:
     #: every padded size the adaptive ray count passes through), and no padding beyond the
     #: budget is evaluated. False: every kept sample of every ray, padded to a bucket size.
     fill_budget: bool = True
+    #: The grid and the candidates cover all of space contracted (:mod:`drnerf.contraction`):
+    #: the box held as it is, everything beyond it in a shell, rays out to a far distance
+    #: standing in for infinity. For captures without bounds.
+    contract: bool = False
 
     def __post_init__(self):
         g = self.resolution
@@ -203,13 +207,16 @@ class OccupancyGrid:
     c = (i_x G + i_y) G + i_z; ``bits``: ``mi.UInt32[G^3 / 32]``, bit c & 31 of word c >> 5.
     """
 
-    def __init__(self, aabb_min, aabb_max, resolution: int = 128):
+    def __init__(self, aabb_min, aabb_max, resolution: int = 128, contract: bool = False):
         import drjit as dr
         import mitsuba as mi
 
         self.aabb_min = tuple(float(v) for v in aabb_min)
         self.aabb_max = tuple(float(v) for v in aabb_max)
         self.resolution = int(resolution)
+        #: The cells cover contracted space u in [-2, 2]^3 of the box (all of space), not
+        #: the box itself.
+        self.contract = bool(contract)
         n = self.n_cells
         # opaque (evaluated) arrays: kernels that read them stay the same after a refresh
         self.density = dr.opaque(mi.Float, -1.0, n)
@@ -226,10 +233,16 @@ class OccupancyGrid:
         import drjit as dr
         import mitsuba as mi
 
-        lo, hi = mi.ScalarPoint3f(self.aabb_min), mi.ScalarPoint3f(self.aabb_max)
         G = self.resolution
-        x = (points - lo) * (G / (hi - lo))
-        inside = dr.all((x >= 0) & (x <= G))
+        if self.contract:
+            from drnerf.contraction import dr_contract
+
+            x = (dr_contract(points, self.aabb_min, self.aabb_max) + 2.0) * (G / 4.0)
+            inside = dr.full(mi.Bool, True, dr.width(x))
+        else:
+            lo, hi = mi.ScalarPoint3f(self.aabb_min), mi.ScalarPoint3f(self.aabb_max)
+            x = (points - lo) * (G / (hi - lo))
+            inside = dr.all((x >= 0) & (x <= G))
         i = mi.Vector3u(dr.clip(mi.Vector3i(dr.floor(x)), 0, G - 1))
         return (i.x * G + i.y) * G + i.z, inside
 
@@ -282,8 +295,14 @@ class OccupancyGrid:
         u = [uniform(seed, m, 10 + k) for k in range(3)]
         ijk = mi.Point3f(mi.Float(cells // (G * G)), mi.Float((cells // G) % G),
                          mi.Float(cells % G))
-        lo, hi = mi.ScalarPoint3f(self.aabb_min), mi.ScalarPoint3f(self.aabb_max)
-        p = lo + (ijk + mi.Point3f(*u)) * ((hi - lo) / G)
+        if self.contract:
+            from drnerf.contraction import dr_uncontract
+
+            p = dr_uncontract((ijk + mi.Point3f(*u)) * (4.0 / G) - 2.0, self.aabb_min,
+                              self.aabb_max)
+        else:
+            lo, hi = mi.ScalarPoint3f(self.aabb_min), mi.ScalarPoint3f(self.aabb_max)
+            p = lo + (ijk + mi.Point3f(*u)) * ((hi - lo) / G)
         with dr.suspend_grad():
             sigma = dr.detach(density_fn(p))
             old = self.density
@@ -326,6 +345,11 @@ class OccupancyGrid:
         c = np.nonzero(occ[:self.n_cells])[0]
         ijk = np.stack([c // (G * G), (c // G) % G, c % G], axis=1).astype(np.float64)
         lo, hi = np.array(self.aabb_min), np.array(self.aabb_max)
+        if self.contract:
+            from drnerf.contraction import uncontract
+
+            y = uncontract((ijk + 0.5) * (4.0 / G) - 2.0)
+            return (0.5 * (lo + hi) + y * 0.5 * (hi - lo)).astype(np.float32)
         return (lo + (ijk + 0.5) * (hi - lo) / G).astype(np.float32)
 
 
@@ -363,7 +387,7 @@ class OccupancySampler:
     def __init__(self, aabb_min, aabb_max, config: OccupancyConfig = OccupancyConfig(),
                  target_samples: int = 1 << 16, culling: bool = True):
         self.config = config
-        self.grid = OccupancyGrid(aabb_min, aabb_max, config.resolution)
+        self.grid = OccupancyGrid(aabb_min, aabb_max, config.resolution, config.contract)
         #: Culling on/off (off: every candidate in the box is evaluated; for tests/benchmarks).
         self.culling = culling
         #: Samples per training step the trainer's batch-size controller aims at.
@@ -421,7 +445,15 @@ class OccupancySampler:
 
         S = self.config.n_samples
         u = None if key is None else uniform(key, dr.width(o) * S, 1)
-        t = stratified_samples(near, far, S, u)
+        if self.config.contract:
+            from drnerf.contraction import dr_ray_mid, dr_t_of_s
+
+            k = mi.Float(dr.tile(dr.arange(mi.UInt32, S), dr.width(o)))
+            s = (k + (0.5 if u is None else u)) * (1.0 / S)
+            mid = dr_ray_mid(o, d, self.grid.aabb_min, self.grid.aabb_max, near)
+            t = dr_t_of_s(s, dr.repeat(near, S), dr.repeat(mid, S), dr.repeat(far, S))
+        else:
+            t = stratified_samples(near, far, S, u)
         dirs = dr.repeat(d, S)
         points = dr.fma(dirs, t, dr.repeat(o, S))
         return t, mi.Point3f(points), mi.Vector3f(dirs)
@@ -553,12 +585,18 @@ class OccupancySampler:
         acc = [dr.zeros(mi.Float, R) for _ in range(5)]     # Σ w r, Σ w g, Σ w b, Σ w, Σ w t
         n_evaluated = 0
         alive = far > near
+        mid = None
+        if self.config.contract:
+            from drnerf.contraction import dr_ray_mid
+
+            mid = dr_ray_mid(o, d, self.grid.aabb_min, self.grid.aabb_max, near)
+            dr.eval(mid)
         for k in range(K):
             rays = dr.compress(alive if T_min <= 0 else alive & (dr.exp(-tau_ray) >= T_min))
             if dr.width(rays) == 0:
                 break
             part, n = self._render_segment(field, o, d, near, far, rays, S * k // K,
-                                           S * (k + 1) // K, tau_ray)
+                                           S * (k + 1) // K, tau_ray, mid)
             n_evaluated += n
             for a, v in zip(acc + [tau_ray], part):        # rays are distinct: no atomics
                 dr.scatter(a, dr.gather(mi.Float, a, rays) + v, rays)
@@ -582,7 +620,8 @@ class OccupancySampler:
         return -(-self.config.n_samples // max(1, min(self.config.n_samples,
                                                        self.render_segments)))
 
-    def _render_segment(self, field, o, d, near, far, rays, i0: int, i1: int, tau_ray):
+    def _render_segment(self, field, o, d, near, far, rays, i0: int, i1: int, tau_ray,
+                        mid=None):
         """Samples i0 <= i < i1 of the rays ``rays`` (``mi.UInt32[A]``): per-ray partial sums
         (Σ w r, Σ w g, Σ w b, Σ w, Σ w t, Σ σ δ), each ``mi.Float[A]``, and the number of
         samples evaluated. t_i and δ_i are those of :func:`stratified_samples` (midpoints)
@@ -598,7 +637,7 @@ class OccupancySampler:
             """Point, direction and δ of candidate j of the segment (sample j % L of ray
             j // L of ``rays``)."""
             t, delta, ray = self._segment_t(near, far, dr.gather(mi.UInt32, rays, j // L),
-                                            j % L + start)
+                                            j % L + start, mid)
             dirs = dr.gather(mi.Vector3f, d, ray)
             return mi.Point3f(dr.fma(dirs, t, dr.gather(mi.Point3f, o, ray))), dirs, delta
 
@@ -623,7 +662,7 @@ class OccupancySampler:
         sums = [dr.zeros(mi.Float, A) for _ in range(5)]
         base = dr.arange(mi.UInt32, A) * L
         for k in range(L):
-            t_k, delta_k, _ = self._segment_t(near, far, rays, start + k)
+            t_k, delta_k, _ = self._segment_t(near, far, rays, start + k, mid)
             kept = dr.gather(mi.Bool, keep, base + k)
             sigma_k = dr.gather(mi.Float, sigma, base + k, kept)
             T = dr.exp(-tau)                          # T_i = exp(-Σ_{j<i} σ_j δ_j)
@@ -634,14 +673,24 @@ class OccupancySampler:
             sums = [dr.fma(w, v, acc) for v, acc in zip((c.x, c.y, c.z, 1.0, t_k), sums)]
         return sums + [tau - dr.gather(mi.Float, tau_ray, rays)], n
 
-    def _segment_t(self, near, far, ray, i):
+    def _segment_t(self, near, far, ray, i, mid=None):
         """Midpoint candidate t_i of ray ``ray`` (``mi.UInt32``, index into near/far) and its
-        interval δ_i = t_{i+1} - t_i (far - t_{S-1} for the last): ``(t, δ, ray)``."""
+        interval δ_i = t_{i+1} - t_i (far - t_{S-1} for the last): ``(t, δ, ray)``. With a
+        contracted grid ``mid`` holds each ray's exit from the box
+        (:func:`drnerf.contraction.dr_ray_mid`) and t_i follows the contracted spacing."""
         import drjit as dr
         import mitsuba as mi
 
         S = self.config.n_samples
         n0, f0 = dr.gather(mi.Float, near, ray), dr.gather(mi.Float, far, ray)
+        if mid is not None:
+            from drnerf.contraction import dr_t_of_s
+
+            m0 = dr.gather(mi.Float, mid, ray)
+            t = dr_t_of_s((mi.Float(i) + 0.5) * (1.0 / S), n0, m0, f0)
+            t_next = dr.select(i == S - 1, f0,
+                               dr_t_of_s((mi.Float(i) + 1.5) * (1.0 / S), n0, m0, f0))
+            return t, t_next - t, ray
         step = (f0 - n0) * (1.0 / S)
         t = dr.fma(mi.Float(i) + 0.5, step, n0)
         t_next = dr.select(i == S - 1, f0, dr.fma(mi.Float(i + 1) + 0.5, step, n0))

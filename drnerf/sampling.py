@@ -285,9 +285,14 @@ def near_far(o: mi.Point3f, d: mi.Vector3f, bounds) -> tuple:
     """Per-ray sampling interval ``(near: mi.Float[R], far: mi.Float[R])`` for rays o
     ``mi.Point3f[R]``, unit d ``mi.Vector3f[R]`` and :class:`drnerf.bounds.SceneBounds`:
     the planes [near, far] intersected with the box's slab interval. Rays missing the box get
-    far = near (they render as background)."""
+    far = near (they render as background). Contracted bounds (``bounds.contract``): from near
+    (default 0) to :func:`drnerf.contraction.far_distance` of the box, for every ray."""
     n = dr.width(o)
     near = dr.full(mi.Float, bounds.near if bounds.near is not None else 0.0, n)
+    if getattr(bounds, "contract", False):
+        from drnerf.contraction import far_distance
+
+        return near, dr.full(mi.Float, far_distance(*bounds.aabb), n)
     far = dr.full(mi.Float, bounds.far if bounds.far is not None else 1e30, n)
     if bounds.aabb is not None:
         t0, t1, hit = near_far_from_aabb(o, d, bounds.aabb[0], bounds.aabb[1])

@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drnerf.bounds import SceneBounds
+from drnerf.bounds import DEFAULT_AABB, SceneBounds
 from drnerf.config import check_config
 from drnerf.errors import UserError
 
@@ -156,6 +156,13 @@ class TrainConfig:
     #: (:mod:`drnerf.ndc`, the original paper's forward-facing scenes): 'auto' (a forward-facing
     #: capture with depth bounds, e.g. LLFF data), 'on' or 'off'.
     ndc: str = "auto"
+    #: Contract all of space about the scene box (:mod:`drnerf.contraction`, mip-NeRF 360's
+    #: answer to captures without bounds: a garden, a street, a floor to the horizon), so
+    #: the field holds content at any distance: 'auto' (a capture of cameras around
+    #: something whose box drnerf had to guess, opaque at every pixel and not on a plain
+    #: backdrop: a real 360 capture), 'on' or 'off'. Occupancy-grid fields only; excludes
+    #: NDC and the environment map (the contracted shell holds the background).
+    contract: str = "auto"
 
     def __post_init__(self):
         default_adam = DEFAULT_ADAM.get(self.field, (1e-3, (0.9, 0.999), 1e-8))
@@ -196,6 +203,7 @@ class TrainConfig:
             (self.pose_pivot in ("camera", "scene"), "pose-pivot must be camera or scene"),
             (self.environment in ("auto", "on", "off"), "environment must be auto, on or off"),
             (self.ndc in ("auto", "on", "off"), "ndc must be auto, on or off"),
+            (self.contract in ("auto", "on", "off"), "contract must be auto, on or off"),
         ]
         check_config(checks, "train config")
 
@@ -898,7 +906,12 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
     msgs = [f"data: {len(td.train)} training views {td.train.width}x{td.train.height} "
             f"({td.train.format}, {td.train.colorspace}); validation: {td.val_note}"]
     # before the run folder exists: a refused --ndc on leaves nothing behind
-    warp, note = ndc_warp_for(config, td.train) if ckpt is None else (None, None)
+    if ckpt is None and config.contract == "on" and "on" in (config.ndc, config.environment):
+        other = "--ndc on" if config.ndc == "on" else "--environment on (the contracted " \
+            "shell holds the background)"
+        raise UserError(f"--contract on and {other} exclude each other: give one")
+    warp, note = (None, None) if ckpt is not None or config.contract == "on" else \
+        ndc_warp_for(config, td.train)
     run_dir.mkdir(parents=True, exist_ok=True)
     if ckpt is not None:
         model = model_from_checkpoint(ckpt)
@@ -918,12 +931,22 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
         if model is None:
             bounds = td.train.scene_bounds() if warp is None else SceneBounds(
                 aabb=warp.ndc_box(td.train.c2w, td.train.intrinsics))
+            if warp is None and contract_for(config, td.train, backdrop):
+                bounds = SceneBounds(aabb=bounds.aabb or DEFAULT_AABB, contract=True)
+                box = np.asarray(bounds.aabb)
+                msgs.append("space contracted about the box "
+                            f"({', '.join(f'{v:.3g}' for v in box[0])}) - "
+                            f"({', '.join(f'{v:.3g}' for v in box[1])}): the field reaches "
+                            "infinity, no environment map (" + (
+                                "--contract on)" if config.contract == "on" else
+                                "a capture around a guessed box, opaque everywhere; "
+                                "--contract off for a box and an environment map)"))
             model = new_model(config.field, bounds, config.seed, eval_background(config.bg),
                               config.colorspace)
         env = None
         if warp is not None:
             model.warp = warp
-        if warp is None or config.environment == "on":
+        if (warp is None or config.environment == "on") and not model.bounds.contract:
             env = environment_for(config, td.train, backdrop)
         if env is not None:
             model.environment = env
@@ -998,6 +1021,24 @@ def ndc_warp_for(config: TrainConfig, train_ds) -> tuple:
                   f"{spread:.1f} times its view ("
                   + ("--ndc on)" if config.ndc == "on" else
                      "a forward-facing capture; --ndc off to train in its box)"))
+
+
+def contract_for(config: TrainConfig, train_ds, backdrop: str | None = None) -> bool:
+    """Whether a new run contracts space (:mod:`drnerf.contraction`): with ``contract`` 'on',
+    or 'auto' for an occupancy-grid field on a capture whose box drnerf guessed (the
+    dataset's ``box_guessed``: cameras around something, no box in the files), not
+    forward-facing, with training images opaque at every pixel and not on a plain
+    ``backdrop`` (:func:`backdrop_for`), unless ``environment`` is 'on': a real 360 capture,
+    whose background lies at every distance beyond the box. Measured on two such captures written from Mitsuba scenes
+    (1500 steps, see the README): +4.3 and +9.6 dB over the box and its environment map."""
+    from drnerf.environment import opaque_images
+    from drnerf.field import make_config
+
+    if config.contract != "auto":
+        return config.contract == "on"
+    return (train_ds.box_guessed and not train_ds.forward_facing and backdrop is None
+            and config.environment != "on" and hasattr(make_config(config.field), "occupancy")
+            and bool(opaque_images(train_ds.images)))
 
 
 def backdrop_for(config: TrainConfig, train_ds) -> str | None:

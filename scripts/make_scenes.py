@@ -503,12 +503,25 @@ STREET = {
 }
 
 
+def sun(direction, irradiance) -> str:
+    """A directional emitter."""
+    return ('  <emitter type="directional">' + _vec("direction", direction, "vector")
+            + _rgb("irradiance", irradiance) + "</emitter>")
+
+
+def own_frame_head(max_depth: int, sensor) -> list[str]:
+    """The first lines of a scene in its own frame: 64 spp by default, a path tracer of
+    ``max_depth``, its sensor (``lookat_sensor`` arguments) and the materials' heading."""
+    return ['  <default name="spp" value="64"/>',
+            f'  <integrator type="path"><integer name="max_depth" value="{max_depth}"/>'
+            '</integrator>',
+            lookat_sensor(*sensor, id_="camera"),
+            "  <!-- materials -->"]
+
+
 def street_scene() -> str:
     c = STREET
-    p = ['  <default name="spp" value="64"/>',
-         '  <integrator type="path"><integer name="max_depth" value="6"/></integrator>',
-         lookat_sensor(*c["sensor"], id_="camera"),
-         "  <!-- materials -->",
+    p = own_frame_head(6, c["sensor"]) + [
          checker("floor_mat", (0.2, 0.2, 0.22), (0.8, 0.75, 0.7), (24, 24)),
          checker("wall_mat", (0.1, 0.3, 0.5), (0.9, 0.9, 0.85), (16, 6)),
          plastic("red", (0.7, 0.1, 0.05), rough=0.2),
@@ -525,11 +538,58 @@ def street_scene() -> str:
     p.append(cylinder("post", *c["post"], "green"))
     p.append('  <emitter type="constant"><rgb name="radiance" value="0.6, 0.65, 0.8"/>'
              '</emitter>')
-    p.append('  <emitter type="directional">' + _vec("direction", (-0.4, -1.0, -0.5), "vector")
-             + _rgb("irradiance", (2.5, 2.3, 2.0)) + "</emitter>")
+    p.append(sun((-0.4, -1.0, -0.5), (2.5, 2.3, 2.0)))
     return own_frame_scene("street: a forward-facing +Y-up scene, a ball, a crate, a post and "
                            "a big ball from 1.5 to 15 units ahead of its camera on a checker "
                            "floor, a checker wall at 20 units and a sky.", p)
+
+
+GARDEN = {
+    "sensor": ((3.0, 1.6, 2.0), (0.0, 0.6, 0.0), (0.0, 1.0, 0.0), 50.0, (320, 240)),
+    "lawn": ((0.0, 0.0, 0.0), (60.0, 0.0, 60.0)),           # centre, half extents (y = 0)
+    "table": ((0.0, 0.5, 0.0), (0.6, 0.04, 0.4)),           # top: centre, half extents
+    "legs": [(0.5, 0.3), (-0.5, 0.3), (0.5, -0.3), (-0.5, -0.3)],   # (x, z), 0.04 x 0.25 half
+    "ball": ((-0.2, 0.72, 0.05), 0.18),
+    "cube": ((0.25, 0.64, -0.05), 0.1, 30.0),               # centre, half size, turn about y
+    "pillars": [(7.0, 0.0), (-7.0, 0.0), (0.0, 7.0), (0.0, -7.0), (4.95, 4.95),
+                (-4.95, -4.95)],                            # (x, z), radius 0.4, height 2.5
+    "hedges": [((0.0, 1.2, 15.0), (15.0, 1.2, 0.5)), ((0.0, 1.2, -15.0), (15.0, 1.2, 0.5)),
+               ((15.0, 1.2, 0.0), (0.5, 1.2, 15.0)), ((-15.0, 1.2, 0.0), (0.5, 1.2, 15.0))],
+    "houses": [((6.0, 3.0, -25.0), (4.0, 3.0, 3.0), "white"),
+               ((-22.0, 4.0, 8.0), (3.0, 4.0, 3.0), "stone")],
+}
+
+
+def garden_scene() -> str:
+    c = GARDEN
+    p = own_frame_head(5, c["sensor"]) + [
+         checker("lawn_mat", (0.15, 0.35, 0.12), (0.3, 0.5, 0.2), (60, 60)),
+         checker("stone", (0.5, 0.45, 0.4), (0.75, 0.72, 0.65), (8, 4)),
+         checker("hedge", (0.05, 0.25, 0.08), (0.2, 0.4, 0.1), (30, 3)),
+         plastic("red", (0.7, 0.1, 0.05), rough=0.2),
+         diffuse("wood", (0.45, 0.28, 0.12)), diffuse("blue", (0.1, 0.2, 0.6)),
+         diffuse("white", (0.8, 0.8, 0.8)),
+         "  <!-- geometry: see scenes/README.md for the exact values -->"]
+    centre, half = c["lawn"]
+    p.append(_rectangle("lawn", centre, half, (0, 1, 0), '<ref id="lawn_mat"/>'))
+    p.append(box("table_top", *c["table"], "wood"))
+    for k, (x, z) in enumerate(c["legs"]):
+        p.append(box(f"leg_{k}", (x, 0.25, z), (0.04, 0.25, 0.04), "wood"))
+    p.append(sphere("ball", *c["ball"], "red"))
+    centre, half, ry = c["cube"]
+    p.append(box("cube", centre, (half, half, half), "blue", rotate_y_deg=ry))
+    for k, (x, z) in enumerate(c["pillars"]):
+        p.append(cylinder(f"pillar_{k}", (x, 0.0, z), (x, 2.5, z), 0.4, "stone"))
+    for k, (centre, half) in enumerate(c["hedges"]):
+        p.append(box(f"hedge_{k}", centre, half, "hedge"))
+    for k, (centre, half, mat) in enumerate(c["houses"]):
+        p.append(box(f"house_{k}", centre, half, mat))
+    p.append('  <emitter type="envmap"><string name="filename" value="textures/studio.exr"/>'
+             '<float name="scale" value="1.2"/></emitter>')
+    p.append(sun((-0.4, -1.0, -0.3), (2.0, 1.9, 1.7)))
+    return own_frame_scene("garden: a +Y-up scene without bounds, a table with a ball and a "
+                           "cube at its centre on a lawn to the horizon, stone pillars at 7, "
+                           "hedges at 15, houses at 25 and a sky.", p)
 
 
 def write_rgb_exr(path: Path, img: np.ndarray) -> None:
@@ -552,7 +612,8 @@ def main(argv=None) -> int:
     write_rgb_exr(out / "textures" / "studio.exr", studio_envmap())
     for name, make in (("lego", lego_scene), ("crane", crane_scene), ("glossy", glossy_scene),
                        ("analytic", analytic_scene), ("community", community_scene),
-                       ("room", room_scene), ("street", street_scene)):
+                       ("room", room_scene), ("street", street_scene),
+                       ("garden", garden_scene)):
         (out / f"{name}.xml").write_text(make())
         print(f"wrote {out / (name + '.xml')}")
     return 0

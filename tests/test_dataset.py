@@ -111,10 +111,20 @@ def analytic_dataset(tmp_path_factory):
 # ---------------------------------------------------------------------------------------------
 
 def test_committed_scenes_match_their_generator(tmp_path):
+    """Every file the generator writes is committed as written, and every committed scene
+    loads in Mitsuba (a duplicate id or a missing file would stop it)."""
+    import mitsuba as mi
+
+    from drnerf.dataset import load_scene
+
     _make_scenes_module().main(["--out", str(tmp_path)])
-    for name in ("lego.xml", "crane.xml", "glossy.xml", "analytic.xml", "community.xml",
-                 "room.xml", "meshes/cylinder.obj"):
+    names = sorted(p.name for p in tmp_path.glob("*.xml"))
+    assert names == sorted(p.name for p in (ROOT / "scenes").glob("*.xml"))
+    assert {"lego.xml", "street.xml", "garden.xml"} <= set(names)
+    for name in names + ["meshes/cylinder.obj"]:
         assert (tmp_path / name).read_text() == (ROOT / "scenes" / name).read_text(), name
+    for name in names:
+        assert isinstance(load_scene(ROOT / "scenes" / name), mi.Scene), name
     new, old = (read_exr(p / "textures" / "studio.exr") for p in (tmp_path, ROOT / "scenes"))
     assert set(new) == set(old) == {"R", "G", "B"}
     for c in "RGB":

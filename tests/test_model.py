@@ -312,14 +312,14 @@ def _reach(graph, module):
 
 
 def test_core_modules_import_no_workflow_and_loaders_no_rendering():
-    """camera, encoding, sampling, render, bounds, rng and framing reach (through every import,
+    """camera, encoding, sampling, render, bounds, rng, framing and contraction reach (through every import,
     lazy ones included) only each other and errors; the dataset loaders reach only the data
     layer (file formats, COLMAP's among them, colour conversions, cameras, bounds, framing), so no rendering code
     and no workflow: every other module of the package, present or added later, counts as
     one."""
     graph = _import_graph()
     core = {f"drnerf.{m}" for m in ("camera", "encoding", "sampling", "render", "bounds",
-                                     "rng", "framing")}
+                                     "rng", "framing", "contraction")}
     assert core <= set(graph) and "drnerf.export" in graph and "drnerf.commands.export" in graph
     for name in core:
         assert _reach(graph, name) <= core | {"drnerf.errors"}, (name, _reach(graph, name))

@@ -18,7 +18,8 @@ def add_arguments(parser) -> None:
 def describe_run(path) -> dict:
     """What a run is, from its checkpoint record and the ``eval_*.json`` beside it: field,
     data (folder, image size, downscale), steps and training seconds, the space the field
-    lives in (its box or near/far; NDC; a pose-refined frame; the data's upright frame), the
+    lives in (its box or near/far; contracted about its box; NDC; a pose-refined frame; the
+    data's upright frame), the
     background or environment, and each evaluation's PSNR with its protocol. UserError (one
     line) for a folder without a checkpoint."""
     from pathlib import Path
@@ -31,6 +32,7 @@ def describe_run(path) -> dict:
     space = {"box": None if rec.bounds.aabb is None else [list(r) for r in rec.bounds.aabb],
              "near_far": None if rec.bounds.near is None else [rec.bounds.near, rec.bounds.far],
              "ndc": None if warp is None else {"near": warp["near"], "far": warp["far"]},
+             "contracted": bool(rec.bounds.contract),
              "pose_refined": rec.frame is not None,
              "data_frame": rec.data_frame}
     evals = {}
@@ -62,6 +64,8 @@ def _print_run(info: dict) -> None:
     elif space["box"]:
         lo, hi = (", ".join(f"{v:.4g}" for v in c) for c in space["box"])
         where = f"box ({lo}) - ({hi})"
+        if space.get("contracted"):
+            where = f"all of space, contracted about the {where}"
     else:
         where = f"near/far {space['near_far']}"
     if space["pose_refined"]:

@@ -91,6 +91,11 @@ def add_arguments(parser) -> None:
                         help="train in the normalised device coordinates of the cameras' mean "
                              "pose, as the original paper's forward-facing scenes: auto "
                              "(default) for a forward-facing capture with depth bounds (LLFF)")
+    parser.add_argument("--contract", choices=["auto", "on", "off"], default=None,
+                        help="contract all of space about the scene box (mip-NeRF 360), so the "
+                             "field holds content at any distance: for captures without bounds "
+                             "(a garden, a street, a floor to the horizon); auto (default): "
+                             "for a capture around a box drnerf guessed, opaque everywhere")
     parser.add_argument("--resume", action="store_true",
                         help="continue the run in --out from its last checkpoint (same result "
                              "as an uninterrupted run)")
@@ -112,7 +117,8 @@ _FIELDS = {"config": "field", "iters": "iters", "batch_rays": "batch_rays", "lr"
            "precrop_frac": "precrop_frac", "pose_refine": "pose_refine", "pose_lr": "pose_lr",
            "pose_reg": "pose_reg", "pose_warmup": "pose_warmup", "pose_c2f": "pose_c2f",
            "pose_pivot": "pose_pivot", "lr_warmup": "lr_warmup", "mlp_l2": "mlp_l2",
-           "distortion": "distortion", "environment": "environment", "ndc": "ndc"}
+           "distortion": "distortion", "environment": "environment", "ndc": "ndc",
+           "contract": "contract"}
 
 
 def config_from_args(args):

@@ -101,29 +101,10 @@ class GridSpec:
 
 
 def parse_bbox(text, default) -> np.ndarray:
-    """``'auto'`` -> ``default`` (2, 3); ``'x0,y0,z0,x1,y1,z1'`` -> float64 (2, 3).
+    """``--bbox``: :func:`drnerf.bounds.parse_box` ('auto' -> ``default``)."""
+    from drnerf.bounds import parse_box
 
-    UserError for a wrong count, a non-number, a non-finite value or min >= max on an axis.
-    """
-    if text is None or str(text).strip().lower() == "auto":
-        box = np.asarray(default, np.float64).reshape(2, 3)
-        where = "the model's scene box"
-    else:
-        parts = str(text).split(",")
-        if len(parts) != 6:
-            raise UserError(f"--bbox needs 6 comma-separated numbers x0,y0,z0,x1,y1,z1 (or "
-                            f"auto), got {text!r}")
-        try:
-            box = np.array([float(p) for p in parts], np.float64).reshape(2, 3)
-        except ValueError:
-            raise UserError(f"--bbox {text!r}: not all numbers") from None
-        where = f"--bbox {text}"
-    if not np.all(np.isfinite(box)):
-        raise UserError(f"{where}: the box is not finite ({box.tolist()})")
-    if not np.all(box[1] > box[0]):
-        raise UserError(f"{where}: the box is empty (need x0 < x1, y0 < y1, z0 < z1; got "
-                        f"min {box[0].tolist()}, max {box[1].tolist()})")
-    return box
+    return parse_box(text, default, "--bbox")
 
 
 def auto_box(aabb, pad: float = 0.02) -> np.ndarray:

@@ -421,10 +421,27 @@ class Model:
                 sigma[s:s + QUERY_CHUNK] = sig.numpy()
         return sigma, rgb
 
+    def data_frame(self) -> np.ndarray:
+        """(4, 4) from the world frame of the dataset's files to the run's (the record's
+        ``data_frame``: LLFF and COLMAP captures are put upright), the identity when the
+        files' poses were used as they are."""
+        rec = self.record
+        m = None if rec is None else getattr(rec, "data_frame", None)
+        return np.eye(4) if m is None else np.asarray(m, np.float64).reshape(4, 4)
+
+    #: A contracted model's :meth:`occupied_cells` stop at this many box half-sizes from the
+    #: box's centre (the cells beyond reach infinity).
+    CONTRACTED_CELLS_EXTENT = 4.0
+
     def occupied_cells(self):
-        """float32 (M, 3) world centres of the occupied occupancy-grid cells, or None."""
+        """float32 (M, 3) world centres of the occupied occupancy-grid cells, or None (in
+        contracted space, those within :data:`CONTRACTED_CELLS_EXTENT` half-sizes of the box)."""
         fn = getattr(self.sampler, "occupied_cells", None)
         cells = None if fn is None else fn()
+        if cells is not None and self.bounds.contract:
+            lo, hi = (np.asarray(v, np.float64) for v in self.bounds.aabb)
+            y = np.abs((cells - 0.5 * (lo + hi)) / (0.5 * (hi - lo))).max(axis=1)
+            cells = cells[y <= self.CONTRACTED_CELLS_EXTENT]
         if cells is not None and self.warp is not None:
             zf = 1.0 + 2.0 * self.warp.near / -self.warp.far
             cells = self.warp.inverse_points(cells[cells[:, 2] <= zf])
@@ -491,9 +508,18 @@ def _chunk_bar(enabled: bool, n: int, chunk: int):
     return tqdm(total=n, unit="px", unit_scale=True, leave=False, dynamic_ncols=True)
 
 
+#: Candidates per ray of a contracted field (at least): its rays run out to infinity. At a fixed
+#: 1500 steps on two unbounded captures (scenes/garden.xml and a 360 view of
+#: scenes/street.xml as COLMAP data, seed 0), 96 / 128 / 192 candidates gave 28.43 / 28.69 /
+#: 28.30 and 28.37 / 29.65 / 30.01 dB.
+CONTRACTED_SAMPLES = 128
+
+
 def new_model(field_name: str, bounds: SceneBounds, seed: int = 0, bg=(1.0, 1.0, 1.0),
               colorspace: str = "srgb") -> Model:
-    """A freshly initialised model of registered field config ``field_name`` for a scene."""
+    """A freshly initialised model of registered field config ``field_name`` for a scene
+    (with contracted ``bounds``: its occupancy grid contracted, at least
+    :data:`CONTRACTED_SAMPLES` candidates per ray)."""
     import dataclasses
 
     from drnerf.field import make_config, make_field
@@ -504,7 +530,8 @@ def new_model(field_name: str, bounds: SceneBounds, seed: int = 0, bg=(1.0, 1.0,
             raise UserError(f"field {field_name!r} cannot contract space: --contract needs an "
                             "occupancy-grid field (--config fast or hashgrid)")
         config = dataclasses.replace(config, occupancy=dataclasses.replace(
-            config.occupancy, contract=True))
+            config.occupancy, contract=True,
+            n_samples=max(config.occupancy.n_samples, CONTRACTED_SAMPLES)))
     field = make_field(config)
     return Model(field, None, bounds, bg, colorspace)
 

@@ -63,6 +63,14 @@ class TrainingDiverged(UserError):
     """The loss became NaN or infinite; the last good checkpoint is kept."""
 
 
+def _is_box(box) -> bool:
+    try:
+        b = np.asarray(box, np.float64).reshape(2, 3)
+    except (TypeError, ValueError):
+        return False
+    return bool(np.all(np.isfinite(b)) and np.all(b[0] < b[1]))
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Everything that defines a training run (saved as ``RUN/config.json``)."""
@@ -163,6 +171,9 @@ class TrainConfig:
     #: backdrop: a real 360 capture), 'on' or 'off'. Occupancy-grid fields only; excludes
     #: NDC and the environment map (the contracted shell holds the background).
     contract: str = "auto"
+    #: The scene box ``[[x0, y0, z0], [x1, y1, z1]]`` to train in (and to contract about),
+    #: in place of the dataset's own or guessed box; None: the dataset's.
+    box: tuple | None = None
 
     def __post_init__(self):
         default_adam = DEFAULT_ADAM.get(self.field, (1e-3, (0.9, 0.999), 1e-8))
@@ -204,6 +215,8 @@ class TrainConfig:
             (self.environment in ("auto", "on", "off"), "environment must be auto, on or off"),
             (self.ndc in ("auto", "on", "off"), "ndc must be auto, on or off"),
             (self.contract in ("auto", "on", "off"), "contract must be auto, on or off"),
+            (self.box is None or _is_box(self.box), "box must be [[x0, y0, z0], [x1, y1, z1]] "
+                                                    "with finite min < max"),
         ]
         check_config(checks, "train config")
 
@@ -931,16 +944,21 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
         if model is None:
             bounds = td.train.scene_bounds() if warp is None else SceneBounds(
                 aabb=warp.ndc_box(td.train.c2w, td.train.intrinsics))
-            if warp is None and contract_for(config, td.train, backdrop):
-                bounds = SceneBounds(aabb=bounds.aabb or DEFAULT_AABB, contract=True)
-                box = np.asarray(bounds.aabb)
+            if warp is None and config.box is not None:
+                bounds = SceneBounds(aabb=np.asarray(config.box, np.float64).reshape(2, 3))
+            box = None if warp is not None else contract_box(config, td.train, backdrop)
+            if box is not None:
+                bounds = SceneBounds(aabb=box, contract=True)
+                why = "--contract on" if config.contract == "on" else (
+                    "a capture around a guessed box" if td.train.box_guessed or config.box
+                    else "the dataset's box is many times the cube its cameras look at")
                 msgs.append("space contracted about the box "
                             f"({', '.join(f'{v:.3g}' for v in box[0])}) - "
                             f"({', '.join(f'{v:.3g}' for v in box[1])}): the field reaches "
-                            "infinity, no environment map (" + (
-                                "--contract on)" if config.contract == "on" else
-                                "a capture around a guessed box, opaque everywhere; "
-                                "--contract off for a box and an environment map)"))
+                            f"infinity, no environment map ({why}"
+                            + ("" if config.contract == "on" else
+                               ", opaque everywhere; --contract off for a box and an "
+                               "environment map") + ")")
             model = new_model(config.field, bounds, config.seed, eval_background(config.bg),
                               config.colorspace)
         env = None
@@ -1023,22 +1041,53 @@ def ndc_warp_for(config: TrainConfig, train_ds) -> tuple:
                      "a forward-facing capture; --ndc off to train in its box)"))
 
 
-def contract_for(config: TrainConfig, train_ds, backdrop: str | None = None) -> bool:
-    """Whether a new run contracts space (:mod:`drnerf.contraction`): with ``contract`` 'on',
-    or 'auto' for an occupancy-grid field on a capture whose box drnerf guessed (the
-    dataset's ``box_guessed``: cameras around something, no box in the files), not
-    forward-facing, with training images opaque at every pixel and not on a plain
-    ``backdrop`` (:func:`backdrop_for`), unless ``environment`` is 'on': a real 360 capture,
-    whose background lies at every distance beyond the box. Measured on two such captures written from Mitsuba scenes
-    (1500 steps, see the README): +4.3 and +9.6 dB over the box and its environment map."""
+#: ``--contract auto`` also contracts a dataset whose own box is at least this many times the
+#: cube its cameras look at (:func:`drnerf.loaders.guess_box`) along its longest side: a scene
+#: on a floor or terrain to the horizon, whose box spans the floor; then about that cube.
+OVERSIZED_BOX = 4.0
+
+
+def contract_box(config: TrainConfig, train_ds, backdrop: str | None = None):
+    """The box a new run contracts space about (:mod:`drnerf.contraction`), float64 (2, 3), or
+    None for no contraction. ``contract`` 'on': ``config.box``, else the dataset's box (else
+    the fields' default). 'auto': for an occupancy-grid field on a capture that is not
+    forward-facing (nor do its cameras all look one way, :func:`drnerf.loaders.looks_one_way`),
+    with training images opaque at every pixel and not on a plain
+    ``backdrop`` (:func:`backdrop_for`), unless ``environment`` is 'on', and either
+
+    - whose box drnerf guessed (the dataset's ``box_guessed``: cameras around something, no
+      box in the files; a real 360 capture, its background at every distance beyond the
+      box): about ``config.box`` or that box; or
+    - whose own box is :data:`OVERSIZED_BOX` times the cube its cameras look at (a floor to
+      the horizon; their optical axes meet near a point), without ``config.box``: about that
+      cube.
+
+    Measured at 1500 steps (see the README): +4.6 and +10.9 dB over the box and its
+    environment map on two 360 captures written from Mitsuba scenes as COLMAP data, +1.1
+    and +3.4 dB on the drnerf datasets of those scenes, whose boxes span their floors."""
     from drnerf.environment import opaque_images
     from drnerf.field import make_config
+    from drnerf.loaders import attention_centre, guess_box, looks_one_way
 
+    own = config.box if config.box is not None else train_ds.aabb
     if config.contract != "auto":
-        return config.contract == "on"
-    return (train_ds.box_guessed and not train_ds.forward_facing and backdrop is None
-            and config.environment != "on" and hasattr(make_config(config.field), "occupancy")
-            and bool(opaque_images(train_ds.images)))
+        if config.contract == "off":
+            return None
+        return np.asarray(DEFAULT_AABB if own is None else own, np.float64).reshape(2, 3)
+    c2w = np.asarray(train_ds.c2w, np.float64)
+    if (train_ds.forward_facing or looks_one_way(c2w) or backdrop is not None
+            or config.environment == "on"
+            or not hasattr(make_config(config.field), "occupancy")
+            or not opaque_images(train_ds.images)):
+        return None
+    if train_ds.box_guessed or config.box is not None:
+        return np.asarray(own, np.float64).reshape(2, 3) if train_ds.box_guessed else None
+    if train_ds.aabb is None or attention_centre(c2w) is None:
+        return None
+    cube = guess_box(c2w, str(train_ds.path))
+    box = np.asarray(train_ds.aabb, np.float64).reshape(2, 3)
+    ratio = float(np.max(box[1] - box[0]) / np.max(cube[1] - cube[0]))
+    return cube if ratio >= OVERSIZED_BOX else None
 
 
 def backdrop_for(config: TrainConfig, train_ds) -> str | None:

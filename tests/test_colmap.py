@@ -1,6 +1,7 @@
 """COLMAP sparse models (drnerf.colmap) and COLMAP captures (drnerf.loaders), on small models
 written in temporary folders: bytes packed by hand in COLMAP's layout, text files written by
 hand, and drnerf.colmap.write_model."""
+import json
 import math
 import struct
 
@@ -351,3 +352,45 @@ def test_make_colmap_writes_a_capture_the_loader_reads_back(tmp_path, rng):
     text = load_dataset(tmp_path / "cmt", "test")
     np.testing.assert_allclose(text.c2w, test.c2w, atol=1e-12)
     assert text.depth_bounds == pytest.approx(test.depth_bounds)
+
+
+def test_render_poses_and_export_in_the_files_frame(tmp_path, rng, capsys):
+    """A COLMAP capture is put upright; `render --poses FILE --frame data` takes cameras in
+    the files' (COLMAP's) frame: the test cameras given that way render the test views'
+    images; `export --frame data` maps geometry back by the inverse of data_frame."""
+    from types import SimpleNamespace
+
+    from drnerf.commands.export import _in_frame
+    from drnerf.io import read_image
+    from drnerf.model import load_model
+
+    c2w = forward_c2w(10, rng)
+    write_capture(tmp_path / "cap", rng, c2w, h=12, w=16, fx=14.0, fy=14.0)
+    run = tmp_path / "run"
+    assert main(["train", str(tmp_path / "cap"), "--out", str(run), "--iters", "6",
+                 "--val-every", "0", "--no-progress"]) == 0
+    model = load_model(run)
+    test = load_dataset(tmp_path / "cap", "test")
+    np.testing.assert_allclose(model.data_frame(), test.world_from_file, atol=1e-12)
+    frames = [{"file_path": f"v{k}", "transform_matrix": c2w[i].tolist()}
+              for k, i in enumerate((0, 8))]                  # the test images, files' frame
+    (tmp_path / "p.json").write_text(json.dumps({"fl_x": 14.0, "fl_y": 14.0, "cx": 8.0,
+                                                 "cy": 6.0, "w": 16, "h": 12,
+                                                 "frames": frames}))
+    assert main(["render", str(run), "--split", "test", "--out", str(tmp_path / "a")]) == 0
+    assert main(["render", str(run), "--poses", str(tmp_path / "p.json"), "--frame", "data",
+                 "--out", str(tmp_path / "b")]) == 0
+    a = sorted((tmp_path / "a").glob("*.png"))
+    b = sorted((tmp_path / "b").glob("*.png"))
+    a = [f for f in a if "depth" not in f.name and "opacity" not in f.name]
+    b = [f for f in b if "depth" not in f.name and "opacity" not in f.name]
+    assert len(a) == len(b) == 2
+    for fa, fb in zip(a, b):
+        np.testing.assert_allclose(read_image(fb), read_image(fa), atol=1.5 / 255)
+    assert main(["render", str(run), "--frame", "data", "--out", str(tmp_path / "c")]) == 2
+    assert "--frame is the frame of --poses" in capsys.readouterr().err
+    pts = rng.normal(size=(5, 3))
+    back = _in_frame(SimpleNamespace(frame="data"), model, pts)
+    want = (np.linalg.inv(test.world_from_file) @ np.c_[pts, np.ones(5)].T).T[:, :3]
+    np.testing.assert_allclose(back, want, atol=1e-5)
+    assert _in_frame(SimpleNamespace(frame="run"), model, pts) is pts

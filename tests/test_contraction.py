@@ -232,9 +232,18 @@ def test_training_with_contract_on_records_it_and_reloads_the_same(tmp_path, cap
     assert "environment:" not in log           # opaque images, yet no environment map
     rec = json.loads((run / "checkpoint.json").read_text())
     assert rec["bounds"]["contract"] is True and rec["sampler"]["contract"] is True
+    assert rec["sampler"]["n_samples"] == 128 > 96        # the fast config's 96, raised
     assert rec["field"]["occupancy"]["contract"] is True and rec["environment"] is None
     model = load_model(run)
     assert model.bounds.contract and model.sampler.grid.contract
+    cells = model.occupied_cells()             # drawn by the viewer: not out to infinity
+    reach = np.abs(cells).max(axis=1)          # the box is [-1, 1]^3
+    assert reach.max() <= 4.0 and (reach > 1.0).any() and (reach <= 1.0).any()
+    from drnerf.viewer.samples import batch_samples
+
+    drawn = batch_samples(model, np.array([[0.0, 0.0, 0.0], [0.0, -3.0, 1.0]]),
+                          np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]), 16)
+    np.testing.assert_allclose(drawn["segments"][:, 1], [[4.0, 0, 0], [0, 4.0, 1.0]], atol=1e-5)
     from drnerf.camera import Intrinsics, look_at
 
     K = Intrinsics.from_camera_angle_x(0.8, 12, 12)
@@ -260,17 +269,19 @@ def test_contract_refusals_are_one_line(tmp_path, capsys, flags, message):
     assert message in err and len(err.strip().splitlines()) == 1
 
 
-def test_contract_auto_is_for_360_captures_around_a_guessed_box(tmp_path, capsys):
-    """auto contracts a COLMAP ring of cameras (box guessed, opaque photographs), and not: a
-    forward-facing capture (NDC's), one on a plain backdrop, transparent images, a Blender
-    capture with its box, --environment on, or the classic field; the run says so and
-    `drnerf info` shows the contracted space."""
+def test_contract_auto_is_for_360_captures_and_boxes_far_larger_than_the_cameras_view(
+        tmp_path, capsys):
+    """auto contracts a COLMAP ring of cameras (box guessed, opaque photographs) about its
+    box, and a Blender capture whose own box is many times the cube its cameras look at (a
+    floor to the horizon) about that cube; not: a forward-facing capture, one on a plain
+    backdrop, transparent images, a Blender capture with a box of its scale, --environment
+    on, or the classic field. The run says so and `drnerf info` shows the contracted space."""
     from test_colmap import forward_c2w, write_capture
 
     from drnerf.camera import look_at
     from drnerf.commands.info import describe_run
-    from drnerf.loaders import load_dataset
-    from drnerf.train import TrainConfig, contract_for
+    from drnerf.loaders import guess_box, load_dataset
+    from drnerf.train import OVERSIZED_BOX, TrainConfig, contract_box
 
     rng = np.random.default_rng(2)
     ring = np.stack([look_at(np.array([3 * math.cos(a), 3 * math.sin(a), 1.0]), np.zeros(3))
@@ -280,18 +291,27 @@ def test_contract_auto_is_for_360_captures_around_a_guessed_box(tmp_path, capsys
     ring_ds = load_dataset(tmp_path / "ring", "train")
     assert ring_ds.box_guessed and not ring_ds.forward_facing
     auto = TrainConfig()
-    assert contract_for(auto, ring_ds) and not contract_for(auto, ring_ds, backdrop="white")
-    assert not contract_for(TrainConfig(environment="on"), ring_ds)
-    assert not contract_for(TrainConfig(field="classic"), ring_ds)
-    assert not contract_for(TrainConfig(contract="off"), ring_ds)
+    np.testing.assert_array_equal(contract_box(auto, ring_ds), ring_ds.aabb)
+    assert contract_box(auto, ring_ds, backdrop="white") is None
+    for cfg in (TrainConfig(environment="on"), TrainConfig(field="classic"),
+                TrainConfig(contract="off")):
+        assert contract_box(cfg, ring_ds) is None
     ff = load_dataset(tmp_path / "ff", "train")
-    assert not ff.box_guessed and not contract_for(auto, ff)
+    assert not ff.box_guessed and contract_box(auto, ff) is None
     see_through = load_dataset(tmp_path / "ring", "train")
     see_through.images[0, 0, 0, 3] = 0.5
-    assert not contract_for(auto, see_through)
-    _capture(tmp_path / "blender")
+    assert contract_box(auto, see_through) is None
+    _capture(tmp_path / "blender")                  # a ring about a [-1, 1]^3 box: its scale
     blender = load_dataset(tmp_path / "blender", "train")
-    assert not blender.box_guessed and contract_for(TrainConfig(contract="on"), blender)
+    assert not blender.box_guessed and contract_box(auto, blender) is None
+    np.testing.assert_array_equal(contract_box(TrainConfig(contract="on"), blender),
+                                  [[-1, -1, -1], [1, 1, 1]])
+    cube = guess_box(blender.c2w, "x")                 # half-size half of 3.16: 1.58
+    blender.aabb = np.array([[-20.0, -20.0, -1.0], [20.0, 20.0, 3.0]])   # 40 / 3.16 > 4
+    assert 40.0 / (cube[1, 0] - cube[0, 0]) >= OVERSIZED_BOX
+    np.testing.assert_allclose(contract_box(auto, blender), cube)
+    blender.aabb = np.array([[-5.0, -5.0, -1.0], [5.0, 5.0, 3.0]])       # 10 / 3.16 < 4
+    assert contract_box(auto, blender) is None
     run = tmp_path / "run"
     assert main(["train", str(tmp_path / "ring"), "--out", str(run), "--iters", "4",
                  "--val-every", "0", "--no-progress"]) == 0
@@ -300,3 +320,51 @@ def test_contract_auto_is_for_360_captures_around_a_guessed_box(tmp_path, capsys
     assert describe_run(run)["space"]["contracted"] is True
     assert main(["info", str(run)]) == 0
     assert "all of space, contracted about the box (" in capsys.readouterr().out
+
+
+def test_box_option_sets_the_box_trained_in_and_contracted_about(tmp_path, capsys):
+    """--box replaces the dataset's box (here the transforms' [-1, 1]^3), also as the box of
+    the contraction; a malformed box is one line."""
+    _capture(tmp_path / "data")
+    run = tmp_path / "run"
+    assert main(["train", str(tmp_path / "data"), "--out", str(run), "--iters", "3",
+                 "--val-every", "0", "--no-progress", "--contract", "on",
+                 "--box=-0.5,-0.25,0,0.5,0.75,2"]) == 0
+    assert "contracted about the box (-0.5, -0.25, 0) - (0.5, 0.75, 2)" in capsys.readouterr().out
+    rec = json.loads((run / "checkpoint.json").read_text())
+    assert rec["bounds"]["aabb"] == [[-0.5, -0.25, 0.0], [0.5, 0.75, 2.0]]
+    assert rec["field"]["aabb_min"] == [-0.5, -0.25, 0.0]
+    for box, message in (("1,2,3", "--box needs 6 comma-separated numbers"),
+                         ("0,0,0,1,1,nan", "the box is not finite"),
+                         ("0,0,0,1,-1,1", "the box is empty")):
+        assert main(["train", str(tmp_path / "data"), "--out", str(tmp_path / "r2"),
+                     "--iters", "2", f"--box={box}"]) == 2
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_contracted_run_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch):
+    """Paused at half its steps and resumed from the checkpoint, a contracted run ends with
+    the uninterrupted run's parameters (one Dr.Jit thread: the same arithmetic) and stays
+    contracted."""
+    from test_train import run_full_and_resumed
+
+    from drnerf.train import TrainConfig
+
+    _capture(tmp_path / "data")
+    prev = dr.thread_count()
+    dr.set_thread_count(1)
+    try:
+        cfg = TrainConfig(iters=12, val_every=0, ckpt_every=0, seed=3, contract="on")
+        full, resumed = run_full_and_resumed(tmp_path / "data", tmp_path, cfg)
+    finally:
+        dr.set_thread_count(prev)
+    assert resumed.model.bounds.contract and resumed.model.sampler.grid.contract
+    a, b = full.model.field.state_arrays(), resumed.model.field.state_arrays()
+    from drnerf.train import build_trainer
+
+    start = build_trainer(tmp_path / "data", tmp_path / "fresh", cfg,
+                          progress=False).model.field.state_arrays()
+    for k in a:
+        np.testing.assert_allclose(b[k], a[k], rtol=1e-5, atol=1e-6)
+    assert not np.allclose(a["hash.table"], start["hash.table"])       # it did train

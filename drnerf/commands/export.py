@@ -39,6 +39,11 @@ def add_arguments(p) -> None:
                         "pixels wide (default 50; 0: all)")
     p.add_argument("--data", default=None,
                    help="the training dataset (default: the one the run was trained on)")
+    p.add_argument("--frame", choices=["run", "data"], default="run",
+                   help="the world frame of the mesh and points: run (default: the run's, that "
+                        "of its dataset as loaded) or data (that of the dataset's files: for "
+                        "LLFF and COLMAP captures, which drnerf puts upright, COLMAP's own "
+                        "frame, where its point cloud lies)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -91,11 +96,21 @@ def run(args) -> int:
         _write_mesh(args, model, cameras, settings, progress)
     if args.pointcloud:
         pc = ex.export_pointcloud(model, cameras, args.points, progress)
-        ex.write_ply(args.pointcloud, pc["points"],
+        ex.write_ply(args.pointcloud, _in_frame(args, model, pc["points"]),
                      ex.display_and_linear(pc["rgb"], model.colorspace)[0])
         print(f"wrote {args.pointcloud}: {len(pc['points'])} points (of {pc['total']} opaque "
               "training pixels)")
     return 0
+
+
+def _in_frame(args, model, points):
+    """``points`` (n, 3) of the run's world in the frame ``--frame`` asks for."""
+    import numpy as np
+
+    if args.frame == "run":
+        return points
+    m = np.linalg.inv(model.data_frame())
+    return (np.asarray(points, np.float64) @ m[:3, :3].T + m[:3, 3]).astype(np.float32)
 
 
 def _write_mesh(args, model, cameras, settings, progress: bool) -> None:
@@ -108,7 +123,7 @@ def _write_mesh(args, model, cameras, settings, progress: bool) -> None:
 
     res = ex.export_mesh(model, cameras, settings, progress)
     srgb, linear = ex.display_and_linear(res["rgb"], model.colorspace)
-    ex.write_ply(args.mesh, res["verts"], srgb, res["faces"],
+    ex.write_ply(args.mesh, _in_frame(args, model, res["verts"]), srgb, res["faces"],
                  linear if args.mitsuba else None)
     t = res["timings"]
     print(f"wrote {args.mesh}: {len(res['verts'])} vertices, {len(res['faces'])} faces "

@@ -27,6 +27,11 @@ def add_arguments(parser) -> None:
                              "dataset's camera) or a nerfstudio viewer camera path "
                              "(camera_path with camera_to_world and fov), in the dataset's "
                              "world frame")
+    parser.add_argument("--frame", choices=["run", "data"], default="run",
+                        help="the world frame of --poses: run (default: the run's, that of "
+                             "its dataset as loaded) or data (that of the dataset's files: "
+                             "for LLFF and COLMAP captures, which drnerf puts upright, "
+                             "COLMAP's own frame in OpenGL axes)")
     parser.add_argument("--orbit", type=int, default=None, metavar="N",
                         help="render N frames on a circle around the scene instead (for a "
                              "dataset of views around a scene's sensor: the circle about the "
@@ -83,6 +88,8 @@ def run(args) -> int:
     check_supersample(args.supersample)
     if args.scene is not None and args.poses is not None:
         raise UserError("give either --scene or --poses, not both")
+    if args.frame != "run" and args.poses is None:
+        raise UserError("--frame is the frame of --poses: give --poses FILE.json with it")
     if args.scene is not None:
         from drnerf.scene_sensors import run_render_command
         return run_render_command(args)
@@ -169,12 +176,15 @@ def _path_views(args, model, kw) -> list:
     """The cameras of ``--poses FILE`` (:func:`drnerf.camera_path.read_cameras`), sized
     by --width/--height; where the file gives no image size or field of view, the run's
     dataset's first camera (else 200x200 at Blender's default field of view) gives them."""
+    import numpy as np
+
     from drnerf.camera_path import read_cameras
     from drnerf.errors import UserError
     from drnerf.views import orbit_defaults, resize_intrinsics, View
 
     fallback = orbit_defaults(_first_split(args, model.record, kw), model.bounds)["K"]
-    views = [View(v.name, v.c2w, resize_intrinsics(v.K, args.width, args.height))
+    to_run = model.data_frame() if args.frame == "data" else np.eye(4)
+    views = [View(v.name, to_run @ v.c2w, resize_intrinsics(v.K, args.width, args.height))
              for v in read_cameras(args.poses, fallback_K=fallback)]
     views = views[:args.limit] if args.limit else views
     if args.video is not None and len({(v.K.width, v.K.height) for v in views}) > 1:

@@ -96,6 +96,10 @@ def add_arguments(parser) -> None:
                              "field holds content at any distance: for captures without bounds "
                              "(a garden, a street, a floor to the horizon); auto (default): "
                              "for a capture around a box drnerf guessed, opaque everywhere")
+    parser.add_argument("--box", default=None, metavar="X0,Y0,Z0,X1,Y1,Z1",
+                        help="train in this scene box (and contract space about it with "
+                             "--contract) instead of the dataset's own or guessed box (write "
+                             "--box=X0,... when X0 is negative)")
     parser.add_argument("--resume", action="store_true",
                         help="continue the run in --out from its last checkpoint (same result "
                              "as an uninterrupted run)")
@@ -136,6 +140,10 @@ def config_from_args(args):
         raise UserError(f"{', '.join(pose_flags)} only apply with --pose-refine")
     if args.max_time is not None and args.iters is None:
         kw["iters"] = 10 ** 9
+    if args.box is not None:
+        from drnerf.bounds import parse_box
+
+        kw["box"] = tuple(tuple(float(v) for v in r) for r in parse_box(args.box, None))
     return TrainConfig(**kw)
 
 

@@ -34,6 +34,13 @@ def batch_samples(model, o: np.ndarray, d: np.ndarray, n_samples: int = 32) -> d
             o_f, d_f, _ = warp.rays(o_f, d_f)
         near, far = near_far(o_f, d_f, model.bounds)
         far = dr.minimum(far, near + 1e4)                 # no box and no far plane
+        if model.bounds.contract:           # draw out to where the drawn grid cells end
+            from drnerf.sampling import near_far_from_aabb
+
+            lo, hi = (np.asarray(v, np.float64) for v in model.bounds.aabb)
+            grow = 0.5 * (hi - lo) * (model.CONTRACTED_CELLS_EXTENT - 1.0)
+            _, out, _ = near_far_from_aabb(o_f, d_f, tuple(lo - grow), tuple(hi + grow))
+            far = dr.maximum(dr.minimum(far, out), near)
         if warp is not None:                              # draw up to the far depth
             zf = 1.0 - 2.0 * warp.near / warp.far
             cut = (zf - o_f.z) / dr.select(d_f.z > 1e-9, d_f.z, 1e-9)

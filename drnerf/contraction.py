@@ -25,7 +25,9 @@ closest approach to the box's centre), the rest evenly in disparity 1 / t from `
     1 / t(s) = 1 / t_mid - ((s - β) / (1 - β)) (1 / t_mid - 1 / far)  s > β
 
 so equal steps of s are about equal steps of u out to infinity. The volume-rendering integral
-is the usual one over world distances.
+is the usual one over world distances; the distortion loss (mip-NeRF 360's) measures
+intervals in s, as mip-NeRF 360 does, since world distances out to infinity would make it
+vanish.
 
 Pure functions: numpy (float64, the reference of the tests) and Dr.Jit (``dr_*``, the same
 arithmetic for ``mi.Float`` / ``mi.Point3f``).
@@ -68,6 +70,14 @@ def t_of_s(s, near, mid, far, beta: float = LINEAR_SHARE):
     w = (s - beta) / (1.0 - beta)
     disp = 1.0 / (1.0 / mid - w * (1.0 / mid - 1.0 / far))
     return np.where(s <= beta, lin, disp)
+
+
+def s_of_t(t, near, mid, far, beta: float = LINEAR_SHARE):
+    """The inverse of :func:`t_of_s`: a distance's place s in [0, 1] along its ray (numpy)."""
+    t, near, mid, far = (np.asarray(v, np.float64) for v in (t, near, mid, far))
+    lin = beta * (t - near) / (mid - near)
+    tail = beta + (1.0 - beta) * (1.0 / mid - 1.0 / np.maximum(t, 1e-30)) / (1.0 / mid - 1.0 / far)
+    return np.where(t <= mid, lin, tail)
 
 
 def ray_mid(o, d, lo, hi, near):
@@ -131,6 +141,17 @@ def dr_t_of_s(s, near, mid, far, beta: float = LINEAR_SHARE):
     inv_mid = dr.rcp(mid)
     disp = dr.rcp(inv_mid - w * (inv_mid - dr.rcp(far)))
     return dr.select(s <= beta, lin, disp)
+
+
+def dr_s_of_t(t, near, mid, far, beta: float = LINEAR_SHARE):
+    """:func:`s_of_t` on ``mi.Float`` arrays."""
+    import drjit as dr
+
+    lin = beta * (t - near) / (mid - near)
+    inv_mid = dr.rcp(mid)
+    tail = beta + (1.0 - beta) * (inv_mid - dr.rcp(dr.maximum(t, 1e-30))) / (
+        inv_mid - dr.rcp(far))
+    return dr.select(t <= mid, lin, tail)
 
 
 def dr_ray_mid(o, d, lo, hi, near):

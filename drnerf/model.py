@@ -224,7 +224,19 @@ class Model:
             res["buckets"] = s.buckets
         if s.ray_mask is not None:
             res["ray_mask"] = s.ray_mask
-        if distortion:
+        if distortion and self.bounds.contract:     # in s, the rays' normalised places
+            import drjit as dr
+
+            from drnerf.contraction import dr_ray_mid, dr_s_of_t
+
+            S = s.n_samples
+            lo, hi = self.bounds.aabb
+            mid, n0, f0 = (dr.repeat(v, S) for v in (dr_ray_mid(o, d, lo, hi, near), near,
+                                                       s.far))
+            s_t = dr_s_of_t(s.t, n0, mid, f0)
+            s_d = dr_s_of_t(s.t + out["deltas"], n0, mid, f0) - s_t
+            res["distortion"] = distortion_loss(out["weights"], s_t, s_d, 0.0, 1.0, S)
+        elif distortion:
             res["distortion"] = distortion_loss(out["weights"], s.t, out["deltas"], near, s.far,
                                                 s.n_samples)
         return self._opaque(res)

@@ -121,7 +121,8 @@ def distortion_loss(weights: mi.Float, t: mi.Float, deltas: mi.Float, near, far,
     S = n_samples
     n_rays = _n_rays(weights, S, "distortion_loss")
     lo = dr.repeat(mi.Float(near) + dr.zeros(mi.Float, n_rays), S)
-    scale = dr.repeat(1.0 / dr.maximum(mi.Float(far) - mi.Float(near), 1e-12), S)
+    scale = dr.repeat(1.0 / dr.maximum(mi.Float(far) - mi.Float(near), 1e-12)
+                      + dr.zeros(mi.Float, n_rays), S)
     d = deltas * scale
     m = dr.fma(t - lo, scale, 0.5 * d)
     w_before = dr.block_prefix_reduce(dr.ReduceOp.Add, weights, S)

@@ -46,6 +46,10 @@ def test_spacing_by_hand():
                                    1 / ((1 / mid + 1 / far) / 2), far])
     dense = C.t_of_s(np.linspace(0, 1, 4001), near, mid, far)
     assert np.all(np.diff(dense) > 0)
+    np.testing.assert_allclose(C.s_of_t(dense, near, mid, far), np.linspace(0, 1, 4001),
+                               atol=1e-9)
+    got = C.dr_s_of_t(mi.Float(dense[::100]), mi.Float(near), mi.Float(mid), mi.Float(far))
+    np.testing.assert_allclose(got.numpy(), np.linspace(0, 1, 4001)[::100], atol=1e-5)
     eps = 1e-6
     left = (C.t_of_s(beta, near, mid, far) - C.t_of_s(beta - eps, near, mid, far)) / eps
     right = (C.t_of_s(beta + eps, near, mid, far) - C.t_of_s(beta, near, mid, far)) / eps
@@ -368,3 +372,34 @@ def test_a_contracted_run_resumes_to_the_uninterrupted_result(tmp_path, monkeypa
     for k in a:
         np.testing.assert_allclose(b[k], a[k], rtol=1e-5, atol=1e-6)
     assert not np.allclose(a["hash.table"], start["hash.table"])       # it did train
+
+
+def test_distortion_of_a_contracted_ray_is_measured_in_s():
+    """All of a ray's weight on one candidate (the red wall: opaque at its first candidate
+    inside it): the distortion loss is w² d / 3 with the candidate's interval in s, 1/S for
+    the midpoint candidates (t_i = t(s_i), s_i = (i + 1/2) / S; 1/(2S) for the last, which
+    runs to the far end), not its world length over 1000 half-sizes (which would make it
+    vanish)."""
+    from drnerf.camera import Intrinsics, image_rays, look_at
+    from drnerf.model import Model
+
+    S = 128
+    cfg = OccupancyConfig(resolution=64, n_samples=S, contract=True, min_transmittance=0.0)
+    est = OccupancySampler(-np.ones(3), np.ones(3), cfg)
+    est.culling = False
+    model = Model(Shell(), est, SceneBounds(aabb=((-1, -1, -1), (1, 1, 1)), contract=True),
+                  (1.0, 1.0, 1.0))
+    o, d = image_rays(look_at(np.array([0.3, 0.2, 0.1]), np.array([3.0, 1.0, 0.5])),
+                      Intrinsics.from_camera_angle_x(0.8, 4, 4))
+    with dr.suspend_grad():
+        out = model.render_rays(o, d, None, distortion=True)
+    assert out["opacity"].numpy().min() > 0.999
+    from drnerf.sampling import near_far
+
+    near, far = near_far(o, d, model.bounds)
+    _, points, _ = est.candidates(o, d, near, far, None)
+    radius = np.linalg.norm(np.asarray(points).T.reshape(16, S, 3), axis=2)
+    first = np.argmax(radius > 20.0, axis=1)
+    assert (first < S - 1).any() and (first == S - 1).any()           # both cases occur
+    want = np.where(first < S - 1, 1.0, 0.5) / (3 * S)
+    np.testing.assert_allclose(out["distortion"].numpy(), want, rtol=2e-3)

@@ -62,12 +62,15 @@ class SceneBounds:
 
 
 def parse_box(text, default, flag: str = "--box") -> np.ndarray:
-    """``'auto'`` (or None) -> ``default`` (2, 3); ``'x0,y0,z0,x1,y1,z1'`` -> float64 (2, 3).
+    """``'auto'`` (or None) -> ``default`` (2, 3; None stays None); ``'x0,y0,z0,x1,y1,z1'`` ->
+    float64 (2, 3).
 
     UserError naming ``flag`` for a wrong count, a non-number, a non-finite value or
     min >= max on an axis.
     """
     if text is None or str(text).strip().lower() == "auto":
+        if default is None:
+            return None
         box = np.asarray(default, np.float64).reshape(2, 3)
         where = "the model's scene box"
     else:
@@ -86,3 +89,15 @@ def parse_box(text, default, flag: str = "--box") -> np.ndarray:
         raise UserError(f"{where}: the box is empty (need x0 < x1, y0 < y1, z0 < z1; got "
                         f"min {box[0].tolist()}, max {box[1].tolist()})")
     return box
+
+
+def box_in_frame(box, m) -> np.ndarray:
+    """The axis-aligned box (2, 3) holding ``box`` (2, 3) moved by the 4x4 rigid transform
+    ``m``: its 8 corners moved, then their bounds (the box itself when ``m`` only
+    translates or turns by quarter turns)."""
+    box = np.asarray(box, np.float64).reshape(2, 3)
+    m = np.asarray(m, np.float64).reshape(4, 4)
+    corners = np.array([[box[i, 0], box[j, 1], box[k, 2]] for i in (0, 1) for j in (0, 1)
+                        for k in (0, 1)])
+    moved = corners @ m[:3, :3].T + m[:3, 3]
+    return np.stack([moved.min(axis=0), moved.max(axis=0)])

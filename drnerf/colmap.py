@@ -360,10 +360,11 @@ def read_model(folder) -> tuple:
         if im.camera_id not in cams:
             raise UserError(f"{folder / ('images' + ext)}: image {im.name!r} uses camera "
                             f"{im.camera_id}, which cameras{ext} does not define")
+        norm = float(np.linalg.norm(im.qvec))
         if not (np.all(np.isfinite(im.qvec)) and np.all(np.isfinite(im.tvec))
-                and np.linalg.norm(im.qvec) > 0.5):
+                and abs(norm - 1.0) <= 1e-2):
             raise UserError(f"{folder / ('images' + ext)}: image {im.name!r} needs a finite "
-                            "unit quaternion and translation")
+                            f"unit quaternion (QW QX QY QZ, norm {norm:.4g}) and translation")
     return cams, images, points
 
 

@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -165,17 +166,18 @@ def _pose(frame: dict, where: str) -> np.ndarray:
     return arr
 
 
-def _inside(root: Path, rel: str, where: str) -> Path:
-    """``root / rel`` resolved; it must stay inside ``root`` (no '..' escapes, no absolute paths)."""
+def _inside(root: Path, rel: str, where: str, what: str = "file_path") -> Path:
+    """``root / rel`` with ``rel`` normalised; it must stay inside ``root`` (no '..' escapes,
+    no absolute paths). Checked on the path as written, not on where links lead: a dataset's
+    image folder may be a link to one shared with another capture. ``what`` names ``rel``
+    in messages (a transforms file_path, a COLMAP image name)."""
     if not isinstance(rel, str) or not rel:
-        raise UserError(f"{where}: file_path missing or not a string")
-    p = (root / rel).resolve()
-    try:
-        p.relative_to(root.resolve())
-    except ValueError:
-        raise UserError(f"{where}: file_path {rel!r} points outside the dataset folder "
-                        f"'{root}'") from None
-    return p
+        raise UserError(f"{where}: {what} missing or not a string")
+    norm = os.path.normpath(rel.replace("\\", "/"))
+    if os.path.isabs(norm) or norm == ".." or norm.startswith("../"):
+        raise UserError(f"{where}: {what} {rel!r} points outside the dataset folder "
+                        f"'{root}'")
+    return root / norm
 
 
 def _image_file(root: Path, rel: str, where: str, ext: str | None) -> Path:
@@ -432,7 +434,7 @@ def _load_blender(root: Path, split: str, downscale: int, colorspace: str) -> Da
     if near is None and far is None and aabb is None:
         near, far = BLENDER_NEAR_FAR
     return Dataset(images, np.stack([e[2] for e in entries]), Ks, near, far, aabb, colorspace,
-                   split, root, "blender", names=[str(e[0].relative_to(root.resolve()))
+                   split, root, "blender", names=[str(e[0].relative_to(root))
                                                   for e in entries])
 
 
@@ -554,7 +556,7 @@ def _nerfstudio_downscaled(root: Path, frames: list, entries: list, factor: int)
         parts = Path(str(fr.get("file_path", ""))).parts
         if not parts or parts[0] != "images":
             break
-        p = root.joinpath(f"images_{factor}", *parts[1:]).resolve()
+        p = root.joinpath(f"images_{factor}", *parts[1:])
         if not p.is_file():
             break
         small.append(p)
@@ -607,7 +609,7 @@ def _load_nerfstudio(root: Path, split: str, downscale: int) -> Dataset:
     if guessed:
         aabb = guess_box(np.stack([_pose(f, where) for f in frames]), where)
     return Dataset(images, c2w, Ks, near, far, aabb, "srgb", split, root, "nerfstudio",
-                   names=[str(e[0].relative_to(root.resolve())) for e in entries],
+                   names=[str(Path(e[0]).relative_to(root)) for e in entries],
                    box_guessed=guessed)
 
 
@@ -851,7 +853,7 @@ def _capture_dataset(root: Path, split: str, fmt: str, where: str, c2w_file: np.
     K0 = K_all[chosen[0]]
     _check_memory(len(chosen), K0.width, K0.height, factor, where)
     entries = [(files[i], K_all[i], c2w_all[i], coeffs[i]) for i in chosen]
-    rel = [str(Path(f).resolve().relative_to(root.resolve())) for f in files]
+    rel = [str(Path(f).relative_to(root)) for f in files]
     images, Ks = _load_views(root, entries, factor, where,
                              declared=f"the split's first image ('{rel[chosen[0]]}') is")
     forward = looks_one_way(c2w_all)
@@ -880,14 +882,14 @@ def _colmap_files(root: Path, names: list, downscale: int, where: str) -> tuple:
     """(image paths in ``names`` order, factor still to apply): ``images_<f>/<name>`` for
     ``--downscale f`` when every image is there, else ``images/<name>``."""
     if downscale > 1:
-        pre = [_inside(root, f"images_{downscale}/{n}", where) for n in names]
+        pre = [_inside(root, f"images_{downscale}/{n}", where, "image name") for n in names]
         if all(p.is_file() for p in pre):
             return pre, 1
     if not (root / "images").is_dir():
         have = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith("images"))
         hint = f" (found {', '.join(have)}: pass --downscale with its factor)" if have else ""
         raise UserError(f"{where}: no images/ folder in '{root}'{hint}")
-    files = [_inside(root, f"images/{n}", where) for n in names]
+    files = [_inside(root, f"images/{n}", where, "image name") for n in names]
     missing = [n for n, f in zip(names, files) if not f.is_file()]
     if missing:
         raise UserError(f"{where}: {len(missing)} of the model's {len(names)} images are not in "

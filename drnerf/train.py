@@ -923,8 +923,11 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
         other = "--ndc on" if config.ndc == "on" else "--environment on (the contracted " \
             "shell holds the background)"
         raise UserError(f"--contract on and {other} exclude each other: give one")
-    warp, note = (None, None) if ckpt is not None or config.contract == "on" else \
-        ndc_warp_for(config, td.train)
+    if ckpt is None and config.box is not None and config.ndc == "on":
+        raise UserError("--box and --ndc on exclude each other (NDC has its own box): give one")
+    # a box given by hand is trained in: NDC only when asked for
+    warp, note = (None, None) if ckpt is not None or config.contract == "on" or \
+        config.box is not None else ndc_warp_for(config, td.train)
     run_dir.mkdir(parents=True, exist_ok=True)
     if ckpt is not None:
         model = model_from_checkpoint(ckpt)
@@ -944,13 +947,20 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
         if model is None:
             bounds = td.train.scene_bounds() if warp is None else SceneBounds(
                 aabb=warp.ndc_box(td.train.c2w, td.train.intrinsics))
-            if warp is None and config.box is not None:
-                bounds = SceneBounds(aabb=np.asarray(config.box, np.float64).reshape(2, 3))
+            given = run_box(config, td.train)
+            if warp is None and given is not None:
+                bounds = SceneBounds(aabb=given)
+                if td.train.world_from_file is not None:
+                    msgs.append("--box (the dataset files' frame) is "
+                                f"({', '.join(f'{v:.3g}' for v in given[0])}) - "
+                                f"({', '.join(f'{v:.3g}' for v in given[1])}) in the run's "
+                                "upright frame")
             box = None if warp is not None else contract_box(config, td.train, backdrop)
             if box is not None:
                 bounds = SceneBounds(aabb=box, contract=True)
                 why = "--contract on" if config.contract == "on" else (
-                    "a capture around a guessed box" if td.train.box_guessed or config.box
+                    "a capture around a guessed box, about --box" if config.box is not None
+                    else "a capture around a guessed box" if td.train.box_guessed
                     else "the dataset's box is many times the cube its cameras look at")
                 msgs.append("space contracted about the box "
                             f"({', '.join(f'{v:.3g}' for v in box[0])}) - "
@@ -1041,6 +1051,19 @@ def ndc_warp_for(config: TrainConfig, train_ds) -> tuple:
                      "a forward-facing capture; --ndc off to train in its box)"))
 
 
+def run_box(config: TrainConfig, train_ds):
+    """``config.box`` (given in the frame of the dataset's files) in the run's world, float64
+    (2, 3), or None: for data drnerf put upright (LLFF, COLMAP: ``world_from_file``) the
+    axis-aligned box holding it there (:func:`drnerf.bounds.box_in_frame`)."""
+    if config.box is None:
+        return None
+    from drnerf.bounds import box_in_frame
+
+    box = np.asarray(config.box, np.float64).reshape(2, 3)
+    m = getattr(train_ds, "world_from_file", None)
+    return box if m is None else box_in_frame(box, m)
+
+
 #: ``--contract auto`` also contracts a dataset whose own box is at least this many times the
 #: cube its cameras look at (:func:`drnerf.loaders.guess_box`) along its longest side: a scene
 #: on a floor or terrain to the horizon, whose box spans the floor; then about that cube.
@@ -1069,7 +1092,8 @@ def contract_box(config: TrainConfig, train_ds, backdrop: str | None = None):
     from drnerf.field import make_config
     from drnerf.loaders import attention_centre, guess_box, looks_one_way
 
-    own = config.box if config.box is not None else train_ds.aabb
+    given = run_box(config, train_ds)
+    own = given if given is not None else train_ds.aabb
     if config.contract != "auto":
         if config.contract == "off":
             return None

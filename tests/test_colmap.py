@@ -303,6 +303,14 @@ def test_colmap_bad_input_is_one_line(tmp_path, rng, capsys):
     refused(root, "PINHOLE has 4 parameters, the line gives 3")
     (root / "sparse/0/cameras.txt").write_text("1 PINHOLE 8 6 0 7 4 3\n")
     refused(root, "focal length 0, 7")
+    root = capture("quat", text=True)
+    rows = (root / "sparse/0/images.txt").read_text().splitlines()
+    k = next(i for i, r in enumerate(rows) if r and not r.startswith("#"))
+    t = rows[k].split()
+    t[1:5] = [repr(0.76 * float(v)) for v in t[1:5]]                 # a hand-edited pose
+    rows[k] = " ".join(t)
+    (root / "sparse/0/images.txt").write_text("\n".join(rows) + "\n")
+    refused(root, r"needs a finite unit quaternion \(QW QX QY QZ, norm 0.76\)")
     root = capture("one")
     write_capture(root / "x", rng, c2w[:1])
     (root / "sparse").rename(root / "old")
@@ -394,3 +402,65 @@ def test_render_poses_and_export_in_the_files_frame(tmp_path, rng, capsys):
     want = (np.linalg.inv(test.world_from_file) @ np.c_[pts, np.ones(5)].T).T[:, :3]
     np.testing.assert_allclose(back, want, atol=1e-5)
     assert _in_frame(SimpleNamespace(frame="run"), model, pts) is pts
+
+
+def test_linked_image_folders_load_and_names_may_not_leave_the_folder(tmp_path, rng):
+    """images/ may be a link to a folder shared with another capture (the check is on the
+    name as written); a name with '..' that leaves the folder is one line."""
+    c2w = forward_c2w(3, rng)
+    images = write_capture(tmp_path / "a", rng, c2w)
+    (tmp_path / "b").mkdir()
+    (tmp_path / "a" / "sparse").rename(tmp_path / "b" / "sparse")
+    (tmp_path / "b" / "images").symlink_to(tmp_path / "a" / "images")
+    ds = load_dataset(tmp_path / "b", "train")
+    assert ds.names == ["images/IMG_0001.jpg.png", "images/IMG_0002.jpg.png"]
+    np.testing.assert_allclose(ds.images[0, ..., :3], images[("images", 1)], atol=1e-6)
+    txt = tmp_path / "c" / "sparse" / "0"
+    write_capture(tmp_path / "c", rng, c2w, text=True)
+    rows = (txt / "images.txt").read_text().replace("IMG_0002.jpg.png", "../../IMG_0002.jpg.png")
+    (txt / "images.txt").write_text(rows)
+    with pytest.raises(UserError, match=r"image name 'images/\.\./\.\./IMG_0002.jpg.png' points "
+                                         "outside the dataset folder"):
+        load_dataset(tmp_path / "c", "train")
+
+
+def test_box_is_given_in_the_files_frame(tmp_path, rng, capsys):
+    """--box for a COLMAP capture is in COLMAP's frame: the run trains in the axis-aligned box
+    holding it in its upright frame (not in NDC, which this forward-facing capture gets
+    otherwise), and says so; --box=auto is as no --box; --box with --ndc on is one line."""
+    from drnerf.bounds import box_in_frame
+
+    c2w = forward_c2w(10, rng)
+    write_capture(tmp_path / "cap", rng, c2w, h=12, w=16, fx=14.0, fy=14.0)
+    box = np.array([[-4.0, 1.0, 2.0], [0.5, 3.0, 4.0]])           # ahead of the cameras
+    run = tmp_path / "run"
+    assert main(["train", str(tmp_path / "cap"), "--out", str(run), "--iters", "2",
+                 "--val-every", "0", "--no-progress", "--contract", "off",
+                 "--box=" + ",".join(str(v) for v in box.ravel())]) == 0
+    assert "--box (the dataset files' frame) is (" in capsys.readouterr().out
+    want = box_in_frame(box, load_dataset(tmp_path / "cap", "test").world_from_file)
+    rec = json.loads((run / "checkpoint.json").read_text())
+    np.testing.assert_allclose(rec["bounds"]["aabb"], want, rtol=1e-6, atol=1e-6)
+    assert main(["train", str(tmp_path / "cap"), "--out", str(tmp_path / "r2"), "--iters", "2",
+                 "--val-every", "0", "--no-progress", "--box=auto"]) == 0
+    assert "NDC: the field lives" in capsys.readouterr().out      # as without --box
+    assert main(["train", str(tmp_path / "cap"), "--out", str(tmp_path / "r3"), "--iters", "2",
+                 "--box=0,0,0,1,1,1", "--ndc", "on"]) == 2
+    assert "--box and --ndc on exclude each other" in capsys.readouterr().err
+
+
+def test_box_in_frame_by_hand():
+    """A quarter turn about +Z moves [0, 1] x [0, 2] x [0, 3] to [-2, 0] x [0, 1] x [0, 3];
+    an eighth of a turn needs the box holding the turned one (its corners reach √2·...)."""
+    from drnerf.bounds import box_in_frame
+
+    quarter = np.eye(4)
+    quarter[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
+    np.testing.assert_allclose(box_in_frame([[0, 0, 0], [1, 2, 3]], quarter),
+                               [[-2, 0, 0], [0, 1, 3]], atol=1e-12)
+    c = math.sqrt(0.5)
+    eighth = np.eye(4)
+    eighth[:3, :3] = [[c, -c, 0], [c, c, 0], [0, 0, 1]]
+    eighth[:3, 3] = (1, 0, 0)
+    np.testing.assert_allclose(box_in_frame([[-1, -1, 0], [1, 1, 1]], eighth),
+                               [[1 - 2 * c, -2 * c, 0], [1 + 2 * c, 2 * c, 1]], atol=1e-12)

@@ -43,7 +43,7 @@ def add_arguments(p) -> None:
                    help="the world frame of the mesh and points: run (default: the run's, that "
                         "of its dataset as loaded) or data (that of the dataset's files: for "
                         "LLFF and COLMAP captures, which drnerf puts upright, COLMAP's own "
-                        "frame, where its point cloud lies)")
+                        "frame, where its point cloud lies); --bbox is then in that frame too")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -87,6 +87,13 @@ def run(args) -> int:
         bbox=None if str(args.bbox).strip().lower() == "auto" else ex.parse_bbox(args.bbox, None),
         min_component=0.0 if args.keep_floaters else args.min_component)
     model = load_model(args.run)
+    if settings.bbox is not None and args.frame == "data":      # given in the files' frame
+        import dataclasses
+
+        from drnerf.bounds import box_in_frame
+
+        settings = dataclasses.replace(settings, bbox=box_in_frame(settings.bbox,
+                                                                   model.data_frame()))
     box = ex.auto_box(model.aabb) if settings.bbox is None else settings.bbox
     ex.grid_spec(box, settings.resolution)
     needs_views = args.pointcloud or settings.surface != "density" or settings.level is None

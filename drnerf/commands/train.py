@@ -98,8 +98,9 @@ def add_arguments(parser) -> None:
                              "for a capture around a box drnerf guessed, opaque everywhere")
     parser.add_argument("--box", default=None, metavar="X0,Y0,Z0,X1,Y1,Z1",
                         help="train in this scene box (and contract space about it with "
-                             "--contract) instead of the dataset's own or guessed box (write "
-                             "--box=X0,... when X0 is negative)")
+                             "--contract) instead of the dataset's own or guessed box (auto), in "
+                             "the frame of the dataset's files (COLMAP's for COLMAP data); write "
+                             "--box=X0,... when X0 is negative")
     parser.add_argument("--resume", action="store_true",
                         help="continue the run in --out from its last checkpoint (same result "
                              "as an uninterrupted run)")
@@ -143,7 +144,9 @@ def config_from_args(args):
     if args.box is not None:
         from drnerf.bounds import parse_box
 
-        kw["box"] = tuple(tuple(float(v) for v in r) for r in parse_box(args.box, None))
+        box = parse_box(args.box, None)
+        if box is not None:                       # --box auto: the dataset's own
+            kw["box"] = tuple(tuple(float(v) for v in r) for r in box)
     return TrainConfig(**kw)
 
 

@@ -36,6 +36,9 @@ from __future__ import annotations
 
 import numpy as np
 
+#: The box fills |u|∞ <= BOX_SCALE of the contracted cube (1: mip-NeRF 360's half of each
+#: axis; with k, u = k y inside and u = (2 - (2 - k) / |y|∞) y / |y|∞ outside).
+BOX_SCALE = 1.0
 #: Share β of the candidates spent between ``near`` and the ray's exit from the box.
 LINEAR_SHARE = 0.75
 #: The far distance of a contracted field's rays: this many times the box's largest half-size
@@ -47,19 +50,21 @@ EDGE = 1e-6
 
 def contract(y: np.ndarray) -> np.ndarray:
     """u of box coordinates ``y`` (..., 3). Example: y = (3, 0, 0) gives u = (5/3, 0, 0)."""
+    k = BOX_SCALE
     y = np.asarray(y, np.float64)
     n = np.max(np.abs(y), axis=-1, keepdims=True)
     safe = np.maximum(n, 1.0)
-    return np.where(n <= 1.0, y, (2.0 - 1.0 / safe) * y / safe)
+    return np.where(n <= 1.0, k * y, (2.0 - (2.0 - k) / safe) * y / safe)
 
 
 def uncontract(u: np.ndarray) -> np.ndarray:
     """y of contracted points ``u`` (..., 3), |u|∞ clipped below 2 - EDGE. Example: u =
     (1.5, 0, 0) gives y = (2, 0, 0)."""
+    k = BOX_SCALE
     u = np.asarray(u, np.float64)
     n = np.max(np.abs(u), axis=-1, keepdims=True)
-    m = np.minimum(np.maximum(n, 1.0), 2.0 - EDGE)
-    scale = np.where(n <= 1.0, 1.0, m / np.maximum(n, 1e-30) / (m * (2.0 - m)))
+    m = np.minimum(np.maximum(n, k), 2.0 - EDGE)
+    scale = np.where(n <= k, 1.0 / k, (2.0 - k) / ((2.0 - m) * np.maximum(n, 1e-30)))
     return u * scale
 
 
@@ -110,12 +115,13 @@ def dr_contract(p, lo, hi):
     import drjit as dr
     import mitsuba as mi
 
+    k = BOX_SCALE
     lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
     c, h = mi.ScalarPoint3f(0.5 * (lo + hi)), mi.ScalarVector3f(0.5 * (hi - lo))
     y = (p - c) / h
     n = dr.maximum(dr.maximum(dr.abs(y.x), dr.abs(y.y)), dr.abs(y.z))
     safe = dr.maximum(n, 1.0)
-    scale = dr.select(n <= 1.0, 1.0, (2.0 - dr.rcp(safe)) / safe)
+    scale = dr.select(n <= 1.0, k, (2.0 - (2.0 - k) * dr.rcp(safe)) / safe)
     return mi.Point3f(y * scale)
 
 
@@ -124,11 +130,12 @@ def dr_uncontract(u, lo, hi):
     import drjit as dr
     import mitsuba as mi
 
+    k = BOX_SCALE
     lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
     c, h = mi.ScalarPoint3f(0.5 * (lo + hi)), mi.ScalarVector3f(0.5 * (hi - lo))
     n = dr.maximum(dr.maximum(dr.abs(u.x), dr.abs(u.y)), dr.abs(u.z))
-    m = dr.minimum(dr.maximum(n, 1.0), 2.0 - EDGE)
-    scale = dr.select(n <= 1.0, 1.0, m / dr.maximum(n, 1e-30) / (m * (2.0 - m)))
+    m = dr.minimum(dr.maximum(n, k), 2.0 - EDGE)
+    scale = dr.select(n <= k, 1.0 / k, (2.0 - k) / ((2.0 - m) * dr.maximum(n, 1e-30)))
     return mi.Point3f(c + h * (u * scale))
 
 

@@ -403,3 +403,17 @@ def test_distortion_of_a_contracted_ray_is_measured_in_s():
     assert (first < S - 1).any() and (first == S - 1).any()           # both cases occur
     want = np.where(first < S - 1, 1.0, 0.5) / (3 * S)
     np.testing.assert_allclose(out["distortion"].numpy(), want, rtol=2e-3)
+
+
+def test_a_larger_box_share_by_hand(monkeypatch):
+    """BOX_SCALE k = 1.5: the box fills |u|∞ <= 1.5 (u = 1.5 y inside), y = 3 lands at
+    2 - 0.5 / 3 = 11/6, the inverse undoes it, and Dr.Jit agrees with numpy."""
+    monkeypatch.setattr(C, "BOX_SCALE", 1.5)
+    np.testing.assert_allclose(C.contract([0.5, -1.0, 0.0]), [0.75, -1.5, 0.0])
+    np.testing.assert_allclose(C.contract([3.0, 0.0, 0.0]), [11 / 6, 0, 0])
+    np.testing.assert_allclose(C.uncontract([11 / 6, 0.5, 0.0]), [3.0, 0.5 * 3 / (11 / 6), 0])
+    y = np.random.default_rng(4).standard_cauchy(size=(1000, 3))
+    np.testing.assert_allclose(C.uncontract(C.contract(y)), y, rtol=1e-6, atol=1e-9)
+    u = np.asarray(C.dr_contract(mi.Point3f(*y.T.astype(np.float32)), -np.ones(3),
+                                 np.ones(3))).T
+    np.testing.assert_allclose(u, C.contract(y), atol=1e-6)

@@ -15,6 +15,15 @@ from drnerf.errors import UserError
 DEFAULT_AABB = ((-1.5, -1.5, -1.5), (1.5, 1.5, 1.5))
 
 
+def is_box(box) -> bool:
+    """Whether ``box`` is ``[[x0, y0, z0], [x1, y1, z1]]`` (6 numbers) with finite min < max."""
+    try:
+        b = np.asarray(box, np.float64).reshape(2, 3)
+    except (TypeError, ValueError):
+        return False
+    return bool(np.all(np.isfinite(b)) and np.all(b[0] < b[1]))
+
+
 @dataclass(frozen=True)
 class SceneBounds:
     """Fixed planes ``near``/``far`` (Blender: 2, 6) and/or a box ``aabb``.
@@ -36,9 +45,9 @@ class SceneBounds:
         if self.contract and self.aabb is None:
             raise UserError("scene bounds: a contracted scene needs its box (aabb)")
         if self.aabb is not None:
-            box = np.asarray(self.aabb, dtype=np.float64).reshape(2, 3)
-            if not np.all(np.isfinite(box)) or not np.all(box[0] < box[1]):
+            if not is_box(self.aabb):
                 raise UserError(f"scene bounds: aabb {self.aabb} needs finite min < max")
+            box = np.asarray(self.aabb, dtype=np.float64).reshape(2, 3)
             object.__setattr__(self, "aabb", tuple(tuple(float(v) for v in r) for r in box))
         if self.near is not None and self.far is not None and not (0 <= self.near < self.far):
             raise UserError(f"scene bounds: need 0 <= near < far, got {self.near}, {self.far}")

@@ -701,6 +701,14 @@ def mean_camera(c2w: np.ndarray) -> np.ndarray:
     return np.linalg.inv(upright_frame(np.asarray(c2w, np.float64))) @ looks_y
 
 
+def _no_images_folder(root: Path, message: str) -> UserError:
+    """The error for a capture without ``images/``: ``message``, and the ``images_<f>/``
+    folders it has instead (they need --downscale f)."""
+    have = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith("images"))
+    hint = f" (found {', '.join(have)}: pass --downscale with its factor)" if have else ""
+    return UserError(message + hint)
+
+
 def _llff_images(root: Path, downscale: int, n: int, where: str) -> tuple:
     """(sorted image paths, factor still to apply): ``images_<f>/`` for ``--downscale f`` when
     the dataset has it (the published pre-downscaled copies), else ``images/``."""
@@ -708,14 +716,12 @@ def _llff_images(root: Path, downscale: int, n: int, where: str) -> tuple:
         return sorted(p for p in d.iterdir() if p.is_file() and p.suffix.lower() in _LLFF_EXTS
                       and not p.name.startswith("."))       # not macOS' ._IMG_0001.JPG
 
-    have = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith("images"))
     pre = root / f"images_{downscale}"
     if downscale > 1 and pre.is_dir() and len(listing(pre)) == n:
         return listing(pre), 1
     full = root / "images"
     if not full.is_dir():
-        hint = f" (found {', '.join(have)}: pass --downscale with its factor)" if have else ""
-        raise UserError(f"{where}: no images/ folder beside it{hint}")
+        raise _no_images_folder(root, f"{where}: no images/ folder beside it")
     files = listing(full)
     if len(files) != n:
         raise UserError(f"{where}: {n} poses but {len(files)} images in '{full}' (PNG/JPG); "
@@ -886,9 +892,7 @@ def _colmap_files(root: Path, names: list, downscale: int, where: str) -> tuple:
         if all(p.is_file() for p in pre):
             return pre, 1
     if not (root / "images").is_dir():
-        have = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith("images"))
-        hint = f" (found {', '.join(have)}: pass --downscale with its factor)" if have else ""
-        raise UserError(f"{where}: no images/ folder in '{root}'{hint}")
+        raise _no_images_folder(root, f"{where}: no images/ folder in '{root}'")
     files = [_inside(root, f"images/{n}", where, "image name") for n in names]
     missing = [n for n, f in zip(names, files) if not f.is_file()]
     if missing:

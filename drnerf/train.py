@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drnerf.bounds import DEFAULT_AABB, SceneBounds
+from drnerf.bounds import DEFAULT_AABB, SceneBounds, is_box
 from drnerf.config import check_config
 from drnerf.errors import UserError
 
@@ -61,14 +61,6 @@ DEFAULT_POSE_C2F = 400
 
 class TrainingDiverged(UserError):
     """The loss became NaN or infinite; the last good checkpoint is kept."""
-
-
-def _is_box(box) -> bool:
-    try:
-        b = np.asarray(box, np.float64).reshape(2, 3)
-    except (TypeError, ValueError):
-        return False
-    return bool(np.all(np.isfinite(b)) and np.all(b[0] < b[1]))
 
 
 @dataclass(frozen=True)
@@ -215,7 +207,7 @@ class TrainConfig:
             (self.environment in ("auto", "on", "off"), "environment must be auto, on or off"),
             (self.ndc in ("auto", "on", "off"), "ndc must be auto, on or off"),
             (self.contract in ("auto", "on", "off"), "contract must be auto, on or off"),
-            (self.box is None or _is_box(self.box), "box must be [[x0, y0, z0], [x1, y1, z1]] "
+            (self.box is None or is_box(self.box), "box must be [[x0, y0, z0], [x1, y1, z1]] "
                                                     "with finite min < max"),
         ]
         check_config(checks, "train config")
@@ -951,10 +943,8 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
             if warp is None and given is not None:
                 bounds = SceneBounds(aabb=given)
                 if td.train.world_from_file is not None:
-                    msgs.append("--box (the dataset files' frame) is "
-                                f"({', '.join(f'{v:.3g}' for v in given[0])}) - "
-                                f"({', '.join(f'{v:.3g}' for v in given[1])}) in the run's "
-                                "upright frame")
+                    msgs.append(f"--box (the dataset files' frame) is {_box_text(given)} in "
+                                "the run's upright frame")
             box = None if warp is not None else contract_box(config, td.train, backdrop)
             if box is not None:
                 bounds = SceneBounds(aabb=box, contract=True)
@@ -962,10 +952,8 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
                     "a capture around a guessed box, about --box" if config.box is not None
                     else "a capture around a guessed box" if td.train.box_guessed
                     else "the dataset's box is many times the cube its cameras look at")
-                msgs.append("space contracted about the box "
-                            f"({', '.join(f'{v:.3g}' for v in box[0])}) - "
-                            f"({', '.join(f'{v:.3g}' for v in box[1])}): the field reaches "
-                            f"infinity, no environment map ({why}"
+                msgs.append(f"space contracted about the box {_box_text(box)}: the field "
+                            f"reaches infinity, no environment map ({why}"
                             + ("" if config.contract == "on" else
                                ", opaque everywhere; --contract off for a box and an "
                                "environment map") + ")")
@@ -1051,6 +1039,11 @@ def ndc_warp_for(config: TrainConfig, train_ds) -> tuple:
                      "a forward-facing capture; --ndc off to train in its box)"))
 
 
+def _box_text(box) -> str:
+    """``(x0, y0, z0) - (x1, y1, z1)`` to 3 significant digits, for the log."""
+    return " - ".join("(" + ", ".join(f"{v:.3g}" for v in corner) + ")" for corner in box)
+
+
 def run_box(config: TrainConfig, train_ds):
     """``config.box`` (given in the frame of the dataset's files) in the run's world, float64
     (2, 3), or None: for data drnerf put upright (LLFF, COLMAP: ``world_from_file``) the
@@ -1104,8 +1097,10 @@ def contract_box(config: TrainConfig, train_ds, backdrop: str | None = None):
             or not hasattr(make_config(config.field), "occupancy")
             or not opaque_images(train_ds.images)):
         return None
-    if train_ds.box_guessed or config.box is not None:
-        return np.asarray(own, np.float64).reshape(2, 3) if train_ds.box_guessed else None
+    if train_ds.box_guessed:
+        return np.asarray(own, np.float64).reshape(2, 3)
+    if config.box is not None:            # a box given by hand for a box of its own: kept
+        return None
     if train_ds.aabb is None or attention_centre(c2w) is None:
         return None
     cube = guess_box(c2w, str(train_ds.path))

@@ -17,6 +17,7 @@ CASES = [
     ("bench_poses", ["refine", "MISSING"]),
     ("bench_poses", ["localize", "MISSING", "MISSING"]),
     ("example_camera_derivative", ["MISSING"]),
+    ("make_colmap", ["MISSING", "MISSING"]),
     ("make_llff", ["MISSING", "MISSING"]),
     ("peer_relufields", ["MISSING"]),
     ("study_errors", ["MISSING"]),

@@ -1014,6 +1014,10 @@ def load_dataset(path, split: str = "train", downscale: int = 1, bg: str = "whit
         colorspace: 'srgb' (PNG as stored) or 'linear' (drnerf's ``<file_path>.exr``).
     """
     root = Path(path)
+    if root.is_file():
+        hint = (f": render it into one first (drnerf dataset {root} --out DATA)"
+                if root.suffix.lower() == ".xml" else "")
+        raise UserError(f"'{root}' is a file, not a dataset folder{hint}")
     if not root.is_dir():
         raise UserError(f"dataset folder '{root}' does not exist")
     if split not in SPLITS:

@@ -14,7 +14,9 @@ A sensor's ``to_world`` (Mitsuba camera frame: +Z forward, +X to the image's lef
 ``c2w_gl = to_world @ diag(-1, 1, -1, 1)`` with its rotation columns normalised (a uniformly
 scaled ``to_world`` renders the same rays). Mitsuba perspective cameras have square pixels:
 ``fx = fy = 0.5 W / tan(x_fov / 2)``, ``cx = W (0.5 - principal_point_offset_x)``,
-``cy = H (0.5 - principal_point_offset_y)``.
+``cy = H (0.5 - principal_point_offset_y)``. A film with a crop window (``crop_offset_x/y``,
+``crop_width/height``) renders only that window: the image is the window, its principal point
+moved by the offset (Mitsuba's render of the sensor is the same rectangle of the full film).
 
 A ``thinlens`` sensor is taken as the pinhole camera at its pose and field of view (its
 aperture shrunk to a point): a NeRF dataset's cameras are pinholes, so its images are sharp
@@ -73,9 +75,13 @@ def sensor_camera(sensor, size=None):
     # a thin lens has no principal point offset
     ppx = float(params["principal_point_offset_x"][0]) if "principal_point_offset_x" in params else 0.0
     ppy = float(params["principal_point_offset_y"][0]) if "principal_point_offset_y" in params else 0.0
-    w, h = scaled_size(*sensor.film().size(), size)
-    f = 0.5 * w / math.tan(0.5 * x_fov)
-    K = Intrinsics(f, f, w * (0.5 - ppx), h * (0.5 - ppy), w, h)
+    film = sensor.film()
+    (W, H), (cw, ch), (ox, oy) = (tuple(int(v) for v in s)
+                                  for s in (film.size(), film.crop_size(), film.crop_offset()))
+    w, h = scaled_size(cw, ch, size)            # the image is the film's crop window
+    sx, sy = w / cw, h / ch
+    f = 0.5 * W / math.tan(0.5 * x_fov) * sx
+    K = Intrinsics(f, f, (W * (0.5 - ppx) - ox) * sx, (H * (0.5 - ppy) - oy) * sy, w, h)
     to_world = np.array(sensor.world_transform().matrix, dtype=np.float64).reshape(4, 4)
     to_world[:3, :3] /= np.linalg.norm(to_world[:3, :3], axis=0, keepdims=True)
     return mitsuba_to_gl(to_world), K
@@ -112,7 +118,7 @@ def pinhole_notes(scene) -> list:
         kind = sensor_type(sensor)
         if kind not in SUPPORTED_SENSORS:
             notes.append(f"sensor {i} is of type '{kind}': no pinhole camera matches it, so "
-                         "the dataset's scene split leaves it out")
+                         "the dataset's scene split and render --scene leave it out")
             continue
         if kind == "thinlens":
             r = float(mi.traverse(sensor)["aperture_radius"][0])
@@ -129,23 +135,15 @@ def pinhole_notes(scene) -> list:
     return notes
 
 
-def scene_cameras(scene, size=None, where: str = "scene", strict: bool = False) -> list:
-    """[(index, c2w_gl, K)] for the scene's sensors, in file order; ``size`` as in
-    :func:`scaled_size` (an int: the longer side).
-
-    Sensors of other types are skipped, or (``strict``) refused with a UserError naming the
-    supported types."""
+def scene_cameras(scene, size=None) -> list:
+    """[(index, c2w_gl, K)] for the scene's sensors of the supported types, in file order;
+    ``size`` as in :func:`scaled_size` (an int: the longer side). Sensors of other types are
+    skipped (:func:`pinhole_notes` names them)."""
     cams = []
     for i, sensor in enumerate(scene.sensors()):
-        kind = sensor_type(sensor)
-        if kind not in SUPPORTED_SENSORS:
-            if strict:
-                raise UserError(f"{where}: sensor {i} is of type '{kind}', which the nerf "
-                                f"integrator cannot render (supported: "
-                                f"{', '.join(SUPPORTED_SENSORS)})")
-            continue
-        c2w, K = sensor_camera(sensor, size)
-        cams.append((i, c2w, K))
+        if sensor_type(sensor) in SUPPORTED_SENSORS:
+            c2w, K = sensor_camera(sensor, size)
+            cams.append((i, c2w, K))
     return cams
 
 
@@ -219,14 +217,17 @@ def render_nerf_sensor(scene, sensor: dict) -> dict:
 
 
 def render_scene_sensors(run, scene_path, out_dir, size, bg, colorspace: str,
-                         log=print, supersample: int = 1, **props) -> list:
+                         log=print, supersample: int = 1, notes=(), **props) -> list:
     """Render every sensor of ``scene_path`` with ``run``; write ``r_k.png``, ``r_k.exr``,
     ``depth/r_k.png``, ``opacity/r_k.png`` into ``out_dir`` (:func:`drnerf.views.write_view`,
     PNG composited on ``bg``); ``size`` as in :func:`scaled_size`; ``supersample``: see
     :func:`nerf_sensor_dict` (depth is then the plain mean of the samples' depths, 0 for
-    samples that miss). Returns [(name, Intrinsics)].
+    samples that miss); ``notes``: lines logged once the scene file has loaded. Returns
+    [(name, Intrinsics)].
 
-    UserError for a scene without sensors or with a sensor type the integrator cannot render.
+    Sensors of types the integrator cannot render are skipped with a note, as the dataset's
+    scene split skips them (its ``r_k`` are the same sensors). UserError for a scene with no
+    sensor it can render.
     """
     from drnerf.dataset import load_scene
     from drnerf.model import require_memory
@@ -234,12 +235,15 @@ def render_scene_sensors(run, scene_path, out_dir, size, bg, colorspace: str,
 
     scene_path = str(scene_path)
     source = load_scene(scene_path, need_shapes=False)
-    cams = scene_cameras(source, size, where=f"scene '{scene_path}'", strict=True)
-    for note in pinhole_notes(source):
-        log(note)
+    cams = scene_cameras(source, size)
     if not cams:
-        raise UserError(f"scene '{scene_path}' has no sensor to render (add a <sensor "
-                        "type=\"perspective\">)")
+        kinds = [sensor_type(s) for s in source.sensors()]
+        found = f" (its sensors: {', '.join(kinds)})" if kinds else ""
+        raise UserError(f"scene '{scene_path}' has no sensor drnerf can render{found}: add a "
+                        f"<sensor type=\"perspective\"> (supported: "
+                        f"{', '.join(SUPPORTED_SENSORS)})")
+    for note in list(notes) + pinhole_notes(source):
+        log(note)
     largest = max((K for _, _, K in cams), key=lambda K: K.width * K.height)
     require_memory(largest.width * largest.height * WRITE_BYTES_PER_PIXEL,
                    f"rendering a {largest.width}x{largest.height} view")
@@ -292,10 +296,9 @@ def run_render_command(args) -> int:
     if args.n_samples is not None:
         props["n_samples"] = int(args.n_samples)
     note = other_scene_note(record.data, args.scene)
-    if note is not None:
-        print(note)
     rendered = render_scene_sensors(args.run, args.scene, args.out, _image_size(args, record.data),
-                                    bg, record.colorspace, supersample=args.supersample, **props)
+                                    bg, record.colorspace, supersample=args.supersample,
+                                    notes=[note] if note else (), **props)
     print(f"done: {len(rendered)} sensor view(s) of '{args.scene}' rendered by '{args.run}' "
           f"into {args.out}")
     return 0

@@ -189,6 +189,10 @@ def test_bad_sizes_and_folders(tmp_path, rng):
         load_dataset(tmp_path / "bl" / "train", "train")
     with pytest.raises(UserError, match="does not exist"):
         load_dataset(tmp_path / "nowhere", "train")
+    (tmp_path / "scene.xml").write_text("<scene/>")     # a scene file given for its dataset
+    with pytest.raises(UserError, match=r"'.*scene.xml' is a file, not a dataset folder: "
+                                        r"render it into one first \(drnerf dataset "):
+        load_dataset(tmp_path / "scene.xml", "train")
     (tmp_path / "bl" / "train" / "r_1.png").write_bytes(b"not a png")
     with pytest.raises(UserError, match="r_1.png"):
         load_dataset(tmp_path / "bl", "train")

@@ -450,14 +450,51 @@ def test_orbit_of_a_y_up_dataset_circles_its_recorded_up_axis(community, tmp_pat
         np.testing.assert_allclose(exr["Z"], ref["depth"], atol=1e-4)
 
 
-def test_render_scene_refuses_sensors_it_cannot_render(tmp_path, capsys, community):
+def test_render_scene_skips_sensors_it_cannot_render_as_the_scene_split_does(
+        tmp_path, capsys, community):
+    """A file with an orthographic sensor after its perspective one: ``render --scene``
+    renders the perspective sensor as r_0 (the scene split's r_0), names the other in one
+    line, and says that the file is not the dataset's after the file has loaded."""
+    from drnerf.dataset import load_scene
+    from drnerf.scene_sensors import scene_cameras
+
+    model = _tiny_run(tmp_path / "run", community, [[0.2, -0.05, 0.2], [0.8, 1.05, 0.8]])
+    import shutil
+
+    shutil.copytree(COMMUNITY_XML.parent / "textures", tmp_path / "textures")
+    xml = tmp_path / "two.xml"
+    xml.write_text(COMMUNITY_XML.read_text().replace(
+        "</scene>", '<sensor type="orthographic"><film type="hdrfilm"/></sensor></scene>'))
+    capsys.readouterr()
+    assert main(["render", str(tmp_path / "run"), "--scene", str(xml), "--out",
+                 str(tmp_path / "o")]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("note: the run was trained on a dataset of")
+    assert ("sensor 1 is of type 'orthographic': no pinhole camera matches it, so the "
+            "dataset's scene split and render --scene leave it out") in out
+    assert sorted(p.name for p in (tmp_path / "o").glob("r_*")) == ["r_0.exr", "r_0.png"]
+    (_, c2w, K), = scene_cameras(load_scene(xml), 40)
+    np.testing.assert_allclose(read_exr(tmp_path / "o" / "r_0.exr")["A"],
+                               model.render_camera(c2w, K, bg=None)["opacity"], atol=1e-5)
+
+
+def test_render_scene_refuses_a_file_without_a_sensor_it_can_render(tmp_path, capsys,
+                                                                     community):
     _tiny_run(tmp_path / "run", community, [[0, 0, 0], [1, 1, 1]])
     xml = tmp_path / "ortho.xml"
     xml.write_text('<scene version="3.0.0"><sensor type="orthographic"/>'
                    '<shape type="sphere"/></scene>')
     _bad(capsys, ["render", str(tmp_path / "run"), "--scene", str(xml), "--out",
-                  str(tmp_path / "o")], "sensor 0 is of type 'orthographic', which the nerf "
-                                        "integrator cannot render (supported: perspective, thinlens)")
+                  str(tmp_path / "o")], f"scene '{xml}' has no sensor drnerf can render (its "
+                                        "sensors: orthographic): add a <sensor type=\"perspective\"> "
+                                        "(supported: perspective, thinlens)")
+    # a file that does not load: its error alone, not the note that it is another file first
+    xml.write_text('<scene version="3.0.0"><shape type="sphre"/></scene>')
+    capsys.readouterr()
+    assert main(["render", str(tmp_path / "run"), "--scene", str(xml), "--out",
+                 str(tmp_path / "o")]) == 2
+    cap = capsys.readouterr()
+    assert cap.out == "" and cap.err.count("\n") == 1 and "sphre" in cap.err, cap
     _bad(capsys, ["render", str(tmp_path / "run"), "--scene", str(COMMUNITY_XML), "--out",
                   str(tmp_path / "o"), "--width", "8", "--height", "8"], "not both")
     xml.write_text('<scene version="3.0.0"><shape type="sphere"/></scene>')

@@ -406,7 +406,7 @@ def test_a_thin_lens_room_is_a_pinhole_at_its_pose(room, tmp_path, capsys):
         "than that shows in its images", tent]
     assert pinhole_notes(load_scene(tmp_path / "ortho.xml"))[1:] == [
         "sensor 1 is of type 'orthographic': no pinhole camera matches it, so the dataset's "
-        "scene split leaves it out"]
+        "scene split and render --scene leave it out"]
     out = tmp_path / "d"
     capsys.readouterr()
     assert main(["dataset", str(xml), "--out", str(out)] + ROOM_ARGS) == 0
@@ -421,6 +421,53 @@ def test_a_thin_lens_room_is_a_pinhole_at_its_pose(room, tmp_path, capsys):
     # the scene split is the pinhole's sharp image: the perspective room's, up to noise
     za, zb = (read_exr(d / "scene" / "r_0.exr")["Z"] for d in (out, room))
     np.testing.assert_allclose(za, zb, atol=1e-4)
+
+
+CROPPED = ('<scene version="3.0.0"><sensor type="perspective">'
+           '<float name="fov" value="50"/><string name="fov_axis" value="x"/>'
+           '<float name="principal_point_offset_x" value="0.1"/>'
+           '<transform name="to_world"><lookat origin="1, 2, 3" target="0, 0, 0" up="0, 1, 0"/>'
+           '</transform><film type="hdrfilm"><integer name="width" value="120"/>'
+           '<integer name="height" value="160"/><integer name="crop_offset_x" value="10"/>'
+           '<integer name="crop_offset_y" value="20"/><integer name="crop_width" value="100"/>'
+           '<integer name="crop_height" value="120"/><rfilter type="box"/></film></sensor>'
+           '<shape type="sphere"><float name="radius" value="0.5"/></shape>'
+           '<emitter type="constant"/></scene>')
+
+
+def test_a_film_crop_window_is_the_image(tmp_path):
+    """A film with a crop window renders only that window (Mitsuba's own render of the sensor):
+    the camera is the window, 100x120 of a 120x160 film at offset (10, 20), its pixel-centre
+    rays Mitsuba's at the window's film positions; halved, 50x60 with the same rays at the
+    same fractions of the window. The scene split is the window too."""
+    import mitsuba as mi
+
+    from drnerf.camera import rays_numpy
+    from drnerf.dataset import load_scene
+    from drnerf.scene_sensors import scene_cameras
+
+    xml = tmp_path / "crop.xml"
+    xml.write_text(CROPPED)
+    scene = load_scene(xml)
+    sensor = scene.sensors()[0]
+    for size, (w, h) in ((None, (100, 120)), (60, (50, 60))):
+        ((_, c2w, K),) = scene_cameras(scene, size)
+        assert (K.width, K.height) == (w, h)
+        i, j = (v.ravel() for v in np.meshgrid(np.arange(w), np.arange(h)))
+        o, d = rays_numpy(c2w, K, i + 0.5, j + 0.5)
+        ray, _ = sensor.sample_ray(0.0, 0.5, mi.Point2f((i + 0.5) / w, (j + 0.5) / h),
+                                   mi.Point2f(0.5, 0.5))
+        np.testing.assert_allclose(np.array(ray.d, np.float64).T, d, atol=2e-6)
+    out = tmp_path / "d"
+    assert main(["dataset", str(xml), "--out", str(out), "--res", "12", "--train", "2",
+                 "--val", "1", "--test", "1", "--spp", "4"]) == 0
+    (frame,) = json.loads((out / "transforms_scene.json").read_text())["frames"]
+    assert (frame["w"], frame["h"]) == (10, 12)
+    ((_, c2w, K),) = scene_cameras(scene, 12)
+    np.testing.assert_allclose([frame["fl_x"], frame["cx"], frame["cy"]], [K.fx, K.cx, K.cy],
+                               rtol=1e-6)
+    np.testing.assert_allclose(frame["transform_matrix"], c2w, atol=1e-6)
+    assert read_exr(out / "scene" / "r_0.exr")["A"].shape == (12, 10)
 
 
 def test_anonymous_walls_sharing_a_material_are_in_the_scene_box(tmp_path):

@@ -606,6 +606,24 @@ def mean_rows(results: list, opts: CompareOptions) -> list:
     return out
 
 
+def identical_notes(results: list, means: list) -> list:
+    """One line per mean row whose PSNR is inf because some (not all) of its pairs are
+    identical: how many, and the mean PSNR of the others (which inf would hide)."""
+    notes = []
+    for row in means:
+        if row["values"].get("psnr") != math.inf:
+            continue
+        vals = [r.values["psnr"] for r in results if r.group == row["group"]
+                and r.kind == row["kind"] and r.values.get("psnr") is not None]
+        rest = [v for v in vals if not math.isinf(v)]
+        if rest:
+            notes.append(f"note: {len(vals) - len(rest)} of {len(vals)} {row['kind']} pair(s) "
+                         f"[{row['group']}] are identical (PSNR inf), so their mean is inf; "
+                         f"the other {len(rest)}: mean PSNR {np.mean(rest):.2f} dB, lowest "
+                         f"{min(rest):.2f} dB")
+    return notes
+
+
 def parse_threshold(text: str, flag: str, valid: tuple | None = None) -> dict:
     """A threshold flag's text to ``{kind: value}`` ('*' = every kind not named); ``valid``
     (lo, hi): the range every value must lie in (FLIP's [0, 1]).

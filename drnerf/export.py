@@ -118,8 +118,9 @@ def auto_box(aabb, pad: float = 0.02) -> np.ndarray:
 def grid_spec(box: np.ndarray, resolution: int, memory: int | None = None) -> GridSpec:
     """Cubic voxels over ``box`` (2, 3) with ``resolution`` samples along its longest side.
 
-    spacing h = L_max / (resolution - 1); axis a gets round(L_a / h) + 1 samples (at least 2),
-    so a box 2 x 1 x 1 at resolution 17 gives h = 0.125 and shape (17, 9, 9).
+    spacing h = L_max / (resolution - 1); axis a gets floor(L_a / h) + 1 samples (at least 2),
+    so the grid never leaves the box: a box 2 x 1.1 x 1 at resolution 17 gives h = 0.125 and
+    shape (17, 9, 9), its samples up to (2, 1, 1).
     UserError if resolution < 16, or the grid needs more than ``memory`` bytes
     (:data:`BYTES_PER_SAMPLE` per sample; default: :func:`drnerf.io.available_memory`,
     no check when that is unknown).
@@ -130,7 +131,7 @@ def grid_spec(box: np.ndarray, resolution: int, memory: int | None = None) -> Gr
                         f"{MIN_RESOLUTION} (default 256)")
     ext = box[1] - box[0]
     h = float(ext.max()) / (resolution - 1)
-    shape = tuple(int(max(2, round(e / h) + 1)) for e in ext)
+    shape = tuple(int(max(2, math.floor(e / h + 1e-9) + 1)) for e in ext)
     spec = GridSpec(np.asarray(box[0], np.float64), h, shape)
     memory = available_memory() if memory is None else int(memory)
     need = spec.n * BYTES_PER_SAMPLE
@@ -140,6 +141,22 @@ def grid_spec(box: np.ndarray, resolution: int, memory: int | None = None) -> Gr
                         f"about {need / 2**30:.1f} GiB, {memory / 2**30:.1f} GiB are available "
                         f"(use --resolution {max(fit, MIN_RESOLUTION)} or less)")
     return spec
+
+
+def check_box_meets_field(box, model) -> None:
+    """UserError (one line) when a bounded field's box and ``box`` (``--bbox``, in the run's
+    frame) share no volume: the field is empty there. A contracted field reaches all of
+    space, so any box meets it."""
+    if model.bounds.contract or model.aabb is None:
+        return
+    lo, hi = (np.asarray(v, np.float64) for v in model.aabb)
+    box = np.asarray(box, np.float64)
+    if np.all(box[0] < hi) and np.all(box[1] > lo):
+        return
+    text = lambda b: "(" + ", ".join(f"{v:.4g}" for v in b) + ")"   # noqa: E731
+    raise UserError(f"--bbox {text(box[0])} - {text(box[1])} lies outside the run's box "
+                    f"{text(lo)} - {text(hi)}, where its field is empty: give a box that "
+                    "meets it")
 
 
 def _bar(total: int, desc: str, enabled: bool):

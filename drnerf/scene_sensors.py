@@ -231,7 +231,8 @@ def render_scene_sensors(run, scene_path, out_dir, size, bg, colorspace: str,
     """
     from drnerf.dataset import load_scene
     from drnerf.model import require_memory
-    from drnerf.views import WRITE_BYTES_PER_PIXEL, write_view
+    from drnerf.views import (WRITE_BYTES_PER_PIXEL, earlier_views_note, make_output_folder,
+                              write_view)
 
     scene_path = str(scene_path)
     source = load_scene(scene_path, need_shapes=False)
@@ -249,16 +250,15 @@ def render_scene_sensors(run, scene_path, out_dir, size, bg, colorspace: str,
                    f"rendering a {largest.width}x{largest.height} view")
     sensors = [nerf_sensor_dict(c2w, K, supersample) for _, c2w, K in cams]
     scene = nerf_scene(run, sensors[0], **props)
-    try:
-        for sub in ("depth", "opacity"):
-            (Path(out_dir) / sub).mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UserError(f"cannot create output folder '{out_dir}': {exc.strerror or exc}") from None
+    make_output_folder(out_dir)
     out = []
     for k, ((i, _, K), sensor) in enumerate(zip(cams, sensors)):
         write_view(Path(out_dir), f"r_{k}", render_nerf_sensor(scene, sensor), bg, colorspace)
         log(f"sensor {i} ({K.width}x{K.height}) -> {Path(out_dir) / f'r_{k}.png'}")
         out.append((f"r_{k}", K))
+    note = earlier_views_note(out_dir, [name for name, _ in out])
+    if note is not None:
+        log(note)
     return out
 
 

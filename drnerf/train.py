@@ -30,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 import signal
 import sys
 import time
@@ -221,6 +222,10 @@ class TrainConfig:
         names = {f.name for f in dataclasses.fields(cls)}
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()
                       if k in names})
+
+
+#: The step count of a run bounded by ``--max-time`` alone (no ``--iters``).
+TIME_ONLY_STEPS = 10 ** 9
 
 
 def lr_at(config: TrainConfig, step: int, elapsed: float) -> float:
@@ -681,9 +686,11 @@ class Trainer:
         """
         cfg, log = self.config, self.log
         old = _install_stop_handlers(self)
-        log(f"training {cfg.field} from step {self.step} to {cfg.iters}"
-            + (f" or {cfg.max_time:g} s" if cfg.max_time else "")
-            + f", {self.n_rays} rays/step, lr {cfg.learning_rate:g}, bg {cfg.bg}")
+        until = (f"for {cfg.max_time:g} s" if cfg.max_time and cfg.iters >= TIME_ONLY_STEPS
+                 else f"to {cfg.iters}" + (f" or {cfg.max_time:g} s" if cfg.max_time else ""))
+        log(f"training {cfg.field} from step {self.step} {until}"
+            + f", {self.n_rays} rays/step, lr {cfg.learning_rate:g}, bg {cfg.bg}"
+            + (", refining the training poses" if self.poses is not None else ""))
         if self.step < cfg.precrop_iters:
             log(f"precrop: steps {self.step}..{cfg.precrop_iters - 1} draw rays from the central "
                 f"{100 * cfg.precrop_frac:g}% of each image (--precrop-iters 0 turns it off)")
@@ -1192,11 +1199,24 @@ def pose_corrections_for(config: TrainConfig, train_ds, data: Path, saved: dict 
 # Evaluation of a trained run
 # --------------------------------------------------------------------------------------------
 
-def eval_filename(split: str, aligned: bool = False, supersample: int = 1) -> str:
-    """``eval_<split>[_aligned][_ss<s>].json``: results of different protocols never share
+def eval_filename(split: str, aligned: bool = False, supersample: int = 1,
+                  other_data: str | None = None) -> str:
+    """``eval_<split>[_aligned][_ss<s>][_data-<name>].json``: results of different protocols,
+    or on a dataset other than the run's own (``other_data``: its folder's name), never share
     a file."""
+    tag = "" if other_data is None else "_data-" + (re.sub(r"[^A-Za-z0-9._-]+", "-",
+                                                           other_data).strip("-") or "other")
     return (f"eval_{split}" + ("_aligned" if aligned else "")
-            + (f"_ss{supersample}" if supersample > 1 else "") + ".json")
+            + (f"_ss{supersample}" if supersample > 1 else "") + tag + ".json")
+
+
+def other_dataset(data, run_data) -> str | None:
+    """The folder name of ``data`` when it is given and is not the run's own dataset
+    (``run_data``, from its record), else None."""
+    if data is None or run_data is None:
+        return None
+    same = Path(data).resolve() == Path(run_data).resolve()
+    return None if same else (Path(data).resolve().name or "other")
 
 
 def evaluate_run(run_dir, data=None, split: str = "test", log=print,
@@ -1217,6 +1237,9 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print,
     split's poses are then moved into the refined frame by
     :func:`drnerf.poses.refined_frame_similarity` first, and the result goes to
     ``RUN/eval_<split>_aligned.json`` (poses: 'aligned', with the similarity).
+
+    ``data`` another dataset than the run's own: the name gains ``_data-<its folder name>``,
+    so the run's own evaluation is kept. The file written is ``result['file']``.
     """
     from drnerf.io import write_json
     from drnerf.loaders import load_dataset
@@ -1226,6 +1249,7 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print,
     run_dir = Path(run_dir)
     model = load_model(run_dir)
     rec = model.record
+    other = other_dataset(data, rec.data)
     data = data if data is not None else rec.data
     if data is None:
         raise UserError(f"run '{run_dir}' does not record its dataset: pass --data DATA")
@@ -1258,7 +1282,8 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print,
               "protocol": "pixel centres" if supersample == 1 else
               f"{supersample}x{supersample} sub-pixel centres, averaged",
               "rays_per_pixel": supersample * supersample}
-    write_json(run_dir / eval_filename(split, align_poses is not None, supersample), result)
+    result["file"] = eval_filename(split, align_poses is not None, supersample, other)
+    write_json(run_dir / result["file"], result)
     return result
 
 

@@ -272,14 +272,45 @@ def write_view(out_dir: Path, name: str, result: dict, bg, colorspace: str) -> d
 
 # ------------------------------------------------------------------------------------- video
 
-def check_video_path(path) -> Path:
-    """The video path, validated: .mp4 or .gif, in an existing folder."""
+def check_video_path(path, out_dir=None) -> Path:
+    """The video path, validated: .mp4 or .gif, in an existing folder (or in ``out_dir``, the
+    render's output folder, which the render creates)."""
     path = Path(path)
     if path.suffix.lower() not in VIDEO_SUFFIXES:
         raise UserError(f"--video '{path}': use a .mp4 or .gif file name")
-    if not path.parent.is_dir():
+    created = out_dir is not None and path.parent.resolve() == Path(out_dir).resolve()
+    if not (path.parent.is_dir() or created):
         raise UserError(f"--video '{path}': folder '{path.parent}' does not exist")
     return path
+
+
+def make_output_folder(out_dir) -> Path:
+    """Create a render's output folder with its depth/ and opacity/ subfolders; UserError (one
+    line) when ``out_dir`` is a file or cannot be created."""
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise UserError(f"--out '{out_dir}' is a file: give a folder for the rendered views")
+    try:
+        for sub in ("depth", "opacity"):
+            (out_dir / sub).mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"cannot create output folder '{out_dir}': "
+                        f"{exc.strerror or exc}") from None
+    return out_dir
+
+
+def earlier_views_note(out_dir, names) -> str | None:
+    """One line when ``out_dir`` holds view files (``*.png``, ``*.exr``) of names other than
+    ``names`` (those this render wrote): an earlier render's, which ``drnerf compare`` of the
+    folder would pair too; None when there are none."""
+    keep = set(names)
+    other = sorted({p.stem for p in Path(out_dir).iterdir()
+                    if p.is_file() and p.suffix.lower() in (".png", ".exr")} - keep)
+    if not other:
+        return None
+    shown = ", ".join(other[:3]) + (", ..." if len(other) > 3 else "")
+    return (f"note: '{out_dir}' also holds {len(other)} view(s) this render did not write "
+            f"({shown}), from an earlier render; drnerf compare of the folder pairs them too")
 
 
 def _even(frame: np.ndarray) -> np.ndarray:
@@ -337,15 +368,14 @@ def render_views(model, views: list, out_dir, bg="model", video=None, fps: float
 
     out_dir = Path(out_dir)
     if video is not None:
-        video = check_video_path(video)
+        video = check_video_path(video, out_dir)
     bg = model.bg if isinstance(bg, str) and bg == "model" else bg
     largest = max((v for v in views), key=lambda v: v.K.width * v.K.height, default=None)
     if largest is not None:
         frames = 3 * len(views) if video is not None else 0     # uint8 video frames kept
         require_memory(largest.K.width * largest.K.height * (WRITE_BYTES_PER_PIXEL + frames),
                        f"rendering a {largest.K.width}x{largest.K.height} view")
-    for sub in ("depth", "opacity"):
-        (out_dir / sub).mkdir(parents=True, exist_ok=True)
+    make_output_folder(out_dir)
     frames, written, t0 = [], [], time.perf_counter()
     for i, view in enumerate(views):
         result = model.render_camera(view.c2w, view.K, bg=None, chunk_samples=chunk_samples,
@@ -358,4 +388,7 @@ def render_views(model, views: list, out_dir, bg="model", video=None, fps: float
             f"({i + 1}/{len(views)}, {time.perf_counter() - t0:.1f} s)")
     seconds = (time.perf_counter() - t0) / max(1, len(views))
     video_path = write_video(video, frames, fps) if video is not None else None
+    note = earlier_views_note(out_dir, [v.name for v in views])
+    if note is not None:
+        log(note)
     return {"views": written, "video": video_path, "seconds_per_view": seconds}

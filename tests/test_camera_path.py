@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from drnerf.camera import Intrinsics, orbit_poses
+from drnerf.camera import Intrinsics, look_at, orbit_poses
 from drnerf.camera_path import read_cameras
 from drnerf.cli import main
 from drnerf.io import read_image
@@ -89,6 +89,19 @@ def test_poses_without_intrinsics_take_the_dataset_camera(tmp_path):
     assert read_image(out / "x.png").shape[:2] == (4, 5)
 
 
+def test_a_uniformly_scaled_pose_is_its_rotation(tmp_path):
+    """A pose whose 3x3 part is a rotation times one scale renders the same rays: read with
+    the scale taken out (the translation kept)."""
+    pose = look_at([0.5, -3.0, 1.0], [0.0, 0.0, 0.0])
+    scaled = pose.copy()
+    scaled[:3, :3] *= 2.5
+    path = tmp_path / "poses.json"
+    path.write_text(json.dumps({"camera_angle_x": 0.8, "w": 8, "h": 6,
+                                "frames": [{"transform_matrix": scaled.tolist()}]}))
+    (v,) = read_cameras(path)
+    np.testing.assert_allclose(v.c2w, pose, atol=1e-12)
+
+
 def _write(tmp_path, content):
     p = tmp_path / "poses.json"
     p.write_text(content if isinstance(content, str) else json.dumps(content))
@@ -106,6 +119,12 @@ EYE = np.eye(4).tolist()
     ({"frames": [{"transform_matrix": [[1, 0], [0, 1]]}]}, [], "4x4 matrix"),
     ({"frames": [{"transform_matrix": [[float("nan")] * 4] * 4}]}, [], "NaN"),
     ({"frames": [{"transform_matrix": np.zeros((4, 4)).tolist()}]}, [], "singular"),
+    ({"frames": [{"transform_matrix": np.diag([2.0, 1.0, 1.0, 1.0]).tolist()}]}, [],
+     "not a rotation (times one scale): its columns have lengths 2, 1, 1"),
+    ({"frames": [{"transform_matrix": [[1, 0.1, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0],
+                                       [0, 0, 0, 1]]}]}, [], "or are not orthogonal"),
+    ({"frames": [{"transform_matrix": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0],
+                                       [0, 0, 1, 1]]}]}, [], "is [0.0, 0.0, 1.0, 1.0], not 0 0 0 1"),
     ({"camera_angle_x": 4.0, "frames": [{"transform_matrix": EYE}]}, [], "bad intrinsics"),
     ({"fl_x": 20.0, "frames": [{"transform_matrix": EYE}]}, [], "needs the image size"),
     ({"camera_angle_x": 0.8, "k1": 0.1, "frames": [{"transform_matrix": EYE}]}, [],

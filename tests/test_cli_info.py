@@ -48,6 +48,16 @@ def test_info_describes_a_run(tmp_path, capsys):
     assert main(["info", str(run)]) == 0
     text = capsys.readouterr().out
     assert f"eval test: {evaluation['psnr']:.2f} dB at step 3" in text
+    # another dataset's evaluation keeps the run's own and is named by that dataset
+    import shutil
+
+    shutil.copytree(tmp_path / "data", tmp_path / "other data")
+    assert main(["eval", str(run), "--data", str(tmp_path / "other data")]) == 0
+    assert f"wrote {run}/eval_test_data-other-data.json" in capsys.readouterr().out
+    assert json.loads((run / "eval_test.json").read_text()) == evaluation
+    assert main(["info", str(run)]) == 0
+    assert (f"on {(tmp_path / 'other data').resolve()})"
+            in capsys.readouterr().out.split("eval test_data-other-data:")[1].splitlines()[0])
     assert "space: near/far [2.0, 6.0]" in text            # Blender data without a box
     assert main(["info", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()

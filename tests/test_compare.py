@@ -41,6 +41,22 @@ def test_identical_files_give_inf_psnr_zero_errors_flip_zero(tmp_path, capsys, r
     assert " inf " in out
 
 
+def test_an_identical_pair_in_a_folder_names_the_others_mean(tmp_path, capsys, rng):
+    """One identical pair makes a folder's mean PSNR inf (the mean of per-pair PSNR); a line
+    then gives the other pairs' mean and lowest PSNR, by hand: a 0.5 offset is 6.02 dB."""
+    img = rng.random((8, 8, 3)) * 0.5
+    for d in ("a", "b"):
+        (tmp_path / d).mkdir()
+        _exr(tmp_path / d / "r_0.exr", img)
+    _exr(tmp_path / "a" / "r_1.exr", img)
+    _exr(tmp_path / "b" / "r_1.exr", img + 0.5)
+    status, out, _ = _run(capsys, tmp_path / "a", tmp_path / "b", "--metrics", "psnr")
+    assert status == 0
+    psnr = 20 * math.log10(1 / 0.5)
+    assert (f"note: 1 of 2 exr pair(s) [rgb] are identical (PSNR inf), so their mean is inf; "
+            f"the other 1: mean PSNR {psnr:.2f} dB, lowest {psnr:.2f} dB") in out.splitlines()
+
+
 def test_gaussian_noise_mse_and_psnr_closed_form(tmp_path, capsys, rng):
     # constant 0.5, noise sigma 0.05 in float EXR: E[MSE] = sigma^2 (relative std sqrt(2/N))
     s, h, w = 0.05, 128, 128

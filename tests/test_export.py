@@ -72,6 +72,10 @@ def test_grid_spec_by_hand():
     assert spec.spacing == pytest.approx(0.125)
     assert spec.shape == (17, 9, 9)
     np.testing.assert_allclose(spec.hi, [2, 1, 1])
+    # a side that is not a whole number of voxels ends inside the box: 1.1 / 0.125 = 8.8
+    short = ex.grid_spec(np.array([[0, 0, 0], [2, 1.1, 1.0]]), 17, memory=1 << 30)
+    assert short.shape == (17, 9, 9)
+    np.testing.assert_allclose(short.hi, [2, 1, 1])
     # flat index (i ny + j) nz + k -> lo + (i, j, k) h
     np.testing.assert_allclose(spec.points(9 * 9 + 2 * 9 + 3, 9 * 9 + 2 * 9 + 4)[0],
                                [0.125, 0.25, 0.375])
@@ -411,7 +415,8 @@ def test_cli_density_surface_at_a_given_level(tmp_path, capsys):
                                                  "spans"),
     (["--level", "5"], "--level applies to --surface density or carve"),
     (["--views", "-1"], "--views must be positive"),
-    (["--bbox", "5,5,5,6,6,6"], "no training view sees a surface in the box"),
+    (["--bbox", "5,5,5,6,6,6"], "--bbox (5, 5, 5) - (6, 6, 6) lies outside the run's box"),
+    (["--bbox=-0.5,-0.5,0.6,0.5,0.5,0.9"], "no training view sees a surface in the box"),
     (["--pointcloud", "p.ply", "--points", "0"], "--points must be positive"),
     (["--data", "/nonexistent_data"], "is not there: give it with --data"),
     (["--level", "abc"], "auto or a number"),

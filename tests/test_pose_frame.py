@@ -226,9 +226,12 @@ def test_eval_with_aligned_poses_renders_in_the_refined_frame(sphere_data, tmp_p
     plain = json.loads((run / "eval_test.json").read_text())
     assert main(["eval", str(run), "--data", str(moved), "--align-poses",
                  str(moved / "transforms_train.json")]) == 0
-    aligned = json.loads((run / "eval_test_aligned.json").read_text())
+    aligned = json.loads((run / "eval_test_aligned_data-moved.json").read_text())
     assert main(["eval", str(run), "--data", str(moved)]) == 0
-    unaligned = json.loads((run / "eval_test.json").read_text())
+    unaligned = json.loads((run / "eval_test_data-moved.json").read_text())
+    # another dataset's evaluation has its own file: the run's own is kept
+    assert json.loads((run / "eval_test.json").read_text()) == plain
+    assert unaligned["data"] == str(moved.resolve())
     assert (plain["poses"], aligned["poses"]) == ("dataset", "aligned")
     assert aligned["psnr"] == pytest.approx(plain["psnr"], abs=0.01)
     assert unaligned["psnr"] < plain["psnr"] - 3          # the moved poses miss the field

@@ -134,6 +134,33 @@ def test_mp4_video(tmp_path):
         assert reader.get_data(0).shape == (10, 16, 3)     # padded to even sizes for H.264
 
 
+def test_a_video_in_the_new_output_folder_and_a_note_on_earlier_views(tmp_path, capsys):
+    """--video may sit in the --out folder the render creates; rendering fewer views into a
+    folder of an earlier render names the views it did not write (compare would pair them)."""
+    make_run(tmp_path / "run")
+    out = tmp_path / "new"
+    assert main(["render", str(tmp_path / "run"), "--orbit", "3", "--width", "6", "--out",
+                 str(out), "--video", str(out / "o.gif")]) == 0
+    assert (out / "o.gif").is_file() and (out / "orbit_002.png").is_file()
+    assert "also holds" not in capsys.readouterr().out
+    assert main(["render", str(tmp_path / "run"), "--orbit", "1", "--width", "6", "--out",
+                 str(out)]) == 0
+    assert (f"note: '{out}' also holds 2 view(s) this render did not write (orbit_001, "
+            "orbit_002), from an earlier render; drnerf compare of the folder pairs them "
+            "too") in capsys.readouterr().out.splitlines()
+    _one_line(capsys, ["render", str(tmp_path / "run"), "--orbit", "1", "--out",
+                       str(out / "o.gif")], "is a file: give a folder for the rendered views")
+    _one_line(capsys, ["render", str(tmp_path / "run"), "--orbit", "1", "--out",
+                       str(tmp_path / "n2"), "--video", str(tmp_path / "n3" / "o.gif")],
+              "does not exist")
+
+
+def _one_line(capsys, argv, message):
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1, err
+
+
 # ----------------------------------------------------------------------------- bad input
 
 @pytest.mark.parametrize("extra, message", [

@@ -224,6 +224,17 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(sphere, tmp_path):
     assert "diverged" in (tmp_path / "run" / "train.log").read_text()
 
 
+def test_a_run_bounded_by_time_alone_logs_its_time(sphere, tmp_path):
+    """``--max-time`` without ``--iters``: the log names the time, not a placeholder step
+    count."""
+    run = tmp_path / "run"
+    assert main(["train", str(sphere), "--out", str(run), "--config", "fast", "--max-time",
+                 "0.5", "--batch-rays", "32", "--val-every", "0", "--no-progress"]) == 0
+    (first,) = [line for line in (run / "train.log").read_text().splitlines()
+                if line.startswith("training fast from step 0")]
+    assert first.startswith("training fast from step 0 for 0.5 s, ") and "0000" not in first
+
+
 def test_cli_train_sigterm_writes_a_checkpoint_then_resumes(sphere, tmp_path):
     run = tmp_path / "run"
     env = dict(os.environ, PYTHONUNBUFFERED="1")

@@ -201,7 +201,7 @@ def run(args) -> int:
     results = _compare_all(args, opts, pairs, warn)
     means = C.mean_rows(results, opts) if _is_folder(args) else []
     print(C.format_table(results, means, opts))
-    for note in C.alpha_notes(results):
+    for note in C.alpha_notes(results) + C.identical_notes(results, means):
         print(note)
     failures = C.threshold_failures(results, thresholds["psnr"], thresholds["flip"])
     if args.fail_on_unpaired and (only_a or only_b):

@@ -27,7 +27,7 @@ def run(args) -> int:
     import json
 
     from drnerf.config import check_supersample
-    from drnerf.train import eval_filename, evaluate_run, format_eval_table
+    from drnerf.train import evaluate_run, format_eval_table
 
     check_supersample(args.supersample)
     result = evaluate_run(args.run, data=args.data, split=args.split,
@@ -36,7 +36,7 @@ def run(args) -> int:
         print(json.dumps(result, indent=2))
     else:
         print(format_eval_table(result))
-        name = eval_filename(args.split, bool(args.align_poses), args.supersample)
-        print(f"wrote {args.run}/{name} (step {result['step']}, background {result['bg']}, "
-              f"{result['poses']} poses, {result['protocol']})")
+        print(f"wrote {args.run}/{result['file']} (step {result['step']}, background "
+              f"{result['bg']}, {result['poses']} poses, {result['protocol']}"
+              + (f", dataset {result['data']}" if "_data-" in result["file"] else "") + ")")
     return 0

@@ -96,6 +96,8 @@ def run(args) -> int:
                                                                    model.data_frame()))
     box = ex.auto_box(model.aabb) if settings.bbox is None else settings.bbox
     ex.grid_spec(box, settings.resolution)
+    if settings.bbox is not None:
+        ex.check_box_meets_field(box, model)
     needs_views = args.pointcloud or settings.surface != "density" or settings.level is None
     cameras = ex.training_cameras(model, args.data, args.views or None) if needs_views else []
     progress = not args.quiet

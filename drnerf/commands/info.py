@@ -41,7 +41,8 @@ def describe_run(path) -> dict:
         try:
             e = json.loads(f.read_text())
             evals[f.stem[5:]] = {"psnr": float(e["psnr"]), "step": e.get("step"),
-                                 "protocol": e.get("protocol"), "views": e.get("n_views")}
+                                 "protocol": e.get("protocol"), "views": e.get("n_views"),
+                                 "data": e.get("data")}
         except (OSError, ValueError, KeyError, TypeError):
             evals[f.stem[5:]] = None
     return {"run": str(root), "field": train.get("field", rec.field.get("name")),
@@ -75,7 +76,9 @@ def _print_run(info: dict) -> None:
     print(f"{'space':>11}: {where}")
     for split, e in evals.items():
         text = "unreadable" if e is None else (f"{e['psnr']:.2f} dB at step {e['step']} "
-                                               f"({e['views']} views, {e['protocol']})")
+                                               f"({e['views']} views, {e['protocol']}"
+                                               + (f", on {e['data']}" if "_data-" in split
+                                                  else "") + ")")
         print(f"{'eval ' + split:>11}: {text}")
 
 

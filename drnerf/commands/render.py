@@ -103,7 +103,7 @@ def run(args) -> int:
     if not (math.isfinite(args.fps) and args.fps > 0):
         raise UserError(f"--fps must be a positive number of frames per second, got {args.fps}")
     if args.video is not None:
-        check_video_path(args.video)
+        check_video_path(args.video, args.out)
     model = load_model(args.run)
     if args.n_samples is not None:
         model = model.with_n_samples(args.n_samples)

@@ -140,7 +140,9 @@ def config_from_args(args):
     if pose_flags and not args.pose_refine:
         raise UserError(f"{', '.join(pose_flags)} only apply with --pose-refine")
     if args.max_time is not None and args.iters is None:
-        kw["iters"] = 10 ** 9
+        from drnerf.train import TIME_ONLY_STEPS
+
+        kw["iters"] = TIME_ONLY_STEPS
     if args.box is not None:
         from drnerf.bounds import parse_box
 

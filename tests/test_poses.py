@@ -436,6 +436,10 @@ def test_localize_cli_writes_a_pose_and_reports_errors(sphere_run, tmp_path, cap
     assert saved["localize"]["method"] == method
     assert saved["localize"]["errors"]["rot_deg"] == pytest.approx(
         float(P.rotation_errors(c2w, gt)[0]), abs=1e-4)
+    # how far the result moved from the initial pose; the initial pose's own error, before
+    assert saved["localize"]["moved_from_init"]["rot_deg"] == pytest.approx(
+        float(P.rotation_errors(c2w, init)[0]), abs=1e-4)
+    assert saved["localize"]["errors_before"]["rot_deg"] == pytest.approx(3.0, abs=1e-6)
     # camera_angle_x from the run's dataset (the init file has none): 0.7 rad
     assert saved["camera_angle_x"] == pytest.approx(0.7)
 

@@ -74,7 +74,7 @@ def run(args) -> int:
                           "pivot": args.pivot,
                           "loss": result["loss"],
                           "seconds": result["seconds"],
-                          "init_errors": pose_errors(result["c2w"], c2w_init)}}
+                          "moved_from_init": pose_errors(result["c2w"], c2w_init)}}
     if c2w_gt is not None:
         before, after = pose_errors(c2w_init, c2w_gt), pose_errors(result["c2w"], c2w_gt)
         extra["localize"].update(errors_before=before, errors=after)

@@ -385,3 +385,34 @@ def mitsuba_sensor_dict(c2w_gl: np.ndarray, K: Intrinsics, spp: int = 1, film_ex
         "sampler": {"type": sampler, "sample_count": int(spp)},
         "film": film,
     }
+
+
+#: How far a pose's 3x3 part may be from a rotation times a uniform scale (relative).
+RIGID_TOLERANCE = 1e-3
+
+
+def rigid_pose(arr: np.ndarray, where: str, key: str = "transform_matrix") -> np.ndarray:
+    """A finite (4, 4) camera-to-world checked: last row 0 0 0 1 and its 3x3 part a rotation
+    times one scale (a uniform scale renders the same rays; returned with it taken out).
+    UserError naming ``where`` and ``key`` otherwise (NaN, a singular, sheared or
+    non-uniformly scaled matrix)."""
+    from drnerf.errors import UserError
+
+    if not np.all(np.isfinite(arr)):
+        raise UserError(f"{where}: {key} contains NaN or inf")
+    if abs(np.linalg.det(arr[:3, :3])) < 1e-9:
+        raise UserError(f"{where}: the 3x3 rotation part of {key} is singular")
+    if not np.allclose(arr[3], [0.0, 0.0, 0.0, 1.0], atol=1e-6):
+        raise UserError(f"{where}: the last row of {key} is {arr[3].tolist()}, not 0 0 0 1 "
+                        "(a camera-to-world pose)")
+    scale = np.linalg.norm(arr[:3, :3], axis=0)
+    rot = arr[:3, :3] / scale
+    if (scale.max() / scale.min() - 1.0 > RIGID_TOLERANCE
+            or np.abs(rot.T @ rot - np.eye(3)).max() > RIGID_TOLERANCE):
+        raise UserError(f"{where}: the 3x3 part of {key} is not a rotation (times one scale): "
+                        f"its columns have lengths {', '.join(f'{v:.4g}' for v in scale)} "
+                        "or are not orthogonal; give camera-to-world poses")
+    if np.abs(scale - 1.0).max() > 1e-9:
+        arr = np.array(arr, np.float64)
+        arr[:3, :3] = rot
+    return arr

@@ -72,14 +72,12 @@ def read_cameras(path, size=None, fallback_K=None, square: bool = False,
     return views
 
 
-#: How far a pose's 3x3 part may be from a rotation times a uniform scale (relative).
-RIGID_TOLERANCE = 1e-3
-
-
 def _matrix(value, where: str, key: str) -> np.ndarray:
     """A finite 4x4 float64 pose (16 numbers row by row are accepted too): last row 0 0 0 1,
     its 3x3 part a rotation times a uniform scale (which renders the same rays; returned with
-    the scale taken out)."""
+    the scale taken out: :func:`drnerf.camera.rigid_pose`)."""
+    from drnerf.camera import rigid_pose
+
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
@@ -90,24 +88,7 @@ def _matrix(value, where: str, key: str) -> np.ndarray:
         shape = None if arr is None else arr.shape
         raise UserError(f"{where}: {key} must be a 4x4 matrix (or 16 numbers row by row), "
                         f"got shape {shape}")
-    if not np.all(np.isfinite(arr)):
-        raise UserError(f"{where}: {key} contains NaN or inf")
-    if abs(np.linalg.det(arr[:3, :3])) < 1e-9:
-        raise UserError(f"{where}: the 3x3 rotation part of {key} is singular")
-    if not np.allclose(arr[3], [0.0, 0.0, 0.0, 1.0], atol=1e-6):
-        raise UserError(f"{where}: the last row of {key} is {arr[3].tolist()}, not 0 0 0 1 "
-                        "(a camera-to-world pose)")
-    scale = np.linalg.norm(arr[:3, :3], axis=0)
-    rot = arr[:3, :3] / scale
-    if (scale.max() / scale.min() - 1.0 > RIGID_TOLERANCE
-            or np.abs(rot.T @ rot - np.eye(3)).max() > RIGID_TOLERANCE):
-        raise UserError(f"{where}: the 3x3 part of {key} is not a rotation (times one scale): "
-                        f"its columns have lengths {', '.join(f'{v:.4g}' for v in scale)} "
-                        "or are not orthogonal; give camera-to-world poses")
-    if np.abs(scale - 1.0).max() > 1e-9:
-        arr = arr.copy()
-        arr[:3, :3] = rot
-    return arr
+    return rigid_pose(arr, where, key)
 
 
 def _transforms_views(meta: dict, where: str, size, fallback_K) -> list:

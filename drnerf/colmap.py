@@ -223,13 +223,13 @@ def _read_cameras_bin(path: Path) -> dict:
 
 
 def _text_rows(path: Path) -> list:
-    """Lines of a COLMAP text file without its ``#`` comments (empty lines kept: an image's
-    line of 2D points may be empty)."""
+    """(line number in the file, text) of a COLMAP text file's lines without its ``#``
+    comments (empty lines kept: an image's line of 2D points may be empty)."""
     try:
         lines = path.read_text().splitlines()
     except UnicodeDecodeError:
         raise UserError(f"{path}: not a text file (a binary model is named .bin)") from None
-    return [ln.strip() for ln in lines if not ln.lstrip().startswith("#")]
+    return [(n + 1, ln.strip()) for n, ln in enumerate(lines) if not ln.lstrip().startswith("#")]
 
 
 def _numbers(tokens: list, kind, where: str) -> list:
@@ -243,11 +243,11 @@ def _text_records(path: Path, layout: str):
     """(tokens, where) of each non-empty line of a one-line-per-record text file; UserError
     for a line with fewer fields than ``layout`` names before its ``[]`` part."""
     need = sum(1 for word in layout.split() if not word.endswith("[]"))
-    for k, row in enumerate(_text_rows(path)):
+    for n, row in _text_rows(path):
         if not row:
             continue
         t = row.split()
-        where = f"{path} line {k + 1}"
+        where = f"{path} line {n}"
         if len(t) < need:
             raise UserError(f"{where}: expected {layout}")
         yield t, where
@@ -282,24 +282,28 @@ def _read_images_bin(path: Path) -> dict:
 
 def _read_images_txt(path: Path) -> dict:
     rows = _text_rows(path)
-    while rows and not rows[-1]:
+    while rows and not rows[-1][1]:
         rows.pop()
     images, k = {}, 0
     while k < len(rows):
-        if not rows[k]:
+        n, row = rows[k]
+        if not row:
             k += 1
             continue
-        t = rows[k].split(maxsplit=9)
-        where = f"{path} image line {k + 1}"
+        t = row.split(maxsplit=9)
+        where = f"{path} line {n}"
         if len(t) != 10:
             raise UserError(f"{where}: expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME")
         iid, cid = _numbers([t[0], t[8]], int, where)
         q = np.array(_numbers(t[1:5], float, where))
         tv = np.array(_numbers(t[5:8], float, where))
-        pts = rows[k + 1].split() if k + 1 < len(rows) else []
+        n2, line2 = rows[k + 1] if k + 1 < len(rows) else (n + 1, "")
+        pts = line2.split()
         if len(pts) % 3:
-            raise UserError(f"{path} line {k + 2}: 2D points come as X Y POINT3D_ID triples")
-        ids = np.array(_numbers(pts[2::3], int, f"{path} line {k + 2}"), np.int64)
+            raise UserError(f"{path} line {n2}: 2D points come as X Y POINT3D_ID triples (each "
+                            "image line is followed by its line of 2D points, which may be "
+                            "empty)")
+        ids = np.array(_numbers(pts[2::3], int, f"{path} line {n2}"), np.int64)
         images[iid] = Image(iid, q, tv, cid, t[9], ids)
         k += 2
     return images

@@ -61,6 +61,8 @@ from drnerf.errors import UserError
 SPLITS = ("train", "val", "test")
 BLENDER_NEAR_FAR = (2.0, 6.0)
 _IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".exr")
+#: Image files in display (sRGB) values, read as they are named.
+_DISPLAY_EXTS = (".png", ".jpg", ".jpeg")
 
 
 @dataclass
@@ -161,9 +163,9 @@ def _pose(frame: dict, where: str) -> np.ndarray:
     if arr is None or arr.shape != (4, 4):
         shape = None if arr is None else arr.shape
         raise UserError(f"{where}: transform_matrix must be a 4x4 matrix, got shape {shape}")
-    if not np.all(np.isfinite(arr)):
-        raise UserError(f"{where}: transform_matrix contains NaN or inf")
-    return arr
+    from drnerf.camera import rigid_pose
+
+    return rigid_pose(arr, where)
 
 
 def _inside(root: Path, rel: str, where: str, what: str = "file_path") -> Path:
@@ -181,9 +183,18 @@ def _inside(root: Path, rel: str, where: str, what: str = "file_path") -> Path:
 
 
 def _image_file(root: Path, rel: str, where: str, ext: str | None) -> Path:
-    """The image for a ``file_path``: ``ext`` appended (Blender, EXR), or the path itself."""
+    """The image for a ``file_path``. ``ext`` '.png' (sRGB values): the file named when it has
+    an image extension, else ``file_path`` + '.png' (or '.jpg', '.jpeg', whichever is there);
+    '.exr' (linear values): drnerf's EXR beside it; None: the path itself."""
     base = _inside(root, rel, where)
-    if ext is None:
+    if ext == ".png" and base.suffix.lower() in _DISPLAY_EXTS:
+        cand = base                     # the file named, e.g. a Blender layout of JPEGs
+    elif ext == ".png":                 # Blender's file_path without its extension
+        tried = [base.with_name(base.name + e) for e in (".png", ".jpg", ".jpeg")]
+        cand = next((c for c in tried if c.is_file()), tried[0])
+        if not cand.is_file():
+            raise UserError(f"{where}: image '{tried[0]}' does not exist (nor .jpg, .jpeg)")
+    elif ext is None:
         cand = base
     elif base.suffix.lower() in _IMAGE_EXTS:
         cand = base.with_suffix(ext)
@@ -459,6 +470,8 @@ def opencv_distortion(meta: dict, where: str) -> tuple | None:
     """(k1, k2, k3, p1, p2) of a nerfstudio camera (frame keys over file keys), None when
     all are 0; UserError for a fisheye camera model or a nonzero k4 (not the OpenCV model)."""
     model = str(meta.get("camera_model", "OPENCV")).upper()
+    if meta.get("is_fisheye") is True:          # instant-ngp's colmap2nerf flag
+        model = "fisheye (is_fisheye)"
     if model not in ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE", "RADIAL", "SIMPLE_RADIAL"):
         raise UserError(f"{where}: camera_model {model} is not supported (OpenCV and pinhole "
                         "cameras are); undistort the images to pinhole ones first")
@@ -584,15 +597,21 @@ def _load_nerfstudio(root: Path, split: str, downscale: int) -> Dataset:
     chosen = nerfstudio_split(frames, meta, split)
     if not chosen:
         raise UserError(f"{where}: split {split!r} is empty")
-    entries = []
+    entries, size = [], None
     for i, fr in enumerate(chosen):
         w_i = f"{where} frame {fr.get('file_path')!r}"
         src = {**meta, **{k: v for k, v in fr.items() if v is not None}}
         coeffs = opencv_distortion(src, w_i)
+        if "fl_x" not in src and "camera_angle_x" in src and not ("w" in src and "h" in src):
+            if size is None:                # instant-ngp's files may give only the angle
+                from drnerf.io import read_image
+
+                size = read_image(_image_file(root, fr.get("file_path"), w_i, None)).shape[1::-1]
+            src = {"w": size[0], "h": size[1], **src}
         missing = [k for k in ("fl_x", "w", "h") if k not in src]
-        if missing:
+        if missing and not ("camera_angle_x" in src and "w" in src and "h" in src):
             raise UserError(f"{w_i}: missing intrinsics {missing} (nerfstudio needs fl_x, fl_y, "
-                            "cx, cy, w, h globally or per frame)")
+                            "cx, cy, w, h globally or per frame; instant-ngp camera_angle_x)")
         try:
             K = Intrinsics.from_transforms(src)
         except (ValueError, TypeError) as exc:
@@ -997,7 +1016,14 @@ def has_split(path, split: str) -> bool:
     root = Path(path)
     fmt = detect_format(root)
     if fmt == "blender":
-        return (root / f"transforms_{split}.json").is_file()
+        path = root / f"transforms_{split}.json"
+        if not path.is_file():
+            return False
+        try:
+            frames = json.loads(path.read_text()).get("frames")
+        except (OSError, ValueError, AttributeError):
+            return True                 # its loader names what is wrong with it
+        return not isinstance(frames, list) or len(frames) > 0
     if fmt in ("llff", "colmap"):
         return split != "val"
     meta = _read_json(root / "transforms.json")

@@ -689,7 +689,10 @@ class Trainer:
         until = (f"for {cfg.max_time:g} s" if cfg.max_time and cfg.iters >= TIME_ONLY_STEPS
                  else f"to {cfg.iters}" + (f" or {cfg.max_time:g} s" if cfg.max_time else ""))
         log(f"training {cfg.field} from step {self.step} {until}"
-            + f", {self.n_rays} rays/step, lr {cfg.learning_rate:g}, bg {cfg.bg}"
+            + (f", {self.n_rays} rays/step" if self.rays_per_step is None else
+               f", rays per step fitted to {self.rays_per_step.target_samples} samples "
+               f"({self.n_rays} in the first)")
+            + f", lr {cfg.learning_rate:g}, bg {cfg.bg}"
             + (", refining the training poses" if self.poses is not None else ""))
         if self.step < cfg.precrop_iters:
             log(f"precrop: steps {self.step}..{cfg.precrop_iters - 1} draw rays from the central "
@@ -917,6 +920,9 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
     td = load_training_data(data, config)
     msgs = [f"data: {len(td.train)} training views {td.train.width}x{td.train.height} "
             f"({td.train.format}, {td.train.colorspace}); validation: {td.val_note}"]
+    if td.train.format == "blender" and (Path(data) / "transforms.json").is_file():
+        msgs.append("note: the transforms_<split>.json files are read; the transforms.json "
+                    "beside them is not")
     # before the run folder exists: a refused --ndc on leaves nothing behind
     if ckpt is None and config.contract == "on" and "on" in (config.ndc, config.environment):
         other = "--ndc on" if config.ndc == "on" else "--environment on (the contracted " \
@@ -1278,7 +1284,8 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print,
               "ssim": float(np.mean([r["ssim"] for r in rows])) if with_ssim else None,
               "per_view": rows,
               "split": split, "step": rec.step, "data": str(Path(data).resolve()),
-              "bg": list(model.bg), "n_views": len(rows), **poses,
+              "bg": list(model.bg), "n_views": len(rows), "image_size": [ds.width, ds.height],
+              "downscale": rec.downscale, **poses,
               "protocol": "pixel centres" if supersample == 1 else
               f"{supersample}x{supersample} sub-pixel centres, averaged",
               "rays_per_pixel": supersample * supersample}

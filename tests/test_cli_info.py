@@ -37,7 +37,7 @@ def test_info_describes_a_run(tmp_path, capsys):
     assert main(["train", str(tmp_path / "data"), "--out", str(run), "--config", "fast",
                  "--iters", "3", "--val-every", "0", "--no-progress"]) == 0
     assert main(["eval", str(run)]) == 0
-    capsys.readouterr()
+    assert f"wrote {run}/eval_test.json (step 3, 6x8 views, background" in capsys.readouterr().out
     assert main(["info", str(run), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     record = json.loads((run / "checkpoint.json").read_text())
@@ -59,6 +59,13 @@ def test_info_describes_a_run(tmp_path, capsys):
     assert (f"on {(tmp_path / 'other data').resolve()})"
             in capsys.readouterr().out.split("eval test_data-other-data:")[1].splitlines()[0])
     assert "space: near/far [2.0, 6.0]" in text            # Blender data without a box
+    # a transforms.json beside the split files: the split files are read, and it says so
+    (tmp_path / "data" / "transforms.json").write_text("{}")
+    capsys.readouterr()
+    assert main(["train", str(tmp_path / "data"), "--out", str(tmp_path / "run2"), "--config",
+                 "fast", "--iters", "1", "--val-every", "0", "--no-progress"]) == 0
+    assert ("note: the transforms_<split>.json files are read; the transforms.json beside "
+            "them is not") in capsys.readouterr().out.splitlines()
     assert main(["info", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no checkpoint at" in err[0]

@@ -112,6 +112,25 @@ def test_text_model_with_comments_and_an_empty_points_line(tmp_path):
     np.testing.assert_array_equal(points["xyz"], points_b["xyz"])
 
 
+def test_text_errors_name_the_files_own_line(tmp_path):
+    """Line numbers count the file's lines, comments included; an image line without its line
+    of 2D points says that each image line is followed by one."""
+    folder = tmp_path / "sparse" / "0"
+    folder.mkdir(parents=True)
+    (folder / "cameras.txt").write_text("# a comment\n# another\n1 PINHOLE 40 30 50 52 20\n")
+    (folder / "images.txt").write_text("")
+    (folder / "points3D.txt").write_text("")
+    with pytest.raises(UserError, match=r"cameras.txt line 3: PINHOLE has 4 parameters"):
+        read_model(folder)
+    (folder / "cameras.txt").write_text("1 PINHOLE 40 30 50 52 20.5 14.5\n")
+    (folder / "images.txt").write_text("# Image list\n# two lines per image\n"
+                                       "5 1 0 0 0 0.5 -1 2 1 b.png\n2 0 0 1 0 0 0 3 1 a.png\n")
+    (folder / "points3D.txt").write_text("")
+    with pytest.raises(UserError, match=r"images.txt line 4: 2D points come as X Y POINT3D_ID "
+                                        r"triples \(each image line is followed by its line"):
+        read_model(folder)
+
+
 @pytest.mark.parametrize("text", [False, True])
 def test_write_model_reads_back(tmp_path, text):
     rng = np.random.default_rng(1)

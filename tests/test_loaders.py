@@ -1,6 +1,7 @@
 """Dataset loaders (drnerf.loaders) on tiny datasets written in temporary folders."""
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -614,3 +615,88 @@ def test_nerfstudio_downscaled_folders_split_lists_and_coefficients(tmp_path, rn
     plain["frames"][1].pop("k1")
     (tmp_path / "ns2" / "transforms.json").write_text(json.dumps(plain))
     np.testing.assert_array_equal(load_dataset(tmp_path / "ns2", "train").images, ds.images)
+
+
+# ------------------------------------------------------------------ layouts as tools write them
+
+def test_blender_layouts_of_jpegs_with_and_without_the_extension(tmp_path, rng):
+    """A Blender layout of JPEGs: a file_path naming 'r_0.jpg' reads that file, one without
+    an extension finds 'r_0.jpg' when there is no 'r_0.png'; the same pixels either way."""
+    import imageio.v3 as iio
+
+    write_blender(tmp_path, rng, splits=("train",))
+    meta = json.loads((tmp_path / "transforms_train.json").read_text())
+    for i in range(2):
+        rgb = np.round(rng.uniform(0, 255, (8, 6, 3))).astype(np.uint8)
+        (tmp_path / "train" / f"r_{i}.png").unlink()
+        iio.imwrite(tmp_path / "train" / f"r_{i}.jpg", rgb, quality=95)
+    bare = load_dataset(tmp_path, "train")
+    assert bare.names == ["train/r_0.jpg", "train/r_1.jpg"]
+    for fr in meta["frames"]:
+        fr["file_path"] += ".jpg"
+    (tmp_path / "transforms_train.json").write_text(json.dumps(meta))
+    named = load_dataset(tmp_path, "train")
+    np.testing.assert_array_equal(named.images, bare.images)
+    (tmp_path / "train" / "r_1.jpg").unlink()
+    with pytest.raises(UserError, match=r"image '.*r_1.jpg' does not exist"):
+        load_dataset(tmp_path, "train")
+    meta["frames"][1]["file_path"] = "./train/r_1"
+    (tmp_path / "transforms_train.json").write_text(json.dumps(meta))
+    with pytest.raises(UserError, match=r"image '.*r_1.png' does not exist \(nor .jpg, .jpeg\)"):
+        load_dataset(tmp_path, "train")
+
+
+def test_an_empty_val_split_is_no_val_split(tmp_path, rng):
+    """transforms_val.json with no frames: validation falls back to the test views, as when
+    the file is missing."""
+    from drnerf.loaders import has_split
+    from drnerf.train import TrainConfig, load_val_split
+
+    write_blender(tmp_path, rng, splits=("train", "test"))
+    (tmp_path / "transforms_val.json").write_text(json.dumps({"camera_angle_x": 0.9,
+                                                              "frames": []}))
+    assert not has_split(tmp_path, "val") and has_split(tmp_path, "test")
+    ds, note = load_val_split(tmp_path, TrainConfig())
+    assert ds.split == "test" and note.startswith("no val split: validating on test views")
+
+
+def test_instant_ngp_transforms_with_an_angle_only(tmp_path, rng):
+    """instant-ngp's transforms.json may give camera_angle_x without fl_x, w, h: the size
+    comes from the images, the focal from the angle (f = W / (2 tan(angle / 2)));
+    is_fisheye true (its colmap2nerf flag) is refused."""
+    meta = write_nerfstudio(tmp_path, rng)
+    for k in ("fl_x", "fl_y", "cx", "cy", "w", "h"):
+        meta.pop(k)
+    meta.update(camera_angle_x=0.9, aabb_scale=16, scale=0.33, offset=[0.5, 0.5, 0.5])
+    (tmp_path / "transforms.json").write_text(json.dumps(meta))
+    ds = load_dataset(tmp_path, "train")
+    K = ds.intrinsics[0]
+    assert (K.width, K.height) == (5, 4)
+    assert K.fx == pytest.approx(2.5 / math.tan(0.45)) and (K.cx, K.cy) == (2.5, 2.0)
+    (tmp_path / "transforms.json").write_text(json.dumps({**meta, "is_fisheye": True}))
+    with pytest.raises(UserError, match=r"camera_model fisheye \(is_fisheye\) is not supported"):
+        load_dataset(tmp_path, "train")
+
+
+@pytest.mark.parametrize("matrix, words", [
+    ([[0, 0, 0, 0]] * 3 + [[0, 0, 0, 1]], "is singular"),
+    (np.diag([1.0, 2.0, 1.0, 1.0]).tolist(), "is not a rotation (times one scale)"),
+    ([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 4], [0, 0, 1, 1]], "not 0 0 0 1"),
+])
+def test_a_pose_that_is_not_a_camera_is_refused(tmp_path, rng, matrix, words):
+    write_blender(tmp_path, rng, splits=("train",))
+    meta = json.loads((tmp_path / "transforms_train.json").read_text())
+    meta["frames"][1]["transform_matrix"] = matrix
+    (tmp_path / "transforms_train.json").write_text(json.dumps(meta))
+    with pytest.raises(UserError, match=r"transforms_train.json frame 1: .*" + re.escape(words)):
+        load_dataset(tmp_path, "train")
+
+
+def test_a_uniformly_scaled_pose_loads_as_its_rotation(tmp_path, rng):
+    write_blender(tmp_path, rng, splits=("train",))
+    meta = json.loads((tmp_path / "transforms_train.json").read_text())
+    m = np.array(meta["frames"][1]["transform_matrix"], np.float64)
+    m[:3, :3] *= 3.0
+    meta["frames"][1]["transform_matrix"] = m.tolist()
+    (tmp_path / "transforms_train.json").write_text(json.dumps(meta))
+    np.testing.assert_allclose(load_dataset(tmp_path, "train").c2w[1], pose(1), atol=1e-12)

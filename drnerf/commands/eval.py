@@ -36,7 +36,10 @@ def run(args) -> int:
         print(json.dumps(result, indent=2))
     else:
         print(format_eval_table(result))
-        print(f"wrote {args.run}/{result['file']} (step {result['step']}, background "
-              f"{result['bg']}, {result['poses']} poses, {result['protocol']}"
+        w, h = result["image_size"]
+        print(f"wrote {args.run}/{result['file']} (step {result['step']}, {w}x{h} views"
+              + (f" at the run's --downscale {result['downscale']}"
+                 if result["downscale"] > 1 else "")
+              + f", background {result['bg']}, {result['poses']} poses, {result['protocol']}"
               + (f", dataset {result['data']}" if "_data-" in result["file"] else "") + ")")
     return 0

@@ -345,7 +345,42 @@ class DepthPass:
         hit = t > 0
         depth = np.where(hit, t + self.near_offset, 0.0).astype(np.float32)
         normals = np.where(hit[..., None], aov[..., 1:4], 0.0).astype(np.float32)
+        self._through_see_through_surfaces(scene, c2w_gl, depth, normals)
         return depth, normals
+
+    def _through_see_through_surfaces(self, scene, c2w_gl, depth, normals) -> None:
+        """Where the pixel-centre ray first meets a surface it passes through (a null BSDF, the
+        boundary of a medium; a mask whose opacity there is below one half), the depth and
+        normal of the first surface behind it that it does not pass through (0 where there is
+        none), in place: the aov integrator stops at the first surface of any kind."""
+        import drjit as dr
+        import mitsuba as mi
+
+        K = self.K
+        o, d = pixel_centre_rays(c2w_gl, K)
+        si = first_hits(scene, o + self.near_offset.reshape(-1, 1) * d, d)
+        through = _see_through(si)
+        if not dr.any(through):
+            return
+        first = np.asarray(through.numpy(), dtype=bool)
+        p, n, valid = si.p, si.sh_frame.n, si.is_valid()
+        direction = mi.Vector3f(*[mi.Float(np.ascontiguousarray(d[:, k], np.float32))
+                                  for k in range(3)])
+        for _ in range(MAX_SEE_THROUGH):
+            si = scene.ray_intersect(si.spawn_ray(direction), through)
+            p, n = dr.select(through, si.p, p), dr.select(through, si.sh_frame.n, n)
+            valid = dr.select(through, si.is_valid(), valid)
+            through = through & _see_through(si)
+            if not dr.any(through):
+                break
+        dr.eval(p, n, valid)
+        pts, nrm = (np.stack([np.asarray(v[k].numpy(), np.float64) for k in range(3)], -1)
+                    for v in (p, n))
+        ok = np.asarray(valid.numpy(), dtype=bool)
+        dist = np.linalg.norm(pts - o, axis=-1)
+        rows = first.reshape(K.height, K.width)
+        depth[rows] = np.where(ok, dist, 0.0)[first]
+        normals[rows] = np.where(ok[:, None], nrm, 0.0)[first]
 
     def on_emitter(self, scene, c2w_gl) -> np.ndarray:
         """bool [H, W]: the pixel-centre ray (from the near plane) first hits an emitting
@@ -360,6 +395,25 @@ class DepthPass:
         light = si.is_valid() & (si.emitter(scene) != None)      # noqa: E711 (a pointer array)
         dr.eval(light)
         return np.asarray(light.numpy(), dtype=bool).reshape(K.height, K.width)
+
+
+#: Most see-through surfaces (null BSDFs, mask holes) a depth ray passes in a row.
+MAX_SEE_THROUGH = 16
+
+
+def _see_through(si):
+    """mi.Bool: hits whose surface a pixel-centre ray passes through: a null BSDF (a medium's
+    boundary, transmission 1) or a mask whose null transmission there (1 - opacity) is at
+    least one half."""
+    import drjit as dr
+    import mitsuba as mi
+
+    bsdf = si.bsdf()
+    null = si.is_valid() & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Null)
+    tr = bsdf.eval_null_transmission(si, null)
+    through = null & ((tr[0] + tr[1] + tr[2]) >= 1.5)
+    dr.eval(through)
+    return through
 
 
 def pixel_centre_rays(c2w_gl, K) -> tuple:
@@ -771,8 +825,26 @@ def colour_integrator(cfg: DatasetConfig, scene):
                             "--integrator path")
         integrator.hide_emitters = not cfg.show_emitters
         return integrator
-    return mi.load_dict({"type": "path", "max_depth": cfg.max_depth,
+    kind = "volpath" if has_media(scene) else "path"
+    return mi.load_dict({"type": kind, "max_depth": cfg.max_depth,
                          "hide_emitters": not cfg.show_emitters})
+
+
+def media_notes(cfg: DatasetConfig, scene) -> list:
+    """One line when the colour pass renders participating media with ``volpath``."""
+    if cfg.integrator == "path" and has_media(scene):
+        return [f"the scene holds participating media: its views are rendered with Mitsuba's "
+                f"volpath (max_depth {cfg.max_depth}), which path would leave out"]
+    return []
+
+
+def has_media(scene) -> bool:
+    """Whether a loaded scene holds participating media (a shape's interior or exterior
+    medium, or a sensor's): Mitsuba's ``path`` integrator leaves them out."""
+    shapes = any(s.interior_medium() is not None or s.exterior_medium() is not None
+                 for s in scene.shapes())
+    return shapes or any(getattr(s, "medium", lambda: None)() is not None
+                         for s in scene.sensors())
 
 
 def dataset_metadata(cfg: DatasetConfig, scene, plan: dict, cameras: dict) -> dict:
@@ -878,7 +950,7 @@ def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
 
     return {"rendered": len(todo), "skipped": len(mine) - len(todo), "missing": missing,
             "complete": missing == 0, "framing": plan["framing"], "views": plan["mode"],
-            "notes": pinhole_notes(scene),
+            "notes": pinhole_notes(scene) + media_notes(cfg, scene),
             "views_reason": plan["reason"],
             "splits": {split: len(c) for split, c in cameras.items()},
             "seconds_per_view": elapsed / len(todo) if todo else None}

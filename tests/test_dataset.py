@@ -491,7 +491,7 @@ def test_a_hidden_area_light_neither_stretches_the_box_nor_leaves_depth_where_no
         '<emitter type="constant"><rgb name="radiance" value="0.3"/></emitter></scene>')
     out = tmp_path / "d"
     assert main(["dataset", str(xml), "--out", str(out), "--res", "24", "--train", "6",
-                 "--val", "1", "--test", "2", "--spp", "4", "--up", "z", "--quiet"]) == 0
+                 "--val", "1", "--test", "2", "--spp", "4", "--up", "z", "--no-progress"]) == 0
     aabb = np.array(json.loads((out / "dataset.json").read_text())["aabb"])
     assert aabb[1, 2] < 1.0 and aabb[0, 2] > -1.0, aabb          # the ball's, not the light's
     meta = json.loads((out / "transforms_train.json").read_text())
@@ -507,3 +507,76 @@ def test_a_hidden_area_light_neither_stretches_the_box_nor_leaves_depth_where_no
         np.testing.assert_array_equal(exr["Z"][~gone], raw[~gone])   # nothing else changes
         masked += int(np.sum(gone & (raw > 0)))
     assert masked > 0          # some camera above the light sees its back
+
+
+SEE_THROUGH = (
+    '<scene version="3.0.0">'
+    '<shape type="rectangle"><transform name="to_world"><scale value="3"/>'
+    '<translate z="-1"/></transform><bsdf type="diffuse"/></shape>'          # the floor, z = -1
+    '<shape type="rectangle"><transform name="to_world"><translate x="-1.5" z="0.5"/>'
+    '</transform><bsdf type="mask"><float name="opacity" value="OPACITY"/>'
+    '<bsdf type="diffuse"/></bsdf></shape>'                   # x in [-2.5, -0.5], |y| < 1, z = 0.5
+    '<shape type="cube"><transform name="to_world"><scale value="0.5"/><translate x="1.5"/>'
+    '</transform><bsdf type="null"/><medium type="homogeneous" name="interior">'
+    '<rgb name="sigma_t" value="0.5"/></medium></shape>'                   # x in [1, 2], z <= 0.5
+    '<emitter type="constant"/></scene>')
+
+
+@pytest.mark.parametrize("opacity", [0.2, 0.8])
+def test_depth_passes_through_media_boundaries_and_mask_holes(tmp_path, opacity):
+    """A camera at z = 4 looking down at a floor (z = -1) behind a masked plane (z = 0.5,
+    x < -0.5) and a null-BSDF cube holding a medium (x in [1, 2]): the depth of a pixel-centre
+    ray is the floor's behind the medium's boundary, and behind the mask where its opacity is
+    below one half, the mask's where it is above; the normals follow. By hand: the distance
+    along the ray to the plane z = z0 is (4 - z0) / cos(theta)."""
+    from drnerf.camera import look_at
+    from drnerf.dataset import DepthPass, has_media, load_scene
+
+    xml = tmp_path / "s.xml"
+    xml.write_text(SEE_THROUGH.replace("OPACITY", str(opacity)))
+    scene = load_scene(xml)
+    assert has_media(scene)
+    K = Intrinsics.from_camera_angle_x(1.2, 40, 20)
+    c2w = look_at([0.0, 0.0, 4.0], [0.0, 0.0, 0.0], up=(0.0, 1.0, 0.0))
+    depth, normals = DepthPass(K).render(scene, c2w)
+    i, j = np.meshgrid(np.arange(K.width) + 0.5, np.arange(K.height) + 0.5)
+    o, d = rays_numpy(c2w, K, i, j)
+    o = np.broadcast_to(o, d.shape)
+    x = o[..., 0] + d[..., 0] * (5.0 / -d[..., 2])      # where the ray meets the floor
+    at = o + d * (3.5 / -d[..., 2])[..., None]          # where it meets the plane z = 0.5
+    on_mask = (at[..., 0] > -2.5) & (at[..., 0] < -0.5) & (np.abs(at[..., 1]) < 1.0)
+    z0 = np.where(on_mask & (opacity > 0.5), 0.5, -1.0)
+    expect = (4.0 - z0) / -d[..., 2]
+    inside = np.abs(x) < 2.9                             # rays that reach the floor
+    np.testing.assert_allclose(depth[inside], expect[inside], rtol=2e-4)
+    np.testing.assert_allclose(normals[inside][:, 2], 1.0, atol=1e-4)
+    assert np.any(on_mask & inside) and np.any((x > 1.05) & (x < 1.95) & inside)
+
+
+def test_a_scene_with_media_renders_them(tmp_path):
+    """drnerf's path tracer leaves participating media out; a scene that holds them renders
+    with volpath, and the dataset says so in one line."""
+    from types import SimpleNamespace
+
+    from drnerf.dataset import colour_integrator, has_media, load_scene, media_notes
+
+    xml = tmp_path / "s.xml"
+    xml.write_text(SEE_THROUGH.replace("OPACITY", "1"))
+    plain = tmp_path / "p.xml"
+    plain.write_text(SEE_THROUGH.replace("OPACITY", "1").split('<shape type="cube">')[0]
+                     + '<emitter type="constant"/></scene>')
+    cfg = SimpleNamespace(integrator="path", max_depth=6, show_emitters=False, scene=str(xml))
+    for path, kind, notes in ((xml, "volpath", 1), (plain, "path", 0)):
+        scene = load_scene(path)
+        assert has_media(scene) == (kind == "volpath")
+        assert mi_class(colour_integrator(cfg, scene)) == kind
+        assert len(media_notes(cfg, scene)) == notes
+    assert media_notes(cfg, load_scene(xml)) == [
+        "the scene holds participating media: its views are rendered with Mitsuba's volpath "
+        "(max_depth 6), which path would leave out"]
+
+
+def mi_class(integrator) -> str:
+    """The plugin name of a loaded Mitsuba integrator ('path', 'volpath')."""
+    name = integrator.class_name()
+    return {"PathIntegrator": "path", "VolumetricPathIntegrator": "volpath"}.get(name, name)

@@ -383,8 +383,9 @@ def test_a_thin_lens_room_is_a_pinhole_at_its_pose(room, tmp_path, capsys):
     ((_, c2w_p, K_p),) = scene_cameras(load_scene(ROOM_XML), 32)
     assert K_t == K_p and (K_t.width, K_t.height) == (32, 24)
     np.testing.assert_allclose(c2w_t, c2w_p, atol=1e-7)
-    tent = ("sensor 0 reconstructs with a TentFilter: drnerf's images are box-filtered (each "
-            "pixel the mean over its square), as its datasets")
+    tent = ("sensor 0 reconstructs with a TentFilter: drnerf's images are box-filtered, "
+            "each pixel the mean over its square, so they are a little sharper than the file's "
+            "own render")
     assert pinhole_notes(load_scene(xml)) == [
         "sensor 0 is a thin lens (aperture radius 0.05): taken as the pinhole camera at its "
         "pose and field of view, without depth of field", tent]

@@ -78,7 +78,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "sensor's focus distance (the median depth the middle of its image "
                         "sees) of the sensor "
                         "(default 0.1)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", "--no-progress", action="store_true", dest="quiet",
+                   help="no progress bar")
 
 
 def _size(args) -> tuple[int, int]:

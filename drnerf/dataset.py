@@ -112,6 +112,8 @@ class DatasetConfig:
     show_emitters: bool = False     #: let camera rays see emitters (opaque background)
     views: str = "auto"             #: auto | orbit | sensor (cameras around the scene's sensor)
     spread: float = DEFAULT_SPREAD  #: views around the sensor: ball radius / focus distance
+    #: the scene file's $parameters, set as Mitsuba's ``-D name=value`` does: ((name, value),)
+    params: tuple = ()
 
     def __post_init__(self):
         for name in ("n_train", "n_val", "n_test", "width", "height", "spp", "test_spp",
@@ -160,6 +162,7 @@ class DatasetConfig:
         d["up"] = "auto" if up is None else list(up)
         d["center"] = "auto" if center is None else list(center)
         d["poses_sha256"] = None if self.poses is None else file_sha256(self.poses)
+        d["params"] = [list(p) for p in self.params]
         return d
 
     def split_spp(self, split: str) -> int:
@@ -288,9 +291,23 @@ def _one_line(message: str, limit: int = 240) -> str:
     return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
-def load_scene(path, need_shapes: bool = True):
+def parse_params(items) -> tuple:
+    """``-D NAME=VALUE`` flags to ((name, value), ...), in order; UserError for an item
+    without '=' or a name that is not an identifier. Example: ['spp=64'] -> (('spp', '64'),)."""
+    out = []
+    for item in items or ():
+        name, eq, value = str(item).partition("=")
+        if not eq or not name.strip().isidentifier():
+            raise UserError(f"-D {item!r}: give NAME=VALUE for a $NAME of the scene file, e.g. "
+                            "-D spp=64")
+        out.append((name.strip(), value))
+    return tuple(out)
+
+
+def load_scene(path, need_shapes: bool = True, params=()):
     """Load a Mitsuba XML scene; UserError if missing, unparsable or (``need_shapes``)
-    without shapes."""
+    without shapes. ``params``: ((name, value), ...) for the file's ``$name``s, as Mitsuba's
+    ``-D name=value``."""
     import mitsuba as mi
 
     path = Path(path)
@@ -302,7 +319,7 @@ def load_scene(path, need_shapes: bool = True):
 
     try:
         with loading_threads():
-            scene = mi.load_file(str(path))
+            scene = mi.load_file(str(path), **dict(params))
     except Exception as exc:  # Mitsuba raises RuntimeError with a multi-line parser message
         raise UserError(f"Mitsuba cannot load scene '{path}': {_one_line(exc)}") from None
     if need_shapes and len(scene.shapes()) == 0:
@@ -568,7 +585,7 @@ def prepare_out_folder(out: Path, splits=SPLITS) -> None:
 #: (those versions looked at the origin with +Z up).
 _LATER_SETTINGS = {"up": [0.0, 0.0, 1.0], "center": [0.0, 0.0, 0.0], "fill": DEFAULT_FILL,
                    "poses_sha256": None, "integrator": "path", "show_emitters": False,
-                   "test_spp": None, "views": "orbit", "spread": DEFAULT_SPREAD}
+                   "test_spp": None, "views": "orbit", "spread": DEFAULT_SPREAD, "params": []}
 
 
 def check_settings(out: Path, settings: dict) -> None:
@@ -860,6 +877,7 @@ def dataset_metadata(cfg: DatasetConfig, scene, plan: dict, cameras: dict) -> di
         "format": "drnerf-dataset/1",
         "scene": os.path.abspath(cfg.scene),
         "scene_sha256": file_sha256(cfg.scene),
+        "scene_params": dict(cfg.params),
         "spp": cfg.spp, "test_spp": cfg.split_spp("test"), "seed": cfg.seed,
         "width": plan["K"].width, "height": plan["K"].height,
         "camera_angle_x": plan["K"].camera_angle_x,
@@ -917,7 +935,7 @@ def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
 
     from drnerf.model import require_memory
 
-    scene = load_scene(cfg.scene)
+    scene = load_scene(cfg.scene, params=cfg.params)
     plan = plan_views(cfg, scene)
     cameras = dataset_cameras(cfg, scene, plan)
     big = max((K for cams in cameras.values() for _, K in cams),

@@ -220,12 +220,14 @@ def render_nerf_sensor(scene, sensor: dict) -> dict:
 
 
 def render_scene_sensors(run, scene_path, out_dir, size, bg, colorspace: str,
-                         log=print, supersample: int = 1, notes=(), **props) -> list:
+                         log=print, supersample: int = 1, notes=(), params=(),
+                         **props) -> list:
     """Render every sensor of ``scene_path`` with ``run``; write ``r_k.png``, ``r_k.exr``,
     ``depth/r_k.png``, ``opacity/r_k.png`` into ``out_dir`` (:func:`drnerf.views.write_view`,
     PNG composited on ``bg``); ``size`` as in :func:`scaled_size`; ``supersample``: see
     :func:`nerf_sensor_dict` (depth is then the plain mean of the samples' depths, 0 for
-    samples that miss); ``notes``: lines logged once the scene file has loaded. Returns
+    samples that miss); ``notes``: lines logged once the scene file has loaded; ``params``:
+    the file's ``$name`` values (:func:`drnerf.dataset.load_scene`). Returns
     [(name, Intrinsics)].
 
     Sensors of types the integrator cannot render are skipped with a note, as the dataset's
@@ -238,7 +240,7 @@ def render_scene_sensors(run, scene_path, out_dir, size, bg, colorspace: str,
                               write_view)
 
     scene_path = str(scene_path)
-    source = load_scene(scene_path, need_shapes=False)
+    source = load_scene(scene_path, need_shapes=False, params=params)
     cams = scene_cameras(source, size)
     if not cams:
         kinds = [sensor_type(s) for s in source.sensors()]
@@ -287,6 +289,7 @@ def run_render_command(args) -> int:
     else the sensor's film; background the run's unless --bg."""
     from drnerf.checkpoint import read_record
     from drnerf.config import parse_background
+    from drnerf.dataset import parse_params
 
     for flag in ("split", "orbit", "video", "limit"):
         if getattr(args, flag, None) is not None:
@@ -301,7 +304,8 @@ def run_render_command(args) -> int:
     note = other_scene_note(record.data, args.scene)
     rendered = render_scene_sensors(args.run, args.scene, args.out, _image_size(args, record.data),
                                     bg, record.colorspace, supersample=args.supersample,
-                                    notes=[note] if note else (), **props)
+                                    notes=[note] if note else (),
+                                    params=parse_params(getattr(args, "define", None)), **props)
     print(f"done: {len(rendered)} sensor view(s) of '{args.scene}' rendered by '{args.run}' "
           f"into {args.out}")
     return 0

@@ -175,6 +175,7 @@ def _one_line(capsys, argv, message):
     (["--orbit", "2", "--fps", "0"], "--fps must be a positive"),
     (["--orbit", "2", "--fps", "nan", "--video", "v.gif"], "--fps must be a positive"),
     (["--orbit", "2", "--n-samples", "100000000"], "--n-samples must be in [1, 65536]"),
+    (["--orbit", "2", "-D", "spp=4"], "-D sets a parameter of the --scene file"),
 ])
 def test_bad_input_exits_2_with_one_line(tmp_path, capsys, extra, message):
     make_run(tmp_path / "run", data=tmp_path / "missing")

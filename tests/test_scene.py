@@ -704,3 +704,42 @@ def test_render_scene_says_when_the_scene_file_is_not_the_datasets(community, tm
     note = other_scene_note(community, edited)
     assert note.startswith("note: the run was trained on a dataset of ") and str(edited) in note
     assert other_scene_note(tmp_path, edited) is None and other_scene_note(None, edited) is None
+
+
+def test_scene_parameters_set_with_D(tmp_path, capsys):
+    """A scene file with $parameters and no defaults: -D NAME=VALUE sets them (as Mitsuba's
+    -D), the dataset records them, a resumed run with other values is refused, and a file
+    whose parameter is left unset, or a -D without '=', is one line."""
+    xml = tmp_path / "p.xml"
+    xml.write_text('<scene version="3.0.0"><shape type="sphere"><float name="radius" '
+                   'value="$r"/><bsdf type="diffuse"/></shape><emitter type="constant"/>'
+                   '<sensor type="perspective"><float name="fov" value="$fov"/>'
+                   '<transform name="to_world"><lookat origin="0, 0, 4" target="0, 0, 0" '
+                   'up="0, 1, 0"/></transform><film type="hdrfilm"><integer name="width" '
+                   'value="16"/><integer name="height" value="12"/></film></sensor></scene>')
+    out = tmp_path / "d"
+    args = ["dataset", str(xml), "--out", str(out), "--res", "12", "--train", "2", "--val",
+            "1", "--test", "1", "--spp", "2", "--quiet"]
+    _bad(capsys, args, "$r")
+    _bad(capsys, args + ["-D", "r"], "-D 'r': give NAME=VALUE")
+    assert main(args + ["-D", "r=0.5", "-D", "fov=40"]) == 0
+    meta = json.loads((out / "dataset.json").read_text())
+    assert meta["scene_params"] == {"r": "0.5", "fov": "40"}
+    lo, hi = np.array(meta["aabb"])
+    np.testing.assert_allclose(hi - lo, 1.0, rtol=0.05)         # the ball of radius 0.5
+    frame, = json.loads((out / "transforms_scene.json").read_text())["frames"]
+    assert frame["camera_angle_x"] == pytest.approx(math.radians(40.0))
+    _bad(capsys, args + ["-D", "r=0.6", "-D", "fov=40"], "params")
+    # render --scene sets them too: the sensor's field of view comes from -D
+    from drnerf.dataset import load_scene
+    from drnerf.scene_sensors import scene_cameras
+
+    run = tmp_path / "run"
+    assert main(["train", str(out), "--out", str(run), "--config", "fast", "--iters", "1",
+                 "--val-every", "0", "--no-progress"]) == 0
+    _bad(capsys, ["render", str(run), "--scene", str(xml), "--out", str(tmp_path / "o")], "$r")
+    assert main(["render", str(run), "--scene", str(xml), "--out", str(tmp_path / "o"),
+                 "-D", "r=0.5", "-D", "fov=60"]) == 0
+    (_, _, K), = scene_cameras(load_scene(xml, params=(("r", "0.5"), ("fov", "60"))), 12)
+    assert K.camera_angle_x == pytest.approx(math.radians(60.0))
+    assert read_exr(tmp_path / "o" / "r_0.exr")["A"].shape == (K.height, K.width)

@@ -80,6 +80,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(default 0.1)")
     p.add_argument("--quiet", "--no-progress", action="store_true", dest="quiet",
                    help="no progress bar")
+    p.add_argument("-D", action="append", default=[], metavar="NAME=VALUE", dest="define",
+                   help="set the scene file's $NAME (as Mitsuba's -D); repeat for more")
 
 
 def _size(args) -> tuple[int, int]:
@@ -96,7 +98,8 @@ def _size(args) -> tuple[int, int]:
 def run(args) -> int:
     import sys
 
-    from drnerf.dataset import DEFAULT_FOV_X_DEG, DatasetConfig, generate_dataset, parse_shard
+    from drnerf.dataset import (DEFAULT_FOV_X_DEG, DatasetConfig, generate_dataset,
+                                parse_params, parse_shard)
     from drnerf.framing import DEFAULT_FILL, DEFAULT_SPREAD, parse_radius
     from drnerf.poses import parse_pose_noise, perturb_transforms_file
 
@@ -112,7 +115,8 @@ def run(args) -> int:
         shard_index=shard_index, shard_count=shard_count, up=args.up, center=args.center,
         fill=DEFAULT_FILL if args.fill is None else args.fill, poses=args.poses,
         integrator=args.integrator, show_emitters=args.show_emitters, views=args.views,
-        spread=DEFAULT_SPREAD if args.spread is None else args.spread)
+        spread=DEFAULT_SPREAD if args.spread is None else args.spread,
+        params=parse_params(args.define))
     summary = generate_dataset(cfg, progress=not args.quiet)
     for note in summary["notes"]:
         print(note)

@@ -21,6 +21,9 @@ def add_arguments(parser) -> None:
                              "mi.render and the nerf integrator (files r_0, r_1, ... like the "
                              "dataset's 'scene' split; size: --width or --height with the "
                              "sensor's aspect, else the dataset's resolution)")
+    parser.add_argument("-D", action="append", default=[], metavar="NAME=VALUE",
+                        dest="define", help="with --scene: set the scene file's $NAME (as "
+                        "Mitsuba's -D); repeat for more")
     parser.add_argument("--poses", default=None, metavar="FILE.json",
                         help="render the cameras of a JSON file: a transforms file (frames "
                              "with transform_matrix; camera_angle_x or fl_x, w, h, else the "
@@ -90,6 +93,8 @@ def run(args) -> int:
         raise UserError("give either --scene or --poses, not both")
     if args.frame != "run" and args.poses is None:
         raise UserError("--frame is the frame of --poses: give --poses FILE.json with it")
+    if args.define and args.scene is None:
+        raise UserError("-D sets a parameter of the --scene file: give --scene SCENE.xml")
     if args.scene is not None:
         from drnerf.scene_sensors import run_render_command
         return run_render_command(args)

@@ -84,6 +84,10 @@ class HashGridConfig:
     aabb_max: tuple = (1.5, 1.5, 1.5)
     #: The density logit is clamped here before exp (σ ≤ e^11 ≈ 6e4, finite gradients).
     sigma_clip: float = 11.0
+    #: The length the density is measured in (σ per unit): a power of ten that follows the
+    #: scene box's size (:func:`density_unit_for`), so a capture in centimetres or kilometres
+    #: starts training as one in metres; 1 for boxes whose shortest side is about 0.6 to 6.
+    density_unit: float = 1.0
     #: Samples the field evaluates per training step (rays per step adapt to keep this; with
     #: the occupancy sampler's ``fill_budget``, exactly this many, padding included).
     target_samples: int = 1 << 16
@@ -316,6 +320,17 @@ def _level_encoding_op():
     return LevelEncoding
 
 
+def density_unit_for(aabb) -> float:
+    """The power of ten nearest (in log) to half the box's shortest side: 1 for boxes whose
+    shortest side lies in [0.64, 6.3) (lego's 1.4, the default box's 3), 100 for a capture
+    whose box is 200 units or more on every side, 0.01 for one of 0.02. The shortest side,
+    because content that is scaled scales it, while a floor to the horizon widens a box but
+    not its height."""
+    lo, hi = (np.asarray(v, np.float64) for v in aabb)
+    side = float(np.min(hi - lo))
+    return float(10.0 ** round(math.log10(side / 2.0)))
+
+
 def trunc_exp(x, clip: float):
     """σ = exp(min(x, clip)): the density activation (gradient 0 above ``clip``)."""
     import drjit as dr
@@ -518,7 +533,10 @@ class HashGridField:
     def _sigma(self, g0, inside):
         import drjit as dr
         import mitsuba as mi
-        return dr.select(inside, trunc_exp(g0, self.config.sigma_clip), mi.Float(0.0))
+        sig = trunc_exp(g0, self.config.sigma_clip)
+        if self.config.density_unit != 1.0:
+            sig = sig * (1.0 / self.config.density_unit)
+        return dr.select(inside, sig, mi.Float(0.0))
 
     def _sh(self, dirs, n):
         import drjit as dr

@@ -531,12 +531,17 @@ def new_model(field_name: str, bounds: SceneBounds, seed: int = 0, bg=(1.0, 1.0,
               colorspace: str = "srgb") -> Model:
     """A freshly initialised model of registered field config ``field_name`` for a scene
     (with contracted ``bounds``: its occupancy grid contracted, at least
-    :data:`CONTRACTED_SAMPLES` candidates per ray)."""
+    :data:`CONTRACTED_SAMPLES` candidates per ray; a hash-grid field measures its density in
+    the power of ten that follows the box's size, :func:`drnerf.hashgrid.density_unit_for`)."""
     import dataclasses
 
     from drnerf.field import make_config, make_field
 
     config = make_config(field_name, aabb=bounds.aabb, seed=seed)
+    if hasattr(config, "density_unit") and bounds.aabb is not None:
+        from drnerf.hashgrid import density_unit_for
+
+        config = dataclasses.replace(config, density_unit=density_unit_for(bounds.aabb))
     if bounds.contract:
         if not hasattr(config, "occupancy"):
             raise UserError(f"field {field_name!r} cannot contract space: --contract needs an "

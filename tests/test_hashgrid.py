@@ -468,3 +468,48 @@ def test_config_dicts_without_activation_are_relu_fields():
     assert HashGridConfig.from_dict(d).activation == "relu"
     with pytest.raises(UserError, match="activation"):
         dataclasses.replace(TINY, activation="tanh")
+
+
+def test_density_unit_by_hand():
+    """The power of ten nearest half the box's shortest side: 1 for lego's box (shortest
+    side 1.375), the default box and a floor to the horizon (22 x 2.19 x 22), 100 and 0.01
+    for boxes scaled by 100 and 0.01."""
+    from drnerf.hashgrid import density_unit_for
+
+    lego = np.array([[-1.2, -1.2, -0.62], [1.2, 1.2, 0.755]])
+    assert density_unit_for(lego) == 1.0
+    assert density_unit_for([[-1.5] * 3, [1.5] * 3]) == 1.0
+    assert density_unit_for([[-11, 0, -11], [11, 2.19, 11]]) == 1.0
+    assert density_unit_for(100 * lego) == 100.0 and density_unit_for(0.01 * lego) == 0.01
+    # the band of unit 1 ends at 2 * 10^(+-0.5): 0.632 and 6.32
+    assert density_unit_for([[0] * 3, [0.64] * 3]) == 1.0
+    assert density_unit_for([[0] * 3, [0.62] * 3]) == 0.1
+    assert density_unit_for([[0] * 3, [6.4] * 3]) == 10.0
+
+
+def test_a_scaled_world_with_its_density_unit_has_the_same_optical_depths(rng):
+    """The same parameters over a box scaled by 100 with density unit 100: at the scaled
+    points σ is a hundredth, so σ times a scaled step (the optical depth a renderer sees) is
+    the same; the colours are the same."""
+    scaled = dataclasses.replace(TINY, aabb_min=(-100, -100, -100), aabb_max=(100, 100, 100),
+                                 density_unit=100.0)
+    a = HashGridField(TINY)
+    a.load_params({TABLE_KEY: mi.TensorXf(
+        rng.uniform(-1, 1, size=a.n_table_params).astype(np.float32))})
+    b = HashGridField.from_state(dataclasses.asdict(scaled), a.state_arrays())
+    p, d = points_dirs(rng, 200)
+    sa, ca = a(*to_mi(p, d))
+    sb, cb = b(*to_mi(100.0 * p, d))
+    np.testing.assert_allclose(sb.numpy() * 100.0, sa.numpy(), rtol=1e-5)
+    np.testing.assert_allclose(cb.numpy(), ca.numpy(), atol=1e-6)
+    assert np.max(sa.numpy()) > 0
+
+
+def test_new_model_measures_density_in_its_box_unit():
+    from drnerf.bounds import SceneBounds
+    from drnerf.model import new_model
+
+    big = new_model("fast", SceneBounds(aabb=((-300.0, -200.0, -300.0), (300.0, 250.0, 300.0))))
+    assert big.field.config.density_unit == 100.0
+    lego = new_model("fast", SceneBounds(aabb=((-1.2, -1.2, -0.62), (1.2, 1.2, 0.755))))
+    assert lego.field.config.density_unit == 1.0

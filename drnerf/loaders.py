@@ -97,6 +97,8 @@ class Dataset:
     #: Whether ``aabb`` is drnerf's guess (:func:`guess_box`: a capture of cameras around
     #: something, whose file gives no box), not the file's: content may lie beyond it.
     box_guessed: bool = False
+    #: Lines for the log about what of the files drnerf does not use.
+    notes: list = field(default_factory=list)
 
     def __len__(self) -> int:
         return self.images.shape[0]
@@ -444,9 +446,12 @@ def _load_blender(root: Path, split: str, downscale: int, colorspace: str) -> Da
         aabb = _drnerf_aabb(root)
     if near is None and far is None and aabb is None:
         near, far = BLENDER_NEAR_FAR
+    timed = sum(1 for fr in meta["frames"] if isinstance(fr, dict) and "time" in fr)
+    notes = [f"{timed} of the {len(entries)} frames of {path.name} carry a 'time' (a dynamic "
+             "scene, as D-NeRF's): drnerf trains one static field of them"] if timed else []
     return Dataset(images, np.stack([e[2] for e in entries]), Ks, near, far, aabb, colorspace,
                    split, root, "blender", names=[str(e[0].relative_to(root))
-                                                  for e in entries])
+                                                  for e in entries], notes=notes)
 
 
 # --------------------------------------------------------------------------------------------

@@ -920,6 +920,7 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
     td = load_training_data(data, config)
     msgs = [f"data: {len(td.train)} training views {td.train.width}x{td.train.height} "
             f"({td.train.format}, {td.train.colorspace}); validation: {td.val_note}"]
+    msgs += td.train.notes
     if td.train.format == "blender" and (Path(data) / "transforms.json").is_file():
         msgs.append("note: the transforms_<split>.json files are read; the transforms.json "
                     "beside them is not")

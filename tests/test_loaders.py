@@ -700,3 +700,20 @@ def test_a_uniformly_scaled_pose_loads_as_its_rotation(tmp_path, rng):
     meta["frames"][1]["transform_matrix"] = m.tolist()
     (tmp_path / "transforms_train.json").write_text(json.dumps(meta))
     np.testing.assert_allclose(load_dataset(tmp_path, "train").c2w[1], pose(1), atol=1e-12)
+
+
+def test_frames_with_a_time_are_named_as_a_dynamic_scene(tmp_path, rng, capsys):
+    """D-NeRF's frames carry a 'time': the loader says that one static field is trained of
+    them, and training logs it; frames without one get no note."""
+    write_blender(tmp_path, rng, splits=("train",))
+    assert load_dataset(tmp_path, "train").notes == []
+    meta = json.loads((tmp_path / "transforms_train.json").read_text())
+    meta["frames"][0]["time"] = 0.0
+    meta["frames"][1]["time"] = 1.0
+    (tmp_path / "transforms_train.json").write_text(json.dumps(meta))
+    line = ("2 of the 2 frames of transforms_train.json carry a 'time' (a dynamic scene, as "
+            "D-NeRF's): drnerf trains one static field of them")
+    assert load_dataset(tmp_path, "train").notes == [line]
+    assert main(["train", str(tmp_path), "--out", str(tmp_path / "run"), "--config", "fast",
+                 "--iters", "1", "--val-every", "0", "--no-progress"]) == 0
+    assert line in capsys.readouterr().out.splitlines()

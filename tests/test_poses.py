@@ -428,6 +428,9 @@ def test_localize_cli_writes_a_pose_and_reports_errors(sphere_run, tmp_path, cap
                  "--method", method, "--out", str(out)]) == 0
     text = capsys.readouterr().out
     assert "error vs --gt: rotation 3.000 ->" in text and "translation 0.1000 ->" in text
+    if method == "lm":
+        assert "levels, coarse to fine (a level's loss is on its own downscaled, blurred " \
+               "image): 1/" in text
     saved = json.loads(out.read_text())
     c2w, _ = P.read_pose_file(out)
     # Adam runs every iteration; LM may stop a level early (no smaller loss in 5 tries)

@@ -66,6 +66,10 @@ def run(args) -> int:
     result = localize(model, target, c2w_init, K, iters=args.iters, method=args.method,
                       pivot=args.pivot, log=log, **opts)
     print(f"iter {len(result['loss']) - 1:4d}  loss {result['loss'][-1]:.6f}  (last)")
+    if result.get("levels"):        # each level's loss is on its own (blurred) image
+        print("levels, coarse to fine (a level's loss is on its own downscaled, blurred "
+              "image): " + ", ".join(f"1/{f} (blur {s:g} px) {k} iterations"
+                                      for f, s, k in result["levels"]))
     print(f"localized in {result['seconds']:.1f} s; camera-to-world (OpenGL):")
     for row in result["c2w"]:
         print("  " + "  ".join(f"{v: .6f}" for v in row))

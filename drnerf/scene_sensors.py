@@ -267,10 +267,11 @@ def render_scene_sensors(run, scene_path, out_dir, size, bg, colorspace: str,
     return out
 
 
-def other_scene_note(data, scene_path) -> str | None:
+def other_scene_note(data, scene_path, params=()) -> str | None:
     """One line when the run's dataset (``data``) was rendered by ``drnerf dataset`` from a
-    scene file other than ``scene_path`` (``dataset.json``'s sha256 differs); None when it is
-    the same file, or the dataset records none."""
+    scene file other than ``scene_path`` (``dataset.json``'s sha256 differs), or from the same
+    file with other ``-D`` values than ``params``; None when it is the same, or the dataset
+    records none."""
     from drnerf.dataset import file_sha256
     from drnerf.loaders import drnerf_meta
 
@@ -278,7 +279,13 @@ def other_scene_note(data, scene_path) -> str | None:
     if not meta or not meta.get("scene_sha256") or not Path(scene_path).is_file():
         return None
     if file_sha256(scene_path) == meta["scene_sha256"]:
-        return None
+        recorded = meta.get("scene_params") or {}
+        if recorded == dict(params):
+            return None
+        given = ", ".join(f"{k}={v}" for k, v in params) or "none"
+        was = ", ".join(f"{k}={v}" for k, v in recorded.items()) or "none"
+        return (f"note: the run's dataset was rendered from '{scene_path}' with -D {was}; "
+                f"this render gives -D {given}")
     return (f"note: the run was trained on a dataset of '{meta.get('scene')}', and "
             f"'{scene_path}' is another file: its sensors see what the run learned of that one")
 
@@ -301,11 +308,11 @@ def run_render_command(args) -> int:
     props = {"chunk_samples": int(args.chunk_samples)}
     if args.n_samples is not None:
         props["n_samples"] = int(args.n_samples)
-    note = other_scene_note(record.data, args.scene)
+    params = parse_params(getattr(args, "define", None))
+    note = other_scene_note(record.data, args.scene, params)
     rendered = render_scene_sensors(args.run, args.scene, args.out, _image_size(args, record.data),
                                     bg, record.colorspace, supersample=args.supersample,
-                                    notes=[note] if note else (),
-                                    params=parse_params(getattr(args, "define", None)), **props)
+                                    notes=[note] if note else (), params=params, **props)
     print(f"done: {len(rendered)} sensor view(s) of '{args.scene}' rendered by '{args.run}' "
           f"into {args.out}")
     return 0

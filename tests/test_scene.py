@@ -738,8 +738,14 @@ def test_scene_parameters_set_with_D(tmp_path, capsys):
     assert main(["train", str(out), "--out", str(run), "--config", "fast", "--iters", "1",
                  "--val-every", "0", "--no-progress"]) == 0
     _bad(capsys, ["render", str(run), "--scene", str(xml), "--out", str(tmp_path / "o")], "$r")
+    capsys.readouterr()
     assert main(["render", str(run), "--scene", str(xml), "--out", str(tmp_path / "o"),
                  "-D", "r=0.5", "-D", "fov=60"]) == 0
+    assert (f"note: the run's dataset was rendered from '{xml}' with -D r=0.5, fov=40; this "
+            "render gives -D r=0.5, fov=60") in capsys.readouterr().out.splitlines()
+    assert main(["render", str(run), "--scene", str(xml), "--out", str(tmp_path / "o2"),
+                 "-D", "r=0.5", "-D", "fov=40"]) == 0
+    assert "note:" not in capsys.readouterr().out
     (_, _, K), = scene_cameras(load_scene(xml, params=(("r", "0.5"), ("fov", "60"))), 12)
     assert K.camera_angle_x == pytest.approx(math.radians(60.0))
     assert read_exr(tmp_path / "o" / "r_0.exr")["A"].shape == (K.height, K.width)

@@ -7,7 +7,10 @@ translation in OpenCV axes) and a ``PINHOLE`` camera (one per distinct intrinsic
 COLMAP's triangulated points, each view contributes up to ``--points`` 3D points from its
 EXR's depth channel at random pixels that hit the scene, each observed by that view.
 
-    python scripts/make_colmap.py DATA OUT [--text] [--points 400]
+    python scripts/make_colmap.py DATA OUT [--text] [--points 400] [--scale S]
+
+``--scale S`` writes the capture in a world S times as large (camera centres and points
+scaled about the origin): COLMAP's world has no unit, so a capture may come in any.
 
 ``drnerf train OUT`` then trains on every view but each 8th, which it holds out as test.
 """
@@ -32,7 +35,11 @@ def main(argv=None) -> int:
     ap.add_argument("--text", action="store_true", help="write .txt files instead of .bin")
     ap.add_argument("--points", type=int, default=400, help="3D points per view (400)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the pixels drawn (0)")
+    ap.add_argument("--scale", type=float, default=1.0,
+                    help="write the world this many times as large (1)")
     args = ap.parse_args(argv)
+    if not (np.isfinite(args.scale) and args.scale > 0):
+        raise UserError(f"--scale must be a positive number, got {args.scale}")
     if args.out.exists():
         raise UserError(f"{args.out} already exists: choose a new folder")
     if args.points < 1:
@@ -44,6 +51,8 @@ def main(argv=None) -> int:
         key = (K.fx, K.fy, K.cx, K.cy, K.width, K.height)
         if key not in cameras:
             cameras[key] = Camera(len(cameras) + 1, "PINHOLE", w, h, key[:4])
+        c2w = np.array(c2w, np.float64)
+        c2w[:3, 3] *= args.scale
         w2c = np.linalg.inv(c2w @ GL_TO_OPENCV)
         hit = np.flatnonzero(depth.ravel() > 0)
         if hit.size == 0:
@@ -52,7 +61,7 @@ def main(argv=None) -> int:
         o, d = rays_numpy(c2w, K, pick % w + 0.5, pick // w + 0.5)
         first = len(ids) + 1
         ids.extend(range(first, first + len(pick)))
-        xyz.append(o + d * depth.ravel()[pick, None])
+        xyz.append(o + d * (args.scale * depth.ravel()[pick, None]))
         images.append(Image(len(images) + 1, rotation_to_quaternion(w2c[:3, :3]),
                             w2c[:3, 3].copy(), cameras[key].id, f"view_{len(images):04d}.png",
                             np.arange(first, first + len(pick), dtype=np.int64)))

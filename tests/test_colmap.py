@@ -379,6 +379,16 @@ def test_make_colmap_writes_a_capture_the_loader_reads_back(tmp_path, rng):
     text = load_dataset(tmp_path / "cmt", "test")
     np.testing.assert_allclose(text.c2w, test.c2w, atol=1e-12)
     assert text.depth_bounds == pytest.approx(test.depth_bounds)
+    # --scale 100: the same capture in a world 100 times as large (centres, bounds, box)
+    assert script.main([str(src), str(tmp_path / "big"), "--points", "1000", "--scale",
+                        "100"]) == 0
+    big = load_dataset(tmp_path / "big", "test")
+    gap = lambda ds: np.linalg.norm(ds.c2w[1][:3, 3] - ds.c2w[0][:3, 3])   # noqa: E731
+    assert gap(big) == pytest.approx(100 * gap(test), rel=1e-6)
+    np.testing.assert_allclose(big.c2w[:, :3, :3], test.c2w[:, :3, :3], atol=1e-9)
+    assert big.depth_bounds == pytest.approx(tuple(100 * v for v in test.depth_bounds))
+    np.testing.assert_allclose(np.ptp(np.asarray(big.aabb), axis=0),
+                               100 * np.ptp(np.asarray(test.aabb), axis=0), rtol=1e-6)
 
 
 def test_render_poses_and_export_in_the_files_frame(tmp_path, rng, capsys):

@@ -55,7 +55,7 @@ import numpy as np
 
 from drnerf.camera import (Intrinsics, gl_to_mitsuba, mitsuba_sensor_dict, orbit_poses,
                            spherical_pose)
-from drnerf.io import write_json
+from drnerf.io import show_progress, write_json
 from drnerf.errors import UserError
 from drnerf.framing import (DEFAULT_FILL, DEFAULT_SPREAD, VIEW_MODES, parse_center,
                             parse_radius, parse_spread, parse_up)
@@ -951,7 +951,8 @@ def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
     integrator = colour_integrator(cfg, scene) if todo else None
     renderers: dict = {}
     t0 = time.perf_counter()
-    bar = tqdm(todo, unit="view", desc=Path(cfg.scene).stem, disable=not progress, dynamic_ncols=True)
+    bar = tqdm(todo, unit="view", desc=Path(cfg.scene).stem,
+               disable=not show_progress(progress), dynamic_ncols=True)
     for split, k, c2w, K, g in bar:
         key = (K, cfg.split_spp(split))    # one pair of sensors per image size and spp
         if key not in renderers:

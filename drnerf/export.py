@@ -51,7 +51,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drnerf.errors import UserError
-from drnerf.io import available_memory
+from drnerf.io import available_memory, show_progress
 
 #: Smallest grid resolution accepted (samples along the longest box side).
 MIN_RESOLUTION = 16
@@ -161,6 +161,8 @@ def check_box_meets_field(box, model) -> None:
 
 def _bar(total: int, desc: str, enabled: bool):
     from tqdm import tqdm
+
+    enabled = show_progress(enabled)
 
     return tqdm(total=total, desc=desc, unit="pt" if total > 10_000 else "it",
                 unit_scale=True, disable=not enabled, leave=False)
@@ -383,7 +385,8 @@ def render_depth_views(model, cameras, progress: bool = False,
     if getattr(model, "environment", None) is not None:
         model = model.without_environment()
     views = []
-    for c2w, K in tqdm(cameras, desc="views", unit="view", disable=not progress, leave=False):
+    for c2w, K in tqdm(cameras, desc="views", unit="view", disable=not show_progress(progress),
+                       leave=False):
         if max_width is not None and K.width > max_width:
             K = resize_intrinsics(K, width=int(max_width))
         out = model.render_camera(np.asarray(c2w, np.float64), K, bg=None)
@@ -453,7 +456,8 @@ def fuse_tsdf(spec: GridSpec, views: list, tau: float, progress: bool = False) -
         total = dr.zeros(mi.Float, n)
         votes = dr.zeros(mi.Float, n)
         seen = dr.zeros(mi.Bool, n)
-        for view in tqdm(views, desc="fusing", unit="view", disable=not progress, leave=False):
+        for view in tqdm(views, desc="fusing", unit="view",
+                         disable=not show_progress(progress), leave=False):
             s, vote, inside = _view_sdf(x, view, tau)
             total += dr.select(vote, s, 0.0)
             votes += dr.select(vote, 1.0, 0.0)

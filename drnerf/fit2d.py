@@ -417,7 +417,9 @@ def _mse_to_psnr(mse):
 
 
 def _progress_bar(total: int, enabled: bool):
-    if not enabled:
+    from drnerf.io import show_progress
+
+    if not show_progress(enabled):
         return None
     from tqdm import tqdm
     return tqdm(total=total, desc="fit2d", unit="it", dynamic_ncols=True)

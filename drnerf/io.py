@@ -273,3 +273,11 @@ def available_memory() -> int | None:
         return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     except (ValueError, OSError, AttributeError):
         return None
+
+
+def show_progress(enabled: bool = True) -> bool:
+    """Whether to draw a progress bar: asked for, and standard error is a terminal (a bar
+    written into a log file is noise)."""
+    import sys
+
+    return bool(enabled) and sys.stderr.isatty()

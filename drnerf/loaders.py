@@ -280,7 +280,9 @@ def _load_views(root: Path, entries: list, downscale: int, where: str,
     factor = int(downscale)
     out_imgs, out_K, first = [], [], None
     bar = None
-    if len(entries) > 200:                              # a large capture: say how far it is
+    from drnerf.io import show_progress
+
+    if len(entries) > 200 and show_progress():          # a large capture: say how far it is
         from tqdm import tqdm
 
         bar = tqdm(total=len(entries), unit="image", leave=False, dynamic_ncols=True,

@@ -513,7 +513,9 @@ class Model:
 
 
 def _chunk_bar(enabled: bool, n: int, chunk: int):
-    if not enabled or n <= chunk:
+    from drnerf.io import show_progress
+
+    if not show_progress(enabled) or n <= chunk:
         return None
     from tqdm import tqdm
 

@@ -829,8 +829,11 @@ def _restore_handlers(old: dict) -> None:
 
 def _progress_bar(enabled: bool, start: int, cfg: TrainConfig, elapsed: float = 0.0):
     """A tqdm bar: over steps (``start``/iters), or with ``max_time`` over the training clock,
-    "elapsed/total s" with the time left, the step count shown after it."""
-    if not enabled:
+    "elapsed/total s" with the time left, the step count shown after it. None when not
+    ``enabled`` or standard error is not a terminal (:func:`drnerf.io.show_progress`)."""
+    from drnerf.io import show_progress
+
+    if not show_progress(enabled):
         return None
     from tqdm import tqdm
 

@@ -235,6 +235,17 @@ def test_a_run_bounded_by_time_alone_logs_its_time(sphere, tmp_path):
     assert first.startswith("training fast from step 0 for 0.5 s, ") and "0000" not in first
 
 
+def test_no_progress_bar_when_stderr_is_not_a_terminal(sphere, tmp_path, capsys):
+    """A bar drawn into a log file is noise: with stderr redirected (here, captured) training
+    and evaluation draw none, even without --no-progress."""
+    run = tmp_path / "run"
+    assert main(["train", str(sphere), "--out", str(run), "--config", "fast", "--iters", "3",
+                 "--batch-rays", "32", "--val-every", "0"]) == 0
+    assert main(["eval", str(run)]) == 0
+    err = capsys.readouterr().err
+    assert "%|" not in err and "step/s" not in err and "s/step" not in err, err
+
+
 def test_cli_train_sigterm_writes_a_checkpoint_then_resumes(sphere, tmp_path):
     run = tmp_path / "run"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -370,10 +381,14 @@ def test_train_step_keeps_the_clock_of_the_max_time_schedule(sphere, tmp_path):
     assert trainer.elapsed > 5.0
 
 
-def test_max_time_progress_bar_shows_elapsed_and_total_seconds():
+def test_max_time_progress_bar_shows_elapsed_and_total_seconds(monkeypatch):
     """With --max-time the bar runs over the training clock: "elapsed/total s", time left,
-    and the step count (a resumed run starts at its elapsed time, not at 0)."""
+    and the step count (a resumed run starts at its elapsed time, not at 0). (On a terminal:
+    the test stands in for one.)"""
+    import drnerf.io
     from drnerf.train import _progress_bar, _update_bar
+
+    monkeypatch.setattr(drnerf.io, "show_progress", lambda enabled=True: bool(enabled))
 
     stats = {"loss": 0.1, "psnr": 20.0, "rays": 100}
     bar = _progress_bar(True, 5, TrainConfig(field="tiny", iters=10 ** 9, max_time=10.0), 2.0)

@@ -391,6 +391,25 @@ def mitsuba_sensor_dict(c2w_gl: np.ndarray, K: Intrinsics, spp: int = 1, film_ex
 RIGID_TOLERANCE = 1e-3
 
 
+def pose_matrix(value, where: str, key: str = "transform_matrix",
+                flat: bool = False) -> np.ndarray:
+    """A pose read from JSON: a 4x4 list of numbers (``flat``: 16 numbers row by row are
+    accepted too), checked by :func:`rigid_pose`; UserError naming ``where`` and ``key``."""
+    from drnerf.errors import UserError
+
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        arr = None
+    if flat and arr is not None and arr.shape == (16,):
+        arr = arr.reshape(4, 4)
+    if arr is None or arr.shape != (4, 4):
+        shape = None if arr is None else arr.shape
+        also = " (or 16 numbers row by row)" if flat else ""
+        raise UserError(f"{where}: {key} must be a 4x4 matrix{also}, got shape {shape}")
+    return rigid_pose(arr, where, key)
+
+
 def rigid_pose(arr: np.ndarray, where: str, key: str = "transform_matrix") -> np.ndarray:
     """A finite (4, 4) camera-to-world checked: last row 0 0 0 1 and its 3x3 part a rotation
     times one scale (a uniform scale renders the same rays; returned with it taken out).

@@ -72,27 +72,8 @@ def read_cameras(path, size=None, fallback_K=None, square: bool = False,
     return views
 
 
-def _matrix(value, where: str, key: str) -> np.ndarray:
-    """A finite 4x4 float64 pose (16 numbers row by row are accepted too): last row 0 0 0 1,
-    its 3x3 part a rotation times a uniform scale (which renders the same rays; returned with
-    the scale taken out: :func:`drnerf.camera.rigid_pose`)."""
-    from drnerf.camera import rigid_pose
-
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        arr = None
-    if arr is not None and arr.shape == (16,):
-        arr = arr.reshape(4, 4)
-    if arr is None or arr.shape != (4, 4):
-        shape = None if arr is None else arr.shape
-        raise UserError(f"{where}: {key} must be a 4x4 matrix (or 16 numbers row by row), "
-                        f"got shape {shape}")
-    return rigid_pose(arr, where, key)
-
-
 def _transforms_views(meta: dict, where: str, size, fallback_K) -> list:
-    from drnerf.camera import Intrinsics
+    from drnerf.camera import Intrinsics, pose_matrix
     from drnerf.loaders import _check_distortion
     from drnerf.views import View, resize_intrinsics
 
@@ -106,7 +87,7 @@ def _transforms_views(meta: dict, where: str, size, fallback_K) -> list:
         w_k = f"{where} frame {k}"
         if not isinstance(fr, dict):
             raise UserError(f"{w_k}: expected an object with transform_matrix")
-        pose = _matrix(fr.get("transform_matrix"), w_k, "transform_matrix")
+        pose = pose_matrix(fr.get("transform_matrix"), w_k, flat=True)
         src = {**{key: meta[key] for key in keys if key in meta},
                **{key: fr[key] for key in keys if key in fr}}
         _check_distortion(src, w_k)
@@ -127,7 +108,7 @@ def _transforms_views(meta: dict, where: str, size, fallback_K) -> list:
 
 
 def _camera_path_views(meta: dict, where: str, size) -> list:
-    from drnerf.camera import Intrinsics
+    from drnerf.camera import Intrinsics, pose_matrix
     from drnerf.views import View
 
     kind = meta.get("camera_type", "perspective")
@@ -146,7 +127,7 @@ def _camera_path_views(meta: dict, where: str, size) -> list:
         w_k = f"{where} camera_path[{k}]"
         if not isinstance(cam, dict):
             raise UserError(f"{w_k}: expected an object with camera_to_world and fov")
-        pose = _matrix(cam.get("camera_to_world"), w_k, "camera_to_world")
+        pose = pose_matrix(cam.get("camera_to_world"), w_k, "camera_to_world", flat=True)
         fov = cam.get("fov")
         if (isinstance(fov, bool) or not isinstance(fov, (int, float))
                 or not 0.0 < float(fov) < 180.0):

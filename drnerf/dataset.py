@@ -373,9 +373,10 @@ class DepthPass:
         import drjit as dr
         import mitsuba as mi
 
+        if not any(_may_see_through(s) for s in scene.shapes()):
+            return                      # no surface a ray could pass through
         K = self.K
-        o, d = pixel_centre_rays(c2w_gl, K)
-        si = first_hits(scene, o + self.near_offset.reshape(-1, 1) * d, d)
+        o, d, si = self._centre_hits(scene, c2w_gl)
         through = _see_through(si)
         if not dr.any(through):
             return
@@ -399,6 +400,12 @@ class DepthPass:
         depth[rows] = np.where(ok, dist, 0.0)[first]
         normals[rows] = np.where(ok[:, None], nrm, 0.0)[first]
 
+    def _centre_hits(self, scene, c2w_gl) -> tuple:
+        """(origins, directions, first hits) of the pixel-centre rays from the near plane,
+        as the aov integrator casts them."""
+        o, d = pixel_centre_rays(c2w_gl, self.K)
+        return o, d, first_hits(scene, o + self.near_offset.reshape(-1, 1) * d, d)
+
     def on_emitter(self, scene, c2w_gl) -> np.ndarray:
         """bool [H, W]: the pixel-centre ray (from the near plane) first hits an emitting
         shape (all False when the scene has none)."""
@@ -407,8 +414,7 @@ class DepthPass:
         K = self.K
         if not any(s.is_emitter() for s in scene.shapes()):
             return np.zeros((K.height, K.width), dtype=bool)
-        o, d = pixel_centre_rays(c2w_gl, K)
-        si = first_hits(scene, o + self.near_offset.reshape(-1, 1) * d, d)
+        _, _, si = self._centre_hits(scene, c2w_gl)
         light = si.is_valid() & (si.emitter(scene) != None)      # noqa: E711 (a pointer array)
         dr.eval(light)
         return np.asarray(light.numpy(), dtype=bool).reshape(K.height, K.width)
@@ -416,6 +422,17 @@ class DepthPass:
 
 #: Most see-through surfaces (null BSDFs, mask holes) a depth ray passes in a row.
 MAX_SEE_THROUGH = 16
+
+
+def _may_see_through(shape) -> bool:
+    """Whether a ray could pass through ``shape``: its BSDF has a null component (a null
+    BSDF, a mask), or it is an instance (whose shapes' BSDFs its own does not show)."""
+    import mitsuba as mi
+
+    if shape.class_name() == "Instance":
+        return True
+    bsdf = shape.bsdf()
+    return bsdf is not None and mi.has_flag(bsdf.flags(), mi.BSDFFlags.Null)
 
 
 def _see_through(si):

@@ -157,17 +157,9 @@ def _read_json(path: Path) -> dict:
 
 
 def _pose(frame: dict, where: str) -> np.ndarray:
-    m = frame.get("transform_matrix")
-    try:
-        arr = np.asarray(m, dtype=np.float64)
-    except (TypeError, ValueError):
-        arr = None
-    if arr is None or arr.shape != (4, 4):
-        shape = None if arr is None else arr.shape
-        raise UserError(f"{where}: transform_matrix must be a 4x4 matrix, got shape {shape}")
-    from drnerf.camera import rigid_pose
+    from drnerf.camera import pose_matrix
 
-    return rigid_pose(arr, where)
+    return pose_matrix(frame.get("transform_matrix"), where)
 
 
 def _inside(root: Path, rel: str, where: str, what: str = "file_path") -> Path:
@@ -193,8 +185,8 @@ def _image_file(root: Path, rel: str, where: str, ext: str | None) -> Path:
         cand = base                     # the file named, e.g. a Blender layout of JPEGs
     elif ext == ".png":                 # Blender's file_path without its extension
         tried = [base.with_name(base.name + e) for e in (".png", ".jpg", ".jpeg")]
-        cand = next((c for c in tried if c.is_file()), tried[0])
-        if not cand.is_file():
+        cand = next((c for c in tried if c.is_file()), None)
+        if cand is None:
             raise UserError(f"{where}: image '{tried[0]}' does not exist (nor .jpg, .jpeg)")
     elif ext is None:
         cand = base
@@ -615,8 +607,10 @@ def _load_nerfstudio(root: Path, split: str, downscale: int) -> Dataset:
 
                 size = read_image(_image_file(root, fr.get("file_path"), w_i, None)).shape[1::-1]
             src = {"w": size[0], "h": size[1], **src}
-        missing = [k for k in ("fl_x", "w", "h") if k not in src]
-        if missing and not ("camera_angle_x" in src and "w" in src and "h" in src):
+        # the focal: fl_x, else (instant-ngp) camera_angle_x with the size
+        missing = [k for k in ("fl_x", "w", "h")
+                   if k not in src and not (k == "fl_x" and "camera_angle_x" in src)]
+        if missing:
             raise UserError(f"{w_i}: missing intrinsics {missing} (nerfstudio needs fl_x, fl_y, "
                             "cx, cy, w, h globally or per frame; instant-ngp camera_angle_x)")
         try:

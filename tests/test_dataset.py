@@ -522,20 +522,35 @@ SEE_THROUGH = (
     '<emitter type="constant"/></scene>')
 
 
-@pytest.mark.parametrize("opacity", [0.2, 0.8])
-def test_depth_passes_through_media_boundaries_and_mask_holes(tmp_path, opacity):
+def _instanced_mask(text: str) -> str:
+    """SEE_THROUGH with its masked plane placed through a shapegroup and an instance."""
+    start = text.index('<shape type="rectangle"><transform name="to_world"><translate x="-1.5"')
+    end = text.index("</shape>", text.index('<bsdf type="mask">')) + len("</shape>")
+    return (text[:start] + '<shape type="shapegroup" id="leaf">' + text[start:end]
+            + '</shape><shape type="instance"><ref id="leaf"/></shape>' + text[end:])
+
+
+@pytest.mark.parametrize("opacity, instanced", [(0.2, False), (0.8, False), (0.2, True)])
+def test_depth_passes_through_media_boundaries_and_mask_holes(tmp_path, opacity, instanced):
     """A camera at z = 4 looking down at a floor (z = -1) behind a masked plane (z = 0.5,
     x < -0.5) and a null-BSDF cube holding a medium (x in [1, 2]): the depth of a pixel-centre
     ray is the floor's behind the medium's boundary, and behind the mask where its opacity is
-    below one half, the mask's where it is above; the normals follow. By hand: the distance
-    along the ray to the plane z = z0 is (4 - z0) / cos(theta)."""
+    below one half, the mask's where it is above; the normals follow (the mask also as an
+    instance of a shapegroup, whose own BSDF does not show the mask's, in a scene without the
+    cube). By hand: the distance
+    along the ray to the plane z = z0 is (4 - z0) / cos(theta): with the cube left out the
+    floor lies behind its place too."""
     from drnerf.camera import look_at
     from drnerf.dataset import DepthPass, has_media, load_scene
 
     xml = tmp_path / "s.xml"
-    xml.write_text(SEE_THROUGH.replace("OPACITY", str(opacity)))
+    text = SEE_THROUGH.replace("OPACITY", str(opacity))
+    if instanced:       # the mask alone, so that only the instance lets rays through
+        text = _instanced_mask(text.split('<shape type="cube">')[0]
+                               + '<emitter type="constant"/></scene>')
+    xml.write_text(text)
     scene = load_scene(xml)
-    assert has_media(scene)
+    assert has_media(scene) != instanced
     K = Intrinsics.from_camera_angle_x(1.2, 40, 20)
     c2w = look_at([0.0, 0.0, 4.0], [0.0, 0.0, 0.0], up=(0.0, 1.0, 0.0))
     depth, normals = DepthPass(K).render(scene, c2w)

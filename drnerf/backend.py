@@ -38,19 +38,36 @@ def set_variant(name: str | None = None) -> str:
         raise UserError(f"unknown variant {variant!r}: choose one of {', '.join(mi.variants())} "
                         f"(--variant or ${ENV_VAR})")
     if not variant.endswith("_ad_rgb") and not variant.endswith("_ad_spectral"):
-        raise UserError(f"variant {variant!r} has no autodiff: drnerf needs an '_ad_' variant "
-                        "such as llvm_ad_rgb or cuda_ad_rgb")
+        what = "is not an RGB or spectral autodiff variant" if "_ad_" in variant else \
+            "has no autodiff"
+        raise UserError(f"variant {variant!r} {what}: drnerf needs one such as llvm_ad_rgb "
+                        "or cuda_ad_rgb")
     if mi.variant() == variant:
         return variant
     _check_backend(variant)
     try:
         mi.set_variant(variant)
     except Exception as exc:  # e.g. cuda_ad_rgb without a GPU
+        if _interrupted(exc):         # Ctrl-C while Mitsuba imported its variant
+            raise KeyboardInterrupt from None
         raise UserError(f"variant {variant!r} cannot be used here: {str(exc).splitlines()[0]}") \
             from None
     _after_variant_set()
     _set_threads()
     return variant
+
+
+def _interrupted(exc: BaseException) -> bool:
+    """Whether a KeyboardInterrupt lies in ``exc``'s chain of causes: a Ctrl-C that reached
+    Python inside an extension module comes back wrapped (a SystemError "returned a result
+    with an exception set")."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False
 
 
 def _set_threads() -> None:

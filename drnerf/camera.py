@@ -413,7 +413,7 @@ def pose_matrix(value, where: str, key: str = "transform_matrix",
 def rigid_pose(arr: np.ndarray, where: str, key: str = "transform_matrix") -> np.ndarray:
     """A finite (4, 4) camera-to-world checked: last row 0 0 0 1 and its 3x3 part a rotation
     times one scale (a uniform scale renders the same rays; returned with it taken out).
-    UserError naming ``where`` and ``key`` otherwise (NaN, a singular, sheared or
+    UserError naming ``where`` and ``key`` otherwise (NaN, a singular, sheared, mirrored or
     non-uniformly scaled matrix)."""
     from drnerf.errors import UserError
 
@@ -431,6 +431,10 @@ def rigid_pose(arr: np.ndarray, where: str, key: str = "transform_matrix") -> np
         raise UserError(f"{where}: the 3x3 part of {key} is not a rotation (times one scale): "
                         f"its columns have lengths {', '.join(f'{v:.4g}' for v in scale)} "
                         "or are not orthogonal; give camera-to-world poses")
+    if np.linalg.det(rot) < 0:
+        raise UserError(f"{where}: the 3x3 part of {key} is a mirror (determinant < 0), not a "
+                        "rotation: a camera seen in a mirror renders its image flipped; give "
+                        "right-handed camera-to-world poses")
     if np.abs(scale - 1.0).max() > 1e-9:
         arr = np.array(arr, np.float64)
         arr[:3, :3] = rot

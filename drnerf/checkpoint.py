@@ -201,13 +201,62 @@ def checkpoint_paths(path) -> tuple:
     return path, path.with_suffix(".npz")
 
 
+#: The file in a run folder that a training process holds locked (``drnerf train``).
+LOCK_NAME = "train.lock"
+
+
+def lock_run(run_dir):
+    """Lock the run folder for this process (an exclusive ``flock`` on ``RUN/train.lock``, which
+    the system releases when the process ends, however it ends), writing its process id there.
+    Returns the open file, to keep while training; UserError when another process holds it."""
+    import fcntl
+    import os
+
+    path = Path(run_dir) / LOCK_NAME
+    f = open(path, "a+")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.seek(0)
+        pid = f.read().strip()
+        f.close()
+        raise UserError(f"'{run_dir}' is being trained by another process now"
+                        + (f" (pid {pid})" if pid else "")
+                        + ": wait for it to end, or choose another --out") from None
+    f.seek(0)
+    f.truncate()
+    f.write(f"{os.getpid()}\n")
+    f.flush()
+    return f
+
+
+def run_is_locked(run_dir) -> bool:
+    """Whether a training process holds ``run_dir`` (:func:`lock_run`) now."""
+    import fcntl
+
+    path = Path(run_dir) / LOCK_NAME
+    if not path.is_file():
+        return False
+    with open(path, "a+") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            return True
+        fcntl.flock(f, fcntl.LOCK_UN)
+    return False
+
+
 def read_record(path) -> RunRecord:
     """The :class:`RunRecord` of a checkpoint (run folder, ``.json`` or ``.npz`` path)."""
     json_path, _ = checkpoint_paths(path)
     if not json_path.is_file() and (json_path.parent / "config.json").is_file():
-        raise UserError(f"run '{path}' has no checkpoint yet: it is still being written "
-                        "(training saves one every --ckpt-every steps and when it stops); "
-                        "wait for it, or resume it with 'drnerf train --resume'")
+        if run_is_locked(json_path.parent):
+            raise UserError(f"run '{path}' has no checkpoint yet: it is being trained now "
+                            "(training saves one every --ckpt-every steps and when it stops); "
+                            "wait for it")
+        raise UserError(f"run '{path}' has no checkpoint: its training stopped before the "
+                        "first one, so there is nothing to resume or show; train it again "
+                        "(drnerf train DATA --out RUN, without --resume)")
     if not json_path.is_file():
         raise UserError(f"no checkpoint at '{path}': train first ('drnerf train DATA --out "
                         f"RUN') or give a run folder that has {JSON_NAME}")

@@ -425,12 +425,29 @@ def _metric_values(a, b, valid, colour, space, peak, opts, want_map):
     return values, M.abs_error_map(a, b), "absolute error"
 
 
+def has_group(token: str, ch: Channels) -> bool:
+    """Whether :func:`resolve_channels` finds group ``token`` in ``ch``."""
+    try:
+        resolve_channels(token, ch)
+    except UserError:
+        return False
+    return True
+
+
 def compare_images(path_a, path_b, opts: CompareOptions, name: str | None = None,
-                   warn=lambda msg: None, want_map: bool = False) -> list:
-    """Compare two image files: one :class:`PairResult` per channel group in opts.channels."""
+                   warn=lambda msg: None, want_map: bool = False,
+                   skipped: list | None = None) -> list:
+    """Compare two image files: one :class:`PairResult` per channel group in opts.channels.
+
+    ``skipped`` (a list; folder comparisons): a group that neither file has (``depth`` of a
+    PNG pair beside the EXR pairs) is left out and ``(name, token)`` appended to it, instead
+    of an error; a group that only one file has is still an error."""
     ca, cb = load_channels(path_a), load_channels(path_b)
     results = []
     for token in opts.channels:
+        if skipped is not None and not has_group(token, ca) and not has_group(token, cb):
+            skipped.append((name or Path(path_b).name, token))
+            continue
         (na, colour), (nb, _) = resolve_channels(token, ca), resolve_channels(token, cb)
         a, b = _stack(ca, na), _stack(cb, nb)
         _check_sizes(a, b, ca, cb, token)

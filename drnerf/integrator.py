@@ -201,6 +201,8 @@ def _overrides_from_props(props) -> dict:
     for key in ("n_samples", "chunk_samples"):
         if key in props:
             out[key] = int(props.get(key))
+            if out[key] < 1:
+                raise ValueError(f"integrator 'nerf': {key} must be >= 1, got {out[key]}")
     return out
 
 

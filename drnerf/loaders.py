@@ -99,6 +99,9 @@ class Dataset:
     box_guessed: bool = False
     #: Lines for the log about what of the files drnerf does not use.
     notes: list = field(default_factory=list)
+    #: ``[n, H, W]`` float32 depth of each view (:func:`load_depth`) when it was asked for,
+    #: else None.
+    depth: np.ndarray | None = None
 
     def __len__(self) -> int:
         return self.images.shape[0]
@@ -109,6 +112,8 @@ class Dataset:
         k = max(1, min(int(k), len(self)))
         idx = np.linspace(0, len(self) - 1, k).round().astype(int)
         self.images, self.c2w = self.images[idx], self.c2w[idx]
+        if self.depth is not None:
+            self.depth = self.depth[idx]
         self.intrinsics = [self.intrinsics[i] for i in idx]
         self.names = [self.names[i] for i in idx] if self.names else []
         return self
@@ -351,6 +356,65 @@ def drnerf_meta(root: Path) -> dict | None:
     if not (isinstance(meta, dict) and str(meta.get("format", "")).startswith("drnerf-dataset")):
         return None
     return meta
+
+
+def downscale_depth(depth: np.ndarray, factor: int) -> np.ndarray:
+    """Depth ``[H, W]`` (0 where the pixel misses) at ``1/factor`` the size: the mean of each
+    factor x factor block whose depths are all known, 0 where any is not (a block across a
+    silhouette has no single depth). Rows/columns beyond a multiple of ``factor`` are
+    cropped, as :func:`downscale_rgba` crops them. Example: a 2x2 block (4, 4, 6, 6) gives 5,
+    (4, 4, 6, 0) gives 0."""
+    if factor == 1:
+        return depth.astype(np.float32)
+    H, W = (depth.shape[0] // factor) * factor, (depth.shape[1] // factor) * factor
+    blocks = depth[:H, :W].astype(np.float64).reshape(H // factor, factor, W // factor, factor)
+    known = np.all(blocks > 0, axis=(1, 3))
+    return np.where(known, blocks.mean(axis=(1, 3)), 0.0).astype(np.float32)
+
+
+def _depth_file(ds: Dataset, name: str) -> Path | None:
+    """The EXR beside view ``name`` of ``ds`` when it exists, else None."""
+    path = (Path(ds.path) / name).with_suffix(".exr")
+    return path if path.is_file() else None
+
+
+def has_depth(ds: Dataset) -> bool:
+    """Whether ``ds``'s first view has an EXR with a depth ``Z`` beside its image (one file
+    read; :func:`load_depth` reads them all)."""
+    from drnerf.io import read_exr
+
+    if ds.format != "blender" or not ds.names:
+        return False
+    path = _depth_file(ds, ds.names[0])
+    return path is not None and "Z" in read_exr(path)
+
+
+def load_depth(ds: Dataset, downscale: int = 1) -> np.ndarray | None:
+    """The depth of each view of ``ds`` (``[n, H, W]`` float32: distance from the camera
+    centre along the unit ray through the pixel centre, 0 where the ray misses), from the
+    channel ``Z`` of the EXR beside each image (``<file_path>.exr``, as ``drnerf dataset``
+    writes them), at the dataset's ``downscale``; None when a view has no such EXR or the EXR
+    no ``Z`` (any dataset not written by drnerf). UserError for an EXR of another size than
+    its image."""
+    from drnerf.io import read_exr
+
+    if ds.format != "blender" or not ds.names:
+        return None
+    out = []
+    for name in ds.names:
+        path = _depth_file(ds, name)
+        if path is None:
+            return None
+        z = read_exr(path).get("Z")
+        if z is None:
+            return None
+        z = downscale_depth(z, int(downscale))
+        if z.shape != (ds.height, ds.width):
+            raise UserError(f"'{path}': its depth is {z.shape[1]}x{z.shape[0]} at downscale "
+                            f"{downscale}, the image {ds.width}x{ds.height}: render the "
+                            "dataset again")
+        out.append(np.where(np.isfinite(z) & (z > 0), z, 0.0))
+    return np.stack(out).astype(np.float32)
 
 
 def views_with_depth(root) -> list:

@@ -239,6 +239,11 @@ def render_scene_sensors(run, scene_path, out_dir, size, bg, colorspace: str,
     from drnerf.views import (WRITE_BYTES_PER_PIXEL, earlier_views_note, make_output_folder,
                               write_view)
 
+    import mitsuba as mi
+
+    if not mi.variant().endswith("_rgb"):
+        raise UserError(f"render --scene renders through the 'nerf' integrator, which needs an "
+                        f"RGB variant (e.g. llvm_ad_rgb), not {mi.variant()!r}")
     scene_path = str(scene_path)
     source = load_scene(scene_path, need_shapes=False, params=params)
     cams = scene_cameras(source, size)

@@ -164,6 +164,10 @@ class TrainConfig:
     #: backdrop: a real 360 capture), 'on' or 'off'. Occupancy-grid fields only; excludes
     #: NDC and the environment map (the contracted shell holds the background).
     contract: str = "auto"
+    #: Weight of the depth loss: the mean over training rays of ((D - z) / z)², D the ray's
+    #: rendered depth, z the dataset's own (the EXR depth ``drnerf dataset`` writes beside
+    #: each image), over the rays where both are known. 0: off.
+    depth_loss: float = 0.0
     #: The scene box ``[[x0, y0, z0], [x1, y1, z1]]`` to train in (and to contract about),
     #: in place of the dataset's own or guessed box; None: the dataset's.
     box: tuple | None = None
@@ -179,6 +183,7 @@ class TrainConfig:
         object.__setattr__(self, "betas", tuple(float(b) for b in self.betas))
         checks = [
             (self.iters >= 1, "iters must be >= 1"),
+            (0 <= self.seed < 2 ** 32, f"seed must be in [0, 2^32), got {self.seed}"),
             (self.batch_rays >= 1, "batch-rays must be >= 1"),
             (self.lr is None or (math.isfinite(self.lr) and self.lr > 0), "lr must be > 0"),
             (0 < self.lr_final <= 1, "lr_final must be in (0, 1]"),
@@ -187,6 +192,8 @@ class TrainConfig:
             (math.isfinite(self.mlp_l2) and self.mlp_l2 >= 0, "mlp_l2 must be >= 0"),
             (math.isfinite(self.distortion) and self.distortion >= 0,
              "distortion must be >= 0"),
+            (math.isfinite(self.depth_loss) and self.depth_loss >= 0,
+             "depth-loss must be >= 0"),
             (self.precrop_iters >= 0, "precrop_iters must be >= 0"),
             (0 <= self.error_rays <= 1, "error_rays must be in [0, 1]"),
             (1 <= self.supersample <= 8, "supersample must be 1..8"),
@@ -322,6 +329,9 @@ class RayBatcher:
         self.n, self.H, self.W = n, H, W
         flat = dataset.images.reshape(-1, 4).T
         self.rgba = mi.Vector4f(*[mi.Float(np.ascontiguousarray(flat[c])) for c in range(4)])
+        #: The views' depth (``mi.Float`` of width n H W, 0 where unknown), or None.
+        self.depth = None if getattr(dataset, "depth", None) is None else \
+            mi.Float(np.ascontiguousarray(dataset.depth.reshape(-1), np.float32))
         self.cams = CameraArrays.from_numpy(dataset.c2w, dataset.intrinsics)
         #: Squared error of each pixel when last drawn (error-proportional rays), or None.
         self.error = None
@@ -420,7 +430,7 @@ class RayBatcher:
 
 def pixel_means(rgb, s: int):
     """Mean of each pixel's s² consecutive rays: ``mi.Color3f[R s²]`` → ``mi.Color3f[R]``
-    (differentiable; s = 1 returns ``rgb``)."""
+    (or ``mi.Float``; differentiable; s = 1 returns ``rgb``)."""
     import drjit as dr
     import mitsuba as mi
 
@@ -428,9 +438,9 @@ def pixel_means(rgb, s: int):
         return rgb
     n = dr.width(rgb) // (s * s)
     first = dr.arange(mi.UInt32, n) * (s * s)
-    total = dr.gather(mi.Color3f, rgb, first)
+    total = dr.gather(type(rgb), rgb, first)
     for m in range(1, s * s):
-        total = total + dr.gather(mi.Color3f, rgb, first + m)
+        total = total + dr.gather(type(rgb), rgb, first + m)
     return total * (1.0 / (s * s))
 
 
@@ -453,6 +463,22 @@ def masked_mean(values, mask=None):
         return dr.mean(values)
     n = dr.maximum(mi.Float(dr.count(mask)), 1.0)
     return dr.sum(dr.select(mask, values, 0.0)) / n
+
+
+def depth_loss(depth, target, mask=None):
+    """mean of ((D - z) / z)² over the rays with a rendered depth D > 0 (``depth``; 0 where
+    the ray's opacity is too small to have one, :func:`drnerf.render.normalized_depth`), a
+    known depth z > 0 (``target``) and, when given, ``mask``; all ``mi.Float[R]`` (mask
+    ``mi.Bool[R]``) → mi.Float[1], 0 when no ray qualifies. Relative, so its weight means
+    the same in any unit of length. Example: D = (3, 2, 5), z = (2, 2, 0) gives
+    (0.25 + 0) / 2 = 0.125 (the third ray has no known depth)."""
+    import drjit as dr
+
+    known = (target > 0) & (depth > 0)
+    if mask is not None:
+        known &= mask
+    z = dr.select(known, target, 1.0)
+    return masked_mean(dr.square((depth - z) / z), known)
 
 
 def pixel_mask(ray_mask, s: int):
@@ -519,6 +545,8 @@ class Trainer:
         #: Optional observer called between steps: ``on_step(step, model, stats)`` after each
         #: step and ``on_validation(step, val_psnr)`` (e.g. drnerf.viewer.training.TrainingViewer).
         self.viewer = None
+        #: The run folder's lock (:func:`drnerf.checkpoint.lock_run`) when it holds one.
+        self.lock = None
         self.history = [h for h in _read_metrics(self.run_dir / "metrics.jsonl")
                         if h.get("step", 0) <= self.step]
         if resumed:  # forget validations after the checkpoint
@@ -570,6 +598,13 @@ class Trainer:
             loss = loss + l2_penalty(self.model.field.params, cfg.mlp_l2)
         if cfg.distortion:
             loss = loss + cfg.distortion * masked_mean(out["distortion"], out.get("ray_mask"))
+        if cfg.depth_loss and self.batcher.depth is not None:
+            rendered = pixel_mask(out["depth"] > 0, ss)      # every ray of the pixel
+            loss = loss + cfg.depth_loss * depth_loss(
+                pixel_means(out["depth"], ss),
+                dr.gather(type(self.batcher.depth), self.batcher.depth,
+                          self.batcher.last_pixels), rendered if used is None else
+                rendered & used)
         dr.backward(loss)
         value, fine = float(loss.numpy()[0]), float(loss_fine.numpy()[0])
         if not math.isfinite(value):
@@ -890,20 +925,33 @@ def load_training_data(data, config: TrainConfig) -> TrainingData:
     """The training split and the validation views of ``data`` for ``config``."""
     from drnerf.loaders import load_dataset
 
+    from drnerf.loaders import load_depth
+
     train = load_dataset(data, "train", downscale=config.downscale, bg=config.bg,
                          colorspace=config.colorspace)
+    if config.depth_loss:
+        train.depth = load_depth(train, config.downscale)
+        if train.depth is None:
+            raise UserError(f"--depth-loss needs the depth of every training view: the channel "
+                            f"Z of an EXR beside each image, as 'drnerf dataset' writes them; "
+                            f"'{data}' ({train.format} layout) has none: leave --depth-loss "
+                            "out")
     val, note = load_val_split(data, config)
     return TrainingData(train, val, Path(data), note)
 
 
 def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool = False,
                   progress: bool = True, overrides: dict | None = None,
-                  model=None) -> Trainer:
+                  model=None, lock: bool = False) -> Trainer:
     """A :class:`Trainer` for a new run (``config``; ``model``: train this model instead of
     a fresh one of ``config.field``) or continuing ``run_dir`` (``resume``: the saved config,
-    with ``overrides`` such as iters / max_time applied, and every piece of saved state)."""
-    from drnerf.checkpoint import load_checkpoint
+    with ``overrides`` such as iters / max_time applied, and every piece of saved state; on
+    the run's own dataset, or on ``data`` when the recorded folder is gone).
+    ``lock``: hold the run folder for this process (:func:`drnerf.checkpoint.lock_run`)
+    before anything in it is written, so a second training into it is refused."""
+    from drnerf.checkpoint import load_checkpoint, lock_run
     from drnerf.config import eval_background
+    from drnerf.loaders import has_depth
     from drnerf.io import write_json
     from drnerf.model import model_from_checkpoint, new_model
     from drnerf.optim import load_adam_state, make_adam
@@ -916,7 +964,7 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
             raise UserError(f"checkpoint in '{run_dir}' has no training config; cannot resume")
         config = dataclasses.replace(TrainConfig.from_dict(ckpt.record.train),
                                      **(overrides or {}))
-        data = ckpt.record.data if data is None else data
+        data = resume_data(run_dir, ckpt.record.data, data)
     config = config or TrainConfig()
     if data is None:
         raise UserError("no dataset given")
@@ -924,6 +972,13 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
     msgs = [f"data: {len(td.train)} training views {td.train.width}x{td.train.height} "
             f"({td.train.format}, {td.train.colorspace}); validation: {td.val_note}"]
     msgs += td.train.notes
+    if td.train.depth is not None:
+        known = float(np.mean(td.train.depth > 0))
+        msgs.append(f"depth loss: weight {config.depth_loss:g} on the dataset's depth "
+                    f"({known:.0%} of the training pixels have one)")
+    elif ckpt is None and has_depth(td.train):
+        msgs.append("note: the dataset holds each view's depth (its EXRs); --depth-loss 0.1 "
+                    "trains on it too, which rooms and plain walls need (README, Training)")
     if td.train.format == "blender" and (Path(data) / "transforms.json").is_file():
         msgs.append("note: the transforms_<split>.json files are read; the transforms.json "
                     "beside them is not")
@@ -938,12 +993,21 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
     warp, note = (None, None) if ckpt is not None or config.contract == "on" or \
         config.box is not None else ndc_warp_for(config, td.train)
     run_dir.mkdir(parents=True, exist_ok=True)
+    held = lock_run(run_dir) if lock else None
     if ckpt is not None:
+        size = ckpt.record.image_size
+        if size is not None and tuple(size) != (td.train.width, td.train.height):
+            raise UserError(f"'{data}' has {td.train.width}x{td.train.height} training views, "
+                            f"the run in '{run_dir}' was trained on {size[0]}x{size[1]}: "
+                            "resume it on its own dataset")
         model = model_from_checkpoint(ckpt)
         model.frame = None            # training renders the cameras in the field's frame
         step, state, opt_state = ckpt.record.step, ckpt.record.train_state, \
             ckpt.arrays_with("opt/")
         msgs.append(f"resuming from step {step}")
+        if ckpt.record.data and Path(data).resolve() != Path(ckpt.record.data).resolve():
+            msgs.append(f"the run's dataset '{ckpt.record.data}' is gone: resuming on "
+                        f"'{data}'")
     else:
         backdrop = backdrop_for(config, td.train)
         if backdrop is not None and config.bg == "random":
@@ -1003,11 +1067,28 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
                                  ckpt.arrays_with("poses/") if ckpt is not None else None,
                                  model.field)
     trainer = Trainer(model, config, td, run_dir, opt, step, state, progress, poses)
+    trainer.lock = held
     if ckpt is not None and config.error_rays and ERROR_MAP_KEY in ckpt.arrays:
         trainer.batcher.enable_error_map(ckpt.arrays[ERROR_MAP_KEY])
     for m in msgs:
         trainer.log(m)
     return trainer
+
+
+def resume_data(run_dir, recorded, given):
+    """The dataset a resumed run trains on: the one it recorded, which ``given`` may name
+    again (any spelling of the same folder). Another folder is refused while the recorded
+    one exists (the run would go on learning another scene); when the recorded folder is gone
+    (the dataset moved), ``given`` is its new place."""
+    if given is None or recorded is None:
+        return recorded if given is None else given
+    if Path(given).resolve() == Path(recorded).resolve():
+        return recorded
+    if Path(recorded).exists():
+        raise UserError(f"the run in '{run_dir}' was trained on '{recorded}', not '{given}': "
+                        f"resume it on its own dataset (drnerf train {recorded} --out "
+                        f"{run_dir} --resume), or start a new run on '{given}'")
+    return given
 
 
 #: ``--ndc auto`` trains in NDC only when the training cameras' frusta span at most this many
@@ -1250,9 +1331,13 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print,
 
     ``data`` another dataset than the run's own: the name gains ``_data-<its folder name>``,
     so the run's own evaluation is kept. The file written is ``result['file']``.
+
+    A dataset with depth (the EXR beside each image that ``drnerf dataset`` writes) also
+    gets ``depth``: the median ratio of rendered to true depth and the mean relative error
+    over the pixels :func:`depth_ratios` compares (and each view's median ratio).
     """
     from drnerf.io import write_json
-    from drnerf.loaders import load_dataset
+    from drnerf.loaders import load_dataset, load_depth
     from drnerf.metrics import psnr_clipped, ssim
     from drnerf.model import load_model
 
@@ -1277,13 +1362,18 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print,
         c2w = sim.poses(ds.c2w)
         poses = {"poses": "aligned", "aligned_to": str(Path(align_poses).resolve()),
                  "similarity": sim.to_dict()}
-    rows = []
+    depth = load_depth(ds, rec.downscale)
+    rows, ratios = [], []
     for i in range(len(ds)):
-        img = np.clip(model.render_camera(c2w[i], ds.intrinsics[i], bg="model",
-                                          supersample=supersample)["rgb"], 0.0, 1.0)
+        out = model.render_camera(c2w[i], ds.intrinsics[i], bg="model", supersample=supersample)
+        img = np.clip(out["rgb"], 0.0, 1.0)
         rows.append({"view": ds.names[i] if ds.names else str(i),
                      "psnr": psnr_clipped(img, gt[i]),
                      "ssim": float(ssim(img, gt[i])) if with_ssim else None})
+        if depth is not None:
+            r = depth_ratios(out["depth"], out["opacity"], depth[i])
+            rows[-1]["depth_ratio"] = float(np.median(r)) if r.size else None
+            ratios.append(r)
     result = {"psnr": float(np.mean([r["psnr"] for r in rows])),
               "ssim": float(np.mean([r["ssim"] for r in rows])) if with_ssim else None,
               "per_view": rows,
@@ -1293,9 +1383,44 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print,
               "protocol": "pixel centres" if supersample == 1 else
               f"{supersample}x{supersample} sub-pixel centres, averaged",
               "rays_per_pixel": supersample * supersample}
+    if depth is not None:
+        r = np.concatenate(ratios)
+        result["depth"] = {
+            "median_ratio": float(np.median(r)) if r.size else None,
+            "mean_abs_rel_error": float(np.mean(np.abs(r - 1.0))) if r.size else None,
+            "pixels": int(r.size), "of_pixels": int(depth.size),
+            "protocol": "rendered depth / the dataset's EXR depth, at pixels where both are "
+                        f"known and the rendered opacity is at least {DEPTH_MIN_OPACITY}"}
     result["file"] = eval_filename(split, align_poses is not None, supersample, other)
     write_json(run_dir / result["file"], result)
     return result
+
+
+#: Pixels whose rendered opacity is below this have no depth to compare (:func:`depth_ratios`).
+DEPTH_MIN_OPACITY = 0.5
+
+
+def depth_ratios(depth, opacity, target) -> np.ndarray:
+    """Rendered over true depth, D / z, at the pixels (``[H, W]`` arrays) where the true depth
+    is known (z > 0), a depth was rendered (D > 0) and the rendered opacity is at least
+    :data:`DEPTH_MIN_OPACITY`: a flat float64 array. Example: D = (2, 3, 0), z = (2, 2, 1),
+    opacity 1 gives (1.0, 1.5)."""
+    d, z = np.asarray(depth, np.float64), np.asarray(target, np.float64)
+    ok = (z > 0) & (d > 0) & (np.asarray(opacity) >= DEPTH_MIN_OPACITY)
+    return (d[ok] / z[ok]).ravel()
+
+
+def format_depth_line(result: dict) -> str | None:
+    """The line ``drnerf eval`` prints about depth, or None without the dataset's depth."""
+    dep = result.get("depth")
+    if not dep:
+        return None
+    if dep["pixels"] == 0:
+        return "depth: no pixel has both a rendered and a true depth"
+    return (f"depth against the dataset's: median ratio {dep['median_ratio']:.3f}, mean "
+            f"relative error {dep['mean_abs_rel_error']:.3f}, over "
+            f"{dep['pixels'] / dep['of_pixels']:.0%} of the pixels (rendered opacity >= "
+            f"{DEPTH_MIN_OPACITY})")
 
 
 def format_eval_table(result: dict) -> str:

@@ -284,12 +284,41 @@ def check_video_path(path, out_dir=None) -> Path:
     return path
 
 
+def is_dataset_folder(folder) -> bool:
+    """Whether ``folder`` holds a dataset's description: ``transforms*.json`` (Blender,
+    nerfstudio), ``poses_bounds.npy`` (LLFF), ``sparse/`` (COLMAP) or drnerf's
+    ``dataset.json``."""
+    folder = Path(folder)
+    return folder.is_dir() and (any(folder.glob("transforms*.json"))
+                                or any((folder / n).exists() for n in
+                                       ("poses_bounds.npy", "sparse", "dataset.json")))
+
+
+def inside_dataset(out_dir) -> Path | None:
+    """The dataset folder whose images a render into ``out_dir`` could overwrite: ``out_dir``
+    itself, or its parent (a split folder such as ``DATA/test``), when it is a dataset folder
+    and ``out_dir`` already holds images; None otherwise (an empty or new folder inside a
+    dataset is fine)."""
+    out_dir = Path(out_dir)
+    if not out_dir.is_dir() or not any(p.suffix.lower() in (".png", ".exr", ".jpg", ".jpeg")
+                                       for p in out_dir.iterdir() if p.is_file()):
+        return None
+    for folder in (out_dir, out_dir.resolve().parent):
+        if is_dataset_folder(folder):
+            return folder
+    return None
+
+
 def make_output_folder(out_dir) -> Path:
     """Create a render's output folder with its depth/ and opacity/ subfolders; UserError (one
     line) when ``out_dir`` is a file or cannot be created."""
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise UserError(f"--out '{out_dir}' is a file: give a folder for the rendered views")
+    data = inside_dataset(out_dir)
+    if data is not None:
+        raise UserError(f"--out '{out_dir}' holds images of the dataset '{data}': rendering "
+                        "there would overwrite its ground truth; choose another folder")
     try:
         for sub in ("depth", "opacity"):
             (out_dir / sub).mkdir(parents=True, exist_ok=True)

@@ -21,6 +21,32 @@ def test_bad_variant_exits_2_with_one_line(capsys):
     assert len(err) == 1 and "unknown variant 'no_such_variant'" in err[0]
 
 
+def test_a_mono_variant_is_named_for_what_it_lacks(capsys):
+    """llvm_ad_mono has autodiff but no RGB: the line says so (it used to say "no autodiff");
+    scalar_rgb has none."""
+    assert main(["info", "--variant", "llvm_ad_mono"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is not an RGB or spectral autodiff variant" in err[0]
+    assert main(["info", "--variant", "scalar_rgb"]) == 2
+    assert "'scalar_rgb' has no autodiff" in capsys.readouterr().err
+
+
+def test_ctrl_c_inside_an_extension_module_is_an_interrupt():
+    """A KeyboardInterrupt that comes back wrapped (a SystemError caused by it, as Python
+    reports one raised inside an import of the variant) counts as Ctrl-C, not as a broken
+    variant; other errors do not."""
+    from drnerf.backend import _interrupted
+
+    try:
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as inner:
+            raise SystemError("returned a result with an exception set") from inner
+    except SystemError as exc:
+        assert _interrupted(exc)
+    assert not _interrupted(RuntimeError("no CUDA device"))
+
+
 def test_unknown_command_exits_2(capsys):
     assert main(["no-such-command"]) == 2
     assert "invalid choice" in capsys.readouterr().err

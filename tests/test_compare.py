@@ -451,6 +451,41 @@ def test_mixed_folder_means_and_thresholds_per_kind(tmp_path, capsys, rng):
     assert status == 2 and "no pair of kind jpg" in err[-1]
 
 
+def test_depth_of_a_folder_compares_the_pairs_that_have_it(tmp_path, capsys, rng):
+    """A dataset split beside a render (PNG + EXR per view) and ``--channels rgb,depth``: the
+    EXR pairs get a depth row with its MAE by hand, the PNG pairs (no depth) their colour row
+    and one warning line for all of them; a folder with no depth at all is one error line."""
+    for d in ("A", "B"):
+        (tmp_path / d).mkdir()
+    mae = []
+    for k in range(2):
+        img = rng.random((8, 8, 3)).astype(np.float32)
+        z = 2.0 + rng.random((8, 8)).astype(np.float32)
+        for d, dz in (("A", 0.0), ("B", 0.1 * (k + 1))):
+            write_png(tmp_path / d / f"r_{k}.png", img)
+            _exr(tmp_path / d / f"r_{k}.exr", img, Z=z + dz)
+        mae.append(0.1 * (k + 1))
+    status, out, err = _run(capsys, tmp_path / "A", tmp_path / "B", "--channels", "rgb,depth",
+                            "--metrics", "mae", "--json", tmp_path / "r.json")
+    assert status == 0
+    assert err == ["drnerf: warning: 'depth' left out of 2 pair(s) whose files have no such "
+                   "channel (PNG; e.g. r_0.png)"]
+    rows = {(p["name"], p["group"]): p["values"]["mae"]
+            for p in _json(tmp_path / "r.json")["pairs"]}
+    assert sorted(rows) == [("r_0.exr", "depth"), ("r_0.exr", "rgb"), ("r_0.png", "rgb"),
+                            ("r_1.exr", "depth"), ("r_1.exr", "rgb"), ("r_1.png", "rgb")]
+    for k in range(2):
+        assert rows[f"r_{k}.exr", "depth"] == pytest.approx(mae[k], rel=1e-4)
+        assert rows[f"r_{k}.png", "rgb"] == 0.0
+    for f in (tmp_path / "A").glob("*.exr"):
+        f.unlink()
+    for f in (tmp_path / "B").glob("*.exr"):
+        f.unlink()
+    status, _, err = _run(capsys, tmp_path / "A", tmp_path / "B", "--channels", "depth")
+    assert status == 2 and len(err) == 1
+    assert "no pair of files has channel(s) for 'depth'" in err[0]
+
+
 def test_pair_by_stem_with_both_types_on_a_side(tmp_path, capsys, rng):
     expected = _mixed_folders(tmp_path, rng)
     (tmp_path / "B" / "r_1.png").unlink()                  # B: r_1 only as EXR

@@ -178,6 +178,9 @@ def test_bad_properties_raise():
         mi.load_dict({"type": "nerf", "aovs": "depth,normals"})
     with pytest.raises(Exception, match="background"):
         mi.load_dict({"type": "nerf", "bg": "purple"})
+    for key in ("chunk_samples", "n_samples"):          # refused as the scene loads
+        with pytest.raises(Exception, match=f"{key} must be >= 1, got 0"):
+            mi.load_dict({"type": "nerf", key: 0})
     c2w, K = camera()
     empty = mi.load_dict({"type": "scene", "integrator": {"type": "nerf"},
                           "sensor": sensor_dict(c2w, K)})

@@ -163,6 +163,26 @@ def _one_line(capsys, argv, message):
 
 # ----------------------------------------------------------------------------- bad input
 
+def test_a_render_never_overwrites_a_datasets_images(tmp_path, capsys):
+    """--out DATA/test (a split folder with the ground truth in it) or DATA itself is refused
+    in one line and leaves the images as they were; a new folder inside the dataset is fine."""
+    data = tmp_path / "data"
+    make_dataset(data)
+    make_run(tmp_path / "run", data=data)
+    before = (data / "test" / "r_0.png").read_bytes()
+    for out in (data / "test", data):
+        if out == data:
+            write_png(data / "stray.png", np.zeros((2, 2, 3), np.float32))
+        assert main(["render", str(tmp_path / "run"), "--split", "test",
+                     "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "would overwrite its ground truth" in err[0]
+    assert (data / "test" / "r_0.png").read_bytes() == before
+    assert main(["render", str(tmp_path / "run"), "--split", "test",
+                 "--out", str(data / "renders")]) == 0
+    assert (data / "renders" / "r_0.png").is_file()
+
+
 @pytest.mark.parametrize("extra, message", [
     (["--video", "clip.avi"], "mp4 or .gif"),
     (["--orbit", "0"], "positive number of frames"),
@@ -316,6 +336,16 @@ def test_no_background_writes_straight_alpha_rgba(tmp_path):
     assert seen.sum() >= 4
     straight = ref["rgb"] / np.maximum(a, 1e-4)[..., None]
     np.testing.assert_allclose(png[..., :3][seen], np.clip(straight, 0, 1)[seen], atol=0.5 / 255 + 1e-4)
+
+
+def test_an_orbit_whose_dataset_is_gone_says_so(tmp_path, capsys):
+    """The run records a dataset folder that no longer exists: the orbit falls back to +Z
+    about the box's centre and one line says why."""
+    make_run(tmp_path / "run", data=tmp_path / "gone")
+    assert main(["render", str(tmp_path / "run"), "--orbit", "1", "--width", "8", "--height",
+                 "8", "--out", str(tmp_path / "out")]) == 0
+    out = capsys.readouterr().out
+    assert f"note: the run's dataset '{tmp_path / 'gone'}' was not found" in out
 
 
 def test_orbit_without_recorded_framing_keeps_the_z_up_defaults(tmp_path):

@@ -277,6 +277,74 @@ def test_cli_train_sigterm_writes_a_checkpoint_then_resumes(sphere, tmp_path):
     assert main(["train", str(sphere), "--out", str(run), "--resume", "--lr", "1"]) == 2
 
 
+def _err_line(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    return err[0]
+
+
+def test_resume_keeps_its_dataset_and_accepts_its_own_settings(sphere, tmp_path, capsys):
+    """--resume on another dataset is refused while the run's own exists (it would go on
+    learning another scene); a dataset that moved is resumed at its new place, with a note.
+    The original command with --resume added (the same --config, --lr, --box) is accepted; a
+    changed --box is refused as a changed --lr is."""
+    import shutil
+
+    data = tmp_path / "data"
+    shutil.copytree(sphere, data)
+    other = write_sphere_dataset(tmp_path / "other", n_train=4, n_test=1)
+    run = tmp_path / "run"
+    base = ["train", str(data), "--out", str(run), "--config", "fast", "--lr", "0.02",
+            "--box=-1,-1,-1,1,1,1", "--val-every", "0", "--no-progress"]
+    assert main(base + ["--iters", "2"]) == 0
+    capsys.readouterr()
+    assert main(["train", str(other), "--out", str(run), "--resume", "--iters", "3"]) == 2
+    line = _err_line(capsys)
+    assert f"was trained on '{data.resolve()}'" in line and "resume it on its own" in line
+    assert main(base + ["--iters", "3", "--resume"]) == 0         # the same settings again
+    capsys.readouterr()
+    assert main(base[:4] + ["--box=-2,-1,-1,1,1,1", "--iters", "4", "--resume"]) == 2
+    assert "(got --box with other values than the run's)" in _err_line(capsys)
+    moved = tmp_path / "moved"
+    data.rename(moved)
+    assert main(["train", str(moved), "--out", str(run), "--resume", "--iters", "4",
+                 "--no-progress"]) == 0
+    assert json.loads((run / "checkpoint.json").read_text())["step"] == 4
+    assert f"the run's dataset '{data.resolve()}' is gone: resuming on '{moved}'" in \
+        (run / "train.log").read_text()
+
+
+def test_a_run_folder_is_trained_by_one_process_at_a_time(sphere, tmp_path, capsys):
+    """While a process holds the run folder (as ``drnerf train`` does from before it writes
+    anything there), a second ``drnerf train`` into it is refused in one line naming that
+    process, before it writes anything; the viewer says the run is being trained. An --out
+    that is a file, and a seed outside [0, 2^32), are one line too."""
+    import os
+
+    from drnerf.checkpoint import lock_run
+
+    run = tmp_path / "run"
+    run.mkdir()
+    lock = lock_run(run)
+    try:
+        assert main(["train", str(sphere), "--out", str(run), "--iters", "2"]) == 2
+        line = _err_line(capsys)
+        assert f"is being trained by another process now (pid {os.getpid()})" in line
+        assert not (run / "config.json").exists()
+    finally:
+        lock.close()
+    assert main(["train", str(sphere), "--out", str(run), "--iters", "2", "--val-every", "0",
+                 "--no-progress"]) == 0                 # the lock went with its process
+    capsys.readouterr()
+    (tmp_path / "afile").write_text("")
+    assert main(["train", str(sphere), "--out", str(tmp_path / "afile"), "--iters", "2"]) == 2
+    assert "is a file" in _err_line(capsys)
+    for seed in ("-1", str(2 ** 64)):
+        assert main(["train", str(sphere), "--out", str(tmp_path / "s"), "--iters", "2",
+                     "--seed", seed]) == 2
+        assert "seed must be in [0, 2^32)" in _err_line(capsys)
+
+
 def test_random_background_composites_the_target(sphere):
     from drnerf.loaders import load_dataset
     from drnerf.train import RayBatcher
@@ -635,16 +703,22 @@ def test_a_fast_run_starts_with_the_rays_of_its_target(sphere, tmp_path):
     assert tiny.n_rays == 100
 
 
-def test_distortion_weight_adds_its_share_to_the_loss(sphere, tmp_path):
-    """The first step of three fresh fast trainers (same rays, same field) with distortion
-    weights 0, λ and 3λ: loss - mse is 0, λ D and 3 λ D for the same D > 0 (the mean
-    distortion of the step's rays that fit its budget)."""
+def loss_terms(data, tmp_path, key: str, weights) -> list:
+    """loss - mse of the first step of a fresh fast trainer (same rays, same field) for each
+    weight of the TrainConfig entry ``key``: what that weighted term adds to the loss."""
     extra = []
-    for k, lam in enumerate((0.0, 0.01, 0.03)):
-        tr = build_trainer(sphere, tmp_path / f"d{k}", TrainConfig(
-            field="fast", iters=1, val_every=0, ckpt_every=0, distortion=lam), progress=False)
+    for k, lam in enumerate(weights):
+        tr = build_trainer(data, tmp_path / f"{key}{k}", TrainConfig(
+            field="fast", iters=1, val_every=0, ckpt_every=0, **{key: lam}), progress=False)
         st = tr.train_step()
         extra.append(st["loss"] - 10 ** (-st["psnr"] / 10))
+    return extra
+
+
+def test_distortion_weight_adds_its_share_to_the_loss(sphere, tmp_path):
+    """Distortion weights 0, λ and 3λ: loss - mse is 0, λ D and 3 λ D for the same D > 0 (the
+    mean distortion of the step's rays that fit its budget)."""
+    extra = loss_terms(sphere, tmp_path, "distortion", (0.0, 0.01, 0.03))
     assert extra[0] == pytest.approx(0.0, abs=1e-9)
     assert extra[1] > 1e-5
     assert extra[2] == pytest.approx(3 * extra[1], rel=1e-3)

@@ -266,6 +266,21 @@ def _viewer_with_camera(model, out_dir, cam, height, refresh_s=None):
     return viewer
 
 
+def test_a_still_resolution_of_8_to_15_pixels_is_the_sliders_value(tiny_run):
+    """--resolution allows 8 to 1024 rows: the GUI's slider starts at 8, so 12 is its value
+    (a slider from 16 refused it with a traceback)."""
+    from drnerf.model import load_model
+
+    run, _ = tiny_run
+    K = Intrinsics.from_camera_angle_x(0.8, 16, 12)
+    cam = g.browser_camera_from_pose(orbit_poses(2, 20.0, 3.5)[1], K)
+    viewer = _viewer_with_camera(load_model(run), run / "views", cam, 12)
+    try:
+        assert int(viewer.gui["res"].value) == 12
+    finally:
+        viewer.close()
+
+
 def test_render_this_view_writes_png_and_exr(tiny_run):
     from drnerf.model import load_model
 
@@ -473,9 +488,22 @@ def test_view_errors_are_one_line(tmp_path, capsys):
     writing.mkdir()
     (writing / "config.json").write_text("{}")
     assert main(["view", str(writing), "--port", str(port)]) == 2
-    assert "still being written" in capsys.readouterr().err
+    assert "stopped before the first one" in capsys.readouterr().err
+    from drnerf.checkpoint import lock_run
+
+    lock = lock_run(writing)                      # as a training process holds its run
+    try:
+        assert main(["view", str(writing), "--port", str(port)]) == 2
+        assert "it is being trained now" in capsys.readouterr().err
+    finally:
+        lock.close()
     assert main(["view", str(tmp_path), "--port", str(port)]) == 2
     assert "not a dataset folder" in capsys.readouterr().err
+    run = tmp_path / "run"
+    viewer_data.make_run(run, data)
+    assert main(["view", str(run), "--port", str(port), "--data", str(tmp_path / "gone")]) == 2
+    err = capsys.readouterr().err
+    assert "--data" in err and "is not a folder" in err and err.count("\n") == 1
     assert main(["train", str(data), "--out", str(tmp_path / "r"), "--port", "9000"]) == 2
     assert "--viewer" in capsys.readouterr().err
 

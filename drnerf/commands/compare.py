@@ -112,12 +112,16 @@ def _check_outputs(args, is_folder: bool) -> None:
 def _compare_all(args, opts, pairs, warn):
     from drnerf import compare as C
 
+    from pathlib import Path
+
+    from drnerf.errors import UserError
+
     is_folder = _is_folder(args)
     names = [n for n, _, _ in pairs]
-    results = []
+    results, skipped = [], [] if is_folder else None
     for name, pa, pb in pairs:
         rows = C.compare_images(pa, pb, opts, name=name, warn=warn,
-                                want_map=bool(args.heatmap))
+                                want_map=bool(args.heatmap), skipped=skipped)
         if args.heatmap:
             for r, path in zip(rows, C.heatmap_paths(args.heatmap, rows, is_folder, names)):
                 path.parent.mkdir(parents=True, exist_ok=True)
@@ -125,6 +129,14 @@ def _compare_all(args, opts, pairs, warn):
                                 r.error_label)
                 r.error_map = None
         results.extend(rows)
+    for token in dict.fromkeys(t for _, t in skipped or ()):
+        left = [n for n, t in skipped if t == token]
+        if not any(r.group == token for r in results):
+            raise UserError(f"no pair of files has channel(s) for '{token}' (e.g. "
+                            f"'{left[0]}'); choose with --channels")
+        kinds = sorted({Path(n).suffix.lstrip('.').upper() or "other" for n in left})
+        warn(f"'{token}' left out of {len(left)} pair(s) whose files have no such channel "
+             f"({', '.join(kinds)}; e.g. {left[0]})")
     return results
 
 

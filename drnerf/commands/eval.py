@@ -27,7 +27,7 @@ def run(args) -> int:
     import json
 
     from drnerf.config import check_supersample
-    from drnerf.train import evaluate_run, format_eval_table
+    from drnerf.train import evaluate_run, format_depth_line, format_eval_table
 
     check_supersample(args.supersample)
     result = evaluate_run(args.run, data=args.data, split=args.split,
@@ -36,6 +36,9 @@ def run(args) -> int:
         print(json.dumps(result, indent=2))
     else:
         print(format_eval_table(result))
+        line = format_depth_line(result)
+        if line:
+            print(line)
         w, h = result["image_size"]
         print(f"wrote {args.run}/{result['file']} (step {result['step']}, {w}x{h} views"
               + (f" at the run's --downscale {result['downscale']}"

@@ -20,7 +20,8 @@ def describe_run(path) -> dict:
     data (folder, image size, downscale), steps and training seconds, the space the field
     lives in (its box or near/far; contracted about its box; NDC; a pose-refined frame; the
     data's upright frame), the
-    background or environment, and each evaluation's PSNR with its protocol. UserError (one
+    background or environment, the depth loss's weight, and each evaluation's PSNR with its
+    protocol (and its depth ratio, on a dataset with depth). UserError (one
     line) for a folder without a checkpoint."""
     from pathlib import Path
 
@@ -42,7 +43,8 @@ def describe_run(path) -> dict:
             e = json.loads(f.read_text())
             evals[f.stem[5:]] = {"psnr": float(e["psnr"]), "step": e.get("step"),
                                  "protocol": e.get("protocol"), "views": e.get("n_views"),
-                                 "data": e.get("data")}
+                                 "data": e.get("data"),
+                                 "depth_ratio": (e.get("depth") or {}).get("median_ratio")}
         except (OSError, ValueError, KeyError, TypeError):
             evals[f.stem[5:]] = None
     return {"run": str(root), "field": train.get("field", rec.field.get("name")),
@@ -53,6 +55,7 @@ def describe_run(path) -> dict:
             "background": list(rec.bg),
             "environment": None if rec.environment is None
             else [rec.environment.get("width"), rec.environment.get("height")],
+            "depth_loss": float(train.get("depth_loss", 0.0) or 0.0),
             "space": space, "evaluations": evals}
 
 
@@ -78,7 +81,11 @@ def _print_run(info: dict) -> None:
         text = "unreadable" if e is None else (f"{e['psnr']:.2f} dB at step {e['step']} "
                                                f"({e['views']} views, {e['protocol']}"
                                                + (f", on {e['data']}" if "_data-" in split
-                                                  else "") + ")")
+                                                  else "")
+                                               + ("" if e.get("depth_ratio") is None else
+                                                  f", rendered/true depth "
+                                                  f"{e['depth_ratio']:.3f} at the median")
+                                               + ")")
         print(f"{'eval ' + split:>11}: {text}")
 
 

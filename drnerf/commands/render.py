@@ -168,7 +168,13 @@ def _views(args, model) -> list:
             raise UserError(f"dataset '{data}' has no {split!r} split: choose another --split")
         views = split_views(load_dataset(data, split, **kw), args.width, args.height)
         return views[:args.limit] if args.limit else views
-    d = orbit_defaults(_first_split(args, rec, kw), model.bounds)
+    from pathlib import Path
+
+    first = _first_split(args, rec, kw)
+    if first is None and args.data is None and rec.data and not Path(rec.data).is_dir():
+        print(f"note: the run's dataset '{rec.data}' was not found, so the orbit does not "
+              "follow its framing: up +Z about the box's centre (give --data DATA for it)")
+    d = orbit_defaults(first, model.bounds)
     radius = args.radius if args.radius is not None else d["radius"]
     K = resize_intrinsics(d["K"], args.width, args.height)
     if "sensor" in d:

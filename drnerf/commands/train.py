@@ -1,6 +1,8 @@
 """``drnerf train DATA --out RUN``: train a radiance field (see :mod:`drnerf.train`)."""
 from __future__ import annotations
 
+import json
+
 HELP = "Train a NeRF on a multi-view dataset (Blender/NeRF-synthetic, nerfstudio, drnerf EXR)"
 
 
@@ -34,6 +36,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--distortion", type=float, default=None,
                         help="weight of the distortion loss, which pulls each ray's weights "
                              "together into a thin surface (default 0: off)")
+    parser.add_argument("--depth-loss", type=float, default=None, metavar="W",
+                        help="weight of a loss on each ray's rendered depth against the "
+                             "dataset's own (the EXR depth drnerf dataset writes): mean "
+                             "((D - z) / z)^2; helps rooms and plain walls (default 0: off)")
     parser.add_argument("--precrop-iters", type=int, default=None,
                         help="first steps draw rays from the image centres only (default 0; "
                              "the NeRF paper's code uses 500 for its Blender scenes)")
@@ -123,7 +129,7 @@ _FIELDS = {"config": "field", "iters": "iters", "batch_rays": "batch_rays", "lr"
            "pose_reg": "pose_reg", "pose_warmup": "pose_warmup", "pose_c2f": "pose_c2f",
            "pose_pivot": "pose_pivot", "lr_warmup": "lr_warmup", "mlp_l2": "mlp_l2",
            "distortion": "distortion", "environment": "environment", "ndc": "ndc",
-           "contract": "contract"}
+           "contract": "contract", "depth_loss": "depth_loss"}
 
 
 def config_from_args(args):
@@ -159,6 +165,8 @@ def run(args) -> int:
     from drnerf.train import build_trainer
 
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out '{out}' is a file: give a folder for the run")
     if not args.viewer and (args.port is not None or args.host is not None):
         raise UserError("--port and --host set up the viewer: add --viewer")
     host, port = args.host or "127.0.0.1", args.port if args.port is not None else 8080
@@ -168,19 +176,20 @@ def run(args) -> int:
     if args.resume:
         allowed = {"iters", "max_time", "val_every", "ckpt_every", "val_views"}
         given = {k for k in _FIELDS if getattr(args, k) is not None}
-        if given - allowed:
+        changed = _changed_settings(args, out, given - allowed)
+        if changed:
             flags = lambda names: ", ".join("--" + k.replace("_", "-") for k in sorted(names))
             raise UserError(f"--resume keeps the run's settings; only {flags(allowed)} may "
-                            f"change (got {flags(given - allowed)})")
-        overrides = {_FIELDS[k]: getattr(args, k) for k in given}
+                            f"change (got {flags(changed)} with other values than the run's)")
+        overrides = {_FIELDS[k]: getattr(args, k) for k in given & allowed}
         trainer = build_trainer(args.data, out, resume=True, overrides=overrides,
-                                progress=not args.no_progress)
+                                progress=not args.no_progress, lock=True)
     else:
         if (out / "checkpoint.json").exists():
             raise UserError(f"'{out}' already holds a run: use --resume to continue it or "
                             "choose another --out")
         trainer = build_trainer(args.data, out, config_from_args(args),
-                                progress=not args.no_progress)
+                                progress=not args.no_progress, lock=True)
     viewer = _start_viewer(trainer, host, port) if args.viewer else None
     try:
         result = trainer.run()
@@ -194,6 +203,23 @@ def run(args) -> int:
     if result["status"] == "interrupted":
         return 130 if result.get("signal") == "SIGINT" else 143
     return 0
+
+
+def _changed_settings(args, out, flags: set) -> set:
+    """Of the setting ``flags`` given with --resume (``_FIELDS`` names, and ``box``), those
+    whose value differs from the run's saved one: the original command with --resume added
+    is accepted, a changed setting is not."""
+    from drnerf.checkpoint import read_record
+
+    flags = set(flags) | ({"box"} if args.box is not None else set())
+    if not flags:
+        return set()
+    saved = read_record(out).train
+    saved = saved if isinstance(saved, dict) else {}
+    given = config_from_args(args)
+    same = lambda a, b: json.dumps(a) == json.dumps(b)          # noqa: E731 (tuples as lists)
+    return {k for k in flags
+            if not same(getattr(given, _FIELDS.get(k, k)), saved.get(_FIELDS.get(k, k)))}
 
 
 def _start_viewer(trainer, host: str, port: int):

@@ -45,6 +45,9 @@ def resolve_target(target, data=None) -> tuple:
         return None, path, f"dataset {path}"
     from drnerf.model import load_model
 
+    if data is not None and not Path(data).is_dir():
+        raise UserError(f"--data '{data}' is not a folder: give the dataset to show the "
+                        "cameras of, or leave --data out")
     model = load_model(path)
     data = data if data is not None else model.record.data
     if data is None or not Path(data).is_dir():

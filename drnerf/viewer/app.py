@@ -198,7 +198,7 @@ class Viewer:
         self.gui["mode"] = gui.add_dropdown("Render", MODES, initial_value="RGB")
         self.gui["bg"] = gui.add_rgb("Background", tuple(int(round(255 * float(c)))
                                                            for c in np.clip(bg_disp, 0, 1)))
-        self.gui["res"] = gui.add_slider("Resolution (px)", 16, 1024, 8, int(height))
+        self.gui["res"] = gui.add_slider("Resolution (px)", 8, 1024, 8, int(height))
         self.gui["grid"] = gui.add_checkbox("Occupancy grid", False,
                                             disabled=model.occupied_cells() is None)
         self.gui["rays"] = gui.add_checkbox("Rays and samples", False,

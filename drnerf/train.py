@@ -993,7 +993,6 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
     warp, note = (None, None) if ckpt is not None or config.contract == "on" or \
         config.box is not None else ndc_warp_for(config, td.train)
     run_dir.mkdir(parents=True, exist_ok=True)
-    held = lock_run(run_dir) if lock else None
     if ckpt is not None:
         size = ckpt.record.image_size
         if size is not None and tuple(size) != (td.train.width, td.train.height):
@@ -1054,19 +1053,26 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
                            "every training pixel is opaque; --environment off to "
                            "leave it out)"))
         step, state, opt_state = 0, None, None
-        for name in ("metrics.jsonl", "train.log"):
-            (run_dir / name).unlink(missing_ok=True)
-    write_json(run_dir / "config.json", {
-        "train": dataclasses.asdict(config), "field": dataclasses.asdict(model.field.config),
-        "sampler": model.sampler.to_dict(), "data": str(Path(data).resolve()),
-        "scene": model.bounds.to_dict(), "validation": td.val_note})
-    opt = make_adam(model.params, config.learning_rate, config.betas, config.eps)
-    if opt_state:
-        load_adam_state(opt, opt_state)
-    poses = pose_corrections_for(config, td.train, Path(data),
-                                 ckpt.arrays_with("poses/") if ckpt is not None else None,
-                                 model.field)
-    trainer = Trainer(model, config, td, run_dir, opt, step, state, progress, poses)
+    held = lock_run(run_dir) if lock else None       # before the first write into the run
+    try:
+        if ckpt is None:
+            for name in ("metrics.jsonl", "train.log"):
+                (run_dir / name).unlink(missing_ok=True)
+        write_json(run_dir / "config.json", {
+            "train": dataclasses.asdict(config), "field": dataclasses.asdict(model.field.config),
+            "sampler": model.sampler.to_dict(), "data": str(Path(data).resolve()),
+            "scene": model.bounds.to_dict(), "validation": td.val_note})
+        opt = make_adam(model.params, config.learning_rate, config.betas, config.eps)
+        if opt_state:
+            load_adam_state(opt, opt_state)
+        poses = pose_corrections_for(config, td.train, Path(data),
+                                     ckpt.arrays_with("poses/") if ckpt is not None else None,
+                                     model.field)
+        trainer = Trainer(model, config, td, run_dir, opt, step, state, progress, poses)
+    except BaseException:
+        if held is not None:
+            held.close()
+        raise
     trainer.lock = held
     if ckpt is not None and config.error_rays and ERROR_MAP_KEY in ckpt.arrays:
         trainer.batcher.enable_error_map(ckpt.arrays[ERROR_MAP_KEY])

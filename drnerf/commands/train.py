@@ -190,12 +190,16 @@ def run(args) -> int:
                             "choose another --out")
         trainer = build_trainer(args.data, out, config_from_args(args),
                                 progress=not args.no_progress, lock=True)
-    viewer = _start_viewer(trainer, host, port) if args.viewer else None
     try:
-        result = trainer.run()
+        viewer = _start_viewer(trainer, host, port) if args.viewer else None
+        try:
+            result = trainer.run()
+        finally:
+            if viewer is not None:
+                viewer.close()
     finally:
-        if viewer is not None:
-            viewer.close()
+        if trainer.lock is not None:          # the run folder is free for the next command
+            trainer.lock.close()
     val = result["val_psnr"]
     print(f"{result['status']}: {result['step']} steps in {result['elapsed_s']:.1f} s"
           + (f", validation PSNR {val:.2f} dB" if val is not None else "")

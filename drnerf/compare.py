@@ -92,6 +92,14 @@ class CompareOptions:
                             f"choose from {','.join(ALL_METRICS)}")
         if not self.channels or any(not c for c in self.channels):
             raise UserError("--channels needs comma-separated names, e.g. rgb or rgb,depth")
+        alias = {"alpha": "a", "z": "depth"}
+        groups = [alias.get(c.lower(), c.lower()) if c.lower() in ("rgb", "a", "alpha", "depth",
+                                                                   "z") else c
+                  for c in self.channels]
+        twice = sorted({c for c in groups if groups.count(c) > 1})
+        if twice:
+            raise UserError(f"--channels {','.join(self.channels)}: names the group(s) "
+                            f"{', '.join(twice)} twice; give each once")
         _check_choice("tonemap", self.tonemap, M.TONEMAPS)
         _check_choice("space", self.space, SPACES)
         _check_choice("nan-policy", self.nan_policy, NAN_POLICIES)
@@ -456,6 +464,10 @@ def compare_images(path_a, path_b, opts: CompareOptions, name: str | None = None
         finite = _finite_mask(_joined(a, al_a), _joined(b, al_b), ca, cb, token, opts, warn,
                               inside)
         valid = finite if inside is None else (inside if finite is None else inside & finite)
+        if token.lower() in ("depth", "z"):
+            # depth 0 is a ray that missed (drnerf's and Mitsuba's depth): no depth to compare
+            known = np.all(a > 0, axis=-1)
+            valid = known if valid is None else valid & known
         if valid is not None:  # excluded pixels = 0 in both: nothing leaks into SSIM/FLIP windows
             a, b, al_a, al_b = _zero_outside(valid, (a, b, al_a, al_b))
         plan = None
@@ -673,6 +685,22 @@ def check_threshold_kinds(thresholds: dict | None, kinds, flag: str) -> None:
     if unknown:
         raise UserError(f"{flag}: no pair of kind {', '.join(unknown)} here (kinds compared: "
                         f"{', '.join(sorted(set(kinds)))})")
+
+
+def check_thresholds_apply(results: list, thresholds: dict) -> None:
+    """UserError when a threshold (``{'psnr': ..., 'flip': ...}``, as the command parsed
+    them) has no value to check among the compared rows: a kind whose pairs kept none of
+    the --channels, or FLIP on data channels only, would otherwise pass silently."""
+    for metric, flag in (("psnr", "--fail-below-psnr"), ("flip", "--fail-above-flip")):
+        for kind in _per_kind(thresholds.get(metric)):
+            rows = [r for r in results if kind in ("*", r.kind)
+                    and r.values.get(metric) is not None]
+            if not rows:
+                what = "no pair" if kind == "*" else f"no pair of kind {kind}"
+                why = ("FLIP is computed for colour groups only" if metric == "flip" else
+                       "none of its --channels was compared")
+                raise UserError(f"{flag}: {what} has a {metric.upper()} value to check "
+                                f"({why})")
 
 
 def _per_kind(threshold) -> dict:

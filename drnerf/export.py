@@ -604,18 +604,6 @@ def mitsuba_scene_xml(ply_file: str, emitter_radiance: float = 1.0) -> str:
 """
 
 
-def check_writable(path) -> None:
-    """UserError unless ``path``'s folder exists and is writable (and path is not a folder)."""
-    from pathlib import Path
-
-    p = Path(path)
-    if p.is_dir():
-        raise UserError(f"cannot write '{p}': it is a folder (give a file name)")
-    if not p.parent.is_dir():
-        raise UserError(f"cannot write '{p}': folder '{p.parent}' does not exist "
-                        "(create it first)")
-    if not os.access(p.parent, os.W_OK):
-        raise UserError(f"cannot write '{p}': folder '{p.parent}' is not writable")
 
 
 # --------------------------------------------------------------------------------------------

@@ -33,6 +33,21 @@ IMAGE_EXTENSIONS = LDR_EXTENSIONS + HDR_EXTENSIONS
 
 # ---------------------------------------------------------------------------- atomic writes
 
+def check_output_file(path, flag: str | None = None) -> None:
+    """UserError (one line) unless ``path`` can be written as a file: not a folder, in a folder
+    that exists and is writable. For options checked as a command starts, before its work.
+    ``flag``: the option that named the path, for the message."""
+    p = Path(path)
+    what = f"{flag} '{p}'" if flag else f"'{p}'"
+    if p.is_dir():
+        raise UserError(f"cannot write {what}: it is a folder (give a file name)")
+    if not p.parent.is_dir():
+        raise UserError(f"cannot write {what}: folder '{p.parent}' does not exist "
+                        "(create it first)")
+    if not os.access(p.parent, os.W_OK):
+        raise UserError(f"cannot write {what}: folder '{p.parent}' is not writable")
+
+
 @contextlib.contextmanager
 def atomic_output(path):
     """Yield a temporary path next to ``path``; rename it to ``path`` if the block succeeds.
@@ -45,9 +60,7 @@ def atomic_output(path):
     ...     write_something(tmp)                   # out/a.png appears only now
     """
     path = Path(path)
-    if not path.parent.is_dir():
-        raise UserError(f"cannot write '{path}': folder '{path.parent}' does not exist "
-                        "(create it first)")
+    check_output_file(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}",
                                dir=path.parent)
     os.close(fd)

@@ -389,32 +389,42 @@ def has_depth(ds: Dataset) -> bool:
     return path is not None and "Z" in read_exr(path)
 
 
-def load_depth(ds: Dataset, downscale: int = 1) -> np.ndarray | None:
-    """The depth of each view of ``ds`` (``[n, H, W]`` float32: distance from the camera
-    centre along the unit ray through the pixel centre, 0 where the ray misses), from the
-    channel ``Z`` of the EXR beside each image (``<file_path>.exr``, as ``drnerf dataset``
-    writes them), at the dataset's ``downscale``; None when a view has no such EXR or the EXR
-    no ``Z`` (any dataset not written by drnerf). UserError for an EXR of another size than
-    its image."""
+def depth_views(ds: Dataset, downscale: int = 1) -> tuple:
+    """The depth of each view of ``ds`` and the views without one: ``(depth, missing)``.
+
+    ``depth``: ``[n, H, W]`` float32, the distance from the camera centre along the unit ray
+    through each pixel centre, 0 where the ray misses, from the channel ``Z`` of the EXR beside
+    each image (``<file_path>.exr``, as ``drnerf dataset`` writes them), at the dataset's
+    ``downscale`` (:func:`downscale_depth`); a view without one is all 0. ``missing``: one
+    ``(index, "'path' reason")`` per view without depth (every view for a layout other than
+    Blender's). UserError for an EXR depth of another size than its image."""
     from drnerf.io import read_exr
 
+    n = len(ds)
     if ds.format != "blender" or not ds.names:
-        return None
-    out = []
-    for name in ds.names:
+        return None, [(i, "(no EXR depth in this layout)") for i in range(n)]
+    out, missing = np.zeros((n, ds.height, ds.width), np.float32), []
+    for i, name in enumerate(ds.names):
         path = _depth_file(ds, name)
-        if path is None:
-            return None
-        z = read_exr(path).get("Z")
+        z = None if path is None else read_exr(path).get("Z")
         if z is None:
-            return None
+            where = (Path(ds.path) / name).with_suffix(".exr")
+            missing.append((i, f"'{where}' " + ("does not exist" if path is None else
+                                                "has no channel Z")))
+            continue
         z = downscale_depth(z, int(downscale))
         if z.shape != (ds.height, ds.width):
             raise UserError(f"'{path}': its depth is {z.shape[1]}x{z.shape[0]} at downscale "
                             f"{downscale}, the image {ds.width}x{ds.height}: render the "
                             "dataset again")
-        out.append(np.where(np.isfinite(z) & (z > 0), z, 0.0))
-    return np.stack(out).astype(np.float32)
+        out[i] = np.where(np.isfinite(z) & (z > 0), z, 0.0)
+    return (None if len(missing) == n else out), missing
+
+
+def load_depth(ds: Dataset, downscale: int = 1) -> np.ndarray | None:
+    """:func:`depth_views`' depth when every view of ``ds`` has one, else None."""
+    depth, missing = depth_views(ds, downscale)
+    return None if missing else depth
 
 
 def views_with_depth(root) -> list:

@@ -55,10 +55,13 @@ def sensor_to_world(c2w_init: np.ndarray, omega, rho, pivot=None):
     return mi.Transform4f(left @ se3_exp(omega, rho) @ right)
 
 
-def load_target(path, K, bg) -> np.ndarray:
-    """The image at ``path`` composited over ``bg`` (3 floats): float32 ``[H, W, 3]``.
+def load_target(path, K, bg, colorspace: str = "srgb") -> np.ndarray:
+    """The image at ``path`` in the run's ``colorspace`` ('srgb' or 'linear': an EXR is
+    linear, a PNG or JPEG sRGB, and each is converted to the run's), composited over ``bg``
+    (3 floats, in that space): float32 ``[H, W, 3]``.
 
     UserError when its size differs from the intrinsics K."""
+    from drnerf.io import HDR_EXTENSIONS, linear_to_srgb, srgb_to_linear
     from drnerf.loaders import _rgba
 
     rgba = _rgba(Path(path), "localize")
@@ -66,6 +69,12 @@ def load_target(path, K, bg) -> np.ndarray:
     if (w, h) != (K.width, K.height):
         raise UserError(f"image '{path}' is {w}x{h} but the intrinsics are for "
                         f"{K.width}x{K.height}: give the image the camera was described for")
+    linear = Path(path).suffix.lower() in HDR_EXTENSIONS
+    if linear and colorspace == "srgb":
+        rgba = np.concatenate([linear_to_srgb(np.clip(rgba[..., :3], 0.0, None)),
+                               rgba[..., 3:]], -1)
+    elif not linear and colorspace == "linear":
+        rgba = np.concatenate([srgb_to_linear(rgba[..., :3]), rgba[..., 3:]], -1)
     a = rgba[..., 3:4]
     return (rgba[..., :3] * a + np.asarray(bg, np.float32) * (1 - a)).astype(np.float32)
 

@@ -925,17 +925,21 @@ def load_training_data(data, config: TrainConfig) -> TrainingData:
     """The training split and the validation views of ``data`` for ``config``."""
     from drnerf.loaders import load_dataset
 
-    from drnerf.loaders import load_depth
+    from drnerf.loaders import depth_views
 
     train = load_dataset(data, "train", downscale=config.downscale, bg=config.bg,
                          colorspace=config.colorspace)
     if config.depth_loss:
-        train.depth = load_depth(train, config.downscale)
+        train.depth, missing = depth_views(train, config.downscale)
+        need = ("--depth-loss needs the depth of every training view, the channel Z of the "
+                "EXR beside each image as 'drnerf dataset' writes it")
         if train.depth is None:
-            raise UserError(f"--depth-loss needs the depth of every training view: the channel "
-                            f"Z of an EXR beside each image, as 'drnerf dataset' writes them; "
-                            f"'{data}' ({train.format} layout) has none: leave --depth-loss "
-                            "out")
+            raise UserError(f"{need}: '{data}' ({train.format} layout) has none; train "
+                            "without --depth-loss")
+        if missing:
+            raise UserError(f"{need}: {len(missing)} of {len(train)} training views have none, "
+                            f"e.g. {missing[0][1]}: render them again (drnerf dataset SCENE "
+                            "--out DATA renders the views whose files are missing)")
     val, note = load_val_split(data, config)
     return TrainingData(train, val, Path(data), note)
 
@@ -1343,7 +1347,7 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print,
     over the pixels :func:`depth_ratios` compares (and each view's median ratio).
     """
     from drnerf.io import write_json
-    from drnerf.loaders import load_dataset, load_depth
+    from drnerf.loaders import depth_views, load_dataset
     from drnerf.metrics import psnr_clipped, ssim
     from drnerf.model import load_model
 
@@ -1368,7 +1372,10 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print,
         c2w = sim.poses(ds.c2w)
         poses = {"poses": "aligned", "aligned_to": str(Path(align_poses).resolve()),
                  "similarity": sim.to_dict()}
-    depth = load_depth(ds, rec.downscale)
+    depth, missing = depth_views(ds, rec.downscale)
+    if depth is not None and missing:
+        log(f"depth: {len(missing)} of {len(ds)} views have none (e.g. {missing[0][1]}); the "
+            "depth is compared over the others")
     rows, ratios = [], []
     for i in range(len(ds)):
         out = model.render_camera(c2w[i], ds.intrinsics[i], bg="model", supersample=supersample)
@@ -1376,7 +1383,7 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print,
         rows.append({"view": ds.names[i] if ds.names else str(i),
                      "psnr": psnr_clipped(img, gt[i]),
                      "ssim": float(ssim(img, gt[i])) if with_ssim else None})
-        if depth is not None:
+        if depth is not None and i not in dict(missing):
             r = depth_ratios(out["depth"], out["opacity"], depth[i])
             rows[-1]["depth_ratio"] = float(np.median(r)) if r.size else None
             ratios.append(r)
@@ -1394,7 +1401,9 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print,
         result["depth"] = {
             "median_ratio": float(np.median(r)) if r.size else None,
             "mean_abs_rel_error": float(np.mean(np.abs(r - 1.0))) if r.size else None,
-            "pixels": int(r.size), "of_pixels": int(depth.size),
+            "pixels": int(r.size),
+            "of_pixels": int(depth[0].size) * (len(ds) - len(missing)),
+            "views_without_depth": [ds.names[i] for i, _ in missing],
             "protocol": "rendered depth / the dataset's EXR depth, at pixels where both are "
                         f"known and the rendered opacity is at least {DEPTH_MIN_OPACITY}"}
     result["file"] = eval_filename(split, align_poses is not None, supersample, other)

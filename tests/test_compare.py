@@ -463,20 +463,37 @@ def test_depth_of_a_folder_compares_the_pairs_that_have_it(tmp_path, capsys, rng
         z = 2.0 + rng.random((8, 8)).astype(np.float32)
         for d, dz in (("A", 0.0), ("B", 0.1 * (k + 1))):
             write_png(tmp_path / d / f"r_{k}.png", img)
-            _exr(tmp_path / d / f"r_{k}.exr", img, Z=z + dz)
+            zd = z + dz
+            if d == "A":
+                zd[:2] = 0.0           # the ground truth's sky: no depth there, B has 50
+            else:
+                zd[:2] = 50.0
+            _exr(tmp_path / d / f"r_{k}.exr", img, Z=zd)
         mae.append(0.1 * (k + 1))
     status, out, err = _run(capsys, tmp_path / "A", tmp_path / "B", "--channels", "rgb,depth",
                             "--metrics", "mae", "--json", tmp_path / "r.json")
     assert status == 0
     assert err == ["drnerf: warning: 'depth' left out of 2 pair(s) whose files have no such "
                    "channel (PNG; e.g. r_0.png)"]
-    rows = {(p["name"], p["group"]): p["values"]["mae"]
-            for p in _json(tmp_path / "r.json")["pairs"]}
+    doc = _json(tmp_path / "r.json")
+    assert doc["left_out"] == [{"name": "r_0.png", "group": "depth"},
+                               {"name": "r_1.png", "group": "depth"}]
+    assert {p["pixels"] for p in doc["pairs"] if p["group"] == "depth"} == {48}   # 64 - 16
+    rows = {(p["name"], p["group"]): p["values"]["mae"] for p in doc["pairs"]}
     assert sorted(rows) == [("r_0.exr", "depth"), ("r_0.exr", "rgb"), ("r_0.png", "rgb"),
                             ("r_1.exr", "depth"), ("r_1.exr", "rgb"), ("r_1.png", "rgb")]
     for k in range(2):
         assert rows[f"r_{k}.exr", "depth"] == pytest.approx(mae[k], rel=1e-4)
         assert rows[f"r_{k}.png", "rgb"] == 0.0
+    # a threshold that would check nothing: PNG pairs whose every group was left out, or
+    # FLIP (colour only) on depth
+    for flag in (["--fail-below-psnr", "png=99"], ["--fail-above-flip", "0.01"]):
+        status, _, err = _run(capsys, tmp_path / "A", tmp_path / "B", "--channels", "depth",
+                              "--metrics", "psnr,flip", *flag)
+        assert status == 2 and len(err) == 2 and "value to check" in err[-1], err
+    status, _, err = _run(capsys, tmp_path / "A", tmp_path / "B", "--channels", "depth,Z",
+                          "--metrics", "mae")
+    assert status == 2 and "names the group(s) depth twice" in err[-1]
     for f in (tmp_path / "A").glob("*.exr"):
         f.unlink()
     for f in (tmp_path / "B").glob("*.exr"):
@@ -546,6 +563,8 @@ def _bad_cases(tmp_path, rng):
         "flip out of range": (["a.exr", "a.exr", "--fail-above-flip", "-1"], "in [0, 1]"),
         "flip kind out of range": (["a.exr", "a.exr", "--fail-above-flip", "exr=1.5"],
                                    "in [0, 1]"),
+        "json is a folder": (["a.exr", "a.exr", "--json", str(tmp_path / "full")],
+                             "it is a folder"),
     }
 
 
@@ -553,7 +572,8 @@ def _bad_cases(tmp_path, rng):
                                   "non-image", "empty folder", "missing file", "file vs folder",
                                   "bad metric", "bad heatmap", "ssim too small", "bad bg",
                                   "bg out of range", "bad threshold", "unknown kind",
-                                  "flip out of range", "flip kind out of range"])
+                                  "flip out of range", "flip kind out of range",
+                                  "json is a folder"])
 def test_bad_input_exits_2_with_one_line(tmp_path, capsys, rng, case):
     argv, expected = _bad_cases(tmp_path, rng)[case]
     argv = [str(tmp_path / x) if i < 2 else x for i, x in enumerate(argv)]

@@ -121,6 +121,33 @@ def test_depth_loss_on_a_dataset_without_depth_is_one_line_and_exit_2(tmp_path, 
     assert rc == 2 and "depth-loss must be >= 0" in capsys.readouterr().err
 
 
+def test_views_without_depth_are_named(sphere, tmp_path, capsys):
+    """A dataset where one training EXR is gone and one has no Z: --depth-loss is refused in
+    one line that counts them and names one; eval compares depth over the test views that
+    have it and says which do not."""
+    import shutil
+
+    data = tmp_path / "data"
+    shutil.copytree(sphere, data)
+    (data / "train" / "r_3.exr").unlink()
+    rgba, _ = sphere_view(np.eye(4), Intrinsics.from_camera_angle_x(0.7, 16, 16))
+    write_exr(data / "train" / "r_5.exr", {"R": rgba[..., 0], "G": rgba[..., 1],
+                                           "B": rgba[..., 2], "A": rgba[..., 3]})
+    assert main(["train", str(data), "--out", str(tmp_path / "run"), "--iters", "2",
+                 "--depth-loss", "0.1", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "2 of 16 training views have none" in err[0]
+    assert "r_3.exr' does not exist" in err[0] and not (tmp_path / "run").exists()
+    assert main(["train", str(data), "--out", str(tmp_path / "run"), "--iters", "2",
+                 "--val-every", "0", "--no-progress"]) == 0
+    (data / "test" / "r_1.exr").unlink()
+    capsys.readouterr()
+    assert main(["eval", str(tmp_path / "run")]) == 0
+    assert "depth: 1 of 2 views have none" in capsys.readouterr().out
+    dep = json.loads((tmp_path / "run" / "eval_test.json").read_text())["depth"]
+    assert dep["views_without_depth"] == ["test/r_1.png"] and dep["of_pixels"] == 256
+
+
 def test_depth_weight_adds_its_share_to_the_loss(sphere, tmp_path):
     """Depth weights 0, λ and 3λ: loss - mse is 0, λ L and 3 λ L for the same L > 0."""
     from test_train import loss_terms

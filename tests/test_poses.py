@@ -451,6 +451,9 @@ def test_localize_cli_writes_a_pose_and_reports_errors(sphere_run, tmp_path, cap
     ("not4x4", "finite 4x4"), ("nan", "finite 4x4"), ("size", "intrinsics are for 16x16"),
     ("iters", "--iters must be >= 1"), ("gt", "finite 4x4"),
     ("max_time", "--max-time must be > 0"),
+    ("lr_with_lm", "--lr sets Adam's learning rate"),
+    ("max_time_with_adam", "--max-time applies with --method lm only"),
+    ("out_folder", "it is a folder"), ("out_nowhere", "does not exist"),
 ])
 def test_localize_bad_input_is_one_line_and_exit_2(sphere_run, tmp_path, capsys, case, words):
     root, run, _ = sphere_run
@@ -466,9 +469,40 @@ def test_localize_bad_input_is_one_line_and_exit_2(sphere_run, tmp_path, capsys,
         args += ["--gt", _pose_file(tmp_path / "gt.json", good[:2])]
     if case == "max_time":
         args += ["--max-time", "0"]
+    args += {"lr_with_lm": ["--lr", "0.01"],
+             "max_time_with_adam": ["--method", "adam", "--max-time", "5"],
+             "out_folder": ["--out", str(tmp_path)],       # refused before the optimisation
+             "out_nowhere": ["--out", str(tmp_path / "no" / "pose.json")]}.get(case, [])
     assert main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and words in err[0]
+
+
+def test_localize_target_is_read_in_the_runs_colour_space(tmp_path):
+    """An EXR (linear) target for an sRGB run is encoded to sRGB, a PNG (sRGB) for a linear
+    run decoded to linear, each then composited over the background; an image in the run's
+    own space is used as it is."""
+    from drnerf.camera import Intrinsics
+    from drnerf.io import linear_to_srgb, srgb_to_linear, write_exr, write_png
+    from drnerf.localize import load_target
+
+    K = Intrinsics.from_camera_angle_x(0.7, 4, 3)
+    rgb = np.linspace(0.05, 0.95, 36, dtype=np.float32).reshape(3, 4, 3)
+    a = np.ones((3, 4, 1), np.float32)
+    a[0, 0] = 0.0
+    write_exr(tmp_path / "t.exr", {"R": rgb[..., 0] * a[..., 0], "G": rgb[..., 1] * a[..., 0],
+                                   "B": rgb[..., 2] * a[..., 0], "A": a[..., 0]}, half=False)
+    write_png(tmp_path / "t.png", np.concatenate([rgb, a], -1))
+    bg = (1.0, 1.0, 1.0)
+    over = lambda c: c * a + (1 - a)                                     # noqa: E731
+    png_rgb = load_target(tmp_path / "t.png", K, bg, "srgb")
+    assert np.abs(png_rgb - over(np.round(rgb * 255) / 255)).max() < 1e-6
+    np.testing.assert_allclose(load_target(tmp_path / "t.exr", K, bg, "srgb"),
+                               over(linear_to_srgb(rgb)), atol=1e-5)
+    np.testing.assert_allclose(load_target(tmp_path / "t.exr", K, bg, "linear"), over(rgb),
+                               atol=1e-6)
+    np.testing.assert_allclose(load_target(tmp_path / "t.png", K, bg, "linear"),
+                               over(srgb_to_linear(np.round(rgb * 255) / 255)), atol=1e-6)
 
 
 # ------------------------------------------------------------------------------ coarse-to-fine

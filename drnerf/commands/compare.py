@@ -97,8 +97,10 @@ def _check_outputs(args, is_folder: bool) -> None:
 
     from drnerf.errors import UserError
 
-    if args.json and not Path(args.json).resolve().parent.is_dir():
-        raise UserError(f"--json '{args.json}': folder does not exist")
+    if args.json:
+        from drnerf.io import check_output_file
+
+        check_output_file(args.json, "--json")
     if args.heatmap:
         h = Path(args.heatmap)
         if is_folder and h.exists() and not h.is_dir():
@@ -137,7 +139,7 @@ def _compare_all(args, opts, pairs, warn):
         kinds = sorted({Path(n).suffix.lstrip('.').upper() or "other" for n in left})
         warn(f"'{token}' left out of {len(left)} pair(s) whose files have no such channel "
              f"({', '.join(kinds)}; e.g. {left[0]})")
-    return results
+    return results, [{"name": n, "group": t} for n, t in skipped or ()]
 
 
 def _is_folder(args) -> bool:
@@ -146,7 +148,8 @@ def _is_folder(args) -> bool:
     return Path(args.a).is_dir()
 
 
-def _write_json(path, args, opts, results, means, unpaired, thresholds, failures) -> None:
+def _write_json(path, args, opts, results, means, unpaired, thresholds, failures,
+                left_out=()) -> None:
     import dataclasses
 
     from drnerf.compare import json_number
@@ -157,6 +160,7 @@ def _write_json(path, args, opts, results, means, unpaired, thresholds, failures
            "means": [{**row, "values": {m: json_number(v) for m, v in row["values"].items()}}
                      for row in means],
            "unpaired": unpaired,
+           "left_out": list(left_out),
            "thresholds": {"fail_below_psnr": thresholds["psnr"],
                           "fail_above_flip": thresholds["flip"]},
            "failures": failures, "passed": not failures}
@@ -210,7 +214,8 @@ def run(args) -> int:
     folders = [_top_folders(p.as_posix() for p in C.list_images(Path(x))) if Path(x).is_dir() else set()
                for x in (args.a, args.b)]
     _warn_unpaired(warn, only_a, only_b, *folders)
-    results = _compare_all(args, opts, pairs, warn)
+    results, left_out = _compare_all(args, opts, pairs, warn)
+    C.check_thresholds_apply(results, thresholds)
     means = C.mean_rows(results, opts) if _is_folder(args) else []
     print(C.format_table(results, means, opts))
     for note in C.alpha_notes(results) + C.identical_notes(results, means):
@@ -220,7 +225,8 @@ def run(args) -> int:
         failures.append(f"{len(only_a) + len(only_b)} unpaired file(s)")
     if args.json:
         _write_json(args.json, args, opts, results, means,
-                    {"only_in_a": only_a, "only_in_b": only_b}, thresholds, failures)
+                    {"only_in_a": only_a, "only_in_b": only_b}, thresholds, failures,
+                    left_out)
     for f in failures:
         print(f"drnerf: threshold failed: {f}", file=sys.stderr)
     return 1 if failures else 0

@@ -63,6 +63,7 @@ def run(args) -> int:
 
     from drnerf import export as ex
     from drnerf.errors import UserError
+    from drnerf.io import check_output_file
     from drnerf.model import load_model
 
     if args.mitsuba and not args.mesh:
@@ -75,7 +76,7 @@ def run(args) -> int:
         if path:
             if Path(path).suffix.lower() != suffix:
                 raise UserError(f"{flag} '{path}': give a file name ending in {suffix}")
-            ex.check_writable(path)
+            check_output_file(path)
     if args.mesh and args.pointcloud and Path(args.mesh).resolve() == \
             Path(args.pointcloud).resolve():
         raise UserError(f"--mesh and --pointcloud name the same file '{args.mesh}': give two")

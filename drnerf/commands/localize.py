@@ -23,7 +23,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--iters", type=int, default=None,
                         help="iterations (default: 40 for lm, each a trial step, with a Jacobian "
                              "every second one; 100 for adam)")
-    parser.add_argument("--lr", type=float, default=0.02,
+    parser.add_argument("--lr", type=float, default=None,
                         help="adam only: initial learning rate of the correction (radians and "
                              "scene units; default 0.02, decaying to 5%%)")
     parser.add_argument("--max-time", type=float, default=None,
@@ -50,13 +50,24 @@ def run(args) -> int:
     from drnerf.model import load_model
     from drnerf.poses import read_pose_file
 
+    from drnerf.errors import UserError
+    from drnerf.io import check_output_file
+
+    if args.method == "lm" and args.lr is not None:
+        raise UserError("--lr sets Adam's learning rate: it applies with --method adam only")
+    if args.method == "adam" and args.max_time is not None:
+        raise UserError("--max-time applies with --method lm only (Adam runs --iters steps)")
+    if args.lr is None:
+        args.lr = 0.02
+    if args.out:
+        check_output_file(args.out, "--out")
     check_settings(args.iters, args.lr, args.max_time)
     c2w_init, pose_meta = read_pose_file(args.init)
     c2w_gt = read_pose_file(args.gt)[0] if args.gt else None
     model = load_model(args.run)
     h, w = read_image(args.image).shape[:2]
     K = intrinsics_for(pose_meta, model.record.data, w, h)
-    target = load_target(args.image, K, model.bg)
+    target = load_target(args.image, K, model.bg, model.record.colorspace)
 
     def log(it, loss):
         if it % max(1, args.every) == 0:

@@ -923,9 +923,7 @@ class TrainingData:
 
 def load_training_data(data, config: TrainConfig) -> TrainingData:
     """The training split and the validation views of ``data`` for ``config``."""
-    from drnerf.loaders import load_dataset
-
-    from drnerf.loaders import depth_views
+    from drnerf.loaders import depth_views, load_dataset
 
     train = load_dataset(data, "train", downscale=config.downscale, bg=config.bg,
                          colorspace=config.colorspace)
@@ -955,8 +953,8 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
     before anything in it is written, so a second training into it is refused."""
     from drnerf.checkpoint import load_checkpoint, lock_run
     from drnerf.config import eval_background
-    from drnerf.loaders import has_depth
     from drnerf.io import write_json
+    from drnerf.loaders import has_depth
     from drnerf.model import model_from_checkpoint, new_model
     from drnerf.optim import load_adam_state, make_adam
 

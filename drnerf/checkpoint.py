@@ -220,14 +220,17 @@ def lock_run(run_dir):
         f.seek(0)
         pid = f.read().strip()
         f.close()
-        raise UserError(f"'{run_dir}' is being trained by another process now"
-                        + (f" (pid {pid})" if pid else "")
-                        + ": wait for it to end, or choose another --out") from None
+        raise UserError(_locked_message(run_dir, pid)) from None
     f.seek(0)
     f.truncate()
     f.write(f"{os.getpid()}\n")
     f.flush()
     return f
+
+
+def _locked_message(run_dir, pid: str) -> str:
+    return (f"'{run_dir}' is being trained by another process now"
+            + (f" (pid {pid})" if pid else "") + ": wait for it to end, or choose another --out")
 
 
 def run_is_locked(run_dir) -> bool:
@@ -244,6 +247,14 @@ def run_is_locked(run_dir) -> bool:
             return True
         fcntl.flock(f, fcntl.LOCK_UN)
     return False
+
+
+def check_not_locked(run_dir) -> None:
+    """UserError (naming the process) when a training process holds ``run_dir`` now: what a
+    second ``drnerf train`` into it is told, whatever state the run is in."""
+    if run_is_locked(run_dir):
+        pid = (Path(run_dir) / LOCK_NAME).read_text().strip()
+        raise UserError(_locked_message(run_dir, pid))
 
 
 def read_record(path) -> RunRecord:

@@ -284,27 +284,38 @@ def check_video_path(path, out_dir=None) -> Path:
     return path
 
 
-def is_dataset_folder(folder) -> bool:
-    """Whether ``folder`` holds a dataset's description: ``transforms*.json`` (Blender,
-    nerfstudio), ``poses_bounds.npy`` (LLFF), ``sparse/`` (COLMAP) or drnerf's
-    ``dataset.json``."""
-    folder = Path(folder)
-    return folder.is_dir() and (any(folder.glob("transforms*.json"))
-                                or any((folder / n).exists() for n in
-                                       ("poses_bounds.npy", "sparse", "dataset.json")))
+def _frame_folders(folder: Path) -> set:
+    """The folders that hold a dataset's own images: those its ``transforms*.json`` frames
+    name (``file_path``), and ``images*/`` beside an LLFF ``poses_bounds.npy`` or a COLMAP
+    ``sparse/``."""
+    import json
+
+    out = set()
+    for meta_path in folder.glob("transforms*.json"):
+        try:
+            frames = json.loads(meta_path.read_text()).get("frames") or []
+        except (OSError, ValueError, AttributeError):
+            continue
+        for fr in frames:
+            if isinstance(fr, dict) and isinstance(fr.get("file_path"), str):
+                out.add((folder / fr["file_path"]).resolve().parent)
+    if (folder / "poses_bounds.npy").exists() or (folder / "sparse").exists():
+        out.update(p.resolve() for p in folder.glob("images*") if p.is_dir())
+    return out
 
 
 def inside_dataset(out_dir) -> Path | None:
-    """The dataset folder whose images a render into ``out_dir`` could overwrite: ``out_dir``
-    itself, or its parent (a split folder such as ``DATA/test``), when it is a dataset folder
-    and ``out_dir`` already holds images; None otherwise (an empty or new folder inside a
-    dataset is fine)."""
+    """The dataset folder whose own images a render into ``out_dir`` could overwrite: the
+    folder (``out_dir`` itself or its parent) whose frames name images in ``out_dir``
+    (``DATA/test``), when ``out_dir`` already holds images; None otherwise (a folder of
+    earlier renders inside a dataset is fine)."""
     out_dir = Path(out_dir)
     if not out_dir.is_dir() or not any(p.suffix.lower() in (".png", ".exr", ".jpg", ".jpeg")
                                        for p in out_dir.iterdir() if p.is_file()):
         return None
-    for folder in (out_dir, out_dir.resolve().parent):
-        if is_dataset_folder(folder):
+    here = out_dir.resolve()
+    for folder in (here, here.parent):
+        if here in _frame_folders(folder):
             return folder
     return None
 

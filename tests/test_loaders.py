@@ -717,3 +717,18 @@ def test_frames_with_a_time_are_named_as_a_dynamic_scene(tmp_path, rng, capsys):
     assert main(["train", str(tmp_path), "--out", str(tmp_path / "run"), "--config", "fast",
                  "--iters", "1", "--val-every", "0", "--no-progress"]) == 0
     assert line in capsys.readouterr().out.splitlines()
+
+
+def test_a_mirrored_blender_pose_is_refused_naming_its_frame(tmp_path, rng):
+    """A transform_matrix whose 3x3 part has determinant -1 (a camera seen in a mirror, whose
+    image would render flipped) is refused in one line naming the frame."""
+    from drnerf.loaders import load_dataset
+
+    write_blender(tmp_path, rng)
+    meta = json.loads((tmp_path / "transforms_train.json").read_text())
+    m = np.array(meta["frames"][1]["transform_matrix"])
+    m[:3, 0] *= -1.0
+    meta["frames"][1]["transform_matrix"] = m.tolist()
+    (tmp_path / "transforms_train.json").write_text(json.dumps(meta))
+    with pytest.raises(UserError, match=r"frame 1: the 3x3 part of transform_matrix is a mirror"):
+        load_dataset(tmp_path, "train")

@@ -164,23 +164,30 @@ def _one_line(capsys, argv, message):
 # ----------------------------------------------------------------------------- bad input
 
 def test_a_render_never_overwrites_a_datasets_images(tmp_path, capsys):
-    """--out DATA/test (a split folder with the ground truth in it) or DATA itself is refused
-    in one line and leaves the images as they were; a new folder inside the dataset is fine."""
+    """--out DATA/test (the folder the dataset's frames name, its ground truth) is refused in
+    one line and leaves the images as they were, also when the frames live in DATA itself; a
+    folder of renders inside the dataset is fine, a second time too."""
     data = tmp_path / "data"
     make_dataset(data)
     make_run(tmp_path / "run", data=data)
     before = (data / "test" / "r_0.png").read_bytes()
-    for out in (data / "test", data):
-        if out == data:
-            write_png(data / "stray.png", np.zeros((2, 2, 3), np.float32))
-        assert main(["render", str(tmp_path / "run"), "--split", "test",
-                     "--out", str(out)]) == 2
-        err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and "would overwrite its ground truth" in err[0]
-    assert (data / "test" / "r_0.png").read_bytes() == before
     assert main(["render", str(tmp_path / "run"), "--split", "test",
-                 "--out", str(data / "renders")]) == 0
+                 "--out", str(data / "test")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "would overwrite its ground truth" in err[0]
+    assert (data / "test" / "r_0.png").read_bytes() == before
+    for _ in range(2):
+        assert main(["render", str(tmp_path / "run"), "--split", "test",
+                     "--out", str(data / "renders")]) == 0
     assert (data / "renders" / "r_0.png").is_file()
+    flat = tmp_path / "flat"                     # frames at the top: ./r_0 beside the JSON
+    flat.mkdir()
+    write_png(flat / "r_0.png", np.full((8, 10, 4), 0.5, np.float32))
+    (flat / "transforms_test.json").write_text(json.dumps({"camera_angle_x": 0.8, "frames": [
+        {"file_path": "./r_0", "transform_matrix": np.eye(4).tolist()}]}))
+    assert main(["render", str(tmp_path / "run"), "--split", "test", "--data", str(data),
+                 "--out", str(flat)]) == 2
+    assert "would overwrite its ground truth" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("extra, message", [

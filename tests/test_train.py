@@ -336,6 +336,18 @@ def test_a_run_folder_is_trained_by_one_process_at_a_time(sphere, tmp_path, caps
     assert main(["train", str(sphere), "--out", str(run), "--iters", "2", "--val-every", "0",
                  "--no-progress"]) == 0                 # the lock went with its process
     capsys.readouterr()
+    lock = lock_run(run)                 # a run with a checkpoint, trained (resumed) now
+    try:
+        for extra in ([], ["--resume", "--iters", "4"]):
+            assert main(["train", str(sphere), "--out", str(run), *extra]) == 2
+            assert f"(pid {os.getpid()})" in _err_line(capsys)
+    finally:
+        lock.close()
+    early = tmp_path / "early"             # stopped before its first checkpoint
+    early.mkdir()
+    (early / "config.json").write_text("{}")
+    assert main(["train", str(sphere), "--out", str(early), "--resume"]) == 2
+    assert "stopped before the first one" in _err_line(capsys)
     (tmp_path / "afile").write_text("")
     assert main(["train", str(sphere), "--out", str(tmp_path / "afile"), "--iters", "2"]) == 2
     assert "is a file" in _err_line(capsys)

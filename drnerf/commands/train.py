@@ -173,6 +173,10 @@ def run(args) -> int:
     if args.viewer:
         from drnerf.viewer.app import check_port_free
         check_port_free(host, port)
+    if out.is_dir():
+        from drnerf.checkpoint import check_not_locked
+
+        check_not_locked(out)
     if args.resume:
         allowed = {"iters", "max_time", "val_every", "ckpt_every", "val_views"}
         given = {k for k in _FIELDS if getattr(args, k) is not None}

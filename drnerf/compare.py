@@ -92,10 +92,7 @@ class CompareOptions:
                             f"choose from {','.join(ALL_METRICS)}")
         if not self.channels or any(not c for c in self.channels):
             raise UserError("--channels needs comma-separated names, e.g. rgb or rgb,depth")
-        alias = {"alpha": "a", "z": "depth"}
-        groups = [alias.get(c.lower(), c.lower()) if c.lower() in ("rgb", "a", "alpha", "depth",
-                                                                   "z") else c
-                  for c in self.channels]
+        groups = [channel_group(c) for c in self.channels]
         twice = sorted({c for c in groups if groups.count(c) > 1})
         if twice:
             raise UserError(f"--channels {','.join(self.channels)}: names the group(s) "
@@ -177,6 +174,13 @@ def _layer(planes: dict, suffixes) -> list | None:
     return [f"{found[0]}.{s}" for s in suffixes] if len(found) == 1 else None
 
 
+def channel_group(token: str) -> str:
+    """The group a ``--channels`` token names: 'rgb', 'a' (also 'alpha'), 'depth' (also 'z'),
+    any case; any other token is a channel name or layer prefix, as given."""
+    t = token.lower()
+    return {"rgb": "rgb", "a": "a", "alpha": "a", "depth": "depth", "z": "depth"}.get(t, token)
+
+
 def resolve_channels(token: str, ch: Channels) -> tuple[list, bool]:
     """Channel names of group ``token`` in ``ch`` and whether the group is colour.
 
@@ -185,14 +189,14 @@ def resolve_channels(token: str, ch: Channels) -> tuple[list, bool]:
     Any other token: an exact channel name, or a layer prefix (L.R,L.G,L.B is colour, else all
     L.* channels sorted). Raises UserError listing the file's channels when nothing matches.
     """
-    p, t = ch.planes, token.lower()
+    p, t = ch.planes, channel_group(token)
     if t == "rgb":
         names = ["R", "G", "B"] if all(k in p for k in "RGB") else _layer(p, "RGB")
         names = names or (["Y"] if "Y" in p else None)
         found = (names, True)
-    elif t in ("a", "alpha"):
+    elif t == "a":
         found = (["A"] if "A" in p else _layer(p, ["A"]), False)
-    elif t in ("depth", "z"):
+    elif t == "depth":
         direct = [n for n in DEPTH_NAMES if n in p]
         layered = next((_layer(p, [n]) for n in DEPTH_NAMES if _layer(p, [n])), None)
         found = (direct[:1] or layered, False)
@@ -464,7 +468,7 @@ def compare_images(path_a, path_b, opts: CompareOptions, name: str | None = None
         finite = _finite_mask(_joined(a, al_a), _joined(b, al_b), ca, cb, token, opts, warn,
                               inside)
         valid = finite if inside is None else (inside if finite is None else inside & finite)
-        if token.lower() in ("depth", "z"):
+        if channel_group(token) == "depth":
             # depth 0 is a ray that missed (drnerf's and Mitsuba's depth): no depth to compare
             known = np.all(a > 0, axis=-1)
             valid = known if valid is None else valid & known
@@ -480,7 +484,7 @@ def compare_images(path_a, path_b, opts: CompareOptions, name: str | None = None
             peak = opts.peak or 1.0
         else:
             space = "data"
-            peak = opts.peak or (1.0 if token.lower() in ("a", "alpha") else _data_peak(a, valid))
+            peak = opts.peak or (1.0 if channel_group(token) == "a" else _data_peak(a, valid))
         values, emap, label = _metric_values(a, b, valid, colour, space, peak, opts, want_map)
         pixels = a.shape[0] * a.shape[1] if valid is None else int(valid.sum())
         results.append(PairResult(name or Path(path_b).name, str(path_a), str(path_b), token,

@@ -45,7 +45,6 @@ with the mesh and its linear vertex colours as a diffuse ``mesh_attribute`` text
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -602,8 +601,6 @@ def mitsuba_scene_xml(ply_file: str, emitter_radiance: float = 1.0) -> str:
   </shape>
 </scene>
 """
-
-
 
 
 # --------------------------------------------------------------------------------------------

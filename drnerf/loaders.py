@@ -99,7 +99,7 @@ class Dataset:
     box_guessed: bool = False
     #: Lines for the log about what of the files drnerf does not use.
     notes: list = field(default_factory=list)
-    #: ``[n, H, W]`` float32 depth of each view (:func:`load_depth`) when it was asked for,
+    #: ``[n, H, W]`` float32 depth of each view (:func:`depth_views`) when it was asked for,
     #: else None.
     depth: np.ndarray | None = None
 
@@ -372,21 +372,20 @@ def downscale_depth(depth: np.ndarray, factor: int) -> np.ndarray:
     return np.where(known, blocks.mean(axis=(1, 3)), 0.0).astype(np.float32)
 
 
-def _depth_file(ds: Dataset, name: str) -> Path | None:
-    """The EXR beside view ``name`` of ``ds`` when it exists, else None."""
-    path = (Path(ds.path) / name).with_suffix(".exr")
-    return path if path.is_file() else None
+def _depth_file(ds: Dataset, name: str) -> Path:
+    """The EXR beside view ``name`` of ``ds`` (which may not exist)."""
+    return (Path(ds.path) / name).with_suffix(".exr")
 
 
 def has_depth(ds: Dataset) -> bool:
     """Whether ``ds``'s first view has an EXR with a depth ``Z`` beside its image (one file
-    read; :func:`load_depth` reads them all)."""
+    read; :func:`depth_views` reads them all)."""
     from drnerf.io import read_exr
 
     if ds.format != "blender" or not ds.names:
         return False
     path = _depth_file(ds, ds.names[0])
-    return path is not None and "Z" in read_exr(path)
+    return path.is_file() and "Z" in read_exr(path)
 
 
 def depth_views(ds: Dataset, downscale: int = 1) -> tuple:
@@ -406,11 +405,10 @@ def depth_views(ds: Dataset, downscale: int = 1) -> tuple:
     out, missing = np.zeros((n, ds.height, ds.width), np.float32), []
     for i, name in enumerate(ds.names):
         path = _depth_file(ds, name)
-        z = None if path is None else read_exr(path).get("Z")
+        z = read_exr(path).get("Z") if path.is_file() else None
         if z is None:
-            where = (Path(ds.path) / name).with_suffix(".exr")
-            missing.append((i, f"'{where}' " + ("does not exist" if path is None else
-                                                "has no channel Z")))
+            missing.append((i, f"'{path}' " + ("has no channel Z" if path.is_file() else
+                                               "does not exist")))
             continue
         z = downscale_depth(z, int(downscale))
         if z.shape != (ds.height, ds.width):
@@ -419,12 +417,6 @@ def depth_views(ds: Dataset, downscale: int = 1) -> tuple:
                             "dataset again")
         out[i] = np.where(np.isfinite(z) & (z > 0), z, 0.0)
     return (None if len(missing) == n else out), missing
-
-
-def load_depth(ds: Dataset, downscale: int = 1) -> np.ndarray | None:
-    """:func:`depth_views`' depth when every view of ``ds`` has one, else None."""
-    depth, missing = depth_views(ds, downscale)
-    return None if missing else depth
 
 
 def views_with_depth(root) -> list:

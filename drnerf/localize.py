@@ -198,8 +198,12 @@ def localize(model, target: np.ndarray, c2w_init: np.ndarray, K, iters: int | No
     raise UserError(f"localize: unknown method {method!r}: choose lm or adam")
 
 
+#: The initial learning rate of :func:`localize_adam` (radians and scene units).
+ADAM_LR = 0.02
+
+
 def localize_adam(model, target: np.ndarray, c2w_init: np.ndarray, K, iters: int = 100,
-                  lr: float = 0.02, lr_final: float = 0.05, pyramid=PYRAMID, spp: int = 1,
+                  lr: float = ADAM_LR, lr_final: float = 0.05, pyramid=PYRAMID, spp: int = 1,
                   pivot: str = "camera", log=None) -> dict:
     """Optimise the pose of ``target`` (float32 [H, W, 3], on the model's background) in
     the field of ``model`` (:class:`drnerf.model.Model`) with Adam on the reverse-mode

@@ -204,7 +204,19 @@ def nerf_scene(run: str, first_sensor: dict, **props):
         return mi.load_dict({"type": "scene", "sensor": first_sensor, "integrator": integrator})
     except RuntimeError as exc:
         raise UserError(f"cannot set up the nerf integrator for '{run}': "
-                        f"{' '.join(str(exc).split())[:200]}") from None
+                        f"{plugin_error(str(exc))}") from None
+
+
+def plugin_error(text: str) -> str:
+    """One line for an error Mitsuba raised while it built a plugin: the Python exception a
+    plugin's constructor raised, when Mitsuba's message carries its traceback (its last
+    ``SomeError: ...`` line), else the message squashed to 200 characters. Example:
+    'failed to instantiate ...: Traceback ...\nValueError: needs RGB' gives 'needs RGB'."""
+    import re
+
+    raised = [m.group(1) for m in re.finditer(r"^\w*(?:Error|Exception): (.+)$", text,
+                                              re.MULTILINE)]
+    return raised[-1].strip() if raised else " ".join(text.split())[:200]
 
 
 def render_nerf_sensor(scene, sensor: dict) -> dict:
@@ -239,11 +251,6 @@ def render_scene_sensors(run, scene_path, out_dir, size, bg, colorspace: str,
     from drnerf.views import (WRITE_BYTES_PER_PIXEL, earlier_views_note, make_output_folder,
                               write_view)
 
-    import mitsuba as mi
-
-    if not mi.variant().endswith("_rgb"):
-        raise UserError(f"render --scene renders through the 'nerf' integrator, which needs an "
-                        f"RGB variant (e.g. llvm_ad_rgb), not {mi.variant()!r}")
     scene_path = str(scene_path)
     source = load_scene(scene_path, need_shapes=False, params=params)
     cams = scene_cameras(source, size)

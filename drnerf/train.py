@@ -1374,6 +1374,7 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print,
     if depth is not None and missing:
         log(f"depth: {len(missing)} of {len(ds)} views have none (e.g. {missing[0][1]}); the "
             "depth is compared over the others")
+    no_depth = {i for i, _ in missing}
     rows, ratios = [], []
     for i in range(len(ds)):
         out = model.render_camera(c2w[i], ds.intrinsics[i], bg="model", supersample=supersample)
@@ -1381,7 +1382,7 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print,
         rows.append({"view": ds.names[i] if ds.names else str(i),
                      "psnr": psnr_clipped(img, gt[i]),
                      "ssim": float(ssim(img, gt[i])) if with_ssim else None})
-        if depth is not None and i not in dict(missing):
+        if depth is not None and i not in no_depth:
             r = depth_ratios(out["depth"], out["opacity"], depth[i])
             rows[-1]["depth_ratio"] = float(np.median(r)) if r.size else None
             ratios.append(r)

@@ -15,7 +15,7 @@ import pytest
 from drnerf.camera import Intrinsics, rays_numpy, spherical_pose
 from drnerf.cli import main
 from drnerf.io import write_exr, write_png
-from drnerf.loaders import downscale_depth, load_dataset, load_depth
+from drnerf.loaders import depth_views, downscale_depth, load_dataset
 from drnerf.train import depth_loss, depth_ratios
 
 RADIUS = 0.8
@@ -88,24 +88,27 @@ def test_downscale_depth_averages_only_blocks_fully_known():
     assert np.array_equal(downscale_depth(depth, 1), depth)
 
 
-def test_load_depth_reads_the_exr_depth_of_each_view(sphere, tmp_path):
+def test_depth_views_reads_the_exr_depth_of_each_view(sphere, tmp_path):
     """The train split's depth is the Z channel written (float32, exactly), in the split's
     order, and at --downscale 2 the block means of the full-size depth; a subset keeps it
-    beside its images. A dataset with PNGs alone has none (None)."""
+    beside its images. A dataset with PNGs alone has none (None, every view missing)."""
     ds = load_dataset(sphere, "train")
-    depth = load_depth(ds)
-    assert depth.shape == (16, 16, 16)
+    depth, missing = depth_views(ds)
+    assert depth.shape == (16, 16, 16) and missing == []
     for k in (0, 5, 15):
         c2w = ds.c2w[k]
         _, exact = sphere_view(c2w, ds.intrinsics[k])
         assert np.array_equal(depth[k], exact.astype(np.float32))
-    half = load_depth(load_dataset(sphere, "train", downscale=2), 2)
+    half, missing = depth_views(load_dataset(sphere, "train", downscale=2), 2)
+    assert missing == []
     assert np.array_equal(half[3], downscale_depth(depth[3], 2))
     ds.depth = depth
     ds.subset(3)                                   # views 0, 8, 15
     assert np.array_equal(ds.depth[1], depth[8])
     plain = write_dataset(tmp_path / "plain", n_train=2, n_test=1, size=8, exr=False)
-    assert load_depth(load_dataset(plain, "train")) is None
+    none, missing = depth_views(load_dataset(plain, "train"))
+    assert none is None and [i for i, _ in missing] == [0, 1]
+    assert "r_0.exr' does not exist" in missing[0][1]
 
 
 def test_depth_loss_on_a_dataset_without_depth_is_one_line_and_exit_2(tmp_path, capsys):

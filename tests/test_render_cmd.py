@@ -387,3 +387,17 @@ def test_corrupt_recorded_framing_is_one_line(tmp_path):
                                                     "sphere_radius": 1}}))
     with pytest.raises(UserError, match="non-zero up"):
         views.orbit_defaults(load_dataset(tmp_path / "data", "test"))
+
+
+def test_a_plugins_own_error_is_the_line_mitsuba_reports():
+    """Mitsuba wraps an exception raised in a Python plugin's constructor with its traceback;
+    the user gets the exception's own line. A message without one is squashed to a line."""
+    from drnerf.scene_sensors import plugin_error
+
+    text = ('[xml.cpp] failed to instantiate unknown plugin of type "nerf": Traceback (most '
+            'recent call last):\n  File "integrator.py", line 80, in __init__\n    raise '
+            "ValueError(...)\nValueError: integrator 'nerf': needs an RGB variant (e.g. "
+            "llvm_ad_rgb), the active one is llvm_ad_spectral\n")
+    assert plugin_error(text) == ("integrator 'nerf': needs an RGB variant (e.g. llvm_ad_rgb), "
+                                  "the active one is llvm_ad_spectral")
+    assert plugin_error("a  plain\nmessage " + "x" * 300) == ("a plain message " + "x" * 300)[:200]

@@ -112,10 +112,9 @@ def _check_outputs(args, is_folder: bool) -> None:
 
 
 def _compare_all(args, opts, pairs, warn):
-    from drnerf import compare as C
-
     from pathlib import Path
 
+    from drnerf import compare as C
     from drnerf.errors import UserError
 
     is_folder = _is_folder(args)

@@ -44,21 +44,19 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from drnerf.io import read_image, write_json
-    from drnerf.localize import (check_settings, intrinsics_for, load_target, localize,
-                                 pose_errors, pose_json)
+    from drnerf.errors import UserError
+    from drnerf.io import check_output_file, read_image, write_json
+    from drnerf.localize import (ADAM_LR, check_settings, intrinsics_for, load_target,
+                                 localize, pose_errors, pose_json)
     from drnerf.model import load_model
     from drnerf.poses import read_pose_file
-
-    from drnerf.errors import UserError
-    from drnerf.io import check_output_file
 
     if args.method == "lm" and args.lr is not None:
         raise UserError("--lr sets Adam's learning rate: it applies with --method adam only")
     if args.method == "adam" and args.max_time is not None:
         raise UserError("--max-time applies with --method lm only (Adam runs --iters steps)")
     if args.lr is None:
-        args.lr = 0.02
+        args.lr = ADAM_LR
     if args.out:
         check_output_file(args.out, "--out")
     check_settings(args.iters, args.lr, args.max_time)

@@ -392,7 +392,7 @@ RIGID_TOLERANCE = 1e-3
 
 
 def pose_matrix(value, where: str, key: str = "transform_matrix",
-                flat: bool = False) -> np.ndarray:
+                flat: bool = False, mirrored_ok: bool = False) -> np.ndarray:
     """A pose read from JSON: a 4x4 list of numbers (``flat``: 16 numbers row by row are
     accepted too), checked by :func:`rigid_pose`; UserError naming ``where`` and ``key``."""
     from drnerf.errors import UserError
@@ -407,14 +407,27 @@ def pose_matrix(value, where: str, key: str = "transform_matrix",
         shape = None if arr is None else arr.shape
         also = " (or 16 numbers row by row)" if flat else ""
         raise UserError(f"{where}: {key} must be a 4x4 matrix{also}, got shape {shape}")
-    return rigid_pose(arr, where, key)
+    return rigid_pose(arr, where, key, mirrored_ok)
 
 
-def rigid_pose(arr: np.ndarray, where: str, key: str = "transform_matrix") -> np.ndarray:
+def is_mirrored(c2w: np.ndarray) -> bool:
+    """Whether a camera-to-world is left-handed (its 3x3 part has determinant < 0)."""
+    return bool(np.linalg.det(np.asarray(c2w, np.float64)[:3, :3]) < 0)
+
+
+def rigid_pose(arr: np.ndarray, where: str, key: str = "transform_matrix",
+               mirrored_ok: bool = False) -> np.ndarray:
     """A finite (4, 4) camera-to-world checked: last row 0 0 0 1 and its 3x3 part a rotation
     times one scale (a uniform scale renders the same rays; returned with it taken out).
-    UserError naming ``where`` and ``key`` otherwise (NaN, a singular, sheared, mirrored or
-    non-uniformly scaled matrix)."""
+    UserError naming ``where`` and ``key`` otherwise (NaN, a singular, sheared or
+    non-uniformly scaled matrix, and a mirrored one unless ``mirrored_ok``).
+
+    A mirrored (left-handed) camera, such as a Mitsuba sensor with a negative scale, is an
+    exact camera: the rays of its pixels follow from the matrix as for any other, and its
+    image is the mirror image of the right-handed camera with the first column negated
+    (about the principal point). Cameras to render may be mirrored; a dataset's may not,
+    since there a determinant of -1 is far more often a pose converted with one axis flipped
+    by mistake, which would train on images that do not fit together."""
     from drnerf.errors import UserError
 
     if not np.all(np.isfinite(arr)):
@@ -431,10 +444,12 @@ def rigid_pose(arr: np.ndarray, where: str, key: str = "transform_matrix") -> np
         raise UserError(f"{where}: the 3x3 part of {key} is not a rotation (times one scale): "
                         f"its columns have lengths {', '.join(f'{v:.4g}' for v in scale)} "
                         "or are not orthogonal; give camera-to-world poses")
-    if np.linalg.det(rot) < 0:
+    if np.linalg.det(rot) < 0 and not mirrored_ok:
         raise UserError(f"{where}: the 3x3 part of {key} is a mirror (determinant < 0), not a "
-                        "rotation: a camera seen in a mirror renders its image flipped; give "
-                        "right-handed camera-to-world poses")
+                        "rotation: a camera seen in a mirror renders its image flipped. Give "
+                        "right-handed camera-to-world poses; if the image was taken by a "
+                        "mirrored camera (a Mitsuba sensor with a negative scale), negate the "
+                        "matrix's first column and flip the image left to right")
     if np.abs(scale - 1.0).max() > 1e-9:
         arr = np.array(arr, np.float64)
         arr[:3, :3] = rot

@@ -36,12 +36,13 @@ _INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h", "camera_angle_x")
 
 
 def read_cameras(path, size=None, fallback_K=None, square: bool = False,
-                 flag: str = "--poses") -> list:
+                 flag: str = "--poses", mirrored_ok: bool = False) -> list:
     """The cameras of the file at ``path`` as :class:`drnerf.views.View` objects (see the module
     docstring). ``size``: (width, height) for frames that give a field of view but no image
     size (default: ``fallback_K``'s); ``fallback_K``: the :class:`drnerf.camera.Intrinsics` of
     frames without intrinsics (None: they are refused); ``square``: refuse fl_x != fl_y
-    (Mitsuba's perspective camera has square pixels). ``flag`` names the option in errors."""
+    (Mitsuba's perspective camera has square pixels). ``flag`` names the option in errors;
+    ``mirrored_ok``: accept left-handed cameras (:func:`drnerf.camera.rigid_pose`)."""
     p = Path(path)
     if not p.is_file():
         raise UserError(f"{flag} file '{p}' does not exist: give a JSON file of cameras (frames "
@@ -54,9 +55,9 @@ def read_cameras(path, size=None, fallback_K=None, square: bool = False,
         size = (fallback_K.width, fallback_K.height)
     where = f"{flag} '{p}'"
     if isinstance(meta, dict) and isinstance(meta.get("frames"), list):
-        views = _transforms_views(meta, where, size, fallback_K)
+        views = _transforms_views(meta, where, size, fallback_K, mirrored_ok)
     elif isinstance(meta, dict) and isinstance(meta.get("camera_path"), list):
-        views = _camera_path_views(meta, where, size)
+        views = _camera_path_views(meta, where, size, mirrored_ok)
     else:
         raise UserError(f"{where}: expected a JSON object with a 'frames' list (transforms "
                         "layout) or a 'camera_path' list (nerfstudio viewer)")
@@ -72,7 +73,7 @@ def read_cameras(path, size=None, fallback_K=None, square: bool = False,
     return views
 
 
-def _transforms_views(meta: dict, where: str, size, fallback_K) -> list:
+def _transforms_views(meta: dict, where: str, size, fallback_K, mirrored_ok: bool) -> list:
     from drnerf.camera import Intrinsics, pose_matrix
     from drnerf.loaders import _check_distortion
     from drnerf.views import View, resize_intrinsics
@@ -87,7 +88,7 @@ def _transforms_views(meta: dict, where: str, size, fallback_K) -> list:
         w_k = f"{where} frame {k}"
         if not isinstance(fr, dict):
             raise UserError(f"{w_k}: expected an object with transform_matrix")
-        pose = pose_matrix(fr.get("transform_matrix"), w_k, flat=True)
+        pose = pose_matrix(fr.get("transform_matrix"), w_k, flat=True, mirrored_ok=mirrored_ok)
         src = {**{key: meta[key] for key in keys if key in meta},
                **{key: fr[key] for key in keys if key in fr}}
         _check_distortion(src, w_k)
@@ -107,7 +108,7 @@ def _transforms_views(meta: dict, where: str, size, fallback_K) -> list:
     return views
 
 
-def _camera_path_views(meta: dict, where: str, size) -> list:
+def _camera_path_views(meta: dict, where: str, size, mirrored_ok: bool) -> list:
     from drnerf.camera import Intrinsics, pose_matrix
     from drnerf.views import View
 
@@ -127,7 +128,8 @@ def _camera_path_views(meta: dict, where: str, size) -> list:
         w_k = f"{where} camera_path[{k}]"
         if not isinstance(cam, dict):
             raise UserError(f"{w_k}: expected an object with camera_to_world and fov")
-        pose = pose_matrix(cam.get("camera_to_world"), w_k, "camera_to_world", flat=True)
+        pose = pose_matrix(cam.get("camera_to_world"), w_k, "camera_to_world", flat=True,
+                           mirrored_ok=mirrored_ok)
         fov = cam.get("fov")
         if (isinstance(fov, bool) or not isinstance(fov, (int, float))
                 or not 0.0 < float(fov) < 180.0):

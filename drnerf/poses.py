@@ -461,7 +461,11 @@ def read_pose_file(path) -> tuple:
 
 
 def check_pose(value, where: str) -> np.ndarray:
-    """``value`` as a float64 (4, 4) rigid camera-to-world, or UserError naming ``where``."""
+    """``value`` as a float64 (4, 4) rigid camera-to-world, or UserError naming ``where``:
+    the checks of a dataset's poses (:func:`drnerf.camera.rigid_pose`: a uniform scale is
+    taken out, a mirror refused)."""
+    from drnerf.camera import rigid_pose
+
     try:
         m = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
@@ -469,12 +473,7 @@ def check_pose(value, where: str) -> np.ndarray:
     if m is None or m.shape != (4, 4) or not np.all(np.isfinite(m)):
         raise UserError(f"{where}: expected a finite 4x4 camera-to-world matrix "
                         "(a 4x4 list, {\"transform_matrix\": ...} or a transforms file)")
-    R = m[:3, :3]
-    if (not np.allclose(m[3], [0, 0, 0, 1], atol=1e-6)
-            or not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0):
-        raise UserError(f"{where}: the matrix is not a rigid pose (last row 0 0 0 1, "
-                        "orthonormal rotation with determinant +1)")
-    return m
+    return rigid_pose(m, where, "the matrix")
 
 
 def perturb_transforms_file(folder, split: str, degrees: float, units: float,

@@ -193,6 +193,24 @@ def test_mirrored_conversion_fails_the_mitsuba_comparison():
     assert _ray_error(wrong, c2w, K) > 0.1
 
 
+@pytest.mark.parametrize("name,c2w,K", CAMERAS, ids=[c[0] for c in CAMERAS])
+def test_a_mirrored_camera_has_mitsubas_left_handed_rays(name, c2w, K):
+    """A left-handed pose (the first column negated, as a Mitsuba sensor with <scale x="-1"/>
+    has) gives through each pixel the ray of Mitsuba's own sensor built from it, and that ray
+    is the right-handed camera's through the pixel mirrored about the principal point."""
+    from drnerf.camera import is_mirrored
+
+    mirrored = c2w @ np.diag([-1.0, 1.0, 1.0, 1.0])
+    assert is_mirrored(mirrored) and not is_mirrored(c2w)
+    assert _ray_error(mirrored, mirrored, K) < 1e-5
+    i, j = np.meshgrid(np.arange(K.width) + 0.5, np.arange(K.height) + 0.5)
+    o, d = rays_numpy(mirrored, K, i, j)
+    flipped = Intrinsics(K.fx, K.fy, K.width - K.cx, K.cy, K.width, K.height)
+    o2, d2 = rays_numpy(c2w, flipped, K.width - i, j)
+    np.testing.assert_allclose(d, d2, atol=1e-14)
+    np.testing.assert_allclose(o, o2, atol=1e-14)
+
+
 def test_wrong_principal_point_sign_fails_the_mitsuba_comparison():
     _, c2w, K = CAMERAS[4]
 

@@ -121,8 +121,6 @@ EYE = np.eye(4).tolist()
     ({"frames": [{"transform_matrix": np.zeros((4, 4)).tolist()}]}, [], "singular"),
     ({"frames": [{"transform_matrix": np.diag([2.0, 1.0, 1.0, 1.0]).tolist()}]}, [],
      "not a rotation (times one scale): its columns have lengths 2, 1, 1"),
-    ({"frames": [{"transform_matrix": np.diag([-1.0, 1.0, 1.0, 1.0]).tolist()}]}, [],
-     "is a mirror (determinant < 0)"),
     ({"frames": [{"transform_matrix": [[1, 0.1, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0],
                                        [0, 0, 0, 1]]}]}, [], "or are not orthogonal"),
     ({"frames": [{"transform_matrix": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0],

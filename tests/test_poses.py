@@ -178,8 +178,11 @@ def test_bad_pose_noise_is_one_line_and_exit_2(text, tmp_path, capsys):
     ("[[1, 0, 0], [0, 1, 0], [0, 0, 1]]", "finite 4x4"),
     (json.dumps({"transform_matrix": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, float("nan")],
                                       [0, 0, 0, 1]]}), "finite 4x4"),
-    (json.dumps([[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]), "not a rigid pose"),
-    (json.dumps([[-1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]), "not a rigid pose"),
+    (json.dumps([[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]),
+     r"the 3x3 part of the matrix is not a rotation \(times one scale\)"),
+    (json.dumps([[-1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]),
+     r"the 3x3 part of the matrix is a mirror"),
+    (json.dumps([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 1, 1]]), "not 0 0 0 1"),
 ])
 def test_read_pose_file_rejects_bad_matrices(tmp_path, content, words):
     from drnerf.errors import UserError
@@ -200,6 +203,14 @@ def test_read_pose_file_forms(tmp_path):
         got, meta = P.read_pose_file(path)
         np.testing.assert_array_equal(got, c2w)
     assert meta["camera_angle_x"] == 0.5
+    # a uniformly scaled pose renders the same rays: accepted with the scale taken out, as
+    # in a dataset's frames
+    scaled = c2w.copy()
+    scaled[:3, :3] *= 2.5
+    path = tmp_path / "scaled.json"
+    path.write_text(json.dumps(scaled.tolist()))
+    got, _ = P.read_pose_file(path)
+    np.testing.assert_allclose(got, c2w, atol=1e-15)
 
 
 # ------------------------------------------------------------------------------ derivatives

@@ -631,6 +631,53 @@ def test_render_scene_takes_a_thin_lens_as_its_pinhole(community, tmp_path, caps
         np.testing.assert_allclose(b[ch], a[ch], atol=1e-5)
 
 
+def test_a_mirrored_sensor_renders_alike_from_the_scene_and_from_its_pose(community, tmp_path,
+                                                                        capsys):
+    """A sensor with <scale x="-1"/> before its lookat (a left-handed camera, as scenes from
+    older Mitsuba versions carry): the scene split's pose has determinant -1, ``render
+    --poses`` of that pose gives the image ``render --scene`` gives through Mitsuba's own
+    sensor, with a note, and that image is the right-handed camera's mirrored."""
+    from drnerf.dataset import load_scene
+    from drnerf.scene_sensors import scene_cameras
+
+    text = COMMUNITY_XML.read_text().replace('value="textures/',
+                                             f'value="{COMMUNITY_XML.parent}/textures/')
+    mirrored = text.replace('<transform name="to_world"><lookat origin="2, 1.4, 2.3"',
+                            '<transform name="to_world"><scale x="-1"/><lookat '
+                            'origin="2, 1.4, 2.3"', 1)
+    assert mirrored.count('<scale x="-1"/>') == 1
+    xml = tmp_path / "mirrored.xml"
+    xml.write_text(mirrored)
+    (_, c2w, K), = scene_cameras(load_scene(xml), 40)
+    assert np.linalg.det(c2w[:3, :3]) == pytest.approx(-1.0)
+    model = _tiny_run(tmp_path / "run", community, [[0.2, -0.05, 0.2], [0.8, 1.05, 0.8]])
+    poses = tmp_path / "poses.json"
+    poses.write_text(json.dumps({"frames": [{
+        "file_path": "r_0", "transform_matrix": c2w.tolist(), "fl_x": K.fx, "fl_y": K.fy,
+        "cx": K.cx, "cy": K.cy, "w": K.width, "h": K.height}]}))
+    assert main(["render", str(tmp_path / "run"), "--scene", str(xml), "--out",
+                 str(tmp_path / "s")]) == 0
+    capsys.readouterr()
+    assert main(["render", str(tmp_path / "run"), "--poses", str(poses), "--out",
+                 str(tmp_path / "p")]) == 0
+    assert (f"note: 1 of the 1 cameras of --poses {poses} are mirrored (left-handed: "
+            "determinant < 0, as a Mitsuba sensor with a negative scale), rendered as Mitsuba "
+            "renders them: the image mirrored") in capsys.readouterr().out.splitlines()
+    a, b = (read_exr(tmp_path / n / "r_0.exr") for n in ("s", "p"))
+    assert a["A"].max() > 0.05 and np.abs(a["A"] - a["A"][:, ::-1]).max() > 0.02
+    for ch in ("R", "A", "Z"):
+        np.testing.assert_allclose(b[ch], a[ch], atol=1e-5)
+    right = model.render_camera(c2w @ np.diag([-1.0, 1.0, 1.0, 1.0]),
+                                Intrinsics(K.fx, K.fy, K.width - K.cx, K.cy, K.width,
+                                           K.height), bg=None)
+    np.testing.assert_allclose(b["A"], right["opacity"][:, ::-1], atol=1e-5)
+    # a dataset's own poses stay right-handed: a mirrored one there is refused (tested in
+    # test_loaders), and so is one given to drnerf dataset --poses, which writes a dataset
+    assert main(["dataset", str(xml), "--out", str(tmp_path / "d"), "--poses", str(poses),
+                 "--res", "16", "--spp", "1", "--quiet"]) == 2
+    assert "is a mirror (determinant < 0)" in capsys.readouterr().err
+
+
 def test_poses_from_a_camera_path_render_its_cameras(tmp_path):
     """A nerfstudio viewer camera path as --poses: the test split holds its cameras, at its
     render size and vertical field of view (f = H / (2 tan(fov / 2)))."""

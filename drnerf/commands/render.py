@@ -189,6 +189,7 @@ def _path_views(args, model, kw) -> list:
     dataset's first camera (else 200x200 at Blender's default field of view) gives them."""
     import numpy as np
 
+    from drnerf.camera import is_mirrored
     from drnerf.camera_path import read_cameras
     from drnerf.errors import UserError
     from drnerf.views import orbit_defaults, resize_intrinsics, View
@@ -196,8 +197,13 @@ def _path_views(args, model, kw) -> list:
     fallback = orbit_defaults(_first_split(args, model.record, kw), model.bounds)["K"]
     to_run = model.data_frame() if args.frame == "data" else np.eye(4)
     views = [View(v.name, to_run @ v.c2w, resize_intrinsics(v.K, args.width, args.height))
-             for v in read_cameras(args.poses, fallback_K=fallback)]
+             for v in read_cameras(args.poses, fallback_K=fallback, mirrored_ok=True)]
     views = views[:args.limit] if args.limit else views
+    mirrored = sum(is_mirrored(v.c2w) for v in views)
+    if mirrored:
+        print(f"note: {mirrored} of the {len(views)} cameras of --poses {args.poses} are "
+              "mirrored (left-handed: determinant < 0, as a Mitsuba sensor with a negative "
+              "scale), rendered as Mitsuba renders them: the image mirrored")
     if args.video is not None and len({(v.K.width, v.K.height) for v in views}) > 1:
         raise UserError(f"--poses {args.poses}: the cameras have different image sizes, so "
                         "they make no video: give --width and --height, or drop --video")

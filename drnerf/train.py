@@ -605,7 +605,8 @@ class Trainer:
                 dr.gather(type(self.batcher.depth), self.batcher.depth,
                           self.batcher.last_pixels), rendered if used is None else
                 rendered & used)
-        dr.backward(loss)
+        if dr.grad_enabled(loss):     # else no ray of this step met the field: no gradient
+            dr.backward(loss)
         value, fine = float(loss.numpy()[0]), float(loss_fine.numpy()[0])
         if not math.isfinite(value):
             self.elapsed += time.perf_counter() - t0
@@ -994,7 +995,6 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
     # a box given by hand is trained in: NDC only when asked for
     warp, note = (None, None) if ckpt is not None or config.contract == "on" or \
         config.box is not None else ndc_warp_for(config, td.train)
-    run_dir.mkdir(parents=True, exist_ok=True)
     if ckpt is not None:
         size = ckpt.record.image_size
         if size is not None and tuple(size) != (td.train.width, td.train.height):
@@ -1054,7 +1054,10 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
                         + ("--environment on)" if config.environment == "on" else
                            "every training pixel is opaque; --environment off to "
                            "leave it out)"))
+        if warp is None and not model.bounds.contract:
+            msgs += views_meeting_box(td.train, model, data)
         step, state, opt_state = 0, None, None
+    run_dir.mkdir(parents=True, exist_ok=True)
     held = lock_run(run_dir) if lock else None       # before the first write into the run
     try:
         if ckpt is None:
@@ -1081,6 +1084,54 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
     for m in msgs:
         trainer.log(m)
     return trainer
+
+
+#: Rays per side of the grid of pixels each training view casts in :func:`views_meeting_box`.
+BOX_CHECK_GRID = 8
+
+
+def views_meeting_box(ds, model, data) -> list:
+    """Check, before training, that the training views see the scene box of ``model`` (its
+    bounds' box, else its field's: a hash grid is 0 outside it; with near/far bounds, the
+    part of each ray between them): a grid of ``BOX_CHECK_GRID``² rays per view (pixel
+    centres spread over the image), each tested against the box in front of its camera.
+    UserError when no ray of any view meets it (the cameras look away: most often
+    OpenCV/COLMAP poses read as OpenGL, or a box in another frame); a log line (in a list)
+    when some views see none of it; else [] (also for a field without a box)."""
+    from drnerf.camera import rays_numpy
+
+    b, cfg = model.bounds, model.field.config
+    box = b.aabb if b.aabb is not None else (
+        (cfg.aabb_min, cfg.aabb_max) if hasattr(cfg, "aabb_min") else None)
+    if box is None:
+        return []
+    near, far = (0.0, np.inf) if b.aabb is not None else (b.near, b.far)
+    box = np.asarray(box, np.float64).reshape(2, 3)
+    g = (np.arange(BOX_CHECK_GRID) + 0.5) / BOX_CHECK_GRID
+    blind = []
+    for k, (c2w, K) in enumerate(zip(ds.c2w, ds.intrinsics)):
+        px, py = np.meshgrid(g * K.width, g * K.height)
+        o, d = rays_numpy(c2w, K, px.ravel(), py.ravel())
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t0, t1 = (box[0] - o) / d, (box[1] - o) / d
+        t_in = np.nanmax(np.minimum(t0, t1), axis=-1)
+        t_out = np.nanmin(np.maximum(t0, t1), axis=-1)
+        if not np.any(np.minimum(t_out, far) > np.maximum(t_in, near)):
+            blind.append(k)
+    if not blind:
+        return []
+    where = f"'{data}'"
+    if len(blind) == len(ds):
+        raise UserError(
+            f"{where}: no training view sees the scene box {_box_text(box)}: every camera looks "
+            "away from it. Poses written in OpenCV/COLMAP axes (+Z forward, +Y down) read as "
+            "OpenGL/Blender ones (-Z forward, +Y up) do this: multiply each transform_matrix "
+            "by diag(1, -1, -1, 1) (README, Conventions); or give the box the cameras see "
+            "(--box)")
+    names = ds.names if len(ds.names) == len(ds) else [f"view {k}" for k in range(len(ds))]
+    return [f"note: {len(blind)} of the {len(ds)} training views see nothing of the scene box "
+            f"{_box_text(box)} (first: {names[blind[0]]}): their rays train only the "
+            "background"]
 
 
 def resume_data(run_dir, recorded, given):

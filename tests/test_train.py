@@ -734,3 +734,68 @@ def test_distortion_weight_adds_its_share_to_the_loss(sphere, tmp_path):
     assert extra[0] == pytest.approx(0.0, abs=1e-9)
     assert extra[1] > 1e-5
     assert extra[2] == pytest.approx(3 * extra[1], rel=1e-3)
+
+
+def test_cameras_that_look_away_from_the_box_are_refused_before_a_run_exists(sphere, tmp_path,
+                                                                             capsys):
+    """Poses written in OpenCV axes (+Z forward) and read as OpenGL ones look away from the
+    scene: drnerf train refuses them in one line naming the fix, before the run folder exists;
+    when only some views look away, the log names how many."""
+    import shutil
+
+    from drnerf.model import new_model
+    from drnerf.loaders import load_dataset
+    from drnerf.train import views_meeting_box
+
+    bad = tmp_path / "opencv"
+    shutil.copytree(sphere, bad)
+    meta = json.loads((bad / "transforms_train.json").read_text())
+    for fr in meta["frames"]:
+        fr["transform_matrix"] = (np.array(fr["transform_matrix"])
+                                  @ np.diag([1.0, -1.0, -1.0, 1.0])).tolist()
+    (bad / "transforms_train.json").write_text(json.dumps(meta))
+    run = tmp_path / "run"
+    assert main(["train", str(bad), "--out", str(run), "--iters", "2", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no training view sees the scene box (-1.5, -1.5, -1.5) - " \
+        "(1.5, 1.5, 1.5): every camera looks away from it" in err[0]
+    assert "multiply each transform_matrix by diag(1, -1, -1, 1)" in err[0]
+    assert not run.exists()
+    # three of the sixteen turned away: trained, with a note
+    meta = json.loads((sphere / "transforms_train.json").read_text())
+    for k in (1, 5, 9):
+        meta["frames"][k]["transform_matrix"] = (np.array(meta["frames"][k]["transform_matrix"])
+                                                 @ np.diag([1.0, -1.0, -1.0, 1.0])).tolist()
+    (bad / "transforms_train.json").write_text(json.dumps(meta))
+    ds = load_dataset(bad, "train")
+    assert views_meeting_box(ds, new_model("fast", ds.scene_bounds()), bad) == [
+        "note: 3 of the 16 training views see nothing of the scene box (-1.5, -1.5, -1.5) - "
+        "(1.5, 1.5, 1.5) (first: train/r_1.png): their rays train only the background"]
+    # near/far bounds: a box wholly beyond far is not seen
+    ds = load_dataset(sphere, "train")
+    far = new_model("fast", ds.scene_bounds())
+    assert views_meeting_box(ds, far, sphere) == []
+    import dataclasses
+
+    far.bounds = dataclasses.replace(far.bounds, near=0.1, far=0.3)   # 3 from its centre
+    with pytest.raises(UserError, match="no training view sees the scene box"):
+        views_meeting_box(ds, far, sphere)
+
+
+def test_a_step_whose_rays_all_miss_the_field_is_a_step_without_gradient(sphere, tmp_path):
+    """Rays that all miss the scene box leave a loss that does not depend on the weights: the
+    step runs (finite loss) and, as Adam's first step from zero moments, changes nothing."""
+    cfg = TrainConfig(field="fast", iters=4, val_every=0)
+    trainer = build_trainer(sphere, tmp_path / "run", cfg, progress=False)
+    before = {k: np.array(v) for k, v in trainer.model.field.params.items()}
+    sample = trainer.batcher.sample
+
+    def away(*args, **kwargs):
+        o, d, target, b = sample(*args, **kwargs)
+        return o * 10.0, mi.Vector3f(dr.normalize(o)), target, b    # far out, looking out
+
+    trainer.batcher.sample = away
+    stats = trainer.train_step()
+    assert math.isfinite(stats["loss"]) and trainer.step == 1
+    for k, v in trainer.model.field.params.items():
+        np.testing.assert_array_equal(np.array(v), before[k])

@@ -80,7 +80,8 @@ def _transforms_views(meta: dict, where: str, size, fallback_K, mirrored_ok: boo
 
     keys = _INTRINSIC_KEYS + ("k1", "k2", "k3", "k4", "p1", "p2")
     frames = meta["frames"]
-    stems = [Path(str(f.get("file_path"))).stem if isinstance(f, dict) and f.get("file_path")
+    stems = [Path(str(f.get("file_path")).replace("\\", "/")).stem
+             if isinstance(f, dict) and f.get("file_path")
              else None for f in frames]
     named = all(stems) and len(set(stems)) == len(stems)
     views = []

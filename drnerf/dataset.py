@@ -331,24 +331,38 @@ def load_scene(path, need_shapes: bool = True, params=()):
 # Rendering one view
 # ---------------------------------------------------------------------------------------------
 
+#: Mitsuba's default clip planes, which drnerf's sensors keep for scenes of ordinary size.
+NEAR_CLIP, FAR_CLIP = 0.01, 1.0e4
+
+
+def clip_planes(lo, hi) -> tuple:
+    """(near_clip, far_clip) of drnerf's sensors for a scene whose box is (lo, hi): Mitsuba's
+    0.01 and 1e4, the near one at most 1 % of the box's diagonal and the far one at least 100
+    diagonals, so that a millimetre scene is not clipped away before the camera, nor a scene
+    of kilometres behind it. Example: a box of diagonal 0.003 gives (3e-5, 1e4)."""
+    diag = float(np.linalg.norm(np.asarray(hi, np.float64) - np.asarray(lo, np.float64)))
+    return min(NEAR_CLIP, 0.01 * diag), max(FAR_CLIP, 100.0 * diag)
+
+
 class DepthPass:
     """Exact depth and normals for one K: one non-jittered sample at each pixel centre (aov
-    integrator, box filter). The sensor is built once and re-posed through ``mi.traverse``."""
+    integrator, box filter). The sensor is built once and re-posed through ``mi.traverse``.
+    ``clips``: its (near_clip, far_clip) (:func:`clip_planes`)."""
 
-    NEAR_CLIP = 0.01
-
-    def __init__(self, K: Intrinsics):
+    def __init__(self, K: Intrinsics, clips: tuple = (NEAR_CLIP, FAR_CLIP)):
         import mitsuba as mi
 
         self.K = K
+        self.near_clip = clips[0]
         depth_dict = mitsuba_sensor_dict(np.eye(4), K, 1, {"pixel_format": "rgba"},
-                                         near_clip=self.NEAR_CLIP, sampler="stratified")
+                                         near_clip=clips[0], far_clip=clips[1],
+                                         sampler="stratified")
         depth_dict["sampler"]["jitter"] = False  # the one sample sits at the pixel centre
         self.sensor = mi.load_dict(depth_dict)
         self.aov = mi.load_dict({"type": "aov", "aovs": "dd:depth,nn:sh_normal"})
         # depth AOV starts at the near plane: add back near_clip / cos(theta) = near |(u, v, 1)|
         i, j = np.meshgrid(np.arange(K.width) + 0.5, np.arange(K.height) + 0.5)
-        self.near_offset = self.NEAR_CLIP * np.sqrt(
+        self.near_offset = self.near_clip * np.sqrt(
             ((i - K.cx) / K.fx) ** 2 + ((j - K.cy) / K.fy) ** 2 + 1.0)
 
     def render(self, scene, c2w_gl: np.ndarray, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -487,19 +501,19 @@ class ViewRenderer:
     the same compiled kernels.
     """
 
-    NEAR_CLIP = DepthPass.NEAR_CLIP
-
-    def __init__(self, scene, K: Intrinsics, spp: int, max_depth: int, integrator=None):
+    def __init__(self, scene, K: Intrinsics, spp: int, max_depth: int, integrator=None,
+                 clips: tuple = (NEAR_CLIP, FAR_CLIP)):
         """integrator: a loaded Mitsuba integrator for the colour pass (default: 'path' with
-        ``max_depth`` and hidden emitters)."""
+        ``max_depth`` and hidden emitters); ``clips``: the sensors' (near_clip, far_clip)."""
         import mitsuba as mi
 
         self.scene, self.K, self.spp = scene, K, spp
         self.colour_sensor = mi.load_dict(mitsuba_sensor_dict(
-            np.eye(4), K, spp, {"pixel_format": "rgba"}, near_clip=self.NEAR_CLIP))
+            np.eye(4), K, spp, {"pixel_format": "rgba"}, near_clip=clips[0],
+            far_clip=clips[1]))
         self.path = integrator or mi.load_dict({"type": "path", "max_depth": max_depth,
                                                  "hide_emitters": True})
-        self.depth = DepthPass(K)
+        self.depth = DepthPass(K, clips)
 
     def render(self, c2w_gl: np.ndarray, seed: int) -> dict:
         """{'rgba': [H, W, 4] premultiplied linear, 'depth': [H, W], 'normals': [H, W, 3]}."""
@@ -731,7 +745,7 @@ def plan_views(cfg: DatasetConfig, scene) -> dict:
     if flags and cfg.views == "auto":
         return orbit_plan(f"{', '.join(flags)} given")
     _, c2w, K_probe = probe_cams[0]
-    probe = DepthPass(K_probe)
+    probe = DepthPass(K_probe, clip_planes(lo, hi))
     H, W = K_probe.height, K_probe.width
     j, i = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
     central = (np.abs(i + 0.5 - 0.5 * W) <= 0.25 * W) & (np.abs(j + 0.5 - 0.5 * H) <= 0.25 * H)
@@ -966,16 +980,32 @@ def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
     mine = [v for v in views if v[4] % cfg.shard_count == cfg.shard_index]
     todo = [v for v in mine if not view_complete(out, v[0], v[1])]
     integrator = colour_integrator(cfg, scene) if todo else None
+    if todo and not scene.emitters():
+        raise UserError(f"scene '{cfg.scene}' has no emitter, so every image would be black: "
+                        "add a light (e.g. <emitter type=\"constant\"/>, or an area emitter "
+                        "on a shape)")
+    clips = clip_planes(*scene_box(scene, cfg.scene, not cfg.show_emitters))
     renderers: dict = {}
+    seen = False                     # whether a view rendered here has an opaque pixel
     t0 = time.perf_counter()
     bar = tqdm(todo, unit="view", desc=Path(cfg.scene).stem,
                disable=not show_progress(progress), dynamic_ncols=True)
     for split, k, c2w, K, g in bar:
         key = (K, cfg.split_spp(split))    # one pair of sensors per image size and spp
         if key not in renderers:
-            renderers[key] = ViewRenderer(scene, K, key[1], cfg.max_depth, integrator)
-        write_view(out, split, k, renderers[key].render(c2w, view_seed(cfg.seed, g)))
+            renderers[key] = ViewRenderer(scene, K, key[1], cfg.max_depth, integrator, clips)
+        view = renderers[key].render(c2w, view_seed(cfg.seed, g))
+        seen = seen or bool(np.any(view["rgba"][..., 3] > 0))
+        write_view(out, split, k, view)
     bar.close()
+    if todo and len(todo) == len(views) and not seen:
+        for split, k, *_ in todo:               # so that a second run does not complete them
+            for path in view_paths(out, split, k):
+                path.unlink(missing_ok=True)
+        raise UserError(f"'{cfg.scene}': every one of the {len(views)} rendered views is empty "
+                        "(no pixel meets geometry): the cameras miss the scene. Check its "
+                        "framing (--center, --radius, --up, or the sensor's pose); nothing was "
+                        "kept")
     elapsed = time.perf_counter() - t0
     remove_stale_temp_files(out, tuple(cameras))
     missing = sum(not view_complete(out, s, k) for s, k, *_ in views)
@@ -986,6 +1016,9 @@ def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
 
     return {"rendered": len(todo), "skipped": len(mine) - len(todo), "missing": missing,
             "complete": missing == 0, "framing": plan["framing"], "views": plan["mode"],
+            "up_from": "--up" if parse_up(cfg.up) is not None else
+            "the image-up of the scene's first sensor" if scene.sensors() else
+            "+Z: the scene has no sensor",
             "notes": pinhole_notes(scene) + media_notes(cfg, scene),
             "views_reason": plan["reason"],
             "splits": {split: len(c) for split, c in cameras.items()},

@@ -18,8 +18,10 @@ A scene is framed by its bounding box ``[lo, hi]`` (float64 (3,) each):
   A camera at distance D looking at ``c`` sees the sphere as a disc of angular radius
   ``fill * h < h``, so with ``fill < 1`` no part of the scene touches the image border.
   Example: rho = 1, h = 30 degrees, fill = 0.8 gives D = 1 / sin(24 deg) = 2.459.
-* **near/far**: ``max(0.01, D - rho - margin)`` and ``D + rho + margin`` bound the depth of
-  every ray from such a camera that hits the scene.
+* **near/far**: ``D - rho - m`` (at least ``min(0.01, 0.01 D)``) and ``D + rho + m``, with
+  ``m = min(margin, rho)``, bound the depth of every ray from such a camera that hits the
+  scene (the margin and the floor shrink with a scene smaller than them: a millimetre scene
+  keeps its near and far about itself).
 
 Cameras then sit on the sphere of radius D about ``c``, with ``u`` as the pole (see
 :func:`drnerf.camera.spherical_pose`).
@@ -139,9 +141,9 @@ def framing_distance(sphere_radius: float, K, fill: float = DEFAULT_FILL) -> flo
 
 
 def depth_bounds(radius: float, sphere_radius: float, margin: float = DEPTH_MARGIN) -> tuple:
-    """(near, far) = (max(0.01, D - rho - margin), D + rho + margin)."""
-    e = sphere_radius + margin
-    return max(0.01, radius - e), radius + e
+    """(near, far) = (max(min(0.01, 0.01 D), D - e), D + e), e = rho + min(margin, rho)."""
+    e = sphere_radius + min(margin, sphere_radius)
+    return max(min(0.01, 0.01 * radius), radius - e), radius + e
 
 
 # ------------------------------------------------------------------------------ the scene

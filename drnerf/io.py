@@ -213,7 +213,9 @@ def read_image(path) -> np.ndarray:
     import imageio.v3 as iio
 
     try:
-        data = iio.imread(path, plugin="pillow")
+        data = _png16(path) if ext == ".png" else None
+        if data is None:
+            data = iio.imread(path, plugin="pillow")
     except Exception:
         raise UserError(f"cannot read image '{path}': not a valid {ext[1:].upper()} file "
                         "(cannot decode it)") from None
@@ -226,6 +228,24 @@ def read_image(path) -> np.ndarray:
     if np.issubdtype(data.dtype, np.integer):
         return (data.astype(np.float32) / np.float32(np.iinfo(data.dtype).max))
     return data.astype(np.float32)
+
+
+def _png16(path: Path):
+    """A 16-bit PNG with colour (RGB, RGBA or grey + alpha) as uint16 ``[H, W, C]``, else
+    None (the file is read as any other). Pillow reads these at 8 bits, keeping each value's
+    high byte; pypng decodes all 16 (in Python: about a second for 800x800 RGBA)."""
+    with open(path, "rb") as f:
+        head = f.read(26)
+    # signature (8), IHDR length and type (8), width, height (8), bit depth, colour type
+    if len(head) < 26 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[24] != 16 or \
+            head[25] not in (2, 4, 6):
+        return None
+    import png
+
+    width, height, rows, info = png.Reader(filename=str(path)).asDirect()
+    planes = int(info["planes"])
+    data = np.vstack([np.asarray(row, np.uint16) for row in rows])
+    return data.reshape(height, width, planes)
 
 
 # ---------------------------------------------------------------------------- writing

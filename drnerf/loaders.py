@@ -184,8 +184,11 @@ def _inside(root: Path, rel: str, where: str, what: str = "file_path") -> Path:
 def _image_file(root: Path, rel: str, where: str, ext: str | None) -> Path:
     """The image for a ``file_path``. ``ext`` '.png' (sRGB values): the file named when it has
     an image extension, else ``file_path`` + '.png' (or '.jpg', '.jpeg', whichever is there);
-    '.exr' (linear values): drnerf's EXR beside it; None: the path itself."""
+    '.exr' (linear values): drnerf's EXR beside it; None: the path itself; 'auto' (nerfstudio,
+    instant-ngp): the path itself when it is a file, else it + '.png' (or '.jpg', '.jpeg')."""
     base = _inside(root, rel, where)
+    if ext == "auto":
+        ext = None if base.is_file() or base.suffix.lower() in _IMAGE_EXTS else ".png"
     if ext == ".png" and base.suffix.lower() in _DISPLAY_EXTS:
         cand = base                     # the file named, e.g. a Blender layout of JPEGs
     elif ext == ".png":                 # Blender's file_path without its extension
@@ -288,12 +291,12 @@ def _load_views(root: Path, entries: list, downscale: int, where: str,
         path, K = entry[0], entry[1]
         img = _rgba(path, where)
         h, w = img.shape[:2]
-        if K is not None and (K.width, K.height) != (w, h):
-            raise UserError(f"{where}: image '{path}' is {w}x{h} but {declared} "
-                            f"{K.width}x{K.height}")
         if first is not None and (w, h) != first:
             raise UserError(f"{where}: image '{path}' is {w}x{h}, the first image of the split "
                             f"is {first[0]}x{first[1]} (one size per split)")
+        if K is not None and (K.width, K.height) != (w, h):
+            raise UserError(f"{where}: image '{path}' is {w}x{h} but {declared} "
+                            f"{K.width}x{K.height}")
         first = (w, h)
         if len(entry) > 3 and entry[3] is not None:        # lens distortion to remove
             img = undistort_image(img, K, entry[3])
@@ -599,19 +602,25 @@ def undistort_image(img: np.ndarray, K, coeffs) -> np.ndarray:
     return (top * (1 - fv) + bottom * fv).astype(np.float32)
 
 
+def _listed_path(p) -> str:
+    """A file path as split lists and frames are matched: ``\\`` as ``/``, normalised
+    (``./images/a.png``, ``images\\a.png`` and ``images/a.png`` are one file)."""
+    return os.path.normpath(str(p).replace("\\", "/"))
+
+
 def nerfstudio_split(frames: list, meta: dict, split: str) -> list:
     """The frames of ``split``: from ``<split>_filenames`` if the file has any split list,
     else every 8th frame (sorted by file_path, index % 8 == 0) is test, the rest train."""
     lists = {s: meta.get(f"{s}_filenames") for s in SPLITS}
     if any(v is not None for v in lists.values()):
         wanted = lists.get(split) or []
-        norm = {str(Path(p)) for p in wanted}
-        have = {str(Path(f.get("file_path", ""))) for f in frames}
+        norm = {_listed_path(p) for p in wanted}
+        have = {_listed_path(f.get("file_path", "")) for f in frames}
         unknown = sorted(norm - have)
         if unknown:
             raise UserError(f"transforms.json: {split}_filenames lists {len(unknown)} file(s) "
                             f"no frame has (first: {unknown[0]!r}); list frames' file_path")
-        return [f for f in frames if str(Path(f.get("file_path", ""))) in norm]
+        return [f for f in frames if _listed_path(f.get("file_path", "")) in norm]
     ordered = sorted(frames, key=lambda f: str(f.get("file_path", "")))
     if split == "test":
         return ordered[::8]
@@ -631,15 +640,17 @@ def _nerfstudio_downscaled(root: Path, frames: list, entries: list, factor: int)
 
     small = []
     for fr in frames if factor > 1 else []:
-        parts = Path(str(fr.get("file_path", ""))).parts
+        parts = Path(_listed_path(fr.get("file_path", ""))).parts
         if not parts or parts[0] != "images":
             break
         p = root.joinpath(f"images_{factor}", *parts[1:])
-        if not p.is_file():
+        p = next((c for c in [p] + [p.with_name(p.name + e) for e in _DISPLAY_EXTS]
+                  if c.is_file()), None)           # as named, or named without its extension
+        if p is None:
             break
         small.append(p)
     if not small or len(small) != len(frames):
-        return [(_image_file(root, fr.get("file_path"), where, None), K, pose, coeffs)
+        return [(_image_file(root, fr.get("file_path"), where, "auto"), K, pose, coeffs)
                 for fr, (where, K, pose, coeffs) in zip(frames, entries)], factor
     h, w = read_image(small[0]).shape[:2]
     out = []
@@ -671,7 +682,8 @@ def _load_nerfstudio(root: Path, split: str, downscale: int) -> Dataset:
             if size is None:                # instant-ngp's files may give only the angle
                 from drnerf.io import read_image
 
-                size = read_image(_image_file(root, fr.get("file_path"), w_i, None)).shape[1::-1]
+                size = read_image(_image_file(root, fr.get("file_path"), w_i, "auto")
+                                  ).shape[1::-1]
             src = {"w": size[0], "h": size[1], **src}
         # the focal: fl_x, else (instant-ngp) camera_angle_x with the size
         missing = [k for k in ("fl_x", "w", "h")
@@ -1073,6 +1085,10 @@ def detect_format(root: Path) -> str:
 
     if find_model(root) is not None:
         return "colmap"
+    if (root / ".drnerf-settings.json").is_file():     # drnerf dataset's, while it renders
+        raise UserError(f"'{root}' is a drnerf dataset that is not finished (its views are "
+                        "written, then its transforms_*.json): run the same drnerf dataset "
+                        "command again to render the views it lacks and finish it")
     raise UserError(f"'{root}' has no transforms_train.json (Blender/NeRF-synthetic), "
                     f"transforms.json (nerfstudio), {LLFF_POSES} (LLFF) or sparse/0/ (a "
                     "COLMAP model): not a dataset folder")

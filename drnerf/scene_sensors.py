@@ -130,7 +130,7 @@ def pinhole_notes(scene) -> list:
                          "eye, so geometry nearer than that shows in its images")
         filt = str(sensor.film().rfilter()).split("[")[0].strip()
         if filt != "BoxFilter":
-            default = " (Mitsuba's default when the film names none)" \
+            default = " (the file's, or Mitsuba's default where the film names none)" \
                 if filt == "GaussianFilter" else ""
             notes.append(f"sensor {i} reconstructs with a {filt}{default}: drnerf's images "
                          "are box-filtered, each pixel the mean over its square, so they are "

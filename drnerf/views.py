@@ -63,8 +63,11 @@ class View:
 def resize_intrinsics(K, width: int | None = None, height: int | None = None):
     """Intrinsics for the same field of view at a new size (the other side keeps the aspect).
 
-    Per axis s = W' / W: fx' = s fx, cx' = s cx (likewise y). Example: 100x80 at width 50
-    gives 50x40 with half the focal length.
+    The focal lengths both scale by s = W' / W (by H' / H when only the height is given), so
+    the pixels keep their shape and the given side its field of view; the principal point
+    keeps its place in the image (cx' = cx W' / W, cy' = cy H' / H). Example: 100x80 at width
+    50 gives 50x40 with half the focal length; at 200x80 the horizontal field of view is kept,
+    and the vertical one narrows to the new aspect (no stretching).
     """
     from drnerf.camera import Intrinsics
 
@@ -73,12 +76,14 @@ def resize_intrinsics(K, width: int | None = None, height: int | None = None):
             raise UserError(f"{name} must be a positive number of pixels, got {v}")
     if width is None and height is None:
         return K
+    width_given = width is not None
     if width is None:
         width = max(1, round(K.width * height / K.height))
     if height is None:
         height = max(1, round(K.height * width / K.width))
     sx, sy = width / K.width, height / K.height
-    return Intrinsics(K.fx * sx, K.fy * sy, K.cx * sx, K.cy * sy, int(width), int(height))
+    f = sx if width_given else sy
+    return Intrinsics(K.fx * f, K.fy * f, K.cx * sx, K.cy * sy, int(width), int(height))
 
 
 def split_views(dataset, width: int | None = None, height: int | None = None) -> list:

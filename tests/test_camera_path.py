@@ -33,6 +33,17 @@ def test_a_transforms_file_renders_what_the_split_renders(tmp_path):
         np.testing.assert_array_equal(a, b)
 
 
+def test_frames_named_with_backslashes_are_named_by_their_stem(tmp_path):
+    """A transforms file written on Windows (``.\\test\\r_0``) names its renders as the
+    split does, ``r_0``, not a hidden file with backslashes in its name."""
+    path = tmp_path / "poses.json"
+    path.write_text(json.dumps({"camera_angle_x": 0.8, "frames": [
+        {"file_path": ".\\test\\r_%d" % k, "transform_matrix": np.eye(4).tolist()}
+        for k in range(2)]}))
+    views = read_cameras(path, size=(8, 6))
+    assert [v.name for v in views] == ["r_0", "r_1"]
+
+
 def test_camera_path_intrinsics_by_hand_and_renders(tmp_path):
     model, _, _, _ = _run_with_data(tmp_path)
     pose = orbit_poses(3, 15.0, 3.2)[1]

@@ -296,7 +296,7 @@ def reference_dataset(tmp_path_factory):
     return out
 
 
-def test_killed_run_resumes_to_identical_files(reference_dataset, tmp_path):
+def test_killed_run_resumes_to_identical_files(reference_dataset, tmp_path, capsys):
     out = tmp_path / "ds"
     proc = subprocess.Popen([sys.executable, "-m", "drnerf", "dataset", str(ANALYTIC_XML), "--out",
                              str(out)] + ARGS, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -310,6 +310,9 @@ def test_killed_run_resumes_to_identical_files(reference_dataset, tmp_path):
     done = len(list(out.glob("*/r_*.png")))
     assert 1 <= done < 8, "the kill should land mid-run"
     assert not list(out.glob("transforms_*.json")) and not (out / "dataset.json").exists()
+    # training on the unfinished folder says what it is and how to finish it
+    assert main(["train", str(out), "--out", str(tmp_path / "run")]) == 2
+    assert "is a drnerf dataset that is not finished" in capsys.readouterr().err
     assert main(["dataset", str(ANALYTIC_XML), "--out", str(out)] + ARGS) == 0
     assert _files(out) == _files(reference_dataset)
 
@@ -595,3 +598,65 @@ def mi_class(integrator) -> str:
     """The plugin name of a loaded Mitsuba integrator ('path', 'volpath')."""
     name = integrator.class_name()
     return {"PathIntegrator": "path", "VolumetricPathIntegrator": "volpath"}.get(name, name)
+
+
+SPHERE_XML = """<scene version="3.0.0">
+  <emitter type="constant"><rgb name="radiance" value="1"/></emitter>
+  <shape type="sphere"><point name="center" x="{x}" y="{y}" z="{z}"/>
+    <float name="radius" value="{r}"/></shape>
+</scene>"""
+
+
+@pytest.mark.parametrize("centre, radius", [((0.001, 0.0006, 0.0), 0.0006),
+                                            ((2.0e4, 0.0, -1.0e4), 3000.0)],
+                         ids=["millimetres", "kilometres"])
+def test_a_scene_of_millimetres_or_kilometres_renders_its_depth(tmp_path, capsys, centre,
+                                                                radius):
+    """Mitsuba's fixed clip planes (0.01 and 10^4) would leave every image of these scenes
+    empty (the cameras stand 0.005 from the millimetre sphere and 2.3e4 from the large one);
+    the clips follow the scene's size, so every view sees the sphere, at the depth of float64
+    ray casting, and near/far lie about it."""
+    xml = tmp_path / "s.xml"
+    xml.write_text(SPHERE_XML.format(x=centre[0], y=centre[1], z=centre[2], r=radius))
+    out = tmp_path / "d"
+    assert main(["dataset", str(xml), "--out", str(out), "--res", "16", "--train", "2",
+                 "--val", "1", "--test", "1", "--spp", "1", "--quiet"]) == 0
+    framing = json.loads((out / "dataset.json").read_text())["framing"]
+    D, rho = framing["radius"], math.sqrt(3.0) * radius      # the box's bounding sphere
+    assert framing["near"] == pytest.approx(D - rho - min(0.05, rho), rel=1e-6)
+    assert framing["far"] == pytest.approx(D + rho + min(0.05, rho), rel=1e-6)
+    assert 0 < framing["near"] < D - radius
+    for split in ("train", "val", "test"):
+        meta = json.loads((out / f"transforms_{split}.json").read_text())
+        for frame in meta["frames"]:
+            z = read_exr(out / (frame["file_path"] + ".exr"))["Z"]
+            K = Intrinsics.from_camera_angle_x(meta["camera_angle_x"], 16, 16)
+            i, j = np.meshgrid(np.arange(16) + 0.5, np.arange(16) + 0.5)
+            o, d = rays_numpy(np.array(frame["transform_matrix"]), K, i, j)
+            t = _ray_sphere(o.reshape(-1, 3), d.reshape(-1, 3), np.array(centre),
+                            radius).reshape(16, 16)
+            hit = np.isfinite(t)
+            assert hit.mean() > 0.1 and np.array_equal(hit, z > 0)
+            np.testing.assert_allclose(z[hit], t[hit], rtol=1e-5)
+
+
+def test_a_scene_without_a_light_or_views_that_miss_it_are_refused(tmp_path, capsys):
+    """No emitter: every image would be black, one line before anything is rendered. Cameras
+    framed on an empty part of space: one line, and no image is kept, so running the command
+    again cannot complete a dataset of empty views."""
+    dark = tmp_path / "dark.xml"
+    dark.write_text('<scene version="3.0.0"><shape type="sphere"/></scene>')
+    assert main(["dataset", str(dark), "--out", str(tmp_path / "a"), "--res", "8",
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "has no emitter, so every image would be black" in err[0]
+    xml = tmp_path / "s.xml"
+    xml.write_text(SPHERE_XML.format(x=0, y=0, z=0, r=1))
+    args = ["dataset", str(xml), "--out", str(tmp_path / "b"), "--res", "8", "--train", "2",
+            "--val", "1", "--test", "1", "--spp", "1", "--center", "50,0,0", "--quiet"]
+    for _ in range(2):
+        assert main(args) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "every one of the 4 rendered views is empty" in err[0]
+        assert not any(p.suffix in (".png", ".exr", ".json") and not p.name.startswith(".")
+                       for p in (tmp_path / "b").rglob("*"))

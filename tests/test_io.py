@@ -56,6 +56,67 @@ def test_png_round_trip_and_value_scaling(tmp_path):
     np.testing.assert_array_equal(g[..., 0] * 255, gray)
 
 
+def _png16_by_hand(path, a, filters=(0,)):
+    """A 16-bit PNG of uint16 ``a`` [H, W, C] (C 1-4), written without pypng or Pillow: rows
+    filtered with type 0 (none) or 1 (sub: each byte minus the byte one pixel to its left,
+    mod 256), cycling through ``filters``."""
+    import struct
+    import zlib
+
+    h, w, c = a.shape
+    raw = b""
+    for y in range(h):
+        row = np.frombuffer(a[y].astype(">u2").tobytes(), np.uint8).astype(np.int64)
+        kind = filters[y % len(filters)]
+        if kind == 1:
+            bpp = 2 * c
+            row = (row - np.concatenate([np.zeros(bpp, np.int64), row[:-bpp]])) % 256
+        raw += bytes([kind]) + row.astype(np.uint8).tobytes()
+
+    def chunk(tag, data):
+        return struct.pack(">I", len(data)) + tag + data + struct.pack(
+            ">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+
+    ihdr = struct.pack(">IIBBBBB", w, h, 16, {1: 0, 2: 4, 3: 2, 4: 6}[c], 0, 0, 0)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr)
+                     + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
+
+
+@pytest.mark.parametrize("channels", [1, 2, 3, 4])
+def test_16_bit_pngs_keep_their_16_bits(tmp_path, rng, channels):
+    """Pillow reads 16-bit colour PNGs at 8 bits (each value's high byte); drnerf reads every
+    16-bit PNG at its full precision: values / 65535, exactly as written."""
+    a = rng.integers(0, 65536, size=(5, 7, channels)).astype(np.uint16)
+    path = tmp_path / "a.png"
+    _png16_by_hand(path, a, filters=(0, 1))
+    got = read_image(path)
+    assert got.shape == (5, 7, channels)
+    np.testing.assert_array_equal(got, a.astype(np.float32) / np.float32(65535))
+    assert np.any(np.round(got * 65535) % 257 != 0)          # not 8-bit values scaled
+
+
+def test_compare_of_16_bit_pngs_is_the_numpy_psnr(tmp_path, rng, capsys):
+    """Two 16-bit RGBA images 100/65535 apart: drnerf compare's PSNR is numpy's on the 16-bit
+    values (56.33 dB), not that of their high bytes."""
+    import json
+
+    from drnerf.cli import main
+
+    a = rng.integers(2000, 60000, size=(6, 8, 4)).astype(np.uint16)
+    a[..., 3] = 65535
+    b = a.copy()
+    b[..., :3] += 100
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    _png16_by_hand(tmp_path / "a" / "x.png", a)
+    _png16_by_hand(tmp_path / "b" / "x.png", b)
+    assert main(["compare", str(tmp_path / "a"), str(tmp_path / "b"), "--metrics", "psnr",
+                 "--json", str(tmp_path / "c.json")]) == 0
+    psnr = json.loads((tmp_path / "c.json").read_text())["pairs"][0]["values"]["psnr"]
+    expect = 10 * np.log10(1.0 / (100 / 65535) ** 2)
+    assert psnr == pytest.approx(expect, abs=0.01) and expect == pytest.approx(56.33, abs=0.01)
+
+
 def test_jpeg_is_read_as_stored_values(tmp_path):
     import imageio.v3 as iio
 

@@ -136,6 +136,29 @@ def test_nerfstudio_per_frame_intrinsics_and_split_lists(tmp_path, rng):
     assert load_dataset(tmp_path, "test").intrinsics[0].fy == 13.0
     frames = [{"file_path": f"a/{i}.png"} for i in range(3)]
     assert nerfstudio_split(frames, {"test_filenames": ["./a/1.png"]}, "test") == [frames[1]]
+    # frames written with backslashes match lists written with slashes, and the other way
+    back = [{"file_path": f"a\\{i}.png"} for i in range(3)]
+    assert nerfstudio_split(back, {"test_filenames": ["a/2.png"]}, "test") == [back[2]]
+    assert nerfstudio_split(frames, {"test_filenames": [".\\a\\0.png"]}, "test") == [frames[0]]
+
+
+def test_nerfstudio_file_paths_without_their_extension(tmp_path, rng):
+    """instant-ngp and some nerfstudio writers leave the extension out of file_path: the image
+    is found as in the Blender layout, and named by its file (also at --downscale 2 with
+    nerfstudio's images_2/ copies)."""
+    meta = write_nerfstudio(tmp_path, rng, n=9)
+    full = load_dataset(tmp_path, "train")
+    for fr in meta["frames"]:
+        fr["file_path"] = fr["file_path"][:-len(".png")]
+    (tmp_path / "transforms.json").write_text(json.dumps(meta))
+    ds = load_dataset(tmp_path, "train")
+    assert ds.names == full.names and ds.names[0] == "images/f_01.png"
+    np.testing.assert_array_equal(ds.images, full.images)
+    (tmp_path / "images_2").mkdir()
+    for i in range(9):
+        write_png(tmp_path / "images_2" / f"f_{i:02d}.png", np.full((2, 2, 3), 0.5, np.float32))
+    small = load_dataset(tmp_path, "train", downscale=2)
+    assert small.names[0] == "images_2/f_01.png" and small.images.shape[1:3] == (2, 2)
 
 
 def test_subset_keeps_views_intrinsics_and_names_together(tmp_path, rng):
@@ -184,7 +207,9 @@ def test_bad_sizes_and_folders(tmp_path, rng):
         load_dataset(tmp_path / "ns", "train")
     write_blender(tmp_path / "bl", rng, splits=("train",))
     write_png(tmp_path / "bl" / "train" / "r_1.png", np.zeros((3, 3, 4), np.float32))
-    with pytest.raises(UserError, match="r_1.png.* is 3x3"):
+    # the transforms declare only camera_angle_x: the size named is the first image's
+    with pytest.raises(UserError, match=r"r_1.png' is 3x3, the first image of the split is "
+                                        r"6x8 \(one size per split\)"):
         load_dataset(tmp_path / "bl", "train")
     with pytest.raises(UserError, match="not a dataset folder"):
         load_dataset(tmp_path / "bl" / "train", "train")

@@ -249,6 +249,14 @@ def test_resize_intrinsics_by_hand():
     assert views.resize_intrinsics(K, 50) == Intrinsics(25.0, 25.0, 25.0, 20.0, 50, 40)
     assert views.resize_intrinsics(K, height=20) == Intrinsics(12.5, 12.5, 12.5, 10.0, 25, 20)
     assert views.resize_intrinsics(K) is K
+    # another aspect keeps square pixels and the horizontal field of view (no stretching);
+    # the principal point keeps its place
+    assert views.resize_intrinsics(K, 200, 80) == Intrinsics(100.0, 100.0, 100.0, 40.0, 200, 80)
+    assert views.resize_intrinsics(K, 100, 160) == Intrinsics(50.0, 50.0, 50.0, 80.0, 100, 160)
+    # a rounded side: the focal lengths follow the given one, so the pixels stay square
+    K2 = views.resize_intrinsics(K, 33)
+    assert (K2.width, K2.height) == (33, 26) and K2.fx == K2.fy == 16.5
+    assert views.resize_intrinsics(K, height=27).fx == views.resize_intrinsics(K, height=27).fy
 
 
 def test_orbit_views_look_at_the_target():

@@ -127,7 +127,9 @@ def run(args) -> int:
               f"orbit the box instead): focus {_vec(f.center)} at {f.radius:.4g}, cameras "
               f"within {cfg.spread * f.radius:.4g} of the sensor; splits {splits}")
     else:
-        print(f"framing: up {_vec(f.up)}, centre {_vec(f.center)}, radius {f.radius:.4g}, "
+        how = "" if summary["up_from"] == "--up" else \
+            f" ({summary['up_from']}; --up to choose another)"
+        print(f"framing: up {_vec(f.up)}{how}, centre {_vec(f.center)}, radius {f.radius:.4g}, "
               f"near {f.near:.4g}, far {f.far:.4g}; splits {splits}")
     rate = (f", {summary['seconds_per_view']:.2f} s/view" if summary["seconds_per_view"] else "")
     print(f"rendered {summary['rendered']} views, skipped {summary['skipped']} complete{rate}")

@@ -102,6 +102,9 @@ class Dataset:
     #: ``[n, H, W]`` float32 depth of each view (:func:`depth_views`) when it was asked for,
     #: else None.
     depth: np.ndarray | None = None
+    #: ``[n, H, W]`` bool, the pixels to train on and score (a nerfstudio ``mask_path``: its
+    #: zeros are left out), or None when every pixel counts.
+    masks: np.ndarray | None = None
 
     def __len__(self) -> int:
         return self.images.shape[0]
@@ -114,6 +117,8 @@ class Dataset:
         self.images, self.c2w = self.images[idx], self.c2w[idx]
         if self.depth is not None:
             self.depth = self.depth[idx]
+        if self.masks is not None:
+            self.masks = self.masks[idx]
         self.intrinsics = [self.intrinsics[i] for i in idx]
         self.names = [self.names[i] for i in idx] if self.names else []
         return self
@@ -167,18 +172,30 @@ def _pose(frame: dict, where: str) -> np.ndarray:
     return pose_matrix(frame.get("transform_matrix"), where)
 
 
-def _inside(root: Path, rel: str, where: str, what: str = "file_path") -> Path:
-    """``root / rel`` with ``rel`` normalised; it must stay inside ``root`` (no '..' escapes,
-    no absolute paths). Checked on the path as written, not on where links lead: a dataset's
-    image folder may be a link to one shared with another capture. ``what`` names ``rel``
-    in messages (a transforms file_path, a COLMAP image name)."""
+def _inside(root: Path, rel: str, where: str, what: str = "file_path",
+            leave_ok: bool = False) -> Path:
+    """``root / rel`` with ``rel`` normalised. ``leave_ok`` False (COLMAP's image names,
+    which are relative to images/): it must stay inside ``root`` (no '..' escapes, no
+    absolute paths), checked on the path as written, not on where links lead: a dataset's
+    image folder may be a link to one shared with another capture. ``leave_ok`` True (a
+    transforms file's ``file_path``): an absolute path is taken as it is and '..' is
+    allowed, as instant-ngp and nerfstudio read them (a transforms.json in a subfolder of its
+    capture). ``what`` names ``rel`` in messages."""
     if not isinstance(rel, str) or not rel:
         raise UserError(f"{where}: {what} missing or not a string")
     norm = os.path.normpath(rel.replace("\\", "/"))
+    if leave_ok:
+        return Path(norm) if os.path.isabs(norm) else Path(os.path.normpath(root / norm))
     if os.path.isabs(norm) or norm == ".." or norm.startswith("../"):
         raise UserError(f"{where}: {what} {rel!r} points outside the dataset folder "
                         f"'{root}'")
     return root / norm
+
+
+def _name_in(root: Path, path) -> str:
+    """The name a view's file is listed by: its path relative to the dataset folder
+    (``../shared/a.png`` for one outside it)."""
+    return os.path.relpath(path, root).replace(os.sep, "/")
 
 
 def _image_file(root: Path, rel: str, where: str, ext: str | None) -> Path:
@@ -186,7 +203,7 @@ def _image_file(root: Path, rel: str, where: str, ext: str | None) -> Path:
     an image extension, else ``file_path`` + '.png' (or '.jpg', '.jpeg', whichever is there);
     '.exr' (linear values): drnerf's EXR beside it; None: the path itself; 'auto' (nerfstudio,
     instant-ngp): the path itself when it is a file, else it + '.png' (or '.jpg', '.jpeg')."""
-    base = _inside(root, rel, where)
+    base = _inside(root, rel, where, leave_ok=True)
     if ext == "auto":
         ext = None if base.is_file() or base.suffix.lower() in _IMAGE_EXTS else ".png"
     if ext == ".png" and base.suffix.lower() in _DISPLAY_EXTS:
@@ -513,8 +530,8 @@ def _load_blender(root: Path, split: str, downscale: int, colorspace: str) -> Da
     notes = [f"{timed} of the {len(entries)} frames of {path.name} carry a 'time' (a dynamic "
              "scene, as D-NeRF's): drnerf trains one static field of them"] if timed else []
     return Dataset(images, np.stack([e[2] for e in entries]), Ks, near, far, aabb, colorspace,
-                   split, root, "blender", names=[str(e[0].relative_to(root))
-                                                  for e in entries], notes=notes)
+                   split, root, "blender", names=[_name_in(root, e[0]) for e in entries],
+                   notes=notes)
 
 
 # --------------------------------------------------------------------------------------------
@@ -698,17 +715,63 @@ def _load_nerfstudio(root: Path, split: str, downscale: int) -> Dataset:
         if coeffs is not None:
             check_distortion_monotone(coeffs, K, w_i)
         entries.append((w_i, K, _pose(fr, w_i), coeffs))
+    full = list(entries)
     entries, factor = _nerfstudio_downscaled(root, chosen, entries, int(downscale))
     _check_memory(len(entries), entries[0][1].width, entries[0][1].height, factor, where)
     images, Ks = _load_views(root, entries, factor, where)
+    masks, notes = _nerfstudio_masks(root, meta, chosen, full, images.shape[1:3])
     c2w = np.stack([e[2] for e in entries])
     near, far, aabb = _bounds_from_meta(meta, where)
     guessed = aabb is None and (near is None or far is None)
     if guessed:
         aabb = guess_box(np.stack([_pose(f, where) for f in frames]), where)
     return Dataset(images, c2w, Ks, near, far, aabb, "srgb", split, root, "nerfstudio",
-                   names=[str(Path(e[0]).relative_to(root)) for e in entries],
-                   box_guessed=guessed)
+                   names=[_name_in(root, e[0]) for e in entries],
+                   box_guessed=guessed, masks=masks, notes=notes)
+
+
+def _nerfstudio_masks(root: Path, meta: dict, frames: list, entries: list, size) -> tuple:
+    """(masks ``[n, H, W]`` bool or None, notes) of nerfstudio ``frames`` whose ``mask_path``
+    (per frame, or in the file for all) names a mask image: 0 where a pixel is left out (a
+    passer-by, the photographer's shadow), else 1, as nerfstudio reads it. A mask is at its
+    image's size, or an integer multiple k of the loaded size (a mask of the full-size
+    photograph for downscaled images): a loaded pixel counts only when all k x k pixels it
+    covers do. Lens distortion is removed from a mask as from its image (the mask then at
+    the photograph's size). Frames without a mask count every pixel."""
+    H, W = int(size[0]), int(size[1])
+    named = [fr.get("mask_path", meta.get("mask_path")) for fr in frames]
+    if not any(named):
+        return None, []
+    out = np.ones((len(frames), H, W), bool)
+    for k, (rel, (w_i, K, _, coeffs)) in enumerate(zip(named, entries)):
+        if not rel:
+            continue
+        path = _inside(root, rel, w_i, "mask_path", leave_ok=True)
+        m = _rgba(path, w_i)
+        keep = m[..., 0] * m[..., 3]                      # a grey (or RGB) mask, or its alpha
+        if coeffs is not None:
+            if keep.shape != (K.height, K.width):
+                raise UserError(f"{w_i}: mask '{path}' is {keep.shape[1]}x{keep.shape[0]}, its "
+                                f"distorted photograph {K.width}x{K.height}: give the mask of "
+                                "the photograph as taken")
+            keep = undistort_image(keep[..., None], K, coeffs)[..., 0]
+        f = keep.shape[0] // H if H else 0
+        if f < 1 or keep.shape[0] < H * f or keep.shape[1] // W != f or \
+                keep.shape[0] - H * f >= f or keep.shape[1] - W * f >= f:
+            raise UserError(f"{w_i}: mask '{path}' is {keep.shape[1]}x{keep.shape[0]}, the "
+                            f"image {W}x{H}: a mask is at its image's size or a whole multiple "
+                            "of it")
+        keep = keep[:H * f, :W * f].reshape(H, f, W, f).min(axis=(1, 3))
+        out[k] = keep >= 0.5
+    if not out.any():
+        raise UserError(f"{root / 'transforms.json'}: the masks (mask_path) leave no pixel of "
+                        "the split to train on: a mask is 0 where a pixel is left out, 1 (or "
+                        "255) where it counts")
+    with_mask = sum(bool(r) for r in named)
+    notes = [f"masks: {with_mask} of the {len(frames)} views have a mask_path; "
+             f"{1.0 - out.mean():.1%} of the split's pixels are left out of training and "
+             "scoring"]
+    return out, notes
 
 
 def attention_centre(c2w: np.ndarray):

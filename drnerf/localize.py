@@ -79,29 +79,69 @@ def load_target(path, K, bg, colorspace: str = "srgb") -> np.ndarray:
     return (rgba[..., :3] * a + np.asarray(bg, np.float32) * (1 - a)).astype(np.float32)
 
 
-def intrinsics_for(pose_meta: dict, data, width: int, height: int):
-    """Intrinsics from the pose file (``camera_angle_x`` or ``fl_x``..., with ``w``/``h`` if
-    given), else from the run's dataset folder ``data`` (its transforms_train.json; the
-    record's ``data``, or None), for a W x H image."""
+def intrinsics_for(pose_meta: dict, data, width: int, height: int, downscale: int = 1,
+                   image_name: str | None = None):
+    """Intrinsics for a W x H image: from the pose file (``camera_angle_x`` or ``fl_x``...,
+    with ``w``/``h`` if given), else from the run's dataset folder ``data`` (the record's, or
+    None): a Blender dataset's ``transforms_train.json``, any other layout's cameras as its
+    loader reads them at the run's ``downscale`` (the view whose file is named
+    ``image_name`` if there is one, else the first of the image's size, else the first
+    scaled to it when the aspect is the same). Mitsuba's perspective sensor, which localize
+    renders through, has square pixels: fx != fy is refused."""
     import json
 
     from drnerf.camera import Intrinsics
 
     meta = pose_meta if ("camera_angle_x" in pose_meta or "fl_x" in pose_meta) else None
-    if meta is None and data:
-        path = Path(data) / "transforms_train.json"
-        if path.is_file():
-            meta = json.loads(path.read_text())
-    if meta is None:
+    if meta is None and data and (Path(data) / "transforms_train.json").is_file():
+        meta = json.loads((Path(data) / "transforms_train.json").read_text())
+    if meta is not None:
+        if ("w" in meta and int(meta["w"]) != width) or \
+                ("h" in meta and int(meta["h"]) != height):
+            raise UserError(f"localize: the image is {width}x{height} but the intrinsics are for "
+                            f"{meta.get('w')}x{meta.get('h')}")
+        try:
+            K = Intrinsics.from_transforms({**meta, "w": width, "h": height})
+        except ValueError as exc:
+            raise UserError(f"localize: bad intrinsics: {exc}") from None
+        where = f"the intrinsics of {'--init' if meta is pose_meta else data}"
+    elif data and Path(data).is_dir():
+        K, where = _dataset_intrinsics(data, width, height, downscale, image_name), \
+            f"the camera of the run's dataset '{data}'"
+    else:
         raise UserError("localize: no intrinsics: put 'camera_angle_x' (or fl_x, cx, cy, w, h) "
                         "in the --init pose file")
-    if ("w" in meta and int(meta["w"]) != width) or ("h" in meta and int(meta["h"]) != height):
-        raise UserError(f"localize: the image is {width}x{height} but the intrinsics are for "
-                        f"{meta.get('w')}x{meta.get('h')}")
-    try:
-        return Intrinsics.from_transforms({**meta, "w": width, "h": height})
-    except ValueError as exc:
-        raise UserError(f"localize: bad intrinsics: {exc}") from None
+    if abs(K.fx - K.fy) > 1e-6 * K.fx:
+        raise UserError(f"localize: {where} have non-square pixels (fx {K.fx:.6g}, fy "
+                        f"{K.fy:.6g}), and Mitsuba's perspective sensor, which localize renders "
+                        "through, has square ones: give --init a pose file with one focal "
+                        "length (fl_x and fl_y equal, or camera_angle_x)")
+    return K
+
+
+def _dataset_intrinsics(data, width: int, height: int, downscale: int, image_name):
+    """The camera of the run's dataset for a W x H image (see :func:`intrinsics_for`)."""
+    from drnerf.loaders import has_split, load_dataset
+    from drnerf.views import resize_intrinsics
+
+    views = []
+    for split in ("train", "val", "test"):
+        if has_split(data, split):
+            ds = load_dataset(data, split, downscale=downscale)
+            names = ds.names or [None] * len(ds)
+            views += [(Path(str(n)).name if n else None, K) for n, K in zip(names, ds.intrinsics)]
+    named = [K for n, K in views if image_name is not None and n == Path(image_name).name]
+    sized = [K for _, K in views if (K.width, K.height) == (width, height)]
+    for K in named + sized:
+        if (K.width, K.height) == (width, height):
+            return K
+    K = views[0][1] if views else None
+    if K is not None and round(K.height * width / K.width) == height:
+        return resize_intrinsics(K, width=width)
+    have = f"{K.width}x{K.height}" if K is not None else "none"
+    raise UserError(f"localize: the image is {width}x{height}, and the run's dataset '{data}' "
+                    f"has no camera of that size or aspect ({have}): put the intrinsics "
+                    "(fl_x, fl_y, cx, cy, w, h) in the --init pose file")
 
 
 def run_pivot(model, c2w_init: np.ndarray) -> np.ndarray:

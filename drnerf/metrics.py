@@ -232,6 +232,7 @@ def tonemap(x, op: str):
     raise UserError(f"unknown tone mapping '{op}' (choose one of {', '.join(TONEMAPS)})")
 
 
-def psnr_clipped(pred, gt) -> float:
-    """PSNR (peak 1) after clipping both images to [0, 1] (the NeRF evaluation protocol)."""
-    return psnr(np.clip(pred, 0.0, 1.0), np.clip(gt, 0.0, 1.0))
+def psnr_clipped(pred, gt, mask=None) -> float:
+    """PSNR (peak 1) after clipping both images to [0, 1] (the NeRF evaluation protocol);
+    ``mask`` [H, W]: over its pixels only."""
+    return psnr(np.clip(pred, 0.0, 1.0), np.clip(gt, 0.0, 1.0), mask=mask)

@@ -441,6 +441,28 @@ class Model:
         m = None if rec is None else getattr(rec, "data_frame", None)
         return np.eye(4) if m is None else np.asarray(m, np.float64).reshape(4, 4)
 
+    def move_into_run_frame(self, ds) -> bool:
+        """Put the cameras (and box) of ``ds`` (a :class:`drnerf.loaders.Dataset`) into this
+        run's world frame, in place; True when they moved. A capture drnerf puts upright
+        (LLFF, COLMAP) is upright about its own cameras (``ds.world_from_file``), the run's
+        world about its training cameras (:meth:`data_frame`): both are taken through the
+        files' frame, so another dataset of the same world (some of the cameras, or the same
+        poses in another format) is seen where the run sees it. For the run's own dataset the
+        two frames are one and nothing moves."""
+        W = np.eye(4) if ds.world_from_file is None else \
+            np.asarray(ds.world_from_file, np.float64)
+        M = self.data_frame() @ np.linalg.inv(W)
+        if np.allclose(M, np.eye(4), rtol=0.0, atol=1e-12):
+            return False
+        ds.c2w = M @ np.asarray(ds.c2w, np.float64)
+        if ds.aabb is not None:                 # the box about the moved box's corners
+            lo, hi = np.asarray(ds.aabb, np.float64)
+            corners = np.array([[(lo, hi)[b >> k & 1][k] for k in range(3)] for b in range(8)])
+            moved = corners @ M[:3, :3].T + M[:3, 3]
+            ds.aabb = np.stack([moved.min(axis=0), moved.max(axis=0)])
+        ds.world_from_file = self.data_frame()
+        return True
+
     #: A contracted model's :meth:`occupied_cells` stop at this many box half-sizes from the
     #: box's centre (the cells beyond reach infinity).
     CONTRACTED_CELLS_EXTENT = 4.0

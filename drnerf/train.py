@@ -333,6 +333,10 @@ class RayBatcher:
         self.depth = None if getattr(dataset, "depth", None) is None else \
             mi.Float(np.ascontiguousarray(dataset.depth.reshape(-1), np.float32))
         self.cams = CameraArrays.from_numpy(dataset.c2w, dataset.intrinsics)
+        #: ``[n, H, W]`` bool, the pixels rays are drawn from (the dataset's masks), or None
+        #: for all of them.
+        self.masks = getattr(dataset, "masks", None)
+        self._kept = {}                 # crop window -> flat indices of the pixels kept
         #: Squared error of each pixel when last drawn (error-proportional rays), or None.
         self.error = None
         #: Flat pixel indices of the last :meth:`sample`'s rays.
@@ -345,9 +349,25 @@ class RayBatcher:
         import mitsuba as mi
 
         n = self.n * self.H * self.W
+        if values is None and self.masks is not None:        # a masked pixel is never drawn
+            values = self.masks.reshape(-1).astype(np.float32)
         self.error = dr.full(mi.Float, 1.0, n) if values is None else \
             mi.Float(np.asarray(values, np.float32).ravel())
         dr.eval(self.error)
+
+    def kept_pixels(self, x0: int, y0: int, w: int, h: int):
+        """``mi.UInt32`` flat indices (c H + j) W + i of the pixels the masks keep inside the
+        crop window (all the kept pixels when the window keeps none)."""
+        import mitsuba as mi
+
+        key = (x0, y0, w, h)
+        if key not in self._kept:
+            inside = np.zeros_like(self.masks)
+            inside[:, y0:y0 + h, x0:x0 + w] = self.masks[:, y0:y0 + h, x0:x0 + w]
+            if not inside.any():
+                inside = self.masks
+            self._kept[key] = mi.UInt32(np.flatnonzero(inside.reshape(-1)).astype(np.uint32))
+        return self._kept[key]
 
     def record_errors(self, errors, active=None) -> None:
         """Store each ray's squared error (``mi.Float[R]``, detached) at its pixel; a pixel
@@ -392,7 +412,12 @@ class RayBatcher:
         from drnerf.rng import uniform, uniform_index
 
         x0, y0, w, h = self.crop_window(crop)
-        r = uniform_index(key, n_rays, 10, self.n * w * h)   # flat index into the n crops
+        if self.masks is None:
+            r = uniform_index(key, n_rays, 10, self.n * w * h)   # flat index into the n crops
+        else:                   # one of the pixels the masks keep (in the crop), uniformly
+            kept = self.kept_pixels(x0, y0, w, h)
+            r = dr.gather(mi.UInt32, kept, uniform_index(key, n_rays, 10, dr.width(kept)))
+            x0, y0, w, h = 0, 0, self.W, self.H               # r indexes the whole images
         if error_rays > 0 and crop >= 1.0 and self.error is not None:
             dist = mi.DiscreteDistribution(self.error)
             by_error = dist.sample(uniform(key, n_rays, 16))
@@ -639,8 +664,10 @@ class Trainer:
         gt = ds.composited(self.model.bg)
         model = self.model.replace()
         model.frame = self.field_frame()       # the validation poses are the dataset's
+        masks = [None] * len(ds) if ds.masks is None else ds.masks
         return float(np.mean([psnr_clipped(model.render_camera(
-            ds.c2w[i], ds.intrinsics[i], bg="model")["rgb"], gt[i]) for i in range(len(ds))]))
+            ds.c2w[i], ds.intrinsics[i], bg="model")["rgb"], gt[i], masks[i])
+            for i in range(len(ds))]))
 
     def field_frame(self):
         """With ``--pose-refine``: the :class:`drnerf.poses.Similarity` from the dataset's
@@ -1057,6 +1084,7 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
         if warp is None and not model.bounds.contract:
             msgs += views_meeting_box(td.train, model, data)
         step, state, opt_state = 0, None, None
+    check_pose_refine(config, td.train, data, model.field)     # before the run folder exists
     run_dir.mkdir(parents=True, exist_ok=True)
     held = lock_run(run_dir) if lock else None       # before the first write into the run
     try:
@@ -1312,6 +1340,23 @@ def set_level_weights(field, step: int, steps: int) -> None:
     field.level_weights = w
 
 
+def check_pose_refine(config: TrainConfig, train_ds, data, field) -> None:
+    """UserError (one line) for a ``--pose-refine`` run that cannot be: a dataset without a
+    Blender-style transforms_train.json (the refined poses are written as a copy of it),
+    a single image, or ``pose_c2f`` with a field without hash levels."""
+    if not config.pose_refine:
+        return
+    if not (Path(data) / "transforms_train.json").is_file():
+        raise UserError(f"--pose-refine needs a Blender-style dataset: the refined poses are "
+                        "written as RUN/transforms_train_refined.json, a copy of the dataset's "
+                        f"transforms_train.json with them; '{data}' is {train_ds.format}")
+    if config.pose_c2f and not hasattr(field, "level_weights"):
+        raise UserError(f"--pose-c2f needs a hash-grid field (fast, hashgrid), not "
+                        f"{config.field!r}")
+    if len(train_ds) < 2:
+        raise UserError("--pose-refine needs at least 2 training images")
+
+
 def pose_corrections_for(config: TrainConfig, train_ds, data: Path, saved: dict | None,
                          field=None):
     """The :class:`drnerf.poses.PoseCorrections` of a ``--pose-refine`` run (None otherwise),
@@ -1323,15 +1368,8 @@ def pose_corrections_for(config: TrainConfig, train_ds, data: Path, saved: dict 
         return None
     from drnerf.poses import PoseCorrections, scene_pivots
 
-    if not (Path(data) / "transforms_train.json").is_file():
-        raise UserError(f"--pose-refine needs a Blender-style dataset (transforms_train.json) "
-                        f"to write refined poses beside; '{data}' is {train_ds.format}")
+    check_pose_refine(config, train_ds, data, field)
     hash_levels = hasattr(field, "level_weights")
-    if config.pose_c2f and not hash_levels:
-        raise UserError(f"--pose-c2f needs a hash-grid field (fast, hashgrid), not "
-                        f"{config.field!r}")
-    if len(train_ds) < 2:
-        raise UserError("--pose-refine needs at least 2 training images")
     pivot = None
     if config.pose_pivot == "scene":
         centre = np.zeros(3) if train_ds.aabb is None else np.mean(train_ds.aabb, axis=0)
@@ -1408,6 +1446,9 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print,
     if data is None:
         raise UserError(f"run '{run_dir}' does not record its dataset: pass --data DATA")
     ds = load_dataset(data, split, downscale=rec.downscale, colorspace=rec.colorspace)
+    if model.move_into_run_frame(ds):
+        log(f"note: the cameras of '{data}' are taken from its files' frame into the run's "
+            "(each capture is put upright about its own cameras)")
     gt = np.clip(ds.composited(model.bg), 0.0, 1.0)
     with_ssim = min(ds.height, ds.width) >= 11      # SSIM's 11x11 Gaussian window
     if not with_ssim:
@@ -1430,9 +1471,10 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print,
     for i in range(len(ds)):
         out = model.render_camera(c2w[i], ds.intrinsics[i], bg="model", supersample=supersample)
         img = np.clip(out["rgb"], 0.0, 1.0)
+        mask = None if ds.masks is None else ds.masks[i]
         rows.append({"view": ds.names[i] if ds.names else str(i),
-                     "psnr": psnr_clipped(img, gt[i]),
-                     "ssim": float(ssim(img, gt[i])) if with_ssim else None})
+                     "psnr": psnr_clipped(img, gt[i], mask),
+                     "ssim": float(ssim(img, gt[i], mask=mask)) if with_ssim else None})
         if depth is not None and i not in no_depth:
             r = depth_ratios(out["depth"], out["opacity"], depth[i])
             rows[-1]["depth_ratio"] = float(np.median(r)) if r.size else None
@@ -1446,6 +1488,10 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print,
               "protocol": "pixel centres" if supersample == 1 else
               f"{supersample}x{supersample} sub-pixel centres, averaged",
               "rays_per_pixel": supersample * supersample}
+    if ds.masks is not None:
+        result["masked_out"] = {"fraction": float(1.0 - ds.masks.mean()),
+                                "protocol": "the pixels the dataset's masks leave out are "
+                                            "not scored"}
     if depth is not None:
         r = np.concatenate(ratios)
         result["depth"] = {

@@ -95,3 +95,19 @@ def test_info_describes_a_run(tmp_path, capsys):
     assert main(["info", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no checkpoint at" in err[0]
+
+
+def test_every_command_with_a_progress_bar_takes_both_spellings():
+    """--quiet and --no-progress are one switch wherever a command shows a progress bar, so
+    the flag a user learnt on one command works on the next."""
+    from drnerf.cli import build_parser
+
+    parser = build_parser()
+    for command, extra in (("dataset", ["s.xml", "--out", "d"]), ("train", ["d", "--out", "r"]),
+                           ("demo", []), ("export", ["r"]), ("fit2d", ["i.png", "--out", "o"])):
+        for flag in ("--quiet", "--no-progress"):
+            args = vars(parser.parse_args([command, *extra, flag]))
+            assert [k for k, v in args.items() if v is True] == \
+                [("no_progress" if command in ("train", "demo") else "quiet")], (command, flag)
+            args = vars(parser.parse_args([command, *extra]))
+            assert args["no_progress" if command in ("train", "demo") else "quiet"] is False

@@ -433,6 +433,84 @@ def test_render_poses_and_export_in_the_files_frame(tmp_path, rng, capsys):
     assert _in_frame(SimpleNamespace(frame="run"), model, pts) is pts
 
 
+def test_another_capture_of_the_same_world_is_seen_in_the_runs_frame(tmp_path, rng, capsys):
+    """A COLMAP capture is put upright about its own cameras, so a second model of the same
+    world with fewer cameras has another upright frame. eval --data and render --data take
+    its cameras through the files' frame into the run's: the test views both captures share
+    (same images, same COLMAP poses) score and render exactly as from the run's own data."""
+    import shutil
+
+    from drnerf.io import read_image
+    from drnerf.model import load_model
+
+    c2w = forward_c2w(12, rng)
+    write_capture(tmp_path / "a", rng, c2w, h=12, w=16, fx=14.0, fy=14.0)
+    write_capture(tmp_path / "b", rng, c2w[:9], h=12, w=16, fx=14.0, fy=14.0)
+    for k in range(9):                     # the same images under the same names
+        name = f"IMG_{k:04d}.jpg.png"
+        shutil.copy(tmp_path / "a" / "images" / name, tmp_path / "b" / "images" / name)
+    run = tmp_path / "run"
+    assert main(["train", str(tmp_path / "a"), "--out", str(run), "--iters", "6",
+                 "--val-every", "0", "--no-progress"]) == 0
+    model = load_model(run)
+    a, b = load_dataset(tmp_path / "a", "test"), load_dataset(tmp_path / "b", "test")
+    assert a.names == b.names == ["images/IMG_0000.jpg.png", "images/IMG_0008.jpg.png"]
+    assert np.abs(a.c2w - b.c2w).max() > 0.05          # two upright frames
+    assert not model.move_into_run_frame(a)              # the run's own: nothing moves
+    lo, hi = b.aabb
+    assert model.move_into_run_frame(b)
+    np.testing.assert_allclose(b.c2w, a.c2w, atol=1e-9)
+    np.testing.assert_allclose(b.world_from_file, model.data_frame(), atol=0)
+    assert np.all(b.aabb[1] - b.aabb[0] >= (hi - lo).min() - 1e-9)
+    capsys.readouterr()
+    assert main(["eval", str(run)]) == 0
+    own = json.loads((run / "eval_test.json").read_text())["per_view"]
+    assert main(["eval", str(run), "--data", str(tmp_path / "b")]) == 0
+    assert "taken from its files' frame into the run's" in capsys.readouterr().out
+    other = json.loads((run / "eval_test_data-b.json").read_text())["per_view"]
+    assert [r["view"] for r in other] == [r["view"] for r in own]
+    np.testing.assert_allclose([r["psnr"] for r in other], [r["psnr"] for r in own],
+                               rtol=1e-6)
+    for folder, extra in (("ra", []), ("rb", ["--data", str(tmp_path / "b")])):
+        assert main(["render", str(run), "--split", "test", "--out", str(tmp_path / folder),
+                     *extra]) == 0
+    for fa in sorted((tmp_path / "ra").glob("*.png")):
+        np.testing.assert_allclose(read_image(tmp_path / "rb" / fa.name), read_image(fa),
+                                   atol=1.5 / 255)
+
+
+def test_localize_takes_a_captures_camera_and_refuses_non_square_pixels(tmp_path, rng,
+                                                                        capsys):
+    """A pose file without intrinsics: localize takes the camera of the run's dataset (here
+    COLMAP's PINHOLE, fx = fy = 14 at 16x12, the principal point at the centre). A camera
+    with fx != fy cannot be Mitsuba's perspective sensor: one line, exit 2."""
+    from drnerf.poses import read_pose_file
+
+    for name, fy in (("sq", 14.0), ("rect", 15.0)):
+        write_capture(tmp_path / name, rng, forward_c2w(9, rng), h=12, w=16, fx=14.0, fy=fy)
+        assert main(["train", str(tmp_path / name), "--out", str(tmp_path / f"run_{name}"),
+                     "--iters", "4", "--val-every", "0", "--no-progress"]) == 0
+        test = load_dataset(tmp_path / name, "test")
+        (tmp_path / "init.json").write_text(json.dumps(
+            {"frames": [{"transform_matrix": test.c2w[0].tolist()}]}))
+        out = tmp_path / f"pose_{name}.json"
+        capsys.readouterr()
+        rc = main(["localize", str(tmp_path / f"run_{name}"),
+                   str(tmp_path / name / test.names[0]), "--init", str(tmp_path / "init.json"),
+                   "--iters", "2", "--out", str(out)])
+        if name == "sq":
+            assert rc == 0
+            saved = json.loads(out.read_text())
+            assert (saved["fl_x"], saved["fl_y"], saved["cx"], saved["cy"], saved["w"],
+                    saved["h"]) == (14.0, 14.0, 8.0, 6.0, 16, 12)
+            assert saved["camera_angle_x"] == pytest.approx(2 * math.atan(8 / 14))
+            assert np.isfinite(read_pose_file(out)[0]).all()
+        else:
+            err = capsys.readouterr().err.strip().splitlines()
+            assert rc == 2 and len(err) == 1 and not out.exists()
+            assert "non-square pixels (fx 14, fy 15)" in err[0]
+
+
 def test_linked_image_folders_load_and_names_may_not_leave_the_folder(tmp_path, rng):
     """images/ may be a link to a folder shared with another capture (the check is on the
     name as written); a name with '..' that leaves the folder is one line."""

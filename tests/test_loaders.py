@@ -126,6 +126,25 @@ def test_nerfstudio_global_intrinsics_and_deterministic_split(tmp_path, rng):
         load_dataset(tmp_path, "val")
 
 
+def test_file_paths_leaving_the_folder_or_absolute_are_read_as_others_read_them(tmp_path,
+                                                                               rng):
+    """A transforms.json in a subfolder of its capture names '../images/f.png', and one
+    written by a script may name absolute paths: both load the same images as the file at
+    the top (names relative to the folder of the JSON file)."""
+    write_nerfstudio(tmp_path / "cap", rng, n=10)
+    top = load_dataset(tmp_path / "cap", "train")
+    meta = json.loads((tmp_path / "cap" / "transforms.json").read_text())
+    for name, to in (("sub", lambda f: "../" + f), ("abs", lambda f: str(tmp_path / "cap" / f))):
+        (tmp_path / "cap" / name).mkdir()
+        frames = [{**fr, "file_path": to(fr["file_path"])} for fr in meta["frames"]]
+        (tmp_path / "cap" / name / "transforms.json").write_text(
+            json.dumps({**meta, "frames": frames}))
+        ds = load_dataset(tmp_path / "cap" / name, "train")
+        assert ds.names == ["../" + n for n in top.names]
+        np.testing.assert_array_equal(ds.images, top.images)
+        np.testing.assert_array_equal(ds.c2w, top.c2w)
+
+
 def test_nerfstudio_per_frame_intrinsics_and_split_lists(tmp_path, rng):
     lists = {"train_filenames": ["images/f_01.png", "images/f_03.png"],
              "test_filenames": ["images/f_02.png"], "val_filenames": []}
@@ -186,7 +205,7 @@ def _rewrite(path, fn):
 @pytest.mark.parametrize("mutate, message", [
     (lambda m: m["frames"][0].update(transform_matrix=np.eye(3).tolist()), "4x4"),
     (lambda m: m["frames"][0]["transform_matrix"][0].__setitem__(3, float("nan")), "NaN"),
-    (lambda m: m["frames"][0].update(file_path="../../etc/passwd"), "outside the dataset"),
+    (lambda m: m["frames"][0].update(file_path="../../no/such/image"), "does not exist"),
     (lambda m: m["frames"][0].update(file_path="./train/missing"), "does not exist"),
     (lambda m: m.update(frames=[]), "empty"),
     (lambda m: m.pop("camera_angle_x"), "intrinsics"),

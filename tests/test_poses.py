@@ -417,6 +417,7 @@ def test_bad_pose_refine_config_is_one_line_and_exit_2(sphere_run, tmp_path, cap
     assert main(_train_args(root, tmp_path / "run", "--iters", "2", *extra)) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and words in err[0]
+    assert not (tmp_path / "run").exists()          # refused before the run folder exists
 
 
 # ------------------------------------------------------------------------------ localize CLI

@@ -39,7 +39,8 @@ def add_arguments(parser) -> None:
                         help="frames of the orbit video, played at 12 per second (default 36)")
     parser.add_argument("--scene", default=None, metavar="XML",
                         help=f"Mitsuba scene (default: the bundled scenes/{SCENE})")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--no-progress", "--quiet", action="store_true", dest="no_progress",
+                        help="no progress bars")
 
 
 def run(args) -> int:

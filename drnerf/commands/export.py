@@ -44,7 +44,8 @@ def add_arguments(p) -> None:
                         "of its dataset as loaded) or data (that of the dataset's files: for "
                         "LLFF and COLMAP captures, which drnerf puts upright, COLMAP's own "
                         "frame, where its point cloud lies); --bbox is then in that frame too")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", "--no-progress", action="store_true", dest="quiet",
+                   help="no progress bar")
 
 
 def _level(text: str):

@@ -36,7 +36,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "5000,10000 up to --iters; the last iteration is always included)")
     p.add_argument("--eval-every", type=int, default=0,
                    help="full-image PSNR every N steps for the curve (default: iters/50)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", "--no-progress", action="store_true", dest="quiet",
+                   help="no progress bar")
 
 
 def _parse_snapshots(text):

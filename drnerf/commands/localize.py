@@ -14,7 +14,8 @@ def add_arguments(parser) -> None:
                         help="starting pose: JSON with a 4x4 OpenGL camera-to-world (a list, "
                              "{\"transform_matrix\": ...} or a transforms file: its first frame); "
                              "its camera_angle_x / fl_x... give the intrinsics (else the run's "
-                             "dataset)")
+                             "dataset's camera: the one of the image's name, else of its "
+                             "size)")
     parser.add_argument("--method", choices=["lm", "adam"], default="lm",
                         help="optimiser: lm (Levenberg-Marquardt with the reverse-mode gradient "
                              "and the forward-mode Jacobian of mi.render, coarse to fine on "
@@ -64,7 +65,8 @@ def run(args) -> int:
     c2w_gt = read_pose_file(args.gt)[0] if args.gt else None
     model = load_model(args.run)
     h, w = read_image(args.image).shape[:2]
-    K = intrinsics_for(pose_meta, model.record.data, w, h)
+    K = intrinsics_for(pose_meta, model.record.data, w, h, int(model.record.downscale or 1),
+                       args.image)
     target = load_target(args.image, K, model.bg, model.record.colorspace)
 
     def log(it, loss):

@@ -139,20 +139,32 @@ def _dataset_path(args, record, required: bool):
     return data
 
 
-def _first_split(args, record, kw):
-    """The run's dataset's first split of test, val, train (None without a dataset or split):
-    the camera and framing that orbits and camera paths fall back on."""
-    from drnerf.loaders import has_split, load_dataset
+def _in_run_frame(model, data, split, kw, say: bool = False):
+    """Split ``split`` of ``data`` with its cameras in the run's world frame
+    (:meth:`drnerf.model.Model.move_into_run_frame`); ``say``: print a note when they move."""
+    from drnerf.loaders import load_dataset
 
-    data = _dataset_path(args, record, required=False)
+    ds = load_dataset(data, split, **kw)
+    if model.move_into_run_frame(ds) and say:
+        print(f"note: the cameras of '{data}' are taken from its files' frame into the run's "
+              "(each capture is put upright about its own cameras)")
+    return ds
+
+
+def _first_split(args, model, kw):
+    """The run's dataset's first split of test, val, train (None without a dataset or split),
+    in the run's frame: the camera and framing that orbits and camera paths fall back on."""
+    from drnerf.loaders import has_split
+
+    data = _dataset_path(args, model.record, required=False)
     if data is None:
         return None
     split = next((s for s in ("test", "val", "train") if has_split(data, s)), None)
-    return load_dataset(data, split, **kw) if split else None
+    return _in_run_frame(model, data, split, kw) if split else None
 
 
 def _views(args, model) -> list:
-    from drnerf.loaders import has_split, load_dataset
+    from drnerf.loaders import has_split
     from drnerf.errors import UserError
     from drnerf.views import (orbit_defaults, orbit_views, resize_intrinsics,
                               sensor_circle_views, split_views)
@@ -166,11 +178,12 @@ def _views(args, model) -> list:
         data = _dataset_path(args, rec, required=True)
         if not has_split(data, split):
             raise UserError(f"dataset '{data}' has no {split!r} split: choose another --split")
-        views = split_views(load_dataset(data, split, **kw), args.width, args.height)
+        views = split_views(_in_run_frame(model, data, split, kw, say=True), args.width,
+                            args.height)
         return views[:args.limit] if args.limit else views
     from pathlib import Path
 
-    first = _first_split(args, rec, kw)
+    first = _first_split(args, model, kw)
     if first is None and args.data is None and rec.data and not Path(rec.data).is_dir():
         print(f"note: the run's dataset '{rec.data}' was not found, so the orbit does not "
               "follow its framing: up +Z about the box's centre (give --data DATA for it)")
@@ -194,7 +207,7 @@ def _path_views(args, model, kw) -> list:
     from drnerf.errors import UserError
     from drnerf.views import orbit_defaults, resize_intrinsics, View
 
-    fallback = orbit_defaults(_first_split(args, model.record, kw), model.bounds)["K"]
+    fallback = orbit_defaults(_first_split(args, model, kw), model.bounds)["K"]
     to_run = model.data_frame() if args.frame == "data" else np.eye(4)
     views = [View(v.name, to_run @ v.c2w, resize_intrinsics(v.K, args.width, args.height))
              for v in read_cameras(args.poses, fallback_K=fallback, mirrored_ok=True)]

@@ -110,7 +110,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--resume", action="store_true",
                         help="continue the run in --out from its last checkpoint (same result "
                              "as an uninterrupted run)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--no-progress", "--quiet", action="store_true", dest="no_progress",
+                        help="no progress bar")
     parser.add_argument("--viewer", action="store_true",
                         help="serve a live web viewer while training (see 'drnerf view'); "
                              "it takes at most ~10%% of the training time")

@@ -63,6 +63,8 @@ def start_viewer(host: str, port: int, model, data, out_dir, resolution=None,
     from drnerf.viewer.app import Viewer, load_splits
 
     splits = load_splits(data, downscale) if data is not None else {}
+    for ds in splits.values() if model is not None else ():
+        model.move_into_run_frame(ds)
     viewer = Viewer(host, port)
     viewer.show_dataset(splits, aabb=None if model is None else model.aabb)
     if model is not None:

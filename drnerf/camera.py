@@ -94,6 +94,9 @@ class Intrinsics:
         h = meta.get("h", height)
         if w is None or h is None:
             raise ValueError("transforms: image size unknown: no 'w'/'h' and no width/height given")
+        for key, v in (("w", w), ("h", h)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or v != int(v) or v < 1:
+                raise ValueError(f"'{key}' must be a positive whole number of pixels, got {v!r}")
         if "fl_x" in meta:
             fl_x = float(meta["fl_x"])
             return cls(fl_x, float(meta.get("fl_y", fl_x)), float(meta.get("cx", 0.5 * w)),

@@ -78,7 +78,7 @@ def _transforms_views(meta: dict, where: str, size, fallback_K, mirrored_ok: boo
     from drnerf.loaders import _check_distortion
     from drnerf.views import View, resize_intrinsics
 
-    keys = _INTRINSIC_KEYS + ("k1", "k2", "k3", "k4", "p1", "p2")
+    keys = _INTRINSIC_KEYS + ("k1", "k2", "k3", "k4", "p1", "p2", "camera_model", "is_fisheye")
     frames = meta["frames"]
     stems = [Path(str(f.get("file_path")).replace("\\", "/")).stem
              if isinstance(f, dict) and f.get("file_path")

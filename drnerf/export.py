@@ -716,6 +716,7 @@ def training_cameras(model, data=None, max_views: int | None = None) -> list:
         raise UserError(f"the run's training dataset {str(path)!r} is not there: give it with "
                         "--data DATA")
     ds = load_dataset(path, "train")
+    model.move_into_run_frame(ds)
     if max_views is not None:
         if int(max_views) < 1:
             raise UserError(f"--views must be positive, got {max_views}")

@@ -48,6 +48,23 @@ def check_output_file(path, flag: str | None = None) -> None:
         raise UserError(f"cannot write {what}: folder '{p.parent}' is not writable")
 
 
+def check_not_an_input(path, inputs: dict, flag: str, folder: bool = False) -> None:
+    """UserError (one line) when the output ``path`` of option ``flag`` is one of the
+    command's ``inputs`` ({what: path}, e.g. {'A': a, 'B': b}), which writing it would
+    overwrite; ``folder``: ``path`` is an output folder, which may not be an input folder
+    nor lie inside one (what it writes there would be read as input next time)."""
+    out = Path(path).resolve()
+    for what, given in inputs.items():
+        if given is None:
+            continue
+        src = Path(given).resolve()
+        if out == src or (folder and src.is_dir() and src in out.parents):
+            how = "is" if out == src else "lies inside"
+            raise UserError(f"{flag} '{path}' {how} the input {what} ('{given}'): writing there "
+                            "would overwrite or add to what is read; choose another "
+                            + ("folder" if folder else "file"))
+
+
 @contextlib.contextmanager
 def atomic_output(path):
     """Yield a temporary path next to ``path``; rename it to ``path`` if the block succeeds.

@@ -539,13 +539,23 @@ def _load_blender(root: Path, split: str, downscale: int, colorspace: str) -> Da
 # --------------------------------------------------------------------------------------------
 
 def _check_distortion(meta: dict, where: str) -> None:
-    """UserError for cameras with lens distortion (a camera path to render, where drnerf's
-    pinhole cameras cannot follow it)."""
+    """UserError for cameras with lens distortion or a model other than the pinhole (a
+    camera path to render, where drnerf's pinhole cameras cannot follow it)."""
+    model = str(meta.get("camera_model", "PINHOLE")).upper()
+    if meta.get("is_fisheye") is True:
+        model = "fisheye (is_fisheye)"
+    if model not in PINHOLE_MODELS:
+        raise UserError(f"{where}: camera_model {model} is not supported for cameras to "
+                        "render; give pinhole cameras (camera_model PINHOLE or OPENCV)")
     for k in ("k1", "k2", "k3", "k4", "p1", "p2"):
         if float(meta.get(k, 0.0) or 0.0) != 0.0:
             raise UserError(f"{where}: lens distortion ({k}={meta[k]}) is not supported for "
                             "cameras to render; give pinhole cameras")
 
+
+#: nerfstudio camera models of a pinhole camera with (at most) OpenCV's radial and
+#: tangential distortion.
+PINHOLE_MODELS = ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE", "RADIAL", "SIMPLE_RADIAL")
 
 #: The OpenCV distortion coefficients drnerf removes from nerfstudio images.
 OPENCV_COEFFS = ("k1", "k2", "k3", "p1", "p2")
@@ -557,7 +567,7 @@ def opencv_distortion(meta: dict, where: str) -> tuple | None:
     model = str(meta.get("camera_model", "OPENCV")).upper()
     if meta.get("is_fisheye") is True:          # instant-ngp's colmap2nerf flag
         model = "fisheye (is_fisheye)"
-    if model not in ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE", "RADIAL", "SIMPLE_RADIAL"):
+    if model not in PINHOLE_MODELS:
         raise UserError(f"{where}: camera_model {model} is not supported (OpenCV and pinhole "
                         "cameras are); undistort the images to pinhole ones first")
     try:
@@ -1024,13 +1034,19 @@ def _capture_dataset(root: Path, split: str, fmt: str, where: str, c2w_file: np.
     images, Ks = _load_views(root, entries, factor, where,
                              declared=f"the split's first image ('{rel[chosen[0]]}') is")
     forward = looks_one_way(c2w_all)
+    if forward and bds is None:
+        raise UserError(f"{where}: the cameras all look one way (a forward-facing capture), "
+                        "which drnerf bounds by the depth of the 3D points its images observe, "
+                        "and the model has none in front of them: triangulate points (COLMAP's "
+                        "point_triangulator) or give LLFF's poses_bounds.npy")
     if forward:
         aabb = _frustum_box(c2w_all, K_all, 0.9 * bds[:, 0], bds[:, 1])
     else:                                               # cameras around the content: 360
         aabb = guess_box(c2w_all, where)
     return Dataset(images, c2w_all[chosen], Ks, None, None, aabb, "srgb", split, root, fmt,
                    names=[rel[i] for i in chosen],
-                   depth_bounds=(float(bds[:, 0].min()), float(bds[:, 1].max())),
+                   depth_bounds=None if bds is None else
+                   (float(bds[:, 0].min()), float(bds[:, 1].max())),
                    forward_facing=forward, world_from_file=world_from_file,
                    box_guessed=not forward)
 
@@ -1065,7 +1081,8 @@ def _colmap_files(root: Path, names: list, downscale: int, where: str) -> tuple:
 def colmap_depth_bounds(images: list, points: dict, where: str) -> np.ndarray:
     """(n, 2) near/far of each image: the 0.1th and 99.9th percentile of the depth (along
     its optical axis) of the 3D points it observes; an image that observes none gets the
-    nearest near and farthest far of the others."""
+    nearest near and farthest far of the others. None when no image observes a point (a
+    model of known poses before triangulation)."""
     order = np.argsort(points["ids"])
     ids, xyz = points["ids"][order], points["xyz"][order]
     bds = np.full((len(images), 2), np.nan)
@@ -1082,8 +1099,7 @@ def colmap_depth_bounds(images: list, points: dict, where: str) -> np.ndarray:
         if z.size:
             bds[k] = np.percentile(z, COLMAP_BOUND_PERCENTILES)
     if np.all(np.isnan(bds[:, 0])):
-        raise UserError(f"{where}: no image observes a 3D point in front of it; drnerf bounds a "
-                        "COLMAP capture by its points3D")
+        return None
     lonely = np.isnan(bds[:, 0])
     bds[lonely] = (np.nanmin(bds[:, 0]), np.nanmax(bds[:, 1]))
     bds[:, 1] = np.maximum(bds[:, 1], bds[:, 0] * 1.01)       # one point: a thin interval
@@ -1102,9 +1118,6 @@ def _load_colmap(root: Path, split: str, downscale: int) -> Dataset:
     if len(images) < 2:
         raise UserError(f"{where}: {len(images)} registered image(s); a capture needs at least "
                         f"2 (every {LLFF_HOLD}th is held out as test)")
-    if points is None:
-        raise UserError(f"{where}: no points3D.bin or points3D.txt; drnerf bounds a COLMAP "
-                        "capture by its 3D points")
     files, factor = _colmap_files(root, [im.name for im in images], int(downscale), where)
     chosen = _held_out_split(len(images), split, root, "COLMAP data")
     c2w_file = np.stack([np.linalg.inv(im.world_to_camera()) @ GL_TO_OPENCV for im in images])
@@ -1126,7 +1139,7 @@ def _load_colmap(root: Path, split: str, downscale: int) -> Dataset:
             check_distortion_monotone(c, K, f"{where} camera {cam.id}")
         K_all.append(K)
         coeffs.append(c)
-    bds = colmap_depth_bounds(images, points, where)
+    bds = None if points is None else colmap_depth_bounds(images, points, where)
     return _capture_dataset(root, split, "colmap", where, c2w_file, K_all, files, chosen, bds,
                             factor, coeffs)
 

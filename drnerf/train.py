@@ -1132,7 +1132,7 @@ def views_meeting_box(ds, model, data) -> list:
     box = b.aabb if b.aabb is not None else (
         (cfg.aabb_min, cfg.aabb_max) if hasattr(cfg, "aabb_min") else None)
     if box is None:
-        return []
+        return _views_looking_apart(ds, b.near, b.far)
     near, far = (0.0, np.inf) if b.aabb is not None else (b.near, b.far)
     box = np.asarray(box, np.float64).reshape(2, 3)
     g = (np.arange(BOX_CHECK_GRID) + 0.5) / BOX_CHECK_GRID
@@ -1157,9 +1157,37 @@ def views_meeting_box(ds, model, data) -> list:
             "by diag(1, -1, -1, 1) (README, Conventions); or give the box the cameras see "
             "(--box)")
     names = ds.names if len(ds.names) == len(ds) else [f"view {k}" for k in range(len(ds))]
+    guessed = "" if not getattr(ds, "box_guessed", False) or b.aabb is None else (
+        "; the box is drnerf's guess from the cameras (the files give no aabb, near or far), "
+        "so give the scene's with --box X0,Y0,Z0,X1,Y1,Z1 (the files' frame)")
     return [f"note: {len(blind)} of the {len(ds)} training views see nothing of the scene box "
             f"{_box_text(box)} (first: {names[blind[0]]}): their rays train only the "
-            "background"]
+            f"background{guessed}"]
+
+
+def _views_looking_apart(ds, near, far) -> list:
+    """For a run bounded by near/far alone (no box to check): a log line (in a list) when
+    cameras that surround something (not all looking one way) look away from one another,
+    every optical axis between near and far passing farther from the cameras' centroid than
+    the cameras' mean distance from it; else []. Inward-looking cameras pass through it."""
+    from drnerf.loaders import looks_one_way
+
+    c2w = np.asarray(ds.c2w, np.float64)
+    if near is None or far is None or len(c2w) < 3 or looks_one_way(c2w):
+        return []
+    o = c2w[:, :3, 3]
+    d = -c2w[:, :3, 2] / np.linalg.norm(c2w[:, :3, 2], axis=1, keepdims=True)
+    c = o.mean(axis=0)
+    spread = float(np.mean(np.linalg.norm(o - c, axis=1)))
+    t = np.clip(np.einsum("ij,ij->i", c - o, d), near, far)
+    miss = np.linalg.norm(o + t[:, None] * d - c, axis=1)
+    if spread == 0.0 or not np.all(miss > spread):
+        return []
+    return [f"note: the {len(c2w)} training cameras look away from one another: between near "
+            f"{near:g} and far {far:g} no optical axis comes within {spread:.3g} (the cameras' "
+            "mean distance from their centre) of their centre. Poses written in OpenCV/COLMAP "
+            "axes read as OpenGL ones do this: multiply each transform_matrix by "
+            "diag(1, -1, -1, 1) (README, Conventions)"]
 
 
 def resume_data(run_dir, recorded, given):
@@ -1407,6 +1435,25 @@ def other_dataset(data, run_data) -> str | None:
     return None if same else (Path(data).resolve().name or "other")
 
 
+def other_scene_note(data, run_data) -> str | None:
+    """One line when ``data`` and the run's own dataset ``run_data`` were both rendered by
+    ``drnerf dataset`` from different scene files (or -D values), by their ``dataset.json``:
+    ``data``'s views then show a scene the run did not learn; None otherwise."""
+    from drnerf.loaders import drnerf_meta
+
+    if data is None or run_data is None or not Path(data).is_dir() or \
+            not Path(run_data).is_dir():
+        return None
+    mine, theirs = drnerf_meta(Path(run_data)), drnerf_meta(Path(data))
+    key = ("scene_sha256", "scene_params")
+    if not mine or not theirs or not mine.get(key[0]) or not theirs.get(key[0]) or \
+            [mine.get(k) or None for k in key] == [theirs.get(k) or None for k in key]:
+        return None
+    return (f"note: '{data}' was rendered from {theirs.get('scene')!r}, the run's dataset from "
+            f"{mine.get('scene')!r} (another file, or other -D values): its views show a scene "
+            "the run did not learn")
+
+
 def evaluate_run(run_dir, data=None, split: str = "test", log=print,
                  align_poses=None, supersample: int = 1) -> dict:
     """PSNR and SSIM of every view of ``split``, rendered from the run's checkpoint.
@@ -1445,6 +1492,9 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print,
     data = data if data is not None else rec.data
     if data is None:
         raise UserError(f"run '{run_dir}' does not record its dataset: pass --data DATA")
+    note = other_scene_note(data, rec.data) if other else None
+    if note:
+        log(note)
     ds = load_dataset(data, split, downscale=rec.downscale, colorspace=rec.colorspace)
     if model.move_into_run_frame(ds):
         log(f"note: the cameras of '{data}' are taken from its files' frame into the run's "

@@ -286,6 +286,8 @@ def check_video_path(path, out_dir=None) -> Path:
     created = out_dir is not None and path.parent.resolve() == Path(out_dir).resolve()
     if not (path.parent.is_dir() or created):
         raise UserError(f"--video '{path}': folder '{path.parent}' does not exist")
+    if path.is_dir():
+        raise UserError(f"--video '{path}' is a folder: give the video's file name")
     return path
 
 
@@ -400,12 +402,13 @@ def write_video(path, frames: list, fps: float = 24.0) -> Path:
 # ------------------------------------------------------------------------------------- a run
 
 def render_views(model, views: list, out_dir, bg="model", video=None, fps: float = 24.0,
-                 chunk_samples: int | None = None, log=print, supersample: int = 1) -> dict:
+                 chunk_samples: int | None = None, log=print, supersample: int = 1,
+                 announce: str | None = None) -> dict:
     """Render every view of ``model`` (:class:`drnerf.model.Model`) and write its files;
     optionally a video of the sRGB frames. ``bg``: 'model' (the run's), None (straight-alpha
     PNGs) or 3 floats. ``supersample``: s x s rays per pixel, averaged (a box filter). A
     view too large for the free memory raises :class:`UserError` before anything is
-    rendered.
+    rendered. ``announce``: a line logged once the output is checked, before the first view.
 
     Returns ``{'views': [{name: paths}], 'video': path | None, 'seconds_per_view': float}``.
     """
@@ -421,6 +424,8 @@ def render_views(model, views: list, out_dir, bg="model", video=None, fps: float
         require_memory(largest.K.width * largest.K.height * (WRITE_BYTES_PER_PIXEL + frames),
                        f"rendering a {largest.K.width}x{largest.K.height} view")
     make_output_folder(out_dir)
+    if announce:
+        log(announce)
     frames, written, t0 = [], [], time.perf_counter()
     for i, view in enumerate(views):
         result = model.render_camera(view.c2w, view.K, bg=None, chunk_samples=chunk_samples,

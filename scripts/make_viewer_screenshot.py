@@ -29,10 +29,11 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     import test_viewer_browser as tb
+    import viewer_data
     from selenium.webdriver.common.by import By
 
     tb.WINDOW = (1280, 800)
-    port = tb._free_port()
+    port = viewer_data.free_port()
     server = subprocess.Popen([sys.executable, "-m", "drnerf", "view", args.run, "--port",
                                str(port), "--resolution", str(args.resolution)],
                               stdout=subprocess.PIPE, text=True)

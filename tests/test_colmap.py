@@ -259,6 +259,13 @@ def test_colmap_cameras_around_an_object_and_downscaled_images(tmp_path, rng):
     np.testing.assert_allclose(ds.images[0, ..., :3], images[("images_2", 1)], atol=1e-6)
     K = ds.intrinsics[0]
     assert (K.fx, K.fy, K.cx, K.cy, K.width, K.height) == (3.5, 3.75, 2.0, 1.5, 4, 3)
+    # a model of known poses, not triangulated (no points3D): the same cameras and box
+    (tmp_path / "sparse" / "0" / "points3D.bin").rename(tmp_path / "points3D.bin")
+    bare = load_dataset(tmp_path, "train", downscale=2)
+    np.testing.assert_array_equal(bare.c2w, ds.c2w)
+    np.testing.assert_array_equal(bare.aabb, ds.aabb)
+    assert bare.depth_bounds is None and ds.depth_bounds == pytest.approx((2.002, 3.998))
+    (tmp_path / "points3D.bin").rename(tmp_path / "sparse" / "0" / "points3D.bin")
     (tmp_path / "images_2" / "IMG_0003.jpg.png").unlink()        # incomplete: images/ then
     ds = load_dataset(tmp_path, "train", downscale=2)
     assert ds.images.shape[1:3] == (3, 4) and ds.intrinsics[0].fx == 3.5
@@ -337,9 +344,9 @@ def test_colmap_bad_input_is_one_line(tmp_path, rng, capsys):
     refused(root, "1 registered image")
     root = capture("nopts")
     (root / "sparse/0/points3D.bin").unlink()
-    refused(root, "no points3D.bin or points3D.txt")
+    refused(root, "the cameras all look one way .* and the model has none in front of them")
     root = capture("behind", depths=[[-1.0], [-2.0], []])
-    refused(root, "no image observes a 3D point in front of it")
+    refused(root, "the cameras all look one way .* and the model has none in front of them")
     root = capture("tall")
     for f in (root / "images").iterdir():
         write_png(f, np.zeros((8, 6, 3), np.float32))

@@ -544,6 +544,9 @@ def _bad_cases(tmp_path, rng):
     (tmp_path / "empty").mkdir()
     (tmp_path / "full").mkdir()
     _exr(tmp_path / "full" / "x.exr", rgb)
+    write_png(tmp_path / "b.png", rgb[::-1])
+    (tmp_path / "full2").mkdir()
+    _exr(tmp_path / "full2" / "x.exr", rgb)
     return {
         "sizes": (["a.exr", "small.exr"], "different sizes"),
         "missing channel": (["a.exr", "a.exr", "--channels", "depth"], "no channel"),
@@ -565,6 +568,11 @@ def _bad_cases(tmp_path, rng):
                                    "in [0, 1]"),
         "json is a folder": (["a.exr", "a.exr", "--json", str(tmp_path / "full")],
                              "it is a folder"),
+        "json not .json": (["a.exr", "small.exr", "--json", str(tmp_path / "out.png")],
+                           "must end in .json"),
+        "heatmap is A": (["a.png", "b.png", "--heatmap", "a.png"], "is the input A"),
+        "heatmap is B": (["a.png", "b.png", "--heatmap", "b.png"], "is the input B"),
+        "heatmap in A": (["full", "full2", "--heatmap", "full/maps"], "lies inside the input A"),
     }
 
 
@@ -573,7 +581,8 @@ def _bad_cases(tmp_path, rng):
                                   "bad metric", "bad heatmap", "ssim too small", "bad bg",
                                   "bg out of range", "bad threshold", "unknown kind",
                                   "flip out of range", "flip kind out of range",
-                                  "json is a folder"])
+                                  "json is a folder", "json not .json",
+                                  "heatmap is A", "heatmap is B", "heatmap in A"])
 def test_bad_input_exits_2_with_one_line(tmp_path, capsys, rng, case):
     argv, expected = _bad_cases(tmp_path, rng)[case]
     argv = [str(tmp_path / x) if i < 2 else x for i, x in enumerate(argv)]

@@ -416,6 +416,8 @@ def test_bad_scene_files(tmp_path, capsys):
     (["--fill", "1"], "--fill must be between 0 and 1"),
     (["--test-spp", "0"], "--test-spp must be a positive integer"),
     (["--poses", "missing.json"], "--poses file 'missing.json' does not exist"),
+    (["--poses", "cams.json", "--train", "4", "--val", "1"],
+     "--train 4 --val 1: with --poses the dataset is the file's cameras alone"),
     (["--shard", "2/2"], "--shard"),
     (["--shard", "x"], "--shard must look like I/N"),
     (["--res", "32", "--width", "16"], "either --res or --width/--height"),
@@ -660,3 +662,33 @@ def test_a_scene_without_a_light_or_views_that_miss_it_are_refused(tmp_path, cap
         assert len(err) == 1 and "every one of the 4 rendered views is empty" in err[0]
         assert not any(p.suffix in (".png", ".exr", ".json") and not p.name.startswith(".")
                        for p in (tmp_path / "b").rglob("*"))
+
+
+def test_another_scenes_dataset_given_with_data_gets_a_note(tmp_path, capsys):
+    """eval, render and export --data with a dataset rendered from another scene file than
+    the run's: one note naming both scenes (the numbers it gives are of a scene the run did
+    not learn); the run's own dataset, or a copy of it, gets none."""
+    import shutil
+
+    for name, r in (("a", 1.0), ("b", 0.5)):
+        (tmp_path / f"{name}.xml").write_text(SPHERE_XML.format(x=0, y=0, z=0, r=r))
+        assert main(["dataset", str(tmp_path / f"{name}.xml"), "--out", str(tmp_path / name),
+                     "--res", "12", "--train", "3", "--val", "1", "--test", "1", "--spp", "1",
+                     "--quiet"]) == 0
+    shutil.copytree(tmp_path / "a", tmp_path / "a_copy")
+    run = tmp_path / "run"
+    assert main(["train", str(tmp_path / "a"), "--out", str(run), "--config", "mlp", "--iters",
+                 "2", "--val-every", "0", "--quiet"]) == 0
+    capsys.readouterr()
+    note = "was rendered from"
+    for data, noted in (("a_copy", False), ("b", True)):
+        assert main(["eval", str(run), "--data", str(tmp_path / data)]) == 0
+        assert (note in capsys.readouterr().out) == noted
+        assert main(["render", str(run), "--split", "test", "--data", str(tmp_path / data),
+                     "--out", str(tmp_path / f"r_{data}")]) == 0
+        assert (note in capsys.readouterr().out) == noted
+    assert main(["export", str(run), "--data", str(tmp_path / "b"), "--mesh",
+                 str(tmp_path / "m.ply"), "--views", "2", "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert f"'{tmp_path / 'b'}' was rendered from '{tmp_path / 'b.xml'}', the run's dataset " \
+           f"from '{tmp_path / 'a.xml'}'" in out

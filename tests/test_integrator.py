@@ -302,6 +302,45 @@ def test_forward_mode_from_sensor_translation_matches_finite_differences():
                                    atol=2e-3 * np.abs(fd[..., c]).max())
 
 
+def test_field_of_view_derivative_forward_and_reverse_match_finite_differences():
+    """d image / d x_fov: the sensor turns x_fov into its projection when parameters change,
+    so the gradient enters mi.render through that matrix. Forward mode needs the gradient on
+    x_fov before mi.render (dr.set_grad, then dr.forward_to the image); dr.forward(x_fov)
+    after it traverses the projection before the render and gives 0, as documented. Both
+    modes give the central difference of the image (and of a loss on it)."""
+    c2w, K = camera()
+    scene = make_scene(BlobField(), c2w, K)
+    params = mi.traverse(scene)
+    fov0 = float(params["sensor.x_fov"][0])
+
+    def render_at(fov, grad_in=None):
+        v = mi.Float(fov)
+        if grad_in is not None:
+            dr.enable_grad(v)
+            dr.set_grad(v, grad_in)
+        params["sensor.x_fov"] = v
+        params.update()
+        return v, mi.render(scene, params)
+
+    _, img = render_at(fov0, 1.0)
+    dr.forward_to(img)
+    deriv = np.array(dr.grad(img))
+    eps = 0.05
+    fd = (np.array(render_at(fov0 + eps)[1]) - np.array(render_at(fov0 - eps)[1])) / (2 * eps)
+    assert np.abs(fd[..., :3]).max() > 1e-3
+    np.testing.assert_allclose(deriv[..., :3], fd[..., :3], rtol=2e-2,
+                               atol=2e-2 * np.abs(fd[..., :3]).max())
+    v, img = render_at(fov0, 0.0)
+    dr.forward(v)                                      # after the render: no derivative
+    assert not np.any(np.array(dr.grad(img)))
+    v, img = render_at(fov0, 0.0)
+    loss = dr.mean(dr.square(img[..., :3]), axis=None)
+    dr.backward(loss)
+    rev = float(dr.grad(v)[0])
+    assert rev == pytest.approx(float(np.mean(2 * np.array(img)[..., :3] * deriv[..., :3])),
+                                rel=1e-3)
+
+
 # ------------------------------------------------------------------------------ checkpoints
 
 TINY_CLASSIC = dict(name="classic", pos_freqs=2, dir_freqs=1, depth=2, width=16, skips=(1,),

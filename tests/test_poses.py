@@ -466,6 +466,7 @@ def test_localize_cli_writes_a_pose_and_reports_errors(sphere_run, tmp_path, cap
     ("lr_with_lm", "--lr sets Adam's learning rate"),
     ("max_time_with_adam", "--max-time applies with --method lm only"),
     ("out_folder", "it is a folder"), ("out_nowhere", "does not exist"),
+    ("out_image", "must end in .json"), ("out_init", "is the input --init"),
 ])
 def test_localize_bad_input_is_one_line_and_exit_2(sphere_run, tmp_path, capsys, case, words):
     root, run, _ = sphere_run
@@ -484,7 +485,9 @@ def test_localize_bad_input_is_one_line_and_exit_2(sphere_run, tmp_path, capsys,
     args += {"lr_with_lm": ["--lr", "0.01"],
              "max_time_with_adam": ["--method", "adam", "--max-time", "5"],
              "out_folder": ["--out", str(tmp_path)],       # refused before the optimisation
-             "out_nowhere": ["--out", str(tmp_path / "no" / "pose.json")]}.get(case, [])
+             "out_nowhere": ["--out", str(tmp_path / "no" / "pose.json")],
+             "out_image": ["--out", str(root / "test" / "r_0.png")],
+             "out_init": ["--out", str(tmp_path / "init.json")]}.get(case, [])
     assert main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and words in err[0]

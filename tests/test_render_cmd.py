@@ -213,6 +213,24 @@ def test_bad_input_exits_2_with_one_line(tmp_path, capsys, extra, message):
     assert not out.exists() or not any(out.iterdir())
 
 
+def test_refusals_of_the_output_come_before_any_frame_or_line(tmp_path, capsys):
+    """A --video that is a folder is refused before a frame is rendered, and a refused --out
+    prints only its error (no "rendering ..." line before it)."""
+    make_run(tmp_path / "run", data=tmp_path / "missing")
+    (tmp_path / "v.mp4").mkdir()
+    out = tmp_path / "out"
+    assert main(["render", str(tmp_path / "run"), "--orbit", "2", "--out", str(out),
+                 "--video", str(tmp_path / "v.mp4")]) == 2
+    got = capsys.readouterr()
+    assert "is a folder: give the video's file name" in got.err and not out.exists()
+    (tmp_path / "file").write_text("x")
+    assert main(["render", str(tmp_path / "run"), "--orbit", "2", "--out",
+                 str(tmp_path / "file")]) == 2
+    got = capsys.readouterr()
+    assert "rendering" not in got.out and len(got.err.strip().splitlines()) == 1
+    assert "is a file" in got.err
+
+
 def test_missing_run_exits_2(tmp_path, capsys):
     assert main(["render", str(tmp_path / "nope"), "--orbit", "2", "--out", str(tmp_path)]) == 2
     assert "no checkpoint" in capsys.readouterr().err

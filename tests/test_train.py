@@ -771,6 +771,30 @@ def test_cameras_that_look_away_from_the_box_are_refused_before_a_run_exists(sph
     assert views_meeting_box(ds, new_model("fast", ds.scene_bounds()), bad) == [
         "note: 3 of the 16 training views see nothing of the scene box (-1.5, -1.5, -1.5) - "
         "(1.5, 1.5, 1.5) (first: train/r_1.png): their rays train only the background"]
+    ds.aabb, ds.box_guessed = np.array([[-1.5] * 3, [1.5] * 3]), True   # drnerf's guess:
+    assert views_meeting_box(ds, new_model("fast", ds.scene_bounds()), bad)[0].endswith(
+        "the background; the box is drnerf's guess from the cameras (the files give no aabb, "
+        "near or far), so give the scene's with --box X0,Y0,Z0,X1,Y1,Z1 (the files' frame)")
+    # a field without a box (classic) bounded by near/far: cameras that look away from one
+    # another get a note (16 about the sphere at 3 turned outward: every optical axis between
+    # near 2 and far 6 stays at least 2 beyond the cameras from their centre); inward-looking
+    # ones none
+    classic = new_model("classic", load_dataset(sphere, "train").scene_bounds())
+    assert classic.bounds.aabb is None and (classic.bounds.near, classic.bounds.far) == (2, 6)
+    assert views_meeting_box(load_dataset(sphere, "train"), classic, sphere) == []
+    meta = json.loads((sphere / "transforms_train.json").read_text())
+    for fr in meta["frames"]:
+        fr["transform_matrix"] = (np.array(fr["transform_matrix"])
+                                  @ np.diag([1.0, -1.0, -1.0, 1.0])).tolist()
+    (bad / "transforms_train.json").write_text(json.dumps(meta))
+    away = load_dataset(bad, "train")
+    o = away.c2w[:, :3, 3]
+    spread = np.mean(np.linalg.norm(o - o.mean(axis=0), axis=1))     # 2.81 (elevations vary)
+    note = views_meeting_box(away, classic, bad)
+    assert len(note) == 1 and note[0].startswith(
+        "note: the 16 training cameras look away from one another: between near 2 and far 6 "
+        f"no optical axis comes within {spread:.3g} (the cameras' mean distance from their "
+        "centre)")
     # near/far bounds: a box wholly beyond far is not seen
     ds = load_dataset(sphere, "train")
     far = new_model("fast", ds.scene_bounds())

@@ -96,12 +96,16 @@ def _check_outputs(args, is_folder: bool) -> None:
     from pathlib import Path
 
     from drnerf.errors import UserError
+    from drnerf.io import check_not_an_input, check_output_file
 
+    inputs = {"A": args.a, "B": args.b}
     if args.json:
-        from drnerf.io import check_output_file
-
         check_output_file(args.json, "--json")
+        if Path(args.json).suffix.lower() != ".json":
+            raise UserError(f"--json '{args.json}' must end in .json")
+        check_not_an_input(args.json, inputs, "--json")
     if args.heatmap:
+        check_not_an_input(args.heatmap, inputs, "--heatmap", folder=is_folder)
         h = Path(args.heatmap)
         if is_folder and h.exists() and not h.is_dir():
             raise UserError(f"--heatmap '{h}' is a file; comparing folders needs a folder")

@@ -10,9 +10,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scene", help="Mitsuba XML scene (its perspective sensors become the extra "
                                  "'scene' split; its integrator is used with --integrator scene)")
     p.add_argument("--out", required=True, help="output folder (created; re-running resumes)")
-    p.add_argument("--train", type=int, default=100, help="random training views (default 100)")
-    p.add_argument("--val", type=int, default=10, help="random validation views (default 10)")
-    p.add_argument("--test", type=int, default=60,
+    p.add_argument("--train", type=int, default=None,
+                   help="random training views (default 100)")
+    p.add_argument("--val", type=int, default=None,
+                   help="random validation views (default 10)")
+    p.add_argument("--test", type=int, default=None,
                    help="test views on an orbit at fixed elevation, or on a circle about "
                         "the sensor with --views sensor (default 60)")
     p.add_argument("--res", type=int, default=None, help="square image size (default 200)")
@@ -100,9 +102,19 @@ def run(args) -> int:
 
     from drnerf.dataset import (DEFAULT_FOV_X_DEG, DatasetConfig, generate_dataset,
                                 parse_params, parse_shard)
+    from drnerf.errors import UserError
     from drnerf.framing import DEFAULT_FILL, DEFAULT_SPREAD, parse_radius
     from drnerf.poses import parse_pose_noise, perturb_transforms_file
 
+    counts = {k: getattr(args, k) for k in ("train", "val", "test")}
+    if args.poses is not None and any(v is not None for v in counts.values()):
+        given = " ".join(f"--{k} {v}" for k, v in counts.items() if v is not None)
+        raise UserError(f"{given}: with --poses the dataset is the file's cameras alone (its "
+                        "test split); leave the counts out, or render random views into "
+                        "another folder without --poses")
+    defaults = {"train": 100, "val": 10, "test": 60}
+    for k, v in counts.items():
+        setattr(args, k, defaults[k] if v is None else v)
     noise = parse_pose_noise(args.pose_noise) if args.pose_noise is not None else None
     width, height = _size(args)
     shard_index, shard_count = parse_shard(args.shard)

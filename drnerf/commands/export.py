@@ -101,6 +101,12 @@ def run(args) -> int:
     if settings.bbox is not None:
         ex.check_box_meets_field(box, model)
     needs_views = args.pointcloud or settings.surface != "density" or settings.level is None
+    if needs_views and args.data is not None:
+        from drnerf.train import other_scene_note
+
+        note = other_scene_note(args.data, model.record.data)
+        if note:
+            print(note)
     cameras = ex.training_cameras(model, args.data, args.views or None) if needs_views else []
     progress = not args.quiet
     if args.mesh:

@@ -45,8 +45,10 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
+    from pathlib import Path
+
     from drnerf.errors import UserError
-    from drnerf.io import check_output_file, read_image, write_json
+    from drnerf.io import check_not_an_input, check_output_file, read_image, write_json
     from drnerf.localize import (ADAM_LR, check_settings, intrinsics_for, load_target,
                                  localize, pose_errors, pose_json)
     from drnerf.model import load_model
@@ -60,6 +62,10 @@ def run(args) -> int:
         args.lr = ADAM_LR
     if args.out:
         check_output_file(args.out, "--out")
+        if Path(args.out).suffix.lower() != ".json":
+            raise UserError(f"--out '{args.out}' must end in .json (the pose file written)")
+        check_not_an_input(args.out, {"IMAGE": args.image, "--init": args.init,
+                                      "--gt": args.gt}, "--out")
     check_settings(args.iters, args.lr, args.max_time)
     c2w_init, pose_meta = read_pose_file(args.init)
     c2w_gt = read_pose_file(args.gt)[0] if args.gt else None

@@ -115,10 +115,10 @@ def run(args) -> int:
     bg = "model" if args.bg is None else parse_background(args.bg, "--bg")
     views = _views(args, model)
     out = Path(args.out)
-    print(f"rendering {len(views)} view(s) of '{args.run}' (step {model.record.step}) "
-          f"into {out}")
     result = render_views(model, views, out, bg, video=args.video, fps=args.fps,
-                          chunk_samples=args.chunk_samples, supersample=args.supersample)
+                          chunk_samples=args.chunk_samples, supersample=args.supersample,
+                          announce=f"rendering {len(views)} view(s) of '{args.run}' (step "
+                                   f"{model.record.step}) into {out}")
     print(f"done: {len(views)} view(s), {result['seconds_per_view']:.2f} s per view; "
           f"files in {out}" + (f"; video {result['video']}" if result["video"] else ""))
     return 0
@@ -144,6 +144,12 @@ def _in_run_frame(model, data, split, kw, say: bool = False):
     (:meth:`drnerf.model.Model.move_into_run_frame`); ``say``: print a note when they move."""
     from drnerf.loaders import load_dataset
 
+    if say:
+        from drnerf.train import other_scene_note
+
+        note = other_scene_note(data, model.record.data)
+        if note:
+            print(note)
     ds = load_dataset(data, split, **kw)
     if model.move_into_run_frame(ds) and say:
         print(f"note: the cameras of '{data}' are taken from its files' frame into the run's "

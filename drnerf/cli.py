@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
+import re
 import sys
 
 from drnerf import __version__
@@ -51,11 +52,42 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: A value that argparse would take for an option because it starts with '-': an axis
+#: (``--up -y``) or a number or list of numbers (``--center -1,0,0``).
+_DASHED_VALUE = re.compile(r"-(?:[xyz]|\.?\d.*)")
+
+
+def glue_dashed_values(parser, argv: list) -> list:
+    """``argv`` with ``--opt VALUE`` written ``--opt=VALUE`` where ``--opt`` of the command
+    takes one value and VALUE starts with '-' as a negative number or axis does (argparse
+    would read it as an option and say the value is missing). Example: ['dataset', 's.xml',
+    '--up', '-y'] -> ['dataset', 's.xml', '--up=-y']."""
+    commands = next((a.choices for a in parser._actions
+                     if isinstance(a, argparse._SubParsersAction)), {})
+    name = next((tok for tok in argv if tok in commands), None)
+    if name is None:
+        return argv
+    takes_value = {s for a in commands[name]._actions if a.nargs is None
+                   and isinstance(a, (argparse._StoreAction, argparse._AppendAction))
+                   for s in a.option_strings}
+    out, i = [], 0
+    while i < len(argv):
+        tok = argv[i]
+        if tok in takes_value and i + 1 < len(argv) and _DASHED_VALUE.fullmatch(argv[i + 1]):
+            out.append(f"{tok}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(tok)
+        i += 1
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the exit status (0 ok, 1 a threshold failed, 2 bad input)."""
 
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser()
+    argv = glue_dashed_values(parser, argv)
 
     def run() -> int:
         args = parser.parse_args(argv)

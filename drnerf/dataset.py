@@ -42,6 +42,7 @@ runs produce identical files.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -162,7 +163,7 @@ class DatasetConfig:
         d["up"] = "auto" if up is None else list(up)
         d["center"] = "auto" if center is None else list(center)
         d["poses_sha256"] = None if self.poses is None else file_sha256(self.poses)
-        d["params"] = [list(p) for p in self.params]
+        d["params"] = params_key(self.params)
         return d
 
     def split_spp(self, split: str) -> int:
@@ -277,7 +278,14 @@ def read_poses_file(path, width: int, height: int) -> list:
     otherwise."""
     from drnerf.camera_path import read_cameras
 
-    return [(v.c2w, v.K) for v in read_cameras(path, size=(width, height), square=True)]
+    cams = [(v.c2w, v.K) for v in read_cameras(path, size=(width, height), square=True)]
+    sizes = sorted({(K.width, K.height) for _, K in cams})
+    if len(sizes) > 1:
+        listed = ", ".join(f"{w}x{h}" for w, h in sizes[:4]) + (", ..." if len(sizes) > 4 else "")
+        raise UserError(f"--poses {path}: its cameras have {len(sizes)} image sizes ({listed}), "
+                        "and a dataset's split has one: give the file one size (w, h), or "
+                        "render the cameras with drnerf render RUN --poses FILE")
+    return cams
 
 
 # ---------------------------------------------------------------------------------------------
@@ -302,6 +310,13 @@ def parse_params(items) -> tuple:
                             "-D spp=64")
         out.append((name.strip(), value))
     return tuple(out)
+
+
+def params_key(params) -> list:
+    """``-D`` values as they decide a scene: the last value of each name (as Mitsuba takes
+    it), sorted by name, as [[name, value], ...]. Example: (('b', '1'), ('a', '2'), ('b', '3'))
+    -> [['a', '2'], ['b', '3']]."""
+    return sorted([str(k), str(v)] for k, v in dict((k, v) for k, v in params).items())
 
 
 def load_scene(path, need_shapes: bool = True, params=()):
@@ -523,7 +538,7 @@ class ViewRenderer:
         rgba = np.array(mi.render(self.scene, sensor=self.colour_sensor, integrator=self.path,
                                   spp=self.spp, seed=seed), dtype=np.float32)
         if rgba.shape[-1] != 4:
-            raise UserError(f"the colour integrator ({type(self.path).__name__}) returned "
+            raise UserError(f"the colour integrator ({integrator_name(self.path)}) returned "
                             f"{rgba.shape[-1]} channels, not RGBA: it renders no colour (use "
                             "--integrator path)")
         depth, normals = self.depth.render(self.scene, c2w_gl, seed)
@@ -629,6 +644,11 @@ def check_settings(out: Path, settings: dict) -> None:
             old = None
         if isinstance(old, dict):  # settings added since that run took their default values
             old = {**{k: v for k, v in _LATER_SETTINGS.items() if k in settings}, **old}
+            if isinstance(old.get("params"), list):          # recorded in the flags' order
+                try:
+                    old["params"] = params_key(old["params"])
+                except (TypeError, ValueError):
+                    pass
         if old != settings:
             diff = sorted(k for k in set(settings) | set(old or {})
                           if not old or old.get(k) != settings.get(k))
@@ -857,6 +877,17 @@ def dataset_cameras(cfg: DatasetConfig, scene, plan: dict) -> dict:
     return cams
 
 
+def integrator_name(integrator) -> str:
+    """A Mitsuba integrator's class as Mitsuba prints it (e.g. 'AOVIntegrator'; Python sees
+    every one as a SamplingIntegrator)."""
+    return str(integrator).split("[")[0].strip()
+
+
+#: Mitsuba integrators whose "colour" is another quantity, which no dataset's images hold.
+NOT_RADIANCE = {"DepthIntegrator": "the distance to the surface",
+                "MomentIntegrator": "moments of its inner integrator's samples"}
+
+
 def colour_integrator(cfg: DatasetConfig, scene):
     """The integrator of the colour pass: drnerf's path tracer (``cfg.max_depth``) or the
     scene file's own (``--integrator scene``); emitters hidden unless ``show_emitters``."""
@@ -867,9 +898,18 @@ def colour_integrator(cfg: DatasetConfig, scene):
         if integrator is None:
             raise UserError(f"--integrator scene: '{cfg.scene}' has no <integrator>; add one "
                             "or use --integrator path")
+        kind = integrator_name(integrator)
+        if kind in NOT_RADIANCE:
+            raise UserError(f"--integrator scene: the integrator of '{cfg.scene}' ({kind}) "
+                            f"renders {NOT_RADIANCE[kind]}, not colour; use --integrator path")
+        if kind == "AOVIntegrator":
+            raise UserError(f"--integrator scene: the integrator of '{cfg.scene}' is an aov "
+                            "integrator, whose inner integrator drnerf cannot reach to hide the "
+                            "emitters (drnerf renders depth and normals itself): make the "
+                            "inner one the scene's <integrator>, or use --integrator path")
         if not hasattr(integrator, "hide_emitters"):
             raise UserError(f"--integrator scene: the integrator of '{cfg.scene}' "
-                            f"({type(integrator).__name__}) has no hide_emitters setting; use "
+                            f"({kind}) has no hide_emitters setting; use "
                             "--integrator path")
         integrator.hide_emitters = not cfg.show_emitters
         return integrator
@@ -969,6 +1009,11 @@ def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
     scene = load_scene(cfg.scene, params=cfg.params)
     plan = plan_views(cfg, scene)
     cameras = dataset_cameras(cfg, scene, plan)
+    if not scene.emitters():
+        raise UserError(f"scene '{cfg.scene}' has no emitter, so every image would be black: "
+                        "add a light (e.g. <emitter type=\"constant\"/>, or an area emitter "
+                        "on a shape)")
+    integrator = colour_integrator(cfg, scene)       # refused before anything is written
     big = max((K for cams in cameras.values() for _, K in cams),
               key=lambda K: K.width * K.height)
     require_memory(big.width * big.height * BYTES_PER_PIXEL,
@@ -979,11 +1024,6 @@ def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
     views = view_list(cameras)
     mine = [v for v in views if v[4] % cfg.shard_count == cfg.shard_index]
     todo = [v for v in mine if not view_complete(out, v[0], v[1])]
-    integrator = colour_integrator(cfg, scene) if todo else None
-    if todo and not scene.emitters():
-        raise UserError(f"scene '{cfg.scene}' has no emitter, so every image would be black: "
-                        "add a light (e.g. <emitter type=\"constant\"/>, or an area emitter "
-                        "on a shape)")
     clips = clip_planes(*scene_box(scene, cfg.scene, not cfg.show_emitters))
     renderers: dict = {}
     seen = False                     # whether a view rendered here has an opaque pixel
@@ -1002,6 +1042,10 @@ def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
         for split, k, *_ in todo:               # so that a second run does not complete them
             for path in view_paths(out, split, k):
                 path.unlink(missing_ok=True)
+        (out / SETTINGS_FILE).unlink(missing_ok=True)    # the fix changes them: start afresh
+        for split in cameras:
+            with contextlib.suppress(OSError):
+                (out / split).rmdir()                     # only when empty
         raise UserError(f"'{cfg.scene}': every one of the {len(views)} rendered views is empty "
                         "(no pixel meets geometry): the cameras miss the scene. Check its "
                         "framing (--center, --radius, --up, or the sensor's pose); nothing was "

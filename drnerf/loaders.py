@@ -766,8 +766,8 @@ def _nerfstudio_masks(root: Path, meta: dict, frames: list, entries: list, size)
                                 "the photograph as taken")
             keep = undistort_image(keep[..., None], K, coeffs)[..., 0]
         f = keep.shape[0] // H if H else 0
-        if f < 1 or keep.shape[0] < H * f or keep.shape[1] // W != f or \
-                keep.shape[0] - H * f >= f or keep.shape[1] - W * f >= f:
+        if f < 1 or keep.shape[1] // W != f or keep.shape[0] - H * f >= f or \
+                keep.shape[1] - W * f >= f:          # a whole multiple, cropped as downscaled
             raise UserError(f"{w_i}: mask '{path}' is {keep.shape[1]}x{keep.shape[0]}, the "
                             f"image {W}x{H}: a mask is at its image's size or a whole multiple "
                             "of it")

@@ -970,6 +970,22 @@ def load_training_data(data, config: TrainConfig) -> TrainingData:
     return TrainingData(train, val, Path(data), note)
 
 
+def check_run_folder(run_dir, data) -> None:
+    """UserError (one line) when the run folder is the dataset folder, or one of its image
+    folders: the run's files would be mixed into the dataset."""
+    from drnerf.views import inside_dataset
+
+    run_dir = Path(run_dir)
+    if run_dir.resolve() == Path(data).resolve():
+        what = "is the dataset folder"
+    elif inside_dataset(run_dir) is not None:
+        what = f"holds images of the dataset '{inside_dataset(run_dir)}'"
+    else:
+        return
+    raise UserError(f"--out '{run_dir}' {what}: the run's checkpoint and logs would be mixed "
+                    "into it; give the run a folder of its own (e.g. --out runs/NAME)")
+
+
 def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool = False,
                   progress: bool = True, overrides: dict | None = None,
                   model=None, lock: bool = False) -> Trainer:
@@ -998,6 +1014,7 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
     config = config or TrainConfig()
     if data is None:
         raise UserError("no dataset given")
+    check_run_folder(run_dir, data)
     td = load_training_data(data, config)
     msgs = [f"data: {len(td.train)} training views {td.train.width}x{td.train.height} "
             f"({td.train.format}, {td.train.colorspace}); validation: {td.val_note}"]

@@ -111,3 +111,21 @@ def test_every_command_with_a_progress_bar_takes_both_spellings():
                 [("no_progress" if command in ("train", "demo") else "quiet")], (command, flag)
             args = vars(parser.parse_args([command, *extra]))
             assert args["no_progress" if command in ("train", "demo") else "quiet"] is False
+
+
+def test_values_that_start_with_a_dash_need_no_equals_sign():
+    """--up -y, --center -1,0,0 and --pose-noise -1,0 are values, not options: they are read
+    as --up=-y ...; a switch (no value) and the next option are left alone."""
+    from drnerf.cli import build_parser, glue_dashed_values
+
+    parser = build_parser()
+    argv = ["dataset", "s.xml", "--out", "d", "--up", "-y", "--center", "-1,0,.5",
+            "--quiet", "--radius", "-.5", "--seed", "-3"]
+    assert glue_dashed_values(parser, argv) == [
+        "dataset", "s.xml", "--out", "d", "--up=-y", "--center=-1,0,.5", "--quiet",
+        "--radius=-.5", "--seed=-3"]
+    args = parser.parse_args(glue_dashed_values(parser, argv))
+    assert (args.up, args.center, args.quiet) == ("-y", "-1,0,.5", True)
+    kept = ["train", "d", "--out", "r", "--quiet", "--iters", "5"]
+    assert glue_dashed_values(parser, kept) == kept
+    assert glue_dashed_values(parser, ["--version"]) == ["--version"]

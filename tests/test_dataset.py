@@ -652,6 +652,7 @@ def test_a_scene_without_a_light_or_views_that_miss_it_are_refused(tmp_path, cap
                  "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "has no emitter, so every image would be black" in err[0]
+    assert not (tmp_path / "a").exists()            # the fixed scene renders into it afresh
     xml = tmp_path / "s.xml"
     xml.write_text(SPHERE_XML.format(x=0, y=0, z=0, r=1))
     args = ["dataset", str(xml), "--out", str(tmp_path / "b"), "--res", "8", "--train", "2",
@@ -662,6 +663,29 @@ def test_a_scene_without_a_light_or_views_that_miss_it_are_refused(tmp_path, cap
         assert len(err) == 1 and "every one of the 4 rendered views is empty" in err[0]
         assert not any(p.suffix in (".png", ".exr", ".json") and not p.name.startswith(".")
                        for p in (tmp_path / "b").rglob("*"))
+    assert main(args[:-3] + ["--quiet"]) == 0           # the fix: the same --out, framed anew
+    assert (tmp_path / "b" / "transforms_test.json").is_file()
+
+
+def test_the_same_defines_in_another_order_continue_a_dataset(tmp_path):
+    """-D values decide the scene as Mitsuba reads them: the last value of each name. The same
+    values in another order, or a name given twice whose last value is the same, continue
+    the dataset; another value is refused."""
+    from drnerf.dataset import params_key
+
+    assert params_key((("b", "1"), ("a", "2"), ("b", "3"))) == [["a", "2"], ["b", "3"]]
+    xml = tmp_path / "s.xml"
+    xml.write_text("""<scene version="3.0.0">
+  <default name="r" value="1"/><default name="q" value="1"/>
+  <emitter type="constant"><rgb name="radiance" value="$q"/></emitter>
+  <shape type="sphere"><float name="radius" value="$r"/></shape>
+</scene>""")
+    base = ["dataset", str(xml), "--out", str(tmp_path / "d"), "--res", "8", "--train", "2",
+            "--val", "1", "--test", "1", "--spp", "1", "--quiet"]
+    assert main(base + ["-D", "r=0.5", "-D", "q=2"]) == 0
+    assert main(base + ["-D", "q=2", "-D", "r=0.5"]) == 0
+    assert main(base + ["-D", "r=0.9", "-D", "q=2", "-D", "r=0.5"]) == 0
+    assert main(base + ["-D", "r=0.9", "-D", "q=2"]) == 2
 
 
 def test_another_scenes_dataset_given_with_data_gets_a_note(tmp_path, capsys):
@@ -692,3 +716,20 @@ def test_another_scenes_dataset_given_with_data_gets_a_note(tmp_path, capsys):
     out = capsys.readouterr().out
     assert f"'{tmp_path / 'b'}' was rendered from '{tmp_path / 'b.xml'}', the run's dataset " \
            f"from '{tmp_path / 'a.xml'}'" in out
+
+
+def test_poses_of_several_image_sizes_are_refused_before_rendering(tmp_path, capsys):
+    """A split has one image size (the loaders read it so): --poses cameras of two sizes are
+    one line, before the output folder exists."""
+    xml = tmp_path / "s.xml"
+    xml.write_text(SPHERE_XML.format(x=0, y=0, z=0, r=1))
+    eye = np.eye(4)
+    eye[2, 3] = 4.0
+    frames = [{"transform_matrix": eye.tolist(), "fl_x": 10.0, "w": w, "h": h}
+              for w, h in ((16, 12), (12, 16))]
+    (tmp_path / "p.json").write_text(json.dumps({"frames": frames}))
+    assert main(["dataset", str(xml), "--out", str(tmp_path / "d"), "--poses",
+                 str(tmp_path / "p.json"), "--spp", "1", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "its cameras have 2 image sizes (12x16, 16x12)" in err[0]
+    assert not (tmp_path / "d").exists()

@@ -271,7 +271,8 @@ def test_poses_file_renders_its_cameras(tmp_path):
     c2w = _poses_file(tmp_path / "cams.json")
     out = tmp_path / "ds"
     assert main(["dataset", str(COMMUNITY_XML), "--out", str(out), "--poses",
-                 str(tmp_path / "cams.json"), "--res", "40", "--spp", "1", "--quiet"]) == 0
+                 str(tmp_path / "cams.json"), "--width", "48", "--height", "32", "--spp", "1",
+                 "--quiet"]) == 0
     assert not (out / "transforms_train.json").exists()
     tf = json.loads((out / "transforms_test.json").read_text())
     assert [f["file_path"] for f in tf["frames"]] == ["./test/r_0", "./test/r_1"]
@@ -279,7 +280,11 @@ def test_poses_file_renders_its_cameras(tmp_path):
         np.testing.assert_array_equal(tf["frames"][k]["transform_matrix"], c2w[k])
     assert (tf["frames"][0]["w"], tf["frames"][0]["h"], tf["frames"][0]["cx"]) == (48, 32, 20.0)
     assert read_exr(out / "test" / "r_0.exr")["Z"].shape == (32, 48)
-    assert read_exr(out / "test" / "r_1.exr")["Z"].shape == (40, 40)  # Blender fov at --res
+    assert read_exr(out / "test" / "r_1.exr")["Z"].shape == (32, 48)  # Blender fov at the size
+    from drnerf.loaders import load_dataset
+
+    K = load_dataset(out, "test").intrinsics              # one size: eval --data reads it
+    assert (K[0].fx, K[0].cx, K[1].cx) == (50.0, 20.0, 24.0)
     worst, mask_bad, checked = depth_check(out, COMMUNITY, "y", ("test",))
     assert checked > 60 and mask_bad == 0 and worst < 1e-3
     assert (out / "transforms_scene.json").exists()
@@ -553,11 +558,22 @@ def test_scene_integrator_and_emitters(tmp_path, flags):
         ("scene" if flags else "path")
 
 
-def test_scene_integrator_without_hide_emitters_is_refused(tmp_path, capsys):
-    xml = _lit_sphere(tmp_path, '<integrator type="aov"><string name="aovs" value="dd:depth"/>'
-                                '</integrator>')
+
+
+
+def test_a_depth_integrator_or_an_aov_one_is_refused(tmp_path, capsys):
+    """A depth integrator's colour is a distance; an aov integrator around a path tracer
+    would render the emitters drnerf hides (its inner integrator is out of reach): each one
+    line, before the output folder exists."""
+    xml = _lit_sphere(tmp_path, '<integrator type="depth"/>')
     _bad(capsys, ["dataset", str(xml), "--out", str(tmp_path / "o"), "--integrator", "scene",
-                  "--res", "8", "--quiet"], "returned 1 channels, not RGBA")
+                  "--res", "8", "--quiet"], "(DepthIntegrator) renders the distance to the "
+                  "surface, not colour; use --integrator path")
+    xml = _lit_sphere(tmp_path, '<integrator type="aov"><string name="aovs" value="dd:depth"/>'
+                                '<integrator type="path"/></integrator>')
+    _bad(capsys, ["dataset", str(xml), "--out", str(tmp_path / "o"), "--integrator", "scene",
+                  "--res", "8", "--quiet"], "is an aov integrator, whose inner integrator")
+    assert not (tmp_path / "o").exists()
 
 
 def test_render_scene_supersampled_equals_the_run_supersampled(community, tmp_path):
@@ -735,7 +751,8 @@ def test_a_box_replaces_near_far_so_a_closer_camera_sees_the_scene(tmp_path):
 
 def test_scene_integrator_of_a_file_without_one_is_refused(tmp_path, capsys):
     xml = tmp_path / "bare.xml"
-    xml.write_text('<scene version="3.0.0"><shape type="sphere"/></scene>')
+    xml.write_text('<scene version="3.0.0"><emitter type="constant"/><shape type="sphere"/>'
+                   '</scene>')
     _bad(capsys, ["dataset", str(xml), "--out", str(tmp_path / "o"), "--integrator", "scene",
                   "--quiet"], "has no <integrator>; add one or use --integrator path")
 

@@ -823,3 +823,21 @@ def test_a_step_whose_rays_all_miss_the_field_is_a_step_without_gradient(sphere,
     assert math.isfinite(stats["loss"]) and trainer.step == 1
     for k, v in trainer.model.field.params.items():
         np.testing.assert_array_equal(np.array(v), before[k])
+
+
+def test_a_run_folder_that_is_the_dataset_is_refused(sphere, tmp_path, capsys):
+    """--out DATA (a typo) or --out DATA/train would mix the run's files into the dataset:
+    one line, nothing written."""
+    import shutil
+
+    data = tmp_path / "d"
+    shutil.copytree(sphere, data)
+    before = sorted(p.name for p in data.rglob("*"))
+    for out, what in ((data, "is the dataset folder"),
+                      (data / "train", f"holds images of the dataset '{data.resolve()}'")):
+        assert main(["train", str(data), "--out", str(out), "--iters", "2",
+                     "--no-progress"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"--out '{out}' {what}: the run's checkpoint and logs would " \
+            "be mixed into it" in err[0]
+    assert sorted(p.name for p in data.rglob("*")) == before

@@ -159,4 +159,4 @@ def run(args) -> int:
 
 
 def _vec(v) -> str:
-    return "(" + ", ".join(f"{x:.4g}" for x in v) + ")"
+    return "(" + ", ".join(f"{float(x) + 0.0:.4g}" for x in v) + ")"      # no "-0"

@@ -2,7 +2,10 @@
 
 Both files are written atomically (temporary name, then ``os.replace``), the ``.npz`` first;
 the JSON records the step stored in the ``.npz`` so a torn pair (a run still being written,
-or files from two runs) is detected on load.
+or files from two runs) is detected on load. While a new pair is written the previous
+``.npz`` stays as ``checkpoint.prev.npz`` until the new JSON is in place, so a process killed
+between the two renames leaves the previous checkpoint whole: its JSON and that ``.npz``,
+which loading takes when ``checkpoint.npz`` is missing or of another step.
 
 Array names in the ``.npz`` (format version 2):
     ``field/<param>``                 the field's ``state_arrays()``
@@ -36,6 +39,8 @@ FORMAT = "drnerf-checkpoint"
 VERSION = 2
 NPZ_NAME = "checkpoint.npz"
 JSON_NAME = "checkpoint.json"
+#: The previous checkpoint's arrays while a new pair is being written.
+PREV_NPZ_NAME = "checkpoint.prev.npz"
 
 
 @dataclass(frozen=True)
@@ -123,9 +128,46 @@ def _bg(value) -> tuple:
     return tuple(float(v) for v in value)
 
 
+def _of_type(d: dict, key: str, types: tuple, what: str):
+    """``d[key]`` (None when absent) when None or of ``types``; UserError naming the key."""
+    v = d.get(key)
+    if v is not None and (not isinstance(v, types) or isinstance(v, bool)):
+        raise UserError(f"'{key}' must be {what}, got {v!r}; the file is corrupt")
+    return v
+
+
+def _check_record_values(d: dict) -> None:
+    """UserError for a value of the record that a command would trip over later (a file
+    edited by hand, or damaged): each key's type, the colour space, the downscale, the NDC
+    warp and the data frame."""
+    from drnerf.ndc import NDCWarp
+
+    _of_type(d, "data", (str,), "a folder name")
+    for key in ("train", "train_state", "frame", "environment", "warp"):
+        _of_type(d, key, (dict,), "an object")
+    if d.get("colorspace", "srgb") not in ("srgb", "linear"):
+        raise UserError(f"'colorspace' must be srgb or linear, got {d.get('colorspace')!r}")
+    down = d.get("downscale", 1)
+    if isinstance(down, bool) or not isinstance(down, int) or down < 1:
+        raise UserError(f"'downscale' must be a whole number >= 1, got {down!r}")
+    for key, types in (("elapsed_s", (int, float)), ("n_rays", (int,)),
+                       ("samples_per_ray", (int, float))):
+        _of_type(d.get("train_state") or {}, key, types, "a number")
+    NDCWarp.from_dict(d.get("warp"))
+    m = d.get("data_frame")
+    if m is not None:
+        try:
+            ok = np.asarray(m, np.float64).shape == (4, 4) and np.all(np.isfinite(m))
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise UserError(f"'data_frame' must be a finite 4x4 matrix, got {m!r}")
+
+
 def _record(d: dict, sampler: dict, bounds: dict, state: TrainState) -> RunRecord:
     """The RunRecord of the keys every format version spells alike, plus the three it does
     not (sampler, bounds, train state)."""
+    _check_record_values(d)
     size = d.get("image_size")
     return RunRecord(step=int(d["step"]), field=dict(d["field"]), sampler=dict(sampler),
                      bounds=SceneBounds.from_dict(bounds), bg=_bg(d.get("bg", (1, 1, 1))),
@@ -138,6 +180,7 @@ def _record(d: dict, sampler: dict, bounds: dict, state: TrainState) -> RunRecor
 
 
 def _record_v2(d: dict) -> RunRecord:
+    _of_type(d, "train_state", (dict,), "an object")
     names = {f.name for f in dataclasses.fields(TrainState)}
     state = TrainState(**{k: v for k, v in (d.get("train_state") or {}).items() if k in names})
     return _record(d, d["sampler"], d["bounds"], state)
@@ -162,13 +205,19 @@ def save_checkpoint(run_dir, record: RunRecord, arrays: dict) -> Path:
     ``run_dir/checkpoint.json`` (``record``) atomically; returns the JSON path."""
     from drnerf.io import atomic_output, write_json
 
+    import os
+
     run_dir = Path(run_dir)
     arrays = {**arrays, "__step__": np.array([record.step], dtype=np.int64)}
-    with atomic_output(run_dir / NPZ_NAME) as tmp:
+    npz, prev = run_dir / NPZ_NAME, run_dir / PREV_NPZ_NAME
+    with atomic_output(npz) as tmp:
         with open(tmp, "wb") as f:
             np.savez(f, **arrays)
+        if npz.is_file():       # the old pair stays whole: checkpoint.json + .prev.npz
+            os.replace(npz, prev)
     path = run_dir / JSON_NAME
     write_json(path, record.to_json())
+    prev.unlink(missing_ok=True)
     return path
 
 
@@ -281,10 +330,8 @@ def read_record(path) -> RunRecord:
     return RunRecord.from_json(meta, json_path)
 
 
-def _read_arrays(npz_path: Path, step: int) -> dict:
-    if not npz_path.is_file():
-        raise UserError(f"checkpoint arrays '{npz_path}' are missing (the run folder is "
-                        "incomplete)")
+def _npz_arrays(npz_path: Path) -> tuple:
+    """(arrays, stored step or None) of an ``.npz``; UserError when it is not one."""
     try:
         with np.load(npz_path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
@@ -292,7 +339,20 @@ def _read_arrays(npz_path: Path, step: int) -> dict:
         raise UserError(f"checkpoint arrays '{npz_path}' are corrupt or not an .npz file "
                         f"({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})") from None
     stored = arrays.pop("__step__", None)
-    if stored is None or int(np.asarray(stored).reshape(-1)[0]) != step:
+    return arrays, None if stored is None else int(np.asarray(stored).reshape(-1)[0])
+
+
+def _read_arrays(npz_path: Path, step: int) -> dict:
+    prev = npz_path.with_name(PREV_NPZ_NAME) if npz_path.name == NPZ_NAME else None
+    arrays, stored = _npz_arrays(npz_path) if npz_path.is_file() else (None, None)
+    if stored != step and prev is not None and prev.is_file():
+        old, old_step = _npz_arrays(prev)     # a pair whose writing was cut off: the last one
+        if old_step == step:
+            arrays, stored = old, old_step
+    if arrays is None:
+        raise UserError(f"checkpoint arrays '{npz_path}' are missing (the run folder is "
+                        "incomplete)")
+    if stored != step:
         raise UserError(f"checkpoint '{npz_path}' does not match its JSON (step {step}); the "
                         "pair was not written together (is the run still writing it?): wait, "
                         "retrain or restore both files")

@@ -232,6 +232,8 @@ def read_image(path) -> np.ndarray:
     try:
         data = _png16(path) if ext == ".png" else None
         if data is None:
+            data = _keyed_transparency(path)
+        if data is None:
             data = iio.imread(path, plugin="pillow")
     except Exception:
         raise UserError(f"cannot read image '{path}': not a valid {ext[1:].upper()} file "
@@ -245,6 +247,21 @@ def read_image(path) -> np.ndarray:
     if np.issubdtype(data.dtype, np.integer):
         return (data.astype(np.float32) / np.float32(np.iinfo(data.dtype).max))
     return data.astype(np.float32)
+
+
+def _keyed_transparency(path: Path):
+    """An image whose transparency is not an alpha channel, as uint8 RGBA ``[H, W, 4]``: a
+    palette image with transparent entries (PNG's tRNS, as pngquant and GIF-like tools write
+    small images) or a grey or RGB image with a transparent colour key; else None (read as
+    any other). Pillow's plain decoding drops that transparency."""
+    from PIL import Image
+
+    with Image.open(path) as im:
+        if im.mode not in ("P", "PA") and "transparency" not in im.info:
+            return None
+        if im.mode == "P" and "transparency" not in im.info:
+            return np.asarray(im.convert("RGB"))
+        return np.asarray(im.convert("RGBA"))
 
 
 def _png16(path: Path):

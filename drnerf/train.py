@@ -226,9 +226,15 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
+        """The config a run recorded (``checkpoint.json``'s ``train``); UserError for a value
+        of the wrong kind (a file edited by hand)."""
         names = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()
-                      if k in names})
+        try:
+            return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()
+                          if k in names})
+        except (TypeError, ValueError) as exc:
+            raise UserError(f"the run's recorded training settings are damaged ({exc}): "
+                            "train the run again") from None
 
 
 #: The step count of a run bounded by ``--max-time`` alone (no ``--iters``).
@@ -1105,15 +1111,18 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
     run_dir.mkdir(parents=True, exist_ok=True)
     held = lock_run(run_dir) if lock else None       # before the first write into the run
     try:
-        if ckpt is None:
-            for name in ("metrics.jsonl", "train.log"):
+        if ckpt is None:     # a new run in a used folder: nothing of the old one stays
+            from drnerf.checkpoint import JSON_NAME, NPZ_NAME, PREV_NPZ_NAME
+
+            for name in (JSON_NAME, NPZ_NAME, PREV_NPZ_NAME, "metrics.jsonl", "train.log",
+                         *(p.name for p in run_dir.glob("eval_*.json"))):
                 (run_dir / name).unlink(missing_ok=True)
         write_json(run_dir / "config.json", {
             "train": dataclasses.asdict(config), "field": dataclasses.asdict(model.field.config),
             "sampler": model.sampler.to_dict(), "data": str(Path(data).resolve()),
             "scene": model.bounds.to_dict(), "validation": td.val_note})
         opt = make_adam(model.params, config.learning_rate, config.betas, config.eps)
-        if opt_state:
+        if ckpt is not None:          # a resume restores Adam's moments, or is refused
             load_adam_state(opt, opt_state)
         poses = pose_corrections_for(config, td.train, Path(data),
                                      ckpt.arrays_with("poses/") if ckpt is not None else None,

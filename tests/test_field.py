@@ -5,6 +5,7 @@ paper's equations; gradients against central finite differences of that referenc
 """
 import dataclasses
 import json
+from pathlib import Path
 
 import drjit as dr
 import mitsuba as mi
@@ -206,6 +207,72 @@ def test_checkpoint_round_trip(tmp_path):
         np.testing.assert_array_equal(opt.state[k][3][1].numpy(), opt2.state[k][3][1].numpy())
         assert int(opt2.state[k][3][0].numpy()[0]) == 1
     assert not any(p.name.startswith(".") for p in tmp_path.iterdir())   # no temp files left
+
+
+def test_a_save_cut_off_between_its_two_files_keeps_the_previous_checkpoint(tmp_path,
+                                                                           monkeypatch):
+    """A process killed after the new .npz is in place but before the new JSON (the window
+    between the two renames), or after the old .npz was set aside but before the new one is
+    in place, leaves the previous pair loadable, its arrays as they were."""
+    import os
+
+    import drnerf.io
+
+    field, _ = _saved(tmp_path)                                   # step 1
+    want = {k: np.array(v) for k, v in field.state_arrays().items()}
+    model = load_model(tmp_path)
+    real = drnerf.io.write_json
+
+    def killed(path, data):
+        if Path(path).name == "checkpoint.json":
+            raise KeyboardInterrupt("killed between the two files")
+        real(path, data)
+
+    monkeypatch.setattr(drnerf.io, "write_json", killed)
+    with pytest.raises(KeyboardInterrupt):
+        model.save(tmp_path, 2)
+    monkeypatch.setattr(drnerf.io, "write_json", real)
+    assert (tmp_path / "checkpoint.prev.npz").is_file()
+    back = load_model(tmp_path)
+    assert back.record.step == 1
+    for k, v in want.items():
+        np.testing.assert_array_equal(back.field.state_arrays()[k], v)
+    os.replace(tmp_path / "checkpoint.npz", tmp_path / "elsewhere.npz")   # not yet renamed
+    assert load_model(tmp_path).record.step == 1
+    model.save(tmp_path, 2)                       # a whole save: the new pair, no .prev
+    assert load_model(tmp_path).record.step == 2
+    assert not (tmp_path / "checkpoint.prev.npz").exists()
+
+
+@pytest.mark.parametrize("key, value, words", [
+    ("data", 5, "'data' must be a folder name, got 5"),
+    ("train_state", "x", "'train_state' must be an object, got 'x'"),
+    ("train_state", {"elapsed_s": "x"}, "'elapsed_s' must be a number, got 'x'"),
+    ("warp", {"near": 1}, "bad NDC warp"),
+    ("colorspace", "cmyk", "'colorspace' must be srgb or linear, got 'cmyk'"),
+    ("downscale", 0, "'downscale' must be a whole number >= 1, got 0"),
+    ("data_frame", [[1, 0], [0, 1]], "'data_frame' must be a finite 4x4 matrix"),
+    ("train", {"iters": "many"}, None),
+])
+def test_a_damaged_record_is_one_line_for_every_command(tmp_path, capsys, key, value, words):
+    """A checkpoint.json edited by hand or damaged: info, eval, render, export and a resume
+    each refuse it in one line naming what is wrong (a resume also checks the recorded
+    training settings)."""
+    from drnerf.cli import main
+
+    _saved(tmp_path)
+    meta = json.loads((tmp_path / "checkpoint.json").read_text())
+    (tmp_path / "checkpoint.json").write_text(json.dumps({**meta, key: value}))
+    commands = [["info", str(tmp_path)], ["eval", str(tmp_path)],
+                ["render", str(tmp_path), "--orbit", "1", "--out", str(tmp_path / "o")],
+                ["export", str(tmp_path), "--pointcloud", str(tmp_path / "p.ply")]]
+    if words is None:                       # only a resume reads the training settings
+        words = "the run's recorded training settings are damaged"
+        commands = [["train", str(tmp_path), "--out", str(tmp_path), "--resume"]]
+    for argv in commands:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and words in err[0], (argv, err)
 
 
 def test_bad_checkpoints_are_user_errors(tmp_path):

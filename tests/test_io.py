@@ -166,3 +166,29 @@ def test_missing_file_and_missing_folder(tmp_path):
         read_exr(tmp_path / "nope.exr")
     with pytest.raises(UserError, match="does not exist"):
         write_exr(tmp_path / "no_dir" / "a.exr", {"R": np.zeros((2, 2))})
+
+
+def test_palette_and_colour_keyed_transparency_is_alpha(tmp_path):
+    """A palette PNG with transparent entries (tRNS) and a grey PNG with a transparent colour
+    key read as RGBA: alpha 0 exactly where the file says transparent, the colours as the
+    palette gives them; a palette PNG without transparency stays RGB."""
+    from PIL import Image
+
+    idx = np.zeros((6, 5), np.uint8)
+    idx[2:4, 1:4] = 1
+    idx[0, 0] = 2
+    im = Image.fromarray(idx, mode="P")
+    im.putpalette([10, 20, 30, 200, 100, 50, 0, 0, 255] + [0] * (256 * 3 - 9))
+    im.save(tmp_path / "p.png", transparency=0)              # entry 0 transparent
+    got = read_image(tmp_path / "p.png")
+    assert got.shape == (6, 5, 4)
+    np.testing.assert_array_equal(got[..., 3], (idx != 0).astype(np.float32))
+    np.testing.assert_allclose(got[2, 1, :3], np.array([200, 100, 50]) / 255, atol=1e-7)
+    np.testing.assert_allclose(got[0, 0, :3], np.array([0, 0, 255]) / 255, atol=1e-7)
+    im.save(tmp_path / "opaque.png")
+    assert read_image(tmp_path / "opaque.png").shape == (6, 5, 3)
+    grey = (idx * 100).astype(np.uint8)
+    Image.fromarray(grey, mode="L").save(tmp_path / "l.png", transparency=100)
+    got = read_image(tmp_path / "l.png")
+    np.testing.assert_array_equal(got[..., 3], (grey != 100).astype(np.float32))
+    np.testing.assert_allclose(got[..., 0], grey / 255, atol=1e-7)

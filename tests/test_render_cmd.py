@@ -329,6 +329,36 @@ def test_demo_bad_input_exits_2(tmp_path, capsys):
     assert not any(tmp_path.iterdir())
 
 
+def test_an_interrupted_demo_stops_with_its_run_kept(tmp_path, capsys, monkeypatch):
+    """Ctrl-C during the demo's training: the checkpoint is written, the demo says where the
+    run is and how to go on, and exits 130 without evaluating; the next demo into the same
+    folder trains a new run (nothing of the old checkpoint stays) and evaluates it."""
+    from drnerf.train import Trainer
+
+    xml = tmp_path / "ball.xml"
+    xml.write_text('<scene version="3.0.0"><emitter type="constant"/><shape type="sphere">'
+                   '<bsdf type="diffuse"/></shape></scene>')
+    original = Trainer.run
+
+    def interrupted(self, *a, **kw):
+        self._stop = "SIGINT"                  # as the SIGINT handler sets it
+        return original(self, *a, **kw)
+
+    monkeypatch.setattr(Trainer, "run", interrupted)
+    out = tmp_path / "demo"
+    args = ["demo", "--scene", str(xml), "--out", str(out), "--res", "8", "--spp", "1",
+            "--iters", "3", "--frames", "1", "--no-progress"]
+    assert main(args) == 130
+    text = capsys.readouterr().out
+    assert f"demo interrupted at step 0: the run is in {out / 'run'}" in text
+    assert (out / "run" / "checkpoint.json").is_file()
+    assert not (out / "run" / "eval_test.json").exists() and not (out / "demo.json").exists()
+    monkeypatch.setattr(Trainer, "run", original)
+    assert main(args) == 0
+    assert json.loads((out / "run" / "checkpoint.json").read_text())["step"] == 3
+    assert json.loads((out / "run" / "eval_test.json").read_text())["step"] == 3
+
+
 @pytest.mark.slow
 def test_demo_end_to_end_tiny(tmp_path):
     """The whole demo at 16x16 with a few seconds of training (about a minute on 2 cores)."""

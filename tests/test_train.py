@@ -841,3 +841,20 @@ def test_a_run_folder_that_is_the_dataset_is_refused(sphere, tmp_path, capsys):
         assert len(err) == 1 and f"--out '{out}' {what}: the run's checkpoint and logs would " \
             "be mixed into it" in err[0]
     assert sorted(p.name for p in data.rglob("*")) == before
+
+
+def test_a_resume_without_adams_moments_is_refused(sphere, tmp_path, capsys):
+    """A checkpoint whose .npz lost the optimizer's arrays cannot resume the run it was (Adam
+    would start afresh, and the run would not be the uninterrupted one): one line."""
+    run = tmp_path / "run"
+    assert main(["train", str(sphere), "--out", str(run), "--iters", "2", "--val-every", "0",
+                 "--no-progress"]) == 0
+    with np.load(run / "checkpoint.npz") as z:
+        kept = {k: z[k] for k in z.files if not k.startswith("opt/")}
+    assert len(kept) < len(np.load(run / "checkpoint.npz").files)
+    np.savez(run / "checkpoint.npz", **kept)
+    capsys.readouterr()
+    assert main(["train", str(sphere), "--out", str(run), "--resume", "--iters", "4",
+                 "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "checkpoint: no optimizer state for" in err[0]

@@ -62,7 +62,9 @@ def run(args) -> int:
     t0 = time.perf_counter()
     timings = {}
     data = _dataset(args, out, timings)
-    run_dir = _train(args, data, out / "run", timings)
+    run_dir, code = _train(args, data, out / "run", timings)
+    if run_dir is None:
+        return code
     result = _evaluate(run_dir, data, timings)
     video = _orbit(args, run_dir, out, timings)
     total = time.perf_counter() - t0
@@ -141,13 +143,22 @@ def _train(args, data, run_dir, timings):
     config = TrainConfig(field=args.field, iters=iters, max_time=args.max_time,
                          val_every=0, ckpt_every=0)
     t = time.perf_counter()
-    trainer = build_trainer(data, run_dir, config, progress=not args.no_progress)
-    status = trainer.run()
+    trainer = build_trainer(data, run_dir, config, progress=not args.no_progress, lock=True)
+    try:
+        status = trainer.run()
+    finally:
+        trainer.lock.close()                  # the run folder is free for the next command
     timings["train_s"] = time.perf_counter() - t
     timings["train_steps"] = status["step"]
-    print(f"      {status['step']} steps in {status['elapsed_s']:.1f} s of training; "
-          f"validation PSNR {status['val_psnr']:.2f} dB")
-    return run_dir
+    if status["status"] == "interrupted":
+        print(f"demo interrupted at step {status['step']}: the run is in {run_dir} (drnerf "
+              f"train {data} --out {run_dir} --resume trains on; drnerf eval {run_dir} scores "
+              "it)")
+        return None, 130 if status.get("signal") == "SIGINT" else 143
+    val = status["val_psnr"]
+    print(f"      {status['step']} steps in {status['elapsed_s']:.1f} s of training"
+          + (f"; validation PSNR {val:.2f} dB" if val is not None else ""))
+    return run_dir, 0
 
 
 def _evaluate(run_dir, data, timings):
@@ -159,8 +170,9 @@ def _evaluate(run_dir, data, timings):
     t = time.perf_counter()
     result = evaluate_run(run_dir, data, "test")
     timings["eval_s"] = time.perf_counter() - t
-    print(f"      test PSNR {result['psnr']:.2f} dB, SSIM {result['ssim']:.4f} over "
-          f"{result['n_views']} views ({timings['eval_s']:.1f} s)")
+    ssim = "" if result["ssim"] is None else f", SSIM {result['ssim']:.4f}"   # None below 11 px
+    print(f"      test PSNR {result['psnr']:.2f} dB{ssim} over {result['n_views']} views "
+          f"({timings['eval_s']:.1f} s)")
     return result
 
 

@@ -78,6 +78,8 @@ class RunRecord:
     - ``data_frame``: None, or the 4x4 (nested lists) from the world frame of the dataset's
       files to the run's world (LLFF data: drnerf puts the capture upright), so poses and
       geometry of the run map back as ``inverse(data_frame) @ pose``.
+    - ``data_views``: None (runs before it), or ``{"count", "sha256"}`` of the training
+      views (:func:`views_fingerprint`), which a resume compares with its dataset's.
     """
 
     step: int
@@ -95,6 +97,7 @@ class RunRecord:
     environment: dict | None = None
     warp: dict | None = None
     data_frame: list | None = None
+    data_views: dict | None = None
     version: int = VERSION
 
     def to_json(self) -> dict:
@@ -143,7 +146,7 @@ def _check_record_values(d: dict) -> None:
     from drnerf.ndc import NDCWarp
 
     _of_type(d, "data", (str,), "a folder name")
-    for key in ("train", "train_state", "frame", "environment", "warp"):
+    for key in ("train", "train_state", "frame", "environment", "warp", "data_views"):
         _of_type(d, key, (dict,), "an object")
     if d.get("colorspace", "srgb") not in ("srgb", "linear"):
         raise UserError(f"'colorspace' must be srgb or linear, got {d.get('colorspace')!r}")
@@ -176,7 +179,8 @@ def _record(d: dict, sampler: dict, bounds: dict, state: TrainState) -> RunRecor
                      image_size=None if size is None else tuple(size), train=d.get("train"),
                      train_state=state, frame=d.get("frame"),
                      environment=d.get("environment"), warp=d.get("warp"),
-                     data_frame=d.get("data_frame"), version=VERSION)
+                     data_frame=d.get("data_frame"), data_views=d.get("data_views"),
+                     version=VERSION)
 
 
 def _record_v2(d: dict) -> RunRecord:
@@ -194,6 +198,19 @@ def _record_v1(d: dict) -> RunRecord:
     state = TrainState(float(d.get("elapsed_s", 0.0)),
                        None if d.get("n_rays") is None else int(d["n_rays"]), None)
     return _record(d, sampler, scene, state)
+
+
+def views_fingerprint(names, c2w) -> dict:
+    """``{"count", "sha256"}`` of a split's views: the sha256 of their file names and their
+    poses (float64, rounded to 1e-9), in order. The same dataset gives the same one wherever
+    its folder lies; a dataset rendered again with other views or another scene does not."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for name in names:
+        h.update(str(name).encode() + b"\0")
+    h.update(np.round(np.asarray(c2w, np.float64), 9).tobytes())
+    return {"count": len(c2w), "sha256": h.hexdigest()}
 
 
 # --------------------------------------------------------------------------------------------

@@ -7,10 +7,15 @@ status 2; library users can catch it as ``ValueError``.
 """
 from __future__ import annotations
 
+import errno
 import sys
 
 #: Errors of the file system that a wrong path given by the user raises.
 PATH_ERRORS = (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError)
+
+#: ``OSError`` numbers of a place that cannot be written, however the path is right: a
+#: read-only file system (a mounted share, a snapshot), a full disk or quota.
+FULL_OR_READ_ONLY = {errno.EROFS, errno.ENOSPC, errno.EDQUOT}
 
 
 class UserError(ValueError):
@@ -20,8 +25,8 @@ class UserError(ValueError):
 def exit_status(fn, prog: str) -> int:
     """Run ``fn()`` and return the process exit status: its return value (None: 0), or 2 with
     one line ``<prog>: error: <message>`` on stderr for a :class:`UserError` or a missing or
-    unreadable file, 0 for a closed pipe (``... | head``), 130 for Ctrl-C. Other exceptions
-    (bugs) propagate with their traceback."""
+    unreadable file, or a read-only or full file system, 0 for a closed pipe (``... | head``),
+    130 for Ctrl-C. Other exceptions (bugs) propagate with their traceback."""
     try:
         return int(fn() or 0)
     except UserError as exc:
@@ -33,6 +38,13 @@ def exit_status(fn, prog: str) -> int:
         return 2
     except BrokenPipeError:
         return 0
+    except OSError as exc:
+        if exc.errno not in FULL_OR_READ_ONLY:
+            raise
+        where = f": {exc.filename}" if getattr(exc, "filename", None) else ""
+        print(f"{prog}: error: {exc.strerror or exc}{where} (write elsewhere, or free space)",
+              file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
         return 130

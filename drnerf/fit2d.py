@@ -95,7 +95,9 @@ class Fit2DConfig:
         _require(self.width >= 1, f"--width {self.width}: must be >= 1")
         _require(self.depth >= 0, f"--depth {self.depth}: must be >= 0")
         _require(self.batch >= 1, f"--batch {self.batch}: must be >= 1")
-        _require(self.n_freqs >= 0, f"--frequencies {self.n_freqs}: must be >= 0")
+        _require(0 <= self.n_freqs <= MAX_FREQS,
+                 f"--frequencies {self.n_freqs}: must be in [0, {MAX_FREQS}] (sin(2^k pi x) "
+                 f"of a float32 x in [0, 1] is rounding noise beyond k = {MAX_FREQS - 1})")
         _require(self.fourier_features >= 1,
                  f"--fourier-features {self.fourier_features}: must be >= 1")
         _require(math.isfinite(self.fourier_scale) and self.fourier_scale > 0,
@@ -124,6 +126,11 @@ class Fit2DConfig:
         d["snapshots"] = list(self.snapshot_iters())
         d["eval_every"] = self.eval_interval()
         return d
+
+
+#: The most positional-encoding frequencies: the phase 2^k pi x of a float32 x has an error of
+#: about 2^(k-24) pi (0.1 radian at k = 19), so higher ones encode the rounding, not x.
+MAX_FREQS = 20
 
 
 def _require(ok: bool, message: str) -> None:

@@ -508,7 +508,8 @@ class Model:
         rec = self.record
         step = (rec.step if rec is not None else 0) if step is None else int(step)
         keep = {} if rec is None else {k: getattr(rec, k) for k in (
-            "data", "downscale", "image_size", "train", "train_state", "data_frame")}
+            "data", "downscale", "image_size", "train", "train_state", "data_frame",
+            "data_views")}
         new = RunRecord(step=step, field=dataclasses.asdict(self.field.config),
                         sampler=self.sampler.to_dict(), bounds=self.bounds,
                         bg=self.bg if self.bg is not None else (1.0, 1.0, 1.0),

@@ -696,7 +696,7 @@ class Trainer:
 
     def record(self):
         """The :class:`drnerf.checkpoint.RunRecord` of the run at this step."""
-        from drnerf.checkpoint import RunRecord
+        from drnerf.checkpoint import RunRecord, views_fingerprint
 
         m, ds = self.model, self.data.train
         return RunRecord(step=self.step, field=dataclasses.asdict(m.field.config),
@@ -709,7 +709,8 @@ class Trainer:
                          else m.environment.to_dict(),
                          warp=None if m.warp is None else m.warp.to_dict(),
                          data_frame=None if ds.world_from_file is None
-                         else np.asarray(ds.world_from_file).tolist())
+                         else np.asarray(ds.world_from_file).tolist(),
+                         data_views=views_fingerprint(ds.names, ds.c2w))
 
     def state_arrays(self) -> dict:
         """Model and optimizer arrays, named as in the checkpoint (with ``--pose-refine``
@@ -813,8 +814,17 @@ class Trainer:
         return self.step < self.config.iters
 
     def _diverged(self, log) -> None:
-        where = (f"the last good checkpoint (step {self.last_ckpt_step}) is kept in "
-                 f"{self.run_dir}" if self.last_ckpt_step is not None else "no checkpoint was written")
+        """The loss found NaN here is the one of the weights after ``self.step`` updates, so
+        a checkpoint of that step holds the weights that diverged; one of an earlier step is
+        good (its weights gave the finite loss of the step after it)."""
+        if self.last_ckpt_step is None:
+            where = "no checkpoint was written"
+        elif self.last_ckpt_step >= self.step:
+            where = (f"the checkpoint in {self.run_dir} (step {self.last_ckpt_step}) holds the "
+                     "weights that diverged, so resuming it diverges too")
+        else:
+            where = (f"the last good checkpoint (step {self.last_ckpt_step}) is kept in "
+                     f"{self.run_dir}")
         msg = (f"training diverged: the loss became NaN/inf at step {self.step}; {where}; "
                "try a lower --lr")
         log(msg)
@@ -879,8 +889,14 @@ def plot_psnr(history: list, path: Path) -> None:
 
 
 def _install_stop_handlers(trainer: Trainer):
+    """Ctrl-C / SIGTERM ask the trainer to stop after its step (checkpoint written); a second
+    Ctrl-C while it finishes (a long validation, say) stops at once, as Python's own would,
+    losing the steps since the last checkpoint."""
     def handler(signum, _frame):
-        trainer._stop = signal.Signals(signum).name
+        name = signal.Signals(signum).name
+        if trainer._stop == "SIGINT" and name == "SIGINT":
+            raise KeyboardInterrupt
+        trainer._stop = name
 
     old = {}
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -1001,7 +1017,7 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
     the run's own dataset, or on ``data`` when the recorded folder is gone).
     ``lock``: hold the run folder for this process (:func:`drnerf.checkpoint.lock_run`)
     before anything in it is written, so a second training into it is refused."""
-    from drnerf.checkpoint import load_checkpoint, lock_run
+    from drnerf.checkpoint import load_checkpoint, lock_run, views_fingerprint
     from drnerf.config import eval_background
     from drnerf.io import write_json
     from drnerf.loaders import has_depth
@@ -1051,6 +1067,12 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
             raise UserError(f"'{data}' has {td.train.width}x{td.train.height} training views, "
                             f"the run in '{run_dir}' was trained on {size[0]}x{size[1]}: "
                             "resume it on its own dataset")
+        views = ckpt.record.data_views
+        if views is not None and views != views_fingerprint(td.train.names, td.train.c2w):
+            raise UserError(f"'{data}' is not the dataset the run in '{run_dir}' was trained "
+                            f"on: its {len(td.train)} training views (names and poses) differ "
+                            f"from the run's {views.get('count')}; resume it on its own "
+                            "dataset, or train a new run")
         model = model_from_checkpoint(ckpt)
         model.frame = None            # training renders the cameras in the field's frame
         step, state, opt_state = ckpt.record.step, ckpt.record.train_state, \
@@ -1111,6 +1133,8 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
     run_dir.mkdir(parents=True, exist_ok=True)
     held = lock_run(run_dir) if lock else None       # before the first write into the run
     try:
+        for tmp in run_dir.glob(".checkpoint.*.tmp*") if held is not None else ():
+            tmp.unlink(missing_ok=True)           # a killed save's: the lock says no one's now
         if ckpt is None:     # a new run in a used folder: nothing of the old one stays
             from drnerf.checkpoint import JSON_NAME, NPZ_NAME, PREV_NPZ_NAME
 
@@ -1555,6 +1579,9 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print,
             r = depth_ratios(out["depth"], out["opacity"], depth[i])
             rows[-1]["depth_ratio"] = float(np.median(r)) if r.size else None
             ratios.append(r)
+    if not all(math.isfinite(r["psnr"]) or r["psnr"] == math.inf for r in rows):
+        raise UserError(f"run '{run_dir}' renders NaN (at step {rec.step}): its training "
+                        "diverged; train it again with a lower --lr")
     result = {"psnr": float(np.mean([r["psnr"] for r in rows])),
               "ssim": float(np.mean([r["ssim"] for r in rows])) if with_ssim else None,
               "per_view": rows,

@@ -96,6 +96,9 @@ def test_config_validation_and_schedule():
             Fit2DConfig(**bad)
     with pytest.raises(UserError, match="zero size"):
         target_from_array(np.zeros((0, 4, 3)), False)
+    Fit2DConfig(n_freqs=20)                       # the last frequency float32 can hold
+    with pytest.raises(UserError, match=r"--frequencies 21: must be in \[0, 20\]"):
+        Fit2DConfig(n_freqs=21)
 
 
 # ------------------------------------------------------------------------------ training

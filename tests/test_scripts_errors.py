@@ -60,6 +60,20 @@ def test_exit_status_maps_errors_to_statuses(capsys):
                                        "/nonexistent-dir/file.json\n")
     with pytest.raises(RuntimeError):
         exit_status(bug, "p")
+    import errno
+    import os
+
+    def read_only():              # what a write into a read-only mount raises
+        raise OSError(errno.EROFS, os.strerror(errno.EROFS), "/mnt/results/run")
+
+    def other():
+        raise OSError(errno.EIO, os.strerror(errno.EIO))
+
+    assert exit_status(read_only, "p") == 2
+    assert capsys.readouterr().err == ("p: error: Read-only file system: /mnt/results/run "
+                                       "(write elsewhere, or free space)\n")
+    with pytest.raises(OSError):                  # an I/O error is not a user's mistake
+        exit_status(other, "p")
 
 
 #: (script, what it reads first): a dataset whose transforms are not JSON, or a run whose

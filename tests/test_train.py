@@ -209,12 +209,17 @@ def dataclass_for(name):
 
 
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(sphere, tmp_path):
+    """Weights that turn NaN after the checkpoint of step 4 (one step later, unsaved): the
+    loss of step 5 is NaN, and the checkpoint of step 4, whose weights gave step 4 a finite
+    loss, is kept and named good."""
     cfg = TrainConfig(field="tiny", iters=50, batch_rays=64, val_every=0, ckpt_every=2)
     trainer = build_trainer(sphere, tmp_path / "run", cfg, progress=False)
     trainer.run(max_steps=4)
     good = dict(np.load(tmp_path / "run" / "checkpoint.npz"))
+    trainer.train_step()                                 # step 5, not saved
     trainer.opt["fine.rgb.b"] = mi.TensorXf(np.full(3, np.nan, np.float32))
-    with pytest.raises(TrainingDiverged, match="NaN/inf at step 4.*step 4"):
+    with pytest.raises(TrainingDiverged, match="NaN/inf at step 5; the last good checkpoint "
+                                               r"\(step 4\) is kept"):
         trainer.run()
     meta = json.loads((tmp_path / "run" / "checkpoint.json").read_text())
     assert meta["step"] == 4
@@ -222,6 +227,21 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(sphere, tmp_path):
     for k in good:
         np.testing.assert_array_equal(after[k], good[k])
     assert "diverged" in (tmp_path / "run" / "train.log").read_text()
+
+
+def test_a_checkpoint_of_the_weights_that_diverged_is_named_so(sphere, tmp_path, capsys):
+    """A learning rate of 1e10 blows the weights up in the first update; its checkpoint (step
+    1) holds them, the line says so (not "good"), and eval refuses the NaN images."""
+    cfg = TrainConfig(field="tiny", iters=50, batch_rays=64, val_every=0, ckpt_every=1,
+                      lr=1e10)
+    trainer = build_trainer(sphere, tmp_path / "run", cfg, progress=False)
+    with pytest.raises(TrainingDiverged, match=r"at step 1; the checkpoint in .* \(step 1\) "
+                                               "holds the weights that diverged"):
+        trainer.run()
+    assert main(["eval", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "renders NaN (at step 1): its training diverged" in err[0]
+    assert not (tmp_path / "run" / "eval_test.json").exists()
 
 
 def test_a_run_bounded_by_time_alone_logs_its_time(sphere, tmp_path):
@@ -305,6 +325,16 @@ def test_resume_keeps_its_dataset_and_accepts_its_own_settings(sphere, tmp_path,
     capsys.readouterr()
     assert main(base[:4] + ["--box=-2,-1,-1,1,1,1", "--iters", "4", "--resume"]) == 2
     assert "(got --box with other values than the run's)" in _err_line(capsys)
+    # a run trained at the config's own learning rate (no --lr): --lr with that value, 0.03
+    # for fast, is no change; another value is
+    plain = tmp_path / "plain"
+    assert main(["train", str(data), "--out", str(plain), "--iters", "2", "--val-every", "0",
+                 "--no-progress"]) == 0
+    assert main(["train", str(data), "--out", str(plain), "--resume", "--lr", "0.03",
+                 "--iters", "3", "--no-progress"]) == 0
+    assert main(["train", str(data), "--out", str(plain), "--resume", "--lr", "0.02",
+                 "--iters", "4", "--no-progress"]) == 2
+    assert "(got --lr with other values than the run's)" in _err_line(capsys)
     moved = tmp_path / "moved"
     data.rename(moved)
     assert main(["train", str(moved), "--out", str(run), "--resume", "--iters", "4",
@@ -858,3 +888,63 @@ def test_a_resume_without_adams_moments_is_refused(sphere, tmp_path, capsys):
                  "--no-progress"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "checkpoint: no optimizer state for" in err[0]
+
+
+def test_a_resume_on_a_dataset_with_other_views_is_refused(sphere, tmp_path, capsys):
+    """The run records its training views (names and poses): the dataset moved elsewhere
+    resumes; one whose views changed (rendered again in place with other cameras) is refused
+    in one line, though its image size is the run's."""
+    import shutil
+
+    data, run = tmp_path / "d", tmp_path / "run"
+    shutil.copytree(sphere, data)
+    assert main(["train", str(data), "--out", str(run), "--iters", "2", "--val-every", "0",
+                 "--no-progress"]) == 0
+    rec = json.loads((run / "checkpoint.json").read_text())["data_views"]
+    assert rec["count"] == 16 and len(rec["sha256"]) == 64
+    moved = tmp_path / "moved"
+    shutil.move(str(data), str(moved))
+    assert main(["train", str(moved), "--out", str(run), "--resume", "--iters", "3",
+                 "--no-progress"]) == 0
+    meta = json.loads((moved / "transforms_train.json").read_text())
+    meta["frames"][3]["transform_matrix"][0][3] += 0.01
+    (moved / "transforms_train.json").write_text(json.dumps(meta))
+    capsys.readouterr()
+    assert main(["train", str(moved), "--out", str(run), "--resume", "--iters", "4",
+                 "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is not the dataset the run in" in err[0] and \
+        "its 16 training views (names and poses) differ from the run's 16" in err[0]
+
+
+def test_a_second_ctrl_c_stops_at_once_and_a_resume_clears_a_killed_saves_files(sphere,
+                                                                                tmp_path):
+    """The first Ctrl-C asks for a stop after the step; a second one, while the trainer
+    finishes (a long validation), raises KeyboardInterrupt at once; SIGTERM never does. A
+    resume removes the temporary files a save killed halfway left in the locked run folder."""
+    import os
+    import signal
+    from types import SimpleNamespace
+
+    from drnerf.train import _install_stop_handlers, _restore_handlers
+
+    trainer = SimpleNamespace(_stop=None)
+    old = _install_stop_handlers(trainer)
+    try:
+        os.kill(os.getpid(), signal.SIGTERM)
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert trainer._stop == "SIGTERM"
+        os.kill(os.getpid(), signal.SIGINT)
+        assert trainer._stop == "SIGINT"
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)
+    finally:
+        _restore_handlers(old)
+    run = tmp_path / "run"
+    assert main(["train", str(sphere), "--out", str(run), "--iters", "2", "--val-every", "0",
+                 "--no-progress"]) == 0
+    for name in (".checkpoint.k1ll3d.tmp.npz", ".checkpoint.x9.tmp.json"):
+        (run / name).write_bytes(b"half a file")
+    assert main(["train", str(sphere), "--out", str(run), "--resume", "--iters", "3",
+                 "--no-progress"]) == 0
+    assert not list(run.glob(".checkpoint.*"))

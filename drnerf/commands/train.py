@@ -16,7 +16,9 @@ def add_arguments(parser) -> None:
                              "classic (the NeRF paper, coarse + fine), mlp (a small MLP)")
     parser.add_argument("--iters", type=int, default=None, help="optimizer steps (default 2000)")
     parser.add_argument("--batch-rays", type=int, default=None,
-                        help="rays per step (default 1024)")
+                        help="rays per step of the classic and mlp configs (default 1024); "
+                             "fast and hashgrid fit their rays to a sample budget each step, "
+                             "and this caps only their first step")
     parser.add_argument("--lr", type=float, default=None,
                         help="initial Adam learning rate (default per config: fast and "
                              "hashgrid 3e-2, classic 5e-4, mlp 1e-2); decays exponentially, "
@@ -67,8 +69,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--ckpt-every", type=int, default=None,
                         help="checkpoint every N steps (default 500)")
     parser.add_argument("--max-time", type=float, default=None,
-                        help="stop after this many seconds of training (compilation included); "
-                             "the learning-rate schedule is fitted to the budget")
+                        help="stop after this many seconds of training (compilation included; "
+                             "validation, every --val-every steps and at the end, comes on "
+                             "top); the learning-rate schedule is fitted to the budget")
     parser.add_argument("--pose-refine", action="store_true", default=None,
                         help="learn an SE(3) correction of every training pose jointly with the "
                              "field; refined poses are written to RUN/transforms_train_refined.json")
@@ -223,12 +226,18 @@ def _changed_settings(args, out, flags: set) -> set:
     flags = set(flags) | ({"box"} if args.box is not None else set())
     if not flags:
         return set()
+    from drnerf.train import TrainConfig
+
     saved = read_record(out).train
-    saved = saved if isinstance(saved, dict) else {}
+    saved = TrainConfig.from_dict(saved if isinstance(saved, dict) else {})
     given = config_from_args(args)
+
+    def value(cfg, name):            # as the run uses it: --lr left out is the config's
+        return cfg.learning_rate if name == "lr" else getattr(cfg, name)
+
     same = lambda a, b: json.dumps(a) == json.dumps(b)          # noqa: E731 (tuples as lists)
     return {k for k in flags
-            if not same(getattr(given, _FIELDS.get(k, k)), saved.get(_FIELDS.get(k, k)))}
+            if not same(value(given, _FIELDS.get(k, k)), value(saved, _FIELDS.get(k, k)))}
 
 
 def _start_viewer(trainer, host: str, port: int):

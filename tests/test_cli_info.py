@@ -69,6 +69,15 @@ def test_info_describes_a_run(tmp_path, capsys):
     record = json.loads((run / "checkpoint.json").read_text())
     evaluation = json.loads((run / "eval_test.json").read_text())
     assert (info["field"], info["step"], info["image_size"]) == ("fast", 3, [6, 8])
+    assert info["status"] == "finished: all 3 steps"
+    from drnerf.commands.info import run_status
+
+    assert run_status(2, 1.0, {"iters": 3}) == "stopped at step 2 of 3 (--resume continues it)"
+    assert run_status(9, 30.0, {"iters": 10 ** 9, "max_time": 30.0}) == \
+        "finished: its 30 s of training"
+    assert run_status(9, 12.5, {"iters": 10 ** 9, "max_time": 30.0}) == \
+        "stopped at step 9 of 30 s (--resume continues it)"
+    assert run_status(0, 0.0, None) == "not a training run"
     assert info["space"]["box"] == record["bounds"]["aabb"] and info["space"]["ndc"] is None
     assert info["evaluations"]["test"]["psnr"] == evaluation["psnr"]
     assert main(["info", str(run)]) == 0

@@ -48,7 +48,8 @@ def describe_run(path) -> dict:
         except (OSError, ValueError, KeyError, TypeError):
             evals[f.stem[5:]] = None
     return {"run": str(root), "field": train.get("field", rec.field.get("name")),
-            "step": rec.step, "training_s": round(float(rec.train_state.elapsed_s), 1),
+            "step": rec.step, "status": run_status(rec.step, rec.train_state.elapsed_s, train),
+            "training_s": round(float(rec.train_state.elapsed_s), 1),
             "data": rec.data,
             "image_size": None if rec.image_size is None else list(rec.image_size),
             "downscale": rec.downscale, "colorspace": rec.colorspace,
@@ -57,6 +58,26 @@ def describe_run(path) -> dict:
             else [rec.environment.get("width"), rec.environment.get("height")],
             "depth_loss": float(train.get("depth_loss", 0.0) or 0.0),
             "space": space, "evaluations": evals}
+
+
+def run_status(step: int, elapsed: float, train: dict) -> str:
+    """Whether a run reached its end (``--iters`` steps, or its ``--max-time``) or stopped
+    before it (interrupted, or paused), from its record. Example: step 3 of ``iters`` 10 ->
+    'stopped at step 3 of 10 (--resume continues it)'."""
+    from drnerf.train import TIME_ONLY_STEPS
+
+    if not train:
+        return "not a training run"
+    iters, budget = train.get("iters"), train.get("max_time")
+    if isinstance(iters, int) and step >= iters:
+        return f"finished: all {iters} steps"
+    if isinstance(budget, (int, float)) and elapsed >= budget:
+        return f"finished: its {budget:g} s of training"
+    of = [f"{iters}" if isinstance(iters, int) and iters < TIME_ONLY_STEPS else None,
+          f"{budget:g} s" if isinstance(budget, (int, float)) else None]
+    target = " or ".join(x for x in of if x)
+    return (f"stopped at step {step}" + (f" of {target}" if target else "")
+            + " (--resume continues it)")
 
 
 def _print_run(info: dict) -> None:

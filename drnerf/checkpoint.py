@@ -200,17 +200,27 @@ def _record_v1(d: dict) -> RunRecord:
     return _record(d, sampler, scene, state)
 
 
-def views_fingerprint(names, c2w) -> dict:
-    """``{"count", "sha256"}`` of a split's views: the sha256 of their file names and their
-    poses (float64, rounded to 1e-9), in order. The same dataset gives the same one wherever
-    its folder lies; a dataset rendered again with other views or another scene does not."""
+def views_fingerprint(names, c2w, scene: str | None = None) -> dict:
+    """``{"count", "sha256"[, "scene"]}`` of a split's views: the sha256 of their file names
+    and their poses (float64, rounded to 1e-9), in order, and ``scene``, the scene a drnerf
+    dataset was rendered from (its ``dataset.json``'s sha256 and -D values). The same dataset
+    gives the same one wherever its folder lies; one rendered again with other views or from
+    another scene does not (:func:`same_views`)."""
     import hashlib
 
     h = hashlib.sha256()
     for name in names:
         h.update(str(name).encode() + b"\0")
     h.update(np.round(np.asarray(c2w, np.float64), 9).tobytes())
-    return {"count": len(c2w), "sha256": h.hexdigest()}
+    out = {"count": len(c2w), "sha256": h.hexdigest()}
+    return out if scene is None else {**out, "scene": scene}
+
+
+def same_views(recorded: dict, now: dict) -> bool:
+    """Whether two :func:`views_fingerprint` are of one dataset (the scene compared only
+    when both record one)."""
+    keys = ["count", "sha256"] + (["scene"] if "scene" in recorded and "scene" in now else [])
+    return all(recorded.get(k) == now.get(k) for k in keys)
 
 
 # --------------------------------------------------------------------------------------------
@@ -230,7 +240,9 @@ def save_checkpoint(run_dir, record: RunRecord, arrays: dict) -> Path:
     with atomic_output(npz) as tmp:
         with open(tmp, "wb") as f:
             np.savez(f, **arrays)
-        if npz.is_file():       # the old pair stays whole: checkpoint.json + .prev.npz
+        # the old pair stays whole: checkpoint.json + .prev.npz; after a save cut off before
+        # its JSON the .npz is of no JSON (the .prev.npz is the JSON's) and is simply replaced
+        if npz.is_file() and _pair_matches(npz, run_dir / JSON_NAME):
             os.replace(npz, prev)
     path = run_dir / JSON_NAME
     write_json(path, record.to_json())
@@ -345,6 +357,16 @@ def read_record(path) -> RunRecord:
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise UserError(f"'{json_path}' is not a drnerf checkpoint (no \"format\": \"{FORMAT}\")")
     return RunRecord.from_json(meta, json_path)
+
+
+def _pair_matches(npz_path: Path, json_path: Path) -> bool:
+    """Whether the ``.npz`` holds the step its JSON records (False when either is unreadable)."""
+    try:
+        with np.load(npz_path, allow_pickle=False) as z:
+            stored = int(np.asarray(z["__step__"]).reshape(-1)[0])
+        return stored == int(json.loads(json_path.read_text())["step"])
+    except (OSError, ValueError, KeyError, TypeError, zipfile.BadZipFile, EOFError):
+        return False
 
 
 def _npz_arrays(npz_path: Path) -> tuple:

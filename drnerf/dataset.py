@@ -1043,9 +1043,9 @@ def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
             for path in view_paths(out, split, k):
                 path.unlink(missing_ok=True)
         (out / SETTINGS_FILE).unlink(missing_ok=True)    # the fix changes them: start afresh
-        for split in cameras:
+        for folder in [out / split for split in cameras] + [out]:
             with contextlib.suppress(OSError):
-                (out / split).rmdir()                     # only when empty
+                folder.rmdir()                            # only when empty
         raise UserError(f"'{cfg.scene}': every one of the {len(views)} rendered views is empty "
                         "(no pixel meets geometry): the cameras miss the scene. Check its "
                         "framing (--center, --radius, --up, or the sensor's pose); nothing was "

@@ -729,7 +729,7 @@ def _load_nerfstudio(root: Path, split: str, downscale: int) -> Dataset:
     entries, factor = _nerfstudio_downscaled(root, chosen, entries, int(downscale))
     _check_memory(len(entries), entries[0][1].width, entries[0][1].height, factor, where)
     images, Ks = _load_views(root, entries, factor, where)
-    masks, notes = _nerfstudio_masks(root, meta, chosen, full, images.shape[1:3])
+    masks, notes = _nerfstudio_masks(root, meta, chosen, full, images.shape[1:3], split)
     c2w = np.stack([e[2] for e in entries])
     near, far, aabb = _bounds_from_meta(meta, where)
     guessed = aabb is None and (near is None or far is None)
@@ -740,7 +740,8 @@ def _load_nerfstudio(root: Path, split: str, downscale: int) -> Dataset:
                    box_guessed=guessed, masks=masks, notes=notes)
 
 
-def _nerfstudio_masks(root: Path, meta: dict, frames: list, entries: list, size) -> tuple:
+def _nerfstudio_masks(root: Path, meta: dict, frames: list, entries: list, size,
+                      split: str = "train") -> tuple:
     """(masks ``[n, H, W]`` bool or None, notes) of nerfstudio ``frames`` whose ``mask_path``
     (per frame, or in the file for all) names a mask image: 0 where a pixel is left out (a
     passer-by, the photographer's shadow), else 1, as nerfstudio reads it. A mask is at its
@@ -759,6 +760,8 @@ def _nerfstudio_masks(root: Path, meta: dict, frames: list, entries: list, size)
         path = _inside(root, rel, w_i, "mask_path", leave_ok=True)
         m = _rgba(path, w_i)
         keep = m[..., 0] * m[..., 3]                      # a grey (or RGB) mask, or its alpha
+        if keep.max() > 0:                 # 0/1 and 0/255 alike: nonzero keeps, as nerfstudio
+            keep = keep / keep.max()
         if coeffs is not None:
             if keep.shape != (K.height, K.width):
                 raise UserError(f"{w_i}: mask '{path}' is {keep.shape[1]}x{keep.shape[0]}, its "
@@ -774,9 +777,9 @@ def _nerfstudio_masks(root: Path, meta: dict, frames: list, entries: list, size)
         keep = keep[:H * f, :W * f].reshape(H, f, W, f).min(axis=(1, 3))
         out[k] = keep >= 0.5
     if not out.any():
-        raise UserError(f"{root / 'transforms.json'}: the masks (mask_path) leave no pixel of "
-                        "the split to train on: a mask is 0 where a pixel is left out, 1 (or "
-                        "255) where it counts")
+        raise UserError(f"{root / 'transforms.json'}: the masks (mask_path) of the {split} "
+                        f"split leave none of its pixels: a mask is 0 where a pixel is left "
+                        "out, nonzero (1 or 255) where it counts")
     with_mask = sum(bool(r) for r in named)
     notes = [f"masks: {with_mask} of the {len(frames)} views have a mask_path; "
              f"{1.0 - out.mean():.1%} of the split's pixels are left out of training and "

@@ -112,7 +112,8 @@ def intrinsics_for(pose_meta: dict, data, width: int, height: int, downscale: in
         raise UserError("localize: no intrinsics: put 'camera_angle_x' (or fl_x, cx, cy, w, h) "
                         "in the --init pose file")
     if abs(K.fx - K.fy) > 1e-6 * K.fx:
-        raise UserError(f"localize: {where} have non-square pixels (fx {K.fx:.6g}, fy "
+        verb = "have" if where.startswith("the intrinsics") else "has"
+        raise UserError(f"localize: {where} {verb} non-square pixels (fx {K.fx:.6g}, fy "
                         f"{K.fy:.6g}), and Mitsuba's perspective sensor, which localize renders "
                         "through, has square ones: give --init a pose file with one focal "
                         "length (fl_x and fl_y equal, or camera_angle_x)")

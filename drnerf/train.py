@@ -710,7 +710,8 @@ class Trainer:
                          warp=None if m.warp is None else m.warp.to_dict(),
                          data_frame=None if ds.world_from_file is None
                          else np.asarray(ds.world_from_file).tolist(),
-                         data_views=views_fingerprint(ds.names, ds.c2w))
+                         data_views=views_fingerprint(ds.names, ds.c2w,
+                                                      dataset_scene(self.data.path)))
 
     def state_arrays(self) -> dict:
         """Model and optimizer arrays, named as in the checkpoint (with ``--pose-refine``
@@ -992,6 +993,17 @@ def load_training_data(data, config: TrainConfig) -> TrainingData:
     return TrainingData(train, val, Path(data), note)
 
 
+def dataset_scene(data) -> str | None:
+    """The scene a drnerf dataset was rendered from, as its ``dataset.json`` records it (the
+    file's sha256 and the -D values), or None for other datasets."""
+    from drnerf.loaders import drnerf_meta
+
+    meta = drnerf_meta(Path(data)) if data is not None and Path(data).is_dir() else None
+    if not meta or not meta.get("scene_sha256"):
+        return None
+    return f"{meta['scene_sha256']} {json.dumps(meta.get('scene_params') or {}, sort_keys=True)}"
+
+
 def check_run_folder(run_dir, data) -> None:
     """UserError (one line) when the run folder is the dataset folder, or one of its image
     folders: the run's files would be mixed into the dataset."""
@@ -1017,7 +1029,7 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
     the run's own dataset, or on ``data`` when the recorded folder is gone).
     ``lock``: hold the run folder for this process (:func:`drnerf.checkpoint.lock_run`)
     before anything in it is written, so a second training into it is refused."""
-    from drnerf.checkpoint import load_checkpoint, lock_run, views_fingerprint
+    from drnerf.checkpoint import load_checkpoint, lock_run, same_views, views_fingerprint
     from drnerf.config import eval_background
     from drnerf.io import write_json
     from drnerf.loaders import has_depth
@@ -1032,6 +1044,14 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
             raise UserError(f"checkpoint in '{run_dir}' has no training config; cannot resume")
         config = dataclasses.replace(TrainConfig.from_dict(ckpt.record.train),
                                      **(overrides or {}))
+        done, spent = ckpt.record.step, float(ckpt.record.train_state.elapsed_s)
+        if "iters" in (overrides or {}) and config.iters <= done:
+            raise UserError(f"--iters {config.iters}: the run in '{run_dir}' is at step {done} "
+                            "already (--iters counts from its start): give more steps")
+        if (overrides or {}).get("max_time") is not None and config.max_time <= spent:
+            raise UserError(f"--max-time {config.max_time:g}: the run in '{run_dir}' has "
+                            f"trained {spent:.1f} s already (--max-time counts from its "
+                            "start): give more seconds")
         data = resume_data(run_dir, ckpt.record.data, data)
     config = config or TrainConfig()
     if data is None:
@@ -1068,11 +1088,12 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
                             f"the run in '{run_dir}' was trained on {size[0]}x{size[1]}: "
                             "resume it on its own dataset")
         views = ckpt.record.data_views
-        if views is not None and views != views_fingerprint(td.train.names, td.train.c2w):
+        if views is not None and not same_views(views, views_fingerprint(
+                td.train.names, td.train.c2w, dataset_scene(data))):
             raise UserError(f"'{data}' is not the dataset the run in '{run_dir}' was trained "
-                            f"on: its {len(td.train)} training views (names and poses) differ "
-                            f"from the run's {views.get('count')}; resume it on its own "
-                            "dataset, or train a new run")
+                            f"on: its {len(td.train)} training views (names, poses, scene) "
+                            f"differ from the run's {views.get('count')}; resume it on its "
+                            "own dataset, or train a new run")
         model = model_from_checkpoint(ckpt)
         model.frame = None            # training renders the cameras in the field's frame
         step, state, opt_state = ckpt.record.step, ckpt.record.train_state, \

@@ -661,8 +661,7 @@ def test_a_scene_without_a_light_or_views_that_miss_it_are_refused(tmp_path, cap
         assert main(args) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "every one of the 4 rendered views is empty" in err[0]
-        assert not any(p.suffix in (".png", ".exr", ".json") and not p.name.startswith(".")
-                       for p in (tmp_path / "b").rglob("*"))
+        assert not (tmp_path / "b").exists()          # nothing kept, not even the folder
     assert main(args[:-3] + ["--quiet"]) == 0           # the fix: the same --out, framed anew
     assert (tmp_path / "b" / "transforms_test.json").is_file()
 
@@ -733,3 +732,28 @@ def test_poses_of_several_image_sizes_are_refused_before_rendering(tmp_path, cap
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "its cameras have 2 image sizes (12x16, 16x12)" in err[0]
     assert not (tmp_path / "d").exists()
+
+
+def test_a_resume_on_a_dataset_of_another_scene_with_the_same_cameras_is_refused(tmp_path,
+                                                                                capsys):
+    """Framed by hand, two scenes give the same cameras; the run records the scene its
+    dataset was rendered from, so the dataset rendered again in place from the other scene
+    is refused on --resume, in one line."""
+    import shutil
+
+    frame = ["--res", "12", "--train", "3", "--val", "1", "--test", "1", "--spp", "1",
+             "--radius", "4", "--center", "0,0,0", "--up", "z", "--quiet"]
+    for name, r in (("a", 1.0), ("b", 0.5)):
+        (tmp_path / f"{name}.xml").write_text(SPHERE_XML.format(x=0, y=0, z=0, r=r))
+    data, run = tmp_path / "d", tmp_path / "run"
+    assert main(["dataset", str(tmp_path / "a.xml"), "--out", str(data)] + frame) == 0
+    assert main(["train", str(data), "--out", str(run), "--config", "mlp", "--iters", "2",
+                 "--val-every", "0", "--quiet"]) == 0
+    assert json.loads((run / "checkpoint.json").read_text())["data_views"]["scene"]
+    shutil.rmtree(data)
+    assert main(["dataset", str(tmp_path / "b.xml"), "--out", str(data)] + frame) == 0
+    capsys.readouterr()
+    assert main(["train", str(data), "--out", str(run), "--resume", "--iters", "3",
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is not the dataset the run in" in err[0]

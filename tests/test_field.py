@@ -239,6 +239,15 @@ def test_a_save_cut_off_between_its_two_files_keeps_the_previous_checkpoint(tmp_
         np.testing.assert_array_equal(back.field.state_arrays()[k], v)
     os.replace(tmp_path / "checkpoint.npz", tmp_path / "elsewhere.npz")   # not yet renamed
     assert load_model(tmp_path).record.step == 1
+    os.replace(tmp_path / "elsewhere.npz", tmp_path / "checkpoint.npz")
+    monkeypatch.setattr(drnerf.io, "write_json", killed)      # cut off a second time
+    with pytest.raises(KeyboardInterrupt):
+        model.save(tmp_path, 3)
+    monkeypatch.setattr(drnerf.io, "write_json", real)
+    back = load_model(tmp_path)                   # still the step-1 pair, not the stale npz's
+    assert back.record.step == 1
+    for k, v in want.items():
+        np.testing.assert_array_equal(back.field.state_arrays()[k], v)
     model.save(tmp_path, 2)                       # a whole save: the new pair, no .prev
     assert load_model(tmp_path).record.step == 2
     assert not (tmp_path / "checkpoint.prev.npz").exists()

@@ -51,6 +51,10 @@ def test_masks_load_at_the_image_size_or_a_multiple_and_bad_ones_are_one_line(tm
                         "the split's pixels are left out of training and scoring"]
     ds.subset(2)                                     # views 0 and 5 stay with their masks
     np.testing.assert_array_equal(ds.masks, want[[0, 5]])
+    from PIL import Image                            # a boolean array saved as 0/1 bytes
+
+    Image.fromarray(want[0].astype(np.uint8), mode="L").save(tmp_path / "a" / "masks" / "f_0.png")
+    np.testing.assert_array_equal(load_dataset(tmp_path / "a", "train").masks, want)
 
     _, full = write_masked_capture(tmp_path / "b", rng, h=8, w=12)
     small = load_dataset(tmp_path / "b", "train", downscale=2)
@@ -69,7 +73,7 @@ def test_masks_load_at_the_image_size_or_a_multiple_and_bad_ones_are_one_line(tm
     meta["frames"] = meta["frames"][:5]
     meta["train_filenames"] = meta["train_filenames"][:5]
     (tmp_path / "d" / "transforms.json").write_text(json.dumps(meta))
-    with pytest.raises(UserError, match="leave no pixel of the split to train on"):
+    with pytest.raises(UserError, match=r"masks \(mask_path\) of the train split leave none"):
         load_dataset(tmp_path / "d", "train")
     assert main(["train", str(tmp_path / "d"), "--out", str(tmp_path / "r")]) == 2
 

@@ -467,6 +467,8 @@ def test_localize_cli_writes_a_pose_and_reports_errors(sphere_run, tmp_path, cap
     ("max_time_with_adam", "--max-time applies with --method lm only"),
     ("out_folder", "it is a folder"), ("out_nowhere", "does not exist"),
     ("out_image", "must end in .json"), ("out_init", "is the input --init"),
+    ("out_checkpoint", "is a file of the run or of its dataset"),
+    ("out_transforms", "is a file of the run or of its dataset"),
 ])
 def test_localize_bad_input_is_one_line_and_exit_2(sphere_run, tmp_path, capsys, case, words):
     root, run, _ = sphere_run
@@ -487,7 +489,9 @@ def test_localize_bad_input_is_one_line_and_exit_2(sphere_run, tmp_path, capsys,
              "out_folder": ["--out", str(tmp_path)],       # refused before the optimisation
              "out_nowhere": ["--out", str(tmp_path / "no" / "pose.json")],
              "out_image": ["--out", str(root / "test" / "r_0.png")],
-             "out_init": ["--out", str(tmp_path / "init.json")]}.get(case, [])
+             "out_init": ["--out", str(tmp_path / "init.json")],
+             "out_checkpoint": ["--out", str(run / "checkpoint.json")],
+             "out_transforms": ["--out", str(root / "transforms_test.json")]}.get(case, [])
     assert main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and words in err[0]

@@ -914,7 +914,7 @@ def test_a_resume_on_a_dataset_with_other_views_is_refused(sphere, tmp_path, cap
                  "--no-progress"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "is not the dataset the run in" in err[0] and \
-        "its 16 training views (names and poses) differ from the run's 16" in err[0]
+        "its 16 training views (names, poses, scene) differ from the run's 16" in err[0]
 
 
 def test_a_second_ctrl_c_stops_at_once_and_a_resume_clears_a_killed_saves_files(sphere,
@@ -948,3 +948,19 @@ def test_a_second_ctrl_c_stops_at_once_and_a_resume_clears_a_killed_saves_files(
     assert main(["train", str(sphere), "--out", str(run), "--resume", "--iters", "3",
                  "--no-progress"]) == 0
     assert not list(run.glob(".checkpoint.*"))
+
+
+def test_a_resume_to_a_target_the_run_has_passed_is_refused(sphere, tmp_path, capsys):
+    """--iters and --max-time count from the run's start: a resume to fewer steps than it has,
+    or less time than it trained, would train nothing; one line each."""
+    run = tmp_path / "run"
+    assert main(["train", str(sphere), "--out", str(run), "--iters", "3", "--val-every", "0",
+                 "--no-progress"]) == 0
+    spent = json.loads((run / "checkpoint.json").read_text())["train_state"]["elapsed_s"]
+    for flags, words in ((["--iters", "2"], "--iters 2: the run in"),
+                         (["--max-time", f"{spent / 2:g}"], "has trained")):
+        capsys.readouterr()
+        assert main(["train", str(sphere), "--out", str(run), "--resume", *flags,
+                     "--no-progress"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and words in err[0] and "counts from its start" in err[0]

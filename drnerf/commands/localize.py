@@ -44,6 +44,25 @@ def add_arguments(parser) -> None:
                         help="print the loss every N iterations (default 10)")
 
 
+def _check_not_the_runs(out, run) -> None:
+    """UserError (one line) when ``--out`` would overwrite a file of the run (its checkpoint,
+    config, logs) or of the run's dataset (its transforms, dataset.json): a pose file goes
+    beside them, under a name of its own."""
+    from pathlib import Path
+
+    from drnerf.checkpoint import checkpoint_paths, read_record
+    from drnerf.errors import UserError
+
+    target = Path(out).resolve()
+    run_dir = checkpoint_paths(run)[0].parent.resolve()
+    data = read_record(run).data
+    owned = [run_dir] + ([Path(data).resolve()] if data else [])
+    if target.is_file() and target.parent in owned and target.suffix == ".json":
+        raise UserError(f"--out '{out}' is a file of the run or of its dataset "
+                        f"('{target.parent}'): it would be overwritten; give the pose file a "
+                        "name of its own")
+
+
 def run(args) -> int:
     from pathlib import Path
 
@@ -66,6 +85,7 @@ def run(args) -> int:
             raise UserError(f"--out '{args.out}' must end in .json (the pose file written)")
         check_not_an_input(args.out, {"IMAGE": args.image, "--init": args.init,
                                       "--gt": args.gt}, "--out")
+        _check_not_the_runs(args.out, args.run)
     check_settings(args.iters, args.lr, args.max_time)
     c2w_init, pose_meta = read_pose_file(args.init)
     c2w_gt = read_pose_file(args.gt)[0] if args.gt else None

@@ -78,8 +78,9 @@ class RunRecord:
     - ``data_frame``: None, or the 4x4 (nested lists) from the world frame of the dataset's
       files to the run's world (LLFF data: drnerf puts the capture upright), so poses and
       geometry of the run map back as ``inverse(data_frame) @ pose``.
-    - ``data_views``: None (runs before it), or ``{"count", "sha256"}`` of the training
-      views (:func:`views_fingerprint`), which a resume compares with its dataset's.
+    - ``data_views``: None (runs before it), or ``{"count", "sha256"[, "scene"]}`` of the
+      training views (:func:`views_fingerprint`), which a resume compares with its dataset's
+      (:func:`same_views`).
     """
 
     step: int
@@ -146,7 +147,7 @@ def _check_record_values(d: dict) -> None:
     from drnerf.ndc import NDCWarp
 
     _of_type(d, "data", (str,), "a folder name")
-    for key in ("train", "train_state", "frame", "environment", "warp", "data_views"):
+    for key in ("train", "frame", "environment", "warp", "data_views"):   # train_state: v2
         _of_type(d, key, (dict,), "an object")
     if d.get("colorspace", "srgb") not in ("srgb", "linear"):
         raise UserError(f"'colorspace' must be srgb or linear, got {d.get('colorspace')!r}")

@@ -194,7 +194,7 @@ def _inside(root: Path, rel: str, where: str, what: str = "file_path",
 
 def _name_in(root: Path, path) -> str:
     """The name a view's file is listed by: its path relative to the dataset folder
-    (``../shared/a.png`` for one outside it)."""
+    (``../photos/a.png`` for one outside it)."""
     return os.path.relpath(path, root).replace(os.sep, "/")
 
 

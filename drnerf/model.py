@@ -613,3 +613,10 @@ def load_model(path) -> Model:
     from drnerf.checkpoint import load_checkpoint
 
     return model_from_checkpoint(load_checkpoint(path))
+
+
+def moved_cameras_note(data) -> str:
+    """The line saying that dataset ``data``'s cameras were moved into a run's frame
+    (:meth:`Model.move_into_run_frame`)."""
+    return (f"note: the cameras of '{data}' are taken from its files' frame into the run's "
+            "(each capture is put upright about its own cameras)")

@@ -572,6 +572,7 @@ class Trainer:
         self.poses = poses        # drnerf.poses.PoseCorrections or None
         self.progress = progress
         self.last_ckpt_step = step if resumed else None
+        self._data_views = None        # the training views' fingerprint, made at the first save
         self._stop = None
         #: Optional observer called between steps: ``on_step(step, model, stats)`` after each
         #: step and ``on_validation(step, val_psnr)`` (e.g. drnerf.viewer.training.TrainingViewer).
@@ -696,7 +697,7 @@ class Trainer:
 
     def record(self):
         """The :class:`drnerf.checkpoint.RunRecord` of the run at this step."""
-        from drnerf.checkpoint import RunRecord, views_fingerprint
+        from drnerf.checkpoint import RunRecord
 
         m, ds = self.model, self.data.train
         return RunRecord(step=self.step, field=dataclasses.asdict(m.field.config),
@@ -710,8 +711,18 @@ class Trainer:
                          warp=None if m.warp is None else m.warp.to_dict(),
                          data_frame=None if ds.world_from_file is None
                          else np.asarray(ds.world_from_file).tolist(),
-                         data_views=views_fingerprint(ds.names, ds.c2w,
-                                                      dataset_scene(self.data.path)))
+                         data_views=self._views_fingerprint())
+
+    def _views_fingerprint(self) -> dict:
+        """The training views' :func:`drnerf.checkpoint.views_fingerprint`, computed once (they
+        do not change during a run; the scene is read from the dataset's ``dataset.json``)."""
+        from drnerf.checkpoint import views_fingerprint
+
+        if self._data_views is None:
+            ds = self.data.train
+            self._data_views = views_fingerprint(ds.names, ds.c2w,
+                                                 dataset_scene(self.data.path))
+        return self._data_views
 
     def state_arrays(self) -> dict:
         """Model and optimizer arrays, named as in the checkpoint (with ``--pose-refine``
@@ -993,15 +1004,24 @@ def load_training_data(data, config: TrainConfig) -> TrainingData:
     return TrainingData(train, val, Path(data), note)
 
 
-def dataset_scene(data) -> str | None:
-    """The scene a drnerf dataset was rendered from, as its ``dataset.json`` records it (the
-    file's sha256 and the -D values), or None for other datasets."""
+def _drnerf_meta(data) -> dict | None:
+    """A drnerf dataset's ``dataset.json`` (None for another folder or layout)."""
     from drnerf.loaders import drnerf_meta
 
-    meta = drnerf_meta(Path(data)) if data is not None and Path(data).is_dir() else None
+    return drnerf_meta(Path(data)) if data is not None and Path(data).is_dir() else None
+
+
+def _scene_key(meta) -> str | None:
+    """The scene a drnerf dataset was rendered from, from its ``dataset.json`` ``meta``: the
+    file's sha256 and the -D values; None without a record."""
     if not meta or not meta.get("scene_sha256"):
         return None
     return f"{meta['scene_sha256']} {json.dumps(meta.get('scene_params') or {}, sort_keys=True)}"
+
+
+def dataset_scene(data) -> str | None:
+    """The scene a drnerf dataset folder was rendered from (:func:`_scene_key`), or None."""
+    return _scene_key(_drnerf_meta(data))
 
 
 def check_run_folder(run_dir, data) -> None:
@@ -1010,10 +1030,12 @@ def check_run_folder(run_dir, data) -> None:
     from drnerf.views import inside_dataset
 
     run_dir = Path(run_dir)
-    if run_dir.resolve() == Path(data).resolve():
+    same = run_dir.resolve() == Path(data).resolve()
+    holder = None if same else inside_dataset(run_dir)
+    if same:
         what = "is the dataset folder"
-    elif inside_dataset(run_dir) is not None:
-        what = f"holds images of the dataset '{inside_dataset(run_dir)}'"
+    elif holder is not None:
+        what = f"holds images of the dataset '{holder}'"
     else:
         return
     raise UserError(f"--out '{run_dir}' {what}: the run's checkpoint and logs would be mixed "
@@ -1510,15 +1532,9 @@ def other_scene_note(data, run_data) -> str | None:
     """One line when ``data`` and the run's own dataset ``run_data`` were both rendered by
     ``drnerf dataset`` from different scene files (or -D values), by their ``dataset.json``:
     ``data``'s views then show a scene the run did not learn; None otherwise."""
-    from drnerf.loaders import drnerf_meta
-
-    if data is None or run_data is None or not Path(data).is_dir() or \
-            not Path(run_data).is_dir():
-        return None
-    mine, theirs = drnerf_meta(Path(run_data)), drnerf_meta(Path(data))
-    key = ("scene_sha256", "scene_params")
-    if not mine or not theirs or not mine.get(key[0]) or not theirs.get(key[0]) or \
-            [mine.get(k) or None for k in key] == [theirs.get(k) or None for k in key]:
+    mine, theirs = _drnerf_meta(run_data), _drnerf_meta(data)
+    if _scene_key(mine) is None or _scene_key(theirs) is None or \
+            _scene_key(mine) == _scene_key(theirs):
         return None
     return (f"note: '{data}' was rendered from {theirs.get('scene')!r}, the run's dataset from "
             f"{mine.get('scene')!r} (another file, or other -D values): its views show a scene "
@@ -1554,7 +1570,7 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print,
     from drnerf.io import write_json
     from drnerf.loaders import depth_views, load_dataset
     from drnerf.metrics import psnr_clipped, ssim
-    from drnerf.model import load_model
+    from drnerf.model import load_model, moved_cameras_note
 
     run_dir = Path(run_dir)
     model = load_model(run_dir)
@@ -1568,8 +1584,7 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print,
         log(note)
     ds = load_dataset(data, split, downscale=rec.downscale, colorspace=rec.colorspace)
     if model.move_into_run_frame(ds):
-        log(f"note: the cameras of '{data}' are taken from its files' frame into the run's "
-            "(each capture is put upright about its own cameras)")
+        log(moved_cameras_note(data))
     gt = np.clip(ds.composited(model.bg), 0.0, 1.0)
     with_ssim = min(ds.height, ds.width) >= 11      # SSIM's 11x11 Gaussian window
     if not with_ssim:

@@ -152,8 +152,9 @@ def _in_run_frame(model, data, split, kw, say: bool = False):
             print(note)
     ds = load_dataset(data, split, **kw)
     if model.move_into_run_frame(ds) and say:
-        print(f"note: the cameras of '{data}' are taken from its files' frame into the run's "
-              "(each capture is put upright about its own cameras)")
+        from drnerf.model import moved_cameras_note
+
+        print(moved_cameras_note(data))
     return ds
 
 

@@ -16,9 +16,11 @@ Formats (detected from the files present):
   ``train_filenames`` / ``val_filenames`` / ``test_filenames`` when present, else
   deterministic: frames sorted by path, every 8th (index 0, 8, 16, ...) is ``test``, the rest
   ``train``, no ``val``. Bounds: the JSON's ``aabb`` (or ``near``/``far``) if given, else a cube
-  about the point the cameras look at (:func:`attention_centre`; the origin for
-  forward-facing cameras) with half-size half their mean distance from it (object-centric
-  captures).
+  about the point the cameras look at (:func:`attention_centre`) with half-size half their
+  mean distance from it (object-centric captures). Cameras that all look one way
+  (:func:`looks_one_way`) are bounded by the point cloud of ``ply_file_path``
+  (ns-process-data's ``sparse_pc.ply``; :func:`points_depth_bounds`) as LLFF data by its
+  bounds; without one, parallel axes are boxed ahead of the cameras (:func:`forward_box`).
   Lens distortion of the OpenCV model (``k1, k2, k3, p1, p2``, as COLMAP and ns-process-data
   write it for ``camera_model`` OPENCV) is removed as the images load
   (:func:`undistort_image`); fisheye models are refused.
@@ -688,9 +690,33 @@ def _nerfstudio_downscaled(root: Path, frames: list, entries: list, factor: int)
     return out, 1
 
 
-def _load_nerfstudio(root: Path, split: str, downscale: int) -> Dataset:
+def _nerfstudio_intrinsics(root: Path, meta: dict, fr: dict, where: str, size: list):
+    """The full-size :class:`~drnerf.camera.Intrinsics` of one nerfstudio frame (its own keys
+    over the file's). ``size``: a one-element list caching the image size of instant-ngp
+    files that give only ``camera_angle_x`` (read from the first such frame's image)."""
     from drnerf.camera import Intrinsics
 
+    src = {**meta, **{k: v for k, v in fr.items() if v is not None}}
+    if "fl_x" not in src and "camera_angle_x" in src and not ("w" in src and "h" in src):
+        if size[0] is None:                 # instant-ngp's files may give only the angle
+            from drnerf.io import read_image
+
+            size[0] = read_image(_image_file(root, fr.get("file_path"), where, "auto")
+                                 ).shape[1::-1]
+        src = {"w": size[0][0], "h": size[0][1], **src}
+    # the focal: fl_x, else (instant-ngp) camera_angle_x with the size
+    missing = [k for k in ("fl_x", "w", "h")
+               if k not in src and not (k == "fl_x" and "camera_angle_x" in src)]
+    if missing:
+        raise UserError(f"{where}: missing intrinsics {missing} (nerfstudio needs fl_x, fl_y, "
+                        "cx, cy, w, h globally or per frame; instant-ngp camera_angle_x)")
+    try:
+        return Intrinsics.from_transforms(src)
+    except (ValueError, TypeError) as exc:
+        raise UserError(f"{where}: bad intrinsics: {exc}") from None
+
+
+def _load_nerfstudio(root: Path, split: str, downscale: int) -> Dataset:
     path = root / "transforms.json"
     where = str(path)
     meta = _read_json(path)
@@ -700,28 +726,12 @@ def _load_nerfstudio(root: Path, split: str, downscale: int) -> Dataset:
     chosen = nerfstudio_split(frames, meta, split)
     if not chosen:
         raise UserError(f"{where}: split {split!r} is empty")
-    entries, size = [], None
+    entries, size = [], [None]
     for i, fr in enumerate(chosen):
         w_i = f"{where} frame {fr.get('file_path')!r}"
-        src = {**meta, **{k: v for k, v in fr.items() if v is not None}}
-        coeffs = opencv_distortion(src, w_i)
-        if "fl_x" not in src and "camera_angle_x" in src and not ("w" in src and "h" in src):
-            if size is None:                # instant-ngp's files may give only the angle
-                from drnerf.io import read_image
-
-                size = read_image(_image_file(root, fr.get("file_path"), w_i, "auto")
-                                  ).shape[1::-1]
-            src = {"w": size[0], "h": size[1], **src}
-        # the focal: fl_x, else (instant-ngp) camera_angle_x with the size
-        missing = [k for k in ("fl_x", "w", "h")
-                   if k not in src and not (k == "fl_x" and "camera_angle_x" in src)]
-        if missing:
-            raise UserError(f"{w_i}: missing intrinsics {missing} (nerfstudio needs fl_x, fl_y, "
-                            "cx, cy, w, h globally or per frame; instant-ngp camera_angle_x)")
-        try:
-            K = Intrinsics.from_transforms(src)
-        except (ValueError, TypeError) as exc:
-            raise UserError(f"{w_i}: bad intrinsics: {exc}") from None
+        coeffs = opencv_distortion({**meta, **{k: v for k, v in fr.items() if v is not None}},
+                                   w_i)
+        K = _nerfstudio_intrinsics(root, meta, fr, w_i, size)
         if coeffs is not None:
             check_distortion_monotone(coeffs, K, w_i)
         entries.append((w_i, K, _pose(fr, w_i), coeffs))
@@ -733,11 +743,97 @@ def _load_nerfstudio(root: Path, split: str, downscale: int) -> Dataset:
     c2w = np.stack([e[2] for e in entries])
     near, far, aabb = _bounds_from_meta(meta, where)
     guessed = aabb is None and (near is None or far is None)
+    forward, bds = False, None
     if guessed:
-        aabb = guess_box(np.stack([_pose(f, where) for f in frames]), where)
+        poses = np.stack([_pose(f, where) for f in frames])
+        if looks_one_way(poses):
+            xyz, more = _ply_points(root, meta, where)
+            notes = notes + more
+            if xyz is not None:
+                Ks_all = [_nerfstudio_intrinsics(root, meta, f, where, size) for f in frames]
+                bds = points_depth_bounds(poses, Ks_all, xyz)
+            if bds is not None:
+                forward, guessed = True, False
+                aabb = _frustum_box(poses, Ks_all, 0.9 * bds[:, 0], bds[:, 1])
+            else:
+                notes = notes + [FORWARD_WITHOUT_DEPTH]
+        if aabb is None:
+            aabb = guess_box(poses, where)
     return Dataset(images, c2w, Ks, near, far, aabb, "srgb", split, root, "nerfstudio",
                    names=[_name_in(root, e[0]) for e in entries],
-                   box_guessed=guessed, masks=masks, notes=notes)
+                   depth_bounds=None if bds is None else
+                   (float(bds[:, 0].min()), float(bds[:, 1].max())),
+                   forward_facing=forward, box_guessed=guessed, masks=masks, notes=notes)
+
+
+#: The log line for a forward-facing nerfstudio capture with nothing that bounds its depth.
+FORWARD_WITHOUT_DEPTH = (
+    "note: the cameras all look one way (a forward-facing capture) and the file gives no "
+    "aabb, near/far or point cloud (ply_file_path) that says how far the scene lies: the "
+    "box is drnerf's guess from the cameras; give the scene's with --box "
+    "X0,Y0,Z0,X1,Y1,Z1 (the files' frame), or the point cloud ns-process-data writes "
+    "(sparse_pc.ply)")
+
+
+def _ply_points(root: Path, meta: dict, where: str) -> tuple:
+    """(the (n, 3) float64 points of the file's ``ply_file_path``, the sparse point cloud
+    that nerfstudio's ``ns-process-data`` writes in the frames' own frame, or None; log
+    notes). A file that is named but absent is a note; one that is not a PLY point cloud
+    with finite x, y, z is a UserError."""
+    rel = meta.get("ply_file_path")
+    if rel is None:
+        return None, []
+    path = _inside(root, rel, where, "ply_file_path", leave_ok=True)
+    if not path.is_file():
+        return None, [f"note: ply_file_path {rel!r} names no file ('{path}'): the capture's "
+                      "depth is not known from its points"]
+    from plyfile import PlyData
+
+    try:
+        vertex = PlyData.read(str(path))["vertex"]
+        xyz = np.stack([np.asarray(vertex[k], np.float64) for k in "xyz"], axis=-1)
+    except Exception as exc:        # plyfile raises many kinds for a damaged file
+        raise UserError(f"{where}: ply_file_path '{path}' is not a PLY point cloud with "
+                        f"x, y, z vertices ({type(exc).__name__}: {exc}); fix or remove "
+                        "ply_file_path") from None
+    xyz = xyz[np.all(np.isfinite(xyz), axis=1)]
+    if len(xyz) > MAX_CLOUD_POINTS:                 # every k-th: the percentiles stay put
+        xyz = xyz[::-(-len(xyz) // MAX_CLOUD_POINTS)]
+    return (xyz if len(xyz) else None), []
+
+
+#: A point cloud of more points is thinned to about this many (every k-th) for the depth
+#: bounds, which are percentiles and do not need them all.
+MAX_CLOUD_POINTS = 200_000
+
+
+#: Points a camera must see for :func:`points_depth_bounds` to bound it by its own.
+MIN_POINTS_SEEN = 10
+
+
+def points_depth_bounds(c2w: np.ndarray, Ks: list, xyz: np.ndarray):
+    """(n, 2) near/far of each OpenGL camera ``c2w[k]`` from a point cloud with no
+    visibility (nerfstudio's ``sparse_pc.ply``): the 0.1th and 99.9th percentile
+    (:data:`COLMAP_BOUND_PERCENTILES`) of the depths, along its optical axis, of the points
+    in front of it that project into its image. A camera that sees fewer than
+    :data:`MIN_POINTS_SEEN` gets the nearest near and farthest far of the others; None when
+    no camera sees that many. Occluded points count too, so the far bound errs far."""
+    bds = np.full((len(c2w), 2), np.nan)
+    for k, (P, K) in enumerate(zip(np.asarray(c2w, np.float64), Ks)):
+        cam = (xyz - P[:3, 3]) @ P[:3, :3]
+        z = -cam[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = K.cx + K.fx * cam[:, 0] / z
+            v = K.cy - K.fy * cam[:, 1] / z
+        seen = (z > 0) & (u >= 0) & (u <= K.width) & (v >= 0) & (v <= K.height)
+        if np.count_nonzero(seen) >= MIN_POINTS_SEEN:
+            bds[k] = np.percentile(z[seen], COLMAP_BOUND_PERCENTILES)
+    if np.all(np.isnan(bds[:, 0])):
+        return None
+    lonely = np.isnan(bds[:, 0])
+    bds[lonely] = (np.nanmin(bds[:, 0]), np.nanmax(bds[:, 1]))
+    bds[:, 1] = np.maximum(bds[:, 1], bds[:, 0] * 1.01)
+    return bds
 
 
 def _nerfstudio_masks(root: Path, meta: dict, frames: list, entries: list, size,
@@ -807,16 +903,51 @@ def attention_centre(c2w: np.ndarray):
 
 
 def guess_box(c2w: np.ndarray, where: str) -> np.ndarray:
-    """The scene box of an object-centric capture whose file gives none: a cube about the
-    cameras' :func:`attention_centre` (else the origin) of half-size half the cameras' mean
-    distance from that centre. UserError when the cameras sit on it."""
+    """The scene box of a capture whose file gives none: a cube about the cameras'
+    :func:`attention_centre` of half-size half the cameras' mean distance from that centre
+    (cameras around something). Cameras whose axes are about parallel and that all look one
+    way (:func:`looks_one_way`, a forward-facing capture with no depth to go by) get
+    :func:`forward_box`; other cameras without a centre (looking outwards, or standing at
+    one point) the cube about the origin. UserError when the cameras sit on the centre."""
     c = attention_centre(c2w)
+    box = forward_box(c2w) if c is None and looks_one_way(c2w) else None
+    if box is not None:
+        return box
     c = np.zeros(3) if c is None else c
     half = 0.5 * float(np.mean(np.linalg.norm(np.asarray(c2w)[:, :3, 3] - c, axis=1)))
     if not half > 0:
         raise UserError(f"{where}: cannot guess the scene box (cameras at its centre); add "
                         "'aabb' or 'near'/'far' to the file")
     return np.stack([c - half, c + half])
+
+
+#: :func:`forward_box`'s half-size, and how far ahead its centre lies, in cameras' spreads.
+#: Measured on four forward-facing captures written from Mitsuba scenes as nerfstudio data
+#: without bounds (1500 steps, see the README): 3 spreads left most of two of them in the
+#: contracted shell (-6.1 and -14.9 dB against 6); 6 came within 0.7 dB of the same captures
+#: trained as LLFF data with their true depth bounds, or above them.
+FORWARD_BOX_SPREADS = 6.0
+
+
+def forward_box(c2w: np.ndarray):
+    """The box of a forward-facing capture that says nothing of its depth: a cube ahead of
+    the cameras, from their centroid c along their mean viewing direction v, of half-size
+    h = :data:`FORWARD_BOX_SPREADS` × s, s the cameras' mean distance from c:
+    [c + h v - h, c + h v + h]. The cameras' spread is the one length such a capture gives
+    (the parallax depth is measured by); training contracts space beyond the cube
+    (:func:`drnerf.train.contract_box`), so content farther ahead is kept, at a resolution
+    falling with distance. None when the cameras stand at one point."""
+    c2w = np.asarray(c2w, np.float64)
+    o = c2w[:, :3, 3]
+    c = o.mean(axis=0)
+    spread = float(np.mean(np.linalg.norm(o - c, axis=1)))
+    if not spread > 1e-9 * max(1.0, float(np.max(np.abs(o)))):
+        return None
+    v = -c2w[:, :3, 2] / np.linalg.norm(c2w[:, :3, 2], axis=1, keepdims=True)
+    v = v.mean(axis=0)
+    h = FORWARD_BOX_SPREADS * spread
+    centre = c + h * v / np.linalg.norm(v)
+    return np.stack([centre - h, centre + h])
 
 
 # --------------------------------------------------------------------------------------------

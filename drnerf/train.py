@@ -1082,7 +1082,10 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
     td = load_training_data(data, config)
     msgs = [f"data: {len(td.train)} training views {td.train.width}x{td.train.height} "
             f"({td.train.format}, {td.train.colorspace}); validation: {td.val_note}"]
-    msgs += td.train.notes
+    from drnerf.loaders import FORWARD_WITHOUT_DEPTH
+
+    # the note asking for a box is moot when one is given
+    msgs += [n for n in td.train.notes if not (n == FORWARD_WITHOUT_DEPTH and config.box)]
     if td.train.depth is not None:
         known = float(np.mean(td.train.depth > 0))
         msgs.append(f"depth loss: weight {config.depth_loss:g} on the dataset's depth "
@@ -1145,9 +1148,14 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
             box = None if warp is not None else contract_box(config, td.train, backdrop)
             if box is not None:
                 bounds = SceneBounds(aabb=box, contract=True)
+                from drnerf.loaders import attention_centre, looks_one_way
+
+                ahead = looks_one_way(td.train.c2w) and attention_centre(td.train.c2w) is None
+                guess = ("a forward-facing capture without depth, its box guessed ahead of "
+                         "the cameras" if ahead else "a capture around a guessed box")
                 why = "--contract on" if config.contract == "on" else (
-                    "a capture around a guessed box, about --box" if config.box is not None
-                    else "a capture around a guessed box" if td.train.box_guessed
+                    f"{guess}, about --box" if config.box is not None
+                    else guess if td.train.box_guessed
                     else "the dataset's box is many times the cube its cameras look at")
                 msgs.append(f"space contracted about the box {_box_text(box)}: the field "
                             f"reaches infinity, no environment map ({why}"
@@ -1320,7 +1328,8 @@ def ndc_warp_for(config: TrainConfig, train_ds) -> tuple:
         return None, None
     if train_ds.depth_bounds is None:
         raise UserError(f"--ndc on needs depth bounds for the near plane (LLFF's "
-                        f"poses_bounds.npy, or a COLMAP model's 3D points); '{train_ds.path}' "
+                        f"poses_bounds.npy, a COLMAP model's 3D points or nerfstudio's "
+                        f"ply_file_path point cloud); '{train_ds.path}' "
                         f"is {train_ds.format} data")
     from drnerf.loaders import mean_camera
     from drnerf.ndc import NDCWarp
@@ -1336,7 +1345,7 @@ def ndc_warp_for(config: TrainConfig, train_ds) -> tuple:
         return None, (f"NDC: not used: with the near plane at {warp.near:.4g} (0.75 x the "
                       f"nearest depth bound) the cameras' frusta span {spread:.1f} times the "
                       f"mean camera's view, more than {NDC_MAX_SPREAD:g} (cameras far apart "
-                      "for that depth, or one small near bound in poses_bounds.npy); "
+                      "for that depth, or one small near bound); "
                       "training in the scene box (--ndc on to force)")
     return warp, (f"NDC: the field lives in the normalised device coordinates of the cameras' "
                   f"mean pose, near plane at depth {warp.near:.4g}, the cameras spanning "
@@ -1373,13 +1382,15 @@ def contract_box(config: TrainConfig, train_ds, backdrop: str | None = None):
     """The box a new run contracts space about (:mod:`drnerf.contraction`), float64 (2, 3), or
     None for no contraction. ``contract`` 'on': ``config.box``, else the dataset's box (else
     the fields' default). 'auto': for an occupancy-grid field on a capture that is not
-    forward-facing (nor do its cameras all look one way, :func:`drnerf.loaders.looks_one_way`),
+    forward-facing (nor do its cameras all look one way, :func:`drnerf.loaders.looks_one_way`)
+    unless its box is a guess ahead of parallel cameras (:func:`drnerf.loaders.forward_box`),
     with training images opaque at every pixel and not on a plain
     ``backdrop`` (:func:`backdrop_for`), unless ``environment`` is 'on', and either
 
     - whose box drnerf guessed (the dataset's ``box_guessed``: cameras around something, no
-      box in the files; a real 360 capture, its background at every distance beyond the
-      box): about ``config.box`` or that box; or
+      box in the files, a real 360 capture, its background at every distance beyond the
+      box; or parallel cameras with nothing to bound the depth, whose box is
+      :func:`drnerf.loaders.forward_box`): about ``config.box`` or that box; or
     - whose own box is :data:`OVERSIZED_BOX` times the cube its cameras look at (a floor to
       the horizon; their optical axes meet near a point), without ``config.box``: about that
       cube.
@@ -1398,7 +1409,9 @@ def contract_box(config: TrainConfig, train_ds, backdrop: str | None = None):
             return None
         return np.asarray(DEFAULT_AABB if own is None else own, np.float64).reshape(2, 3)
     c2w = np.asarray(train_ds.c2w, np.float64)
-    if (train_ds.forward_facing or looks_one_way(c2w) or backdrop is not None
+    one_way = train_ds.forward_facing or looks_one_way(c2w)
+    ahead = one_way and train_ds.box_guessed and attention_centre(c2w) is None
+    if ((one_way and not ahead) or backdrop is not None
             or config.environment == "on"
             or not hasattr(make_config(config.field), "occupancy")
             or not opaque_images(train_ds.images)):

@@ -326,6 +326,45 @@ def test_contract_auto_is_for_360_captures_and_boxes_far_larger_than_the_cameras
     assert "all of space, contracted about the box (" in capsys.readouterr().out
 
 
+
+def test_contract_auto_takes_a_forward_facing_capture_without_depth_about_its_box_ahead(
+        tmp_path, capsys):
+    """A nerfstudio capture of parallel cameras with no box, near/far or point cloud (opaque
+    photographs): its box is the cube ahead of the cameras, and auto contracts about it (the
+    log says why); transparent images keep the box. The same capture with a point cloud is
+    bounded by it (forward-facing, not a guess) and is not contracted."""
+    from test_loaders import write_nerfstudio, write_ply
+
+    from drnerf.loaders import FORWARD_WITHOUT_DEPTH, load_dataset
+    from drnerf.train import TrainConfig, contract_box
+
+    rng = np.random.default_rng(3)
+    meta = write_nerfstudio(tmp_path / "ff", rng, n=12, h=12, w=16)
+    ds = load_dataset(tmp_path / "ff", "train")
+    assert ds.box_guessed and not ds.forward_facing and FORWARD_WITHOUT_DEPTH in ds.notes
+    np.testing.assert_array_equal(contract_box(TrainConfig(), ds), ds.aabb)
+    see_through = load_dataset(tmp_path / "ff", "train")
+    see_through.images[0, 0, 0, 3] = 0.5
+    assert contract_box(TrainConfig(), see_through) is None
+    run = tmp_path / "run"
+    assert main(["train", str(tmp_path / "ff"), "--out", str(run), "--iters", "2",
+                 "--val-every", "0", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert ("(a forward-facing capture without depth, its box guessed ahead of the cameras, "
+            "opaque everywhere; --contract off") in out and FORWARD_WITHOUT_DEPTH in out
+    assert main(["train", str(tmp_path / "ff"), "--out", str(tmp_path / "run2"), "--iters",
+                 "2", "--val-every", "0", "--no-progress", "--box=-1,-1,-1,1,1,1"]) == 0
+    assert FORWARD_WITHOUT_DEPTH not in capsys.readouterr().out     # a box given: moot
+    gx, gy = np.meshgrid(np.linspace(-3, 15, 40), np.linspace(-2, 2, 10))
+    write_ply(tmp_path / "ff" / "sparse_pc.ply",
+              np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, -3.0)], axis=1))
+    meta["ply_file_path"] = "sparse_pc.ply"
+    (tmp_path / "ff" / "transforms.json").write_text(json.dumps(meta))
+    bounded = load_dataset(tmp_path / "ff", "train")
+    assert bounded.forward_facing and not bounded.box_guessed
+    assert bounded.depth_bounds == pytest.approx((7.0, 7.0 * 1.01))     # one wall, 7 ahead
+    assert contract_box(TrainConfig(), bounded) is None
+
 def test_box_option_sets_the_box_trained_in_and_contracted_about(tmp_path, capsys):
     """--box replaces the dataset's box (here the transforms' [-1, 1]^3), also as the box of
     the contraction; a malformed box is one line."""

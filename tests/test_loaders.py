@@ -119,9 +119,11 @@ def test_nerfstudio_global_intrinsics_and_deterministic_split(tmp_path, rng):
     K = train.intrinsics[0]
     assert (K.fx, K.fy, K.cx, K.cy, K.width, K.height) == (10.0, 12.0, 2.0, 1.5, 5, 4)
     assert train.images.shape == (8, 4, 5, 4) and np.all(train.images[..., 3] == 1)
-    # no bounds in the file: cube of half-size half the mean camera distance
-    d = np.mean([np.linalg.norm([i, 0, 4]) for i in range(10)])
-    np.testing.assert_allclose(train.aabb, [[-d / 2] * 3, [d / 2] * 3])
+    # no bounds in the file, parallel cameras at (i, 0, 4) looking down -z: the cube ahead of
+    # them, half-size 6 x their mean distance 2.5 from their centroid (4.5, 0, 4), centred
+    # 15 ahead of it
+    np.testing.assert_allclose(train.aabb, [[-10.5, -15.0, -26.0], [19.5, 15.0, 4.0]])
+    assert train.box_guessed and not train.forward_facing
     with pytest.raises(UserError, match="empty"):
         load_dataset(tmp_path, "val")
 
@@ -270,6 +272,85 @@ def test_nerfstudio_box_of_an_off_centre_capture_is_about_what_the_cameras_look_
                              centre + [6.0 * math.cos(a), 6.0 * math.sin(a), 0.0])
                      for a in np.linspace(0, 2 * math.pi, 6, endpoint=False)])
     assert attention_centre(away) is None
+
+
+def write_ply(path, xyz, binary=False):
+    """A PLY point cloud as nerfstudio's ``sparse_pc.ply`` (ASCII x y z red green blue), or
+    binary little-endian through plyfile."""
+    if binary:
+        from plyfile import PlyData, PlyElement
+
+        v = np.array([tuple(p) for p in xyz], dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])
+        PlyData([PlyElement.describe(v, "vertex")]).write(str(path))
+        return
+    head = ["ply", "format ascii 1.0", f"element vertex {len(xyz)}", "property float x",
+            "property float y", "property float z", "property uchar red",
+            "property uchar green", "property uchar blue", "end_header"]
+    path.write_text("\n".join(head + [f"{x} {y} {z} 10 20 30" for x, y, z in xyz]) + "\n")
+
+
+def test_nerfstudio_forward_facing_capture_is_bounded_by_its_point_cloud(tmp_path, rng):
+    """Ten cameras at (i, 0, 4) looking down -z (forward-facing) and a point cloud of two
+    walls, at z = 0 and z = -6 (depths 4 and 10 from every camera), named by ply_file_path:
+    every camera's near/far are 4 and 10, and the box is the frusta between 0.9 x 4 and 10,
+    worked by hand from fl_x 10, fl_y 12, cx 2, cy 1.5, 5x4 images: x from 0 - 0.2 * 10 to
+    9 + 0.3 * 10, y from -2.5 / 12 * 10 to 1.5 / 12 * 10, z from 4 - 10 to 4 - 3.6."""
+    from drnerf.camera import Intrinsics
+    from drnerf.loaders import FORWARD_WITHOUT_DEPTH, points_depth_bounds
+
+    meta = write_nerfstudio(tmp_path, rng)
+    gx, gy = np.meshgrid(np.arange(-2.0, 12.01, 0.1), np.arange(-0.5, 0.51, 0.1))
+    walls = [np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, z)], axis=1) for z in (0, -6)]
+    xyz = np.concatenate(walls + [[[0.0, 0.0, 9.0]]])        # and one point behind them all
+    write_ply(tmp_path / "sparse_pc.ply", xyz)
+    meta["ply_file_path"] = "sparse_pc.ply"
+    (tmp_path / "transforms.json").write_text(json.dumps(meta))
+    ds = load_dataset(tmp_path, "train")
+    assert ds.forward_facing and not ds.box_guessed
+    assert ds.depth_bounds == pytest.approx((4.0, 10.0), abs=1e-5)
+    np.testing.assert_allclose(ds.aabb, [[-2.0, -2.5 / 12 * 10, -6.0], [12.0, 1.25, 0.4]],
+                               atol=1e-5)
+    assert not any("forward-facing" in n for n in ds.notes)
+    # by hand: a camera that sees under 10 points takes the others' extremes
+    K = Intrinsics(10.0, 12.0, 2.0, 1.5, 5, 4)
+    far_off = np.eye(4)
+    far_off[:3, 3] = (100.0, 0.0, 4.0)
+    bds = points_depth_bounds(np.stack([pose(0), far_off]), [K, K], xyz)
+    np.testing.assert_allclose(bds, [[4.0, 10.0], [4.0, 10.0]], atol=1e-6)
+    assert points_depth_bounds(np.stack([far_off]), [K], xyz) is None
+    # the same cloud written in binary reads the same
+    write_ply(tmp_path / "sparse_pc.ply", xyz, binary=True)
+    np.testing.assert_allclose(load_dataset(tmp_path, "train").aabb, ds.aabb, atol=1e-5)
+    # a named file that is not there: a note, and the guessed box with the note saying why
+    meta["ply_file_path"] = "gone.ply"
+    (tmp_path / "transforms.json").write_text(json.dumps(meta))
+    ds = load_dataset(tmp_path, "train")
+    assert ds.box_guessed and not ds.forward_facing and ds.depth_bounds is None
+    assert any("names no file" in n for n in ds.notes) and FORWARD_WITHOUT_DEPTH in ds.notes
+    # a damaged one: one line
+    (tmp_path / "gone.ply").write_text("ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2")
+    with pytest.raises(UserError, match="gone.ply' is not a PLY point cloud with x, y, z"):
+        load_dataset(tmp_path, "train")
+
+
+def test_nerfstudio_point_cloud_leaves_a_360_capture_as_it_was(tmp_path, rng):
+    """Cameras on a ring looking in: the point cloud is not read for the box (the guessed
+    cube about what they look at stays), nor is a missing one a note."""
+    from drnerf.camera import look_at
+
+    (tmp_path / "images").mkdir()
+    frames = []
+    for i in range(8):
+        a = 2 * math.pi * i / 8
+        write_png(tmp_path / f"images/f_{i}.png", rgba_image(rng, 4, 5)[..., :3])
+        frames.append({"file_path": f"images/f_{i}.png",
+                       "transform_matrix": look_at([3 * math.cos(a), 3 * math.sin(a), 0.0],
+                                                   [0.0, 0.0, 0.0]).tolist()})
+    (tmp_path / "transforms.json").write_text(json.dumps(
+        {"fl_x": 10.0, "w": 5, "h": 4, "frames": frames, "ply_file_path": "none.ply"}))
+    ds = load_dataset(tmp_path, "train")
+    assert ds.box_guessed and not ds.forward_facing and ds.notes == []
+    np.testing.assert_allclose(ds.aabb, [[-1.5] * 3, [1.5] * 3], atol=1e-9)
 
 
 # --------------------------------------------------------------------------------------------
@@ -481,6 +562,31 @@ def test_make_llff_writes_a_dataset_the_llff_loader_reads_back(tmp_path, rng):
     bds = np.load(tmp_path / "llff" / "poses_bounds.npy")[:, 15:]
     np.testing.assert_allclose(bds[3], np.percentile(depths[3][depths[3] > 0], [0.1, 99.9]))
 
+
+
+def test_make_nerfstudio_writes_a_capture_the_loader_reads_back(tmp_path, rng):
+    """scripts/make_nerfstudio.py on a drnerf-layout dataset: the transforms.json's test split
+    is views 0 and 8 with the source's images, relative pose and intrinsics; with --points,
+    the first view's points lie at depths its EXR holds (along its optical axis), and the
+    forward-facing capture is bounded by them."""
+    from script_module import load_script
+
+    from drnerf.loaders import _ply_points, points_depth_bounds
+
+    src, c2w = tmp_path / "src", forward_poses(10, rng)
+    depths = write_depth_views(src, c2w, rng)
+    out = tmp_path / "ns"
+    assert load_script("make_nerfstudio").main([str(src), str(out), "--points", "5"]) == 0
+    test = load_dataset(out, "test")
+    assert test.format == "nerfstudio"
+    check_written_again(test, src, c2w)
+    meta = json.loads((out / "transforms.json").read_text())
+    xyz, notes = _ply_points(out, meta, "x")
+    assert xyz.shape == (50, 3) and notes == []
+    z = (xyz[:5] - c2w[0][:3, 3]) @ -c2w[0][:3, 2]
+    assert np.abs(z[:, None] - depths[0][depths[0] > 0][None]).min(axis=1).max() < 1e-4
+    bds = points_depth_bounds(c2w, [test.intrinsics[0]] * 10, xyz)        # the 10 views' own
+    assert test.forward_facing and test.depth_bounds == (bds[:, 0].min(), bds[:, 1].max())
 
 def test_llff_forward_facing_orbit_is_a_spiral_about_the_mean_camera(tmp_path, rng):
     """Nine cameras looking along -Z with up +Y, one at the origin and eight on a circle of

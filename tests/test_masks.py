@@ -47,8 +47,11 @@ def test_masks_load_at_the_image_size_or_a_multiple_and_bad_ones_are_one_line(tm
     _, want = write_masked_capture(tmp_path / "a", rng)
     ds = load_dataset(tmp_path / "a", "train")
     np.testing.assert_array_equal(ds.masks, want)
+    from drnerf.loaders import FORWARD_WITHOUT_DEPTH       # (parallel cameras, no bounds)
+
     assert ds.notes == [f"masks: 5 of the 6 views have a mask_path; {1 - want.mean():.1%} of "
-                        "the split's pixels are left out of training and scoring"]
+                        "the split's pixels are left out of training and scoring",
+                        FORWARD_WITHOUT_DEPTH]
     ds.subset(2)                                     # views 0 and 5 stay with their masks
     np.testing.assert_array_equal(ds.masks, want[[0, 5]])
     from PIL import Image                            # a boolean array saved as 0/1 bytes

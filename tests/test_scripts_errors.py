@@ -19,6 +19,7 @@ CASES = [
     ("example_camera_derivative", ["MISSING"]),
     ("make_colmap", ["MISSING", "MISSING"]),
     ("make_llff", ["MISSING", "MISSING"]),
+    ("make_nerfstudio", ["MISSING", "MISSING"]),
     ("peer_relufields", ["MISSING"]),
     ("study_errors", ["MISSING"]),
     ("study_stall", ["MISSING"]),

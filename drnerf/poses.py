@@ -515,27 +515,61 @@ def parse_pose_noise(text: str) -> tuple:
     return deg, units
 
 
-def write_refined_transforms(data, out_path, refined: np.ndarray, split: str = "train") -> None:
-    """``transforms_<split>.json`` of ``data`` with each frame's ``transform_matrix`` replaced
-    by ``refined`` (n, 4, 4), written to ``out_path`` (same frames, same ``file_path``)."""
+#: ``format`` of the refined-poses file written for a dataset without a Blender-style
+#: ``transforms_train.json`` to copy (LLFF, COLMAP, nerfstudio captures).
+REFINED_POSES_FORMAT = "drnerf-refined-poses/1"
+
+
+def write_refined_transforms(ds, out_path, refined: np.ndarray) -> None:
+    """The refined training poses ``refined`` (n, 4, 4), OpenGL camera-to-world in the world
+    frame ``ds`` (a :class:`drnerf.loaders.Dataset`, its training split) was loaded in, written
+    to ``out_path``. A Blender-style dataset (``transforms_train.json``): a copy of that file
+    with each frame's ``transform_matrix`` replaced (same frames, same ``file_path``). Any
+    other capture: ``{"format", "frames": [{"file_path": view name, "transform_matrix"}]}``,
+    in the world frame of the capture's own files (LLFF and COLMAP captures are loaded put
+    upright, ``ds.world_from_file``; the poses are taken back through its inverse)."""
     from drnerf.io import write_json
 
-    meta = json.loads((Path(data) / f"transforms_{split}.json").read_text())
-    frames = meta["frames"]
-    if len(frames) != len(refined):
-        raise UserError(f"'{data}': {len(frames)} {split} frames but {len(refined)} poses")
-    for frame, c2w in zip(frames, refined):
-        frame["transform_matrix"] = np.asarray(c2w, np.float64).tolist()
-    write_json(out_path, meta)
+    refined = np.asarray(refined, np.float64).reshape(-1, 4, 4)
+    path = Path(ds.path) / "transforms_train.json"
+    if ds.format == "blender" and path.is_file():
+        meta = json.loads(path.read_text())
+        frames = meta["frames"]
+        if len(frames) != len(refined):
+            raise UserError(f"'{path}': {len(frames)} training frames but {len(refined)} poses")
+        for frame, c2w in zip(frames, refined):
+            frame["transform_matrix"] = c2w.tolist()
+        write_json(out_path, meta)
+        return
+    if len(ds.names) != len(refined):
+        raise UserError(f"'{ds.path}': {len(ds.names)} training views but {len(refined)} poses")
+    W = ds.world_from_file
+    back = refined if W is None else np.linalg.inv(np.asarray(W, np.float64)) @ refined
+    write_json(out_path, {"format": REFINED_POSES_FORMAT, "dataset": str(Path(ds.path).resolve()),
+                          "world": "the files' frame of the dataset (OpenGL camera-to-world)",
+                          "frames": [{"file_path": n, "transform_matrix": c2w.tolist()}
+                                     for n, c2w in zip(ds.names, back)]})
+
+
+def frame_key(name) -> str:
+    """The name a frame is matched by across files: its ``file_path`` without a leading
+    ``./``, folded ``..``/``.`` parts and the image extension (Blender's files give none), so
+    ``./images/a.png``, ``images/a.png`` and ``images/a`` are one frame."""
+    import posixpath
+
+    key = posixpath.normpath(str(name).replace("\\", "/"))
+    stem, ext = posixpath.splitext(key)
+    return stem if ext.lower() in (".png", ".jpg", ".jpeg", ".exr", ".tif", ".tiff",
+                                   ".bmp", ".webp") else key
 
 
 def frame_poses(path, what: str) -> dict:
-    """``{file_path: c2w (4, 4)}`` of a transforms-style JSON, UserError (naming ``what``)
-    when it cannot be read or holds no frames."""
+    """``{frame_key(file_path): c2w (4, 4)}`` of a transforms-style JSON, UserError (naming
+    ``what``) when it cannot be read or holds no frames."""
     path = Path(path)
     try:
         frames = json.loads(path.read_text())["frames"]
-        return {str(f["file_path"]): check_pose(f["transform_matrix"], f"{what} '{path}'")
+        return {frame_key(f["file_path"]): check_pose(f["transform_matrix"], f"{what} '{path}'")
                 for f in frames}
     except FileNotFoundError:
         raise UserError(f"{what} '{path}' does not exist") from None
@@ -548,17 +582,21 @@ def refined_frame_similarity(run_dir, reference) -> Similarity:
     """The :class:`Similarity` that takes the world frame of ``reference`` (a transforms
     JSON of the run's training frames, e.g. the exact poses beside a ``--pose-noise``
     dataset) to the frame of the run's refined poses (``RUN/transforms_train_refined.json``):
-    :func:`field_frame` of the two, frames matched by ``file_path``. UserError when the run has no refined poses or the frames
-    differ."""
+    :func:`field_frame` of the two, frames matched by ``file_path`` (:func:`frame_key`; the
+    reference may hold more frames, e.g. a capture's whole ``transforms.json``). Both are in
+    the world frame of the dataset's files. UserError when the run has no refined poses or
+    the reference lacks one of its frames."""
     refined_path = Path(run_dir) / "transforms_train_refined.json"
     if not refined_path.is_file():
         raise UserError(f"run '{run_dir}' has no refined poses (transforms_train_refined.json): "
                         "pose alignment needs a run trained with --pose-refine")
     refined = frame_poses(refined_path, "refined poses")
     ref = frame_poses(reference, "reference poses")
-    if set(ref) != set(refined):
-        raise UserError(f"reference poses '{reference}' do not hold the run's "
-                        f"{len(refined)} training frames (matched by file_path)")
+    missing = sorted(set(refined) - set(ref))
+    if missing:
+        raise UserError(f"reference poses '{reference}' lack {len(missing)} of the run's "
+                        f"{len(refined)} training frames (matched by file_path, e.g. "
+                        f"{missing[0]!r}): give a file with every training frame")
     names = sorted(refined)
     return field_frame([ref[k] for k in names], [refined[k] for k in names])
 

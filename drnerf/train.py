@@ -743,7 +743,7 @@ class Trainer:
 
         if self.poses is not None:      # the refined poses in the dataset's frame
             from drnerf.poses import write_refined_transforms
-            write_refined_transforms(self.data.path, self.run_dir / "transforms_train_refined.json",
+            write_refined_transforms(self.data.train, self.run_dir / "transforms_train_refined.json",
                                      self.field_frame().inverse().poses(
                                          self.poses.refined(self.data.train.c2w)))
         save_checkpoint(self.run_dir, self.record(), self.state_arrays())
@@ -1475,15 +1475,10 @@ def set_level_weights(field, step: int, steps: int) -> None:
 
 
 def check_pose_refine(config: TrainConfig, train_ds, data, field) -> None:
-    """UserError (one line) for a ``--pose-refine`` run that cannot be: a dataset without a
-    Blender-style transforms_train.json (the refined poses are written as a copy of it),
-    a single image, or ``pose_c2f`` with a field without hash levels."""
+    """UserError (one line) for a ``--pose-refine`` run that cannot be: a single image, or
+    ``pose_c2f`` with a field without hash levels."""
     if not config.pose_refine:
         return
-    if not (Path(data) / "transforms_train.json").is_file():
-        raise UserError(f"--pose-refine needs a Blender-style dataset: the refined poses are "
-                        "written as RUN/transforms_train_refined.json, a copy of the dataset's "
-                        f"transforms_train.json with them; '{data}' is {train_ds.format}")
     if config.pose_c2f and not hasattr(field, "level_weights"):
         raise UserError(f"--pose-c2f needs a hash-grid field (fast, hashgrid), not "
                         f"{config.field!r}")
@@ -1496,8 +1491,7 @@ def pose_corrections_for(config: TrainConfig, train_ds, data: Path, saved: dict 
     """The :class:`drnerf.poses.PoseCorrections` of a ``--pose-refine`` run (None otherwise),
     restored from a checkpoint's ``poses/...`` arrays (``saved``: them without the prefix) when
     resuming; UserError for a
-    dataset it cannot refine (no Blender-style transforms_train.json to write refined poses
-    to, or a single image) and for ``pose_c2f`` with a field without hash levels."""
+    dataset of a single image and for ``pose_c2f`` with a field without hash levels."""
     if not config.pose_refine:
         return None
     from drnerf.poses import PoseCorrections, scene_pivots
@@ -1607,8 +1601,9 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print,
     if align_poses is not None:
         from drnerf.poses import refined_frame_similarity
 
-        sim = refined_frame_similarity(run_dir, align_poses)
-        c2w = sim.poses(ds.c2w)
+        sim = refined_frame_similarity(run_dir, align_poses)    # in the files' frame
+        D = model.data_frame()
+        c2w = D @ sim.poses(np.linalg.inv(D) @ ds.c2w)
         poses = {"poses": "aligned", "aligned_to": str(Path(align_poses).resolve()),
                  "similarity": sim.to_dict()}
     depth, missing = depth_views(ds, rec.downscale)

@@ -2,6 +2,8 @@
 
     # errors of the noisy and the refined training poses (dataset made with --pose-noise)
     python scripts/bench_poses.py refine DATA RUN [RUN2 ...]
+    # any capture (LLFF, COLMAP, nerfstudio): the exact poses in a transforms-style JSON
+    python scripts/bench_poses.py refine DATA RUN [RUN2 ...] --exact EXACT.json
     # localise test views from poses perturbed by DEG degrees and UNITS units
     python scripts/bench_poses.py localize RUN DATA [--views 10] [--deg 5] [--units 0.2]
                                   [--method lm|adam] [--iters N] [--max-time 55] [--lr 0.02] [--first 0]
@@ -44,14 +46,45 @@ def best_in_given_frame(noisy: np.ndarray, exact: np.ndarray) -> np.ndarray:
     return field_frame(noisy, exact).inverse().poses(exact)
 
 
+def _capture_poses(args):
+    """(given, exact, [refined per run]) of the training frames of any capture: the given
+    ones as drnerf loads them, in the files' frame; the exact ones from ``--exact`` and the
+    refined from each run, matched by frame name (drnerf.poses.frame_key)."""
+    from drnerf.backend import set_variant
+
+    set_variant()
+    from drnerf.errors import UserError
+    from drnerf.loaders import load_dataset
+    from drnerf.poses import frame_key, frame_poses
+
+    ds = load_dataset(args.data, "train")
+    W = np.eye(4) if ds.world_from_file is None else np.asarray(ds.world_from_file)
+    keys = [frame_key(n) for n in ds.names]
+    given = np.linalg.inv(W) @ np.asarray(ds.c2w, np.float64)
+    exact = frame_poses(args.exact, "exact poses")
+    refined = [frame_poses(Path(run) / "transforms_train_refined.json", "refined poses")
+               for run in args.runs]
+    for what, poses in (("exact poses", exact), *(("refined poses", r) for r in refined)):
+        missing = [k for k in keys if k not in poses]
+        if missing:
+            raise UserError(f"{what}: no frame {missing[0]!r} ({len(missing)} of the "
+                            f"{len(keys)} training views missing)")
+    return given, np.array([exact[k] for k in keys]), [np.array([r[k] for k in keys])
+                                                        for r in refined]
+
+
 def refine(args) -> None:
     from drnerf.poses import pose_error_summary
 
     data = Path(args.data)
-    exact = _poses(data / "transforms_train_exact.json")
-    noisy = _poses(data / "transforms_train.json")
+    if args.exact:
+        noisy, exact, refined = _capture_poses(args)
+    else:
+        exact = _poses(data / "transforms_train_exact.json")
+        noisy = _poses(data / "transforms_train.json")
+        refined = [_poses(Path(run) / "transforms_train_refined.json") for run in args.runs]
     rows = [("given (noisy)", noisy), ("best in the given frame", best_in_given_frame(noisy, exact))]
-    rows += [(run, _poses(Path(run) / "transforms_train_refined.json")) for run in args.runs]
+    rows += list(zip(args.runs, refined))
     print(f"{'poses':<40} {'rot mean':>9} {'rot max':>8} {'t mean':>8} {'t max':>8}  aligned")
     for name, poses in rows:
         for align in (False, True):
@@ -138,6 +171,9 @@ def main() -> None:
     r = sub.add_parser("refine")
     r.add_argument("data")
     r.add_argument("runs", nargs="*")
+    r.add_argument("--exact", default=None, metavar="EXACT.json",
+                   help="the exact training poses (files' frame, frames by file_path), for a "
+                        "capture without transforms_train_exact.json")
     q = sub.add_parser("localize")
     q.add_argument("run")
     q.add_argument("data")

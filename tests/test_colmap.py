@@ -578,3 +578,84 @@ def test_box_in_frame_by_hand():
     eighth[:3, 3] = (1, 0, 0)
     np.testing.assert_allclose(box_in_frame([[-1, -1, 0], [1, 1, 1]], eighth),
                                [[1 - 2 * c, -2 * c, 0], [1 + 2 * c, 2 * c, 1]], atol=1e-12)
+
+
+def test_pose_refine_on_a_capture_writes_its_poses_in_the_files_frame(tmp_path, rng):
+    """--pose-refine on a COLMAP capture (loaded upright, forward-facing, so in NDC): the
+    refined poses are the checkpoint's corrections applied to the loaded cameras, less the
+    field frame's common motion, taken back into the files' frame through the inverse of the
+    upright frame, one frame per training view under the view's name."""
+    from drnerf import poses as P
+    from drnerf.train import TrainConfig, build_trainer
+
+    c2w = forward_c2w(10, rng)
+    write_capture(tmp_path / "cap", rng, c2w, h=12, w=16, fx=14.0, fy=14.0)
+    cfg = TrainConfig(iters=12, val_every=0, ckpt_every=0, pose_refine=True, pose_warmup=2,
+                      pose_lr=0.01)
+    build_trainer(tmp_path / "cap", tmp_path / "run", cfg, progress=False).run()
+    ds = load_dataset(tmp_path / "cap", "train")
+    z = np.load(tmp_path / "run" / "checkpoint.npz")
+    raw = P.apply_correction_np(ds.c2w, z["poses/omega"].reshape(-1, 3),
+                                z["poses/rho"].reshape(-1, 3),
+                                P.scene_pivots(ds.c2w, np.mean(ds.aabb, axis=0)))
+    assert P.pose_error_summary(raw, ds.c2w, align=False)["rot_mean_deg"] > 0.01   # moved
+    expect = np.linalg.inv(ds.world_from_file) @ P.field_frame(ds.c2w, raw).inverse().poses(raw)
+    written = json.loads((tmp_path / "run" / "transforms_train_refined.json").read_text())
+    assert written["format"] == P.REFINED_POSES_FORMAT
+    assert [f["file_path"] for f in written["frames"]] == ds.names
+    got = np.array([f["transform_matrix"] for f in written["frames"]])
+    np.testing.assert_allclose(got, expect, atol=1e-5)
+    train_idx = [k for k in range(10) if k % 8]          # every 8th by name is test
+    given = np.linalg.inv(ds.world_from_file) @ ds.c2w
+    np.testing.assert_allclose(given, c2w[train_idx], atol=1e-9)   # the files' own poses
+    left = P.field_frame(given, got)          # no common motion left in the files' frame
+    np.testing.assert_allclose(left.R, np.eye(3), atol=1e-6)
+    np.testing.assert_allclose(left.t, 0.0, atol=1e-6)
+
+
+def test_eval_aligns_a_moved_capture_through_the_files_frame(tmp_path, rng, capsys):
+    """A run on a COLMAP capture A whose refined poses are A's own (files' frame); B: the
+    same images with every pose moved by a rigid motion S of the files' world. eval --data B
+    --align-poses (B's training poses) finds S⁻¹ and renders B's test views where the run
+    sees A's: the same scores as eval on A, where unaligned B scores otherwise."""
+    import shutil
+
+    from drnerf import poses as P
+
+    c2w = forward_c2w(12, rng)
+    S = np.eye(4)
+    S[:3, :3] = P.se3_exp_np(np.array([0.1, -0.25, 0.15]), np.zeros(3))[:3, :3]
+    S[:3, 3] = [0.3, -0.2, 0.5]
+    write_capture(tmp_path / "a", rng, c2w, h=12, w=16, fx=14.0, fy=14.0)
+    write_capture(tmp_path / "b", rng, S @ c2w, h=12, w=16, fx=14.0, fy=14.0)
+    for k in range(12):
+        name = f"IMG_{k:04d}.jpg.png"
+        shutil.copy(tmp_path / "a" / "images" / name, tmp_path / "b" / "images" / name)
+    run = tmp_path / "run"
+    assert main(["train", str(tmp_path / "a"), "--out", str(run), "--iters", "40",
+                 "--val-every", "0", "--no-progress"]) == 0
+    train_idx = [k for k in range(12) if k % 8]
+    names = [f"images/IMG_{k:04d}.jpg.png" for k in train_idx]
+
+    def pose_file(path, poses):
+        path.write_text(json.dumps({"frames": [{"file_path": n, "transform_matrix": m.tolist()}
+                                               for n, m in zip(names, poses)]}))
+        return path
+
+    pose_file(run / "transforms_train_refined.json", c2w[train_idx])
+    ref = pose_file(tmp_path / "b_poses.json", (S @ c2w)[train_idx])
+    sim = P.refined_frame_similarity(run, ref)
+    assert sim.s == pytest.approx(1.0, abs=1e-9)
+    np.testing.assert_allclose(sim.R, S[:3, :3].T, atol=1e-9)
+    np.testing.assert_allclose(sim.t, -S[:3, :3].T @ S[:3, 3], atol=1e-9)
+    capsys.readouterr()
+    assert main(["eval", str(run)]) == 0
+    own = [r["psnr"] for r in json.loads((run / "eval_test.json").read_text())["per_view"]]
+    assert main(["eval", str(run), "--data", str(tmp_path / "b"), "--align-poses",
+                 str(ref)]) == 0
+    aligned = json.loads((run / "eval_test_aligned_data-b.json").read_text())
+    np.testing.assert_allclose([r["psnr"] for r in aligned["per_view"]], own, rtol=1e-5)
+    assert main(["eval", str(run), "--data", str(tmp_path / "b")]) == 0
+    moved = [r["psnr"] for r in json.loads((run / "eval_test_data-b.json").read_text())
+             ["per_view"]]
+    assert np.abs(np.array(moved) - own).max() > 0.05

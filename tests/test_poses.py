@@ -12,6 +12,7 @@ import scipy.linalg
 from drnerf import poses as P
 from drnerf.camera import CameraArrays, Intrinsics, rays_numpy, spherical_pose
 from drnerf.cli import main
+from drnerf.errors import UserError
 
 #: rotation vectors of several sizes: 0, inside the Taylor-series range (θ² < 0.01), at its
 #: border, and large angles
@@ -408,16 +409,67 @@ def _nerfstudio_copy(root, dst):
     (("--pose-lr", "0.01"), "only apply with --pose-refine"),
     (("--pose-refine", "--pose-lr", "0"), "pose-lr must be > 0"),
     (("--pose-refine", "--pose-reg", "-1"), "pose-reg must be >= 0"),
-    (("--pose-refine", "NERFSTUDIO"), "Blender-style"),
 ])
 def test_bad_pose_refine_config_is_one_line_and_exit_2(sphere_run, tmp_path, capsys, extra, words):
     root, _, _ = sphere_run
-    if "NERFSTUDIO" in extra:
-        root, extra = _nerfstudio_copy(root, tmp_path / "ns"), extra[:1]
     assert main(_train_args(root, tmp_path / "run", "--iters", "2", *extra)) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and words in err[0]
     assert not (tmp_path / "run").exists()          # refused before the run folder exists
+
+
+def test_pose_refine_on_a_nerfstudio_capture_names_its_frames(sphere_run, tmp_path):
+    """A nerfstudio capture (one transforms.json, no Blender split files) refines its poses
+    too: RUN/transforms_train_refined.json holds one frame per training view, by the name
+    its transforms.json gives it, with the checkpoint's corrections less the common motion;
+    eval --align-poses takes the capture's whole transforms.json (its test frames too) as
+    the reference."""
+    root, _, _ = sphere_run
+    ns = _nerfstudio_copy(root, tmp_path / "ns")
+    assert main(_train_args(ns, tmp_path / "run", "--iters", "6", "--pose-refine",
+                            "--pose-warmup", "2", "--pose-lr", "0.01")) == 0
+    meta = json.loads((ns / "transforms.json").read_text())
+    train = [f for k, f in enumerate(meta["frames"]) if k % 8]       # every 8th is test
+    given = np.array([f["transform_matrix"] for f in train])
+    written = json.loads((tmp_path / "run" / "transforms_train_refined.json").read_text())
+    assert written["format"] == P.REFINED_POSES_FORMAT
+    assert [f["file_path"] for f in written["frames"]] == [f["file_path"] for f in train]
+    z = np.load(tmp_path / "run" / "checkpoint.npz")
+    raw = P.apply_correction_np(given, z["poses/omega"].reshape(-1, 3),
+                                z["poses/rho"].reshape(-1, 3), P.scene_pivots(given, [0, 0, 0]))
+    np.testing.assert_allclose([f["transform_matrix"] for f in written["frames"]],
+                               P.field_frame(given, raw).inverse().poses(raw), atol=1e-6)
+    assert main(["eval", str(tmp_path / "run"), "--align-poses", str(ns / "transforms.json")]) == 0
+    aligned = json.loads((tmp_path / "run" / "eval_test_aligned.json").read_text())
+    assert aligned["poses"] == "aligned" and aligned["similarity"]["scale"] == pytest.approx(
+        1.0, abs=1e-9)                # the written poses keep the given frame
+
+
+def test_frames_match_by_path_without_dot_or_extension(tmp_path, capsys):
+    """A reference and the refined poses name one frame './train/r_0', 'train/r_0.png' or
+    'train/r_0'; the reference may hold more frames; one it lacks is a UserError naming it."""
+    assert P.frame_key("./train/r_0") == P.frame_key("train/r_0.png") == "train/r_0"
+    assert P.frame_key("images/a.JPG") == P.frame_key("images/./a") == "images/a"
+    assert P.frame_key("images/a.b") == "images/a.b"        # not an image extension
+    run = tmp_path / "run"
+    run.mkdir()
+    c2w = np.stack([np.eye(4)] * 3)
+    c2w[:, :3, 3] = [[0, 0, 4], [4, 0, 0], [0, 4, 0]]
+    (run / "transforms_train_refined.json").write_text(json.dumps({"frames": [
+        {"file_path": f"./train/r_{k}", "transform_matrix": c2w[k].tolist()} for k in range(3)]}))
+    moved = c2w.copy()
+    moved[:, :3, 3] += [1.0, 2.0, 3.0]
+    ref = tmp_path / "ref.json"
+    ref.write_text(json.dumps({"frames": [
+        {"file_path": f"train/r_{k}.png", "transform_matrix": moved[k].tolist()}
+        for k in range(3)] + [{"file_path": "test/r_0.png", "transform_matrix": np.eye(4).tolist()}]}))
+    sim = P.refined_frame_similarity(run, ref)
+    np.testing.assert_allclose(sim.t, [-1.0, -2.0, -3.0], atol=1e-12)
+    assert sim.s == pytest.approx(1.0, abs=1e-12)
+    ref.write_text(json.dumps({"frames": [
+        {"file_path": f"train/r_{k}.png", "transform_matrix": moved[k].tolist()} for k in (0, 2)]}))
+    with pytest.raises(UserError, match="lack 1 of the run's 3 training frames.*'train/r_1'"):
+        P.refined_frame_similarity(run, ref)
 
 
 # ------------------------------------------------------------------------------ localize CLI

@@ -15,6 +15,7 @@ CASES = [
     ("bench_speed", ["MISSING"]),
     ("bench_viewer", ["MISSING"]),
     ("bench_poses", ["refine", "MISSING"]),
+    ("bench_poses", ["refine", "MISSING", "--exact", "MISSING.json"]),
     ("bench_poses", ["localize", "MISSING", "MISSING"]),
     ("example_camera_derivative", ["MISSING"]),
     ("make_colmap", ["MISSING", "MISSING"]),

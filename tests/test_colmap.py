@@ -659,3 +659,39 @@ def test_eval_aligns_a_moved_capture_through_the_files_frame(tmp_path, rng, caps
     moved = [r["psnr"] for r in json.loads((run / "eval_test_data-b.json").read_text())
              ["per_view"]]
     assert np.abs(np.array(moved) - own).max() > 0.05
+
+
+def test_localize_in_the_files_frame(tmp_path, rng, capsys):
+    """localize --frame data takes --init and --gt in the files' (COLMAP's) frame and gives
+    the found pose in it: the run-frame search from the same camera, taken back through the
+    inverse of the upright frame, with the same errors (the upright frame is rigid)."""
+    from drnerf.model import load_model
+    from drnerf.poses import read_pose_file
+
+    c2w = forward_c2w(9, rng)
+    write_capture(tmp_path / "cap", rng, c2w, h=12, w=16, fx=14.0, fy=14.0)
+    run = tmp_path / "run"
+    assert main(["train", str(tmp_path / "cap"), "--out", str(run), "--iters", "20",
+                 "--val-every", "0", "--no-progress"]) == 0
+    D = load_model(run).data_frame()
+    test = load_dataset(tmp_path / "cap", "test")
+    np.testing.assert_allclose(np.linalg.inv(D) @ test.c2w[0], c2w[0], atol=1e-9)
+    start = c2w[0].copy()
+    start[:3, 3] += [0.02, -0.01, 0.015]                   # a nearby camera, files' frame
+    image = str(tmp_path / "cap" / test.names[0])
+    found, printed = {}, {}
+    for frame, init, gt in (("data", start, c2w[0]), ("run", D @ start, D @ c2w[0])):
+        (tmp_path / f"init_{frame}.json").write_text(json.dumps({"transform_matrix": init.tolist()}))
+        (tmp_path / f"gt_{frame}.json").write_text(json.dumps({"transform_matrix": gt.tolist()}))
+        out = tmp_path / f"pose_{frame}.json"
+        capsys.readouterr()
+        assert main(["localize", str(run), image, "--init", str(tmp_path / f"init_{frame}.json"),
+                     "--gt", str(tmp_path / f"gt_{frame}.json"), "--iters", "4",
+                     "--frame", frame, "--out", str(out)]) == 0
+        printed[frame] = [ln for ln in capsys.readouterr().out.splitlines()
+                          if ln.startswith("error vs --gt")]
+        found[frame] = read_pose_file(out)[0]
+        assert json.loads(out.read_text())["localize"]["frame"] == frame
+    np.testing.assert_allclose(found["data"], np.linalg.inv(D) @ found["run"], atol=1e-5)
+    assert np.abs(found["data"] - start).max() > 1e-4              # it moved
+    assert printed["data"] == printed["run"] and len(printed["data"]) == 1

@@ -37,6 +37,11 @@ def add_arguments(parser) -> None:
     parser.add_argument("--gt", default=None,
                         help="true pose (same formats as --init): print rotation and "
                              "translation errors")
+    parser.add_argument("--frame", choices=["run", "data"], default="run",
+                        help="the world frame of --init, --gt and the found pose: run "
+                             "(default: the run's, that of its dataset as loaded) or data "
+                             "(that of the dataset's files: for LLFF and COLMAP captures, "
+                             "which drnerf puts upright, COLMAP's own frame in OpenGL axes)")
     parser.add_argument("--out", default=None,
                         help="write the found pose as a transforms-style JSON (default: print "
                              "only)")
@@ -66,6 +71,8 @@ def _check_not_the_runs(out, run) -> None:
 def run(args) -> int:
     from pathlib import Path
 
+    import numpy as np
+
     from drnerf.errors import UserError
     from drnerf.io import check_not_an_input, check_output_file, read_image, write_json
     from drnerf.localize import (ADAM_LR, check_settings, intrinsics_for, load_target,
@@ -90,6 +97,9 @@ def run(args) -> int:
     c2w_init, pose_meta = read_pose_file(args.init)
     c2w_gt = read_pose_file(args.gt)[0] if args.gt else None
     model = load_model(args.run)
+    D = model.data_frame() if args.frame == "data" else np.eye(4)   # files' -> run's frame
+    c2w_init = D @ c2w_init
+    c2w_gt = None if c2w_gt is None else D @ c2w_gt
     h, w = read_image(args.image).shape[:2]
     K = intrinsics_for(pose_meta, model.record.data, w, h, int(model.record.downscale or 1),
                        args.image)
@@ -107,10 +117,13 @@ def run(args) -> int:
         print("levels, coarse to fine (a level's loss is on its own downscaled, blurred "
               "image): " + ", ".join(f"1/{f} (blur {s:g} px) {k} iterations"
                                       for f, s, k in result["levels"]))
-    print(f"localized in {result['seconds']:.1f} s; camera-to-world (OpenGL):")
-    for row in result["c2w"]:
+    found = np.linalg.inv(D) @ result["c2w"]          # in the frame of --init
+    print(f"localized in {result['seconds']:.1f} s; camera-to-world (OpenGL"
+          f"{', the files frame' if args.frame == 'data' else ''}):")
+    for row in found:
         print("  " + "  ".join(f"{v: .6f}" for v in row))
     extra = {"localize": {"method": args.method, "iters": len(result["loss"]),
+                          "frame": args.frame,
                           "lr": args.lr if args.method == "adam" else None,
                           "pivot": args.pivot,
                           "loss": result["loss"],
@@ -122,6 +135,6 @@ def run(args) -> int:
         print(f"error vs --gt: rotation {before['rot_deg']:.3f} -> {after['rot_deg']:.3f} deg, "
               f"translation {before['trans']:.4f} -> {after['trans']:.4f}")
     if args.out:
-        write_json(args.out, pose_json(result["c2w"], K, args.image, extra))
+        write_json(args.out, pose_json(found, K, args.image, extra))
         print(f"wrote {args.out}")
     return 0

@@ -25,7 +25,8 @@ Layout written under the output folder (NeRF-synthetic / Blender, readable by ev
   ``N.X N.Y N.Z`` (half, 0 where no hit). Depth and normals come from a separate pass at the
   pixel centre (aov integrator, box filter, one non-jittered sample) so they are exact, not
   blended at silhouettes; colour is the box-filtered pixel average at ``spp`` samples
-  (``test_spp`` for the test split, the reference that evaluation compares with), by
+  (``test_spp`` for the test and scene splits, the references that evaluation and
+  ``drnerf compare`` score against), by
   drnerf's path tracer or (``integrator='scene'``) the scene file's own integrator, emitters
   hidden unless ``show_emitters``.
 
@@ -167,9 +168,11 @@ class DatasetConfig:
         return d
 
     def split_spp(self, split: str) -> int:
-        """Samples per pixel of a split's colour pass: ``test_spp`` for the test split (when
-        given), ``spp`` for the others."""
-        return self.spp if split != "test" or self.test_spp is None else int(self.test_spp)
+        """Samples per pixel of a split's colour pass: ``test_spp`` for the held-out references
+        (the test split, and the scene split of the file's own sensors, which ``drnerf
+        compare`` scores renders against) when given, ``spp`` for the others."""
+        held_out = split in ("test", SCENE_SPLIT)
+        return self.spp if not held_out or self.test_spp is None else int(self.test_spp)
 
 
 def _flag(field: str) -> str:
@@ -762,8 +765,6 @@ def plan_views(cfg: DatasetConfig, scene) -> dict:
         return orbit_plan("--views orbit")
     if not probe_cams:
         return orbit_plan("the scene has no perspective or thinlens sensor")
-    if flags and cfg.views == "auto":
-        return orbit_plan(f"{', '.join(flags)} given")
     _, c2w, K_probe = probe_cams[0]
     probe = DepthPass(K_probe, clip_planes(lo, hi))
     H, W = K_probe.height, K_probe.width
@@ -773,6 +774,12 @@ def plan_views(cfg: DatasetConfig, scene) -> dict:
     stats = probe_statistics(o, d, depth, normals, 0.5 * (lo + hi), central)
     seen = (f"its sensor's rays hit geometry at {stats['coverage']:.0%} of the pixels, "
             f"{stats['inward']:.0%} of them facing the box's interior")
+    if flags and cfg.views == "auto":
+        given = f"{', '.join(flags)} given"
+        if encloses(stats):             # an orbit of an enclosed view sees the outside
+            given += (f"; but {seen}: the scene encloses its sensor, so orbit cameras see "
+                      "its outside: drop them for views around the sensor")
+        return orbit_plan(given)
     if cfg.views == "auto" and not encloses(stats):
         framing = scene_framing(cfg, scene)
         orbit_radius = framing.radius
@@ -926,6 +933,21 @@ def media_notes(cfg: DatasetConfig, scene) -> list:
     return []
 
 
+def emitter_shape_notes(cfg: DatasetConfig, scene) -> list:
+    """One line when emitters are hidden and some shapes emit light (area emitters): camera
+    rays pass through them (they render transparent) and the scene box leaves them out."""
+    if cfg.show_emitters:
+        return []
+    lit = [s for s in scene.shapes() if s.is_emitter()]
+    if not lit:
+        return []
+    names = ", ".join(repr(s.id()) for s in lit[:3] if s.id()) or "unnamed"
+    return [f"{len(lit)} shape(s) of the scene emit light (area emitters: {names}): they are "
+            "hidden from camera rays like every emitter, so they render transparent and lie "
+            "outside the scene box; --show-emitters to keep them (it shows an environment "
+            "emitter too, as an opaque background)"]
+
+
 def has_media(scene) -> bool:
     """Whether a loaded scene holds participating media (a shape's interior or exterior
     medium, or a sensor's): Mitsuba's ``path`` integrator leaves them out."""
@@ -1063,7 +1085,8 @@ def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
             "up_from": "--up" if parse_up(cfg.up) is not None else
             "the image-up of the scene's first sensor" if scene.sensors() else
             "+Z: the scene has no sensor",
-            "notes": pinhole_notes(scene) + media_notes(cfg, scene),
+            "notes": pinhole_notes(scene) + media_notes(cfg, scene)
+            + emitter_shape_notes(cfg, scene),
             "views_reason": plan["reason"],
             "splits": {split: len(c) for split, c in cameras.items()},
             "seconds_per_view": elapsed / len(todo) if todo else None}

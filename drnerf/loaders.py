@@ -44,7 +44,10 @@ Formats (detected from the files present):
   ``dataset.json`` (``"format": "drnerf-dataset/..."``) gives the scene box ``aabb``.
 
 Any transforms file may add ``near``, ``far`` and ``aabb`` (``[[xmin, ymin, zmin], [xmax,
-ymax, zmax]]``); nothing drnerf-specific is required. Bad input raises
+ymax, zmax]]``), or instant-ngp's ``aabb_scale`` (with ``scale`` and ``offset``) when it gives
+none of those: an ``aabb_scale`` up to 1 is the box instant-ngp marches, one above 1 leaves the
+capture bounded as one without a box (:func:`instant_ngp_bounds`); nothing drnerf-specific is
+required. Bad input raises
 :class:`~drnerf.errors.UserError` with one line naming the file and the fix.
 """
 from __future__ import annotations
@@ -240,6 +243,63 @@ def _bounds_from_meta(meta: dict, where: str):
     if near is not None and far is not None and not (0 <= near < far):
         raise UserError(f"{where}: need 0 <= near < far, got near={near}, far={far}")
     return near, far, aabb
+
+
+#: instant-ngp's defaults for the keys ``scale`` and ``offset`` of a transforms file.
+NGP_SCALE, NGP_OFFSET = 0.33, (0.5, 0.5, 0.5)
+
+
+def instant_ngp_box(meta: dict, where: str, a: float = 1.0) -> np.ndarray:
+    """The cube of side ``a`` about (½, ½, ½) in instant-ngp's coordinates, given in the frame
+    of a transforms file with instant-ngp's ``scale`` s (default 0.33) and ``offset`` o (default
+    ½, ½, ½): instant-ngp maps a point p of the file to s p + o (then permutes the axes), so
+    along each axis of the file p_i ∈ [(½ − a/2 − o_i) / s, (½ + a/2 − o_i) / s]. ``a`` = 1 is
+    the unit cube, which holds the scene at instant-ngp's finest resolution; ``aabb_scale`` is
+    the side of the cube it marches. Example: the defaults and a = 4 give ±6.06 about the
+    origin, a = 1 ±1.515."""
+    scale, off = meta.get("scale", NGP_SCALE), meta.get("offset", NGP_OFFSET)
+    try:
+        a, scale = float(a), float(scale)
+        off = np.asarray(off, dtype=np.float64).reshape(3)
+    except (TypeError, ValueError):
+        raise UserError(f"{where}: instant-ngp's scale must be a number and offset 3 numbers, "
+                        f"got {meta.get('scale')!r}, {meta.get('offset')!r}") from None
+    if not (math.isfinite(a) and a > 0 and math.isfinite(scale) and scale > 0
+            and np.all(np.isfinite(off))):
+        raise UserError(f"{where}: instant-ngp's scale ({scale:g}) must be positive and its "
+                        "offset finite; fix them or give the box as aabb")
+    return np.stack([(0.5 - a / 2 - off) / scale, (0.5 + a / 2 - off) / scale])
+
+
+def instant_ngp_bounds(meta: dict, where: str) -> tuple:
+    """For a transforms file with instant-ngp's ``aabb_scale`` a (and no ``aabb``, ``near`` or
+    ``far``): ``(box, notes)``. a ≤ 1 says the scene lies in the cube of side a that
+    instant-ngp marches (:func:`instant_ngp_box`; the published synthetic scenes are read
+    with a = 1): that cube is the box. a > 1 says only that the scene goes on beyond the unit
+    cube, as far as a times it, coarser away from it (instant-ngp's cascade): box None, so
+    drnerf bounds the capture as one without a box (its guess from the cameras, contraction
+    where it can), which measured far better than the unit cube on a capture whose content
+    lies outside it (``docs/benchmarks.md``); the note says so. ``(None, [])`` without
+    ``aabb_scale``."""
+    if meta.get("aabb_scale") is None:
+        return None, []
+    try:
+        a = float(meta["aabb_scale"])
+    except (TypeError, ValueError):
+        a = math.nan
+    if not (math.isfinite(a) and a > 0):
+        raise UserError(f"{where}: instant-ngp's aabb_scale must be a positive number, got "
+                        f"{meta['aabb_scale']!r}; fix it or give the box as aabb")
+    box = instant_ngp_box(meta, where, min(a, 1.0))
+    if a > 1:
+        return None, [f"note: instant-ngp's aabb_scale {a:g} says the scene goes on beyond "
+                      "its unit cube: drnerf bounds it as a capture without a box; give "
+                      "--box X0,Y0,Z0,X1,Y1,Z1 (the files' frame) to set one"]
+    lo, hi = (", ".join(f"{v:.4g}" for v in r) for r in box)
+    off = ", ".join(f"{v:g}" for v in np.asarray(meta.get("offset", NGP_OFFSET), float))
+    return box, [f"box: instant-ngp's cube of aabb_scale {a:g} (scale "
+                 f"{float(meta.get('scale', NGP_SCALE)):g}, offset {off}), ({lo}) - ({hi}) in "
+                 "the files' frame"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -524,13 +584,16 @@ def _load_blender(root: Path, split: str, downscale: int, colorspace: str) -> Da
                   str(path))
     images, Ks = _load_views(root, entries, downscale, str(path))
     near, far, aabb = _bounds_from_meta(meta, str(path))
+    notes = []
+    if aabb is None and near is None and far is None:
+        aabb, notes = instant_ngp_bounds(meta, str(path))
     if aabb is None:
         aabb = _drnerf_aabb(root)
     if near is None and far is None and aabb is None:
         near, far = BLENDER_NEAR_FAR
     timed = sum(1 for fr in meta["frames"] if isinstance(fr, dict) and "time" in fr)
-    notes = [f"{timed} of the {len(entries)} frames of {path.name} carry a 'time' (a dynamic "
-             "scene, as D-NeRF's): drnerf trains one static field of them"] if timed else []
+    notes += [f"{timed} of the {len(entries)} frames of {path.name} carry a 'time' (a dynamic "
+              "scene, as D-NeRF's): drnerf trains one static field of them"] if timed else []
     return Dataset(images, np.stack([e[2] for e in entries]), Ks, near, far, aabb, colorspace,
                    split, root, "blender", names=[_name_in(root, e[0]) for e in entries],
                    notes=notes)
@@ -742,6 +805,9 @@ def _load_nerfstudio(root: Path, split: str, downscale: int) -> Dataset:
     masks, notes = _nerfstudio_masks(root, meta, chosen, full, images.shape[1:3], split)
     c2w = np.stack([e[2] for e in entries])
     near, far, aabb = _bounds_from_meta(meta, where)
+    if aabb is None and near is None and far is None:
+        aabb, more = instant_ngp_bounds(meta, where)
+        notes = notes + more
     guessed = aabb is None and (near is None or far is None)
     forward, bds = False, None
     if guessed:

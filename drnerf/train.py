@@ -1202,6 +1202,8 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
         poses = pose_corrections_for(config, td.train, Path(data),
                                      ckpt.arrays_with("poses/") if ckpt is not None else None,
                                      model.field)
+        if poses is not None and ckpt is None:
+            msgs += pose_refine_notes(td.train)
         trainer = Trainer(model, config, td, run_dir, opt, step, state, progress, poses)
     except BaseException:
         if held is not None:
@@ -1484,6 +1486,18 @@ def check_pose_refine(config: TrainConfig, train_ds, data, field) -> None:
                         f"{config.field!r}")
     if len(train_ds) < 2:
         raise UserError("--pose-refine needs at least 2 training images")
+
+
+def pose_refine_notes(train_ds) -> list:
+    """A log line (in a list) for ``--pose-refine`` on cameras that all look one way: on two
+    forward-facing captures it made the test PSNR worse (README, Camera poses); else []."""
+    from drnerf.loaders import looks_one_way
+
+    if not (train_ds.forward_facing or looks_one_way(np.asarray(train_ds.c2w))):
+        return []
+    return ["note: --pose-refine on cameras that all look one way (a forward-facing capture): "
+            "on two such captures with 1 degree of pose noise it lowered the test PSNR by 6 "
+            "and 9 dB (README, Camera poses): compare with a run without it"]
 
 
 def pose_corrections_for(config: TrainConfig, train_ds, data: Path, saved: dict | None,

@@ -4,6 +4,8 @@
     python scripts/bench_poses.py refine DATA RUN [RUN2 ...]
     # any capture (LLFF, COLMAP, nerfstudio): the exact poses in a transforms-style JSON
     python scripts/bench_poses.py refine DATA RUN [RUN2 ...] --exact EXACT.json
+    # an LLFF or COLMAP capture with noisy training poses (the held-out every 8th kept exact)
+    python scripts/bench_poses.py perturb CAPTURE NOISY --deg 1 --units 0.03 [--seed 7]
     # localise test views from poses perturbed by DEG degrees and UNITS units
     python scripts/bench_poses.py localize RUN DATA [--views 10] [--deg 5] [--units 0.2]
                                   [--method lm|adam] [--iters N] [--max-time 55] [--lr 0.02] [--first 0]
@@ -93,6 +95,72 @@ def refine(args) -> None:
                   f"{s['trans_mean']:8.5f} {s['trans_max']:8.5f}  {align}")
 
 
+def perturb(args) -> None:
+    """NOISY: a copy of the LLFF or COLMAP capture CAPTURE with every training image's pose
+    (drnerf's train split: all but the held-out every 8th by name) turned by exactly --deg
+    about a random axis through its centre and moved by exactly --units
+    (:func:`drnerf.poses.perturb_poses`), and NOISY/exact_train.json: the exact training
+    poses, OpenGL camera-to-world in the files' frame, by view name (for ``refine --exact``
+    and ``drnerf eval --align-poses``)."""
+    from drnerf.backend import set_variant
+
+    set_variant()
+    from drnerf.camera import GL_TO_OPENCV
+    from drnerf.colmap import Image, find_model, read_model, rotation_to_quaternion, write_model
+    from drnerf.errors import UserError
+    from drnerf.io import write_json
+    from drnerf.loaders import detect_format, load_dataset
+    from drnerf.poses import perturb_poses
+
+    src, out = Path(args.capture), Path(args.out)
+    if out.exists():
+        raise UserError(f"{out} already exists: choose a new folder")
+    fmt = detect_format(src)
+    if fmt not in ("llff", "colmap"):
+        raise UserError(f"'{src}' is {fmt} data: perturb takes an LLFF or COLMAP capture")
+    ds = load_dataset(src, "train")
+    W = np.eye(4) if ds.world_from_file is None else np.asarray(ds.world_from_file)
+    exact = np.linalg.inv(W) @ np.asarray(ds.c2w, np.float64)
+    noisy = dict(zip(ds.names, perturb_poses(exact, args.deg, args.units,
+                                             np.random.default_rng(args.seed))))
+    tmp = out.with_name(out.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(src, tmp)
+    if fmt == "llff":       # rows in the order of the sorted images, as the loader reads them
+        from drnerf.loaders import _llff_images
+
+        rows = np.load(src / "poses_bounds.npy")
+        files, _ = _llff_images(src, 1, len(rows), str(src))
+        P = rows[:, :15].reshape(-1, 3, 5)
+        for k, f in enumerate(files):
+            name = str(Path(f).relative_to(src)).replace("\\", "/")
+            if name in noisy:           # a world-side move: the LLFF axes turn alike
+                m = noisy[name] @ np.linalg.inv(exact[ds.names.index(name)])
+                P[k, :, :4] = m[:3, :3] @ P[k, :, :4] + np.c_[np.zeros((3, 3)), m[:3, 3]]
+        rows[:, :15] = P.reshape(-1, 15)
+        np.save(tmp / "poses_bounds.npy", rows)
+    else:
+        model = find_model(tmp)
+        cams, images, points = read_model(model)
+        moved = []
+        for im in images.values():
+            name = f"images/{im.name}"
+            if name in noisy:
+                w2c = np.linalg.inv(noisy[name] @ GL_TO_OPENCV)
+                im = Image(im.id, rotation_to_quaternion(w2c[:3, :3]), w2c[:3, 3].copy(),
+                           im.camera_id, im.name, im.point3d_ids)
+            moved.append(im)
+        text = (model / "images.txt").is_file() and not (model / "images.bin").is_file()
+        for f in model.iterdir():
+            f.unlink()
+        write_model(model, list(cams.values()), moved, points, text=text)
+    write_json(tmp / "exact_train.json", {"frames": [
+        {"file_path": n, "transform_matrix": m.tolist()} for n, m in zip(ds.names, exact)]})
+    tmp.rename(out)
+    print(f"{out}: {len(noisy)} training poses turned {args.deg:g} deg and moved "
+          f"{args.units:g}; exact ones in {out / 'exact_train.json'}")
+
+
 def localize_views(args) -> None:
     from drnerf.backend import set_variant
 
@@ -174,6 +242,12 @@ def main() -> None:
     r.add_argument("--exact", default=None, metavar="EXACT.json",
                    help="the exact training poses (files' frame, frames by file_path), for a "
                         "capture without transforms_train_exact.json")
+    n = sub.add_parser("perturb")
+    n.add_argument("capture")
+    n.add_argument("out")
+    n.add_argument("--deg", type=float, default=1.0)
+    n.add_argument("--units", type=float, default=0.03)
+    n.add_argument("--seed", type=int, default=7)
     q = sub.add_parser("localize")
     q.add_argument("run")
     q.add_argument("data")
@@ -195,7 +269,8 @@ def main() -> None:
     f.add_argument("data", help="a dataset made with --pose-noise")
     f.add_argument("--out", default="/tmp/drnerf_frame_floor")
     args = p.parse_args()
-    {"refine": refine, "localize": localize_views, "floor": frame_floor}[args.mode](args)
+    {"refine": refine, "perturb": perturb, "localize": localize_views,
+     "floor": frame_floor}[args.mode](args)
 
 
 if __name__ == "__main__":

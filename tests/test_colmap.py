@@ -593,6 +593,8 @@ def test_pose_refine_on_a_capture_writes_its_poses_in_the_files_frame(tmp_path, 
     cfg = TrainConfig(iters=12, val_every=0, ckpt_every=0, pose_refine=True, pose_warmup=2,
                       pose_lr=0.01)
     build_trainer(tmp_path / "cap", tmp_path / "run", cfg, progress=False).run()
+    assert "note: --pose-refine on cameras that all look one way" in \
+        (tmp_path / "run" / "train.log").read_text()          # measured to hurt there
     ds = load_dataset(tmp_path / "cap", "train")
     z = np.load(tmp_path / "run" / "checkpoint.npz")
     raw = P.apply_correction_np(ds.c2w, z["poses/omega"].reshape(-1, 3),

@@ -828,6 +828,55 @@ def test_instant_ngp_transforms_with_an_angle_only(tmp_path, rng):
         load_dataset(tmp_path, "train")
 
 
+def test_instant_ngp_aabb_scale_up_to_1_is_the_cube_it_marches(tmp_path, rng):
+    """instant-ngp maps a point p of the file to s p + o (scale s = 0.33, offset o = ½ by
+    default) and marches the cube of side a = aabb_scale about (½, ½, ½): the box is
+    [(½ − a/2 − o) / s, (½ + a/2 − o) / s] per axis. By hand: a = 1 with the defaults gives
+    ±0.5 / 0.33 = ±1.51515; a = 0.5, s = 0.5, o = (½, 0.3, 1): x ±0.5, y [−0.1, 0.9], z
+    [−1.5, −0.5]. a above 1 (the scene goes on beyond the unit cube) leaves the capture
+    bounded as one without a box, and says so. A nerfstudio file and a Blender one alike; an
+    aabb, near or far of the file's own wins; bad numbers are one line."""
+    from drnerf.loaders import instant_ngp_box
+
+    meta = write_nerfstudio(tmp_path / "ns", rng)
+    guess = load_dataset(tmp_path / "ns", "train")
+    (tmp_path / "ns" / "transforms.json").write_text(json.dumps({**meta, "aabb_scale": 1}))
+    ds = load_dataset(tmp_path / "ns", "train")
+    np.testing.assert_allclose(ds.aabb, [[-0.5 / 0.33] * 3, [0.5 / 0.33] * 3], rtol=1e-12)
+    assert not ds.box_guessed
+    assert any("instant-ngp's cube of aabb_scale 1 (scale 0.33, offset 0.5, 0.5, 0.5), "
+               "(-1.515, -1.515, -1.515) - (1.515, 1.515, 1.515) in the files' frame" in n
+               for n in ds.notes)
+    (tmp_path / "ns" / "transforms.json").write_text(json.dumps({**meta, "aabb_scale": 16}))
+    ds = load_dataset(tmp_path / "ns", "train")
+    np.testing.assert_array_equal(ds.aabb, guess.aabb)
+    assert ds.box_guessed == guess.box_guessed
+    assert any("aabb_scale 16 says the scene goes on beyond its unit cube" in n
+               for n in ds.notes)
+    odd = {"scale": 0.5, "offset": [0.5, 0.3, 1.0]}
+    np.testing.assert_allclose(instant_ngp_box(odd, "f", 2.0),
+                               [[-2.0, -1.6, -3.0], [2.0, 2.4, 1.0]], atol=1e-12)
+    own = {**meta, "aabb_scale": 1, "aabb": [[-1, -1, -1], [1, 1, 1]]}
+    (tmp_path / "ns" / "transforms.json").write_text(json.dumps(own))
+    ds = load_dataset(tmp_path / "ns", "train")
+    np.testing.assert_array_equal(ds.aabb, [[-1, -1, -1], [1, 1, 1]])
+    assert not any("instant-ngp" in n for n in ds.notes)
+    write_blender(tmp_path / "bl", rng)
+    _rewrite(tmp_path / "bl" / "transforms_train.json",
+             lambda m: m.update(aabb_scale=0.5, **odd))
+    ds = load_dataset(tmp_path / "bl", "train")
+    np.testing.assert_allclose(ds.aabb, [[-0.5, -0.1, -1.5], [0.5, 0.9, -0.5]], atol=1e-12)
+    assert (ds.near, ds.far) == (None, None)              # not the published 2 / 6
+    for bad, words in (({"aabb_scale": 0}, "aabb_scale must be a positive number"),
+                       ({"aabb_scale": "big"}, "aabb_scale must be a positive number"),
+                       ({"aabb_scale": 4, "scale": -1}, "scale .-1. must be positive"),
+                       ({"aabb_scale": 1, "offset": [0.5, 0.5]}, "offset 3 numbers")):
+        (tmp_path / "ns" / "transforms.json").write_text(json.dumps({**meta, **bad}))
+        with pytest.raises(UserError, match=words) as e:
+            load_dataset(tmp_path / "ns", "train")
+        assert "transforms.json" in str(e.value) and "\n" not in str(e.value)
+
+
 @pytest.mark.parametrize("matrix, words", [
     ([[0, 0, 0, 0]] * 3 + [[0, 0, 0, 1]], "is singular"),
     (np.diag([1.0, 2.0, 1.0, 1.0]).tolist(), "is not a rotation (times one scale)"),

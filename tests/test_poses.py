@@ -428,6 +428,7 @@ def test_pose_refine_on_a_nerfstudio_capture_names_its_frames(sphere_run, tmp_pa
     ns = _nerfstudio_copy(root, tmp_path / "ns")
     assert main(_train_args(ns, tmp_path / "run", "--iters", "6", "--pose-refine",
                             "--pose-warmup", "2", "--pose-lr", "0.01")) == 0
+    assert "look one way" not in (tmp_path / "run" / "train.log").read_text()   # a ring
     meta = json.loads((ns / "transforms.json").read_text())
     train = [f for k, f in enumerate(meta["frames"]) if k % 8]       # every 8th is test
     given = np.array([f["transform_matrix"] for f in train])
@@ -757,3 +758,47 @@ def test_localize_lm_recovers_a_perturbed_pose(rng):
     assert res["loss"][-1] < 1e-3 * res["loss"][0]
     assert P.rotation_errors(res["c2w"], gt)[0] < 0.05
     assert P.translation_errors(res["c2w"], gt)[0] < 2e-3
+
+
+@pytest.mark.parametrize("fmt", ["llff", "colmap"])
+def test_bench_poses_perturb_moves_the_training_poses_of_a_capture_exactly(tmp_path, fmt):
+    """scripts/bench_poses.py perturb on an LLFF and a COLMAP capture: the loaded training
+    poses are each turned by exactly 1.5° and moved by exactly 0.04 from the exact ones
+    (files' frame, written to exact_train.json by view name), the held-out test poses and the
+    images are unchanged."""
+    from script_module import load_script
+    from test_colmap import forward_c2w, write_capture
+    from test_loaders import write_llff
+
+    from drnerf.loaders import load_dataset
+
+    rng = np.random.default_rng(4)
+    c2w = forward_c2w(10, rng)
+    src = tmp_path / "cap"
+    if fmt == "llff":
+        write_llff(src, rng, c2w)
+    else:
+        write_capture(src, rng, c2w)
+    import sys
+    argv, sys.argv = sys.argv, ["bench_poses.py", "perturb", str(src), str(tmp_path / "noisy"),
+                                "--deg", "1.5", "--units", "0.04"]
+    try:
+        load_script("bench_poses").main()
+    finally:
+        sys.argv = argv
+    noisy = tmp_path / "noisy"
+    exact = load_dataset(src, "train")
+    given = load_dataset(noisy, "train")
+    assert given.names == exact.names
+    W, Wn = exact.world_from_file, given.world_from_file
+    files_exact = np.linalg.inv(W) @ exact.c2w
+    files_noisy = np.linalg.inv(Wn) @ given.c2w
+    np.testing.assert_allclose(P.rotation_errors(files_noisy, files_exact), 1.5, atol=1e-6)
+    np.testing.assert_allclose(P.translation_errors(files_noisy, files_exact), 0.04, atol=1e-6)
+    ref = P.frame_poses(noisy / "exact_train.json", "exact")
+    np.testing.assert_allclose([ref[P.frame_key(n)] for n in exact.names], files_exact,
+                               atol=1e-9)
+    t0, t1 = load_dataset(src, "test"), load_dataset(noisy, "test")
+    np.testing.assert_allclose(np.linalg.inv(t1.world_from_file) @ t1.c2w,
+                               np.linalg.inv(t0.world_from_file) @ t0.c2w, atol=1e-6)
+    np.testing.assert_array_equal(t1.images, t0.images)

@@ -231,6 +231,24 @@ def test_scene_split_keeps_the_sensors_intrinsics_and_pose(community):
     assert 0.05 < np.mean(png[..., 3] > 0) < 0.9
 
 
+def test_scene_split_is_a_held_out_reference_at_test_spp(tmp_path):
+    """--test-spp renders the scene split (the reference `compare` scores renders against) as
+    it renders the test split: byte for byte what --spp at that count gives, while the
+    training views stay those of --spp."""
+    base = ["--res", "16", "--train", "1", "--val", "1", "--test", "1", "--seed", "3",
+            "--quiet"]
+    runs = {"mixed": ["--spp", "2", "--test-spp", "16"], "high": ["--spp", "16"],
+            "low": ["--spp", "2"]}
+    for name, extra in runs.items():
+        assert main(["dataset", str(COMMUNITY_XML), "--out", str(tmp_path / name)]
+                    + base + extra) == 0
+    for ext in ("png", "exr"):
+        def raw(name, view):
+            return (tmp_path / name / f"{view}.{ext}").read_bytes()
+        assert raw("mixed", "scene/r_0") == raw("high", "scene/r_0") != raw("low", "scene/r_0")
+        assert raw("mixed", "train/r_0") == raw("low", "train/r_0")
+
+
 def test_scene_sensor_principal_point_and_scale(tmp_path):
     """An off-centre principal point and a portrait film survive the conversion: depth of
     the scene split still matches ray casting."""

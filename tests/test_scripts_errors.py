@@ -16,6 +16,7 @@ CASES = [
     ("bench_viewer", ["MISSING"]),
     ("bench_poses", ["refine", "MISSING"]),
     ("bench_poses", ["refine", "MISSING", "--exact", "MISSING.json"]),
+    ("bench_poses", ["perturb", "MISSING", "MISSING_OUT"]),
     ("bench_poses", ["localize", "MISSING", "MISSING"]),
     ("example_camera_derivative", ["MISSING"]),
     ("make_colmap", ["MISSING", "MISSING"]),

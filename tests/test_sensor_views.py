@@ -201,7 +201,7 @@ def test_a_floor_beyond_the_views_does_not_stretch_the_box(tmp_path):
     assert np.linalg.norm(hi - lo) < 0.25 * scene_diag, meta["aabb"]          # 56.6 units
 
 
-def test_orbit_views_of_the_room_on_request(tmp_path):
+def test_orbit_views_of_the_room_on_request(tmp_path, capsys):
     out = tmp_path / "orbit"
     assert main(["dataset", str(ROOM_XML), "--out", str(out), "--views", "orbit"]
                 + ROOM_ARGS) == 0
@@ -212,9 +212,16 @@ def test_orbit_views_of_the_room_on_request(tmp_path):
     assert "camera_angle_x" in tf and "near" in tf               # the Blender layout
     # an orbit flag means the orbit under --views auto as well
     out2 = tmp_path / "radius"
+    capsys.readouterr()
     assert main(["dataset", str(ROOM_XML), "--out", str(out2), "--radius", "6"]
                 + ROOM_ARGS) == 0
-    assert json.loads((out2 / "dataset.json").read_text())["views"] == "orbit"
+    meta = json.loads((out2 / "dataset.json").read_text())
+    assert meta["views"] == "orbit"
+    # ... and the log says why, and that the room encloses its sensor: the orbit sees outside
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("views:")]
+    assert lines == [f"views: an orbit of the scene's box ({meta['views_reason']})"]
+    assert meta["views_reason"].startswith("--radius given; but its sensor's rays hit geometry")
+    assert "the scene encloses its sensor, so orbit cameras see its outside" in lines[0]
 
 
 def test_an_object_keeps_the_orbit_under_auto(tmp_path):
@@ -516,3 +523,22 @@ def test_views_around_a_sensor_stay_clear_of_a_floor_below_it():
     np.testing.assert_allclose(out[0], look_at(np.array([0.0, 0.6, 0.0]), focus, (0, 1, 0)),
                                atol=1e-5)
     np.testing.assert_array_equal(out[1:], poses[1:])
+
+
+def test_a_light_emitting_shape_hidden_with_the_emitters_is_named(tmp_path, capsys):
+    """The room's area light (the shape 'light') is hidden like every emitter: the dataset
+    says so in one line naming it; with --show-emitters it is kept and nothing is said."""
+    args = ["--res", "16", "--train", "1", "--val", "1", "--test", "1", "--spp", "1", "--quiet"]
+    for name, extra in (("hidden", []), ("shown", ["--show-emitters"])):
+        capsys.readouterr()
+        assert main(["dataset", str(ROOM_XML), "--out", str(tmp_path / name)] + args
+                    + extra) == 0
+        lines = [ln for ln in capsys.readouterr().out.splitlines() if "emit light" in ln]
+        if name == "hidden":
+            assert lines == ["1 shape(s) of the scene emit light (area emitters: 'light'): they "
+                             "are hidden from camera rays like every emitter, so they render "
+                             "transparent and lie outside the scene box; --show-emitters to "
+                             "keep them (it shows an environment emitter too, as an opaque "
+                             "background)"]
+        else:
+            assert lines == []

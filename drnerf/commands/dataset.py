@@ -143,6 +143,8 @@ def run(args) -> int:
             f" ({summary['up_from']}; --up to choose another)"
         print(f"framing: up {_vec(f.up)}{how}, centre {_vec(f.center)}, radius {f.radius:.4g}, "
               f"near {f.near:.4g}, far {f.far:.4g}; splits {splits}")
+        if summary["views_reason"] not in ("--views orbit", "--poses"):
+            print(f"views: an orbit of the scene's box ({summary['views_reason']})")
     rate = (f", {summary['seconds_per_view']:.2f} s/view" if summary["seconds_per_view"] else "")
     print(f"rendered {summary['rendered']} views, skipped {summary['skipped']} complete{rate}")
     if summary["complete"]:

@@ -476,6 +476,9 @@ def compare_images(path_a, path_b, opts: CompareOptions, name: str | None = None
             a, b, al_a, al_b = _zero_outside(valid, (a, b, al_a, al_b))
         plan = None
         if colour:
+            note = opaque_against_transparent(al_a, al_b, opts.bg)
+            if note:
+                warn(f"{name or Path(path_b).name}: {note}")
             space = resolve_space(ca.encoding, cb.encoding, opts)
             plan = plan_alpha(al_a is not None, al_b is not None, ca.encoding, cb.encoding,
                               space, opts)
@@ -493,6 +496,29 @@ def compare_images(path_a, path_b, opts: CompareOptions, name: str | None = None
                                   pair_kind(path_a, path_b), plan,
                                   None if emap is None else _hide(emap, valid), label))
     return results
+
+
+#: ``opaque_against_transparent`` speaks when at least this share of the other side's pixels
+#: is mostly transparent (alpha below ½).
+TRANSPARENT_SHARE = 0.01
+
+
+def opaque_against_transparent(al_a, al_b, bg) -> str | None:
+    """A line when one side is opaque at every pixel and the other mostly transparent at
+    :data:`TRANSPARENT_SHARE` or more of its pixels: the opaque side's background (a render
+    with its environment emitter visible: Mitsuba's film then holds alpha 1 everywhere) is
+    compared with the other's composited over ``bg``, which no alpha handling can match;
+    else None."""
+    for x, y, ax, ay in (("A", "B", al_a, al_b), ("B", "A", al_b, al_a)):
+        if ax is None or ay is None or not np.all(ax >= 1.0):
+            continue
+        share = float(np.mean(ay < 0.5))
+        if share >= TRANSPARENT_SHARE:
+            return (f"{x} is opaque at every pixel, {y} transparent at {share:.0%} of its "
+                    f"pixels ({y} composited over {bg_label(tuple(bg))}): if {x} shows a "
+                    "background (a render with its emitters visible), render it with them "
+                    "hidden (hide_emitters, as drnerf's datasets are) to compare objects")
+    return None
 
 
 def _colour_alpha(ch: Channels, names: list) -> np.ndarray | None:

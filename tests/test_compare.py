@@ -625,3 +625,27 @@ def test_unpaired_files_in_a_folder_both_sides_have_are_listed_one_by_one(tmp_pa
                    "drnerf: warning: unpaired: only in A: sub/y.png"]
     assert _json(tmp_path / "r.json")["unpaired"] == {"only_in_a": ["extra/z.png", "sub/y.png"],
                                                      "only_in_b": []}
+
+
+def test_an_opaque_render_against_a_transparent_reference_says_why_it_differs(tmp_path,
+                                                                            capsys, rng):
+    """A: alpha 1 everywhere (a render that shows its environment: grey background), B:
+    the object with a transparent background (a quarter of the pixels alpha 0): a warning
+    names the opaque side and the share (25%); two opaque files, or one side without alpha,
+    say nothing of it."""
+    c = np.round(rng.random((12, 12, 3)) * 255) / 255
+    a = np.ones((12, 12, 1))
+    a[:, 9:] = 0.0
+    write_png(tmp_path / "a.png", np.concatenate([c, np.ones((12, 12, 1))], axis=-1))
+    write_png(tmp_path / "b.png", np.concatenate([c, a], axis=-1))
+    write_png(tmp_path / "c.png", c)
+    status, _, err = _run(capsys, tmp_path / "a.png", tmp_path / "b.png")
+    assert status == 0
+    lines = [ln for ln in err if "opaque at every pixel" in ln]
+    assert lines == ["drnerf: warning: b.png: A is opaque at every pixel, B transparent at 25% "
+                     "of its pixels (B composited over white): if A shows a background (a "
+                     "render with its emitters visible), render it with them hidden "
+                     "(hide_emitters, as drnerf's datasets are) to compare objects"]
+    for other in ("a.png", "c.png"):
+        status, _, err = _run(capsys, tmp_path / "a.png", tmp_path / other)
+        assert status == 0 and not any("opaque at every pixel" in ln for ln in err)

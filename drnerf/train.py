@@ -1496,8 +1496,8 @@ def pose_refine_notes(train_ds) -> list:
     if not (train_ds.forward_facing or looks_one_way(np.asarray(train_ds.c2w))):
         return []
     return ["note: --pose-refine on cameras that all look one way (a forward-facing capture): "
-            "on two such captures with 1 degree of pose noise it lowered the test PSNR by 6 "
-            "and 9 dB (README, Camera poses): compare with a run without it"]
+            "on two such captures with 1 degree of pose noise it lowered the test PSNR, by "
+            "10 and by 1.7 dB (README, Camera poses): compare with a run without it"]
 
 
 def pose_corrections_for(config: TrainConfig, train_ds, data: Path, saved: dict | None,

@@ -948,6 +948,24 @@ def emitter_shape_notes(cfg: DatasetConfig, scene) -> list:
             "emitter too, as an opaque background)"]
 
 
+def orbit_inside_notes(cfg: DatasetConfig, plan: dict) -> list:
+    """One line when a ``--radius`` given by hand puts the orbit's cameras inside the scene
+    box's bounding sphere about the framing centre: they stand among the geometry, and the
+    images show its inside, or nothing, instead of the scene from outside."""
+    r = parse_radius(cfg.radius)
+    if plan["mode"] != "orbit" or r is None:
+        return []
+    from drnerf.framing import bounding_sphere_radius
+
+    centre = np.asarray(plan["framing"].center, np.float64)
+    reach = float(bounding_sphere_radius(*plan["aabb"], centre))
+    if r >= reach:
+        return []
+    return [f"note: --radius {r:g} puts the cameras inside the scene's bounding sphere (radius "
+            f"{reach:.4g} about the centre {', '.join(f'{v:.4g}' for v in centre)}): they "
+            "stand among its geometry; leave --radius out for a framing of the whole scene"]
+
+
 def has_media(scene) -> bool:
     """Whether a loaded scene holds participating media (a shape's interior or exterior
     medium, or a sensor's): Mitsuba's ``path`` integrator leaves them out."""
@@ -1086,7 +1104,7 @@ def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
             "the image-up of the scene's first sensor" if scene.sensors() else
             "+Z: the scene has no sensor",
             "notes": pinhole_notes(scene) + media_notes(cfg, scene)
-            + emitter_shape_notes(cfg, scene),
+            + emitter_shape_notes(cfg, scene) + orbit_inside_notes(cfg, plan),
             "views_reason": plan["reason"],
             "splits": {split: len(c) for split, c in cameras.items()},
             "seconds_per_view": elapsed / len(todo) if todo else None}

@@ -209,6 +209,22 @@ def test_z_up_auto_framing_depth_matches_ray_casting(tmp_path):
     assert not (tmp_path / "transforms_scene.json").exists()  # the file has no sensor
 
 
+def test_a_radius_inside_the_scenes_bounding_sphere_is_named(tmp_path, capsys):
+    """ANALYTIC's bounding sphere about its centre (0, 0, -0.05) has radius |(1.2, 1.2,
+    0.55)| = 1.784: --radius 1.5 puts the orbit inside it and the dataset says so in one
+    line; --radius 4 says nothing."""
+    args = ["--res", "16", "--train", "1", "--val", "1", "--test", "1", "--spp", "1", "--quiet"]
+    for r, inside in (("1.5", True), ("4", False)):
+        capsys.readouterr()
+        assert main(["dataset", str(ANALYTIC_XML), "--out", str(tmp_path / r), "--radius", r]
+                    + args) == 0
+        lines = [ln for ln in capsys.readouterr().out.splitlines() if "bounding sphere" in ln]
+        assert lines == ([f"note: --radius {r} puts the cameras inside the scene's bounding "
+                          "sphere (radius 1.784 about the centre 0, 0, -0.05): they stand "
+                          "among its geometry; leave --radius out for a framing of the whole "
+                          "scene"] if inside else [])
+
+
 # ---------------------------------------------------------------------------------------------
 # The scene's own sensor: the 'scene' split
 # ---------------------------------------------------------------------------------------------

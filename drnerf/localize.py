@@ -417,10 +417,24 @@ def lm_levels(K, target: np.ndarray, iters: int, levels=LM_LEVELS) -> list:
     return [(n, Kf, levels[k][1], levels[k][2], levels[k][4], img) for k, n, Kf, img in kept]
 
 
+#: :func:`localize_lm`'s trust region and stopping step in translation, per unit of the
+#: distance from the initial camera to the scene box's centre (0.1 and 2e-4 at the 4 units of
+#: the NeRF-synthetic cameras), so that a scene in millimetres or kilometres is searched alike.
+LM_MAX_TRANS_PER_DISTANCE, LM_TOL_TRANS_PER_DISTANCE = 0.025, 5e-5
+
+
+def scene_distance(model, c2w: np.ndarray) -> float:
+    """Distance from the camera centre of ``c2w`` to the centre of the model's scene box (in
+    the caller's frame, :attr:`drnerf.model.Model.aabb`), at least 1e-6 of the box's size."""
+    box = np.asarray(model.aabb, np.float64)
+    d = float(np.linalg.norm(np.asarray(c2w, np.float64)[:3, 3] - box.mean(axis=0)))
+    return max(d, 1e-6 * float(np.linalg.norm(box[1] - box[0])), 1e-12)
+
+
 def localize_lm(model, target: np.ndarray, c2w_init: np.ndarray, K, iters: int = LM_ITERS,
                 levels=LM_LEVELS, pivot: str = "camera", max_rot_deg: float = 3.0,
-                max_trans: float = 0.1, lam_down: float = 1.5, lam_min: float = 1e-2,
-                refresh: int = 2, tol_deg: float = 0.005, tol_trans: float = 2e-4,
+                max_trans: float | None = None, lam_down: float = 1.5, lam_min: float = 1e-2,
+                refresh: int = 2, tol_deg: float = 0.005, tol_trans: float | None = None,
                 max_seconds: float | None = None, log=None) -> dict:
     """Levenberg-Marquardt localisation of ``target`` (float32 [H, W, 3], on the model's
     background), coarse to fine over ``levels`` (:data:`LM_LEVELS`).
@@ -428,7 +442,8 @@ def localize_lm(model, target: np.ndarray, c2w_init: np.ndarray, K, iters: int =
     Each iteration linearises the blurred image around the current pose c2w and takes
     c2w ← c2w · T(p) exp(δ) T(-p) (p: the pivot, :func:`run_pivot` for 'scene'), with
     δ = :func:`lm_step` (JᵀJ, g, λ) clipped to ``max_rot_deg`` / ``max_trans``
-    (:func:`clip_step`). g = ∂L/∂ξ comes from a reverse-mode pass through mi.render, JᵀJ
+    (:func:`clip_step`; ``max_trans`` and ``tol_trans`` None: :data:`LM_MAX_TRANS_PER_DISTANCE`
+    and :data:`LM_TOL_TRANS_PER_DISTANCE` times :func:`scene_distance`). g = ∂L/∂ξ comes from a reverse-mode pass through mi.render, JᵀJ
     from the forward-mode Jacobian (6 passes), refreshed every ``refresh`` accepted steps.
     The trial pose's L and g come from one reverse-mode pass; a trial that lowers L is taken
     and λ ← max(λ / lam_down, lam_min), otherwise λ ← 4 λ and a shorter step is tried. A level ends when a taken step is below
@@ -442,6 +457,9 @@ def localize_lm(model, target: np.ndarray, c2w_init: np.ndarray, K, iters: int =
     integrator = nerf_integrator_of(model)
     pivot_fn = (lambda c: run_pivot(model, c)) if pivot == "scene" else (lambda c: None)
     c2w = np.asarray(c2w_init, np.float64)
+    dist = scene_distance(model, c2w)
+    max_trans = LM_MAX_TRANS_PER_DISTANCE * dist if max_trans is None else max_trans
+    tol_trans = LM_TOL_TRANS_PER_DISTANCE * dist if tol_trans is None else tol_trans
     losses, ran, it = [], [], 0
     plan = lm_levels(K, target, iters, levels)
     total = sum(n for n, *_ in plan)

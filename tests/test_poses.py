@@ -760,6 +760,28 @@ def test_localize_lm_recovers_a_perturbed_pose(rng):
     assert P.translation_errors(res["c2w"], gt)[0] < 2e-3
 
 
+def test_localize_lm_trust_region_follows_the_scene_distance(rng, monkeypatch):
+    """The LM step's translation limit is 0.025 x the distance from the initial camera to the
+    scene box's centre (0.1 at NeRF-synthetic's 4 units), so a scene in other units is
+    searched alike; an explicit max_trans is kept."""
+    import drnerf.localize as L
+
+    gt = spherical_pose(40.0, 25.0, 3.0)
+    model, K, _, target = _blob_problem(rng, gt)
+    init = P.perturb_poses(gt, 2.0, 0.05, np.random.default_rng(3))[0]
+    seen = []
+    clip = L.clip_step
+    monkeypatch.setattr(L, "clip_step", lambda d, r, t: seen.append(t) or clip(d, r, t))
+    levels = ((1, 1, 0.0, 0.5, 0.1),)
+    L.localize_lm(model, target, init, K, iters=2, levels=levels)
+    D = np.linalg.norm(init[:3, 3] - np.mean(model.aabb, axis=0))
+    assert L.scene_distance(model, init) == pytest.approx(D, rel=1e-12)
+    assert seen and all(t == pytest.approx(0.025 * D, rel=1e-12) for t in seen)
+    seen.clear()
+    L.localize_lm(model, target, init, K, iters=2, levels=levels, max_trans=0.3)
+    assert set(seen) == {0.3}
+
+
 @pytest.mark.parametrize("fmt", ["llff", "colmap"])
 def test_bench_poses_perturb_moves_the_training_poses_of_a_capture_exactly(tmp_path, fmt):
     """scripts/bench_poses.py perturb on an LLFF and a COLMAP capture: the loaded training

@@ -239,7 +239,8 @@ def localize(model, target: np.ndarray, c2w_init: np.ndarray, K, iters: int | No
     raise UserError(f"localize: unknown method {method!r}: choose lm or adam")
 
 
-#: The initial learning rate of :func:`localize_adam` (radians and scene units).
+#: The initial learning rate of :func:`localize_adam` (radians, and units of D / 4 for the
+#: translation: scene units at the 4 units of the NeRF-synthetic cameras).
 ADAM_LR = 0.02
 
 
@@ -252,6 +253,8 @@ def localize_adam(model, target: np.ndarray, c2w_init: np.ndarray, K, iters: int
 
     Iterations run coarse to fine over ``pyramid`` (image and film downscaled together).
     ``pivot``: 'scene' turns the camera about :func:`run_pivot`, 'camera' about its centre.
+    The translation is optimised in units of D / 4 (D: :func:`scene_distance`), so that
+    ``lr`` means the same at NeRF-synthetic's 4 units and in a scene of other units.
     Returns {'c2w': float64 (4, 4), 'loss': [per iteration], 'seconds' (wall clock),
     'cpu_seconds' (CPU time of all threads)}.
     """
@@ -264,6 +267,8 @@ def localize_adam(model, target: np.ndarray, c2w_init: np.ndarray, K, iters: int
     integrator = nerf_integrator_of(model)
     p = run_pivot(model, c2w_init) if pivot == "scene" else None
     opt = dr.opt.Adam(lr=lr, params={"xi": dr.zeros(mi.Float, 6)})
+    unit = scene_distance(model, c2w_init) / 4.0       # the translation's unit
+    units = mi.Float([1.0, 1.0, 1.0, unit, unit, unit])
     losses, it = [], 0
     for n, Ks, tgt in pyramid_levels(K, target, iters, pyramid):
         # f x f samples per pixel of a level downscaled by f, on a regular grid (no jitter):
@@ -273,7 +278,7 @@ def localize_adam(model, target: np.ndarray, c2w_init: np.ndarray, K, iters: int
         ref = mi.TensorXf(np.ascontiguousarray(tgt, dtype=np.float32))
         for _ in range(n):
             opt.set_learning_rate(lr * lr_final ** (it / max(1, iters - 1)))
-            loss, _ = _render_loss(scene, params, c2w_init, opt["xi"], p, ref, it)
+            loss, _ = _render_loss(scene, params, c2w_init, opt["xi"] * units, p, ref, it)
             dr.backward(loss)
             opt.step()
             losses.append(float(loss.numpy().reshape(-1)[0]))
@@ -281,7 +286,7 @@ def localize_adam(model, target: np.ndarray, c2w_init: np.ndarray, K, iters: int
                 log(it, losses[-1])
             it += 1
     xi = np.asarray(opt["xi"].numpy(), np.float64)
-    c2w = apply_correction_np(c2w_init, xi[:3], xi[3:], p)
+    c2w = apply_correction_np(c2w_init, xi[:3], xi[3:] * unit, p)
     return {"c2w": c2w, "loss": losses, "seconds": time.perf_counter() - t0,
             "cpu_seconds": time.process_time() - c0}
 

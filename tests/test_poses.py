@@ -782,6 +782,32 @@ def test_localize_lm_trust_region_follows_the_scene_distance(rng, monkeypatch):
     assert set(seen) == {0.3}
 
 
+@pytest.mark.parametrize("method", ["lm", "adam"])
+def test_localize_searches_a_scene_in_other_units_alike(rng, method):
+    """The same field seen in a world 1000 times as large (a model frame of scale 1/1000:
+    millimetres for metres), searched from the same camera scaled alike: both optimisers
+    take the same steps, so the found pose is the unit-world one scaled (its rotation equal,
+    its centre 1000 times as far), because their translation steps follow the camera's
+    distance from the scene."""
+    from drnerf.localize import localize
+
+    gt = spherical_pose(40.0, 25.0, 3.0)
+    model, K, _, target = _blob_problem(rng, gt)
+    init = P.perturb_poses(gt, 2.0, 0.05, np.random.default_rng(3))[0]
+    k = 1000.0
+    big = model.replace()
+    big.frame = P.Similarity(1.0 / k, np.eye(3), np.zeros(3))
+    scaled = init.copy()
+    scaled[:3, 3] *= k
+    kw = ({"levels": ((1, 1, 1.0, 0.5, 1.0), (1, 1, 0.0, 0.5, 0.1))} if method == "lm"
+          else {"pyramid": ((1, 1.0),)})
+    small = localize(model, target, init, K, iters=8, method=method, **kw)["c2w"]
+    large = localize(big, target, scaled, K, iters=8, method=method, **kw)["c2w"]
+    assert P.rotation_errors(small, init)[0] > 0.05                # it moved
+    np.testing.assert_allclose(large[:3, :3], small[:3, :3], atol=2e-4)
+    np.testing.assert_allclose(large[:3, 3] / k, small[:3, 3], atol=2e-4)
+
+
 @pytest.mark.parametrize("fmt", ["llff", "colmap"])
 def test_bench_poses_perturb_moves_the_training_poses_of_a_capture_exactly(tmp_path, fmt):
     """scripts/bench_poses.py perturb on an LLFF and a COLMAP capture: the loaded training

@@ -25,8 +25,9 @@ def add_arguments(parser) -> None:
                         help="iterations (default: 40 for lm, each a trial step, with a Jacobian "
                              "every second one; 100 for adam)")
     parser.add_argument("--lr", type=float, default=None,
-                        help="adam only: initial learning rate of the correction (radians and "
-                             "scene units; default 0.02, decaying to 5%%)")
+                        help="adam only: initial learning rate of the correction (radians, "
+                             "and for the translation a quarter of the camera's distance from "
+                             "the scene; default 0.02, decaying to 5%%)")
     parser.add_argument("--max-time", type=float, default=None,
                         help="lm only: stop after this many seconds (wall clock; default: no "
                              "limit)")

@@ -136,6 +136,14 @@ class Dataset:
     def width(self) -> int:
         return self.images.shape[2]
 
+    def files_c2w(self, c2w=None) -> np.ndarray:
+        """``c2w`` (n, 4, 4; default this dataset's poses) taken from this dataset's world frame
+        into that of its files: ``inverse(world_from_file) @ c2w`` (LLFF and COLMAP captures
+        are loaded put upright), float64; the poses as they are when the files' are used."""
+        c2w = np.asarray(self.c2w if c2w is None else c2w, np.float64)
+        W = self.world_from_file
+        return c2w if W is None else np.linalg.inv(np.asarray(W, np.float64)) @ c2w
+
     def scene_bounds(self):
         """The :class:`drnerf.bounds.SceneBounds` rays are sampled in: the scene box when
         there is one, else near/far. near/far are distances from this dataset's own cameras;

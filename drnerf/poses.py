@@ -543,12 +543,10 @@ def write_refined_transforms(ds, out_path, refined: np.ndarray) -> None:
         return
     if len(ds.names) != len(refined):
         raise UserError(f"'{ds.path}': {len(ds.names)} training views but {len(refined)} poses")
-    W = ds.world_from_file
-    back = refined if W is None else np.linalg.inv(np.asarray(W, np.float64)) @ refined
     write_json(out_path, {"format": REFINED_POSES_FORMAT, "dataset": str(Path(ds.path).resolve()),
                           "world": "the files' frame of the dataset (OpenGL camera-to-world)",
                           "frames": [{"file_path": n, "transform_matrix": c2w.tolist()}
-                                     for n, c2w in zip(ds.names, back)]})
+                                     for n, c2w in zip(ds.names, ds.files_c2w(refined))]})
 
 
 def frame_key(name) -> str:

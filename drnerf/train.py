@@ -1148,11 +1148,9 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
             box = None if warp is not None else contract_box(config, td.train, backdrop)
             if box is not None:
                 bounds = SceneBounds(aabb=box, contract=True)
-                from drnerf.loaders import attention_centre, looks_one_way
-
-                ahead = looks_one_way(td.train.c2w) and attention_centre(td.train.c2w) is None
                 guess = ("a forward-facing capture without depth, its box guessed ahead of "
-                         "the cameras" if ahead else "a capture around a guessed box")
+                         "the cameras" if boxed_ahead(td.train) else
+                         "a capture around a guessed box")
                 why = "--contract on" if config.contract == "on" else (
                     f"{guess}, about --box" if config.box is not None
                     else guess if td.train.box_guessed
@@ -1180,7 +1178,7 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
         if warp is None and not model.bounds.contract:
             msgs += views_meeting_box(td.train, model, data)
         step, state, opt_state = 0, None, None
-    check_pose_refine(config, td.train, data, model.field)     # before the run folder exists
+    check_pose_refine(config, td.train, model.field)     # before the run folder exists
     run_dir.mkdir(parents=True, exist_ok=True)
     held = lock_run(run_dir) if lock else None       # before the first write into the run
     try:
@@ -1199,7 +1197,7 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
         opt = make_adam(model.params, config.learning_rate, config.betas, config.eps)
         if ckpt is not None:          # a resume restores Adam's moments, or is refused
             load_adam_state(opt, opt_state)
-        poses = pose_corrections_for(config, td.train, Path(data),
+        poses = pose_corrections_for(config, td.train,
                                      ckpt.arrays_with("poses/") if ckpt is not None else None,
                                      model.field)
         if poses is not None and ckpt is None:
@@ -1412,8 +1410,7 @@ def contract_box(config: TrainConfig, train_ds, backdrop: str | None = None):
         return np.asarray(DEFAULT_AABB if own is None else own, np.float64).reshape(2, 3)
     c2w = np.asarray(train_ds.c2w, np.float64)
     one_way = train_ds.forward_facing or looks_one_way(c2w)
-    ahead = one_way and train_ds.box_guessed and attention_centre(c2w) is None
-    if ((one_way and not ahead) or backdrop is not None
+    if ((one_way and not boxed_ahead(train_ds)) or backdrop is not None
             or config.environment == "on"
             or not hasattr(make_config(config.field), "occupancy")
             or not opaque_images(train_ds.images)):
@@ -1428,6 +1425,17 @@ def contract_box(config: TrainConfig, train_ds, backdrop: str | None = None):
     box = np.asarray(train_ds.aabb, np.float64).reshape(2, 3)
     ratio = float(np.max(box[1] - box[0]) / np.max(cube[1] - cube[0]))
     return cube if ratio >= OVERSIZED_BOX else None
+
+
+def boxed_ahead(train_ds) -> bool:
+    """Whether the box of ``train_ds`` is drnerf's guess ahead of cameras that all look one
+    way with axes about parallel (:func:`drnerf.loaders.forward_box`): a forward-facing
+    capture with nothing in its files that bounds its depth."""
+    from drnerf.loaders import attention_centre, looks_one_way
+
+    c2w = np.asarray(train_ds.c2w, np.float64)
+    return bool(train_ds.box_guessed and (train_ds.forward_facing or looks_one_way(c2w))
+                and attention_centre(c2w) is None)
 
 
 def backdrop_for(config: TrainConfig, train_ds) -> str | None:
@@ -1476,7 +1484,7 @@ def set_level_weights(field, step: int, steps: int) -> None:
     field.level_weights = w
 
 
-def check_pose_refine(config: TrainConfig, train_ds, data, field) -> None:
+def check_pose_refine(config: TrainConfig, train_ds, field) -> None:
     """UserError (one line) for a ``--pose-refine`` run that cannot be: a single image, or
     ``pose_c2f`` with a field without hash levels."""
     if not config.pose_refine:
@@ -1500,8 +1508,7 @@ def pose_refine_notes(train_ds) -> list:
             "10 and by 1.7 dB (README, Camera poses): compare with a run without it"]
 
 
-def pose_corrections_for(config: TrainConfig, train_ds, data: Path, saved: dict | None,
-                         field=None):
+def pose_corrections_for(config: TrainConfig, train_ds, saved: dict | None, field=None):
     """The :class:`drnerf.poses.PoseCorrections` of a ``--pose-refine`` run (None otherwise),
     restored from a checkpoint's ``poses/...`` arrays (``saved``: them without the prefix) when
     resuming; UserError for a
@@ -1510,7 +1517,7 @@ def pose_corrections_for(config: TrainConfig, train_ds, data: Path, saved: dict 
         return None
     from drnerf.poses import PoseCorrections, scene_pivots
 
-    check_pose_refine(config, train_ds, data, field)
+    check_pose_refine(config, train_ds, field)
     hash_levels = hasattr(field, "level_weights")
     pivot = None
     if config.pose_pivot == "scene":

@@ -60,9 +60,8 @@ def _capture_poses(args):
     from drnerf.poses import frame_key, frame_poses
 
     ds = load_dataset(args.data, "train")
-    W = np.eye(4) if ds.world_from_file is None else np.asarray(ds.world_from_file)
     keys = [frame_key(n) for n in ds.names]
-    given = np.linalg.inv(W) @ np.asarray(ds.c2w, np.float64)
+    given = ds.files_c2w()
     exact = frame_poses(args.exact, "exact poses")
     refined = [frame_poses(Path(run) / "transforms_train_refined.json", "refined poses")
                for run in args.runs]
@@ -119,8 +118,7 @@ def perturb(args) -> None:
     if fmt not in ("llff", "colmap"):
         raise UserError(f"'{src}' is {fmt} data: perturb takes an LLFF or COLMAP capture")
     ds = load_dataset(src, "train")
-    W = np.eye(4) if ds.world_from_file is None else np.asarray(ds.world_from_file)
-    exact = np.linalg.inv(W) @ np.asarray(ds.c2w, np.float64)
+    exact = ds.files_c2w()
     noisy = dict(zip(ds.names, perturb_poses(exact, args.deg, args.units,
                                              np.random.default_rng(args.seed))))
     tmp = out.with_name(out.name + ".partial")

@@ -24,6 +24,11 @@ def step_key(seed: int, step: int) -> int:
     return _splitmix64((int(seed) << 32) ^ int(step)) & 0xFFFFFFFF
 
 
+def sub_key(key: int, k: int) -> int:
+    """A 32-bit key for part ``k`` of what ``key`` draws (a step's chunks of rays)."""
+    return _splitmix64((int(key) << 32) ^ (int(k) + 1)) & 0xFFFFFFFF
+
+
 def uniform(key: int, n: int, stream: int):
     """``mi.Float[n]`` of uniform numbers in [0, 1) for ``(key, stream)``."""
     return _pcg(key, n, stream).next_float32()

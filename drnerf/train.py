@@ -53,6 +53,10 @@ DEFAULT_ADAM = {"classic": (5e-4, (0.9, 0.999), 1e-8), "mlp": (1e-2, (0.9, 0.999
 #: fast gave test PSNR 27.03 dB with it against 25.04 dB on white (seed 1: 27.11 vs 25.45);
 #: over 4800 steps it gave 31.09 dB against 31.45 on white (a short-run lever).
 DEFAULT_BG = {"fast": "random"}
+#: Rays per backward pass (``TrainConfig.chunk_rays``) per field config. A step of the
+#: classic field's 1024 rays (64 coarse + 192 fine samples each) took 5.75 GB in one pass and
+#: 1.86 GB in chunks of 256 (``scripts/bench_memory.py``, lego 100x100).
+DEFAULT_CHUNK_RAYS = {"classic": 256}
 #: Default learning rate per field config.
 DEFAULT_LR = {name: adam[0] for name, adam in DEFAULT_ADAM.items()}
 #: Coarse-to-fine steps of --pose-refine on hash-grid fields (lego 100x100, 2° / 0.1 noise,
@@ -171,6 +175,15 @@ class TrainConfig:
     #: The scene box ``[[x0, y0, z0], [x1, y1, z1]]`` to train in (and to contract about),
     #: in place of the dataset's own or guessed box; None: the dataset's.
     box: tuple | None = None
+    #: Rays rendered per backward pass: a step of more rays renders them in chunks of this
+    #: many and adds up the chunks' gradients, each chunk's loss weighted by its share of
+    #: the batch (:meth:`Trainer.train_step`), so its memory is that of one chunk. The
+    #: gradient is the whole batch's; a mean over some of the rays only (the depth loss's)
+    #: is taken per chunk. Each chunk draws its own sample jitter. None:
+    #: DEFAULT_CHUNK_RAYS of the field (the whole batch where it names none); 0: the whole
+    #: batch at once. Samplers with a sample budget (the occupancy grid's) always render
+    #: the whole batch.
+    chunk_rays: int | None = None
 
     def __post_init__(self):
         default_adam = DEFAULT_ADAM.get(self.field, (1e-3, (0.9, 0.999), 1e-8))
@@ -197,6 +210,7 @@ class TrainConfig:
             (self.precrop_iters >= 0, "precrop_iters must be >= 0"),
             (0 <= self.error_rays <= 1, "error_rays must be in [0, 1]"),
             (1 <= self.supersample <= 8, "supersample must be 1..8"),
+            (self.chunk_rays is None or self.chunk_rays >= 0, "chunk-rays must be >= 0"),
             (len(self.betas) == 2 and all(0 <= b < 1 for b in self.betas),
              "betas must be two numbers in [0, 1)"),
             (math.isfinite(self.eps) and self.eps > 0, "eps must be > 0"),
@@ -223,6 +237,13 @@ class TrainConfig:
     @property
     def learning_rate(self) -> float:
         return self.lr if self.lr is not None else DEFAULT_LR.get(self.field, 1e-3)
+
+    @property
+    def rays_per_pass(self) -> int:
+        """Rays per backward pass (``chunk_rays`` resolved); 0: the whole batch."""
+        if self.chunk_rays is not None:
+            return int(self.chunk_rays)
+        return DEFAULT_CHUNK_RAYS.get(self.field, 0)
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
@@ -375,22 +396,23 @@ class RayBatcher:
             self._kept[key] = mi.UInt32(np.flatnonzero(inside.reshape(-1)).astype(np.uint32))
         return self._kept[key]
 
-    def record_errors(self, errors, active=None) -> None:
+    def record_errors(self, errors, active=None, pixels=None) -> None:
         """Store each ray's squared error (``mi.Float[R]``, detached) at its pixel; a pixel
         drawn twice in the step keeps the larger error (a maximum, so the result does not
         depend on the order in which threads write). ``active`` (``mi.Bool[R]``): only the
-        rays where it is True (the others were not rendered)."""
+        rays where it is True (the others were not rendered). ``pixels``: the rays' pixel
+        indices (default: the last batch's, :attr:`last_pixels`)."""
         import drjit as dr
 
         if self.error is not None:
             on = True if active is None else active
-            dr.scatter(self.error, 0.0, self.last_pixels, on)
+            pixels = self.last_pixels if pixels is None else pixels
+            dr.scatter(self.error, 0.0, pixels, on)
             # evaluated before the maximum: Dr.Jit 1.5 on LLVM expands a scatter_reduce into
             # per-thread copies of the target taken before a pending scatter to it runs,
             # which undid the reset
             dr.eval(self.error)
-            dr.scatter_reduce(dr.ReduceOp.Max, self.error, dr.detach(errors), self.last_pixels,
-                              on)
+            dr.scatter_reduce(dr.ReduceOp.Max, self.error, dr.detach(errors), pixels, on)
 
     def crop_window(self, frac: float) -> tuple:
         """The central crop ``(x0, y0, w, h)`` in pixels covering ``frac`` of the width and
@@ -597,7 +619,7 @@ class Trainer:
         import drjit as dr
 
         from drnerf.metrics import psnr_from_mse
-        from drnerf.rng import step_key
+        from drnerf.rng import step_key, sub_key
 
         t0 = time.perf_counter()
         cfg = self.config
@@ -613,32 +635,29 @@ class Trainer:
         o, d, target, b = self.batcher.sample(key, pixels, cfg.bg, crop,
                                               jitter=cfg.pixel_jitter,
                                               error_rays=cfg.error_rays, supersample=ss, **kw)
-        out = self.model.render_rays(o, d, key, b, step=self.step,
-                                     distortion=bool(cfg.distortion))
-        pred = pixel_means(out["rgb"], ss)
-        # a sampler with a sample budget renders only the rays that fit it (a prefix)
-        used = pixel_mask(out["ray_mask"], ss) if "ray_mask" in out else None
-        loss_fine = mse_loss(pred, target, used)
-        if cfg.error_rays:
-            self.batcher.record_errors(dr.squared_norm(dr.detach(pred) - target), used)
-        loss = loss_fine + mse_loss(pixel_means(out["rgb_coarse"], ss), target, used) \
-            if "rgb_coarse" in out else loss_fine
-        n_used = None if used is None else dr.count(used)
-        if self.poses is not None:
-            loss = loss + self.poses.penalty()
-        if cfg.mlp_l2:
-            loss = loss + l2_penalty(self.model.field.params, cfg.mlp_l2)
-        if cfg.distortion:
-            loss = loss + cfg.distortion * masked_mean(out["distortion"], out.get("ray_mask"))
-        if cfg.depth_loss and self.batcher.depth is not None:
-            rendered = pixel_mask(out["depth"] > 0, ss)      # every ray of the pixel
-            loss = loss + cfg.depth_loss * depth_loss(
-                pixel_means(out["depth"], ss),
-                dr.gather(type(self.batcher.depth), self.batcher.depth,
-                          self.batcher.last_pixels), rendered if used is None else
-                rendered & used)
-        if dr.grad_enabled(loss):     # else no ray of this step met the field: no gradient
-            dr.backward(loss)
+        parts = self._ray_parts(pixels)
+        loss = loss_fine = 0.0
+        n_used, info = None, {}
+        for k, (lo, hi) in enumerate(parts):
+            last = k == len(parts) - 1
+            if len(parts) == 1:
+                rays = (o, d, target, b, self.batcher.last_pixels, key)
+            else:
+                rays = self._chunk(o, d, target, b, lo, hi, ss, sub_key(key, k))
+            # a chunk's rays weigh in with their share of the batch
+            part, part_fine, out, used = self._loss(*rays, first=k == 0,
+                                                    weight=(hi - lo) / pixels)
+            if dr.grad_enabled(part):  # else no ray of this step met the field: no gradient
+                # the chunks share the parameters (and, refining poses, the cameras' graph):
+                # keep the graph's edges until the last chunk has gone through it
+                dr.backward(part, flags=dr.ADFlag.Default if last else
+                            dr.ADFlag.ClearInterior | dr.ADFlag.ClearInput)
+            loss = loss + dr.detach(part)
+            loss_fine = loss_fine + dr.detach(part_fine)
+            if used is not None:
+                n_used = dr.count(used)
+            info = {k: out[k] for k in ("n_evaluated", "buckets") if k in out}
+            del part, part_fine, out, used, rays     # free this chunk's graph before the next
         value, fine = float(loss.numpy()[0]), float(loss_fine.numpy()[0])
         if not math.isfinite(value):
             self.elapsed += time.perf_counter() - t0
@@ -651,15 +670,74 @@ class Trainer:
         self.step += 1
         self.model.load_params(self.opt)
         self.model.update(self.step)
-        if self.rays_per_step is not None and "n_evaluated" in out:
-            self.n_rays = self.rays_per_step.next_rays(rays_used, out["n_evaluated"])
+        if self.rays_per_step is not None and "n_evaluated" in info:
+            self.n_rays = self.rays_per_step.next_rays(rays_used, info["n_evaluated"])
         self.elapsed += time.perf_counter() - t0
         stats = {"loss": value, "psnr": psnr_from_mse(max(fine, 1e-12)), "rays": rays,
                  "rays_used": rays_used}
-        stats.update({k: out[k] for k in ("buckets",) if k in out})
-        if "n_evaluated" in out:
-            stats["evaluated"] = out["n_evaluated"]
+        stats.update({k: info[k] for k in ("buckets",) if k in info})
+        if "n_evaluated" in info:
+            stats["evaluated"] = info["n_evaluated"]
         return stats
+
+    def _ray_parts(self, pixels: int) -> list:
+        """The [lo, hi) pixel ranges of a step's backward passes (one, or chunks of
+        ``config.rays_per_pass`` rays)."""
+        chunk = self.config.rays_per_pass // self.config.supersample ** 2
+        if self.config.rays_per_pass <= 0 or self.rays_per_step is not None or \
+                pixels <= max(chunk, 1):
+            return [(0, pixels)]
+        chunk = max(chunk, 1)
+        return [(lo, min(lo + chunk, pixels)) for lo in range(0, pixels, chunk)]
+
+    def _chunk(self, o, d, target, b, lo: int, hi: int, ss: int, key: int) -> tuple:
+        """Pixels [lo, hi) of a step's batch: their rays (ss² each), targets, backgrounds,
+        batcher pixel indices, and the chunk's own random key."""
+        import drjit as dr
+        import mitsuba as mi
+
+        pix = dr.arange(mi.UInt32, lo, hi)
+        ray = dr.arange(mi.UInt32, lo * ss * ss, hi * ss * ss)
+        pick = lambda v, idx: v if dr.width(v) == 1 else dr.gather(type(v), v, idx)  # noqa: E731
+        return (pick(o, ray), pick(d, ray), pick(target, pix), pick(b, ray),
+                pick(self.batcher.last_pixels, pix), key)
+
+    def _loss(self, o, d, target, b, pixels, key: int, first: bool = True,
+              weight: float = 1.0) -> tuple:
+        """(loss, fine loss, the model's output, the pixels in the loss or None) of the rays
+        o, d with targets ``target`` over ``b``, their terms times ``weight`` (a chunk's
+        share of the batch); ``pixels``: their batcher indices (depth, error map).
+        ``first``: also the step's terms that belong to no ray (the pose penalty, the L2
+        penalty), which a chunked step adds once."""
+        import drjit as dr
+
+        cfg, ss = self.config, self.config.supersample
+        out = self.model.render_rays(o, d, key, b, step=self.step,
+                                     distortion=bool(cfg.distortion))
+        pred = pixel_means(out["rgb"], ss)
+        # a sampler with a sample budget renders only the rays that fit it (a prefix)
+        used = pixel_mask(out["ray_mask"], ss) if "ray_mask" in out else None
+        loss_fine = mse_loss(pred, target, used)
+        if cfg.error_rays:
+            self.batcher.record_errors(dr.squared_norm(dr.detach(pred) - target), used,
+                                       pixels=pixels)
+        loss = loss_fine + mse_loss(pixel_means(out["rgb_coarse"], ss), target, used) \
+            if "rgb_coarse" in out else loss_fine
+        if cfg.distortion:
+            loss = loss + cfg.distortion * masked_mean(out["distortion"], out.get("ray_mask"))
+        if cfg.depth_loss and self.batcher.depth is not None:
+            rendered = pixel_mask(out["depth"] > 0, ss)      # every ray of the pixel
+            loss = loss + cfg.depth_loss * depth_loss(
+                pixel_means(out["depth"], ss),
+                dr.gather(type(self.batcher.depth), self.batcher.depth, pixels),
+                rendered if used is None else rendered & used)
+        if weight != 1.0:
+            loss, loss_fine = loss * weight, loss_fine * weight
+        if self.poses is not None and first:
+            loss = loss + self.poses.penalty()
+        if cfg.mlp_l2 and first:
+            loss = loss + l2_penalty(self.model.field.params, cfg.mlp_l2)
+        return loss, loss_fine, out, used
 
     # ------------------------------------------------------------------ validation
     def validate(self) -> float:

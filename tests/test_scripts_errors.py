@@ -11,6 +11,7 @@ ROOT = Path(__file__).resolve().parent.parent
 #: (script, arguments); MISSING stands for a path that does not exist.
 CASES = [
     ("bench_fast", ["MISSING"]),
+    ("bench_memory", ["MISSING"]),
     ("bench_protocol", ["MISSING"]),
     ("bench_speed", ["MISSING"]),
     ("bench_viewer", ["MISSING"]),

@@ -964,3 +964,60 @@ def test_a_resume_to_a_target_the_run_has_passed_is_refused(sphere, tmp_path, ca
                      "--no-progress"]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and words in err[0] and "counts from its start" in err[0]
+
+
+def _first_step_gradients(data, run, **cfg):
+    """(loss, {name: gradient as numpy}) of the first step of a fresh trainer of the
+    hierarchical tiny field whose samples are the bins' midpoints (no jitter), so that any
+    split of its batch into chunks renders the same samples."""
+    tr = build_trainer(data, run, TrainConfig(field="tiny_hier", iters=1, batch_rays=100,
+                                              val_every=0, ckpt_every=0, seed=3, **cfg),
+                       progress=False)
+    render = tr.model.render_rays
+    tr.model.render_rays = lambda o, d, key, *a, **kw: render(o, d, None, *a, **kw)
+    grads, step = {}, tr.opt.step
+
+    def capture():
+        grads.update({k: np.asarray(dr.grad(tr.opt[k]).numpy()) for k in tr.opt.keys()})
+        if tr.poses is not None:        # the pose corrections' gradient, through the cameras
+            grads.update({k: np.asarray(dr.grad(tr.poses.opt[k]).numpy())
+                          for k in tr.poses.opt.keys()})
+        step()
+
+    tr.opt.step = capture
+    return tr.train_step()["loss"], grads
+
+
+@pytest.mark.parametrize("extra", [{}, {"mlp_l2": 1e-3, "error_rays": 0.5},
+                                   {"pose_refine": True, "pose_reg": 1e-2}])
+def test_a_step_in_chunks_has_the_gradient_of_the_whole_batch(sphere, tmp_path, extra):
+    """100 rays as one pass, and in chunks of 32 (32 + 32 + 32 + 4, each weighted by its share
+    of the batch, the L2 and pose penalties added once): the same loss and the same gradient
+    of every parameter, the pose corrections' among them (their cameras' graph is shared by
+    the chunks), to float32 rounding."""
+    whole, g_whole = _first_step_gradients(sphere, tmp_path / "whole", chunk_rays=0, **extra)
+    split, g_split = _first_step_gradients(sphere, tmp_path / "split", chunk_rays=32, **extra)
+    assert split == pytest.approx(whole, rel=1e-5)
+    assert g_whole.keys() == g_split.keys() and len(g_whole) > 4
+    for k in g_whole:
+        scale = np.abs(g_whole[k]).max()
+        assert scale > 0
+        np.testing.assert_allclose(g_split[k], g_whole[k], rtol=0, atol=2e-5 * scale)
+    # a wrong weighting (each chunk's mean unweighted) would be ~4x too large
+    k0 = next(iter(g_whole))
+    assert np.abs(g_split[k0]).sum() == pytest.approx(np.abs(g_whole[k0]).sum(), rel=1e-3)
+
+
+def test_chunk_rays_resolves_per_config_and_reaches_the_cli():
+    assert TrainConfig(field="classic").rays_per_pass == 256
+    assert TrainConfig(field="fast").rays_per_pass == 0
+    assert TrainConfig(field="classic", chunk_rays=0).rays_per_pass == 0
+    assert TrainConfig(field="classic", chunk_rays=64).rays_per_pass == 64
+    with pytest.raises(UserError, match="chunk-rays must be >= 0"):
+        TrainConfig(chunk_rays=-1)
+    from drnerf.cli import build_parser
+    from drnerf.commands.train import config_from_args
+
+    args = build_parser().parse_args(["train", "D", "--out", "R", "--config", "classic",
+                                      "--chunk-rays", "128"])
+    assert config_from_args(args).chunk_rays == 128

@@ -19,6 +19,10 @@ def add_arguments(parser) -> None:
                         help="rays per step of the classic and mlp configs (default 1024); "
                              "fast and hashgrid fit their rays to a sample budget each step, "
                              "and this caps only their first step")
+    parser.add_argument("--chunk-rays", type=int, default=None, metavar="N",
+                        help="render a step's rays N at a time and add up their gradients "
+                             "(the same step in less memory; default: 256 for the classic "
+                             "config, the whole batch for the others; 0: the whole batch)")
     parser.add_argument("--lr", type=float, default=None,
                         help="initial Adam learning rate (default per config: fast and "
                              "hashgrid 3e-2, classic 5e-4, mlp 1e-2); decays exponentially, "
@@ -133,7 +137,7 @@ _FIELDS = {"config": "field", "iters": "iters", "batch_rays": "batch_rays", "lr"
            "pose_reg": "pose_reg", "pose_warmup": "pose_warmup", "pose_c2f": "pose_c2f",
            "pose_pivot": "pose_pivot", "lr_warmup": "lr_warmup", "mlp_l2": "mlp_l2",
            "distortion": "distortion", "environment": "environment", "ndc": "ndc",
-           "contract": "contract", "depth_loss": "depth_loss"}
+           "contract": "contract", "depth_loss": "depth_loss", "chunk_rays": "chunk_rays"}
 
 
 def config_from_args(args):
@@ -182,7 +186,7 @@ def run(args) -> int:
 
         check_not_locked(out)
     if args.resume:
-        allowed = {"iters", "max_time", "val_every", "ckpt_every", "val_views"}
+        allowed = {"iters", "max_time", "val_every", "ckpt_every", "val_views", "chunk_rays"}
         given = {k for k in _FIELDS if getattr(args, k) is not None}
         changed = _changed_settings(args, out, given - allowed)
         if changed:

@@ -34,6 +34,13 @@ BYTES_PER_PIXEL = 20
 #: Rough working memory per sample of one render chunk (points, directions, field values, the
 #: integral's arrays), for the memory check of :meth:`Model.render_camera`.
 BYTES_PER_SAMPLE = 128
+#: Floats one hidden layer's activations over a render chunk may hold: a field whose MLP is
+#: ``config.width`` wide renders at most this over the width samples at a time (the classic
+#: field, 256 wide: 2^18). A 200x200 frame of the classic field through the ``nerf``
+#: integrator (2^21 samples a chunk) peaked at 10.22 GB resident without this cap, 1.64 GB
+#: with it (``scripts/bench_memory.py RUN --render SCENE``). The hash-grid fields (MLPs 32
+#: or 64 wide, no ``width``) keep their chunks.
+CHUNK_ACTIVATION_FLOATS = 1 << 26
 
 
 def require_memory(nbytes: int, what: str) -> None:
@@ -315,6 +322,9 @@ class Model:
             chunk_samples = getattr(self.sampler, "render_chunk_samples", 1 << 18)
         if int(chunk_samples) < 1:
             raise UserError(f"chunk_samples must be >= 1, got {chunk_samples}")
+        width = getattr(getattr(self.field, "config", None), "width", None)
+        if isinstance(width, int) and width > 0:
+            return min(int(chunk_samples), max(1, CHUNK_ACTIVATION_FLOATS // width))
         return int(chunk_samples)
 
     def _chunk_rays(self, chunk_samples: int | None) -> int:

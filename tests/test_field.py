@@ -362,3 +362,29 @@ def test_classic_density_is_alive_at_initialization(seed):
     for net in (field, field.coarse):
         sigma, _ = net(mi.Point3f(*p), mi.Vector3f(*d))
         assert np.array(sigma).min() > 1e-3
+
+
+def test_a_wide_field_renders_in_chunks_its_width_allows(monkeypatch):
+    """A field whose MLP is ``config.width`` wide renders at most CHUNK_ACTIVATION_FLOATS /
+    width samples at a time, whatever chunk it is asked for (the integrator asks for 2^21),
+    with the same image; a field without a width keeps the chunk it is given."""
+    import drnerf.model as model_mod
+    from drnerf.camera import Intrinsics, spherical_pose
+
+    class WideSphere(SphereField):
+        config = MLPFieldConfig(width=50)
+
+    K = Intrinsics.from_camera_angle_x(0.9, 12, 10)
+    c2w = spherical_pose(40.0, 25.0, 3.0)
+    wide = Model(WideSphere(), StratifiedSampler(400), SceneBounds(2.0, 6.0))
+    plain = Model(SphereField(), StratifiedSampler(400), SceneBounds(2.0, 6.0))
+    assert wide._chunk_samples(1 << 21) == (1 << 26) // 50
+    assert plain._chunk_samples(1 << 21) == 1 << 21
+    assert wide._chunk_samples(1000) == 1000            # a smaller chunk stays as asked
+    whole = wide.render_camera(c2w, K, bg="model", chunk_samples=1 << 21)
+    monkeypatch.setattr(model_mod, "CHUNK_ACTIVATION_FLOATS", 50 * 400 * 7)
+    assert wide._chunk_rays(1 << 21) == 7                 # 7 rays of 400 samples a chunk
+    assert plain._chunk_rays(1 << 21) == (1 << 21) // 400
+    capped = wide.render_camera(c2w, K, bg="model", chunk_samples=1 << 21)
+    for k in whole:
+        np.testing.assert_allclose(capped[k], whole[k], atol=1e-6)

@@ -656,7 +656,7 @@ class Trainer:
             loss_fine = loss_fine + dr.detach(part_fine)
             if used is not None:
                 n_used = dr.count(used)
-            info = {k: out[k] for k in ("n_evaluated", "buckets") if k in out}
+            info = {name: out[name] for name in ("n_evaluated", "buckets") if name in out}
             del part, part_fine, out, used, rays     # free this chunk's graph before the next
         value, fine = float(loss.numpy()[0]), float(loss_fine.numpy()[0])
         if not math.isfinite(value):

@@ -476,10 +476,12 @@ def compare_images(path_a, path_b, opts: CompareOptions, name: str | None = None
             a, b, al_a, al_b = _zero_outside(valid, (a, b, al_a, al_b))
         plan = None
         if colour:
-            note = opaque_against_transparent(al_a, al_b, opts.bg)
-            if note:
-                warn(f"{name or Path(path_b).name}: {note}")
             space = resolve_space(ca.encoding, cb.encoding, opts)
+            for note in (opaque_against_transparent(al_a, al_b, opts.bg),
+                         highlights_one_side(a, b, ca.encoding, cb.encoding, valid)
+                         if space == "linear" else None):
+                if note:
+                    warn(f"{name or Path(path_b).name}: {note}")
             plan = plan_alpha(al_a is not None, al_b is not None, ca.encoding, cb.encoding,
                               space, opts)
             a = colour_in_space(a, al_a, ca.encoding, plan, space, opts)
@@ -518,6 +520,34 @@ def opaque_against_transparent(al_a, al_b, bg) -> str | None:
                     f"pixels ({y} composited over {bg_label(tuple(bg))}): if {x} shows a "
                     "background (a render with its emitters visible), render it with them "
                     "hidden (hide_emitters, as drnerf's datasets are) to compare objects")
+    return None
+
+
+#: ``highlights_one_side`` speaks when at least this share of one side's pixels exceeds 1.
+HIGHLIGHT_SHARE = 0.001
+
+
+def highlights_one_side(a, b, enc_a: str, enc_b: str, valid=None) -> str | None:
+    """A line when one side's linear colour exceeds 1 at :data:`HIGHLIGHT_SHARE` or more of its
+    pixels and the other never does (a radiance field's colour is a sigmoid, in [0, 1]: a
+    run renders highlights clipped, so the linear comparison scores the clipping); else
+    None. ``valid``: the pixels compared (None: all)."""
+    def above(x, enc):
+        if enc != "linear":
+            return None
+        x = np.asarray(x, np.float64) if valid is None else np.asarray(x, np.float64)[valid]
+        return x.max(axis=-1) if x.size else None
+
+    pa, pb = above(a, enc_a), above(b, enc_b)
+    if pa is None or pb is None:
+        return None
+    for x, y, px, py in (("A", "B", pa, pb), ("B", "A", pb, pa)):
+        share = float(np.mean(px > 1.0))
+        if share >= HIGHLIGHT_SHARE and float(py.max()) <= 1.0:
+            return (f"{x} exceeds 1 at {share:.1%} of its pixels (up to {float(px.max()):.3g}), "
+                    f"{y} never (at most {float(py.max()):.3g}): a radiance field's colours lie "
+                    f"in [0, 1], so the linear scores measure the clipped highlights; compare "
+                    "display values with --tonemap srgb")
     return None
 
 

@@ -784,7 +784,15 @@ def plan_views(cfg: DatasetConfig, scene) -> dict:
         framing = scene_framing(cfg, scene)
         orbit_radius = framing.radius
         if stats["focus"] is None or orbit_radius <= FAR_ORBIT * stats["focus"]:
-            return orbit_plan(seen, framing)
+            plan = orbit_plan(seen, framing)
+            ratio = 0.0 if stats["focus"] is None else orbit_radius / stats["focus"]
+            if ratio > CLOSER_SENSOR:
+                plan["notes"] = [
+                    f"note: the orbit stands {ratio:.1f} times as far from the box as the "
+                    "scene's sensor from what it looks at, so the sensor's own view holds "
+                    "finer detail than the training views and scores lower than the test "
+                    "views: --views sensor places the cameras around the sensor instead"]
+            return plan
         seen = (f"an orbit would stand {orbit_radius / stats['focus']:.1f} times as far from "
                 f"the box as its sensor from what it looks at; {seen}")
     if stats["focus"] is None:
@@ -792,6 +800,12 @@ def plan_views(cfg: DatasetConfig, scene) -> dict:
                         "(check its to_world and field of view, or use --views orbit)")
     reason = seen if cfg.views == "auto" else "--views sensor"
     return _sensor_plan(cfg, scene, (lo, hi), c2w, stats["focus"], probe, reason)
+
+
+#: An automatic orbit farther than this many times the scene sensor's focus distance gets a
+#: note suggesting ``--views sensor`` (a sweep's scenes: the sensor 2.3 and 2.6 times closer
+#: than the orbit scored 6 and 8 dB below the test views; around the sensor, 1 dB above).
+CLOSER_SENSOR = 2.0
 
 
 #: A view around the sensor keeps at most this share of the free distance from the sensor to
@@ -1104,7 +1118,8 @@ def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
             "the image-up of the scene's first sensor" if scene.sensors() else
             "+Z: the scene has no sensor",
             "notes": pinhole_notes(scene) + media_notes(cfg, scene)
-            + emitter_shape_notes(cfg, scene) + orbit_inside_notes(cfg, plan),
+            + emitter_shape_notes(cfg, scene) + orbit_inside_notes(cfg, plan)
+            + plan.get("notes", []),
             "views_reason": plan["reason"],
             "splits": {split: len(c) for split, c in cameras.items()},
             "seconds_per_view": elapsed / len(todo) if todo else None}

@@ -579,22 +579,50 @@ def read_ply(path) -> dict:
     return out
 
 
-def mitsuba_scene_xml(ply_file: str, emitter_radiance: float = 1.0) -> str:
+def sensor_xml(c2w_gl, K, spp: int = 64) -> str:
+    """A Mitsuba ``perspective`` sensor element for the camera (c2w_gl OpenGL (4, 4), K
+    :class:`~drnerf.camera.Intrinsics` with square pixels): the field of view along x, the
+    principal point, ``to_world = c2w_gl @ diag(-1, 1, -1, 1)`` (rotation columns made unit),
+    an RGBA ``hdrfilm`` of K's size with a box filter, ``spp`` independent samples."""
+    import math
+
+    from drnerf.camera import gl_to_mitsuba, mitsuba_principal_point_offsets
+
+    c2w = np.array(c2w_gl, dtype=np.float64)
+    c2w[:3, :3] /= np.linalg.norm(c2w[:3, :3], axis=0, keepdims=True)
+    m = " ".join(f"{v:.9g}" for v in gl_to_mitsuba(c2w).ravel())
+    ppx, ppy = mitsuba_principal_point_offsets(K)
+    return f"""  <sensor type="perspective">
+    <float name="fov" value="{math.degrees(K.camera_angle_x):.9g}"/>
+    <string name="fov_axis" value="x"/>
+    <float name="principal_point_offset_x" value="{ppx:.9g}"/>
+    <float name="principal_point_offset_y" value="{ppy:.9g}"/>
+    <transform name="to_world"><matrix value="{m}"/></transform>
+    <sampler type="independent"><integer name="sample_count" value="{int(spp)}"/></sampler>
+    <film type="hdrfilm"><integer name="width" value="{K.width}"/><integer name="height" value="{K.height}"/><string name="pixel_format" value="rgba"/><rfilter type="box"/></film>
+  </sensor>
+"""
+
+
+def mitsuba_scene_xml(ply_file: str, emitter_radiance: float = 1.0, camera=None) -> str:
     """A Mitsuba 3 scene: the PLY mesh with a diffuse BSDF whose reflectance is the mesh's
     linear vertex colour (``mesh_attribute`` texture of ``vertex_linear_color``, the PLY's
     ``linear_r linear_g linear_b``), a constant environment (``emitter_radiance``) and a path
     tracer that hides the emitter (transparent background, as ``drnerf dataset`` renders).
-    ``ply_file`` is written as given (relative paths resolve against the XML's folder).
-    The colours are the radiance the field shows, used as albedo: under a constant unit
-    environment an unoccluded diffuse surface gives back exactly its albedo.
+    ``camera``: (c2w_gl, K) of a sensor to include (:func:`sensor_xml`; the scene then
+    renders as it is), or None. ``ply_file`` is written as given (relative paths resolve
+    against the XML's folder). The colours are the radiance the field shows, used as albedo:
+    under a constant unit environment an unoccluded diffuse surface gives back exactly its
+    albedo.
     """
     from xml.sax.saxutils import quoteattr
 
+    sensor = "" if camera is None else sensor_xml(*camera)
     return f"""<?xml version="1.0" encoding="utf-8"?>
 <!-- mesh exported by drnerf export; vertex colours as diffuse reflectance -->
 <scene version="3.0.0">
   <integrator type="path"><integer name="max_depth" value="8"/><boolean name="hide_emitters" value="true"/></integrator>
-  <emitter type="constant"><rgb name="radiance" value="{emitter_radiance:g}"/></emitter>
+{sensor}  <emitter type="constant"><rgb name="radiance" value="{emitter_radiance:g}"/></emitter>
   <shape type="ply">
     <string name="filename" value={quoteattr(ply_file)}/>
     <bsdf type="diffuse"><texture type="mesh_attribute" name="reflectance"><string name="name" value="vertex_linear_color"/></texture></bsdf>

@@ -42,6 +42,10 @@ def check_output_file(path, flag: str | None = None) -> None:
     if p.is_dir():
         raise UserError(f"cannot write {what}: it is a folder (give a file name)")
     if not p.parent.is_dir():
+        above = next((q for q in p.parents if q.exists()), None)
+        if above is not None and not above.is_dir():
+            raise UserError(f"cannot write {what}: '{above}' is a file, not a folder (give "
+                            "a path in a folder)")
         raise UserError(f"cannot write {what}: folder '{p.parent}' does not exist "
                         "(create it first)")
     if not os.access(p.parent, os.W_OK):

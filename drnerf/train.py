@@ -1102,6 +1102,22 @@ def dataset_scene(data) -> str | None:
     return _scene_key(_drnerf_meta(data))
 
 
+def highlights_note(ds) -> str | None:
+    """A line when a linear dataset's colours exceed 1 (an emitter's or a highlight's
+    radiance): the field's colour is a sigmoid, in [0, 1], so it learns them clipped."""
+    if ds.colorspace != "linear":
+        return None
+    # premultiplied: the straight colour of a faint edge pixel is its radiance over alpha
+    peak = (ds.images[..., :3] * ds.images[..., 3:4]).max(axis=-1)
+    share = float(np.mean(peak > 1.0))
+    if share == 0.0:
+        return None
+    return (f"note: {share:.2%} of the training pixels exceed 1 in linear values (up to "
+            f"{float(peak.max()):.3g}); the field's colours lie in [0, 1], so it learns them "
+            "clipped at 1, and a linear comparison with the dataset's EXRs scores that "
+            "(drnerf compare --tonemap srgb compares display values)")
+
+
 def check_run_folder(run_dir, data) -> None:
     """UserError (one line) when the run folder is the dataset folder, or one of its image
     folders: the run's files would be mixed into the dataset."""
@@ -1164,6 +1180,9 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
 
     # the note asking for a box is moot when one is given
     msgs += [n for n in td.train.notes if not (n == FORWARD_WITHOUT_DEPTH and config.box)]
+    bright = highlights_note(td.train)
+    if bright:
+        msgs.append(bright)
     if td.train.depth is not None:
         known = float(np.mean(td.train.depth > 0))
         msgs.append(f"depth loss: weight {config.depth_loss:g} on the dataset's depth "

@@ -649,3 +649,29 @@ def test_an_opaque_render_against_a_transparent_reference_says_why_it_differs(tm
     for other in ("a.png", "c.png"):
         status, _, err = _run(capsys, tmp_path / "a.png", tmp_path / other)
         assert status == 0 and not any("opaque at every pixel" in ln for ln in err)
+
+
+def test_highlights_on_one_side_only_are_named_with_their_share_and_peak(tmp_path, capsys, rng):
+    """A: a linear EXR with 4 of 144 pixels at 5 (a highlight), B: the same clipped at 1 (a
+    radiance field's render): a warning names A, 2.8 % of its pixels, the peak 5 and
+    --tonemap srgb; the same pair as PNGs (display values) or two EXRs that both stay at or
+    below 1 say nothing of it."""
+    c = rng.uniform(0.1, 0.9, size=(12, 12, 3))
+    hot = c.copy()
+    hot[2:4, 5:7] = 5.0
+    write_exr(tmp_path / "a.exr", {k: hot[..., i] for i, k in enumerate("RGB")})
+    write_exr(tmp_path / "b.exr", {k: np.minimum(hot, 1.0)[..., i] for i, k in enumerate("RGB")})
+    write_exr(tmp_path / "c.exr", {k: c[..., i] for i, k in enumerate("RGB")})
+    status, _, err = _run(capsys, tmp_path / "a.exr", tmp_path / "b.exr")
+    assert status == 0
+    lines = [ln for ln in err if "exceeds 1" in ln]
+    assert lines == ["drnerf: warning: b.exr: A exceeds 1 at 2.8% of its pixels (up to 5), B "
+                     "never (at most 1): a radiance field's colours lie in [0, 1], so the "
+                     "linear scores measure the clipped highlights; compare display values "
+                     "with --tonemap srgb"]
+    status, _, err = _run(capsys, tmp_path / "b.exr", tmp_path / "a.exr")
+    assert any(ln.startswith("drnerf: warning: a.exr: B exceeds 1 at 2.8%") for ln in err)
+    for args in ((tmp_path / "c.exr", tmp_path / "b.exr"),
+                 (tmp_path / "a.exr", tmp_path / "b.exr", "--tonemap", "srgb")):
+        status, _, err = _run(capsys, *args)
+        assert status == 0 and not any("exceeds 1" in ln for ln in err)

@@ -388,7 +388,14 @@ def test_cli_writes_mesh_mitsuba_scene_and_pointcloud(tmp_path, capsys):
     pc = ex.read_ply(out / "p.ply")
     assert pc["faces"] is None and len(pc["verts"]) == 50
     np.testing.assert_array_equal(pc["rgb"][0], [225, 128, 30])
-    params = mi.traverse(mi.load_file(str(out / "m.xml")))
+    scene = mi.load_file(str(out / "m.xml"))
+    # its sensor is the first training view: the same film size and eye
+    (c2w0, K0), = ex.training_cameras(model, max_views=1)
+    assert "with the first training view as its sensor" in text
+    assert tuple(scene.sensors()[0].film().size()) == (K0.width, K0.height)
+    eye = np.asarray(scene.sensors()[0].world_transform().matrix, np.float64)[:3, 3]
+    np.testing.assert_allclose(eye.ravel(), c2w0[:3, 3], atol=1e-5)
+    params = mi.traverse(scene)
     key = next(k for k in params.keys() if k.endswith("vertex_linear_color"))
     np.testing.assert_allclose(np.asarray(params[key]).reshape(-1, 3), mesh["linear_rgb"],
                                rtol=1e-6)
@@ -443,3 +450,37 @@ def test_cli_needs_an_output(tmp_path, capsys):
     assert "nothing to export" in capsys.readouterr().err
     assert main(["export", str(run), "--mitsuba", str(tmp_path / "a.xml")]) == 2
     assert "--mitsuba needs --mesh" in capsys.readouterr().err
+
+
+def test_mitsuba_scene_with_a_camera_renders_as_it_is_through_that_camera(tmp_path):
+    """mitsuba_scene_xml(camera=(c2w, K)), K with an off-centre principal point and a scaled
+    c2w: the file loads with its sensor and renders without one given (the square's albedo,
+    alpha 1 where it covers the image), and the sensor's rays are those of
+    mitsuba_sensor_dict for the unscaled camera, to float32 rounding."""
+    import mitsuba as mi
+
+    from drnerf.camera import mitsuba_sensor_dict
+
+    v = np.array([[-3, -3, 0], [3, -3, 0], [3, 3, 0], [-3, 3, 0.0]])
+    f = np.array([[0, 1, 2], [0, 2, 3]])
+    lin = np.tile([0.25, 0.5, 0.75], (4, 1))
+    ex.write_ply(tmp_path / "m.ply", v, ex.display_and_linear(lin, "linear")[0], f, lin)
+    c2w = look_at((0.4, -0.3, 3.0), target=(0.1, 0.2, 0.0), up=(0, 1, 0))
+    K = Intrinsics(9.0, 9.0, 4.0, 3.5, 10, 8)
+    scaled = c2w.copy()
+    scaled[:3, :3] *= 2.5
+    (tmp_path / "m.xml").write_text(ex.mitsuba_scene_xml("m.ply", camera=(scaled, K)))
+    scene = mi.load_file(str(tmp_path / "m.xml"))
+    assert len(scene.sensors()) == 1
+    img = np.asarray(mi.render(scene, spp=16))
+    assert img.shape == (8, 10, 4)
+    np.testing.assert_allclose(img[..., :3].mean((0, 1)), [0.25, 0.5, 0.75], rtol=0.03)
+    np.testing.assert_allclose(img[..., 3], 1.0)
+    ref = mi.load_dict(mitsuba_sensor_dict(c2w, K))
+    for s in (scene.sensors()[0], ref):
+        assert tuple(s.film().size()) == (10, 8)
+    pos = mi.Point2f([0.1, 0.5, 0.9, 0.3], [0.2, 0.5, 0.7, 0.95])
+    rays = [s.sample_ray(0.0, 0.5, pos, mi.Point2f(0.5, 0.5))[0] for s in
+            (scene.sensors()[0], ref)]
+    for a, b in ((rays[0].o, rays[1].o), (rays[0].d, rays[1].d)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=2e-6)

@@ -192,3 +192,20 @@ def test_palette_and_colour_keyed_transparency_is_alpha(tmp_path):
     got = read_image(tmp_path / "l.png")
     np.testing.assert_array_equal(got[..., 3], (grey != 100).astype(np.float32))
     np.testing.assert_allclose(got[..., 0], grey / 255, atol=1e-7)
+
+
+def test_an_output_file_whose_folder_is_a_file_is_named_so(tmp_path):
+    """check_output_file: 'x/m.ply' where x is a file says x is a file (not that a folder is
+    missing); a missing folder, a folder given as the file, and a good path as before."""
+    from drnerf.io import check_output_file
+
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(UserError, match=r"'.*afile' is a file, not a folder"):
+        check_output_file(tmp_path / "afile" / "m.ply", "--mesh")
+    with pytest.raises(UserError, match=r"'.*afile' is a file, not a folder"):
+        check_output_file(tmp_path / "afile" / "sub" / "m.ply", "--mesh")
+    with pytest.raises(UserError, match="does not exist"):
+        check_output_file(tmp_path / "no_dir" / "m.ply", "--mesh")
+    with pytest.raises(UserError, match="it is a folder"):
+        check_output_file(tmp_path, "--mesh")
+    check_output_file(tmp_path / "m.ply", "--mesh")

@@ -542,3 +542,65 @@ def test_a_light_emitting_shape_hidden_with_the_emitters_is_named(tmp_path, caps
                              "background)"]
         else:
             assert lines == []
+
+
+def _ball_scene(path, eye) -> Path:
+    """A unit ball at the origin, a dim constant light and a 40° sensor at ``eye`` looking at
+    the ball's centre."""
+    path.write_text(f"""<scene version="3.0.0">
+  <sensor type="perspective"><float name="fov" value="40"/>
+    <transform name="to_world"><lookat origin="{eye}" target="0, 0, 0" up="0, 1, 0"/></transform>
+    <film type="hdrfilm"><integer name="width" value="32"/><integer name="height" value="32"/>
+    </film></sensor>
+  <emitter type="constant"><rgb name="radiance" value="0.5"/></emitter>
+  <shape type="sphere"><bsdf type="diffuse"/></shape>
+</scene>""")
+    return path
+
+
+@pytest.mark.parametrize("eye, noted", [("0, 0, 3", True), ("0, 0, 8", False)])
+def test_an_orbit_far_behind_the_scenes_sensor_says_views_sensor_would_come_closer(
+        tmp_path, capsys, eye, noted):
+    """--views auto on a ball: the orbit either way (the sensor sees little of its pixels'
+    geometry from outside, no enclosure, the orbit not 4x farther); with the sensor about 2
+    from the surface (the orbit, radius 6, three times that far) a note suggests --views
+    sensor and gives the ratio, with the sensor 7 from it no note."""
+    scene = _ball_scene(tmp_path / "ball.xml", eye)
+    out = tmp_path / "d"
+    capsys.readouterr()
+    assert main(["dataset", str(scene), "--out", str(out), "--res", "16", "--train", "2",
+                 "--val", "1", "--test", "1", "--spp", "1", "--quiet"]) == 0
+    meta = json.loads((out / "dataset.json").read_text())
+    assert meta["views"] == "orbit"
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if "--views sensor" in ln]
+    if not noted:
+        assert lines == []
+        return
+    assert len(lines) == 1 and lines[0].startswith("note: the orbit stands "), lines
+    ratio = float(lines[0].split("stands ")[1].split(" times")[0])
+    assert 2.5 < ratio < 3.5, lines
+
+
+def test_an_elevation_for_the_circle_about_the_sensor_is_named_unused(room, tmp_path, capsys):
+    """render --orbit of a run on views around a sensor follows the sensor's circle, so an
+    --elevation given changes nothing: a note says so (and the frames are those without it);
+    without --elevation no note."""
+    from drnerf.io import read_image
+
+    run = tmp_path / "run"
+    assert main(["train", str(room), "--out", str(run), "--iters", "1", "--val-every", "0",
+                 "--quiet"]) == 0
+    outs = {}
+    for name, extra in (("plain", []), ("elev", ["--elevation", "10"])):
+        capsys.readouterr()
+        assert main(["render", str(run), "--orbit", "2", "--width", "8", "--out",
+                     str(tmp_path / name)] + extra) == 0
+        outs[name] = [ln for ln in capsys.readouterr().out.splitlines()
+                      if "--elevation" in ln]
+    assert outs["plain"] == []
+    assert outs["elev"] == ["note: --elevation 10 is not used: the orbit of this run's dataset "
+                            "is the circle about the scene's sensor its test views lie on"]
+    frames = sorted((tmp_path / "plain").glob("*.png"))
+    assert len(frames) == 2
+    for f in frames:
+        np.testing.assert_array_equal(read_image(f), read_image(tmp_path / "elev" / f.name))

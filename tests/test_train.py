@@ -1021,3 +1021,24 @@ def test_chunk_rays_resolves_per_config_and_reaches_the_cli():
     args = build_parser().parse_args(["train", "D", "--out", "R", "--config", "classic",
                                       "--chunk-rays", "128"])
     assert config_from_args(args).chunk_rays == 128
+
+
+def test_a_linear_dataset_brighter_than_one_is_named_once():
+    """highlights_note: a linear split with 2 of 32 pixels whose premultiplied colour passes 1
+    (up to 6) gets a line with the share 6.25 % and the peak; a faint edge pixel whose
+    straight colour is large only because its alpha is small does not count; sRGB data and
+    a linear split within [0, 1] get none."""
+    from types import SimpleNamespace
+
+    from drnerf.train import highlights_note
+
+    img = np.full((2, 4, 4, 4), 0.5, np.float32)
+    img[..., 3] = 1.0
+    img[0, 0, 0, :3], img[1, 2, 3, :3] = 6.0, 2.0
+    img[0, 1, 1] = (8.0, 8.0, 8.0, 0.1)                  # premultiplied 0.8: not a highlight
+    note = highlights_note(SimpleNamespace(colorspace="linear", images=img))
+    assert note.startswith("note: 6.25% of the training pixels exceed 1 in linear values "
+                           "(up to 6);")
+    assert highlights_note(SimpleNamespace(colorspace="srgb", images=img)) is None
+    assert highlights_note(SimpleNamespace(colorspace="linear",
+                                           images=np.minimum(img, 1.0))) is None

@@ -135,6 +135,8 @@ def _write_mesh(args, model, cameras, settings, progress: bool) -> None:
     import os
     from pathlib import Path
 
+    import numpy as np
+
     from drnerf import export as ex
     from drnerf.io import atomic_output
 
@@ -149,6 +151,13 @@ def _write_mesh(args, model, cameras, settings, progress: bool) -> None:
           + f", {res['removed_components']} floaters removed, {t['total_s']:.1f} s)")
     if args.mitsuba:
         rel = os.path.relpath(Path(args.mesh).resolve(), Path(args.mitsuba).resolve().parent)
+        camera = None
+        if cameras:             # the first training view, in the frame the mesh is written in
+            c2w, K = cameras[0]
+            if args.frame != "run":
+                c2w = np.linalg.inv(model.data_frame()) @ np.asarray(c2w, np.float64)
+            camera = (c2w, K)
         with atomic_output(args.mitsuba) as tmp:
-            Path(tmp).write_text(ex.mitsuba_scene_xml(rel))
-        print(f"wrote {args.mitsuba} (Mitsuba scene of {rel})")
+            Path(tmp).write_text(ex.mitsuba_scene_xml(rel, camera=camera))
+        seen = "" if camera is None else ", with the first training view as its sensor"
+        print(f"wrote {args.mitsuba} (Mitsuba scene of {rel}{seen})")

@@ -41,7 +41,7 @@ def add_arguments(parser) -> None:
                              "sensor its test views lie on; for a forward-facing capture, LLFF "
                              "data: a spiral about its mean camera; --elevation does not apply "
                              "to either)")
-    parser.add_argument("--elevation", type=float, default=30.0, metavar="DEG",
+    parser.add_argument("--elevation", type=float, default=None, metavar="DEG",
                         help="orbit elevation in degrees above the plane normal to the "
                              "dataset's up axis (the one drnerf dataset recorded, else +Z; "
                              "default 30)")
@@ -158,6 +158,10 @@ def _in_run_frame(model, data, split, kw, say: bool = False):
     return ds
 
 
+#: ``--elevation`` of an orbit about the dataset's box, in degrees.
+DEFAULT_ELEVATION = 30.0
+
+
 def _first_split(args, model, kw):
     """The run's dataset's first split of test, val, train (None without a dataset or split),
     in the run's frame: the camera and framing that orbits and camera paths fall back on."""
@@ -198,9 +202,15 @@ def _views(args, model) -> list:
     radius = args.radius if args.radius is not None else d["radius"]
     K = resize_intrinsics(d["K"], args.width, args.height)
     if "sensor" in d:
+        if args.elevation is not None:
+            what = "a spiral about the capture's mean camera" if "depth" in d else \
+                "the circle about the scene's sensor its test views lie on"
+            print(f"note: --elevation {args.elevation:g} is not used: the orbit of this run's "
+                  f"dataset is {what}")
         return sensor_circle_views(args.orbit, d["sensor"], d["target"], radius, K,
                                    d.get("depth", 0.0))
-    return orbit_views(args.orbit, args.elevation, radius, K, d["target"], d["up"])
+    return orbit_views(args.orbit, DEFAULT_ELEVATION if args.elevation is None else
+                       args.elevation, radius, K, d["target"], d["up"])
 
 
 def _path_views(args, model, kw) -> list:

@@ -523,13 +523,16 @@ def opaque_against_transparent(al_a, al_b, bg) -> str | None:
     return None
 
 
-#: ``highlights_one_side`` speaks when at least this share of one side's pixels exceeds 1.
+#: ``highlights_one_side`` speaks when at least this share of one side's pixels exceeds 1 and
+#: its peak is at least HIGHLIGHT_PEAK (a highlight, not a slightly brighter copy).
 HIGHLIGHT_SHARE = 0.001
+HIGHLIGHT_PEAK = 2.0
 
 
 def highlights_one_side(a, b, enc_a: str, enc_b: str, valid=None) -> str | None:
     """A line when one side's linear colour exceeds 1 at :data:`HIGHLIGHT_SHARE` or more of its
-    pixels and the other never does (a radiance field's colour is a sigmoid, in [0, 1]: a
+    pixels, reaching :data:`HIGHLIGHT_PEAK`, and the other never exceeds 1 (a radiance
+    field's colour is a sigmoid, in [0, 1]: a
     run renders highlights clipped, so the linear comparison scores the clipping); else
     None. ``valid``: the pixels compared (None: all)."""
     def above(x, enc):
@@ -543,7 +546,8 @@ def highlights_one_side(a, b, enc_a: str, enc_b: str, valid=None) -> str | None:
         return None
     for x, y, px, py in (("A", "B", pa, pb), ("B", "A", pb, pa)):
         share = float(np.mean(px > 1.0))
-        if share >= HIGHLIGHT_SHARE and float(py.max()) <= 1.0:
+        if share >= HIGHLIGHT_SHARE and float(px.max()) >= HIGHLIGHT_PEAK and \
+                float(py.max()) <= 1.0:
             return (f"{x} exceeds 1 at {share:.1%} of its pixels (up to {float(px.max()):.3g}), "
                     f"{y} never (at most {float(py.max()):.3g}): a radiance field's colours lie "
                     f"in [0, 1], so the linear scores measure the clipped highlights; compare "

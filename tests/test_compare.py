@@ -654,8 +654,9 @@ def test_an_opaque_render_against_a_transparent_reference_says_why_it_differs(tm
 def test_highlights_on_one_side_only_are_named_with_their_share_and_peak(tmp_path, capsys, rng):
     """A: a linear EXR with 4 of 144 pixels at 5 (a highlight), B: the same clipped at 1 (a
     radiance field's render): a warning names A, 2.8 % of its pixels, the peak 5 and
-    --tonemap srgb; the same pair as PNGs (display values) or two EXRs that both stay at or
-    below 1 say nothing of it."""
+    --tonemap srgb, whichever side is A; two EXRs that both stay at or below 1, the pair
+    compared as display values (--tonemap srgb), or a side above 1 at many pixels that never
+    reaches 2 (a brighter copy, no highlight), say nothing of it."""
     c = rng.uniform(0.1, 0.9, size=(12, 12, 3))
     hot = c.copy()
     hot[2:4, 5:7] = 5.0
@@ -671,7 +672,11 @@ def test_highlights_on_one_side_only_are_named_with_their_share_and_peak(tmp_pat
                      "with --tonemap srgb"]
     status, _, err = _run(capsys, tmp_path / "b.exr", tmp_path / "a.exr")
     assert any(ln.startswith("drnerf: warning: a.exr: B exceeds 1 at 2.8%") for ln in err)
+    warm = np.minimum(c + 0.3, 1.5)          # above 1 at many pixels, but no highlight
+    write_exr(tmp_path / "w.exr", {k: warm[..., i] for i, k in enumerate("RGB")})
+    assert warm.max() > 1.0 and np.mean(warm.max(-1) > 1.0) > 0.1
     for args in ((tmp_path / "c.exr", tmp_path / "b.exr"),
-                 (tmp_path / "a.exr", tmp_path / "b.exr", "--tonemap", "srgb")):
+                 (tmp_path / "a.exr", tmp_path / "b.exr", "--tonemap", "srgb"),
+                 (tmp_path / "w.exr", tmp_path / "c.exr")):
         status, _, err = _run(capsys, *args)
         assert status == 0 and not any("exceeds 1" in ln for ln in err)

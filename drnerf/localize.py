@@ -545,3 +545,38 @@ def check_settings(iters: int | None, lr: float, max_time: float | None = None) 
         raise UserError(f"localize: --lr must be > 0, got {lr}")
     if max_time is not None and not (math.isfinite(max_time) and max_time > 0):
         raise UserError(f"localize: --max-time must be > 0 seconds, got {max_time}")
+
+
+#: Bytes per (sample, hidden unit) that a derivative of ``mi.render`` through a field with
+#: wide MLPs holds: the classic field (256 wide, 192 samples per ray for the fine network,
+#: 64 more for the coarse one) localizing a 25x25 image peaked at 3.46 GB resident with LM
+#: and 2.43 GB with Adam (about 0.35 GB of it the process itself), i.e. 101 and 68 bytes.
+DERIVATIVE_BYTES = 100
+#: The share of the available memory that :func:`check_memory` lets them take.
+MEMORY_SHARE = 0.75
+
+
+def check_memory(model, width: int, height: int, memory: int | None = None) -> None:
+    """UserError (one line) when localizing a ``width`` x ``height`` image through ``model``
+    would hold more memory for the derivatives of its render than :data:`MEMORY_SHARE` of
+    ``memory`` bytes (default: :func:`drnerf.io.available_memory`). Only fields with a ``config.width`` (the MLP
+    fields) are checked: the render's derivative holds every layer's activations of every
+    sample at once, and the hash-grid fields' MLPs (32 or 64 wide, over the samples the
+    occupancy grid keeps) stay far below."""
+    from drnerf.io import available_memory
+
+    layer = getattr(getattr(model.field, "config", None), "width", None)
+    if not isinstance(layer, int) or layer <= 0:
+        return
+    samples = int(getattr(model.sampler, "samples_per_ray", 0)) or 1
+    need = int(width) * int(height) * samples * layer * DERIVATIVE_BYTES
+    memory = available_memory() if memory is None else int(memory)
+    if memory is None or need <= MEMORY_SHARE * memory:
+        return
+    side = max(1, int((MEMORY_SHARE * memory / (samples * layer * DERIVATIVE_BYTES)) ** 0.5))
+    raise UserError(f"localize: a {width}x{height} image through this run's field "
+                    f"({layer}-wide MLPs, {samples} samples per ray) needs about "
+                    f"{need / 2**30:.1f} GiB for the derivatives of its render, and "
+                    f"{memory / 2**30:.1f} GiB are available: give a smaller copy of the "
+                    f"image (about {side}x{side} pixels fit), or localize with a run of the "
+                    "fast config")

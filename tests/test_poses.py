@@ -850,3 +850,27 @@ def test_bench_poses_perturb_moves_the_training_poses_of_a_capture_exactly(tmp_p
     np.testing.assert_allclose(np.linalg.inv(t1.world_from_file) @ t1.c2w,
                                np.linalg.inv(t0.world_from_file) @ t0.c2w, atol=1e-6)
     np.testing.assert_array_equal(t1.images, t0.images)
+
+
+def test_a_wide_field_refuses_an_image_its_derivatives_cannot_hold():
+    """check_memory: the classic field (256 wide, 192 samples per ray) on a 100x100 image
+    needs 10^4 * 192 * 256 * 100 bytes (45.8 GiB): refused in one line naming both sizes and
+    the largest square image whose derivatives fit three quarters of 8 GiB (36 px); 16x16
+    fits; a field without a width (the hash grid) is never refused."""
+    from types import SimpleNamespace
+
+    from drnerf.errors import UserError
+    from drnerf.field import CLASSIC
+    from drnerf.localize import check_memory
+
+    wide = SimpleNamespace(field=SimpleNamespace(config=CLASSIC),
+                           sampler=SimpleNamespace(samples_per_ray=192))
+    with pytest.raises(UserError) as err:
+        check_memory(wide, 100, 100, memory=8 << 30)
+    msg = str(err.value)
+    assert "a 100x100 image" in msg and "needs about 45.8 GiB" in msg and "8.0 GiB" in msg
+    assert "about 36x36 pixels fit" in msg and "\n" not in msg
+    check_memory(wide, 16, 16, memory=8 << 30)
+    narrow = SimpleNamespace(field=SimpleNamespace(config=None),
+                             sampler=SimpleNamespace(samples_per_ray=96))
+    check_memory(narrow, 4000, 3000, memory=1 << 20)

@@ -76,8 +76,8 @@ def run(args) -> int:
 
     from drnerf.errors import UserError
     from drnerf.io import check_not_an_input, check_output_file, read_image, write_json
-    from drnerf.localize import (ADAM_LR, check_settings, intrinsics_for, load_target,
-                                 localize, pose_errors, pose_json)
+    from drnerf.localize import (ADAM_LR, check_memory, check_settings, intrinsics_for,
+                                 load_target, localize, pose_errors, pose_json)
     from drnerf.model import load_model
     from drnerf.poses import read_pose_file
 
@@ -102,6 +102,7 @@ def run(args) -> int:
     c2w_init = D @ c2w_init
     c2w_gt = None if c2w_gt is None else D @ c2w_gt
     h, w = read_image(args.image).shape[:2]
+    check_memory(model, w, h)
     K = intrinsics_for(pose_meta, model.record.data, w, h, int(model.record.downscale or 1),
                        args.image)
     target = load_target(args.image, K, model.bg, model.record.colorspace)

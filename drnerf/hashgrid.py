@@ -5,6 +5,7 @@
     g = W2 a(W1 h + b1) + b2                          density MLP (one hidden layer) → [16, N]
     σ = exp(min(g_0, σ_clip))                         truncated exponential (instant-NGP)
     c = sigmoid(MLP_c([g; SH_4(d)]))                  colour MLP (two hidden layers) → [3, N]
+                                                      (or exp(min(·, 8) - 1): colours above 1)
     a(x) = max(x, 0.01 x)                             leaky ReLU (``activation``; or ReLU)
 
 Level l scales x̂ by s_l = N_min b^l - 1 (res_l = ceil(s_l) + 1 vertices per axis) with
@@ -79,6 +80,10 @@ class HashGridConfig:
     #: geometry trains; on thin objects in empty space that held test PSNR at ~20 dB for
     #: hundreds of steps in 4 of 5 seeds). A leaky unit always passes gradient back.
     activation: str = "leaky_relu"
+    #: The colour's output activation: 'sigmoid' (colours in [0, 1], display and linear
+    #: data without highlights) or 'exp' (:func:`hdr_colour`: unbounded, for linear data whose
+    #: radiance passes 1; ``drnerf train --hdr``).
+    colour_activation: str = "sigmoid"
     #: Scene box: points outside have σ = 0.
     aabb_min: tuple = (-1.5, -1.5, -1.5)
     aabb_max: tuple = (1.5, 1.5, 1.5)
@@ -112,6 +117,8 @@ class HashGridConfig:
             (self.target_samples >= 1024, "need target_samples >= 1024"),
             (isinstance(self.occupancy, OccupancyConfig), "occupancy must be an OccupancyConfig"),
             (self.activation in ("relu", "leaky_relu"), "activation must be relu or leaky_relu"),
+            (self.colour_activation in ("sigmoid", "exp"),
+             "colour_activation must be sigmoid or exp"),
             (len(self.aabb_min) == 3 and len(self.aabb_max) == 3,
              "aabb_min/aabb_max need 3 values"),
             (all(a < b for a, b in zip(self.aabb_min, self.aabb_max)), "need aabb_min < aabb_max"),
@@ -331,6 +338,18 @@ def density_unit_for(aabb) -> float:
     return float(10.0 ** round(math.log10(side / 2.0)))
 
 
+#: :func:`hdr_colour` clamps its input here: colours up to e^7 ≈ 1100.
+HDR_COLOUR_CLIP = 8.0
+
+
+def hdr_colour(x):
+    """exp(min(x, HDR_COLOUR_CLIP) - 1): an unbounded colour (e^-1 ≈ 0.37 at x = 0, where a
+    sigmoid gives 0.5), with a finite gradient for any x."""
+    import drjit as dr
+
+    return dr.exp(dr.minimum(x, HDR_COLOUR_CLIP) - 1.0)
+
+
 def trunc_exp(x, clip: float):
     """σ = exp(min(x, clip)): the density activation (gradient 0 above ``clip``)."""
     import drjit as dr
@@ -538,6 +557,10 @@ class HashGridField:
             sig = sig * (1.0 / self.config.density_unit)
         return dr.select(inside, sig, mi.Float(0.0))
 
+    def _colour(self, v):
+        """The colour activation of one output row (``config.colour_activation``)."""
+        return hdr_colour(v) if self.config.colour_activation == "exp" else sigmoid(v)
+
     def _sh(self, dirs, n):
         import drjit as dr
         import mitsuba as mi
@@ -608,7 +631,7 @@ class HashGridField:
                 return (sigma,)
             sh = dr.sh_eval(mi.Vector3f(*d), field.config.sh_degree - 1)
             c = list(nets[1](nn.CoopVec(g + list(sh))))
-            return (sigma,) + tuple(sigmoid(mi.Float(v)) for v in c)
+            return (sigma,) + tuple(field._colour(mi.Float(v)) for v in c)
         return body
 
     def density(self, points):
@@ -628,6 +651,6 @@ class HashGridField:
             return sigma, mi.Color3f(r, g, b)
         g, inside = self._geometry_rows(points)
         c = _run_mlp(self.colour_net, g + list(self._sh(dirs, n)))
-        rgb = mi.Color3f(*[sigmoid(v) for v in c])
+        rgb = mi.Color3f(*[self._colour(v) for v in c])
         return self._sigma(g[0], inside), rgb
 

@@ -562,17 +562,31 @@ def _chunk_bar(enabled: bool, n: int, chunk: int):
 CONTRACTED_SAMPLES = 128
 
 
+def check_hdr_field(field_name: str) -> None:
+    """UserError (one line) unless field config ``field_name`` can have colours above 1 (a
+    hash-grid field: ``colour_activation``)."""
+    from drnerf.field import make_config
+
+    if not hasattr(make_config(field_name), "colour_activation"):
+        raise UserError(f"--hdr needs a hash-grid field (--config fast or hashgrid); "
+                        f"{field_name!r} has colours in [0, 1] only")
+
+
 def new_model(field_name: str, bounds: SceneBounds, seed: int = 0, bg=(1.0, 1.0, 1.0),
-              colorspace: str = "srgb") -> Model:
+              colorspace: str = "srgb", hdr: bool = False) -> Model:
     """A freshly initialised model of registered field config ``field_name`` for a scene
     (with contracted ``bounds``: its occupancy grid contracted, at least
     :data:`CONTRACTED_SAMPLES` candidates per ray; a hash-grid field measures its density in
-    the power of ten that follows the box's size, :func:`drnerf.hashgrid.density_unit_for`)."""
+    the power of ten that follows the box's size, :func:`drnerf.hashgrid.density_unit_for`).
+    ``hdr``: unbounded colours (a hash-grid field's ``colour_activation='exp'``)."""
     import dataclasses
 
     from drnerf.field import make_config, make_field
 
     config = make_config(field_name, aabb=bounds.aabb, seed=seed)
+    if hdr:
+        check_hdr_field(field_name)
+        config = dataclasses.replace(config, colour_activation="exp")
     if hasattr(config, "density_unit") and bounds.aabb is not None:
         from drnerf.hashgrid import density_unit_for
 

@@ -184,6 +184,11 @@ class TrainConfig:
     #: batch at once. Samplers with a sample budget (the occupancy grid's) always render
     #: the whole batch.
     chunk_rays: int | None = None
+    #: Colours above 1 (``--hdr``, linear data with highlights): the field's colour through
+    #: exp instead of a sigmoid, and the colour loss relative to the radiance,
+    #: mean ((pred - target) / (detach(pred) + HDR_LOSS_EPS))² (:func:`relative_mse_loss`,
+    #: after RawNeRF), which keeps a few bright pixels from outweighing the rest.
+    hdr: bool = False
 
     def __post_init__(self):
         default_adam = DEFAULT_ADAM.get(self.field, (1e-3, (0.9, 0.999), 1e-8))
@@ -211,6 +216,9 @@ class TrainConfig:
             (0 <= self.error_rays <= 1, "error_rays must be in [0, 1]"),
             (1 <= self.supersample <= 8, "supersample must be 1..8"),
             (self.chunk_rays is None or self.chunk_rays >= 0, "chunk-rays must be >= 0"),
+            (not self.hdr or self.colorspace == "linear",
+             "--hdr learns linear radiance above 1: it needs --colorspace linear (a drnerf "
+             "dataset's EXRs)"),
             (len(self.betas) == 2 and all(0 <= b < 1 for b in self.betas),
              "betas must be two numbers in [0, 1)"),
             (math.isfinite(self.eps) and self.eps > 0, "eps must be > 0"),
@@ -506,6 +514,21 @@ def mse_loss(pred, target, mask=None):
     return masked_mean(dr.squared_norm(pred - target), mask) * (1.0 / 3.0)
 
 
+#: ε of :func:`relative_mse_loss`: errors on radiance well below it weigh as absolute ones.
+HDR_LOSS_EPS = 0.05
+
+
+def relative_mse_loss(pred, target, mask=None):
+    """mean over rays and channels of ((pred - target) / (detach(pred) + HDR_LOSS_EPS))²: the
+    colour loss of ``--hdr`` (RawNeRF's weighting: its gradient is that of the squared error
+    of a log-like tone curve, so a highlight of 40 weighs about as much as a pixel of 0.4);
+    pred, target ``mi.Color3f[R]`` → mi.Float[1], ``mask`` as :func:`mse_loss`."""
+    import drjit as dr
+
+    w = dr.rcp(dr.detach(pred) + HDR_LOSS_EPS)
+    return masked_mean(dr.squared_norm((pred - target) * w), mask) * (1.0 / 3.0)
+
+
 def masked_mean(values, mask=None):
     """Mean of ``values`` (``mi.Float[R]``) over the rays where ``mask`` (``mi.Bool[R]``, or
     None: all) is True, as mi.Float[1]; 0 when there are none."""
@@ -717,12 +740,15 @@ class Trainer:
         pred = pixel_means(out["rgb"], ss)
         # a sampler with a sample budget renders only the rays that fit it (a prefix)
         used = pixel_mask(out["ray_mask"], ss) if "ray_mask" in out else None
-        loss_fine = mse_loss(pred, target, used)
+        colour_loss = relative_mse_loss if cfg.hdr else mse_loss
+        loss_fine = colour_loss(pred, target, used)
         if cfg.error_rays:
             self.batcher.record_errors(dr.squared_norm(dr.detach(pred) - target), used,
                                        pixels=pixels)
-        loss = loss_fine + mse_loss(pixel_means(out["rgb_coarse"], ss), target, used) \
+        loss = loss_fine + colour_loss(pixel_means(out["rgb_coarse"], ss), target, used) \
             if "rgb_coarse" in out else loss_fine
+        if cfg.hdr:         # the step's PSNR is of the squared error, whatever the loss
+            loss_fine = mse_loss(dr.detach(pred), target, used)
         if cfg.distortion:
             loss = loss + cfg.distortion * masked_mean(out["distortion"], out.get("ray_mask"))
         if cfg.depth_loss and self.batcher.depth is not None:
@@ -1114,8 +1140,8 @@ def highlights_note(ds) -> str | None:
         return None
     return (f"note: {share:.2%} of the training pixels exceed 1 in linear values (up to "
             f"{float(peak.max()):.3g}); the field's colours lie in [0, 1], so it learns them "
-            "clipped at 1, and a linear comparison with the dataset's EXRs scores that "
-            "(drnerf compare --tonemap srgb compares display values)")
+            "clipped at 1, and a linear comparison with the dataset's EXRs scores that: "
+            "--hdr learns colours above 1")
 
 
 def check_run_folder(run_dir, data) -> None:
@@ -1172,6 +1198,10 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
     config = config or TrainConfig()
     if data is None:
         raise UserError("no dataset given")
+    if config.hdr and ckpt is None:
+        from drnerf.model import check_hdr_field
+
+        check_hdr_field(config.field)
     check_run_folder(run_dir, data)
     td = load_training_data(data, config)
     msgs = [f"data: {len(td.train)} training views {td.train.width}x{td.train.height} "
@@ -1180,9 +1210,12 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
 
     # the note asking for a box is moot when one is given
     msgs += [n for n in td.train.notes if not (n == FORWARD_WITHOUT_DEPTH and config.box)]
-    bright = highlights_note(td.train)
+    bright = None if config.hdr else highlights_note(td.train)
     if bright:
         msgs.append(bright)
+    if config.hdr:
+        msgs.append("hdr: colours through exp (no upper bound), the colour loss relative to "
+                    "the radiance")
     if td.train.depth is not None:
         known = float(np.mean(td.train.depth > 0))
         msgs.append(f"depth loss: weight {config.depth_loss:g} on the dataset's depth "
@@ -1258,7 +1291,7 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
                                ", opaque everywhere; --contract off for a box and an "
                                "environment map") + ")")
             model = new_model(config.field, bounds, config.seed, eval_background(config.bg),
-                              config.colorspace)
+                              config.colorspace, hdr=config.hdr)
         env = None
         if warp is not None:
             model.warp = warp

@@ -513,3 +513,45 @@ def test_new_model_measures_density_in_its_box_unit():
     assert big.field.config.density_unit == 100.0
     lego = new_model("fast", SceneBounds(aabb=((-1.2, -1.2, -0.62), (1.2, 1.2, 0.755))))
     assert lego.field.config.density_unit == 1.0
+
+
+def test_hdr_colours_are_exp_of_the_sigmoids_logit_in_both_paths(rng):
+    """colour_activation='exp': the same weights give colour exp(min(x, 8) - 1) where the
+    sigmoid field gives sigmoid(x) (x recovered from the sigmoid field's colour), in the
+    training path and the cooperative-vector inference path alike; hdr_colour by hand
+    (above 1 from x = 1 on, clamped at 8); the option is validated and kept through
+    from_dict (a config saved before it is a sigmoid field)."""
+    from drnerf.hashgrid import hdr_colour
+
+    table = rng.uniform(-1, 1, size=HashGridField(TINY).n_table_params).astype(np.float32)
+    fields = {}
+    for act in ("sigmoid", "exp"):
+        f = HashGridField(dataclasses.replace(TINY, colour_activation=act))
+        f.load_params({TABLE_KEY: mi.TensorXf(table)})
+        fields[act] = f
+    P, D = to_mi(*points_dirs(rng, 200))
+    for grad in (True, False):
+        outs = {}
+        for act, f in fields.items():
+            params = {k: dr.detach(v) for k, v in f.params.items()}
+            if grad:
+                for v in params.values():
+                    dr.enable_grad(v)
+            f.load_params(params)
+            if grad:
+                outs[act] = np.asarray(f(P, D)[1].numpy())
+            else:
+                with dr.suspend_grad():
+                    assert f._inference()
+                    outs[act] = np.asarray(f(P, D)[1].numpy())
+        s = np.clip(outs["sigmoid"].astype(np.float64), 1e-7, 1 - 1e-7)
+        x = np.log(s / (1 - s))
+        np.testing.assert_allclose(outs["exp"], np.exp(np.minimum(x, 8.0) - 1.0), rtol=2e-4)
+    x = mi.Float(-3.0, 0.0, 3.0, 20.0)
+    np.testing.assert_allclose(hdr_colour(x).numpy(), np.exp([-4.0, -1.0, 2.0, 7.0]), rtol=1e-6)
+    with pytest.raises(UserError, match="colour_activation must be sigmoid or exp"):
+        dataclasses.replace(TINY, colour_activation="relu")
+    d = dataclasses.asdict(dataclasses.replace(TINY, colour_activation="exp"))
+    assert HashGridConfig.from_dict(d).colour_activation == "exp"
+    d.pop("colour_activation")
+    assert HashGridConfig.from_dict(d).colour_activation == "sigmoid"   # saved before it

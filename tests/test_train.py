@@ -1037,8 +1037,40 @@ def test_a_linear_dataset_brighter_than_one_is_named_once():
     img[0, 0, 0, :3], img[1, 2, 3, :3] = 6.0, 2.0
     img[0, 1, 1] = (8.0, 8.0, 8.0, 0.1)                  # premultiplied 0.8: not a highlight
     note = highlights_note(SimpleNamespace(colorspace="linear", images=img))
+    assert note.endswith("--hdr learns colours above 1")
     assert note.startswith("note: 6.25% of the training pixels exceed 1 in linear values "
                            "(up to 6);")
     assert highlights_note(SimpleNamespace(colorspace="srgb", images=img)) is None
     assert highlights_note(SimpleNamespace(colorspace="linear",
                                            images=np.minimum(img, 1.0))) is None
+
+
+def test_relative_loss_hand_values_and_gradient():
+    """relative_mse_loss: pred (1, 0.5, 40), targets (0.95, 0.5, 44): the per-channel terms
+    (0.05 / 1.05)², 0, (4 / 40.05)², their mean over the 3 channels; its gradient with
+    respect to pred is 2 (pred - target) / (pred + ε)² / 3 (the weight detached); the bright
+    channel's error of 4 weighs less than the dim one's 0.05 would at the same relative size."""
+    from drnerf.train import HDR_LOSS_EPS, relative_mse_loss
+
+    eps = HDR_LOSS_EPS
+    pred = mi.Color3f(1.0, 0.5, 40.0)
+    dr.enable_grad(pred)
+    target = mi.Color3f(0.95, 0.5, 44.0)
+    loss = relative_mse_loss(pred, target)
+    p, t = np.array([1.0, 0.5, 40.0]), np.array([0.95, 0.5, 44.0])
+    assert loss.numpy()[0] == pytest.approx(np.sum(((p - t) / (p + eps)) ** 2) / 3, rel=1e-5)
+    dr.backward(loss)
+    g = np.array([dr.grad(pred)[k].numpy()[0] for k in range(3)])
+    np.testing.assert_allclose(g, 2 * (p - t) / (p + eps) ** 2 / 3, rtol=1e-5)
+
+
+def test_hdr_needs_linear_colours_and_a_hash_grid_field(sphere, tmp_path, capsys):
+    """--hdr without --colorspace linear, and --hdr with the classic field, are refused in
+    one line naming the fix, before a run folder exists."""
+    for extra, expect in ((["--hdr"], "it needs --colorspace linear"),
+                          (["--hdr", "--colorspace", "linear", "--config", "classic"],
+                           "--hdr needs a hash-grid field")):
+        out = tmp_path / f"run{len(extra)}"
+        status = main(["train", str(sphere), "--out", str(out), "--iters", "1"] + extra)
+        err = capsys.readouterr().err
+        assert status == 2 and err.count("\n") == 1 and expect in err, err

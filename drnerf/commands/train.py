@@ -76,6 +76,11 @@ def add_arguments(parser) -> None:
                         help="stop after this many seconds of training (compilation included; "
                              "validation, every --val-every steps and at the end, comes on "
                              "top); the learning-rate schedule is fitted to the budget")
+    parser.add_argument("--hdr", action="store_true", default=None,
+                        help="learn linear colours above 1 (highlights, lights; needs "
+                             "--colorspace linear and the fast or hashgrid config): colours "
+                             "through exp instead of a sigmoid, a loss relative to the "
+                             "radiance")
     parser.add_argument("--pose-refine", action="store_true", default=None,
                         help="learn an SE(3) correction of every training pose jointly with the "
                              "field; refined poses are written to RUN/transforms_train_refined.json")
@@ -137,7 +142,8 @@ _FIELDS = {"config": "field", "iters": "iters", "batch_rays": "batch_rays", "lr"
            "pose_reg": "pose_reg", "pose_warmup": "pose_warmup", "pose_c2f": "pose_c2f",
            "pose_pivot": "pose_pivot", "lr_warmup": "lr_warmup", "mlp_l2": "mlp_l2",
            "distortion": "distortion", "environment": "environment", "ndc": "ndc",
-           "contract": "contract", "depth_loss": "depth_loss", "chunk_rays": "chunk_rays"}
+           "contract": "contract", "depth_loss": "depth_loss", "chunk_rays": "chunk_rays",
+           "hdr": "hdr"}
 
 
 def config_from_args(args):

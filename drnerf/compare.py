@@ -549,9 +549,9 @@ def highlights_one_side(a, b, enc_a: str, enc_b: str, valid=None) -> str | None:
         if share >= HIGHLIGHT_SHARE and float(px.max()) >= HIGHLIGHT_PEAK and \
                 float(py.max()) <= 1.0:
             return (f"{x} exceeds 1 at {share:.1%} of its pixels (up to {float(px.max()):.3g}), "
-                    f"{y} never (at most {float(py.max()):.3g}): a radiance field's colours lie "
-                    f"in [0, 1], so the linear scores measure the clipped highlights; compare "
-                    "display values with --tonemap srgb")
+                    f"{y} never (at most {float(py.max()):.3g}): a radiance field trained "
+                    "without --hdr has colours in [0, 1], so the linear scores measure the "
+                    "clipped highlights; compare display values with --tonemap srgb")
     return None
 
 

@@ -667,9 +667,9 @@ def test_highlights_on_one_side_only_are_named_with_their_share_and_peak(tmp_pat
     assert status == 0
     lines = [ln for ln in err if "exceeds 1" in ln]
     assert lines == ["drnerf: warning: b.exr: A exceeds 1 at 2.8% of its pixels (up to 5), B "
-                     "never (at most 1): a radiance field's colours lie in [0, 1], so the "
-                     "linear scores measure the clipped highlights; compare display values "
-                     "with --tonemap srgb"]
+                     "never (at most 1): a radiance field trained without --hdr has colours "
+                     "in [0, 1], so the linear scores measure the clipped highlights; compare "
+                     "display values with --tonemap srgb"]
     status, _, err = _run(capsys, tmp_path / "b.exr", tmp_path / "a.exr")
     assert any(ln.startswith("drnerf: warning: a.exr: B exceeds 1 at 2.8%") for ln in err)
     warm = np.minimum(c + 0.3, 1.5)          # above 1 at many pixels, but no highlight

@@ -70,6 +70,7 @@ def test_info_describes_a_run(tmp_path, capsys):
     evaluation = json.loads((run / "eval_test.json").read_text())
     assert (info["field"], info["step"], info["image_size"]) == ("fast", 3, [6, 8])
     assert info["status"] == "finished: all 3 steps"
+    assert info["hdr"] is False              # colours in [0, 1] (train --hdr: True)
     from drnerf.commands.info import run_status
 
     assert run_status(2, 1.0, {"iters": 3}) == "stopped at step 2 of 3 (--resume continues it)"

@@ -57,6 +57,7 @@ def describe_run(path) -> dict:
             "environment": None if rec.environment is None
             else [rec.environment.get("width"), rec.environment.get("height")],
             "depth_loss": float(train.get("depth_loss", 0.0) or 0.0),
+            "hdr": bool(train.get("hdr", False)),
             "space": space, "evaluations": evals}
 
 

@@ -989,12 +989,14 @@ def _first_step_gradients(data, run, **cfg):
 
 
 @pytest.mark.parametrize("extra", [{}, {"mlp_l2": 1e-3, "error_rays": 0.5},
-                                   {"pose_refine": True, "pose_reg": 1e-2}])
+                                   {"pose_refine": True, "pose_reg": 1e-2},
+                                   {"supersample": 2}])
 def test_a_step_in_chunks_has_the_gradient_of_the_whole_batch(sphere, tmp_path, extra):
     """100 rays as one pass, and in chunks of 32 (32 + 32 + 32 + 4, each weighted by its share
-    of the batch, the L2 and pose penalties added once): the same loss and the same gradient
-    of every parameter, the pose corrections' among them (their cameras' graph is shared by
-    the chunks), to float32 rounding."""
+    of the batch, the L2 and pose penalties added once; with 2x2 rays per pixel, 25 pixels
+    in chunks of 8): the same loss and the same gradient of every parameter, the pose
+    corrections' among them (their cameras' graph is shared by the chunks), to float32
+    rounding."""
     whole, g_whole = _first_step_gradients(sphere, tmp_path / "whole", chunk_rays=0, **extra)
     split, g_split = _first_step_gradients(sphere, tmp_path / "split", chunk_rays=32, **extra)
     assert split == pytest.approx(whole, rel=1e-5)

@@ -1088,7 +1088,7 @@ def _no_images_folder(root: Path, message: str) -> UserError:
     return UserError(message + hint)
 
 
-def _llff_images(root: Path, downscale: int, n: int, where: str) -> tuple:
+def llff_images(root: Path, downscale: int, n: int, where: str) -> tuple:
     """(sorted image paths, factor still to apply): ``images_<f>/`` for ``--downscale f`` when
     the dataset has it (the published pre-downscaled copies), else ``images/``."""
     def listing(d: Path) -> list:
@@ -1180,7 +1180,7 @@ def _load_llff(root: Path, split: str, downscale: int) -> Dataset:
         if not np.all(poses[i, :, 4] > 0):
             raise UserError(f"{where}: row {i}'s fifth column must be [height, width, focal] "
                             f"> 0, got {poses[i, :, 4].tolist()}")
-    files, factor = _llff_images(root, int(downscale), n, where)
+    files, factor = llff_images(root, int(downscale), n, where)
     chosen = _held_out_split(n, split, root, "LLFF data")
     first = files[chosen[0]]
     h, w = read_image(first).shape[:2]

@@ -125,10 +125,10 @@ def perturb(args) -> None:
     shutil.rmtree(tmp, ignore_errors=True)
     shutil.copytree(src, tmp)
     if fmt == "llff":       # rows in the order of the sorted images, as the loader reads them
-        from drnerf.loaders import _llff_images
+        from drnerf.loaders import llff_images
 
         rows = np.load(src / "poses_bounds.npy")
-        files, _ = _llff_images(src, 1, len(rows), str(src))
+        files, _ = llff_images(src, 1, len(rows), str(src))
         P = rows[:, :15].reshape(-1, 3, 5)
         for k, f in enumerate(files):
             name = str(Path(f).relative_to(src)).replace("\\", "/")

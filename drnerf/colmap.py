@@ -338,9 +338,11 @@ def _points(ids: list, xyz: list) -> dict:
 
 def find_model(root: Path) -> Path | None:
     """The folder of a COLMAP model under a dataset folder: ``sparse/0/`` (COLMAP's mapper),
-    else ``sparse/`` (its image undistorter), else None."""
+    else ``sparse/`` (its image undistorter), else None. A folder with a cameras or images
+    file counts (:func:`read_model` names what else it lacks)."""
     for d in (root / "sparse" / "0", root / "sparse"):
-        if any((d / f"cameras{ext}").is_file() for ext in (".bin", ".txt")):
+        if any((d / f"{name}{ext}").is_file() for name in ("cameras", "images")
+               for ext in (".bin", ".txt")):
             return d
     return None
 
@@ -349,13 +351,16 @@ def read_model(folder) -> tuple:
     """``(cameras {id: Camera}, images {id: Image}, points {'ids', 'xyz'} or None)`` of the
     model in ``folder`` (binary files when present, else text)."""
     folder = Path(folder)
-    ext = ".bin" if (folder / "cameras.bin").is_file() else ".txt"
+    ext = ".bin" if any((folder / f"{n}.bin").is_file() for n in ("cameras", "images")) \
+        else ".txt"
     readers = {".bin": (_read_cameras_bin, _read_images_bin, _read_points_bin),
                ".txt": (_read_cameras_txt, _read_images_txt, _read_points_txt)}[ext]
     for name in ("cameras", "images"):
         if not (folder / f"{name}{ext}").is_file():
-            raise UserError(f"{folder}: has cameras{ext} but no {name}{ext}: a COLMAP model "
-                            "needs cameras, images and points3D")
+            have = sorted(p.name for p in folder.iterdir() if p.is_file()
+                          and p.suffix in (".bin", ".txt"))
+            raise UserError(f"{folder}: no {name}{ext} (it has {', '.join(have) or 'none'}): a "
+                            "COLMAP model needs cameras, images and points3D")
     cams = readers[0](folder / f"cameras{ext}")
     images = readers[1](folder / f"images{ext}")
     pts_file = folder / f"points3D{ext}"

@@ -729,36 +729,44 @@ def nerfstudio_split(frames: list, meta: dict, split: str) -> list:
     return []
 
 
-def _nerfstudio_downscaled(root: Path, frames: list, entries: list, factor: int) -> tuple:
-    """(entries with their image files, factor still to apply). ``entries``: (where, K, pose,
-    coeffs) of ``frames``. With ``factor`` > 1 and ``images_<factor>/`` holding every frame's
-    image (nerfstudio's downscaled copies: ``images/a.png`` → ``images_<factor>/a.png``), those
-    images, with the intrinsics scaled to their size; otherwise each frame's own file, to be
-    area-downscaled (UserError naming a missing one)."""
+def _nerfstudio_downscaled(root: Path, frames: list, entries: list, factor: int,
+                           every: list | None = None) -> tuple:
+    """(entries with their image files, factor still to apply, notes). ``entries``: (where,
+    K, pose, coeffs) of ``frames``. With ``factor`` > 1 and ``images_<factor>/`` holding the
+    image of every frame of the capture (``every``, default ``frames``: nerfstudio's
+    downscaled copies, ``images/a.png`` → ``images_<factor>/a.png``), those images, with the
+    intrinsics scaled to their size; otherwise each frame's own file, to be area-downscaled
+    (UserError naming a missing one), with a note when ``images_<factor>/`` exists but misses
+    some: every split then reads the same images."""
     from drnerf.camera import Intrinsics
     from drnerf.io import read_image
 
-    small = []
-    for fr in frames if factor > 1 else []:
+    def small_path(fr):
         parts = Path(_listed_path(fr.get("file_path", ""))).parts
         if not parts or parts[0] != "images":
-            break
+            return None
         p = root.joinpath(f"images_{factor}", *parts[1:])
-        p = next((c for c in [p] + [p.with_name(p.name + e) for e in _DISPLAY_EXTS]
-                  if c.is_file()), None)           # as named, or named without its extension
-        if p is None:
-            break
-        small.append(p)
-    if not small or len(small) != len(frames):
+        return next((c for c in [p] + [p.with_name(p.name + e) for e in _DISPLAY_EXTS]
+                     if c.is_file()), None)           # as named, or named without its extension
+
+    every = frames if every is None else every
+    found = [small_path(fr) for fr in every] if factor > 1 else []
+    notes = []
+    if factor > 1 and (root / f"images_{factor}").is_dir() and not all(found):
+        notes.append(f"images_{factor}/ holds {sum(p is not None for p in found)} of the "
+                     f"capture's {len(every)} images: every split reads images/, downscaled "
+                     f"by {factor} here")
+    small = [small_path(fr) for fr in frames] if found and all(found) else []
+    if not small:
         return [(_image_file(root, fr.get("file_path"), where, "auto"), K, pose, coeffs)
-                for fr, (where, K, pose, coeffs) in zip(frames, entries)], factor
+                for fr, (where, K, pose, coeffs) in zip(frames, entries)], factor, notes
     h, w = read_image(small[0]).shape[:2]
     out = []
     for p, (_, K, pose, coeffs) in zip(small, entries):
         sx, sy = w / K.width, h / K.height
         out.append((p, Intrinsics(K.fx * sx, K.fy * sy, K.cx * sx, K.cy * sy, w, h), pose,
                     coeffs))
-    return out, 1
+    return out, 1, notes
 
 
 def _nerfstudio_intrinsics(root: Path, meta: dict, fr: dict, where: str, size: list):
@@ -807,10 +815,12 @@ def _load_nerfstudio(root: Path, split: str, downscale: int) -> Dataset:
             check_distortion_monotone(coeffs, K, w_i)
         entries.append((w_i, K, _pose(fr, w_i), coeffs))
     full = list(entries)
-    entries, factor = _nerfstudio_downscaled(root, chosen, entries, int(downscale))
+    entries, factor, folder_notes = _nerfstudio_downscaled(root, chosen, entries,
+                                                           int(downscale), frames)
     _check_memory(len(entries), entries[0][1].width, entries[0][1].height, factor, where)
     images, Ks = _load_views(root, entries, factor, where)
     masks, notes = _nerfstudio_masks(root, meta, chosen, full, images.shape[1:3], split)
+    notes = folder_notes + notes
     c2w = np.stack([e[2] for e in entries])
     near, far, aabb = _bounds_from_meta(meta, where)
     if aabb is None and near is None and far is None:

@@ -312,7 +312,11 @@ def test_colmap_bad_input_is_one_line(tmp_path, rng, capsys):
     (root / "sparse/0/images.bin").write_bytes(data + b"\0\0")
     refused(root, r"images.bin: 2 bytes after the last record")
     (root / "sparse/0/images.bin").unlink()
-    refused(root, "has cameras.bin but no images.bin")
+    refused(root, r"no images.bin \(it has cameras.bin, points3D.bin\)")
+    (root / "sparse/0/images.bin").write_bytes(data)        # a model without its cameras
+    (root / "sparse/0/cameras.bin").unlink()
+    refused(root, r"sparse/0: no cameras.bin \(it has images.bin, points3D.bin\): a COLMAP "
+                  "model needs cameras, images and points3D")
     root = capture("noimg")
     (root / "images" / "IMG_0001.jpg.png").unlink()
     refused(root, r"1 of the model's 3 images are not in .*first: 'IMG_0001.jpg.png'")

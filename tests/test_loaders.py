@@ -931,3 +931,26 @@ def test_a_mirrored_blender_pose_is_refused_naming_its_frame(tmp_path, rng):
     (tmp_path / "transforms_train.json").write_text(json.dumps(meta))
     with pytest.raises(UserError, match=r"frame 1: the 3x3 part of transform_matrix is a mirror"):
         load_dataset(tmp_path, "train")
+
+
+def test_nerfstudio_downscaled_folder_counts_for_the_whole_capture(tmp_path, rng):
+    """images_2/ missing one train frame's image: no split reads images_2/ (the test split,
+    whose images are all there, reads images/ too), and each split's log names the folder's
+    count; complete, both splits read it without a note."""
+    meta = write_nerfstudio(tmp_path, rng, n=9)
+    (tmp_path / "images_2").mkdir()
+    for i in range(9):
+        write_png(tmp_path / "images_2" / f"f_{i:02d}.png", np.full((2, 2, 3), 0.5, np.float32))
+    for split in ("train", "test"):
+        ds = load_dataset(tmp_path, split, downscale=2)
+        assert all(n.startswith("images_2/") for n in ds.names)
+        assert not any("images_2/ holds" in n for n in ds.notes)
+    train = load_dataset(tmp_path, "train")
+    missing = train.names[0].split("/")[-1]
+    (tmp_path / "images_2" / missing).unlink()
+    for split in ("train", "test"):
+        ds = load_dataset(tmp_path, split, downscale=2)
+        assert all(n.startswith("images/") for n in ds.names), ds.names
+        assert "images_2/ holds 8 of the capture's 9 images: every split reads images/, " \
+               "downscaled by 2 here" in ds.notes
+    assert len(meta["frames"]) == 9

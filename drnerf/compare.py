@@ -531,10 +531,10 @@ HIGHLIGHT_PEAK = 2.0
 
 def highlights_one_side(a, b, enc_a: str, enc_b: str, valid=None) -> str | None:
     """A line when one side's linear colour exceeds 1 at :data:`HIGHLIGHT_SHARE` or more of its
-    pixels, reaching :data:`HIGHLIGHT_PEAK`, and the other never exceeds 1 (a radiance
-    field's colour is a sigmoid, in [0, 1]: a
-    run renders highlights clipped, so the linear comparison scores the clipping); else
-    None. ``valid``: the pixels compared (None: all)."""
+    pixels, reaching :data:`HIGHLIGHT_PEAK`, and the other never exceeds 1 (a radiance field
+    trained without ``--hdr`` has sigmoid colours, in [0, 1]: it renders highlights clipped,
+    so the linear comparison scores the clipping); else None. ``valid``: the pixels compared
+    (None: all)."""
     def above(x, enc):
         if enc != "linear":
             return None

@@ -559,14 +559,14 @@ MEMORY_SHARE = 0.75
 def check_memory(model, width: int, height: int, memory: int | None = None) -> None:
     """UserError (one line) when localizing a ``width`` x ``height`` image through ``model``
     would hold more memory for the derivatives of its render than :data:`MEMORY_SHARE` of
-    ``memory`` bytes (default: :func:`drnerf.io.available_memory`). Only fields with a ``config.width`` (the MLP
-    fields) are checked: the render's derivative holds every layer's activations of every
-    sample at once, and the hash-grid fields' MLPs (32 or 64 wide, over the samples the
-    occupancy grid keeps) stay far below."""
+    ``memory`` bytes (default: :func:`drnerf.io.available_memory`). Only fields with wide
+    MLPs (:attr:`drnerf.model.Model.mlp_width`) are checked: the render's derivative holds
+    every layer's activations of every sample at once, and the hash-grid fields' MLPs (32 or
+    64 wide, over the samples the occupancy grid keeps) stay far below."""
     from drnerf.io import available_memory
 
-    layer = getattr(getattr(model.field, "config", None), "width", None)
-    if not isinstance(layer, int) or layer <= 0:
+    layer = model.mlp_width
+    if layer is None:
         return
     samples = int(getattr(model.sampler, "samples_per_ray", 0)) or 1
     need = int(width) * int(height) * samples * layer * DERIVATIVE_BYTES

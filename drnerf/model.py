@@ -317,14 +317,21 @@ class Model:
             depth = self.warp.depth(rays[0], rays[1], rays[2], rays[3], depth)
         return depth if self.frame is None else depth * (1.0 / self.frame.s)
 
+    @property
+    def mlp_width(self) -> int | None:
+        """The hidden width of a field with wide MLPs (its ``config.width``: the classic and
+        mlp fields), whose activations over every sample set a render's memory; None for the
+        hash-grid fields (32- or 64-wide MLPs)."""
+        width = getattr(getattr(self.field, "config", None), "width", None)
+        return width if isinstance(width, int) and width > 0 else None
+
     def _chunk_samples(self, chunk_samples: int | None) -> int:
         if chunk_samples is None:
             chunk_samples = getattr(self.sampler, "render_chunk_samples", 1 << 18)
         if int(chunk_samples) < 1:
             raise UserError(f"chunk_samples must be >= 1, got {chunk_samples}")
-        width = getattr(getattr(self.field, "config", None), "width", None)
-        if isinstance(width, int) and width > 0:
-            return min(int(chunk_samples), max(1, CHUNK_ACTIVATION_FLOATS // width))
+        if self.mlp_width is not None:
+            return min(int(chunk_samples), max(1, CHUNK_ACTIVATION_FLOATS // self.mlp_width))
         return int(chunk_samples)
 
     def _chunk_rays(self, chunk_samples: int | None) -> int:

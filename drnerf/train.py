@@ -706,11 +706,10 @@ class Trainer:
     def _ray_parts(self, pixels: int) -> list:
         """The [lo, hi) pixel ranges of a step's backward passes (one, or chunks of
         ``config.rays_per_pass`` rays)."""
-        chunk = self.config.rays_per_pass // self.config.supersample ** 2
-        if self.config.rays_per_pass <= 0 or self.rays_per_step is not None or \
-                pixels <= max(chunk, 1):
+        rays = self.config.rays_per_pass
+        chunk = max(rays // self.config.supersample ** 2, 1)         # pixels per pass
+        if rays <= 0 or self.rays_per_step is not None or pixels <= chunk:
             return [(0, pixels)]
-        chunk = max(chunk, 1)
         return [(lo, min(lo + chunk, pixels)) for lo in range(0, pixels, chunk)]
 
     def _chunk(self, o, d, target, b, lo: int, hi: int, ss: int, key: int) -> tuple:

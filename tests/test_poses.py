@@ -863,14 +863,19 @@ def test_a_wide_field_refuses_an_image_its_derivatives_cannot_hold():
     from drnerf.field import CLASSIC
     from drnerf.localize import check_memory
 
-    wide = SimpleNamespace(field=SimpleNamespace(config=CLASSIC),
-                           sampler=SimpleNamespace(samples_per_ray=192))
+    from drnerf.bounds import SceneBounds
+    from drnerf.model import Model
+
+    def model(config, samples):       # check_memory reads the field's config and sampler only
+        return Model(SimpleNamespace(config=config), SimpleNamespace(samples_per_ray=samples),
+                     SceneBounds(2.0, 6.0))
+
+    wide = model(CLASSIC, 192)
     with pytest.raises(UserError) as err:
         check_memory(wide, 100, 100, memory=8 << 30)
     msg = str(err.value)
     assert "a 100x100 image" in msg and "needs about 45.8 GiB" in msg and "8.0 GiB" in msg
     assert "about 36x36 pixels fit" in msg and "\n" not in msg
     check_memory(wide, 16, 16, memory=8 << 30)
-    narrow = SimpleNamespace(field=SimpleNamespace(config=None),
-                             sampler=SimpleNamespace(samples_per_ray=96))
+    narrow = model(None, 96)
     check_memory(narrow, 4000, 3000, memory=1 << 20)

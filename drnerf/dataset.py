@@ -720,6 +720,13 @@ def _probe(scene, depth_pass: DepthPass, c2w) -> tuple:
     return np.asarray(c2w, dtype=np.float64)[:3, 3], d, depth, normals
 
 
+def _middle(K) -> np.ndarray:
+    """(H, W) bool: the pixels in the central half of the image's width and height."""
+    j, i = np.meshgrid(np.arange(K.height), np.arange(K.width), indexing="ij")
+    return ((np.abs(i + 0.5 - 0.5 * K.width) <= 0.25 * K.width)
+            & (np.abs(j + 0.5 - 0.5 * K.height) <= 0.25 * K.height))
+
+
 def _orbit_flags(cfg: DatasetConfig) -> list:
     """The orbit-only flags this config sets (``--up``, ``--center``, ``--radius``)."""
     return [flag for flag, given in (("--up", parse_up(cfg.up) is not None),
@@ -728,16 +735,19 @@ def _orbit_flags(cfg: DatasetConfig) -> list:
 
 
 def plan_views(cfg: DatasetConfig, scene) -> dict:
-    """Where this dataset's cameras go: ``{'mode': 'orbit' | 'sensor', 'reason': str,
-    'framing': Framing, 'poses': {split: (n, 4, 4)}, 'K': Intrinsics, 'aabb': (lo, hi)}``.
+    """Where this dataset's cameras go: ``{'mode': 'orbit' | 'sensor' | 'mixed', 'reason':
+    str, 'framing': Framing, 'poses': {split: (n, 4, 4)}, 'K': Intrinsics, 'aabb': (lo, hi)}``
+    (a mixed plan also ``'Ks': {split: [Intrinsics]}`` for its train and val views).
 
     ``cfg.views`` 'orbit': the bounding-box orbit (:func:`scene_framing`, :func:`camera_poses`;
     ``aabb`` the scene box). 'sensor': views around the scene file's first perspective sensor
     (:mod:`drnerf.framing`; K the sensor's, its longer side max(width, height); ``aabb`` the
-    box the cameras see). 'auto': 'sensor' when no orbit flag is given and that sensor's view
-    is enclosed (:func:`drnerf.framing.encloses`) or an orbit would stand more than
-    FAR_ORBIT times its focus distance away; else 'orbit'. With ``poses`` no train/val/test
-    poses are planned (the file's cameras are the test split).
+    box the cameras see). 'mixed': the orbit, with :data:`SENSOR_SHARE` of its train and val
+    views around the scene's sensors instead (:func:`_mixed_plan`). 'auto': 'orbit' when an
+    orbit flag is given or the scene has no sensor that sees geometry; 'sensor' when the first
+    sensor's view is enclosed (:func:`drnerf.framing.encloses`) or an orbit would stand more
+    than FAR_ORBIT times its focus distance away; else 'mixed'. With ``poses`` no
+    train/val/test poses are planned (the file's cameras are the test split).
     """
     from drnerf.framing import FAR_ORBIT, encloses, probe_statistics
     from drnerf.scene_sensors import scene_cameras
@@ -767,11 +777,8 @@ def plan_views(cfg: DatasetConfig, scene) -> dict:
         return orbit_plan("the scene has no perspective or thinlens sensor")
     _, c2w, K_probe = probe_cams[0]
     probe = DepthPass(K_probe, clip_planes(lo, hi))
-    H, W = K_probe.height, K_probe.width
-    j, i = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
-    central = (np.abs(i + 0.5 - 0.5 * W) <= 0.25 * W) & (np.abs(j + 0.5 - 0.5 * H) <= 0.25 * H)
     o, d, depth, normals = _probe(scene, probe, c2w)
-    stats = probe_statistics(o, d, depth, normals, 0.5 * (lo + hi), central)
+    stats = probe_statistics(o, d, depth, normals, 0.5 * (lo + hi), _middle(K_probe))
     seen = (f"its sensor's rays hit geometry at {stats['coverage']:.0%} of the pixels, "
             f"{stats['inward']:.0%} of them facing the box's interior")
     if flags and cfg.views == "auto":
@@ -780,32 +787,97 @@ def plan_views(cfg: DatasetConfig, scene) -> dict:
             given += (f"; but {seen}: the scene encloses its sensor, so orbit cameras see "
                       "its outside: drop them for views around the sensor")
         return orbit_plan(given)
-    if cfg.views == "auto" and not encloses(stats):
+    if cfg.views == "mixed" or (cfg.views == "auto" and not encloses(stats)):
         framing = scene_framing(cfg, scene)
         orbit_radius = framing.radius
-        if stats["focus"] is None or orbit_radius <= FAR_ORBIT * stats["focus"]:
-            plan = orbit_plan(seen, framing)
-            ratio = 0.0 if stats["focus"] is None else orbit_radius / stats["focus"]
-            if ratio > CLOSER_SENSOR:
-                plan["notes"] = [
-                    f"note: the orbit stands {ratio:.1f} times as far from the box as the "
-                    "scene's sensor from what it looks at, so the sensor's own view holds "
-                    "finer detail than the training views and scores lower than the test "
-                    "views: --views sensor places the cameras around the sensor instead"]
-            return plan
+        if cfg.views == "mixed" or stats["focus"] is None \
+                or orbit_radius <= FAR_ORBIT * stats["focus"]:
+            sensors = _sensors_in_view(scene, probe_cams, (lo, hi))
+            if not sensors:
+                if cfg.views == "mixed":
+                    raise UserError(f"--views mixed: no sensor of '{cfg.scene}' sees geometry "
+                                    "(check its to_world and field of view, or use --views "
+                                    "orbit)")
+                return orbit_plan(seen, framing)
+            reason = seen if cfg.views == "auto" else "--views mixed"
+            return _mixed_plan(cfg, scene, orbit_plan(reason, framing), sensors)
         seen = (f"an orbit would stand {orbit_radius / stats['focus']:.1f} times as far from "
                 f"the box as its sensor from what it looks at; {seen}")
     if stats["focus"] is None:
         raise UserError(f"--views sensor: the first sensor of '{cfg.scene}' sees no geometry "
                         "(check its to_world and field of view, or use --views orbit)")
     reason = seen if cfg.views == "auto" else "--views sensor"
-    return _sensor_plan(cfg, scene, (lo, hi), c2w, stats["focus"], probe, reason)
+    plan = _sensor_plan(cfg, scene, (lo, hi), c2w, stats["focus"], probe, reason)
+    if len(probe_cams) > 1:
+        plan["notes"] = [f"note: the views go around the scene's first sensor only; its other "
+                         f"{len(probe_cams) - 1} sensor(s) see it from elsewhere and render "
+                         "from fewer nearby views: --views mixed trains around each of them "
+                         "(with half the views on an orbit)"]
+    return plan
 
 
-#: An automatic orbit farther than this many times the scene sensor's focus distance gets a
-#: note suggesting ``--views sensor`` (a sweep's scenes: the sensor 2.3 and 2.6 times closer
-#: than the orbit scored 6 and 8 dB below the test views; around the sensor, 1 dB above).
-CLOSER_SENSOR = 2.0
+#: ``--views mixed`` (and ``auto`` on a scene that neither encloses its sensor nor lies far
+#: beyond it): this share of the train and val views goes around the scene's sensors, the
+#: rest and the test views on the orbit. An orbit alone serves a sensor badly: it stands
+#: wherever the box puts it, often farther than the sensor (finer detail in the sensor's
+#: view than in any training view), and spreads its views over every direction.
+SENSOR_SHARE = 0.5
+
+
+def _sensors_in_view(scene, probe_cams: list, box) -> list:
+    """[(c2w, Intrinsics at the probe size, focus distance)] of the scene's sensors whose
+    middle of the image sees geometry (:func:`drnerf.framing.probe_statistics`' focus)."""
+    from drnerf.framing import probe_statistics
+
+    lo, hi = box
+    out = []
+    for _, c2w, K in probe_cams:
+        o, d, depth, normals = _probe(scene, DepthPass(K, clip_planes(lo, hi)), c2w)
+        focus = probe_statistics(o, d, depth, normals, 0.5 * (lo + hi), _middle(K))["focus"]
+        if focus is not None:
+            out.append((np.asarray(c2w, np.float64), K, float(focus)))
+    return out
+
+
+def sensor_share_counts(n: int, n_sensors: int) -> list:
+    """Views of a split of ``n`` that go around each of ``n_sensors`` sensors in a mixed plan:
+    ``floor(SENSOR_SHARE n)`` in all, as evenly as possible, the first sensors taking the
+    remainder. Example: n = 7, 2 sensors -> [2, 1] (3 around sensors, 4 on the orbit)."""
+    total = int(math.floor(SENSOR_SHARE * n))
+    return [total // n_sensors + (1 if k < total % n_sensors else 0) for k in range(n_sensors)]
+
+
+def _mixed_plan(cfg: DatasetConfig, scene, orbit: dict, sensors: list) -> dict:
+    """:func:`plan_views`' mixed views: the orbit plan ``orbit`` with :data:`SENSOR_SHARE` of
+    its train and val views replaced by views around ``sensors`` (:func:`_sensors_in_view`),
+    drawn as ``--views sensor`` draws them (the ball of ``--spread`` x the focus distance,
+    looking at the focus point, kept in free space). Every view has the dataset's image size;
+    a view around a sensor has the focal length at which that sensor's whole view fits it
+    (its horizontal field of view on a landscape sensor and a square image; ``plan['Ks']``)."""
+    from drnerf.camera import Intrinsics
+    from drnerf.framing import around_sensor_poses, sensor_focus
+
+    W, H = cfg.width, cfg.height
+    seqs = dict(zip(("train", "val"), np.random.SeedSequence([cfg.seed, 1]).spawn(2)))
+    poses, Ks, around = dict(orbit["poses"]), {}, {}
+    for split, seq in seqs.items():
+        counts = sensor_share_counts(len(poses[split]), len(sensors))
+        around[split] = sum(counts)
+        rngs = [np.random.default_rng(s) for s in seq.spawn(len(sensors))]
+        n_orbit = len(poses[split]) - sum(counts)
+        parts, part_K = [poses[split][:n_orbit]], [orbit["K"]] * n_orbit
+        for (c2w, K, f), n, rng in zip(sensors, counts, rngs):
+            if n == 0:
+                continue
+            q = sensor_focus(c2w, f)
+            parts.append(in_free_space(scene, c2w, around_sensor_poses(c2w, q, cfg.spread * f,
+                                                                       n, rng), q))
+            scale = min(W / K.width, H / K.height)  # the sensor's whole view in the image
+            part_K += [Intrinsics(K.fx * scale, K.fy * scale, 0.5 * W, 0.5 * H, W, H)] * n
+        poses[split] = np.concatenate(parts)
+        Ks[split] = part_K
+    return {**orbit, "mode": "mixed", "poses": poses, "Ks": Ks, "around": around,
+            "n_sensors": len(sensors)}
 
 
 #: A view around the sensor keeps at most this share of the free distance from the sensor to
@@ -890,7 +962,8 @@ def dataset_cameras(cfg: DatasetConfig, scene, plan: dict) -> dict:
     if cfg.poses is not None:
         cams = {"test": read_poses_file(cfg.poses, cfg.width, cfg.height)}
     else:
-        cams = {split: [(c2w, plan["K"]) for c2w in poses]
+        Ks = plan.get("Ks", {})                  # a mixed plan's views: their own K
+        cams = {split: [(c2w, K) for c2w, K in zip(poses, Ks.get(split, [plan["K"]] * len(poses)))]
                 for split, poses in plan["poses"].items()}
     own = scene_cameras(scene, max(cfg.width, cfg.height))
     if own:
@@ -1009,8 +1082,11 @@ def dataset_metadata(cfg: DatasetConfig, scene, plan: dict, cameras: dict) -> di
         "fov_x_deg": math.degrees(plan["K"].camera_angle_x) if sensor else cfg.fov_x_deg,
         "radius": framing.radius,
         "views": plan["mode"], "views_reason": plan["reason"],
-        "cameras": "around the sensor" if sensor else "sphere" if cfg.sphere else "hemisphere",
-        "spread": cfg.spread if sensor else None,
+        "cameras": "around the sensor" if sensor else
+                   ("sphere" if cfg.sphere else "hemisphere")
+                   + (" and around the sensors" if plan["mode"] == "mixed" else ""),
+        "spread": cfg.spread if sensor or plan["mode"] == "mixed" else None,
+        "sensor_share": SENSOR_SHARE if plan["mode"] == "mixed" else None,
         # views around the sensor: the sensor's pose, focus point and the radius of the test
         # circle (drnerf render --orbit follows that circle)
         "sensor_circle": plan.get("circle"),
@@ -1039,7 +1115,8 @@ def write_transforms(out: Path, cfg: DatasetConfig, cameras: dict, plan: dict) -
     intrinsics (their cameras are not on the orbit, so only the box bounds them)."""
     framing, aabb = plan["framing"], plan["aabb"]
     for split, cams in cameras.items():
-        if split == SCENE_SPLIT or cfg.poses is not None or plan["mode"] == "sensor":
+        if split == SCENE_SPLIT or cfg.poses is not None or plan["mode"] == "sensor" \
+                or split in plan.get("Ks", {}):
             data = per_frame_transforms(cams, split, aabb)
         else:
             data = transforms_dict([c for c, _ in cams], split, cfg.intrinsics, framing.near,
@@ -1121,5 +1198,6 @@ def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
             + emitter_shape_notes(cfg, scene) + orbit_inside_notes(cfg, plan)
             + plan.get("notes", []),
             "views_reason": plan["reason"],
+            "around": plan.get("around"), "n_sensors": plan.get("n_sensors"),
             "splits": {split: len(c) for split, c in cameras.items()},
             "seconds_per_view": elapsed / len(todo) if todo else None}

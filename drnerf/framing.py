@@ -228,7 +228,9 @@ def resolve_framing(lo, hi, K, *, up=None, center=None, radius=None, scene_up=No
 # towards the camera points away from the point's offset from the box centre, n_f . (x - c)
 # < 0: the inside of a wall, a floor below the centre), or when the orbit's distance is more
 # than FAR_ORBIT times the sensor's focus distance (a ground plane far larger than the object
-# makes the box, and so the orbit, huge); otherwise the orbit.
+# makes the box, and so the orbit, huge); otherwise the orbit with half its train and val views
+# around the scene's sensors (``mixed``, :func:`drnerf.dataset.plan_views`), or the orbit alone
+# when no sensor sees geometry.
 
 #: Radius of the ball the cameras around a sensor are drawn from, as a fraction of its focus
 #: distance.
@@ -241,7 +243,7 @@ ENCLOSED_INWARD = 0.5
 #: than this many times farther from the box centre than the sensor is from what the middle
 #: of its image sees (its focus distance): a floor or backdrop far larger than the object.
 FAR_ORBIT = 4.0
-VIEW_MODES = ("auto", "orbit", "sensor")
+VIEW_MODES = ("auto", "orbit", "sensor", "mixed")
 
 
 def parse_spread(value) -> float:

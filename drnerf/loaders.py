@@ -634,25 +634,36 @@ PINHOLE_MODELS = ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE", "RADIAL", "SIMPLE_RADIA
 OPENCV_COEFFS = ("k1", "k2", "k3", "p1", "p2")
 
 
-def opencv_distortion(meta: dict, where: str) -> tuple | None:
-    """(k1, k2, k3, p1, p2) of a nerfstudio camera (frame keys over file keys), None when
-    all are 0; UserError for a fisheye camera model or a nonzero k4 (not the OpenCV model)."""
-    model = str(meta.get("camera_model", "OPENCV")).upper()
-    if meta.get("is_fisheye") is True:          # instant-ngp's colmap2nerf flag
+def opencv_distortion(meta: dict, where: str, frame: dict | None = None,
+                      frame_where: str | None = None) -> tuple | None:
+    """(k1, k2, k3, p1, p2) of a nerfstudio camera (``frame``'s keys over the file's ``meta``),
+    None when all are 0; UserError for a fisheye camera model or a nonzero k4 (not the OpenCV
+    model), naming ``frame_where`` when the frame gives the faulty key, else ``where`` (a
+    file-wide setting is the file's fault, not its first frame's)."""
+    frame = {k: v for k, v in (frame or {}).items() if v is not None}
+    src = {**meta, **frame}
+
+    def at(*keys):
+        return frame_where if frame_where and any(k in frame for k in keys) else where
+
+    model = str(src.get("camera_model", "OPENCV")).upper()
+    if src.get("is_fisheye") is True:           # instant-ngp's colmap2nerf flag
         model = "fisheye (is_fisheye)"
     if model not in PINHOLE_MODELS:
-        raise UserError(f"{where}: camera_model {model} is not supported (OpenCV and pinhole "
-                        "cameras are); undistort the images to pinhole ones first")
+        raise UserError(f"{at('camera_model', 'is_fisheye')}: camera_model {model} is not "
+                        "supported (OpenCV and pinhole cameras are); undistort the images to "
+                        "pinhole ones first")
     try:
-        c = tuple(float(meta.get(k, 0.0) or 0.0) for k in OPENCV_COEFFS)
-        k4 = float(meta.get("k4", 0.0) or 0.0)
+        c = tuple(float(src.get(k, 0.0) or 0.0) for k in OPENCV_COEFFS)
+        k4 = float(src.get("k4", 0.0) or 0.0)
     except (TypeError, ValueError):
-        raise UserError(f"{where}: distortion coefficients must be numbers") from None
+        raise UserError(f"{at(*OPENCV_COEFFS, 'k4')}: distortion coefficients must be "
+                        "numbers") from None
     if k4 != 0.0:
-        raise UserError(f"{where}: k4={k4} is a fisheye coefficient, not of the OpenCV model; "
-                        "undistort the images to pinhole ones first")
+        raise UserError(f"{at('k4')}: k4={k4} is a fisheye coefficient, not of the OpenCV "
+                        "model; undistort the images to pinhole ones first")
     if not all(math.isfinite(v) for v in c):
-        raise UserError(f"{where}: distortion coefficients must be finite")
+        raise UserError(f"{at(*OPENCV_COEFFS)}: distortion coefficients must be finite")
     return c if any(c) else None
 
 
@@ -808,8 +819,7 @@ def _load_nerfstudio(root: Path, split: str, downscale: int) -> Dataset:
     entries, size = [], [None]
     for i, fr in enumerate(chosen):
         w_i = f"{where} frame {fr.get('file_path')!r}"
-        coeffs = opencv_distortion({**meta, **{k: v for k, v in fr.items() if v is not None}},
-                                   w_i)
+        coeffs = opencv_distortion(meta, where, fr, w_i)
         K = _nerfstudio_intrinsics(root, meta, fr, w_i, size)
         if coeffs is not None:
             check_distortion_monotone(coeffs, K, w_i)

@@ -291,10 +291,14 @@ def check_video_path(path, out_dir=None) -> Path:
     return path
 
 
+#: The keys of a ``transforms*.json`` frame that name a file of the dataset.
+FRAME_FILE_KEYS = ("file_path", "mask_path", "depth_file_path")
+
+
 def _frame_folders(folder: Path) -> set:
     """The folders that hold a dataset's own images: those its ``transforms*.json`` frames
-    name (``file_path``), and ``images*/`` beside an LLFF ``poses_bounds.npy`` or a COLMAP
-    ``sparse/``."""
+    name (``file_path``, and nerfstudio's ``mask_path`` and ``depth_file_path``), and
+    ``images*/`` and ``masks/`` beside an LLFF ``poses_bounds.npy`` or a COLMAP ``sparse/``."""
     import json
 
     out = set()
@@ -304,10 +308,13 @@ def _frame_folders(folder: Path) -> set:
         except (OSError, ValueError, AttributeError):
             continue
         for fr in frames:
-            if isinstance(fr, dict) and isinstance(fr.get("file_path"), str):
-                out.add((folder / fr["file_path"]).resolve().parent)
+            for key in FRAME_FILE_KEYS:
+                if isinstance(fr, dict) and isinstance(fr.get(key), str):
+                    out.add((folder / fr[key]).resolve().parent)
     if (folder / "poses_bounds.npy").exists() or (folder / "sparse").exists():
         out.update(p.resolve() for p in folder.glob("images*") if p.is_dir())
+        if (folder / "masks").is_dir():
+            out.add((folder / "masks").resolve())
     return out
 
 

@@ -705,11 +705,18 @@ def test_nerfstudio_opencv_distortion_is_removed_as_images_load(tmp_path):
     inside = (slice(3, -3), slice(3, -3))
     assert np.abs(got[inside] - want[inside]).max() < 0.012
     assert np.abs(load_dataset(tmp_path, "test").images[0, ..., :3] - pattern(x, y)).max() > 0.05
+    path = tmp_path / "transforms.json"
     for extra, match in (({"camera_model": "OPENCV_FISHEYE"}, "camera_model OPENCV_FISHEYE"),
                          ({"k4": 0.01}, "k4=0.01 is a fisheye coefficient")):
-        (tmp_path / "transforms.json").write_text(json.dumps({**meta, **extra}))
-        with pytest.raises(UserError, match=match):
+        path.write_text(json.dumps({**meta, **extra}))      # file-wide: the file's fault
+        with pytest.raises(UserError) as info:
             load_dataset(tmp_path, "test")
+        assert str(info.value).startswith(f"{path}: {match}"), str(info.value)
+        frame = {**meta["frames"][0], **extra}               # the frame's own key: the frame's
+        path.write_text(json.dumps({**meta, "frames": [frame]}))
+        with pytest.raises(UserError) as info:
+            load_dataset(tmp_path, "test")
+        assert str(info.value).startswith(f"{path} frame 'images/a.png': {match}")
 
 
 def test_a_split_too_large_for_memory_is_one_line_for_every_format(tmp_path, rng, monkeypatch):

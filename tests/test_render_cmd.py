@@ -190,6 +190,27 @@ def test_a_render_never_overwrites_a_datasets_images(tmp_path, capsys):
     assert "would overwrite its ground truth" in capsys.readouterr().err
 
 
+def test_mask_and_depth_folders_are_the_datasets_too(tmp_path):
+    """The folders a nerfstudio frame's mask_path and depth_file_path name, and masks/ beside
+    a COLMAP model, hold the dataset's files as its images do; a folder the frames do not
+    name does not."""
+    ns = tmp_path / "ns"
+    for sub in ("images", "masks", "depths", "renders"):
+        (ns / sub).mkdir(parents=True)
+        write_png(ns / sub / "a.png", np.full((4, 4, 3), 0.5, np.float32))
+    (ns / "transforms.json").write_text(json.dumps({"frames": [
+        {"file_path": "images/a.png", "mask_path": "masks/a.png",
+         "depth_file_path": "depths/a.png", "transform_matrix": np.eye(4).tolist()}]}))
+    for sub in ("images", "masks", "depths"):
+        assert views.inside_dataset(ns / sub) == ns.resolve()
+    assert views.inside_dataset(ns / "renders") is None
+    cm = tmp_path / "colmap"
+    (cm / "sparse" / "0").mkdir(parents=True)
+    (cm / "masks").mkdir()
+    write_png(cm / "masks" / "a.png", np.full((4, 4, 3), 1.0, np.float32))
+    assert views.inside_dataset(cm / "masks") == cm.resolve()
+
+
 @pytest.mark.parametrize("extra, message", [
     (["--video", "clip.avi"], "mp4 or .gif"),
     (["--orbit", "0"], "positive number of frames"),

@@ -144,9 +144,13 @@ def test_community_framing_is_y_up_about_the_box_centre(community):
     assert f["radius"] == pytest.approx(rho / math.sin(0.85 * half), rel=1e-3)
     assert (meta["near"], meta["far"]) == pytest.approx((f["radius"] - rho - 0.05,
                                                          f["radius"] + rho + 0.05))
+    assert meta["views"] == "mixed"     # its own sensor: half the train and val views near it
     for split in ("train", "val", "test"):
         tf = json.loads((community / f"transforms_{split}.json").read_text())
         c2w = np.array([fr["transform_matrix"] for fr in tf["frames"]])
+        n_orbit = len(c2w) if split == "test" else len(c2w) - len(c2w) // 2
+        assert n_orbit >= 1
+        c2w = c2w[:n_orbit]                                  # the orbit's views come first
         rel = c2w[:, :3, 3] - centre
         np.testing.assert_allclose(np.linalg.norm(rel, axis=-1), f["radius"], rtol=1e-9)
         np.testing.assert_allclose(-c2w[:, :3, 2], rel / -np.linalg.norm(rel, axis=-1)[:, None],
@@ -185,7 +189,7 @@ def test_old_framing_misses_the_off_origin_object(tmp_path):
 def test_y_up_depth_matches_ray_casting(community):
     worst, mask_bad, checked = depth_check(community, COMMUNITY, "y",
                                            ("train", "val", "test", "scene"))
-    assert checked > 9 * 40 * 40 * 0.05
+    assert checked > 9 * 40 * 40 * 0.04    # the view around the sensor sees the object small
     assert mask_bad == 0 and worst < 1e-3, (worst, mask_bad)
 
 

@@ -224,14 +224,92 @@ def test_orbit_views_of_the_room_on_request(tmp_path, capsys):
     assert "the scene encloses its sensor, so orbit cameras see its outside" in lines[0]
 
 
-def test_an_object_keeps_the_orbit_under_auto(tmp_path):
-    out = tmp_path / "community"
-    assert main(["dataset", str(COMMUNITY_XML), "--out", str(out), "--res", "16", "--train",
-                 "1", "--val", "1", "--test", "1", "--spp", "1", "--quiet"]) == 0
-    meta = json.loads((out / "dataset.json").read_text())
-    assert meta["views"] == "orbit", meta["views_reason"]
+def _frames(path: Path) -> tuple:
+    """(c2w (n, 4, 4), [frame dict]) of a transforms file."""
+    frames = json.loads(path.read_text())["frames"]
+    return np.array([f["transform_matrix"] for f in frames], np.float64), frames
+
+
+def test_an_object_gets_mixed_views_under_auto(tmp_path, capsys):
+    """The community object (its sensor sees little, none of it enclosing): half the train and
+    val views (floor) lie around its sensor, the rest are the orbit's own first views, the
+    test views the orbit's. Views around the sensor: within --spread x the focus distance of
+    the sensor, their axis through the focus point, the dataset's image size at the focal
+    that holds the sensor's whole 320x240 view (its horizontal one: 100 / 320 of its fx)."""
+    from drnerf.dataset import load_scene
+    from drnerf.scene_sensors import scene_cameras
+
+    args = ["--res", "16", "--train", "7", "--val", "2", "--test", "2", "--spp", "1", "--quiet"]
+    mixed, orbit = tmp_path / "mixed", tmp_path / "orbit"
+    assert main(["dataset", str(COMMUNITY_XML), "--out", str(mixed)] + args) == 0
+    line = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("views:")]
+    assert main(["dataset", str(COMMUNITY_XML), "--out", str(orbit), "--views", "orbit"]
+                + args) == 0
+    meta = json.loads((mixed / "dataset.json").read_text())
+    assert meta["views"] == "mixed" and meta["sensor_share"] == 0.5, meta["views_reason"]
+    assert meta["cameras"] == "hemisphere and around the sensors"
+    assert line == [f"views: an orbit of the scene's box, with 3 of the 7 train and 1 of the 2 "
+                    f"val views around the scene's sensor (within 0.1 times its focus distance "
+                    f"of it: the scene's own views train from nearby; {meta['views_reason']}; "
+                    "--views orbit or --views sensor for one kind)"]
     cover = float(meta["views_reason"].split("geometry at ")[1].split("%")[0])
     assert cover < 90.0
+    _, c2w, K = scene_cameras(load_scene(COMMUNITY_XML), 16)[0]
+    centre = np.array(meta["framing"]["center"])
+    radius = meta["framing"]["radius"]
+    for split, n_orbit in (("train", 4), ("val", 1)):
+        P, frames = _frames(mixed / f"transforms_{split}.json")
+        P_orbit, _ = _frames(orbit / f"transforms_{split}.json")
+        assert len(P) == len(frames) == (7 if split == "train" else 2)
+        np.testing.assert_allclose(P[:n_orbit], P_orbit[:n_orbit], atol=1e-12)
+        np.testing.assert_allclose(np.linalg.norm(P[:n_orbit, :3, 3] - centre, axis=1),
+                                   radius, rtol=1e-9)
+        f_orbit = 8.0 / math.tan(meta["camera_angle_x"] / 2)
+        for fr in frames[:n_orbit]:
+            assert (fr["w"], fr["h"]) == (16, 16)
+            assert fr["fl_x"] == pytest.approx(f_orbit, rel=1e-6)
+        eye = P[n_orbit:, :3, 3]
+        dist = np.linalg.norm(eye - c2w[:3, 3], axis=1)
+        # the focus: where the around-views' axes and the sensor's own meet (least squares)
+        forward = -c2w[:3, 2] / np.linalg.norm(c2w[:3, 2])
+        lines = [(e, a / np.linalg.norm(a)) for e, a in zip(eye, -P[n_orbit:, :3, 2])]
+        lines.append((c2w[:3, 3], forward))
+        A = sum(np.eye(3) - np.outer(a, a) for _, a in lines)
+        q = np.linalg.solve(A, sum((np.eye(3) - np.outer(a, a)) @ e for e, a in lines))
+        for e, a in lines:
+            assert np.linalg.norm(np.cross(q - e, a)) < 1e-9
+        focus = float((q - c2w[:3, 3]) @ forward)
+        assert 1.0 < focus < 5.0 and np.all(dist <= DEFAULT_SPREAD * focus * (1 + 1e-9))
+        for fr in frames[n_orbit:]:
+            assert (fr["w"], fr["h"]) == (16, 16)
+            assert fr["fl_x"] == pytest.approx(K.fx * 16 / K.width, rel=1e-6)
+            assert fr["fl_y"] == pytest.approx(K.fy * 16 / K.width, rel=1e-6)
+            assert (fr["cx"], fr["cy"]) == (8.0, 8.0)
+    P_test, _ = _frames(mixed / "transforms_test.json")
+    np.testing.assert_allclose(P_test, _frames(orbit / "transforms_test.json")[0], atol=1e-12)
+
+
+def test_mixed_views_share_out_among_the_sensors_by_hand():
+    """floor(n / 2) views around the sensors, the first sensors taking the remainder."""
+    from drnerf.dataset import sensor_share_counts
+
+    assert sensor_share_counts(7, 2) == [2, 1]
+    assert sensor_share_counts(10, 3) == [2, 2, 1]
+    assert sensor_share_counts(1, 1) == [0]
+    assert sensor_share_counts(100, 1) == [50]
+
+
+def test_mixed_views_need_a_sensor_that_sees_geometry(tmp_path, capsys):
+    """--views mixed on a scene whose only sensor looks away from everything: one line."""
+    xml = tmp_path / "away.xml"
+    xml.write_text(_ball_scene(tmp_path / "b.xml", "0, 0, 3").read_text().replace(
+        'target="0, 0, 0"', 'target="0, 0, 6"'))
+    assert main(["dataset", str(xml), "--out", str(tmp_path / "d"), "--views", "mixed",
+                 "--res", "8", "--train", "2", "--val", "1", "--test", "1", "--spp", "1",
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"drnerf: error: --views mixed: no sensor of '{xml}' sees geometry (check its "
+                   "to_world and field of view, or use --views orbit)"]
 
 
 def test_resuming_with_other_views_is_refused(tmp_path, capsys):
@@ -558,27 +636,23 @@ def _ball_scene(path, eye) -> Path:
     return path
 
 
-@pytest.mark.parametrize("eye, noted", [("0, 0, 3", True), ("0, 0, 8", False)])
-def test_an_orbit_far_behind_the_scenes_sensor_says_views_sensor_would_come_closer(
-        tmp_path, capsys, eye, noted):
-    """--views auto on a ball: the orbit either way (the sensor sees little of its pixels'
-    geometry from outside, no enclosure, the orbit not 4x farther); with the sensor about 2
-    from the surface (the orbit, radius 6, three times that far) a note suggests --views
-    sensor and gives the ratio, with the sensor 7 from it no note."""
+@pytest.mark.parametrize("eye, mode", [("0, 0, 8", "mixed"), ("0, 0, 3", "mixed"),
+                                       ("0, 0, 1.3", "sensor")])
+def test_auto_views_of_a_ball_follow_how_far_the_orbit_stands_behind_the_sensor(
+        tmp_path, capsys, eye, mode):
+    """--views auto on a ball (the orbit's radius about 6; the sensor sees little of its pixels'
+    geometry from outside, no enclosure): mixed views with the sensor 7 or 2 from the surface
+    (the orbit nearer or 3 times as far), views around the sensor alone when the orbit would
+    stand over 4 times as far (the sensor 0.3 from it: 20 times)."""
     scene = _ball_scene(tmp_path / "ball.xml", eye)
     out = tmp_path / "d"
-    capsys.readouterr()
     assert main(["dataset", str(scene), "--out", str(out), "--res", "16", "--train", "2",
                  "--val", "1", "--test", "1", "--spp", "1", "--quiet"]) == 0
     meta = json.loads((out / "dataset.json").read_text())
-    assert meta["views"] == "orbit"
-    lines = [ln for ln in capsys.readouterr().out.splitlines() if "--views sensor" in ln]
-    if not noted:
-        assert lines == []
-        return
-    assert len(lines) == 1 and lines[0].startswith("note: the orbit stands "), lines
-    ratio = float(lines[0].split("stands ")[1].split(" times")[0])
-    assert 2.5 < ratio < 3.5, lines
+    assert meta["views"] == mode, meta["views_reason"]
+    if mode == "sensor":
+        ratio = float(meta["views_reason"].split("stand ")[1].split(" times")[0])
+        assert 15 < ratio < 25, meta["views_reason"]
 
 
 def test_an_elevation_for_the_circle_about_the_sensor_is_named_unused(room, tmp_path, capsys):
@@ -604,3 +678,26 @@ def test_an_elevation_for_the_circle_about_the_sensor_is_named_unused(room, tmp_
     assert len(frames) == 2
     for f in frames:
         np.testing.assert_array_equal(read_image(f), read_image(tmp_path / "elev" / f.name))
+
+
+def test_views_around_the_first_of_two_sensors_name_the_others(tmp_path, capsys):
+    """The room with a second sensor: the views go around the first (the room encloses it), and
+    one note names the other and --views mixed; the room alone gets no such note."""
+    text = ROOM_XML.read_text()
+    start, end = text.index("<sensor"), text.index("</sensor>") + len("</sensor>")
+    two = tmp_path / "two.xml"
+    second = text[start:end].replace(' id="camera"', ' id="camera2"')
+    two.write_text(text[:end] + second + text[end:])
+    args = ["--res", "8", "--train", "2", "--val", "1", "--test", "1", "--spp", "1", "--quiet"]
+    notes = {}
+    for name, xml in (("one", ROOM_XML), ("two", two)):
+        capsys.readouterr()
+        assert main(["dataset", str(xml), "--out", str(tmp_path / name)] + args) == 0
+        assert json.loads((tmp_path / name / "dataset.json").read_text())["views"] == "sensor"
+        notes[name] = [ln for ln in capsys.readouterr().out.splitlines()
+                       if "first sensor only" in ln]
+    assert notes["one"] == []
+    assert notes["two"] == ["note: the views go around the scene's first sensor only; its other "
+                            "1 sensor(s) see it from elsewhere and render from fewer nearby "
+                            "views: --views mixed trains around each of them (with half the "
+                            "views on an orbit)"]

@@ -68,13 +68,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "axis through its centre, moved UNITS in a random direction): "
                         "transforms_train.json gets the noisy poses, "
                         "transforms_train_exact.json keeps the exact ones")
-    p.add_argument("--views", choices=["auto", "orbit", "sensor"], default="auto",
+    p.add_argument("--views", choices=["auto", "orbit", "sensor", "mixed"], default="auto",
                    help="where the train/val/test cameras go: orbit (around the scene's "
                         "bounding box), sensor (around the scene file's first perspective "
                         "sensor, with its field of view and aspect ratio: rooms, boxes, "
-                        "backdrops) or auto (default: sensor when that sensor's view is full of "
-                        "surfaces facing the box's interior and no --up/--center/--radius is "
-                        "given, else orbit)")
+                        "backdrops), mixed (the orbit, with half the train and val views "
+                        "around the scene's sensors) or auto (default: sensor when that "
+                        "sensor's view is full of surfaces facing the box's interior or an "
+                        "orbit would stand over 4 times as far; mixed when the scene has a "
+                        "sensor that sees geometry; orbit without one, or when "
+                        "--up/--center/--radius is given)")
     p.add_argument("--spread", type=float, default=None,
                    help="views around the sensor: the cameras lie within this fraction of the "
                         "sensor's focus distance (the median depth the middle of its image "
@@ -143,7 +146,17 @@ def run(args) -> int:
             f" ({summary['up_from']}; --up to choose another)"
         print(f"framing: up {_vec(f.up)}{how}, centre {_vec(f.center)}, radius {f.radius:.4g}, "
               f"near {f.near:.4g}, far {f.far:.4g}; splits {splits}")
-        if summary["views_reason"] not in ("--views orbit", "--poses"):
+        if summary["views"] == "mixed":
+            k, sp = summary["n_sensors"], summary["splits"]
+            whose = (f"sensor (within {cfg.spread:g} times its focus distance of it" if k == 1
+                     else f"{k} sensors (within {cfg.spread:g} times each one's focus "
+                          "distance of it")
+            print(f"views: an orbit of the scene's box, with {summary['around']['train']} of "
+                  f"the {sp.get('train', 0)} train and {summary['around']['val']} of the "
+                  f"{sp.get('val', 0)} val views around the scene's {whose}: the scene's own "
+                  f"views train from nearby; {summary['views_reason']}; --views orbit or "
+                  "--views sensor for one kind)")
+        elif summary["views_reason"] not in ("--views orbit", "--poses"):
             print(f"views: an orbit of the scene's box ({summary['views_reason']})")
     rate = (f", {summary['seconds_per_view']:.2f} s/view" if summary["seconds_per_view"] else "")
     print(f"rendered {summary['rendered']} views, skipped {summary['skipped']} complete{rate}")

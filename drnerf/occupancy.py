@@ -327,6 +327,11 @@ class OccupancyGrid:
         """Inverse of :meth:`state_arrays` (UserError on a size mismatch)."""
         import mitsuba as mi
 
+        missing = [k for k in (DENSITY_KEY, BITS_KEY) if k not in arrays]
+        if missing:
+            raise UserError(f"checkpoint: the occupancy grid lacks {', '.join(missing)} "
+                            f"(it holds {', '.join(sorted(arrays)) or 'nothing'}): the .npz "
+                            "is damaged; train the run again")
         dens, bits = np.asarray(arrays[DENSITY_KEY]), np.asarray(arrays[BITS_KEY])
         if dens.size != self.n_cells or bits.size != max(self.n_cells // 32, 1):
             raise UserError(f"OccupancyGrid.load_state: arrays hold {dens.size} cells and "

@@ -1249,6 +1249,10 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
                             f"differ from the run's {views.get('count')}; resume it on its "
                             "own dataset, or train a new run")
         model = model_from_checkpoint(ckpt)
+        if hasattr(model.sampler, "grid") and not ckpt.arrays_with("sampler/"):
+            raise UserError(f"checkpoint in '{run_dir}' has no occupancy grid (sampler/ "
+                            "arrays): the run cannot resume as it was (the grid would start "
+                            "all occupied); train a new run")
         model.frame = None            # training renders the cameras in the field's frame
         step, state, opt_state = ckpt.record.step, ckpt.record.train_state, \
             ckpt.arrays_with("opt/")

@@ -890,6 +890,30 @@ def test_a_resume_without_adams_moments_is_refused(sphere, tmp_path, capsys):
     assert len(err) == 1 and "checkpoint: no optimizer state for" in err[0]
 
 
+def test_a_checkpoint_without_its_occupancy_grid(sphere, tmp_path, capsys):
+    """A .npz that lost the grid's arrays cannot resume the run it was (one line); one that
+    lost half of them does not load at all (one line naming what is missing)."""
+    run = tmp_path / "run"
+    assert main(["train", str(sphere), "--out", str(run), "--iters", "2", "--val-every", "0",
+                 "--no-progress"]) == 0
+    with np.load(run / "checkpoint.npz") as z:
+        full = {k: z[k] for k in z.files}
+    assert "sampler/occupancy.density" in full and "sampler/occupancy.bits" in full
+    np.savez(run / "checkpoint.npz", **{k: v for k, v in full.items()
+                                        if not k.startswith("sampler/")})
+    capsys.readouterr()
+    assert main(["train", str(sphere), "--out", str(run), "--iters", "4", "--resume",
+                 "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "has no occupancy grid (sampler/ arrays): the run cannot " \
+        "resume as it was" in err[0], err
+    np.savez(run / "checkpoint.npz", **{k: v for k, v in full.items()
+                                        if k != "sampler/occupancy.bits"})
+    assert main(["eval", str(run)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "the occupancy grid lacks occupancy.bits" in err[0], err
+
+
 def test_a_resume_on_a_dataset_with_other_views_is_refused(sphere, tmp_path, capsys):
     """The run records its training views (names and poses): the dataset moved elsewhere
     resumes; one whose views changed (rendered again in place with other cameras) is refused

@@ -216,23 +216,50 @@ class Similarity:
         return sim
 
 
+def pose_similarity(c2w_a, c2w_b, with_scale: bool = True) -> tuple:
+    """The similarity ``x → s R x + t`` that best carries the poses ``c2w_a`` onto
+    ``c2w_b`` (both ``(n, 4, 4)``): R the rotation nearest Σ_k R_b,k R_a,kᵀ (the chordal mean
+    of the relative orientations, by SVD), then s and t the least-squares fit of the centres
+    given R, ``s = Σ (b_k - b̄)·R (a_k - ā) / Σ |a_k - ā|²``, ``t = b̄ - s R ā``.
+    Returns (s, R (3, 3), t (3,)).
+
+    The orientations fix R however the centres lie. A fit of the centres alone
+    (:func:`umeyama`) cannot: cameras that all look one way from a small region (a
+    forward-facing capture) turn together about that region with their centres barely
+    moving, so a few hundredths of a unit of noise in the centres leaves degrees of the
+    common rotation unseen."""
+    a = np.asarray(c2w_a, np.float64).reshape(-1, 4, 4)
+    b = np.asarray(c2w_b, np.float64).reshape(-1, 4, 4)
+    if a.shape != b.shape or len(a) < 1:
+        raise ValueError(f"pose_similarity: need two (n >= 1, 4, 4) arrays, got {a.shape} "
+                         f"and {b.shape}")
+    M = np.einsum("kij,klj->il", b[:, :3, :3], a[:, :3, :3])       # Σ R_b R_aᵀ
+    U, _, Vt = np.linalg.svd(M)
+    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0]) @ Vt
+    pa, pb = a[:, :3, 3], b[:, :3, 3]
+    ac, bc = pa - pa.mean(0), pb - pb.mean(0)
+    var = float(np.sum(ac * ac))
+    s = float(np.sum(bc * (ac @ R.T)) / var) if with_scale and var > 0 else 1.0
+    if not s > 0:
+        s = 1.0
+    return s, R, pb.mean(0) - s * R @ pa.mean(0)
+
+
 def field_frame(c2w_given, c2w_refined) -> Similarity:
-    """The similarity from the frame of the given poses to the frame of the refined ones: the
-    :func:`umeyama` fit of the given camera centres onto the refined centres. Refinement moves
-    each camera a little and all cameras together freely; this is the common part, so the
+    """The similarity from the frame of the given poses to the frame of the refined ones
+    (:func:`pose_similarity` of the given poses onto the refined ones). Refinement moves each
+    camera a little and all cameras together freely; this is the common part, so the
     dataset's frame is kept as well as the given (noisy) poses define it."""
-    a = np.asarray(c2w_given, np.float64).reshape(-1, 4, 4)[:, :3, 3]
-    b = np.asarray(c2w_refined, np.float64).reshape(-1, 4, 4)[:, :3, 3]
-    return Similarity(*umeyama(a, b))
+    return Similarity(*pose_similarity(c2w_given, c2w_refined))
 
 
 def align_poses(c2w_est, c2w_ref, with_scale: bool = True) -> np.ndarray:
-    """Estimated poses mapped by the similarity that best aligns their centres to the
-    reference centres (:func:`umeyama`, :func:`apply_similarity`). ``(n, 4, 4)`` →
+    """Estimated poses mapped by the similarity that best carries them onto the reference
+    poses (:func:`pose_similarity`, :func:`apply_similarity`). ``(n, 4, 4)`` →
     ``(n, 4, 4)``."""
     est = np.asarray(c2w_est, np.float64).reshape(-1, 4, 4)
     ref = np.asarray(c2w_ref, np.float64).reshape(-1, 4, 4)
-    return apply_similarity(est, *umeyama(est[:, :3, 3], ref[:, :3, 3], with_scale))
+    return apply_similarity(est, *pose_similarity(est, ref, with_scale))
 
 
 def pose_error_summary(c2w_est, c2w_ref, align: bool = True) -> dict:

@@ -1631,14 +1631,16 @@ def check_pose_refine(config: TrainConfig, train_ds, field) -> None:
 
 def pose_refine_notes(train_ds) -> list:
     """A log line (in a list) for ``--pose-refine`` on cameras that all look one way: on two
-    forward-facing captures it made the test PSNR worse (README, Camera poses); else []."""
+    forward-facing captures with pose noise it helped a little, from exact poses it drifted
+    and cost 10 dB (README, Camera poses); else []."""
     from drnerf.loaders import looks_one_way
 
     if not (train_ds.forward_facing or looks_one_way(np.asarray(train_ds.c2w))):
         return []
     return ["note: --pose-refine on cameras that all look one way (a forward-facing capture): "
-            "on two such captures with 1 degree of pose noise it lowered the test PSNR, by "
-            "10 and by 1.7 dB (README, Camera poses): compare with a run without it"]
+            "on two such captures with 1 degree of pose noise it raised the test PSNR by 0.8 "
+            "and 2.2 dB, but from exact poses it drifted by 0.9 degrees and cost 10 dB "
+            "(README, Camera poses): compare with a run without it"]
 
 
 def pose_corrections_for(config: TrainConfig, train_ds, saved: dict | None, field=None):

@@ -100,6 +100,41 @@ def test_align_poses_undoes_a_global_similarity():
     assert summary["rot_max_deg"] < 1e-5 and summary["trans_max"] < 1e-9
 
 
+def test_pose_similarity_recovers_a_similarity_in_closed_form(rng):
+    """Poses moved by x -> s R x + t: the fit gives s, R and t back; without scale, s = 1."""
+    ref = spherical_pose(rng.uniform(0, 360, 12), rng.uniform(5, 60, 12), 4.0)
+    R = P.se3_exp_np([0.4, -1.1, 0.6], [0, 0, 0])[:3, :3]
+    s, t = 1.7, np.array([0.3, -2.0, 5.0])
+    s2, R2, t2 = P.pose_similarity(ref, P.apply_similarity(ref, s, R, t))
+    assert s2 == pytest.approx(s, abs=1e-12)
+    np.testing.assert_allclose(R2, R, atol=1e-12)
+    np.testing.assert_allclose(t2, t, atol=1e-12)
+    assert P.pose_similarity(ref, P.apply_similarity(ref, s, R, t), with_scale=False)[0] == 1.0
+
+
+def test_a_forward_facing_cluster_turned_together_is_aligned_by_its_orientations():
+    """Cameras within 0.5 of a point, all looking down -z (a forward-facing capture), turned
+    together by 3 degrees about their centroid, then each turned by 0.5 degrees and moved by
+    0.1: the centres alone (umeyama) miss the common rotation by more than a degree (3.3), the
+    orientations give it to 0.2 degrees (0.14; the frame a pose-refined run renders
+    through)."""
+    rng = np.random.default_rng(0)
+    n = 20
+    v = rng.normal(size=(n, 3))
+    eye = 0.5 * v / np.linalg.norm(v, axis=1, keepdims=True) * rng.uniform(0, 1, (n, 1)) ** (1 / 3)
+    given = np.tile(np.eye(4), (n, 1, 1))
+    given[:, :3, 3] = eye
+    G = P.se3_exp_np(np.radians(3.0) * np.array([0.6, 0.8, 0.0]), [0, 0, 0])
+    moved = P.perturb_poses(G @ given, 0.5, 0.1, rng)      # 0.5 degrees, 0.1 units each
+
+    def angle(R):
+        return np.degrees(np.arccos(np.clip((np.trace(R @ G[:3, :3].T) - 1) / 2, -1, 1)))
+
+    assert angle(P.umeyama(given[:, :3, 3], moved[:, :3, 3])[1]) > 1.0
+    assert angle(P.pose_similarity(given, moved)[1]) < 0.2
+    assert angle(P.field_frame(given, moved).R) < 0.2
+
+
 def test_perturbed_poses_have_the_exact_noise_magnitudes(rng):
     ref = spherical_pose(np.arange(10) * 36.0, 30.0, 4.0)
     noisy = P.perturb_poses(ref, 2.0, 0.1, rng)

@@ -62,6 +62,17 @@ def field_config(base, overrides: dict):
     return HashGridConfig.from_dict(d)
 
 
+def eval_model(trainer):
+    """The trainer's model as ``drnerf eval`` renders the run: with ``--pose-refine``
+    (``pose_refine=true``) through the run's frame (the similarity from the dataset's frame
+    to the field's, :meth:`drnerf.train.Trainer.field_frame`), else as it is."""
+    if trainer.poses is None:
+        return trainer.model
+    model = trainer.model.replace()
+    model.frame = trainer.field_frame()
+    return model
+
+
 def test_psnr(model, test_ds, gt, supersample: int = 1) -> float:
     """Mean PSNR over the test views (drnerf.train's protocol: white, clipped); with
     ``supersample`` S > 1 each pixel is the mean of S x S rays (``drnerf eval --supersample``)."""
@@ -147,9 +158,10 @@ def bench_drnerf(data, args, test_ds, gt, log, ablate: str | None = None) -> dic
     supersampled = []                        # PSNR under --supersample, one per evaluation
 
     def evaluate():
-        psnr = test_psnr(trainer.model, test_ds, gt)
+        psnr = test_psnr(eval_model(trainer), test_ds, gt)
         if args.supersample > 1:
-            supersampled.append(round(test_psnr(trainer.model, test_ds, gt, args.supersample), 3))
+            supersampled.append(round(test_psnr(eval_model(trainer), test_ds, gt,
+                                                args.supersample), 3))
             log(f"  step {trainer.step:6d}  {args.supersample}x{args.supersample} test PSNR "
                 f"{supersampled[-1]:6.2f} dB")
         return psnr

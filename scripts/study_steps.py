@@ -103,8 +103,9 @@ def run_one(data: str, run_dir: str, iters: int, seed: int, overrides: dict) -> 
     status = trainer.run()
     test_ds = load_dataset(data, "test")
     gt = np.clip(test_ds.composited((1.0, 1.0, 1.0)), 0, 1)
-    return {"steps": int(status["step"]), "centre": test_psnr(trainer.model, test_ds, gt),
-            "2x2": test_psnr(trainer.model, test_ds, gt, supersample=2)}
+    model = bench_fast.eval_model(trainer)      # a pose-refined run: through its frame
+    return {"steps": int(status["step"]), "centre": test_psnr(model, test_ds, gt),
+            "2x2": test_psnr(model, test_ds, gt, supersample=2)}
 
 
 def launch(args, name: str, overrides: dict, seed: int) -> dict:

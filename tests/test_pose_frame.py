@@ -182,6 +182,29 @@ def test_pose_refine_records_the_field_frame_and_writes_poses_in_the_datasets(sp
     np.testing.assert_allclose(left.t, 0.0, atol=1e-9)
 
 
+def test_the_benchmarks_score_a_pose_refined_trainer_through_its_frame(sphere_data, tmp_path):
+    """scripts/bench_fast.py's eval_model (study_steps.py's too): a --pose-refine trainer's
+    model renders through the trainer's frame, as drnerf eval renders the saved run; a plain
+    trainer's model is the trainer's own."""
+    from script_module import load_script
+
+    from drnerf.train import TrainConfig, build_trainer
+
+    eval_model = load_script("bench_fast").eval_model
+    cfg = TrainConfig(field="tiny", iters=20, batch_rays=64, val_every=0, ckpt_every=0,
+                      pose_refine=True, pose_warmup=5, pose_lr=0.01)
+    trainer = build_trainer(sphere_data, tmp_path / "run", cfg, progress=False)
+    trainer.run()
+    model, frame = eval_model(trainer), trainer.field_frame()
+    assert model is not trainer.model and model.field is trainer.model.field
+    assert model.frame.to_dict() == frame.to_dict()
+    assert np.degrees(np.arccos(np.clip((np.trace(frame.R) - 1) / 2, -1, 1))) > 1e-4
+    plain = build_trainer(sphere_data, tmp_path / "plain",
+                          TrainConfig(field="tiny", iters=2, batch_rays=64, val_every=0,
+                                      ckpt_every=0), progress=False)
+    assert eval_model(plain) is plain.model
+
+
 # ------------------------------------------------------------------- evaluation in the refined frame
 
 def _moved_copy(root, dst, s, R, t):

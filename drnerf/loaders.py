@@ -1204,6 +1204,8 @@ def _load_llff(root: Path, split: str, downscale: int) -> Dataset:
     chosen = _held_out_split(n, split, root, "LLFF data")
     first = files[chosen[0]]
     h, w = read_image(first).shape[:2]
+    notes = prescaled_notes(first, root, int(downscale), factor, (w, h),
+                            (float(poses[chosen[0], 1, 4]), float(poses[chosen[0], 0, 4])))
     K_all = []
     for i in range(n):
         H0, W0, f0 = poses[i, :, 4]
@@ -1213,7 +1215,7 @@ def _load_llff(root: Path, split: str, downscale: int) -> Dataset:
                             "(rotated images?)")
         K_all.append(Intrinsics(f0 * w / W0, f0 * h / H0, 0.5 * w, 0.5 * h, w, h))
     return _capture_dataset(root, split, "llff", where, c2w_all, K_all, files, chosen, bds,
-                            factor, [None] * n)
+                            factor, [None] * n, notes)
 
 
 #: A capture is forward-facing when its cameras' mean viewing direction (of unit vectors) is
@@ -1243,9 +1245,25 @@ def _held_out_split(n: int, split: str, root: Path, kind: str) -> np.ndarray:
     return chosen
 
 
+def prescaled_notes(first: Path, root: Path, downscale: int, factor: int, size: tuple,
+                    full: tuple) -> list:
+    """A note (in a list) when ``--downscale f`` read a pre-downscaled ``images_<f>/`` whose
+    first image (``size``: width, height) is not 1/f of the ``full`` size the capture declares
+    (rounding allowed): the intrinsics follow the images, so training runs at their size; else
+    []. ``factor``: what is still to apply (1 when the folder was read)."""
+    if downscale <= 1 or factor != 1:
+        return []
+    (w, h), (W0, H0) = size, full
+    if abs(w * downscale - W0) <= downscale and abs(h * downscale - H0) <= downscale:
+        return []
+    return [f"note: {first.parent.relative_to(root)}/ holds {w}x{h} images, 1/{W0 / w:.3g} of "
+            f"the {W0:g}x{H0:g} the capture declares, not 1/{downscale}: training runs at "
+            f"{w}x{h} (the intrinsics follow the images)"]
+
+
 def _capture_dataset(root: Path, split: str, fmt: str, where: str, c2w_file: np.ndarray,
                      K_all: list, files: list, chosen, bds: np.ndarray, factor: int,
-                     coeffs: list) -> Dataset:
+                     coeffs: list, notes: list | None = None) -> Dataset:
     """One split of a real capture whose poses are in an arbitrary world frame (LLFF,
     COLMAP): the poses put upright (:func:`upright_frame`), the chosen images loaded (lens
     distortion ``coeffs[i]`` removed), and the box: every frustum between 0.9 x its near
@@ -1276,7 +1294,7 @@ def _capture_dataset(root: Path, split: str, fmt: str, where: str, c2w_file: np.
                    depth_bounds=None if bds is None else
                    (float(bds[:, 0].min()), float(bds[:, 1].max())),
                    forward_facing=forward, world_from_file=world_from_file,
-                   box_guessed=not forward)
+                   box_guessed=not forward, notes=list(notes or []))
 
 
 # --------------------------------------------------------------------------------------------
@@ -1352,6 +1370,8 @@ def _load_colmap(root: Path, split: str, downscale: int) -> Dataset:
     first = files[chosen[0]]
     h, w = read_image(first).shape[:2]
     cam0 = cams[images[chosen[0]].camera_id]
+    notes = prescaled_notes(first, root, int(downscale), factor, (w, h),
+                            (cam0.width, cam0.height))
     sx, sy = w / cam0.width, h / cam0.height
     if abs(sx / sy - 1.0) > 0.02:
         raise UserError(f"{where}: camera {cam0.id} is {cam0.width}x{cam0.height}, but "
@@ -1369,7 +1389,7 @@ def _load_colmap(root: Path, split: str, downscale: int) -> Dataset:
         coeffs.append(c)
     bds = None if points is None else colmap_depth_bounds(images, points, where)
     return _capture_dataset(root, split, "colmap", where, c2w_file, K_all, files, chosen, bds,
-                            factor, coeffs)
+                            factor, coeffs, notes)
 
 
 # --------------------------------------------------------------------------------------------

@@ -244,6 +244,25 @@ def test_colmap_bounds_use_only_points_in_front_and_fill_images_without_points(t
     assert looks_one_way(dome[1::2])                             # 60° alone: 0.866, one way
 
 
+def test_colmap_images_2_of_another_size_is_noted(tmp_path, rng):
+    """images_2/ holding quarter-size images of a model of 32x24 cameras: read as they are
+    (intrinsics scaled to 8x6), with one note."""
+    import shutil
+
+    centre = np.zeros(3)
+    c2w = np.stack([look_at(4.0 * np.array([math.cos(a), math.sin(a), 0.2]), centre)
+                    for a in np.linspace(0, 2 * math.pi, 8, endpoint=False)])
+    write_capture(tmp_path, rng, c2w, h=24, w=32, fx=28.0, fy=30.0,
+                  folders=("images", "images_4"))
+    shutil.move(tmp_path / "images_4", tmp_path / "images_2")
+    ds = load_dataset(tmp_path, "train", downscale=2)
+    K = ds.intrinsics[0]
+    assert (K.fx, K.fy, K.width, K.height) == (7.0, 7.5, 8, 6)
+    assert [n for n in ds.notes if "images_2/" in n] == [
+        "note: images_2/ holds 8x6 images, 1/4 of the 32x24 the capture declares, not 1/2: "
+        "training runs at 8x6 (the intrinsics follow the images)"]
+
+
 def test_colmap_cameras_around_an_object_and_downscaled_images(tmp_path, rng):
     """A ring of cameras about (5, -2, 1): the cube about it (as LLFF's); --downscale 2 reads
     images_2/ with the intrinsics scaled to its size, and without it area-downscales."""
@@ -259,6 +278,7 @@ def test_colmap_cameras_around_an_object_and_downscaled_images(tmp_path, rng):
     np.testing.assert_allclose(ds.images[0, ..., :3], images[("images_2", 1)], atol=1e-6)
     K = ds.intrinsics[0]
     assert (K.fx, K.fy, K.cx, K.cy, K.width, K.height) == (3.5, 3.75, 2.0, 1.5, 4, 3)
+    assert not any("not 1/2" in n for n in ds.notes)
     # a model of known poses, not triangulated (no points3D): the same cameras and box
     (tmp_path / "sparse" / "0" / "points3D.bin").rename(tmp_path / "points3D.bin")
     bare = load_dataset(tmp_path, "train", downscale=2)

@@ -472,6 +472,24 @@ def test_llff_downscale_prefers_the_published_smaller_images(tmp_path, rng):
     full = np.concatenate([images[("images", 1)], np.ones((6, 8, 1), np.float32)], axis=-1)
     np.testing.assert_allclose(ds.images[0], downscale_rgba(full, 2), atol=1e-6)
     assert (ds.intrinsics[0].fx, ds.intrinsics[0].width) == (3.5, 4)
+    assert not any("not 1/2" in n for n in ds.notes)
+
+
+def test_a_predownscaled_folder_of_another_size_is_noted(tmp_path, rng):
+    """images_2/ that holds quarter-size images (16x12 of a declared 64x48): read as they
+    are, the intrinsics scaled to them (focal 28 -> 7), and one note says so; half-size ones
+    give no note."""
+    import shutil
+
+    c2w = forward_poses(3, rng)
+    write_llff(tmp_path, rng, c2w, h=48, w=64, focal=28.0, folders=("images", "images_4"))
+    shutil.move(tmp_path / "images_4", tmp_path / "images_2")
+    ds = load_dataset(tmp_path, "train", downscale=2)
+    K = ds.intrinsics[0]
+    assert (K.fx, K.width, K.height) == (7.0, 16, 12)
+    assert [n for n in ds.notes if "images_2/" in n] == [
+        "note: images_2/ holds 16x12 images, 1/4 of the 64x48 the capture declares, not 1/2: "
+        "training runs at 16x12 (the intrinsics follow the images)"]
 
 
 def test_llff_bad_input_is_one_line(tmp_path, rng, monkeypatch, capsys):

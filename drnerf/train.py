@@ -149,11 +149,14 @@ class TrainConfig:
     #: first steps (coarse-to-fine, :func:`drnerf.poses.c2f_level_weights`); 0: off; None:
     #: 400 for hash-grid fields, off for others.
     pose_c2f: int | None = None
-    #: What a pose correction's rotation turns the camera about: 'camera' (its centre) or
-    #: 'scene' (the point on its optical axis at the scene centre's distance). On lego 100x100
-    #: (2° / 0.1 noise, 700 steps) 'scene' gave mean rotation error 0.85° (median 0.69°, test
-    #: PSNR 21.9 dB) against 0.95° (0.92°, 19.8 dB), with a few cameras worse (max 6.3° vs 2.2°).
-    pose_pivot: str = "scene"
+    #: What a pose correction's rotation turns the camera about: 'camera' (its centre),
+    #: 'scene' (the point on its optical axis at the scene centre's distance) or 'auto':
+    #: 'camera' when the training cameras all look one way (a forward-facing capture), else
+    #: 'scene'. On lego 100x100 (2° / 0.1 noise, 700 steps) 'scene' gave mean rotation error
+    #: 0.85° (median 0.69°, test PSNR 21.9 dB) against 0.95° (0.92°, 19.8 dB), with a few
+    #: cameras worse (max 6.3° vs 2.2°). On two forward-facing captures (1°, 1500 steps)
+    #: 'camera' gave 26.80 and 28.42 dB against 'scene''s 24.36 and 26.99 (README, Camera poses).
+    pose_pivot: str = "auto"
     #: A learned environment map behind the field (:mod:`drnerf.environment`): 'auto' (when
     #: every training pixel is opaque), 'on' or 'off'.
     environment: str = "auto"
@@ -233,7 +236,8 @@ class TrainConfig:
             (math.isfinite(self.pose_reg) and self.pose_reg >= 0, "pose-reg must be >= 0"),
             (self.pose_warmup >= 0, "pose-warmup must be >= 0"),
             (self.pose_c2f is None or self.pose_c2f >= 0, "pose-c2f must be >= 0"),
-            (self.pose_pivot in ("camera", "scene"), "pose-pivot must be camera or scene"),
+            (self.pose_pivot in ("auto", "camera", "scene"),
+             "pose-pivot must be auto, camera or scene"),
             (self.environment in ("auto", "on", "off"), "environment must be auto, on or off"),
             (self.ndc in ("auto", "on", "off"), "ndc must be auto, on or off"),
             (self.contract in ("auto", "on", "off"), "contract must be auto, on or off"),
@@ -1631,16 +1635,29 @@ def check_pose_refine(config: TrainConfig, train_ds, field) -> None:
 
 def pose_refine_notes(train_ds) -> list:
     """A log line (in a list) for ``--pose-refine`` on cameras that all look one way: on two
-    forward-facing captures with pose noise it helped a little, from exact poses it drifted
-    and cost 10 dB (README, Camera poses); else []."""
+    forward-facing captures with pose noise it helped, from exact poses it drifted and cost
+    6 dB (README, Camera poses); else []."""
     from drnerf.loaders import looks_one_way
 
     if not (train_ds.forward_facing or looks_one_way(np.asarray(train_ds.c2w))):
         return []
     return ["note: --pose-refine on cameras that all look one way (a forward-facing capture): "
-            "on two such captures with 1 degree of pose noise it raised the test PSNR by 0.8 "
-            "and 2.2 dB, but from exact poses it drifted by 0.9 degrees and cost 10 dB "
-            "(README, Camera poses): compare with a run without it"]
+            "the corrections turn each camera about its centre (--pose-pivot camera); on two "
+            "such captures with 1 degree of pose noise that raised the test PSNR by 3.2 and "
+            "3.6 dB, but from exact poses it drifted by 0.5 degrees and cost 6 dB (README, "
+            "Camera poses): compare with a run without it"]
+
+
+def resolved_pose_pivot(config: TrainConfig, train_ds) -> str:
+    """``config.pose_pivot`` with 'auto' resolved: 'camera' for training cameras that all look
+    one way (a forward-facing capture: there a turn about a point far ahead moves the camera
+    sideways much as a move does, and the refinement drifts), 'scene' otherwise."""
+    if config.pose_pivot != "auto":
+        return config.pose_pivot
+    from drnerf.loaders import looks_one_way
+
+    forward = train_ds.forward_facing or looks_one_way(np.asarray(train_ds.c2w))
+    return "camera" if forward else "scene"
 
 
 def pose_corrections_for(config: TrainConfig, train_ds, saved: dict | None, field=None):
@@ -1655,7 +1672,7 @@ def pose_corrections_for(config: TrainConfig, train_ds, saved: dict | None, fiel
     check_pose_refine(config, train_ds, field)
     hash_levels = hasattr(field, "level_weights")
     pivot = None
-    if config.pose_pivot == "scene":
+    if resolved_pose_pivot(config, train_ds) == "scene":
         centre = np.zeros(3) if train_ds.aabb is None else np.mean(train_ds.aabb, axis=0)
         pivot = scene_pivots(train_ds.c2w, centre)
     poses = PoseCorrections(len(train_ds), config.pose_lr, config.pose_reg, config.pose_warmup,

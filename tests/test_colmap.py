@@ -618,12 +618,11 @@ def test_pose_refine_on_a_capture_writes_its_poses_in_the_files_frame(tmp_path, 
                       pose_lr=0.01)
     build_trainer(tmp_path / "cap", tmp_path / "run", cfg, progress=False).run()
     assert "note: --pose-refine on cameras that all look one way" in \
-        (tmp_path / "run" / "train.log").read_text()          # measured to hurt there
+        (tmp_path / "run" / "train.log").read_text()          # measured to drift there
     ds = load_dataset(tmp_path / "cap", "train")
     z = np.load(tmp_path / "run" / "checkpoint.npz")
     raw = P.apply_correction_np(ds.c2w, z["poses/omega"].reshape(-1, 3),
-                                z["poses/rho"].reshape(-1, 3),
-                                P.scene_pivots(ds.c2w, np.mean(ds.aabb, axis=0)))
+                                z["poses/rho"].reshape(-1, 3), None)   # about their centres
     assert P.pose_error_summary(raw, ds.c2w, align=False)["rot_mean_deg"] > 0.01   # moved
     expect = np.linalg.inv(ds.world_from_file) @ P.field_frame(ds.c2w, raw).inverse().poses(raw)
     written = json.loads((tmp_path / "run" / "transforms_train_refined.json").read_text())

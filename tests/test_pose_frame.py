@@ -267,3 +267,26 @@ def test_eval_with_aligned_poses_renders_in_the_refined_frame(sphere_data, tmp_p
     assert main(["eval", str(run), "--align-poses", str(moved / "transforms_train.json")]) == 2
     err = capsys.readouterr().err
     assert "--pose-refine" in err and len(err.strip().splitlines()) == 1
+
+
+def test_the_pose_pivot_auto_turns_forward_facing_cameras_about_their_centres():
+    """--pose-pivot auto: 'camera' for cameras that all look one way (or a capture marked
+    forward-facing), 'scene' for a ring about an object; a pivot given is kept."""
+    from types import SimpleNamespace
+
+    from drnerf.camera import look_at
+    from drnerf.train import TrainConfig, resolved_pose_pivot
+
+    ahead = np.stack([look_at(np.array([x, 0.0, 0.0]), np.array([0.0, 5.0, 0.0]))
+                      for x in (-0.3, 0.0, 0.3)])
+    ring = np.stack([look_at(4.0 * np.array([np.cos(a), np.sin(a), 0.3]), np.zeros(3))
+                     for a in np.linspace(0, 2 * np.pi, 8, endpoint=False)])
+    auto = TrainConfig(field="tiny", pose_refine=True)
+    assert auto.pose_pivot == "auto"
+    ds = lambda c2w, ff=False: SimpleNamespace(c2w=c2w, forward_facing=ff)  # noqa: E731
+    assert resolved_pose_pivot(auto, ds(ahead)) == "camera"
+    assert resolved_pose_pivot(auto, ds(ring)) == "scene"
+    assert resolved_pose_pivot(auto, ds(ring, ff=True)) == "camera"
+    for given in ("camera", "scene"):
+        cfg = TrainConfig(field="tiny", pose_refine=True, pose_pivot=given)
+        assert resolved_pose_pivot(cfg, ds(ahead)) == resolved_pose_pivot(cfg, ds(ring)) == given

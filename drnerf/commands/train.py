@@ -97,10 +97,11 @@ def add_arguments(parser) -> None:
                         help="with --pose-refine and a hash-grid field: fade the finer hash "
                              "levels in over this many first steps (coarse-to-fine; default 400 "
                              "for hash-grid fields; 0: off)")
-    parser.add_argument("--pose-pivot", choices=["camera", "scene"], default=None,
+    parser.add_argument("--pose-pivot", choices=["auto", "camera", "scene"], default=None,
                         help="with --pose-refine: a correction turns the camera about the point "
-                             "on its axis at the scene centre's distance (scene, default) or about "
-                             "its centre (camera)")
+                             "on its axis at the scene centre's distance (scene) or about its "
+                             "centre (camera); auto (default): camera when the training cameras "
+                             "all look one way (a forward-facing capture), else scene")
     parser.add_argument("--environment", choices=["auto", "on", "off"], default=None,
                         help="learn an environment map behind the field, for images without a "
                              "transparent background (a visible environment map, photos): "

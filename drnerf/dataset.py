@@ -655,9 +655,13 @@ def check_settings(out: Path, settings: dict) -> None:
         if old != settings:
             diff = sorted(k for k in set(settings) | set(old or {})
                           if not old or old.get(k) != settings.get(k))
+            hint = ""
+            if diff == ["views"] and old.get("views") in ("orbit", "sensor", "mixed"):
+                hint = (f": {old['views']} there, {settings.get('views')} here; --views "
+                        f"{old['views']} continues it")
             raise UserError(f"'{out}' holds a dataset rendered with other settings "
-                            f"({', '.join(diff) or 'unreadable settings'} differ): use another "
-                            "--out or delete that folder")
+                            f"({', '.join(diff) or 'unreadable settings'} differ{hint}): use "
+                            "another --out or delete that folder")
     else:
         write_json(path, settings)
 

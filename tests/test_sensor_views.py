@@ -318,7 +318,9 @@ def test_resuming_with_other_views_is_refused(tmp_path, capsys):
             "--val", "1", "--test", "1", "--spp", "1", "--quiet"]
     assert main(args + ["--views", "orbit"]) == 0
     capsys.readouterr()
-    _bad(capsys, args, "views differ")                           # auto: around the sensor
+    _bad(capsys, args, "views differ: orbit there, sensor here; --views orbit continues "
+         "it)")                                                  # auto: around the sensor
+    assert main(args + ["--views", "orbit"]) == 0                # as the hint says
 
 
 @pytest.mark.parametrize("extra,scene,expect", [

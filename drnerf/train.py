@@ -1645,7 +1645,8 @@ def pose_refine_notes(train_ds) -> list:
             "the corrections turn each camera about its centre (--pose-pivot camera); on two "
             "such captures with 1 degree of pose noise that raised the test PSNR by 3.2 and "
             "3.6 dB, but from exact poses it drifted by 0.5 degrees and cost 6 dB (README, "
-            "Camera poses): compare with a run without it"]
+            "Camera poses): compare with a run without it, and for poses thought good try "
+            "--pose-warmup 1000 --pose-c2f 0"]
 
 
 def resolved_pose_pivot(config: TrainConfig, train_ds) -> str:

@@ -796,7 +796,7 @@ def plan_views(cfg: DatasetConfig, scene) -> dict:
         orbit_radius = framing.radius
         if cfg.views == "mixed" or stats["focus"] is None \
                 or orbit_radius <= FAR_ORBIT * stats["focus"]:
-            sensors = _sensors_in_view(scene, probe_cams, (lo, hi))
+            sensors = _sensors_in_view(scene, probe_cams, (lo, hi), stats["focus"])
             if not sensors:
                 if cfg.views == "mixed":
                     raise UserError(f"--views mixed: no sensor of '{cfg.scene}' sees geometry "
@@ -828,16 +828,21 @@ def plan_views(cfg: DatasetConfig, scene) -> dict:
 SENSOR_SHARE = 0.5
 
 
-def _sensors_in_view(scene, probe_cams: list, box) -> list:
+def _sensors_in_view(scene, probe_cams: list, box, first_focus) -> list:
     """[(c2w, Intrinsics at the probe size, focus distance)] of the scene's sensors whose
-    middle of the image sees geometry (:func:`drnerf.framing.probe_statistics`' focus)."""
+    middle of the image sees geometry (:func:`drnerf.framing.probe_statistics`' focus);
+    ``first_focus``: the first sensor's, which :func:`plan_views` has probed already."""
     from drnerf.framing import probe_statistics
 
     lo, hi = box
     out = []
-    for _, c2w, K in probe_cams:
-        o, d, depth, normals = _probe(scene, DepthPass(K, clip_planes(lo, hi)), c2w)
-        focus = probe_statistics(o, d, depth, normals, 0.5 * (lo + hi), _middle(K))["focus"]
+    for k, (_, c2w, K) in enumerate(probe_cams):
+        if k == 0:
+            focus = first_focus
+        else:
+            o, d, depth, normals = _probe(scene, DepthPass(K, clip_planes(lo, hi)), c2w)
+            focus = probe_statistics(o, d, depth, normals, 0.5 * (lo + hi),
+                                     _middle(K))["focus"]
         if focus is not None:
             out.append((np.asarray(c2w, np.float64), K, float(focus)))
     return out
@@ -967,7 +972,7 @@ def dataset_cameras(cfg: DatasetConfig, scene, plan: dict) -> dict:
         cams = {"test": read_poses_file(cfg.poses, cfg.width, cfg.height)}
     else:
         Ks = plan.get("Ks", {})                  # a mixed plan's views: their own K
-        cams = {split: [(c2w, K) for c2w, K in zip(poses, Ks.get(split, [plan["K"]] * len(poses)))]
+        cams = {split: list(zip(poses, Ks.get(split, [plan["K"]] * len(poses))))
                 for split, poses in plan["poses"].items()}
     own = scene_cameras(scene, max(cfg.width, cfg.height))
     if own:

@@ -1537,7 +1537,7 @@ def contract_box(config: TrainConfig, train_ds, backdrop: str | None = None):
     and +3.4 dB on the drnerf datasets of those scenes, whose boxes span their floors."""
     from drnerf.environment import opaque_images
     from drnerf.field import make_config
-    from drnerf.loaders import attention_centre, guess_box, looks_one_way
+    from drnerf.loaders import attention_centre, guess_box
 
     given = run_box(config, train_ds)
     own = given if given is not None else train_ds.aabb
@@ -1546,8 +1546,7 @@ def contract_box(config: TrainConfig, train_ds, backdrop: str | None = None):
             return None
         return np.asarray(DEFAULT_AABB if own is None else own, np.float64).reshape(2, 3)
     c2w = np.asarray(train_ds.c2w, np.float64)
-    one_way = train_ds.forward_facing or looks_one_way(c2w)
-    if ((one_way and not boxed_ahead(train_ds)) or backdrop is not None
+    if ((cameras_look_one_way(train_ds) and not boxed_ahead(train_ds)) or backdrop is not None
             or config.environment == "on"
             or not hasattr(make_config(config.field), "occupancy")
             or not opaque_images(train_ds.images)):
@@ -1564,15 +1563,23 @@ def contract_box(config: TrainConfig, train_ds, backdrop: str | None = None):
     return cube if ratio >= OVERSIZED_BOX else None
 
 
+def cameras_look_one_way(train_ds) -> bool:
+    """Whether the training cameras of ``train_ds`` all look one way: a capture marked
+    forward-facing, or poses that :func:`drnerf.loaders.looks_one_way` finds so."""
+    from drnerf.loaders import looks_one_way
+
+    return bool(train_ds.forward_facing
+                or looks_one_way(np.asarray(train_ds.c2w, np.float64)))
+
+
 def boxed_ahead(train_ds) -> bool:
     """Whether the box of ``train_ds`` is drnerf's guess ahead of cameras that all look one
     way with axes about parallel (:func:`drnerf.loaders.forward_box`): a forward-facing
     capture with nothing in its files that bounds its depth."""
-    from drnerf.loaders import attention_centre, looks_one_way
+    from drnerf.loaders import attention_centre
 
-    c2w = np.asarray(train_ds.c2w, np.float64)
-    return bool(train_ds.box_guessed and (train_ds.forward_facing or looks_one_way(c2w))
-                and attention_centre(c2w) is None)
+    return bool(train_ds.box_guessed and cameras_look_one_way(train_ds)
+                and attention_centre(np.asarray(train_ds.c2w, np.float64)) is None)
 
 
 def backdrop_for(config: TrainConfig, train_ds) -> str | None:
@@ -1637,9 +1644,7 @@ def pose_refine_notes(train_ds) -> list:
     """A log line (in a list) for ``--pose-refine`` on cameras that all look one way: on two
     forward-facing captures with pose noise it helped, from exact poses it drifted and cost
     6 dB (README, Camera poses); else []."""
-    from drnerf.loaders import looks_one_way
-
-    if not (train_ds.forward_facing or looks_one_way(np.asarray(train_ds.c2w))):
+    if not cameras_look_one_way(train_ds):
         return []
     return ["note: --pose-refine on cameras that all look one way (a forward-facing capture): "
             "the corrections turn each camera about its centre (--pose-pivot camera); on two "
@@ -1655,10 +1660,7 @@ def resolved_pose_pivot(config: TrainConfig, train_ds) -> str:
     sideways much as a move does, and the refinement drifts), 'scene' otherwise."""
     if config.pose_pivot != "auto":
         return config.pose_pivot
-    from drnerf.loaders import looks_one_way
-
-    forward = train_ds.forward_facing or looks_one_way(np.asarray(train_ds.c2w))
-    return "camera" if forward else "scene"
+    return "camera" if cameras_look_one_way(train_ds) else "scene"
 
 
 def pose_corrections_for(config: TrainConfig, train_ds, saved: dict | None, field=None):

@@ -308,9 +308,10 @@ def _frame_folders(folder: Path) -> set:
         except (OSError, ValueError, AttributeError):
             continue
         for fr in frames:
-            for key in FRAME_FILE_KEYS:
-                if isinstance(fr, dict) and isinstance(fr.get(key), str):
-                    out.add((folder / fr[key]).resolve().parent)
+            if not isinstance(fr, dict):
+                continue
+            out.update((folder / fr[key]).resolve().parent for key in FRAME_FILE_KEYS
+                       if isinstance(fr.get(key), str))
     if (folder / "poses_bounds.npy").exists() or (folder / "sparse").exists():
         out.update(p.resolve() for p in folder.glob("images*") if p.is_dir())
         if (folder / "masks").is_dir():

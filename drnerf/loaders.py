@@ -1442,7 +1442,8 @@ def load_dataset(path, split: str = "train", downscale: int = 1, bg: str = "whit
     """Load one split of the dataset at ``path`` (see the module docstring for formats).
 
     Args:
-        split: 'train' | 'val' | 'test'. downscale: 1, 2, 4 or 8 (area filter).
+        split: 'train' | 'val' | 'test' (or 'scene': a rendered dataset's views from the
+            scene file's own cameras, ``transforms_scene.json``). downscale: 1, 2, 4 or 8 (area filter).
         bg: 'white' | 'black' | 'random' (stored; see :meth:`Dataset.composited`).
         colorspace: 'srgb' (PNG as stored) or 'linear' (drnerf's ``<file_path>.exr``).
     """
@@ -1453,7 +1454,7 @@ def load_dataset(path, split: str = "train", downscale: int = 1, bg: str = "whit
         raise UserError(f"'{root}' is a file, not a dataset folder{hint}")
     if not root.is_dir():
         raise UserError(f"dataset folder '{root}' does not exist")
-    if split not in SPLITS:
+    if split not in SPLITS and not (split == "scene" and (root / "transforms_scene.json").is_file()):
         raise UserError(f"unknown split {split!r}: choose train, val or test")
     if int(downscale) not in (1, 2, 4, 8):
         raise UserError(f"--downscale must be 1, 2, 4 or 8, got {downscale}")

@@ -2,6 +2,7 @@
 independent reference, drnerf render of the same pose), display images, batch samples,
 saving a view, the training hook (training is unchanged with the viewer), and the command's
 errors."""
+import json
 import math
 import socket
 
@@ -656,3 +657,47 @@ def test_depth_and_opacity_modes_show_the_field_without_its_environment(tiny_run
         np.testing.assert_array_equal(rgb, display_image(full, "RGB", (1.0, 1.0, 1.0), "srgb"))
     finally:
         viewer.close()
+
+
+def test_the_first_viewpoint_is_the_scene_files_own_camera(tmp_path):
+    """A rendered dataset's ``scene`` split (the scene file's sensors) is drawn with the other
+    frustums, and the browser starts on its first camera: its centre, a point on its axis as
+    deep as the box centre lies along it, its vertical field of view. Without the split the
+    first viewpoint is the orbit start."""
+    from drnerf.viewer.app import SPLIT_COLOURS, Viewer, load_splits
+
+    data = tmp_path / "data"
+    viewer_data.make_dataset(data)
+
+    def first_view():
+        viewer = Viewer("127.0.0.1", viewer_data.free_port())
+        names = []
+        add = viewer.server.scene.add_camera_frustum
+        viewer.server.scene.add_camera_frustum = lambda n, *a, **kw: names.append(
+            (n, kw["color"])) or add(n, *a, **kw)
+        try:
+            viewer.show_dataset(load_splits(data))
+            cam = viewer.server.initial_camera
+            return (np.array(cam.position), np.array(cam.look_at), float(cam.fov), names)
+        finally:
+            viewer.close()
+
+    pos, target, fov, names = first_view()
+    assert np.linalg.norm(pos) == pytest.approx(1.8 * 3.5) and np.allclose(target, 0.0)
+    assert fov == pytest.approx(math.radians(60.0)) and not any("/scene/" in n for n, _ in names)
+
+    # a camera at (2, -3, 1) looking at (0.5, 0, 0.2), 20x10 pixels, 0.6 rad across
+    c2w = look_at(np.array([2.0, -3.0, 1.0]), np.array([0.5, 0.0, 0.2]), np.array([0.0, 0.0, 1.0]))
+    img = np.zeros((10, 20, 4), np.float32)
+    (data / "scene").mkdir()
+    viewer_data.write_png(data / "scene" / "r_0.png", img)
+    (data / "transforms_scene.json").write_text(json.dumps(
+        {"camera_angle_x": 0.6, "frames": [{"file_path": "./scene/r_0",
+                                             "transform_matrix": c2w.tolist()}]}))
+    pos, target, fov, names = first_view()
+    np.testing.assert_allclose(pos, [2.0, -3.0, 1.0], atol=1e-9)
+    axis = np.array([-1.5, 3.0, -0.8]) / np.linalg.norm([-1.5, 3.0, -0.8])
+    depth = float(np.array([-2.0, 3.0, -1.0]) @ axis)           # the box centre (0, 0, 0) on it
+    np.testing.assert_allclose(target, pos + depth * axis, atol=1e-9)
+    assert fov == pytest.approx(2.0 * math.atan(10 / 20 * math.tan(0.3)), rel=1e-9)
+    assert ("/cameras/scene/0", SPLIT_COLOURS["scene"]) in names

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from drnerf.dataset import SCENE_SPLIT
 from drnerf.errors import UserError
 from drnerf.viewer.display import MODES, background_in_model_space, display_image
 from drnerf.viewer.geometry import (BrowserCamera, box_edges, browser_camera_from_pose,
@@ -29,7 +30,8 @@ from drnerf.viewer.geometry import (BrowserCamera, box_edges, browser_camera_fro
                                     thumbnail, up_direction, weight_colours)
 
 #: Frustum colours per split (RGB 0-255).
-SPLIT_COLOURS = {"train": (230, 70, 30), "val": (40, 170, 60), "test": (40, 90, 230)}
+SPLIT_COLOURS = {"train": (230, 70, 30), "val": (40, 170, 60), "test": (40, 90, 230),
+                 "scene": (0, 190, 200)}
 STILL_S = 0.3
 LOW_RES_DIVISOR = 4
 #: Largest number of occupied cells drawn (an evenly strided subset beyond it).
@@ -154,14 +156,17 @@ class Viewer:
         scene.add_line_segments("/up", np.array([[centre, centre + 0.6 * size * up]], np.float32),
                                 (230, 200, 0), thickness=4.0, thickness_units="screen")
         scene.add_label("/up/label", "up", position=tuple(centre + 0.65 * size * up))
-        start, target = orbit_start(all_c2w, centre, up), centre
+        start, target, fov = orbit_start(all_c2w, centre, up), centre, float(np.radians(60.0))
         circle = _sensor_circle(splits)
         if circle is not None:   # views around a scene's sensor (a room): start at the sensor
             start, target = circle["c2w"][:3, 3], circle["focus"]
+        if SCENE_SPLIT in splits and len(splits[SCENE_SPLIT]):   # the scene file's own camera
+            start, target, fov = scene_camera_start(splits[SCENE_SPLIT], centre,
+                                                    None if circle is None else circle["focus"])
         cam = self.server.initial_camera
         cam.position, cam.look_at = tuple(float(v) for v in start), tuple(float(v) for v in target)
         cam.up = tuple(float(v) for v in up)
-        cam.fov = float(np.radians(60.0))
+        cam.fov = fov
 
     def _add_frustums(self, splits: dict, scale: float) -> None:
         for split, ds in splits.items():
@@ -437,10 +442,23 @@ def _sensor_circle(splits: dict):
     return None
 
 
+def scene_camera_start(ds, centre, focus=None) -> tuple:
+    """The first viewpoint on the first of a scene file's own cameras (``ds``, the dataset's
+    ``scene`` split): (position, look-at point, vertical field of view in radians). The
+    look-at point lies on the camera's axis, as far as ``focus`` (else the box centre
+    ``centre``) lies along it, at least 1e-3 of the way to the centre."""
+    c2w = np.asarray(ds.c2w[0], np.float64)
+    position, forward = c2w[:3, 3], -c2w[:3, 2]             # OpenGL: the camera looks down -Z
+    aim = np.asarray(centre if focus is None else focus, np.float64) - position
+    depth = max(float(aim @ forward), 1e-3 * float(np.linalg.norm(aim)), 1e-6)
+    fov = browser_camera_from_pose(c2w, ds.intrinsics[0]).fov_y
+    return position, position + depth * forward, float(fov)
+
+
 def load_splits(data, downscale: int = 1) -> dict:
     """Every split the dataset has, as stored for display (sRGB): {name: drnerf Dataset}
-    (train, val, test order)."""
+    (train, val, test order, then the scene file's own cameras of a rendered dataset)."""
     from drnerf.loaders import has_split, load_dataset
 
     return {s: load_dataset(data, s, downscale=downscale)
-            for s in ("train", "val", "test") if has_split(data, s)}
+            for s in ("train", "val", "test", SCENE_SPLIT) if has_split(data, s)}

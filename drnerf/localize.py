@@ -121,22 +121,34 @@ def intrinsics_for(pose_meta: dict, data, width: int, height: int, downscale: in
 
 
 def _dataset_intrinsics(data, width: int, height: int, downscale: int, image_name):
-    """The camera of the run's dataset for a W x H image (see :func:`intrinsics_for`)."""
+    """The camera of the run's dataset for a W x H image (see :func:`intrinsics_for`): the
+    view of the image's file name, else the first of its size, else the first view scaled to
+    the image if the aspect agrees. The splits are read one at a time (train, val, test), their
+    images dropped before the next, and the search stops at the first view of that name (or,
+    without a name, of that size)."""
     from drnerf.loaders import has_split, load_dataset
     from drnerf.views import resize_intrinsics
 
-    views = []
+    name = None if image_name is None else Path(image_name).name
+    first = sized = None
     for split in ("train", "val", "test"):
-        if has_split(data, split):
-            ds = load_dataset(data, split, downscale=downscale)
-            names = ds.names or [None] * len(ds)
-            views += [(Path(str(n)).name if n else None, K) for n, K in zip(names, ds.intrinsics)]
-    named = [K for n, K in views if image_name is not None and n == Path(image_name).name]
-    sized = [K for _, K in views if (K.width, K.height) == (width, height)]
-    for K in named + sized:
-        if (K.width, K.height) == (width, height):
-            return K
-    K = views[0][1] if views else None
+        if not has_split(data, split):
+            continue
+        ds = load_dataset(data, split, downscale=downscale)
+        names, Ks = ds.names or [None] * len(ds), list(ds.intrinsics)
+        del ds
+        first = first or (Ks[0] if Ks else None)
+        for n, K in zip(names, Ks):
+            if name is not None and n and Path(str(n)).name == name \
+                    and (K.width, K.height) == (width, height):
+                return K
+            if sized is None and (K.width, K.height) == (width, height):
+                sized = K
+        if sized is not None and name is None:
+            return sized
+    if sized is not None:
+        return sized
+    K = first
     if K is not None and round(K.height * width / K.width) == height:
         return resize_intrinsics(K, width=width)
     have = f"{K.width}x{K.height}" if K is not None else "none"

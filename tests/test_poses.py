@@ -2,6 +2,7 @@
 references, alignment, pose noise, corrected rays, and derivatives of the training and
 localisation losses with respect to pose corrections against central finite differences."""
 import json
+from pathlib import Path
 
 import drjit as dr
 import mitsuba as mi
@@ -513,6 +514,49 @@ def test_frames_match_by_path_without_dot_or_extension(tmp_path, capsys):
 def _pose_file(path, c2w, **extra):
     path.write_text(json.dumps({**extra, "frames": [{"transform_matrix": np.asarray(c2w).tolist()}]}))
     return str(path)
+
+
+def test_localize_finds_the_camera_of_the_image_in_the_dataset_one_split_at_a_time(
+        tmp_path, monkeypatch):
+    """Without intrinsics in --init, localize takes the dataset's camera: the view of the
+    image's name, else the first of the image's size, else the first scaled to it. Splits
+    are read one at a time and the search stops at the first match (a published dataset's
+    800x800 images would otherwise all be in memory at once)."""
+    import sys
+
+    import drnerf.loaders as L
+    from drnerf.localize import _dataset_intrinsics
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    import viewer_data
+
+    data = tmp_path / "data"
+    viewer_data.make_dataset(data)
+    meta = json.loads((data / "transforms_test.json").read_text())
+    meta["camera_angle_x"] = 0.5
+    meta["frames"][2]["file_path"] = "./test/special"
+    (data / "test" / "r_2.png").rename(data / "test" / "special.png")
+    (data / "transforms_test.json").write_text(json.dumps(meta))
+    loaded, load = [], L.load_dataset
+    monkeypatch.setattr(L, "load_dataset", lambda d, split, **kw: loaded.append(split) or
+                        load(d, split, **kw))
+
+    def find(w, h, name):
+        loaded.clear()
+        return _dataset_intrinsics(data, w, h, 1, name), list(loaded)
+
+    fx = lambda angle, w: 0.5 * w / np.tan(0.5 * angle)
+    K, read = find(16, 12, "elsewhere/special.png")
+    assert K.fx == pytest.approx(fx(0.5, 16)) and read == ["train", "val", "test"]
+    K, read = find(16, 12, None)
+    assert K.fx == pytest.approx(fx(0.8, 16)) and read == ["train"]
+    K, read = find(16, 12, "r_1.png")
+    assert K.fx == pytest.approx(fx(0.8, 16)) and read == ["train"]
+    K, read = find(32, 24, None)
+    assert (K.width, K.height, K.fx) == (32, 24, pytest.approx(fx(0.8, 32)))
+    with pytest.raises(UserError, match=r"the image is 16x16.*no camera of that size or aspect "
+                                        r"\(16x12\)"):
+        find(16, 16, None)
 
 
 @pytest.mark.parametrize("method", ["lm", "adam"])

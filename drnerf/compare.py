@@ -174,6 +174,28 @@ def _layer(planes: dict, suffixes) -> list | None:
     return [f"{found[0]}.{s}" for s in suffixes] if len(found) == 1 else None
 
 
+def _depth_layer(planes: dict) -> list | None:
+    """The depth channel of a file whose depth sits in a layer, if exactly one matches: the one
+    channel of a layer named like a depth (Mitsuba's aov integrator writes ``depth.T``), else a
+    layer's depth-named channel (``L.Z``, ``L.depth``) unless the layer is a vector (it has
+    ``L.X`` and ``L.Y``: the ``.Z`` of a normal or a position is no depth)."""
+    layers: dict = {}
+    for n in planes:
+        if "." in n:
+            L, c = n.rsplit(".", 1)
+            layers.setdefault(L, []).append(c)
+    named = [f"{L}.{cs[0]}" for L, cs in sorted(layers.items())
+             if L.rsplit(".", 1)[-1] in DEPTH_NAMES and len(cs) == 1]
+    if len(named) == 1:
+        return named
+    for d in DEPTH_NAMES:
+        found = [f"{L}.{d}" for L, cs in sorted(layers.items())
+                 if d in cs and not {"X", "Y"} <= set(cs)]
+        if len(found) == 1:
+            return found
+    return None
+
+
 def channel_group(token: str) -> str:
     """The group a ``--channels`` token names: 'rgb', 'a' (also 'alpha'), 'depth' (also 'z'),
     any case; any other token is a channel name or layer prefix, as given."""
@@ -198,8 +220,7 @@ def resolve_channels(token: str, ch: Channels) -> tuple[list, bool]:
         found = (["A"] if "A" in p else _layer(p, ["A"]), False)
     elif t == "depth":
         direct = [n for n in DEPTH_NAMES if n in p]
-        layered = next((_layer(p, [n]) for n in DEPTH_NAMES if _layer(p, [n])), None)
-        found = (direct[:1] or layered, False)
+        found = (direct[:1] or _depth_layer(p), False)
     elif token in p:
         found = ([token], False)
     elif all(f"{token}.{s}" in p for s in "RGB"):

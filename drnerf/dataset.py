@@ -342,6 +342,13 @@ def load_scene(path, need_shapes: bool = True, params=()):
         raise UserError(f"Mitsuba cannot load scene '{path}': {_one_line(exc)}") from None
     if need_shapes and len(scene.shapes()) == 0:
         raise UserError(f"scene '{path}' has no shapes: nothing to render (add a <shape>)")
+    for i, sensor in enumerate(scene.sensors()):
+        film = sensor.film()
+        (W, H), (w, h) = (tuple(int(v) for v in s) for s in (film.size(), film.crop_size()))
+        if min(w, h) < 1:
+            size = f"{W}x{H}" + (f", its crop window {w}x{h}" if (w, h) != (W, H) else "")
+            raise UserError(f"scene '{path}': sensor {i}'s film is {size} pixels; give its "
+                            "film a width and a height of at least 1")
     return scene
 
 
@@ -980,10 +987,24 @@ def dataset_cameras(cfg: DatasetConfig, scene, plan: dict) -> dict:
     return cams
 
 
+def _discard(out: Path, todo: list, cameras: dict) -> None:
+    """Remove what a first run into ``out`` wrote (its views ``todo``, its settings, the
+    folders it left empty), so that a second run with other settings starts afresh."""
+    for split, k, *_ in todo:
+        for path in view_paths(out, split, k):
+            path.unlink(missing_ok=True)
+    (out / SETTINGS_FILE).unlink(missing_ok=True)
+    for folder in [out / split for split in cameras] + [out]:
+        with contextlib.suppress(OSError):
+            folder.rmdir()                                # only when empty
+
+
 def integrator_name(integrator) -> str:
-    """A Mitsuba integrator's class as Mitsuba prints it (e.g. 'AOVIntegrator'; Python sees
-    every one as a SamplingIntegrator)."""
-    return str(integrator).split("[")[0].strip()
+    """A Mitsuba integrator's class (e.g. 'AOVIntegrator', 'MomentIntegrator'): its
+    ``class_name()``, which Mitsuba's printed form does not always give (3.9 prints a moment
+    integrator as 'Scene[...]')."""
+    name = getattr(integrator, "class_name", None)
+    return str(name()) if callable(name) else str(integrator).split("[")[0].strip()
 
 
 #: Mitsuba integrators whose "colour" is another quantity, which no dataset's images hold.
@@ -1170,22 +1191,24 @@ def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
     t0 = time.perf_counter()
     bar = tqdm(todo, unit="view", desc=Path(cfg.scene).stem,
                disable=not show_progress(progress), dynamic_ncols=True)
-    for split, k, c2w, K, g in bar:
-        key = (K, cfg.split_spp(split))    # one pair of sensors per image size and spp
-        if key not in renderers:
-            renderers[key] = ViewRenderer(scene, K, key[1], cfg.max_depth, integrator, clips)
-        view = renderers[key].render(c2w, view_seed(cfg.seed, g))
-        seen = seen or bool(np.any(view["rgba"][..., 3] > 0))
-        write_view(out, split, k, view)
-    bar.close()
-    if todo and len(todo) == len(views) and not seen:
-        for split, k, *_ in todo:               # so that a second run does not complete them
-            for path in view_paths(out, split, k):
-                path.unlink(missing_ok=True)
-        (out / SETTINGS_FILE).unlink(missing_ok=True)    # the fix changes them: start afresh
-        for folder in [out / split for split in cameras] + [out]:
-            with contextlib.suppress(OSError):
-                folder.rmdir()                            # only when empty
+    fresh = bool(todo) and len(todo) == len(views)       # nothing of it was here before
+    try:
+        for split, k, c2w, K, g in bar:
+            key = (K, cfg.split_spp(split))    # one pair of sensors per image size and spp
+            if key not in renderers:
+                renderers[key] = ViewRenderer(scene, K, key[1], cfg.max_depth, integrator,
+                                              clips)
+            view = renderers[key].render(c2w, view_seed(cfg.seed, g))
+            seen = seen or bool(np.any(view["rgba"][..., 3] > 0))
+            write_view(out, split, k, view)
+    except UserError:
+        if fresh:                  # a refused first run leaves nothing that blocks the next
+            _discard(out, todo, cameras)
+        raise
+    finally:
+        bar.close()
+    if fresh and not seen:
+        _discard(out, todo, cameras)
         raise UserError(f"'{cfg.scene}': every one of the {len(views)} rendered views is empty "
                         "(no pixel meets geometry): the cameras miss the scene. Check its "
                         "framing (--center, --radius, --up, or the sensor's pose); nothing was "

@@ -171,6 +171,28 @@ def test_channel_groups_layers_and_depth_names(tmp_path, capsys, rng):
         10 * math.log10(peak ** 2 / np.mean((zb32 - za32) ** 2.0)), rel=1e-6)
 
 
+def test_depth_of_a_mitsuba_aov_file_is_its_depth_layer_not_a_normals_z(tmp_path, capsys, rng):
+    """Mitsuba's aov integrator (``aovs="depth:depth,normals:sh_normal"``) writes R, G, B,
+    depth.T and normals.X/Y/Z: 'depth' is depth.T. A layer's .Z is a depth only when the
+    layer is no vector, so a file whose depth layer has another name is an error that lists
+    its channels, not the normal's Z compared as depth."""
+    rgb, depth, n = rng.random((6, 5, 3)), 1 + 3 * rng.random((6, 5)), rng.random((6, 5, 3))
+    planes = {"R": rgb[..., 0], "G": rgb[..., 1], "B": rgb[..., 2], "depth.T": depth,
+              "normals.X": n[..., 0], "normals.Y": n[..., 1], "normals.Z": n[..., 2]}
+    write_exr(tmp_path / "a.exr", planes, half=False)
+    write_exr(tmp_path / "b.exr", {**planes, "depth.T": depth + 0.5}, half=False)
+    status, _, _ = _run(capsys, tmp_path / "a.exr", tmp_path / "b.exr", "--channels", "depth",
+                        "--metrics", "mae", "--json", tmp_path / "r.json")
+    row, = _json(tmp_path / "r.json")["pairs"]
+    assert status == 0 and row["channels"] == ["depth.T"]
+    assert row["values"]["mae"] == pytest.approx(0.5, rel=1e-6)
+    other = {k.replace("depth.T", "dd.T"): v for k, v in planes.items()}
+    write_exr(tmp_path / "c.exr", other, half=False)
+    status, _, err = _run(capsys, tmp_path / "c.exr", tmp_path / "c.exr", "--channels", "depth")
+    assert status == 2 and len(err) == 1
+    assert "has no channel(s) for 'depth' (it has: B, G, R, dd.T, normals.X" in err[0]
+
+
 def test_mask_alpha_ignores_transparent_pixels(tmp_path, capsys, rng):
     a = np.concatenate([rng.random((16, 16, 3)), np.ones((16, 16, 1))], axis=-1)
     a[:, 8:, 3] = 0.0

@@ -398,6 +398,15 @@ def test_bad_scene_files(tmp_path, capsys):
     empty = tmp_path / "empty.xml"
     empty.write_text('<scene version="3.0.0"><emitter type="constant"/></scene>')
     _bad(tmp_path, capsys, [str(empty)] + out, "has no shapes")
+    zero = tmp_path / "zero.xml"        # Mitsuba loads a film of width 0 without a word
+    zero.write_text('<scene version="3.0.0"><default name="w" value="0"/><shape type="sphere"/>'
+                    '<emitter type="constant"/><sensor type="perspective">'
+                    '<float name="fov" value="45"/><film type="hdrfilm">'
+                    '<integer name="width" value="$w"/><integer name="height" value="180"/>'
+                    '</film></sensor></scene>')
+    _bad(tmp_path, capsys, [str(zero)] + out, "sensor 0's film is 0x180 pixels; give its film a "
+                                              "width and a height of at least 1")
+    assert not (tmp_path / "o").exists()
 
 
 @pytest.mark.parametrize("argv,expect", [

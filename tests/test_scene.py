@@ -10,6 +10,8 @@ import pytest
 
 from drnerf.camera import Intrinsics, look_at, rays_numpy
 from drnerf.cli import main
+from drnerf.dataset import SETTINGS_FILE
+from drnerf.errors import UserError
 from drnerf.io import read_exr, read_image
 from test_dataset import _make_scenes_module, _ray_sphere
 
@@ -611,7 +613,44 @@ def test_a_depth_integrator_or_an_aov_one_is_refused(tmp_path, capsys):
                                 '<integrator type="path"/></integrator>')
     _bad(capsys, ["dataset", str(xml), "--out", str(tmp_path / "o"), "--integrator", "scene",
                   "--res", "8", "--quiet"], "is an aov integrator, whose inner integrator")
+    for inner in ('<integrator type="path"/>', ""):   # Mitsuba prints this one as 'Scene[...]'
+        xml = _lit_sphere(tmp_path, f'<integrator type="moment">{inner}</integrator>')
+        _bad(capsys, ["dataset", str(xml), "--out", str(tmp_path / "o"), "--integrator",
+                      "scene", "--res", "8", "--quiet"], "(MomentIntegrator) renders moments "
+                      "of its inner integrator's samples, not colour; use --integrator path")
     assert not (tmp_path / "o").exists()
+
+
+def test_a_first_run_refused_while_rendering_leaves_nothing_behind(tmp_path, capsys,
+                                                                   monkeypatch):
+    """A first run into a folder that fails on a view (here the colour integrator's channels,
+    as an integrator with AOVs of its own would) removes what it wrote, its settings record
+    included, so the corrected command with other settings is not refused as a folder of
+    other settings; a folder that held views before keeps them."""
+    import drnerf.dataset as D
+
+    xml = _lit_sphere(tmp_path, "")
+    out = tmp_path / "o"
+    args = ["dataset", str(xml), "--out", str(out), "--res", "8", "--train", "2", "--val", "1",
+            "--test", "1", "--spp", "1", "--quiet"]
+    calls, render = [], D.ViewRenderer.render
+
+    def fail_third(self, *a, **kw):
+        calls.append(1)
+        if len(calls) == 3:
+            raise UserError("the colour integrator (X) returned 10 channels, not RGBA")
+        return render(self, *a, **kw)
+
+    monkeypatch.setattr(D.ViewRenderer, "render", fail_third)
+    _bad(capsys, args, "returned 10 channels, not RGBA")
+    assert not out.exists()
+    monkeypatch.setattr(D.ViewRenderer, "render", render)
+    assert main(args + ["--spp", "2"]) == 0                      # other settings: accepted
+    (out / "test" / "r_0.png").unlink()                          # one view to render again
+    monkeypatch.setattr(D.ViewRenderer, "render", fail_third)
+    calls[:] = [1, 1]
+    _bad(capsys, args + ["--spp", "2"], "returned 10 channels, not RGBA")
+    assert (out / "train" / "r_0.png").is_file() and (out / SETTINGS_FILE).is_file()
 
 
 def test_render_scene_supersampled_equals_the_run_supersampled(community, tmp_path):

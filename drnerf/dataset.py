@@ -372,12 +372,15 @@ def clip_planes(lo, hi) -> tuple:
 class DepthPass:
     """Exact depth and normals for one K: one non-jittered sample at each pixel centre (aov
     integrator, box filter). The sensor is built once and re-posed through ``mi.traverse``.
-    ``clips``: its (near_clip, far_clip) (:func:`clip_planes`)."""
+    ``clips``: its (near_clip, far_clip) (:func:`clip_planes`). ``hide_emitters``: the colour
+    pass hides emitters, so its camera rays pass through the shapes that emit light (Mitsuba's
+    path tracer does), and so do these."""
 
-    def __init__(self, K: Intrinsics, clips: tuple = (NEAR_CLIP, FAR_CLIP)):
+    def __init__(self, K: Intrinsics, clips: tuple = (NEAR_CLIP, FAR_CLIP),
+                 hide_emitters: bool = True):
         import mitsuba as mi
 
-        self.K = K
+        self.K, self.hide_emitters = K, bool(hide_emitters)
         self.near_clip = clips[0]
         depth_dict = mitsuba_sensor_dict(np.eye(4), K, 1, {"pixel_format": "rgba"},
                                          near_clip=clips[0], far_clip=clips[1],
@@ -406,17 +409,19 @@ class DepthPass:
 
     def _through_see_through_surfaces(self, scene, c2w_gl, depth, normals) -> None:
         """Where the pixel-centre ray first meets a surface it passes through (a null BSDF, the
-        boundary of a medium; a mask whose opacity there is below one half), the depth and
+        boundary of a medium; a mask whose opacity there is below one half; a shape that emits
+        light, while emitters are hidden), the depth and
         normal of the first surface behind it that it does not pass through (0 where there is
         none), in place: the aov integrator stops at the first surface of any kind."""
         import drjit as dr
         import mitsuba as mi
 
-        if not any(_may_see_through(s) for s in scene.shapes()):
+        hide = self.hide_emitters
+        if not any(_may_see_through(s, hide) for s in scene.shapes()):
             return                      # no surface a ray could pass through
         K = self.K
         o, d, si = self._centre_hits(scene, c2w_gl)
-        through = _see_through(si)
+        through = _see_through(si, hide)
         if not dr.any(through):
             return
         first = np.asarray(through.numpy(), dtype=bool)
@@ -427,7 +432,7 @@ class DepthPass:
             si = scene.ray_intersect(si.spawn_ray(direction), through)
             p, n = dr.select(through, si.p, p), dr.select(through, si.sh_frame.n, n)
             valid = dr.select(through, si.is_valid(), valid)
-            through = through & _see_through(si)
+            through = through & _see_through(si, hide)
             if not dr.any(through):
                 break
         dr.eval(p, n, valid)
@@ -445,39 +450,57 @@ class DepthPass:
         o, d = pixel_centre_rays(c2w_gl, self.K)
         return o, d, first_hits(scene, o + self.near_offset.reshape(-1, 1) * d, d)
 
-    def on_emitter(self, scene, c2w_gl) -> np.ndarray:
-        """bool [H, W]: the pixel-centre ray (from the near plane) first hits an emitting
-        shape (all False when the scene has none)."""
-        import drjit as dr
-
-        K = self.K
-        if not any(s.is_emitter() for s in scene.shapes()):
-            return np.zeros((K.height, K.width), dtype=bool)
-        _, _, si = self._centre_hits(scene, c2w_gl)
-        light = si.is_valid() & (si.emitter(scene) != None)      # noqa: E711 (a pointer array)
-        dr.eval(light)
-        return np.asarray(light.numpy(), dtype=bool).reshape(K.height, K.width)
-
 
 #: Most see-through surfaces (null BSDFs, mask holes) a depth ray passes in a row.
 MAX_SEE_THROUGH = 16
 
 
-def _may_see_through(shape) -> bool:
+def _may_see_through(shape, hide_emitters: bool = False) -> bool:
     """Whether a ray could pass through ``shape``: its BSDF has a null component (a null
-    BSDF, a mask), or it is an instance (whose shapes' BSDFs its own does not show)."""
+    BSDF, a mask), it is an instance (whose shapes' BSDFs its own does not show), or it emits
+    light and emitters are hidden."""
     import mitsuba as mi
 
-    if shape.class_name() == "Instance":
+    if shape.class_name() == "Instance" or (hide_emitters and shape.is_emitter()):
         return True
     bsdf = shape.bsdf()
     return bsdf is not None and mi.has_flag(bsdf.flags(), mi.BSDFFlags.Null)
 
 
-def _see_through(si):
+def nothing_to_see(scene, hide_emitters: bool) -> str | None:
+    """Why a camera ray meets no shape of ``scene`` that shows in an image, or None when one
+    may: every shape emits light while emitters are hidden (camera rays pass through them),
+    or has a null BSDF and no medium inside (rays pass through it unchanged)."""
+    import mitsuba as mi
+
+    def unseen(shape):
+        if shape.class_name() == "Instance":
+            return None
+        if hide_emitters and shape.is_emitter():
+            return "lit"
+        bsdf = shape.bsdf()
+        lobes = int(bsdf.flags()) & int(mi.BSDFFlags.All) if bsdf is not None else None
+        if lobes == int(mi.BSDFFlags.Null) \
+                and shape.interior_medium() is None and shape.exterior_medium() is None:
+            return "null"
+        return None
+
+    kinds = {unseen(shape) for shape in scene.shapes()}
+    if None in kinds or not kinds:
+        return None
+    parts = []
+    if "lit" in kinds:
+        parts.append("the shapes that emit light are hidden from camera rays, as every emitter "
+                     "is (--show-emitters keeps them)")
+    if "null" in kinds:
+        parts.append("a null BSDF without a medium lets every ray through")
+    return "; ".join(parts) + ": add a shape with a BSDF that reflects light"
+
+
+def _see_through(si, hide_emitters: bool = False):
     """mi.Bool: hits whose surface a pixel-centre ray passes through: a null BSDF (a medium's
-    boundary, transmission 1) or a mask whose null transmission there (1 - opacity) is at
-    least one half."""
+    boundary, transmission 1), a mask whose null transmission there (1 - opacity) is at
+    least one half, or (``hide_emitters``) a shape that emits light."""
     import drjit as dr
     import mitsuba as mi
 
@@ -485,6 +508,8 @@ def _see_through(si):
     null = si.is_valid() & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Null)
     tr = bsdf.eval_null_transmission(si, null)
     through = null & ((tr[0] + tr[1] + tr[2]) >= 1.5)
+    if hide_emitters:
+        through |= si.is_valid() & si.shape.is_emitter()
     dr.eval(through)
     return through
 
@@ -538,7 +563,7 @@ class ViewRenderer:
             far_clip=clips[1]))
         self.path = integrator or mi.load_dict({"type": "path", "max_depth": max_depth,
                                                  "hide_emitters": True})
-        self.depth = DepthPass(K, clips)
+        self.depth = DepthPass(K, clips, bool(getattr(self.path, "hide_emitters", True)))
 
     def render(self, c2w_gl: np.ndarray, seed: int) -> dict:
         """{'rgba': [H, W, 4] premultiplied linear, 'depth': [H, W], 'normals': [H, W, 3]}."""
@@ -551,12 +576,9 @@ class ViewRenderer:
             raise UserError(f"the colour integrator ({integrator_name(self.path)}) returned "
                             f"{rgba.shape[-1]} channels, not RGBA: it renders no colour (use "
                             "--integrator path)")
+        # with hidden emitters the depth passes through the shapes that emit light, as the
+        # colour pass's camera rays do (DepthPass)
         depth, normals = self.depth.render(self.scene, c2w_gl, seed)
-        # with hidden emitters Mitsuba leaves an area light seen from its back empty (alpha 0),
-        # though its ray hits it: no depth there either
-        empty = (rgba[..., 3] == 0) & self.depth.on_emitter(self.scene, c2w_gl)
-        depth = np.where(empty, 0.0, depth).astype(np.float32)
-        normals = np.where(empty[..., None], 0.0, normals).astype(np.float32)
         return {"rgba": rgba, "depth": depth, "normals": normals}
 
 
@@ -731,6 +753,30 @@ def _probe(scene, depth_pass: DepthPass, c2w) -> tuple:
     return np.asarray(c2w, dtype=np.float64)[:3, 3], d, depth, normals
 
 
+#: Share of a sensor's hits on the back of a one-sided surface above which drnerf dataset
+#: asks whether the sensor sits inside a closed object.
+DARK_BACK_SHARE = 0.5
+
+
+def dark_back_share(scene, c2w, K) -> float:
+    """Share of the pixel-centre rays of camera (``c2w``, ``K``) that hit something whose
+    first hit is the back of a surface with a one-sided BSDF (no back side: it renders black
+    from there), 0 without hits. A camera inside a closed mesh of outward normals sees
+    nothing else."""
+    import drjit as dr
+    import mitsuba as mi
+
+    o, d = pixel_centre_rays(c2w, K)
+    si = first_hits(scene, o, d)
+    valid = si.is_valid()
+    back = valid & (dr.dot(si.n, si.to_world(si.wi)) < 0)   # wi points back along the ray
+    bsdf = si.bsdf()
+    dark = back & ~mi.has_flag(bsdf.flags(), mi.BSDFFlags.BackSide)
+    dr.eval(valid, dark)
+    hits = int(np.count_nonzero(valid.numpy()))
+    return float(np.count_nonzero(dark.numpy())) / hits if hits else 0.0
+
+
 def _middle(K) -> np.ndarray:
     """(H, W) bool: the pixels in the central half of the image's width and height."""
     j, i = np.meshgrid(np.arange(K.height), np.arange(K.width), indexing="ij")
@@ -777,21 +823,36 @@ def plan_views(cfg: DatasetConfig, scene) -> dict:
         raise UserError(f"--views sensor: scene '{cfg.scene}' has no perspective (or "
                         "thinlens) sensor to place the cameras around (use --views orbit)")
 
+    notes: list = []                    # what the probe of the first sensor found
+
     def orbit_plan(reason, framing=None):
         framing = framing or scene_framing(cfg, scene)
         return {**orbit, "reason": reason, "framing": framing,
-                "poses": camera_poses(cfg, framing)}
+                "poses": camera_poses(cfg, framing), "notes": list(notes)}
 
-    if cfg.views == "orbit":
-        return orbit_plan("--views orbit")
     if not probe_cams:
-        return orbit_plan("the scene has no perspective or thinlens sensor")
+        return orbit_plan("--views orbit" if cfg.views == "orbit"
+                          else "the scene has no perspective or thinlens sensor")
     _, c2w, K_probe = probe_cams[0]
-    probe = DepthPass(K_probe, clip_planes(lo, hi))
+    probe = DepthPass(K_probe, clip_planes(lo, hi), not cfg.show_emitters)
     o, d, depth, normals = _probe(scene, probe, c2w)
     stats = probe_statistics(o, d, depth, normals, 0.5 * (lo + hi), _middle(K_probe))
+    dark = dark_back_share(scene, c2w, K_probe)
+    if dark > DARK_BACK_SHARE:
+        notes.append(f"note: {dark:.0%} of the rays of the scene's first sensor meet the back "
+                     "of a one-sided surface first, which renders black: is the sensor inside "
+                     "a closed object? Move it, or give that surface a twosided BSDF")
     seen = (f"its sensor's rays hit geometry at {stats['coverage']:.0%} of the pixels, "
             f"{stats['inward']:.0%} of them facing the box's interior")
+    if cfg.views == "orbit":
+        plan = orbit_plan("--views orbit")
+        ratio = 0.0 if stats["focus"] is None else plan["framing"].radius / stats["focus"]
+        if ratio > CLOSER_SENSOR:
+            plan["notes"].append(
+                f"note: the orbit stands {ratio:.1f} times as far from the box as the scene's "
+                "first sensor from what it looks at, so that sensor's view holds finer detail "
+                "than any training view: --views mixed (or auto) adds views around it")
+        return plan
     if flags and cfg.views == "auto":
         given = f"{', '.join(flags)} given"
         if encloses(stats):             # an orbit of an enclosed view sees the outside
@@ -803,7 +864,8 @@ def plan_views(cfg: DatasetConfig, scene) -> dict:
         orbit_radius = framing.radius
         if cfg.views == "mixed" or stats["focus"] is None \
                 or orbit_radius <= FAR_ORBIT * stats["focus"]:
-            sensors = _sensors_in_view(scene, probe_cams, (lo, hi), stats["focus"])
+            sensors = _sensors_in_view(scene, probe_cams, (lo, hi), stats["focus"],
+                                       not cfg.show_emitters)
             if not sensors:
                 if cfg.views == "mixed":
                     raise UserError(f"--views mixed: no sensor of '{cfg.scene}' sees geometry "
@@ -819,12 +881,24 @@ def plan_views(cfg: DatasetConfig, scene) -> dict:
                         "(check its to_world and field of view, or use --views orbit)")
     reason = seen if cfg.views == "auto" else "--views sensor"
     plan = _sensor_plan(cfg, scene, (lo, hi), c2w, stats["focus"], probe, reason)
+    K = plan["K"]
+    if (K.width, K.height) != (cfg.width, cfg.height):
+        notes.append(f"note: views around the sensor keep its aspect: {K.width}x{K.height} "
+                     f"(its longer side {max(cfg.width, cfg.height)}), not {cfg.width}x"
+                     f"{cfg.height}")
     if len(probe_cams) > 1:
-        plan["notes"] = [f"note: the views go around the scene's first sensor only; its other "
-                         f"{len(probe_cams) - 1} sensor(s) see it from elsewhere and render "
-                         "from fewer nearby views: --views mixed trains around each of them "
-                         "(with half the views on an orbit)"]
+        notes.append(f"note: the views go around the scene's first sensor only; its other "
+                     f"{len(probe_cams) - 1} sensor(s) see it from elsewhere and render from "
+                     "fewer nearby views: --views mixed trains around each of them (with half "
+                     "the views on an orbit)")
+    plan["notes"] = notes
     return plan
+
+
+#: ``--views orbit`` on a scene whose first sensor stands more than this many times closer
+#: to what it sees than the orbit to the box centre gets a note naming mixed views (a sweep
+#: of community-style scenes: a sensor 2.3 times closer scored 6 dB below the test views).
+CLOSER_SENSOR = 2.0
 
 
 #: ``--views mixed`` (and ``auto`` on a scene that neither encloses its sensor nor lies far
@@ -835,10 +909,11 @@ def plan_views(cfg: DatasetConfig, scene) -> dict:
 SENSOR_SHARE = 0.5
 
 
-def _sensors_in_view(scene, probe_cams: list, box, first_focus) -> list:
+def _sensors_in_view(scene, probe_cams: list, box, first_focus, hide_emitters=True) -> list:
     """[(c2w, Intrinsics at the probe size, focus distance)] of the scene's sensors whose
     middle of the image sees geometry (:func:`drnerf.framing.probe_statistics`' focus);
-    ``first_focus``: the first sensor's, which :func:`plan_views` has probed already."""
+    ``first_focus``: the first sensor's, which :func:`plan_views` has probed already;
+    ``hide_emitters`` as in :class:`DepthPass`."""
     from drnerf.framing import probe_statistics
 
     lo, hi = box
@@ -847,7 +922,8 @@ def _sensors_in_view(scene, probe_cams: list, box, first_focus) -> list:
         if k == 0:
             focus = first_focus
         else:
-            o, d, depth, normals = _probe(scene, DepthPass(K, clip_planes(lo, hi)), c2w)
+            o, d, depth, normals = _probe(scene, DepthPass(K, clip_planes(lo, hi),
+                                                           hide_emitters), c2w)
             focus = probe_statistics(o, d, depth, normals, 0.5 * (lo + hi),
                                      _middle(K))["focus"]
         if focus is not None:
@@ -1168,6 +1244,9 @@ def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
     from drnerf.model import require_memory
 
     scene = load_scene(cfg.scene, params=cfg.params)
+    unseen = nothing_to_see(scene, not cfg.show_emitters)
+    if unseen:
+        raise UserError(f"scene '{cfg.scene}': no shape of it can be seen: {unseen}")
     plan = plan_views(cfg, scene)
     cameras = dataset_cameras(cfg, scene, plan)
     if not scene.emitters():

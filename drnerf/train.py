@@ -1382,8 +1382,9 @@ def views_meeting_box(ds, model, data) -> list:
             t0, t1 = (box[0] - o) / d, (box[1] - o) / d
         t_in = np.nanmax(np.minimum(t0, t1), axis=-1)
         t_out = np.nanmin(np.maximum(t0, t1), axis=-1)
-        if not np.any(np.minimum(t_out, far) > np.maximum(t_in, near)):
-            blind.append(k)
+        if not np.any(np.minimum(t_out, far) > np.maximum(t_in, near)) \
+                and frustum_misses_box(c2w, K, box, near, far):
+            blind.append(k)                 # (the grid can miss a box seen edge-on)
     if not blind:
         return []
     where = f"'{data}'"
@@ -1401,6 +1402,24 @@ def views_meeting_box(ds, model, data) -> list:
     return [f"note: {len(blind)} of the {len(ds)} training views see nothing of the scene box "
             f"{_box_text(box)} (first: {names[blind[0]]}): their rays train only the "
             f"background{guessed}"]
+
+
+def frustum_misses_box(c2w, K, box, near: float = 0.0, far: float = np.inf) -> bool:
+    """Whether the view of OpenGL camera ``c2w`` with ``K`` (its image, depths along the axis
+    in [near, far]) certainly misses the box (2, 3): all eight corners lie outside one plane
+    of the frustum. (A box that misses the frustum only past one of its edges is taken as
+    seen.) Example: a camera at the origin looking down -z sees [-1, 1] x [-1, 1] x [-3, -2]
+    and misses [-1, 1] x [-1, 1] x [1, 2], which lies behind it."""
+    c2w = np.asarray(c2w, np.float64)
+    lo, hi = np.asarray(box, np.float64).reshape(2, 3)
+    corners = np.stack(np.meshgrid(*zip(lo, hi), indexing="ij"), -1).reshape(-1, 3)
+    x, y, z = (np.linalg.inv(c2w[:3, :3]) @ (corners - c2w[:3, 3]).T)
+    D = -z                                                    # depth along the camera axis
+    outside = [K.fx * x + K.cx * D < 0, K.fx * x + (K.cx - K.width) * D > 0,
+               K.cy * D - K.fy * y < 0, (K.cy - K.height) * D - K.fy * y > 0, D < near]
+    if np.isfinite(far):
+        outside.append(D > far)
+    return any(bool(np.all(o)) for o in outside)
 
 
 def _views_looking_apart(ds, near, far) -> list:

@@ -12,7 +12,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from drnerf.camera import Intrinsics, rays_numpy
+from drnerf.camera import Intrinsics, mitsuba_sensor_dict, rays_numpy
 from drnerf.cli import main
 from drnerf.dataset import DatasetConfig, camera_poses, generate_dataset
 from drnerf.io import linear_to_srgb, read_exr
@@ -407,6 +407,19 @@ def test_bad_scene_files(tmp_path, capsys):
     _bad(tmp_path, capsys, [str(zero)] + out, "sensor 0's film is 0x180 pixels; give its film a "
                                               "width and a height of at least 1")
     assert not (tmp_path / "o").exists()
+    lamp = tmp_path / "lamp.xml"         # the only shape is an area light: hidden, see-through
+    lamp.write_text('<scene version="3.0.0"><shape type="rectangle"><emitter type="area"/>'
+                    '</shape></scene>')
+    _bad(tmp_path, capsys, [str(lamp)] + out, "no shape of it can be seen: the shapes that emit "
+                                              "light are hidden from camera rays")
+    ghost = tmp_path / "ghost.xml"       # a null BSDF with no medium inside
+    ghost.write_text('<scene version="3.0.0"><emitter type="constant"/><shape type="sphere">'
+                     '<bsdf type="null"/></shape></scene>')
+    _bad(tmp_path, capsys, [str(ghost)] + out, "no shape of it can be seen: a null BSDF without "
+                                               "a medium lets every ray through")
+    assert not (tmp_path / "o").exists()
+    assert main(["dataset", str(lamp), "--show-emitters", "--res", "8", "--train", "1", "--val",
+                 "1", "--test", "1", "--spp", "1", "--quiet"] + out) == 0
 
 
 @pytest.mark.parametrize("argv,expect", [
@@ -491,8 +504,9 @@ def test_a_hidden_area_light_neither_stretches_the_box_nor_leaves_depth_where_no
         tmp_path):
     """A ball of radius 0.5 at the origin under a one-sided area light (a rectangle at z = 2
     facing down): with emitters hidden the box is the ball's (the light is left out), and
-    where the colour pass leaves a pixel empty on the light (Mitsuba shows its back as nothing)
-    the EXR has no depth, though a depth pass alone hits the light there."""
+    where the colour pass leaves a pixel empty (Mitsuba's camera rays pass through a hidden
+    emitter, from either side) the EXR has no depth, though a depth pass that stops at
+    emitters hits the light there."""
     from drnerf.dataset import DepthPass, load_scene
 
     xml = tmp_path / "lit.xml"
@@ -514,13 +528,55 @@ def test_a_hidden_area_light_neither_stretches_the_box_nor_leaves_depth_where_no
         exr = read_exr(out / (fr["file_path"] + ".exr"))
         K = Intrinsics.from_transforms({**meta, **fr}, 24, 24)
         c2w = np.array(fr["transform_matrix"])
-        passes = DepthPass(K)
-        raw, _ = passes.render(scene, c2w)
-        gone = (exr["A"] == 0) & passes.on_emitter(scene, c2w)
-        assert np.all(exr["Z"][gone] == 0)
-        np.testing.assert_array_equal(exr["Z"][~gone], raw[~gone])   # nothing else changes
-        masked += int(np.sum(gone & (raw > 0)))
+        through, _ = DepthPass(K).render(scene, c2w)
+        stopped, _ = DepthPass(K, hide_emitters=False).render(scene, c2w)
+        np.testing.assert_array_equal(exr["Z"], through)
+        light = through != stopped                 # rays that stop at the light if it shows
+        masked += int(np.sum(light & (exr["A"] == 0) & (through == 0)))
     assert masked > 0          # some camera above the light sees its back
+
+
+HIDDEN_LIGHT = """<scene version="3.0.0">
+  <emitter type="constant"><rgb name="radiance" value="1"/></emitter>
+  <shape type="sphere"><float name="radius" value="1"/></shape>
+  <shape type="rectangle">
+    <transform name="to_world"><scale value="0.5"/><rotate x="1" angle="90"/>
+      <translate y="-2"/></transform>
+    <emitter type="area"><rgb name="radiance" value="5"/></emitter>
+  </shape>
+  <shape type="sphere"><float name="radius" value="40"/><boolean name="flip_normals" value="true"/>
+    <emitter type="area"><rgb name="radiance" value="0.2"/></emitter></shape>
+</scene>"""
+
+
+@pytest.mark.parametrize("hide", [True, False], ids=["hidden", "shown"])
+def test_depth_passes_through_the_shapes_that_emit_light_while_emitters_are_hidden(hide):
+    """Mitsuba's path tracer with hidden emitters sends camera rays through the shapes that
+    emit light: behind a small area light the image shows the sphere, and past the sphere a
+    sky dome of 40 units renders as background. The depth follows: 5 on the axis (the unit
+    sphere seen from 6), 0 where a ray meets only the dome; with emitters shown, 4 (the
+    light at y = -2) and 40 (the dome)."""
+    import mitsuba as mi
+
+    from drnerf.camera import look_at
+    from drnerf.dataset import DepthPass
+
+    scene = mi.load_string(HIDDEN_LIGHT)
+    K = Intrinsics.from_camera_angle_x(0.6, 9, 9)
+    c2w = look_at([0.0, -6.0, 0.0], [0.0, 0.0, 0.0])
+    depth, _ = DepthPass(K, hide_emitters=hide).render(scene, c2w)
+    rgba = np.array(mi.render(scene, sensor=mi.load_dict(mitsuba_sensor_dict(
+        c2w, K, 16, {"pixel_format": "rgba"})), integrator=mi.load_dict(
+        {"type": "path", "hide_emitters": hide}), spp=16))
+    centre, corner = (4, 4), (0, 0)
+    if hide:
+        assert depth[centre] == pytest.approx(5.0, rel=1e-5) and depth[corner] == 0.0
+        assert rgba[centre][3] == pytest.approx(1.0) and rgba[corner][3] == 0.0
+    else:
+        o, d = rays_numpy(c2w, K, np.array([0.5]), np.array([0.5]))
+        dome = _ray_sphere(np.broadcast_to(o, d.shape), d, (0.0, 0.0, 0.0), 40.0)[0]
+        assert depth[centre] == pytest.approx(4.0, rel=1e-5)
+        assert depth[corner] == pytest.approx(dome, rel=1e-5) and rgba[corner][3] == 1.0
 
 
 SEE_THROUGH = (
@@ -766,3 +822,37 @@ def test_a_resume_on_a_dataset_of_another_scene_with_the_same_cameras_is_refused
                  "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "is not the dataset the run in" in err[0]
+
+
+CUBE_ROOM = """<scene version="3.0.0">
+  <emitter type="point"><point name="position" x="0" y="1" z="0"/></emitter>
+  <shape type="cube"><transform name="to_world"><scale value="0.3"/><translate y="1"/></transform>
+    BSDF</shape>
+  <shape type="sphere"><point name="center" x="0" y="1" z="-5"/></shape>
+  <sensor type="perspective"><float name="fov" value="45"/>
+    <transform name="to_world"><lookat origin="EYE" target="0, 1, -5" up="0, 1, 0"/></transform>
+    <film type="hdrfilm"><integer name="width" value="16"/><integer name="height" value="12"/></film>
+  </sensor>
+</scene>"""
+
+
+@pytest.mark.parametrize("bsdf, eye, share", [
+    ('<bsdf type="diffuse"/>', "0, 1, 0", 1.0),
+    ('<bsdf type="twosided"><bsdf type="diffuse"/></bsdf>', "0, 1, 0", 0.0),
+    ('<bsdf type="diffuse"/>', "0, 1, 3", 0.0)], ids=["inside", "twosided", "outside"])
+def test_a_sensor_inside_a_closed_one_sided_object_gets_a_note(tmp_path, capsys, bsdf, eye, share):
+    """From inside a cube of outward normals every ray meets the back of its one-sided BSDF
+    (black); a twosided BSDF shows its back, and from outside the cube (0.3 wide, at y = 1)
+    the rays meet its front or the sphere behind it."""
+    from drnerf.dataset import dark_back_share, load_scene
+    from drnerf.scene_sensors import scene_cameras
+
+    xml = tmp_path / "s.xml"
+    xml.write_text(CUBE_ROOM.replace("BSDF", bsdf).replace("EYE", eye))
+    (_, c2w, K), = scene_cameras(load_scene(xml), 16)
+    assert dark_back_share(load_scene(xml), c2w, K) == pytest.approx(share)
+    assert main(["dataset", str(xml), "--out", str(tmp_path / "d"), "--res", "8", "--train",
+                 "2", "--val", "1", "--test", "1", "--spp", "1", "--no-progress"]) == 0
+    note = ("note: 100% of the rays of the scene's first sensor meet the back of a one-sided "
+            "surface first, which renders black: is the sensor inside a closed object?")
+    assert (note in capsys.readouterr().out) == (share == 1.0)

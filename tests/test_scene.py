@@ -696,6 +696,28 @@ def test_a_scene_with_an_envmap_loads_with_one_worker_thread(tmp_path):
     assert (tmp_path / "d" / "transforms_train.json").is_file()
 
 
+def test_a_bitmap_written_by_mitsuba_with_one_worker_thread_needs_loading_threads(tmp_path):
+    """With one Dr.Jit worker thread Mitsuba 3.9 never returns from writing a bitmap
+    (``mi.util.write_bitmap``; drnerf writes its images with imageio and OpenEXR); inside
+    ``drnerf.backend.loading_threads()`` it writes, and the thread count is 1 again after."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "DRNERF_THREADS": "1"}
+    code = ("import numpy as np; from drnerf.backend import set_variant, loading_threads; "
+            "set_variant(); import drjit as dr, mitsuba as mi\n"
+            "with loading_threads():\n"
+            f"    mi.util.write_bitmap({str(tmp_path / 'b.exr')!r}, np.ones((4, 4, 3), "
+            "np.float32), write_async=False)\n"
+            "print('threads', dr.thread_count())")
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "threads 1" in proc.stdout
+    np.testing.assert_allclose(read_exr(tmp_path / "b.exr")["R"], 1.0)
+
+
 def test_render_scene_takes_a_thin_lens_as_its_pinhole(community, tmp_path, capsys):
     """The community scene with its sensor made a thin lens renders, with a one-line note,
     the same image as the perspective sensor at that pose and field of view."""

@@ -657,6 +657,43 @@ def test_auto_views_of_a_ball_follow_how_far_the_orbit_stands_behind_the_sensor(
         assert 15 < ratio < 25, meta["views_reason"]
 
 
+@pytest.mark.parametrize("eye, noted", [("0, 0, 3", True), ("0, 0, 8", False)])
+def test_views_orbit_names_a_sensor_much_closer_than_the_orbit(tmp_path, capsys, eye, noted):
+    """--views orbit, asked for: a sensor 2 from the ball's surface with the orbit about 6
+    from its centre (3 times as far) gets a note naming mixed views; one 7 away none."""
+    scene = _ball_scene(tmp_path / "ball.xml", eye)
+    assert main(["dataset", str(scene), "--out", str(tmp_path / "d"), "--res", "16", "--train",
+                 "2", "--val", "1", "--test", "1", "--spp", "1", "--views", "orbit",
+                 "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    meta = json.loads((tmp_path / "d" / "dataset.json").read_text())
+    assert meta["views"] == "orbit"
+    lines = [line for line in out.splitlines() if "times as far from the box" in line]
+    assert len(lines) == int(noted)
+    if noted:
+        ratio = float(lines[0].split("stands ")[1].split(" times")[0])
+        # the focus: the median depth of the middle pixels' hits, a little beyond 2
+        assert 0.9 * meta["framing"]["radius"] / 2.0 < ratio < meta["framing"]["radius"] / 2.0
+        assert "--views mixed (or auto) adds views around it" in lines[0]
+
+
+@pytest.mark.parametrize("size, noted", [(["--res", "16"], True),
+                                         (["--width", "16", "--height", "8"], False)])
+def test_views_around_a_sensor_name_the_size_they_keep(tmp_path, capsys, size, noted):
+    """Views around a 32x16 sensor keep its aspect at the longer side asked for: 16x8, with a
+    note when another size was asked for."""
+    scene = _ball_scene(tmp_path / "ball.xml", "0, 0, 1.3")
+    scene.write_text(scene.read_text().replace('name="height" value="32"',
+                                               'name="height" value="16"'))
+    assert main(["dataset", str(scene), "--out", str(tmp_path / "d"), *size, "--train", "2",
+                 "--val", "1", "--test", "1", "--spp", "1", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    meta = json.loads((tmp_path / "d" / "dataset.json").read_text())
+    assert meta["views"] == "sensor" and (meta["width"], meta["height"]) == (16, 8)
+    note = "note: views around the sensor keep its aspect: 16x8 (its longer side 16), not 16x16"
+    assert (note in out) == noted
+
+
 def test_an_elevation_for_the_circle_about_the_sensor_is_named_unused(room, tmp_path, capsys):
     """render --orbit of a run on views around a sensor follows the sensor's circle, so an
     --elevation given changes nothing: a note says so (and the frames are those without it);

@@ -766,6 +766,29 @@ def test_distortion_weight_adds_its_share_to_the_loss(sphere, tmp_path):
     assert extra[2] == pytest.approx(3 * extra[1], rel=1e-3)
 
 
+def test_a_box_seen_edge_on_between_the_probe_rays_is_seen():
+    """The views' check casts an 8 x 8 grid of rays; a box seen edge-on as a strip between
+    two rows of them is still seen (the frustum test of its corners), and boxes behind the
+    camera or beside its field of view are not. Hand-placed: a 64 x 64 camera at the origin
+    looking down -z, f = 64 (so pixel row r looks along y / D = (32 - r) / 64)."""
+    from drnerf.camera import Intrinsics, rays_numpy
+    from drnerf.train import BOX_CHECK_GRID, frustum_misses_box
+
+    K, c2w = Intrinsics(64.0, 64.0, 32.0, 32.0, 64, 64), np.eye(4)
+    D = 5.0
+    strip = [[-1.0, D * (32 - 35) / 64, -D - 0.01], [1.0, D * (32 - 29) / 64, -D + 0.01]]
+    g = (np.arange(BOX_CHECK_GRID) + 0.5) / BOX_CHECK_GRID * 64    # rows 4, 12, ..., 60
+    _, d = rays_numpy(c2w, K, *np.meshgrid(g, g))
+    y_at = d[..., 1] * (D / -d[..., 2])
+    assert not np.any((y_at > strip[0][1]) & (y_at < strip[1][1]))   # every probe ray misses
+    assert not frustum_misses_box(c2w, K, strip)
+    assert not frustum_misses_box(c2w, K, [[-1, -1, -3], [1, 1, -2]])
+    assert frustum_misses_box(c2w, K, [[-1, -1, 1], [1, 1, 2]])                  # behind
+    assert frustum_misses_box(c2w, K, [[3.0, -1, -3], [4.0, 1, -2]])             # to the right
+    assert not frustum_misses_box(c2w, K, [[2.0, -1, -5], [4.0, 1, -4]])         # x/D up to 0.5
+    assert frustum_misses_box(c2w, K, [[-1, -1, -30], [1, 1, -20]], far=10.0)    # beyond far
+
+
 def test_cameras_that_look_away_from_the_box_are_refused_before_a_run_exists(sphere, tmp_path,
                                                                              capsys):
     """Poses written in OpenCV axes (+Z forward) and read as OpenGL ones look away from the

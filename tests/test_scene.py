@@ -679,42 +679,38 @@ def test_render_scene_supersampled_equals_the_run_supersampled(community, tmp_pa
 def test_a_scene_with_an_envmap_loads_with_one_worker_thread(tmp_path):
     """With $DRNERF_THREADS=1 Mitsuba alone never finishes loading a scene with an envmap
     emitter; drnerf loads scenes with 2 threads and goes back to 1 for the rest."""
+    _one_thread("import sys; from drnerf.cli import main; "
+                "from drnerf.backend import set_variant; set_variant(); import drjit as dr; "
+                f"rc = main(['dataset', {str(COMMUNITY_XML)!r}, '--out', "
+                f"{str(tmp_path / 'd')!r}, '--res', '8', '--train', '1', '--val', '1', "
+                "'--test', '1', '--spp', '1', '--quiet']); print('threads', "
+                "dr.thread_count()); sys.exit(rc)")
+    assert (tmp_path / "d" / "transforms_train.json").is_file()
+
+
+def _one_thread(code: str) -> None:
+    """Run Python ``code`` with $DRNERF_THREADS=1 (2 minutes at most); it must exit 0 and
+    print 'threads 1' (the worker count it ends with)."""
     import os
     import subprocess
     import sys
 
-    env = {**os.environ, "DRNERF_THREADS": "1"}
-    code = ("import sys; from drnerf.cli import main; "
-            "from drnerf.backend import set_variant; set_variant(); import drjit as dr; "
-            f"rc = main(['dataset', {str(COMMUNITY_XML)!r}, '--out', {str(tmp_path / 'd')!r}, "
-            "'--res', '8', '--train', '1', '--val', '1', '--test', '1', '--spp', '1', "
-            "'--quiet']); print('threads', dr.thread_count()); sys.exit(rc)")
-    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
-                          text=True, timeout=120)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env={**os.environ, "DRNERF_THREADS": "1"}, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "threads 1" in proc.stdout
-    assert (tmp_path / "d" / "transforms_train.json").is_file()
 
 
 def test_a_bitmap_written_by_mitsuba_with_one_worker_thread_needs_loading_threads(tmp_path):
     """With one Dr.Jit worker thread Mitsuba 3.9 never returns from writing a bitmap
     (``mi.util.write_bitmap``; drnerf writes its images with imageio and OpenEXR); inside
     ``drnerf.backend.loading_threads()`` it writes, and the thread count is 1 again after."""
-    import os
-    import subprocess
-    import sys
-
-    env = {**os.environ, "DRNERF_THREADS": "1"}
-    code = ("import numpy as np; from drnerf.backend import set_variant, loading_threads; "
-            "set_variant(); import drjit as dr, mitsuba as mi\n"
-            "with loading_threads():\n"
-            f"    mi.util.write_bitmap({str(tmp_path / 'b.exr')!r}, np.ones((4, 4, 3), "
-            "np.float32), write_async=False)\n"
-            "print('threads', dr.thread_count())")
-    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
-                          text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    assert "threads 1" in proc.stdout
+    _one_thread("import numpy as np; from drnerf.backend import set_variant, loading_threads; "
+                "set_variant(); import drjit as dr, mitsuba as mi\n"
+                "with loading_threads():\n"
+                f"    mi.util.write_bitmap({str(tmp_path / 'b.exr')!r}, np.ones((4, 4, 3), "
+                "np.float32), write_async=False)\n"
+                "print('threads', dr.thread_count())")
     np.testing.assert_allclose(read_exr(tmp_path / "b.exr")["R"], 1.0)
 
 

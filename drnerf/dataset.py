@@ -758,16 +758,24 @@ def _probe(scene, depth_pass: DepthPass, c2w) -> tuple:
 DARK_BACK_SHARE = 0.5
 
 
-def dark_back_share(scene, c2w, K) -> float:
+def dark_back_share(scene, c2w, K, hide_emitters: bool = True) -> float:
     """Share of the pixel-centre rays of camera (``c2w``, ``K``) that hit something whose
     first hit is the back of a surface with a one-sided BSDF (no back side: it renders black
-    from there), 0 without hits. A camera inside a closed mesh of outward normals sees
-    nothing else."""
+    from there), 0 without hits; with ``hide_emitters`` the rays pass through the shapes that
+    emit light, as the colour pass's do. A camera inside a closed mesh of outward normals
+    sees nothing else."""
     import drjit as dr
     import mitsuba as mi
 
     o, d = pixel_centre_rays(c2w, K)
     si = first_hits(scene, o, d)
+    direction = mi.Vector3f(*[mi.Float(np.ascontiguousarray(d[:, k], np.float32))
+                              for k in range(3)])
+    for _ in range(MAX_SEE_THROUGH if hide_emitters else 0):
+        lit = si.is_valid() & si.shape.is_emitter()
+        if not dr.any(lit):
+            break
+        si[lit] = scene.ray_intersect(si.spawn_ray(direction), lit)
     valid = si.is_valid()
     back = valid & (dr.dot(si.n, si.to_world(si.wi)) < 0)   # wi points back along the ray
     bsdf = si.bsdf()
@@ -837,7 +845,7 @@ def plan_views(cfg: DatasetConfig, scene) -> dict:
     probe = DepthPass(K_probe, clip_planes(lo, hi), not cfg.show_emitters)
     o, d, depth, normals = _probe(scene, probe, c2w)
     stats = probe_statistics(o, d, depth, normals, 0.5 * (lo + hi), _middle(K_probe))
-    dark = dark_back_share(scene, c2w, K_probe)
+    dark = dark_back_share(scene, c2w, K_probe, not cfg.show_emitters)
     if dark > DARK_BACK_SHARE:
         notes.append(f"note: {dark:.0%} of the rays of the scene's first sensor meet the back "
                      "of a one-sided surface first, which renders black: is the sensor inside "

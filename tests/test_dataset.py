@@ -577,6 +577,21 @@ def test_depth_passes_through_the_shapes_that_emit_light_while_emitters_are_hidd
         dome = _ray_sphere(np.broadcast_to(o, d.shape), d, (0.0, 0.0, 0.0), 40.0)[0]
         assert depth[centre] == pytest.approx(4.0, rel=1e-5)
         assert depth[corner] == pytest.approx(dome, rel=1e-5) and rgba[corner][3] == 1.0
+    # the dome's normals turned outward: from inside, a one-sided back (black), which counts
+    # only where the camera rays stop at it: the rays that miss the sphere and the light
+    from drnerf.dataset import dark_back_share
+
+    outward = mi.load_string(HIDDEN_LIGHT.replace('<boolean name="flip_normals" value="true"/>',
+                                                  ""))
+    i, j = np.meshgrid(np.arange(9) + 0.5, np.arange(9) + 0.5)
+    o, d = rays_numpy(c2w, K, i, j)
+    o, d = np.broadcast_to(o, d.shape).reshape(-1, 3), d.reshape(-1, 3)
+    at = o + d * ((-2.0 - o[:, 1]) / d[:, 1])[:, None]                  # the plane y = -2
+    lamp = (np.abs(at[:, 0]) <= 0.5) & (np.abs(at[:, 2]) <= 0.5)
+    sky = ~np.isfinite(_ray_sphere(o, d, (0.0, 0.0, 0.0), 1.0)) & ~lamp
+    assert 0 < sky.sum() < 81
+    assert dark_back_share(outward, c2w, K, hide) == pytest.approx(
+        0.0 if hide else sky.mean(), abs=1e-9)
 
 
 SEE_THROUGH = (

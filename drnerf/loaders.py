@@ -1454,7 +1454,11 @@ def load_dataset(path, split: str = "train", downscale: int = 1, bg: str = "whit
         raise UserError(f"'{root}' is a file, not a dataset folder{hint}")
     if not root.is_dir():
         raise UserError(f"dataset folder '{root}' does not exist")
-    if split not in SPLITS and not (split == "scene" and (root / "transforms_scene.json").is_file()):
+    if split == "scene" and not (root / "transforms_scene.json").is_file():
+        raise UserError(f"'{root}' has no scene split (transforms_scene.json: the views of the "
+                        "scene file's own cameras, which drnerf dataset writes for a scene with "
+                        "a perspective sensor); choose train, val or test")
+    if split not in SPLITS + ("scene",):
         raise UserError(f"unknown split {split!r}: choose train, val or test")
     if int(downscale) not in (1, 2, 4, 8):
         raise UserError(f"--downscale must be 1, 2, 4 or 8, got {downscale}")

@@ -458,6 +458,12 @@ def test_render_scene_equals_the_run_at_the_sensor(community, tmp_path, capsys):
     gt_white = gt[..., :3] * gt[..., 3:] + (1.0 - gt[..., 3:])   # straight alpha over white
     mse = np.mean((gt_white - png.astype(np.float64)) ** 2)
     assert pairs["r_0.png"]["values"]["psnr"] == pytest.approx(10 * math.log10(1 / mse), rel=1e-4)
+    # drnerf eval --split scene scores the same cameras against the same references in one step
+    assert main(["eval", str(tmp_path / "run"), "--split", "scene"]) == 0
+    scored = json.loads((tmp_path / "run" / "eval_scene.json").read_text())
+    assert scored["per_view"][0]["view"] == "scene/r_0.png"
+    assert scored["psnr"] == pytest.approx(pairs["r_0.png"]["values"]["psnr"], abs=2e-3)
+    assert scored["ssim"] == pytest.approx(pairs["r_0.png"]["values"]["ssim"], abs=1e-3)
 
 
 def test_orbit_of_a_y_up_dataset_circles_its_recorded_up_axis(community, tmp_path):

@@ -81,3 +81,16 @@ def test_eval_rejects_a_bad_supersample_with_one_line(tmp_path, capsys, value):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--supersample must be 1..16" in err[0]
     assert not (tmp_path / "run" / f"eval_test_ss{value}.json").exists()
+
+
+def test_eval_of_the_scene_split_of_a_dataset_without_one_is_one_line(tmp_path, capsys):
+    """--split scene scores a rendered dataset's scene cameras; a dataset without that split
+    says what it is and which splits to choose."""
+    data = tmp_path / "data"
+    make_dataset(data, n=1, w=6, h=5)
+    make_run(tmp_path / "run", data=data)
+    assert main(["eval", str(tmp_path / "run"), "--split", "scene"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "has no scene split (transforms_scene.json" in err[0]
+    assert "choose train, val or test" in err[0]
+    assert not (tmp_path / "run" / "eval_scene.json").exists()

@@ -8,7 +8,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("run", help="run folder written by 'drnerf train'")
     parser.add_argument("--data", default=None,
                         help="dataset folder (default: the one the run was trained on)")
-    parser.add_argument("--split", default="test", choices=["train", "val", "test"],
+    parser.add_argument("--split", default="test", choices=["train", "val", "test", "scene"],
                         help="split to evaluate (default test)")
     parser.add_argument("--align-poses", default=None, metavar="POSES.json",
                         help="for a --pose-refine run: first move the split's poses into the "

@@ -97,7 +97,7 @@ class Fit2DConfig:
         _require(self.batch >= 1, f"--batch {self.batch}: must be >= 1")
         _require(0 <= self.n_freqs <= MAX_FREQS,
                  f"--frequencies {self.n_freqs}: must be in [0, {MAX_FREQS}] (sin(2^k pi x) "
-                 f"of a float32 x in [0, 1] is rounding noise beyond k = {MAX_FREQS - 1})")
+                 f"of a float32 x in [-1, 1] is rounding noise beyond k = {MAX_FREQS - 1})")
         _require(self.fourier_features >= 1,
                  f"--fourier-features {self.fourier_features}: must be >= 1")
         _require(math.isfinite(self.fourier_scale) and self.fourier_scale > 0,

@@ -170,10 +170,12 @@ def _check_readable(path: Path) -> None:
 
 
 def read_exr(path) -> dict:
-    """All channels of an EXR file (first part) by name, as float32 ``[H, W]`` arrays.
+    """All channels of an EXR file by name, as float32 ``[H, W]`` arrays.
 
     Channel names are kept exactly (``'R'``, ``'A'``, ``'Z'``, ``'depth'``, ``'view.R'``);
-    half, float and uint channels are all returned as float32.
+    half, float and uint channels are all returned as float32. A multi-part file gives the
+    channels of every part: a later part's channel under its own name when no earlier part
+    has that name, else as ``<part name>.<channel>``.
 
     Raises UserError naming the path for a missing, corrupt or non-EXR file.
     """
@@ -183,16 +185,18 @@ def read_exr(path) -> dict:
     _check_readable(path)
     try:
         f = OpenEXR.File(str(path), separate_channels=True)
-        channels = f.channels()
+        parts = [(str(part.name() or k), part.channels) for k, part in enumerate(f.parts)]
     except Exception as exc:  # the package raises RuntimeError for anything unreadable
         raise UserError(f"cannot read EXR '{path}': not a valid OpenEXR file "
                         f"({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})")
     out = {}
-    for name, ch in channels.items():
-        if not isinstance(ch.pixels, np.ndarray) or ch.pixels.ndim != 2:
-            raise UserError(f"EXR '{path}': channel '{name}' has no flat pixel array "
-                            "(deep EXR files are not supported)")
-        out[name] = np.asarray(ch.pixels, dtype=np.float32)
+    for part, channels in parts:
+        for name, ch in channels.items():
+            if not isinstance(ch.pixels, np.ndarray) or ch.pixels.ndim != 2:
+                raise UserError(f"EXR '{path}': channel '{name}' has no flat pixel array "
+                                "(deep EXR files are not supported)")
+            out[name if name not in out else f"{part}.{name}"] = np.asarray(ch.pixels,
+                                                                             dtype=np.float32)
     if not out:
         raise UserError(f"EXR '{path}' has no channels")
     return out
@@ -253,14 +257,22 @@ def read_image(path) -> np.ndarray:
     return data.astype(np.float32)
 
 
+#: Pillow modes whose planes are not R, G, B (a CMYK JPEG from print software, YCbCr, Lab,
+#: HSV): read converted to RGB by Pillow, not as four planes taken for RGBA.
+OTHER_COLOUR_MODES = ("CMYK", "YCbCr", "LAB", "HSV")
+
+
 def _keyed_transparency(path: Path):
-    """An image whose transparency is not an alpha channel, as uint8 RGBA ``[H, W, 4]``: a
-    palette image with transparent entries (PNG's tRNS, as pngquant and GIF-like tools write
-    small images) or a grey or RGB image with a transparent colour key; else None (read as
-    any other). Pillow's plain decoding drops that transparency."""
+    """An image Pillow's plain decoding would misread, converted: one whose transparency is
+    not an alpha channel, as uint8 RGBA ``[H, W, 4]`` (a palette image with transparent
+    entries, PNG's tRNS, as pngquant and GIF-like tools write small images, or a grey or RGB
+    image with a transparent colour key), or one in another colour model
+    (:data:`OTHER_COLOUR_MODES`), as uint8 RGB; else None (read as any other)."""
     from PIL import Image
 
     with Image.open(path) as im:
+        if im.mode in OTHER_COLOUR_MODES:
+            return np.asarray(im.convert("RGB"))
         if im.mode not in ("P", "PA") and "transparency" not in im.info:
             return None
         if im.mode == "P" and "transparency" not in im.info:

@@ -595,6 +595,8 @@ def _bad_cases(tmp_path, rng):
         "heatmap is A": (["a.png", "b.png", "--heatmap", "a.png"], "is the input A"),
         "heatmap is B": (["a.png", "b.png", "--heatmap", "b.png"], "is the input B"),
         "heatmap in A": (["full", "full2", "--heatmap", "full/maps"], "lies inside the input A"),
+        "folders, heatmap a png": (["full", "full2", "--heatmap", "maps.png"],
+                                   "names an image, but comparing folders writes a folder"),
     }
 
 
@@ -604,7 +606,8 @@ def _bad_cases(tmp_path, rng):
                                   "bg out of range", "bad threshold", "unknown kind",
                                   "flip out of range", "flip kind out of range",
                                   "json is a folder", "json not .json",
-                                  "heatmap is A", "heatmap is B", "heatmap in A"])
+                                  "heatmap is A", "heatmap is B", "heatmap in A",
+                                  "folders, heatmap a png"])
 def test_bad_input_exits_2_with_one_line(tmp_path, capsys, rng, case):
     argv, expected = _bad_cases(tmp_path, rng)[case]
     argv = [str(tmp_path / x) if i < 2 else x for i, x in enumerate(argv)]
@@ -615,6 +618,7 @@ def test_bad_input_exits_2_with_one_line(tmp_path, capsys, rng, case):
     assert len(err) == 1 and err[0].startswith("drnerf: error:") and expected in err[0], err
     assert "Traceback" not in out
     assert not list(tmp_path.glob("*.json")) and not (tmp_path / "h.jpg").exists()
+    assert not (tmp_path / "maps.png").exists()
 
 
 def test_one_background_parser_for_compare_and_render():

@@ -194,6 +194,47 @@ def test_palette_and_colour_keyed_transparency_is_alpha(tmp_path):
     np.testing.assert_allclose(got[..., 0], grey / 255, atol=1e-7)
 
 
+def test_a_multi_part_exr_gives_the_channels_of_every_part(tmp_path, rng):
+    """A two-part EXR (depth in the first part, colour in the second, as compositing tools
+    write them) reads as one set of channels; a name that two parts share keeps the first
+    part's under its name and the second's under '<part>.<name>'; read_image takes the
+    colour."""
+    def part(name, channels):
+        return OpenEXR.Part({"compression": OpenEXR.ZIP_COMPRESSION,
+                             "type": OpenEXR.scanlineimage, "name": name}, channels)
+
+    z, rgb = rng.random((3, 4)).astype(np.float32), rng.random((3, 4, 3)).astype(np.float32)
+    colour = {c: np.ascontiguousarray(rgb[..., k]) for k, c in enumerate("RGB")}
+    OpenEXR.File([part("aux", {"depth": z, "G": z}), part("beauty", colour)]).write(
+        str(tmp_path / "m.exr"))
+    got = read_exr(tmp_path / "m.exr")
+    assert sorted(got) == ["B", "G", "R", "beauty.G", "depth"]
+    np.testing.assert_array_equal(got["depth"], z)
+    np.testing.assert_array_equal(got["G"], z)
+    np.testing.assert_array_equal(got["beauty.G"], rgb[..., 1])
+    OpenEXR.File([part("aux", {"depth": z}), part("beauty", colour)]).write(
+        str(tmp_path / "n.exr"))
+    np.testing.assert_array_equal(read_image(tmp_path / "n.exr"), rgb)
+
+
+def test_a_cmyk_jpeg_reads_as_rgb_not_as_rgba(tmp_path):
+    """A CMYK JPEG (print software writes them) has four planes that are not R, G, B, A: it
+    reads as the RGB image Pillow converts it to (its own conversion of the same file), never
+    with K as alpha. A flat colour round-trips through CMYK to within JPEG's rounding."""
+    from PIL import Image
+
+    rgb = np.zeros((16, 16, 3), np.uint8)
+    rgb[...] = (200, 120, 40)
+    Image.fromarray(rgb).convert("CMYK").save(tmp_path / "c.jpg", quality=95)
+    got = read_image(tmp_path / "c.jpg")
+    with Image.open(tmp_path / "c.jpg") as im:
+        assert im.mode == "CMYK"
+        want = np.asarray(im.convert("RGB"), np.float32) / 255
+    assert got.shape == (16, 16, 3)
+    np.testing.assert_array_equal(got, want)
+    np.testing.assert_allclose(got.mean(axis=(0, 1)), np.array([200, 120, 40]) / 255, atol=0.02)
+
+
 def test_an_output_file_whose_folder_is_a_file_is_named_so(tmp_path):
     """check_output_file: 'x/m.ply' where x is a file says x is a file (not that a folder is
     missing); a missing folder, a folder given as the file, and a good path as before."""

@@ -61,7 +61,8 @@ def add_arguments(parser) -> None:
                         help="also write every number as JSON (PSNR inf as the string \"inf\")")
     parser.add_argument("--fail-below-psnr", default=None, metavar="X|KIND=X,...",
                         help="exit 1 if a pair's PSNR is below X dB; per kind of pair with "
-                             "e.g. png=30,exr=28 (kinds: png, exr, jpg, exr+png, ...)")
+                             "e.g. png=30,exr=28 (kinds: png, exr, jpg, exr+png, ...; adds "
+                             "psnr to metrics)")
     parser.add_argument("--fail-above-flip", default=None, metavar="Y|KIND=Y,...",
                         help="exit 1 if a pair's mean FLIP (in [0, 1]) is above Y, or per kind "
                              "as for --fail-below-psnr (adds flip to metrics)")
@@ -105,10 +106,15 @@ def _check_outputs(args, is_folder: bool) -> None:
             raise UserError(f"--json '{args.json}' must end in .json")
         check_not_an_input(args.json, inputs, "--json")
     if args.heatmap:
+        from drnerf.io import IMAGE_EXTENSIONS
+
         check_not_an_input(args.heatmap, inputs, "--heatmap", folder=is_folder)
         h = Path(args.heatmap)
         if is_folder and h.exists() and not h.is_dir():
             raise UserError(f"--heatmap '{h}' is a file; comparing folders needs a folder")
+        if is_folder and not h.exists() and h.suffix.lower() in IMAGE_EXTENSIONS:
+            raise UserError(f"--heatmap '{h}' names an image, but comparing folders writes a "
+                            "folder of heatmaps (one per pair): give a folder name")
         if not is_folder and h.suffix.lower() != ".png":
             raise UserError(f"--heatmap '{h}' must end in .png")
         if not is_folder and not h.resolve().parent.is_dir():

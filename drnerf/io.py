@@ -240,7 +240,7 @@ def read_image(path) -> np.ndarray:
     try:
         data = _png16(path) if ext == ".png" else None
         if data is None:
-            data = _keyed_transparency(path)
+            data = _pillow_converted(path)
         if data is None:
             data = iio.imread(path, plugin="pillow")
     except Exception:
@@ -262,7 +262,7 @@ def read_image(path) -> np.ndarray:
 OTHER_COLOUR_MODES = ("CMYK", "YCbCr", "LAB", "HSV")
 
 
-def _keyed_transparency(path: Path):
+def _pillow_converted(path: Path):
     """An image Pillow's plain decoding would misread, converted: one whose transparency is
     not an alpha channel, as uint8 RGBA ``[H, W, 4]`` (a palette image with transparent
     entries, PNG's tRNS, as pngquant and GIF-like tools write small images, or a grey or RGB

@@ -1270,7 +1270,7 @@ def build_trainer(data, run_dir, config: TrainConfig | None = None, resume: bool
             config = dataclasses.replace(config, bg=backdrop)
             td.train.bg = td.val.bg = backdrop
             msgs.append(f"background: {backdrop} (every training pixel is opaque and the image "
-                        f"borders are {backdrop}: the images were composited on it)")
+                        f"borders are {backdrop}, as in images composited on it)")
         if note is not None:
             msgs.append(note)
         if model is None:

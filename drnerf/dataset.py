@@ -414,7 +414,6 @@ class DepthPass:
         normal of the first surface behind it that it does not pass through (0 where there is
         none), in place: the aov integrator stops at the first surface of any kind."""
         import drjit as dr
-        import mitsuba as mi
 
         hide = self.hide_emitters
         if not any(_may_see_through(s, hide) for s in scene.shapes()):
@@ -425,16 +424,8 @@ class DepthPass:
         if not dr.any(through):
             return
         first = np.asarray(through.numpy(), dtype=bool)
+        si = past_surfaces(scene, si, d, through, lambda hit: _see_through(hit, hide))
         p, n, valid = si.p, si.sh_frame.n, si.is_valid()
-        direction = mi.Vector3f(*[mi.Float(np.ascontiguousarray(d[:, k], np.float32))
-                                  for k in range(3)])
-        for _ in range(MAX_SEE_THROUGH):
-            si = scene.ray_intersect(si.spawn_ray(direction), through)
-            p, n = dr.select(through, si.p, p), dr.select(through, si.sh_frame.n, n)
-            valid = dr.select(through, si.is_valid(), valid)
-            through = through & _see_through(si, hide)
-            if not dr.any(through):
-                break
         dr.eval(p, n, valid)
         pts, nrm = (np.stack([np.asarray(v[k].numpy(), np.float64) for k in range(3)], -1)
                     for v in (p, n))
@@ -453,6 +444,24 @@ class DepthPass:
 
 #: Most see-through surfaces (null BSDFs, mask holes) a depth ray passes in a row.
 MAX_SEE_THROUGH = 16
+
+
+def past_surfaces(scene, si, d, through, passes):
+    """Hits ``si`` of rays with directions ``d`` (numpy (N, 3)) carried on through the surfaces
+    they pass through: where ``through`` (mi.Bool) holds, the ray is cast again from its hit,
+    and again while ``passes(hit)`` (mi.Bool) says the new hit is passed through too, at most
+    :data:`MAX_SEE_THROUGH` times. Returns the final hits (mi.SurfaceInteraction3f)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    direction = mi.Vector3f(*[mi.Float(np.ascontiguousarray(d[:, k], np.float32))
+                              for k in range(3)])
+    for _ in range(MAX_SEE_THROUGH):
+        if not dr.any(through):
+            break
+        si[through] = scene.ray_intersect(si.spawn_ray(direction), through)
+        through = through & passes(si)
+    return si
 
 
 def _may_see_through(shape, hide_emitters: bool = False) -> bool:
@@ -769,13 +778,11 @@ def dark_back_share(scene, c2w, K, hide_emitters: bool = True) -> float:
 
     o, d = pixel_centre_rays(c2w, K)
     si = first_hits(scene, o, d)
-    direction = mi.Vector3f(*[mi.Float(np.ascontiguousarray(d[:, k], np.float32))
-                              for k in range(3)])
-    for _ in range(MAX_SEE_THROUGH if hide_emitters else 0):
-        lit = si.is_valid() & si.shape.is_emitter()
-        if not dr.any(lit):
-            break
-        si[lit] = scene.ray_intersect(si.spawn_ray(direction), lit)
+    if hide_emitters:
+        def lit(hit):
+            return hit.is_valid() & hit.shape.is_emitter()
+
+        si = past_surfaces(scene, si, d, lit(si), lit)
     valid = si.is_valid()
     back = valid & (dr.dot(si.n, si.to_world(si.wi)) < 0)   # wi points back along the ray
     bsdf = si.bsdf()

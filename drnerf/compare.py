@@ -739,71 +739,124 @@ def identical_notes(results: list, means: list) -> list:
 
 
 def parse_threshold(text: str, flag: str, valid: tuple | None = None) -> dict:
-    """A threshold flag's text to ``{kind: value}`` ('*' = every kind not named); ``valid``
-    (lo, hi): the range every value must lie in (FLIP's [0, 1]).
+    """A threshold flag's text to ``{key: value}``; a key is ``'*'`` (every pair not named
+    otherwise), a kind of pair (``png``), a channel group (``depth``) or both
+    (``exr:depth``), as typed: :func:`resolve_thresholds` says which against the pairs.
+    ``valid`` (lo, hi): the range every value must lie in (FLIP's [0, 1]).
 
     >>> parse_threshold('30', '--fail-below-psnr'), parse_threshold('png=30,exr=28', '-')
     ({'*': 30.0}, {'png': 30.0, 'exr': 28.0})
     """
-    out = {}
+    out, seen = {}, set()
     for item in (t.strip() for t in text.split(",") if t.strip()):
-        kind, _, value = item.rpartition("=")
+        key, _, value = item.rpartition("=")
+        key = key.strip() or "*"
         try:
             number = float(value)
         except ValueError:
             number = math.nan
-        if not math.isfinite(number) or kind.strip().lower() in out:
+        if not math.isfinite(number) or key.lower() in seen:
             out = {}
             break
-        out[kind.strip().lower() or "*"] = number
+        seen.add(key.lower())
+        out[key] = number
     if not out:
-        raise UserError(f"{flag} '{text}': give a number (every pair) or KIND=X per kind of "
-                        f"pair, e.g. {flag} png=30,exr=28")
+        raise UserError(f"{flag} '{text}': give a number (every pair) or KEY=X per kind of "
+                        f"pair, channel group or both, e.g. {flag} png=30,exr=28 or "
+                        f"rgb=30,depth=45 or exr:depth=45")
     if valid is not None and not all(valid[0] <= v <= valid[1] for v in out.values()):
         raise UserError(f"{flag} '{text}': every value must be in [{valid[0]:g}, {valid[1]:g}]")
     return out
 
 
-def check_threshold_kinds(thresholds: dict | None, kinds, flag: str) -> None:
-    """UserError when ``thresholds`` names a kind that no pair has (a check of nothing)."""
-    unknown = sorted(set(thresholds or {}) - set(kinds) - {"*"})
-    if unknown:
-        raise UserError(f"{flag}: no pair of kind {', '.join(unknown)} here (kinds compared: "
-                        f"{', '.join(sorted(set(kinds)))})")
+def resolve_thresholds(thresholds: dict | None, kinds, tokens, flag: str) -> dict:
+    """``{(kind or None, group or None): value}`` from :func:`parse_threshold`'s keys, given
+    the kinds of the pairs compared and the ``--channels`` tokens. A plain key is a kind when
+    a pair has that kind (any case), else a group that ``--channels`` names (``Z`` is the
+    ``depth`` group); ``KIND:GROUP`` names both. UserError for a key that names neither, so a
+    typo cannot check nothing."""
+    if thresholds is None:
+        return {}
+    kinds = sorted(set(kinds))
+    groups = {channel_group(t): t for t in tokens}
+    out = {}
+
+    def unknown(what: str) -> UserError:
+        return UserError(f"{flag}: {what} (kinds compared: {', '.join(kinds)}; channel groups: "
+                         f"{', '.join(tokens)})")
+
+    for key, value in thresholds.items():
+        if key == "*":
+            out[None, None] = value
+            continue
+        kind, sep, group = key.partition(":")
+        kind = kind.strip().lower()
+        if sep:
+            if kind not in kinds:
+                raise unknown(f"no pair of kind {kind} here, in '{key}'")
+            if channel_group(group.strip()) not in groups:
+                raise unknown(f"no channel group {group.strip()} in --channels, in '{key}'")
+            out[kind, channel_group(group.strip())] = value
+        elif kind in kinds:
+            out[kind, None] = value
+        elif channel_group(key) in groups:
+            out[None, channel_group(key)] = value
+        else:
+            raise unknown(f"no pair of kind {key} here and no channel group {key} in "
+                          f"--channels")
+    return out
 
 
-def check_thresholds_apply(results: list, thresholds: dict) -> None:
-    """UserError when a threshold (``{'psnr': ..., 'flip': ...}``, as the command parsed
-    them) has no value to check among the compared rows: a kind whose pairs kept none of
-    the --channels, or FLIP on data channels only, would otherwise pass silently."""
+def _matches(key: tuple, r) -> bool:
+    kind, group = key
+    return kind in (None, r.kind) and group in (None, channel_group(r.group))
+
+
+def threshold_for(resolved: dict, r):
+    """The threshold of one result row: the most specific key that names it
+    (kind and group, then group, then kind, then '*'), or None."""
+    g = channel_group(r.group)
+    for key in ((r.kind, g), (None, g), (r.kind, None), (None, None)):
+        if key in resolved:
+            return resolved[key]
+    return None
+
+
+def check_thresholds_apply(results: list, resolved: dict) -> None:
+    """UserError when a threshold (``{'psnr': ..., 'flip': ...}`` of
+    :func:`resolve_thresholds`' dicts) has no value to check among the compared rows: a kind
+    whose pairs kept none of the --channels, or FLIP on data channels only, would otherwise
+    pass silently."""
     for metric, flag in (("psnr", "--fail-below-psnr"), ("flip", "--fail-above-flip")):
-        for kind in _per_kind(thresholds.get(metric)):
-            rows = [r for r in results if kind in ("*", r.kind)
-                    and r.values.get(metric) is not None]
+        for key in resolved.get(metric) or {}:
+            rows = [r for r in results if _matches(key, r) and r.values.get(metric) is not None]
             if not rows:
-                what = "no pair" if kind == "*" else f"no pair of kind {kind}"
+                kind, group = key
+                what = ("no pair" if kind is None else f"no pair of kind {kind}") + \
+                    ("" if group is None else f" in channel group {group}")
                 why = ("FLIP is computed for colour groups only" if metric == "flip" else
                        "none of its --channels was compared")
                 raise UserError(f"{flag}: {what} has a {metric.upper()} value to check "
                                 f"({why})")
 
 
-def _per_kind(threshold) -> dict:
+def _resolved(threshold) -> dict:
+    """A number (every pair) as the resolved form; a resolved dict as it is."""
     return {} if threshold is None else threshold if isinstance(threshold, dict) \
-        else {"*": float(threshold)}
+        else {(None, None): float(threshold)}
 
 
 def threshold_failures(results: list, fail_below_psnr=None, fail_above_flip=None) -> list:
     """One line per pair and group whose PSNR < fail_below_psnr or FLIP > fail_above_flip.
 
-    Each threshold: None, a number (every pair) or ``{kind: value}`` from
-    :func:`parse_threshold` (pairs of a kind not named, and without '*', are not checked).
+    Each threshold: None, a number (every pair) or a dict of :func:`resolve_thresholds`
+    (rows that no key names are not checked).
     """
     fails = []
-    below, above = _per_kind(fail_below_psnr), _per_kind(fail_above_flip)
+    below, above = _resolved(fail_below_psnr), _resolved(fail_above_flip)
     for r in results:
         p, f = r.values.get("psnr"), r.values.get("flip")
-        tp, tf = below.get(r.kind, below.get("*")), above.get(r.kind, above.get("*"))
+        tp, tf = threshold_for(below, r), threshold_for(above, r)
         if tp is not None and p is not None and p < tp:
             fails.append(f"{r.name} [{r.group}, {r.kind}]: PSNR {p:.2f} dB < {tp:g}")
         if tf is not None and f is not None and f > tf:

@@ -525,6 +525,55 @@ def test_depth_of_a_folder_compares_the_pairs_that_have_it(tmp_path, capsys, rng
     assert "no pair of files has channel(s) for 'depth'" in err[0]
 
 
+def test_thresholds_per_channel_group_and_kind(tmp_path, capsys, rng):
+    """EXR colour and depth compared at once: a threshold per group, per kind and group, the
+    most specific key winning; a key that names no kind and no group is one error line."""
+    for d in ("A", "B"):
+        (tmp_path / d).mkdir()
+    img = rng.random((16, 16, 3)).astype(np.float32)
+    z = 2.0 + rng.random((16, 16)).astype(np.float32)
+    for k in range(2):
+        noise = 0.01 * (k + 1)
+        _exr(tmp_path / "A" / f"r_{k}.exr", img, Z=z)
+        _exr(tmp_path / "B" / f"r_{k}.exr", img + noise, Z=z + 0.001 * (k + 1))
+    # by hand: rgb PSNR = -10 log10(noise^2) (peak 1); depth PSNR with peak max |A|
+    rgb = [-10 * math.log10((0.01 * (k + 1)) ** 2) for k in range(2)]      # 40.0, 33.98
+    dep = [10 * math.log10(float(z.max()) ** 2 / (0.001 * (k + 1)) ** 2) for k in range(2)]
+    assert max(rgb) < min(dep)
+    base = (tmp_path / "A", tmp_path / "B", "--channels", "rgb,depth", "--metrics", "psnr")
+    # one number for every group: the colour rows fail at 45, the depth rows do not
+    status, _, err = _run(capsys, *base, "--fail-below-psnr", "45")
+    fails = [e for e in err if "threshold failed" in e]
+    assert status == 1 and len(fails) == 2 and all("[rgb, exr]" in e for e in fails)
+    # per group: colour at 30 holds, depth above its larger PSNR fails both depth rows
+    status, _, err = _run(capsys, *base, "--fail-below-psnr", f"rgb=30,depth={max(dep) + 1}")
+    fails = [e for e in err if "threshold failed" in e]
+    assert status == 1 and len(fails) == 2 and all("[depth, exr]" in e for e in fails)
+    # between the two colour PSNRs: only r_1 (more noise) fails
+    x = (rgb[0] + rgb[1]) / 2
+    status, _, err = _run(capsys, *base, "--fail-below-psnr", f"rgb={x}")
+    fails = [e for e in err if "threshold failed" in e]
+    assert status == 1 and fails == [f"drnerf: threshold failed: r_1.exr [rgb, exr]: PSNR "
+                                     f"{rgb[1]:.2f} dB < {x:g}"]
+    # the most specific key wins: exr:depth over depth over exr over '*'
+    assert _run(capsys, *base, "--fail-below-psnr", f"99,exr=30,Z={max(dep) + 1},"
+                f"exr:depth={min(dep) - 1}")[0] == 0
+    status, _, err = _run(capsys, *base, "--fail-below-psnr", f"exr=99,depth={min(dep) - 1}")
+    fails = [e for e in err if "threshold failed" in e]
+    assert status == 1 and len(fails) == 2 and all("[rgb, exr]" in e for e in fails)
+    # a key naming nothing compared, or a group whose rows have no value to check
+    status, _, err = _run(capsys, *base, "--fail-below-psnr", "normals=30")
+    assert status == 2 and len(err) == 1
+    assert "no pair of kind normals here and no channel group normals" in err[0]
+    status, _, err = _run(capsys, *base, "--fail-below-psnr", "png:rgb=30")
+    assert status == 2 and "no pair of kind png here" in err[0]
+    status, _, err = _run(capsys, *base, "--fail-below-psnr", "exr:a=30")
+    assert status == 2 and "no channel group a in --channels" in err[0]
+    status, _, err = _run(capsys, *base, "--metrics", "psnr,flip", "--fail-above-flip",
+                          "depth=0.1")
+    assert status == 2 and "in channel group depth has a FLIP value to check" in err[-1]
+
+
 def test_pair_by_stem_with_both_types_on_a_side(tmp_path, capsys, rng):
     expected = _mixed_folders(tmp_path, rng)
     (tmp_path / "B" / "r_1.png").unlink()                  # B: r_1 only as EXR
@@ -583,7 +632,7 @@ def _bad_cases(tmp_path, rng):
         "ssim too small": (["small.exr", "small.exr", "--metrics", "ssim"], "11x11"),
         "bad bg": (["a.exr", "a.exr", "--bg", "1,0"], "--bg '1,0'"),
         "bg out of range": (["a.exr", "a.exr", "--bg", "0,0,2"], "[0, 1]"),
-        "bad threshold": (["a.exr", "a.exr", "--fail-below-psnr", "png=x"], "KIND=X"),
+        "bad threshold": (["a.exr", "a.exr", "--fail-below-psnr", "png=x"], "KEY=X"),
         "unknown kind": (["a.exr", "a.exr", "--fail-above-flip", "png=0.1"], "no pair of kind"),
         "flip out of range": (["a.exr", "a.exr", "--fail-above-flip", "-1"], "in [0, 1]"),
         "flip kind out of range": (["a.exr", "a.exr", "--fail-above-flip", "exr=1.5"],

@@ -59,12 +59,13 @@ def add_arguments(parser) -> None:
                              "colour bar: OUT.png for two files, a folder for two folders")
     parser.add_argument("--json", default=None, metavar="OUT.json",
                         help="also write every number as JSON (PSNR inf as the string \"inf\")")
-    parser.add_argument("--fail-below-psnr", default=None, metavar="X|KIND=X,...",
-                        help="exit 1 if a pair's PSNR is below X dB; per kind of pair with "
-                             "e.g. png=30,exr=28 (kinds: png, exr, jpg, exr+png, ...; adds "
-                             "psnr to metrics)")
-    parser.add_argument("--fail-above-flip", default=None, metavar="Y|KIND=Y,...",
-                        help="exit 1 if a pair's mean FLIP (in [0, 1]) is above Y, or per kind "
+    parser.add_argument("--fail-below-psnr", default=None, metavar="X|KEY=X,...",
+                        help="exit 1 if a pair's PSNR is below X dB; per kind of pair "
+                             "(png=30,exr=28; kinds: png, exr, jpg, exr+png, ...), per channel "
+                             "group (rgb=30,depth=45) or both (exr:depth=45); the most "
+                             "specific key applies (adds psnr to metrics)")
+    parser.add_argument("--fail-above-flip", default=None, metavar="Y|KEY=Y,...",
+                        help="exit 1 if a pair's mean FLIP (in [0, 1]) is above Y, or per key "
                              "as for --fail-below-psnr (adds flip to metrics)")
     parser.add_argument("--fail-on-unpaired", action="store_true",
                         help="exit 1 if a folder file has no partner")
@@ -216,20 +217,20 @@ def run(args) -> int:
     thresholds = _thresholds(args)
     pairs, only_a, only_b = C.find_pairs(args.a, args.b, args.pair_by_stem, args.prefer)
     kinds = {C.pair_kind(pa, pb) for _, pa, pb in pairs}
-    for m, flag in (("psnr", "--fail-below-psnr"), ("flip", "--fail-above-flip")):
-        C.check_threshold_kinds(thresholds[m], kinds, flag)
+    resolved = {m: C.resolve_thresholds(thresholds[m], kinds, opts.channels, flag)
+                for m, flag in (("psnr", "--fail-below-psnr"), ("flip", "--fail-above-flip"))}
     _check_outputs(args, _is_folder(args))
     warn = lambda msg: print(f"drnerf: warning: {msg}", file=sys.stderr)  # noqa: E731
     folders = [_top_folders(p.as_posix() for p in C.list_images(Path(x))) if Path(x).is_dir() else set()
                for x in (args.a, args.b)]
     _warn_unpaired(warn, only_a, only_b, *folders)
     results, left_out = _compare_all(args, opts, pairs, warn)
-    C.check_thresholds_apply(results, thresholds)
+    C.check_thresholds_apply(results, resolved)
     means = C.mean_rows(results, opts) if _is_folder(args) else []
     print(C.format_table(results, means, opts))
     for note in C.alpha_notes(results) + C.identical_notes(results, means):
         print(note)
-    failures = C.threshold_failures(results, thresholds["psnr"], thresholds["flip"])
+    failures = C.threshold_failures(results, resolved["psnr"], resolved["flip"])
     if args.fail_on_unpaired and (only_a or only_b):
         failures.append(f"{len(only_a) + len(only_b)} unpaired file(s)")
     if args.json:

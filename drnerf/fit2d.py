@@ -167,11 +167,22 @@ def load_target(path) -> Target:
     Raises UserError for a missing, unreadable or non-image file, an image with zero size,
     non-finite values, or an unsupported channel count.
     """
-    from drnerf.io import read_image
+    from drnerf.io import (HDR_EXTENSIONS, exr_image_channels, image_from_exr_channels,
+                           read_exr, read_image)
 
     path = Path(path)
-    img = read_image(path)
-    return target_from_array(img, linear=path.suffix.lower() == ".exr", source=str(path))
+    if path.suffix.lower() not in HDR_EXTENSIONS:
+        return target_from_array(read_image(path), linear=False, source=str(path))
+    channels = read_exr(path)
+    target = target_from_array(image_from_exr_channels(channels, path), linear=True,
+                               source=str(path))
+    order = exr_image_channels(channels)
+    if order[0] not in ("R", "Y"):
+        what = {1: "gray", 2: "gray + alpha", 3: "RGB", 4: "RGBA"}[len(order)]
+        note = (f"the EXR has no R, G, B or Y channel: its channel{'s' if len(order) > 1 else ''}"
+                f" {', '.join(order)} fitted as {what}")
+        target = dataclasses.replace(target, notes=(note,) + target.notes)
+    return target
 
 
 def target_from_array(img: np.ndarray, linear: bool, source: str = "<array>") -> Target:

@@ -202,15 +202,20 @@ def read_exr(path) -> dict:
     return out
 
 
-def _rgba_from_exr_channels(channels: dict, path: Path) -> np.ndarray:
-    """[H, W, C] from named channels: R,G,B[,A] if present, else Y[,A], else all in order."""
-    names = list(channels)
+def exr_image_channels(channels) -> list:
+    """The EXR channel names that make its image, in order: R,G,B[,A] if present, else Y[,A],
+    else every channel sorted by name (A, if there, last: it is the alpha)."""
+    alpha = ["A"] if "A" in channels else []
     if all(k in channels for k in "RGB"):
-        order = ["R", "G", "B"] + (["A"] if "A" in channels else [])
-    elif "Y" in channels:
-        order = ["Y"] + (["A"] if "A" in channels else [])
-    else:
-        order = sorted(names)
+        return ["R", "G", "B"] + alpha
+    if "Y" in channels:
+        return ["Y"] + alpha
+    return sorted(k for k in channels if k != "A") + alpha
+
+
+def image_from_exr_channels(channels: dict, path: Path) -> np.ndarray:
+    """[H, W, C] from named channels, as :func:`exr_image_channels` orders them."""
+    order = exr_image_channels(channels)
     shapes = {channels[k].shape for k in order}
     if len(shapes) != 1:
         raise UserError(f"EXR '{path}': channels {order} have different sizes {sorted(shapes)} "
@@ -223,14 +228,14 @@ def read_image(path) -> np.ndarray:
 
     PNG/JPEG: values / max of the integer type (255 or 65535), sRGB-encoded as stored, C = 1,
     3 or 4 (grayscale gets C = 1). EXR: linear; channels R, G, B (+A) when present, else Y (+A),
-    else all channels sorted by name (use :func:`read_exr` for named access).
+    else all channels sorted by name, A last (use :func:`read_exr` for named access).
 
     Raises UserError naming the path for a missing, corrupt or unsupported file.
     """
     path = Path(path)
     ext = path.suffix.lower()
     if ext in HDR_EXTENSIONS:
-        return _rgba_from_exr_channels(read_exr(path), path)
+        return image_from_exr_channels(read_exr(path), path)
     if ext not in LDR_EXTENSIONS:
         raise UserError(f"'{path}': unsupported image type '{path.suffix}' "
                         f"(expected one of {', '.join(IMAGE_EXTENSIONS)})")

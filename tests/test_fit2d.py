@@ -184,6 +184,36 @@ def test_cli_exr_is_fitted_linear_with_peak(tmp_path):
     assert psnr(stacked, truth, peak=4.0) == pytest.approx(m["psnr"], abs=1e-3)
 
 
+def test_cli_exr_without_colour_channels_says_what_it_fits(tmp_path, capsys):
+    """An EXR of depth only (Z) is fitted as gray, and the run says so on the console and
+    in metrics.json; with A beside it, A is the alpha (last), not the gray."""
+    z = np.outer(np.linspace(1.0, 3.0, 12), np.ones(10))
+    src = tmp_path / "depth.exr"
+    write_exr(src, {"Z": z}, half=False)
+    out = tmp_path / "run"
+    assert main(["fit2d", str(src), "--out", str(out), "--iters", "10", "--width", "8",
+                 "--depth", "1", "--batch", "64", "--quiet"]) == 0
+    note = "the EXR has no R, G, B or Y channel: its channel Z fitted as gray"
+    assert f"fit2d: note: {note}" in capsys.readouterr().out.splitlines()
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["input_notes"] == [note] and m["channels"] == 1
+    assert m["psnr_peak"] == pytest.approx(3.0)
+    a = np.full((12, 10), 0.5)
+    write_exr(src, {"A": a, "Z": z}, half=False)                  # premultiplied gray + alpha
+    assert main(["fit2d", str(src), "--out", str(out), "--iters", "10", "--width", "8",
+                 "--depth", "1", "--batch", "64", "--quiet"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["input_notes"][0].endswith("its channels Z, A fitted as gray + alpha")
+    assert m["psnr_peak"] == pytest.approx(3.5)                   # 3.0 + (1 - 0.5) on white
+    capsys.readouterr()
+    # an EXR with colour: no note
+    write_exr(src, {"R": z, "G": z, "B": z}, half=False)
+    assert main(["fit2d", str(src), "--out", str(out), "--iters", "10", "--width", "8",
+                 "--depth", "1", "--batch", "64", "--quiet"]) == 0
+    assert json.loads((out / "metrics.json").read_text())["input_notes"] == []
+    assert "note" not in capsys.readouterr().out
+
+
 @pytest.mark.parametrize("channels, expect", [(1, 1), (2, 1), (4, 3)])
 def test_cli_grayscale_and_alpha(tmp_path, channels, expect):
     img = np.random.default_rng(3).random((12, 10, channels))

@@ -68,6 +68,8 @@ def run(args) -> int:
     if out.exists() and not out.is_dir():
         raise UserError(f"--out '{out}' exists and is not a folder: choose another path")
     out.mkdir(parents=True, exist_ok=True)      # everything is validated by now
+    for note in target.notes:
+        print(f"fit2d: note: {note}")
     result = fit_image(target, cfg, progress=not args.quiet)
     paths = write_outputs(out, target, cfg, result)
     print(f"fit2d: PSNR {result.psnr:.2f} dB (peak {target.peak:g}) after {cfg.iters} "

@@ -10,7 +10,7 @@ import contextlib
 import os
 
 from drnerf import _llvm
-from drnerf.errors import UserError
+from drnerf.errors import UserError, interrupted
 
 DEFAULT_VARIANT = "llvm_ad_rgb"
 ENV_VAR = "DRNERF_VARIANT"
@@ -48,26 +48,13 @@ def set_variant(name: str | None = None) -> str:
     try:
         mi.set_variant(variant)
     except Exception as exc:  # e.g. cuda_ad_rgb without a GPU
-        if _interrupted(exc):         # Ctrl-C while Mitsuba imported its variant
+        if interrupted(exc):         # Ctrl-C while Mitsuba imported its variant
             raise KeyboardInterrupt from None
         raise UserError(f"variant {variant!r} cannot be used here: {str(exc).splitlines()[0]}") \
             from None
     _after_variant_set()
     _set_threads()
     return variant
-
-
-def _interrupted(exc: BaseException) -> bool:
-    """Whether a KeyboardInterrupt lies in ``exc``'s chain of causes: a Ctrl-C that reached
-    Python inside an extension module comes back wrapped (a SystemError "returned a result
-    with an exception set")."""
-    seen = set()
-    while exc is not None and id(exc) not in seen:
-        if isinstance(exc, KeyboardInterrupt):
-            return True
-        seen.add(id(exc))
-        exc = exc.__cause__ or exc.__context__
-    return False
 
 
 def _set_threads() -> None:

@@ -48,3 +48,22 @@ def exit_status(fn, prog: str) -> int:
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:
+        if not interrupted(exc):
+            raise
+        print(f"{prog}: interrupted", file=sys.stderr)   # Ctrl-C inside an extension
+        return 130
+
+
+def interrupted(exc: BaseException) -> bool:
+    """Whether a KeyboardInterrupt lies in ``exc``'s chain of causes: a Ctrl-C that reached
+    Python inside an extension module comes back wrapped (Dr.Jit raises a RuntimeError from
+    the KeyboardInterrupt that stopped a custom operation, ``mi.render`` among them; an
+    import, a SystemError "returned a result with an exception set")."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False

@@ -1,5 +1,7 @@
 import json
 
+import pytest
+
 from drnerf.cli import main
 
 
@@ -31,20 +33,37 @@ def test_a_mono_variant_is_named_for_what_it_lacks(capsys):
     assert "'scalar_rgb' has no autodiff" in capsys.readouterr().err
 
 
-def test_ctrl_c_inside_an_extension_module_is_an_interrupt():
+def test_ctrl_c_inside_an_extension_module_is_an_interrupt(capsys):
     """A KeyboardInterrupt that comes back wrapped (a SystemError caused by it, as Python
-    reports one raised inside an import of the variant) counts as Ctrl-C, not as a broken
-    variant; other errors do not."""
-    from drnerf.backend import _interrupted
+    reports one raised inside an import of the variant; a RuntimeError from Dr.Jit's custom
+    operations, as ``mi.render`` raises it) counts as Ctrl-C: exit 130 and one line, not a
+    traceback; other errors do not."""
+    from drnerf.errors import exit_status, interrupted
 
-    try:
+    def wrapped(kind, message):
+        def fn():
+            try:
+                raise KeyboardInterrupt
+            except KeyboardInterrupt as inner:
+                raise kind(message) from inner
+        return fn
+
+    for kind, message in ((SystemError, "returned a result with an exception set"),
+                          (RuntimeError, "drjit.custom(<mitsuba.python.util._RenderOp>): "
+                                         "error while performing a custom differentiable "
+                                         "operation. (see above).")):
         try:
-            raise KeyboardInterrupt
-        except KeyboardInterrupt as inner:
-            raise SystemError("returned a result with an exception set") from inner
-    except SystemError as exc:
-        assert _interrupted(exc)
-    assert not _interrupted(RuntimeError("no CUDA device"))
+            wrapped(kind, message)()
+        except kind as exc:
+            assert interrupted(exc)
+        assert exit_status(wrapped(kind, message), "drnerf") == 130
+        assert capsys.readouterr().err == "drnerf: interrupted\n"
+    assert not interrupted(RuntimeError("no CUDA device"))
+
+    def bug():
+        raise RuntimeError("a bug")
+    with pytest.raises(RuntimeError, match="a bug"):       # a bug keeps its traceback
+        exit_status(bug, "drnerf")
 
 
 def test_unknown_command_exits_2(capsys):

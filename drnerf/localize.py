@@ -92,9 +92,14 @@ def intrinsics_for(pose_meta: dict, data, width: int, height: int, downscale: in
 
     from drnerf.camera import Intrinsics
 
-    meta = pose_meta if ("camera_angle_x" in pose_meta or "fl_x" in pose_meta) else None
+    meta = pose_meta if _has_intrinsics(pose_meta) else None
     if meta is None and data and (Path(data) / "transforms_train.json").is_file():
-        meta = json.loads((Path(data) / "transforms_train.json").read_text())
+        train = json.loads((Path(data) / "transforms_train.json").read_text())
+        frames = train.get("frames") if isinstance(train, dict) else None
+        per_frame = isinstance(frames, list) and any(
+            isinstance(f, dict) and _has_intrinsics(f) for f in frames)
+        if isinstance(train, dict) and _has_intrinsics(train) and not per_frame:
+            meta = train                   # one camera for the split: its top level
     if meta is not None:
         if ("w" in meta and int(meta["w"]) != width) or \
                 ("h" in meta and int(meta["h"]) != height):
@@ -118,6 +123,10 @@ def intrinsics_for(pose_meta: dict, data, width: int, height: int, downscale: in
                         "through, has square ones: give --init a pose file with one focal "
                         "length (fl_x and fl_y equal, or camera_angle_x)")
     return K
+
+
+def _has_intrinsics(meta) -> bool:
+    return isinstance(meta, dict) and ("camera_angle_x" in meta or "fl_x" in meta)
 
 
 def _dataset_intrinsics(data, width: int, height: int, downscale: int, image_name):

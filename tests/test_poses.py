@@ -445,6 +445,8 @@ def _nerfstudio_copy(root, dst):
     (("--pose-lr", "0.01"), "only apply with --pose-refine"),
     (("--pose-refine", "--pose-lr", "0"), "pose-lr must be > 0"),
     (("--pose-refine", "--pose-reg", "-1"), "pose-reg must be >= 0"),
+    (("--pose-lr-final", "0.5"), "only apply with --pose-refine"),
+    (("--pose-refine", "--pose-lr-final", "2"), "pose-lr-final must be in (0, 1]"),
 ])
 def test_bad_pose_refine_config_is_one_line_and_exit_2(sphere_run, tmp_path, capsys, extra, words):
     root, _, _ = sphere_run
@@ -557,6 +559,39 @@ def test_localize_finds_the_camera_of_the_image_in_the_dataset_one_split_at_a_ti
     with pytest.raises(UserError, match=r"the image is 16x16.*no camera of that size or aspect "
                                         r"\(16x12\)"):
         find(16, 16, None)
+
+
+def test_localize_takes_per_frame_intrinsics_of_the_dataset(tmp_path):
+    """A training split whose cameras are given per frame (drnerf's views around a scene's
+    sensors write them so), none at its top level: the camera comes from the dataset's
+    view of the image's size, not an error about the top level."""
+    import sys
+
+    from drnerf.localize import intrinsics_for
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    import viewer_data
+
+    data = tmp_path / "data"
+    viewer_data.make_dataset(data)
+    meta = json.loads((data / "transforms_train.json").read_text())
+    angle = meta.pop("camera_angle_x")
+    for k, f in enumerate(meta["frames"]):
+        f["fl_x"] = f["fl_y"] = 20.0 + k                  # per frame, each its own
+        f["cx"], f["cy"], f["w"], f["h"] = 8.0, 6.0, 16, 12
+    (data / "transforms_train.json").write_text(json.dumps(meta))
+    K = intrinsics_for({}, data, 16, 12, image_name="r_1.png")
+    assert (K.fx, K.width, K.height) == (pytest.approx(21.0), 16, 12)    # the frame of r_1
+    K = intrinsics_for({}, data, 16, 12)
+    assert K.fx == pytest.approx(20.0)                   # the first of that size
+    # one camera at the top level (a Blender split) is still read from there
+    meta["camera_angle_x"] = angle
+    for f in meta["frames"]:
+        for key in ("fl_x", "fl_y", "cx", "cy", "w", "h"):
+            f.pop(key)
+    (data / "transforms_train.json").write_text(json.dumps(meta))
+    K = intrinsics_for({}, data, 16, 12)
+    assert K.fx == pytest.approx(0.5 * 16 / np.tan(0.5 * angle))
 
 
 @pytest.mark.parametrize("method", ["lm", "adam"])

@@ -138,9 +138,11 @@ class TrainConfig:
     #: Learn an SE(3) correction of every training pose jointly with the field
     #: (:class:`drnerf.poses.PoseCorrections`); refined poses go to transforms_train_refined.json.
     pose_refine: bool = False
-    #: Initial Adam learning rate of the pose corrections (radians and scene units per step);
-    #: it decays with the field's schedule.
+    #: Initial Adam learning rate of the pose corrections (radians and scene units per step).
     pose_lr: float = 5e-3
+    #: The pose learning rate at the end of the run, as a fraction of ``pose_lr``: it decays
+    #: exponentially over the run's progress, as the field's does to ``lr_final``.
+    pose_lr_final: float = 0.1
     #: Weight of the penalty mean_k |ξ_k|² that keeps the corrected cameras in the dataset's frame.
     pose_reg: float = 1e-4
     #: First steps that train the field only (the poses wait for a blurry scene).
@@ -233,6 +235,7 @@ class TrainConfig:
             (self.val_views >= 1, "val_views must be >= 1"),
             (self.max_time is None or self.max_time > 0, "max-time must be > 0 seconds"),
             (math.isfinite(self.pose_lr) and self.pose_lr > 0, "pose-lr must be > 0"),
+            (0 < self.pose_lr_final <= 1, "pose-lr-final must be in (0, 1]"),
             (math.isfinite(self.pose_reg) and self.pose_reg >= 0, "pose-reg must be >= 0"),
             (self.pose_warmup >= 0, "pose-warmup must be >= 0"),
             (self.pose_c2f is None or self.pose_c2f >= 0, "pose-c2f must be >= 0"),
@@ -287,13 +290,26 @@ def lr_at(config: TrainConfig, step: int, elapsed: float) -> float:
     from drnerf.optim import exponential_decay
 
     warm = min(1.0, (step + 1) / config.lr_warmup) if config.lr_warmup else 1.0
+    return warm * exponential_decay(config.learning_rate, config.lr_final,
+                                    schedule_progress(config, step, elapsed))
+
+
+def schedule_progress(config: TrainConfig, step: int, elapsed: float) -> float:
+    """The p of :func:`lr_at`'s decay: step / lr_decay_steps with a fixed horizon, else the
+    run's progress min(1, max(step / iters, elapsed / max_time))."""
     if config.lr_decay_steps:
-        return warm * exponential_decay(config.learning_rate, config.lr_final,
-                                        step / config.lr_decay_steps)
+        return step / config.lr_decay_steps
     p = step / config.iters
     if config.max_time:
         p = max(p, elapsed / config.max_time)
-    return warm * exponential_decay(config.learning_rate, config.lr_final, min(1.0, p))
+    return min(1.0, p)
+
+
+def pose_lr_scale(config: TrainConfig, step: int, elapsed: float) -> float:
+    """The pose learning rate's factor at a step: ``pose_lr_final`` ** p (p of
+    :func:`schedule_progress`); the field's warm-up does not apply to the poses, which wait
+    ``pose_warmup`` steps instead."""
+    return config.pose_lr_final ** schedule_progress(config, step, elapsed)
 
 
 def l2_penalty(params: dict, weight: float, skip=None):
@@ -691,7 +707,7 @@ class Trainer:
             return {"loss": value, "psnr": float("nan"), "rays": self.n_rays}
         self.opt.step()
         if self.poses is not None:
-            self.poses.step(self.step, lr_at(cfg, self.step, self.elapsed) / cfg.learning_rate)
+            self.poses.step(self.step, pose_lr_scale(cfg, self.step, self.elapsed))
         rays = pixels * ss * ss
         rays_used = rays if n_used is None else int(n_used[0]) * ss * ss
         self.step += 1

@@ -22,7 +22,7 @@ from drnerf.cli import main
 from drnerf.errors import UserError
 from drnerf.field import MLPField, MLPFieldConfig, register_field
 from drnerf.io import write_png
-from drnerf.train import TrainConfig, TrainingDiverged, build_trainer, lr_at
+from drnerf.train import TrainConfig, TrainingDiverged, build_trainer, lr_at, pose_lr_scale
 
 #: A small MLP that trains in seconds; registered as field config 'tiny' for these tests.
 TINY = MLPFieldConfig(name="tiny", pos_freqs=4, dir_freqs=2, depth=3, width=32, skips=(2,),
@@ -74,6 +74,22 @@ def test_lr_schedule_is_exponential():
     assert lr_at(cfg, 100, 0.0) == pytest.approx(1e-4)
     timed = TrainConfig(field="tiny", iters=10 ** 9, lr=1e-3, lr_final=0.1, max_time=10.0)
     assert lr_at(timed, 3, 5.0) == pytest.approx(1e-3 * 10 ** -0.5)
+
+
+def test_pose_lr_decays_to_its_own_final_fraction():
+    """The pose rate's factor is pose_lr_final ** p over the same progress p as the field's:
+    iters 100, pose_lr_final 0.01: step 0 → 1, 50 → 0.1, 100 → 0.01; the field's warm-up is
+    not the poses' (lr_warmup 10: the factor at step 0 is still 1); by time, 5 s of 10 →
+    0.1."""
+    cfg = TrainConfig(field="tiny", iters=100, lr_final=0.1, pose_lr_final=0.01, lr_warmup=10)
+    assert pose_lr_scale(cfg, 0, 0.0) == pytest.approx(1.0)
+    assert pose_lr_scale(cfg, 50, 0.0) == pytest.approx(0.1)
+    assert pose_lr_scale(cfg, 100, 0.0) == pytest.approx(0.01)
+    assert lr_at(cfg, 50, 0.0) == pytest.approx(cfg.learning_rate * 10 ** -0.5)   # unchanged
+    timed = TrainConfig(field="tiny", iters=10 ** 9, max_time=10.0, pose_lr_final=0.01)
+    assert pose_lr_scale(timed, 3, 5.0) == pytest.approx(0.1)
+    with pytest.raises(UserError, match="pose-lr-final"):
+        TrainConfig(field="tiny", pose_lr_final=0.0)
 
 
 def test_lr_warmup_ramps_linearly_then_decays():

@@ -87,6 +87,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--pose-lr", type=float, default=None,
                         help="with --pose-refine: Adam learning rate of the pose corrections "
                              "(default 5e-3; decays with the field's)")
+    parser.add_argument("--pose-lr-final", type=float, default=None,
+                        help="with --pose-refine: the pose learning rate at the end of the run, "
+                             "as a fraction of --pose-lr (default 0.1)")
     parser.add_argument("--pose-reg", type=float, default=None,
                         help="with --pose-refine: weight of the penalty that keeps the "
                              "corrections small (default 1e-4); the run's frame is recorded "
@@ -140,6 +143,7 @@ _FIELDS = {"config": "field", "iters": "iters", "batch_rays": "batch_rays", "lr"
            "lr_final": "lr_final", "lr_decay_steps": "lr_decay_steps", "betas": "betas",
            "eps": "eps", "val_views": "val_views", "precrop_iters": "precrop_iters",
            "precrop_frac": "precrop_frac", "pose_refine": "pose_refine", "pose_lr": "pose_lr",
+           "pose_lr_final": "pose_lr_final",
            "pose_reg": "pose_reg", "pose_warmup": "pose_warmup", "pose_c2f": "pose_c2f",
            "pose_pivot": "pose_pivot", "lr_warmup": "lr_warmup", "mlp_l2": "mlp_l2",
            "distortion": "distortion", "environment": "environment", "ndc": "ndc",
@@ -155,8 +159,8 @@ def config_from_args(args):
 
     kw = {dst: getattr(args, src) for src, dst in _FIELDS.items()
           if getattr(args, src) is not None}
-    pose_flags = [f"--{k.replace('_', '-')}" for k in ("pose_lr", "pose_reg", "pose_warmup", "pose_c2f",
-                                                       "pose_pivot")
+    pose_flags = [f"--{k.replace('_', '-')}" for k in ("pose_lr", "pose_lr_final", "pose_reg",
+                                                       "pose_warmup", "pose_c2f", "pose_pivot")
                   if getattr(args, k) is not None]
     if pose_flags and not args.pose_refine:
         raise UserError(f"{', '.join(pose_flags)} only apply with --pose-refine")

@@ -498,7 +498,9 @@ def compare_images(path_a, path_b, opts: CompareOptions, name: str | None = None
         plan = None
         if colour:
             space = resolve_space(ca.encoding, cb.encoding, opts)
-            for note in (opaque_against_transparent(al_a, al_b, opts.bg),
+            for note in (opaque_against_transparent(al_a, al_b, opts.bg) or
+                         no_alpha_against_transparent(a, b, al_a, al_b, ca.encoding,
+                                                      cb.encoding, opts.bg),
                          highlights_one_side(a, b, ca.encoding, cb.encoding, valid)
                          if space == "linear" else None):
                 if note:
@@ -540,6 +542,41 @@ def opaque_against_transparent(al_a, al_b, bg) -> str | None:
             return (f"{x} is opaque at every pixel, {y} transparent at {share:.0%} of its "
                     f"pixels ({y} composited over {bg_label(tuple(bg))}): if {x} shows a "
                     "background (a render with its emitters visible), render it with them "
+                    "hidden (hide_emitters, as drnerf's datasets are) to compare objects")
+    return None
+
+
+#: ``no_alpha_against_transparent`` speaks when the side without alpha differs from the
+#: background by more than this (mean absolute display value) where the other is transparent.
+OFF_BACKGROUND = 0.1
+
+
+def no_alpha_against_transparent(a, b, al_a, al_b, enc_a: str, enc_b: str, bg) -> str | None:
+    """A line when one side has no alpha channel, the other is transparent (alpha below ½)
+    at :data:`TRANSPARENT_SHARE` or more of its pixels, and there the side without alpha is
+    not the background ``bg`` it is compared over (mean absolute difference of display
+    values above :data:`OFF_BACKGROUND`): a Mitsuba render with its emitters visible, or a
+    film of ``pixel_format`` rgb, holds a background where the other has none. A file
+    already composited over ``bg`` says nothing. Else None."""
+    from drnerf.io import linear_to_srgb
+
+    for x, y, cx, ax, ay, enc in (("A", "B", a, al_a, al_b, enc_a),
+                                  ("B", "A", b, al_b, al_a, enc_b)):
+        if ax is not None or ay is None:
+            continue
+        clear = np.reshape(ay, ay.shape[:2]) < 0.5
+        share = float(np.mean(clear))
+        if share < TRANSPARENT_SHARE:
+            continue
+        shown = cx[clear][:, :3]
+        if enc == "linear":
+            shown = linear_to_srgb(np.clip(shown, 0.0, 1.0))
+        off = float(np.mean(np.abs(shown - np.asarray(bg, np.float64)[:3])))
+        if off > OFF_BACKGROUND:
+            return (f"{x} has no alpha channel, {y} is transparent at {share:.0%} of its "
+                    f"pixels ({y} composited over {bg_label(tuple(bg))}), and there {x} is "
+                    f"not that background (mean difference {off:.2f}): if {x} is a Mitsuba "
+                    "render, render it with an rgba film (pixel_format rgba) and its emitters "
                     "hidden (hide_emitters, as drnerf's datasets are) to compare objects")
     return None
 

@@ -726,6 +726,42 @@ def test_an_opaque_render_against_a_transparent_reference_says_why_it_differs(tm
         assert status == 0 and not any("opaque at every pixel" in ln for ln in err)
 
 
+def test_a_render_without_alpha_against_a_transparent_reference_says_why(tmp_path, capsys,
+                                                                           rng):
+    """A: a render without an alpha channel (Mitsuba's rgb film) that shows a grey background
+    where B, the object on a transparent background, has alpha 0 at a quarter of its pixels:
+    a warning names A, the share and the mean difference from the white it is compared
+    over (by hand: |0.5 - 1| = 0.50 in every channel); the same pixels already composited
+    over white (or over black, with --bg black) say nothing; so does a linear EXR of them."""
+    c = np.round(rng.random((12, 12, 3)) * 255) / 255
+    alpha = np.ones((12, 12, 1))
+    alpha[:, 9:] = 0.0
+    write_png(tmp_path / "ref.png", np.concatenate([c, alpha], axis=-1))
+    for name, back in (("grey.png", 0.5), ("white.png", 1.0), ("black.png", 0.0)):
+        img = c.copy()
+        img[:, 9:] = back
+        write_png(tmp_path / name, img)
+    status, _, err = _run(capsys, tmp_path / "grey.png", tmp_path / "ref.png")
+    assert status == 0
+    assert [ln for ln in err if "no alpha channel" in ln] == [
+        "drnerf: warning: ref.png: A has no alpha channel, B is transparent at 25% of its "
+        "pixels (B composited over white), and there A is not that background (mean "
+        "difference 0.50): if A is a Mitsuba render, render it with an rgba film "
+        "(pixel_format rgba) and its emitters hidden (hide_emitters, as drnerf's datasets "
+        "are) to compare objects"]
+    status, _, err = _run(capsys, tmp_path / "ref.png", tmp_path / "grey.png")    # either side
+    assert status == 0 and any("B has no alpha channel, A is transparent at 25%" in ln
+                               for ln in err)
+    for args in (("white.png",), ("black.png", "--bg", "black")):
+        status, _, err = _run(capsys, tmp_path / args[0], tmp_path / "ref.png", *args[1:])
+        assert status == 0 and not any("no alpha channel" in ln for ln in err), err
+    lin = srgb_to_linear(c)
+    lin[:, 9:] = 1.0                                  # white in linear values too
+    _exr(tmp_path / "white.exr", lin.astype(np.float32))
+    status, _, err = _run(capsys, tmp_path / "white.exr", tmp_path / "ref.png")
+    assert status == 0 and not any("no alpha channel" in ln for ln in err), err
+
+
 def test_highlights_on_one_side_only_are_named_with_their_share_and_peak(tmp_path, capsys, rng):
     """A: a linear EXR with 4 of 144 pixels at 5 (a highlight), B: the same clipped at 1 (a
     radiance field's render): a warning names A, 2.8 % of its pixels, the peak 5 and

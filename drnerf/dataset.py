@@ -736,6 +736,14 @@ def scene_box(scene, where: str = "scene", hide_emitters: bool = True) -> tuple[
     return lo, hi
 
 
+def renders_through(sensor) -> bool:
+    """Whether drnerf renders through this Mitsuba sensor (perspective or thinlens): the
+    sensors that become the scene split and that views go around."""
+    from drnerf.scene_sensors import SUPPORTED_SENSORS, sensor_type
+
+    return sensor_type(sensor) in SUPPORTED_SENSORS
+
+
 def scene_framing(cfg: DatasetConfig, scene):
     """The :class:`drnerf.framing.Framing` of this dataset's orbit cameras."""
     from drnerf.framing import resolve_framing, sensor_up
@@ -743,7 +751,7 @@ def scene_framing(cfg: DatasetConfig, scene):
     lo, hi = scene_box(scene, cfg.scene, not cfg.show_emitters)
     return resolve_framing(lo, hi, cfg.intrinsics, up=parse_up(cfg.up),
                            center=parse_center(cfg.center), radius=parse_radius(cfg.radius),
-                           scene_up=sensor_up(scene), fill=cfg.fill)
+                           scene_up=sensor_up(scene, renders_through), fill=cfg.fill)
 
 
 #: Longer image side of the depth passes that place views around a sensor (its focus,
@@ -1318,6 +1326,8 @@ def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
     return {"rendered": len(todo), "skipped": len(mine) - len(todo), "missing": missing,
             "complete": missing == 0, "framing": plan["framing"], "views": plan["mode"],
             "up_from": "--up" if parse_up(cfg.up) is not None else
+            "the image-up of the scene's first perspective or thinlens sensor"
+            if any(renders_through(s) for s in scene.sensors()) else
             "the image-up of the scene's first sensor" if scene.sensors() else
             "+Z: the scene has no sensor",
             "notes": pinhole_notes(scene) + media_notes(cfg, scene)

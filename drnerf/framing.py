@@ -174,13 +174,17 @@ def nearest_axis(v) -> tuple:
     return tuple(axis)
 
 
-def sensor_up(scene) -> tuple | None:
+def sensor_up(scene, usable=None) -> tuple | None:
     """The world axis closest to the image-up (+Y column of ``to_world``) of the scene's
-    first sensor, or None without sensors."""
-    sensors = scene.sensors()
+    first sensor that ``usable(sensor)`` accepts (the first of all when none is, or without
+    ``usable``), or None without sensors. drnerf passes the sensors it renders through, so
+    an orthographic top view listed first does not set the up axis."""
+    sensors = list(scene.sensors())
     if not sensors:
         return None
-    m = np.array(sensors[0].world_transform().matrix, dtype=np.float64).reshape(4, 4)
+    chosen = [s for s in sensors if usable(s)] if usable is not None else []
+    first = (chosen or sensors)[0]
+    m = np.array(first.world_transform().matrix, dtype=np.float64).reshape(4, 4)
     y = m[:3, 1]
     if not (np.all(np.isfinite(y)) and np.linalg.norm(y) > 0):
         return None

@@ -130,6 +130,28 @@ def test_framing_distance_and_axes_closed_forms():
     assert np.linalg.det(np.stack([e1, e2, u])) == pytest.approx(1.0)
 
 
+def test_up_axis_comes_from_the_first_sensor_drnerf_renders_through():
+    """An orthographic top view listed first (image-up -Z), then a Y-up perspective camera:
+    the up axis is the perspective camera's +Y, not the top view's; with the top view alone
+    it is still the first sensor's."""
+    import mitsuba as mi
+
+    from drnerf.dataset import renders_through
+    from drnerf.framing import sensor_up
+
+    top = {"type": "orthographic", "to_world": mi.ScalarTransform4f().look_at(
+        origin=[0, 10, 0], target=[0, 0, 0], up=[0, 0, -1])}
+    side = {"type": "perspective", "fov": 40, "to_world": mi.ScalarTransform4f().look_at(
+        origin=[0, 1, 5], target=[0, 0, 0], up=[0, 1, 0])}
+    shape = {"type": "sphere"}
+    both = mi.load_dict({"type": "scene", "top": top, "side": side, "ball": shape})
+    assert [renders_through(s) for s in both.sensors()] == [False, True]
+    assert sensor_up(both, renders_through) == (0.0, 1.0, 0.0)
+    assert sensor_up(both) == (0.0, 0.0, -1.0)                  # the first of all
+    alone = mi.load_dict({"type": "scene", "top": top, "ball": shape})
+    assert sensor_up(alone, renders_through) == (0.0, 0.0, -1.0)
+
+
 def test_community_framing_is_y_up_about_the_box_centre(community):
     meta = json.loads((community / "dataset.json").read_text())
     lo, hi = np.array(meta["aabb"])

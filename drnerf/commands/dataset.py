@@ -35,7 +35,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "narrower half field of view, in (0, 1) (default 0.85)")
     p.add_argument("--up", default="auto",
                    help="up axis of the hemisphere and test orbit: auto (default: the world "
-                        "axis closest to the image-up of the scene's first sensor, else +Z), "
+                        "axis closest to the image-up of the scene's first perspective or "
+                        "thinlens sensor, else +Z), "
                         "x, y, z, -x, -y or -z")
     p.add_argument("--center", default="auto",
                    help="point the cameras look at: auto (default: the centre of the scene's "

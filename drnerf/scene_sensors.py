@@ -302,6 +302,22 @@ def other_scene_note(data, scene_path, params=()) -> str | None:
             f"'{scene_path}' is another file: its sensors see what the run learned of that one")
 
 
+def recorded_params(data, scene_path) -> tuple:
+    """The ``-D`` values the run's dataset (``data``) was rendered with, as ((name, value),
+    ...), when it was rendered by ``drnerf dataset`` from this very file (same sha256);
+    () otherwise."""
+    from drnerf.dataset import file_sha256
+    from drnerf.loaders import drnerf_meta
+
+    meta = drnerf_meta(Path(data)) if data is not None and Path(data).is_dir() else None
+    if not meta or not meta.get("scene_sha256") or not Path(scene_path).is_file():
+        return ()
+    recorded = meta.get("scene_params") or {}
+    if not isinstance(recorded, dict) or file_sha256(scene_path) != meta["scene_sha256"]:
+        return ()
+    return tuple((str(k), str(v)) for k, v in recorded.items())
+
+
 def run_render_command(args) -> int:
     """``drnerf render RUN --scene SCENE.xml --out DIR [--width W | --height H] [--bg ...]``:
     image size from --width or --height, else the run's dataset's resolution (longer side),
@@ -321,7 +337,11 @@ def run_render_command(args) -> int:
     if args.n_samples is not None:
         props["n_samples"] = int(args.n_samples)
     params = parse_params(getattr(args, "define", None))
-    note = other_scene_note(record.data, args.scene, params)
+    if not params and (params := recorded_params(record.data, args.scene)):
+        note = ("note: -D " + ", ".join(f"{k}={v}" for k, v in params) + " as the run's "
+                "dataset was rendered from this file (give -D to set others)")
+    else:
+        note = other_scene_note(record.data, args.scene, params)
     rendered = render_scene_sensors(args.run, args.scene, args.out, _image_size(args, record.data),
                                     bg, record.colorspace, supersample=args.supersample,
                                     notes=[note] if note else (), params=params, **props)

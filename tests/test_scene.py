@@ -924,8 +924,17 @@ def test_scene_parameters_set_with_D(tmp_path, capsys):
     run = tmp_path / "run"
     assert main(["train", str(out), "--out", str(run), "--config", "fast", "--iters", "1",
                  "--val-every", "0", "--no-progress"]) == 0
-    _bad(capsys, ["render", str(run), "--scene", str(xml), "--out", str(tmp_path / "o")], "$r")
+    # without -D, the render takes the dataset's values for its own scene file, and says so
     capsys.readouterr()
+    assert main(["render", str(run), "--scene", str(xml), "--out", str(tmp_path / "o0")]) == 0
+    assert ("note: -D r=0.5, fov=40 as the run's dataset was rendered from this file (give -D "
+            "to set others)") in capsys.readouterr().out.splitlines()
+    (_, _, K40), = scene_cameras(load_scene(xml, params=(("r", "0.5"), ("fov", "40"))), 12)
+    assert read_exr(tmp_path / "o0" / "r_0.exr")["A"].shape == (K40.height, K40.width)
+    edited = tmp_path / "p2.xml"                         # another file: nothing to take
+    edited.write_text(xml.read_text().replace("<emitter", "<!-- other --><emitter"))
+    _bad(capsys, ["render", str(run), "--scene", str(edited), "--out", str(tmp_path / "o")],
+         "$r")
     assert main(["render", str(run), "--scene", str(xml), "--out", str(tmp_path / "o"),
                  "-D", "r=0.5", "-D", "fov=60"]) == 0
     assert (f"note: the run's dataset was rendered from '{xml}' with -D r=0.5, fov=40; this "

@@ -262,6 +262,23 @@ def read_image(path) -> np.ndarray:
     return data.astype(np.float32)
 
 
+def image_size(path) -> tuple:
+    """(width, height) of an image file: from the header for PNG/JPEG (Pillow), by reading it
+    for EXR. UserError as :func:`read_image` for a file it cannot read."""
+    path = Path(path)
+    if path.suffix.lower() in LDR_EXTENSIONS:
+        _check_readable(path)
+        from PIL import Image
+
+        try:
+            with Image.open(path) as im:
+                return tuple(int(v) for v in im.size)
+        except Exception:
+            pass                                      # read_image names what is wrong
+    h, w = read_image(path).shape[:2]
+    return int(w), int(h)
+
+
 #: Pillow modes whose planes are not R, G, B (a CMYK JPEG from print software, YCbCr, Lab,
 #: HSV): read converted to RGB by Pillow, not as four planes taken for RGBA.
 OTHER_COLOUR_MODES = ("CMYK", "YCbCr", "LAB", "HSV")

@@ -179,10 +179,10 @@ def _read_json(path: Path) -> dict:
     return meta
 
 
-def _pose(frame: dict, where: str) -> np.ndarray:
+def _pose(frame: dict, where: str, mirrored_ok: bool = False) -> np.ndarray:
     from drnerf.camera import pose_matrix
 
-    return pose_matrix(frame.get("transform_matrix"), where)
+    return pose_matrix(frame.get("transform_matrix"), where, mirrored_ok=mirrored_ok)
 
 
 def _inside(root: Path, rel: str, where: str, what: str = "file_path",
@@ -404,7 +404,11 @@ def _load_views(root: Path, entries: list, downscale: int, where: str,
 # Blender / NeRF-synthetic (and drnerf's own, which is a superset)
 # --------------------------------------------------------------------------------------------
 
-def _blender_entries(root: Path, meta: dict, where: str, ext: str) -> list:
+def _blender_entries(root: Path, meta: dict, where: str, ext: str, mirrored_ok: bool = False,
+                     frames_wanted=None) -> list:
+    """[image path, Intrinsics, pose] per frame (``frames_wanted``: only the frames of these
+    indices, in that order); ``mirrored_ok``: accept left-handed cameras (a Mitsuba sensor
+    with a negative scale, as the scene split records it)."""
     from drnerf.camera import Intrinsics
     from drnerf.io import read_image
 
@@ -412,12 +416,12 @@ def _blender_entries(root: Path, meta: dict, where: str, ext: str) -> list:
     if not isinstance(frames, list) or not frames:
         raise UserError(f"{where}: the split is empty (no 'frames')")
     entries = []
-    for i, fr in enumerate(frames):
-        w_i = f"{where} frame {i}"
+    for i in range(len(frames)) if frames_wanted is None else frames_wanted:
+        fr, w_i = frames[i], f"{where} frame {i}"
         if not isinstance(fr, dict):
             raise UserError(f"{w_i}: expected an object with file_path and transform_matrix")
         path = _image_file(root, fr.get("file_path"), w_i, ext)
-        pose = _pose(fr, w_i)
+        pose = _pose(fr, w_i, mirrored_ok)
         entries.append([path, fr, pose])
     h, w = read_image(entries[0][0]).shape[:2]
     for e in entries:
@@ -579,7 +583,8 @@ def recorded_sensor_circle(path) -> dict | None:
     return {"c2w": c2w, "focus": focus, "radius": radius}
 
 
-def _load_blender(root: Path, split: str, downscale: int, colorspace: str) -> Dataset:
+def _load_blender(root: Path, split: str, downscale: int, colorspace: str,
+                  frames=None) -> Dataset:
     path = root / f"transforms_{split}.json"
     if not path.is_file():
         have = [s for s in SPLITS if (root / f"transforms_{s}.json").is_file()]
@@ -587,7 +592,8 @@ def _load_blender(root: Path, split: str, downscale: int, colorspace: str) -> Da
                         f"{', '.join(have) or 'none'}")
     meta = _read_json(path)
     ext = ".exr" if colorspace == "linear" else ".png"
-    entries = _blender_entries(root, meta, str(path), ext)
+    entries = _blender_entries(root, meta, str(path), ext, mirrored_ok=split == "scene",
+                               frames_wanted=frames)
     _check_memory(len(entries), entries[0][1].width, entries[0][1].height, downscale,
                   str(path))
     images, Ks = _load_views(root, entries, downscale, str(path))
@@ -1438,14 +1444,18 @@ def has_split(path, split: str) -> bool:
 
 
 def load_dataset(path, split: str = "train", downscale: int = 1, bg: str = "white",
-                 colorspace: str = "srgb") -> Dataset:
+                 colorspace: str = "srgb", frames=None) -> Dataset:
     """Load one split of the dataset at ``path`` (see the module docstring for formats).
 
     Args:
         split: 'train' | 'val' | 'test' (or 'scene': a rendered dataset's views from the
-            scene file's own cameras, ``transforms_scene.json``). downscale: 1, 2, 4 or 8 (area filter).
+            scene file's own cameras, ``transforms_scene.json``, whose cameras may be
+            mirrored, as a Mitsuba sensor with a negative scale is). downscale: 1, 2, 4 or 8
+            (area filter).
         bg: 'white' | 'black' | 'random' (stored; see :meth:`Dataset.composited`).
         colorspace: 'srgb' (PNG as stored) or 'linear' (drnerf's ``<file_path>.exr``).
+        frames: the indices of the frames to load (Blender layout), e.g. one image size of a
+            split that has several (:func:`load_split_by_size`); None: all.
     """
     root = Path(path)
     if root.is_file():
@@ -1467,7 +1477,9 @@ def load_dataset(path, split: str = "train", downscale: int = 1, bg: str = "whit
     eval_background(bg)
     fmt = detect_format(root)
     if fmt == "blender":
-        ds = _load_blender(root, split, int(downscale), colorspace)
+        ds = _load_blender(root, split, int(downscale), colorspace, frames)
+    elif frames is not None:
+        raise UserError(f"'{root}': frames of a split are chosen in the Blender layout only")
     else:
         if colorspace == "linear":
             what = {"nerfstudio": "a nerfstudio transforms.json", "llff": "LLFF data",
@@ -1478,3 +1490,30 @@ def load_dataset(path, split: str = "train", downscale: int = 1, bg: str = "whit
         ds = load(root, split, int(downscale))
     ds.bg = bg
     return ds
+
+
+def load_split_by_size(path, split: str, **kw) -> list:
+    """A split as one :class:`Dataset` per image size, in the order of each size's first
+    frame: the scene split of a scene whose sensors have films of several aspects holds
+    images of several sizes, where every other use of a split wants one. ``kw`` as for
+    :func:`load_dataset`. A split of one size (or not in the Blender layout) is
+    ``[load_dataset(path, split, **kw)]``."""
+    from drnerf.io import image_size
+
+    root = Path(path)
+    meta_path = root / f"transforms_{split}.json"
+    if detect_format(root) != "blender" or not meta_path.is_file():
+        return [load_dataset(path, split, **kw)]
+    meta = _read_json(meta_path)
+    ext = ".exr" if kw.get("colorspace") == "linear" else ".png"
+    frames = meta.get("frames") if isinstance(meta.get("frames"), list) else []
+    groups: dict = {}
+    for i, fr in enumerate(frames):
+        where = f"{meta_path} frame {i}"
+        if not isinstance(fr, dict):
+            return [load_dataset(path, split, **kw)]       # its own error
+        groups.setdefault(image_size(_image_file(root, fr.get("file_path"), where, ext)),
+                          []).append(i)
+    if len(groups) <= 1:
+        return [load_dataset(path, split, **kw)]
+    return [load_dataset(path, split, frames=idx, **kw) for idx in groups.values()]

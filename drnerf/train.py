@@ -1786,7 +1786,7 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print,
     over the pixels :func:`depth_ratios` compares (and each view's median ratio).
     """
     from drnerf.io import write_json
-    from drnerf.loaders import depth_views, load_dataset
+    from drnerf.loaders import depth_views, load_dataset, load_split_by_size
     from drnerf.metrics import psnr_clipped, ssim
     from drnerf.model import load_model, moved_cameras_note
 
@@ -1800,40 +1800,58 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print,
     note = other_scene_note(data, rec.data) if other else None
     if note:
         log(note)
-    ds = load_dataset(data, split, downscale=rec.downscale, colorspace=rec.colorspace)
-    if model.move_into_run_frame(ds):
-        log(moved_cameras_note(data))
-    gt = np.clip(ds.composited(model.bg), 0.0, 1.0)
-    with_ssim = min(ds.height, ds.width) >= 11      # SSIM's 11x11 Gaussian window
-    if not with_ssim:
-        log(f"images are {ds.width}x{ds.height}: too small for SSIM (11x11 window), "
-            "reporting PSNR only")
-    c2w, poses = ds.c2w, {"poses": "dataset"}
+    kw = dict(downscale=rec.downscale, colorspace=rec.colorspace)
+    # the scene split may hold one image size per sensor's film: scored one size at a time
+    groups = load_split_by_size(data, split, **kw) if split == "scene" else \
+        [load_dataset(data, split, **kw)]
+    poses = {"poses": "dataset"}
+    sim = None
     if align_poses is not None:
         from drnerf.poses import refined_frame_similarity
 
         sim = refined_frame_similarity(run_dir, align_poses)    # in the files' frame
-        D = model.data_frame()
-        c2w = D @ sim.poses(np.linalg.inv(D) @ ds.c2w)
-        poses = {"poses": "aligned", "aligned_to": str(Path(align_poses).resolve()),
-                 "similarity": sim.to_dict()}
-    depth, missing = depth_views(ds, rec.downscale)
-    if depth is not None and missing:
-        log(f"depth: {len(missing)} of {len(ds)} views have none (e.g. {missing[0][1]}); the "
-            "depth is compared over the others")
-    no_depth = {i for i, _ in missing}
-    rows, ratios = [], []
-    for i in range(len(ds)):
-        out = model.render_camera(c2w[i], ds.intrinsics[i], bg="model", supersample=supersample)
-        img = np.clip(out["rgb"], 0.0, 1.0)
-        mask = None if ds.masks is None else ds.masks[i]
-        rows.append({"view": ds.names[i] if ds.names else str(i),
-                     "psnr": psnr_clipped(img, gt[i], mask),
-                     "ssim": float(ssim(img, gt[i], mask=mask)) if with_ssim else None})
-        if depth is not None and i not in no_depth:
-            r = depth_ratios(out["depth"], out["opacity"], depth[i])
-            rows[-1]["depth_ratio"] = float(np.median(r)) if r.size else None
-            ratios.append(r)
+    rows, ratios, missing_names, missing_why, compared, sizes, masked = [], [], [], [], 0, [], []
+    moved = has_depth = False
+    with_ssim = all(min(ds.height, ds.width) >= 11 for ds in groups)   # SSIM's 11x11 window
+    if not with_ssim:
+        small = min(groups, key=lambda ds: min(ds.height, ds.width))
+        log(f"images are {small.width}x{small.height}: too small for SSIM (11x11 window), "
+            "reporting PSNR only")
+    for ds in groups:
+        moved = model.move_into_run_frame(ds) or moved
+        gt = np.clip(ds.composited(model.bg), 0.0, 1.0)
+        c2w = ds.c2w
+        if sim is not None:
+            D = model.data_frame()
+            c2w = D @ sim.poses(np.linalg.inv(D) @ ds.c2w)
+            poses = {"poses": "aligned", "aligned_to": str(Path(align_poses).resolve()),
+                     "similarity": sim.to_dict()}
+        depth, missing = depth_views(ds, rec.downscale)
+        no_depth = {i for i, _ in missing}
+        missing_names += [ds.names[i] for i, _ in missing]
+        missing_why += [why for _, why in missing]
+        has_depth = has_depth or depth is not None
+        sizes.append([ds.width, ds.height])
+        if ds.masks is not None:
+            masked.append(ds.masks)
+        for i in range(len(ds)):
+            out = model.render_camera(c2w[i], ds.intrinsics[i], bg="model",
+                                      supersample=supersample)
+            img = np.clip(out["rgb"], 0.0, 1.0)
+            mask = None if ds.masks is None else ds.masks[i]
+            rows.append({"view": ds.names[i] if ds.names else str(i),
+                         "psnr": psnr_clipped(img, gt[i], mask),
+                         "ssim": float(ssim(img, gt[i], mask=mask)) if with_ssim else None})
+            if depth is not None and i not in no_depth:
+                r = depth_ratios(out["depth"], out["opacity"], depth[i])
+                rows[-1]["depth_ratio"] = float(np.median(r)) if r.size else None
+                ratios.append(r)
+                compared += int(depth[i].size)
+    if moved:
+        log(moved_cameras_note(data))
+    if has_depth and missing_why:
+        log(f"depth: {len(missing_why)} of {len(rows)} views have none (e.g. "
+            f"{missing_why[0]}); the depth is compared over the others")
     if not all(math.isfinite(r["psnr"]) or r["psnr"] == math.inf for r in rows):
         raise UserError(f"run '{run_dir}' renders NaN (at step {rec.step}): its training "
                         "diverged; train it again with a lower --lr")
@@ -1841,23 +1859,25 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print,
               "ssim": float(np.mean([r["ssim"] for r in rows])) if with_ssim else None,
               "per_view": rows,
               "split": split, "step": rec.step, "data": str(Path(data).resolve()),
-              "bg": list(model.bg), "n_views": len(rows), "image_size": [ds.width, ds.height],
+              "bg": list(model.bg), "n_views": len(rows), "image_size": sizes[0],
               "downscale": rec.downscale, **poses,
               "protocol": "pixel centres" if supersample == 1 else
               f"{supersample}x{supersample} sub-pixel centres, averaged",
               "rays_per_pixel": supersample * supersample}
-    if ds.masks is not None:
-        result["masked_out"] = {"fraction": float(1.0 - ds.masks.mean()),
+    if len(sizes) > 1:
+        result["image_sizes"] = sizes          # one per sensor film of the scene split
+    if masked:
+        result["masked_out"] = {"fraction": float(1.0 - np.mean([m.mean() for m in masked])),
                                 "protocol": "the pixels the dataset's masks leave out are "
                                             "not scored"}
-    if depth is not None:
-        r = np.concatenate(ratios)
+    if has_depth:
+        r = np.concatenate(ratios) if ratios else np.zeros(0)
         result["depth"] = {
             "median_ratio": float(np.median(r)) if r.size else None,
             "mean_abs_rel_error": float(np.mean(np.abs(r - 1.0))) if r.size else None,
             "pixels": int(r.size),
-            "of_pixels": int(depth[0].size) * (len(ds) - len(missing)),
-            "views_without_depth": [ds.names[i] for i, _ in missing],
+            "of_pixels": compared,
+            "views_without_depth": missing_names,
             "protocol": "rendered depth / the dataset's EXR depth, at pixels where both are "
                         f"known and the rendered opacity is at least {DEPTH_MIN_OPACITY}"}
     result["file"] = eval_filename(split, align_poses is not None, supersample, other)

@@ -488,6 +488,79 @@ def test_render_scene_equals_the_run_at_the_sensor(community, tmp_path, capsys):
     assert scored["ssim"] == pytest.approx(pairs["r_0.png"]["values"]["ssim"], abs=1e-3)
 
 
+MIRRORED_TWO_FILMS_XML = """<scene version="3.0.0">
+  <shape type="sphere"><point name="center" x="0.3" y="0.5" z="0"/>
+    <float name="radius" value="0.5"/><bsdf type="diffuse"/></shape>
+  <shape type="cube"><transform name="to_world"><scale value="0.3"/>
+    <translate x="-0.5" y="0.3" z="0.2"/></transform><bsdf type="diffuse">
+    <rgb name="reflectance" value="0.8, 0.2, 0.1"/></bsdf></shape>
+  <emitter type="constant"/>
+  <sensor type="perspective"><float name="fov" value="45"/>
+    <transform name="to_world"><scale x="-1"/>
+      <lookat origin="1, 1.5, 4" target="0, 0.4, 0" up="0, 1, 0"/></transform>
+    <film type="hdrfilm"><integer name="width" value="300"/><integer name="height" value="200"/>
+      <rfilter type="box"/></film></sensor>
+  <sensor type="perspective"><float name="fov" value="40"/>
+    <transform name="to_world"><lookat origin="-3, 1, 2.5" target="0, 0.4, 0" up="0, 1, 0"/>
+    </transform>
+    <film type="hdrfilm"><integer name="width" value="200"/><integer name="height" value="300"/>
+      <rfilter type="box"/></film></sensor>
+</scene>
+"""
+
+
+def test_scene_split_of_a_mirrored_sensor_and_two_films_is_scored_and_shown(tmp_path, capsys):
+    """A sensor with a negative scale (its image mirrored) and a second sensor of another
+    aspect: drnerf's own scene split holds a mirrored camera and two image sizes. eval
+    --split scene scores both views, each as compare scores render --scene's image of it
+    against the same reference (an independent path through Mitsuba's sensors); the viewer
+    loads the split and draws the mirrored camera as its unmirrored twin."""
+    from drnerf.camera import is_mirrored
+    from drnerf.loaders import load_split_by_size
+    from drnerf.viewer.app import load_splits
+    from drnerf.viewer.geometry import browser_camera_from_pose
+
+    xml = tmp_path / "two.xml"
+    xml.write_text(MIRRORED_TWO_FILMS_XML)
+    data, run = tmp_path / "data", tmp_path / "run"
+    assert main(["dataset", str(xml), "--out", str(data), "--res", "24", "--train", "8",
+                 "--val", "1", "--test", "1", "--spp", "4", "--quiet"]) == 0
+    groups = load_split_by_size(data, "scene")
+    assert [(g.width, g.height, g.names) for g in groups] == [
+        (24, 16, ["scene/r_0.png"]), (16, 24, ["scene/r_1.png"])]
+    assert is_mirrored(groups[0].c2w[0]) and not is_mirrored(groups[1].c2w[0])
+    assert main(["train", str(data), "--out", str(run), "--iters", "30", "--val-every", "0",
+                 "--no-progress"]) == 0
+    capsys.readouterr()
+    assert main(["eval", str(run), "--split", "scene"]) == 0
+    assert "24x16 and 16x24 views" in capsys.readouterr().out
+    scored = json.loads((run / "eval_scene.json").read_text())
+    assert scored["image_sizes"] == [[24, 16], [16, 24]]
+    assert main(["render", str(run), "--scene", str(xml), "--out", str(tmp_path / "r")]) == 0
+    assert main(["compare", str(data / "scene"), str(tmp_path / "r"), "--bg", "white",
+                 "--metrics", "psnr", "--json", str(tmp_path / "c.json")]) == 0
+    pairs = {p["name"]: p["values"]["psnr"]
+             for p in json.loads((tmp_path / "c.json").read_text())["pairs"]}
+    for row in scored["per_view"]:
+        name = Path(row["view"]).name
+        assert row["psnr"] == pytest.approx(pairs[name], abs=0.01), (name, row, pairs)
+    # the mirrored view's render flipped left-right scores far below it: the match above
+    # is the mirror's, not a symmetric picture's
+    gt = read_image(data / "scene" / "r_0.png").astype(np.float64)
+    gt = gt[..., :3] * gt[..., 3:] + (1.0 - gt[..., 3:])
+    flipped = read_image(tmp_path / "r" / "r_0.png")[:, ::-1, :3].astype(np.float64)
+    assert 10 * math.log10(1 / np.mean((gt - flipped) ** 2)) < pairs["r_0.png"] - 3.0
+    shown = load_splits(data)["scene"]
+    assert len(shown) == 2 and [K.width for K in shown.intrinsics] == [24, 16]
+    cam = browser_camera_from_pose(shown.c2w[0], shown.intrinsics[0])
+    twin = shown.c2w[0].copy()
+    twin[:3, 0] *= -1.0
+    same = browser_camera_from_pose(twin, shown.intrinsics[0])
+    np.testing.assert_allclose(cam.wxyz, same.wxyz)
+    np.testing.assert_allclose(cam.position, shown.c2w[0][:3, 3])
+    assert abs(np.linalg.norm(cam.wxyz) - 1.0) < 1e-9
+
+
 def test_orbit_of_a_y_up_dataset_circles_its_recorded_up_axis(community, tmp_path):
     """Orbit defaults come from dataset.json's framing: at the dataset's test elevation and
     count they repeat its test cameras; every frame has image up towards +Y, no roll, and

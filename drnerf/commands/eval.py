@@ -39,8 +39,9 @@ def run(args) -> int:
         line = format_depth_line(result)
         if line:
             print(line)
-        w, h = result["image_size"]
-        print(f"wrote {args.run}/{result['file']} (step {result['step']}, {w}x{h} views"
+        sizes = " and ".join(f"{w}x{h}" for w, h in result.get("image_sizes",
+                                                             [result["image_size"]]))
+        print(f"wrote {args.run}/{result['file']} (step {result['step']}, {sizes} views"
               + (f" at the run's --downscale {result['downscale']}"
                  if result["downscale"] > 1 else "")
               + f", background {result['bg']}, {result['poses']} poses, {result['protocol']}"

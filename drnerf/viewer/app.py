@@ -455,10 +455,39 @@ def scene_camera_start(ds, centre, focus=None) -> tuple:
     return position, position + depth * forward, float(fov)
 
 
+@dataclasses.dataclass
+class DisplaySplit:
+    """A split as the viewer draws it, of images of several sizes (the scene split of a
+    scene whose sensors' films differ): poses, cameras and the images of the thumbnails,
+    with the attributes of a :class:`drnerf.loaders.Dataset` the viewer reads."""
+
+    c2w: np.ndarray
+    intrinsics: list
+    images: list
+    names: list
+    aabb: np.ndarray | None
+    path: Path
+
+    def __len__(self) -> int:
+        return len(self.c2w)
+
+    @property
+    def height(self) -> int:
+        return self.intrinsics[0].height
+
+
 def load_splits(data, downscale: int = 1) -> dict:
     """Every split the dataset has, as stored for display (sRGB): {name: drnerf Dataset}
-    (train, val, test order, then the scene file's own cameras of a rendered dataset)."""
-    from drnerf.loaders import has_split, load_dataset
+    (train, val, test order, then the scene file's own cameras of a rendered dataset, a
+    :class:`DisplaySplit` when their images have several sizes)."""
+    from drnerf.loaders import has_split, load_dataset, load_split_by_size
 
-    return {s: load_dataset(data, s, downscale=downscale)
-            for s in ("train", "val", "test", SCENE_SPLIT) if has_split(data, s)}
+    out = {s: load_dataset(data, s, downscale=downscale)
+           for s in ("train", "val", "test") if has_split(data, s)}
+    if has_split(data, SCENE_SPLIT):
+        groups = load_split_by_size(data, SCENE_SPLIT, downscale=downscale)
+        out[SCENE_SPLIT] = groups[0] if len(groups) == 1 else DisplaySplit(
+            np.concatenate([g.c2w for g in groups]), [K for g in groups for K in g.intrinsics],
+            [img for g in groups for img in g.images], [n for g in groups for n in g.names],
+            groups[0].aabb, groups[0].path)
+    return out

@@ -68,10 +68,16 @@ class BrowserCamera:
 
 def browser_camera_from_pose(c2w_gl, K) -> BrowserCamera:
     """The browser camera (and frustum placement) of an OpenGL pose ``(4, 4)`` and
-    :class:`drnerf.camera.Intrinsics`: fov_y = 2 atan(H / (2 fy)), aspect = W / H."""
-    from drnerf.camera import gl_to_opencv
+    :class:`drnerf.camera.Intrinsics`: fov_y = 2 atan(H / (2 fy)), aspect = W / H. A mirrored
+    pose (a Mitsuba sensor with a negative scale) gives the camera with its first axis
+    negated: the same place, direction and frustum, whose image is the mirror image (a
+    browser camera cannot mirror)."""
+    from drnerf.camera import gl_to_opencv, is_mirrored
 
-    c2w_cv = gl_to_opencv(np.asarray(c2w_gl, np.float64))
+    c2w_gl = np.array(c2w_gl, np.float64)
+    if is_mirrored(c2w_gl):
+        c2w_gl[:3, 0] *= -1.0
+    c2w_cv = gl_to_opencv(c2w_gl)
     return BrowserCamera(wxyz_from_matrix(c2w_cv[:3, :3]), c2w_cv[:3, 3].copy(),
                          K.camera_angle_y, K.width / K.height)
 

@@ -192,10 +192,16 @@ def softplus(x):
 
 
 def sigmoid(x):
-    """1 / (1 + e^-x) elementwise."""
+    """1 / (1 + e^-x) elementwise, as 1 / (1 + t) for x >= 0 and t / (1 + t) below, with
+    t = e^-|x| in (0, 1]: no exponential overflows, so neither value nor derivative is NaN
+    at any x (1 / (1 + e^-x) itself has the derivative inf / inf below x = -88, where e^-x
+    overflows in float32)."""
     import drjit as dr
 
-    return dr.rcp(1.0 + dr.exp(-x))
+    positive = x >= 0
+    t = dr.exp(dr.select(positive, -x, x))    # e^-|x|, its derivative -t sign(x) at 0 too
+    r = dr.rcp(1.0 + t)
+    return dr.select(positive, r, t * r)
 
 
 # --------------------------------------------------------------------------------------------

@@ -521,6 +521,10 @@ def _lm_level(prob, c2w, n: int, lam: float, opts: dict) -> tuple:
         if JtJ is None or since >= o["refresh"]:
             J = prob.jacobian(c2w)
             JtJ, since = 2.0 * J.T @ J / J.shape[0], 0     # L = mean r²: Hessian ≈ 2 JᵀJ / N
+        if not (np.all(np.isfinite(JtJ)) and np.all(np.isfinite(g)) and math.isfinite(loss)):
+            raise UserError("localize: the run's render has NaN or infinite derivatives at "
+                            "this pose, so Levenberg-Marquardt cannot step; try --method adam "
+                            "(a bug worth reporting with the run)")
         d = clip_step(lm_step(JtJ, g, lam), o["max_rot"], o["max_trans"])
         p = prob.pivot_fn(c2w)
         c_try = apply_correction_np(c2w, d[:3], d[3:], p)

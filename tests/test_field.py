@@ -67,6 +67,26 @@ def to_mi(x, d):
 
 # ------------------------------------------------------------------ shapes and values
 
+def test_sigmoid_value_and_derivative_are_finite_at_any_logit():
+    """sigmoid(x) and its forward-mode derivative s (1 - s), against float64 numpy, from
+    x = -200 to 200: below x = -88 e^-x overflows in float32, and 1 / (1 + e^-x) had the
+    derivative inf / inf = NaN there (a colour logit that far out, in a field's empty
+    space, made localize's Jacobian NaN)."""
+    from drnerf.field import sigmoid
+
+    xs = np.array([-200.0, -100.0, -89.0, -30.0, -1.0, 0.0, 0.5, 30.0, 100.0, 200.0])
+    x = mi.Float(xs.astype(np.float32))
+    dr.enable_grad(x)
+    y = sigmoid(x)
+    dr.forward(x)
+    ref = 1.0 / (1.0 + np.exp(-xs))
+    np.testing.assert_allclose(np.array(y), ref, rtol=1e-6, atol=1e-38)
+    grad = np.array(dr.grad(y))
+    assert np.all(np.isfinite(grad))
+    t = np.exp(-np.abs(xs))                      # s (1 - s) without cancellation
+    np.testing.assert_allclose(grad, t / (1.0 + t) ** 2, rtol=1e-5, atol=1e-38)
+
+
 def test_classic_shapes_follow_the_paper():
     s = mlp_shapes(CLASSIC)
     assert s["trunk.0"] == (256, 63)          # gamma_10(x): 3 + 3*2*10

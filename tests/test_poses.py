@@ -561,6 +561,32 @@ def test_localize_finds_the_camera_of_the_image_in_the_dataset_one_split_at_a_ti
         find(16, 16, None)
 
 
+def test_lm_refuses_a_nan_jacobian_in_one_line_instead_of_standing_still():
+    """A render whose derivatives are NaN at the pose: every trial step would be NaN and
+    rejected, and the search would report the initial pose as found. It is one clear error
+    naming the other method instead; a finite Jacobian steps as before."""
+    from drnerf.localize import _lm_level
+
+    class Problem:
+        def __init__(self, J):
+            self.J = J
+
+        def gradient(self, c2w):
+            return 1.0, np.ones(6)
+
+        def jacobian(self, c2w):
+            return self.J
+
+        def pivot_fn(self, c2w):
+            return None
+
+    J = np.ones((10, 6))
+    J[3, 2] = np.nan
+    opts = {"deadline": None, "refresh": 2}
+    with pytest.raises(UserError, match="NaN or infinite derivatives.*--method adam"):
+        _lm_level(Problem(J), np.eye(4), 3, 1.0, opts)
+
+
 def test_localize_takes_per_frame_intrinsics_of_the_dataset(tmp_path):
     """A training split whose cameras are given per frame (drnerf's views around a scene's
     sensors write them so), none at its top level: the camera comes from the dataset's

@@ -1164,6 +1164,19 @@ def emitter_shape_notes(cfg: DatasetConfig, scene) -> list:
             "emitter too, as an opaque background)"]
 
 
+def empty_sensor_notes(empty: list) -> list:
+    """A line (in a list) naming the scene's own sensors (scene split indices) whose views
+    meet no geometry at any pixel: scoring them against a render of the run compares two
+    empty images, PSNR inf, which says nothing; [] when there are none."""
+    if not empty:
+        return []
+    which = ", ".join(f"scene/r_{k}" for k in empty)
+    verb = "meet" if len(empty) > 1 else "meets"
+    return [f"note: the scene's sensor view{'s' if len(empty) > 1 else ''} {which} {verb} no "
+            "geometry at any pixel (the sensor looks away from the scene, or everything it "
+            "sees is hidden): comparing them scores two empty images (PSNR inf)"]
+
+
 def orbit_inside_notes(cfg: DatasetConfig, plan: dict) -> list:
     """One line when a ``--radius`` given by hand puts the orbit's cameras inside the scene
     box's bounding sphere about the framing centre: they stand among the geometry, and the
@@ -1290,6 +1303,7 @@ def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
     clips = clip_planes(*scene_box(scene, cfg.scene, not cfg.show_emitters))
     renderers: dict = {}
     seen = False                     # whether a view rendered here has an opaque pixel
+    empty_sensors: list = []         # the scene's own sensors whose views hold nothing
     t0 = time.perf_counter()
     bar = tqdm(todo, unit="view", desc=Path(cfg.scene).stem,
                disable=not show_progress(progress), dynamic_ncols=True)
@@ -1301,7 +1315,10 @@ def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
                 renderers[key] = ViewRenderer(scene, K, key[1], cfg.max_depth, integrator,
                                               clips)
             view = renderers[key].render(c2w, view_seed(cfg.seed, g))
-            seen = seen or bool(np.any(view["rgba"][..., 3] > 0))
+            hit = bool(np.any(view["rgba"][..., 3] > 0))
+            seen = seen or hit
+            if split == SCENE_SPLIT and not hit:
+                empty_sensors.append(k)
             write_view(out, split, k, view)
     except UserError:
         if fresh:                  # a refused first run leaves nothing that blocks the next
@@ -1332,7 +1349,7 @@ def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
             "+Z: the scene has no sensor",
             "notes": pinhole_notes(scene) + media_notes(cfg, scene)
             + emitter_shape_notes(cfg, scene) + orbit_inside_notes(cfg, plan)
-            + plan.get("notes", []),
+            + plan.get("notes", []) + empty_sensor_notes(empty_sensors),
             "views_reason": plan["reason"],
             "around": plan.get("around"), "n_sensors": plan.get("n_sensors"),
             "splits": {split: len(c) for split, c in cameras.items()},

@@ -561,6 +561,27 @@ def test_scene_split_of_a_mirrored_sensor_and_two_films_is_scored_and_shown(tmp_
     assert abs(np.linalg.norm(cam.wxyz) - 1.0) < 1e-9
 
 
+def test_a_scene_sensor_that_sees_nothing_is_named(tmp_path, capsys):
+    """Of a scene's two sensors the second looks away from everything: its view in the
+    scene split is empty, and the dataset names it in a note (its score would be PSNR inf
+    of two empty images); the first, which sees the ball, is not named."""
+    xml = tmp_path / "away.xml"
+    sensor = ('<sensor type="perspective"><float name="fov" value="40"/><transform '
+              'name="to_world"><lookat origin="0, 0, 4" target="{t}" up="0, 1, 0"/>'
+              '</transform><film type="hdrfilm"><integer name="width" value="16"/><integer '
+              'name="height" value="16"/></film></sensor>')
+    xml.write_text('<scene version="3.0.0"><shape type="sphere"><bsdf type="diffuse"/>'
+                   '</shape><emitter type="constant"/>' + sensor.format(t="0, 0, 0")
+                   + sensor.format(t="0, 0, 8") + '</scene>')
+    capsys.readouterr()
+    assert main(["dataset", str(xml), "--out", str(tmp_path / "d"), "--res", "16", "--train",
+                 "4", "--val", "1", "--test", "1", "--spp", "2", "--quiet"]) == 0
+    notes = [ln for ln in capsys.readouterr().out.splitlines() if "no geometry at any" in ln]
+    assert len(notes) == 1 and "view scene/r_1 meets" in notes[0] and "scene/r_0" not in notes[0]
+    alpha = read_image(tmp_path / "d" / "scene" / "r_1.png")[..., 3]
+    assert alpha.max() == 0.0 and read_image(tmp_path / "d" / "scene" / "r_0.png")[..., 3].max() > 0
+
+
 def test_orbit_of_a_y_up_dataset_circles_its_recorded_up_axis(community, tmp_path):
     """Orbit defaults come from dataset.json's framing: at the dataset's test elevation and
     count they repeat its test cameras; every frame has image up towards +Y, no roll, and

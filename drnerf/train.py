@@ -1633,14 +1633,18 @@ def environment_for(config: TrainConfig, train_ds, backdrop: str | None = None):
     None: with ``environment`` 'on', or 'auto' and training images that are opaque at every
     pixel (nothing transparent to composite a background into: a visible environment map, a
     photograph) unless they lie on a plain ``backdrop`` (:func:`backdrop_for`). Its up axis
-    is the training cameras' mean image-up (world +Z if they cancel); its size
+    is the up axis a drnerf dataset recorded (``dataset.json``'s framing), else the training
+    cameras' mean image-up (world +Z if they cancel); its size
     :func:`drnerf.environment.texture_size` of the training pixels."""
     from drnerf.environment import EnvironmentConfig, EnvironmentMap, opaque_images, texture_size
+    from drnerf.loaders import recorded_framing
 
     if config.environment == "off" or (config.environment == "auto" and (
             backdrop is not None or not opaque_images(train_ds.images))):
         return None
-    up = np.asarray(train_ds.c2w, np.float64)[:, :3, 1].mean(axis=0)
+    framing = recorded_framing(train_ds.path) if train_ds.world_from_file is None else None
+    up = np.asarray(framing.up if framing is not None else
+                    np.asarray(train_ds.c2w, np.float64)[:, :3, 1].mean(axis=0), np.float64)
     if not np.linalg.norm(up) > 1e-6:
         up = np.array([0.0, 0.0, 1.0])
     w, h = texture_size(int(np.prod(train_ds.images.shape[:3])))

@@ -202,6 +202,27 @@ def test_opaque_images_train_an_environment_and_beat_training_without(tmp_path):
     assert rec["environment"] is not None and rec["train"]["environment"] == "auto"
 
 
+def test_environment_up_is_the_recorded_up_of_a_drnerf_dataset(tmp_path):
+    """A drnerf dataset's recorded up axis (its framing; here +Y, on cameras whose mean
+    image-up is +Z) is the map's up, not the cameras' mean, which may lean (a scene's own
+    sensors looking down at it); without a record, the cameras' mean image-up as before."""
+    from drnerf.loaders import load_dataset
+    from drnerf.train import TrainConfig, environment_for
+
+    data = tmp_path / "sky"
+    _sky_dataset(data)
+    cfg = TrainConfig(field="fast", environment="on")
+    mean_up = np.asarray(load_dataset(data, "train").c2w)[:, :3, 1].mean(axis=0)
+    env = environment_for(cfg, load_dataset(data, "train"))
+    np.testing.assert_allclose(env.config.up, mean_up / np.linalg.norm(mean_up), atol=1e-9)
+    (data / "dataset.json").write_text(json.dumps({
+        "format": "drnerf-dataset/1", "framing": {
+            "up": [0.0, 2.0, 0.0], "center": [0, 0, 0], "radius": 2.0, "near": 1.0,
+            "far": 3.0, "sphere_radius": 0.5}}))
+    env = environment_for(cfg, load_dataset(data, "train"))
+    assert tuple(env.config.up) == (0.0, 1.0, 0.0)
+
+
 def test_texture_size_by_hand():
     from drnerf.environment import texture_size
 

@@ -138,8 +138,9 @@ class TrainConfig:
     #: Learn an SE(3) correction of every training pose jointly with the field
     #: (:class:`drnerf.poses.PoseCorrections`); refined poses go to transforms_train_refined.json.
     pose_refine: bool = False
-    #: Initial Adam learning rate of the pose corrections (radians and scene units per step).
-    pose_lr: float = 5e-3
+    #: Initial Adam learning rate of the pose corrections (radians and scene units per step);
+    #: None: :data:`POSE_LR` for the capture (:func:`pose_lr_for`).
+    pose_lr: float | None = None
     #: The pose learning rate at the end of the run, as a fraction of ``pose_lr``: it decays
     #: exponentially over the run's progress, as the field's does to ``lr_final``.
     pose_lr_final: float = 0.1
@@ -234,7 +235,8 @@ class TrainConfig:
             (self.val_every >= 0 and self.ckpt_every >= 0, "val/ckpt intervals must be >= 0"),
             (self.val_views >= 1, "val_views must be >= 1"),
             (self.max_time is None or self.max_time > 0, "max-time must be > 0 seconds"),
-            (math.isfinite(self.pose_lr) and self.pose_lr > 0, "pose-lr must be > 0"),
+            (self.pose_lr is None or (math.isfinite(self.pose_lr) and self.pose_lr > 0),
+             "pose-lr must be > 0"),
             (0 < self.pose_lr_final <= 1, "pose-lr-final must be in (0, 1]"),
             (math.isfinite(self.pose_reg) and self.pose_reg >= 0, "pose-reg must be >= 0"),
             (self.pose_warmup >= 0, "pose-warmup must be >= 0"),
@@ -310,6 +312,24 @@ def pose_lr_scale(config: TrainConfig, step: int, elapsed: float) -> float:
     :func:`schedule_progress`); the field's warm-up does not apply to the poses, which wait
     ``pose_warmup`` steps instead."""
     return config.pose_lr_final ** schedule_progress(config, step, elapsed)
+
+
+#: The pose learning rate by capture: cameras around a scene, and cameras that all look one
+#: way (a forward-facing capture). There each camera's few rays per step make a noisy pose
+#: gradient, and Adam, which steps about its rate whatever the gradient's size, walked exact
+#: poses of such a capture 0.5 degrees off at 5e-3 (with the field frozen at its converged
+#: state too: 1.4 degrees within 50 steps, against 0.23 at 1e-3); the lower rate keeps them
+#: and corrects noisy ones better. Cameras around a scene keep the larger rate, which they
+#: need to correct 2 degrees in time (docs/benchmarks.md).
+POSE_LR = {"around": 5e-3, "one way": 1e-3}
+
+
+def pose_lr_for(config: TrainConfig, train_ds) -> float:
+    """The initial pose learning rate of a ``--pose-refine`` run: ``--pose-lr`` if given,
+    else :data:`POSE_LR` of the capture (:func:`cameras_look_one_way`)."""
+    if config.pose_lr is not None:
+        return config.pose_lr
+    return POSE_LR["one way" if cameras_look_one_way(train_ds) else "around"]
 
 
 def l2_penalty(params: dict, weight: float, skip=None):
@@ -1681,16 +1701,16 @@ def check_pose_refine(config: TrainConfig, train_ds, field) -> None:
 
 def pose_refine_notes(train_ds) -> list:
     """A log line (in a list) for ``--pose-refine`` on cameras that all look one way: on two
-    forward-facing captures with pose noise it helped, from exact poses it drifted and cost
-    6 dB (README, Camera poses); else []."""
+    forward-facing captures with pose noise it helped, from exact poses it cost 2.4 dB
+    (README, Camera poses); else []."""
     if not cameras_look_one_way(train_ds):
         return []
     return ["note: --pose-refine on cameras that all look one way (a forward-facing capture): "
-            "the corrections turn each camera about its centre (--pose-pivot camera); on two "
-            "such captures with 1 degree of pose noise that raised the test PSNR by 3.2 and "
-            "3.6 dB, but from exact poses it drifted by 0.5 degrees and cost 6 dB (README, "
-            "Camera poses): compare with a run without it, and for poses thought good try "
-            "--pose-warmup 1000 --pose-c2f 0"]
+            "the corrections turn each camera about its centre (--pose-pivot camera) at the "
+            "rate 1e-3; on two such captures with 1 degree of pose noise that raised the test "
+            "PSNR by 4.8 and 3.6 dB, but from exact poses it drifted by 0.17 degrees and cost "
+            "2.4 dB (README, Camera poses): compare with a run without it, and for poses "
+            "thought good try --pose-warmup 1000 --pose-c2f 0"]
 
 
 def resolved_pose_pivot(config: TrainConfig, train_ds) -> str:
@@ -1717,8 +1737,8 @@ def pose_corrections_for(config: TrainConfig, train_ds, saved: dict | None, fiel
     if resolved_pose_pivot(config, train_ds) == "scene":
         centre = np.zeros(3) if train_ds.aabb is None else np.mean(train_ds.aabb, axis=0)
         pivot = scene_pivots(train_ds.c2w, centre)
-    poses = PoseCorrections(len(train_ds), config.pose_lr, config.pose_reg, config.pose_warmup,
-                            pivot)
+    poses = PoseCorrections(len(train_ds), pose_lr_for(config, train_ds), config.pose_reg,
+                            config.pose_warmup, pivot)
     poses.c2f_steps = (config.pose_c2f if config.pose_c2f is not None
                        else DEFAULT_POSE_C2F if hash_levels else 0)
     if saved is not None:

@@ -92,6 +92,27 @@ def test_pose_lr_decays_to_its_own_final_fraction():
         TrainConfig(field="tiny", pose_lr_final=0.0)
 
 
+def test_pose_lr_follows_the_capture_unless_given():
+    """Cameras around a scene: 5e-3; cameras that all look one way: 1e-3; --pose-lr given
+    wins over either."""
+    from types import SimpleNamespace
+
+    from drnerf.camera import look_at
+    from drnerf.train import POSE_LR, pose_lr_for
+
+    ring = np.stack([look_at([4 * np.cos(a), 4 * np.sin(a), 1.0], [0, 0, 0], [0, 0, 1])
+                     for a in np.linspace(0, 2 * np.pi, 12, endpoint=False)])
+    ahead = np.stack([look_at([x, 0.1 * x, 0.0], [0, 0, -10.0], [0, 1, 0])
+                      for x in np.linspace(-0.5, 0.5, 12)])
+    cfg = TrainConfig(field="tiny")
+    ring_ds = SimpleNamespace(c2w=ring, forward_facing=False)
+    ahead_ds = SimpleNamespace(c2w=ahead, forward_facing=False)
+    assert POSE_LR == {"around": 5e-3, "one way": 1e-3}
+    assert pose_lr_for(cfg, ring_ds) == 5e-3 and pose_lr_for(cfg, ahead_ds) == 1e-3
+    given = TrainConfig(field="tiny", pose_lr=2e-3)
+    assert pose_lr_for(given, ring_ds) == pose_lr_for(given, ahead_ds) == 2e-3
+
+
 def test_lr_warmup_ramps_linearly_then_decays():
     """lr_warmup=W: η_k = min(1, (k + 1) / W) η_0 0.1^(k / iters). Hand-worked, η_0 = 1e-3,
     iters 100, W 10: step 0 → 1e-4 · 0.1^0 = 1e-4; step 4 → 0.5e-3 · 0.1^0.04 = 4.5601e-4;

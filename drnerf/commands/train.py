@@ -86,7 +86,8 @@ def add_arguments(parser) -> None:
                              "field; refined poses are written to RUN/transforms_train_refined.json")
     parser.add_argument("--pose-lr", type=float, default=None,
                         help="with --pose-refine: Adam learning rate of the pose corrections "
-                             "(default 5e-3; decays with the field's)")
+                             "(default 5e-3 for cameras around a scene, 1e-3 for cameras that "
+                             "all look one way; decays to --pose-lr-final of itself)")
     parser.add_argument("--pose-lr-final", type=float, default=None,
                         help="with --pose-refine: the pose learning rate at the end of the run, "
                              "as a fraction of --pose-lr (default 0.1)")

@@ -552,6 +552,8 @@ def test_scene_split_of_a_mirrored_sensor_and_two_films_is_scored_and_shown(tmp_
     assert 10 * math.log10(1 / np.mean((gt - flipped) ** 2)) < pairs["r_0.png"] - 3.0
     shown = load_splits(data)["scene"]
     assert len(shown) == 2 and [K.width for K in shown.intrinsics] == [24, 16]
+    from drnerf.model import load_model
+    assert load_model(run).move_into_run_frame(shown) is False    # drnerf view RUN's step
     cam = browser_camera_from_pose(shown.c2w[0], shown.intrinsics[0])
     twin = shown.c2w[0].copy()
     twin[:3, 0] *= -1.0

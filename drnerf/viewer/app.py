@@ -467,6 +467,7 @@ class DisplaySplit:
     names: list
     aabb: np.ndarray | None
     path: Path
+    world_from_file: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.c2w)
@@ -489,5 +490,5 @@ def load_splits(data, downscale: int = 1) -> dict:
         out[SCENE_SPLIT] = groups[0] if len(groups) == 1 else DisplaySplit(
             np.concatenate([g.c2w for g in groups]), [K for g in groups for K in g.intrinsics],
             [img for g in groups for img in g.images], [n for g in groups for n in g.names],
-            groups[0].aabb, groups[0].path)
+            groups[0].aabb, groups[0].path, groups[0].world_from_file)
     return out

@@ -1438,7 +1438,7 @@ def has_split(path, split: str) -> bool:
             return True                 # its loader names what is wrong with it
         return not isinstance(frames, list) or len(frames) > 0
     if fmt in ("llff", "colmap"):
-        return split != "val"
+        return split in ("train", "test")          # every 8th image held out; no val, no scene
     meta = _read_json(root / "transforms.json")
     return bool(nerfstudio_split(meta.get("frames") or [], meta, split))
 

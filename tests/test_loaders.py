@@ -415,6 +415,9 @@ def test_llff_split_poses_intrinsics_and_upright_frame(tmp_path, rng):
     assert train.format == "llff" and len(test) == 3 and len(train) == 14
     assert test.names == [f"images/IMG_{i:04d}.JPG.png" for i in (0, 8, 16)]
     assert not has_split(tmp_path, "val") and has_split(tmp_path, "test")
+    assert not has_split(tmp_path, "scene")       # a capture has no scene file's cameras
+    from drnerf.viewer.app import load_splits
+    assert sorted(load_splits(tmp_path)) == ["test", "train"]     # drnerf view DATA
     np.testing.assert_allclose(test.images[1, ..., :3], images[("images", 8)], atol=1e-6)
     np.testing.assert_array_equal(test.images[..., 3], 1.0)
     K = train.intrinsics[0]

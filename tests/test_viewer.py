@@ -11,6 +11,7 @@ import pytest
 
 from drnerf.camera import Intrinsics, look_at, orbit_poses, rays_numpy
 from drnerf.cli import main
+from drnerf.errors import UserError
 from drnerf.io import read_exr, read_image
 from drnerf.viewer import geometry as g
 from drnerf.viewer.display import background_in_model_space, display_image
@@ -472,6 +473,33 @@ def test_running_mean():
 
 
 # ------------------------------------------------------------------------------- the command
+
+def test_a_port_just_given_back_is_free_again():
+    """A viewer stopped a moment ago leaves its closed connections waiting (TIME_WAIT) on its
+    port: the port check binds as the server does (SO_REUSEADDR, which the server's socket
+    had too) and lets it start again; a port with a listener stays refused."""
+    from drnerf.viewer.app import check_port_free
+
+    srv = socket.socket()
+    srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)    # as asyncio's server does
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+    port = srv.getsockname()[1]
+    cli = socket.create_connection(("127.0.0.1", port))
+    conn, _ = srv.accept()
+    conn.close()                          # the server's side closes first: TIME_WAIT there
+    cli.close()
+    srv.close()
+    with socket.socket() as plain:        # a bind without SO_REUSEADDR is refused just now
+        with pytest.raises(OSError):
+            plain.bind(("127.0.0.1", port))
+    check_port_free("127.0.0.1", port)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen(1)
+        with pytest.raises(UserError, match="in use"):
+            check_port_free("127.0.0.1", s.getsockname()[1])
+
 
 def test_view_errors_are_one_line(tmp_path, capsys):
     data = tmp_path / "data"

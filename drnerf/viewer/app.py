@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import os
 import socket
 import threading
 import time
@@ -55,10 +56,15 @@ def free_camera_view(model):
 
 
 def check_port_free(host: str, port: int) -> None:
-    """UserError (one line) when ``host:port`` cannot be bound (in use, or not an address)."""
+    """UserError (one line) when ``host:port`` cannot be bound (in use, or not an address).
+    The probe binds as the server will (``SO_REUSEADDR``, asyncio's default on POSIX), so the
+    connections a viewer stopped a moment ago leaves waiting (TIME_WAIT) do not count as the
+    port being in use; a server listening there still does."""
     if not 0 < int(port) < 65536:
         raise UserError(f"--port {port}: choose a port between 1 and 65535")
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        if hasattr(socket, "SO_REUSEADDR") and os.name == "posix":
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind((host, int(port)))
         except OSError as exc:

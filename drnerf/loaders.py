@@ -583,6 +583,25 @@ def recorded_sensor_circle(path) -> dict | None:
     return {"c2w": c2w, "focus": focus, "radius": radius}
 
 
+#: Camera distances from the origin within which NeRF-synthetic's near/far hold: its cameras
+#: stand 4 away, its objects within about 2 of the origin.
+BLENDER_DISTANCES = (2.5, 4.5)
+
+
+def blender_near_far(c2w: np.ndarray) -> tuple:
+    """(near, far, text) for a Blender split without near/far or a box: NeRF-synthetic's
+    :data:`BLENDER_NEAR_FAR` (text None) while every camera stands within
+    :data:`BLENDER_DISTANCES` of the origin; else the same reach of 2 about the origin from
+    the cameras' own distances, near = max(d_min - 2, 0.05 d_min) and far = d_max + 2, with
+    the distances as text. Example: cameras 6.3 away give (4.3, 8.3)."""
+    d = np.linalg.norm(np.asarray(c2w, np.float64)[:, :3, 3], axis=1)
+    lo, hi = float(d.min()), float(d.max())
+    if BLENDER_DISTANCES[0] <= lo and hi <= BLENDER_DISTANCES[1]:
+        return BLENDER_NEAR_FAR[0], BLENDER_NEAR_FAR[1], None
+    text = f"{lo:.3g}" if abs(hi - lo) < 0.005 * hi else f"{lo:.3g} to {hi:.3g}"
+    return max(lo - 2.0, 0.05 * lo), hi + 2.0, text
+
+
 def _load_blender(root: Path, split: str, downscale: int, colorspace: str,
                   frames=None) -> Dataset:
     path = root / f"transforms_{split}.json"
@@ -604,7 +623,13 @@ def _load_blender(root: Path, split: str, downscale: int, colorspace: str,
     if aabb is None:
         aabb = _drnerf_aabb(root)
     if near is None and far is None and aabb is None:
-        near, far = BLENDER_NEAR_FAR
+        near, far, moved = blender_near_far(np.stack([e[2] for e in entries]))
+        if moved:
+            notes.append(f"{path.name} gives no near/far or box, and its cameras stand "
+                         f"{moved} from the origin, where NeRF-synthetic's near/far "
+                         f"{BLENDER_NEAR_FAR[0]:g}/{BLENDER_NEAR_FAR[1]:g} (for cameras about 4 "
+                         f"away) would cut the scene: near/far {near:.3g}/{far:.3g} instead "
+                         "(give --box, or near/far in the file, to set them)")
     timed = sum(1 for fr in meta["frames"] if isinstance(fr, dict) and "time" in fr)
     notes += [f"{timed} of the {len(entries)} frames of {path.name} carry a 'time' (a dynamic "
               "scene, as D-NeRF's): drnerf trains one static field of them"] if timed else []

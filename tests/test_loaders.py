@@ -45,6 +45,33 @@ def write_blender(root, rng, splits=("train", "test"), n=2, h=8, w=6, angle=0.9,
     return images
 
 
+def test_blender_near_far_follow_cameras_that_stand_elsewhere(tmp_path, rng):
+    """NeRF-synthetic's near/far 2/6 hold for cameras about 4 from the origin (2.5 to 4.5);
+    cameras 6.3 away keep the same reach of 2 about the origin, 4.3/8.3, with a note saying
+    so (NeRF-synthetic's far 6 would cut the far half of the scene); cameras 1 away get
+    near 0.05."""
+    from drnerf.loaders import blender_near_far
+
+    def at(distances):
+        return np.stack([np.diag([1.0, 1.0, 1.0, 1.0]) + np.pad(
+            np.array([[0, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0, d]]), ((0, 1), (0, 0)))
+            for d in distances])
+
+    assert blender_near_far(at([4.03, 4.03])) == (2.0, 6.0, None)
+    assert blender_near_far(at([6.3, 6.3])) == (pytest.approx(4.3), pytest.approx(8.3), "6.3")
+    assert blender_near_far(at([1.0, 2.0])) == (pytest.approx(0.05), pytest.approx(4.0),
+                                                "1 to 2")
+    write_blender(tmp_path, rng)
+    meta = json.loads((tmp_path / "transforms_train.json").read_text())
+    for f in meta["frames"]:
+        f["transform_matrix"][2][3] = 6.3
+    (tmp_path / "transforms_train.json").write_text(json.dumps(meta))
+    ds = load_dataset(tmp_path, "train")
+    assert (ds.near, ds.far) == (pytest.approx(4.3), pytest.approx(8.38, abs=0.01))
+    assert any("would cut the scene: near/far 4.3/8.38" in n for n in ds.notes), ds.notes
+    assert load_dataset(tmp_path, "test").notes == []           # its cameras stand 4 away
+
+
 def write_nerfstudio(root, rng, n=10, h=4, w=5, per_frame=False, lists=None):
     (root / "images").mkdir(parents=True)
     frames = []

@@ -48,7 +48,7 @@ def read_cameras(path, size=None, fallback_K=None, square: bool = False,
         raise UserError(f"{flag} file '{p}' does not exist: give a JSON file of cameras (frames "
                         "with transform_matrix, or a camera_path list)")
     try:
-        meta = json.loads(p.read_text())
+        meta = json.loads(p.read_text(encoding="utf-8-sig"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise UserError(f"{flag} '{p}' is not valid JSON ({exc})") from None
     if size is None and fallback_K is not None:

@@ -171,7 +171,7 @@ class Dataset:
 
 def _read_json(path: Path) -> dict:
     try:
-        meta = json.loads(path.read_text())
+        meta = json.loads(path.read_text(encoding="utf-8-sig"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise UserError(f"'{path}' is not valid JSON ({exc})") from None
     if not isinstance(meta, dict):
@@ -1458,7 +1458,7 @@ def has_split(path, split: str) -> bool:
         if not path.is_file():
             return False
         try:
-            frames = json.loads(path.read_text()).get("frames")
+            frames = json.loads(path.read_text(encoding="utf-8-sig")).get("frames")
         except (OSError, ValueError, AttributeError):
             return True                 # its loader names what is wrong with it
         return not isinstance(frames, list) or len(frames) > 0

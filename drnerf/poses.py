@@ -473,7 +473,7 @@ def read_pose_file(path) -> tuple:
     """
     path = Path(path)
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(path.read_text(encoding="utf-8-sig"))
     except FileNotFoundError:
         raise UserError(f"pose file '{path}' does not exist") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:

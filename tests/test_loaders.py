@@ -72,6 +72,18 @@ def test_blender_near_far_follow_cameras_that_stand_elsewhere(tmp_path, rng):
     assert load_dataset(tmp_path, "test").notes == []           # its cameras stand 4 away
 
 
+def test_a_transforms_file_with_a_byte_order_mark_loads(tmp_path, rng):
+    """Windows Notepad saves UTF-8 with a byte order mark: the file reads as without it."""
+    images = write_blender(tmp_path, rng)
+    for split in ("train", "test"):
+        path = tmp_path / f"transforms_{split}.json"
+        path.write_bytes(b"\xef\xbb\xbf" + path.read_bytes())
+    ds = load_dataset(tmp_path, "train")
+    np.testing.assert_allclose(ds.images[0, ..., 3], images[("train", 0)][..., 3], atol=1e-6)
+    from drnerf.loaders import has_split
+    assert has_split(tmp_path, "test")
+
+
 def write_nerfstudio(root, rng, n=10, h=4, w=5, per_frame=False, lists=None):
     (root / "images").mkdir(parents=True)
     frames = []

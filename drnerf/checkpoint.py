@@ -336,6 +336,11 @@ def check_not_locked(run_dir) -> None:
         raise UserError(_locked_message(run_dir, pid))
 
 
+#: Files whose presence makes a folder a dataset (Blender, nerfstudio or instant-ngp, LLFF,
+#: COLMAP), for the message when one is given where a run is expected.
+DATASET_MARKS = ("transforms_train.json", "transforms.json", "poses_bounds.npy", "sparse")
+
+
 def read_record(path) -> RunRecord:
     """The :class:`RunRecord` of a checkpoint (run folder, ``.json`` or ``.npz`` path)."""
     json_path, _ = checkpoint_paths(path)
@@ -347,6 +352,11 @@ def read_record(path) -> RunRecord:
         raise UserError(f"run '{path}' has no checkpoint: its training stopped before the "
                         "first one, so there is nothing to resume or show; train it again "
                         "(drnerf train DATA --out RUN, without --resume)")
+    folder = Path(path)
+    if not json_path.is_file() and folder.is_dir() and any(
+            (folder / name).exists() for name in DATASET_MARKS):
+        raise UserError(f"'{path}' is a dataset, not a run: give a run folder, or train one "
+                        f"first (drnerf train {path} --out RUN)")
     if not json_path.is_file():
         raise UserError(f"no checkpoint at '{path}': train first ('drnerf train DATA --out "
                         f"RUN') or give a run folder that has {JSON_NAME}")

@@ -124,6 +124,10 @@ def test_info_describes_a_run(tmp_path, capsys):
     assert main(["info", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no checkpoint at" in err[0]
+    assert main(["info", str(tmp_path / "data")]) == 2          # a dataset given for a run
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"drnerf: error: '{tmp_path / 'data'}' is a dataset, not a run: give a run "
+                   f"folder, or train one first (drnerf train {tmp_path / 'data'} --out RUN)"]
 
 
 def test_every_command_with_a_progress_bar_takes_both_spellings():

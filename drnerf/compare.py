@@ -699,6 +699,22 @@ def _pick(files: dict, prefer: str, key: str, side: str) -> Path:
                     f"{'/'.join(sorted(files))}: prefer one of those")
 
 
+def _stem_hint(ka: dict, kb: dict) -> str:
+    """For folders whose files pair by no relative path: how they would pair by name. When
+    their names meet, --pair-by-stem; when some name has several types on a side and none in
+    common with the other (a render's PNG and EXR against a capture's JPEG), --prefer; ''
+    when no name meets."""
+    common = set(ka) & set(kb)
+    if not common:
+        return ""
+    several = any(not set(ka[k]) & set(kb[k]) and max(len(ka[k]), len(kb[k])) > 1
+                  for k in common)
+    if several:
+        return (f" (they share names, not types: pair them by name with --prefer "
+                f"{'|'.join(PREFER_TYPES)})")
+    return " (they share names: pair them by name with --pair-by-stem)"
+
+
 def find_pairs(a, b, pair_by_stem: bool = False, prefer: str | None = None):
     """Pairs to compare: ``([(name, path_a, path_b)], only_in_a, only_in_b)``.
 
@@ -729,7 +745,7 @@ def find_pairs(a, b, pair_by_stem: bool = False, prefer: str | None = None):
     only_b = sorted({r.as_posix() for k, f in kb.items() if k not in skip_b for r in f.values()}
                     - {rb.as_posix() for rb, _ in pairs})
     if not pairs:
-        hint = "" if by_stem else " (pair PNG with EXR by name with --pair-by-stem)"
+        hint = "" if by_stem else _stem_hint(_by_key(a, True), _by_key(b, True))
         count = lambda k: sum(len(f) for f in k.values())  # noqa: E731
         raise UserError(f"no files pair up between '{a}' ({count(ka)} images) and '{b}' "
                         f"({count(kb)} images){hint}")

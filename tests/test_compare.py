@@ -574,6 +574,34 @@ def test_thresholds_per_channel_group_and_kind(tmp_path, capsys, rng):
     assert status == 2 and "in channel group depth has a FLIP value to check" in err[-1]
 
 
+def test_folders_that_pair_by_no_path_say_how_they_would_pair(tmp_path, capsys, rng):
+    """A capture's JPEGs against a render's PNG + EXR per view: no relative path pairs, and
+    --pair-by-stem would refuse (two types on one side, none shared), so the line names
+    --prefer; PNGs against EXRs of the same names name --pair-by-stem; folders whose names
+    never meet name neither."""
+    img = rng.random((8, 8, 3)).astype(np.float32)
+    for d in ("jpg", "render", "png", "exr", "other"):
+        (tmp_path / d).mkdir()
+    for k in range(2):
+        import imageio.v3 as iio
+        iio.imwrite(tmp_path / "jpg" / f"r_{k}.jpg", (img * 255).astype(np.uint8))
+        write_png(tmp_path / "render" / f"r_{k}.png", img)
+        _exr(tmp_path / "render" / f"r_{k}.exr", img)
+        write_png(tmp_path / "png" / f"r_{k}.png", img)
+        _exr(tmp_path / "exr" / f"r_{k}.exr", img)
+        write_png(tmp_path / "other" / f"v_{k}.png", img)
+    cases = (("jpg", "render", "they share names, not types: pair them by name with --prefer"),
+             ("png", "exr", "they share names: pair them by name with --pair-by-stem"))
+    for a, b, words in cases:
+        status, _, err = _run(capsys, tmp_path / a, tmp_path / b)
+        assert status == 2 and len(err) == 1 and words in err[0], err
+    status, _, err = _run(capsys, tmp_path / "png", tmp_path / "other")
+    assert status == 2 and "no files pair up" in err[0] and "pair them" not in err[0]
+    status, _, err = _run(capsys, tmp_path / "jpg", tmp_path / "render", "--prefer", "png",
+                          "--metrics", "psnr")
+    assert status == 0
+
+
 def test_pair_by_stem_with_both_types_on_a_side(tmp_path, capsys, rng):
     expected = _mixed_folders(tmp_path, rng)
     (tmp_path / "B" / "r_1.png").unlink()                  # B: r_1 only as EXR

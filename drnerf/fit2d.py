@@ -77,6 +77,11 @@ class Fit2DConfig:
     """Adam learning rate at the first step."""
     lr_decay: float = 0.1
     """Final learning rate is lr * lr_decay (exponential decay; 1 keeps lr constant)."""
+    lr_warmup: int = 50
+    """First iterations over which the rate ramps up linearly, lr * min(1, it / lr_warmup):
+    Adam's first steps move every weight by about lr whatever its gradient, and at the full
+    rate a 256-wide network could be thrown into a constant output whose sigmoid is flat (a
+    gray 128x96 image: 4.11 dB from iteration 2 on, 38.8 dB with the ramp). 0: off."""
     iters: int = 2000
     """Training steps."""
     batch: int = 10000
@@ -105,6 +110,7 @@ class Fit2DConfig:
         _require(math.isfinite(self.lr) and self.lr > 0, f"--lr {self.lr}: must be > 0")
         _require(math.isfinite(self.lr_decay) and 0 < self.lr_decay <= 1,
                  f"--lr-decay {self.lr_decay}: must be in (0, 1]")
+        _require(self.lr_warmup >= 0, f"--lr-warmup {self.lr_warmup}: must be >= 0")
         _require(0 <= self.seed < 2**32, f"--seed {self.seed}: must be in [0, 2^32)")
         _require(self.eval_every >= 0, f"--eval-every {self.eval_every}: must be >= 0")
         bad = [s for s in self.snapshots if not 1 <= int(s) <= self.iters]
@@ -292,11 +298,14 @@ def make_network(cfg: Fit2DConfig, n_in: int, n_out: int):
 
 
 def learning_rate_at(cfg: Fit2DConfig, it: int) -> float:
-    """Exponential decay over the run: lr * lr_decay^((it - 1) / (iters - 1)), it = 1..iters.
+    """Exponential decay over the run, lr * lr_decay^((it - 1) / (iters - 1)), it = 1..iters,
+    times the warm-up min(1, it / lr_warmup).
 
-    Example: lr 1e-2, lr_decay 0.1, iters 3 -> 1e-2, 3.16e-3, 1e-3.
+    Example: lr 1e-2, lr_decay 0.1, iters 3, no warm-up -> 1e-2, 3.16e-3, 1e-3; with
+    lr_warmup 2: 5e-3, 3.16e-3, 1e-3.
     """
-    return exponential_decay(cfg.lr, cfg.lr_decay, (it - 1) / max(cfg.iters - 1, 1))
+    warm = min(1.0, it / cfg.lr_warmup) if cfg.lr_warmup else 1.0
+    return warm * exponential_decay(cfg.lr, cfg.lr_decay, (it - 1) / max(cfg.iters - 1, 1))
 
 
 def _step_seed(seed: int, it: int) -> int:

@@ -85,13 +85,17 @@ def test_config_validation_and_schedule():
     cfg = Fit2DConfig(iters=300, snapshots=(5, 1, 5), lr=1e-2, lr_decay=0.1)
     assert cfg.snapshot_iters() == (1, 5, 300)
     assert Fit2DConfig(iters=1000).snapshot_iters() == (1, 50, 250, 1000)
-    three = Fit2DConfig(iters=3, lr=1e-2, lr_decay=0.1)
+    three = Fit2DConfig(iters=3, lr=1e-2, lr_decay=0.1, lr_warmup=0)
     assert [learning_rate_at(three, i) for i in (1, 2, 3)] == pytest.approx(
         [1e-2, 1e-2 * 0.1 ** 0.5, 1e-3])
+    ramped = Fit2DConfig(iters=3, lr=1e-2, lr_decay=0.1, lr_warmup=2)   # min(1, it / 2)
+    assert [learning_rate_at(ramped, i) for i in (1, 2, 3)] == pytest.approx(
+        [5e-3, 1e-2 * 0.1 ** 0.5, 1e-3])
     assert learning_rate_at(cfg, 300) == pytest.approx(1e-3)
+    assert learning_rate_at(cfg, 10) == pytest.approx(1e-2 * 0.1 ** (9 / 299) * 10 / 50)
     for bad in [dict(iters=0), dict(width=-1), dict(depth=-2), dict(batch=0),
                 dict(n_freqs=-1), dict(encoding="hash"), dict(iters=10, snapshots=(11,)),
-                dict(lr=0.0), dict(fourier_scale=-1.0)]:
+                dict(lr=0.0), dict(fourier_scale=-1.0), dict(lr_warmup=-1)]:
         with pytest.raises(UserError):
             Fit2DConfig(**bad)
     with pytest.raises(UserError, match="zero size"):
@@ -182,6 +186,25 @@ def test_cli_exr_is_fitted_linear_with_peak(tmp_path):
     stacked = np.stack([rec["R"], rec["G"], rec["B"]], -1)
     truth = read_image(src)
     assert psnr(stacked, truth, peak=4.0) == pytest.approx(m["psnr"], abs=1e-3)
+
+
+def test_warm_up_keeps_a_gray_image_from_collapsing_to_a_constant(tmp_path):
+    """A smooth 8-bit gray image (the default network, 256 wide): at the full rate from the
+    first iteration Adam's first steps threw it into a constant output whose sigmoid is flat
+    (PSNR stuck where it was after iteration 2); with the default warm-up it fits."""
+    y, x = np.mgrid[0:48, 0:64]
+    img = 0.5 + 0.4 * np.sin(x / 7.0) * np.cos(y / 9.0)
+    img[10:30, 20:40] = 0.05
+    src = tmp_path / "gray.png"
+    write_png(src, img[..., None])
+    cold, warm = tmp_path / "cold", tmp_path / "warm"
+    for out, extra in ((cold, ["--lr-warmup", "0"]), (warm, [])):
+        assert main(["fit2d", str(src), "--out", str(out), "--iters", "60", "--quiet",
+                     "--eval-every", "10", *extra]) == 0
+    m_cold = json.loads((cold / "metrics.json").read_text())
+    m_warm = json.loads((warm / "metrics.json").read_text())
+    assert m_warm["psnr"] > 25.0, m_warm["psnr"]
+    assert m_warm["psnr"] > m_cold["psnr"] + 10.0, (m_cold["psnr"], m_warm["psnr"])
 
 
 def test_cli_exr_without_colour_channels_says_what_it_fits(tmp_path, capsys):

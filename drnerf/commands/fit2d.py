@@ -24,6 +24,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--depth", type=int, default=4,
                    help="hidden layers, each Linear + ReLU (default 4)")
     p.add_argument("--lr", type=float, default=1e-2, help="Adam learning rate (default 1e-2)")
+    p.add_argument("--lr-warmup", type=int, default=50,
+                   help="iterations over which the learning rate ramps up from lr / N to lr "
+                        "(default 50; 0: off)")
     p.add_argument("--lr-decay", type=float, default=0.1,
                    help="final learning rate = lr * this, exponential decay (default 0.1; "
                         "1 = constant)")
@@ -61,6 +64,7 @@ def run(args) -> int:
     cfg = Fit2DConfig(encoding=args.encoding, n_freqs=args.frequencies,
                       fourier_scale=args.fourier_scale, fourier_features=args.fourier_features,
                       width=args.width, depth=args.depth, lr=args.lr, lr_decay=args.lr_decay,
+                      lr_warmup=args.lr_warmup,
                       iters=args.iters, batch=args.batch, seed=args.seed,
                       snapshots=_parse_snapshots(args.snapshots), eval_every=args.eval_every)
     target = load_target(args.image if args.image is not None else default_image_path())

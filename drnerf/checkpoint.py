@@ -336,13 +336,10 @@ def check_not_locked(run_dir) -> None:
         raise UserError(_locked_message(run_dir, pid))
 
 
-#: Files whose presence makes a folder a dataset (Blender, nerfstudio or instant-ngp, LLFF,
-#: COLMAP), for the message when one is given where a run is expected.
-DATASET_MARKS = ("transforms_train.json", "transforms.json", "poses_bounds.npy", "sparse")
-
-
 def read_record(path) -> RunRecord:
     """The :class:`RunRecord` of a checkpoint (run folder, ``.json`` or ``.npz`` path)."""
+    from drnerf.loaders import is_dataset_folder
+
     json_path, _ = checkpoint_paths(path)
     if not json_path.is_file() and (json_path.parent / "config.json").is_file():
         if run_is_locked(json_path.parent):
@@ -352,9 +349,7 @@ def read_record(path) -> RunRecord:
         raise UserError(f"run '{path}' has no checkpoint: its training stopped before the "
                         "first one, so there is nothing to resume or show; train it again "
                         "(drnerf train DATA --out RUN, without --resume)")
-    folder = Path(path)
-    if not json_path.is_file() and folder.is_dir() and any(
-            (folder / name).exists() for name in DATASET_MARKS):
+    if not json_path.is_file() and is_dataset_folder(path):
         raise UserError(f"'{path}' is a dataset, not a run: give a run folder, or train one "
                         f"first (drnerf train {path} --out RUN)")
     if not json_path.is_file():

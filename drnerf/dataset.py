@@ -736,17 +736,10 @@ def scene_box(scene, where: str = "scene", hide_emitters: bool = True) -> tuple[
     return lo, hi
 
 
-def renders_through(sensor) -> bool:
-    """Whether drnerf renders through this Mitsuba sensor (perspective or thinlens): the
-    sensors that become the scene split and that views go around."""
-    from drnerf.scene_sensors import SUPPORTED_SENSORS, sensor_type
-
-    return sensor_type(sensor) in SUPPORTED_SENSORS
-
-
 def scene_framing(cfg: DatasetConfig, scene):
     """The :class:`drnerf.framing.Framing` of this dataset's orbit cameras."""
     from drnerf.framing import resolve_framing, sensor_up
+    from drnerf.scene_sensors import renders_through
 
     lo, hi = scene_box(scene, cfg.scene, not cfg.show_emitters)
     return resolve_framing(lo, hi, cfg.intrinsics, up=parse_up(cfg.up),
@@ -1338,7 +1331,7 @@ def generate_dataset(cfg: DatasetConfig, progress: bool = True) -> dict:
     if missing == 0:
         write_transforms(out, cfg, cameras, plan)
         write_json(out / "dataset.json", dataset_metadata(cfg, scene, plan, cameras))
-    from drnerf.scene_sensors import pinhole_notes
+    from drnerf.scene_sensors import pinhole_notes, renders_through
 
     return {"rendered": len(todo), "skipped": len(mine) - len(todo), "missing": missing,
             "complete": missing == 0, "framing": plan["framing"], "views": plan["mode"],

@@ -1449,6 +1449,18 @@ def detect_format(root: Path) -> str:
                     "COLMAP model): not a dataset folder")
 
 
+def is_dataset_folder(path) -> bool:
+    """Whether ``path`` is a folder :func:`detect_format` reads as a dataset."""
+    root = Path(path)
+    if not root.is_dir():
+        return False
+    try:
+        detect_format(root)
+    except UserError:
+        return False
+    return True
+
+
 def has_split(path, split: str) -> bool:
     """Whether the dataset at ``path`` has a non-empty ``split`` (without loading images)."""
     root = Path(path)

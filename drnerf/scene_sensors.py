@@ -50,6 +50,12 @@ def sensor_type(sensor) -> str:
     return _CLASS_TO_PLUGIN.get(name, name)
 
 
+def renders_through(sensor) -> bool:
+    """Whether drnerf renders through this Mitsuba sensor (:data:`SUPPORTED_SENSORS`): the
+    sensors that become the scene split and that views go around."""
+    return sensor_type(sensor) in SUPPORTED_SENSORS
+
+
 def scaled_size(width: int, height: int, size) -> tuple[int, int]:
     """The film size (width, height) scaled with its aspect kept (rounded, >= 1) so that
     ``size`` holds: an int is the longer side, ``('width', W)`` / ``('height', H)`` one side;
@@ -144,7 +150,7 @@ def scene_cameras(scene, size=None) -> list:
     skipped (:func:`pinhole_notes` names them)."""
     cams = []
     for i, sensor in enumerate(scene.sensors()):
-        if sensor_type(sensor) in SUPPORTED_SENSORS:
+        if renders_through(sensor):
             c2w, K = sensor_camera(sensor, size)
             cams.append((i, c2w, K))
     return cams
@@ -279,18 +285,28 @@ def render_scene_sensors(run, scene_path, out_dir, size, bg, colorspace: str,
     return out
 
 
-def other_scene_note(data, scene_path, params=()) -> str | None:
-    """One line when the run's dataset (``data``) was rendered by ``drnerf dataset`` from a
-    scene file other than ``scene_path`` (``dataset.json``'s sha256 differs), or from the same
-    file with other ``-D`` values than ``params``; None when it is the same, or the dataset
-    records none."""
+def _scene_record(data, scene_path) -> tuple:
+    """``(dataset.json of data, whether it was rendered from scene_path)``: the second by the
+    recorded sha256; (None, None) when data is no drnerf dataset that records its scene file,
+    or scene_path is no file."""
     from drnerf.dataset import file_sha256
     from drnerf.loaders import drnerf_meta
 
     meta = drnerf_meta(Path(data)) if data is not None and Path(data).is_dir() else None
     if not meta or not meta.get("scene_sha256") or not Path(scene_path).is_file():
+        return None, None
+    return meta, file_sha256(scene_path) == meta["scene_sha256"]
+
+
+def other_scene_note(data, scene_path, params=()) -> str | None:
+    """One line when the run's dataset (``data``) was rendered by ``drnerf dataset`` from a
+    scene file other than ``scene_path`` (``dataset.json``'s sha256 differs), or from the same
+    file with other ``-D`` values than ``params``; None when it is the same, or the dataset
+    records none."""
+    meta, same = _scene_record(data, scene_path)
+    if meta is None:
         return None
-    if file_sha256(scene_path) == meta["scene_sha256"]:
+    if same:
         recorded = meta.get("scene_params") or {}
         if recorded == dict(params):
             return None
@@ -306,14 +322,9 @@ def recorded_params(data, scene_path) -> tuple:
     """The ``-D`` values the run's dataset (``data``) was rendered with, as ((name, value),
     ...), when it was rendered by ``drnerf dataset`` from this very file (same sha256);
     () otherwise."""
-    from drnerf.dataset import file_sha256
-    from drnerf.loaders import drnerf_meta
-
-    meta = drnerf_meta(Path(data)) if data is not None and Path(data).is_dir() else None
-    if not meta or not meta.get("scene_sha256") or not Path(scene_path).is_file():
-        return ()
-    recorded = meta.get("scene_params") or {}
-    if not isinstance(recorded, dict) or file_sha256(scene_path) != meta["scene_sha256"]:
+    meta, same = _scene_record(data, scene_path)
+    recorded = (meta.get("scene_params") or {}) if same else None
+    if not isinstance(recorded, dict):
         return ()
     return tuple((str(k), str(v)) for k, v in recorded.items())
 

@@ -1828,12 +1828,14 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print,
     # the scene split may hold one image size per sensor's film: scored one size at a time
     groups = load_split_by_size(data, split, **kw) if split == "scene" else \
         [load_dataset(data, split, **kw)]
-    poses = {"poses": "dataset"}
-    sim = None
+    poses, sim = {"poses": "dataset"}, None
     if align_poses is not None:
         from drnerf.poses import refined_frame_similarity
 
         sim = refined_frame_similarity(run_dir, align_poses)    # in the files' frame
+        D = model.data_frame()
+        poses = {"poses": "aligned", "aligned_to": str(Path(align_poses).resolve()),
+                 "similarity": sim.to_dict()}
     rows, ratios, missing_names, missing_why, compared, sizes, masked = [], [], [], [], 0, [], []
     moved = has_depth = False
     with_ssim = all(min(ds.height, ds.width) >= 11 for ds in groups)   # SSIM's 11x11 window
@@ -1844,12 +1846,7 @@ def evaluate_run(run_dir, data=None, split: str = "test", log=print,
     for ds in groups:
         moved = model.move_into_run_frame(ds) or moved
         gt = np.clip(ds.composited(model.bg), 0.0, 1.0)
-        c2w = ds.c2w
-        if sim is not None:
-            D = model.data_frame()
-            c2w = D @ sim.poses(np.linalg.inv(D) @ ds.c2w)
-            poses = {"poses": "aligned", "aligned_to": str(Path(align_poses).resolve()),
-                     "similarity": sim.to_dict()}
+        c2w = ds.c2w if sim is None else D @ sim.poses(np.linalg.inv(D) @ ds.c2w)
         depth, missing = depth_views(ds, rec.downscale)
         no_depth = {i for i, _ in missing}
         missing_names += [ds.names[i] for i, _ in missing]

@@ -136,7 +136,7 @@ def test_up_axis_comes_from_the_first_sensor_drnerf_renders_through():
     it is still the first sensor's."""
     import mitsuba as mi
 
-    from drnerf.dataset import renders_through
+    from drnerf.scene_sensors import renders_through
     from drnerf.framing import sensor_up
 
     top = {"type": "orthographic", "to_world": mi.ScalarTransform4f().look_at(
